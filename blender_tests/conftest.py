@@ -1,0 +1,33 @@
+"""pytest set-up for the bpy wheel: one Blender per process, the add-on registered from the repo.
+
+* ``read_factory_settings`` runs once, *before* registering (it would unregister add-ons);
+  tests reset data with the ``blank`` fixture (``read_homefile(use_empty=True)``), which keeps them.
+* GPU tests call :func:`helpers.require_gpu` (a tiny Workbench render initialises the GPU on Mesa
+  llvmpipe through EGL). With ``CI`` set, a missing GPU fails the test instead of skipping it.
+"""
+import os
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+TESTS = os.path.dirname(os.path.abspath(__file__))
+if TESTS not in sys.path:
+    sys.path.insert(0, TESTS)
+
+import bpy  # noqa: E402
+
+bpy.ops.wm.read_factory_settings(use_empty=True)
+
+import shlight_addon  # noqa: E402
+
+shlight_addon.register()
+
+
+@pytest.fixture
+def blank():
+    """An empty scene with the add-on registered."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    yield bpy.context.scene

@@ -1,0 +1,164 @@
+"""The one ray engine of shlight: an Embree (``embreex``) scene built once, queried in threaded batches.
+
+Every bake (PRT vertices, probe volumes, tests' ground truth) goes through :class:`RayScene`.
+
+Conventions:
+* Geometry: ``vertices (V, 3)`` and triangle ``faces (F, 3)`` in one space (world space for scene bakes,
+  object space for self bakes). Triangles are counter-clockwise seen from their front side; Embree's
+  geometric normal ``Ng`` then points to the front, so a ray with ``dot(dir, Ng) > 0`` hit a back face.
+* Rays: ``origins (N, 3)``, unit ``dirs (N, 3)``; float32 is used inside Embree.
+* embreex releases the GIL inside ``run``: batches go to a shared thread pool (all cores).
+* embreex is imported lazily; :func:`embree_status` tells the UI whether baking is possible and why not.
+"""
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from ..errors import InvalidGeometryError, MissingDependencyError
+
+#: rays per batch handed to one Embree call (large enough to amortise Python, small enough to bound memory)
+DEFAULT_BATCH = 1 << 16
+
+_pool = None
+_embree_state = None  # (ok: bool, message: str, modules or None)
+
+
+def thread_count():
+    """Worker threads used by ray batches: all cores (at least 1)."""
+    return max(1, os.cpu_count() or 1)
+
+
+def thread_pool():
+    """The shared worker pool (created on first use, lives for the process)."""
+    global _pool
+    if _pool is None:
+        _pool = ThreadPoolExecutor(max_workers=thread_count(), thread_name_prefix="shlight-rays")
+    return _pool
+
+
+def embree_status():
+    """``(ok, message)``: whether embreex imported, and a plain message for the panel if it did not."""
+    ok, message, _ = _load_embree()
+    return ok, message
+
+
+def _load_embree():
+    global _embree_state
+    if _embree_state is None:
+        try:
+            from embreex import rtcore_scene
+            from embreex.mesh_construction import TriangleMesh
+            _embree_state = (True, "Embree ray tracing available", (rtcore_scene, TriangleMesh))
+        except Exception as exc:  # ImportError, or OSError from a wheel built for another system
+            _embree_state = (False, "Baking unavailable: the embreex ray tracer failed to load (%s). "
+                             "Install shlight's build for this platform (embreex wheels exist for "
+                             "Linux x64 glibc>=2.28, Windows x64, macOS 13+)." % exc, None)
+    return _embree_state
+
+
+def require_embree():
+    """Return ``(rtcore_scene, TriangleMesh)`` or raise :class:`MissingDependencyError`."""
+    ok, message, modules = _load_embree()
+    if not ok:
+        raise MissingDependencyError(message)
+    return modules
+
+
+def validate_mesh(vertices, faces, what="mesh"):
+    """Check and convert triangle geometry; raises :class:`InvalidGeometryError` with a plain message.
+
+    Returns ``(vertices float64 (V,3), faces int64 (F,3), keep (F,) bool)`` where ``keep`` drops
+    zero-area and out-of-range triangles (they cannot be hit and would only confuse normals).
+    """
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if f.shape[0] == 0:
+        raise InvalidGeometryError("%s has no faces" % what)
+    if not np.all(np.isfinite(v)):
+        bad = int((~np.isfinite(v).all(axis=1)).sum())
+        raise InvalidGeometryError("%s has %d vertices with NaN or infinite coordinates" % (what, bad))
+    if f.min() < 0 or f.max() >= v.shape[0]:
+        raise InvalidGeometryError("%s has face indices outside its vertex list" % what)
+    area2 = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    scale = float(np.ptp(v, axis=0).max()) if v.shape[0] else 0.0
+    keep = area2 > (1e-12 * max(scale, 1e-30) ** 2)
+    if not keep.any():
+        raise InvalidGeometryError("%s has only zero-area faces" % what)
+    return v, f, keep
+
+
+class RayScene:
+    """An Embree scene over one triangle soup, with threaded batch queries.
+
+    vertices ``(V, 3)``, faces ``(F, 3)`` int. Zero-area triangles are dropped. ``primitive_ids``
+    returned by :meth:`intersect` index the *input* ``faces``.
+    """
+
+    def __init__(self, vertices, faces, batch=DEFAULT_BATCH):
+        rtcore_scene, TriangleMesh = require_embree()
+        v, f, keep = validate_mesh(vertices, faces, "caster geometry")
+        self.face_index = np.nonzero(keep)[0]
+        f = f[keep]
+        self.vertices = v.astype(np.float32)
+        self.faces = f.astype(np.int32)
+        self.batch = int(batch)
+        lo, hi = v[np.unique(f)].min(axis=0), v[np.unique(f)].max(axis=0)
+        self.bounds = np.stack([lo, hi])
+        #: scene size (bounding-box diagonal) in the geometry's units; epsilons scale with it
+        self.size = float(np.linalg.norm(hi - lo)) or 1.0
+        self._scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(self._scene, self.vertices, self.faces)
+        self.n_triangles = int(f.shape[0])
+
+    def ray_epsilon(self):
+        """Origin offset along the normal that avoids self-intersection acne (relative to scene size)."""
+        return 1e-5 * self.size
+
+    # -- single-thread kernels (run inside worker threads) -------------------------------------
+    def occluded_batch(self, origins, dirs, tfar=None):
+        """Occlusion of one batch in the calling thread: ``(N,) bool``, True where something is hit."""
+        o = np.ascontiguousarray(origins, dtype=np.float32)
+        d = np.ascontiguousarray(dirs, dtype=np.float32)
+        if o.shape[0] == 0:
+            return np.zeros(0, dtype=bool)
+        if tfar is None:
+            res = self._scene.run(o, d, query="OCCLUDED")
+        else:
+            dist = np.ascontiguousarray(np.broadcast_to(tfar, (o.shape[0],)), dtype=np.float32)
+            res = self._scene.run(o, d, dists=dist, query="OCCLUDED")
+        return np.asarray(res) != -1
+
+    def intersect_batch(self, origins, dirs):
+        """First hits of one batch: ``(prim (N,) int64, -1 = miss; t (N,) float; backface (N,) bool)``."""
+        o = np.ascontiguousarray(origins, dtype=np.float32)
+        d = np.ascontiguousarray(dirs, dtype=np.float32)
+        if o.shape[0] == 0:
+            return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, bool)
+        r = self._scene.run(o, d, output=1)
+        prim = np.asarray(r["primID"]).astype(np.int64)
+        hit = prim >= 0
+        t = np.where(hit, np.asarray(r["tfar"], dtype=np.float64), np.inf)
+        back = hit & (np.einsum("ij,ij->i", np.asarray(r["Ng"], dtype=np.float64), d) > 0.0)
+        prim_out = np.where(hit, self.face_index[np.maximum(prim, 0)], -1)
+        return prim_out, t, back
+
+    # -- threaded front ends --------------------------------------------------------------------
+    def occluded(self, origins, dirs, tfar=None):
+        """``(N,) bool`` occlusion for any number of rays, split into batches over all cores."""
+        n = len(origins)
+        slices = [slice(i, min(i + self.batch, n)) for i in range(0, n, self.batch)]
+        tf = None if tfar is None else np.broadcast_to(np.asarray(tfar, np.float32), (n,))
+        parts = thread_pool().map(
+            lambda s: self.occluded_batch(origins[s], dirs[s], None if tf is None else tf[s]), slices)
+        out = list(parts)
+        return np.concatenate(out) if out else np.zeros(0, bool)
+
+    def intersect(self, origins, dirs):
+        """First hits for any number of rays (threaded): ``(prim, t, backface)`` as :meth:`intersect_batch`."""
+        n = len(origins)
+        slices = [slice(i, min(i + self.batch, n)) for i in range(0, n, self.batch)]
+        parts = list(thread_pool().map(lambda s: self.intersect_batch(origins[s], dirs[s]), slices))
+        if not parts:
+            return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, bool)
+        return tuple(np.concatenate([p[k] for p in parts]) for k in range(3))

@@ -1,0 +1,50 @@
+"""Blender glue: properties, operators, panels, handlers. Thin: converts Blender data to arrays and back.
+
+Each module listed in ``MODULES`` exposes ``classes`` (registered in order) and optionally
+``register_extra()`` / ``unregister_extra()`` (handlers, pointer properties, draw callbacks).
+Registration order matters: ``properties`` first (operators and panels read them).
+"""
+import importlib
+import importlib.util
+
+MODULE_NAMES = (
+    "properties",    # Object.shlight / Scene.shlight
+    "jobs",          # shared long-job runner (progress, Esc, undo)
+    "panel",         # SH Light sidebar tab (feature modules add sub-panels)
+    "ops_bake",      # PRT visibility bake            (issue 4)
+    "ops_volume",    # SH volume probes               (issue 5)
+    "ops_spheres",   # sphere proxies                 (issue 6)
+    "ops_render",    # offscreen SH preview renders   (issue 7)
+    "viewport",      # live viewport draw handler     (issue 8)
+)
+
+_registered = []
+
+
+def _modules():
+    # Modules of features still under construction may be absent; everything listed that exists loads.
+    return [importlib.import_module("." + name, __name__) for name in MODULE_NAMES
+            if importlib.util.find_spec("." + name, __name__) is not None]
+
+
+def register():
+    import bpy
+    if _registered:  # idempotent: a second register() without unregister() must not double up
+        unregister()
+    for mod in _modules():
+        for cls in getattr(mod, "classes", ()):
+            bpy.utils.register_class(cls)
+        if hasattr(mod, "register_extra"):
+            mod.register_extra()
+        _registered.append(mod)
+
+
+def unregister():
+    import bpy
+    while _registered:
+        mod = _registered.pop()
+        if hasattr(mod, "unregister_extra"):
+            mod.unregister_extra()
+        for cls in reversed(getattr(mod, "classes", ())):
+            if getattr(cls, "is_registered", False):
+                bpy.utils.unregister_class(cls)

@@ -1,0 +1,192 @@
+"""Long jobs (bakes, fits, renders) with progress, Esc to cancel, undo, and headless percentage lines.
+
+A :class:`Job` does its work in ``steps()``, a generator yielding progress fractions in [0, 1] between
+chunks of work, and writes to Blender data **only** in ``commit()``. So a cancel at any point leaves
+every object exactly as it was, and an operator with ``{'UNDO'}`` gets one undo step for the commit.
+
+Operators mix in :class:`JobOperatorMixin` and implement ``make_job(context)``:
+
+* UI (``invoke``): runs modally on a timer, in time slices, with the cursor progress bar and status
+  text; Esc or right-click cancels.
+* Background / ``bpy.ops`` ``execute``: runs synchronously, printing a line per 10 % progress.
+  A script can stop it from another thread or a handler with :func:`request_cancel`.
+"""
+import sys
+import time
+
+import bpy
+
+from ..errors import CancelledError, ShlightError
+
+_cancel_requested = False
+
+
+def request_cancel():
+    """Ask the running job to stop at its next step (nothing will be written)."""
+    global _cancel_requested
+    _cancel_requested = True
+
+
+def _take_cancel_request():
+    global _cancel_requested
+    flag, _cancel_requested = _cancel_requested, False
+    return flag
+
+
+class Job:
+    """Base class of long work. Subclasses set ``title`` and implement ``steps`` and ``commit``."""
+
+    title = "Working"
+
+    def steps(self):
+        """Generator: do the work in chunks, yield a progress fraction after each chunk."""
+        raise NotImplementedError
+
+    def commit(self, context):
+        """Write the finished result to Blender data; return a one-line summary for the report."""
+        raise NotImplementedError
+
+    status = ""  # optional live detail ("object 2/5: Room"), shown beside the percentage
+
+
+def run_job(job, on_progress=None):
+    """Run a job to completion in this thread, without committing.
+
+    ``on_progress(fraction, job)`` is called after every step; returning True cancels. A pending
+    :func:`request_cancel` cancels too. Raises :class:`CancelledError` on cancel.
+    """
+    _take_cancel_request()
+    gen = job.steps()
+    try:
+        for frac in gen:
+            if on_progress is not None and on_progress(frac, job):
+                raise CancelledError("%s cancelled" % job.title)
+            if _take_cancel_request():
+                raise CancelledError("%s cancelled" % job.title)
+    finally:
+        gen.close()
+
+
+class _PercentPrinter:
+    """Prints ``shlight: <title> 40% <status>`` once per 10 % step (background mode progress)."""
+
+    def __init__(self, title):
+        self.title, self.last = title, -1
+
+    def __call__(self, frac, job):
+        tenth = int(min(max(frac, 0.0), 1.0) * 10)
+        if tenth > self.last:
+            self.last = tenth
+            print("shlight: %s %3d%% %s" % (self.title, tenth * 10, job.status), flush=True)
+            sys.stdout.flush()
+        return False
+
+
+def ensure_object_mode(context):
+    """Attributes and objects can't be written in Edit Mode: leave it before committing."""
+    obj = getattr(context, "object", None)
+    if obj is not None and obj.mode != "OBJECT" and bpy.ops.object.mode_set.poll():
+        bpy.ops.object.mode_set(mode="OBJECT")
+
+
+class JobOperatorMixin:
+    """Mixin for ``bpy.types.Operator`` subclasses that run a :class:`Job`."""
+
+    bl_options = {"REGISTER", "UNDO"}
+    time_slice = 0.08  # seconds of work per timer tick in the UI
+
+    def make_job(self, context):
+        raise NotImplementedError
+
+    def _make(self, context):
+        try:
+            return self.make_job(context)
+        except ShlightError as exc:
+            self.report({"ERROR"}, str(exc))
+            return None
+
+    def _finish(self, context, job):
+        try:
+            ensure_object_mode(context)
+            summary = job.commit(context)
+        except ShlightError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        for level, message in getattr(job, "notes", ()):
+            self.report({level}, message)
+        if summary:
+            self.report({"INFO"}, summary)
+        return {"FINISHED"}
+
+    def execute(self, context):
+        job = self._make(context)
+        if job is None:
+            return {"CANCELLED"}
+        try:
+            run_job(job, _PercentPrinter(job.title))
+        except CancelledError as exc:
+            self.report({"WARNING"}, "%s; nothing was changed" % exc)
+            return {"CANCELLED"}
+        except ShlightError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        return self._finish(context, job)
+
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        job = self._make(context)
+        if job is None:
+            return {"CANCELLED"}
+        self._job = job
+        self._gen = job.steps()
+        self._frac = 0.0
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.01, window=context.window)
+        wm.progress_begin(0, 1000)
+        wm.modal_handler_add(self)
+        self._status(context)
+        return {"RUNNING_MODAL"}
+
+    def _status(self, context, text=None):
+        if context.workspace is None:
+            return
+        if text == "":
+            context.workspace.status_text_set(None)
+            return
+        if text is None:
+            text = "shlight: %s %d%% %s  (Esc to cancel)" % (self._job.title, int(self._frac * 100),
+                                                            self._job.status)
+        context.workspace.status_text_set(text)
+
+    def _cleanup(self, context):
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        self._status(context, text="")
+        self._gen.close()
+
+    def modal(self, context, event):
+        if event.type in {"ESC", "RIGHTMOUSE"} and event.value == "PRESS":
+            self._cleanup(context)
+            self.report({"WARNING"}, "%s cancelled; nothing was changed" % self._job.title)
+            return {"CANCELLED"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        end = time.perf_counter() + self.time_slice
+        try:
+            while time.perf_counter() < end:
+                self._frac = next(self._gen)
+        except StopIteration:
+            self._cleanup(context)
+            return self._finish(context, self._job)
+        except ShlightError as exc:
+            self._cleanup(context)
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        context.window_manager.progress_update(int(self._frac * 1000))
+        self._status(context)
+        return {"RUNNING_MODAL"}
+
+
+classes = ()

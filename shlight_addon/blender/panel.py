@@ -1,0 +1,50 @@
+"""The "SH Light" tab of the 3D viewport sidebar. Feature modules add sub-panels with
+``bl_parent_id = "SHLIGHT_PT_main"`` so each section lives beside its operators."""
+import bpy
+
+from ..bake.ray_engine import embree_status
+
+PANEL_CATEGORY = "SH Light"
+
+
+class SHLIGHT_PT_main(bpy.types.Panel):
+    bl_idname = "SHLIGHT_PT_main"
+    bl_label = "SH Light"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = PANEL_CATEGORY
+
+    def draw(self, context):
+        layout = self.layout
+        ok, message = embree_status()
+        if not ok:
+            box = layout.box()
+            box.label(text="Baking unavailable", icon="ERROR")
+            for line in _wrap(message, 40):
+                box.label(text=line)
+        obj = context.object
+        if obj is None:
+            layout.label(text="No active object", icon="INFO")
+            return
+        col = layout.column(align=True)
+        col.label(text=obj.name, icon="OBJECT_DATA")
+        if obj.shlight.kind == "NONE":
+            col.prop(obj.shlight, "role")
+        else:
+            col.label(text=obj.shlight.bl_rna.properties["kind"].enum_items[obj.shlight.kind].name)
+
+
+def _wrap(text, width):
+    words, lines, cur = text.split(), [], ""
+    for w in words:
+        if len(cur) + len(w) + 1 > width and cur:
+            lines.append(cur)
+            cur = w
+        else:
+            cur = (cur + " " + w).strip()
+    if cur:
+        lines.append(cur)
+    return lines
+
+
+classes = (SHLIGHT_PT_main,)

@@ -1,0 +1,122 @@
+"""Blender data to numpy arrays (the only place that reads geometry out of Blender).
+
+All reads use ``foreach_get`` on evaluated meshes (modifiers, armatures and subdivision applied);
+no per-vertex Python loops. Spaces: ``space="WORLD"`` applies ``obj.matrix_world``, ``"OBJECT"``
+keeps the evaluated object-space coordinates. Shapes: vertices ``(V, 3) float64``, triangles
+``(T, 3) int64`` (indices into those vertices), normals ``(V, 3) float64`` unit.
+"""
+from dataclasses import dataclass
+
+import bpy
+import numpy as np
+
+from ..errors import InvalidGeometryError
+
+
+@dataclass
+class MeshArrays:
+    """Triangulated geometry of one evaluated object."""
+
+    name: str
+    vertices: np.ndarray   # (V, 3)
+    triangles: np.ndarray  # (T, 3)
+    normals: np.ndarray    # (V, 3) smooth vertex normals (area-weighted by Blender)
+    matrix: np.ndarray     # (4, 4) the object's matrix_world when read
+    space: str             # "WORLD" or "OBJECT"
+
+
+def matrix_to_numpy(matrix):
+    """mathutils.Matrix to a (4, 4) float64 array (row-major as in Python)."""
+    return np.array([list(row) for row in matrix], dtype=np.float64)
+
+
+def mesh_arrays_from_mesh(mesh, matrix=None, name=""):
+    """Arrays of a ``bpy.types.Mesh``; ``matrix`` (4, 4) transforms positions and normals if given."""
+    nv = len(mesh.vertices)
+    co = np.empty(nv * 3, dtype=np.float32)
+    mesh.vertices.foreach_get("co", co)
+    co = co.reshape(nv, 3).astype(np.float64)
+    nrm = np.empty(nv * 3, dtype=np.float32)
+    if nv:
+        mesh.vertex_normals.foreach_get("vector", nrm)
+    nrm = nrm.reshape(nv, 3).astype(np.float64)
+    mesh.calc_loop_triangles()
+    nt = len(mesh.loop_triangles)
+    tris = np.empty(nt * 3, dtype=np.int32)
+    mesh.loop_triangles.foreach_get("vertices", tris)
+    tris = tris.reshape(nt, 3).astype(np.int64)
+    if matrix is not None:
+        m = np.asarray(matrix, dtype=np.float64)
+        co = co @ m[:3, :3].T + m[:3, 3]
+        nrm = nrm @ np.linalg.inv(m[:3, :3])  # inverse transpose for normals
+        if np.linalg.det(m[:3, :3]) < 0.0:
+            tris = tris[:, ::-1].copy()  # mirrored: keep triangles front-facing outwards
+    length = np.linalg.norm(nrm, axis=1, keepdims=True)
+    nrm = np.divide(nrm, length, out=np.zeros_like(nrm), where=length > 0)
+    return MeshArrays(name, co, tris, nrm, np.eye(4) if matrix is None else np.asarray(matrix, float),
+                      "WORLD" if matrix is not None else "OBJECT")
+
+
+def evaluated_mesh_arrays(obj, depsgraph, space="WORLD"):
+    """Arrays of an object's evaluated mesh (modifiers applied) in world or object space."""
+    if obj.type != "MESH":
+        raise InvalidGeometryError("%s is not a mesh (it is a %s)" % (obj.name, obj.type.lower()))
+    ob_eval = obj.evaluated_get(depsgraph)
+    mesh = ob_eval.to_mesh()
+    try:
+        matrix = matrix_to_numpy(ob_eval.matrix_world)
+        arrays = mesh_arrays_from_mesh(mesh, matrix if space == "WORLD" else None, obj.name)
+        arrays.matrix = matrix
+        arrays.space = space
+    finally:
+        ob_eval.to_mesh_clear()
+    return arrays
+
+
+def objects_with_role(scene, role, view_layer=None, meshes_only=True):
+    """Visible objects of ``scene`` whose ``shlight.role`` is ``role`` (sphere/volume empties excluded)."""
+    view_layer = view_layer or bpy.context.view_layer
+    out = []
+    for obj in scene.objects:
+        if meshes_only and obj.type != "MESH":
+            continue
+        if obj.shlight.kind != "NONE" or obj.shlight.role != role:
+            continue
+        if not obj.visible_get(view_layer=view_layer):
+            continue
+        out.append(obj)
+    return out
+
+
+def concatenate(parts):
+    """Merge several MeshArrays (same space) into one soup: ``(vertices, triangles, owner (T,) int)``."""
+    verts, tris, owner, offset = [], [], [], 0
+    for k, p in enumerate(parts):
+        verts.append(p.vertices)
+        tris.append(p.triangles + offset)
+        owner.append(np.full(len(p.triangles), k, dtype=np.int64))
+        offset += len(p.vertices)
+    if not parts:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
+    return np.concatenate(verts), np.concatenate(tris), np.concatenate(owner)
+
+
+def static_caster_arrays(scene, depsgraph, view_layer=None):
+    """World-space triangle soup of every visible Static mesh: ``(vertices, triangles, owner, objects)``.
+
+    Objects with no faces or invalid coordinates are left out and reported in ``skipped``
+    (returned as a list of ``(name, reason)`` in the last slot).
+    """
+    parts, objects, skipped = [], [], []
+    for obj in objects_with_role(scene, "STATIC", view_layer):
+        arrays = evaluated_mesh_arrays(obj, depsgraph, "WORLD")
+        if len(arrays.triangles) == 0:
+            skipped.append((obj.name, "no faces"))
+            continue
+        if not np.all(np.isfinite(arrays.vertices)):
+            skipped.append((obj.name, "NaN or infinite coordinates"))
+            continue
+        parts.append(arrays)
+        objects.append(obj)
+    v, t, owner = concatenate(parts)
+    return v, t, owner, objects, skipped

@@ -1,0 +1,21 @@
+"""Exception types raised by the numpy core. The Blender layer turns them into ``self.report``."""
+
+
+class ShlightError(Exception):
+    """Base class: the message is plain English meant for the user."""
+
+
+class InvalidGeometryError(ShlightError):
+    """Geometry that cannot be used: no faces, NaN/inf coordinates, zero volume, ..."""
+
+
+class MissingDependencyError(ShlightError):
+    """An optional binary dependency (embreex) is missing or failed to load."""
+
+
+class BakeDataError(ShlightError):
+    """Bake data is missing, stale or does not match the requested order."""
+
+
+class CancelledError(ShlightError):
+    """A long job was cancelled by the user; nothing was written."""

@@ -1,0 +1,1 @@
+"""Sphere-set proxies for moving casters (fitting and error measures), numpy only, never imports bpy."""
