@@ -17,6 +17,17 @@ TESTS = os.path.dirname(os.path.abspath(__file__))
 if TESTS not in sys.path:
     sys.path.insert(0, TESTS)
 
+# Blender's user folders (prefs, extensions and their wheels) go to a throw-away directory, so tests
+# (test_extension.py installs the zip) never touch ~/.config/blender; must happen before `import bpy`.
+if not os.environ.get("BLENDER_USER_RESOURCES"):
+    import atexit
+    import shutil
+    import tempfile
+    _user_dir = tempfile.mkdtemp(prefix="shlight-blender-user-")
+    for _kind in ("RESOURCES", "CONFIG", "EXTENSIONS", "SCRIPTS", "DATAFILES"):
+        os.environ["BLENDER_USER_" + _kind] = os.path.join(_user_dir, _kind.lower())
+    atexit.register(shutil.rmtree, _user_dir, True)
+
 import bpy  # noqa: E402
 
 bpy.ops.wm.read_factory_settings(use_empty=True)
