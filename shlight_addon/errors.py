@@ -19,3 +19,7 @@ class BakeDataError(ShlightError):
 
 class CancelledError(ShlightError):
     """A long job was cancelled by the user; nothing was written."""
+
+
+class InvalidSettingsError(ShlightError):
+    """Settings that cannot be used: resolution out of range, non-positive spacing or ray count, ..."""
