@@ -1,0 +1,378 @@
+"""Per-frame culling of sphere blockers against spatial clusters of receiver triangles (numpy only).
+
+Why: a large floor under a crowd must not loop over every sphere at every pixel. Receivers are split
+once into clusters of triangles (a grid over triangle centroids); per frame each cluster gets a
+bounding sphere (centre, radius from its current vertices) and a normal cone, and only the spheres
+whose shadow can reach it above an error budget are kept for it. Each cluster is then drawn with its
+own sphere list.
+
+Geometry (all world space, metres). A sphere ``(c_j, r_j)`` seen from any point of a cluster
+``(C_c, rho_c)`` has angular radius at most ``alpha_cj = asin(min(1, r_j / (|c_j - C_c| - rho_c)))``
+(the closest a cluster point can be); the influence distance of a sphere for an angular threshold
+theta_min is ``r_j / sin(theta_min)`` (``influence_distance``, ``within_influence``).
+
+Error bound (derivation; research-sh_algorithms.md sections 1.3-1.5 for the pipeline). The unified
+shading is ``E = <P_n(L * V), H_n(n)>`` with V = V_static * exp*(sum of sphere logs). Dropping sphere j
+(opacity o, cap visibility 1 - o*cap) changes E, to first order and with the other visibility ~ 1, by
+``o * integral_cap G(w) dw`` with ``G = P_n(L * H_n(n . w))`` (exact for band-limited G because
+``<P_n(cap), G> = <cap, G>``). G is a spherical polynomial of degree n-1, so along any great circle it
+is a trigonometric polynomial and Bernstein's inequality gives ``|G(w)| <= |G(u)| + (n-1) |G|max gamma``
+for directions within gamma of u. Hence, per cluster c and sphere j,
+
+    bound_cj = o_j * 2 pi (1 - cos alpha_cj) * min(|G|max, |G_c(u_cj)| + (n-1) |G|max gamma_cj) / E0min_c
+
+is an upper bound of the change relative to the unoccluded value E0 = <L, H_n(n)> anywhere in the
+cluster, where u_cj is the direction from the cluster centre to the sphere, ``gamma_cj`` covers the
+cap (alpha_cj), the cluster's extent (asin(rho_c / d)) and its normal spread (the cone half-angle),
+``|G|max`` comes from the coefficients (Cauchy-Schwarz with the addition theorem) and ``E0min_c`` from
+E0 at the cone axis minus its own Bernstein slack. Each cluster drops its weakest spheres while the
+sum of their bounds stays below ``budget`` (a fraction of the unoccluded value; the default 0.5%
+leaves half of the 1% target for the first-order and V ~ 1 approximations). Lighting enters as RGB SH
+radiance ``(K, 3)``, index ``l*l + l + m``; every channel is bounded separately.
+"""
+from dataclasses import dataclass
+from math import pi, sqrt
+
+import numpy as np
+
+from ..errors import InvalidGeometryError
+from ..sh.basis import band_of_index, check_order, eval_basis, sh_count
+from ..sh.zonal import clamped_cosine_zonal, legendre_table
+
+#: Default culling budget: summed bound of the spheres a cluster drops, as a fraction of E0.
+DEFAULT_BUDGET = 0.005
+
+
+@dataclass
+class ReceiverClusters:
+    """Clusters of one receiver mesh (topology only; positions are passed per frame).
+
+    ``triangle_order`` (T,) triangle indices grouped by cluster, ``triangle_offsets`` (C+1,);
+    ``vertex_index`` (M,) the vertices used by each cluster (unique within a cluster), grouped the same
+    way with ``vertex_offsets`` (C+1,); ``vertex_cluster`` (M,) the cluster of each entry.
+    """
+
+    triangle_order: np.ndarray
+    triangle_offsets: np.ndarray
+    vertex_index: np.ndarray
+    vertex_offsets: np.ndarray
+    vertex_cluster: np.ndarray
+    vertex_count: int
+
+    def __len__(self):
+        return len(self.triangle_offsets) - 1
+
+    def triangles_of(self, c):
+        """Triangle indices ``(T_c,)`` of cluster ``c``."""
+        return self.triangle_order[self.triangle_offsets[c]:self.triangle_offsets[c + 1]]
+
+    def bounds(self, vertices):
+        """Bounding spheres ``centres (C, 3), radii (C,)`` of the clusters for positions ``(V, 3)``.
+
+        Centre = mean of the cluster's vertices, radius = farthest vertex: the ball contains every
+        vertex, hence (being convex) every triangle of the cluster.
+        """
+        pos = _check_positions(vertices, self.vertex_count)[self.vertex_index]
+        starts = self.vertex_offsets[:-1]
+        counts = np.diff(self.vertex_offsets)
+        centres = np.add.reduceat(pos, starts, axis=0) / counts[:, None]
+        dist = np.linalg.norm(pos - centres[self.vertex_cluster], axis=1)
+        radii = np.maximum.reduceat(dist, starts) * (1.0 + 1e-9) + 1e-12
+        return centres, radii
+
+    def normal_cones(self, normals):
+        """Normal cones ``axes (C, 3), half_angles (C,)`` (radians) from vertex normals ``(V, 3)``.
+
+        Axis = normalised mean normal; half-angle = largest angle to any vertex normal (pi when the
+        normals cancel). Interpolated normals lie inside the cone of the vertex normals.
+        """
+        nrm = _check_positions(normals, self.vertex_count)[self.vertex_index]
+        starts = self.vertex_offsets[:-1]
+        mean = np.add.reduceat(nrm, starts, axis=0)
+        length = np.linalg.norm(mean, axis=1)
+        axes = np.divide(mean, length[:, None], out=np.tile([0.0, 0.0, 1.0], (len(mean), 1)),
+                         where=length[:, None] > 1e-9)
+        unit = np.linalg.norm(nrm, axis=1)
+        cosang = np.sum(nrm * axes[self.vertex_cluster], axis=1) / np.maximum(unit, 1e-12)
+        min_cos = np.minimum.reduceat(np.clip(cosang, -1.0, 1.0), starts)
+        half = np.arccos(min_cos)
+        half[length <= 1e-9] = pi
+        return axes, half
+
+
+def _check_positions(arr, count):
+    a = np.asarray(arr, dtype=np.float64)
+    if a.shape != (count, 3):
+        raise InvalidGeometryError("expected %d x 3 positions, got shape %s" % (count, a.shape))
+    if not np.all(np.isfinite(a)):
+        raise InvalidGeometryError("positions or normals contain NaN or infinite values")
+    return a
+
+
+def cluster_receivers(vertices, triangles, target_clusters=64):
+    """Split a triangle mesh into about ``target_clusters`` (at most) spatial clusters.
+
+    vertices ``(V, 3)`` world or object space (only their layout matters), triangles ``(T, 3)`` int.
+    A uniform grid over triangle centroids: the cell size is adjusted (a few passes) until the number
+    of occupied cells is as large as possible without exceeding the target. Large triangles stay
+    whole, so the granularity of the culling is limited by the mesh's own tessellation.
+    """
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    if len(t) == 0:
+        raise InvalidGeometryError("the receiver has no faces to cluster")
+    if not np.all(np.isfinite(v)):
+        raise InvalidGeometryError("the receiver has NaN or infinite coordinates")
+    if t.min() < 0 or t.max() >= len(v):
+        raise InvalidGeometryError("triangle indices out of range")
+    target = max(1, int(target_clusters))
+    cent = v[t].mean(axis=1)
+    lo = cent.min(axis=0)
+    ext = cent.max(axis=0) - lo
+    live = ext > 1e-9 * max(1.0, float(ext.max()))
+    if not np.any(live) or target == 1:
+        labels = np.zeros(len(t), dtype=np.int64)
+    else:
+        dims = int(live.sum())
+        lo_cell, hi_cell = float(ext.max()) * 1e-4, float(ext.max()) * 2.0
+        best = None
+        for _ in range(24):  # bisection on log(cell size): most occupied cells <= target
+            cell = sqrt(lo_cell * hi_cell)
+            keys = np.floor((cent - lo) / cell).astype(np.int64)
+            keys[:, ~live] = 0
+            _, inv = np.unique(keys, axis=0, return_inverse=True)
+            count = int(inv.max()) + 1
+            if count <= target:
+                hi_cell = cell
+                if best is None or count > best[0]:
+                    best = (count, inv.reshape(-1))
+                if count == target:
+                    break
+            else:
+                lo_cell = cell
+        del dims
+        labels = best[1] if best is not None else np.zeros(len(t), dtype=np.int64)
+    return _build_clusters(labels, t, len(v))
+
+
+def clusters_from_labels(labels, triangles, vertex_count):
+    """``ReceiverClusters`` from a cluster label ``(T,)`` per triangle (labels need not be contiguous)."""
+    t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    _, inv = np.unique(np.asarray(labels).reshape(-1), return_inverse=True)
+    return _build_clusters(inv.reshape(-1), t, int(vertex_count))
+
+
+def _build_clusters(labels, t, nverts):
+    order = np.argsort(labels, kind="stable")
+    n_clusters = int(labels.max()) + 1
+    tri_counts = np.bincount(labels, minlength=n_clusters)
+    tri_offsets = np.concatenate([[0], np.cumsum(tri_counts)])
+    # unique (cluster, vertex) pairs, grouped by cluster
+    pair = np.unique(labels[:, None] * nverts + t, axis=None)
+    vcl = pair // nverts
+    vidx = pair % nverts
+    v_offsets = np.concatenate([[0], np.cumsum(np.bincount(vcl, minlength=n_clusters))])
+    return ReceiverClusters(order, tri_offsets, vidx, v_offsets, vcl, nverts)
+
+
+# ---------------------------------------------------------------- geometry
+
+def influence_distance(radii, theta_min):
+    """Distance ``r / sin(theta_min)`` beyond which a sphere's angular radius is below theta_min."""
+    s = sin_checked(theta_min)
+    return np.asarray(radii, dtype=np.float64) / s
+
+
+def sin_checked(theta_min):
+    if not (0.0 < float(theta_min) <= pi / 2):
+        raise ValueError("theta_min must be in (0, pi/2], got %r" % (theta_min,))
+    return np.sin(float(theta_min))
+
+
+def max_angular_radius(cluster_centres, cluster_radii, sphere_centres, sphere_radii):
+    """Upper bound ``(C, S)`` (radians) of the angular radius of each sphere seen from any point of
+    each cluster ball: ``asin(min(1, r / (d - rho)))`` (pi/2 when the ball reaches the sphere)."""
+    d = _distances(cluster_centres, sphere_centres)
+    gap = d - np.asarray(cluster_radii, float)[:, None]
+    r = np.asarray(sphere_radii, float)[None, :]
+    s = np.where(gap > r, r / np.maximum(gap, 1e-300), 1.0)
+    return np.arcsin(np.clip(s, 0.0, 1.0))
+
+
+def within_influence(cluster_centres, cluster_radii, sphere_centres, sphere_radii, theta_min):
+    """``(C, S)`` bool: True where some point of the cluster ball is within the sphere's influence
+    distance ``r / sin(theta_min)`` (conservative for the cluster's own points)."""
+    d = _distances(cluster_centres, sphere_centres)
+    reach = influence_distance(sphere_radii, theta_min)[None, :]
+    return d - np.asarray(cluster_radii, float)[:, None] <= reach
+
+
+def _distances(a, b):
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 3)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 3)
+    return np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
+
+
+# ---------------------------------------------------------------- lighting bound
+
+def _gauss_sphere(degree):
+    """Product Gauss-Legendre x uniform-azimuth quadrature exact for polynomials of ``degree``:
+    directions ``(N, 3)`` and weights ``(N,)`` summing to 4 pi."""
+    nz = degree // 2 + 1
+    nphi = degree + 1
+    z, wz = np.polynomial.legendre.leggauss(nz)
+    phi = (np.arange(nphi) + 0.5) * (2.0 * pi / nphi)
+    zz, pp = np.meshgrid(z, phi, indexing="ij")
+    s = np.sqrt(np.maximum(0.0, 1.0 - zz * zz))
+    dirs = np.stack([s * np.cos(pp), s * np.sin(pp), zz], axis=-1).reshape(-1, 3)
+    w = (wz[:, None] * np.full(nphi, 2.0 * pi / nphi)[None, :]).reshape(-1)
+    return dirs, w
+
+
+def _coefficient_abs_bound(coeffs, order):
+    """Upper bound of ``|f(w)|`` over the sphere from SH coefficients ``(..., K, ch)``:
+    sum over bands of ``sqrt((2l+1)/(4 pi)) * ||f_l||`` (Cauchy-Schwarz + addition theorem)."""
+    band = band_of_index(order)
+    out = 0.0
+    for l in range(order):
+        norm_l = np.sqrt(np.sum(coeffs[..., band == l, :] ** 2, axis=-2))
+        out = out + sqrt((2 * l + 1) / (4.0 * pi)) * norm_l
+    return out
+
+
+def lighting_bounds(light_sh, axes, order):
+    """Per-cluster lighting factors for the bound, for cone axes ``(C, 3)``.
+
+    light_sh ``(K', 3)`` RGB SH radiance (world, truncated or zero-padded to order ``order``).
+    Returns ``G (C, K, 3)`` the coefficients of ``P_n(L * H_n(a . w))``, ``g_abs (C, 3)`` a bound of
+    ``|G|``, ``e0 (C, 3)`` the unoccluded value ``<L, H_n(a)>`` at the axis and ``e0_abs (3,)`` a bound
+    of ``|E0(n)|`` over all normals.
+    """
+    order = check_order(order)
+    K = sh_count(order)
+    L = np.zeros((K, 3))
+    src = np.asarray(light_sh, dtype=np.float64)
+    src = src.reshape(src.shape[0], -1)
+    if src.shape[1] == 1:
+        src = np.repeat(src, 3, axis=1)
+    k = min(K, src.shape[0])
+    L[:k] = src[:k, :3]
+    if not np.all(np.isfinite(L)):
+        raise ValueError("lighting SH contains NaN or infinite values")
+    axes = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
+    z = clamped_cosine_zonal(order)
+    band = band_of_index(order)
+    h_deg = max((l for l in range(order) if abs(z[l]) > 1e-12), default=0)
+    dirs, w = _gauss_sphere((order - 1) + h_deg + (order - 1))
+    y = eval_basis(dirs, order)                                   # (N, K)
+    radiance = y @ L                                              # (N, 3)
+    pl = legendre_table(axes @ dirs.T, order).reshape(len(axes), len(dirs), order + 1)[..., :order]
+    h = pl @ (z * np.sqrt((2 * np.arange(order) + 1) / (4.0 * pi)))  # (C, N) H_n(a . w)
+    G = np.einsum("cn,nk,nh->ckh", h * w[None, :], y, radiance)
+    g_abs = _coefficient_abs_bound(G, order)
+    hrot = eval_basis(axes, order) * (np.sqrt(4.0 * pi / (2 * band + 1)) * z[band])[None, :]
+    e0 = hrot @ L
+    # E0(n) = sum_l sqrt(4pi/(2l+1)) z_l L_l . y_l(n): bound its magnitude with Cauchy-Schwarz
+    scaled = L * (np.sqrt(4.0 * pi / (2 * band + 1)) * z[band])[:, None]
+    e0_abs = _coefficient_abs_bound(scaled[None], order)[0]
+    return G, g_abs, e0, e0_abs
+
+
+@dataclass
+class SphereLists:
+    """Kept spheres per cluster: ``flat`` (N,) int32 sphere indices grouped by cluster (ascending
+    within a cluster), ``offsets`` (C+1,), ``kept`` (C, S) bool, ``bound`` (C, S) the error bound of
+    each pair (fraction of the unoccluded value), ``dropped_bound`` (C,) summed bound of what was cut."""
+
+    flat: np.ndarray
+    offsets: np.ndarray
+    kept: np.ndarray
+    bound: np.ndarray
+    dropped_bound: np.ndarray
+
+    def of(self, c):
+        return self.flat[self.offsets[c]:self.offsets[c + 1]]
+
+    @property
+    def counts(self):
+        return np.diff(self.offsets)
+
+
+def contribution_bounds(cluster_centres, cluster_radii, cone_axes, cone_half_angles, sphere_centres,
+                        sphere_radii, sphere_opacity, light_sh, order):
+    """Bound ``(C, S)`` of each sphere's effect on each cluster, as a fraction of the cluster's
+    smallest unoccluded value (inf where that value may be <= 0). See the module docstring."""
+    order = check_order(order)
+    cc = np.asarray(cluster_centres, float).reshape(-1, 3)
+    rho = np.asarray(cluster_radii, float).reshape(-1)
+    sc = np.asarray(sphere_centres, float).reshape(-1, 3)
+    sr = np.asarray(sphere_radii, float).reshape(-1)
+    so = np.clip(np.asarray(sphere_opacity, float).reshape(-1), 0.0, 1.0)
+    C, S = len(cc), len(sc)
+    if C == 0 or S == 0:
+        return np.zeros((C, S))
+    G, g_abs, e0, e0_abs = lighting_bounds(light_sh, cone_axes, order)
+    beta = np.clip(np.asarray(cone_half_angles, float).reshape(-1), 0.0, pi)
+    deg = order - 1
+    e0_min = e0 - deg * e0_abs[None, :] * beta[:, None]           # (C, 3), Bernstein on E0(n)
+    v = sc[None, :, :] - cc[:, None, :]
+    d = np.linalg.norm(v, axis=-1)
+    u = v / np.maximum(d, 1e-300)[..., None]
+    alpha = max_angular_radius(cc, rho, sc, sr)
+    ext = np.where(d > rho[:, None], np.arcsin(np.clip(rho[:, None] / np.maximum(d, 1e-300), 0.0, 1.0)), pi)
+    gamma = np.minimum(alpha + ext + beta[:, None], pi)
+    reach = alpha >= pi / 2 - 1e-12
+    yu = eval_basis(u.reshape(-1, 3), order).reshape(C, S, -1)
+    g_u = np.abs(np.einsum("csk,ckh->csh", yu, G))                # (C, S, 3)
+    g_cone = np.minimum(g_abs[:, None, :], g_u + deg * g_abs[:, None, :] * gamma[..., None])
+    omega = 2.0 * pi * (1.0 - np.cos(alpha))
+    effect = so[None, :, None] * omega[..., None] * g_cone
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.where(e0_min[:, None, :] > 0.0, effect / e0_min[:, None, :], np.inf)
+    rel = np.where(effect <= 0.0, 0.0, rel)
+    bound = rel.max(axis=-1)
+    return np.where(reach, np.where(so[None, :] > 0.0, np.inf, 0.0), bound)
+
+
+def cull_spheres(cluster_centres, cluster_radii, cone_axes, cone_half_angles, sphere_centres,
+                 sphere_radii, sphere_opacity, light_sh, order, budget=DEFAULT_BUDGET, exclude=None):
+    """Sphere lists per cluster (``SphereLists``).
+
+    ``exclude`` (C, S) bool marks pairs the shader skips anyway (a receiver's own spheres); they are
+    dropped at no cost. Each cluster then drops its weakest remaining spheres while the sum of their
+    bounds stays <= ``budget``; spheres with zero opacity are always dropped.
+    """
+    bound = contribution_bounds(cluster_centres, cluster_radii, cone_axes, cone_half_angles,
+                                sphere_centres, sphere_radii, sphere_opacity, light_sh, order)
+    C, S = bound.shape
+    b = bound.copy()
+    if exclude is not None:
+        b[np.asarray(exclude, bool).reshape(C, S)] = 0.0
+    if S:
+        idx = np.argsort(b, axis=1, kind="stable")
+        sorted_b = np.take_along_axis(b, idx, axis=1)
+        csum = np.cumsum(sorted_b, axis=1)
+        drop_sorted = csum <= float(budget)
+        drop = np.zeros_like(drop_sorted)
+        np.put_along_axis(drop, idx, drop_sorted, axis=1)
+        kept = ~drop
+        if exclude is not None:
+            kept &= ~np.asarray(exclude, bool).reshape(C, S)
+        dropped = np.where(drop_sorted, sorted_b, 0.0).sum(axis=1)
+    else:
+        kept = np.zeros((C, 0), bool)
+        dropped = np.zeros(C)
+    rows, cols = np.nonzero(kept)
+    offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=C))]).astype(np.int64)
+    return SphereLists(cols.astype(np.int32), offsets, kept, bound, dropped)
+
+
+def keep_all(n_clusters, n_spheres, exclude=None):
+    """``SphereLists`` that keep every sphere for every cluster (the unculled reference)."""
+    kept = np.ones((n_clusters, n_spheres), bool)
+    if exclude is not None:
+        kept &= ~np.asarray(exclude, bool)
+    rows, cols = np.nonzero(kept)
+    offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n_clusters))]).astype(np.int64)
+    return SphereLists(cols.astype(np.int32), offsets, kept, np.full(kept.shape, np.inf),
+                       np.zeros(n_clusters))
