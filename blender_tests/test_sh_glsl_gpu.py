@@ -1,0 +1,177 @@
+"""The generated GLSL library compiles with Blender's gpu module (llvmpipe) and matches numpy to 1e-4.
+
+Harness: one pixel column per test case, one pixel row per 4 outputs. Inputs go in an RGBA32F texture
+(texelFetch, case = column, 4 inputs per row); the fragment shader unpacks them, calls the library
+function and writes output floats 4*row .. 4*row+3 of its case.
+"""
+from math import ceil, pi
+
+import numpy as np
+import pytest
+
+from helpers import require_gpu
+from shlight_addon.sh import basis, glsl, logexp, products, tables, zonal
+
+ORDERS_FULL = (4,)
+ORDERS_COMPILE = (2, 3, 5, 6)
+
+
+def _run(order, n_in, n_out, body, inputs, with_table=False):
+    """Run ``body`` (GLSL using ``float inp[n_in]`` and filling ``float outv[n_out]``) for each row of inputs."""
+    import gpu
+    from gpu_extras.batch import batch_for_shader
+    n_cases = inputs.shape[0]
+    in_rows = int(ceil(n_in / 4.0))
+    out_rows = int(ceil(n_out / 4.0))
+    packed = np.zeros((n_cases, in_rows * 4), np.float32)
+    packed[:, :n_in] = inputs
+    tex_data = np.ascontiguousarray(packed.reshape(n_cases, in_rows, 4).transpose(1, 0, 2))  # (rows, cases, 4)
+    info = gpu.types.GPUShaderCreateInfo()
+    info.sampler(0, "FLOAT_2D", "inTex")
+    if with_table:
+        info.sampler(1, "FLOAT_2D", "shlTable")
+    info.vertex_in(0, "VEC2", "pos")
+    info.fragment_out(0, "VEC4", "fragColor")
+    info.vertex_source("void main() { gl_Position = vec4(pos, 0.0, 1.0); }")
+    src = glsl.glsl_library(order) + """
+void main() {
+  int cs = int(gl_FragCoord.x);
+  int row = int(gl_FragCoord.y);
+  float inp[%(nin4)d];
+  for (int r = 0; r < %(in_rows)d; r++) {
+    vec4 t = texelFetch(inTex, ivec2(cs, r), 0);
+    inp[4 * r] = t.x; inp[4 * r + 1] = t.y; inp[4 * r + 2] = t.z; inp[4 * r + 3] = t.w;
+  }
+  float outv[%(nout4)d];
+  for (int i = 0; i < %(nout4)d; i++) { outv[i] = 0.0; }
+  %(body)s
+  fragColor = vec4(outv[4 * row], outv[4 * row + 1], outv[4 * row + 2], outv[4 * row + 3]);
+}
+""" % dict(nin4=in_rows * 4, in_rows=in_rows, nout4=out_rows * 4, body=body)
+    info.fragment_source(src)
+    shader = gpu.shader.create_from_info(info)
+    batch = batch_for_shader(shader, "TRIS", {"pos": [(-1, -1), (3, -1), (-1, 3)]})
+    in_tex = gpu.types.GPUTexture((n_cases, in_rows), format="RGBA32F",
+                                  data=gpu.types.Buffer("FLOAT", tex_data.size, tex_data.ravel()))
+    table_tex = None
+    if with_table:
+        td = glsl.blocker_table_texture(order)
+        table_tex = gpu.types.GPUTexture((td.shape[1], td.shape[0]), format="RGBA32F",
+                                         data=gpu.types.Buffer("FLOAT", td.size, td.ravel()))
+    off = gpu.types.GPUOffScreen(n_cases, out_rows, format="RGBA32F")
+    try:
+        with off.bind():
+            fb = gpu.state.active_framebuffer_get()
+            fb.clear(color=(0, 0, 0, 0))
+            shader.bind()
+            shader.uniform_sampler("inTex", in_tex)
+            if with_table:
+                shader.uniform_sampler("shlTable", table_tex)
+            batch.draw(shader)
+            buf = fb.read_color(0, 0, n_cases, out_rows, 4, 0, "FLOAT")
+            # np.asarray(buf) scrambles 3-D read-back buffers (wrong strides, seen in bpy 5.0.1):
+            # to_list() is slow but right, and these buffers are tiny
+            px = np.array(buf.to_list(), dtype=np.float64)
+    finally:
+        off.free()
+    px = px.reshape(out_rows, n_cases, 4).transpose(1, 0, 2).reshape(n_cases, out_rows * 4)
+    return px[:, :n_out]
+
+
+def _copy(name, start, count):
+    return "float %s[%d]; for (int i = 0; i < %d; i++) { %s[i] = inp[%d + i]; }" % (name, count, count, name, start)
+
+
+def _store(name, count):
+    return "for (int i = 0; i < %d; i++) { outv[i] = %s[i]; }" % (count, name)
+
+
+def _close(gpu_out, ref, rel=1e-4):
+    """Match within ``rel`` relative to each case's largest reference magnitude (float32 GPU arithmetic)."""
+    scale = np.maximum(np.abs(ref).max(axis=1, keepdims=True), 1e-6)
+    err = np.abs(gpu_out - ref) / scale
+    assert err.max() <= rel, "max relative error %.3g" % err.max()
+
+
+def _unit(rng, n):
+    d = rng.normal(size=(n, 3))
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _log_sets(order, rng, n_cases, max_blockers=16):
+    """Realistic log vectors: sums of 1..max_blockers table blockers above +z."""
+    tab = tables.blocker_log_table(order)
+    out = np.zeros((n_cases, order * order))
+    for c in range(n_cases):
+        nb = rng.integers(1, max_blockers + 1)
+        d = _unit(rng, nb)
+        d[:, 2] = np.abs(d[:, 2]) + 0.2
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        out[c] = zonal.rotate_zonal(tab.lookup(np.radians(rng.uniform(3, 35, nb)), rng.uniform(0.3, 1, nb)),
+                                    d).sum(axis=0)
+    return out
+
+
+@pytest.fixture(scope="module")
+def gpu_ready():
+    require_gpu()
+
+
+@pytest.mark.parametrize("order", ORDERS_FULL + ORDERS_COMPILE)
+def test_basis_and_triple_on_gpu(gpu_ready, order):
+    rng = np.random.default_rng(order)
+    k = order * order
+    d = _unit(rng, 24)
+    got = _run(order, 3, k, "float y[SHL_K]; shl_basis(vec3(inp[0], inp[1], inp[2]), y); " + _store("y", k), d)
+    _close(got, basis.eval_basis(d, order))
+    a, b = rng.normal(size=(24, k)), rng.normal(size=(24, k))
+    body = _copy("a", 0, k) + _copy("b", k, k) + "float c[SHL_K]; shl_triple(a, b, c); " + _store("c", k)
+    got = _run(order, 2 * k, k, body, np.concatenate([a, b], axis=1))
+    _close(got, products.triple_product(a, b))
+
+
+@pytest.mark.parametrize("order", ORDERS_FULL)
+def test_zonal_square_dot_on_gpu(gpu_ready, order):
+    rng = np.random.default_rng(10 + order)
+    k = order * order
+    n = 24
+    z, d, f = rng.normal(size=(n, order)), _unit(rng, n), rng.normal(size=(n, k))
+    body = (_copy("z", 0, order) + _copy("f", order + 3, k)
+            + "shl_add_rotated_zonal(z, vec3(inp[%d], inp[%d], inp[%d]), f); " % (order, order + 1, order + 2)
+            + _store("f", k))
+    got = _run(order, order + 3 + k, k, body, np.concatenate([z, d, f], axis=1))
+    _close(got, f + zonal.rotate_zonal(z, d))
+    a = rng.normal(size=(n, k))
+    got = _run(order, k, k, _copy("a", 0, k) + "float c[SHL_K]; shl_square(a, c); " + _store("c", k), a)
+    _close(got, products.square(a))
+    b = rng.normal(size=(n, k))
+    got = _run(order, 2 * k, 1, _copy("a", 0, k) + _copy("b", k, k) + "outv[0] = shl_dot(a, b);",
+               np.concatenate([a, b], axis=1))
+    _close(got, products.double_product(a, b)[:, None])
+
+
+@pytest.mark.parametrize("order", ORDERS_FULL)
+def test_exp_ol_and_hde_on_gpu(gpu_ready, order):
+    rng = np.random.default_rng(20 + order)
+    k = order * order
+    f = _log_sets(order, rng, 32)
+    got = _run(order, k, k, _copy("f", 0, k) + "float g[SHL_K]; shl_exp_ol(f, g); " + _store("g", k), f)
+    _close(got, logexp.exp_ol(f))
+    got = _run(order, k, k, _copy("f", 0, k) + "float g[SHL_K]; shl_exp_hde(f, g); " + _store("g", k), f)
+    # squarings amplify float32 rounding: compare with the unoccluded DC as the scale
+    ref = logexp.exp_hde(f)
+    assert np.abs(got - ref).max() <= 1e-4 * logexp.SQRT_4PI
+    norms = np.sqrt(np.sum(f[:, 1:] ** 2, axis=1))
+    assert logexp.hde_squarings(norms).max() >= 2  # the loop really ran
+
+
+@pytest.mark.parametrize("order", ORDERS_FULL + (6,))
+def test_blocker_table_lookup_on_gpu(gpu_ready, order):
+    rng = np.random.default_rng(30 + order)
+    n = 40
+    alpha = rng.uniform(0.0, pi / 2, n)
+    opacity = rng.uniform(0.0, 1.0, n)
+    body = "float z[SHL_N]; shl_blocker_zonal(shlTable, inp[0], inp[1], z); " + _store("z", order)
+    got = _run(order, 2, order, body, np.stack([alpha, opacity], axis=1), with_table=True)
+    ref = tables.blocker_log_table(order).lookup(alpha, opacity)
+    assert np.abs(got - ref).max() <= 1e-4 * max(1.0, np.abs(ref).max())
