@@ -243,38 +243,45 @@ def _coefficient_abs_bound(coeffs, order):
 def lighting_bounds(light_sh, axes, order):
     """Per-cluster lighting factors for the bound, for cone axes ``(C, 3)``.
 
-    light_sh ``(K', 3)`` RGB SH radiance (world, truncated or zero-padded to order ``order``).
+    light_sh ``(K', 3)`` RGB SH radiance (world, truncated or zero-padded to order ``order``), or
+    ``(C, K', 3)`` one per cluster (distant plus local lights seen from the cluster centre).
     Returns ``G (C, K, 3)`` the coefficients of ``P_n(L * H_n(a . w))``, ``g_abs (C, 3)`` a bound of
-    ``|G|``, ``e0 (C, 3)`` the unoccluded value ``<L, H_n(a)>`` at the axis and ``e0_abs (3,)`` a bound
+    ``|G|``, ``e0 (C, 3)`` the unoccluded value ``<L, H_n(a)>`` at the axis and ``e0_abs (C, 3)`` a bound
     of ``|E0(n)|`` over all normals.
     """
     order = check_order(order)
     K = sh_count(order)
     L = np.zeros((K, 3))
+    axes = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
     src = np.asarray(light_sh, dtype=np.float64)
-    src = src.reshape(src.shape[0], -1)
-    if src.shape[1] == 1:
-        src = np.repeat(src, 3, axis=1)
-    k = min(K, src.shape[0])
-    L[:k] = src[:k, :3]
+    if src.ndim == 3:  # per cluster (C, K', ch): local lights seen from each cluster centre
+        L = np.zeros((len(axes), K, 3))
+        k = min(K, src.shape[1])
+        L[:, :k] = src[:, :k, :3] if src.shape[2] >= 3 else np.repeat(src[:, :k, :1], 3, axis=2)
+    else:
+        src = src.reshape(src.shape[0], -1)
+        if src.shape[1] == 1:
+            src = np.repeat(src, 3, axis=1)
+        k = min(K, src.shape[0])
+        L[:k] = src[:k, :3]
+        L = np.broadcast_to(L[None], (len(axes), K, 3))
     if not np.all(np.isfinite(L)):
         raise ValueError("lighting SH contains NaN or infinite values")
-    axes = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
     z = clamped_cosine_zonal(order)
     band = band_of_index(order)
     h_deg = max((l for l in range(order) if abs(z[l]) > 1e-12), default=0)
     dirs, w = _gauss_sphere((order - 1) + h_deg + (order - 1))
     y = eval_basis(dirs, order)                                   # (N, K)
-    radiance = y @ L                                              # (N, 3)
+    radiance = np.einsum("nk,ckh->cnh", y, L)                     # (C, N, 3)
     pl = legendre_table(axes @ dirs.T, order).reshape(len(axes), len(dirs), order + 1)[..., :order]
     h = pl @ (z * np.sqrt((2 * np.arange(order) + 1) / (4.0 * pi)))  # (C, N) H_n(a . w)
-    G = np.einsum("cn,nk,nh->ckh", h * w[None, :], y, radiance)
+    G = np.einsum("cn,nk,cnh->ckh", h * w[None, :], y, radiance)
     g_abs = _coefficient_abs_bound(G, order)
     hrot = eval_basis(axes, order) * (np.sqrt(4.0 * pi / (2 * band + 1)) * z[band])[None, :]
-    e0 = hrot @ L
+    e0 = np.einsum("ck,ckh->ch", hrot, L)
     # E0(n) = sum_l sqrt(4pi/(2l+1)) z_l L_l . y_l(n): bound its magnitude with Cauchy-Schwarz
-    scaled = L * (np.sqrt(4.0 * pi / (2 * band + 1)) * z[band])[:, None]
-    e0_abs = _coefficient_abs_bound(scaled[None], order)[0]
+    scaled = L * (np.sqrt(4.0 * pi / (2 * band + 1)) * z[band])[None, :, None]
+    e0_abs = _coefficient_abs_bound(scaled, order)
     return G, g_abs, e0, e0_abs
 
 
@@ -314,7 +321,7 @@ def contribution_bounds(cluster_centres, cluster_radii, cone_axes, cone_half_ang
     G, g_abs, e0, e0_abs = lighting_bounds(light_sh, cone_axes, order)
     beta = np.clip(np.asarray(cone_half_angles, float).reshape(-1), 0.0, pi)
     deg = order - 1
-    e0_min = e0 - deg * e0_abs[None, :] * beta[:, None]           # (C, 3), Bernstein on E0(n)
+    e0_min = e0 - deg * e0_abs * beta[:, None]           # (C, 3), Bernstein on E0(n)
     v = sc[None, :, :] - cc[:, None, :]
     d = np.linalg.norm(v, axis=-1)
     u = v / np.maximum(d, 1e-300)[..., None]

@@ -1,0 +1,127 @@
+"""Viewport handler lifecycle and the per-frame plan over a played walk (CesiumMan on a floor)."""
+import bpy
+import numpy as np
+
+import shlight_addon
+from helpers import make_mesh_object, shared_asset
+from shlight_addon.blender import viewport
+from test_viewport_culling import grid_floor
+
+
+def _count(list_name, fn):
+    return sum(getattr(h, "__name__", "") == fn.__name__ for h in getattr(bpy.app.handlers, list_name))
+
+
+def test_register_unregister_register_leaves_one_of_each(blank):
+    shlight_addon.register()
+    shlight_addon.unregister()
+    assert viewport.handler_counts() == {"frame_change_post": 0, "depsgraph_update_post": 0, "load_post": 0,
+                                         "draw": 0}
+    shlight_addon.register()
+    shlight_addon.register()   # a second register without unregister must not double up
+    assert viewport.handler_counts() == {"frame_change_post": 1, "depsgraph_update_post": 1, "load_post": 1,
+                                         "draw": 1}
+    assert _count("frame_change_post", viewport.shl_viewport_frame_change) == 1
+
+
+def test_handlers_survive_file_load_and_caches_are_dropped(blank):
+    v, t = grid_floor(4, 1.0)
+    floor = make_mesh_object("Floor", v, t)
+    floor.shlight.role = "STATIC"
+    viewport.prepare_frame(bpy.context.scene, bpy.context.evaluated_depsgraph_get())
+    assert viewport._state["clusters"]
+    bpy.ops.wm.read_homefile(use_empty=True)   # runs load_post
+    assert viewport.handler_counts()["load_post"] == 1
+    assert viewport.handler_counts()["frame_change_post"] == 1
+    assert not viewport._state["clusters"]
+
+
+def _walker_scene():
+    """CesiumMan walking in place, carried along +X by a parent empty (frames 1..25), 16 bone spheres,
+    on a 6 m floor grid; light from above."""
+    scene = bpy.context.scene
+    bpy.ops.import_scene.gltf(filepath=shared_asset("characters", "CesiumMan_single_action.glb"))
+    arm = next(o for o in scene.objects if o.type == "ARMATURE")
+    body = next(o for o in scene.objects if o.type == "MESH" and o.parent is arm or
+                (o.type == "MESH" and any(m.type == "ARMATURE" for m in o.modifiers)))
+    for o in scene.objects:
+        if o.type == "MESH" and o is not body:
+            o.hide_set(True)
+            o.hide_viewport = True
+    root = arm
+    while root.parent is not None:
+        root = root.parent
+    carrier = bpy.data.objects.new("Carrier", None)
+    scene.collection.objects.link(carrier)
+    root.parent = carrier
+    carrier.location = (-1.5, 0.0, 0.0)
+    carrier.keyframe_insert("location", frame=1)
+    carrier.location = (1.5, 0.0, 0.0)
+    carrier.keyframe_insert("location", frame=25)
+    body.shlight.role = "DYNAMIC"
+    bones = sorted(arm.data.bones, key=lambda b: -b.length)[:16]
+    for i, bone in enumerate(bones):
+        e = bpy.data.objects.new("Sphere.%02d" % i, None)
+        scene.collection.objects.link(e)
+        e.empty_display_type = "SPHERE"
+        e.empty_display_size = max(0.06, min(0.16, 0.45 * bone.length * arm.matrix_world.to_scale()[0]))
+        e.shlight.kind = "BLOCKER"
+        e.shlight.proxy_source = body.name
+        e.parent = arm
+        e.parent_type = "BONE"
+        e.parent_bone = bone.name
+        e.location = (0.0, -0.5 * bone.length, 0.0)   # bone-parented: relative to the tail, along -Y
+    v, t = grid_floor(40, 3.0)
+    floor = make_mesh_object("Floor", v, t)
+    floor.shlight.role = "STATIC"
+    sun = bpy.data.lights.new("Sun", "SUN")
+    sun.energy = 3.0
+    sun.angle = np.radians(30.0)
+    sun_obj = bpy.data.objects.new("Sun", sun)
+    scene.collection.objects.link(sun_obj)   # default orientation shines straight down
+    world = bpy.data.worlds.new("World")
+    world.color = (0.1, 0.1, 0.1)
+    scene.world = world
+    scene.shlight.order = 4
+    return floor, body, carrier
+
+
+def test_walker_plan_follows_the_walk_and_culling_keeps_the_image(blank):
+    from shlight_addon.shading.reference import SphereSet, shade
+    floor, body, carrier = _walker_scene()
+    scene = bpy.context.scene
+    shadow_x, walker_x, worst = [], [], 0.0
+    for frame in (1, 9, 17, 25):
+        scene.frame_set(frame)
+        dg = bpy.context.evaluated_depsgraph_get()
+        plan = viewport.prepare_frame(scene, dg, cull=True)
+        full = viewport.prepare_frame(scene, dg, cull=False)
+        assert len(plan.spheres) == 16
+        fp = plan.by_name()["Floor"]
+        fp_full = full.by_name()["Floor"]
+        # the floor far from the walker drops its spheres, the floor under it keeps them
+        assert fp.lists.counts.min() < fp_full.lists.counts.min()
+        sp = plan.spheres
+        spheres = SphereSet(sp.centers, sp.radii, sp.opacity, sp.source)
+        light = viewport._frame_lighting(scene, dg, 4)
+        verts, up = fp.vertices, np.tile([0.0, 0.0, 1.0], (len(fp.vertices), 1))
+        unocc = shade(verts, up, np.ones(3), light, 4)
+        ref = shade(verts, up, np.ones(3), light, 4, spheres=spheres)
+        culled = np.empty_like(ref)
+        for c in range(len(fp.clusters)):
+            vid = np.unique(fp.triangles[fp.clusters.triangles_of(c)])
+            keep = fp.lists.of(c)
+            sub = SphereSet(sp.centers[keep], sp.radii[keep], sp.opacity[keep], sp.source[keep])
+            culled[vid] = shade(verts[vid], up[vid], np.ones(3), light, 4, spheres=sub)
+        worst = max(worst, float(np.max(np.abs(culled - ref) / unocc)))
+        dark = 1.0 - culled[:, 1] / unocc[:, 1]
+        w = np.where(dark > 0.5 * dark.max(), dark, 0.0)
+        shadow_x.append(float((verts[:, 0] * w).sum() / w.sum()))
+        walker_x.append(float(np.mean(sp.centers[:, 0])))   # under a light from above
+    print("shadow x", shadow_x, "walker x", walker_x, "worst", worst, "kept", fp.lists.counts.min(),
+          fp.lists.counts.max(), "cpu ms", plan.timings)
+    assert worst < 0.01, worst
+    # the shadow moves with the walker: about +3 m over the clip, and stays under it
+    assert shadow_x[-1] - shadow_x[0] > 2.0, shadow_x
+    assert np.all(np.diff(shadow_x) > 0), shadow_x
+    np.testing.assert_allclose(shadow_x, walker_x, atol=0.35)

@@ -1,0 +1,376 @@
+"""Live viewport: a ``SpaceView3D`` POST_VIEW draw handler, redraw handlers, the "Viewport" sub-panel.
+
+Per frame (``prepare_frame``, CPU, timed separately from the GPU): read the sphere blockers, the
+receivers' evaluated (skinned) world vertices and normals, the lighting; cluster each receiver once
+per topology (cache keyed by ``session_uid`` and vertex/triangle counts, never by Python reference),
+update the cluster bounds and cull the spheres per cluster (``shading.culling``). ``draw_frame`` then
+hands the plan to ``draw.draw_scene`` (the one draw module, shared with the offscreen renderer) with
+``sphere_lists=`` so each cluster is drawn with its own spheres.
+
+Depth: in POST_VIEW Blender's viewport depth buffer is bound, so the draw module's depth pre-pass
+runs with LESS_EQUAL against it (receivers re-draw their own depth, equal to what Blender wrote,
+and anything in front of them keeps its depth) and the shading pass uses EQUAL: only visible
+receiver pixels are shaded. The handler draws only in Solid and Material Preview shading.
+
+Handlers: ``frame_change_post`` and ``depsgraph_update_post`` tag VIEW_3D areas for redraw (playback,
+scrubbing, edits); a persistent ``load_post`` drops GPU and cluster caches. All are added in
+``register_extra`` and removed in ``unregister_extra`` (idempotent: never two of each).
+"""
+import time
+
+import bpy
+import numpy as np
+
+from ..errors import ShlightError
+from ..shading import culling
+from .scene_arrays import evaluated_mesh_arrays
+
+RECEIVER_ROLES = ("STATIC", "STATIC_MOVING", "DYNAMIC")
+CLUSTERS_PER_RECEIVER = 64
+SHADING_TYPES = ("SOLID", "MATERIAL")
+
+_state = {"handle": None, "clusters": {}, "last": None, "error": ""}
+
+
+# ---------------------------------------------------------------- data
+
+class SphereArrays:
+    """World-space sphere blockers: ``centers (S, 3)``, ``radii (S,)``, ``opacity (S,)``,
+    ``source (S,)`` object names ('' = none), ``names (S,)`` the empties' names."""
+
+    def __init__(self, centers, radii, opacity, source, names):
+        self.centers = np.asarray(centers, float).reshape(-1, 3)
+        self.radii = np.asarray(radii, float).reshape(-1)
+        self.opacity = np.asarray(opacity, float).reshape(-1)
+        self.source = np.asarray(source, dtype=object).reshape(-1)
+        self.names = list(names)
+
+    def __len__(self):
+        return len(self.radii)
+
+
+def read_spheres(scene):
+    """Sphere blockers of ``scene``: ``ops_spheres.read_blockers`` when present, else the BLOCKER empties
+    (enabled, opacity > 0, world radius = empty_display_size x largest world scale axis)."""
+    try:
+        from .ops_spheres import read_blockers
+    except ImportError:
+        read_blockers = None
+    if read_blockers is not None:
+        b = read_blockers(scene)
+        names = list(getattr(b, "names", [""] * len(np.asarray(b.radii).reshape(-1))))
+        return SphereArrays(b.centers, b.radii, b.opacity, b.source, names)
+    objs = [o for o in scene.objects if o.type == "EMPTY" and o.shlight.kind == "BLOCKER"
+            and o.shlight.blocker_enabled and o.shlight.opacity > 0.0]
+    if not objs:
+        return SphereArrays(np.zeros((0, 3)), [], [], [], [])
+    mats = np.array([np.array(o.matrix_world) for o in objs], dtype=np.float64)  # (S, 4, 4)
+    scale = np.linalg.norm(mats[:, :3, :3], axis=1).max(axis=1)
+    radii = np.array([o.empty_display_size for o in objs]) * scale
+    ok = np.all(np.isfinite(mats[:, :3, 3]), axis=1) & np.isfinite(radii) & (radii > 0)
+    objs = [o for o, k in zip(objs, ok) if k]
+    return SphereArrays(mats[ok, :3, 3], radii[ok], [o.shlight.opacity for o in objs],
+                        [o.shlight.proxy_source for o in objs], [o.name for o in objs])
+
+
+def receiver_objects(scene, view_layer=None):
+    """Visible mesh objects whose role makes them shlight receivers."""
+    view_layer = view_layer or bpy.context.view_layer
+    return [o for o in scene.objects if o.type == "MESH" and o.shlight.kind == "NONE"
+            and o.shlight.role in RECEIVER_ROLES and o.visible_get(view_layer=view_layer)]
+
+
+class ReceiverPlan:
+    """One receiver this frame: ``name``, ``session_uid``, world ``vertices (V, 3)``, ``normals``,
+    ``triangles (T, 3)``, ``clusters`` (culling.ReceiverClusters) and ``lists`` (culling.SphereLists)."""
+
+    def __init__(self, obj, arrays, clusters, lists):
+        self.name = obj.name
+        self.session_uid = obj.session_uid
+        self.vertices = arrays.vertices
+        self.normals = arrays.normals
+        self.triangles = arrays.triangles
+        self.clusters = clusters
+        self.lists = lists
+
+
+class FramePlan:
+    """Everything the draw module needs for one frame, plus CPU timings in ms (``timings``)."""
+
+    def __init__(self, spheres, receivers, order, culled, timings, skipped):
+        self.spheres = spheres
+        self.receivers = receivers
+        self.order = order
+        self.culled = culled
+        self.timings = timings
+        self.skipped = skipped
+
+    def by_name(self):
+        return {r.name: r for r in self.receivers}
+
+    def mean_spheres_per_triangle(self):
+        """Triangle-weighted mean length of the cluster sphere lists (what a pixel loops over)."""
+        tot = cnt = 0.0
+        for r in self.receivers:
+            tri = np.diff(r.clusters.triangle_offsets)
+            tot += float((r.lists.counts * tri).sum())
+            cnt += float(tri.sum())
+        return tot / cnt if cnt else 0.0
+
+
+def _clusters_for(obj, arrays):
+    key = (obj.session_uid, len(arrays.vertices), len(arrays.triangles))
+    cache = _state["clusters"]
+    cl = cache.get(key)
+    if cl is None:
+        for k in [k for k in cache if k[0] == obj.session_uid]:
+            del cache[k]
+        cl = culling.cluster_receivers(arrays.vertices, arrays.triangles, CLUSTERS_PER_RECEIVER)
+        cache[key] = cl
+    return cl
+
+
+def _frame_lighting(scene, depsgraph, order):
+    try:
+        from .lighting_arrays import scene_lighting
+        return scene_lighting(scene, depsgraph, order).lighting
+    except ImportError:
+        from ..shading.lighting import Lighting
+        k = order * order
+        dist = np.zeros((k, 3))
+        dist[0] = np.sqrt(4 * np.pi) * 0.5
+        return Lighting(order, dist)
+
+
+def prepare_frame(scene, depsgraph, cull=True, budget=culling.DEFAULT_BUDGET, view_layer=None):
+    """CPU side of one viewport frame (``FramePlan``): spheres, skinned receivers, clusters, culling.
+
+    Receivers with no faces or invalid coordinates are skipped and listed in ``plan.skipped``.
+    """
+    t0 = time.perf_counter()
+    order = int(scene.shlight.order)
+    spheres = read_spheres(scene)
+    t1 = time.perf_counter()
+    lighting = _frame_lighting(scene, depsgraph, order)
+    receivers, skipped, arrays_list = [], [], []
+    for obj in receiver_objects(scene, view_layer):
+        try:
+            arrays = evaluated_mesh_arrays(obj, depsgraph, "WORLD")
+        except ShlightError as exc:
+            skipped.append((obj.name, str(exc)))
+            continue
+        if len(arrays.triangles) == 0:
+            skipped.append((obj.name, "no faces"))
+            continue
+        if not np.all(np.isfinite(arrays.vertices)):
+            skipped.append((obj.name, "NaN or infinite coordinates"))
+            continue
+        arrays_list.append((obj, arrays))
+    t2 = time.perf_counter()
+    for obj, arrays in arrays_list:
+        cl = _clusters_for(obj, arrays)
+        S = len(spheres)
+        exclude = np.broadcast_to((spheres.source == obj.name)[None, :], (len(cl), S))
+        if cull and S:
+            centres, radii = cl.bounds(arrays.vertices)
+            axes, half = cl.normal_cones(arrays.normals)
+            light = lighting.distant
+            if getattr(lighting, "points", None) or getattr(lighting, "areas", None):
+                light = lighting.total_sh(centres)
+            lists = culling.cull_spheres(centres, radii, axes, half, spheres.centers, spheres.radii,
+                                         spheres.opacity, light, order, budget, exclude)
+        else:
+            lists = culling.keep_all(len(cl), S, exclude)
+        receivers.append(ReceiverPlan(obj, arrays, cl, lists))
+    t3 = time.perf_counter()
+    timings = {"spheres_ms": 1e3 * (t1 - t0), "receivers_ms": 1e3 * (t2 - t1), "culling_ms": 1e3 * (t3 - t2),
+               "cpu_ms": 1e3 * (t3 - t0)}
+    return FramePlan(spheres, receivers, order, cull, timings, skipped)
+
+
+def draw_frame(scene, depsgraph, view_matrix, projection_matrix, cull=True):
+    """Prepare and draw one frame into the bound framebuffer; returns the ``FramePlan``.
+
+    ``draw.draw_scene`` must be present (issue 7); its per-cluster path is used when it accepts
+    ``sphere_lists``. Raises ``ShlightError`` when the draw module is missing.
+    """
+    try:
+        from . import draw
+    except ImportError as exc:
+        raise ShlightError("the draw module (blender/draw.py) is not available: %s" % exc)
+    plan = prepare_frame(scene, depsgraph, cull)
+    t0 = time.perf_counter()
+    try:
+        draw.draw_scene(depsgraph, view_matrix, projection_matrix, scene.shlight, sphere_lists=plan)
+    except TypeError:
+        draw.draw_scene(depsgraph, view_matrix, projection_matrix, scene.shlight)
+    plan.timings["draw_submit_ms"] = 1e3 * (time.perf_counter() - t0)
+    return plan
+
+
+# ---------------------------------------------------------------- handler
+
+def _draw_callback():
+    context = bpy.context
+    scene = context.scene
+    if scene is None or not scene.shlight.viewport_enabled:
+        return
+    space = context.space_data
+    if space is None or space.shading.type not in SHADING_TYPES:
+        return
+    rv3d = context.region_data
+    if rv3d is None:
+        return
+    try:
+        plan = draw_frame(scene, context.evaluated_depsgraph_get(), rv3d.view_matrix, rv3d.window_matrix)
+        _state["last"] = plan
+        _state["error"] = ""
+    except Exception as exc:  # a draw callback must never raise into Blender's redraw loop
+        _state["error"] = "%s: %s" % (type(exc).__name__, exc)
+
+
+def _tag_view3d_redraw():
+    wm = bpy.context.window_manager
+    for window in (wm.windows if wm else ()):
+        for area in window.screen.areas:
+            if area.type == "VIEW_3D":
+                area.tag_redraw()
+
+
+@bpy.app.handlers.persistent
+def shl_viewport_frame_change(scene, depsgraph=None):
+    if scene.shlight.viewport_enabled:
+        _tag_view3d_redraw()
+
+
+@bpy.app.handlers.persistent
+def shl_viewport_depsgraph_update(scene, depsgraph=None):
+    if scene.shlight.viewport_enabled:
+        _tag_view3d_redraw()
+
+
+@bpy.app.handlers.persistent
+def shl_viewport_load_post(*_args):
+    clear_caches()
+
+
+def clear_caches():
+    """Drop cluster caches, the last frame plan and the draw module's GPU caches (after a file load)."""
+    _state["clusters"].clear()
+    _state["last"] = None
+    _state["error"] = ""
+    try:
+        from . import draw
+    except ImportError:
+        return
+    for name in ("clear_caches", "free_caches", "clear_cache"):
+        fn = getattr(draw, name, None)
+        if callable(fn):
+            fn()
+            break
+
+
+_HANDLERS = (("frame_change_post", shl_viewport_frame_change),
+             ("depsgraph_update_post", shl_viewport_depsgraph_update),
+             ("load_post", shl_viewport_load_post))
+
+
+def _remove_app_handlers():
+    for list_name, fn in _HANDLERS:
+        lst = getattr(bpy.app.handlers, list_name)
+        for h in [h for h in lst if getattr(h, "__name__", "") == fn.__name__]:
+            lst.remove(h)
+
+
+def register_extra():
+    unregister_extra()
+    _state["handle"] = bpy.types.SpaceView3D.draw_handler_add(_draw_callback, (), "WINDOW", "POST_VIEW")
+    for list_name, fn in _HANDLERS:
+        getattr(bpy.app.handlers, list_name).append(fn)
+
+
+def unregister_extra():
+    if _state["handle"] is not None:
+        bpy.types.SpaceView3D.draw_handler_remove(_state["handle"], "WINDOW")
+        _state["handle"] = None
+    _remove_app_handlers()
+    clear_caches()
+
+
+def handler_counts():
+    """``{handler list: number of shlight viewport handlers in it}`` plus ``draw`` (0 or 1)."""
+    out = {name: sum(getattr(h, "__name__", "") == fn.__name__ for h in getattr(bpy.app.handlers, name))
+           for name, fn in _HANDLERS}
+    out["draw"] = int(_state["handle"] is not None)
+    return out
+
+
+# ---------------------------------------------------------------- panel
+
+def status_lines(context):
+    """``[(icon, text)]`` for the panel: what is active and why something is off."""
+    scene = context.scene
+    s = scene.shlight
+    lines = []
+    if not s.viewport_enabled:
+        return [("INFO", "SH shadows are off in the viewport")]
+    space = getattr(context, "space_data", None)
+    shading = getattr(getattr(space, "shading", None), "type", None)
+    if shading is not None and shading not in SHADING_TYPES:
+        lines.append(("ERROR", "Switch to Solid or Material Preview shading"))
+    recv = receiver_objects(scene, context.view_layer)
+    spheres = read_spheres(scene)
+    lines.append(("MESH_DATA", "%d receivers, %d spheres" % (len(recv), len(spheres))))
+    lines.append(("SHADING_RENDERED", "Order %d (K=%d), %s" % (s.order, s.order * s.order, s.exp_method)))
+    plan = _state["last"]
+    if plan is not None:
+        lines.append(("VIEW_CAMERA", "%.1f spheres per pixel (of %d), CPU %.1f ms"
+                      % (plan.mean_spheres_per_triangle(), len(plan.spheres), plan.timings["cpu_ms"])))
+        for name, why in plan.skipped:
+            lines.append(("ERROR", "%s skipped: %s" % (name, why)))
+    if _state["error"]:
+        lines.append(("ERROR", _state["error"][:120]))
+    try:
+        from .prt_storage import bake_status
+    except ImportError:
+        bake_status = None
+    if bake_status is not None:
+        for obj in recv:
+            if obj.shlight.role in ("STATIC", "STATIC_MOVING"):
+                ok, msg = bake_status(obj, s.order)
+                if not ok:
+                    lines.append(("ERROR", "%s: %s" % (obj.name, msg)))
+    try:
+        from .volume_storage import grid_status, volume_objects
+    except ImportError:
+        grid_status = None
+    if grid_status is not None:
+        for empty in volume_objects(scene):
+            ok, msg = grid_status(empty, s.order)
+            if not ok:
+                lines.append(("ERROR", "%s: %s" % (empty.name, msg)))
+    return lines
+
+
+class SHLIGHT_PT_viewport(bpy.types.Panel):
+    bl_idname = "SHLIGHT_PT_viewport"
+    bl_label = "Viewport"
+    bl_parent_id = "SHLIGHT_PT_main"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "SH Light"
+
+    def draw(self, context):
+        layout = self.layout
+        s = context.scene.shlight
+        layout.prop(s, "viewport_enabled")
+        col = layout.column(align=True)
+        col.prop(s, "order")
+        col.prop(s, "exp_method")
+        col.prop(s, "display_mode")
+        box = layout.box()
+        for icon, text in status_lines(context):
+            box.label(text=text, icon=icon)
+
+
+classes = (SHLIGHT_PT_viewport,)
