@@ -1,0 +1,176 @@
+"""GPU offscreen SH shading against the numpy CPU reference, pixel by pixel.
+
+Scene: a PRT-baked Static floor, a Dynamic sphere receiver, 20 sphere blockers (some translucent, some
+belonging to the receiver), world colour + a sun + a point light. The CPU side casts the camera rays with
+Embree, interpolates the same per-corner data by barycentrics and runs ``shading.reference.shade``; pixels
+whose GPU depth matches the CPU hit are compared, error relative to the unoccluded value.
+"""
+import bpy
+import numpy as np
+import pytest
+from mathutils import Matrix
+
+from helpers import require_gpu
+from shlight_addon.bake.ray_engine import RayScene
+from shlight_addon.blender import draw, lighting_arrays, prt_storage
+from shlight_addon.sh.zonal import rotate_zonal, sphere_visibility_zonal
+from shlight_addon.shading import reference
+
+W, H = 96, 72
+
+
+def _mesh_world(ob):
+    dg = bpy.context.evaluated_depsgraph_get()
+    ev = ob.evaluated_get(dg)
+    me = ev.to_mesh()
+    me.calc_loop_triangles()
+    nt, nl, nv = len(me.loop_triangles), len(me.loops), len(me.vertices)
+    tv = np.empty(nt * 3, np.int32); me.loop_triangles.foreach_get("vertices", tv)
+    lp = np.empty(nt * 3, np.int32); me.loop_triangles.foreach_get("loops", lp)
+    co = np.empty(nv * 3, np.float32); me.vertices.foreach_get("co", co)
+    cn = np.empty(nl * 3, np.float32); me.corner_normals.foreach_get("vector", cn)
+    ev.to_mesh_clear()
+    m = np.array(ob.matrix_world)
+    co = co.reshape(-1, 3) @ m[:3, :3].T + m[:3, 3]
+    nrm = cn.reshape(-1, 3)[lp] @ np.linalg.inv(m[:3, :3])
+    return co.astype(np.float64), tv.reshape(-1, 3), nrm.reshape(-1, 3, 3)
+
+
+def _build_scene(scene):
+    rng = np.random.default_rng(7)
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=24, y_subdivisions=24, size=6.0)
+    floor = bpy.context.object
+    floor.name = "Floor"
+    floor.shlight.role = "STATIC"
+    # a plausible PRT bake: visibility of a sphere hovering at (0.5, 0, 1.2), radius 0.6, per vertex
+    co = np.array([v.co[:] for v in floor.data.vertices])
+    v = np.array([0.5, 0.0, 1.2]) - co
+    d = np.linalg.norm(v, axis=1)
+    vis = rotate_zonal(sphere_visibility_zonal(np.arcsin(np.minimum(1, 0.6 / d)), 4), v / d[:, None])
+    prt_storage.write_visibility(floor.data, vis, {"order": 4, "rays": 0, "mode": "SCENE", "seconds": 0.0,
+                                                   "vertices": len(co), "baked_at": "test",
+                                                   "geometry_hash": ""})
+    mat = bpy.data.materials.new("Grey")
+    mat.use_nodes = True
+    mat.node_tree.nodes["Principled BSDF"].inputs["Base Color"].default_value = (0.7, 0.6, 0.5, 1)
+    floor.data.materials.append(mat)
+    bpy.ops.mesh.primitive_uv_sphere_add(radius=0.5, location=(-0.8, 0.4, 0.5), segments=32, ring_count=16)
+    ball = bpy.context.object
+    ball.name = "Ball"
+    ball.shlight.role = "DYNAMIC"
+    bpy.ops.object.shade_smooth()
+    mat2 = bpy.data.materials.new("Red")
+    mat2.use_nodes = True
+    mat2.node_tree.nodes["Principled BSDF"].inputs["Base Color"].default_value = (0.8, 0.2, 0.1, 1)
+    ball.data.materials.append(mat2)
+    for i in range(20):
+        e = bpy.data.objects.new("Blocker%d" % i, None)
+        e.empty_display_type = "SPHERE"
+        e.empty_display_size = float(rng.uniform(0.08, 0.35))
+        e.location = (float(rng.uniform(-2, 2)), float(rng.uniform(-2, 2)), float(rng.uniform(0.3, 2.0)))
+        e.shlight.kind = "BLOCKER"
+        e.shlight.opacity = 0.5 if i % 3 == 0 else 1.0
+        if i < 3:  # the receiver's own spheres, near it: must not shadow it
+            e.location = (-0.8 + 0.3 * i, 0.4, 0.9)
+            e.shlight.proxy_source = "Ball"
+        scene.collection.objects.link(e)
+    world = bpy.data.worlds.new("W")
+    world.use_nodes = True
+    world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.3, 0.4, 0.5, 1)
+    scene.world = world
+    sun = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN"))
+    sun.data.energy = 3.0
+    sun.data.angle = np.radians(20)
+    sun.rotation_euler = (0.5, 0.3, 0.2)
+    scene.collection.objects.link(sun)
+    pt = bpy.data.objects.new("Lamp", bpy.data.lights.new("Lamp", "POINT"))
+    pt.data.energy = 200.0
+    pt.data.shadow_soft_size = 0.3
+    pt.location = (1.5, -1.0, 2.0)
+    scene.collection.objects.link(pt)
+    cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
+    cam.location = (0.0, -6.0, 4.5)
+    cam.rotation_euler = (np.radians(55), 0, 0)
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    scene.render.resolution_x, scene.render.resolution_y = W, H
+    return floor, ball
+
+
+def _cpu_reference(scene, dg, view, proj, exp_method):
+    objs = [bpy.data.objects["Floor"], bpy.data.objects["Ball"]]
+    verts, tris, cnorm, owner, vis_c, alb = [], [], [], [], [], []
+    off = 0
+    for oi, ob in enumerate(objs):
+        co, tv, cn = _mesh_world(ob)
+        verts.append(co); tris.append(tv + off); cnorm.append(cn); off += len(co)
+        owner.append(np.full(len(tv), oi))
+        vis = prt_storage.read_visibility(ob.data)
+        vis_c.append(vis[tv] if vis is not None else None)
+        alb.append(np.array(lighting_arrays.material_albedo(ob.active_material).color))
+    rs = RayScene(np.concatenate(verts), np.concatenate(tris))
+    inv_vp = np.linalg.inv(proj @ view)
+    xs = (np.arange(W) + 0.5) / W * 2 - 1
+    ys = (np.arange(H) + 0.5) / H * 2 - 1
+    gx, gy = np.meshgrid(xs, ys)
+    near = np.stack([gx, gy, -np.ones_like(gx), np.ones_like(gx)], -1).reshape(-1, 4) @ inv_vp.T
+    far = np.stack([gx, gy, np.ones_like(gx), np.ones_like(gx)], -1).reshape(-1, 4) @ inv_vp.T
+    near = near[:, :3] / near[:, 3:]
+    far = far[:, :3] / far[:, 3:]
+    dirs = far - near
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    prim, t, back = rs.intersect(near, dirs)
+    hit = prim >= 0
+    allt = np.concatenate(tris)
+    allv = np.concatenate(verts)
+    allo = np.concatenate(owner)
+    pts = near[hit] + dirs[hit] * t[hit, None]
+    tri = allv[allt[prim[hit]]]
+    # barycentrics of the hit point in its triangle
+    e1, e2, ep = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], pts - tri[:, 0]
+    d11, d12, d22 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
+    dp1, dp2 = (ep * e1).sum(1), (ep * e2).sum(1)
+    den = d11 * d22 - d12 * d12
+    b1 = (d22 * dp1 - d12 * dp2) / den
+    b2 = (d11 * dp2 - d12 * dp1) / den
+    bary = np.stack([1 - b1 - b2, b1, b2], 1)
+    cn_all = np.concatenate(cnorm)[prim[hit]]
+    nrm = np.einsum("nc,nck->nk", bary, cn_all)
+    own = allo[prim[hit]]
+    ntri = [len(x) for x in tris]
+    local = prim[hit] - np.where(own == 0, 0, ntri[0])
+    vs = np.zeros((len(pts), 16))
+    vs[:, 0] = np.sqrt(4 * np.pi)
+    m0 = own == 0
+    vs[m0] = np.einsum("nc,nck->nk", bary[m0], vis_c[0].reshape(-1, 3, 16)[local[m0]])
+    # the GPU flips the normal on back faces (gl_FrontFacing); the ray sees front faces here
+    lit = lighting_arrays.scene_lighting(scene, dg, 4).lighting
+    spheres = draw.scene_spheres(scene)
+    names = np.array(["Floor", "Ball"], dtype=object)[own]
+    albedo = np.stack(alb)[own]
+    col = reference.shade(pts, nrm, albedo, lit, 4, vs, names, spheres, exp_method)
+    unocc = reference.shade(pts, nrm, albedo, lit, 4, None, None, None, exp_method)
+    clip = np.concatenate([pts, np.ones((len(pts), 1))], 1) @ (proj @ view).T
+    depth = (clip[:, 2] / clip[:, 3]) * 0.5 + 0.5
+    pix = np.nonzero(hit)[0]
+    return pix, col, unocc, depth
+
+
+@pytest.mark.parametrize("exp_method", ["HDE", "OL"])
+def test_gpu_matches_cpu_reference(blank, exp_method):
+    require_gpu()
+    scene = blank
+    _build_scene(scene)
+    dg = bpy.context.evaluated_depsgraph_get()
+    view, proj = draw.camera_matrices(scene, dg, W, H)
+    settings = draw.DrawSettings(4, exp_method, "SHADED")
+    rgba, depth, report = draw.render_offscreen(dg, view, proj, W, H, settings)
+    assert report.objects == 2 and report.spheres == 20
+    pix, col, unocc, zref = _cpu_reference(scene, dg, view, proj, exp_method)
+    gpu_px = rgba.reshape(-1, 4)[pix, :3]
+    same = np.abs(depth.reshape(-1)[pix] - zref) < 2e-5
+    assert same.mean() > 0.95, same.mean()
+    err = np.abs(gpu_px - col)[same] / np.maximum(unocc[same], 1e-3)
+    shadowed = (col[same] < 0.9 * unocc[same]).any(axis=1)
+    assert shadowed.mean() > 0.1  # the blockers and the bake really darken parts of the image
+    assert np.percentile(err, 99.9) < 1e-3 and err.max() < 1e-2, (err.max(), np.percentile(err, 99.9))

@@ -1,0 +1,80 @@
+"""Lighting to SH in Blender's units, checked against closed forms and direct quadrature."""
+from math import pi
+
+import numpy as np
+import pytest
+
+from shlight_addon.errors import ShlightError
+from shlight_addon.sh.basis import eval_basis
+from shlight_addon.sh.sampling import fibonacci_sphere
+from shlight_addon.shading import lighting
+
+DIRS = fibonacci_sphere(200_000)
+W = 4.0 * pi / len(DIRS)
+
+
+def _project(values, order):
+    return (eval_basis(DIRS, order) * W).T @ values
+
+
+def test_sun_cap_matches_quadrature_and_irradiance():
+    d = np.array([0.3, -0.5, 0.8]); d /= np.linalg.norm(d)
+    angle = np.radians(20.0)
+    e = np.array([3.0, 2.0, 1.0])
+    sh = lighting.sun_sh(d, angle, e, 4)
+    inside = (DIRS @ d) > np.cos(angle / 2)
+    radiance = e / (pi * np.sin(angle / 2) ** 2)
+    ref = _project(inside[:, None] * radiance[None], 4)
+    np.testing.assert_allclose(sh, ref, atol=5e-3 * np.abs(ref).max())  # quadrature of a sharp cap edge
+    # the true (untruncated) cap gives irradiance E on a surface facing the sun
+    irr = W * np.sum((inside * np.maximum(0, DIRS @ d))[:, None] * radiance[None], axis=0)
+    np.testing.assert_allclose(irr, e, rtol=5e-3)
+
+
+def test_point_light_irradiance_inverse_square():
+    light = lighting.PointLight(np.array([0.0, 0.0, 2.0]), 0.25, np.array([100.0, 100.0, 100.0]))
+    p = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    sh = lighting.local_lights_sh(p, [light], [], 4)
+    for i in range(2):
+        v = light.position - p[i]
+        dist = np.linalg.norm(v)
+        w = v / dist
+        inside = (DIRS @ w) > np.cos(np.arcsin(0.25 / dist))
+        rad = 100.0 / (4 * pi * pi * 0.25 ** 2)
+        ref = _project(inside * rad, 4)
+        np.testing.assert_allclose(sh[i, :, 0], ref, atol=3e-3 * np.abs(ref).max())
+        # facing irradiance of the true sphere light = P / (4 pi d^2)
+        e = W * np.sum(inside * np.maximum(0, DIRS @ w)) * rad
+        assert abs(e - 100.0 / (4 * pi * dist * dist)) < 1e-2 * e
+
+
+def test_constant_world_and_equirect_projection():
+    col = np.array([0.2, 0.5, 1.0])
+    sh = lighting.constant_sh(col, 3)
+    ref = _project(np.ones(len(DIRS))[:, None] * col[None], 3)
+    np.testing.assert_allclose(sh, ref, atol=1e-4)
+    # an image f(w) = 1 + 0.5 x + z^2 in Blender's equirect mapping (row 0 bottom, centre = +x)
+    h, w = 256, 512
+    v = (np.arange(h) + 0.5) / h
+    u = (np.arange(w) + 0.5) / w
+    elev = (v - 0.5) * pi
+    phi = pi - 2 * pi * u
+    x = np.cos(elev)[:, None] * np.cos(phi)[None]
+    z = np.broadcast_to(np.sin(elev)[:, None], (h, w))
+    img = np.stack([1 + 0.5 * x + z * z] * 3 + [np.ones((h, w))], axis=-1)
+    got = lighting.project_blender_equirect(img, 4, max_height=64)
+    fref = 1 + 0.5 * DIRS[:, 0] + DIRS[:, 2] ** 2
+    ref = _project(fref, 4)
+    np.testing.assert_allclose(got[:, 1], ref, atol=2e-2)
+    with pytest.raises(ShlightError):
+        lighting.project_blender_equirect(np.full((4, 8, 3), np.nan), 2)
+
+
+def test_area_light_cap_solid_angle():
+    light = lighting.AreaLight(np.array([0, 0, 3.0]), np.array([0, 0, -1.0]), 0.04, np.array([50.0] * 3))
+    sh = lighting.local_lights_sh(np.zeros((1, 3)), [], [light], 4)
+    # DC = radiance x solid angle / sqrt(4 pi); behind the emitter nothing
+    rad = 50.0 / (4 * pi * 0.04)
+    np.testing.assert_allclose(sh[0, 0, 0], rad * 0.04 / 9.0 / np.sqrt(4 * pi), rtol=1e-3)
+    behind = lighting.local_lights_sh(np.array([[0, 0, 4.0]]), [], [light], 4)
+    assert np.abs(behind).max() < 1e-12

@@ -1,0 +1,461 @@
+"""THE draw module: receivers drawn with the unified SH shader (depth pre-pass, then EQUAL-depth shading).
+
+``draw_scene(depsgraph, view_matrix, projection_matrix, settings)`` draws into whatever framebuffer is
+bound (an offscreen for renders and tests, the 3D viewport for the live view) and returns a
+:class:`DrawReport`. ``render_offscreen(...)`` wraps it in a float offscreen and reads the pixels back.
+
+Caches (module level, keyed by object name + ``session_uid``):
+* per receiver: topology-derived arrays (corner -> vertex indices, UVs, PRT coefficients per corner) and,
+  for objects that do not deform, the GPU batch itself. Deforming objects (armature, modifiers, shape
+  keys, role Dynamic) re-read positions and normals from the evaluated depsgraph every frame with
+  ``foreach_get`` and get a new vertex buffer (Blender's Python API cannot refill a used static buffer);
+  the topology arrays are rebuilt only when the triangle count or indices change.
+* shaders per variant (order, exp method, display mode, blockers, volume); compile failures raise
+  :class:`shading.shader_source.ShaderBuildError` with the GLSL log pointer.
+"""
+from dataclasses import dataclass, field
+
+import bpy
+import gpu
+import numpy as np
+
+from ..errors import ShlightError
+from ..sh.basis import SQRT_4PI
+from ..shading import shader_source as src
+from . import lighting_arrays
+from .scene_arrays import matrix_to_numpy
+
+_shaders = {}
+_meshes = {}
+_textures = {}
+
+
+@dataclass
+class DrawSettings:
+    """Shader choices: ``order`` 2..4, ``exp_method`` 'HDE'|'OL', ``display_mode`` 'SHADED'|'VISIBILITY'."""
+
+    order: int = 4
+    exp_method: str = "HDE"
+    display_mode: str = "SHADED"
+
+    @classmethod
+    def from_scene(cls, scene):
+        s = scene.shlight
+        return cls(int(s.order), s.exp_method, s.display_mode)
+
+
+@dataclass
+class DrawReport:
+    objects: int = 0
+    spheres: int = 0
+    warnings: list = field(default_factory=list)
+
+
+# ----------------------------------------------------------------------------------------------- shaders
+
+def _vertex_format():
+    fmt = gpu.types.GPUVertFormat()
+    fmt.attr_add(id="pos", comp_type="F32", len=3, fetch_mode="FLOAT")
+    fmt.attr_add(id="nor", comp_type="F32", len=3, fetch_mode="FLOAT")
+    fmt.attr_add(id="uv", comp_type="F32", len=2, fetch_mode="FLOAT")
+    for a in range(src.VERTEX_VIS_SLOTS):
+        fmt.attr_add(id="vis%d" % a, comp_type="F32", len=4, fetch_mode="FLOAT")
+    return fmt
+
+
+def _declare_common(info, defs, order):
+    for name, value in defs.items():
+        info.define(name, value)
+    info.typedef_source(src.typedefs(order))
+    info.push_constant("MAT4", "shd_view_projection")
+    info.push_constant("MAT4", "shd_model")
+    info.uniform_buf(0, "ShdScene", "shd_scene")
+    info.uniform_buf(1, "ShdSpheres", "shd_spheres")
+    info.uniform_buf(2, "ShdObject", "shd_object")
+    info.vertex_in(0, "VEC3", "pos")
+    info.vertex_in(1, "VEC3", "nor")
+    info.vertex_in(2, "VEC2", "uv")
+    for a in range(src.VERTEX_VIS_SLOTS):
+        info.vertex_in(3 + a, "VEC4", "vis%d" % a)
+    info.fragment_out(0, "VEC4", "frag_color")
+
+
+def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_only=False):
+    """Compiled shader of one variant (cached). Raises ShaderBuildError with a plain message."""
+    key = (order, exp_method, display_mode, blockers, volume, depth_only)
+    if key in _shaders:
+        return _shaders[key]
+    defs = src.defines(order, exp_method, display_mode, blockers, volume)
+    info = gpu.types.GPUShaderCreateInfo()
+    _declare_common(info, defs, order)
+    iface = gpu.types.GPUStageInterfaceInfo("shd_iface_%d" % len(_shaders))
+    iface.smooth("VEC3", "shd_world_pos")
+    iface.smooth("VEC3", "shd_world_nor")
+    iface.smooth("VEC2", "shd_uv")
+    for a in range(src.VERTEX_VIS_SLOTS):
+        iface.smooth("VEC4", "shd_vis%d" % a)
+    info.vertex_out(iface)
+    info.vertex_source(src.vertex_source())
+    if depth_only:
+        info.fragment_source(src.DEPTH_FRAGMENT)
+    else:
+        info.sampler(0, "FLOAT_2D", "shd_albedo_tex")
+        if blockers:
+            info.sampler(1, "FLOAT_2D", "shd_blocker_table")
+            info.sampler(2, "FLOAT_2D", "shd_ol_table")
+        info.fragment_source(src.fragment_source(order, blockers))
+    try:
+        shader = gpu.shader.create_from_info(info)
+    except Exception as exc:  # Blender raises a bare Exception; the GLSL log goes to stderr
+        raise src.ShaderBuildError("SH shader (order %d, %s%s) failed to compile: %s (GLSL log on the console)"
+                                   % (order, exp_method, ", depth" if depth_only else "", exc)) from exc
+    _shaders[key] = shader
+    return shader
+
+
+def _texture(key, data):
+    tex = _textures.get(key)
+    if tex is None:
+        h, w = data.shape[:2]
+        buf = gpu.types.Buffer("FLOAT", data.size, np.ascontiguousarray(data, np.float32).ravel())
+        tex = gpu.types.GPUTexture((w, h), format="RGBA32F", data=buf)
+        _textures[key] = tex
+    return tex
+
+
+def blocker_textures(order):
+    """(blocker log table, OL table) GPU textures and the OL table's norm_max."""
+    from ..sh.tables import blocker_log_table, ol_table
+    tbl = blocker_log_table(order)
+    ol = ol_table(order)
+    t1 = _texture(("blocker", order), tbl.texture_data())
+    ab = ol.texture_data()
+    rgba = np.zeros((1, ab.shape[0], 4), np.float32)
+    rgba[0, :, :2] = ab
+    t2 = _texture(("ol", order), rgba)
+    return t1, t2, float(ol.norm_max)
+
+
+def _white():
+    return _texture(("white",), np.ones((1, 1, 4), np.float32))
+
+
+# ----------------------------------------------------------------------------------------------- scene data
+
+def receivers(depsgraph, view_layer=None):
+    """Evaluated mesh objects that receive SH shading (role not IGNORE, not shlight's own empties)."""
+    out = []
+    for inst in depsgraph.object_instances:
+        ob = inst.object
+        if ob.type != "MESH" or inst.is_instance:
+            continue
+        orig = ob.original
+        if orig.shlight.kind != "NONE" or orig.shlight.role == "IGNORE":
+            continue
+        if not orig.visible_get(view_layer=view_layer or depsgraph.view_layer):
+            continue
+        out.append(ob)
+    return out
+
+
+def _deforms(orig):
+    if orig.shlight.role == "DYNAMIC" or len(orig.modifiers) or orig.data.shape_keys is not None:
+        return True
+    return False
+
+
+def scene_spheres(scene):
+    """World-space sphere blockers: ``reference.SphereSet`` (from ops_spheres.read_blockers when present,
+    otherwise from the BLOCKER empties as stored per docs/architecture.md)."""
+    from ..shading.reference import SphereSet
+    try:
+        from .ops_spheres import read_blockers
+    except ImportError:
+        read_blockers = None
+    if read_blockers is not None:
+        return SphereSet.from_blockers(read_blockers(scene))
+    c, r, o, s = [], [], [], []
+    for ob in scene.objects:
+        if ob.shlight.kind != "BLOCKER" or not ob.shlight.blocker_enabled:
+            continue
+        m = matrix_to_numpy(ob.matrix_world)
+        c.append(m[:3, 3])
+        r.append(ob.empty_display_size * np.max(np.linalg.norm(m[:3, :3], axis=0)))
+        o.append(ob.shlight.opacity)
+        s.append(ob.shlight.proxy_source)
+    if not c:
+        return SphereSet.empty()
+    return SphereSet.from_blockers(type("B", (), dict(centers=np.array(c), radii=np.array(r),
+                                                       opacity=np.array(o), source=s))())
+
+
+def read_prt(orig, order, report):
+    """PRT coefficients ``(V, 16)`` float32 (zero padded) of an object's mesh, or None (reported)."""
+    from . import prt_storage
+    mesh = orig.data
+    meta = prt_storage.read_meta(mesh)
+    if meta is None:
+        if orig.shlight.role in ("STATIC", "STATIC_MOVING"):
+            report.warnings.append("%s: no PRT bake (shading without static shadows)" % orig.name)
+        return None, None
+    bake_order = int(meta.get("order", 0))
+    if bake_order < order:
+        report.warnings.append("%s: PRT bake order %d is below the scene order %d: re-bake (ignored)"
+                               % (orig.name, bake_order, order))
+        return None, meta
+    if bake_order != order:
+        report.warnings.append("%s: PRT bake order %d differs from the scene order %d (truncated)"
+                               % (orig.name, bake_order, order))
+    vis = prt_storage.read_visibility(mesh)
+    if vis is None or not np.all(np.isfinite(vis)):
+        report.warnings.append("%s: PRT attributes missing or invalid (ignored)" % orig.name)
+        return None, meta
+    out = np.zeros((vis.shape[0], 16), np.float32)
+    k = order * order
+    out[:, :k] = vis[:, :k]
+    return out, meta
+
+
+class _MeshEntry:
+    __slots__ = ("topo", "corner_vert", "uv", "vis", "batch", "static_key", "has_prt", "prt_mode")
+
+
+def _mesh_entry(ob, orig, order, report):
+    """Cached per-object data; returns (entry, batch) with the batch valid for this frame."""
+    key = (orig.name, orig.session_uid)
+    mesh = ob.to_mesh()
+    try:
+        mesh.calc_loop_triangles()
+        nt = len(mesh.loop_triangles)
+        nv = len(mesh.vertices)
+        if nt == 0:
+            report.warnings.append("%s: no faces (skipped)" % orig.name)
+            return None, None
+        tri_v = np.empty(nt * 3, np.int32)
+        mesh.loop_triangles.foreach_get("vertices", tri_v)
+        topo = (nv, nt, int(np.sum(tri_v[::max(1, nt // 64)], dtype=np.int64)), order)
+        entry = _meshes.get(key)
+        deforms = _deforms(orig)
+        static_key = (topo, orig.data.session_uid, getattr(orig.data, "is_editmode", False))
+        if entry is not None and entry.topo == topo and not deforms and entry.batch is not None \
+                and entry.static_key == static_key:
+            return entry, entry.batch
+        co = np.empty(nv * 3, np.float32)
+        mesh.vertices.foreach_get("co", co)
+        co = co.reshape(nv, 3)
+        if not np.all(np.isfinite(co)):
+            report.warnings.append("%s: NaN or infinite coordinates (skipped)" % orig.name)
+            return None, None
+        loops = np.empty(nt * 3, np.int32)
+        mesh.loop_triangles.foreach_get("loops", loops)
+        nl = len(mesh.loops)
+        cn = np.empty(nl * 3, np.float32)
+        mesh.corner_normals.foreach_get("vector", cn)
+        nor = cn.reshape(nl, 3)[loops]
+        if entry is None or entry.topo != topo:
+            entry = _MeshEntry()
+            entry.topo = topo
+            entry.corner_vert = tri_v.copy()
+            uv_layer = mesh.uv_layers.active
+            if uv_layer is not None:
+                uv = np.empty(nl * 2, np.float32)
+                uv_layer.uv.foreach_get("vector", uv)
+                entry.uv = uv.reshape(nl, 2)[loops]
+            else:
+                entry.uv = np.zeros((nt * 3, 2), np.float32)
+            prt, meta = read_prt(orig, order, report) if len(orig.data.vertices) == nv else (None, None)
+            entry.has_prt = prt is not None
+            entry.prt_mode = (meta or {}).get("mode", "SCENE")
+            entry.vis = prt[tri_v] if prt is not None else np.zeros((nt * 3, 16), np.float32)
+            _meshes[key] = entry
+        fmt = _vertex_format()
+        vbo = gpu.types.GPUVertBuf(fmt, nt * 3)
+        vbo.attr_fill("pos", co[tri_v])
+        vbo.attr_fill("nor", nor)
+        vbo.attr_fill("uv", entry.uv)
+        for a in range(src.VERTEX_VIS_SLOTS):
+            vbo.attr_fill("vis%d" % a, np.ascontiguousarray(entry.vis[:, 4 * a:4 * a + 4]))
+        batch = gpu.types.GPUBatch(type="TRIS", buf=vbo)
+        entry.static_key = static_key
+        entry.batch = None if deforms else batch
+        return entry, batch
+    finally:
+        ob.to_mesh_clear()
+
+
+def clear_caches():
+    """Drop every cached batch, texture and shader (after file load or add-on reload)."""
+    _meshes.clear()
+    _textures.clear()
+    _shaders.clear()
+
+
+# ----------------------------------------------------------------------------------------------- UBOs
+
+def _scene_ubo(light, order, spheres_n, ol_norm_max):
+    k = order * order
+    arr = np.zeros((k + 2 * src.MAX_POINT_LIGHTS + 3 * src.MAX_AREA_LIGHTS + 2, 4), np.float32)
+    arr[:k, :3] = light.distant[:k]
+    pts = light.points[:src.MAX_POINT_LIGHTS]
+    areas = light.areas[:src.MAX_AREA_LIGHTS]
+    o = k
+    for i, p in enumerate(pts):
+        arr[o + i, :3] = p.position
+        arr[o + i, 3] = p.radius
+        arr[o + src.MAX_POINT_LIGHTS + i, :3] = p.power
+    o += 2 * src.MAX_POINT_LIGHTS
+    for i, a in enumerate(areas):
+        arr[o + i, :3] = a.position
+        arr[o + i, 3] = a.area
+        arr[o + src.MAX_AREA_LIGHTS + i, :3] = a.normal
+        arr[o + 2 * src.MAX_AREA_LIGHTS + i, :3] = a.power
+    o += 3 * src.MAX_AREA_LIGHTS
+    arr[o] = (spheres_n, len(pts), len(areas), 0.0)
+    arr[o + 1] = (ol_norm_max, 0.0, 0.0, 0.0)
+    return gpu.types.GPUUniformBuf(arr.tobytes())
+
+
+def _spheres_ubo(spheres, source_ids):
+    arr = np.zeros((2 * src.MAX_SPHERES, 4), np.float32)
+    n = min(len(spheres), src.MAX_SPHERES)
+    arr[:n, :3] = spheres.centers[:n]
+    arr[:n, 3] = spheres.radii[:n]
+    arr[src.MAX_SPHERES:src.MAX_SPHERES + n, 0] = spheres.opacity[:n]
+    arr[src.MAX_SPHERES:src.MAX_SPHERES + n, 1] = [source_ids.get(s, -1.0) for s in spheres.source[:n]]
+    return gpu.types.GPUUniformBuf(arr.tobytes())
+
+
+def _object_ubo(albedo, use_tex, has_prt, receiver_id, rotation, order):
+    arr = np.zeros((23, 4), np.float32)
+    arr[0, :3] = albedo
+    arr[0, 3] = 1.0 if use_tex else 0.0
+    arr[1] = (1.0 if has_prt else 0.0, 0.0, receiver_id, 1.0 if rotation is not None else 0.0)
+    if rotation is not None:
+        from ..sh.rotation import SHRotation
+        rot = SHRotation(rotation, 4)
+        flat = np.concatenate([rot.band_matrices[l].ravel() for l in range(1, 4)])
+        arr[2:].reshape(-1)[:flat.size] = flat
+    return gpu.types.GPUUniformBuf(arr.tobytes())
+
+
+def _albedo(orig, report):
+    mat = orig.active_material
+    alb = lighting_arrays.material_albedo(mat)
+    tex = None
+    if alb.image is not None:
+        try:
+            tex = gpu.texture.from_image(alb.image)
+        except Exception as exc:  # missing file, unsupported format
+            report.warnings.append("%s: albedo image %s unusable (%s)" % (orig.name, alb.image.name, exc))
+    return alb.color, tex
+
+
+# ----------------------------------------------------------------------------------------------- drawing
+
+def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=None):
+    """Draw all receivers into the bound framebuffer (colour + depth; caller clears). Returns DrawReport.
+
+    view_matrix / projection_matrix: mathutils.Matrix or (4, 4) arrays (world -> view -> clip).
+    """
+    scene = depsgraph.scene
+    settings = settings or DrawSettings.from_scene(scene)
+    report = report or DrawReport()
+    order = int(settings.order)
+    lit = lighting_arrays.scene_lighting(scene, depsgraph, order)
+    report.warnings.extend(lit.warnings)
+    spheres = scene_spheres(scene)
+    if len(spheres) > src.MAX_SPHERES:
+        report.warnings.append("%d spheres: only the first %d cast" % (len(spheres), src.MAX_SPHERES))
+    blockers = len(spheres) > 0
+    shader = get_shader(order, settings.exp_method, settings.display_mode, blockers)
+    depth_shader = get_shader(order, settings.exp_method, settings.display_mode, False, depth_only=True)
+    norm_max = 0.0
+    if blockers:
+        tbl_tex, ol_tex, norm_max = blocker_textures(order)
+    objects = receivers(depsgraph)
+    source_ids = {ob.original.name: float(i) for i, ob in enumerate(objects)}
+    scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES), norm_max)
+    sph_ubo = _spheres_ubo(spheres, source_ids)
+    vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
+    items = []
+    for i, ob in enumerate(objects):
+        orig = ob.original
+        entry, batch = _mesh_entry(ob, orig, order, report)
+        if entry is None:
+            continue
+        model = matrix_to_numpy(ob.matrix_world)
+        rotation = None
+        if entry.has_prt and (orig.shlight.role == "STATIC_MOVING" or entry.prt_mode == "SELF"):
+            r3 = model[:3, :3] / np.linalg.norm(model[:3, :3], axis=0)[None]
+            if np.linalg.det(r3) > 0 and np.allclose(r3 @ r3.T, np.eye(3), atol=1e-4):
+                rotation = r3
+            else:
+                report.warnings.append("%s: shear or mirror in its matrix; PRT not rotated" % orig.name)
+        color, tex = _albedo(orig, report)
+        items.append((batch, model, _object_ubo(color, tex is not None, entry.has_prt, float(i), rotation, order),
+                      tex))
+    report.objects = len(items)
+    report.spheres = len(spheres)
+    gpu.state.depth_test_set("LESS_EQUAL")
+    gpu.state.depth_mask_set(True)
+    gpu.state.color_mask_set(False, False, False, False)
+    depth_shader.bind()
+    depth_shader.uniform_float("shd_view_projection", _mat(vp))
+    depth_shader.uniform_block("shd_scene", scene_ubo)
+    depth_shader.uniform_block("shd_spheres", sph_ubo)
+    for batch, model, obj_ubo, tex in items:
+        depth_shader.uniform_float("shd_model", _mat(model))
+        depth_shader.uniform_block("shd_object", obj_ubo)
+        batch.draw(depth_shader)
+    gpu.state.color_mask_set(True, True, True, True)
+    gpu.state.depth_mask_set(False)
+    gpu.state.depth_test_set("EQUAL")
+    shader.bind()
+    shader.uniform_float("shd_view_projection", _mat(vp))
+    shader.uniform_block("shd_scene", scene_ubo)
+    shader.uniform_block("shd_spheres", sph_ubo)
+    if blockers:
+        shader.uniform_sampler("shd_blocker_table", tbl_tex)
+        shader.uniform_sampler("shd_ol_table", ol_tex)
+    for batch, model, obj_ubo, tex in items:
+        shader.uniform_float("shd_model", _mat(model))
+        shader.uniform_block("shd_object", obj_ubo)
+        shader.uniform_sampler("shd_albedo_tex", tex if tex is not None else _white())
+        batch.draw(shader)
+    gpu.state.depth_test_set("NONE")
+    gpu.state.depth_mask_set(False)
+    return report
+
+
+def _mat(m):
+    """(4, 4) array -> mathutils.Matrix (the gpu module's matrix argument type)."""
+    from mathutils import Matrix
+    return Matrix(np.asarray(m, dtype=np.float64).tolist())
+
+
+def camera_matrices(scene, depsgraph, width, height):
+    """(view (4, 4), projection (4, 4)) numpy arrays of the scene camera for a width x height image."""
+    cam = scene.camera
+    if cam is None:
+        raise ShlightError("the scene has no camera")
+    cam_eval = cam.evaluated_get(depsgraph)
+    view = np.linalg.inv(matrix_to_numpy(cam_eval.matrix_world))
+    proj = matrix_to_numpy(cam_eval.calc_matrix_camera(depsgraph, x=int(width), y=int(height)))
+    return view, proj
+
+
+def render_offscreen(depsgraph, view_matrix, projection_matrix, width, height, settings=None,
+                     background=(0.0, 0.0, 0.0, 0.0)):
+    """Render into a float offscreen: returns ``(rgba (H, W, 4) float32 bottom-up, depth (H, W), report)``."""
+    off = gpu.types.GPUOffScreen(int(width), int(height), format="RGBA32F")
+    try:
+        with off.bind():
+            fb = gpu.state.active_framebuffer_get()
+            fb.clear(color=background, depth=1.0)
+            report = draw_scene(depsgraph, view_matrix, projection_matrix, settings)
+            # np.array(Buffer) mis-strides multi-dimensional buffers in 5.0.1: go through to_list()
+            rgba = np.array(fb.read_color(0, 0, int(width), int(height), 4, 0, "FLOAT").to_list(), np.float32)
+            depth = np.array(fb.read_depth(0, 0, int(width), int(height)).to_list(), np.float32)
+    finally:
+        off.free()
+    return rgba.reshape(int(height), int(width), 4), depth.reshape(int(height), int(width)), report

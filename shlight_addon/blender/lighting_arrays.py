@@ -1,0 +1,172 @@
+"""Blender world, lights and materials to plain data for the SH shading (the only reader of them).
+
+* :func:`scene_lighting` -> ``shading.lighting.Lighting`` (world SH + suns, point and area lights), in
+  Blender/Cycles units; the world image's SH is cached per image (name, file, size, pixel checksum).
+* :func:`material_albedo` -> :class:`Albedo`: the Principled BSDF (or Diffuse BSDF) base colour value
+  or, when an Image Texture feeds it, the image pixels (sampled through the mesh UVs by the shader).
+
+Unsupported node set-ups fall back to a documented approximation and are listed in ``warnings``.
+"""
+from dataclasses import dataclass, field
+from math import pi
+
+import numpy as np
+
+from ..errors import ShlightError
+from ..shading import lighting as shl
+
+_world_cache = {}  # (image key, order) -> (K, 3) SH of the image at strength 1
+
+
+@dataclass
+class Albedo:
+    """Diffuse albedo of a material: ``color`` (3,) linear RGB; ``image`` a bpy Image or None (then the
+    colour is multiplied by the image sampled through ``uv_map`` (name or '' for the active one))."""
+
+    color: np.ndarray
+    image: object = None
+    uv_map: str = ""
+
+
+@dataclass
+class LightingReport:
+    lighting: object
+    warnings: list = field(default_factory=list)
+
+
+def _image_key(image):
+    w, h = image.size
+    n = w * h * image.channels
+    pix = np.empty(n, dtype=np.float32)
+    image.pixels.foreach_get(pix)
+    step = max(1, n // 4096)
+    return (image.name, image.filepath, w, h, float(np.sum(pix[::step], dtype=np.float64))), pix
+
+
+def image_pixels(image):
+    """Linear float pixels ``(H, W, C)`` of a bpy Image, row 0 at the bottom."""
+    w, h = image.size
+    if w == 0 or h == 0:
+        raise ShlightError("image %r has no pixels (missing file?)" % image.name)
+    pix = np.empty(w * h * image.channels, dtype=np.float32)
+    image.pixels.foreach_get(pix)
+    return pix.reshape(h, w, image.channels)
+
+
+def world_sh(world, order, warnings=None):
+    """RGB SH ``(K, 3)`` of a world's background radiance (colour or Environment Texture) x strength."""
+    warnings = [] if warnings is None else warnings
+    k = order * order
+    if world is None:
+        return np.zeros((k, 3))
+    if not world.use_nodes or world.node_tree is None:
+        return shl.constant_sh(np.array(world.color[:3]), order)
+    out = None
+    for node in world.node_tree.nodes:
+        if node.type == "OUTPUT_WORLD" and node.is_active_output and node.inputs["Surface"].links:
+            out = node
+            break
+    if out is None:
+        return np.zeros((k, 3))
+    bg = out.inputs["Surface"].links[0].from_node
+    if bg.type != "BACKGROUND":
+        warnings.append("world surface is a %s node, not Background: treated as black" % bg.type)
+        return np.zeros((k, 3))
+    strength = float(bg.inputs["Strength"].default_value)
+    if bg.inputs["Strength"].links:
+        warnings.append("world strength is driven by nodes: its default value is used")
+    col_in = bg.inputs["Color"]
+    if not col_in.links:
+        return shl.constant_sh(np.array(col_in.default_value[:3]), order) * strength
+    src = col_in.links[0].from_node
+    if src.type == "TEX_ENVIRONMENT" and src.image is not None:
+        if src.projection != "EQUIRECTANGULAR":
+            warnings.append("environment projection %s is not supported: treated as equirectangular"
+                            % src.projection)
+        if src.inputs["Vector"].links:
+            warnings.append("environment texture vector input (mapping) is ignored")
+        key, pix = _image_key(src.image)
+        sh = _world_cache.get((key, order))
+        if sh is None:
+            w, h = src.image.size
+            if w == 0 or h == 0:
+                raise ShlightError("world image %r has no pixels (missing file?)" % src.image.name)
+            sh = shl.project_blender_equirect(pix.reshape(h, w, src.image.channels), order)
+            _world_cache[(key, order)] = sh
+        return sh * strength
+    if src.type == "RGB":
+        return shl.constant_sh(np.array(src.outputs[0].default_value[:3]), order) * strength
+    warnings.append("world colour comes from a %s node: its input default is used" % src.type)
+    return shl.constant_sh(np.array(col_in.default_value[:3]), order) * strength
+
+
+def _light_color(light):
+    return np.array(light.color[:3], dtype=np.float64) * float(light.energy)
+
+
+def scene_lighting(scene, depsgraph, order):
+    """Lighting of the evaluated scene: world + suns as one SH vector, point/area lights as lists.
+
+    Spot lights are treated as point lights (cone ignored) and reported in ``warnings``.
+    """
+    warnings = []
+    distant = world_sh(scene.world, order, warnings)
+    suns, points, areas = [], [], []
+    for inst in depsgraph.object_instances:
+        ob = inst.object
+        if ob.type != "LIGHT":
+            continue
+        light = ob.data
+        m = np.array(inst.matrix_world, dtype=np.float64)
+        if light.type == "SUN":
+            direction = m[:3, 2] / max(np.linalg.norm(m[:3, 2]), 1e-12)  # sun shines along local -Z
+            suns.append(shl.SunLight(direction, float(light.angle), _light_color(light)))
+        elif light.type in ("POINT", "SPOT"):
+            if light.type == "SPOT":
+                warnings.append("spot light %s is lit as a point light (no cone)" % ob.name)
+            points.append(shl.PointLight(m[:3, 3].copy(), float(light.shadow_soft_size), _light_color(light)))
+        elif light.type == "AREA":
+            sx = float(light.size) * np.linalg.norm(m[:3, 0])
+            sy = float(light.size_y if light.shape in ("RECTANGLE", "ELLIPSE") else light.size) * np.linalg.norm(m[:3, 1])
+            area = sx * sy * (pi / 4 if light.shape in ("DISK", "ELLIPSE") else 1.0)
+            normal = -m[:3, 2] / max(np.linalg.norm(m[:3, 2]), 1e-12)
+            areas.append(shl.AreaLight(m[:3, 3].copy(), normal, area, _light_color(light)))
+    distant = shl.distant_lighting(order, distant, suns)
+    return LightingReport(shl.Lighting(order, distant, points, areas), warnings)
+
+
+def _principled(material):
+    if material is None or not material.use_nodes or material.node_tree is None:
+        return None
+    for node in material.node_tree.nodes:
+        if node.type == "OUTPUT_MATERIAL" and node.is_active_output and node.inputs["Surface"].links:
+            shader = node.inputs["Surface"].links[0].from_node
+            if shader.type in ("BSDF_PRINCIPLED", "BSDF_DIFFUSE"):
+                return shader
+            return None
+    return None
+
+
+def material_albedo(material):
+    """:class:`Albedo` of a material (Principled/Diffuse base colour, its linked Image Texture if any).
+
+    No material or another surface shader: the viewport diffuse colour (``material.diffuse_color``) or
+    0.8 grey (Blender's default).
+    """
+    if material is None:
+        return Albedo(np.array([0.8, 0.8, 0.8]))
+    shader = _principled(material)
+    if shader is None:
+        return Albedo(np.array(material.diffuse_color[:3], dtype=np.float64))
+    sock = shader.inputs["Base Color"] if "Base Color" in shader.inputs else shader.inputs["Color"]
+    if sock.links:
+        src = sock.links[0].from_node
+        if src.type == "TEX_IMAGE" and src.image is not None:
+            uv = ""
+            vec = src.inputs["Vector"]
+            if vec.links and vec.links[0].from_node.type == "UVMAP":
+                uv = vec.links[0].from_node.uv_map
+            return Albedo(np.ones(3), src.image, uv)
+        if src.type == "RGB":
+            return Albedo(np.array(src.outputs[0].default_value[:3], dtype=np.float64))
+    return Albedo(np.array(sock.default_value[:3], dtype=np.float64))

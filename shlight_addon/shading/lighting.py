@@ -1,0 +1,171 @@
+"""World and lights to RGB SH radiance, in Blender's units (numpy only).
+
+Units follow Cycles so that brightness matches it (docs/architecture.md, "Conventions"):
+
+* **World**: radiance = world colour x strength (W/m^2/sr); an Environment Texture image is projected
+  to SH with Blender's own equirectangular mapping (``sh.projection.equirect_directions``).
+* **Sun** of strength E (W/m^2, the irradiance on a surface facing it) and angle theta: a cap of
+  half-angle theta/2 about the direction *towards* the sun with radiance ``E / (pi sin^2(theta/2))``,
+  so its irradiance on a facing plane is exactly E.
+* **Point light** of power P (W) and radius r (``shadow_soft_size``): Cycles emits P/(4 pi) W/sr,
+  i.e. a sphere of radiance ``P / (4 pi^2 r^2)``; seen from a point at distance d it is a cap of
+  half-angle asin(min(1, r/d)), so the irradiance on a facing plane is P / (4 pi d^2).
+* **Area light** of power P and area A: a one-sided Lambertian emitter of radiance ``P / (4 pi A)`` in
+  Cycles' convention (seen head-on it is as bright as a point light of the same power); seen from a point it is
+  approximated by the cap of the same solid angle ``A cos(theta_l) / d^2`` about its centre.
+
+All SH vectors are order ``n`` (``K = n*n``), index ``l*l + l + m``, world space, RGB in the last axis.
+"""
+from dataclasses import dataclass, field
+from math import pi
+
+import numpy as np
+
+from ..errors import ShlightError
+from ..sh.basis import SQRT_4PI, check_order, sh_count
+from ..sh.projection import project_equirect
+from ..sh.zonal import cap_zonal, rotate_zonal
+
+#: Smallest cap half-angle used for lights of zero size (radians); keeps radiance finite.
+MIN_CAP_ANGLE = np.radians(0.5)
+
+
+@dataclass
+class SunLight:
+    """A distant light: ``direction`` (3,) unit vector towards the sun (world), ``angle`` (rad, full
+    apparent diameter), ``irradiance`` (3,) RGB W/m^2 on a facing surface."""
+
+    direction: np.ndarray
+    angle: float
+    irradiance: np.ndarray
+
+
+@dataclass
+class PointLight:
+    """A local sphere light: ``position`` (3,) world, ``radius`` m, ``power`` (3,) RGB W."""
+
+    position: np.ndarray
+    radius: float
+    power: np.ndarray
+
+
+@dataclass
+class AreaLight:
+    """A one-sided local emitter: ``position`` (3,), ``normal`` (3,) unit emitting direction, ``area`` m^2,
+    ``power`` (3,) RGB W."""
+
+    position: np.ndarray
+    normal: np.ndarray
+    area: float
+    power: np.ndarray
+
+
+@dataclass
+class Lighting:
+    """Everything that lights a frame. ``distant`` (K, 3) is the world plus the suns (position
+    independent); local lights are evaluated per shaded point (``local_sh``)."""
+
+    order: int
+    distant: np.ndarray
+    points: list = field(default_factory=list)
+    areas: list = field(default_factory=list)
+
+    def local_sh(self, positions):
+        """RGB SH ``(N, K, 3)`` of the point and area lights seen from ``positions`` (N, 3)."""
+        return local_lights_sh(positions, self.points, self.areas, self.order)
+
+    def total_sh(self, positions):
+        """World + suns + local lights seen from ``positions``: ``(N, K, 3)``."""
+        return self.distant[None] + self.local_sh(positions)
+
+
+def constant_sh(color, order):
+    """RGB SH ``(K, 3)`` of a constant radiance ``color`` (3,)."""
+    out = np.zeros((sh_count(order), 3))
+    out[0] = np.asarray(color, dtype=np.float64).reshape(3) * SQRT_4PI
+    return out
+
+
+def project_blender_equirect(pixels, order, max_height=128):
+    """RGB SH ``(K, 3)`` of an equirect image ``pixels`` (H, W, >=3), row 0 at the bottom (Blender's
+    mapping, ``sh.projection.equirect_directions``: the image centre looks along +x).
+
+    Box-downsampled to at most ``max_height`` rows first (exact for the band-limited result up to the
+    box filter's tiny attenuation); NaN/inf pixels raise :class:`ShlightError`.
+    """
+    order = check_order(order)
+    img = np.asarray(pixels, dtype=np.float64)
+    if img.ndim != 3 or img.shape[2] < 3 or img.shape[0] < 1 or img.shape[1] < 1:
+        raise ShlightError("environment image must be (H, W, 3 or 4), got %s" % (img.shape,))
+    img = img[..., :3]
+    if not np.all(np.isfinite(img)):
+        raise ShlightError("environment image contains NaN or infinite pixels")
+    f = 1
+    while img.shape[0] // (2 * f) >= max_height // 2 and img.shape[0] // f > max_height:
+        f *= 2
+    if f > 1:
+        h, w = img.shape[0] // f * f, img.shape[1] // f * f
+        img = img[:h, :w].reshape(h // f, f, w // f, f, 3).mean(axis=(1, 3))
+    return project_equirect(img, order)
+
+
+def sun_sh(direction, angle, irradiance, order):
+    """RGB SH ``(K, 3)`` of a sun: cap of half-angle ``angle/2`` about ``direction`` (towards the sun)."""
+    d = np.asarray(direction, dtype=np.float64).reshape(3)
+    n = np.linalg.norm(d)
+    if not np.isfinite(n) or n == 0:
+        raise ShlightError("sun direction is zero or not finite")
+    half = max(float(angle) * 0.5, MIN_CAP_ANGLE)
+    radiance = np.asarray(irradiance, dtype=np.float64).reshape(3) / (pi * np.sin(half) ** 2)
+    shape = rotate_zonal(cap_zonal(half, order), (d / n)[None])[0]
+    return shape[:, None] * radiance[None]
+
+
+def distant_lighting(order, world_sh=None, suns=()):
+    """World SH (K, 3) (or black) plus the suns: ``(K, 3)``."""
+    total = np.zeros((sh_count(order), 3)) if world_sh is None else np.array(world_sh, dtype=np.float64)
+    if total.shape != (sh_count(order), 3):
+        raise ShlightError("world SH has shape %s, expected (%d, 3)" % (total.shape, sh_count(order)))
+    for s in suns:
+        total = total + sun_sh(s.direction, s.angle, s.irradiance, order)
+    return total
+
+
+def point_light_radiance(power, radius):
+    """Radiance (3,) of a Cycles point light of ``power`` (3,) W and ``radius`` m: ``P / (4 pi^2 r^2)``."""
+    r = max(float(radius), 1e-4)
+    return np.asarray(power, dtype=np.float64).reshape(3) / (4.0 * pi * pi * r * r)
+
+
+def local_lights_sh(positions, points=(), areas=(), order=4):
+    """RGB SH ``(N, K, 3)`` of point and area lights seen from ``positions`` (N, 3) (world space).
+
+    Point lights: cap of half-angle asin(min(1, r/d)) (r floored so the cap is at least
+    ``MIN_CAP_ANGLE``) with radiance P / (4 pi^2 r^2), capped at the irradiance a point-light of
+    that power gives (so a point inside the light stays finite). Area lights: cap of solid angle
+    A cos(theta_l) / d^2 with radiance P / (4 pi A), nothing behind the emitter.
+    """
+    p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    out = np.zeros((p.shape[0], sh_count(order), 3))
+    for light in points:
+        v = np.asarray(light.position, float)[None] - p
+        d = np.maximum(np.linalg.norm(v, axis=1), 1e-6)
+        r = max(float(light.radius), 1e-4)
+        alpha = np.arcsin(np.minimum(1.0, r / d))
+        alpha = np.maximum(alpha, MIN_CAP_ANGLE)
+        # radiance so that the cap's facing irradiance is P / (4 pi d^2) (exact when alpha = asin(r/d))
+        irr = np.asarray(light.power, float)[None] / (4.0 * pi * np.maximum(d, r)[:, None] ** 2)
+        radiance = irr / (pi * np.sin(alpha)[:, None] ** 2)
+        shape = rotate_zonal(cap_zonal(alpha, order), v / d[:, None])
+        out += shape[:, :, None] * radiance[:, None, :]
+    for light in areas:
+        v = np.asarray(light.position, float)[None] - p
+        d = np.maximum(np.linalg.norm(v, axis=1), 1e-6)
+        w = v / d[:, None]
+        cos_l = np.maximum(0.0, -(w @ np.asarray(light.normal, float)))
+        solid = np.minimum(2.0 * pi, float(light.area) * cos_l / (d * d))
+        alpha = np.arccos(np.clip(1.0 - solid / (2.0 * pi), -1.0, 1.0))
+        radiance = np.asarray(light.power, float) / (4.0 * pi * max(float(light.area), 1e-8))
+        shape = rotate_zonal(cap_zonal(alpha, order), w)
+        out += shape[:, :, None] * radiance[None, None, :]
+    return out

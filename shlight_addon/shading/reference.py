@@ -1,0 +1,207 @@
+"""CPU reference of the unified per-pixel SH shading (numpy; the GLSL shader mirrors it step by step).
+
+Per shaded point p with unit normal n (world space), receiver object name ``receiver``:
+
+1. ``V_s`` (K,): static visibility (PRT interpolated, volume sample, their product, or 1).
+2. ``V_b`` (K,): blocker visibility ``exp*(sum_s R_s log_table(alpha_s, opacity_s))`` over the spheres
+   that may shadow p (``clip_spheres``: tangent-plane clipping with the continuity fade of
+   research-sh_algorithms.md section 1.6; spheres containing p and the receiver's own spheres skipped).
+3. ``colour = albedo / pi * <V_s * V_b, H(n) * L>`` (``*`` = SH triple product truncated to order n,
+   ``H(n)`` the clamped cosine rotated to n, L the RGB lighting, per channel).
+   Display ``VISIBILITY`` returns ``<V_s * V_b, H(n)> / pi`` (1 where unoccluded) in all channels.
+
+Shapes: points/normals ``(N, 3)``, SH ``(N, K)``, colours ``(N, 3)``; all world space.
+"""
+from dataclasses import dataclass
+from math import pi
+
+import numpy as np
+
+from ..errors import ShlightError
+from ..sh.basis import SQRT_4PI, band_of_index, check_order, eval_basis, sh_count
+
+
+@dataclass
+class SphereSet:
+    """Sphere blockers in world space: ``centers`` (S, 3), ``radii`` (S,), ``opacity`` (S,) in [0, 1],
+    ``source`` (S,) name of the object each sphere stands for ('' = none)."""
+
+    centers: np.ndarray
+    radii: np.ndarray
+    opacity: np.ndarray
+    source: np.ndarray
+
+    @classmethod
+    def from_blockers(cls, blockers):
+        """From any object with ``centers, radii, opacity, source`` (e.g. ops_spheres.BlockerSet)."""
+        if blockers is None:
+            return cls.empty()
+        c = np.asarray(blockers.centers, dtype=np.float64).reshape(-1, 3)
+        r = np.asarray(blockers.radii, dtype=np.float64).reshape(-1)
+        o = np.asarray(blockers.opacity, dtype=np.float64).reshape(-1)
+        s = np.asarray(list(blockers.source) if blockers.source is not None else [""] * len(r), dtype=object)
+        ok = np.all(np.isfinite(c), axis=1) & np.isfinite(r) & (r > 0) & np.isfinite(o) & (o > 0)
+        return cls(c[ok], r[ok], np.clip(o[ok], 0.0, 1.0), s[ok])
+
+    @classmethod
+    def empty(cls):
+        return cls(np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0, dtype=object))
+
+    def __len__(self):
+        return len(self.radii)
+
+
+def clip_spheres(points, normals, centers, radii):
+    """Clip spheres to the part above each point's tangent plane.
+
+    points, normals ``(N, 3)``; centers ``(S, 3)``, radii ``(S,)``. Returns
+    ``alpha (N, S)`` angular radius (rad), ``dirs (N, S, 3)`` unit directions to the (clipped) centre and
+    ``use (N, S)`` bool. Rules (section 1.6 of the research notes): with v = c - p, h = v.n:
+    skip if ``h + r <= 0`` (below the plane) or ``|v| <= r`` (contains p); if ``|h| < r`` (straddles) use
+    centre ``((c + r n) + (c - h n)) / 2`` and radius ``(r + h) / 2``, and when ``h <= 0`` fade that radius
+    by ``min(1, (|p - (c - h n)| - d) / d)``, ``d = sqrt(r^2 - h^2)``.
+    """
+    p = np.asarray(points, float)[:, None, :]
+    n = np.asarray(normals, float)[:, None, :]
+    c = np.asarray(centers, float)[None]
+    r = np.asarray(radii, float)[None]
+    v = c - p
+    h = np.sum(v * n, axis=-1)
+    dist = np.linalg.norm(v, axis=-1)
+    use = (h + r > 0.0) & (dist > r)
+    straddle = np.abs(h) < r
+    foot = c - h[..., None] * n                          # centre projected onto the tangent plane
+    top = c + r[..., None] * n
+    c2 = np.where(straddle[..., None], 0.5 * (top + foot), c)
+    r2 = np.where(straddle, 0.5 * (r + h), r)
+    d = np.sqrt(np.maximum(r * r - h * h, 0.0))
+    planar = np.linalg.norm(p - foot, axis=-1)
+    fade = np.clip((planar - d) / np.maximum(d, 1e-12), 0.0, 1.0)
+    r2 = np.where(straddle & (h <= 0.0), r2 * fade, r2)
+    v2 = c2 - p
+    d2 = np.linalg.norm(v2, axis=-1)
+    alpha = np.arcsin(np.clip(r2 / np.maximum(d2, 1e-12), 0.0, 1.0))
+    dirs = v2 / np.maximum(d2, 1e-12)[..., None]
+    use &= r2 > 0.0
+    return np.where(use, alpha, 0.0), dirs, use
+
+
+def _zonal_scale(order):
+    band = band_of_index(order)
+    return band, np.sqrt(4.0 * pi / (2 * band + 1))
+
+
+def blocker_log_sum(points, normals, receivers, spheres, order, table=None):
+    """Summed rotated log-SH of the spheres seen from each point: ``(N, K)``.
+
+    ``receivers`` (N,) names of the receiving objects (their own spheres are skipped) or None.
+    ``table`` defaults to ``sh.tables.blocker_log_table(order)`` (``lookup(alpha, opacity) -> (..., order)``).
+    """
+    order = check_order(order)
+    pts = np.asarray(points, float).reshape(-1, 3)
+    out = np.zeros((pts.shape[0], sh_count(order)))
+    if len(spheres) == 0 or pts.shape[0] == 0:
+        return out
+    if table is None:
+        from ..sh.tables import blocker_log_table
+        table = blocker_log_table(order)
+    alpha, dirs, use = clip_spheres(pts, normals, spheres.centers, spheres.radii)
+    if receivers is not None:
+        own = np.asarray(receivers, dtype=object)[:, None] == spheres.source[None, :]
+        use &= ~own
+    band, scale = _zonal_scale(order)
+    opacity = np.broadcast_to(spheres.opacity[None], alpha.shape)
+    idx = np.nonzero(use)
+    if idx[0].size == 0:
+        return out
+    z = np.asarray(table.lookup(alpha[idx], opacity[idx]), dtype=np.float64).reshape(-1, order)
+    f = eval_basis(dirs[idx], order) * scale[None] * z[:, band]
+    np.add.at(out, idx[0], f)
+    return out
+
+
+def _rows(fn, *arrays):
+    """Apply an SH-engine function row by row if it does not broadcast over a leading axis."""
+    try:
+        res = np.asarray(fn(*arrays), dtype=np.float64)
+        if res.shape == arrays[0].shape:
+            return res
+    except (ValueError, IndexError, TypeError):
+        pass
+    return np.stack([np.asarray(fn(*(a[i] for a in arrays)), dtype=np.float64)
+                     for i in range(arrays[0].shape[0])])
+
+
+def exponentiate(f, method):
+    """``exp*`` of log vectors ``f`` (N, K) by ``method`` 'HDE' or 'OL' (sh.logexp)."""
+    from ..sh import logexp
+    f = np.asarray(f, dtype=np.float64)
+    if method == "HDE":
+        return _rows(logexp.exp_hde, f)
+    if method == "OL":
+        return _rows(logexp.exp_ol, f)
+    raise ShlightError("unknown exponentiation method %r (HDE or OL)" % (method,))
+
+
+def triple(f, g):
+    """Row-wise SH triple product truncated to the same order: ``(N, K)``."""
+    from ..sh.products import triple_product
+    return _rows(triple_product, np.asarray(f, float), np.asarray(g, float))
+
+
+def cosine_lobes(normals, order):
+    """Clamped-cosine lobes ``max(0, n.w)`` rotated to ``normals`` (N, 3): ``(N, K)``."""
+    from ..sh.zonal import clamped_cosine_zonal
+    band, scale = _zonal_scale(order)
+    z = np.asarray(clamped_cosine_zonal(order), dtype=np.float64).reshape(order)
+    return eval_basis(np.asarray(normals, float).reshape(-1, 3), order) * (scale * z[band])[None]
+
+
+def lit_lobes(normals, lighting_sh, order):
+    """``H(n) * L`` per channel: normals (N, 3), lighting (N, K, 3) or (K, 3) -> ``(N, K, 3)``."""
+    h = cosine_lobes(normals, order)
+    lsh = np.asarray(lighting_sh, float)
+    if lsh.ndim == 2:
+        lsh = np.broadcast_to(lsh[None], (h.shape[0],) + lsh.shape)
+    return np.stack([triple(h, lsh[:, :, c]) for c in range(3)], axis=-1)
+
+
+def shade(points, normals, albedo, lighting, order=4, vis_static=None, receivers=None, spheres=None,
+          exp_method="HDE", display_mode="SHADED", table=None):
+    """The whole per-pixel shading (see the module docstring). Returns ``(N, 3)`` linear RGB.
+
+    points/normals (N, 3) world; albedo (N, 3) or (3,); lighting: a ``lighting.Lighting`` or an SH
+    array (K, 3) / (N, K, 3) at ``order``; vis_static (N, K) or None (= 1); spheres: ``SphereSet`` or None.
+    """
+    order = check_order(order, 2, 4)
+    pts = np.asarray(points, float).reshape(-1, 3)
+    nrm = np.asarray(normals, float).reshape(-1, 3)
+    if not (np.all(np.isfinite(pts)) and np.all(np.isfinite(nrm))):
+        raise ShlightError("shading points or normals contain NaN or infinite values")
+    k = sh_count(order)
+    n = pts.shape[0]
+    nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    if vis_static is None:
+        vs = np.zeros((n, k))
+        vs[:, 0] = SQRT_4PI
+    else:
+        vs = np.asarray(vis_static, float)
+        if vs.shape[1] < k:
+            raise ShlightError("static visibility has %d coefficients, order %d needs %d" % (vs.shape[1], order, k))
+        vs = vs[:, :k]
+    spheres = SphereSet.empty() if spheres is None else spheres
+    if len(spheres):
+        vb = exponentiate(blocker_log_sum(pts, nrm, receivers, spheres, order, table), exp_method)
+        vis = triple(vs, vb)
+    else:
+        vis = vs
+    if display_mode == "VISIBILITY":
+        v = np.sum(vis * cosine_lobes(nrm, order), axis=1) / pi
+        return np.repeat(v[:, None], 3, axis=1)
+    if hasattr(lighting, "total_sh"):
+        lsh = lighting.total_sh(pts)[:, :k]
+    else:
+        lsh = np.asarray(lighting, float)[..., :k, :]
+    hl = lit_lobes(nrm, lsh, order)
+    irr = np.einsum("nk,nkc->nc", vis, hl)
+    return np.broadcast_to(np.asarray(albedo, float), (n, 3)) / pi * irr
