@@ -202,6 +202,6 @@ def snap_to_surface(ray_scene, points, normals, max_distance):
     use_up = t_up <= t_down
     t = np.where(use_up, t_up, t_down)
     moved = np.isfinite(t) & (t <= limit) & (np.linalg.norm(n, axis=1) > 0.5)
-    signed = np.where(use_up, t, -t)
-    snapped = np.where(moved[:, None], p + n * signed[:, None], p)
+    signed = np.where(moved, np.where(use_up, t, -t), 0.0)
+    snapped = p + n * signed[:, None]
     return snapped, moved
