@@ -209,6 +209,10 @@ def test_install_zip_like_blender(linux_zip):
         assert not hasattr(bpy.types.Object, "shlight")
         assert not os.path.exists(os.path.join(repo_dir, "shlight_addon"))
         assert not os.path.exists(os.path.join(ext_site, "embreex"))
+        leftover = [f for n in dir(bpy.app.handlers) if isinstance(getattr(bpy.app.handlers, n), list)
+                    for f in getattr(bpy.app.handlers, n)
+                    if getattr(f, "__module__", "").startswith(EXT_MODULE)]
+        assert not leftover, leftover
     finally:
         if installed:  # a failed assertion above: still leave no installed copy behind
             import addon_utils
