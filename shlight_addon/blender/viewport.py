@@ -191,8 +191,8 @@ def prepare_frame(scene, depsgraph, cull=True, budget=culling.DEFAULT_BUDGET, vi
 def draw_frame(scene, depsgraph, view_matrix, projection_matrix, cull=True):
     """Prepare and draw one frame into the bound framebuffer; returns the ``FramePlan``.
 
-    ``draw.draw_scene`` must be present (issue 7); its per-cluster path is used when it accepts
-    ``sphere_lists``. Raises ``ShlightError`` when the draw module is missing.
+    Uses ``draw.draw_scene(..., sphere_lists=plan)`` (issue 7's module with issue 8's per-cluster hook).
+    Raises ``ShlightError`` when the draw module is missing.
     """
     try:
         from . import draw
@@ -200,10 +200,7 @@ def draw_frame(scene, depsgraph, view_matrix, projection_matrix, cull=True):
         raise ShlightError("the draw module (blender/draw.py) is not available: %s" % exc)
     plan = prepare_frame(scene, depsgraph, cull)
     t0 = time.perf_counter()
-    try:
-        draw.draw_scene(depsgraph, view_matrix, projection_matrix, scene.shlight, sphere_lists=plan)
-    except TypeError:
-        draw.draw_scene(depsgraph, view_matrix, projection_matrix, scene.shlight)
+    draw.draw_scene(depsgraph, view_matrix, projection_matrix, scene.shlight, sphere_lists=plan)
     plan.timings["draw_submit_ms"] = 1e3 * (time.perf_counter() - t0)
     return plan
 
