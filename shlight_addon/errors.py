@@ -23,3 +23,7 @@ class CancelledError(ShlightError):
 
 class InvalidSettingsError(ShlightError):
     """Settings that cannot be used: resolution out of range, non-positive spacing or ray count, ..."""
+
+
+class SHInputError(ShlightError, ValueError):
+    """Bad input to the SH core: wrong coefficient count or order, NaN/inf values, undefined log, ..."""

@@ -20,6 +20,8 @@ from math import factorial, pi, sqrt
 
 import numpy as np
 
+from ..errors import SHInputError
+
 MAX_ORDER = 8
 
 #: sqrt(4 pi): the DC coefficient of the constant function 1.
@@ -50,7 +52,7 @@ def m_of_index(order):
 
 def check_order(order, lo=1, hi=MAX_ORDER):
     if int(order) != order or not (lo <= order <= hi):
-        raise ValueError("SH order must be an integer in [%d, %d], got %r" % (lo, hi, order))
+        raise SHInputError("SH order must be an integer in [%d, %d], got %r" % (lo, hi, order))
     return int(order)
 
 
@@ -110,5 +112,5 @@ def eval_function(coeffs, dirs):
     coeffs = np.asarray(coeffs, dtype=np.float64)
     order = int(round(sqrt(coeffs.shape[0])))
     if order * order != coeffs.shape[0]:
-        raise ValueError("coefficient count %d is not a square" % coeffs.shape[0])
+        raise SHInputError("coefficient count %d is not a square" % coeffs.shape[0])
     return eval_basis(dirs, order) @ coeffs

@@ -19,6 +19,8 @@ from math import pi, sqrt
 
 import numpy as np
 
+from ..errors import SHInputError
+
 from .products import product_matrix, square, _coeff_count
 
 SQRT_4PI = sqrt(4.0 * pi)
@@ -47,12 +49,12 @@ def sh_log(g, eps_rel=LOG_EPS_REL):
     """
     g = np.asarray(g, dtype=np.float64)
     if not np.all(np.isfinite(g)):
-        raise ValueError("SH vector contains NaN or infinite values")
+        raise SHInputError("SH vector contains NaN or infinite values")
     _coeff_count(g)
     d, r = np.linalg.eigh(product_matrix(g))
     top = d[..., -1:]
     if np.any(top <= 0.0):
-        raise ValueError("product matrix has no positive eigenvalue: the log of this SH vector is undefined")
+        raise SHInputError("product matrix has no positive eigenvalue: the log of this SH vector is undefined")
     dc = np.maximum(d, eps_rel * top)
     h = g.copy()
     h[..., 0] -= SQRT_4PI
@@ -116,7 +118,7 @@ def exp_hde(f, tau=HDE_TAU, table=None):
     f = np.asarray(f, dtype=np.float64)
     order = _coeff_count(f)
     if tau <= 0.0:
-        raise ValueError("HDE threshold tau must be positive")
+        raise SHInputError("HDE threshold tau must be positive")
     if table is None:
         from .tables import ol_table
         table = ol_table(order)

@@ -15,6 +15,8 @@ from math import factorial, pi, sqrt
 
 import numpy as np
 
+from ..errors import SHInputError
+
 from .basis import check_order, eval_basis, sh_index
 
 #: entries of |Gamma| below this are structural zeros (the closed form gives them at rounding level)
@@ -155,7 +157,7 @@ def _coeff_count(f):
     k = f.shape[-1]
     order = int(round(sqrt(k)))
     if order * order != k:
-        raise ValueError("coefficient count %d is not a square" % k)
+        raise SHInputError("coefficient count %d is not a square" % k)
     return order
 
 
@@ -181,7 +183,7 @@ def triple_product(f, g):
     f = np.asarray(f, dtype=np.float64)
     g = np.asarray(g, dtype=np.float64)
     if f.shape[-1] != g.shape[-1]:
-        raise ValueError("SH vectors have different lengths %d and %d" % (f.shape[-1], g.shape[-1]))
+        raise SHInputError("SH vectors have different lengths %d and %d" % (f.shape[-1], g.shape[-1]))
     t = gaunt_tensor(_coeff_count(f))
     f, g = np.broadcast_arrays(f, g)
 

@@ -6,6 +6,8 @@ from math import pi
 
 import numpy as np
 
+from ..errors import SHInputError
+
 from .basis import check_order, eval_basis
 
 
@@ -20,13 +22,13 @@ def project_samples(dirs, values, order, weights=None):
     d = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
     v = np.asarray(values, dtype=np.float64)
     if v.shape[0] != d.shape[0]:
-        raise ValueError("values have %d rows but there are %d directions" % (v.shape[0], d.shape[0]))
+        raise SHInputError("values have %d rows but there are %d directions" % (v.shape[0], d.shape[0]))
     if weights is None:
         w = np.full(d.shape[0], 4.0 * pi / max(1, d.shape[0]))
     else:
         w = np.asarray(weights, dtype=np.float64).reshape(-1)
         if w.shape[0] != d.shape[0]:
-            raise ValueError("weights have %d entries but there are %d directions" % (w.shape[0], d.shape[0]))
+            raise SHInputError("weights have %d entries but there are %d directions" % (w.shape[0], d.shape[0]))
     y = eval_basis(d, order) * w[:, None]
     return y.T @ v
 
@@ -79,9 +81,9 @@ def project_equirect(image, order):
     if img.ndim == 2:
         img = img[:, :, None]
     if img.ndim != 3 or img.shape[0] < 1 or img.shape[1] < 1:
-        raise ValueError("equirectangular image must have shape (H, W, C), got %r" % (np.shape(image),))
+        raise SHInputError("equirectangular image must have shape (H, W, C), got %r" % (np.shape(image),))
     if not np.all(np.isfinite(img)):
-        raise ValueError("equirectangular image contains NaN or infinite pixels")
+        raise SHInputError("equirectangular image contains NaN or infinite pixels")
     h, w, c = img.shape
     dirs = equirect_directions(h, w).reshape(-1, 3)
     weights = np.repeat(equirect_solid_angles(h, w), w)

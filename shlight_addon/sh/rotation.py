@@ -7,6 +7,8 @@ D_l is found exactly (to rounding) from the band's basis at a fixed well-spread 
 """
 import numpy as np
 
+from ..errors import SHInputError
+
 from .basis import check_order, eval_basis, sh_count
 from .sampling import fibonacci_sphere
 
@@ -21,9 +23,9 @@ class SHRotation:
         self.order = check_order(order)
         R = np.asarray(R, dtype=np.float64)
         if R.shape != (3, 3) or not np.all(np.isfinite(R)):
-            raise ValueError("rotation must be a finite 3x3 matrix")
+            raise SHInputError("rotation must be a finite 3x3 matrix")
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0.0:
-            raise ValueError("matrix is not a proper rotation (orthonormal with determinant +1)")
+            raise SHInputError("matrix is not a proper rotation (orthonormal with determinant +1)")
         self.R = R
         pts = fibonacci_sphere(max(64, 4 * sh_count(self.order)))
         y = eval_basis(pts, self.order)
@@ -55,4 +57,4 @@ class SHRotation:
 
     def _check(self, k):
         if k != self.order * self.order:
-            raise ValueError("expected %d coefficients for order %d, got %d" % (self.order ** 2, self.order, k))
+            raise SHInputError("expected %d coefficients for order %d, got %d" % (self.order ** 2, self.order, k))

@@ -8,13 +8,16 @@ Both are built in memory on first use and cached per order (a few seconds at ord
   Rotate a looked-up row to the sphere's direction with :func:`zonal.rotate_zonal` and sum over spheres.
 * :func:`ol_table`: a(|f^|), b(|f^|) of the optimal linear exponential ``exp*(f^) ~ a 1 + b f^``, fitted
   over sums of random sphere blockers: for each sample the exact DC-isolated exponential ĝ is computed,
-  then per |f^| (Gaussian-kernel bins): ``a = mean(ĝ_0)/sqrt(4 pi)`` (DC exact on average) and
+  then per |f^| (Gaussian-kernel bins): ``a = 1 + c |f^|^2`` with c the least-squares fit of
+  ``ĝ_0/sqrt(4 pi) - 1`` (DC exact on average) and
   ``b = sum <ĝ, f^> / sum <f^, f^>`` (least squares along f^).
 """
 from functools import lru_cache
 from math import ceil, pi, sqrt
 
 import numpy as np
+
+from ..errors import SHInputError
 
 from .basis import check_order, sh_index
 from .logexp import LOG_EPS_REL, SQRT_4PI, exp_exact, sh_log
@@ -57,7 +60,7 @@ class BlockerLogTable:
     def __init__(self, order, n_alpha=N_ALPHA, n_opacity=N_OPACITY, eps_rel=LOG_EPS_REL):
         self.order = check_order(order, lo=2)
         if n_alpha < 2 or n_opacity < 2:
-            raise ValueError("blocker table needs at least 2 samples on each axis")
+            raise SHInputError("blocker table needs at least 2 samples on each axis")
         self.alpha = np.linspace(0.0, ALPHA_MAX, int(n_alpha))
         self.opacity = np.linspace(0.0, 1.0, int(n_opacity))
         op, al = np.meshgrid(self.opacity, self.alpha, indexing="ij")
@@ -75,7 +78,7 @@ class BlockerLogTable:
         a = np.asarray(alpha, dtype=np.float64).reshape(-1)
         o = np.broadcast_to(np.asarray(opacity, dtype=np.float64).reshape(-1), a.shape)
         if not (np.all(np.isfinite(a)) and np.all(np.isfinite(o))):
-            raise ValueError("blocker angle or opacity contains NaN or infinite values")
+            raise SHInputError("blocker angle or opacity contains NaN or infinite values")
         ia, ta = _uniform_lerp(a, self.alpha.size, ALPHA_MAX)
         io, to = _uniform_lerp(o, self.opacity.size, 1.0)
         v = self.values.astype(np.float64)
@@ -117,7 +120,7 @@ def blocker_log_table(order, n_alpha=N_ALPHA, opacities=N_OPACITY):
     else:
         ops = np.asarray(opacities, dtype=np.float64)
         if ops.size < 2 or not np.allclose(ops, np.linspace(0.0, 1.0, ops.size), atol=1e-9):
-            raise ValueError("blocker table opacities must be uniformly spaced from 0 to 1")
+            raise SHInputError("blocker table opacities must be uniformly spaced from 0 to 1")
         n_op = ops.size
     return _blocker_log_table_cached(check_order(order, lo=2), int(n_alpha), n_op)
 
@@ -170,8 +173,11 @@ class OLTable:
         h = 2.0 * (self.norms[1] - self.norms[0])
         w = np.exp(-0.5 * ((norm[None, :] - self.norms[:, None]) / h) ** 2)  # (n_norm, samples)
         g_dot_f = np.sum(g[:, 1:] * f[:, 1:], axis=1)
-        ws = np.maximum(w.sum(axis=1), 1e-300)
-        self.a = (w @ g[:, 0]) / (ws * SQRT_4PI)
+        # a = 1 + c(n) n^2 with c fitted by kernel-weighted least squares (a - 1 grows like n^2 / (8 pi):
+        # fitting c instead of a removes the bias of averaging a convex curve over a bin)
+        n2 = norm * norm
+        c = (w @ ((g[:, 0] / SQRT_4PI - 1.0) * n2)) / np.maximum(w @ (n2 * n2), 1e-300)
+        self.a = 1.0 + c * self.norms ** 2
         self.b = (w @ g_dot_f) / np.maximum(w @ (norm * norm), 1e-300)
         self.a[0] = self.b[0] = 1.0
         self.samples = int(norm.size)

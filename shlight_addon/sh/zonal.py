@@ -8,6 +8,8 @@ from math import pi, sqrt
 
 import numpy as np
 
+from ..errors import SHInputError
+
 from .basis import check_order, eval_basis, band_of_index
 
 
@@ -32,7 +34,7 @@ def cap_zonal(alpha, order):
     order = check_order(order)
     a = np.asarray(alpha, dtype=np.float64).reshape(-1)
     if not np.all(np.isfinite(a)):
-        raise ValueError("cap half-angle contains NaN or infinite values")
+        raise SHInputError("cap half-angle contains NaN or infinite values")
     c = np.cos(np.clip(a, 0.0, pi))
     p = legendre_table(c, order)
     z = np.empty((a.size, order))
