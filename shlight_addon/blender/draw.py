@@ -217,7 +217,8 @@ def read_prt(orig, order, report):
 
 
 class _MeshEntry:
-    __slots__ = ("topo", "corner_vert", "uv", "vis", "batch", "static_key", "has_prt", "prt_mode")
+    __slots__ = ("topo", "corner_vert", "uv", "vis", "batch", "static_key", "has_prt", "prt_mode",
+                 "vbo")  # vbo: issue 8 per-cluster index batches share it
 
 
 def _mesh_entry(ob, orig, order, report):
@@ -276,6 +277,7 @@ def _mesh_entry(ob, orig, order, report):
         for a in range(src.VERTEX_VIS_SLOTS):
             vbo.attr_fill("vis%d" % a, np.ascontiguousarray(entry.vis[:, 4 * a:4 * a + 4]))
         batch = gpu.types.GPUBatch(type="TRIS", buf=vbo)
+        entry.vbo = vbo
         entry.static_key = static_key
         entry.batch = None if deforms else batch
         return entry, batch
@@ -352,8 +354,11 @@ def _albedo(orig, report):
 
 # ----------------------------------------------------------------------------------------------- drawing
 
-def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=None):
+def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=None, sphere_lists=None):
     """Draw all receivers into the bound framebuffer (colour + depth; caller clears). Returns DrawReport.
+
+    sphere_lists: optional ``viewport.FramePlan`` (issue 8): receivers it covers are shaded cluster by
+    cluster, each with only its culled spheres (``_cluster_draws``).
 
     view_matrix / projection_matrix: mathutils.Matrix or (4, 4) arrays (world -> view -> clip).
     """
@@ -378,6 +383,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     sph_ubo = _spheres_ubo(spheres, source_ids)
     vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
     items = []
+    cluster_draws = []  # issue 8: per receiver None or [(index batch, scene ubo, spheres ubo)]
     for i, ob in enumerate(objects):
         orig = ob.original
         entry, batch = _mesh_entry(ob, orig, order, report)
@@ -394,6 +400,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         color, tex = _albedo(orig, report)
         items.append((batch, model, _object_ubo(color, tex is not None, entry.has_prt, float(i), rotation, order),
                       tex))
+        cluster_draws.append(_cluster_draws(entry, orig, sphere_lists, lit.lighting, order, norm_max, source_ids)
+                             if (sphere_lists is not None and blockers) else None)
     report.objects = len(items)
     report.spheres = len(spheres)
     gpu.state.depth_test_set("LESS_EQUAL")
@@ -417,14 +425,59 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     if blockers:
         shader.uniform_sampler("shd_blocker_table", tbl_tex)
         shader.uniform_sampler("shd_ol_table", ol_tex)
-    for batch, model, obj_ubo, tex in items:
+    for (batch, model, obj_ubo, tex), cdraws in zip(items, cluster_draws):
         shader.uniform_float("shd_model", _mat(model))
         shader.uniform_block("shd_object", obj_ubo)
         shader.uniform_sampler("shd_albedo_tex", tex if tex is not None else _white())
-        batch.draw(shader)
+        if cdraws is None:
+            batch.draw(shader)
+            continue
+        for cbatch, c_scene_ubo, c_sph_ubo in cdraws:  # issue 8: one draw per cluster, its own spheres
+            shader.uniform_block("shd_scene", c_scene_ubo)
+            shader.uniform_block("shd_spheres", c_sph_ubo)
+            cbatch.draw(shader)
+        shader.uniform_block("shd_scene", scene_ubo)
+        shader.uniform_block("shd_spheres", sph_ubo)
     gpu.state.depth_test_set("NONE")
     gpu.state.depth_mask_set(False)
     return report
+
+
+# ---- issue 8 (viewport.py): per-cluster sphere lists, an additive hook ----------------------------------
+
+class _SphereSubset:
+    """The spheres ``keep`` (indices) of a sphere set, with the attributes ``_spheres_ubo`` reads."""
+
+    def __init__(self, spheres, keep):
+        self.centers = spheres.centers[keep]
+        self.radii = spheres.radii[keep]
+        self.opacity = spheres.opacity[keep]
+        self.source = spheres.source[keep]
+
+    def __len__(self):
+        return len(self.radii)
+
+
+def _cluster_draws(entry, orig, plan, lighting, order, norm_max, source_ids):
+    """``[(index batch, scene UBO, spheres UBO)]`` per cluster of ``orig`` in ``plan`` (a
+    ``viewport.FramePlan``), or None when the plan does not cover this receiver's current topology."""
+    rp = plan.by_name().get(orig.name)
+    vbo = getattr(entry, "vbo", None)
+    if rp is None or vbo is None or 3 * len(rp.triangles) != entry.corner_vert.size:
+        return None
+    out = []
+    corners = np.arange(3, dtype=np.int32)[None, :]
+    for c in range(len(rp.clusters)):
+        tris = rp.clusters.triangles_of(c)
+        if len(tris) == 0:
+            continue
+        keep = rp.lists.of(c)[:src.MAX_SPHERES]
+        idx = (3 * tris.astype(np.int32)[:, None] + corners)
+        elem = gpu.types.GPUIndexBuf(type="TRIS", seq=idx)
+        out.append((gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=elem),
+                    _scene_ubo(lighting, order, len(keep), norm_max),
+                    _spheres_ubo(_SphereSubset(plan.spheres, keep), source_ids)))
+    return out
 
 
 def _mat(m):
