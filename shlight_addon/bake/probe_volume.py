@@ -14,6 +14,8 @@ Ray directions: one spherical Fibonacci set of ``rays`` directions, rotated by a
 from ``seed``, shared by every probe of a bake (so the projection is one matrix product); each direction
 weighs ``4 pi / rays``.
 """
+import threading
+from collections import deque
 from dataclasses import dataclass, field
 from math import pi
 
@@ -177,22 +179,45 @@ def bake_probes_steps(ray_scene, positions, order, rays, seed=0, backface_thresh
     coeffs = np.empty((n_probes, sh_count(order)), dtype=np.float32)
     backface = np.empty(n_probes, dtype=np.float64)
 
+    local = threading.local()  # one origin buffer per worker thread, reused chunk after chunk
+
     def task(start):
         stop = min(start + per_task, n_probes)
         count = stop - start
-        origins = np.repeat(pos32[start:stop], n_rays, axis=0)
-        prim, _, back = ray_scene.intersect_batch(origins, dirs_tiled[:count * n_rays])
-        escaped = (prim < 0).reshape(count, n_rays).astype(np.float32)
-        coeffs[start:stop] = escaped @ weights
-        backface[start:stop] = back.reshape(count, n_rays).mean(axis=1)
+        buf = getattr(local, "origins", None)
+        if buf is None:
+            buf = local.origins = np.empty((per_task, n_rays, 3), dtype=np.float32)
+        origins = buf[:count]
+        for c in range(3):  # per-component fill: 4x faster than np.repeat into fresh memory
+            origins[:, :, c] = pos32[start:stop, c:c + 1]
+        hit, back = ray_scene.hit_backface_batch(origins.reshape(-1, 3), dirs_tiled[:count * n_rays])
+        np.logical_not(hit, out=hit)
+        coeffs[start:stop] = hit.reshape(count, n_rays).view(np.uint8).astype(np.float32) @ weights
+        backface[start:stop] = np.count_nonzero(back.reshape(count, n_rays), axis=1) / n_rays
 
     starts = list(range(0, n_probes, per_task))
-    window = 2 * thread_count()
+    window = 2 * thread_count()  # tasks in flight: keeps every worker busy, no barrier between chunks
     pool = thread_pool()
+    pending = deque()
     yield 0.0
-    for w in range(0, len(starts), window):
-        list(pool.map(task, starts[w:w + window]))
-        yield min(1.0, (w + window) / len(starts))
+    try:
+        for start in starts[:window]:
+            pending.append(pool.submit(task, start))
+        submitted = len(pending)
+        finished = 0
+        while pending:
+            pending.popleft().result()
+            finished += 1
+            if submitted < len(starts):
+                pending.append(pool.submit(task, starts[submitted]))
+                submitted += 1
+            yield finished / len(starts)
+    finally:  # closed early (cancel): drop queued chunks, let running ones end before the arrays go
+        for fut in pending:
+            fut.cancel()
+        for fut in pending:
+            if not fut.cancelled():
+                fut.exception()
     valid = backface <= float(backface_threshold)
     return coeffs, valid, backface
 

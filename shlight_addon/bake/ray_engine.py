@@ -143,6 +143,23 @@ class RayScene:
         prim_out = np.where(hit, self.face_index[np.maximum(prim, 0)], -1)
         return prim_out, t, back
 
+    def hit_backface_batch(self, origins, dirs):
+        """First hits of one batch, classified only: ``(hit (N,) bool, backface (N,) bool)``.
+
+        The lean form of :meth:`intersect_batch` (same Embree query, no distances or face ids, float32
+        arithmetic) for bakes that need visibility plus the inside-geometry test (probe volumes).
+        """
+        o = np.ascontiguousarray(origins, dtype=np.float32)
+        d = np.ascontiguousarray(dirs, dtype=np.float32)
+        if o.shape[0] == 0:
+            return np.zeros(0, bool), np.zeros(0, bool)
+        r = self._scene.run(o, d, output=1)
+        hit = np.asarray(r["primID"]) >= 0
+        ng = np.asarray(r["Ng"])
+        back = (ng[:, 0] * d[:, 0] + ng[:, 1] * d[:, 1] + ng[:, 2] * d[:, 2]) > 0.0  # 2x einsum's speed here
+        back &= hit
+        return hit, back
+
     # -- threaded front ends --------------------------------------------------------------------
     def occluded(self, origins, dirs, tfar=None):
         """``(N,) bool`` occlusion for any number of rays, split into batches over all cores."""
