@@ -5,8 +5,13 @@ import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SHARED_ASSETS = os.path.normpath(os.path.join(ROOT, "..", "shared", "assets"))
+# SHLIGHT_SHARED_ASSETS overrides the location (a clone that does not sit beside ../shared)
+SHARED_ASSETS = os.environ.get("SHLIGHT_SHARED_ASSETS") or os.path.normpath(
+    os.path.join(ROOT, "..", "shared", "assets"))
 REPO_ASSETS = os.path.join(ROOT, "assets")
+# shared assets that are also bundled in assets/ (byte-identical copies): used when the shared folder is absent
+_BUNDLED_COPIES = {("characters", "CesiumMan_single_action.glb"): ("CesiumMan_single_action.glb",),
+                   ("scenes", "holodeck"): ("holodeck",)}
 
 _gpu_state = None  # None = not tried, True = ok, str = failure reason
 
@@ -14,8 +19,12 @@ _gpu_state = None  # None = not tried, True = ok, str = failure reason
 def shared_asset(*parts):
     """Path of a file under ``../shared/assets`` (fails under CI, skips elsewhere, if it is missing)."""
     path = os.path.join(SHARED_ASSETS, *parts)
+    for prefix, bundled in _BUNDLED_COPIES.items():
+        if not os.path.exists(path) and tuple(parts[:len(prefix)]) == prefix:
+            copy = os.path.join(REPO_ASSETS, *(bundled + tuple(parts[len(prefix):])))
+            path = copy if os.path.exists(copy) else path
     if not os.path.exists(path):
-        msg = "shared asset missing: %s" % path
+        msg = "shared asset missing: %s (set SHLIGHT_SHARED_ASSETS to the shared assets folder)" % path
         if os.environ.get("CI"):
             pytest.fail(msg)
         pytest.skip(msg)
