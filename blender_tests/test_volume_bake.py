@@ -147,3 +147,19 @@ def test_generator_progress_and_cancel():
     assert coeffs.shape == (200, 9)
     with pytest.raises(CancelledError):
         bake_probes(scene, pts, 3, 64, progress=lambda frac: frac > 0.3)
+
+
+def test_hit_backface_batch_agrees_with_intersect():
+    """The lean kernel the bake uses classifies rays exactly as the full intersect query (float64 normals)."""
+    v, f = icosphere(1.0, np.zeros(3), subdivisions=3)
+    scene = RayScene(v, f)
+    rng = np.random.default_rng(5)
+    o = rng.uniform(-2, 2, (5000, 3))
+    d = rng.normal(size=(5000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    hit, back = scene.hit_backface_batch(o, d)
+    prim, _, back_ref = scene.intersect_batch(o, d)
+    np.testing.assert_array_equal(hit, prim >= 0)
+    np.testing.assert_array_equal(back, back_ref)
+    inside = np.linalg.norm(o, axis=1) < 0.95
+    assert back[inside].all() and not back[np.linalg.norm(o, axis=1) > 1.05].any()

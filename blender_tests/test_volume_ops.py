@@ -178,3 +178,17 @@ def test_cancel_midway_keeps_previous_bake(blank, monkeypatch):
     assert after.order == 2
     np.testing.assert_array_equal(after.coeffs, before.coeffs)
     assert "shl_volume" not in second.keys()
+
+
+def test_overlay_handler_follows_register_cycle(blank):
+    import shlight_addon
+    assert ops_volume._handle is not None
+    shlight_addon.unregister()
+    try:
+        assert ops_volume._handle is None
+        assert not hasattr(bpy.types, "SHLIGHT_OT_bake_volume") or \
+            not getattr(bpy.types.SHLIGHT_OT_bake_volume, "is_registered", False)
+    finally:
+        shlight_addon.register()
+    assert ops_volume._handle is not None
+    bpy.ops.shlight.add_volume.get_rna_type()

@@ -132,13 +132,16 @@ class VolumeBakeJob(Job):
             positions = probe_positions(target["matrix"], target["resolution"])
             work = int(np.prod(target["resolution"])) * target["rays"]
             gen = bake_probes_steps(scene, positions.reshape(-1, 3), target["order"], target["rays"], self.seed)
-            while True:
-                try:
-                    frac = next(gen)
-                except StopIteration as stop:
-                    coeffs, valid, _ = stop.value
-                    break
-                yield min(1.0, (done + frac * work) / total)
+            try:
+                while True:
+                    try:
+                        frac = next(gen)
+                    except StopIteration as stop:
+                        coeffs, valid, _ = stop.value
+                        break
+                    yield min(1.0, (done + frac * work) / total)
+            finally:
+                gen.close()  # on cancel: stop the worker chunks now
             done += work
             results.append((target, coeffs, valid))
         self.seconds = time.perf_counter() - t0
