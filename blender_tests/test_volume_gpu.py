@@ -104,6 +104,13 @@ def test_gpu_sampling_matches_numpy():
     pts = pts[keep]
     ref, inside = sample_volumes(grids, pts, order=order)
     assert inside.sum() > 500 and (~inside).sum() > 100
+    # some points must take the nearest-valid fallback (cells of the big grid with no valid corner)
+    local = (pts - big.matrix[:3, 3]) / np.diag(big.matrix)[:3]
+    u = (local + 1) * 0.5 * (big.resolution - 1)
+    i0 = np.clip(np.floor(u).astype(int), 0, big.resolution - 2)
+    corners = [big.valid[tuple((i0 + (a, b, c)).T)] for a in (0, 1) for b in (0, 1) for c in (0, 1)]
+    in_big_only = (np.abs(local).max(axis=1) < 1) & (np.linalg.norm(pts - small.matrix[:3, 3], axis=1) > 1.2)
+    assert (in_big_only & ~np.any(corners, axis=0)).sum() > 20
     got = gpu_sample(grids, pts, order)
     np.testing.assert_allclose(got, ref, atol=1e-4, rtol=0)
     # a second order (K = 9, padded/truncated records)

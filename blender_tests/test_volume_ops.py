@@ -192,3 +192,17 @@ def test_overlay_handler_follows_register_cycle(blank):
         shlight_addon.register()
     assert ops_volume._handle is not None
     bpy.ops.shlight.add_volume.get_rna_type()
+
+
+def test_damaged_bake_data_is_reported(blank):
+    vol = ceiling_scene()
+    assert bpy.ops.shlight.bake_volume(order=2, rays=32) == {"FINISHED"}
+    # a smaller re-bake replaces the arrays completely
+    vol.shlight.volume_resolution = (2, 2, 2)
+    assert bpy.ops.shlight.bake_volume(order=2, rays=32) == {"FINISHED"}
+    assert read_grid(vol).coeffs.shape == (2, 2, 2, 4) and len(vol["shl_volume"]["coeffs"]) == 32
+    vol["shl_volume"]["coeffs"] = [0.0] * 5   # wrong length for 2x2x2 probes at K=4
+    assert read_grid(vol) is None
+    ok, msg = grid_status(vol)
+    assert not ok and "damaged" in msg
+    assert scene_grids(bpy.context.scene) == []

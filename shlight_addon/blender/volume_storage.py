@@ -39,6 +39,9 @@ def write_grid(empty, grid, **meta):
     }
     for key, value in meta.items():
         data[key] = value
+    # replace, never assign into: bpy copies a numpy array *into* an existing ID array of the same type
+    # and keeps the old length
+    clear_grid(empty)
     empty[KEY] = data
 
 
