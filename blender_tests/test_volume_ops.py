@@ -206,3 +206,30 @@ def test_damaged_bake_data_is_reported(blank):
     ok, msg = grid_status(vol)
     assert not ok and "damaged" in msg
     assert scene_grids(bpy.context.scene) == []
+
+
+class _AnyLayout:
+    """Stands in for a UILayout: records every call, returns itself."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __getattr__(self, name):
+        def call(*args, **kwargs):
+            self.calls.append((name, args, kwargs))
+            return self
+        return call
+
+
+def test_panel_draws_for_scene_and_volume(blank):
+    from types import SimpleNamespace
+    vol = ceiling_scene()
+    vol.shlight.volume_use_spacing = True
+    vol.shlight.volume_spacing = 0.5
+    assert ops_volume.volume_resolution(vol).tolist() == [9, 7, 3]  # 4 x 3 x 1 m box at 0.5 m
+    layout = _AnyLayout()
+    ops_volume.SHLIGHT_PT_volumes.draw(SimpleNamespace(layout=layout), bpy.context)
+    labels = [kw.get("text", "") for name, _, kw in layout.calls if name == "label"]
+    assert any("not baked" in t for t in labels)
+    props = [args[1] for name, args, _ in layout.calls if name == "prop"]
+    assert "volume_spacing" in props and "volume_resolution" not in props
