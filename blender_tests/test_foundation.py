@@ -32,13 +32,14 @@ def test_register_unregister_register_is_clean():
     handler_lists = [getattr(bpy.app.handlers, n) for n in dir(bpy.app.handlers)
                      if isinstance(getattr(bpy.app.handlers, n), list)]
     handler_counts = [len(h) for h in handler_lists]
+    own_counts = _own_handler_counts(handler_lists)
     shlight_addon.unregister()
     try:
         assert not any(getattr(c, "is_registered", False) for c in classes)
         assert not hasattr(bpy.types.Object, "shlight")
         assert not hasattr(bpy.types.Scene, "shlight")
-        assert [len(h) for h in handler_lists] == [n - k for n, k in zip(
-            handler_counts, _own_handler_counts(handler_lists))]
+        assert [len(h) for h in handler_lists] == [n - k for n, k in zip(handler_counts, own_counts)]
+        assert sum(_own_handler_counts(handler_lists)) == 0
     finally:
         shlight_addon.register()
     assert all(c.is_registered for c in classes)
