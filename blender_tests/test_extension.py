@@ -161,6 +161,30 @@ def _operator_idnames(modules):
                   if issubclass(cls, bpy.types.Operator))
 
 
+def test_wrong_platform_zip_finishes_but_is_not_enabled(linux_zip, tmp_path):
+    # why the install test checks preferences.addons: the operator says FINISHED regardless
+    bad = str(tmp_path / "shlight_addon-windows_only.zip")
+    with zipfile.ZipFile(linux_zip) as src, zipfile.ZipFile(bad, "w") as dst:
+        for item in src.infolist():
+            data = src.read(item.filename)
+            if item.filename == "blender_manifest.toml":
+                text, n = re.subn(r'(?m)^platforms = \[.*\]$', 'platforms = ["windows-x64"]', data.decode())
+                assert n == 2  # the manifest's list and the generated one
+                data = text.encode()
+            dst.writestr(item, data)
+    shlight_addon.unregister()
+    try:
+        result = bpy.ops.extensions.package_install_files(
+            filepath=bad, repo="user_default", enable_on_install=True, overwrite=True)
+        assert result == {"FINISHED"}
+        assert EXT_MODULE not in bpy.context.preferences.addons
+        assert not hasattr(bpy.types, "SHLIGHT_PT_main")
+        assert not os.path.exists(os.path.join(bpy.utils.user_resource("EXTENSIONS"), "user_default",
+                                               "shlight_addon"))
+    finally:
+        shlight_addon.register()
+
+
 def test_install_zip_like_blender(linux_zip):
     from shlight_addon import blender as repo_glue
     repo_ops = _operator_idnames(repo_glue._modules())

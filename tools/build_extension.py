@@ -284,7 +284,8 @@ def build(out_dir, platforms=tuple(PLATFORM_TAGS), cache=DEFAULT_CACHE, offline=
             raise BuildError("Blender's builder did not write %s" % path)
         run_blender_ext(script, ["validate"] + tag_args + [path])
         n_wheels = sum(1 for w in wheels if any(wheel_fits(w, py, platform) for py in PYTHON_VERSIONS))
-        log("%s: %.1f MB, %d wheels, validated" % (os.path.relpath(path), os.path.getsize(path) / 1e6, n_wheels))
+        shown = os.path.relpath(path) if not os.path.relpath(path).startswith("..") else path
+        log("%s: %.1f MB, %d wheels, validated" % (shown, os.path.getsize(path) / 1e6, n_wheels))
         results[platform] = path
     return results
 
