@@ -48,7 +48,10 @@ def render_still(scene, path, frame):
 
 
 def parse_args(argv):
-    argv = argv[argv.index("--") + 1:] if "--" in argv else argv[1:]
+    if "--" in argv:  # blender --background --python demo.py -- --out out
+        argv = argv[argv.index("--") + 1:]
+    else:  # python demo.py --out out; inside a Blender binary without "--" the rest is Blender's
+        argv = [] if any(a in ("--python", "-P") for a in argv) else argv[1:]
     parser = argparse.ArgumentParser(description="Build and render shlight's demo scene.")
     parser.add_argument("--out", default=os.path.join(REPO, "out"), help="output folder (default out/)")
     parser.add_argument("--frame", type=int, default=24, help="frame to render (default 24, mid-walk)")
