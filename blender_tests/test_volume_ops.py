@@ -129,6 +129,15 @@ def test_bake_probe_inside_closed_object_is_invalid(blank):
     np.testing.assert_array_equal(grid.valid, ~inside)
     np.testing.assert_allclose(grid.coeffs[inside], 0.0, atol=1e-6)
     assert grid.order == 4 and grid.coeffs.shape[-1] == 16  # the volume's own order setting
+    # the stored fallback index points every probe at a nearest valid probe (brute force reference)
+    assert "fill" in vol["shl_volume"].keys()
+    p = pos.reshape(-1, 3)
+    vflat = np.nonzero(grid.valid.reshape(-1))[0]
+    best = np.linalg.norm(p[:, None] - p[vflat][None], axis=2).min(axis=1)
+    np.testing.assert_allclose(np.linalg.norm(p - p[grid.fill_index], axis=1), best, atol=1e-9)
+    # samples inside the cube come from the valid probes around it, never from the dark inside ones
+    c, inside_vol = sample_volumes([grid], np.array([[0.1, -0.2, 0.05], [0.0, 0.0, 0.0]]))
+    assert inside_vol.all() and (c[:, 0] > 1.0).all()
 
 
 def test_bake_bad_input_reports_and_changes_nothing(blank):
@@ -201,6 +210,10 @@ def test_damaged_bake_data_is_reported(blank):
     vol.shlight.volume_resolution = (2, 2, 2)
     assert bpy.ops.shlight.bake_volume(order=2, rays=32) == {"FINISHED"}
     assert read_grid(vol).coeffs.shape == (2, 2, 2, 4) and len(vol["shl_volume"]["coeffs"]) == 32
+    vol["shl_volume"]["fill"] = [0, 1, 2, 3, 4, 5, 6, 99]   # out-of-range fallback index
+    assert read_grid(vol) is None
+    vol["shl_volume"]["fill"] = list(range(8))
+    assert read_grid(vol) is not None
     vol["shl_volume"]["coeffs"] = [0.0] * 5   # wrong length for 2x2x2 probes at K=4
     assert read_grid(vol) is None
     ok, msg = grid_status(vol)

@@ -48,6 +48,9 @@ class ProbeGrid:
     coeffs: np.ndarray
     valid: np.ndarray
     name: str = ""
+    #: optional ``(P,) int`` flat index of each probe's nearest valid probe (:func:`nearest_valid_index`),
+    #: stored with a bake so lookups need not recompute it
+    fill_index: np.ndarray = field(default=None, repr=False, compare=False)
     _filled: np.ndarray = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
@@ -74,6 +77,15 @@ class ProbeGrid:
         """Probe positions ``(nx, ny, nz, 3)`` in world space."""
         return probe_positions(self.matrix, self.resolution)
 
+    def nearest_valid(self):
+        """``(P,) int64`` flat index of each probe's nearest valid probe (stored ``fill_index`` or computed)."""
+        if self.fill_index is None or np.asarray(self.fill_index).size != self.valid.size:
+            self.fill_index = nearest_valid_index(self.valid, self.positions())
+        fill = np.asarray(self.fill_index, dtype=np.int64).reshape(-1)
+        if fill.min() < 0 or fill.max() >= self.valid.size or not self.valid.reshape(-1)[fill].all():
+            raise BakeDataError("volume %s: damaged fallback index" % (self.name or "?"))
+        return fill
+
     def filled_coeffs(self):
         """``(nx, ny, nz, K) float32``: coefficients with every invalid probe replaced by its nearest valid one.
 
@@ -82,7 +94,7 @@ class ProbeGrid:
         if self._filled is None:
             if not self.valid.any():
                 raise BakeDataError("volume %s has no valid probe" % (self.name or "?"))
-            src = nearest_valid_index(self.valid, self.positions())
+            src = self.nearest_valid()
             k = self.coeffs.shape[-1]
             self._filled = self.coeffs.reshape(-1, k)[src].reshape(self.coeffs.shape)
         return self._filled
@@ -253,8 +265,9 @@ def nearest_valid_index(valid, positions):
     """For every probe, the flat index of the nearest valid probe (world distance; itself when valid).
 
     valid: ``(nx, ny, nz) bool``; positions ``(nx, ny, nz, 3)``. Returns ``(nx*ny*nz,) int64``.
-    Vector propagation over the 26-neighbourhood (as in distance transforms): each round, an unfilled or
-    improvable probe takes the closest source among its neighbours' sources, until nothing changes.
+    Vector propagation over the 26-neighbourhood (as in distance transforms), on the invalid probes only:
+    each round every invalid probe takes the closest source among its neighbours' sources, until nothing
+    changes (rounds ~ the largest gap in cells).
     """
     valid = np.asarray(valid, dtype=bool)
     shape = valid.shape
@@ -263,27 +276,27 @@ def nearest_valid_index(valid, positions):
     if not valid.any():
         raise BakeDataError("no valid probe to fall back to")
     src = np.where(valid.reshape(-1), np.arange(n), -1)
-    dist = np.where(src >= 0, 0.0, np.inf)
-    idx = np.indices(shape).reshape(3, -1).T  # (n, 3)
-    dims = np.array(shape)
+    todo = np.nonzero(~valid.reshape(-1))[0]
+    if todo.size == 0:
+        return src
+    idx = np.stack(np.unravel_index(todo, shape), axis=1)           # (I, 3)
+    nb = idx[:, None, :] + _NEIGHBOURS[None]                         # (I, 26, 3)
+    inside = np.all((nb >= 0) & (nb < np.array(shape)), axis=2)
+    nb_flat = np.where(inside, np.ravel_multi_index(tuple(np.clip(nb, 0, np.array(shape) - 1).transpose(2, 0, 1)),
+                                                     shape), -1)
+    mine = pos[todo]
+    best = np.full(todo.size, np.inf)
     while True:
-        changed = False
-        for off in _NEIGHBOURS:
-            nb = idx + off
-            ok = np.all((nb >= 0) & (nb < dims), axis=1)
-            me = np.nonzero(ok)[0]
-            nb_flat = np.ravel_multi_index(nb[me].T, shape)
-            cand = src[nb_flat]
-            has = cand >= 0
-            me, cand = me[has], cand[has]
-            d = np.linalg.norm(pos[cand] - pos[me], axis=1)
-            better = d < dist[me] - 1e-12
-            if better.any():
-                src[me[better]] = cand[better]
-                dist[me[better]] = d[better]
-                changed = True
-        if not changed:
+        cand = np.where(nb_flat >= 0, src[np.maximum(nb_flat, 0)], -1)   # (I, 26) neighbours' sources
+        d = np.linalg.norm(pos[np.maximum(cand, 0)] - mine[:, None, :], axis=2)
+        d[cand < 0] = np.inf
+        pick = np.argmin(d, axis=1)
+        dmin = d[np.arange(todo.size), pick]
+        better = dmin < best - 1e-12
+        if not better.any():
             return src
+        src[todo[better]] = cand[better, pick[better]]
+        best[better] = dmin[better]
 
 
 def unshadowed(order):

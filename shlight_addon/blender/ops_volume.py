@@ -12,8 +12,8 @@ import bpy
 import numpy as np
 from bpy.props import FloatProperty, IntProperty
 
-from ..bake.probe_volume import (bake_probes_steps, check_matrix, check_resolution, probe_positions,
-                                 resolution_from_spacing)
+from ..bake.probe_volume import (ProbeGrid, bake_probes_steps, check_matrix, check_resolution,
+                                 probe_positions, resolution_from_spacing)
 from ..bake.ray_engine import RayScene, embree_status
 from ..errors import InvalidGeometryError, InvalidSettingsError, MissingDependencyError
 from ..sh.basis import SQRT_4PI, check_order
@@ -143,22 +143,26 @@ class VolumeBakeJob(Job):
             finally:
                 gen.close()  # on cancel: stop the worker chunks now
             done += work
-            results.append((target, coeffs, valid))
+            grid = ProbeGrid(target["matrix"], target["resolution"], target["order"], coeffs, valid,
+                             name=target["name"])
+            if valid.any():
+                self.status = "volume %d/%d: fallback index" % (n + 1, len(self.targets))
+                yield min(1.0, done / total)
+                grid.nearest_valid()
+            results.append((target, grid))
         self.seconds = time.perf_counter() - t0
         self.results = results  # only complete bakes reach commit
 
     def commit(self, context):
-        from ..bake.probe_volume import ProbeGrid
         stamp = datetime.now(timezone.utc).isoformat(timespec="seconds")
         written, probes, invalid = 0, 0, 0
-        for target, coeffs, valid in self.results:
+        for target, grid in self.results:
             empty = bpy.data.objects.get(target["name"])
             if not is_volume(empty):
                 self.notes.append(("WARNING", "%s was deleted during the bake; its probes were dropped"
                                    % target["name"]))
                 continue
-            grid = ProbeGrid(target["matrix"], target["resolution"], target["order"], coeffs, valid,
-                             name=empty.name)
+            valid = grid.valid
             write_grid(empty, grid, rays=int(target["rays"]), seed=int(self.seed), baked_at=stamp,
                        seconds=float(self.seconds))
             written += 1

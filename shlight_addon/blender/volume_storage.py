@@ -4,6 +4,7 @@ One ID property group ``obj["shl_volume"]`` per baked empty:
 
 * ``coeffs``: float32 array, ``nx*ny*nz*K`` values, C order of ``(nx, ny, nz, K)``;
 * ``valid``: int array ``nx*ny*nz`` (1 valid, 0 inside geometry);
+* ``fill``: int array ``nx*ny*nz``, flat index of each probe's nearest valid probe (absent if none is valid);
 * ``resolution`` (3 ints), ``order``, ``rays``, ``seed``;
 * ``matrix``: the empty's ``matrix_world`` at bake time, 16 floats row-major (box-to-world, box = [-1, 1]^3);
 * ``baked_at`` (ISO time), ``seconds``, ``invalid`` (count).
@@ -37,6 +38,8 @@ def write_grid(empty, grid, **meta):
         "matrix": np.asarray(grid.matrix, dtype=np.float64).reshape(-1),
         "invalid": int((~grid.valid).sum()),
     }
+    if grid.valid.any():
+        data["fill"] = np.asarray(grid.nearest_valid(), dtype=np.int32)
     for key, value in meta.items():
         data[key] = value
     # replace, never assign into: bpy copies a numpy array *into* an existing ID array of the same type
@@ -65,7 +68,14 @@ def read_grid(empty):
         coeffs = np.frombuffer(memoryview(data["coeffs"]), dtype=np.float32)
         valid = np.frombuffer(memoryview(data["valid"]), dtype=np.int32) != 0
         matrix = np.frombuffer(memoryview(data["matrix"]), dtype=np.float64).reshape(4, 4)
-        return ProbeGrid(matrix.copy(), res, order, coeffs.copy(), valid.copy(), name=empty.name)
+        fill = None
+        if "fill" in data.keys():
+            fill = np.frombuffer(memoryview(data["fill"]), dtype=np.int32).astype(np.int64)
+        grid = ProbeGrid(matrix.copy(), res, order, coeffs.copy(), valid.copy(), name=empty.name,
+                         fill_index=fill)
+        if grid.valid.any():
+            grid.nearest_valid()  # validates the stored index
+        return grid
     except (KeyError, TypeError, ValueError, BakeDataError):
         return None
 
