@@ -103,7 +103,8 @@ class RayScene:
         self.vertices = v.astype(np.float32)
         self.faces = f.astype(np.int32)
         self.batch = int(batch)
-        lo, hi = v[np.unique(f)].min(axis=0), v[np.unique(f)].max(axis=0)
+        used = v[np.unique(f)]  # bounds of the vertices that triangles use (one sort, not two)
+        lo, hi = used.min(axis=0), used.max(axis=0)
         self.bounds = np.stack([lo, hi])
         #: scene size (bounding-box diagonal) in the geometry's units; epsilons scale with it
         self.size = float(np.linalg.norm(hi - lo)) or 1.0

@@ -111,7 +111,9 @@ class VisibilityBake:
         above = np.ascontiguousarray((dots > 0.0).transpose(2, 0, 1)).reshape(groups * m_count, nd)
         traced = np.flatnonzero(above)
         # start is a multiple of M, so row r uses set r mod M and its flat index mod M*2R is the set entry
-        dirs = np.take(self._dirs_rows, traced % (m_count * nd)).view(np.float32).reshape(-1, 3)
+        period = m_count * nd
+        entry = traced & (period - 1) if period & (period - 1) == 0 else traced % period
+        dirs = np.take(self._dirs_rows, entry).view(np.float32).reshape(-1, 3)
         origins = np.repeat(self.origins[start:stop], above[:count].sum(axis=1), axis=0)
         return origins, dirs, traced
 

@@ -26,8 +26,7 @@ from ..bake.visibility_bake import VisibilityBake, snap_to_surface
 from ..errors import BakeDataError, InvalidGeometryError, MissingDependencyError
 from . import prt_storage
 from .jobs import Job, JobOperatorMixin, ensure_object_mode
-from .scene_arrays import (concatenate, evaluated_mesh_arrays, mesh_arrays_from_mesh, objects_with_role,
-                           static_caster_arrays)
+from .scene_arrays import concatenate, evaluated_mesh_arrays, mesh_arrays_from_mesh, objects_with_role
 
 MODE_ITEMS = (
     ("SCENE", "Scene", "World space: shadows from every visible Static mesh (and the receiver itself)"),
@@ -216,15 +215,20 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0):
                                                              if skipped else ""))
     casters = None
     if mode == "SCENE":
-        verts, tris, _owner, caster_objs, caster_skipped = static_caster_arrays(scene, depsgraph, view_layer)
-        for name, reason in caster_skipped:
-            notes.append(("WARNING", "caster %s left out: %s" % (name, reason)))
-        caster_names = {o.name for o in caster_objs}
-        extra = [r.evaluated for r in receivers if r.object_name not in caster_names]  # receivers cast too
-        if extra:
-            more_verts, more_tris, _ = concatenate(extra)
-            tris = np.concatenate([tris, more_tris + len(verts)])
-            verts = np.concatenate([verts, more_verts])
+        # every visible Static mesh, plus the receivers (already evaluated: not evaluated twice)
+        baked = {r.object_name for r in receivers}
+        parts = [r.evaluated for r in receivers]
+        for obj in objects_with_role(scene, "STATIC", view_layer):
+            if obj.name in baked:
+                continue
+            arrays = evaluated_mesh_arrays(obj, depsgraph, "WORLD")
+            if len(arrays.triangles) == 0:
+                notes.append(("INFO", "caster %s left out: no faces" % obj.name))
+            elif not np.all(np.isfinite(arrays.vertices)):
+                notes.append(("WARNING", "caster %s left out: NaN or infinite coordinates" % obj.name))
+            else:
+                parts.append(arrays)
+        verts, tris, _ = concatenate(parts)
         if len(tris) == 0:
             raise InvalidGeometryError("Nothing casts shadows: no visible Static mesh with faces")
         casters = (verts, tris)

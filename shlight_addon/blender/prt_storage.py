@@ -75,7 +75,7 @@ def write_visibility(mesh, coeffs, meta):
     if render_name and render_name in colors:
         colors.render_color_index = list(colors).index(colors[render_name])
     mesh[META_KEY] = {k: (v if isinstance(v, (int, float, str)) else str(v)) for k, v in dict(meta).items()}
-    mesh.update()
+    mesh.update_tag()
 
 
 def read_meta(mesh):
@@ -106,6 +106,17 @@ def read_visibility(mesh):
     return out[:, :k].copy()
 
 
+def _read_attribute(mesh, name, prop, size, dtype, fallback, fallback_prop):
+    """Bulk read of a built-in attribute (fast generic path; the RNA collection if it is not exposed)."""
+    out = np.empty(size, dtype=dtype)
+    attr = mesh.attributes.get(name)
+    if attr is not None:
+        attr.data.foreach_get(prop, out)
+    else:
+        fallback.foreach_get(fallback_prop, out)
+    return out
+
+
 def geometry_hash(obj, mode):
     """Hex digest of what a bake of ``obj`` depends on that can be checked cheaply.
 
@@ -115,18 +126,10 @@ def geometry_hash(obj, mode):
     """
     mesh = obj.data
     h = hashlib.blake2b(digest_size=16)
-    nv = len(mesh.vertices)
-    co = np.empty(nv * 3, dtype=np.float32)
-    mesh.vertices.foreach_get("co", co)
-    h.update(np.int64(nv).tobytes())
-    h.update(co.tobytes())
-    nl = len(mesh.loops)
-    corner = np.empty(nl, dtype=np.int32)
-    mesh.loops.foreach_get("vertex_index", corner)
-    h.update(corner.tobytes())
-    starts = np.empty(len(mesh.polygons), dtype=np.int32)
-    mesh.polygons.foreach_get("loop_start", starts)
-    h.update(starts.tobytes())
+    nv, nl = len(mesh.vertices), len(mesh.loops)
+    h.update(np.array([nv, nl, len(mesh.polygons)], dtype=np.int64).tobytes())
+    h.update(_read_attribute(mesh, "position", "vector", nv * 3, np.float32, mesh.vertices, "co").tobytes())
+    h.update(_read_attribute(mesh, ".corner_vert", "value", nl, np.int32, mesh.loops, "vertex_index").tobytes())
     if mode == "SCENE":
         m = np.array([list(row) for row in obj.matrix_world], dtype=np.float32)
         h.update(m.tobytes())
