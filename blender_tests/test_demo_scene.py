@@ -114,7 +114,7 @@ def test_camera_sees_the_walker_and_the_floor(demo):
         assert prim[0] < 0 or t[0] > np.linalg.norm(d), frame
 
 
-def test_room_is_closed_and_lit_inside(demo):
+def test_room_is_open_above_and_lit_inside(demo):
     from shlight_addon.bake.ray_engine import RayScene
     from shlight_addon.blender.scene_arrays import mesh_arrays_from_mesh
     from shlight_addon.sh.sampling import fibonacci_sphere
@@ -124,8 +124,13 @@ def test_room_is_closed_and_lit_inside(demo):
     dirs = fibonacci_sphere(4000)
     for point in ((3.5, 0.0, 1.5), (1.0, 0.0, 1.0), (6.5, 1.5, 2.5), (3.5, -2.0, 0.3)):
         prim, _, _ = rays.intersect(np.tile(point, (len(dirs), 1)), dirs)
-        assert np.all(prim >= 0), point  # nothing escapes: the holodeck has no opening
-    assert demo["room_closed"] is True
+        # sideways and downwards everything hits a wall or the floor (the walls are intact) ...
+        assert np.all(prim[dirs[:, 2] < 0.0] >= 0), point
+        # ... straight up the sky is open (the ceiling panels are gone)
+        assert np.all(prim[dirs[:, 2] > 0.99] < 0), point
+        # and the opening seen from inside is the ceiling rectangle's solid angle, well below 2 pi
+        assert 0.05 < np.mean(prim < 0) < 0.5, point
+    assert demo["room_closed"] is False
     lamp = bpy.data.objects[demo["lamp"]]
     lo, hi = arrays.vertices.min(axis=0), arrays.vertices.max(axis=0)
     assert lamp.data.type == "POINT" and np.all(np.array(lamp.location) > lo) and np.all(np.array(lamp.location) < hi)

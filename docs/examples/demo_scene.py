@@ -7,9 +7,10 @@ Scene facts (Blender Z-up, metres, world space):
 
 * Room ``Holodeck``: ``assets/holodeck/holodeck.obj`` is in centimetres; imported, scaled by 0.01
   and rotation + scale applied, so its mesh is in world metres with an identity matrix. Bounds
-  x -0.81..7.5, y -2.5..2.5, z 0..3 (floor at z = 0). The room is **closed**: no ray from its interior
-  escapes (checked with 20,000 rays from several interior points, see test_demo_scene.py), so the
-  world and the sun cannot reach inside; a warm point light ``Lamp`` lights the interior.
+  x -0.81..7.5, y -2.5..2.5, z 0..3 (floor at z = 0). The original model is **closed** (no ray from
+  its interior escapes), so the demo removes its ceiling panels (the faces at z = 3 m facing down,
+  ``open_ceiling``): daylight from the courtyard sky and the sun enters from above, the walls occlude
+  the low sky, and a warm point light ``Lamp`` hangs inside the room.
 * Walker ``Cesium_Man`` (skinned mesh, armature ``Armature``, action ``Walk`` frames 0-48 made
   cyclic) under the glTF root ``Node_0``, parented to the empty ``Walker`` that moves linearly along
   +X on the floor (y = 0). The clip walks in place with the planted foot sliding back 0.035 m/frame
@@ -30,7 +31,8 @@ ROOM_FILE = os.path.join("holodeck", "holodeck.obj")
 WALKER_FILE = "CesiumMan_single_action.glb"
 
 ROOM_UNIT_SCALE = 0.01      # holodeck.obj is in centimetres
-ROOM_IS_CLOSED = True       # no opening: the interior is lit by the point lamp (world/sun stay outside)
+ROOM_IS_CLOSED = False      # the ceiling is removed (open_ceiling) so the sky and the sun light the room
+CEILING_HEIGHT = 3.0        # m: the holodeck's ceiling panels sit at this height, facing down
 FRAME_START, FRAME_END, FPS = 0, 48, 24
 WALK_START = (2.3, 0.0, 0.0)  # world position of the walker's root at FRAME_START (m)
 WALK_DISTANCE = 1.7           # m along +X over FRAME_START..FRAME_END (matches the clip's stride)
@@ -198,8 +200,22 @@ def add_world(strength=1.0):
     return world
 
 
+def open_ceiling(room, height=CEILING_HEIGHT):
+    """Delete the ceiling panels (faces near ``height`` whose normal points down); returns how many."""
+    import bmesh
+    bm = bmesh.new()
+    bm.from_mesh(room.data)
+    ceiling = [f for f in bm.faces
+               if f.calc_center_median().z > height - 0.05 and f.normal.z < -0.9]
+    bmesh.ops.delete(bm, geom=ceiling, context="FACES")
+    bm.to_mesh(room.data)
+    bm.free()
+    room.data.update()
+    return len(ceiling)
+
+
 def add_lights(room_closed=ROOM_IS_CLOSED):
-    """The sun (angle >= 15 degrees), and a warm point lamp inside when the room is closed."""
+    """The sun (angle >= 15 degrees) and a warm point lamp inside the room."""
     sun_data = bpy.data.lights.new("Sun", "SUN")
     sun_data.energy = SUN_STRENGTH
     sun_data.angle = math.radians(SUN_ANGLE_DEG)
@@ -209,7 +225,7 @@ def add_lights(room_closed=ROOM_IS_CLOSED):
     bpy.context.scene.collection.objects.link(sun)
     sun.shlight.role = "IGNORE"
     lamp = None
-    if room_closed:
+    if True:  # the demo always has the warm lamp (issue 9), closed room or not
         lamp_data = bpy.data.lights.new("Lamp", "POINT")
         lamp_data.energy = LAMP_POWER_W
         lamp_data.color = LAMP_COLOR
@@ -241,7 +257,7 @@ def build_demo_scene(assets=ASSETS, progress=print, reset=True):
 
     ``reset`` first empties the file with ``read_homefile(use_empty=True)`` (registered add-ons stay).
     Returns a dict: ``room``, ``walker`` (the skinned mesh), ``armature``, ``walker_root`` (the moving
-    empty), ``camera``, ``sun``, ``lamp`` (None if the room has an opening), ``action``, ``frame_start``,
+    empty), ``camera``, ``sun``, ``lamp`` (the warm point light), ``action``, ``frame_start``,
     ``frame_end``, ``fps``, ``room_closed``, ``world``, ``world_image`` (path of courtyard.exr).
     """
     if reset:
@@ -249,14 +265,16 @@ def build_demo_scene(assets=ASSETS, progress=print, reset=True):
     scene = bpy.context.scene
     _log(progress, "demo scene: importing the holodeck room (cm -> m)")
     room = import_room(assets)
+    if not ROOM_IS_CLOSED:
+        removed = open_ceiling(room)
+        _log(progress, "demo scene: removed %d ceiling panels so daylight enters" % removed)
     _log(progress, "demo scene: importing the Cesium Man walker")
     mesh, arm, root = import_walker(assets)
     _log(progress, "demo scene: cyclic walk, path along +X (%.2f m over frames %d-%d)"
          % (WALK_DISTANCE, FRAME_START, FRAME_END))
     action = make_walk_cyclic(arm)
     walker = add_walk_path(root)
-    _log(progress, "demo scene: camera, courtyard world, sun%s"
-         % (" and warm lamp (the room is closed)" if ROOM_IS_CLOSED else ""))
+    _log(progress, "demo scene: camera, courtyard world, sun and warm lamp")
     cam = add_camera()
     world = add_world(1.0)
     sun, lamp = add_lights(ROOM_IS_CLOSED)
