@@ -120,6 +120,8 @@ def test_isolated_plane_sees_upper_hemisphere():
     sigma = mc_sigma(ORDER, rays)
     assert np.all(np.abs(coeffs - ref) < 4 * sigma)
     assert np.all(np.abs(coeffs.mean(0) - ref) < 4 * sigma / sqrt(POOL_SIZE))
+    # hemisphere quadrature weights (2 pi / traced count): an open hemisphere's DC is exact
+    np.testing.assert_allclose(coeffs[:, 0], sqrt(pi), rtol=1e-5)
     # 'rays' is the number actually traced (directions above the tangent plane)
     assert abs(bake.rays_traced / POOL_SIZE - rays) <= 2
     # the back side (normal -z, origin offset below the plane) sees the open lower hemisphere

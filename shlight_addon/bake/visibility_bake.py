@@ -9,7 +9,9 @@ Method (one definition, used by the operator, the tests and the benchmark):
   Only the directions above its tangent plane (``dot(d, n) > 0``, about ``R``) are traced; the others
   count as blocked. So ``rays`` is the number of rays actually traced per vertex (on average).
 * Ray origins are ``p + n * ray_scene.ray_epsilon()`` (scene-size relative offset, no acne).
-* Projection: ``coeffs_v = vis_v (2R,) @ Y_m`` done as one grouped matmul per chunk.
+* Projection: ``coeffs_v = vis_v (2R,) @ Y_m`` done as one grouped matmul per chunk, with the hemisphere
+  quadrature weight ``2 pi / n_v`` for the ``n_v`` directions traced at v (so an open hemisphere projects
+  exactly, whatever the per-vertex count).
 * Ray generation, Embree occlusion and projection run per chunk inside the shared worker threads
   (numpy and embreex release the GIL), so the stages of different chunks overlap on all cores.
   Chunks bound the memory: ``chunk_vertices * 2R`` directions at a time.
@@ -96,10 +98,11 @@ class VisibilityBake:
         return [(s, min(s + c, self.n_vertices)) for s in range(0, self.n_vertices, c)]
 
     def chunk_rays(self, start, stop):
-        """Rays of vertices ``start:stop``: ``(origins (N,3) f32, dirs (N,3) f32, traced (N,) int64)``.
+        """Rays of vertices ``start:stop``: ``(origins (N,3) f32, dirs (N,3) f32, traced (N,) int64, counts)``.
 
         Rays are ordered by vertex, then by set direction; ``traced`` are their flat indices into the
-        chunk's ``(G*M, 2R)`` direction table (row = vertex - start, padded to a multiple of M).
+        chunk's ``(G*M, 2R)`` direction table (row = vertex - start, padded to a multiple of M);
+        ``counts (stop - start,)`` the number of rays of each vertex.
         """
         m_count, nd = self.pool_size, self.n_dirs
         count = stop - start
@@ -114,10 +117,11 @@ class VisibilityBake:
         period = m_count * nd
         entry = traced & (period - 1) if period & (period - 1) == 0 else traced % period
         dirs = np.take(self._dirs_rows, entry).view(np.float32).reshape(-1, 3)
-        origins = np.repeat(self.origins[start:stop], above[:count].sum(axis=1), axis=0)
-        return origins, dirs, traced
+        counts = above[:count].sum(axis=1)
+        origins = np.repeat(self.origins[start:stop], counts, axis=0)
+        return origins, dirs, traced, counts
 
-    def project_chunk(self, hit, traced, start, stop):
+    def project_chunk(self, hit, traced, counts, start, stop):
         """Project ``hit (N,) bool`` (True = blocked, :meth:`chunk_rays` order) into ``coeffs[start:stop]``."""
         m_count, nd = self.pool_size, self.n_dirs
         groups = -(-(stop - start) // m_count)
@@ -127,12 +131,15 @@ class VisibilityBake:
         vis = (~blocked).view(np.uint8).astype(np.float32)
         # (M, G, 2R) @ (M, 2R, K) -> (M, G, K), back to vertex order (G, M, K)
         proj = np.matmul(vis.reshape(groups, m_count, nd).transpose(1, 0, 2), self.basis)
-        self.coeffs[start:stop] = proj.transpose(1, 0, 2).reshape(rows, self.K)[:stop - start]
+        proj = proj.transpose(1, 0, 2).reshape(rows, self.K)[:stop - start]
+        # hemisphere quadrature: the n traced directions weigh 2 pi / n each (basis holds 4 pi / 2R)
+        scale = np.divide(float(self.rays), counts, out=np.zeros(len(counts)), where=counts > 0)
+        self.coeffs[start:stop] = proj * scale[:, None].astype(np.float32)
 
     def _work(self, start, stop):
-        origins, dirs, traced = self.chunk_rays(start, stop)
+        origins, dirs, traced, counts = self.chunk_rays(start, stop)
         hit = self.scene.occluded_batch(origins, dirs)
-        self.project_chunk(hit, traced, start, stop)
+        self.project_chunk(hit, traced, counts, start, stop)
         return stop - start, len(origins)
 
     # -- drivers ----------------------------------------------------------------------------------
