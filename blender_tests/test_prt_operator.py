@@ -344,3 +344,21 @@ def test_save_and_reload_keep_attributes_and_metadata(blank, tmp_path):
     assert meta["order"] == 5 and len(prt_storage.attribute_names(5)) == 7
     np.testing.assert_array_equal(prt_storage.read_visibility(obj.data), coeffs)
     assert prt_storage.bake_status(obj, 4)[0]
+
+
+@pytest.mark.parametrize("shade", ["FLAT", "SMOOTH"])
+def test_convex_meshes_have_no_self_shadow_acne(blank, shade):
+    """Every vertex of a lone convex mesh sees its whole upper hemisphere: the vertex normals (flat or smooth
+    shading alike) keep the mesh below each tangent plane, and the offset origin avoids self hits."""
+    bpy.ops.mesh.primitive_cube_add(size=2.0, location=(3, 0, 0), rotation=(0.3, 0.2, 0.1))
+    cube = bpy.context.active_object
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=3, radius=1.0, location=(-3, 0, 0))
+    ico = bpy.context.active_object
+    for obj in (cube, ico):
+        for poly in obj.data.polygons:
+            poly.use_smooth = shade == "SMOOTH"
+    select_only(cube, ico)
+    assert bpy.ops.shlight.bake_visibility(order=4, rays=256, mode="SELF") == {"FINISHED"}
+    for obj in (cube, ico):
+        coeffs = prt_storage.read_visibility(obj.data)
+        np.testing.assert_allclose(coeffs[:, 0], SQRT_PI, rtol=1e-5)

@@ -84,7 +84,8 @@ class VisibilityBake:
         # the same table as 12-byte records: one fast np.take per chunk instead of fancy row indexing
         self._dirs_rows = self.dirs.reshape(-1, 3).view(np.dtype((np.void, 12))).ravel()
         weight = 4.0 * pi / self.n_dirs
-        self.basis = np.stack([eval_basis(d, self.order) * weight for d in dirs]).astype(np.float32)  # (M, 2R, K)
+        basis = eval_basis(dirs.reshape(-1, 3), self.order) * weight  # one call for all sets
+        self.basis = basis.reshape(self.pool_size, self.n_dirs, self.K).astype(np.float32)  # (M, 2R, K)
         group = max(1, int(chunk_rays) // self.rays // self.pool_size)
         self.chunk_vertices = group * self.pool_size  # a multiple of M: chunks start at a set boundary
         self.coeffs = np.zeros((self.n_vertices, self.K), dtype=np.float32)
