@@ -12,6 +12,14 @@ Caches (module level, keyed by object name + ``session_uid``):
   the topology arrays are rebuilt only when the triangle count or indices change.
 * shaders per variant (order, exp method, display mode, blockers, volume); compile failures raise
   :class:`shading.shader_source.ShaderBuildError` with the GLSL log pointer.
+* volume textures (``volume_gpu.VolumeTextures``) per set of baked grids (name, matrix, coefficient checksum).
+
+Static visibility per receiver role (docs/architecture.md, "Who shadows whom"): STATIC uses its PRT bake;
+STATIC_MOVING its *self* bake (object space, mode SELF) rotated to world by the object's rotation in the
+vertex shader (``SHRotation`` band matrices in ``ShdObject.rot``) times the probe volume sampled at the
+pixel; DYNAMIC the volume only (times a self bake if it has one). No bake and no volume: V_s = 1.
+Problems (missing bake, bake order below the scene order, stale or damaged volumes, vertex-count
+changes, sheared matrices) are reported in ``DrawReport.warnings``; drawing goes on without that data.
 """
 from dataclasses import dataclass, field
 
@@ -25,6 +33,9 @@ from ..shading import shader_source as src
 from . import lighting_arrays
 from .scene_arrays import matrix_to_numpy
 
+#: roles whose receivers sample the probe volumes at the pixel (Static receivers use their PRT bake)
+VOLUME_ROLES = ("STATIC_MOVING", "DYNAMIC")
+
 _shaders = {}
 _meshes = {}
 _textures = {}
@@ -32,7 +43,8 @@ _textures = {}
 
 @dataclass
 class DrawSettings:
-    """Shader choices: ``order`` 2..4, ``exp_method`` 'HDE'|'OL', ``display_mode`` 'SHADED'|'VISIBILITY'."""
+    """Shader choices: ``order`` 2..4, ``exp_method`` 'HDE'|'OL', ``display_mode`` 'SHADED'|'VISIBILITY'
+    (or 'PLAIN': albedo x (ambient + n.l), no SH; the benchmark's baseline pass)."""
 
     order: int = 4
     exp_method: str = "HDE"
@@ -63,10 +75,10 @@ def _vertex_format():
     return fmt
 
 
-def _declare_common(info, defs, order):
+def _declare_common(info, defs, order, volume=False):
     for name, value in defs.items():
         info.define(name, value)
-    info.typedef_source(src.typedefs(order))
+    info.typedef_source(src.typedefs(order, volume))
     info.push_constant("MAT4", "shd_view_projection")
     info.push_constant("MAT4", "shd_model")
     info.uniform_buf(0, "ShdScene", "shd_scene")
@@ -82,12 +94,14 @@ def _declare_common(info, defs, order):
 
 def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_only=False):
     """Compiled shader of one variant (cached). Raises ShaderBuildError with a plain message."""
+    if display_mode == "PLAIN" or depth_only:
+        blockers = volume = False
     key = (order, exp_method, display_mode, blockers, volume, depth_only)
     if key in _shaders:
         return _shaders[key]
     defs = src.defines(order, exp_method, display_mode, blockers, volume)
     info = gpu.types.GPUShaderCreateInfo()
-    _declare_common(info, defs, order)
+    _declare_common(info, defs, order, volume and not depth_only)
     iface = gpu.types.GPUStageInterfaceInfo("shd_iface_%d" % len(_shaders))
     iface.smooth("VEC3", "shd_world_pos")
     iface.smooth("VEC3", "shd_world_nor")
@@ -100,10 +114,12 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
         info.fragment_source(src.DEPTH_FRAGMENT)
     else:
         info.sampler(0, "FLOAT_2D", "shd_albedo_tex")
-        if blockers:
+        if blockers and display_mode != "PLAIN":
             info.sampler(1, "FLOAT_2D", "shd_blocker_table")
-            info.sampler(2, "FLOAT_2D", "shd_ol_table")
-        info.fragment_source(src.fragment_source(order, blockers))
+        if volume and display_mode != "PLAIN":
+            from . import volume_gpu
+            volume_gpu.add_to_create_info(info, src.VOLUME_SAMPLER_SLOT, src.VOLUME_UBO_SLOT, with_typedef=False)
+        info.fragment_source(src.fragment_source(order, blockers, volume, display_mode))
     try:
         shader = gpu.shader.create_from_info(info)
     except Exception as exc:  # Blender raises a bare Exception; the GLSL log goes to stderr
@@ -123,17 +139,46 @@ def _texture(key, data):
     return tex
 
 
-def blocker_textures(order):
-    """(blocker log table, OL table) GPU textures and the OL table's norm_max."""
-    from ..sh.tables import blocker_log_table, ol_table
-    tbl = blocker_log_table(order)
-    ol = ol_table(order)
-    t1 = _texture(("blocker", order), tbl.texture_data())
-    ab = ol.texture_data()
-    rgba = np.zeros((1, ab.shape[0], 4), np.float32)
-    rgba[0, :, :2] = ab
-    t2 = _texture(("ol", order), rgba)
-    return t1, t2, float(ol.norm_max)
+def blocker_texture(order):
+    """The blocker log table GPU texture read by ``shl_blocker_zonal`` (``sh.glsl.blocker_table_texture``)."""
+    from ..sh.glsl import blocker_table_texture
+    return _texture(("blocker", order), blocker_table_texture(order))
+
+
+def volume_textures(grids, order):
+    """Cached ``volume_gpu.VolumeTextures`` of ``grids`` (list of ProbeGrid) at ``order``, or None if none usable."""
+    from ..shading import volume_glsl
+    from . import volume_gpu
+    usable = volume_glsl.ordered_grids(grids)
+    if not usable:
+        return None
+    key = ("volumes", order) + tuple((g.name, g.matrix.tobytes(), tuple(g.resolution),
+                                      float(np.sum(g.coeffs, dtype=np.float64)), int(g.valid.sum()))
+                                     for g in usable)
+    tex = _textures.get(key)
+    if tex is None:
+        for k in [k for k in _textures if k[0] == "volumes"]:
+            del _textures[k]  # one set at a time: a re-bake frees the old textures
+        tex = volume_gpu.VolumeTextures(usable, order)
+        _textures[key] = tex
+    return tex
+
+
+def scene_volume_grids(scene, order, report):
+    """Usable probe grids of the scene (``volume_storage.scene_grids``); unusable volumes are reported."""
+    from . import volume_storage
+    grids = []
+    for ob in volume_storage.volume_objects(scene):
+        ok, msg = volume_storage.grid_status(ob, order)
+        if ok:
+            grid = volume_storage.read_grid(ob)
+            if grid is not None and grid.valid.any():
+                grids.append(grid)
+            else:
+                report.warnings.append("%s: every probe is inside geometry (volume ignored)" % ob.name)
+        else:
+            report.warnings.append("%s: %s (volume ignored)" % (ob.name, msg))
+    return grids
 
 
 def _white():
@@ -189,15 +234,23 @@ def scene_spheres(scene):
                                                        opacity=np.array(o), source=s))())
 
 
-def read_prt(orig, order, report):
-    """PRT coefficients ``(V, 16)`` float32 (zero padded) of an object's mesh, or None (reported)."""
+def read_prt(orig, order, report, evaluated_vertices=None):
+    """``(coeffs (V, 16) float32 zero padded, meta)`` of an object's PRT bake; coeffs None when missing or
+    unusable (reported): no bake on a Static / Static-moving receiver, bake order below ``order``, damaged
+    attributes, or ``evaluated_vertices`` (the drawn mesh's vertex count) differing from the bake's."""
     from . import prt_storage
     mesh = orig.data
     meta = prt_storage.read_meta(mesh)
+    role = orig.shlight.role
     if meta is None:
-        if orig.shlight.role in ("STATIC", "STATIC_MOVING"):
+        if role == "STATIC":
             report.warnings.append("%s: no PRT bake (shading without static shadows)" % orig.name)
+        elif role == "STATIC_MOVING":
+            report.warnings.append("%s: no self PRT bake (bake it in Self mode for its own shadows)" % orig.name)
         return None, None
+    if role == "STATIC_MOVING" and meta.get("mode", "SCENE") != "SELF":
+        report.warnings.append("%s: Static moving but baked in Scene mode; its shadows stay where it was baked "
+                               "(bake Self)" % orig.name)
     bake_order = int(meta.get("order", 0))
     if bake_order < order:
         report.warnings.append("%s: PRT bake order %d is below the scene order %d: re-bake (ignored)"
@@ -210,6 +263,10 @@ def read_prt(orig, order, report):
     if vis is None or not np.all(np.isfinite(vis)):
         report.warnings.append("%s: PRT attributes missing or invalid (ignored)" % orig.name)
         return None, meta
+    if evaluated_vertices is not None and vis.shape[0] != evaluated_vertices:
+        report.warnings.append("%s: PRT bake has %d vertices, the evaluated mesh %d (a modifier changes the "
+                               "vertex count): bake ignored" % (orig.name, vis.shape[0], evaluated_vertices))
+        return None, meta
     out = np.zeros((vis.shape[0], 16), np.float32)
     k = order * order
     out[:, :k] = vis[:, :k]
@@ -218,7 +275,7 @@ def read_prt(orig, order, report):
 
 class _MeshEntry:
     __slots__ = ("topo", "corner_vert", "uv", "vis", "batch", "static_key", "has_prt", "prt_mode",
-                 "vbo")  # vbo: issue 8 per-cluster index batches share it
+                 "vbo", "warnings")  # vbo: issue 8 per-cluster index batches share it
 
 
 def _mesh_entry(ob, orig, order, report):
@@ -234,12 +291,16 @@ def _mesh_entry(ob, orig, order, report):
             return None, None
         tri_v = np.empty(nt * 3, np.int32)
         mesh.loop_triangles.foreach_get("vertices", tri_v)
-        topo = (nv, nt, int(np.sum(tri_v[::max(1, nt // 64)], dtype=np.int64)), order)
+        from . import prt_storage
+        meta = prt_storage.read_meta(orig.data) or {}
+        topo = (nv, nt, int(np.sum(tri_v[::max(1, nt // 64)], dtype=np.int64)), order,
+                str(meta.get("baked_at", "")), int(meta.get("order", 0)), str(meta.get("mode", "")))
         entry = _meshes.get(key)
         deforms = _deforms(orig)
         static_key = (topo, orig.data.session_uid, getattr(orig.data, "is_editmode", False))
         if entry is not None and entry.topo == topo and not deforms and entry.batch is not None \
                 and entry.static_key == static_key:
+            report.warnings.extend(entry.warnings)
             return entry, entry.batch
         co = np.empty(nv * 3, np.float32)
         mesh.vertices.foreach_get("co", co)
@@ -264,11 +325,14 @@ def _mesh_entry(ob, orig, order, report):
                 entry.uv = uv.reshape(nl, 2)[loops]
             else:
                 entry.uv = np.zeros((nt * 3, 2), np.float32)
-            prt, meta = read_prt(orig, order, report) if len(orig.data.vertices) == nv else (None, None)
+            entry_report = DrawReport()
+            prt, meta = read_prt(orig, order, entry_report, nv)
+            entry.warnings = entry_report.warnings
             entry.has_prt = prt is not None
             entry.prt_mode = (meta or {}).get("mode", "SCENE")
             entry.vis = prt[tri_v] if prt is not None else np.zeros((nt * 3, 16), np.float32)
             _meshes[key] = entry
+        report.warnings.extend(entry.warnings)
         fmt = _vertex_format()
         vbo = gpu.types.GPUVertBuf(fmt, nt * 3)
         vbo.attr_fill("pos", co[tri_v])
@@ -294,7 +358,19 @@ def clear_caches():
 
 # ----------------------------------------------------------------------------------------------- UBOs
 
-def _scene_ubo(light, order, spheres_n, ol_norm_max):
+def _plain_sun(light):
+    """(irradiance scale, unit direction (3,)) of the band-1 gradient of the distant lighting's luminance
+    (``f_1(w) = g.w``): the 'sun' of the PLAIN baseline pass."""
+    from ..sh.basis import eval_basis
+    lum = np.asarray(light.distant, np.float64)[:, :3] @ np.array([0.2126, 0.7152, 0.0722])
+    if lum.shape[0] < 4:
+        return 0.0, np.array([0.0, 0.0, 1.0])
+    g = eval_basis(np.eye(3), 2)[:, 1:4] @ lum[1:4]
+    n = float(np.linalg.norm(g))
+    return (np.pi * n, g / n) if n > 0 else (0.0, np.array([0.0, 0.0, 1.0]))
+
+
+def _scene_ubo(light, order, spheres_n):
     k = order * order
     arr = np.zeros((k + 2 * src.MAX_POINT_LIGHTS + 3 * src.MAX_AREA_LIGHTS + 2, 4), np.float32)
     arr[:k, :3] = light.distant[:k]
@@ -313,7 +389,8 @@ def _scene_ubo(light, order, spheres_n, ol_norm_max):
         arr[o + 2 * src.MAX_AREA_LIGHTS + i, :3] = a.power
     o += 3 * src.MAX_AREA_LIGHTS
     arr[o] = (spheres_n, len(pts), len(areas), 0.0)
-    arr[o + 1] = (ol_norm_max, 0.0, 0.0, 0.0)
+    e, d = _plain_sun(light)
+    arr[o + 1] = (e, d[0], d[1], d[2])
     return gpu.types.GPUUniformBuf(arr.tobytes())
 
 
@@ -327,11 +404,12 @@ def _spheres_ubo(spheres, source_ids):
     return gpu.types.GPUUniformBuf(arr.tobytes())
 
 
-def _object_ubo(albedo, use_tex, has_prt, receiver_id, rotation, order):
+def _object_ubo(albedo, use_tex, has_prt, receiver_id, rotation, order, use_volume=False):
     arr = np.zeros((23, 4), np.float32)
     arr[0, :3] = albedo
     arr[0, 3] = 1.0 if use_tex else 0.0
-    arr[1] = (1.0 if has_prt else 0.0, 0.0, receiver_id, 1.0 if rotation is not None else 0.0)
+    arr[1] = (1.0 if has_prt else 0.0, 1.0 if use_volume else 0.0, receiver_id,
+              1.0 if rotation is not None else 0.0)
     if rotation is not None:
         from ..sh.rotation import SHRotation
         rot = SHRotation(rotation, 4)
@@ -371,15 +449,16 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     spheres = scene_spheres(scene)
     if len(spheres) > src.MAX_SPHERES:
         report.warnings.append("%d spheres: only the first %d cast" % (len(spheres), src.MAX_SPHERES))
-    blockers = len(spheres) > 0
-    shader = get_shader(order, settings.exp_method, settings.display_mode, blockers)
+    plain = settings.display_mode == "PLAIN"
+    blockers = len(spheres) > 0 and not plain
+    volumes = None if plain else volume_textures(scene_volume_grids(scene, order, report), order)
+    shader = get_shader(order, settings.exp_method, settings.display_mode, blockers, volumes is not None)
     depth_shader = get_shader(order, settings.exp_method, settings.display_mode, False, depth_only=True)
-    norm_max = 0.0
     if blockers:
-        tbl_tex, ol_tex, norm_max = blocker_textures(order)
+        tbl_tex = blocker_texture(order)
     objects = receivers(depsgraph)
     source_ids = {ob.original.name: float(i) for i, ob in enumerate(objects)}
-    scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES), norm_max)
+    scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0)
     sph_ubo = _spheres_ubo(spheres, source_ids)
     vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
     items = []
@@ -391,16 +470,20 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             continue
         model = matrix_to_numpy(ob.matrix_world)
         rotation = None
-        if entry.has_prt and (orig.shlight.role == "STATIC_MOVING" or entry.prt_mode == "SELF"):
-            r3 = model[:3, :3] / np.linalg.norm(model[:3, :3], axis=0)[None]
+        has_prt = entry.has_prt
+        if has_prt and entry.prt_mode == "SELF":  # object-space bake: rotate it to world
+            r3 = model[:3, :3] / np.maximum(np.linalg.norm(model[:3, :3], axis=0), 1e-30)[None]
             if np.linalg.det(r3) > 0 and np.allclose(r3 @ r3.T, np.eye(3), atol=1e-4):
                 rotation = r3
             else:
-                report.warnings.append("%s: shear or mirror in its matrix; PRT not rotated" % orig.name)
+                has_prt = False
+                report.warnings.append("%s: shear or mirror in its matrix; its self PRT bake cannot be rotated "
+                                       "(ignored)" % orig.name)
+        use_volume = volumes is not None and orig.shlight.role in VOLUME_ROLES
         color, tex = _albedo(orig, report)
-        items.append((batch, model, _object_ubo(color, tex is not None, entry.has_prt, float(i), rotation, order),
-                      tex))
-        cluster_draws.append(_cluster_draws(entry, orig, sphere_lists, lit.lighting, order, norm_max, source_ids)
+        items.append((batch, model, _object_ubo(color, tex is not None, has_prt, float(i), rotation, order,
+                                                use_volume), tex))
+        cluster_draws.append(_cluster_draws(entry, orig, sphere_lists, lit.lighting, order, source_ids)
                              if (sphere_lists is not None and blockers) else None)
     report.objects = len(items)
     report.spheres = len(spheres)
@@ -424,7 +507,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     shader.uniform_block("shd_spheres", sph_ubo)
     if blockers:
         shader.uniform_sampler("shd_blocker_table", tbl_tex)
-        shader.uniform_sampler("shd_ol_table", ol_tex)
+    if volumes is not None:
+        volumes.bind(shader)
     for (batch, model, obj_ubo, tex), cdraws in zip(items, cluster_draws):
         shader.uniform_float("shd_model", _mat(model))
         shader.uniform_block("shd_object", obj_ubo)
@@ -458,7 +542,7 @@ class _SphereSubset:
         return len(self.radii)
 
 
-def _cluster_draws(entry, orig, plan, lighting, order, norm_max, source_ids):
+def _cluster_draws(entry, orig, plan, lighting, order, source_ids):
     """``[(index batch, scene UBO, spheres UBO)]`` per cluster of ``orig`` in ``plan`` (a
     ``viewport.FramePlan``), or None when the plan does not cover this receiver's current topology."""
     rp = plan.by_name().get(orig.name)
@@ -475,7 +559,7 @@ def _cluster_draws(entry, orig, plan, lighting, order, norm_max, source_ids):
         idx = (3 * tris.astype(np.int32)[:, None] + corners)
         elem = gpu.types.GPUIndexBuf(type="TRIS", seq=idx)
         out.append((gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=elem),
-                    _scene_ubo(lighting, order, len(keep), norm_max),
+                    _scene_ubo(lighting, order, len(keep)),
                     _spheres_ubo(_SphereSubset(plan.spheres, keep), source_ids)))
     return out
 

@@ -1,121 +1,67 @@
 """GLSL sources of the unified SH shader (pure strings; the Blender layer builds the create-info).
 
-The fragment shader mirrors :mod:`shading.reference` step by step:
-V_s (PRT varyings, rotated to world per vertex, and/or the volume) -> V_b (spheres: clip, table log,
-zonal rotation, sum, exp) -> ``vis = V_s * V_b`` -> ``colour = albedo/pi <vis * H(n), L>`` where
-``<vis * H, L> = <vis, H * L>`` (the Gaunt tensor is symmetric), L = world + suns (uniform) + point/area
-light caps evaluated per pixel.
+All SH code comes from ONE generator, :func:`sh.glsl.glsl_library` (``shl_basis``, ``shl_add_rotated_zonal``,
+``shl_triple``, ``shl_dot``, ``shl_blocker_zonal``, ``shl_exp_hde`` / ``shl_exp_ol``), and the volume lookup
+from :func:`shading.volume_glsl.library_source` (``shl_volume_sample``). This module adds only what is
+specific to the shader: the cap zonal closed form (:func:`sh.zonal.cap_zonal`) for local lights, the
+clamped-cosine constants, the per-vertex PRT rotation and the ``main`` functions.
 
-Generated code (straight-line, from the Python definitions so conventions cannot drift):
-``shd_basis`` (:func:`sh.basis.eval_basis`'s recurrence), ``shd_triple`` (sparse :func:`sh.products.gaunt_tensor`),
-``shd_cap_zonal`` (closed form of :func:`sh.zonal.cap_zonal`), the clamped cosine, and the log/exp part
-(``shd_blocker_zonal`` on ``sh.tables.blocker_log_table(order).texture_data()``, ``shd_exp_ol`` /
-``shd_exp_hde`` on ``sh.tables.ol_table(order)``, same thresholds as ``sh.logexp``).
+The fragment shader mirrors :mod:`shading.reference` step by step:
+V_s (PRT varyings, object-space self bakes rotated to world per vertex; times the volume sample at the
+pixel for Static-moving / Dynamic receivers) -> V_b (spheres: clip, table log, zonal rotation, sum, exp)
+-> ``vis = V_s * V_b`` -> ``colour = albedo/pi <vis * H(n), L>``, L = world + suns (uniform) + point/area
+light caps evaluated per pixel.
 
 Resources (declared by ``blender/draw.py``, names fixed here):
 push constants ``MAT4 shd_view_projection, MAT4 shd_model``; UBOs ``ShdScene shd_scene`` (slot 0),
-``ShdSpheres shd_spheres`` (slot 1), ``ShdObject shd_object`` (slot 2); samplers ``shd_albedo_tex``
-(2D), ``shd_blocker_table`` and ``shd_ol_table`` (2D RGBA32F, when blockers are compiled in).
+``ShdSpheres shd_spheres`` (slot 1), ``ShdObject shd_object`` (slot 2), ``ShlVolumeBlock shl_vol`` (slot 3,
+with volumes); samplers ``shd_albedo_tex`` (0), ``shd_blocker_table`` (1, with blockers),
+``shl_vol_tex0..3`` (2..5, with volumes).
 """
 from math import pi, sqrt
 
 import numpy as np
 
 from ..errors import ShlightError
-from ..sh.basis import _k_lm, check_order, sh_index
-from ..sh.products import gaunt_tensor
+from ..sh.basis import check_order
+from ..sh.glsl import _lit, glsl_library
 from ..sh.zonal import clamped_cosine_zonal
+from . import volume_glsl
 
 MAX_SPHERES = 256      # ShdSpheres: 2 vec4 per sphere -> 8 KiB (Vulkan guarantees 16 KiB UBOs)
 MAX_POINT_LIGHTS = 16
 MAX_AREA_LIGHTS = 8
-VERTEX_VIS_SLOTS = 4   # vec4 PRT attributes shd_vis0..3 (16 coefficients, order 4)
+VERTEX_VIS_SLOTS = 4   # vec4 PRT attributes vis0..3 (16 coefficients, order 4)
+#: first sampler slot and UBO slot of the volume resources
+VOLUME_SAMPLER_SLOT = 2
+VOLUME_UBO_SLOT = 3
+DISPLAY_MODES = ("SHADED", "VISIBILITY", "PLAIN")
 
 
 class ShaderBuildError(ShlightError):
     """The shader could not be generated or compiled (message says why)."""
 
 
-def _f(x):
-    return repr(float(x)) if np.isfinite(x) else "0.0"
+def glsl_shader_extras(order):
+    """Cap zonal and clamped-cosine lobe on top of :func:`sh.glsl.glsl_library` (same SHL_* names).
 
-
-def glsl_basis(order):
-    """``void shd_basis(vec3 d, out float y[SHD_K])``: real SH (CS phase) at unit d, flat index l*l+l+m."""
-    lines = ["void shd_basis(vec3 d, out float y[SHD_K]) {",
-             "  float x = d.x, yy = d.y, z = d.z;", "  float c0 = 1.0, s0 = 0.0;"]
-    for m in range(1, order):
-        lines.append("  float c%d = c%d * x - s%d * yy; float s%d = c%d * yy + s%d * x;"
-                     % (m, m - 1, m - 1, m, m - 1, m - 1))
-    q_mm = 1.0
-    for m in range(order):
-        if m > 0:
-            q_mm = -q_mm * (2 * m - 1)
-        for l in range(m, order):
-            if l == m:
-                expr = _f(q_mm)
-            elif l == m + 1:
-                expr = "z * %s" % _f((2 * m + 1) * q_mm)
-            else:
-                expr = "(%s * z * q%d_%d - %s * q%d_%d)" % (_f((2 * l - 1) / (l - m)), l - 1, m,
-                                                            _f((l + m - 1) / (l - m)), l - 2, m)
-            lines.append("  float q%d_%d = %s;" % (l, m, expr))
-            k = _k_lm(l, m)
-            if m == 0:
-                lines.append("  y[%d] = %s * q%d_0;" % (sh_index(l, 0), _f(k), l))
-            else:
-                lines.append("  y[%d] = %s * q%d_%d * c%d;" % (sh_index(l, m), _f(sqrt(2) * k), l, m, m))
-                lines.append("  y[%d] = %s * q%d_%d * s%d;" % (sh_index(l, -m), _f(sqrt(2) * k), l, m, m))
-    lines.append("}")
-    return "\n".join(lines)
-
-
-def glsl_triple(order):
-    """``void shd_triple(float a[SHD_K], float b[SHD_K], out float o[SHD_K])``: projected product
-    ``o_i = sum_jk Gamma_ijk a_j b_k`` (entries grouped by the symmetric pair j <= k)."""
-    t = gaunt_tensor(order)
-    lines = ["void shd_triple(float a[SHD_K], float b[SHD_K], out float o[SHD_K]) {"]
-    for i in range(t.K):
-        sel = (t.sq_i == i)
-        terms = []
-        for j, k, v in zip(t.sq_j[sel], t.sq_k[sel], t.sq_value[sel]):
-            if j == k:
-                terms.append("%s * a[%d] * b[%d]" % (_f(v), j, k))
-            else:  # fold of (j,k) and (k,j): (v/2) (a_j b_k + a_k b_j)
-                terms.append("%s * (a[%d] * b[%d] + a[%d] * b[%d])" % (_f(v / 2), j, k, k, j))
-        lines.append("  o[%d] = %s;" % (i, " + ".join(terms) if terms else "0.0"))
-    lines.append("}")
-    return "\n".join(lines)
-
-
-def glsl_zonal(order):
-    """Cap zonal (closed form), clamped cosine constants, zonal rotation and dot product."""
-    cc = clamped_cosine_zonal(order)
-    band = [l for l in range(order) for _ in range(2 * l + 1)]
-    scale = ", ".join(_f(sqrt(4 * pi / (2 * l + 1))) for l in band)
-    lines = [
-        "const float SHD_ZSCALE[SHD_K] = float[SHD_K](%s);" % scale,
-        "const int SHD_BAND[SHD_K] = int[SHD_K](%s);" % ", ".join(str(l) for l in band),
-        "const float SHD_COS_ZONAL[SHD_N] = float[SHD_N](%s);" % ", ".join(_f(v) for v in cc),
-        "void shd_cap_zonal(float alpha, out float zc[SHD_N]) {",
+    ``void shd_cap_zonal(float alpha, out float z[SHL_N])``: zonal SH of the cap of half-angle alpha
+    (closed form of :func:`sh.zonal.cap_zonal`, Legendre recurrence); ``SHD_COS_ZONAL[SHL_N]``: zonal
+    coefficients of ``max(0, cos)`` (:func:`sh.zonal.clamped_cosine_zonal`).
+    """
+    cc = np.asarray(clamped_cosine_zonal(order), dtype=np.float64).reshape(order)
+    return "\n".join([
+        "const float SHD_COS_ZONAL[SHL_N] = float[SHL_N](%s);" % ", ".join(_lit(v) for v in cc),
+        "void shd_cap_zonal(float alpha, out float zc[SHL_N]) {",
         "  float c = cos(alpha);",
-        "  float p[SHD_N + 1];",
+        "  float p[SHL_N + 1];",
         "  p[0] = 1.0; p[1] = c;",
-        "  for (int l = 1; l < SHD_N; l++) { p[l + 1] = (float(2 * l + 1) * c * p[l] - float(l) * p[l - 1]) / float(l + 1); }",
-        "  zc[0] = %s * (1.0 - c);" % _f(sqrt(pi)),
-        "  for (int l = 1; l < SHD_N; l++) { zc[l] = sqrt(%s / float(2 * l + 1)) * (p[l - 1] - p[l + 1]); }" % _f(pi),
+        "  for (int l = 1; l < SHL_N; l++) { p[l + 1] = (float(2 * l + 1) * c * p[l] - float(l) * p[l - 1]) / float(l + 1); }",
+        "  zc[0] = %s * (1.0 - c);" % _lit(sqrt(pi)),
+        "  for (int l = 1; l < SHL_N; l++) { zc[l] = sqrt(%s / float(2 * l + 1)) * (p[l - 1] - p[l + 1]); }" % _lit(pi),
         "}",
-        "/* f += w * rotate(zonal z to axis d); y = shd_basis(d) precomputed */",
-        "void shd_add_rotated(inout float f[SHD_K], float zc[SHD_N], float y[SHD_K], float w) {",
-        "  for (int i = 0; i < SHD_K; i++) { f[i] += w * SHD_ZSCALE[i] * zc[SHD_BAND[i]] * y[i]; }",
-        "}",
-        "float shd_dot(float a[SHD_K], float b[SHD_K]) {",
-        "  float s = 0.0;",
-        "  for (int i = 0; i < SHD_K; i++) { s += a[i] * b[i]; }",
-        "  return s;",
-        "}",
-    ]
-    return "\n".join(lines)
+        "void shd_zero(out float f[SHL_K]) { for (int i = 0; i < SHL_K; i++) { f[i] = 0.0; } }",
+    ])
 
 
 VERTEX_MAIN = """
@@ -130,7 +76,7 @@ void main() {
   v[0] = a0.x; v[1] = a0.y; v[2] = a0.z; v[3] = a0.w; v[4] = a1.x; v[5] = a1.y; v[6] = a1.z; v[7] = a1.w;
   v[8] = a2.x; v[9] = a2.y; v[10] = a2.z; v[11] = a2.w; v[12] = a3.x; v[13] = a3.y; v[14] = a3.z; v[15] = a3.w;
   if (shd_object.flags.w > 0.5) {
-    /* object-space PRT to world: block-diagonal SH rotation, band l is a (2l+1)^2 block in rot[] */
+    /* object-space (self) PRT to world: block-diagonal SH rotation r_l = D_l v_l, D_l row-major in rot[] */
     float r[16];
     r[0] = v[0];
     int base = 0;
@@ -156,7 +102,7 @@ void main() {
 
 FRAGMENT_MAIN = """
 #ifdef SHD_BLOCKERS
-void shd_sphere_logs(vec3 p, vec3 n, inout float f[SHD_K], out bool any_used) {
+void shd_sphere_logs(vec3 p, vec3 n, inout float f[SHL_K], out bool any_used) {
   any_used = false;
   int count = int(shd_scene.counts.x);
   float receiver = shd_object.flags.z;
@@ -183,17 +129,23 @@ void shd_sphere_logs(vec3 p, vec3 n, inout float f[SHD_K], out bool any_used) {
     vec3 v2 = c2 - p;
     float d2 = length(v2);
     float alpha = asin(clamp(r2 / max(d2, 1e-12), 0.0, 1.0));
-    float zc[SHD_N];
-    shd_blocker_zonal(shd_blocker_table, alpha, info.x, zc);
-    float y[SHD_K];
-    shd_basis(v2 / max(d2, 1e-12), y);
-    shd_add_rotated(f, zc, y, 1.0);
+    float zc[SHL_N];
+    shl_blocker_zonal(shd_blocker_table, alpha, info.x, zc);
+    shl_add_rotated_zonal(zc, v2 / max(d2, 1e-12), f);
     any_used = true;
   }
 }
 #endif
 
-void shd_local_lights(vec3 p, inout float lr[SHD_K], inout float lg[SHD_K], inout float lb[SHD_K]) {
+void shd_add_light(inout float lr[SHL_K], inout float lg[SHL_K], inout float lb[SHL_K], float alpha, vec3 dir,
+                   vec3 rad) {
+  float zc[SHL_N]; shd_cap_zonal(alpha, zc);
+  float y[SHL_K]; shd_zero(y);
+  shl_add_rotated_zonal(zc, dir, y);
+  for (int i = 0; i < SHL_K; i++) { lr[i] += rad.r * y[i]; lg[i] += rad.g * y[i]; lb[i] += rad.b * y[i]; }
+}
+
+void shd_local_lights(vec3 p, inout float lr[SHL_K], inout float lg[SHL_K], inout float lb[SHL_K]) {
   int np = int(shd_scene.counts.y);
   for (int i = 0; i < np; i++) {
     vec4 pl = shd_scene.point_pos[i];
@@ -203,10 +155,7 @@ void shd_local_lights(vec3 p, inout float lr[SHD_K], inout float lg[SHD_K], inou
     float r = max(pl.w, 1e-4);
     float alpha = max(asin(min(1.0, r / d)), SHD_MIN_CAP);
     vec3 irr = pw / (4.0 * SHD_PI * max(d, r) * max(d, r));
-    vec3 rad = irr / (SHD_PI * sin(alpha) * sin(alpha));
-    float zc[SHD_N]; shd_cap_zonal(alpha, zc);
-    float y[SHD_K]; shd_basis(v / d, y);
-    shd_add_rotated(lr, zc, y, rad.r); shd_add_rotated(lg, zc, y, rad.g); shd_add_rotated(lb, zc, y, rad.b);
+    shd_add_light(lr, lg, lb, alpha, v / d, irr / (SHD_PI * sin(alpha) * sin(alpha)));
   }
   int na = int(shd_scene.counts.z);
   for (int i = 0; i < na; i++) {
@@ -219,10 +168,7 @@ void shd_local_lights(vec3 p, inout float lr[SHD_K], inout float lg[SHD_K], inou
     float cos_l = max(0.0, -dot(w, an.xyz));
     float solid = min(2.0 * SHD_PI, ap.w * cos_l / (d * d));
     float alpha = acos(clamp(1.0 - solid / (2.0 * SHD_PI), -1.0, 1.0));
-    vec3 rad = pw / (4.0 * SHD_PI * max(ap.w, 1e-8));
-    float zc[SHD_N]; shd_cap_zonal(alpha, zc);
-    float y[SHD_K]; shd_basis(w, y);
-    shd_add_rotated(lr, zc, y, rad.r); shd_add_rotated(lg, zc, y, rad.g); shd_add_rotated(lb, zc, y, rad.b);
+    shd_add_light(lr, lg, lb, alpha, w, pw / (4.0 * SHD_PI * max(ap.w, 1e-8)));
   }
 }
 
@@ -230,172 +176,116 @@ void main() {
   vec3 p = shd_world_pos;
   vec3 n = normalize(shd_world_nor);
   if (!gl_FrontFacing) { n = -n; }
-  float vs[SHD_K];
+  float vs[SHL_K];
   float vall[16] = float[16](shd_vis0.x, shd_vis0.y, shd_vis0.z, shd_vis0.w, shd_vis1.x, shd_vis1.y,
                              shd_vis1.z, shd_vis1.w, shd_vis2.x, shd_vis2.y, shd_vis2.z, shd_vis2.w,
                              shd_vis3.x, shd_vis3.y, shd_vis3.z, shd_vis3.w);
-  for (int i = 0; i < SHD_K; i++) { vs[i] = (shd_object.flags.x > 0.5) ? vall[i] : 0.0; }
-  if (shd_object.flags.x <= 0.5) { vs[0] = SHD_SQRT_4PI; }
+  for (int i = 0; i < SHL_K; i++) { vs[i] = (shd_object.flags.x > 0.5) ? vall[i] : 0.0; }
+  if (shd_object.flags.x <= 0.5) { vs[0] = SHL_SQRT_4PI; }
 #ifdef SHD_VOLUME
   if (shd_object.flags.y > 0.5) {
-    float vv[SHD_K];
+    float vv[SHL_VOL_K];
     shl_volume_sample(p, vv);
-    if (shd_object.flags.x > 0.5) { float t[SHD_K]; shd_triple(vs, vv, t); vs = t; } else { vs = vv; }
+    if (shd_object.flags.x > 0.5) { float t[SHL_K]; shl_triple(vs, vv, t); vs = t; } else { vs = vv; }
   }
 #endif
-  float vis[SHD_K];
+  float vis[SHL_K];
   vis = vs;
 #ifdef SHD_BLOCKERS
-  float f[SHD_K];
-  for (int i = 0; i < SHD_K; i++) { f[i] = 0.0; }
+  float f[SHL_K];
+  shd_zero(f);
   bool any_used;
   shd_sphere_logs(p, n, f, any_used);
   if (any_used) {
-    float vb[SHD_K];
+    float vb[SHL_K];
     SHD_EXP(f, vb);
-    shd_triple(vs, vb, vis);
+    shl_triple(vs, vb, vis);
   }
 #endif
-  float yn[SHD_K]; shd_basis(n, yn);
-  float hz[SHD_K];
-  for (int i = 0; i < SHD_K; i++) { hz[i] = SHD_ZSCALE[i] * SHD_COS_ZONAL[SHD_BAND[i]] * yn[i]; }
-  float vh[SHD_K];
-  shd_triple(vis, hz, vh);
+  float hz[SHL_K]; shd_zero(hz);
+  shl_add_rotated_zonal(SHD_COS_ZONAL, n, hz);
 #ifdef SHD_DISPLAY_VISIBILITY
-  float ao = shd_dot(vis, hz) / SHD_PI;
+  float ao = shl_dot(vis, hz) / SHD_PI;
   frag_color = vec4(ao, ao, ao, 1.0);
 #else
-  float lr[SHD_K], lg[SHD_K], lb[SHD_K];
-  for (int i = 0; i < SHD_K; i++) {
+  float vh[SHL_K];
+  shl_triple(vis, hz, vh);
+  float lr[SHL_K], lg[SHL_K], lb[SHL_K];
+  for (int i = 0; i < SHL_K; i++) {
     lr[i] = shd_scene.light[i].r; lg[i] = shd_scene.light[i].g; lb[i] = shd_scene.light[i].b;
   }
   shd_local_lights(p, lr, lg, lb);
   vec3 albedo = shd_object.albedo.rgb;
   if (shd_object.albedo.w > 0.5) { albedo *= texture(shd_albedo_tex, shd_uv).rgb; }
-  vec3 irr = vec3(shd_dot(vh, lr), shd_dot(vh, lg), shd_dot(vh, lb));
+  vec3 irr = vec3(shl_dot(vh, lr), shl_dot(vh, lg), shl_dot(vh, lb));
   frag_color = vec4(albedo / SHD_PI * irr, 1.0);
 #endif
+}
+"""
+
+#: benchmark baseline ("plain diffuse pass"): albedo x (ambient + E max(0, n.l)), no SH at all;
+#: ambient = mean world radiance (light[0] / sqrt(4 pi)), l / E = params.yzw / params.x (draw.py)
+PLAIN_FRAGMENT = """
+void main() {
+  vec3 n = normalize(shd_world_nor);
+  if (!gl_FrontFacing) { n = -n; }
+  vec3 albedo = shd_object.albedo.rgb;
+  if (shd_object.albedo.w > 0.5) { albedo *= texture(shd_albedo_tex, shd_uv).rgb; }
+  vec3 ambient = shd_scene.light[0].rgb / SHL_SQRT_4PI;
+  float ndl = max(0.0, dot(n, shd_scene.params.yzw));
+  frag_color = vec4(albedo * (ambient + shd_scene.params.x / SHD_PI * ndl), 1.0);
 }
 """
 
 DEPTH_FRAGMENT = "void main() { frag_color = vec4(0.0); }\n"
 
 
-def typedefs(order):
-    """UBO struct declarations (std140; vec4 members only)."""
-    return (
+def typedefs(order, volume=False):
+    """UBO struct declarations (std140; vec4 members only), plus the volume block's when ``volume``."""
+    own = (
         "struct ShdScene {\n"
-        "  vec4 light[SHD_K];\n"                      # rgb radiance SH of world + suns
+        "  vec4 light[%d];\n"                         # rgb radiance SH of world + suns (K rows)
         "  vec4 point_pos[%d];\n  vec4 point_power[%d];\n"
         "  vec4 area_pos[%d];\n  vec4 area_nor[%d];\n  vec4 area_power[%d];\n"
         "  vec4 counts;\n"                            # x spheres, y point lights, z area lights
-        "  vec4 params;\n"                            # x OL table norm_max
+        "  vec4 params;\n"                            # x sun irradiance, yzw sun direction (PLAIN pass)
         "};\n"
         "struct ShdSpheres {\n  vec4 sphere[%d];\n  vec4 info[%d];\n};\n"   # xyz r ; opacity, source id
         "struct ShdObject {\n"
         "  vec4 albedo;\n"                            # rgb, w = use texture
         "  vec4 flags;\n"                             # x PRT, y volume, z receiver id, w rotate PRT
         "  vec4 rot[21];\n"                           # SH rotation blocks l=1..3 (9+25+49 floats)
-        "};\n" % (MAX_POINT_LIGHTS, MAX_POINT_LIGHTS, MAX_AREA_LIGHTS, MAX_AREA_LIGHTS, MAX_AREA_LIGHTS,
-                  MAX_SPHERES, MAX_SPHERES))
+        "};\n" % (order * order, MAX_POINT_LIGHTS, MAX_POINT_LIGHTS, MAX_AREA_LIGHTS, MAX_AREA_LIGHTS,
+                  MAX_AREA_LIGHTS, MAX_SPHERES, MAX_SPHERES))
+    return own + (volume_glsl.typedef_source() if volume else "")
 
 
 def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volume=False):
-    """``{name: value}`` preprocessor defines of one shader variant."""
+    """``{name: value}`` preprocessor defines of one shader variant (the SHL_* ones come with the library)."""
     order = check_order(order, 2, 4)
-    d = {"SHD_N": str(order), "SHD_K": str(order * order), "SHD_PI": _f(pi), "SHD_SQRT_4PI": _f(sqrt(4 * pi)),
-         "SHD_MIN_CAP": _f(np.radians(0.5))}
+    d = {"SHD_PI": _lit(pi), "SHD_MIN_CAP": _lit(np.radians(0.5))}
+    if display_mode not in DISPLAY_MODES:
+        raise ShaderBuildError("unknown display mode %r (one of %s)" % (display_mode, ", ".join(DISPLAY_MODES)))
     if display_mode == "VISIBILITY":
         d["SHD_DISPLAY_VISIBILITY"] = "1"
-    elif display_mode != "SHADED":
-        raise ShaderBuildError("unknown display mode %r" % (display_mode,))
     if blockers:
         if exp_method not in ("HDE", "OL"):
-            raise ShaderBuildError("unknown exponentiation method %r" % (exp_method,))
+            raise ShaderBuildError("unknown exponentiation method %r (HDE or OL)" % (exp_method,))
         d["SHD_BLOCKERS"] = "1"
-        d["SHD_EXP"] = "shd_exp_hde" if exp_method == "HDE" else "shd_exp_ol"
+        d["SHD_EXP"] = "shl_exp_hde" if exp_method == "HDE" else "shl_exp_ol"
     if volume:
         d["SHD_VOLUME"] = "1"
     return d
 
 
-def glsl_logexp(order):
-    """Blocker log-table lookup and OL/HDE exponentiation, mirroring ``sh.tables`` / ``sh.logexp`` exactly.
-
-    ``shd_blocker_zonal(sampler2D t, float alpha, float opacity, out float zc[SHD_N])``: bilinear in
-    (alpha, opacity) by texelFetch on ``BlockerLogTable.texture_data()`` (x = alpha index, y = opacity index *
-    ceil(order/4) + q). ``shd_exp_ol`` / ``shd_exp_hde(float f[SHD_K], out float g[SHD_K])`` use the OL
-    table texture ``shd_ol_table`` (row 0, x = norm index, r = a, g = b) up to ``SHD_OL_NORM_MAX``.
-    """
-    from ..sh.logexp import HDE_MAX_SQUARINGS, HDE_TAU
-    from ..sh.tables import ALPHA_MAX, N_ALPHA, N_OPACITY
-    rows = (order + 3) // 4
-    return "\n".join([
-        "#define SHD_TBL_NA %d" % N_ALPHA,
-        "#define SHD_TBL_NO %d" % N_OPACITY,
-        "#define SHD_TBL_ROWS %d" % rows,
-        "#define SHD_HDE_TAU %s" % _f(HDE_TAU),
-        "#define SHD_HDE_MAX %d" % HDE_MAX_SQUARINGS,
-        "void shd_lerp_index(float x, float xmax, int n, out int i0, out float t) {",
-        "  float fx = clamp(x / xmax, 0.0, 1.0) * float(n - 1);",
-        "  i0 = min(int(floor(fx)), n - 2); t = fx - float(i0);",
-        "}",
-        "void shd_blocker_zonal(sampler2D tbl, float alpha, float opacity, out float zc[SHD_N]) {",
-        "  int ia, io; float ta, to;",
-        "  shd_lerp_index(alpha, %s, SHD_TBL_NA, ia, ta);" % _f(ALPHA_MAX),
-        "  shd_lerp_index(opacity, 1.0, SHD_TBL_NO, io, to);",
-        "  for (int q = 0; q < SHD_TBL_ROWS; q++) {",
-        "    vec4 a00 = texelFetch(tbl, ivec2(ia, io * SHD_TBL_ROWS + q), 0);",
-        "    vec4 a10 = texelFetch(tbl, ivec2(ia + 1, io * SHD_TBL_ROWS + q), 0);",
-        "    vec4 a01 = texelFetch(tbl, ivec2(ia, (io + 1) * SHD_TBL_ROWS + q), 0);",
-        "    vec4 a11 = texelFetch(tbl, ivec2(ia + 1, (io + 1) * SHD_TBL_ROWS + q), 0);",
-        "    vec4 v = mix(mix(a00, a10, ta), mix(a01, a11, ta), to);",
-        "    for (int c = 0; c < 4; c++) { int l = 4 * q + c; if (l < SHD_N) { zc[l] = v[c]; } }",
-        "  }",
-        "}",
-        "void shd_ol_hat(inout float g[SHD_K], float norm) {",
-        "  int n = textureSize(shd_ol_table, 0).x;",
-        "  int i0; float t;",
-        "  shd_lerp_index(norm, shd_scene.params.x, n, i0, t);",
-        "  vec2 ab = mix(texelFetch(shd_ol_table, ivec2(i0, 0), 0).rg, texelFetch(shd_ol_table, ivec2(i0 + 1, 0), 0).rg, t);",
-        "  for (int i = 1; i < SHD_K; i++) { g[i] *= ab.y; }",
-        "  g[0] = ab.x * SHD_SQRT_4PI;",
-        "}",
-        "float shd_norm_hat(float f[SHD_K]) { float s = 0.0; for (int i = 1; i < SHD_K; i++) { s += f[i] * f[i]; } return sqrt(s); }",
-        "void shd_exp_ol(float f[SHD_K], out float g[SHD_K]) {",
-        "  float scale = exp(f[0] / SHD_SQRT_4PI);",
-        "  g = f; g[0] = 0.0;",
-        "  shd_ol_hat(g, shd_norm_hat(g));",
-        "  for (int i = 0; i < SHD_K; i++) { g[i] *= scale; }",
-        "}",
-        "void shd_exp_hde(float f[SHD_K], out float g[SHD_K]) {",
-        "  float scale = exp(f[0] / SHD_SQRT_4PI);",
-        "  g = f; g[0] = 0.0;",
-        "  float norm = shd_norm_hat(g);",
-        "  int k = (norm > SHD_HDE_TAU) ? clamp(int(ceil(log2(norm / SHD_HDE_TAU))), 0, SHD_HDE_MAX) : 0;",
-        "  float s = exp2(-float(k));",
-        "  for (int i = 1; i < SHD_K; i++) { g[i] *= s; }",
-        "  shd_ol_hat(g, norm * s);",
-        "  for (int it = 0; it < k; it++) { float h[SHD_K]; shd_triple(g, g, h); g = h; }",
-        "  for (int i = 0; i < SHD_K; i++) { g[i] *= scale; }",
-        "}",
-    ])
-
-
-def volume_library():
-    try:
-        from .volume_glsl import shl_volume_glsl_source as src  # provided by the volume module
-    except ImportError:
-        return None
-    return src()
-
-
-def fragment_source(order, blockers=True, volume_src=None):
-    parts = [glsl_basis(order), glsl_triple(order), glsl_zonal(order)]
-    if blockers:
-        parts.append(glsl_logexp(order))
-    if volume_src:
-        parts.append(volume_src)
+def fragment_source(order, blockers=True, volume=False, display_mode="SHADED"):
+    """Fragment source: the SH library, the extras, the volume lookup (when ``volume``) and the main."""
+    order = check_order(order, 2, 4)
+    parts = [glsl_library(order), glsl_shader_extras(order)]
+    if display_mode == "PLAIN":
+        return "\n".join(parts + [PLAIN_FRAGMENT])
+    if volume:
+        parts.append(volume_glsl.library_source(order))
     parts.append(FRAGMENT_MAIN)
     return "\n".join(parts)
 
