@@ -1,7 +1,8 @@
 """GPU offscreen SH shading against the numpy CPU reference, pixel by pixel.
 
-Scene: a PRT-baked Static floor, a Dynamic sphere receiver, 20 sphere blockers (some translucent, some
-belonging to the receiver), world colour + a sun + a point light. The CPU side casts the camera rays with
+Scene: a PRT-baked Static floor, a Dynamic sphere receiver inside a probe volume (the shader samples it
+per pixel; some probes invalid so the renormalised trilinear path runs), 20 sphere blockers (some
+translucent, some belonging to the receiver), world colour + a sun + a point light. The CPU side casts the camera rays with
 Embree, interpolates the same per-corner data by barycentrics and runs ``shading.reference.shade``; pixels
 whose GPU depth matches the CPU hit are compared, error relative to the unoccluded value.
 """
@@ -11,8 +12,9 @@ import pytest
 from mathutils import Matrix
 
 from helpers import require_gpu
+from shlight_addon.bake.probe_volume import ProbeGrid, probe_positions, sample_volumes
 from shlight_addon.bake.ray_engine import RayScene
-from shlight_addon.blender import draw, lighting_arrays, prt_storage
+from shlight_addon.blender import draw, lighting_arrays, prt_storage, volume_storage
 from shlight_addon.sh.zonal import rotate_zonal, sphere_visibility_zonal
 from shlight_addon.shading import reference
 
@@ -74,6 +76,7 @@ def _build_scene(scene):
             e.location = (-0.8 + 0.3 * i, 0.4, 0.9)
             e.shlight.proxy_source = "Ball"
         scene.collection.objects.link(e)
+    _add_volume(scene, rng)
     world = bpy.data.worlds.new("W")
     world.use_nodes = True
     world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.3, 0.4, 0.5, 1)
@@ -95,6 +98,29 @@ def _build_scene(scene):
     scene.camera = cam
     scene.render.resolution_x, scene.render.resolution_y = W, H
     return floor, ball
+
+
+def _add_volume(scene, rng, res=(7, 6, 5)):
+    """A VOLUME empty around the ball whose probes hold the visibility of a virtual sphere occluder
+    (closed form), 15% of them invalid; stored with volume_storage.write_grid at the empty's matrix."""
+    e = bpy.data.objects.new("SH Volume", None)
+    e.empty_display_type = "CUBE"
+    e.location = (-0.8, 0.4, 0.6)
+    e.rotation_euler = (0.0, 0.0, 0.3)
+    e.scale = (1.0, 1.1, 0.8)
+    e.shlight.kind = "VOLUME"
+    e.shlight.role = "IGNORE"
+    scene.collection.objects.link(e)
+    bpy.context.view_layer.update()
+    m = np.array(e.matrix_world)
+    pts = probe_positions(m, np.array(res))
+    v = np.array([-0.3, -0.5, 1.7]) - pts.reshape(-1, 3)
+    d = np.linalg.norm(v, axis=1)
+    coeffs = rotate_zonal(sphere_visibility_zonal(np.arcsin(np.minimum(1, 0.55 / d)), 4), v / d[:, None])
+    valid = rng.random(len(d)) > 0.15
+    grid = ProbeGrid(m, np.array(res), 4, coeffs.reshape(res + (16,)), valid.reshape(res), name=e.name)
+    volume_storage.write_grid(e, grid, rays=0, seed=0)
+    return e
 
 
 def _cpu_reference(scene, dg, view, proj, exp_method):
@@ -143,13 +169,23 @@ def _cpu_reference(scene, dg, view, proj, exp_method):
     vs[:, 0] = np.sqrt(4 * np.pi)
     m0 = own == 0
     vs[m0] = np.einsum("nc,nck->nk", bary[m0], vis_c[0].reshape(-1, 3, 16)[local[m0]])
+    # the Dynamic ball samples the volume at the shaded point (the Static floor uses its PRT only)
+    grids = volume_storage.scene_grids(scene, 4)
+    assert len(grids) == 1
+    vv, inside = sample_volumes(grids, pts, 4)
+    vvol = np.where((own == 1)[:, None], vv, 0.0)
+    vvol[own == 0, 0] = np.sqrt(4 * np.pi)
+    assert inside[own == 1].mean() > 0.9
     # the GPU flips the normal on back faces (gl_FrontFacing); the ray sees front faces here
     lit = lighting_arrays.scene_lighting(scene, dg, 4).lighting
     spheres = draw.scene_spheres(scene)
     names = np.array(["Floor", "Ball"], dtype=object)[own]
     albedo = np.stack(alb)[own]
-    col = reference.shade(pts, nrm, albedo, lit, 4, vs, names, spheres, exp_method)
+    col = reference.shade(pts, nrm, albedo, lit, 4, vs, names, spheres, exp_method, vis_volume=vvol)
     unocc = reference.shade(pts, nrm, albedo, lit, 4, None, None, None, exp_method)
+    b = own == 1  # the volume really darkens the ball (so a shader ignoring it fails the comparison)
+    no_vol = reference.shade(pts[b], nrm[b], albedo[b], lit, 4, vs[b], names[b], spheres, exp_method)
+    assert (np.abs(no_vol - col[b]) > 0.05 * unocc[b]).any(axis=1).mean() > 0.2
     clip = np.concatenate([pts, np.ones((len(pts), 1))], 1) @ (proj @ view).T
     depth = (clip[:, 2] / clip[:, 3]) * 0.5 + 0.5
     pix = np.nonzero(hit)[0]

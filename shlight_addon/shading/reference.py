@@ -2,7 +2,8 @@
 
 Per shaded point p with unit normal n (world space), receiver object name ``receiver``:
 
-1. ``V_s`` (K,): static visibility (PRT interpolated, volume sample, their product, or 1).
+1. ``V_s`` (K,): static visibility (PRT interpolated, volume sample, their product, or 1):
+   :func:`static_visibility`; object-space (self) bakes are first turned to world by :func:`prt_to_world`.
 2. ``V_b`` (K,): blocker visibility ``exp*(sum_s R_s log_table(alpha_s, opacity_s))`` over the spheres
    that may shadow p (``clip_spheres``: tangent-plane clipping with the continuity fade of
    research-sh_algorithms.md section 1.6; spheres containing p and the receiver's own spheres skipped).
@@ -86,6 +87,33 @@ def clip_spheres(points, normals, centers, radii):
     return np.where(use, alpha, 0.0), dirs, use
 
 
+def prt_to_world(vis, rotation, order):
+    """Object-space (self-baked) visibility ``(N, K)`` to world: ``SHRotation(rotation).apply``.
+
+    rotation ``(3, 3)``: the object's world rotation (its matrix with the column scales removed).
+    """
+    from ..sh.rotation import SHRotation
+    return SHRotation(np.asarray(rotation, float), check_order(order)).apply(np.asarray(vis, float))
+
+
+def static_visibility(n, order, prt=None, volume=None):
+    """``V_s (n, K)``: ``prt``, ``volume``, their triple product when both are given, or 1 (unshadowed)."""
+    k = sh_count(check_order(order))
+    parts = []
+    for name, v in (("PRT", prt), ("volume", volume)):
+        if v is None:
+            continue
+        v = np.asarray(v, float)
+        if v.ndim != 2 or v.shape[0] != n or v.shape[1] < k:
+            raise ShlightError("%s visibility has shape %s, expected (%d, >=%d)" % (name, v.shape, n, k))
+        parts.append(v[:, :k])
+    if not parts:
+        out = np.zeros((n, k))
+        out[:, 0] = SQRT_4PI
+        return out
+    return parts[0] if len(parts) == 1 else triple(parts[0], parts[1])
+
+
 def _zonal_scale(order):
     band = band_of_index(order)
     return band, np.sqrt(4.0 * pi / (2 * band + 1))
@@ -167,11 +195,13 @@ def lit_lobes(normals, lighting_sh, order):
 
 
 def shade(points, normals, albedo, lighting, order=4, vis_static=None, receivers=None, spheres=None,
-          exp_method="HDE", display_mode="SHADED", table=None):
+          exp_method="HDE", display_mode="SHADED", table=None, vis_volume=None):
     """The whole per-pixel shading (see the module docstring). Returns ``(N, 3)`` linear RGB.
 
     points/normals (N, 3) world; albedo (N, 3) or (3,); lighting: a ``lighting.Lighting`` or an SH
-    array (K, 3) / (N, K, 3) at ``order``; vis_static (N, K) or None (= 1); spheres: ``SphereSet`` or None.
+    array (K, 3) / (N, K, 3) at ``order``; vis_static (N, K) world-space PRT or None; vis_volume (N, K)
+    the probe-volume sample at the points (``bake.probe_volume.sample_volumes``) or None; V_s is their
+    product (:func:`static_visibility`); spheres: ``SphereSet`` or None.
     """
     order = check_order(order, 2, 4)
     pts = np.asarray(points, float).reshape(-1, 3)
@@ -181,14 +211,7 @@ def shade(points, normals, albedo, lighting, order=4, vis_static=None, receivers
     k = sh_count(order)
     n = pts.shape[0]
     nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
-    if vis_static is None:
-        vs = np.zeros((n, k))
-        vs[:, 0] = SQRT_4PI
-    else:
-        vs = np.asarray(vis_static, float)
-        if vs.shape[1] < k:
-            raise ShlightError("static visibility has %d coefficients, order %d needs %d" % (vs.shape[1], order, k))
-        vs = vs[:, :k]
+    vs = static_visibility(n, order, vis_static, vis_volume)
     spheres = SphereSet.empty() if spheres is None else spheres
     if len(spheres):
         vb = exponentiate(blocker_log_sum(pts, nrm, receivers, spheres, order, table), exp_method)
