@@ -123,21 +123,24 @@ def _add_volume(scene, rng, res=(7, 6, 5)):
     return e
 
 
-def _cpu_reference(scene, dg, view, proj, exp_method):
-    objs = [bpy.data.objects["Floor"], bpy.data.objects["Ball"]]
-    verts, tris, cnorm, owner, vis_c, alb = [], [], [], [], [], []
+def camera_hits(objs, view, proj, w, h):
+    """Embree camera rays through pixel centres against the evaluated world meshes of ``objs``.
+
+    Returns a dict: ``pix`` (M,) flat pixel indices (row 0 at the bottom) of the hits, ``pts`` (M, 3) world,
+    ``nrm`` (M, 3) interpolated corner normals, ``bary`` (M, 3), ``own`` (M,) index into objs, ``local``
+    (M,) triangle index within its object, ``tris`` per object (T, 3) vertex indices, ``depth`` (M,)
+    window depth in [0, 1]. Normals of back-face hits are flipped, as the shader does.
+    """
+    verts, tris, cnorm, owner = [], [], [], []
     off = 0
     for oi, ob in enumerate(objs):
         co, tv, cn = _mesh_world(ob)
         verts.append(co); tris.append(tv + off); cnorm.append(cn); off += len(co)
         owner.append(np.full(len(tv), oi))
-        vis = prt_storage.read_visibility(ob.data)
-        vis_c.append(vis[tv] if vis is not None else None)
-        alb.append(np.array(lighting_arrays.material_albedo(ob.active_material).color))
     rs = RayScene(np.concatenate(verts), np.concatenate(tris))
     inv_vp = np.linalg.inv(proj @ view)
-    xs = (np.arange(W) + 0.5) / W * 2 - 1
-    ys = (np.arange(H) + 0.5) / H * 2 - 1
+    xs = (np.arange(w) + 0.5) / w * 2 - 1
+    ys = (np.arange(h) + 0.5) / h * 2 - 1
     gx, gy = np.meshgrid(xs, ys)
     near = np.stack([gx, gy, -np.ones_like(gx), np.ones_like(gx)], -1).reshape(-1, 4) @ inv_vp.T
     far = np.stack([gx, gy, np.ones_like(gx), np.ones_like(gx)], -1).reshape(-1, 4) @ inv_vp.T
@@ -162,13 +165,26 @@ def _cpu_reference(scene, dg, view, proj, exp_method):
     bary = np.stack([1 - b1 - b2, b1, b2], 1)
     cn_all = np.concatenate(cnorm)[prim[hit]]
     nrm = np.einsum("nc,nck->nk", bary, cn_all)
+    nrm[back[hit]] *= -1.0  # as the shader (gl_FrontFacing): a back face is shaded with the flipped normal
     own = allo[prim[hit]]
-    ntri = [len(x) for x in tris]
-    local = prim[hit] - np.where(own == 0, 0, ntri[0])
+    starts = np.cumsum([0] + [len(x) for x in tris])[:-1]
+    local = prim[hit] - starts[own]
+    clip = np.concatenate([pts, np.ones((len(pts), 1))], 1) @ (proj @ view).T
+    depth = (clip[:, 2] / clip[:, 3]) * 0.5 + 0.5
+    return dict(pix=np.nonzero(hit)[0], pts=pts, nrm=nrm, bary=bary, own=own, local=local,
+                tris=[tv - s0 for tv, s0 in zip(tris, np.cumsum([0] + [len(v) for v in verts]))], depth=depth)
+
+
+def _cpu_reference(scene, dg, view, proj, exp_method):
+    objs = [bpy.data.objects["Floor"], bpy.data.objects["Ball"]]
+    hits = camera_hits(objs, view, proj, W, H)
+    pts, nrm, bary, own, local = hits["pts"], hits["nrm"], hits["bary"], hits["own"], hits["local"]
+    alb = [np.array(lighting_arrays.material_albedo(ob.active_material).color) for ob in objs]
+    floor_vis = prt_storage.read_visibility(objs[0].data)[hits["tris"][0]]
     vs = np.zeros((len(pts), 16))
     vs[:, 0] = np.sqrt(4 * np.pi)
     m0 = own == 0
-    vs[m0] = np.einsum("nc,nck->nk", bary[m0], vis_c[0].reshape(-1, 3, 16)[local[m0]])
+    vs[m0] = np.einsum("nc,nck->nk", bary[m0], floor_vis[local[m0]])
     # the Dynamic ball samples the volume at the shaded point (the Static floor uses its PRT only)
     grids = volume_storage.scene_grids(scene, 4)
     assert len(grids) == 1
@@ -176,7 +192,6 @@ def _cpu_reference(scene, dg, view, proj, exp_method):
     vvol = np.where((own == 1)[:, None], vv, 0.0)
     vvol[own == 0, 0] = np.sqrt(4 * np.pi)
     assert inside[own == 1].mean() > 0.9
-    # the GPU flips the normal on back faces (gl_FrontFacing); the ray sees front faces here
     lit = lighting_arrays.scene_lighting(scene, dg, 4).lighting
     spheres = draw.scene_spheres(scene)
     names = np.array(["Floor", "Ball"], dtype=object)[own]
@@ -186,10 +201,7 @@ def _cpu_reference(scene, dg, view, proj, exp_method):
     b = own == 1  # the volume really darkens the ball (so a shader ignoring it fails the comparison)
     no_vol = reference.shade(pts[b], nrm[b], albedo[b], lit, 4, vs[b], names[b], spheres, exp_method)
     assert (np.abs(no_vol - col[b]) > 0.05 * unocc[b]).any(axis=1).mean() > 0.2
-    clip = np.concatenate([pts, np.ones((len(pts), 1))], 1) @ (proj @ view).T
-    depth = (clip[:, 2] / clip[:, 3]) * 0.5 + 0.5
-    pix = np.nonzero(hit)[0]
-    return pix, col, unocc, depth
+    return hits["pix"], col, unocc, hits["depth"]
 
 
 @pytest.mark.parametrize("exp_method", ["HDE", "OL"])
