@@ -48,15 +48,33 @@ class Solid:
     method: str
     size: float  # bounding-box diagonal of the mesh
 
-    def inside(self, points):
+    def inside(self, points, occupancy=None):
         """``(N,) bool``: the grid's verdict for arbitrary points (outside the grid = outside)."""
+        occ = self.occupancy if occupancy is None else occupancy
         idx = np.floor((np.asarray(points, float) - self.origin) / self.h).astype(np.int64)
-        shape = np.array(self.occupancy.shape)
+        shape = np.array(occ.shape)
         ok = np.all((idx >= 0) & (idx < shape), axis=1)
         out = np.zeros(len(idx), dtype=bool)
         i = idx[ok]
-        out[ok] = self.occupancy[i[:, 0], i[:, 1], i[:, 2]]
+        out[ok] = occ[i[:, 0], i[:, 1], i[:, 2]]
         return out
+
+    def deep(self, points, layers=2):
+        """``(N,) bool``: points in cells at least ``layers`` cells inside the solid."""
+        return self.inside(points, erode(self.occupancy, layers))
+
+
+def erode(occupancy, layers):
+    """Occupancy eroded by ``layers`` cells (6-neighbourhood): cells at least that deep inside."""
+    occ = occupancy.copy()
+    for _ in range(int(layers)):
+        o = occ.copy()
+        for ax in range(3):
+            for sh in (1, -1):
+                o &= np.roll(occ, sh, axis=ax)
+        # np.roll wraps around: the grid has empty padding cells on every side, so nothing wraps in
+        occ = o
+    return occ
 
 
 def check_mesh(vertices, triangles, what="mesh"):

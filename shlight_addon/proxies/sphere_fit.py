@@ -207,7 +207,7 @@ class VariationalFitter:
         np.maximum.at(radii, labels, np.sqrt(d2[labels, np.arange(len(labels))]))
         best = (centers.copy(), radii.copy(), labels.copy(),
                 float(self.outside_volumes(centers, radii).sum()), steps.copy())
-        labels, radii, centers = self.assign(centers, radii)
+        labels, radii, centers = self.assign(centers, np.zeros(len(centers)))
         stall = 0
         for it in range(max_iter):
             centers, radii, ov, steps = self.refit(centers, labels, steps)
@@ -305,12 +305,11 @@ def fit_sphere_set(solid, points, count, seed=0, cells=None, max_iter=30, max_te
     rng = np.random.default_rng(seed)
     all_points = points
     if len(points) > work_points:
-        # iterate on a subset (the rest is covered at the end by one assignment over every sample)
+        # iterate on a random subset; the rest is covered at the end by one assignment over every sample
         points = points[np.sort(rng.choice(len(points), work_points, replace=False))]
     fitter = VariationalFitter(solid, points, rounds=rounds)
-    seeds_from = np.asarray(cells, float) if cells is not None and len(cells) >= count else solid.interior
-    if len(seeds_from) < count:
-        seeds_from = points
+    # farthest-point seeds over the cover samples start spheres at the extremities (ears, fingers)
+    seeds_from = points
     centers = _initial_centers(seeds_from, count, rng)
     ext = float(np.linalg.norm(np.ptp(points, axis=0))) or solid.h
     steps = np.full(count, max(0.25 * ext / max(count, 1) ** (1 / 3.0), solid.h))
