@@ -40,7 +40,7 @@ from shlight_addon.blender.ops_bake import make_bake_job  # noqa: E402
 shlight_addon.register()
 
 BUNNY = os.path.join(ROOT, "..", "shared", "assets", "meshes", "stanford-bunny.obj")
-RAYS, ORDER, REPEATS = 256, 4, 3
+RAYS, ORDER, REPEATS = 256, 4, 5
 
 
 class QuietStdout:
@@ -192,12 +192,14 @@ def bench_memory():
 
 
 def main():
+    quick = "--quick" in sys.argv  # throughput only (no Cycles, no 1M-vertex memory run)
     obj = load_bunny()
     result = bench_throughput(obj)
-    result.update(bench_cycles(obj))
-    result["speedup_vs_cycles"] = result["cycles_ao_s"] / result["bake_s"]
-    result["speedup_vs_cycles_adaptive"] = result["cycles_ao_adaptive_s"] / result["bake_s"]
-    result.update(bench_memory())
+    if not quick:
+        result.update(bench_cycles(obj))
+        result["speedup_vs_cycles"] = result["cycles_ao_s"] / result["bake_s"]
+        result["speedup_vs_cycles_adaptive"] = result["cycles_ao_adaptive_s"] / result["bake_s"]
+        result.update(bench_memory())
     result["threads"] = thread_count()
     print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in result.items()}))
 

@@ -231,3 +231,20 @@ def test_snap_to_surface_moves_points_along_normals():
     assert moved.tolist() == [True, True, False, False]  # 3rd: too far for its reach, 4th: out of reach
     np.testing.assert_allclose(snapped[:2], [[0, 0, 1], [1, 1, 1]], atol=1e-5)
     np.testing.assert_array_equal(snapped[2:], pts[2:])
+
+
+@pytest.mark.parametrize("rays", [100, 333])
+def test_ray_counts_that_are_not_powers_of_two(plane_sphere, rays):
+    scene, h, r = plane_sphere
+    n_vert = POOL_SIZE + 7  # a partial last group too
+    pts = np.zeros((n_vert, 3))
+    nrm = np.tile([0.0, 0.0, 1.0], (n_vert, 1))
+    bake = VisibilityBake(scene, pts, nrm, 3, rays, chunk_rays=rays * POOL_SIZE)
+    coeffs = bake.run()
+    assert len(bake.chunks()) == 2
+    assert abs(bake.rays_traced / n_vert - rays) <= 2
+    cos_alpha = sqrt(1 - (r / h) ** 2)
+    ref = zonal_band_reference(0.0, cos_alpha, order=3)
+    sigma = mc_sigma(3, rays)
+    assert np.all(np.abs(coeffs - ref) < 4 * sigma + 2e-3)
+    assert np.all(np.abs(coeffs.mean(0) - ref) < 4 * sigma / sqrt(n_vert) + 2e-3)

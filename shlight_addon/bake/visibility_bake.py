@@ -81,6 +81,7 @@ class VisibilityBake:
         dirs = np.einsum("mij,nj->mni", rot, base)  # (M, 2R, 3)
         dirs /= np.linalg.norm(dirs, axis=2, keepdims=True)
         self.dirs = dirs.astype(np.float32)
+        self._dirs_t = np.ascontiguousarray(self.dirs.transpose(0, 2, 1))  # (M, 3, 2R)
         # the same table as 12-byte records: one fast np.take per chunk instead of fancy row indexing
         self._dirs_rows = self.dirs.reshape(-1, 3).view(np.dtype((np.void, 12))).ravel()
         weight = 4.0 * pi / self.n_dirs
@@ -110,15 +111,15 @@ class VisibilityBake:
         groups = -(-count // m_count)
         nrm = np.zeros((groups * m_count, 3), dtype=np.float32)
         nrm[:count] = self.normals[start:stop]
-        # (M, 2R, 3) @ (M, 3, G) -> (M, 2R, G): one small matmul per rotation set
-        dots = np.matmul(self.dirs, nrm.reshape(groups, m_count, 3).transpose(1, 2, 0))
-        above = np.ascontiguousarray((dots > 0.0).transpose(2, 0, 1)).reshape(groups * m_count, nd)
+        # (G, M, 1, 3) @ (M, 3, 2R) -> (G, M, 1, 2R): row v holds dot(n_v, set (v mod M)), vertex-major
+        dots = np.matmul(nrm.reshape(groups, m_count, 1, 3), self._dirs_t)
+        above = (dots[:, :, 0, :] > 0.0).reshape(groups * m_count, nd)
         traced = np.flatnonzero(above)
         # start is a multiple of M, so row r uses set r mod M and its flat index mod M*2R is the set entry
         period = m_count * nd
         entry = traced & (period - 1) if period & (period - 1) == 0 else traced % period
         dirs = np.take(self._dirs_rows, entry).view(np.float32).reshape(-1, 3)
-        counts = above[:count].sum(axis=1)
+        counts = np.count_nonzero(above[:count], axis=1)
         origins = np.repeat(self.origins[start:stop], counts, axis=0)
         return origins, dirs, traced, counts
 
