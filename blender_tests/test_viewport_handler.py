@@ -1,4 +1,6 @@
 """Viewport handler lifecycle and the per-frame plan over a played walk (CesiumMan on a floor)."""
+import dataclasses
+
 import bpy
 import numpy as np
 
@@ -90,7 +92,7 @@ def test_walker_plan_follows_the_walk_and_culling_keeps_the_image(blank):
     from shlight_addon.shading.reference import SphereSet, shade
     floor, body, carrier = _walker_scene()
     scene = bpy.context.scene
-    shadow_x, walker_x, worst = [], [], 0.0
+    shadow_x, walker_x, worst, mean_err = [], [], 0.0, []
     for frame in (1, 9, 17, 25):
         scene.frame_set(frame)
         dg = bpy.context.evaluated_depsgraph_get()
@@ -112,13 +114,16 @@ def test_walker_plan_follows_the_walk_and_culling_keeps_the_image(blank):
             vid = np.unique(fp.triangles[fp.clusters.triangles_of(c)])
             keep = fp.lists.of(c)
             sub = SphereSet(sp.centers[keep], sp.radii[keep], sp.opacity[keep], sp.source[keep])
-            culled[vid] = shade(verts[vid], up[vid], np.ones(3), light, 4, spheres=sub)
-        worst = max(worst, float(np.max(np.abs(culled - ref) / unocc)))
+            light_c = dataclasses.replace(light, distant=fp.lists.lighting[c])   # far spheres folded in
+            culled[vid] = shade(verts[vid], up[vid], np.ones(3), light_c, 4, spheres=sub)
+        err = np.abs(culled - ref) / unocc
+        worst = max(worst, float(np.max(err)))
+        mean_err.append(float(err.mean()))
         dark = 1.0 - culled[:, 1] / unocc[:, 1]
         w = np.where(dark > 0.5 * dark.max(), dark, 0.0)
         shadow_x.append(float((verts[:, 0] * w).sum() / w.sum()))
         walker_x.append(float(np.mean(sp.centers[:, 0])))   # under a light from above
-    print("shadow x", shadow_x, "walker x", walker_x, "worst", worst, "kept", fp.lists.counts.min(),
+    print("shadow x", shadow_x, "walker x", walker_x, "worst", worst, "mean", np.mean(mean_err), "kept", fp.lists.counts.min(),
           fp.lists.counts.max(), "cpu ms", plan.timings)
     assert worst < 0.01, worst
     # the shadow moves with the walker: about +3 m over the clip, and stays under it

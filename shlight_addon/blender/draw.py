@@ -528,6 +528,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
 
 
 # ---- issue 8 (viewport.py): per-cluster sphere lists, an additive hook ----------------------------------
+import dataclasses  # noqa: E402  (issue 8: per-cluster folded lighting)
 
 class _SphereSubset:
     """The spheres ``keep`` (indices) of a sphere set, with the attributes ``_spheres_ubo`` reads."""
@@ -551,6 +552,7 @@ def _cluster_draws(entry, orig, plan, lighting, order, source_ids):
         return None
     out = []
     corners = np.arange(3, dtype=np.int32)[None, :]
+    folded = getattr(rp.lists, "lighting", None)  # (C, K, 3): far spheres folded into each cluster's light
     for c in range(len(rp.clusters)):
         tris = rp.clusters.triangles_of(c)
         if len(tris) == 0:
@@ -558,8 +560,9 @@ def _cluster_draws(entry, orig, plan, lighting, order, source_ids):
         keep = rp.lists.of(c)[:src.MAX_SPHERES]
         idx = (3 * tris.astype(np.int32)[:, None] + corners)
         elem = gpu.types.GPUIndexBuf(type="TRIS", seq=idx)
+        light_c = lighting if folded is None else dataclasses.replace(lighting, distant=folded[c])
         out.append((gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=elem),
-                    _scene_ubo(lighting, order, len(keep)),
+                    _scene_ubo(light_c, order, len(keep)),
                     _spheres_ubo(_SphereSubset(plan.spheres, keep), source_ids)))
     return out
 

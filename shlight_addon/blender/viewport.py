@@ -26,7 +26,7 @@ from ..shading import culling
 from .scene_arrays import evaluated_mesh_arrays
 
 RECEIVER_ROLES = ("STATIC", "STATIC_MOVING", "DYNAMIC")
-CLUSTERS_PER_RECEIVER = 64
+CLUSTER_CELL = culling.DEFAULT_CELL   # m: size-based cluster count (a walker 2, a 15 m floor 225)
 SHADING_TYPES = ("SOLID", "MATERIAL")
 
 _state = {"handle": None, "clusters": {}, "last": None, "error": ""}
@@ -125,7 +125,7 @@ def _clusters_for(obj, arrays):
     if cl is None:
         for k in [k for k in cache if k[0] == obj.session_uid]:
             del cache[k]
-        cl = culling.cluster_receivers(arrays.vertices, arrays.triangles, CLUSTERS_PER_RECEIVER)
+        cl = culling.cluster_receivers(arrays.vertices, arrays.triangles, cell_size=CLUSTER_CELL)
         cache[key] = cl
     return cl
 
@@ -142,16 +142,21 @@ def _frame_lighting(scene, depsgraph, order):
         return Lighting(order, dist)
 
 
-def prepare_frame(scene, depsgraph, cull=True, budget=culling.DEFAULT_BUDGET, view_layer=None):
+def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_MIN, view_layer=None, fold=True):
     """CPU side of one viewport frame (``FramePlan``): spheres, skinned receivers, clusters, culling.
 
-    Receivers with no faces or invalid coordinates are skipped and listed in ``plan.skipped``.
+    All clusters of all receivers are culled in one ``(C_total, S)`` pass (``culling.cull_frame``):
+    each keeps the spheres whose influence region (angular radius >= ``theta_min``) reaches it, and the
+    others are folded into its lighting (``fold``). Receivers with no faces or invalid coordinates are
+    skipped and listed in ``plan.skipped``. ``plan.timings`` (ms): spheres, lighting, receivers,
+    clusters (bounds, cache), culling, cpu (total).
     """
     t0 = time.perf_counter()
     order = int(scene.shlight.order)
     spheres = read_spheres(scene)
     t1 = time.perf_counter()
     lighting = _frame_lighting(scene, depsgraph, order)
+    t_light = time.perf_counter()
     receivers, skipped, arrays_list = [], [], []
     for obj in receiver_objects(scene, view_layer):
         try:
@@ -167,28 +172,41 @@ def prepare_frame(scene, depsgraph, cull=True, budget=culling.DEFAULT_BUDGET, vi
             continue
         arrays_list.append((obj, arrays))
     t2 = time.perf_counter()
-    for obj, arrays in arrays_list:
+    S = len(spheres)
+    clusters, centres, radii, owner = [], [], [], []
+    for k, (obj, arrays) in enumerate(arrays_list):
         cl = _clusters_for(obj, arrays)
-        S = len(spheres)
-        exclude = np.broadcast_to((spheres.source == obj.name)[None, :], (len(cl), S))
+        clusters.append(cl)
         if cull and S:
-            centres, radii = cl.bounds(arrays.vertices)
-            axes, half = cl.normal_cones(arrays.normals)
-            light = lighting.distant
-            if getattr(lighting, "points", None) or getattr(lighting, "areas", None):
-                light = lighting.total_sh(centres)
-            lists = culling.cull_spheres(centres, radii, axes, half, spheres.centers, spheres.radii,
-                                         spheres.opacity, light, order, budget, exclude)
-        else:
-            lists = culling.keep_all(len(cl), S, exclude)
-        receivers.append(ReceiverPlan(obj, arrays, cl, lists))
+            c, r = cl.bounds(arrays.vertices)
+            centres.append(c)
+            radii.append(r)
+        owner.append(np.full(len(cl), k))
+    starts = np.concatenate([[0], np.cumsum([len(cl) for cl in clusters])]).astype(np.int64)
     t3 = time.perf_counter()
-    timings = {"spheres_ms": 1e3 * (t1 - t0), "receivers_ms": 1e3 * (t2 - t1), "culling_ms": 1e3 * (t3 - t2),
-               "cpu_ms": 1e3 * (t3 - t0)}
+    names = np.array([obj.name for obj, _ in arrays_list] + [None], dtype=object)
+    owner = np.concatenate(owner) if owner else np.zeros(0, np.int64)
+    exclude = names[owner][:, None] == spheres.source[None, :]         # (C_total, S) own spheres
+    if cull and S and len(owner):
+        centres = np.concatenate(centres)
+        local = None
+        if getattr(lighting, "points", None) or getattr(lighting, "areas", None):
+            local = lighting.local_sh(centres)
+        lists = culling.cull_frame(centres, np.concatenate(radii), spheres.centers, spheres.radii,
+                                   spheres.opacity, theta_min, exclude, lighting.distant, local, order,
+                                   fold=fold)
+    else:
+        lists = culling.keep_all(len(owner), S, exclude)
+    for k, (obj, arrays) in enumerate(arrays_list):
+        receivers.append(ReceiverPlan(obj, arrays, clusters[k], lists.rows(starts[k], starts[k + 1])))
+    t4 = time.perf_counter()
+    timings = {"spheres_ms": 1e3 * (t1 - t0), "lighting_ms": 1e3 * (t_light - t1),
+               "receivers_ms": 1e3 * (t2 - t_light), "clusters_ms": 1e3 * (t3 - t2),
+               "culling_ms": 1e3 * (t4 - t3), "cpu_ms": 1e3 * (t4 - t0)}
     return FramePlan(spheres, receivers, order, cull, timings, skipped)
 
 
-def draw_frame(scene, depsgraph, view_matrix, projection_matrix, cull=True):
+def draw_frame(scene, depsgraph, view_matrix, projection_matrix, cull=True, theta_min=culling.DEFAULT_THETA_MIN):
     """Prepare and draw one frame into the bound framebuffer; returns the ``FramePlan``.
 
     Uses ``draw.draw_scene(..., sphere_lists=plan)`` (issue 7's module with issue 8's per-cluster hook).
@@ -198,7 +216,7 @@ def draw_frame(scene, depsgraph, view_matrix, projection_matrix, cull=True):
         from . import draw
     except ImportError as exc:
         raise ShlightError("the draw module (blender/draw.py) is not available: %s" % exc)
-    plan = prepare_frame(scene, depsgraph, cull)
+    plan = prepare_frame(scene, depsgraph, cull, theta_min)
     t0 = time.perf_counter()
     draw.draw_scene(depsgraph, view_matrix, projection_matrix, scene.shlight, sphere_lists=plan)
     plan.timings["draw_submit_ms"] = 1e3 * (time.perf_counter() - t0)

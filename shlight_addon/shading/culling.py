@@ -41,6 +41,8 @@ from ..sh.zonal import clamped_cosine_zonal, legendre_table
 
 #: Default culling budget: summed bound of the spheres a cluster drops, as a fraction of E0.
 DEFAULT_BUDGET = 0.005
+#: Most clusters one receiver is split into (each is one draw call with its own UBOs).
+MAX_CLUSTERS = 256
 
 
 @dataclass
@@ -109,13 +111,29 @@ def _check_positions(arr, count):
     return a
 
 
-def cluster_receivers(vertices, triangles, target_clusters=64):
+def size_based_cluster_count(vertices, cell_size, max_clusters=MAX_CLUSTERS):
+    """Number of clusters for a receiver of this size: the cells of side ``cell_size`` (m) its bounding
+    box spans (``prod(ceil(extent / cell))`` over the axes it extends along), clamped to
+    ``[1, max_clusters]``. A walker (0.6 x 0.4 x 1.8 m) gets 2 with 1 m cells, a 15 m floor 225."""
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    if float(cell_size) <= 0.0 or not np.isfinite(float(cell_size)):
+        raise ValueError("cell_size must be positive, got %r" % (cell_size,))
+    if len(v) == 0 or not np.all(np.isfinite(v)):
+        return 1
+    ext = v.max(axis=0) - v.min(axis=0)
+    cells = np.ceil(np.maximum(ext, 1e-12) / float(cell_size))
+    return int(np.clip(np.prod(np.maximum(cells, 1.0)), 1, max(1, int(max_clusters))))
+
+
+def cluster_receivers(vertices, triangles, target_clusters=64, cell_size=None, max_clusters=MAX_CLUSTERS):
     """Split a triangle mesh into about ``target_clusters`` (at most) spatial clusters.
 
     vertices ``(V, 3)`` world or object space (only their layout matters), triangles ``(T, 3)`` int.
-    A uniform grid over triangle centroids: the cell size is adjusted (a few passes) until the number
-    of occupied cells is as large as possible without exceeding the target. Large triangles stay
-    whole, so the granularity of the culling is limited by the mesh's own tessellation.
+    With ``cell_size`` (m) the target is size based (``size_based_cluster_count``): small receivers get
+    few clusters, large floors many. A uniform grid over triangle centroids: the cell size is adjusted
+    (a few passes) until the number of occupied cells is as large as possible without exceeding the
+    target. Large triangles stay whole, so the granularity of the culling is limited by the mesh's own
+    tessellation.
     """
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
@@ -125,6 +143,8 @@ def cluster_receivers(vertices, triangles, target_clusters=64):
         raise InvalidGeometryError("the receiver has NaN or infinite coordinates")
     if t.min() < 0 or t.max() >= len(v):
         raise InvalidGeometryError("triangle indices out of range")
+    if cell_size is not None:
+        target_clusters = size_based_cluster_count(v[np.unique(t)], cell_size, max_clusters)
     target = max(1, int(target_clusters))
     cent = v[t].mean(axis=1)
     lo = cent.min(axis=0)
@@ -296,9 +316,22 @@ class SphereLists:
     kept: np.ndarray
     bound: np.ndarray
     dropped_bound: np.ndarray
+    #: ``(C, K, 3)`` distant RGB SH each cluster is lit with (far spheres folded in, ``cull_frame``) or None
+    lighting: np.ndarray = None
+    #: ``(C, K)`` summed log-SH of the folded far spheres seen from each cluster centre, or None
+    far_log: np.ndarray = None
 
     def of(self, c):
         return self.flat[self.offsets[c]:self.offsets[c + 1]]
+
+    def rows(self, start, stop):
+        """The lists of clusters ``start:stop`` (one receiver's slice of a frame-wide cull)."""
+        sub = self.kept[start:stop]
+        rows, cols = np.nonzero(sub)
+        offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=len(sub)))]).astype(np.int64)
+        pick = (lambda a: None if a is None else a[start:stop])
+        return SphereLists(cols.astype(np.int32), offsets, sub, self.bound[start:stop],
+                           self.dropped_bound[start:stop], pick(self.lighting), pick(self.far_log))
 
     @property
     def counts(self):
@@ -383,3 +416,111 @@ def keep_all(n_clusters, n_spheres, exclude=None):
     offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n_clusters))]).astype(np.int64)
     return SphereLists(cols.astype(np.int32), offsets, kept, np.full(kept.shape, np.inf),
                        np.zeros(n_clusters))
+
+
+# ---------------------------------------------------------------- frame-wide cull with folding
+
+#: Default angular-radius threshold of the influence region (radians), chosen by measurement (see
+#: ``cull_frame``; blender_tests/test_viewport_*.py, benchmarks/bench_viewport.py).
+DEFAULT_THETA_MIN = np.radians(3.0)
+#: Default cluster cell size (m) for size-based clustering.
+DEFAULT_CELL = 1.0
+
+
+def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sphere_opacity,
+               theta_min=DEFAULT_THETA_MIN, exclude=None, distant_sh=None, local_sh=None, order=4,
+               fold=True, table=None):
+    """Sphere lists of every cluster of every receiver in one ``(C, S)`` pass (``SphereLists``).
+
+    cluster_centres ``(C, 3)``, cluster_radii ``(C,)`` (bounding balls, world, m); spheres ``(S, 3)``,
+    ``(S,)``, opacity ``(S,)``; ``exclude (C, S)`` bool marks pairs the shader skips (a receiver's own
+    spheres). A sphere is kept for a cluster when some point of the cluster ball is within its influence
+    distance ``r / sin(theta_min)`` (its angular radius can reach theta_min there, ``within_influence``).
+
+    Folding (``fold``, needs ``distant_sh``): the dropped ("far") spheres are not simply forgotten. Their
+    log-SH seen from the cluster centre, ``f_far = sum_j log(1 - o_j cap(asin(r_j/d_j)))`` rotated to
+    the sphere's direction (the table the shader uses), is exponentiated (HDE) to ``V_far`` and multiplied
+    into the cluster's lighting: ``L_c = L + P_n((L + L_local(centre)) * (V_far - 1))`` with the projected
+    triple product, where ``distant_sh (K', 3)`` is the world + suns and ``local_sh (C, K', 3)`` the point
+    and area lights seen from each cluster centre (or None). The shader then integrates
+    ``L_c V_static V_near H``; what remains of the culling error is the parallax of the far caps across
+    the cluster (their direction and size change by about ``rho / d``) and the order of SH truncations.
+    Tangent-plane clipping of far spheres is ignored (they are nearly whole or below the horizon, where
+    the cosine lobe is ~0). ``lighting (C, K, 3)`` and ``far_log (C, K)`` are set on the result.
+    """
+    order = check_order(order)
+    K = sh_count(order)
+    cc = np.asarray(cluster_centres, float).reshape(-1, 3)
+    rho = np.asarray(cluster_radii, float).reshape(-1)
+    sc = np.asarray(sphere_centres, float).reshape(-1, 3)
+    sr = np.asarray(sphere_radii, float).reshape(-1)
+    so = np.clip(np.asarray(sphere_opacity, float).reshape(-1), 0.0, 1.0)
+    C, S = len(cc), len(sc)
+    if not (np.all(np.isfinite(cc)) and np.all(np.isfinite(rho)) and np.all(np.isfinite(sc))
+            and np.all(np.isfinite(sr))):
+        raise InvalidGeometryError("cluster or sphere data contains NaN or infinite values")
+    if len(rho) != C or len(sr) != S or len(so) != S:
+        raise InvalidGeometryError("cluster / sphere arrays have inconsistent lengths")
+    s_min = sin_checked(theta_min)
+    live = np.broadcast_to(so[None, :] > 0.0, (C, S))
+    if exclude is not None:
+        live = live & ~np.asarray(exclude, bool).reshape(C, S)
+    v = sc[None, :, :] - cc[:, None, :]                          # (C, S, 3)
+    d = np.sqrt(np.einsum("csk,csk->cs", v, v))
+    kept = live & (d - rho[:, None] <= sr[None, :] / s_min)
+    far = live & ~kept
+    rows, cols = np.nonzero(kept)
+    offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=C))]).astype(np.int64)
+    zero = np.zeros((C, S))
+    lists = SphereLists(cols.astype(np.int32), offsets, kept, zero, np.zeros(C))
+    if not fold or distant_sh is None:
+        return lists
+    f_far = np.zeros((C, K))
+    fr, fc = np.nonzero(far)
+    if fr.size:
+        if table is None:
+            from ..sh.tables import blocker_log_table
+            table = blocker_log_table(order)
+        dist = d[fr, fc]
+        alpha = np.arcsin(np.clip(sr[fc] / dist, 0.0, 1.0))
+        z = np.asarray(table.lookup(alpha, so[fc]), dtype=np.float64).reshape(-1, order)
+        band = band_of_index(order)
+        scale = np.sqrt(4.0 * pi / (2 * band + 1))
+        f = eval_basis(v[fr, fc] / dist[:, None], order) * scale[None] * z[:, band]
+        starts = np.flatnonzero(np.r_[True, fr[1:] != fr[:-1]])     # fr is sorted (row-major nonzero)
+        f_far[fr[starts]] = np.add.reduceat(f, starts, axis=0)
+    lists.far_log = f_far
+    lists.lighting = fold_lighting(f_far, distant_sh, local_sh, order)
+    return lists
+
+
+def fold_lighting(far_log, distant_sh, local_sh, order):
+    """Per-cluster distant lighting ``(C, K, 3)`` with far spheres folded in (see ``cull_frame``).
+
+    far_log ``(C, K)``; distant_sh ``(K', 3)`` RGB radiance SH (truncated / zero padded to ``order``);
+    local_sh ``(C, K', 3)`` or None. Rows with no far sphere return ``distant_sh`` exactly.
+    """
+    from ..sh.logexp import exp_hde
+    from ..sh.products import triple_product
+    K = sh_count(order)
+    f = np.asarray(far_log, float).reshape(-1, K)
+    C = len(f)
+    base = np.zeros((K, 3))
+    src = np.asarray(distant_sh, float).reshape(-1, 3)
+    base[:min(K, len(src))] = src[:K]
+    out = np.repeat(base[None], C, axis=0)
+    rows = np.flatnonzero(np.any(f != 0.0, axis=1))
+    if rows.size == 0:
+        return out
+    v1 = exp_hde(f[rows])
+    v1[:, 0] -= sqrt(4.0 * pi)                                     # V_far - 1
+    total = np.repeat(base[None], rows.size, axis=0)
+    if local_sh is not None:
+        loc = np.asarray(local_sh, float)
+        k = min(K, loc.shape[1])
+        total[:, :k] += loc[rows, :k, :3]
+    if not np.all(np.isfinite(total)):
+        raise ValueError("lighting SH contains NaN or infinite values")
+    for ch in range(3):
+        out[rows, :, ch] += triple_product(v1, total[:, :, ch])
+    return out
