@@ -111,6 +111,9 @@ class RayScene:
         self._scene = rtcore_scene.EmbreeScene()
         TriangleMesh(self._scene, self.vertices, self.faces)
         self.n_triangles = int(f.shape[0])
+        # embreex builds the BVH (rtcCommitScene) lazily inside the first run(); two worker threads
+        # making that first call at once would commit concurrently, which Embree does not allow
+        self._scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32), query="OCCLUDED")
 
     def ray_epsilon(self):
         """Origin offset along the normal that avoids self-intersection acne (relative to scene size)."""
