@@ -77,8 +77,8 @@ def _gather_receiver(obj, depsgraph, mode, notes):
     validate_mesh(evaluated.vertices, evaluated.triangles, obj.name)  # no faces, NaN/inf, all zero-area
     nv = len(mesh.vertices)
     if space == "WORLD" and np.linalg.det(evaluated.matrix[:3, :3]) < 0.0:
-        notes.append(("WARNING", "%s has a negative scale (mirrored): baked with its normals flipped back "
-                                 "to the outside" % obj.name))
+        notes.append(("WARNING", "%s has a negative scale (mirrored): its normals and face winding were "
+                                 "corrected for the bake" % obj.name))
     if len(evaluated.vertices) == nv:
         return _Receiver(obj, evaluated, evaluated.vertices, evaluated.normals, "EVALUATED")
     original = mesh_arrays_from_mesh(mesh, evaluated.matrix if space == "WORLD" else None, obj.name)
