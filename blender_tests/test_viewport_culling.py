@@ -173,3 +173,140 @@ def test_excluded_and_transparent_spheres_are_dropped():
         assert list(lists.of(c)) == [0]       # close opaque sphere kept, own and transparent ones dropped
     every = culling.keep_all(len(cl), 3, exclude)
     assert all(list(every.of(c)) == [0, 2] for c in range(len(cl)))
+
+
+# ---------------------------------------------------------------- frame-wide cull with folding
+
+def _crowd(rng, spacing=3.5, n=3, count=16):
+    g = (np.arange(n) - 0.5 * (n - 1)) * spacing
+    gx, gy = np.meshgrid(g, g)
+    return walker_columns(np.stack([gx.ravel(), gy.ravel()], 1), rng, count)
+
+
+def test_size_based_cluster_count():
+    v, t = grid_floor(30, 7.5)                       # 15 m floor
+    assert culling.size_based_cluster_count(v, 1.0) == 225
+    walker = np.array([[0, 0, 0], [0.6, 0.4, 1.8]])
+    assert culling.size_based_cluster_count(walker, 1.0) == 2
+    assert culling.size_based_cluster_count(v, 0.1, max_clusters=256) == 256
+    cl = culling.cluster_receivers(v, t, cell_size=1.0)
+    assert 150 <= len(cl) <= 225
+    with pytest.raises(ValueError):
+        culling.size_based_cluster_count(v, 0.0)
+
+
+def test_cull_frame_keeps_exactly_the_spheres_within_influence():
+    """Against brute force over the cluster points: a sphere is kept iff some point of the cluster ball
+    is within r / sin(theta); own and transparent spheres never are."""
+    rng = np.random.default_rng(7)
+    v, t = grid_floor(12, 3.0)
+    cl = culling.cluster_receivers(v, t, cell_size=1.0)
+    centres, radii = cl.bounds(v)
+    sc, sr = _crowd(rng, 2.5, 2, 6)
+    so = np.ones(len(sr))
+    so[3] = 0.0
+    exclude = np.zeros((len(cl), len(sr)), bool)
+    exclude[:, 5] = True
+    theta = np.radians(3.0)
+    lists = culling.cull_frame(centres, radii, sc, sr, so, theta, exclude, sky_and_sun(), None, 4)
+    d = np.linalg.norm(centres[:, None] - sc[None], axis=-1)
+    expect = (d - radii[:, None] <= sr[None] / np.sin(theta)) & (so[None] > 0) & ~exclude
+    assert np.array_equal(lists.kept, expect)
+    for c in range(len(cl)):
+        assert list(lists.of(c)) == list(np.flatnonzero(expect[c]))
+        pts = v[np.unique(t[cl.triangles_of(c)])]
+        near = np.linalg.norm(pts[:, None] - sc[None], axis=-1).min(axis=0) <= sr / np.sin(theta)
+        assert np.all(lists.kept[c][near & (so > 0) & ~exclude[c]])       # conservative
+    assert lists.lighting.shape == (len(cl), 16, 3)
+
+
+def test_folded_lighting_matches_quadrature_of_the_far_caps():
+    """The occlusion folded into the light, ``<L - L_c, H_n(n)>``, equals the quadrature of
+    ``sum_j cap_j(w) G(w)`` over the far spheres seen from the cluster centre (first order), with
+    ``G = P_n(L H_n(n . w))`` (what any order-n visibility is integrated against), within 10%:
+    independent of the log table, HDE and triple product."""
+    from shlight_addon.sh.zonal import clamped_cosine_zonal
+    rng = np.random.default_rng(2)
+    sc, sr = _crowd(rng, 3.0, 3, 10)
+    light = sky_and_sun()
+    centre = np.array([[0.4, -1.6, 0.0]])
+    lists = culling.cull_frame(centre, [0.01], sc, sr, np.ones(len(sr)), np.radians(3.0), None, light, None, 4)
+    far = ~lists.kept[0]
+    assert far.sum() > 20
+    dirs = fibonacci_sphere(200000)
+    w = 4 * pi / len(dirs)
+    y = eval_basis(dirs, 4)
+    covered = np.zeros(len(dirs))      # summed cap indicators: the log-SH pipeline adds the spheres'
+    for c, r in zip(sc[far], sr[far]):  # logs, so overlapping caps count once each (as unculled)
+        u = c - centre[0]
+        d = np.linalg.norm(u)
+        covered += dirs @ (u / d) >= np.sqrt(1 - (r / d) ** 2)
+    l_band = np.concatenate([[ll] * (2 * ll + 1) for ll in range(4)])
+    hz = np.sqrt(4 * pi / (2 * l_band + 1)) * clamped_cosine_zonal(4)[l_band]
+    biggest = 0.0
+    for normal in ([0, 0, 1.0], [0.6, 0, 0.8], [0, -0.8, 0.6]):
+        n = np.array(normal) / np.linalg.norm(normal)
+        h = eval_basis(n[None], 4)[0] * hz                 # H_n(n . w) coefficients
+        hw = y @ h
+        radiance = y @ light                                # (N, 3)
+        e0 = (radiance * hw[:, None]).sum(0) * w
+        # the SH pipeline integrates the visibility against G = P_n(L H_n) (both are band-limited)
+        g = y @ (y.T @ (radiance * hw[:, None]) * w)        # (N, 3)
+        occl_true = (covered[:, None] * g).sum(0) * w
+        occl_sh = e0 - h @ lists.lighting[0]
+        print("occlusion", occl_true / e0, occl_sh / e0)
+        biggest = max(biggest, float(np.abs(occl_true / e0).max()))
+        np.testing.assert_allclose(occl_sh / e0, occl_true / e0, rtol=0.10, atol=5e-4)
+    assert biggest > 2e-3            # the far spheres matter (>0.2% of E0): folding is not a no-op
+
+
+def test_fold_lighting_without_far_spheres_is_the_distant_light():
+    light = sky_and_sun()
+    out = culling.fold_lighting(np.zeros((3, 16)), light, None, 4)
+    np.testing.assert_array_equal(out, np.repeat(light[None], 3, axis=0))
+
+
+def test_cull_frame_rejects_bad_input():
+    with pytest.raises(InvalidGeometryError):
+        culling.cull_frame([[0, 0, np.nan]], [1.0], [[0, 0, 1.0]], [0.1], [1.0])
+    with pytest.raises(ValueError):
+        culling.cull_frame([[0, 0, 0]], [1.0], [[0, 0, 1.0]], [0.1], [1.0], theta_min=0.0)
+
+
+def test_crowd_culled_and_folded_shading_within_one_percent():
+    """A 3 x 3 crowd (144 spheres) on a floor: per-cluster lists + folded lighting change the CPU
+    reference shading by < 1% of the unoccluded value (max over points; the mean is reported), and
+    most spheres are culled."""
+    from shlight_addon.shading.reference import SphereSet, shade
+    rng = np.random.default_rng(4)
+    v, t = grid_floor(40, 5.0)
+    cl = culling.cluster_receivers(v, t, cell_size=culling.DEFAULT_CELL)
+    centres, radii = cl.bounds(v)
+    sc, sr = _crowd(rng, 3.5, 3, 16)
+    light = sky_and_sun()
+    lists = culling.cull_frame(centres, radii, sc, sr, np.ones(len(sr)), culling.DEFAULT_THETA_MIN, None,
+                               light, None, 4)
+    spheres = SphereSet(sc, sr, np.ones(len(sr)), np.array([""] * len(sr), dtype=object))
+    up = np.tile([0.0, 0.0, 1.0], (len(v), 1))
+    full = shade(v, up, np.ones(3), light, 4, spheres=spheres)
+    open_sky = shade(v, up, np.ones(3), light, 4)
+    culled = np.empty_like(full)
+    count = np.zeros(len(v))
+    for c in range(len(cl)):
+        vid = np.unique(t[cl.triangles_of(c)])
+        keep = lists.of(c)
+        sub = SphereSet(sc[keep], sr[keep], np.ones(len(keep)), spheres.source[keep])
+        culled[vid] = shade(v[vid], up[vid], np.ones(3), lists.lighting[c], 4, spheres=sub)
+        count[vid] = len(keep)
+    err = np.abs(culled - full) / open_sky
+    print("crowd culled+folded: max %.3f%% mean %.3f%%, spheres per point %.1f of %d"
+          % (100 * err.max(), 100 * err.mean(), count.mean(), len(sr)))
+    assert err.max() < 0.01
+    assert count.mean() < 0.25 * len(sr)
+    unfolded = np.empty_like(full)                     # folding is what makes this cull honest
+    for c in range(len(cl)):
+        vid = np.unique(t[cl.triangles_of(c)])
+        keep = lists.of(c)
+        sub = SphereSet(sc[keep], sr[keep], np.ones(len(keep)), spheres.source[keep])
+        unfolded[vid] = shade(v[vid], up[vid], np.ones(3), light, 4, spheres=sub)
+    assert (np.abs(unfolded - full) / open_sky).max() > 0.01
