@@ -7,8 +7,10 @@ Per shaded point p with unit normal n (world space), receiver object name ``rece
 2. ``V_b`` (K,): blocker visibility ``exp*(sum_s R_s log_table(alpha_s, opacity_s))`` over the spheres
    that may shadow p (``clip_spheres``: tangent-plane clipping with the continuity fade of
    research-sh_algorithms.md section 1.6; spheres containing p and the receiver's own spheres skipped).
-3. ``colour = albedo / pi * <V_s * V_b, H(n) * L>`` (``*`` = SH triple product truncated to order n,
-   ``H(n)`` the clamped cosine rotated to n, L the RGB lighting, per channel).
+3. ``colour = albedo / pi * (<V_s * V_b, H(n) * L_distant> + <V_b, H(n) * L_local>)`` (``*`` = SH triple
+   product truncated to order n, ``H(n)`` the clamped cosine rotated to n, per RGB channel). L_distant =
+   world + suns; L_local = point/area lights seen from p, shadowed by the blockers only (V_s says whether a
+   ray escapes the scene, so it would black out a lamp inside a room).
    Display ``VISIBILITY`` returns ``<V_s * V_b, H(n)> / pi`` (1 where unoccluded) in all channels.
 
 Shapes: points/normals ``(N, 3)``, SH ``(N, K)``, colours ``(N, 3)``; all world space.
@@ -213,6 +215,7 @@ def shade(points, normals, albedo, lighting, order=4, vis_static=None, receivers
     nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     vs = static_visibility(n, order, vis_static, vis_volume)
     spheres = SphereSet.empty() if spheres is None else spheres
+    vb = None
     if len(spheres):
         vb = exponentiate(blocker_log_sum(pts, nrm, receivers, spheres, order, table), exp_method)
         vis = triple(vs, vb)
@@ -221,10 +224,16 @@ def shade(points, normals, albedo, lighting, order=4, vis_static=None, receivers
     if display_mode == "VISIBILITY":
         v = np.sum(vis * cosine_lobes(nrm, order), axis=1) / pi
         return np.repeat(v[:, None], 3, axis=1)
-    if hasattr(lighting, "total_sh"):
-        lsh = lighting.total_sh(pts)[:, :k]
+    local = None
+    if hasattr(lighting, "local_sh"):
+        lsh = np.asarray(lighting.distant, float)[:k]
+        if lighting.points or lighting.areas:
+            local = lighting.local_sh(pts)[:, :k]
     else:
         lsh = np.asarray(lighting, float)[..., :k, :]
-    hl = lit_lobes(nrm, lsh, order)
-    irr = np.einsum("nk,nkc->nc", vis, hl)
+    irr = np.einsum("nk,nkc->nc", vis, lit_lobes(nrm, lsh, order))
+    if local is not None:
+        hl = lit_lobes(nrm, local, order)
+        irr = irr + (np.einsum("nk,nkc->nc", vb, hl) if vb is not None else
+                     np.einsum("nkc->nc", hl[:, :1]) * SQRT_4PI)
     return np.broadcast_to(np.asarray(albedo, float), (n, 3)) / pi * irr

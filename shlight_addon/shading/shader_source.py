@@ -9,8 +9,10 @@ clamped-cosine constants, the per-vertex PRT rotation and the ``main`` functions
 The fragment shader mirrors :mod:`shading.reference` step by step:
 V_s (PRT varyings, object-space self bakes rotated to world per vertex; times the volume sample at the
 pixel for Static-moving / Dynamic receivers) -> V_b (spheres: clip, table log, zonal rotation, sum, exp)
--> ``vis = V_s * V_b`` -> ``colour = albedo/pi <vis * H(n), L>``, L = world + suns (uniform) + point/area
-light caps evaluated per pixel.
+-> ``vis = V_s * V_b`` -> ``colour = albedo/pi (<vis * H(n), L_distant> + <V_b * H(n), L_local>)``:
+L_distant = world + suns (uniform), L_local = point/area light caps evaluated per pixel. Local lights are
+shadowed by the blockers only: V_s is "the ray escapes the scene" visibility, which would black out a lamp
+hanging inside a room (every ray from a wall towards it goes on to hit the opposite wall).
 
 Resources (declared by ``blender/draw.py``, names fixed here):
 push constants ``MAT4 shd_view_projection, MAT4 shd_model``; UBOs ``ShdScene shd_scene`` (slot 0),
@@ -191,13 +193,13 @@ void main() {
 #endif
   float vis[SHL_K];
   vis = vs;
+  bool any_used = false;
+  float vb[SHL_K];
 #ifdef SHD_BLOCKERS
   float f[SHL_K];
   shd_zero(f);
-  bool any_used;
   shd_sphere_logs(p, n, f, any_used);
   if (any_used) {
-    float vb[SHL_K];
     SHD_EXP(f, vb);
     shl_triple(vs, vb, vis);
   }
@@ -214,10 +216,15 @@ void main() {
   for (int i = 0; i < SHL_K; i++) {
     lr[i] = shd_scene.light[i].r; lg[i] = shd_scene.light[i].g; lb[i] = shd_scene.light[i].b;
   }
-  shd_local_lights(p, lr, lg, lb);
+  vec3 irr = vec3(shl_dot(vh, lr), shl_dot(vh, lg), shl_dot(vh, lb));
+  if (shd_scene.counts.y + shd_scene.counts.z > 0.5) {  /* local lights: blockers only */
+    shd_zero(lr); shd_zero(lg); shd_zero(lb);
+    shd_local_lights(p, lr, lg, lb);
+    if (any_used) { shl_triple(vb, hz, vh); } else { vh = hz; }
+    irr += vec3(shl_dot(vh, lr), shl_dot(vh, lg), shl_dot(vh, lb));
+  }
   vec3 albedo = shd_object.albedo.rgb;
   if (shd_object.albedo.w > 0.5) { albedo *= texture(shd_albedo_tex, shd_uv).rgb; }
-  vec3 irr = vec3(shl_dot(vh, lr), shl_dot(vh, lg), shl_dot(vh, lb));
   frag_color = vec4(albedo / SHD_PI * irr, 1.0);
 #endif
 }
