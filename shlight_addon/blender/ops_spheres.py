@@ -21,7 +21,7 @@ from mathutils import Matrix
 
 from ..errors import InvalidGeometryError
 from ..proxies.solid_sampling import build_solid, check_mesh
-from ..proxies.sphere_fit import cover_points, fit_sphere_set
+from ..proxies.sphere_fit import cover_points, fit_sphere_set, surface_sampler
 from ..proxies.sphere_metrics import grid_errors, nearest_index
 from .jobs import Job, JobOperatorMixin
 from .scene_arrays import evaluated_mesh_arrays, matrix_to_numpy, mesh_arrays_from_mesh
@@ -154,10 +154,10 @@ class FitSpheresJob(Job):
             regions = self._regions(solid, pts, used)
             total = sum(k for _, _, k, _ in regions) or 1
             done = 0
-            for name, region_pts, k, cells in regions:
+            for name, region_pts, k, region_tris in regions:
                 self.status = "bone %s: %d spheres" % (name, k)
-                cc, rr, _, _ = fit_sphere_set(solid, region_pts, k, seed=self.seed, cells=cells,
-                                              max_teleports=6)
+                cc, rr, _, _ = fit_sphere_set(solid, region_pts, k, seed=self.seed, max_teleports=6,
+                                              surface_fn=surface_sampler(self.vertices, region_tris))
                 c.append(cc)
                 r.append(rr)
                 bones += [name] * k
@@ -170,7 +170,10 @@ class FitSpheresJob(Job):
         yield 1.0
 
     def _regions(self, solid, pts, used):
-        """``[(bone name, points (P, 3), sphere count, cells (N, 3))]``: budget spread by region volume."""
+        """``[(bone name, cover points (P, 3), sphere count, triangles (T, 3))]``: budget by region volume.
+
+        Every sample and triangle belongs to the region of its nearest bone-weighted vertex.
+        """
         vb = self.vertex_bone
         labelled = np.nonzero(vb >= 0)[0]
         labelled = labelled[np.isin(labelled, used)]
@@ -180,7 +183,8 @@ class FitSpheresJob(Job):
         vol = np.bincount(cell_bone, minlength=len(self.bone_names)).astype(float)
         order = np.argsort(-vol, kind="stable")
         keep = [int(b) for b in order if vol[b] > 0][:self.count]
-        if len(keep) < len(np.nonzero(vol > 0)[0]):
+        n_regions = len(np.nonzero(vol > 0)[0])
+        if len(keep) < n_regions:
             # fewer spheres than regions: small regions join the kept region nearest to them
             kept_v = np.isin(vb[labelled], keep)
             kv = labelled[kept_v]
@@ -196,12 +200,16 @@ class FitSpheresJob(Job):
             j = int(np.argmax(rest))
             k[j] += 1
             rest[j] -= 1.0
+        tri_centres = self.vertices[self.triangles].mean(axis=1)
+        tri_bone = vb[kv[nearest_index(tri_centres, self.vertices[kv])]] if len(keep) < n_regions else \
+            vb[labelled[nearest_index(tri_centres, vpos)]]
         out = []
         for b, kb in zip(keep, k):
             p = pts[point_bone == b]
             kb = int(min(kb, len(p)))
-            if kb > 0:
-                out.append((self.bone_names[b], p, kb, solid.interior[cell_bone == b]))
+            tris = self.triangles[tri_bone == b]
+            if kb > 0 and len(tris):
+                out.append((self.bone_names[b], p, kb, tris))
         return out
 
     def commit(self, context):

@@ -59,23 +59,6 @@ class Solid:
         out[ok] = occ[i[:, 0], i[:, 1], i[:, 2]]
         return out
 
-    def deep(self, points, layers=2):
-        """``(N,) bool``: points in cells at least ``layers`` cells inside the solid."""
-        return self.inside(points, erode(self.occupancy, layers))
-
-
-def erode(occupancy, layers):
-    """Occupancy eroded by ``layers`` cells (6-neighbourhood): cells at least that deep inside."""
-    occ = occupancy.copy()
-    for _ in range(int(layers)):
-        o = occ.copy()
-        for ax in range(3):
-            for sh in (1, -1):
-                o &= np.roll(occ, sh, axis=ax)
-        # np.roll wraps around: the grid has empty padding cells on every side, so nothing wraps in
-        occ = o
-    return occ
-
 
 def check_mesh(vertices, triangles, what="mesh"):
     """Validate arrays; returns ``(vertices float64, triangles int64)`` without zero-area triangles."""

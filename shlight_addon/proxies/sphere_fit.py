@@ -7,9 +7,11 @@ outside volume ``SOV = sum_i Vol(s_i minus solid)``. Lloyd-style alternation:
    (ties, e.g. samples already inside several spheres, go to the nearest centre);
 2. **refit** each sphere for its cluster: pattern search over the centre ``c`` minimising
    ``OV(c, r(c))`` with ``r(c)`` = max distance from ``c`` to the cluster (all spheres in one batch);
-3. **teleport** when SOV stalls: delete the most redundant sphere (fewest solid cells covered by it
-   alone), split the worst (largest OV) in two at its cluster's farthest-apart points; keep the move
-   only if SOV falls after re-converging.
+3. **teleport** when SOV stalls: delete a redundant sphere (fewest solid cells covered by it alone; the
+   3 most redundant are tried) and split a bad one (largest OV; the 2 worst are tried) in two at its
+   cluster's farthest-apart points; keep the move only if SOV falls after re-converging.
+4. cover every sample: one final assignment over all cover samples, then a pass growing spheres over
+   fresh dense surface samples that fall in the slivers between spheres.
 
 Outside volume of a candidate sphere from the voxel grid of :mod:`solid_sampling`:
 ``OV(c, r) = 4/3 pi r^3 - h^3 sum_cells w``, with the anti-aliased indicator
@@ -85,7 +87,7 @@ def cover_points(solid, vertices=None, max_vertices=8000, rng=None):
 class VariationalFitter:
     """State of one variational fit over ``solid`` (cells for OV) and ``points (P, 3)`` (to cover)."""
 
-    def __init__(self, solid, points, cells=None, rounds=3):
+    def __init__(self, solid, points, cells=None, rounds=5):
         self.h = float(solid.h)
         self.cells = np.asarray(solid.interior if cells is None else cells, float)
         self.cell_vol = self.h ** 3
@@ -197,8 +199,12 @@ class VariationalFitter:
             ovs = ov[np.arange(S), best]
         return centers, radii, ovs, steps
 
-    def lloyd(self, centers, steps, max_iter=30, tol=1e-3, progress=None):
-        """Alternate assign/refit until SOV stops falling; returns ``(centers, radii, labels, sov, steps, hist)``."""
+    def lloyd(self, centers, steps, max_iter=30, tol=1e-3, progress=None, radii0=None):
+        """Alternate assign/refit until SOV stops falling; returns ``(centers, radii, labels, sov, steps, hist)``.
+
+        ``radii0``: radii for the first assignment (default zeros: every sample goes where reaching it from
+        the centre adds least outside volume, which spreads the spheres far better than nearest-centre).
+        """
         hist = []
         # the starting set itself (samples to the nearest centre) is a candidate answer too
         d2 = _sq_dist(centers, self.points)
@@ -207,7 +213,7 @@ class VariationalFitter:
         np.maximum.at(radii, labels, np.sqrt(d2[labels, np.arange(len(labels))]))
         best = (centers.copy(), radii.copy(), labels.copy(),
                 float(self.outside_volumes(centers, radii).sum()), steps.copy())
-        labels, radii, centers = self.assign(centers, np.zeros(len(centers)))
+        labels, radii, centers = self.assign(centers, np.zeros(len(centers)) if radii0 is None else radii0)
         stall = 0
         for it in range(max_iter):
             centers, radii, ov, steps = self.refit(centers, labels, steps)
@@ -229,12 +235,12 @@ class VariationalFitter:
 
     # -- teleportation ------------------------------------------------------------------------------
     def teleport_candidates(self, centers, radii, labels):
-        """``(order of deletion candidates (most redundant first), index of the worst sphere)``."""
+        """``(deletion candidates, most redundant first; split candidates, largest OV first)``."""
         d = _sq_dist(centers, self.cells) <= (radii ** 2)[:, None]
         cover = d.sum(0)
         unique = (d & (cover == 1)[None]).sum(1)
         ov = self.outside_volumes(centers, radii)
-        return np.lexsort((-ov, unique)), int(np.argmax(ov))
+        return np.lexsort((-ov, unique)), np.argsort(-ov, kind="stable")
 
     def split(self, centers, radii, labels, worst, delete):
         """New centres: ``delete`` removed, ``worst`` split at its cluster's two farthest-apart points."""
@@ -289,13 +295,13 @@ def _initial_centers(points, count, rng):
     return points[np.array(idx)].copy()
 
 
-def fit_sphere_set(solid, points, count, seed=0, cells=None, max_iter=30, max_teleports=12, rounds=3,
+def fit_sphere_set(solid, points, count, seed=0, max_iter=30, max_teleports=12, rounds=5,
                    work_points=12000, surface_fn=None, progress=None):
     """Variational fit of ``count`` spheres covering ``points (P, 3)``; OV measured on ``solid``.
 
-    ``cells`` (optional ``(N, 3)``) restricts the inside cells used for seeding; the OV always uses
-    all of ``solid.interior`` (a region's spheres may overlap neighbouring regions at no cost).
-    Returns ``(centers, radii, labels, history)``.
+    The OV always uses all of ``solid.interior``, so a region's spheres may overlap neighbouring regions
+    at no cost. ``surface_fn(n, rng)`` (optional) samples the surface for the final gap-covering pass.
+    Returns ``(centers (S, 3), radii (S,), labels (P,), history)``.
     """
     points = np.asarray(points, float)
     if count < 1:
@@ -315,24 +321,30 @@ def fit_sphere_set(solid, points, count, seed=0, cells=None, max_iter=30, max_te
     steps = np.full(count, max(0.25 * ext / max(count, 1) ** (1 / 3.0), solid.h))
     c, r, lab, sov, steps, hist = fitter.lloyd(centers, steps, max_iter=max_iter, progress=progress)
     if count >= 2:
-        failures = 0
-        for _ in range(max_teleports):
-            order, worst = fitter.teleport_candidates(c, r, lab)
+        tries = 0
+        while tries < max_teleports:
+            order, worst_list = fitter.teleport_candidates(c, r, lab)
+            pairs = [(int(d), int(w)) for w in worst_list[:2] for d in order[:3] if d != w]
             improved = False
-            for delete in [int(k) for k in order if k != worst][:2]:
+            for delete, worst in pairs:
+                if tries >= max_teleports:
+                    break
                 c2 = fitter.split(c, r, lab, worst, delete)
                 if c2 is None:
                     continue
+                tries += 1
                 st = steps.copy()
                 st[[worst, delete]] = max(solid.h, 0.25 * r[worst])
-                c3, r3, lab3, sov3, st3, h3 = fitter.lloyd(c2, st, max_iter=max_iter, progress=progress)
+                r0 = r.copy()
+                r0[[worst, delete]] = 0.0  # the two new spheres start empty; the others keep their size
+                c3, r3, lab3, sov3, st3, h3 = fitter.lloyd(c2, st, max_iter=max_iter, progress=progress,
+                                                           radii0=r0)
                 hist.extend(h3)
                 if sov3 < sov * (1.0 - 1e-4):
                     c, r, lab, sov, steps = c3, r3, lab3, sov3, st3
                     improved = True
                     break
-            failures = 0 if improved else failures + 1
-            if failures >= 2:
+            if not improved:
                 break
     full = VariationalFitter(solid, all_points)
     lab, r, c = full.assign(c, r)
