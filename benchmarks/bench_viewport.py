@@ -22,61 +22,19 @@ bpy.ops.wm.read_factory_settings(use_empty=True)
 import shlight_addon  # noqa: E402
 
 shlight_addon.register()
-from helpers import make_mesh_object, require_gpu  # noqa: E402
+from helpers import require_gpu  # noqa: E402
 from shlight_addon.blender import viewport  # noqa: E402
-from test_viewport_culling import grid_floor  # noqa: E402
+from test_viewport_handler import crowd_scene  # noqa: E402
 
-ASSET = os.path.join(ROOT, "..", "shared", "assets", "characters", "CesiumMan_single_action.glb")
 SIZE = 512
 FRAMES = (1, 9, 17)
 
 
-def add_walker(scene, x, y, tag):
-    before = set(scene.objects)
-    bpy.ops.import_scene.gltf(filepath=ASSET)
-    new = [o for o in scene.objects if o not in before]
-    arm = next(o for o in new if o.type == "ARMATURE")
-    body = next(o for o in new if o.type == "MESH" and any(m.type == "ARMATURE" for m in o.modifiers))
-    for o in new:
-        if o.type == "MESH" and o is not body:
-            o.hide_viewport = True
-    root = arm
-    while root.parent is not None:
-        root = root.parent
-    carrier = bpy.data.objects.new("Carrier" + tag, None)
-    scene.collection.objects.link(carrier)
-    root.parent = carrier
-    carrier.location = (x - 0.5, y, 0.0)
-    carrier.keyframe_insert("location", frame=1)
-    carrier.location = (x + 0.5, y, 0.0)
-    carrier.keyframe_insert("location", frame=25)
-    body.shlight.role = "DYNAMIC"
-    for i, bone in enumerate(sorted(arm.data.bones, key=lambda b: -b.length)[:16]):
-        e = bpy.data.objects.new("Sphere%s.%02d" % (tag, i), None)
-        scene.collection.objects.link(e)
-        e.empty_display_type = "SPHERE"
-        e.empty_display_size = max(0.06, min(0.16, 0.45 * bone.length * arm.matrix_world.to_scale()[0]))
-        e.shlight.kind = "BLOCKER"
-        e.shlight.proxy_source = body.name
-        e.parent, e.parent_type, e.parent_bone = arm, "BONE", bone.name
-        e.location = (0.0, -0.5 * bone.length, 0.0)
-
-
 def build(walkers):
+    """The same 15 m floor (96 x 96 squares, 18432 triangles) for both scenes, walkers at ``walkers``."""
     bpy.ops.wm.read_homefile(use_empty=True)
-    scene = bpy.context.scene
-    for k, (x, y) in enumerate(walkers):
-        add_walker(scene, x, y, "_%02d" % k)
-    v, t = grid_floor(96, 7.5)
-    make_mesh_object("Floor", v, t).shlight.role = "STATIC"
-    sun = bpy.data.lights.new("Sun", "SUN")
-    sun.energy, sun.angle = 3.0, np.radians(30.0)
-    scene.collection.objects.link(bpy.data.objects.new("Sun", sun))
-    world = bpy.data.worlds.new("World")
-    world.color = (0.1, 0.1, 0.1)
-    scene.world = world
-    scene.shlight.order = 4
-    return scene
+    crowd_scene(walkers, 96, 7.5)
+    return bpy.context.scene
 
 
 def camera():
@@ -89,11 +47,71 @@ def camera():
     return np.array(view), proj
 
 
+def pixel_weighted_spheres(plan, view, proj):
+    """Spheres per covered pixel: each triangle's kept-list length weighted by its projected area in
+    pixels (front and back faces, occlusion between receivers ignored)."""
+    vp = np.asarray(proj) @ np.asarray(view)
+    tot = area_sum = 0.0
+    for r in plan.receivers:
+        h = np.c_[r.vertices, np.ones(len(r.vertices))] @ vp.T
+        ok = h[:, 3] > 1e-6
+        xy = h[:, :2] / np.where(ok, h[:, 3], 1.0)[:, None] * (0.5 * SIZE)
+        tri = r.triangles
+        a = xy[tri[:, 1]] - xy[tri[:, 0]]
+        b = xy[tri[:, 2]] - xy[tri[:, 0]]
+        area = 0.5 * np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
+        inside = np.all(ok[tri], axis=1) & np.all(np.abs(xy[tri]) <= 0.5 * SIZE, axis=(1, 2))
+        area = np.where(inside, area, 0.0)
+        per_tri = np.empty(len(tri))
+        per_tri[r.clusters.triangle_order] = np.repeat(r.lists.counts, np.diff(r.clusters.triangle_offsets))
+        tot += float((area * per_tri).sum())
+        area_sum += float(area.sum())
+    return tot / area_sum if area_sum else 0.0
+
+
+def render(scene, view, proj, cull, off):
+    import gpu
+    with off.bind():
+        fb = gpu.state.active_framebuffer_get()
+        fb.clear(color=(0, 0, 0, 0), depth=1.0)
+        viewport.draw_frame(scene, bpy.context.evaluated_depsgraph_get(), view, proj, cull)
+        rgba = np.array(fb.read_color(0, 0, SIZE, SIZE, 4, 0, "FLOAT").to_list(), dtype=np.float32)
+    return rgba.reshape(SIZE, SIZE, 4)
+
+
+def image_error(scene, frame):
+    """Culled vs unculled frame at ``frame``: per-pixel |difference| / unoccluded value (green channel,
+    covered pixels), max and mean, in percent."""
+    import gpu
+    view, proj = camera()
+    scene.frame_set(frame)
+    off = gpu.types.GPUOffScreen(SIZE, SIZE, format="RGBA32F")
+    try:
+        culled = render(scene, view, proj, True, off)
+        full = render(scene, view, proj, False, off)
+        blockers = [o for o in scene.objects if o.shlight.kind == "BLOCKER"]
+        for b in blockers:
+            b.shlight.blocker_enabled = False
+        open_sky = render(scene, view, proj, False, off)
+        for b in blockers:
+            b.shlight.blocker_enabled = True
+    finally:
+        off.free()
+    covered = open_sky[..., 3] > 0.5
+    rel = np.abs(culled[..., 1] - full[..., 1])[covered] / np.maximum(open_sky[..., 1][covered], 1e-6)
+    floor_px = covered & (np.abs(open_sky[..., 1] - np.median(open_sky[..., 1][covered])) < 1e-3)
+    rel_floor = (np.abs(culled[..., 1] - full[..., 1])[floor_px] / open_sky[..., 1][floor_px])
+    return {"max_pct": 100 * float(rel.max()), "mean_pct": 100 * float(rel.mean()),
+            "p999_pct": 100 * float(np.quantile(rel, 0.999)), "covered_pixels": int(covered.sum()),
+            "floor_max_pct": 100 * float(rel_floor.max()) if rel_floor.size else None,
+            "min_unoccluded_over_median": float(open_sky[..., 1][covered].min() / np.median(open_sky[..., 1][covered]))}
+
+
 def measure(scene, cull):
     import gpu
     view, proj = camera()
     off = gpu.types.GPUOffScreen(SIZE, SIZE, format="RGBA32F")
-    cpu, frame, spp = [], [], []
+    frame, spp, spt, stages = [], [], [], []
     try:
         for rep, fr in enumerate((FRAMES[0],) + FRAMES):   # first pass warms shaders and caches
             scene.frame_set(fr)
@@ -105,14 +123,18 @@ def measure(scene, cull):
                 fb.read_color(SIZE // 2, SIZE // 2, 1, 1, 4, 0, "FLOAT")
                 dt = time.perf_counter() - t0
             if rep:
-                cpu.append(plan.timings["cpu_ms"])
                 frame.append(1e3 * dt)
-                spp.append(plan.mean_spheres_per_triangle())
+                t = dict(plan.timings)
+                t["gpu_wait_ms"] = 1e3 * dt - t["cpu_ms"] - t["draw_submit_ms"]
+                stages.append(t)
+                spt.append(plan.mean_spheres_per_triangle())
+                spp.append(pixel_weighted_spheres(plan, view, proj))
     finally:
         off.free()
-    return {"cpu_ms": float(np.median(cpu)), "frame_ms": float(np.median(frame)),
-            "spheres": len(plan.spheres), "mean_spheres_per_triangle": float(np.mean(spp)),
-            "culling_ms": float(plan.timings["culling_ms"]), "receivers_ms": float(plan.timings["receivers_ms"])}
+    med = {k: float(np.median([s[k] for s in stages])) for k in stages[0]}
+    return {"frame_ms": float(np.median(frame)), "cpu_ms": med["cpu_ms"], "stages_ms": med,
+            "spheres": len(plan.spheres), "clusters": int(sum(len(r.clusters) for r in plan.receivers)),
+            "spheres_per_pixel": float(np.mean(spp)), "spheres_per_triangle": float(np.mean(spt))}
 
 
 def main():
@@ -131,14 +153,18 @@ def main():
     out["gpu"] = gpu.platform.renderer_get()
     results = {}
     one = build([(0.0, 0.0)])
-    results["one_walker"] = {"culled": measure(one, True), "unculled": measure(one, False)}
+    results["one_walker"] = {"culled": measure(one, True), "unculled": measure(one, False),
+                             "culled_vs_unculled": image_error(one, FRAMES[1])}
     gx, gy = np.meshgrid(np.arange(4) * 3.5 - 5.25, np.arange(4) * 3.5 - 5.25)
     crowd = build(list(zip(gx.ravel(), gy.ravel())))
-    results["crowd_16x16"] = {"culled": measure(crowd, True), "unculled": measure(crowd, False)}
+    results["crowd_16x16"] = {"culled": measure(crowd, True), "unculled": measure(crowd, False),
+                              "culled_vs_unculled": image_error(crowd, FRAMES[1])}
     out.update(results)
     out["crowd_over_one_culled"] = results["crowd_16x16"]["culled"]["frame_ms"] / results["one_walker"]["culled"]["frame_ms"]
     out["crowd_over_one_unculled"] = (results["crowd_16x16"]["unculled"]["frame_ms"]
                                       / results["one_walker"]["unculled"]["frame_ms"])
+    out["theta_min_deg"] = float(np.degrees(viewport.culling.DEFAULT_THETA_MIN))
+    out["cluster_cell_m"] = float(viewport.CLUSTER_CELL)
     out["target_crowd_over_one_culled"] = 2.0
     out["target_met"] = bool(out["crowd_over_one_culled"] <= 2.0)
     print(json.dumps(out))

@@ -4,7 +4,7 @@ import numpy as np
 
 from helpers import require_gpu
 from shlight_addon.blender import viewport
-from test_viewport_handler import _walker_scene
+from test_viewport_handler import _walker_scene, crowd_scene
 
 W = H = 96
 
@@ -23,11 +23,25 @@ def _render(scene, view, proj, cull):
     return rgba.reshape(H, W, 4), plan
 
 
-def _top_camera():
-    """Orthographic top view of the 6 m floor: world (x, y) -> pixel column/row linearly."""
+def _render_th(scene, view, proj, theta_deg):
+    import gpu
+    off = gpu.types.GPUOffScreen(W, H, format="RGBA32F")
+    try:
+        with off.bind():
+            fb = gpu.state.active_framebuffer_get()
+            fb.clear(color=(0, 0, 0, 0), depth=1.0)
+            plan = viewport.draw_frame(scene, bpy.context.evaluated_depsgraph_get(), view, proj, True, np.radians(theta_deg))
+            rgba = np.array(fb.read_color(0, 0, W, H, 4, 0, "FLOAT").to_list(), dtype=np.float32)
+    finally:
+        off.free()
+    return rgba.reshape(H, W, 4), plan
+
+
+def _top_camera(half=3.0):
+    """Orthographic top view of a floor of half-size ``half`` (m): world (x, y) -> pixel column/row linearly."""
     view = np.eye(4)
     view[2, 3] = -10.0                     # camera at z = 10 looking down -Z
-    proj = np.diag([1 / 3.0, 1 / 3.0, -2.0 / 19.9, 1.0])
+    proj = np.diag([1 / half, 1 / half, -2.0 / 19.9, 1.0])
     proj[2, 3] = -(20.0 + 0.1) / 19.9
     return view, proj
 
@@ -62,3 +76,33 @@ def test_shadow_follows_the_walker_and_culling_keeps_the_image(blank):
     assert np.abs(frames[0] - frames[-1]).max() > 0.05                 # the image changes
     assert shadow_x[-1] - shadow_x[0] > 2.0, shadow_x
     np.testing.assert_allclose(shadow_x, walker_x, atol=0.4)
+
+
+def test_crowd_culled_frame_matches_unculled_within_one_percent(blank):
+    """3 x 3 walkers (144 spheres) on a 9 m floor, top view: culled (+ folded far spheres) vs unculled
+    frames differ by < 1% of the unoccluded value at every covered pixel (max; mean printed), while a
+    pixel loops over far fewer spheres."""
+    require_gpu()
+    g = np.array([-3.0, 0.0, 3.0])
+    gx, gy = np.meshgrid(g, g)
+    crowd_scene(np.stack([gx.ravel(), gy.ravel()], 1), 48, 4.5)
+    scene = bpy.context.scene
+    scene.frame_set(9)
+    view, proj = _top_camera(4.5)
+    culled, plan = _render(scene, view, proj, True)
+    full, _ = _render(scene, view, proj, False)
+    blockers = [o for o in scene.objects if o.shlight.kind == "BLOCKER"]
+    for b in blockers:
+        b.shlight.blocker_enabled = False
+    open_sky, _ = _render(scene, view, proj, True)
+    covered = open_sky[..., 3] > 0.5
+    assert covered.mean() > 0.5
+    rel = np.abs(culled[..., 1] - full[..., 1])[covered] / open_sky[..., 1][covered]
+    shadowed = full[..., 1][covered] < 0.9 * open_sky[..., 1][covered]
+    fl = plan.by_name()["Floor"]
+    floor_spt = float((fl.lists.counts * np.diff(fl.clusters.triangle_offsets)).sum() / len(fl.triangles))
+    print("crowd GPU culled vs unculled: max %.3f%% mean %.4f%%, spheres per triangle %.1f (floor %.1f) of %d"
+          % (100 * rel.max(), 100 * rel.mean(), plan.mean_spheres_per_triangle(), floor_spt, len(plan.spheres)))
+    assert shadowed.mean() > 0.02                      # there are shadows to get wrong
+    assert rel.max() < 0.01
+    assert floor_spt < len(plan.spheres) / 3.0         # the floor under the crowd culls

@@ -130,3 +130,56 @@ def test_walker_plan_follows_the_walk_and_culling_keeps_the_image(blank):
     assert shadow_x[-1] - shadow_x[0] > 2.0, shadow_x
     assert np.all(np.diff(shadow_x) > 0), shadow_x
     np.testing.assert_allclose(shadow_x, walker_x, atol=0.35)
+
+
+def add_walker(scene, x, y, tag, stride=1.0, frames=(1, 25)):
+    """One more CesiumMan (skinned, 16 bone spheres) walking in place, carried from ``x - stride/2`` to
+    ``x + stride/2`` along +X at ``y`` over ``frames``; returns its body mesh object."""
+    before = set(scene.objects)
+    bpy.ops.import_scene.gltf(filepath=shared_asset("characters", "CesiumMan_single_action.glb"))
+    new = [o for o in scene.objects if o not in before]
+    arm = next(o for o in new if o.type == "ARMATURE")
+    body = next(o for o in new if o.type == "MESH" and any(m.type == "ARMATURE" for m in o.modifiers))
+    for o in new:
+        if o.type == "MESH" and o is not body:
+            o.hide_viewport = True
+    root = arm
+    while root.parent is not None:
+        root = root.parent
+    carrier = bpy.data.objects.new("Carrier" + tag, None)
+    scene.collection.objects.link(carrier)
+    root.parent = carrier
+    carrier.location = (x - 0.5 * stride, y, 0.0)
+    carrier.keyframe_insert("location", frame=frames[0])
+    carrier.location = (x + 0.5 * stride, y, 0.0)
+    carrier.keyframe_insert("location", frame=frames[1])
+    body.shlight.role = "DYNAMIC"
+    for i, bone in enumerate(sorted(arm.data.bones, key=lambda b: -b.length)[:16]):
+        e = bpy.data.objects.new("Sphere%s.%02d" % (tag, i), None)
+        scene.collection.objects.link(e)
+        e.empty_display_type = "SPHERE"
+        e.empty_display_size = max(0.06, min(0.16, 0.45 * bone.length * arm.matrix_world.to_scale()[0]))
+        e.shlight.kind = "BLOCKER"
+        e.shlight.proxy_source = body.name
+        e.parent, e.parent_type, e.parent_bone = arm, "BONE", bone.name
+        e.location = (0.0, -0.5 * bone.length, 0.0)
+    return body
+
+
+def crowd_scene(positions, floor_cells, floor_half):
+    """Walkers at ``positions`` (W, 2) on one grid floor (``floor_cells`` squares, half-size m), a sun
+    of 3 W/m^2 and 30 degrees straight down, a 0.1 grey world, order 4. Returns the floor object."""
+    scene = bpy.context.scene
+    for k, (x, y) in enumerate(positions):
+        add_walker(scene, x, y, "_%02d" % k)
+    v, t = grid_floor(floor_cells, floor_half)
+    floor = make_mesh_object("Floor", v, t)
+    floor.shlight.role = "STATIC"
+    sun = bpy.data.lights.new("Sun", "SUN")
+    sun.energy, sun.angle = 3.0, np.radians(30.0)
+    scene.collection.objects.link(bpy.data.objects.new("Sun", sun))
+    world = bpy.data.worlds.new("World")
+    world.color = (0.1, 0.1, 0.1)
+    scene.world = world
+    scene.shlight.order = 4
+    return floor

@@ -125,7 +125,8 @@ def _clusters_for(obj, arrays):
     if cl is None:
         for k in [k for k in cache if k[0] == obj.session_uid]:
             del cache[k]
-        cl = culling.cluster_receivers(arrays.vertices, arrays.triangles, cell_size=CLUSTER_CELL)
+        cl = culling.cluster_receivers(arrays.vertices, arrays.triangles, cell_size=CLUSTER_CELL,
+                                       split_normals=True)
         cache[key] = cl
     return cl
 
@@ -173,14 +174,18 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         arrays_list.append((obj, arrays))
     t2 = time.perf_counter()
     S = len(spheres)
-    clusters, centres, radii, owner = [], [], [], []
+    clusters, centres, radii, axes, halves, slabs, owner = [], [], [], [], [], [], []
     for k, (obj, arrays) in enumerate(arrays_list):
         cl = _clusters_for(obj, arrays)
         clusters.append(cl)
         if cull and S:
             c, r = cl.bounds(arrays.vertices)
+            a, h = cl.normal_cones_with_faces(arrays.vertices, arrays.triangles, arrays.normals)
+            slabs.append(cl.slabs(arrays.vertices, c, a))
             centres.append(c)
             radii.append(r)
+            axes.append(a)
+            halves.append(h)
         owner.append(np.full(len(cl), k))
     starts = np.concatenate([[0], np.cumsum([len(cl) for cl in clusters])]).astype(np.int64)
     t3 = time.perf_counter()
@@ -194,7 +199,8 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
             local = lighting.local_sh(centres)
         lists = culling.cull_frame(centres, np.concatenate(radii), spheres.centers, spheres.radii,
                                    spheres.opacity, theta_min, exclude, lighting.distant, local, order,
-                                   fold=fold)
+                                   fold=fold, cone_axes=np.concatenate(axes),
+                                   cone_half_angles=np.concatenate(halves), slabs=np.concatenate(slabs))
     else:
         lists = culling.keep_all(len(owner), S, exclude)
     for k, (obj, arrays) in enumerate(arrays_list):

@@ -102,6 +102,30 @@ class ReceiverClusters:
         return axes, half
 
 
+    def slabs(self, vertices, centres, axes):
+        """``(C, 2)`` min and max of ``(p - centre) . axis`` over each cluster's vertices ``(V, 3)``."""
+        pos = _check_positions(vertices, self.vertex_count)[self.vertex_index]
+        t = np.einsum("mk,mk->m", pos - centres[self.vertex_cluster], axes[self.vertex_cluster])
+        starts = self.vertex_offsets[:-1]
+        eps = 1e-9 * (1.0 + np.abs(t).max(initial=0.0))
+        return np.stack([np.minimum.reduceat(t, starts) - eps, np.maximum.reduceat(t, starts) + eps], axis=1)
+
+    def normal_cones_with_faces(self, vertices, triangles, normals):
+        """Cones ``axes (C, 3), half_angles (C,)`` containing both the vertex normals ``(V, 3)`` and the
+        face normals of the cluster's triangles at positions ``vertices (V, 3)`` (flat shading draws
+        face normals; interpolated smooth normals stay inside the cone of the corner normals)."""
+        axes, half = self.normal_cones(normals)
+        v = _check_positions(vertices, self.vertex_count)
+        t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)[self.triangle_order]
+        fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+        length = np.linalg.norm(fn, axis=1)
+        cl = np.repeat(np.arange(len(self)), np.diff(self.triangle_offsets))
+        cosang = np.sum(fn * axes[cl], axis=1) / np.maximum(length, 1e-300)
+        cosang = np.where(length > 0.0, cosang, 1.0)           # degenerate faces have no normal
+        face_half = np.arccos(np.clip(np.minimum.reduceat(cosang, self.triangle_offsets[:-1]), -1.0, 1.0))
+        return axes, np.maximum(half, face_half)
+
+
 def _check_positions(arr, count):
     a = np.asarray(arr, dtype=np.float64)
     if a.shape != (count, 3):
@@ -125,7 +149,8 @@ def size_based_cluster_count(vertices, cell_size, max_clusters=MAX_CLUSTERS):
     return int(np.clip(np.prod(np.maximum(cells, 1.0)), 1, max(1, int(max_clusters))))
 
 
-def cluster_receivers(vertices, triangles, target_clusters=64, cell_size=None, max_clusters=MAX_CLUSTERS):
+def cluster_receivers(vertices, triangles, target_clusters=64, cell_size=None, max_clusters=MAX_CLUSTERS,
+                      split_normals=False):
     """Split a triangle mesh into about ``target_clusters`` (at most) spatial clusters.
 
     vertices ``(V, 3)`` world or object space (only their layout matters), triangles ``(T, 3)`` int.
@@ -133,7 +158,8 @@ def cluster_receivers(vertices, triangles, target_clusters=64, cell_size=None, m
     few clusters, large floors many. A uniform grid over triangle centroids: the cell size is adjusted
     (a few passes) until the number of occupied cells is as large as possible without exceeding the
     target. Large triangles stay whole, so the granularity of the culling is limited by the mesh's own
-    tessellation.
+    tessellation. ``split_normals`` further splits every cell by the dominant axis of its faces' normals
+    (up to 6 clusters per cell; a flat floor stays as it is).
     """
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
@@ -146,6 +172,19 @@ def cluster_receivers(vertices, triangles, target_clusters=64, cell_size=None, m
     if cell_size is not None:
         target_clusters = size_based_cluster_count(v[np.unique(t)], cell_size, max_clusters)
     target = max(1, int(target_clusters))
+    labels = _grid_labels(v, t, target)
+    if split_normals:
+        # split each cell by the dominant axis of the face normal (6 classes): the normal cones of a
+        # curved receiver (a body) get at most ~55 degrees wide, so the horizon test can decide
+        fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+        axis = np.argmax(np.abs(fn), axis=1)
+        cls = 2 * axis + (fn[np.arange(len(fn)), axis] < 0)
+        _, labels = np.unique(labels * 6 + cls, return_inverse=True)
+        labels = labels.reshape(-1)
+    return _build_clusters(labels, t, len(v))
+
+
+def _grid_labels(v, t, target):
     cent = v[t].mean(axis=1)
     lo = cent.min(axis=0)
     ext = cent.max(axis=0) - lo
@@ -172,7 +211,7 @@ def cluster_receivers(vertices, triangles, target_clusters=64, cell_size=None, m
                 lo_cell = cell
         del dims
         labels = best[1] if best is not None else np.zeros(len(t), dtype=np.int64)
-    return _build_clusters(labels, t, len(v))
+    return labels
 
 
 def clusters_from_labels(labels, triangles, vertex_count):
@@ -423,13 +462,39 @@ def keep_all(n_clusters, n_spheres, exclude=None):
 #: Default angular-radius threshold of the influence region (radians), chosen by measurement (see
 #: ``cull_frame``; blender_tests/test_viewport_*.py, benchmarks/bench_viewport.py).
 DEFAULT_THETA_MIN = np.radians(3.0)
+#: Widest normal cone (radians) on which far spheres are folded into the lighting (flat-ish receivers).
+DEFAULT_FOLD_MAX_HALF = np.radians(20.0)
 #: Default cluster cell size (m) for size-based clustering.
 DEFAULT_CELL = 1.0
 
 
+def horizon_classes(rho, axes, half, slab, v, sr):
+    """``(below, above)`` ``(C, S)`` bool: the sphere lies entirely below / above the tangent plane of
+    every point ``p`` of the cluster for every normal ``n`` of its cone (axis ``a``, half-angle ``b``).
+
+    v ``(C, S, 3)`` cluster centre -> sphere centre; ``slab (C, 2)`` the min / max of ``(p - C) . a``
+    over the cluster's vertices; rho the ball radius. With ``w = c - p``: ``w . a`` lies in
+    ``[v.a - slab_max, v.a - slab_min]`` and ``|w_perp| <= |v_perp| + rho``, so
+    ``h = w . n >= lo' - |w_perp| sin b`` (``lo' = lo cos b`` when lo >= 0, else lo) and symmetrically
+    for the upper bound; above iff ``h_min >= r``, below iff ``h_max <= -r``. Cones of 90 degrees or
+    more decide nothing.
+    """
+    va = np.einsum("csk,ck->cs", v, axes)
+    perp = np.sqrt(np.maximum(np.einsum("csk,csk->cs", v, v) - va * va, 0.0)) + rho[:, None]
+    cb, sb = np.cos(half)[:, None], np.sin(half)[:, None]
+    lo = va - slab[:, 1:2]
+    hi = va - slab[:, 0:1]
+    h_min = np.where(lo >= 0.0, lo * cb, lo) - perp * sb
+    h_max = np.where(hi <= 0.0, hi * cb, hi) + perp * sb
+    ok = (half < pi / 2)[:, None]
+    r = sr[None, :]
+    return ok & (h_max <= -r), ok & (h_min >= r)
+
+
 def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sphere_opacity,
                theta_min=DEFAULT_THETA_MIN, exclude=None, distant_sh=None, local_sh=None, order=4,
-               fold=True, table=None):
+               fold=True, table=None, cone_axes=None, cone_half_angles=None, slabs=None,
+               fold_max_half=None):
     """Sphere lists of every cluster of every receiver in one ``(C, S)`` pass (``SphereLists``).
 
     cluster_centres ``(C, 3)``, cluster_radii ``(C,)`` (bounding balls, world, m); spheres ``(S, 3)``,
@@ -445,8 +510,20 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     and area lights seen from each cluster centre (or None). The shader then integrates
     ``L_c V_static V_near H``; what remains of the culling error is the parallax of the far caps across
     the cluster (their direction and size change by about ``rho / d``) and the order of SH truncations.
-    Tangent-plane clipping of far spheres is ignored (they are nearly whole or below the horizon, where
-    the cosine lobe is ~0). ``lighting (C, K, 3)`` and ``far_log (C, K)`` are set on the result.
+    With the normal cones (``cone_axes (C, 3)``, ``cone_half_angles (C,)``, and ``slabs (C, 2)`` the
+    extent of each cluster along its axis, ``ReceiverClusters.slabs``; default +-rho; see
+    ``horizon_classes``) the
+    shader's tangent-plane clipping is respected: spheres entirely below every tangent plane of the
+    cluster are dropped (the shader skips them there), far spheres that straddle some tangent plane are
+    kept (the shader clips them per pixel), and only far spheres entirely above are folded, and only on
+    clusters whose normal cone is at most ``fold_max_half`` wide (default ``DEFAULT_FOLD_MAX_HALF``):
+    on curved receivers (a body) the unoccluded value of the pixels facing down is a small difference of
+    SH ringing terms, and the parallax of folded caps measured there reached 1.7% of it; the pixels'
+    normals (custom split normals of imported bodies) can also leave the cone of the vertex and face
+    normals (dropping "below" spheres measured 0.6% there). So curved clusters keep every sphere (the
+    shader's own tangent-plane test skips the ones below at little cost). Without
+    cones every far sphere is folded (right for flat, upward receivers like a floor).
+    ``lighting (C, K, 3)`` and ``far_log (C, K)`` are set on the result.
     """
     order = check_order(order)
     K = sh_count(order)
@@ -462,6 +539,7 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     if len(rho) != C or len(sr) != S or len(so) != S:
         raise InvalidGeometryError("cluster / sphere arrays have inconsistent lengths")
     s_min = sin_checked(theta_min)
+    fold_max_half = DEFAULT_FOLD_MAX_HALF if fold_max_half is None else float(fold_max_half)
     live = np.broadcast_to(so[None, :] > 0.0, (C, S))
     if exclude is not None:
         live = live & ~np.asarray(exclude, bool).reshape(C, S)
@@ -469,6 +547,17 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     d = np.sqrt(np.einsum("csk,csk->cs", v, v))
     kept = live & (d - rho[:, None] <= sr[None, :] / s_min)
     far = live & ~kept
+    if cone_axes is not None:
+        axes = np.asarray(cone_axes, float).reshape(-1, 3)
+        slab = (np.tile([-1.0, 1.0], (C, 1)) * rho[:, None] if slabs is None
+                else np.asarray(slabs, float).reshape(-1, 2))
+        below, above = horizon_classes(rho, axes, np.asarray(cone_half_angles, float).reshape(-1), slab, v, sr)
+        flat = (np.asarray(cone_half_angles, float).reshape(-1) <= fold_max_half)[:, None]
+        below &= flat
+        above &= flat
+        kept &= ~below                       # the shader skips them at every pixel of the cluster: exact
+        kept |= far & ~below & ~above        # far but straddling some tangent plane (the shader clips
+        far &= above                         # them) or on a curved cluster; folded: entirely above
     rows, cols = np.nonzero(kept)
     offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=C))]).astype(np.int64)
     zero = np.zeros((C, S))
