@@ -24,6 +24,7 @@ Vertices whose normal has no length (only zero-area faces around them) get all-z
 from collections import deque
 from concurrent.futures import wait
 from math import pi
+from time import thread_time
 
 import numpy as np
 
@@ -91,6 +92,8 @@ class VisibilityBake:
         self.chunk_vertices = group * self.pool_size  # a multiple of M: chunks start at a set boundary
         self.coeffs = np.zeros((self.n_vertices, self.K), dtype=np.float32)
         self.rays_traced = 0
+        #: CPU seconds of the worker threads per stage (diagnostics: ray generation and projection vs Embree)
+        self.cpu_seconds = {"generate": 0.0, "trace": 0.0, "project": 0.0}
         self.finished = False
 
     # -- per-chunk kernels (run in worker threads) -----------------------------------------------
@@ -139,10 +142,20 @@ class VisibilityBake:
         self.coeffs[start:stop] = proj * scale[:, None].astype(np.float32)
 
     def _work(self, start, stop):
+        t0 = thread_time()
         origins, dirs, traced, counts = self.chunk_rays(start, stop)
+        t1 = thread_time()
         hit = self.scene.occluded_batch(origins, dirs)
+        t2 = thread_time()
         self.project_chunk(hit, traced, counts, start, stop)
-        return stop - start, len(origins)
+        return stop - start, len(origins), (t1 - t0, t2 - t1, thread_time() - t2)
+
+    def _collect(self, future):
+        verts, traced, cpu = future.result()
+        self.rays_traced += traced
+        for key, seconds in zip(("generate", "trace", "project"), cpu):
+            self.cpu_seconds[key] += seconds
+        return verts
 
     # -- drivers ----------------------------------------------------------------------------------
     def steps(self):
@@ -160,14 +173,10 @@ class VisibilityBake:
             for start, stop in self.chunks():
                 pending.append(pool.submit(self._work, start, stop))
                 if len(pending) >= in_flight:
-                    verts, traced = pending.popleft().result()
-                    done += verts
-                    self.rays_traced += traced
+                    done += self._collect(pending.popleft())
                     yield done / total
             while pending:
-                verts, traced = pending.popleft().result()
-                done += verts
-                self.rays_traced += traced
+                done += self._collect(pending.popleft())
                 yield done / total
             self.finished = True
         finally:
