@@ -362,3 +362,25 @@ def test_convex_meshes_have_no_self_shadow_acne(blank, shade):
     for obj in (cube, ico):
         coeffs = prt_storage.read_visibility(obj.data)
         np.testing.assert_allclose(coeffs[:, 0], SQRT_PI, rtol=1e-5)
+
+
+def test_storage_rejects_bad_data_before_writing_and_detects_missing_attributes(blank):
+    from shlight_addon.errors import BakeDataError
+    plane = grid("S", 3, 2.0)
+    mesh = plane.data
+    with pytest.raises(BakeDataError, match="9 vertices"):
+        prt_storage.write_visibility(mesh, np.zeros((8, 16)), {"order": 4})
+    with pytest.raises(BakeDataError, match="square"):
+        prt_storage.write_visibility(mesh, np.zeros((9, 10)), {"order": 4})
+    bad = np.zeros((9, 16))
+    bad[3, 5] = np.nan
+    with pytest.raises(BakeDataError, match="NaN"):
+        prt_storage.write_visibility(mesh, bad, {"order": 4})
+    _assert_untouched(plane)
+    coeffs = np.arange(9 * 16, dtype=np.float32).reshape(9, 16)
+    prt_storage.write_visibility(mesh, coeffs, {"order": 4, "vertices": 9, "mode": "SELF", "rays": 16})
+    np.testing.assert_array_equal(prt_storage.read_visibility(mesh), coeffs)
+    mesh.attributes.remove(mesh.attributes["shl_vis_3"])
+    assert prt_storage.read_visibility(mesh) is None
+    ok, message = prt_storage.bake_status(plane)
+    assert not ok and "shl_vis_3" in message
