@@ -250,6 +250,17 @@ def test_subdivision_bakes_original_vertices_on_evaluated_surface(blank):
     ref = reference_visibility(scene, top, np.array([0, 0, 1.0]))
     assert abs(coeffs[c, 0] - ref[0]) < 4 * dc_sigma(1024) + 4 * dc_sigma(10000)
     assert coeffs[c, 0] > 0.8 * SQRT_PI  # a shallow dent still sees most of the sky
+    # the subdivision modifier carries the attributes to the evaluated mesh (what a renderer draws)
+    ob_eval = dent.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    mesh_eval = ob_eval.to_mesh()
+    try:
+        on_eval = prt_storage.read_visibility(mesh_eval, order=4)
+        assert on_eval.shape == (len(mesh_eval.vertices), 16)
+        near = [int(np.argmin(np.linalg.norm(ev.vertices[:, :2] - p[:2], axis=1)))
+                for p in np.array([v.co[:] for v in dent.data.vertices])]
+        np.testing.assert_allclose(on_eval[near][[c, 0]], coeffs[[c, 0]], atol=1e-5)  # centre and a corner
+    finally:
+        ob_eval.to_mesh_clear()
 
 
 def test_negative_scale_is_baked_with_outward_normals(blank):

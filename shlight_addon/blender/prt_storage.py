@@ -86,12 +86,19 @@ def read_meta(mesh):
     return prop.to_dict() if hasattr(prop, "to_dict") else dict(prop)
 
 
-def read_visibility(mesh):
-    """``(V, K) float32`` visibility of ``mesh`` (``K`` from the stored order), or None if absent or incomplete."""
-    meta = read_meta(mesh)
-    if meta is None or "order" not in meta:
-        return None
-    order = int(meta["order"])
+def read_visibility(mesh, order=None):
+    """``(V, K) float32`` visibility of ``mesh`` (``K`` from the stored order), or None if absent or incomplete.
+
+    ``order`` given: read that many bands without looking at the metadata, e.g. from an *evaluated* mesh
+    (``obj.evaluated_get(depsgraph).to_mesh()``), onto which modifiers such as Subdivision Surface
+    interpolate the ``shl_vis_*`` POINT attributes of the original mesh.
+    """
+    if order is None:
+        meta = read_meta(mesh)
+        if meta is None or "order" not in meta:
+            return None
+        order = meta["order"]
+    order = int(order)
     k = order * order
     nv = len(mesh.vertices)
     names = attribute_names(order)
