@@ -552,15 +552,12 @@ def _cluster_draws(entry, orig, plan, lighting, order, source_ids):
         return None
     out = []
     corners = np.arange(3, dtype=np.int32)[None, :]
-    folded = getattr(rp.lists, "lighting", None)  # (C, K, 3): far spheres folded into each cluster's light
-    for c in range(len(rp.clusters)):
-        tris = rp.clusters.triangles_of(c)
-        if len(tris) == 0:
-            continue
-        keep = rp.lists.of(c)[:src.MAX_SPHERES]
+    # clusters sharing a sphere list and lighting are merged (viewport.ReceiverPlan.draw_groups);
+    # distant: (K, 3) light with the far spheres folded in, or None for the scene's own
+    for tris, keep, distant in rp.draw_groups(src.MAX_SPHERES):
         idx = (3 * tris.astype(np.int32)[:, None] + corners)
         elem = gpu.types.GPUIndexBuf(type="TRIS", seq=idx)
-        light_c = lighting if folded is None else dataclasses.replace(lighting, distant=folded[c])
+        light_c = lighting if distant is None else dataclasses.replace(lighting, distant=distant)
         out.append((gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=elem),
                     _scene_ubo(light_c, order, len(keep)),
                     _spheres_ubo(_SphereSubset(plan.spheres, keep), source_ids)))

@@ -94,6 +94,31 @@ class ReceiverPlan:
         self.lists = lists
 
 
+    def draw_groups(self, max_spheres=None):
+        """``[(triangles (T_g,) int, keep (N_g,) sphere indices, distant (K, 3) or None)]``: the
+        clusters merged into one draw each where they share the same sphere list and lighting
+        (``distant`` None = the scene's own, no far sphere folded in). Curved receivers whose clusters
+        all keep the same spheres become one draw."""
+        lists, cl = self.lists, self.clusters
+        folded = lists.lighting
+        far = None if lists.far_log is None else np.any(lists.far_log != 0.0, axis=1)
+        groups = {}
+        for c in range(len(cl)):
+            if cl.triangle_offsets[c + 1] == cl.triangle_offsets[c]:
+                continue
+            lit = folded is not None and far is not None and bool(far[c])
+            key = (lists.kept[c].tobytes(), folded[c].tobytes() if lit else b"")
+            groups.setdefault(key, []).append(c)
+        out = []
+        for members in groups.values():
+            c0 = members[0]
+            tris = np.concatenate([cl.triangles_of(c) for c in members])
+            keep = lists.of(c0) if max_spheres is None else lists.of(c0)[:max_spheres]
+            lit = folded is not None and far is not None and bool(far[c0])
+            out.append((tris, keep, folded[c0] if lit else None))
+        return out
+
+
 class FramePlan:
     """Everything the draw module needs for one frame, plus CPU timings in ms (``timings``)."""
 
