@@ -156,3 +156,18 @@ def test_walker_spheres_follow_the_walk(blank):
     moved = np.linalg.norm(bs20.centers - bs0.centers, axis=1).max()
     assert moved > 0.05  # the spheres really moved with the bones
     assert unc20 < 0.02, unc20
+
+
+def test_cancel_during_the_fit_stops_the_worker(blank):
+    """Cancelling once the fit itself runs (not between steps): no spheres, the worker thread ends."""
+    import threading
+    obj = _box_object()
+    job = ops_spheres.FitSpheresJob(obj, 6, 0)
+    with pytest.raises(CancelledError):
+        run_job(job, lambda frac, j: j.status.startswith("fitting") and frac > 0.1)
+    for t in threading.enumerate():
+        if t.name == "shlight-sphere-fit":
+            t.join(30.0)
+            assert not t.is_alive()
+    assert job.result is None
+    assert [o for o in bpy.data.objects if o.shlight.kind == "BLOCKER"] == []

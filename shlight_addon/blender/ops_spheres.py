@@ -12,6 +12,7 @@ with ``matrix_parent_inverse = (A . B_rest . T(0, length, 0))^-1`` (bone parenti
 tail), so ``world(t) = A P_b(t) B_rest^-1 A^-1 X``: exactly the linear-blend motion of a vertex
 weighted fully to that bone. Other meshes: spheres parented to the object.
 """
+import threading
 from dataclasses import dataclass
 
 import bpy
@@ -19,7 +20,7 @@ import numpy as np
 from bpy.props import BoolProperty, IntProperty
 from mathutils import Matrix
 
-from ..errors import InvalidGeometryError
+from ..errors import CancelledError, InvalidGeometryError
 from ..proxies.solid_sampling import build_solid, check_mesh
 from ..proxies.sphere_fit import cover_points, fit_sphere_set, surface_sampler
 from ..proxies.sphere_metrics import grid_errors, nearest_index
@@ -145,10 +146,11 @@ class FitSpheresJob(Job):
         pts = cover_points(solid, self.vertices[used], rng=np.random.default_rng(self.seed))
         if self.vertex_bone is None:
             self.status = "fitting %d spheres" % self.count
-            yield 0.12
-            c, r, _, _ = fit_sphere_set(solid, pts, self.count, seed=self.seed)
+            fit = _in_thread(lambda tick: fit_sphere_set(
+                solid, pts, self.count, seed=self.seed, progress=tick,
+                surface_fn=surface_sampler(self.vertices, self.triangles)), 0.1, 0.95)
+            c, r, _, _ = yield from fit
             bones = [None] * len(r)
-            yield 0.95
         else:
             c, r, bones = [], [], []
             regions = self._regions(solid, pts, used)
@@ -156,8 +158,11 @@ class FitSpheresJob(Job):
             done = 0
             for name, region_pts, k, region_tris in regions:
                 self.status = "bone %s: %d spheres" % (name, k)
-                cc, rr, _, _ = fit_sphere_set(solid, region_pts, k, seed=self.seed, max_teleports=6,
-                                              surface_fn=surface_sampler(self.vertices, region_tris))
+                lo = 0.1 + 0.85 * done / total
+                fit = _in_thread(lambda tick: fit_sphere_set(
+                    solid, region_pts, k, seed=self.seed, max_teleports=6, progress=tick,
+                    surface_fn=surface_sampler(self.vertices, region_tris)), lo, lo + 0.85 * k / total)
+                cc, rr, _, _ = yield from fit
                 c.append(cc)
                 r.append(rr)
                 bones += [name] * k
@@ -252,6 +257,39 @@ class FitSpheresJob(Job):
         return ("%d spheres on %s: outside volume %.3f, uncovered %.4f, max protrusion %.3g (%s)"
                 % (len(r), obj.name, errors["outside_volume"], errors["uncovered"],
                    errors["max_protrusion"], errors["solid_method"]))
+
+
+def _in_thread(work, lo, hi, poll=0.01):
+    """Generator running ``work(tick)`` (pure numpy, no bpy) in a worker thread, yielding progress in
+    ``[lo, hi]`` from its ``tick()`` calls (one per Lloyd iteration); returns its result.
+
+    Closing the generator (Esc, :func:`jobs.request_cancel`) makes the next ``tick`` raise, so the
+    worker stops within one iteration and nothing is kept.
+    """
+    state = {"ticks": 0, "stop": False, "result": None, "error": None}
+
+    def tick():
+        state["ticks"] += 1
+        if state["stop"]:
+            raise CancelledError("sphere fit cancelled")
+
+    def run():
+        try:
+            state["result"] = work(tick)
+        except BaseException as exc:  # handed to the main thread below
+            state["error"] = exc
+
+    worker = threading.Thread(target=run, name="shlight-sphere-fit", daemon=True)
+    worker.start()
+    try:
+        while worker.is_alive():
+            worker.join(poll)
+            yield lo + (hi - lo) * (1.0 - np.exp(-state["ticks"] / 40.0))
+    finally:
+        state["stop"] = True
+    if state["error"] is not None:
+        raise state["error"]
+    return state["result"]
 
 
 def _ensure_collection(scene, obj_name):

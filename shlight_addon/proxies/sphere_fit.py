@@ -258,6 +258,26 @@ class VariationalFitter:
         return c
 
 
+def _outside_lattice(solid, margin=0.25, spacing=1.5):
+    """Points outside the solid on a lattice over its grid box grown by ``margin x size``."""
+    h = spacing * solid.h
+    lo = solid.origin - margin * solid.size
+    hi = solid.origin + np.array(solid.occupancy.shape) * solid.h + margin * solid.size
+    axes = [np.arange(lo[k] + 0.5 * h, hi[k], h) for k in range(3)]
+    while np.prod([len(a) for a in axes]) > 600_000:  # bounded memory and time
+        h *= 1.25
+        axes = [np.arange(lo[k] + 0.5 * h, hi[k], h) for k in range(3)]
+    p = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    return p[~solid.inside(p)], h ** 3
+
+
+def _union_outside(outside, centers, radii):
+    """Volume of the union of spheres outside the solid, from :func:`_outside_lattice` points."""
+    from .sphere_metrics import in_union
+    pts, cell = outside
+    return float(in_union(pts, centers, radii).sum()) * cell
+
+
 def surface_sampler(vertices, triangles):
     """``f(n, rng) -> (n, 3)`` area-uniform surface points of the given triangles."""
     return lambda n, rng: sample_surface(vertices, triangles, n, rng)[0]
@@ -320,6 +340,8 @@ def fit_sphere_set(solid, points, count, seed=0, max_iter=30, max_teleports=12, 
     ext = float(np.linalg.norm(np.ptp(points, axis=0))) or solid.h
     steps = np.full(count, max(0.25 * ext / max(count, 1) ** (1 / 3.0), solid.h))
     c, r, lab, sov, steps, hist = fitter.lloyd(centers, steps, max_iter=max_iter, progress=progress)
+    outside = _outside_lattice(solid)
+    tov = _union_outside(outside, c, r)
     if count >= 2:
         tries = 0
         while tries < max_teleports:
@@ -340,8 +362,11 @@ def fit_sphere_set(solid, points, count, seed=0, max_iter=30, max_teleports=12, 
                 c3, r3, lab3, sov3, st3, h3 = fitter.lloyd(c2, st, max_iter=max_iter, progress=progress,
                                                            radii0=r0)
                 hist.extend(h3)
-                if sov3 < sov * (1.0 - 1e-4):
-                    c, r, lab, sov, steps = c3, r3, lab3, sov3, st3
+                # Lloyd lowers the summed OV; a teleport is kept when the union's OV (the measure that
+                # matters for shadows) falls too
+                tov3 = _union_outside(outside, c3, r3)
+                if sov3 < sov * (1.0 - 1e-4) and tov3 < tov:
+                    c, r, lab, sov, steps, tov = c3, r3, lab3, sov3, st3, tov3
                     improved = True
                     break
             if not improved:
