@@ -127,3 +127,54 @@ def test_units_and_soft_shadows_match_cycles(blank, tmp_path):
     build_scene(scene, n_spheres=12, sun_angle_deg=60.0)
     mae, mean, n = compare(scene, render_cycles(scene, str(tmp_path / "c1.exr"), samples=32), 4)
     assert mae < 0.05, (mae, mean)
+
+
+def test_local_light_units_match_cycles(blank, tmp_path):
+    """Point, spot (lit as a point) and area lights over a white plane, head-on: ours vs Cycles.
+
+    Order-4 SH of a small source at normal incidence integrates the truncated clamped cosine, whose value
+    there is 1/4 + 1/2 + 5/16 = 17/16 of the true one: ours / Cycles must be 17/16 to within 3% (a wrong
+    unit convention, e.g. an area light's P / (4 pi A) instead of P / (pi A), is off by 4x).
+    """
+    require_gpu()
+    scene = blank
+    white = bpy.data.materials.new("W1")  # Diffuse BSDF: Principled adds a specular layer in Cycles
+    white.use_nodes = True
+    nt = white.node_tree
+    nt.nodes.remove(nt.nodes["Principled BSDF"])
+    dif = nt.nodes.new("ShaderNodeBsdfDiffuse")
+    dif.inputs["Color"].default_value = (1, 1, 1, 1)
+    nt.links.new(dif.outputs[0], nt.nodes["Material Output"].inputs["Surface"])
+    bpy.ops.mesh.primitive_plane_add(size=20)
+    bpy.context.object.data.materials.append(white)
+    world = bpy.data.worlds.new("Black")
+    world.use_nodes = True
+    world.node_tree.nodes["Background"].inputs["Color"].default_value = (0, 0, 0, 1)
+    scene.world = world
+    cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
+    cam.data.type = "ORTHO"
+    cam.data.ortho_scale = 0.05
+    cam.location = (0, 0, 1.0)
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    scene.render.resolution_x = scene.render.resolution_y = 8
+    scene.render.resolution_percentage = 100
+    for kind, size in (("POINT", 0.01), ("SPOT", 0.01), ("AREA", 0.2)):
+        for ob in [o for o in scene.objects if o.type == "LIGHT"]:
+            bpy.data.objects.remove(ob)
+        lamp = bpy.data.objects.new("L", bpy.data.lights.new("L", kind))
+        lamp.data.energy = 100.0
+        if kind == "AREA":
+            lamp.data.size = size
+        else:
+            lamp.data.shadow_soft_size = size
+        if kind == "SPOT":
+            lamp.data.spot_size = np.radians(120)
+        lamp.location = (0, 0, 2.0)
+        scene.collection.objects.link(lamp)
+        cyc = render_cycles(scene, str(tmp_path / ("%s.exr" % kind)), samples=128)
+        dg = bpy.context.evaluated_depsgraph_get()
+        view, proj = draw.camera_matrices(scene, dg, 8, 8)
+        ours, _d, _r = draw.render_offscreen(dg, view, proj, 8, 8, draw.DrawSettings(4, "HDE", "SHADED"))
+        ratio = float(ours[..., 0].mean() / cyc[..., 0].mean())
+        assert abs(ratio / (17 / 16) - 1) < 0.03, (kind, ratio)

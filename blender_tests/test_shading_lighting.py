@@ -74,7 +74,7 @@ def test_area_light_cap_solid_angle():
     light = lighting.AreaLight(np.array([0, 0, 3.0]), np.array([0, 0, -1.0]), 0.04, np.array([50.0] * 3))
     sh = lighting.local_lights_sh(np.zeros((1, 3)), [], [light], 4)
     # DC = radiance x solid angle / sqrt(4 pi); behind the emitter nothing
-    rad = 50.0 / (4 * pi * 0.04)
+    rad = 50.0 / (pi * 0.04)  # Cycles: radiance P / (pi A) (test_shading_cycles measures it)
     np.testing.assert_allclose(sh[0, 0, 0], rad * 0.04 / 9.0 / np.sqrt(4 * pi), rtol=1e-3)
     behind = lighting.local_lights_sh(np.array([[0, 0, 4.0]]), [], [light], 4)
     assert np.abs(behind).max() < 1e-12

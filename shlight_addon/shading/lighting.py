@@ -10,9 +10,10 @@ Units follow Cycles so that brightness matches it (docs/architecture.md, "Conven
 * **Point light** of power P (W) and radius r (``shadow_soft_size``): Cycles emits P/(4 pi) W/sr,
   i.e. a sphere of radiance ``P / (4 pi^2 r^2)``; seen from a point at distance d it is a cap of
   half-angle asin(min(1, r/d)), so the irradiance on a facing plane is P / (4 pi d^2).
-* **Area light** of power P and area A: a one-sided Lambertian emitter of radiance ``P / (4 pi A)`` in
-  Cycles' convention (seen head-on it is as bright as a point light of the same power); seen from a point it is
-  approximated by the cap of the same solid angle ``A cos(theta_l) / d^2`` about its centre.
+* **Area light** of power P and area A: a one-sided Lambertian emitter of radiance ``P / (pi A)`` (all of P
+  leaves the front side; head-on at distance d it gives P / (pi d^2), measured against Cycles in
+  ``test_shading_cycles.test_local_light_units_match_cycles``); seen from a point it is approximated by the
+  cap of the same solid angle ``A cos(theta_l) / d^2`` about its centre.
 
 All SH vectors are order ``n`` (``K = n*n``), index ``l*l + l + m``, world space, RGB in the last axis.
 """
@@ -143,7 +144,7 @@ def local_lights_sh(positions, points=(), areas=(), order=4):
     Point lights: cap of half-angle asin(min(1, r/d)) (r floored so the cap is at least
     ``MIN_CAP_ANGLE``) with radiance P / (4 pi^2 r^2), capped at the irradiance a point-light of
     that power gives (so a point inside the light stays finite). Area lights: cap of solid angle
-    A cos(theta_l) / d^2 with radiance P / (4 pi A), nothing behind the emitter.
+    A cos(theta_l) / d^2 with radiance P / (pi A), nothing behind the emitter.
     """
     p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
     out = np.zeros((p.shape[0], sh_count(order), 3))
@@ -165,7 +166,7 @@ def local_lights_sh(positions, points=(), areas=(), order=4):
         cos_l = np.maximum(0.0, -(w @ np.asarray(light.normal, float)))
         solid = np.minimum(2.0 * pi, float(light.area) * cos_l / (d * d))
         alpha = np.arccos(np.clip(1.0 - solid / (2.0 * pi), -1.0, 1.0))
-        radiance = np.asarray(light.power, float) / (4.0 * pi * max(float(light.area), 1e-8))
+        radiance = np.asarray(light.power, float) / (pi * max(float(light.area), 1e-8))
         shape = rotate_zonal(cap_zonal(alpha, order), w)
         out += shape[:, :, None] * radiance[None, None, :]
     return out

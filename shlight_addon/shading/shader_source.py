@@ -170,7 +170,7 @@ void shd_local_lights(vec3 p, inout float lr[SHL_K], inout float lg[SHL_K], inou
     float cos_l = max(0.0, -dot(w, an.xyz));
     float solid = min(2.0 * SHD_PI, ap.w * cos_l / (d * d));
     float alpha = acos(clamp(1.0 - solid / (2.0 * SHD_PI), -1.0, 1.0));
-    shd_add_light(lr, lg, lb, alpha, w, pw / (4.0 * SHD_PI * max(ap.w, 1e-8)));
+    shd_add_light(lr, lg, lb, alpha, w, pw / (SHD_PI * max(ap.w, 1e-8)));
   }
 }
 
