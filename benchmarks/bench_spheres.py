@@ -3,7 +3,8 @@
 Per mesh (Stanford bunny with its bottom holes closed by fans, Utah teapot, CesiumMan in its rest pose)
 and sphere count (8, 16, 32, 64): ``outside_volume`` (union of spheres outside the mesh / mesh volume),
 ``uncovered`` (fraction of the mesh volume outside every sphere), ``seconds`` (wall time of the fit,
-voxelisation included), for the fit and for the baseline. Errors come from the independent Monte-Carlo
+voxelisation included; ``cpu_seconds`` = process CPU time, which a shared, loaded machine inflates less),
+for the fit and for the baseline. Errors come from the independent Monte-Carlo
 evaluator (random points, ray-parity inside test), not from the fit's own grid.
 Reference (issue 6, same kind of evaluator): public C++ Wang implementation on the bunny
 0.995 / 0.516 / 0.376 / 0.208 at 8 / 16 / 32 / 64 spheres (3-10 min per fit); its k-means baseline
@@ -57,12 +58,12 @@ def main():
         v, t = load(name)
         rows = {"vertices": int(len(v)), "triangles": int(len(t))}
         for n in args.counts:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fit = fit_spheres(v, t, n, seed=0)
-            t_fit = time.perf_counter() - t0
-            t0 = time.perf_counter()
+            t_fit, c_fit = time.perf_counter() - t0, time.process_time() - c0
+            t0, c0 = time.perf_counter(), time.process_time()
             base = kmeans_baseline(v, t, n, seed=0)
-            t_base = time.perf_counter() - t0
+            t_base, c_base = time.perf_counter() - t0, time.process_time() - c0
             ef = evaluate_spheres(v, t, fit.centers, fit.radii)
             eb = evaluate_spheres(v, t, base.centers, base.radii)
             rows[str(n)] = {
@@ -70,9 +71,10 @@ def main():
                         "surface_uncovered": float("%.3g" % ef["surface_uncovered"]),
                         "mean_protrusion": float("%.4g" % ef["mean_protrusion"]),
                         "max_protrusion": float("%.4g" % ef["max_protrusion"]),
-                        "seconds": round(t_fit, 2), "solid_method": fit.errors["solid_method"]},
+                        "seconds": round(t_fit, 2), "cpu_seconds": round(c_fit, 2),
+                        "solid_method": fit.errors["solid_method"]},
                 "kmeans": {"outside_volume": round(eb["outside_volume"], 4), "uncovered": float("%.3g" % eb["uncovered"]),
-                           "seconds": round(t_base, 2)},
+                           "seconds": round(t_base, 2), "cpu_seconds": round(c_base, 2)},
                 "ratio_outside_fit_over_kmeans": round(ef["outside_volume"] / eb["outside_volume"], 3),
             }
             beats &= ef["outside_volume"] < eb["outside_volume"]
