@@ -1,9 +1,13 @@
 """Viewport frame cost: one walker (16 spheres) vs a crowd of 16 walkers (256 spheres) on one floor.
 
 512x512 float offscreen on this machine's GPU (Mesa llvmpipe here), perspective view of the floor.
-Per configuration and frame: CPU ms of the frame plan (spheres, skinned receivers, clusters, culling)
-and frame ms (plan + draw + read-back of one pixel, i.e. GPU work finished), with and without
-culling, measured side by side in this run. Prints one JSON object last.
+Both scenes stand on the same 15 m floor (96 x 96 squares, 225 clusters of 1 m). Per configuration
+and frame: CPU ms of the frame plan per stage (spheres, lighting, skinned receivers, clusters,
+culling), draw submission ms (draw.py: mesh read-back, VBOs, per-group UBOs) and the GPU wait (frame
+minus both), frame ms (plan + draw + read-back of one pixel, i.e. GPU work finished), spheres per
+pixel (all receivers and the floor alone), with and without culling, side by side in this run; and
+the culled vs unculled image difference per pixel relative to the unoccluded value (max and mean).
+Prints one JSON object last.
 """
 import json
 import os
@@ -27,7 +31,8 @@ from shlight_addon.blender import viewport  # noqa: E402
 from test_viewport_handler import crowd_scene  # noqa: E402
 
 SIZE = 512
-FRAMES = (1, 9, 17)
+FRAMES = (1, 5, 9, 13, 17)
+ROUNDS = 2
 
 
 def build(walkers):
@@ -47,12 +52,14 @@ def camera():
     return np.array(view), proj
 
 
-def pixel_weighted_spheres(plan, view, proj):
+def pixel_weighted_spheres(plan, view, proj, only=None):
     """Spheres per covered pixel: each triangle's kept-list length weighted by its projected area in
-    pixels (front and back faces, occlusion between receivers ignored)."""
+    pixels (front and back faces, occlusion between receivers ignored); ``only`` one receiver's name."""
     vp = np.asarray(proj) @ np.asarray(view)
     tot = area_sum = 0.0
     for r in plan.receivers:
+        if only is not None and r.name != only:
+            continue
         h = np.c_[r.vertices, np.ones(len(r.vertices))] @ vp.T
         ok = h[:, 3] > 1e-6
         xy = h[:, :2] / np.where(ok, h[:, 3], 1.0)[:, None] * (0.5 * SIZE)
@@ -111,7 +118,7 @@ def measure(scene, cull):
     import gpu
     view, proj = camera()
     off = gpu.types.GPUOffScreen(SIZE, SIZE, format="RGBA32F")
-    frame, spp, spt, stages = [], [], [], []
+    frame, spp, spp_floor, spt, stages = [], [], [], [], []
     try:
         for rep, fr in enumerate((FRAMES[0],) + FRAMES):   # first pass warms shaders and caches
             scene.frame_set(fr)
@@ -129,10 +136,12 @@ def measure(scene, cull):
                 stages.append(t)
                 spt.append(plan.mean_spheres_per_triangle())
                 spp.append(pixel_weighted_spheres(plan, view, proj))
+                spp_floor.append(pixel_weighted_spheres(plan, view, proj, only="Floor"))
     finally:
         off.free()
     med = {k: float(np.median([s[k] for s in stages])) for k in stages[0]}
-    return {"frame_ms": float(np.median(frame)), "cpu_ms": med["cpu_ms"], "stages_ms": med,
+    return {"frame_ms": float(np.median(frame)), "frame_ms_min": float(np.min(frame)), "cpu_ms": med["cpu_ms"],
+            "stages_ms": med, "floor_spheres_per_pixel": float(np.mean(spp_floor)),
             "spheres": len(plan.spheres), "clusters": int(sum(len(r.clusters) for r in plan.receivers)),
             "spheres_per_pixel": float(np.mean(spp)), "spheres_per_triangle": float(np.mean(spt))}
 
@@ -151,18 +160,33 @@ def main():
         return
     import gpu
     out["gpu"] = gpu.platform.renderer_get()
-    results = {}
-    one = build([(0.0, 0.0)])
-    results["one_walker"] = {"culled": measure(one, True), "unculled": measure(one, False),
-                             "culled_vs_unculled": image_error(one, FRAMES[1])}
     gx, gy = np.meshgrid(np.arange(4) * 3.5 - 5.25, np.arange(4) * 3.5 - 5.25)
-    crowd = build(list(zip(gx.ravel(), gy.ravel())))
-    results["crowd_16x16"] = {"culled": measure(crowd, True), "unculled": measure(crowd, False),
-                              "culled_vs_unculled": image_error(crowd, FRAMES[1])}
+    scenes = (("one_walker", [(0.0, 0.0)]), ("crowd_16x16", list(zip(gx.ravel(), gy.ravel()))))
+    rounds = {name: [] for name, _ in scenes}
+    errors = {}
+    for k in range(ROUNDS):            # alternate the scenes so that load drift hits both alike
+        for name, walkers in scenes:
+            sc = build(walkers)
+            viewport.clear_caches()
+            rounds[name].append({"culled": measure(sc, True), "unculled": measure(sc, False)})
+            if k == ROUNDS - 1:
+                errors[name] = image_error(sc, FRAMES[2])
+    results = {}
+    for name, walkers in scenes:
+        best = {m: min((r[m] for r in rounds[name]), key=lambda x: x["frame_ms"]) for m in ("culled", "unculled")}
+        best["culled_vs_unculled"] = errors[name]
+        best["frame_ms_per_round"] = {m: [r[m]["frame_ms"] for r in rounds[name]] for m in ("culled", "unculled")}
+        results[name] = best
     out.update(results)
-    out["crowd_over_one_culled"] = results["crowd_16x16"]["culled"]["frame_ms"] / results["one_walker"]["culled"]["frame_ms"]
-    out["crowd_over_one_unculled"] = (results["crowd_16x16"]["unculled"]["frame_ms"]
-                                      / results["one_walker"]["unculled"]["frame_ms"])
+    c, o = results["crowd_16x16"], results["one_walker"]
+    out["crowd_over_one_culled"] = c["culled"]["frame_ms"] / o["culled"]["frame_ms"]
+    out["crowd_over_one_unculled"] = c["unculled"]["frame_ms"] / o["unculled"]["frame_ms"]
+    out["crowd_over_one_culled_per_round"] = [a / b for a, b in zip(c["frame_ms_per_round"]["culled"],
+                                                                     o["frame_ms_per_round"]["culled"])]
+    out["crowd_over_one_culled_min_frames"] = c["culled"]["frame_ms_min"] / o["culled"]["frame_ms_min"]
+    out["note"] = ("frame_ms = median over frames of the best of %d alternating rounds (min frame also given); "
+                   "the machine is shared, so ratios vary between runs; spheres_per_pixel weights each "
+                   "triangle's list by its projected area" % ROUNDS)
     out["theta_min_deg"] = float(np.degrees(viewport.culling.DEFAULT_THETA_MIN))
     out["cluster_cell_m"] = float(viewport.CLUSTER_CELL)
     out["target_crowd_over_one_culled"] = 2.0

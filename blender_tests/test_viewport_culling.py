@@ -310,3 +310,46 @@ def test_crowd_culled_and_folded_shading_within_one_percent():
         sub = SphereSet(sc[keep], sr[keep], np.ones(len(keep)), spheres.source[keep])
         unfolded[vid] = shade(v[vid], up[vid], np.ones(3), light, 4, spheres=sub)
     assert (np.abs(unfolded - full) / open_sky).max() > 0.01
+
+
+def test_normal_cones_with_faces_contain_face_and_vertex_normals():
+    """Against brute force: every vertex normal and face normal of a cluster lies in its cone; the
+    face pass may be skipped only for cones already wider than ``only_below``."""
+    rng = np.random.default_rng(9)
+    v, t = grid_floor(10, 1.0)
+    v = v + np.c_[np.zeros((len(v), 2)), rng.normal(0, 0.05, len(v))]      # a bumpy floor
+    nrm = np.tile([0.0, 0.0, 1.0], (len(v), 1))                            # smooth normals all up
+    cl = culling.cluster_receivers(v, t, cell_size=0.5, split_normals=True)
+    axes, half = cl.normal_cones_with_faces(v, t, nrm)
+    fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    for c in range(len(cl)):
+        ang = np.arccos(np.clip(fn[cl.triangles_of(c)] @ axes[c], -1, 1))
+        assert np.all(ang <= half[c] + 1e-9)
+    assert half.max() > 0.05                    # the face normals widened the vertex cones (all zero)
+    axes2, half2 = cl.normal_cones_with_faces(v, t, nrm, only_below=np.radians(20.0))
+    np.testing.assert_allclose(half2, half)     # vertex cones are 0 here: every cluster gets the face pass
+
+
+def test_horizon_classes_against_brute_force():
+    """A sphere classed 'below' / 'above' is below / above the tangent plane of every vertex of the
+    cluster for sampled normals of the cone."""
+    rng = np.random.default_rng(12)
+    v, t = grid_floor(6, 1.0)
+    cl = culling.cluster_receivers(v, t, 4)
+    centres, radii = cl.bounds(v)
+    axes = np.tile([0.0, 0.0, 1.0], (len(cl), 1))
+    half = np.full(len(cl), np.radians(10.0))
+    slab = cl.slabs(v, centres, axes)
+    sc = rng.uniform(-4, 4, (400, 3))
+    sr = rng.uniform(0.05, 0.3, 400)
+    below, above = culling.horizon_classes(radii, axes, half, slab, sc[None] - centres[:, None], sr)
+    assert below.any() and above.any()
+    tilt = np.radians(10.0)
+    normals = np.array([[np.sin(tilt) * np.cos(p), np.sin(tilt) * np.sin(p), np.cos(tilt)]
+                        for p in np.linspace(0, 2 * pi, 12, endpoint=False)] + [[0, 0, 1.0]])
+    for c in range(len(cl)):
+        pts = v[np.unique(t[cl.triangles_of(c)])]
+        h = np.einsum("psk,nk->pns", sc[None] - pts[:, None], normals)    # (P, normals, S)
+        assert np.all(h.max(axis=(0, 1))[below[c]] <= -sr[below[c]] + 1e-9)
+        assert np.all(h.min(axis=(0, 1))[above[c]] >= sr[above[c]] - 1e-9)

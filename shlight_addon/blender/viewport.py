@@ -205,7 +205,8 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         clusters.append(cl)
         if cull and S:
             c, r = cl.bounds(arrays.vertices)
-            a, h = cl.normal_cones_with_faces(arrays.vertices, arrays.triangles, arrays.normals)
+            a, h = cl.normal_cones_with_faces(arrays.vertices, arrays.triangles, arrays.normals,
+                                              only_below=culling.DEFAULT_FOLD_MAX_HALF)
             slabs.append(cl.slabs(arrays.vertices, c, a))
             centres.append(c)
             radii.append(r)

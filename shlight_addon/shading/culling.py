@@ -1,10 +1,18 @@
 """Per-frame culling of sphere blockers against spatial clusters of receiver triangles (numpy only).
 
 Why: a large floor under a crowd must not loop over every sphere at every pixel. Receivers are split
-once into clusters of triangles (a grid over triangle centroids); per frame each cluster gets a
-bounding sphere (centre, radius from its current vertices) and a normal cone, and only the spheres
-whose shadow can reach it above an error budget are kept for it. Each cluster is then drawn with its
-own sphere list.
+once into clusters of triangles (a grid over triangle centroids, size based, split by normal class);
+per frame each cluster gets a bounding sphere (centre, radius from its current vertices), a normal
+cone and its extent along the cone axis, and is drawn with its own sphere list.
+
+The live viewport uses ``cull_frame`` (one ``(C_total, S)`` numpy pass over all clusters of all
+receivers): a sphere is kept where its influence region (angular radius >= theta_min) reaches the
+cluster; on flat clusters the others are folded into the cluster's lighting (their log-SH seen from
+the cluster centre, exponentiated and multiplied into the light), spheres below every tangent plane
+are dropped and those straddling one are kept; curved clusters keep every sphere. theta_min = 3
+degrees and 1 m cells were chosen by measurement (culled vs unculled < 1% of the unoccluded value,
+tests and bench_viewport). ``cull_spheres`` below is the older, strictly conservative alternative
+(first-order Bernstein bound with a budget, no folding): it keeps ~all 256 spheres under a crowd.
 
 Geometry (all world space, metres). A sphere ``(c_j, r_j)`` seen from any point of a cluster
 ``(C_c, rho_c)`` has angular radius at most ``alpha_cj = asin(min(1, r_j / (|c_j - C_c| - rho_c)))``
@@ -110,20 +118,34 @@ class ReceiverClusters:
         eps = 1e-9 * (1.0 + np.abs(t).max(initial=0.0))
         return np.stack([np.minimum.reduceat(t, starts) - eps, np.maximum.reduceat(t, starts) + eps], axis=1)
 
-    def normal_cones_with_faces(self, vertices, triangles, normals):
+    def normal_cones_with_faces(self, vertices, triangles, normals, only_below=None):
         """Cones ``axes (C, 3), half_angles (C,)`` containing both the vertex normals ``(V, 3)`` and the
         face normals of the cluster's triangles at positions ``vertices (V, 3)`` (flat shading draws
-        face normals; interpolated smooth normals stay inside the cone of the corner normals)."""
+        face normals; interpolated smooth normals stay inside the cone of the corner normals).
+        ``only_below`` (radians): clusters whose vertex-normal cone is already wider keep that cone
+        (the face pass is skipped for them; callers that only ask "is it narrower than x" lose nothing)."""
         axes, half = self.normal_cones(normals)
+        if only_below is not None:          # clusters already wider than this need no face pass
+            pick = np.flatnonzero(half <= only_below)
+        else:
+            pick = np.arange(len(self))
+        if pick.size == 0:
+            return axes, half
         v = _check_positions(vertices, self.vertex_count)
-        t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)[self.triangle_order]
+        counts = np.diff(self.triangle_offsets)[pick]
+        sel = np.repeat(self.triangle_offsets[pick] - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
+        sel = sel + np.arange(int(counts.sum()))
+        t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)[self.triangle_order[sel]]
         fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
         length = np.linalg.norm(fn, axis=1)
-        cl = np.repeat(np.arange(len(self)), np.diff(self.triangle_offsets))
+        cl = np.repeat(pick, counts)
         cosang = np.sum(fn * axes[cl], axis=1) / np.maximum(length, 1e-300)
         cosang = np.where(length > 0.0, cosang, 1.0)           # degenerate faces have no normal
-        face_half = np.arccos(np.clip(np.minimum.reduceat(cosang, self.triangle_offsets[:-1]), -1.0, 1.0))
-        return axes, np.maximum(half, face_half)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        face_half = np.arccos(np.clip(np.minimum.reduceat(cosang, starts), -1.0, 1.0))
+        half = half.copy()
+        half[pick] = np.maximum(half[pick], face_half)
+        return axes, half
 
 
 def _check_positions(arr, count):
