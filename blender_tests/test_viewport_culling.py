@@ -353,3 +353,36 @@ def test_horizon_classes_against_brute_force():
         h = np.einsum("psk,nk->pns", sc[None] - pts[:, None], normals)    # (P, normals, S)
         assert np.all(h.max(axis=(0, 1))[below[c]] <= -sr[below[c]] + 1e-9)
         assert np.all(h.min(axis=(0, 1))[above[c]] >= sr[above[c]] - 1e-9)
+
+
+def test_point_light_occlusion_is_folded_too():
+    """With a point light over a 2 x 2 crowd the folded per-cluster lighting (world + sun + the point
+    light seen from the cluster centre) keeps culled shading within 1% of unculled (CPU reference,
+    which evaluates the point light per shaded point)."""
+    import dataclasses
+    from shlight_addon.shading.lighting import Lighting, PointLight
+    from shlight_addon.shading.reference import SphereSet, shade
+    rng = np.random.default_rng(21)
+    v, t = grid_floor(24, 3.5)
+    cl = culling.cluster_receivers(v, t, cell_size=culling.DEFAULT_CELL)
+    centres, radii = cl.bounds(v)
+    sc, sr = _crowd(rng, 3.5, 2, 16)
+    light = Lighting(4, sky_and_sun(), [PointLight(np.array([0.5, 0.3, 3.0]), 0.2, np.array([300.0] * 3))])
+    lists = culling.cull_frame(centres, radii, sc, sr, np.ones(len(sr)), culling.DEFAULT_THETA_MIN, None,
+                               light.distant, light.local_sh(centres), 4)
+    spheres = SphereSet(sc, sr, np.ones(len(sr)), np.array([""] * len(sr), dtype=object))
+    up = np.tile([0.0, 0.0, 1.0], (len(v), 1))
+    full = shade(v, up, np.ones(3), light, 4, spheres=spheres)
+    open_sky = shade(v, up, np.ones(3), light, 4)
+    culled = np.empty_like(full)
+    for c in range(len(cl)):
+        vid = np.unique(t[cl.triangles_of(c)])
+        keep = lists.of(c)
+        sub = SphereSet(sc[keep], sr[keep], np.ones(len(keep)), spheres.source[keep])
+        culled[vid] = shade(v[vid], up[vid], np.ones(3), dataclasses.replace(light, distant=lists.lighting[c]),
+                            4, spheres=sub)
+    err = np.abs(culled - full) / open_sky
+    print("point light culled+folded: max %.3f%% mean %.3f%%, kept %.1f of %d"
+          % (100 * err.max(), 100 * err.mean(), lists.counts.mean(), len(sr)))
+    assert err.max() < 0.01
+    assert lists.counts.mean() < 0.5 * len(sr)

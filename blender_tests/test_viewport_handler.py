@@ -183,3 +183,19 @@ def crowd_scene(positions, floor_cells, floor_half):
     scene.world = world
     scene.shlight.order = 4
     return floor
+
+
+def test_visibility_display_mode_does_not_cull(blank):
+    """Far spheres are compensated through the lighting, which the VISIBILITY display ignores: there
+    every sphere other than the receiver's own is kept."""
+    floor, body, carrier = _walker_scene()
+    scene = bpy.context.scene
+    scene.frame_set(1)
+    dg = bpy.context.evaluated_depsgraph_get()
+    shaded = viewport.prepare_frame(scene, dg, cull=True)
+    assert shaded.by_name()["Floor"].lists.counts.min() < 16
+    scene.shlight.display_mode = "VISIBILITY"
+    plan = viewport.prepare_frame(scene, dg, cull=True)
+    assert not plan.culled
+    assert np.all(plan.by_name()["Floor"].lists.counts == 16)
+    assert np.all(plan.by_name()[body.name].lists.counts == 0)     # its own spheres are skipped

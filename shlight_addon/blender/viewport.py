@@ -173,12 +173,15 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
 
     All clusters of all receivers are culled in one ``(C_total, S)`` pass (``culling.cull_frame``):
     each keeps the spheres whose influence region (angular radius >= ``theta_min``) reaches it, and the
-    others are folded into its lighting (``fold``). Receivers with no faces or invalid coordinates are
+    others are folded into its lighting (``fold``); in the VISIBILITY display mode (no lighting to fold
+    into) nothing is culled. Receivers with no faces or invalid coordinates are
     skipped and listed in ``plan.skipped``. ``plan.timings`` (ms): spheres, lighting, receivers,
     clusters (bounds, cache), culling, cpu (total).
     """
     t0 = time.perf_counter()
     order = int(scene.shlight.order)
+    if getattr(scene.shlight, "display_mode", "SHADED") == "VISIBILITY":
+        cull = False     # folding compensates far spheres through the light, which VISIBILITY ignores
     spheres = read_spheres(scene)
     t1 = time.perf_counter()
     lighting = _frame_lighting(scene, depsgraph, order)
