@@ -130,11 +130,10 @@ def test_units_and_soft_shadows_match_cycles(blank, tmp_path):
 
 
 def test_local_light_units_match_cycles(blank, tmp_path):
-    """Point, spot (lit as a point) and area lights over a white plane, head-on: ours vs Cycles.
-
-    Order-4 SH of a small source at normal incidence integrates the truncated clamped cosine, whose value
-    there is 1/4 + 1/2 + 5/16 = 17/16 of the true one: ours / Cycles must be 17/16 to within 3% (a wrong
-    unit convention, e.g. an area light's P / (4 pi A) instead of P / (pi A), is off by 4x).
+    """Point, spot (lit as a point) and area lights over a white plane, head-on and at 60 degrees: ours vs
+    Cycles within 3%. Local lights use the exact cap irradiance (order-4 SH of the cosine alone would be
+    17/16 high head-on and 8% low at 60 degrees); a wrong unit convention, e.g. an area light's
+    P / (4 pi A) instead of P / (pi A), is off by 4x.
     """
     require_gpu()
     scene = blank
@@ -159,7 +158,7 @@ def test_local_light_units_match_cycles(blank, tmp_path):
     scene.camera = cam
     scene.render.resolution_x = scene.render.resolution_y = 8
     scene.render.resolution_percentage = 100
-    for kind, size in (("POINT", 0.01), ("SPOT", 0.01), ("AREA", 0.2)):
+    for kind, size, angle in (("POINT", 0.01, 0), ("POINT", 0.2, 60), ("SPOT", 0.01, 0), ("AREA", 0.2, 0)):
         for ob in [o for o in scene.objects if o.type == "LIGHT"]:
             bpy.data.objects.remove(ob)
         lamp = bpy.data.objects.new("L", bpy.data.lights.new("L", kind))
@@ -170,11 +169,11 @@ def test_local_light_units_match_cycles(blank, tmp_path):
             lamp.data.shadow_soft_size = size
         if kind == "SPOT":
             lamp.data.spot_size = np.radians(120)
-        lamp.location = (0, 0, 2.0)
+        lamp.location = (2.0 * np.sin(np.radians(angle)), 0, 2.0 * np.cos(np.radians(angle)))
         scene.collection.objects.link(lamp)
         cyc = render_cycles(scene, str(tmp_path / ("%s.exr" % kind)), samples=128)
         dg = bpy.context.evaluated_depsgraph_get()
         view, proj = draw.camera_matrices(scene, dg, 8, 8)
         ours, _d, _r = draw.render_offscreen(dg, view, proj, 8, 8, draw.DrawSettings(4, "HDE", "SHADED"))
         ratio = float(ours[..., 0].mean() / cyc[..., 0].mean())
-        assert abs(ratio / (17 / 16) - 1) < 0.03, (kind, ratio)
+        assert abs(ratio - 1) < 0.03, (kind, angle, ratio)

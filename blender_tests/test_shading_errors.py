@@ -25,7 +25,7 @@ def _render(scene, clear=True, **kw):
     view, proj = draw.camera_matrices(scene, dg, 8, 8)
     rgba, depth, report = draw.render_offscreen(dg, view, proj, 8, 8, draw.DrawSettings(**kw) if kw else
                                                 draw.DrawSettings(4, "HDE", "SHADED"))
-    assert (depth < 1).all()
+    assert (depth < 1).all(), (report.objects, report.warnings, depth.min())
     return rgba[..., :3], report
 
 

@@ -581,18 +581,45 @@ def camera_matrices(scene, depsgraph, width, height):
     return view, proj
 
 
+def prepare_resources(depsgraph, settings=None):
+    """Create (cache) the GPU textures and shaders a draw of this scene needs, before a framebuffer is bound.
+
+    Creating textures while an offscreen is bound has been seen to leave the following draws outside it
+    (llvmpipe, after a Cycles render in the same session): nothing drawn, depth all 1.
+    """
+    scene = depsgraph.scene
+    settings = settings or DrawSettings.from_scene(scene)
+    order = int(settings.order)
+    _white()
+    if settings.display_mode == "PLAIN":
+        return
+    vols = volume_textures(scene_volume_grids(scene, order, DrawReport()), order)
+    blockers = len(scene_spheres(scene)) > 0
+    if blockers:
+        blocker_texture(order)
+    get_shader(order, settings.exp_method, settings.display_mode, blockers, vols is not None)
+    get_shader(order, settings.exp_method, settings.display_mode, False, depth_only=True)
+
+
 def render_offscreen(depsgraph, view_matrix, projection_matrix, width, height, settings=None,
                      background=(0.0, 0.0, 0.0, 0.0)):
     """Render into a float offscreen: returns ``(rgba (H, W, 4) float32 bottom-up, depth (H, W), report)``."""
     off = gpu.types.GPUOffScreen(int(width), int(height), format="RGBA32F")
+    prepare_resources(depsgraph, settings)
     try:
-        with off.bind():
-            fb = gpu.state.active_framebuffer_get()
-            fb.clear(color=background, depth=1.0)
-            report = draw_scene(depsgraph, view_matrix, projection_matrix, settings)
-            # np.array(Buffer) mis-strides multi-dimensional buffers in 5.0.1: go through to_list()
-            rgba = np.array(fb.read_color(0, 0, int(width), int(height), 4, 0, "FLOAT").to_list(), np.float32)
-            depth = np.array(fb.read_depth(0, 0, int(width), int(height)).to_list(), np.float32)
+        for attempt in range(2):
+            with off.bind():
+                fb = gpu.state.active_framebuffer_get()
+                fb.clear(color=background, depth=1.0)
+                report = draw_scene(depsgraph, view_matrix, projection_matrix, settings)
+                # np.array(Buffer) mis-strides multi-dimensional buffers in 5.0.1: go through to_list()
+                rgba = np.array(fb.read_color(0, 0, int(width), int(height), 4, 0, "FLOAT").to_list(), np.float32)
+                depth = np.array(fb.read_depth(0, 0, int(width), int(height)).to_list(), np.float32)
+            # Seen on llvmpipe after a Cycles render in the same session: the first draw of a freshly built
+            # shader variant can be lost (nothing drawn, depth all 1.0). Draw once more in that case; a view
+            # that really shows no receiver costs one extra (empty) pass.
+            if report.objects == 0 or depth.min() < 1.0:
+                break
     finally:
         off.free()
     return rgba.reshape(int(height), int(width), 4), depth.reshape(int(height), int(width)), report

@@ -138,27 +138,24 @@ def point_light_radiance(power, radius):
     return np.asarray(power, dtype=np.float64).reshape(3) / (4.0 * pi * pi * r * r)
 
 
-def local_lights_sh(positions, points=(), areas=(), order=4):
-    """RGB SH ``(N, K, 3)`` of point and area lights seen from ``positions`` (N, 3) (world space).
+def local_light_caps(positions, points=(), areas=()):
+    """Point and area lights seen from ``positions`` (N, 3) as caps: list of ``(dirs (N, 3) unit towards the
+    light, alpha (N,) half-angle rad, radiance (N, 3))`` per light (world space).
 
     Point lights: cap of half-angle asin(min(1, r/d)) (r floored so the cap is at least
-    ``MIN_CAP_ANGLE``) with radiance P / (4 pi^2 r^2), capped at the irradiance a point-light of
-    that power gives (so a point inside the light stays finite). Area lights: cap of solid angle
-    A cos(theta_l) / d^2 with radiance P / (pi A), nothing behind the emitter.
+    ``MIN_CAP_ANGLE``) with the radiance that gives a facing irradiance of P / (4 pi max(d, r)^2) (exact
+    when alpha = asin(r/d); a point inside the light stays finite). Area lights: cap of solid angle
+    A cos(theta_l) / d^2 with radiance P / (pi A), nothing behind the emitter (radiance 0 there).
     """
     p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-    out = np.zeros((p.shape[0], sh_count(order), 3))
+    out = []
     for light in points:
         v = np.asarray(light.position, float)[None] - p
         d = np.maximum(np.linalg.norm(v, axis=1), 1e-6)
         r = max(float(light.radius), 1e-4)
-        alpha = np.arcsin(np.minimum(1.0, r / d))
-        alpha = np.maximum(alpha, MIN_CAP_ANGLE)
-        # radiance so that the cap's facing irradiance is P / (4 pi d^2) (exact when alpha = asin(r/d))
+        alpha = np.maximum(np.arcsin(np.minimum(1.0, r / d)), MIN_CAP_ANGLE)
         irr = np.asarray(light.power, float)[None] / (4.0 * pi * np.maximum(d, r)[:, None] ** 2)
-        radiance = irr / (pi * np.sin(alpha)[:, None] ** 2)
-        shape = rotate_zonal(cap_zonal(alpha, order), v / d[:, None])
-        out += shape[:, :, None] * radiance[:, None, :]
+        out.append((v / d[:, None], alpha, irr / (pi * np.sin(alpha)[:, None] ** 2)))
     for light in areas:
         v = np.asarray(light.position, float)[None] - p
         d = np.maximum(np.linalg.norm(v, axis=1), 1e-6)
@@ -167,6 +164,32 @@ def local_lights_sh(positions, points=(), areas=(), order=4):
         solid = np.minimum(2.0 * pi, float(light.area) * cos_l / (d * d))
         alpha = np.arccos(np.clip(1.0 - solid / (2.0 * pi), -1.0, 1.0))
         radiance = np.asarray(light.power, float) / (pi * max(float(light.area), 1e-8))
-        shape = rotate_zonal(cap_zonal(alpha, order), w)
-        out += shape[:, :, None] * radiance[None, None, :]
+        out.append((w, alpha, np.where((solid > 0)[:, None], radiance[None], 0.0)))
+    return out
+
+
+def cap_irradiance(cos_theta, alpha):
+    """Exact irradiance ``int_cap max(0, n.w) dw`` of a cap of unit radiance and half-angle ``alpha`` whose
+    centre is at angle theta from the normal, horizon clipping included (the sphere-light formula of
+    Snyder 1996, as in Lagarde & de Rousiers 2014, eq. 15). Arrays broadcast; radians.
+    """
+    c = np.clip(np.asarray(cos_theta, float), -1.0, 1.0)
+    s2 = np.clip(np.sin(np.asarray(alpha, float)) ** 2, 1e-12, 1.0 - 1e-9)
+    c, s2 = np.broadcast_arrays(c, s2)
+    full = pi * s2 * np.maximum(c, 0.0)
+    sin_t = np.sqrt(np.maximum(1.0 - c * c, 1e-12))
+    x = np.sqrt(1.0 / s2 - 1.0)
+    y = np.clip(-x * c / sin_t, -1.0, 1.0)
+    st_y = sin_t * np.sqrt(np.maximum(1.0 - y * y, 0.0))
+    part = (c * np.arccos(y) - x * st_y) * s2 + np.arctan(st_y / x)
+    return np.maximum(np.where(c * c > s2, full, part), 0.0)
+
+
+def local_lights_sh(positions, points=(), areas=(), order=4):
+    """RGB SH ``(N, K, 3)`` of the point and area light caps (:func:`local_light_caps`) seen from ``positions``."""
+    p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    out = np.zeros((p.shape[0], sh_count(order), 3))
+    for dirs, alpha, radiance in local_light_caps(p, points, areas):
+        shape = rotate_zonal(cap_zonal(alpha, order), dirs)
+        out += shape[:, :, None] * radiance[:, None, :]
     return out

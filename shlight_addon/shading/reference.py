@@ -7,10 +7,13 @@ Per shaded point p with unit normal n (world space), receiver object name ``rece
 2. ``V_b`` (K,): blocker visibility ``exp*(sum_s R_s log_table(alpha_s, opacity_s))`` over the spheres
    that may shadow p (``clip_spheres``: tangent-plane clipping with the continuity fade of
    research-sh_algorithms.md section 1.6; spheres containing p and the receiver's own spheres skipped).
-3. ``colour = albedo / pi * (<V_s * V_b, H(n) * L_distant> + <V_b, H(n) * L_local>)`` (``*`` = SH triple
-   product truncated to order n, ``H(n)`` the clamped cosine rotated to n, per RGB channel). L_distant =
-   world + suns; L_local = point/area lights seen from p, shadowed by the blockers only (V_s says whether a
-   ray escapes the scene, so it would black out a lamp inside a room).
+3. ``colour = albedo / pi * (<V_s * V_b, H(n) * L_distant> + sum_lights L_i E_i s_i)`` (``*`` = SH triple
+   product truncated to order n, ``H(n)`` the clamped cosine rotated to n, per RGB channel), L_distant =
+   world + suns. Point/area lights are caps seen from p (``lighting.local_light_caps``): ``E_i`` the exact
+   unshadowed cap irradiance (``lighting.cap_irradiance``, horizon clipped; order-4 SH of the cosine is 6%
+   high head-on and 8% low at 60 degrees), ``s_i = clamp(<V_b, cap_i> / <1, cap_i>, 0, 1)`` the unblocked
+   fraction of the cap from the blockers only (V_s says whether a ray escapes the scene, so it would
+   black out a lamp inside a room).
    Display ``VISIBILITY`` returns ``<V_s * V_b, H(n)> / pi`` (1 where unoccluded) in all channels.
 
 Shapes: points/normals ``(N, 3)``, SH ``(N, K)``, colours ``(N, 3)``; all world space.
@@ -22,6 +25,8 @@ import numpy as np
 
 from ..errors import ShlightError
 from ..sh.basis import SQRT_4PI, band_of_index, check_order, eval_basis, sh_count
+from ..sh.zonal import cap_zonal, rotate_zonal
+from .lighting import cap_irradiance, local_light_caps
 
 
 @dataclass
@@ -224,16 +229,17 @@ def shade(points, normals, albedo, lighting, order=4, vis_static=None, receivers
     if display_mode == "VISIBILITY":
         v = np.sum(vis * cosine_lobes(nrm, order), axis=1) / pi
         return np.repeat(v[:, None], 3, axis=1)
-    local = None
+    caps = []
     if hasattr(lighting, "local_sh"):
         lsh = np.asarray(lighting.distant, float)[:k]
-        if lighting.points or lighting.areas:
-            local = lighting.local_sh(pts)[:, :k]
+        caps = local_light_caps(pts, lighting.points, lighting.areas)
     else:
         lsh = np.asarray(lighting, float)[..., :k, :]
     irr = np.einsum("nk,nkc->nc", vis, lit_lobes(nrm, lsh, order))
-    if local is not None:
-        hl = lit_lobes(nrm, local, order)
-        irr = irr + (np.einsum("nk,nkc->nc", vb, hl) if vb is not None else
-                     np.einsum("nkc->nc", hl[:, :1]) * SQRT_4PI)
+    for dirs, alpha, radiance in caps:
+        e = cap_irradiance(np.sum(nrm * dirs, axis=1), alpha)
+        if vb is not None:
+            y = rotate_zonal(cap_zonal(alpha, order), dirs)
+            e = e * np.clip(np.sum(vb * y, axis=1) / np.maximum(SQRT_4PI * y[:, 0], 1e-30), 0.0, 1.0)
+        irr = irr + radiance * e[:, None]
     return np.broadcast_to(np.asarray(albedo, float), (n, 3)) / pi * irr

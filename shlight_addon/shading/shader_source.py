@@ -9,10 +9,12 @@ clamped-cosine constants, the per-vertex PRT rotation and the ``main`` functions
 The fragment shader mirrors :mod:`shading.reference` step by step:
 V_s (PRT varyings, object-space self bakes rotated to world per vertex; times the volume sample at the
 pixel for Static-moving / Dynamic receivers) -> V_b (spheres: clip, table log, zonal rotation, sum, exp)
--> ``vis = V_s * V_b`` -> ``colour = albedo/pi (<vis * H(n), L_distant> + <V_b * H(n), L_local>)``:
-L_distant = world + suns (uniform), L_local = point/area light caps evaluated per pixel. Local lights are
-shadowed by the blockers only: V_s is "the ray escapes the scene" visibility, which would black out a lamp
-hanging inside a room (every ray from a wall towards it goes on to hit the opposite wall).
+-> ``vis = V_s * V_b`` -> ``colour = albedo/pi (<vis * H(n), L_distant> + sum_i L_i E_i s_i)``:
+L_distant = world + suns (uniform); point/area lights are caps per pixel with the exact unshadowed cap
+irradiance E_i (``shd_cap_irradiance`` = ``lighting.cap_irradiance``) times the unblocked fraction
+``s_i = <V_b, cap_i> / <1, cap_i>`` of the blockers only: V_s is "the ray escapes the scene" visibility,
+which would black out a lamp hanging inside a room (every ray from a wall towards it goes on to hit the
+opposite wall).
 
 Resources (declared by ``blender/draw.py``, names fixed here):
 push constants ``MAT4 shd_view_projection, MAT4 shd_model``; UBOs ``ShdScene shd_scene`` (slot 0),
@@ -139,15 +141,34 @@ void shd_sphere_logs(vec3 p, vec3 n, inout float f[SHL_K], out bool any_used) {
 }
 #endif
 
-void shd_add_light(inout float lr[SHL_K], inout float lg[SHL_K], inout float lb[SHL_K], float alpha, vec3 dir,
-                   vec3 rad) {
-  float zc[SHL_N]; shd_cap_zonal(alpha, zc);
-  float y[SHL_K]; shd_zero(y);
-  shl_add_rotated_zonal(zc, dir, y);
-  for (int i = 0; i < SHL_K; i++) { lr[i] += rad.r * y[i]; lg[i] += rad.g * y[i]; lb[i] += rad.b * y[i]; }
+/* exact irradiance of a unit-radiance cap (half-angle alpha, centre at cos c from the normal), horizon
+   clipped: lighting.cap_irradiance */
+float shd_cap_irradiance(float c, float alpha) {
+  c = clamp(c, -1.0, 1.0);
+  float s = sin(alpha);
+  float s2 = clamp(s * s, 1e-12, 1.0 - 1e-6);
+  if (c * c > s2) { return SHD_PI * s2 * max(c, 0.0); }
+  float sin_t = sqrt(max(1.0 - c * c, 1e-12));
+  float x = sqrt(1.0 / s2 - 1.0);
+  float y = clamp(-x * c / sin_t, -1.0, 1.0);
+  float st_y = sin_t * sqrt(max(1.0 - y * y, 0.0));
+  return max((c * acos(y) - x * st_y) * s2 + atan(st_y, x), 0.0);
 }
 
-void shd_local_lights(vec3 p, inout float lr[SHL_K], inout float lg[SHL_K], inout float lb[SHL_K]) {
+/* irradiance of one cap light, times the unblocked fraction of the cap when blockers are in use */
+vec3 shd_light(vec3 n, vec3 dir, float alpha, vec3 rad, float vb[SHL_K], bool shadowed) {
+  float e = shd_cap_irradiance(dot(n, dir), alpha);
+  if (shadowed && e > 0.0) {
+    float zc[SHL_N]; shd_cap_zonal(alpha, zc);
+    float y[SHL_K]; shd_zero(y);
+    shl_add_rotated_zonal(zc, dir, y);
+    e *= clamp(shl_dot(vb, y) / max(SHL_SQRT_4PI * y[0], 1e-30), 0.0, 1.0);
+  }
+  return rad * e;
+}
+
+vec3 shd_local_lights(vec3 p, vec3 n, float vb[SHL_K], bool shadowed) {
+  vec3 irr = vec3(0.0);
   int np = int(shd_scene.counts.y);
   for (int i = 0; i < np; i++) {
     vec4 pl = shd_scene.point_pos[i];
@@ -156,8 +177,8 @@ void shd_local_lights(vec3 p, inout float lr[SHL_K], inout float lg[SHL_K], inou
     float d = max(length(v), 1e-6);
     float r = max(pl.w, 1e-4);
     float alpha = max(asin(min(1.0, r / d)), SHD_MIN_CAP);
-    vec3 irr = pw / (4.0 * SHD_PI * max(d, r) * max(d, r));
-    shd_add_light(lr, lg, lb, alpha, v / d, irr / (SHD_PI * sin(alpha) * sin(alpha)));
+    vec3 e = pw / (4.0 * SHD_PI * max(d, r) * max(d, r));
+    irr += shd_light(n, v / d, alpha, e / (SHD_PI * sin(alpha) * sin(alpha)), vb, shadowed);
   }
   int na = int(shd_scene.counts.z);
   for (int i = 0; i < na; i++) {
@@ -170,8 +191,9 @@ void shd_local_lights(vec3 p, inout float lr[SHL_K], inout float lg[SHL_K], inou
     float cos_l = max(0.0, -dot(w, an.xyz));
     float solid = min(2.0 * SHD_PI, ap.w * cos_l / (d * d));
     float alpha = acos(clamp(1.0 - solid / (2.0 * SHD_PI), -1.0, 1.0));
-    shd_add_light(lr, lg, lb, alpha, w, pw / (SHD_PI * max(ap.w, 1e-8)));
+    if (solid > 0.0) { irr += shd_light(n, w, alpha, pw / (SHD_PI * max(ap.w, 1e-8)), vb, shadowed); }
   }
+  return irr;
 }
 
 void main() {
@@ -195,6 +217,7 @@ void main() {
   vis = vs;
   bool any_used = false;
   float vb[SHL_K];
+  shd_zero(vb);
 #ifdef SHD_BLOCKERS
   float f[SHL_K];
   shd_zero(f);
@@ -217,11 +240,8 @@ void main() {
     lr[i] = shd_scene.light[i].r; lg[i] = shd_scene.light[i].g; lb[i] = shd_scene.light[i].b;
   }
   vec3 irr = vec3(shl_dot(vh, lr), shl_dot(vh, lg), shl_dot(vh, lb));
-  if (shd_scene.counts.y + shd_scene.counts.z > 0.5) {  /* local lights: blockers only */
-    shd_zero(lr); shd_zero(lg); shd_zero(lb);
-    shd_local_lights(p, lr, lg, lb);
-    if (any_used) { shl_triple(vb, hz, vh); } else { vh = hz; }
-    irr += vec3(shl_dot(vh, lr), shl_dot(vh, lg), shl_dot(vh, lb));
+  if (shd_scene.counts.y + shd_scene.counts.z > 0.5) {  /* local lights: exact cap irradiance x blockers */
+    irr += shd_local_lights(p, n, vb, any_used);
   }
   vec3 albedo = shd_object.albedo.rgb;
   if (shd_object.albedo.w > 0.5) { albedo *= texture(shd_albedo_tex, shd_uv).rgb; }
