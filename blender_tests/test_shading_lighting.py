@@ -78,3 +78,15 @@ def test_area_light_cap_solid_angle():
     np.testing.assert_allclose(sh[0, 0, 0], rad * 0.04 / 9.0 / np.sqrt(4 * pi), rtol=1e-3)
     behind = lighting.local_lights_sh(np.array([[0, 0, 4.0]]), [], [light], 4)
     assert np.abs(behind).max() < 1e-12
+
+
+@pytest.mark.parametrize("theta_deg, alpha", [(0, 0.1), (60, 0.3), (85, 0.2), (95, 0.2), (100, 0.5), (30, 1.2),
+                                              (90, 1.5), (120, 0.3)])
+def test_cap_irradiance_matches_quadrature(theta_deg, alpha):
+    """Exact cap irradiance (horizon clipped) against brute-force quadrature of cap x max(0, n.w)."""
+    t = np.radians(theta_deg)
+    centre = np.array([np.sin(t), 0.0, np.cos(t)])
+    inside = DIRS @ centre > np.cos(alpha)
+    ref = float((np.maximum(DIRS[:, 2], 0.0) * inside).sum() * W)
+    got = float(lighting.cap_irradiance(np.cos(t), alpha))
+    assert abs(got - ref) < 2e-3 * max(ref, 0.05) + 1e-4, (got, ref)
