@@ -1,26 +1,61 @@
-"""shlight demo driver (``make demo``): builds the bundled scene and writes its results under ``--out``.
+"""shlight demo driver (``make demo``): the walker in the room, baked, fitted and rendered with SH shadows.
 
     .venv/bin/python docs/examples/demo.py --out out                       (the bpy module)
     blender --background --python docs/examples/demo.py -- --out out      (a Blender install)
 
-Steps, each printing a ``[demo]`` line:
-1. register the add-on from this repository (skipped where an installed shlight is already enabled),
-2. build the scene (``demo_scene.build_demo_scene``: holodeck room, Cesium Man walking, camera,
-   courtyard world, lights, frame range 0-48 at 24 fps),
-3. save ``<out>/demo.blend`` (and ``<out>/demo_scene.json``: the scene parameters),
-4. render ``<out>/demo_scene.png`` with Workbench (needs a GPU context: Mesa EGL when headless).
+Steps, each printing a ``[demo]`` line (the long ones also print the operators' percentage lines):
+
+1. register the add-on from this repository (skipped where an installed shlight is already enabled);
+2. build the scene (``demo_scene.build_demo_scene``: holodeck room with its ceiling open, Cesium Man
+   walking along +X over frames 0-48, courtyard world, 20 degree sun, warm lamp; room Static, walker
+   Dynamic), split the room's long edges (``--max-edge``: per-vertex PRT needs vertices where shadows
+   fall) and set the demo's view (camera a little lower so the open ceiling stays mostly out of frame);
+3. bake PRT visibility of the room (``bpy.ops.shlight.bake_visibility``, scene mode);
+4. add an SH volume around the walking path and bake it (``add_volume`` / ``bake_volume``);
+5. fit ``--spheres`` sphere proxies to the walker at mid-walk, parented to its bones (``fit_spheres``);
+6. save ``<out>/demo.blend`` (bakes, volume and spheres inside: open it with the add-on and play);
+7. render every frame with the SH shading offscreen to ``<out>/demo/frame_0000.png`` ... (960 x 540 by
+   default); the courtyard sky is drawn behind the receivers where the open ceiling shows it (a lookup of
+   the world's own equirectangular image along each pixel's camera ray, times the world strength);
+8. ``<out>/demo/walk.gif`` (``tools/gif.py``, half size) and ``walk.mp4`` when an ``ffmpeg`` binary is on
+   PATH; ``<out>/demo/contact_sheet.png`` (six frames, 3 x 2);
+9. accuracy on one frame against Cycles direct light (``demo_reference.compare_frame``; changes the
+   scene's materials, so it runs after the save);
+10. ``<out>/demo/report.json``: every timing, throughput and error above, measured in this run.
+
 Exit status 0 on success, 1 with a message on failure.
 """
 import argparse
 import json
+import math
 import os
+import shutil
+import subprocess
 import sys
 import time
 
 import bpy
+import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(os.path.dirname(HERE))
+
+#: world box around the walker's path (m): the SH volume (also the Cycles comparison's)
+PATH_BOX = ((1.85, -0.65, 0.0), (4.45, 0.65, 1.95))
+#: the demo's view: lower and further back than demo_scene's camera, so the floor and the walker fill
+#: the frame and the open ceiling (no geometry: the bare sky) is a thin band at the top
+VIEW_LOCATION = (6.6, -2.3, 1.4)
+VIEW_TARGET = (3.0, 0.2, 0.8)
+VIEW_LENS_MM = 21.0
+#: the demo's sun: light travelling along this direction (world), so the walker's shadow falls towards the
+#: camera's side of the floor (demo_scene's sun shines from behind the camera: the shadow hides behind the
+#: walker); 6 W/m^2 and a 200 W lamp, so the sun's shadow is not drowned by the lamp's blob under the feet
+SUN_DIRECTION = (-0.25, -0.6, -0.76)
+SUN_STRENGTH = 6.0
+LAMP_POWER_W = 200.0
+CONTACT_FRAMES = 6
+#: the room's albedo with --room-look clay (the holodeck's own material is nearly black)
+ROOM_ALBEDO = 0.6
 
 
 def log(msg):
@@ -38,59 +73,388 @@ def ensure_addon():
     return "registered from %s" % os.path.join(REPO, "shlight_addon")
 
 
-def render_still(scene, path, frame):
-    """Workbench render of ``frame`` to ``path`` (PNG)."""
-    scene.frame_set(frame)
-    scene.render.filepath = path
-    bpy.ops.render.render(write_still=True, scene=scene.name)
-    if not os.path.exists(path):
-        raise RuntimeError("the render did not write %s" % path)
-
-
 def parse_args(argv):
     if "--" in argv:  # blender --background --python demo.py -- --out out
         argv = argv[argv.index("--") + 1:]
     else:  # python demo.py --out out; inside a Blender binary without "--" the rest is Blender's
         argv = [] if any(a in ("--python", "-P") for a in argv) else argv[1:]
-    parser = argparse.ArgumentParser(description="Build and render shlight's demo scene.")
-    parser.add_argument("--out", default=os.path.join(REPO, "out"), help="output folder (default out/)")
-    parser.add_argument("--frame", type=int, default=24, help="frame to render (default 24, mid-walk)")
-    return parser.parse_args(argv)
+    p = argparse.ArgumentParser(description="Build, bake and render shlight's demo scene.")
+    p.add_argument("--out", default=os.path.join(REPO, "out"), help="output folder (default out/)")
+    p.add_argument("--order", type=int, default=4, help="SH order of bakes and shading (2-4)")
+    p.add_argument("--prt-rays", type=int, default=256, help="rays per room vertex")
+    p.add_argument("--max-edge", type=float, default=0.25, help="split room edges longer than this (m)")
+    p.add_argument("--probe-rays", type=int, default=256, help="rays per volume probe")
+    p.add_argument("--probe-spacing", type=float, default=0.15, help="volume probe spacing (m)")
+    p.add_argument("--spheres", type=int, default=24, help="sphere proxies for the walker")
+    p.add_argument("--fit-frame", type=int, default=24, help="frame whose pose the spheres are fitted to")
+    p.add_argument("--frames", type=int, nargs=2, default=None, metavar=("START", "END"),
+                   help="frame range to render (default the scene's, 0 48)")
+    p.add_argument("--size", type=int, nargs=2, default=(960, 540), metavar=("W", "H"))
+    p.add_argument("--gif-scale", type=int, default=2, help="GIF downscale factor (box filter)")
+    p.add_argument("--reference-frame", type=int, default=24)
+    p.add_argument("--reference-size", type=int, nargs=2, default=(160, 90), metavar=("W", "H"))
+    p.add_argument("--reference-samples", type=int, default=256, help="Cycles samples (0: skip the comparison)")
+    p.add_argument("--exposure", type=float, default=-1.0, help="view exposure of the PNGs (stops)")
+    p.add_argument("--room-look", choices=("clay", "holodeck"), default="clay",
+                   help="clay: one light diffuse material on the room, so soft shadows read (default); "
+                        "holodeck: the model's own black-and-orange grid, on which shadows show only on the lines")
+    return p.parse_args(argv)
+
+
+# ------------------------------------------------------------------------------------------- helpers
+
+def _select_only(objects):
+    for ob in bpy.context.view_layer.objects:
+        ob.select_set(False)
+    for ob in objects:
+        ob.select_set(True)
+    bpy.context.view_layer.objects.active = objects[0] if objects else None
+
+
+def _run(op, **kw):
+    result = op(**kw)
+    if "FINISHED" not in result:
+        raise RuntimeError("%s(%s) did not finish: %s" % (op.idname_py(), kw, result))
+
+
+def set_view(scene):
+    """Place the scene camera at the demo's view (see VIEW_*)."""
+    from mathutils import Vector
+    cam = scene.camera
+    cam.location = VIEW_LOCATION
+    cam.rotation_euler = (Vector(VIEW_TARGET) - Vector(VIEW_LOCATION)).to_track_quat("-Z", "Y").to_euler()
+    cam.data.lens = VIEW_LENS_MM
+
+
+def set_lights(sun, lamp):
+    """The demo's sun direction and strengths (see SUN_DIRECTION)."""
+    from mathutils import Vector
+    sun.rotation_euler = Vector(SUN_DIRECTION).normalized().to_track_quat("-Z", "Y").to_euler()
+    sun.data.energy = SUN_STRENGTH
+    if lamp is not None:
+        lamp.data.energy = LAMP_POWER_W
+
+
+def world_image(scene):
+    """``(image (H, W, 3) float32 linear, rows bottom-up as Blender stores them, strength)`` of the world's
+    Environment Texture, or None when the world is not one image into a Background node."""
+    world = scene.world
+    if world is None or world.node_tree is None:
+        return None
+    env = next((n for n in world.node_tree.nodes if n.type == "TEX_ENVIRONMENT" and n.image), None)
+    bg = next((n for n in world.node_tree.nodes if n.type == "BACKGROUND"), None)
+    if env is None or bg is None:
+        return None
+    img = env.image
+    w, h = img.size
+    px = np.empty(w * h * img.channels, np.float32)
+    img.pixels.foreach_get(px)
+    return px.reshape(h, w, img.channels)[..., :3], float(bg.inputs["Strength"].default_value)
+
+
+def sky_behind(rgba, view, proj, sky):
+    """Composite the world image behind the receivers: ``rgba (H, W, 4)`` linear premultiplied, bottom-up.
+
+    Blender's equirectangular mapping: u = atan2(d_y, -d_x) / 2 pi + 0.5, v = atan2(d_z, |d_xy|) / pi + 0.5
+    (bilinear).
+    """
+    sys.path.insert(0, HERE)
+    from demo_reference import camera_rays
+    img, strength = sky
+    h, w = rgba.shape[:2]
+    _o, d = camera_rays(view, proj, w, h)
+    u = np.arctan2(d[:, 1], -d[:, 0]) / (2 * math.pi) + 0.5
+    v = np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])) / math.pi + 0.5
+    ih, iw = img.shape[:2]
+    x, y = u * iw - 0.5, np.clip(v * ih - 0.5, 0, ih - 1)  # bilinear, wrapping in u
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    x0, x1 = x0 % iw, (x0 + 1) % iw
+    y1 = np.minimum(y0 + 1, ih - 1)
+    col = ((img[y0, x0] * (1 - fx) + img[y0, x1] * fx) * (1 - fy)
+           + (img[y1, x0] * (1 - fx) + img[y1, x1] * fx) * fy) * strength
+    out = rgba.copy()
+    a = out[..., 3:4]
+    out[..., :3] += (1.0 - a) * col.reshape(h, w, 3)
+    out[..., 3] = 1.0
+    return out
+
+
+def load_png(path):
+    """``(H, W, 4) uint8`` top-down pixels of a PNG (Blender's loader; byte images keep their stored values)."""
+    img = bpy.data.images.load(path, check_existing=False)
+    try:
+        w, h = img.size
+        px = np.empty(w * h * 4, np.float32)
+        img.pixels.foreach_get(px)
+    finally:
+        bpy.data.images.remove(img)
+    return np.round(px.reshape(h, w, 4)[::-1] * 255.0).clip(0, 255).astype(np.uint8)
+
+
+def save_png(path, rgb):
+    """Write ``(H, W, 3|4) uint8`` top-down pixels as an 8-bit PNG (no colour transform)."""
+    rgb = np.asarray(rgb)
+    h, w = rgb.shape[:2]
+    a = np.concatenate([rgb[..., :3], np.full((h, w, 1), 255, np.uint8)], -1) if rgb.shape[2] == 3 else rgb
+    img = bpy.data.images.new("shlight_demo_png", w, h, alpha=True)
+    try:
+        img.pixels.foreach_set((a[::-1].astype(np.float32) / 255.0).ravel())
+        img.filepath_raw = path
+        img.file_format = "PNG"
+        img.save()
+    finally:
+        bpy.data.images.remove(img)
+
+
+def downscale(a, s):
+    """Box-filter downscale of ``(H, W, C)`` uint8 by the integer ``s``."""
+    if s <= 1:
+        return a
+    h, w = a.shape[0] // s * s, a.shape[1] // s * s
+    b = a[:h, :w].astype(np.float32).reshape(h // s, s, w // s, s, -1).mean(axis=(1, 3))
+    return np.round(b).astype(np.uint8)
+
+
+def contact_sheet(frames, cols=3, scale=2, gap=6):
+    """Frames (uint8, top-down) downscaled and tiled ``cols`` per row with ``gap`` px dark borders."""
+    tiles = [downscale(f[..., :3], scale) for f in frames]
+    th, tw = tiles[0].shape[:2]
+    rows = int(math.ceil(len(tiles) / cols))
+    sheet = np.full((rows * th + (rows + 1) * gap, cols * tw + (cols + 1) * gap, 3), 24, np.uint8)
+    for i, t in enumerate(tiles):
+        r, c = divmod(i, cols)
+        y, x = gap + r * (th + gap), gap + c * (tw + gap)
+        sheet[y:y + th, x:x + tw] = t
+    return sheet
+
+
+def write_mp4(frame_pattern, fps, path):
+    """MP4 (H.264) from the PNG sequence with an ``ffmpeg`` binary; returns the path or None when absent."""
+    exe = shutil.which("ffmpeg")
+    if exe is None:
+        return None
+    cmd = [exe, "-y", "-loglevel", "error", "-framerate", str(fps), "-start_number", "0", "-i", frame_pattern,
+           "-c:v", "libx264", "-pix_fmt", "yuv420p", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", path]
+    subprocess.run(cmd, check=True)
+    return path
+
+
+# ---------------------------------------------------------------------------------------------- steps
+
+def run(args):
+    """The demo pipeline; returns the report dict (also written to ``<out>/demo/report.json``)."""
+    t_total = time.perf_counter()
+    out = os.path.abspath(args.out)
+    demo_dir = os.path.join(out, "demo")
+    os.makedirs(demo_dir, exist_ok=True)
+    for name in os.listdir(demo_dir):  # stale frames of an earlier, longer run would mislead
+        if name.startswith("frame_") and name.endswith(".png"):
+            os.remove(os.path.join(demo_dir, name))
+    for p in (HERE, REPO, os.path.join(REPO, "tools")):
+        if p not in sys.path:
+            sys.path.insert(0, p)
+    from demo_scene import build_demo_scene
+    import demo_reference
+    import gif
+    n_steps = 10
+    report = {"order": args.order, "timings_s": {}}
+    tm = report["timings_s"]
+
+    if not hasattr(bpy.types.Object, "shlight"):  # factory settings would unregister an add-on registered earlier
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+    log("step 1/%d: add-on %s" % (n_steps, ensure_addon()))
+    from shlight_addon.bake.ray_engine import embree_status, thread_count
+    from shlight_addon.blender import draw, ops_render
+    from shlight_addon.blender.prt_storage import read_meta
+    from shlight_addon.blender.volume_storage import KEY as VOLUME_KEY
+    from shlight_addon.blender.ops_spheres import REPORT_KEY, collection_name, read_blockers
+    ok, why = embree_status()
+    if not ok:
+        raise RuntimeError("baking is unavailable: %s" % why)
+    report["threads"] = thread_count()
+
+    t = time.perf_counter()
+    log("step 2/%d: building the scene" % n_steps)
+    params = build_demo_scene(progress=lambda m: log("  " + m))
+    scene = bpy.context.scene
+    room = bpy.data.objects[params["room"]]
+    walker = bpy.data.objects[params["walker"]]
+    report["room_vertices_original"] = len(room.data.vertices)
+    report["room_vertices"] = demo_reference.refine_mesh(room, args.max_edge)
+    log("  room edges split to <= %.2f m: %d -> %d vertices"
+        % (args.max_edge, report["room_vertices_original"], report["room_vertices"]))
+    set_view(scene)
+    set_lights(bpy.data.objects[params["sun"]], bpy.data.objects.get(params["lamp"] or ""))
+    if args.room_look == "clay":
+        room.data.materials.clear()
+        room.data.materials.append(demo_reference.white_diffuse(ROOM_ALBEDO, "DemoRoomClay"))
+    scene.shlight.order = args.order
+    scene.view_settings.exposure = args.exposure
+    scene.render.resolution_x, scene.render.resolution_y = args.size
+    scene.render.resolution_percentage = 100
+    start, end = args.frames if args.frames else (scene.frame_start, scene.frame_end)
+    if end < start:
+        raise ValueError("frame range %d..%d is empty" % (start, end))
+    tm["scene"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    log("step 3/%d: PRT visibility bake of %s (order %d, %d rays per vertex)"
+        % (n_steps, room.name, args.order, args.prt_rays))
+    scene.frame_set(start)
+    _select_only([room])
+    _run(bpy.ops.shlight.bake_visibility, order=args.order, rays=args.prt_rays, mode="SCENE")
+    meta = read_meta(room.data)
+    report["prt"] = {"object": room.name, "vertices": int(meta["vertices"]), "rays": int(meta["rays"]),
+                     "rays_traced": int(meta["rays_traced"]), "bake_seconds": float(meta["seconds"]),
+                     "rays_per_second": float(meta["rays_traced"]) / max(float(meta["seconds"]), 1e-9),
+                     "operator_seconds": time.perf_counter() - t}
+    tm["prt_bake"] = report["prt"]["operator_seconds"]
+    log("  %d vertices, %.2f Mrays/s" % (report["prt"]["vertices"], report["prt"]["rays_per_second"] / 1e6))
+
+    t = time.perf_counter()
+    log("step 4/%d: SH volume around the walking path (spacing %.2f m, %d rays per probe)"
+        % (n_steps, args.probe_spacing, args.probe_rays))
+    _select_only([walker])
+    _run(bpy.ops.shlight.add_volume)
+    vol = bpy.context.view_layer.objects.active
+    lo, hi = np.array(PATH_BOX[0]), np.array(PATH_BOX[1])
+    vol.location, vol.scale = tuple((lo + hi) / 2), tuple((hi - lo) / 2)
+    vol.shlight.volume_use_spacing = True
+    vol.shlight.volume_spacing = args.probe_spacing
+    bpy.context.view_layer.update()
+    _select_only([vol])
+    _run(bpy.ops.shlight.bake_volume, order=args.order, rays=args.probe_rays)
+    data = vol[VOLUME_KEY]
+    res = [int(x) for x in data["resolution"]]
+    probes = int(np.prod(res))
+    report["volume"] = {"object": vol.name, "resolution": res, "probes": probes, "invalid": int(data["invalid"]),
+                        "rays": int(data["rays"]), "bake_seconds": float(data["seconds"]),
+                        "rays_per_second": probes * int(data["rays"]) / max(float(data["seconds"]), 1e-9),
+                        "operator_seconds": time.perf_counter() - t}
+    tm["volume_bake"] = report["volume"]["operator_seconds"]
+    log("  %s probes (%d inside geometry), %.2f Mrays/s"
+        % ("x".join(map(str, res)), report["volume"]["invalid"], report["volume"]["rays_per_second"] / 1e6))
+
+    t = time.perf_counter()
+    log("step 5/%d: fitting %d spheres to %s at frame %d" % (n_steps, args.spheres, walker.name, args.fit_frame))
+    scene.frame_set(args.fit_frame)
+    _select_only([walker])
+    _run(bpy.ops.shlight.fit_spheres, count=args.spheres)
+    fit = dict(bpy.data.collections[collection_name(walker.name)][REPORT_KEY])
+    blockers = read_blockers(scene)
+    parents = [ob.parent_type for ob in bpy.data.collections[collection_name(walker.name)].objects]
+    report["spheres"] = {k: (float(v) if isinstance(v, float) else v) for k, v in fit.items()}
+    report["spheres"].update(fit_seconds=time.perf_counter() - t, bone_parented=parents.count("BONE"),
+                             radius_min=float(blockers.radii.min()), radius_max=float(blockers.radii.max()))
+    tm["sphere_fit"] = report["spheres"]["fit_seconds"]
+    log("  outside volume %.3f, uncovered %.4f, %d bone-parented"
+        % (fit["outside_volume"], fit["uncovered"], parents.count("BONE")))
+
+    t = time.perf_counter()
+    blend = os.path.join(out, "demo.blend")
+    log("step 6/%d: saving %s" % (n_steps, blend))
+    scene.frame_set(start)
+    _select_only([walker])
+    bpy.ops.wm.save_as_mainfile(filepath=blend, check_existing=False)
+    tm["save"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    w, h = args.size
+    log("step 7/%d: rendering frames %d-%d with SH shading at %dx%d" % (n_steps, start, end, w, h))
+    ops_render.ensure_gpu()
+    sky = world_image(scene)
+    per_frame, shade_times, paths, warnings = [], [], [], set()
+    settings = draw.DrawSettings(args.order, "HDE", "SHADED")
+    for i, frame in enumerate(range(start, end + 1)):
+        tf = time.perf_counter()
+        scene.frame_set(frame)
+        dg = bpy.context.evaluated_depsgraph_get()
+        view, proj = draw.camera_matrices(scene, dg, w, h)
+        ts = time.perf_counter()
+        rgba, _depth, rep = draw.render_offscreen(dg, view, proj, w, h, settings)
+        shade_times.append(time.perf_counter() - ts)
+        warnings.update(rep.warnings)
+        if sky is not None:
+            rgba = sky_behind(rgba, view, proj, sky)
+        path = os.path.join(demo_dir, "frame_%04d.png" % frame)
+        ops_render.save_pixels(scene, rgba, path, "PNG")
+        paths.append(path)
+        per_frame.append(time.perf_counter() - tf)
+        log("  frame %d (%d/%d): %.2f s, %d spheres -> %s"
+            % (frame, i + 1, end - start + 1, per_frame[-1], rep.spheres, os.path.basename(path)))
+    if warnings:
+        for wmsg in sorted(warnings):
+            log("  warning: %s" % wmsg)
+    report["render"] = {"frames": len(paths), "width": w, "height": h, "order": args.order, "exp_method": "HDE",
+                        "frame_seconds_mean": float(np.mean(per_frame)), "frame_seconds_max": float(np.max(per_frame)),
+                        "shading_seconds_mean": float(np.mean(shade_times)),
+                        "shading_seconds_median": float(np.median(shade_times)),
+                        "frame_seconds": [float(x) for x in per_frame], "warnings": sorted(warnings),
+                        "gpu": _gpu_name(), "sky_drawn": sky is not None}
+    tm["render"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    log("step 8/%d: walk.gif, contact sheet%s" % (n_steps, ", walk.mp4 (ffmpeg)" if shutil.which("ffmpeg") else
+                                                 " (no ffmpeg on PATH: no MP4)"))
+    frames = [load_png(p) for p in paths]
+    gif_path = os.path.join(demo_dir, "walk.gif")
+    report["gif"] = gif.write_gif(gif_path, [downscale(f[..., :3], args.gif_scale) for f in frames],
+                                  fps=scene.render.fps)
+    mp4 = write_mp4(os.path.join(demo_dir, "frame_%04d.png"), scene.render.fps, os.path.join(demo_dir, "walk.mp4"))
+    report["mp4"] = mp4 is not None
+    pick = np.unique(np.round(np.linspace(0, len(frames) - 1, min(CONTACT_FRAMES, len(frames)))).astype(int))
+    sheet = contact_sheet([frames[i] for i in pick], scale=2 if w >= 640 else 1)
+    sheet_path = os.path.join(demo_dir, "contact_sheet.png")
+    save_png(sheet_path, sheet)
+    report["contact_sheet_frames"] = [start + int(i) for i in pick]
+    tm["gif_sheet"] = time.perf_counter() - t
+
+    if args.reference_samples > 0:
+        t = time.perf_counter()
+        rw, rh = args.reference_size
+        log("step 9/%d: accuracy on frame %d against Cycles direct light (%dx%d, %d samples)"
+            % (n_steps, args.reference_frame, rw, rh, args.reference_samples))
+        scene.frame_set(args.reference_frame)
+        report["accuracy"] = demo_reference.compare_frame(room.name, walker.name, demo_dir, rw, rh,
+                                                          args.reference_samples, args.order)
+        report["accuracy"]["frame"] = args.reference_frame
+        tm["reference"] = time.perf_counter() - t
+        log("  MAE %.1f%% of the mean pixel (Cycles noise floor %.1f%%)"
+            % (100 * report["accuracy"]["mae_rel"], 100 * report["accuracy"]["cycles_noise_floor"]))
+    else:
+        log("step 9/%d: accuracy against Cycles skipped (--reference-samples 0)" % n_steps)
+        report["accuracy"] = None
+
+    tm["total"] = time.perf_counter() - t_total
+    report["outputs"] = {"blend": blend, "frames": paths, "gif": gif_path, "mp4": mp4, "contact_sheet": sheet_path}
+    report["settings"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()}
+    report["blender"] = bpy.app.version_string
+    path = os.path.join(demo_dir, "report.json")
+    log("step 10/%d: %s" % (n_steps, path))
+    with open(path, "w") as fh:
+        json.dump(report, fh, indent=1)
+    return report
+
+
+def _gpu_name():
+    try:
+        import gpu
+        return "%s (%s)" % (gpu.platform.renderer_get(), gpu.platform.backend_type_get())
+    except Exception:  # informative only
+        return "unknown"
 
 
 def main(argv=None):
     args = parse_args(sys.argv if argv is None else argv)
-    out = os.path.abspath(args.out)
-    os.makedirs(out, exist_ok=True)
-    t0 = time.time()
-    if HERE not in sys.path:
-        sys.path.insert(0, HERE)
-    from demo_scene import build_demo_scene
     try:
-        # factory settings first: they would unregister an add-on registered before them
-        if not hasattr(bpy.types.Object, "shlight"):
-            bpy.ops.wm.read_factory_settings(use_empty=True)
-        log("step 1/4: add-on %s" % ensure_addon())
-        log("step 2/4: building the scene")
-        params = build_demo_scene(progress=lambda m: log("  " + m))
-        scene = bpy.context.scene
-        blend = os.path.join(out, "demo.blend")
-        log("step 3/4: saving %s" % blend)
-        bpy.ops.wm.save_as_mainfile(filepath=blend, check_existing=False)
-        with open(os.path.join(out, "demo_scene.json"), "w") as fh:
-            json.dump(params, fh, indent=1)
-        png = os.path.join(out, "demo_scene.png")
-        log("step 4/4: Workbench render of frame %d to %s (%dx%d)"
-            % (args.frame, png, scene.render.resolution_x, scene.render.resolution_y))
-        try:
-            render_still(scene, png, args.frame)
-        except RuntimeError as exc:
-            raise RuntimeError("%s. Rendering headless needs a GPU context: install Mesa EGL "
-                               "(apt-get install libegl1 libgl1-mesa-dri)" % exc) from exc
+        report = run(args)
     except Exception as exc:  # one clear line for the user, status 1 for make
         log("FAILED: %s: %s" % (type(exc).__name__, exc))
         return 1
-    log("done in %.1f s: %s, %s" % (time.time() - t0, blend, png))
+    log("done in %.1f s (%d frames, %.2f s each): %s" % (report["timings_s"]["total"], report["render"]["frames"],
+                                                        report["render"]["frame_seconds_mean"],
+                                                        os.path.dirname(report["outputs"]["gif"])))
     return 0
 
 
