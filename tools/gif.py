@@ -4,8 +4,8 @@ Blender's Python has no PIL, so the demo writes its walk GIF with this. Frames a
 arrays, rows top-down (image order, not Blender's bottom-up pixel order).
 
 * Palette: one global palette for all frames, median cut (:func:`median_cut_palette`) over a sample of
-  the pixels of every frame: the box with the widest channel range is split at its median until there
-  are ``colors`` boxes; each palette entry is its box's mean.
+  the pixels of every frame: the box with the widest channel range is split at its median (moved to the
+  nearest change of value) until there are ``colors`` boxes; each palette entry is its box's mean.
 * Mapping: every colour is quantised to 5 bits per channel and looked up in a 32768-entry table of the
   nearest palette entry (squared RGB distance), so mapping is two vectorised numpy steps per frame.
 * LZW (:func:`lzw_encode`): GIF's variable-width codes (9..12 bits, clear code on a full table),
@@ -27,23 +27,20 @@ def median_cut_palette(pixels, colors=256):
     if not 2 <= colors <= 256:
         raise ValueError("colors must be in 2..256, got %r" % (colors,))
     boxes = [px]
+    spans = [px.max(axis=0).astype(int) - px.min(axis=0).astype(int)]
     while len(boxes) < colors:
-        ranges = [int(b.max(axis=0).astype(int).max() - b.min(axis=0).astype(int).min()) if len(b) > 1 else -1
-                  for b in boxes]
-        spans = [(b.max(axis=0).astype(int) - b.min(axis=0).astype(int)) if len(b) > 1 else None for b in boxes]
-        best, best_span = -1, 0
-        for i, s in enumerate(spans):
-            if s is not None and s.max() > best_span:
-                best, best_span = i, int(s.max())
-        if best < 0:  # every box holds one colour
+        best = int(np.argmax([s.max() for s in spans]))
+        if spans[best].max() == 0:  # every box holds one colour
             break
-        b = boxes.pop(best)
-        ch = int(np.argmax(spans[best]))
-        order = np.argsort(b[:, ch], kind="stable")
-        b = b[order]
-        half = len(b) // 2
-        boxes += [b[:half], b[half:]]
-        del ranges
+        b, span = boxes.pop(best), spans.pop(best)
+        ch = int(np.argmax(span))
+        b = b[np.argsort(b[:, ch], kind="stable")]
+        # cut at the value change nearest the median, so one colour never ends up in two boxes
+        cuts = np.flatnonzero(b[1:, ch] != b[:-1, ch]) + 1
+        cut = int(cuts[np.argmin(np.abs(cuts - len(b) // 2))])
+        for part in (b[:cut], b[cut:]):
+            boxes.append(part)
+            spans.append(part.max(axis=0).astype(int) - part.min(axis=0).astype(int))
     pal = np.array([np.round(b.astype(np.float64).mean(axis=0)) for b in boxes if len(b)], np.float64)
     return np.unique(pal.clip(0, 255).astype(np.uint8), axis=0)
 

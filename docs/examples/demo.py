@@ -89,6 +89,7 @@ def parse_args(argv):
     p.add_argument("--fit-frame", type=int, default=24, help="frame whose pose the spheres are fitted to")
     p.add_argument("--frames", type=int, nargs=2, default=None, metavar=("START", "END"),
                    help="frame range to render (default the scene's, 0 48)")
+    p.add_argument("--frame-step", type=int, default=1, help="render every n-th frame of the range")
     p.add_argument("--size", type=int, nargs=2, default=(960, 540), metavar=("W", "H"))
     p.add_argument("--gif-scale", type=int, default=2, help="GIF downscale factor (box filter)")
     p.add_argument("--reference-frame", type=int, default=24)
@@ -294,8 +295,9 @@ def run(args):
     scene.render.resolution_x, scene.render.resolution_y = args.size
     scene.render.resolution_percentage = 100
     start, end = args.frames if args.frames else (scene.frame_start, scene.frame_end)
-    if end < start:
-        raise ValueError("frame range %d..%d is empty" % (start, end))
+    if end < start or args.frame_step < 1:
+        raise ValueError("frame range %d..%d step %d is empty" % (start, end, args.frame_step))
+    frame_list = list(range(start, end + 1, args.frame_step))
     tm["scene"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -361,12 +363,13 @@ def run(args):
 
     t = time.perf_counter()
     w, h = args.size
-    log("step 7/%d: rendering frames %d-%d with SH shading at %dx%d" % (n_steps, start, end, w, h))
+    log("step 7/%d: rendering %d frames (%d-%d) with SH shading at %dx%d"
+        % (n_steps, len(frame_list), start, end, w, h))
     ops_render.ensure_gpu()
     sky = world_image(scene)
     per_frame, shade_times, paths, warnings = [], [], [], set()
     settings = draw.DrawSettings(args.order, "HDE", "SHADED")
-    for i, frame in enumerate(range(start, end + 1)):
+    for i, frame in enumerate(frame_list):
         tf = time.perf_counter()
         scene.frame_set(frame)
         dg = bpy.context.evaluated_depsgraph_get()
@@ -382,7 +385,7 @@ def run(args):
         paths.append(path)
         per_frame.append(time.perf_counter() - tf)
         log("  frame %d (%d/%d): %.2f s, %d spheres -> %s"
-            % (frame, i + 1, end - start + 1, per_frame[-1], rep.spheres, os.path.basename(path)))
+            % (frame, i + 1, len(frame_list), per_frame[-1], rep.spheres, os.path.basename(path)))
     if warnings:
         for wmsg in sorted(warnings):
             log("  warning: %s" % wmsg)
@@ -401,13 +404,13 @@ def run(args):
     gif_path = os.path.join(demo_dir, "walk.gif")
     report["gif"] = gif.write_gif(gif_path, [downscale(f[..., :3], args.gif_scale) for f in frames],
                                   fps=scene.render.fps)
-    mp4 = write_mp4(os.path.join(demo_dir, "frame_%04d.png"), scene.render.fps, os.path.join(demo_dir, "walk.mp4"))
+    mp4 = None if args.frame_step != 1 else write_mp4(os.path.join(demo_dir, "frame_%04d.png"), scene.render.fps, os.path.join(demo_dir, "walk.mp4"))
     report["mp4"] = mp4 is not None
     pick = np.unique(np.round(np.linspace(0, len(frames) - 1, min(CONTACT_FRAMES, len(frames)))).astype(int))
     sheet = contact_sheet([frames[i] for i in pick], scale=2 if w >= 640 else 1)
     sheet_path = os.path.join(demo_dir, "contact_sheet.png")
     save_png(sheet_path, sheet)
-    report["contact_sheet_frames"] = [start + int(i) for i in pick]
+    report["contact_sheet_frames"] = [frame_list[int(i)] for i in pick]
     tm["gif_sheet"] = time.perf_counter() - t
 
     if args.reference_samples > 0:

@@ -1,0 +1,168 @@
+"""``make demo`` in small: the whole demo pipeline (docs/examples/demo.py) at low settings, and its GIF writer.
+
+The pipeline test runs ``demo.main`` in this process with 5 frames (0, 12, ..., 48) at 192 x 108, few rays,
+8 spheres and a tiny Cycles reference, then checks what it wrote against facts that do not come from the
+demo's own report: the saved .blend (room vertex count, volume resolution, bone-parented spheres), the PNGs
+(size, frames differ), the GIF (decoded by Blender's ffmpeg reader too), and the walker's shadow: the SH
+render with the spheres on minus the render with them off, on the floor, unprojected to world space, must
+sit next to the walker and travel with it along +X by the scene's walk distance.
+"""
+import json
+import math
+import os
+import sys
+
+import bpy
+import numpy as np
+
+from helpers import ROOT, require_gpu
+
+EXAMPLES = os.path.join(ROOT, "docs", "examples")
+TOOLS = os.path.join(ROOT, "tools")
+for _p in (EXAMPLES, TOOLS):
+    if _p not in sys.path:
+        sys.path.insert(0, _p)
+
+import gif  # noqa: E402
+
+FAST = ["--frames", "0", "48", "--frame-step", "12", "--size", "192", "108", "--prt-rays", "32",
+        "--probe-rays", "32", "--probe-spacing", "0.3", "--spheres", "8", "--max-edge", "0.5",
+        "--reference-size", "64", "36", "--reference-samples", "4"]
+
+
+def _load_rgba(path):
+    img = bpy.data.images.load(str(path), check_existing=False)
+    w, h = img.size
+    px = np.empty(w * h * 4, np.float32)
+    img.pixels.foreach_get(px)
+    bpy.data.images.remove(img)
+    return px.reshape(h, w, 4)
+
+
+def test_gif_writer_round_trip(tmp_path):
+    """64-colour frames come back exactly (from our decoder for every frame and Blender's ffmpeg reader
+    for the first); 200 x 150 noise runs the LZW table past 4096 codes (clear codes)."""
+    rng = np.random.default_rng(3)
+    levels = np.array([0, 85, 170, 255], np.uint8)
+    frames = [levels[rng.integers(0, 4, (150, 200, 3))] for _ in range(3)]
+    yy, xx = np.mgrid[0:150, 0:200]
+    frames.append(np.stack([levels[(xx // 50) % 4], levels[(yy // 40) % 4], levels[((xx + yy) // 90) % 4]], -1))
+    path = tmp_path / "t.gif"
+    info = gif.write_gif(str(path), frames, fps=24)
+    assert info["frames"] == 4 and info["colors"] <= 64 and (info["width"], info["height"]) == (200, 150)
+    dec, delays, loop = gif.decode_gif(str(path))
+    assert dec.shape == (4, 150, 200, 3) and loop == 0 and delays == [4] * 4
+    assert all(np.array_equal(d, f) for d, f in zip(dec, frames))
+    img = bpy.data.images.load(str(path), check_existing=False)  # ffmpeg decodes GIFs as a movie
+    try:
+        assert img.source == "MOVIE" and img.frame_duration == 4
+        px = np.empty(200 * 150 * 4, np.float32)
+        img.pixels.foreach_get(px)
+    finally:
+        bpy.data.images.remove(img)
+    first = np.round(px.reshape(150, 200, 4)[::-1, :, :3] * 255).astype(np.uint8)
+    assert np.array_equal(first, frames[0])
+    # more colours than the palette: median cut keeps the error small on a smooth image
+    smooth = np.stack([xx * 255 // 199, yy * 255 // 149, (xx + yy) * 255 // 348], -1).astype(np.uint8)
+    gif.write_gif(str(tmp_path / "s.gif"), [smooth], colors=256)
+    back = gif.decode_gif(str(tmp_path / "s.gif"))[0][0]
+    assert np.abs(back.astype(int) - smooth).mean() < 4.0
+
+
+def _world_points(depth, view, proj):
+    """World positions (H, W, 3) of an OpenGL depth buffer (window depth in [0, 1], rows bottom-up)."""
+    h, w = depth.shape
+    gx, gy = np.meshgrid((np.arange(w) + 0.5) / w * 2 - 1, (np.arange(h) + 0.5) / h * 2 - 1)
+    ndc = np.stack([gx, gy, depth * 2 - 1, np.ones_like(gx)], -1).reshape(-1, 4)
+    p = ndc @ np.linalg.inv(proj @ view).T
+    return (p[:, :3] / p[:, 3:]).reshape(h, w, 3)
+
+
+def _shadow_centroid(scene, room, walker, spheres, w, h):
+    """World XY centroid of the floor pixels the walker's spheres darken (SH render on minus off)."""
+    from demo_reference import first_hit_owner
+    from shlight_addon.blender import draw
+    dg = bpy.context.evaluated_depsgraph_get()
+    view, proj = draw.camera_matrices(scene, dg, w, h)
+    settings = draw.DrawSettings(4, "HDE", "SHADED")
+    renders = []
+    for on in (True, False):
+        for s in spheres:
+            s.shlight.blocker_enabled = on
+        dg = bpy.context.evaluated_depsgraph_get()
+        rgba, depth, _ = draw.render_offscreen(dg, view, proj, w, h, settings)
+        renders.append((rgba, depth))
+    for s in spheres:
+        s.shlight.blocker_enabled = True
+    (on_rgba, depth), (off_rgba, _) = renders
+    own = first_hit_owner([room, walker], view, proj, w, h)
+    pts = _world_points(depth, view, proj)
+    darker = (off_rgba[..., :3] - on_rgba[..., :3]).mean(-1)
+    floor = (own == 0) & (depth < 1.0) & (np.abs(pts[..., 2]) < 0.02)
+    mask = floor & (darker > 0.1 * darker[floor].max())
+    assert mask.sum() > 10, "no shadow of the walker on the floor"
+    wts = darker[mask]
+    return (pts[..., :2][mask] * wts[:, None]).sum(0) / wts.sum(), int(mask.sum())
+
+
+def test_demo_fast_pipeline(blank, tmp_path):
+    require_gpu()
+    import demo
+    from demo_scene import WALK_DISTANCE
+    out = tmp_path / "out"
+    assert demo.main(["demo.py", "--out", str(out)] + FAST) == 0
+    d = out / "demo"
+    frames = [0, 12, 24, 36, 48]
+    pngs = [d / ("frame_%04d.png" % f) for f in frames]
+    assert all(p.exists() for p in pngs)
+    imgs = [_load_rgba(p) for p in pngs]
+    assert all(i.shape == (108, 192, 4) for i in imgs)
+    assert all(np.abs(a - b).max() > 0.05 for a, b in zip(imgs, imgs[1:]))  # frames differ
+    assert all(0.05 < np.median(i[..., :3]) < 0.95 for i in imgs)  # neither black nor blown out
+    assert all((i[..., 3] > 0.99).all() for i in imgs)  # the sky is drawn behind the room
+
+    dec, _delays, _loop = gif.decode_gif(str(d / "walk.gif"))
+    assert dec.shape == (5, 54, 96, 3)
+    sheet = _load_rgba(d / "contact_sheet.png")
+    assert sheet.shape[:2] == (2 * 108 + 3 * 6, 3 * 192 + 4 * 6)
+
+    rep = json.loads((d / "report.json").read_text())
+    bpy.ops.wm.open_mainfile(filepath=str(out / "demo.blend"))
+    scene = bpy.context.scene
+    room, walker = bpy.data.objects["Holodeck"], bpy.data.objects["Cesium_Man"]
+    from shlight_addon.blender import ops_volume, prt_storage
+    prt = rep["prt"]
+    assert prt["vertices"] == len(room.data.vertices) == rep["room_vertices"] > rep["room_vertices_original"]
+    assert prt["rays"] == 32 and 0.5 * prt["vertices"] * 32 <= prt["rays_traced"] <= 1.01 * prt["vertices"] * 32
+    assert prt_storage.bake_status(room, 4)[0]
+    vol = next(o for o in scene.objects if o.shlight.kind == "VOLUME")
+    assert rep["volume"]["resolution"] == ops_volume.volume_resolution(vol).tolist()
+    assert rep["volume"]["probes"] == int(np.prod(rep["volume"]["resolution"]))
+    spheres = [o for o in scene.objects if o.shlight.kind == "BLOCKER"]
+    assert len(spheres) == 8 == rep["spheres"]["count"] == rep["spheres"]["bone_parented"]
+    assert all(s.parent_type == "BONE" for s in spheres)
+    for key in ("outside_volume", "mean_protrusion", "max_protrusion"):
+        assert math.isfinite(rep["spheres"][key]) and rep["spheres"][key] >= 0
+    for section, key in (("prt", "rays_per_second"), ("volume", "rays_per_second"), ("prt", "bake_seconds"),
+                         ("volume", "bake_seconds"), ("spheres", "fit_seconds")):
+        assert math.isfinite(rep[section][key]) and rep[section][key] > 0, (section, key)
+    r = rep["render"]
+    assert r["frames"] == 5 and len(r["frame_seconds"]) == 5 and all(t > 0 for t in r["frame_seconds"])
+    assert sum(r["frame_seconds"]) <= rep["timings_s"]["render"] + 1e-6
+    assert rep["order"] == r["order"] == 4 and not r["warnings"]
+    acc = rep["accuracy"]
+    assert 0.0 < acc["mae_rel"] < 1.0 and acc["pixels"] > 0.3 * 64 * 36 and acc["frame"] == 24
+    steps = sum(v for k, v in rep["timings_s"].items() if k != "total")
+    assert steps <= rep["timings_s"]["total"] + 1e-6
+
+    # the walker's shadow lies beside it on the floor and moves with it
+    root = bpy.data.objects["Walker"]
+    cents = {}
+    for f in (0, 48):
+        scene.frame_set(f)
+        c, n = _shadow_centroid(scene, room, walker, spheres, 192, 108)
+        root_xy = np.array(root.matrix_world.translation[:2])
+        assert np.linalg.norm(c - root_xy) < 1.0, (f, c, root_xy, n)
+        cents[f] = c
+    moved = cents[48] - cents[0]
+    assert abs(moved[0] - WALK_DISTANCE) < 0.4 and abs(moved[1]) < 0.3, moved
