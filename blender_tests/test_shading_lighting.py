@@ -90,3 +90,14 @@ def test_cap_irradiance_matches_quadrature(theta_deg, alpha):
     ref = float((np.maximum(DIRS[:, 2], 0.0) * inside).sum() * W)
     got = float(lighting.cap_irradiance(np.cos(t), alpha))
     assert abs(got - ref) < 2e-3 * max(ref, 0.05) + 1e-4, (got, ref)
+
+
+@pytest.mark.parametrize("d, a1, a2", [(0.3, 0.2, 0.25), (0.1, 0.5, 0.1), (1.0, 0.6, 0.6), (0.5, 0.05, 0.5),
+                                       (2.0, 1.2, 1.0), (0.4, 0.1, 0.1), (0.09, 0.07, 0.1)])
+def test_cap_overlap_matches_quadrature(d, a1, a2):
+    """Cap-cap intersection solid angle (local-light occlusion by spheres) against quadrature."""
+    from shlight_addon.shading.reference import cap_overlap
+    c2 = np.array([np.sin(d), 0.0, np.cos(d)])
+    ref = float(((DIRS[:, 2] > np.cos(a1)) & (DIRS @ c2 > np.cos(a2))).sum() * W)
+    got = float(cap_overlap(d, a1, a2))
+    assert abs(got - ref) < 5e-3 * max(ref, 0.01) + 2e-4, (got, ref)

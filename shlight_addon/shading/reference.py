@@ -11,9 +11,11 @@ Per shaded point p with unit normal n (world space), receiver object name ``rece
    product truncated to order n, ``H(n)`` the clamped cosine rotated to n, per RGB channel), L_distant =
    world + suns. Point/area lights are caps seen from p (``lighting.local_light_caps``): ``E_i`` the exact
    unshadowed cap irradiance (``lighting.cap_irradiance``, horizon clipped; order-4 SH of the cosine is 6%
-   high head-on and 8% low at 60 degrees), ``s_i = clamp(<V_b, cap_i> / <1, cap_i>, 0, 1)`` the unblocked
-   fraction of the cap from the blockers only (V_s says whether a ray escapes the scene, so it would
-   black out a lamp inside a room).
+   high head-on and 8% low at 60 degrees), ``s_i = prod_j (1 - o_j |cap_i ∩ sphere_j| / |cap_i|)`` the
+   unblocked fraction of the light's cap, from the (clipped) sphere caps by the exact cap-cap intersection
+   solid angle (:func:`cap_overlap`): sharp where order-4 SH would blur a lamp's shadow by ~30 degrees.
+   Local lights get no V_s (it says whether a ray escapes the scene, so it would black out a lamp
+   inside a room).
    Display ``VISIBILITY`` returns ``<V_s * V_b, H(n)> / pi`` (1 where unoccluded) in all channels.
 
 Shapes: points/normals ``(N, 3)``, SH ``(N, K)``, colours ``(N, 3)``; all world space.
@@ -25,7 +27,6 @@ import numpy as np
 
 from ..errors import ShlightError
 from ..sh.basis import SQRT_4PI, band_of_index, check_order, eval_basis, sh_count
-from ..sh.zonal import cap_zonal, rotate_zonal
 from .lighting import cap_irradiance, local_light_caps
 
 
@@ -119,6 +120,38 @@ def static_visibility(n, order, prt=None, volume=None):
         out[:, 0] = SQRT_4PI
         return out
     return parts[0] if len(parts) == 1 else triple(parts[0], parts[1])
+
+
+def cap_overlap(d, a1, a2):
+    """Solid angle (sr) of the intersection of two spherical caps of half-angles ``a1``, ``a2`` whose centres
+    are ``d`` rad apart; arrays broadcast. Exact, in a form that stays accurate in float32 for small caps:
+    the two sectors ``2 t_i (1 - cos a_i)`` minus twice the spherical excess E of the triangle (centre 1,
+    centre 2, a rim crossing) with sides (d, a1, a2), E from L'Huilier's theorem (the textbook form
+    ``2 (pi - t0 - t1 cos a1 - t2 cos a2)`` cancels catastrophically for small caps)."""
+    d, a1, a2 = np.broadcast_arrays(np.asarray(d, float), np.asarray(a1, float), np.asarray(a2, float))
+    small = np.minimum(a1, a2)
+    out = np.where(d <= np.abs(a1 - a2), 2.0 * pi * (1.0 - np.cos(small)), 0.0)
+    part = (d < a1 + a2) & (d > np.abs(a1 - a2))
+    if np.any(part):
+        dd, b1, b2 = d[part], a1[part], a2[part]
+        cd, c1, c2, s1, s2, sd = np.cos(dd), np.cos(b1), np.cos(b2), np.sin(b1), np.sin(b2), np.sin(dd)
+        t1 = np.arccos(np.clip((c2 - cd * c1) / np.maximum(sd * s1, 1e-30), -1, 1))
+        t2 = np.arccos(np.clip((c1 - cd * c2) / np.maximum(sd * s2, 1e-30), -1, 1))
+        s = 0.5 * (dd + b1 + b2)
+        q = np.tan(0.5 * s) * np.tan(0.5 * (s - dd)) * np.tan(0.5 * (s - b1)) * np.tan(0.5 * (s - b2))
+        excess = 4.0 * np.arctan(np.sqrt(np.maximum(q, 0.0)))
+        out[part] = np.maximum(4.0 * t1 * np.sin(0.5 * b1) ** 2 + 4.0 * t2 * np.sin(0.5 * b2) ** 2
+                               - 2.0 * excess, 0.0)
+    return out
+
+
+def light_unblocked(light_dirs, light_alpha, sphere_dirs, sphere_alpha, opacity, use):
+    """Unblocked fraction ``(N,)`` of a light cap (dirs (N, 3), half-angles (N,)) by sphere caps (N, S, 3),
+    (N, S), opacities (S,), ``use`` (N, S): ``prod_j (1 - o_j overlap_j / |cap|)``."""
+    cosd = np.clip(np.einsum("nk,nsk->ns", light_dirs, sphere_dirs), -1.0, 1.0)
+    la = np.asarray(light_alpha, float)[:, None]
+    frac = cap_overlap(np.arccos(cosd), la, sphere_alpha) / (4.0 * pi * np.sin(0.5 * la) ** 2)
+    return np.prod(np.where(use, 1.0 - np.asarray(opacity)[None] * np.clip(frac, 0.0, 1.0), 1.0), axis=1)
 
 
 def _zonal_scale(order):
@@ -220,10 +253,14 @@ def shade(points, normals, albedo, lighting, order=4, vis_static=None, receivers
     nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     vs = static_visibility(n, order, vis_static, vis_volume)
     spheres = SphereSet.empty() if spheres is None else spheres
-    vb = None
+    clipped = None
     if len(spheres):
         vb = exponentiate(blocker_log_sum(pts, nrm, receivers, spheres, order, table), exp_method)
         vis = triple(vs, vb)
+        s_alpha, s_dirs, s_use = clip_spheres(pts, nrm, spheres.centers, spheres.radii)
+        if receivers is not None:
+            s_use &= ~(np.asarray(receivers, dtype=object)[:, None] == spheres.source[None, :])
+        clipped = (s_dirs, s_alpha, spheres.opacity, s_use)
     else:
         vis = vs
     if display_mode == "VISIBILITY":
@@ -238,8 +275,7 @@ def shade(points, normals, albedo, lighting, order=4, vis_static=None, receivers
     irr = np.einsum("nk,nkc->nc", vis, lit_lobes(nrm, lsh, order))
     for dirs, alpha, radiance in caps:
         e = cap_irradiance(np.sum(nrm * dirs, axis=1), alpha)
-        if vb is not None:
-            y = rotate_zonal(cap_zonal(alpha, order), dirs)
-            e = e * np.clip(np.sum(vb * y, axis=1) / np.maximum(SQRT_4PI * y[:, 0], 1e-30), 0.0, 1.0)
+        if clipped is not None:
+            e = e * light_unblocked(dirs, alpha, *clipped)
         irr = irr + radiance * e[:, None]
     return np.broadcast_to(np.asarray(albedo, float), (n, 3)) / pi * irr

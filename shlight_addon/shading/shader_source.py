@@ -11,8 +11,9 @@ V_s (PRT varyings, object-space self bakes rotated to world per vertex; times th
 pixel for Static-moving / Dynamic receivers) -> V_b (spheres: clip, table log, zonal rotation, sum, exp)
 -> ``vis = V_s * V_b`` -> ``colour = albedo/pi (<vis * H(n), L_distant> + sum_i L_i E_i s_i)``:
 L_distant = world + suns (uniform); point/area lights are caps per pixel with the exact unshadowed cap
-irradiance E_i (``shd_cap_irradiance`` = ``lighting.cap_irradiance``) times the unblocked fraction
-``s_i = <V_b, cap_i> / <1, cap_i>`` of the blockers only: V_s is "the ray escapes the scene" visibility,
+irradiance E_i (``shd_cap_irradiance`` = ``lighting.cap_irradiance``) times the unblocked fraction of the
+light's cap by the clipped sphere caps (``shd_cap_overlap`` = ``reference.cap_overlap``), blockers only:
+V_s is "the ray escapes the scene" visibility,
 which would black out a lamp hanging inside a room (every ray from a wall towards it goes on to hit the
 opposite wall).
 
@@ -106,40 +107,64 @@ void main() {
 
 FRAGMENT_MAIN = """
 #ifdef SHD_BLOCKERS
+/* sphere s seen from p (normal n), clipped to the tangent plane: false if skipped (reference.clip_spheres) */
+bool shd_clip_sphere(vec3 p, vec3 n, int s, out vec3 dir, out float alpha) {
+  vec4 sph = shd_spheres.sphere[s];
+  vec4 info = shd_spheres.info[s];
+  float receiver = shd_object.flags.z;
+  dir = vec3(0.0, 0.0, 1.0); alpha = 0.0;
+  if (info.y == receiver && receiver >= 0.0) { return false; }  /* the receiver's own spheres */
+  vec3 c = sph.xyz; float r = sph.w;
+  vec3 v = c - p;
+  float h = dot(v, n);
+  float dist = length(v);
+  if (h + r <= 0.0 || dist <= r) { return false; }
+  vec3 c2 = c; float r2 = r;
+  if (abs(h) < r) {
+    vec3 foot = c - h * n;
+    c2 = 0.5 * ((c + r * n) + foot);
+    r2 = 0.5 * (r + h);
+    if (h <= 0.0) {
+      float d = sqrt(max(r * r - h * h, 0.0));
+      r2 *= clamp((length(p - foot) - d) / max(d, 1e-12), 0.0, 1.0);
+    }
+  }
+  if (r2 <= 0.0) { return false; }
+  vec3 v2 = c2 - p;
+  float d2 = length(v2);
+  alpha = asin(clamp(r2 / max(d2, 1e-12), 0.0, 1.0));
+  dir = v2 / max(d2, 1e-12);
+  return true;
+}
+
 void shd_sphere_logs(vec3 p, vec3 n, inout float f[SHL_K], out bool any_used) {
   any_used = false;
   int count = int(shd_scene.counts.x);
-  float receiver = shd_object.flags.z;
   for (int s = 0; s < count; s++) {
-    vec4 sph = shd_spheres.sphere[s];
-    vec4 info = shd_spheres.info[s];
-    if (info.y == receiver && receiver >= 0.0) { continue; }  /* the receiver's own spheres */
-    vec3 c = sph.xyz; float r = sph.w;
-    vec3 v = c - p;
-    float h = dot(v, n);
-    float dist = length(v);
-    if (h + r <= 0.0 || dist <= r) { continue; }
-    vec3 c2 = c; float r2 = r;
-    if (abs(h) < r) {
-      vec3 foot = c - h * n;
-      c2 = 0.5 * ((c + r * n) + foot);
-      r2 = 0.5 * (r + h);
-      if (h <= 0.0) {
-        float d = sqrt(max(r * r - h * h, 0.0));
-        r2 *= clamp((length(p - foot) - d) / max(d, 1e-12), 0.0, 1.0);
-      }
-    }
-    if (r2 <= 0.0) { continue; }
-    vec3 v2 = c2 - p;
-    float d2 = length(v2);
-    float alpha = asin(clamp(r2 / max(d2, 1e-12), 0.0, 1.0));
+    vec3 dir; float alpha;
+    if (!shd_clip_sphere(p, n, s, dir, alpha)) { continue; }
     float zc[SHL_N];
-    shl_blocker_zonal(shd_blocker_table, alpha, info.x, zc);
-    shl_add_rotated_zonal(zc, v2 / max(d2, 1e-12), f);
+    shl_blocker_zonal(shd_blocker_table, alpha, shd_spheres.info[s].x, zc);
+    shl_add_rotated_zonal(zc, dir, f);
     any_used = true;
   }
 }
+
+/* solid angle of the intersection of two caps (half-angles a1, a2, centres d apart): reference.cap_overlap */
+float shd_cap_overlap(float d, float a1, float a2) {
+  if (d >= a1 + a2) { return 0.0; }
+  if (d <= abs(a1 - a2)) { float h = sin(0.5 * min(a1, a2)); return 4.0 * SHD_PI * h * h; }
+  float cd = cos(d), c1 = cos(a1), c2 = cos(a2), s1 = sin(a1), s2 = sin(a2), sd = sin(d);
+  float t1 = acos(clamp((c2 - cd * c1) / max(sd * s1, 1e-30), -1.0, 1.0));
+  float t2 = acos(clamp((c1 - cd * c2) / max(sd * s2, 1e-30), -1.0, 1.0));
+  float s = 0.5 * (d + a1 + a2);
+  float q = tan(0.5 * s) * tan(0.5 * (s - d)) * tan(0.5 * (s - a1)) * tan(0.5 * (s - a2));
+  float excess = 4.0 * atan(sqrt(max(q, 0.0)));  /* L'Huilier: no cancellation for small caps */
+  float h1 = sin(0.5 * a1), h2 = sin(0.5 * a2);
+  return max(4.0 * t1 * h1 * h1 + 4.0 * t2 * h2 * h2 - 2.0 * excess, 0.0);
+}
 #endif
+
 
 /* exact irradiance of a unit-radiance cap (half-angle alpha, centre at cos c from the normal), horizon
    clipped: lighting.cap_irradiance */
@@ -155,15 +180,23 @@ float shd_cap_irradiance(float c, float alpha) {
   return max((c * acos(y) - x * st_y) * s2 + atan(st_y, x), 0.0);
 }
 
-/* irradiance of one cap light, times the unblocked fraction of the cap when blockers are in use */
-vec3 shd_light(vec3 n, vec3 dir, float alpha, vec3 rad, float vb[SHL_K], bool shadowed) {
+/* irradiance of one cap light, times the fraction of the cap the (clipped) spheres leave free */
+vec3 shd_light(vec3 p, vec3 n, vec3 dir, float alpha, vec3 rad, float vb[SHL_K], bool shadowed) {
   float e = shd_cap_irradiance(dot(n, dir), alpha);
-  if (shadowed && e > 0.0) {
-    float zc[SHL_N]; shd_cap_zonal(alpha, zc);
-    float y[SHL_K]; shd_zero(y);
-    shl_add_rotated_zonal(zc, dir, y);
-    e *= clamp(shl_dot(vb, y) / max(SHL_SQRT_4PI * y[0], 1e-30), 0.0, 1.0);
+#ifdef SHD_BLOCKERS
+  if (e > 0.0) {
+    float sh = sin(0.5 * alpha);
+    float area = 4.0 * SHD_PI * sh * sh;  /* 2 pi (1 - cos), without float32 cancellation */
+    int count = int(shd_scene.counts.x);
+    for (int s = 0; s < count; s++) {
+      vec3 sd; float sa;
+      if (!shd_clip_sphere(p, n, s, sd, sa)) { continue; }
+      float sep = atan(length(cross(dir, sd)), dot(dir, sd));  /* well conditioned, unlike acos near 1 */
+      float frac = shd_cap_overlap(sep, alpha, sa) / max(area, 1e-30);
+      e *= 1.0 - shd_spheres.info[s].x * clamp(frac, 0.0, 1.0);
+    }
   }
+#endif
   return rad * e;
 }
 
@@ -178,7 +211,7 @@ vec3 shd_local_lights(vec3 p, vec3 n, float vb[SHL_K], bool shadowed) {
     float r = max(pl.w, 1e-4);
     float alpha = max(asin(min(1.0, r / d)), SHD_MIN_CAP);
     vec3 e = pw / (4.0 * SHD_PI * max(d, r) * max(d, r));
-    irr += shd_light(n, v / d, alpha, e / (SHD_PI * sin(alpha) * sin(alpha)), vb, shadowed);
+    irr += shd_light(p, n, v / d, alpha, e / (SHD_PI * sin(alpha) * sin(alpha)), vb, shadowed);
   }
   int na = int(shd_scene.counts.z);
   for (int i = 0; i < na; i++) {
@@ -191,7 +224,7 @@ vec3 shd_local_lights(vec3 p, vec3 n, float vb[SHL_K], bool shadowed) {
     float cos_l = max(0.0, -dot(w, an.xyz));
     float solid = min(2.0 * SHD_PI, ap.w * cos_l / (d * d));
     float alpha = acos(clamp(1.0 - solid / (2.0 * SHD_PI), -1.0, 1.0));
-    if (solid > 0.0) { irr += shd_light(n, w, alpha, pw / (SHD_PI * max(ap.w, 1e-8)), vb, shadowed); }
+    if (solid > 0.0) { irr += shd_light(p, n, w, alpha, pw / (SHD_PI * max(ap.w, 1e-8)), vb, shadowed); }
   }
   return irr;
 }
