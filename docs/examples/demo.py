@@ -13,7 +13,9 @@ Steps, each printing a ``[demo]`` line (the long ones also print the operators' 
 3. bake PRT visibility of the room (``bpy.ops.shlight.bake_visibility``, scene mode);
 4. add an SH volume around the walking path and bake it (``add_volume`` / ``bake_volume``);
 5. fit ``--spheres`` sphere proxies to the walker at mid-walk, parented to its bones (``fit_spheres``);
-6. save ``<out>/demo.blend`` (bakes, volume and spheres inside: open it with the add-on and play);
+6. save ``<out>/demo.blend`` (bakes, volume and spheres inside: open it with the add-on and play),
+   ``<out>/demo_scene.json`` (the scene's names and frame range) and a Workbench still
+   ``<out>/demo_scene.png`` of the fit frame (Blender's own look, beside the SH frames);
 7. render every frame with the SH shading offscreen to ``<out>/demo/frame_0000.png`` ... (960 x 540 by
    default); the courtyard sky is drawn behind the receivers where the open ceiling shows it (a lookup of
    the world's own equirectangular image along each pixel's camera ray, times the world strength);
@@ -71,6 +73,15 @@ def ensure_addon():
     import shlight_addon
     shlight_addon.register()
     return "registered from %s" % os.path.join(REPO, "shlight_addon")
+
+
+def render_still(scene, path, frame):
+    """Workbench render of ``frame`` to ``path`` (PNG), the scene's own engine settings."""
+    scene.frame_set(frame)
+    scene.render.filepath = path
+    bpy.ops.render.render(write_still=True, scene=scene.name)
+    if not os.path.exists(path):
+        raise RuntimeError("the render did not write %s" % path)
 
 
 def parse_args(argv):
@@ -359,6 +370,16 @@ def run(args):
     scene.frame_set(start)
     _select_only([walker])
     bpy.ops.wm.save_as_mainfile(filepath=blend, check_existing=False)
+    with open(os.path.join(out, "demo_scene.json"), "w") as fh:
+        json.dump(params, fh, indent=1)
+    still = os.path.join(out, "demo_scene.png")
+    log("  Workbench still of frame %d (for comparison with the SH frames): %s" % (args.fit_frame, still))
+    try:
+        render_still(scene, still, args.fit_frame)
+    except RuntimeError as exc:
+        raise RuntimeError("%s. Rendering headless needs a GPU context: install Mesa EGL "
+                           "(apt-get install libegl1 libgl1-mesa-dri)" % exc) from exc
+    scene.frame_set(start)
     tm["save"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -430,7 +451,7 @@ def run(args):
         report["accuracy"] = None
 
     tm["total"] = time.perf_counter() - t_total
-    report["outputs"] = {"blend": blend, "frames": paths, "gif": gif_path, "mp4": mp4, "contact_sheet": sheet_path}
+    report["outputs"] = {"blend": blend, "workbench_still": still, "frames": paths, "gif": gif_path, "mp4": mp4, "contact_sheet": sheet_path}
     report["settings"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()}
     report["blender"] = bpy.app.version_string
     path = os.path.join(demo_dir, "report.json")
