@@ -178,8 +178,8 @@ def test_demo_scene_against_cycles(blank, tmp_path):
     """Order 2..4 against Cycles on the walker in the room.
 
     The issue's target (MAE within 5% of the mean pixel at order 4) is NOT reached on this scene:
-    measured 8.9-9.3% at 256 samples (Cycles noise floor 2.4%), 10.0% at 64 samples (noise 6.0%); the error
-    falls with the order (28% / 15% / 9% at orders 2 / 3 / 4), i.e. it is SH truncation of the sharp
+    measured 8.3% at 256 samples (Cycles noise floor 2.4%; 9.1% with the walker pixels); the error
+    falls with the order (24% / 15% / 8% at orders 2 / 3 / 4), i.e. it is SH truncation of the sharp
     occlusion edges (the open ceiling, walls, the wall panel) under the 20 degree sun and the courtyard's
     own sun. Asserted here: the error really falls with the order and order 4 stays under 12% at 64 samples
     (a regression guard, not the target); the benchmark reports the figures.
