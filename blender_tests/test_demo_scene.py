@@ -157,7 +157,10 @@ def test_world_is_courtyard_strength_one(demo):
 def test_demo_driver_writes_blend_and_render(tmp_path):
     require_gpu()
     import demo
-    assert demo.main(["demo.py", "--out", str(tmp_path)]) == 0
+    from test_demo_main import FAST  # low settings: the full-size pipeline belongs to `make demo`
+    # the room's own black-and-orange look, so the walker's light suit stands out in the Workbench picture
+    args = FAST + ["--size", "480", "270", "--room-look", "holodeck"]
+    assert demo.main(["demo.py", "--out", str(tmp_path)] + args) == 0
     blend, png = tmp_path / "demo.blend", tmp_path / "demo_scene.png"
     assert blend.exists() and png.exists()
     # the walker is in the picture where the camera projection puts it: its light-grey suit, not the
@@ -170,13 +173,13 @@ def test_demo_driver_writes_blend_and_render(tmp_path):
     img = bpy.data.images.load(str(png))
     try:
         width, height = img.size
-        assert (width, height) == (960, 540)
+        assert (width, height) == (480, 270)
         px = np.array(img.pixels[:]).reshape(height, width, 4)
     finally:
         bpy.data.images.remove(img)
     chest = np.array([w[:, 0].mean(), w[:, 1].mean(), w[:, 2].min() + 0.7 * np.ptp(w[:, 2])])
     x, y, _ = world_to_camera_view(scene, scene.camera, Vector(chest))
-    patch = px[int(y * height) - 3:int(y * height) + 4, int(x * width) - 3:int(x * width) + 4, :3]
+    patch = px[int(y * height) - 2:int(y * height) + 3, int(x * width) - 2:int(x * width) + 3, :3]
     colour = np.median(patch.reshape(-1, 3), axis=0)
     assert colour.min() > 0.3 and colour.max() - colour.min() < 0.25, colour
     # and the room is visible around it (not a blank background)
