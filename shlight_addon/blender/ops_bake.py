@@ -27,6 +27,7 @@ from ..errors import BakeDataError, InvalidGeometryError, MissingDependencyError
 from . import prt_storage
 from .jobs import Job, JobOperatorMixin, ensure_object_mode
 from .scene_arrays import concatenate, evaluated_mesh_arrays, mesh_arrays_from_mesh, objects_with_role
+from .panel import SubPanel
 
 MODE_ITEMS = (
     ("SCENE", "Scene", "World space: shadows from every visible Static mesh (and the receiver itself)"),
@@ -253,13 +254,9 @@ class SHLIGHT_OT_bake_visibility(JobOperatorMixin, bpy.types.Operator):
         return make_bake_job(context, self.mode, self.order, self.rays, self.seed)
 
 
-class SHLIGHT_PT_prt_bake(bpy.types.Panel):
+class SHLIGHT_PT_prt_bake(SubPanel, bpy.types.Panel):
     bl_idname = "SHLIGHT_PT_prt_bake"
     bl_label = "PRT bake"
-    bl_parent_id = "SHLIGHT_PT_main"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "SH Light"
 
     def draw(self, context):
         layout = self.layout

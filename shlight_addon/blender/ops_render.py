@@ -14,6 +14,7 @@ from bpy.props import EnumProperty, IntProperty, StringProperty
 
 from ..errors import ShlightError
 from . import draw
+from .panel import SubPanel
 
 _gpu_ready = False
 
@@ -143,13 +144,9 @@ class SHLIGHT_OT_render_preview(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class SHLIGHT_PT_shading(bpy.types.Panel):
+class SHLIGHT_PT_shading(SubPanel, bpy.types.Panel):
     bl_idname = "SHLIGHT_PT_shading"
     bl_label = "Shading"
-    bl_parent_id = "SHLIGHT_PT_main"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "SH Light"
 
     def draw(self, context):
         layout = self.layout

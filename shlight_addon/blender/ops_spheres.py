@@ -26,6 +26,7 @@ from ..proxies.sphere_fit import cover_points, fit_sphere_set, surface_sampler
 from ..proxies.sphere_metrics import grid_errors, nearest_index
 from .jobs import Job, JobOperatorMixin
 from .scene_arrays import evaluated_mesh_arrays, matrix_to_numpy, mesh_arrays_from_mesh
+from .panel import SubPanel
 
 ROOT_COLLECTION = "SH Blockers"
 REPORT_KEY = "shl_sphere_fit"
@@ -383,13 +384,9 @@ class SHLIGHT_OT_show_spheres(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class SHLIGHT_PT_spheres(bpy.types.Panel):
+class SHLIGHT_PT_spheres(SubPanel, bpy.types.Panel):
     bl_idname = "SHLIGHT_PT_spheres"
     bl_label = "Sphere proxies"
-    bl_parent_id = "SHLIGHT_PT_main"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "SH Light"
 
     def draw(self, context):
         layout = self.layout

@@ -18,7 +18,7 @@ from ..bake.ray_engine import RayScene, embree_status
 from ..errors import InvalidGeometryError, InvalidSettingsError, MissingDependencyError
 from ..sh.basis import SQRT_4PI, check_order
 from .jobs import Job, JobOperatorMixin
-from .panel import PANEL_CATEGORY
+from .panel import SubPanel
 from .scene_arrays import matrix_to_numpy, objects_with_role, static_caster_arrays
 from .volume_storage import grid_status, is_volume, read_grid, volume_objects, write_grid
 
@@ -352,13 +352,9 @@ def _draw_callback():
 
 # -- panel --------------------------------------------------------------------------------------------
 
-class SHLIGHT_PT_volumes(bpy.types.Panel):
+class SHLIGHT_PT_volumes(SubPanel, bpy.types.Panel):
     bl_idname = "SHLIGHT_PT_volumes"
     bl_label = "SH volumes"
-    bl_parent_id = "SHLIGHT_PT_main"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = PANEL_CATEGORY
 
     def draw(self, context):
         layout = self.layout

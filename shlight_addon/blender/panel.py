@@ -7,6 +7,15 @@ from ..bake.ray_engine import embree_status
 PANEL_CATEGORY = "SH Light"
 
 
+class SubPanel:
+    """Mixin with the placement every SH Light sub-panel shares (bases: ``SubPanel, bpy.types.Panel``)."""
+
+    bl_parent_id = "SHLIGHT_PT_main"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = PANEL_CATEGORY
+
+
 class SHLIGHT_PT_main(bpy.types.Panel):
     bl_idname = "SHLIGHT_PT_main"
     bl_label = "SH Light"
