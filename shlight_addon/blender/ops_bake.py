@@ -26,7 +26,8 @@ from ..bake.visibility_bake import VisibilityBake, snap_to_surface
 from ..errors import BakeDataError, InvalidGeometryError, MissingDependencyError
 from . import prt_storage
 from .jobs import Job, JobOperatorMixin, ensure_object_mode
-from .scene_arrays import concatenate, evaluated_mesh_arrays, mesh_arrays_from_mesh, objects_with_role
+from .scene_arrays import (concatenate, evaluated_mesh_arrays, mesh_arrays_from_mesh, objects_with_role,
+                           static_caster_parts)
 from .panel import SubPanel
 
 MODE_ITEMS = (
@@ -218,18 +219,10 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0):
     if mode == "SCENE":
         # every visible Static mesh, plus the receivers (already evaluated: not evaluated twice)
         baked = {r.object_name for r in receivers}
-        parts = [r.evaluated for r in receivers]
-        for obj in objects_with_role(scene, "STATIC", view_layer):
-            if obj.name in baked:
-                continue
-            arrays = evaluated_mesh_arrays(obj, depsgraph, "WORLD")
-            if len(arrays.triangles) == 0:
-                notes.append(("INFO", "caster %s left out: no faces" % obj.name))
-            elif not np.all(np.isfinite(arrays.vertices)):
-                notes.append(("WARNING", "caster %s left out: NaN or infinite coordinates" % obj.name))
-            else:
-                parts.append(arrays)
-        verts, tris, _ = concatenate(parts)
+        others, _, left_out = static_caster_parts(scene, depsgraph, view_layer, exclude=baked)
+        for name, reason in left_out:
+            notes.append(("INFO" if reason == "no faces" else "WARNING", "caster %s left out: %s" % (name, reason)))
+        verts, tris, _ = concatenate([r.evaluated for r in receivers] + others)
         if len(tris) == 0:
             raise InvalidGeometryError("Nothing casts shadows: no visible Static mesh with faces")
         casters = (verts, tris)

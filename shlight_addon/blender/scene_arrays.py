@@ -101,14 +101,16 @@ def concatenate(parts):
     return np.concatenate(verts), np.concatenate(tris), np.concatenate(owner)
 
 
-def static_caster_arrays(scene, depsgraph, view_layer=None):
-    """World-space triangle soup of every visible Static mesh: ``(vertices, triangles, owner, objects)``.
+def static_caster_parts(scene, depsgraph, view_layer=None, exclude=()):
+    """World-space arrays of every visible Static mesh: ``(parts [MeshArrays], objects, skipped)``.
 
-    Objects with no faces or invalid coordinates are left out and reported in ``skipped``
-    (returned as a list of ``(name, reason)`` in the last slot).
+    Objects named in ``exclude`` are not read (a caller that already has them); objects with no faces or
+    with invalid coordinates are left out and listed in ``skipped`` as ``(name, reason)``.
     """
     parts, objects, skipped = [], [], []
     for obj in objects_with_role(scene, "STATIC", view_layer):
+        if obj.name in exclude:
+            continue
         arrays = evaluated_mesh_arrays(obj, depsgraph, "WORLD")
         if len(arrays.triangles) == 0:
             skipped.append((obj.name, "no faces"))
@@ -118,5 +120,15 @@ def static_caster_arrays(scene, depsgraph, view_layer=None):
             continue
         parts.append(arrays)
         objects.append(obj)
+    return parts, objects, skipped
+
+
+def static_caster_arrays(scene, depsgraph, view_layer=None):
+    """World-space triangle soup of every visible Static mesh: ``(vertices, triangles, owner, objects, skipped)``.
+
+    ``owner (T,)`` indexes ``objects``; ``skipped`` lists ``(name, reason)`` of meshes left out
+    (see :func:`static_caster_parts`).
+    """
+    parts, objects, skipped = static_caster_parts(scene, depsgraph, view_layer)
     v, t, owner = concatenate(parts)
     return v, t, owner, objects, skipped
