@@ -274,79 +274,126 @@ def read_prt(orig, order, report, evaluated_vertices=None):
 
 
 class _MeshEntry:
-    __slots__ = ("topo", "corner_vert", "uv", "vis", "batch", "static_key", "has_prt", "prt_mode",
-                 "vbo", "warnings")  # vbo: issue 8 per-cluster index batches share it
+    __slots__ = ("topo", "corner_vert", "uv", "vis", "vis_slots", "batch", "static_key", "has_prt", "prt_mode",
+                 "vbo", "warnings", "groups", "groups_owner")
+    # vbo: issue 8 per-cluster index batches share it; groups: {member clusters bytes: [GPUIndexBuf,
+    # GPUBatch or None (static: cached with the vbo)]} for the cluster set ``groups_owner``
 
 
-def _mesh_entry(ob, orig, order, report):
-    """Cached per-object data; returns (entry, batch) with the batch valid for this frame."""
-    key = (orig.name, orig.session_uid)
+def _read_mesh(ob, orig, report, with_uv, full=True):
+    """``viewport.DrawMesh`` of the evaluated object ``ob`` (one ``to_mesh``), or None when it has no
+    faces or invalid coordinates (reported). ``full=False`` reads only the loop-triangle vertices
+    (``corner_vert``; ``co`` is then an empty ``(V, 0)`` placeholder): enough to validate a cached
+    static batch."""
+    from .viewport import DrawMesh, read_draw_mesh
     mesh = ob.to_mesh()
     try:
         mesh.calc_loop_triangles()
         nt = len(mesh.loop_triangles)
-        nv = len(mesh.vertices)
         if nt == 0:
             report.warnings.append("%s: no faces (skipped)" % orig.name)
-            return None, None
-        tri_v = np.empty(nt * 3, np.int32)
-        mesh.loop_triangles.foreach_get("vertices", tri_v)
-        from . import prt_storage
-        meta = prt_storage.read_meta(orig.data) or {}
-        topo = (nv, nt, int(np.sum(tri_v[::max(1, nt // 64)], dtype=np.int64)), order,
-                str(meta.get("baked_at", "")), int(meta.get("order", 0)), str(meta.get("mode", "")))
-        entry = _meshes.get(key)
-        deforms = _deforms(orig)
-        static_key = (topo, orig.data.session_uid, getattr(orig.data, "is_editmode", False))
-        if entry is not None and entry.topo == topo and not deforms and entry.batch is not None \
-                and entry.static_key == static_key:
-            report.warnings.extend(entry.warnings)
-            return entry, entry.batch
-        co = np.empty(nv * 3, np.float32)
-        mesh.vertices.foreach_get("co", co)
-        co = co.reshape(nv, 3)
-        if not np.all(np.isfinite(co)):
+            return None
+        if not full:
+            r = DrawMesh()
+            r.corner_vert = np.empty(nt * 3, np.int32)
+            mesh.loop_triangles.foreach_get("vertices", r.corner_vert)
+            r.co = np.empty((len(mesh.vertices), 0), np.float32)
+            return r
+        r = read_draw_mesh(mesh)
+        if not np.all(np.isfinite(r.co)):
             report.warnings.append("%s: NaN or infinite coordinates (skipped)" % orig.name)
-            return None, None
-        loops = np.empty(nt * 3, np.int32)
-        mesh.loop_triangles.foreach_get("loops", loops)
-        nl = len(mesh.loops)
-        cn = np.empty(nl * 3, np.float32)
-        mesh.corner_normals.foreach_get("vector", cn)
-        nor = cn.reshape(nl, 3)[loops]
-        if entry is None or entry.topo != topo:
-            entry = _MeshEntry()
-            entry.topo = topo
-            entry.corner_vert = tri_v.copy()
-            uv_layer = mesh.uv_layers.active
-            if uv_layer is not None:
-                uv = np.empty(nl * 2, np.float32)
-                uv_layer.uv.foreach_get("vector", uv)
-                entry.uv = uv.reshape(nl, 2)[loops]
-            else:
-                entry.uv = np.zeros((nt * 3, 2), np.float32)
-            entry_report = DrawReport()
-            prt, meta = read_prt(orig, order, entry_report, nv)
-            entry.warnings = entry_report.warnings
-            entry.has_prt = prt is not None
-            entry.prt_mode = (meta or {}).get("mode", "SCENE")
-            entry.vis = prt[tri_v] if prt is not None else np.zeros((nt * 3, 16), np.float32)
-            _meshes[key] = entry
-        report.warnings.extend(entry.warnings)
-        fmt = _vertex_format()
-        vbo = gpu.types.GPUVertBuf(fmt, nt * 3)
-        vbo.attr_fill("pos", co[tri_v])
-        vbo.attr_fill("nor", nor)
-        vbo.attr_fill("uv", entry.uv)
-        for a in range(src.VERTEX_VIS_SLOTS):
-            vbo.attr_fill("vis%d" % a, np.ascontiguousarray(entry.vis[:, 4 * a:4 * a + 4]))
-        batch = gpu.types.GPUBatch(type="TRIS", buf=vbo)
-        entry.vbo = vbo
-        entry.static_key = static_key
-        entry.batch = None if deforms else batch
-        return entry, batch
+            return None
+        if with_uv:
+            r.uv = _read_uv(mesh, r.loops, r.loop_count)
+        return r
     finally:
         ob.to_mesh_clear()
+
+
+def _read_uv(mesh, loops, loop_count):
+    """``(3T, 2)`` float32 active-UV of each corner (zeros without a UV map)."""
+    uv_layer = mesh.uv_layers.active
+    if uv_layer is None or len(uv_layer.uv) != loop_count:
+        return np.zeros((len(loops), 2), np.float32)
+    uv = np.empty(loop_count * 2, np.float32)
+    uv_layer.uv.foreach_get("vector", uv)
+    return uv.reshape(loop_count, 2)[loops]
+
+
+def _uv_of(ob, read):
+    """The corner UVs of ``read`` (a frame plan's DrawMesh carries none: one extra ``to_mesh`` then,
+    only when the topology cache misses)."""
+    if read.uv is not None:
+        return read.uv
+    mesh = ob.to_mesh()
+    try:
+        return _read_uv(mesh, read.loops, read.loop_count)
+    finally:
+        ob.to_mesh_clear()
+
+
+def _mesh_entry(ob, orig, order, report, pre=None):
+    """Cached per-object data; returns (entry, batch) with the batch valid for this frame.
+
+    ``pre``: the frame plan's ``viewport.DrawMesh`` of this object (issue 8: the mesh was read once this
+    frame, by the plan); without it the evaluated mesh is read here.
+    """
+    key = (orig.name, orig.session_uid)
+    deforms = _deforms(orig)
+    entry = _meshes.get(key)
+    if pre is None:
+        # a cached static batch needs only the topology check (the corner vertices): read the rest
+        # only when the batch must be rebuilt (always for deforming objects)
+        read = _read_mesh(ob, orig, report, with_uv=entry is None, full=deforms or entry is None)
+        if read is None:
+            return None, None
+    else:
+        read = pre
+    tri_v = read.corner_vert
+    nt, nv = tri_v.size // 3, len(read.co)
+    from . import prt_storage
+    meta = prt_storage.read_meta(orig.data) or {}
+    topo = (nv, nt, int(np.sum(tri_v[::max(1, nt // 64)], dtype=np.int64)), order,
+            str(meta.get("baked_at", "")), int(meta.get("order", 0)), str(meta.get("mode", "")))
+    static_key = (topo, orig.data.session_uid, getattr(orig.data, "is_editmode", False))
+    if entry is not None and entry.topo == topo and not deforms and entry.batch is not None \
+            and entry.static_key == static_key:
+        report.warnings.extend(entry.warnings)
+        return entry, entry.batch
+    if read.co.shape[1] != 3:                        # partial read (static cache check) missed: read all
+        read = _read_mesh(ob, orig, report, with_uv=entry is None or entry.topo != topo)
+        if read is None:
+            return None, None
+    if entry is None or entry.topo != topo:
+        entry = _MeshEntry()
+        entry.topo = topo
+        entry.vbo = entry.batch = entry.static_key = None
+        entry.corner_vert = tri_v.copy()
+        entry.uv = np.ascontiguousarray(_uv_of(ob, read), np.float32)
+        entry_report = DrawReport()
+        prt, meta = read_prt(orig, order, entry_report, nv)
+        entry.warnings = entry_report.warnings
+        entry.has_prt = prt is not None
+        entry.prt_mode = (meta or {}).get("mode", "SCENE")
+        entry.vis = prt[tri_v] if prt is not None else np.zeros((nt * 3, 16), np.float32)
+        entry.vis_slots = [np.ascontiguousarray(entry.vis[:, 4 * a:4 * a + 4]) for a in range(src.VERTEX_VIS_SLOTS)]
+        entry.groups, entry.groups_owner = {}, None
+        _meshes[key] = entry
+    report.warnings.extend(entry.warnings)
+    vbo = gpu.types.GPUVertBuf(_vertex_format(), nt * 3)
+    vbo.attr_fill("pos", np.ascontiguousarray(read.co[tri_v]))
+    vbo.attr_fill("nor", np.ascontiguousarray(read.corner_normals, np.float32))
+    vbo.attr_fill("uv", entry.uv)
+    for a in range(src.VERTEX_VIS_SLOTS):
+        vbo.attr_fill("vis%d" % a, entry.vis_slots[a])
+    batch = gpu.types.GPUBatch(type="TRIS", buf=vbo)
+    if entry.vbo is not None and entry.groups:      # batches of the old vbo are stale; index buffers stay
+        for g in entry.groups.values():
+            g[1] = None
+    entry.vbo = vbo
+    entry.static_key = static_key
+    entry.batch = None if deforms else batch
+    return entry, batch
 
 
 def clear_caches():
@@ -371,6 +418,11 @@ def _plain_sun(light):
 
 
 def _scene_ubo(light, order, spheres_n):
+    return gpu.types.GPUUniformBuf(_scene_array(light, order, spheres_n).tobytes())
+
+
+def _scene_array(light, order, spheres_n):
+    """``(rows, 4)`` float32 std140 contents of the ``ShdScene`` block (shader_source.typedefs)."""
     k = order * order
     arr = np.zeros((k + 2 * src.MAX_POINT_LIGHTS + 3 * src.MAX_AREA_LIGHTS + 2, 4), np.float32)
     arr[:k, :3] = light.distant[:k]
@@ -391,7 +443,7 @@ def _scene_ubo(light, order, spheres_n):
     arr[o] = (spheres_n, len(pts), len(areas), 0.0)
     e, d = _plain_sun(light)
     arr[o + 1] = (e, d[0], d[1], d[2])
-    return gpu.types.GPUUniformBuf(arr.tobytes())
+    return arr
 
 
 def _spheres_ubo(spheres, source_ids):
@@ -444,9 +496,16 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     settings = settings or DrawSettings.from_scene(scene)
     report = report or DrawReport()
     order = int(settings.order)
-    lit = lighting_arrays.scene_lighting(scene, depsgraph, order)
+    from ..shading.reference import SphereSet
+    plan = sphere_lists
+    if plan is not None and int(getattr(plan, "order", order)) != order:
+        plan = None                       # planned (and folded) for another order: draw unculled
+    lit = getattr(plan, "lighting_report", None) if plan is not None else None
+    if lit is None:
+        lit = lighting_arrays.scene_lighting(scene, depsgraph, order)
     report.warnings.extend(lit.warnings)
-    spheres = scene_spheres(scene)
+    # the plan read the spheres and the lighting this frame already (one read of each per frame)
+    spheres = SphereSet.from_blockers(plan.spheres) if plan is not None else scene_spheres(scene)
     if len(spheres) > src.MAX_SPHERES:
         report.warnings.append("%d spheres: only the first %d cast" % (len(spheres), src.MAX_SPHERES))
     plain = settings.display_mode == "PLAIN"
@@ -463,9 +522,14 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
     items = []
     cluster_draws = []  # issue 8: per receiver None or [(index batch, scene ubo, spheres ubo)]
+    planned = plan.by_name() if plan is not None else {}
+    frame_ubos = _FrameUBOs(lit.lighting, order, plan.spheres, source_ids) if (plan is not None and blockers) else None
     for i, ob in enumerate(objects):
         orig = ob.original
-        entry, batch = _mesh_entry(ob, orig, order, report)
+        rp = planned.get(orig.name)
+        if rp is not None and rp.session_uid != orig.session_uid:
+            rp = None
+        entry, batch = _mesh_entry(ob, orig, order, report, getattr(rp, "draw_mesh", None) if rp else None)
         if entry is None:
             continue
         model = matrix_to_numpy(ob.matrix_world)
@@ -483,8 +547,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         color, tex = _albedo(orig, report)
         items.append((batch, model, _object_ubo(color, tex is not None, has_prt, float(i), rotation, order,
                                                 use_volume), tex))
-        cluster_draws.append(_cluster_draws(entry, orig, sphere_lists, lit.lighting, order, source_ids)
-                             if (sphere_lists is not None and blockers) else None)
+        cluster_draws.append(_cluster_draws(entry, rp, frame_ubos) if (rp is not None and frame_ubos) else None)
     report.objects = len(items)
     report.spheres = len(spheres)
     gpu.state.depth_test_set("LESS_EQUAL")
@@ -516,9 +579,13 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         if cdraws is None:
             batch.draw(shader)
             continue
-        for cbatch, c_scene_ubo, c_sph_ubo in cdraws:  # issue 8: one draw per cluster, its own spheres
-            shader.uniform_block("shd_scene", c_scene_ubo)
-            shader.uniform_block("shd_spheres", c_sph_ubo)
+        bound = (None, None)
+        for cbatch, c_scene_ubo, c_sph_ubo in cdraws:  # issue 8: one draw per group, its own spheres
+            if c_scene_ubo is not bound[0]:
+                shader.uniform_block("shd_scene", c_scene_ubo)
+            if c_sph_ubo is not bound[1]:
+                shader.uniform_block("shd_spheres", c_sph_ubo)
+            bound = (c_scene_ubo, c_sph_ubo)
             cbatch.draw(shader)
         shader.uniform_block("shd_scene", scene_ubo)
         shader.uniform_block("shd_spheres", sph_ubo)
@@ -527,40 +594,86 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     return report
 
 
-# ---- issue 8 (viewport.py): per-cluster sphere lists, an additive hook ----------------------------------
-import dataclasses  # noqa: E402  (issue 8: per-cluster folded lighting)
+# ---- issue 8 (viewport.py): per-cluster sphere lists ----------------------------------------------------
+class _FrameUBOs:
+    """Per-frame builder of the per-group UBOs (issue 8), vectorised and de-duplicated.
 
-class _SphereSubset:
-    """The spheres ``keep`` (indices) of a sphere set, with the attributes ``_spheres_ubo`` reads."""
+    The constant parts are built once per frame: the scene block (point / area lights, the PLAIN pass
+    sun) with only ``light`` rows and the sphere count changing per group, and the sphere rows
+    ``(S, 4)`` centre + radius and ``(S, 4)`` opacity + source id; a group's spheres UBO is a gather of
+    its kept rows. Groups with the same kept list (or the same lighting and count) share one UBO.
+    """
 
-    def __init__(self, spheres, keep):
-        self.centers = spheres.centers[keep]
-        self.radii = spheres.radii[keep]
-        self.opacity = spheres.opacity[keep]
-        self.source = spheres.source[keep]
+    def __init__(self, lighting, order, spheres, source_ids):
+        self.lighting, self.order, self.k = lighting, order, order * order
+        self.template = _scene_array(lighting, order, 0)
+        self.count_row = self.template.shape[0] - 2          # the ``counts`` vec4 (x = spheres)
+        n = len(spheres)
+        self.rows = np.zeros((n, 4), np.float32)
+        self.info = np.zeros((n, 4), np.float32)
+        if n:
+            self.rows[:, :3] = spheres.centers
+            self.rows[:, 3] = spheres.radii
+            self.info[:, 0] = spheres.opacity
+            names = np.asarray(spheres.source, dtype=object)
+            uniq, inv = np.unique(names.astype(str), return_inverse=True)
+            self.info[:, 1] = np.array([source_ids.get(u, -1.0) for u in uniq], np.float32)[inv]
+        self._spheres, self._scenes = {}, {}
 
-    def __len__(self):
-        return len(self.radii)
+    def spheres(self, keep):
+        key = keep.tobytes()
+        ubo = self._spheres.get(key)
+        if ubo is None:
+            arr = np.zeros((2 * src.MAX_SPHERES, 4), np.float32)
+            n = min(len(keep), src.MAX_SPHERES)
+            arr[:n] = self.rows[keep[:n]]
+            arr[src.MAX_SPHERES:src.MAX_SPHERES + n] = self.info[keep[:n]]
+            ubo = self._spheres[key] = gpu.types.GPUUniformBuf(arr.tobytes())
+        return ubo
+
+    def scene(self, distant, count):
+        key = (b"" if distant is None else np.asarray(distant, np.float32).tobytes(), int(count))
+        ubo = self._scenes.get(key)
+        if ubo is None:
+            arr = self.template.copy()
+            if distant is not None:
+                arr[:self.k, :3] = np.asarray(distant)[:self.k]
+            arr[self.count_row, 0] = float(count)
+            ubo = self._scenes[key] = gpu.types.GPUUniformBuf(arr.tobytes())
+        return ubo
 
 
-def _cluster_draws(entry, orig, plan, lighting, order, source_ids):
-    """``[(index batch, scene UBO, spheres UBO)]`` per cluster of ``orig`` in ``plan`` (a
-    ``viewport.FramePlan``), or None when the plan does not cover this receiver's current topology."""
-    rp = plan.by_name().get(orig.name)
+_MAX_CACHED_GROUPS = 4096
+
+
+def _cluster_draws(entry, rp, frame_ubos):
+    """``[(index batch, scene UBO, spheres UBO)]`` per draw group of the receiver plan ``rp``
+    (``viewport.ReceiverPlan``), or None when the plan does not cover the receiver's current topology.
+
+    Index buffers are cached per receiver by the member clusters of a group (their triangles only change
+    with the clustering); for receivers that do not deform the batches are cached with them (same vbo).
+    """
     vbo = getattr(entry, "vbo", None)
     if rp is None or vbo is None or 3 * len(rp.triangles) != entry.corner_vert.size:
         return None
-    out = []
+    if entry.groups_owner is not rp.clusters or len(entry.groups) > _MAX_CACHED_GROUPS:
+        entry.groups, entry.groups_owner = {}, rp.clusters     # reclustered: index buffers are stale
     corners = np.arange(3, dtype=np.int32)[None, :]
-    # clusters sharing a sphere list and lighting are merged (viewport.ReceiverPlan.draw_groups);
+    out = []
+    # clusters sharing a sphere list and lighting are merged (viewport.ReceiverPlan.draw_group_members);
     # distant: (K, 3) light with the far spheres folded in, or None for the scene's own
-    for tris, keep, distant in rp.draw_groups(src.MAX_SPHERES):
-        idx = (3 * tris.astype(np.int32)[:, None] + corners)
-        elem = gpu.types.GPUIndexBuf(type="TRIS", seq=idx)
-        light_c = lighting if distant is None else dataclasses.replace(lighting, distant=distant)
-        out.append((gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=elem),
-                    _scene_ubo(light_c, order, len(keep)),
-                    _spheres_ubo(_SphereSubset(plan.spheres, keep), source_ids)))
+    for members, tris, keep, distant in rp.draw_group_members(src.MAX_SPHERES):
+        gkey = members.tobytes()
+        cached = entry.groups.get(gkey)
+        if cached is None:
+            idx = 3 * tris.astype(np.int32)[:, None] + corners
+            cached = entry.groups[gkey] = [gpu.types.GPUIndexBuf(type="TRIS", seq=idx), None]
+        batch = cached[1]
+        if batch is None:
+            batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=cached[0])
+            if entry.batch is not None:          # static receiver: the vbo stays, keep the batch
+                cached[1] = batch
+        out.append((batch, frame_ubos.scene(distant, len(keep)), frame_ubos.spheres(keep)))
     return out
 
 

@@ -21,9 +21,9 @@ import time
 import bpy
 import numpy as np
 
-from ..errors import ShlightError
+from ..errors import InvalidGeometryError, ShlightError
 from ..shading import culling
-from .scene_arrays import evaluated_mesh_arrays
+from .scene_arrays import MeshArrays, matrix_to_numpy
 
 RECEIVER_ROLES = ("STATIC", "STATIC_MOVING", "DYNAMIC")
 CLUSTER_CELL = culling.DEFAULT_CELL   # m: size-based cluster count (a walker 2, a 15 m floor 225)
@@ -80,11 +80,111 @@ def receiver_objects(scene, view_layer=None):
             and o.shlight.role in RECEIVER_ROLES and o.visible_get(view_layer=view_layer)]
 
 
+class DrawMesh:
+    """What draw.py needs of one evaluated mesh, read in the same pass as the plan's world arrays
+    (object space, float32, the draw module's corner layout: corner ``3 t + k`` of loop triangle t):
+    ``co (V, 3)``, ``corner_vert (3T,) int32`` vertex of each corner, ``corner_normals (3T, 3)`` split
+    (custom) normals, ``loops (3T,) int32`` loop of each corner, ``loop_count``; ``uv (3T, 2)`` or None
+    when not read (draw.py reads it itself when its topology cache misses)."""
+
+    __slots__ = ("co", "corner_vert", "corner_normals", "loops", "loop_count", "uv")
+
+
+def read_receiver(obj, depsgraph):
+    """One read of ``obj``'s evaluated mesh: ``(MeshArrays in world space, DrawMesh)``.
+
+    The world arrays follow ``scene_arrays.mesh_arrays_from_mesh`` (vertices ``(V, 3)`` float64,
+    unit vertex normals, triangles ``(T, 3)`` int64, winding reversed under a mirroring matrix); the
+    ``DrawMesh`` keeps the object-space float32 data the draw module turns into its vertex buffer, so
+    a deforming receiver is read (``to_mesh`` + ``foreach_get``) once per frame, not once by the plan
+    and again by the draw. Raises ``InvalidGeometryError`` for non-mesh objects.
+    """
+    if obj.type != "MESH":
+        raise InvalidGeometryError("%s is not a mesh (it is a %s)" % (obj.name, obj.type.lower()))
+    ob_eval = obj.evaluated_get(depsgraph)
+    mesh = ob_eval.to_mesh()
+    try:
+        matrix = matrix_to_numpy(ob_eval.matrix_world)
+        dm = read_draw_mesh(mesh)
+        nv = len(dm.co)
+        vn = np.empty(nv * 3, np.float32)
+        if nv:
+            mesh.vertex_normals.foreach_get("vector", vn)
+    finally:
+        ob_eval.to_mesh_clear()
+    nt = dm.corner_vert.size // 3
+    m3 = matrix[:3, :3]
+    verts = _times(dm.co, m3.T) + matrix[:3, 3]
+    det, cof = _det_cofactors(m3)
+    if not (abs(det) > 1e-300 and np.isfinite(det)):
+        raise InvalidGeometryError("%s has a singular (zero-scale) matrix" % obj.name)
+    nrm = _times(vn.reshape(nv, 3), cof / det)   # n @ inv(M): the inverse transpose for normals
+    length = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None]
+    nrm = np.divide(nrm, length, out=np.zeros_like(nrm), where=length > 0)
+    tris = dm.corner_vert.reshape(nt, 3).astype(np.int64)
+    if det < 0.0:
+        tris = tris[:, ::-1].copy()            # mirrored: keep triangles front-facing outwards
+    return MeshArrays(obj.name, verts, tris, nrm, matrix, "WORLD"), dm
+
+
+def read_draw_mesh(mesh):
+    """``DrawMesh`` of a (temporary, evaluated) ``bpy.types.Mesh``, ``uv`` None. Positions and corner
+    vertices come from the attribute arrays (``position``, ``.corner_vert``: one copy each, much faster
+    than the per-item RNA paths); the triangles' corners from ``loop_triangles`` unless every face is a
+    triangle, where Blender's corner triangles are the faces' own corners in order."""
+    nv, nl = len(mesh.vertices), len(mesh.loops)
+    attrs = mesh.attributes
+    co = np.empty(nv * 3, np.float32)
+    pos = attrs.get("position")
+    if pos is not None and pos.data_type == "FLOAT_VECTOR" and pos.domain == "POINT":
+        pos.data.foreach_get("vector", co)
+    else:
+        mesh.vertices.foreach_get("co", co)
+    corner_vert = np.empty(nl, np.int32)
+    cv = attrs.get(".corner_vert")
+    if cv is not None and cv.data_type == "INT" and cv.domain == "CORNER":
+        cv.data.foreach_get("value", corner_vert)
+    else:
+        mesh.loops.foreach_get("vertex_index", corner_vert)
+    mesh.calc_loop_triangles()
+    nt = len(mesh.loop_triangles)
+    if nt and nl == 3 * nt and len(mesh.polygons) == nt:
+        loops = np.arange(3 * nt, dtype=np.int32)      # all triangles: corner triangles = faces
+    else:
+        loops = np.empty(nt * 3, np.int32)
+        if nt:
+            mesh.loop_triangles.foreach_get("loops", loops)
+    cn = np.empty(nl * 3, np.float32)
+    if nt:
+        mesh.corner_normals.foreach_get("vector", cn)
+    dm = DrawMesh()
+    dm.co = co.reshape(nv, 3)
+    dm.corner_vert = corner_vert[loops]
+    dm.corner_normals = cn.reshape(nl, 3)[loops]
+    dm.loops = loops
+    dm.loop_count = nl
+    dm.uv = None
+    return dm
+
+
+def _times(a, m):
+    """``a @ m`` for ``a (N, 3)``, ``m (3, 3)`` without BLAS (whose thread pool stalls next to llvmpipe)."""
+    a = np.asarray(a, np.float64)
+    return a[:, 0:1] * m[0] + a[:, 1:2] * m[1] + a[:, 2:3] * m[2]
+
+
+def _det_cofactors(m):
+    """``(det, C)`` of a 3x3 matrix with ``inv(m) = C / det`` (closed form, no LAPACK)."""
+    c = np.array([np.cross(m[1], m[2]), np.cross(m[2], m[0]), np.cross(m[0], m[1])]).T
+    return float(m[0] @ c[:, 0]), c
+
+
 class ReceiverPlan:
     """One receiver this frame: ``name``, ``session_uid``, world ``vertices (V, 3)``, ``normals``,
-    ``triangles (T, 3)``, ``clusters`` (culling.ReceiverClusters) and ``lists`` (culling.SphereLists)."""
+    ``triangles (T, 3)``, ``clusters`` (culling.ReceiverClusters), ``lists`` (culling.SphereLists) and
+    ``draw_mesh`` (``DrawMesh``, the same read, for draw.py's vertex buffer)."""
 
-    def __init__(self, obj, arrays, clusters, lists):
+    def __init__(self, obj, arrays, clusters, lists, draw_mesh=None):
         self.name = obj.name
         self.session_uid = obj.session_uid
         self.vertices = arrays.vertices
@@ -92,6 +192,7 @@ class ReceiverPlan:
         self.triangles = arrays.triangles
         self.clusters = clusters
         self.lists = lists
+        self.draw_mesh = draw_mesh
 
 
     def draw_groups(self, max_spheres=None):
@@ -99,23 +200,49 @@ class ReceiverPlan:
         clusters merged into one draw each where they share the same sphere list and lighting
         (``distant`` None = the scene's own, no far sphere folded in). Curved receivers whose clusters
         all keep the same spheres become one draw."""
+        return [(tris, keep, distant) for _m, tris, keep, distant in self.draw_group_members(max_spheres)]
+
+    def draw_group_members(self, max_spheres=None):
+        """``draw_groups`` with the member clusters first: ``[(members (M_g,) int64 ascending, triangles,
+        keep, distant)]``, groups in order of their first cluster. Vectorised (one ``np.unique`` over
+        packed per-cluster keys); draw.py caches index buffers by ``members``."""
         lists, cl = self.lists, self.clusters
+        C = len(cl)
+        tri_counts = np.diff(cl.triangle_offsets)
+        live = np.flatnonzero(tri_counts > 0)
+        if live.size == 0:
+            return []
         folded = lists.lighting
-        far = None if lists.far_log is None else np.any(lists.far_log != 0.0, axis=1)
-        groups = {}
-        for c in range(len(cl)):
-            if cl.triangle_offsets[c + 1] == cl.triangle_offsets[c]:
-                continue
-            lit = folded is not None and far is not None and bool(far[c])
-            key = (lists.kept[c].tobytes(), folded[c].tobytes() if lit else b"")
-            groups.setdefault(key, []).append(c)
+        if folded is not None and lists.far_log is not None:
+            lit = np.any(lists.far_log != 0.0, axis=1)
+        else:
+            lit = np.zeros(C, bool)
+        parts = [np.packbits(np.asarray(lists.kept, bool), axis=1).reshape(C, -1), lit[:, None].view(np.uint8)]
+        if folded is not None and lit.any():
+            light = np.where(lit[:, None, None], folded, 0.0).astype(np.float64)
+            parts.append(np.ascontiguousarray(light.reshape(C, -1)).view(np.uint8))
+        key = np.ascontiguousarray(np.concatenate(parts, axis=1)[live])
+        _, first, inverse = np.unique(key.view(np.dtype((np.void, key.shape[1]))).reshape(-1),
+                                      return_index=True, return_inverse=True)
+        rank = np.empty(len(first), np.int64)
+        rank[np.argsort(first, kind="stable")] = np.arange(len(first))   # groups by first cluster
+        group = np.full(C, -1, np.int64)
+        group[live] = rank[inverse.reshape(-1)]
+        slot_group = np.repeat(group, tri_counts)
+        order = np.argsort(slot_group, kind="stable")
+        tris_all = cl.triangle_order[order]
+        g_counts = np.bincount(slot_group[slot_group >= 0], minlength=len(first))
+        g_offsets = np.concatenate([[0], np.cumsum(g_counts)]) + int(np.sum(slot_group < 0))
+        members_order = np.argsort(group, kind="stable")
+        m_counts = np.bincount(group[group >= 0], minlength=len(first))
+        m_offsets = np.concatenate([[0], np.cumsum(m_counts)]) + int(np.sum(group < 0))
         out = []
-        for members in groups.values():
-            c0 = members[0]
-            tris = np.concatenate([cl.triangles_of(c) for c in members])
+        for g in range(len(first)):
+            members = members_order[m_offsets[g]:m_offsets[g + 1]]
+            c0 = int(members[0])
             keep = lists.of(c0) if max_spheres is None else lists.of(c0)[:max_spheres]
-            lit = folded is not None and far is not None and bool(far[c0])
-            out.append((tris, keep, folded[c0] if lit else None))
+            out.append((members, tris_all[g_offsets[g]:g_offsets[g + 1]], keep,
+                        folded[c0] if (folded is not None and lit[c0]) else None))
         return out
 
 
@@ -129,9 +256,14 @@ class FramePlan:
         self.culled = culled
         self.timings = timings
         self.skipped = skipped
+        #: ``lighting_arrays.scene_lighting`` report of this frame (draw.py reuses it), or None
+        self.lighting_report = None
+        self._by_name = None
 
     def by_name(self):
-        return {r.name: r for r in self.receivers}
+        if self._by_name is None:
+            self._by_name = {r.name: r for r in self.receivers}
+        return self._by_name
 
     def mean_spheres_per_triangle(self):
         """Triangle-weighted mean length of the cluster sphere lists (what a pixel loops over)."""
@@ -157,15 +289,24 @@ def _clusters_for(obj, arrays):
 
 
 def _frame_lighting(scene, depsgraph, order):
+    """The frame's ``shading.lighting.Lighting`` (a uniform grey sky without ``lighting_arrays``)."""
+    report = _frame_lighting_report(scene, depsgraph, order)
+    if report is not None:
+        return report.lighting
+    from ..shading.lighting import Lighting
+    k = order * order
+    dist = np.zeros((k, 3))
+    dist[0] = np.sqrt(4 * np.pi) * 0.5
+    return Lighting(order, dist)
+
+
+def _frame_lighting_report(scene, depsgraph, order):
+    """``lighting_arrays.scene_lighting`` (lighting + warnings), or None without that module."""
     try:
         from .lighting_arrays import scene_lighting
-        return scene_lighting(scene, depsgraph, order).lighting
     except ImportError:
-        from ..shading.lighting import Lighting
-        k = order * order
-        dist = np.zeros((k, 3))
-        dist[0] = np.sqrt(4 * np.pi) * 0.5
-        return Lighting(order, dist)
+        return None
+    return scene_lighting(scene, depsgraph, order)
 
 
 def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_MIN, view_layer=None, fold=True):
@@ -184,22 +325,24 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         cull = False     # folding compensates far spheres through the light, which VISIBILITY ignores
     spheres = read_spheres(scene)
     t1 = time.perf_counter()
-    lighting = _frame_lighting(scene, depsgraph, order)
+    light_report = _frame_lighting_report(scene, depsgraph, order)
+    lighting = light_report.lighting if light_report is not None else _frame_lighting(scene, depsgraph, order)
     t_light = time.perf_counter()
-    receivers, skipped, arrays_list = [], [], []
+    receivers, skipped, arrays_list, draw_meshes = [], [], [], []
     for obj in receiver_objects(scene, view_layer):
         try:
-            arrays = evaluated_mesh_arrays(obj, depsgraph, "WORLD")
+            arrays, draw_mesh = read_receiver(obj, depsgraph)   # the frame's only read of this mesh
         except ShlightError as exc:
             skipped.append((obj.name, str(exc)))
             continue
         if len(arrays.triangles) == 0:
             skipped.append((obj.name, "no faces"))
             continue
-        if not np.all(np.isfinite(arrays.vertices)):
+        if not (np.all(np.isfinite(arrays.vertices)) and np.all(np.isfinite(draw_mesh.co))):
             skipped.append((obj.name, "NaN or infinite coordinates"))
             continue
         arrays_list.append((obj, arrays))
+        draw_meshes.append(draw_mesh)
     t2 = time.perf_counter()
     S = len(spheres)
     clusters, centres, radii, axes, halves, slabs, owner = [], [], [], [], [], [], []
@@ -233,12 +376,15 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     else:
         lists = culling.keep_all(len(owner), S, exclude)
     for k, (obj, arrays) in enumerate(arrays_list):
-        receivers.append(ReceiverPlan(obj, arrays, clusters[k], lists.rows(starts[k], starts[k + 1])))
+        receivers.append(ReceiverPlan(obj, arrays, clusters[k], lists.rows(starts[k], starts[k + 1]),
+                                      draw_meshes[k]))
     t4 = time.perf_counter()
     timings = {"spheres_ms": 1e3 * (t1 - t0), "lighting_ms": 1e3 * (t_light - t1),
                "receivers_ms": 1e3 * (t2 - t_light), "clusters_ms": 1e3 * (t3 - t2),
                "culling_ms": 1e3 * (t4 - t3), "cpu_ms": 1e3 * (t4 - t0)}
-    return FramePlan(spheres, receivers, order, cull, timings, skipped)
+    plan = FramePlan(spheres, receivers, order, cull, timings, skipped)
+    plan.lighting_report = light_report
+    return plan
 
 
 def draw_frame(scene, depsgraph, view_matrix, projection_matrix, cull=True, theta_min=culling.DEFAULT_THETA_MIN):

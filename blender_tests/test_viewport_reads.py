@@ -1,0 +1,151 @@
+"""Issue 8 follow-up: one mesh read per receiver per frame, shared by the plan and the draw.
+
+References: ``scene_arrays.evaluated_mesh_arrays`` (the shared reader) and plain RNA reads of the
+evaluated mesh for ``viewport.read_receiver``; the plain dictionary grouping of clusters for
+``ReceiverPlan.draw_group_members``; call counts for "read once".
+"""
+import bpy
+import numpy as np
+from mathutils import Matrix
+
+from helpers import make_mesh_object, require_gpu
+from shlight_addon.blender import draw, viewport
+from shlight_addon.blender.scene_arrays import evaluated_mesh_arrays
+from test_viewport_handler import _walker_scene, crowd_scene
+
+
+def _rna_corners(obj, depsgraph):
+    """(corner vertices (3T,), corner normals (3T, 3)) of the evaluated mesh through the per-item RNA
+    paths (``loop_triangles.vertices / loops``, ``corner_normals``)."""
+    ob = obj.evaluated_get(depsgraph)
+    me = ob.to_mesh()
+    try:
+        me.calc_loop_triangles()
+        nt, nl = len(me.loop_triangles), len(me.loops)
+        tv = np.empty(3 * nt, np.int32)
+        me.loop_triangles.foreach_get("vertices", tv)
+        lp = np.empty(3 * nt, np.int32)
+        me.loop_triangles.foreach_get("loops", lp)
+        cn = np.empty(3 * nl, np.float32)
+        me.corner_normals.foreach_get("vector", cn)
+        return tv, cn.reshape(nl, 3)[lp]
+    finally:
+        ob.to_mesh_clear()
+
+
+def _check_read(obj, depsgraph):
+    arrays, dm = viewport.read_receiver(obj, depsgraph)
+    ref = evaluated_mesh_arrays(obj, depsgraph, "WORLD")
+    np.testing.assert_allclose(arrays.vertices, ref.vertices, atol=1e-9 * (1 + np.abs(ref.vertices).max()))
+    np.testing.assert_allclose(arrays.normals, ref.normals, atol=1e-6)
+    np.testing.assert_array_equal(arrays.triangles, ref.triangles)
+    tv, cn = _rna_corners(obj, depsgraph)
+    np.testing.assert_array_equal(dm.corner_vert, tv)
+    np.testing.assert_array_equal(dm.corner_normals, cn)
+    inv = np.linalg.inv(ref.matrix)
+    obj_space = ref.vertices @ inv[:3, :3].T + inv[:3, 3]
+    np.testing.assert_allclose(dm.co, obj_space, atol=1e-5 * (1 + np.abs(obj_space).max()))
+    return arrays, dm
+
+
+def test_read_receiver_matches_the_shared_reader_on_a_skinned_walker(blank):
+    floor, body, carrier = _walker_scene()
+    scene = bpy.context.scene
+    for frame in (1, 13):
+        scene.frame_set(frame)
+        dg = bpy.context.evaluated_depsgraph_get()
+        _check_read(body, dg)         # custom (corner) normals, all triangles, armature-deformed
+        _check_read(floor, dg)
+
+
+def test_read_receiver_quads_ngons_and_a_mirrored_matrix(blank):
+    # a quad strip and a concave hexagon: loop triangles are not the faces' own corners here
+    v = np.array([[0, 0, 0], [1, 0, 0.2], [2, 0, 0], [0, 1, 0.1], [1, 1, 0], [2, 1, 0.3],
+                  [3, 0, 0], [4, 0, 0], [4.2, 1, 0], [3.5, 0.3, 0], [3, 1, 0], [2.8, 0.5, 0]], float)
+    mesh = bpy.data.meshes.new("Mixed")
+    mesh.from_pydata(v.tolist(), [], [[0, 1, 4, 3], [1, 2, 5, 4], [6, 7, 8, 10, 11], [7, 9, 8]])
+    mesh.update()
+    obj = bpy.data.objects.new("Mixed", mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    obj.matrix_world = Matrix(((-2.0, 0.0, 0.0, 1.0), (0.0, 0.5, 0.3, -2.0), (0.0, 0.0, 1.5, 0.5), (0, 0, 0, 1)))
+    dg = bpy.context.evaluated_depsgraph_get()
+    arrays, dm = _check_read(obj, dg)
+    assert len(dm.loops) == dm.corner_vert.size and not np.array_equal(dm.loops, np.arange(len(dm.loops)))
+    obj.scale = (0.0, 1.0, 1.0)      # singular: reported as a skipped receiver, not a numpy error
+    obj.shlight.role = "STATIC"
+    bpy.context.view_layer.update()
+    plan = viewport.prepare_frame(bpy.context.scene, bpy.context.evaluated_depsgraph_get())
+    assert [name for name, _why in plan.skipped] == ["Mixed"]
+
+
+def _grouped_by_dict(rp, max_spheres):
+    """The plain per-cluster dictionary grouping (reference for the vectorised one)."""
+    lists, cl = rp.lists, rp.clusters
+    folded = lists.lighting
+    far = None if lists.far_log is None else np.any(lists.far_log != 0.0, axis=1)
+    groups = {}
+    for c in range(len(cl)):
+        if cl.triangle_offsets[c + 1] == cl.triangle_offsets[c]:
+            continue
+        lit = folded is not None and far is not None and bool(far[c])
+        key = (lists.kept[c].tobytes(), folded[c].tobytes() if lit else b"")
+        groups.setdefault(key, []).append(c)
+    out = []
+    for members in groups.values():
+        c0 = members[0]
+        lit = folded is not None and far is not None and bool(far[c0])
+        out.append((np.array(members), np.concatenate([cl.triangles_of(c) for c in members]),
+                    lists.of(c0)[:max_spheres], folded[c0] if lit else None))
+    return out
+
+
+def test_draw_group_members_equal_the_dictionary_grouping(blank):
+    crowd_scene([(-1.5, -1.0), (1.5, 1.0), (1.5, -1.5)], 24, 3.0)
+    scene = bpy.context.scene
+    scene.frame_set(5)
+    dg = bpy.context.evaluated_depsgraph_get()
+    for cull in (True, False):
+        plan = viewport.prepare_frame(scene, dg, cull=cull)
+        merged = 0
+        for rp in plan.receivers:
+            got, ref = rp.draw_group_members(20), _grouped_by_dict(rp, 20)
+            assert len(got) == len(ref)
+            merged += len(rp.clusters) - len(got)
+            for (m, t, k, d), (m2, t2, k2, d2) in zip(got, ref):
+                np.testing.assert_array_equal(m, m2)
+                np.testing.assert_array_equal(t, t2)
+                np.testing.assert_array_equal(k, k2)
+                assert (d is None) == (d2 is None)
+                if d is not None:
+                    np.testing.assert_array_equal(d, d2)
+        assert merged > 0                      # some clusters do share a draw
+
+
+def test_each_receiver_is_read_once_per_frame(blank, monkeypatch):
+    """draw_frame reads each receiver's evaluated mesh once (the plan's read): the draw module does not
+    read planned receivers again, except for the corner UVs when its topology cache misses."""
+    require_gpu()
+    import gpu
+    crowd_scene([(-1.0, 0.0), (1.0, 0.5)], 12, 2.0)
+    scene = bpy.context.scene
+    reads, draw_reads, uv_reads = [], [], []
+    real_read, real_draw_read, real_uv = viewport.read_draw_mesh, draw._read_mesh, draw._uv_of
+    monkeypatch.setattr(viewport, "read_draw_mesh", lambda mesh: reads.append(1) or real_read(mesh))
+    monkeypatch.setattr(draw, "_read_mesh", lambda *a, **k: draw_reads.append(1) or real_draw_read(*a, **k))
+    monkeypatch.setattr(draw, "_uv_of", lambda ob, read: uv_reads.append(read.uv is None) or real_uv(ob, read))
+    view, proj = np.eye(4), np.diag([0.4, 0.4, -0.1, 1.0])
+    view[2, 3] = -5.0
+    off = gpu.types.GPUOffScreen(32, 32, format="RGBA32F")
+    try:
+        for frame in (1, 5, 9):
+            scene.frame_set(frame)
+            del reads[:]
+            with off.bind():
+                gpu.state.active_framebuffer_get().clear(color=(0, 0, 0, 0), depth=1.0)
+                plan = viewport.draw_frame(scene, bpy.context.evaluated_depsgraph_get(), view, proj)
+            assert len(plan.receivers) == 3
+            assert len(reads) == 3, reads               # two walkers and the floor: one read each
+            assert draw_reads == []
+            assert len(uv_reads) == 3                   # frame 1 only: UVs for the topology cache
+    finally:
+        off.free()
