@@ -3,10 +3,11 @@
 512x512 float offscreen on this machine's GPU (Mesa llvmpipe here), perspective view of the floor.
 Both scenes stand on the same 15 m floor (96 x 96 squares, 225 clusters of 1 m). Per configuration
 and frame: CPU ms of the frame plan per stage (spheres, lighting, skinned receivers, clusters,
-culling), draw submission ms (draw.py: mesh read-back, VBOs, per-group UBOs) and the GPU wait (frame
+culling), draw submission ms (draw.py: VBOs from the plan's one mesh read, per-group UBOs) and the GPU wait (frame
 minus both), frame ms (plan + draw + read-back of one pixel, i.e. GPU work finished), spheres per
 pixel (all receivers and the floor alone), with and without culling, side by side in this run; and
-the culled vs unculled image difference per pixel relative to the unoccluded value (max and mean).
+the culled vs unculled image difference per pixel relative to the unoccluded value (max and mean);
+the load average at start and end (``os.getloadavg``: the machine is shared).
 Prints one JSON object last.
 """
 import json
@@ -153,7 +154,8 @@ def main():
     except BaseException as exc:  # pytest.skip raises outside pytest too
         require_gpu_ok = str(exc)
     out = {"benchmark": "viewport", "size": [SIZE, SIZE], "frames": list(FRAMES),
-           "device_gpu": "not lent to this task", "gpu": None}
+           "device_gpu": "not lent to this task", "gpu": None,
+           "load_average_start": list(os.getloadavg())}   # shared machine: llvmpipe competes for the cores
     if require_gpu_ok is not True:
         out["error"] = "no GPU: %s" % require_gpu_ok
         print(json.dumps(out))
@@ -191,6 +193,9 @@ def main():
     out["cluster_cell_m"] = float(viewport.CLUSTER_CELL)
     out["target_crowd_over_one_culled"] = 2.0
     out["target_met"] = bool(out["crowd_over_one_culled"] <= 2.0)
+    gpu_c, gpu_o = c["culled"]["stages_ms"]["gpu_wait_ms"], o["culled"]["stages_ms"]["gpu_wait_ms"]
+    out["crowd_over_one_culled_gpu_wait"] = gpu_c / gpu_o      # what is left if the CPU side were free
+    out["load_average_end"] = list(os.getloadavg())
     print(json.dumps(out))
 
 
