@@ -5,7 +5,6 @@ Each module listed in ``MODULES`` exposes ``classes`` (registered in order) and 
 Registration order matters: ``properties`` first (operators and panels read them).
 """
 import importlib
-import importlib.util
 
 MODULE_NAMES = (
     "properties",    # Object.shlight / Scene.shlight
@@ -22,9 +21,7 @@ _registered = []
 
 
 def _modules():
-    # Modules of features still under construction may be absent; everything listed that exists loads.
-    return [importlib.import_module("." + name, __name__) for name in MODULE_NAMES
-            if importlib.util.find_spec("." + name, __name__) is not None]
+    return [importlib.import_module("." + name, __name__) for name in MODULE_NAMES]
 
 
 def register():
