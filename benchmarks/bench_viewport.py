@@ -53,13 +53,13 @@ def camera():
     return np.array(view), proj
 
 
-def pixel_weighted_spheres(plan, view, proj, only=None):
+def pixel_weighted_spheres(plan, view, proj, only=None, skip=None):
     """Spheres per covered pixel: each triangle's kept-list length weighted by its projected area in
     pixels (front and back faces, occlusion between receivers ignored); ``only`` one receiver's name."""
     vp = np.asarray(proj) @ np.asarray(view)
     tot = area_sum = 0.0
     for r in plan.receivers:
-        if only is not None and r.name != only:
+        if (only is not None and r.name != only) or (skip is not None and r.name == skip):
             continue
         h = np.c_[r.vertices, np.ones(len(r.vertices))] @ vp.T
         ok = h[:, 3] > 1e-6
@@ -119,7 +119,7 @@ def measure(scene, cull):
     import gpu
     view, proj = camera()
     off = gpu.types.GPUOffScreen(SIZE, SIZE, format="RGBA32F")
-    frame, spp, spp_floor, spt, stages = [], [], [], [], []
+    frame, spp, spp_floor, spp_walk, spt, stages = [], [], [], [], [], []
     try:
         for rep, fr in enumerate((FRAMES[0],) + FRAMES):   # first pass warms shaders and caches
             scene.frame_set(fr)
@@ -138,11 +138,13 @@ def measure(scene, cull):
                 spt.append(plan.mean_spheres_per_triangle())
                 spp.append(pixel_weighted_spheres(plan, view, proj))
                 spp_floor.append(pixel_weighted_spheres(plan, view, proj, only="Floor"))
+                spp_walk.append(pixel_weighted_spheres(plan, view, proj, skip="Floor"))
     finally:
         off.free()
     med = {k: float(np.median([s[k] for s in stages])) for k in stages[0]}
     return {"frame_ms": float(np.median(frame)), "frame_ms_min": float(np.min(frame)), "cpu_ms": med["cpu_ms"],
             "stages_ms": med, "floor_spheres_per_pixel": float(np.mean(spp_floor)),
+            "walker_spheres_per_pixel": float(np.mean(spp_walk)),
             "spheres": len(plan.spheres), "clusters": int(sum(len(r.clusters) for r in plan.receivers)),
             "spheres_per_pixel": float(np.mean(spp)), "spheres_per_triangle": float(np.mean(spt))}
 
@@ -191,6 +193,9 @@ def main():
                    "triangle's list by its projected area" % ROUNDS)
     out["theta_min_deg"] = float(np.degrees(viewport.culling.DEFAULT_THETA_MIN))
     out["cluster_cell_m"] = float(viewport.CLUSTER_CELL)
+    out["normal_classes"] = int(viewport.NORMAL_CLASSES)
+    out["fold_max_half_deg"] = float(np.degrees(viewport.FOLD_MAX_HALF))
+    out["fold_min_e0"] = float(viewport.FOLD_MIN_E0)
     out["target_crowd_over_one_culled"] = 2.0
     out["target_met"] = bool(out["crowd_over_one_culled"] <= 2.0)
     gpu_c, gpu_o = c["culled"]["stages_ms"]["gpu_wait_ms"], o["culled"]["stages_ms"]["gpu_wait_ms"]

@@ -386,3 +386,137 @@ def test_point_light_occlusion_is_folded_too():
           % (100 * err.max(), 100 * err.mean(), lists.counts.mean(), len(sr)))
     assert err.max() < 0.01
     assert lists.counts.mean() < 0.5 * len(sr)
+
+
+# ---------------------------------------------------------------- curved receivers (finer normal classes)
+
+def _cylinder(x, y, radius=0.2, height=1.6, seg=24, rings=8):
+    """A capped-less standing cylinder (a body stand-in): vertices, triangles, smooth outward vertex
+    normals and the corner normals ``(3T, 3)`` (corner 3 t + k)."""
+    phi = np.arange(seg) * (2 * pi / seg)
+    z = np.linspace(0.05, height, rings + 1)
+    pp, zz = np.meshgrid(phi, z)
+    v = np.stack([x + radius * np.cos(pp.ravel()), y + radius * np.sin(pp.ravel()), zz.ravel()], 1)
+    n = np.stack([np.cos(pp.ravel()), np.sin(pp.ravel()), np.zeros(pp.size)], 1)
+    i = (np.arange(rings)[:, None] * seg + np.arange(seg)[None]).ravel()
+    j = (np.arange(rings)[:, None] * seg + (np.arange(seg)[None] + 1) % seg).ravel()
+    t = np.concatenate([np.stack([i, j, j + seg], 1), np.stack([i, j + seg, i + seg], 1)])
+    return v, t, n, n[t.ravel()]
+
+
+def test_corner_cones_contain_every_interpolated_normal():
+    """Against brute force: random barycentric blends of each triangle's corner normals (what the
+    shader interpolates) lie in their cluster's cone."""
+    rng = np.random.default_rng(31)
+    v, t, n, cn = _cylinder(0.0, 0.0)
+    cn = cn + rng.normal(0, 0.1, cn.shape)                     # custom split normals, not the vertex ones
+    for classes in (6, 14, 26, 40):
+        cl = culling.cluster_receivers(v, t, cell_size=1.0, split_normals=classes,
+                                       normals=cn.reshape(-1, 3, 3).sum(axis=1))
+        axes, half = cl.corner_cones(cn)
+        w = rng.dirichlet(np.ones(3), size=(len(t), 4))               # (T, 4, 3) barycentric
+        unit = cn / np.linalg.norm(cn, axis=1, keepdims=True)
+        blend = np.einsum("tsk,tkj->tsj", w, unit.reshape(-1, 3, 3))
+        blend /= np.linalg.norm(blend, axis=-1, keepdims=True)
+        for c in range(len(cl)):
+            tri = cl.triangles_of(c)
+            ang = np.arccos(np.clip(np.concatenate([unit.reshape(-1, 3, 3)[tri].reshape(-1, 3),
+                                                    blend[tri].reshape(-1, 3)]) @ axes[c], -1, 1))
+            assert np.all(ang <= half[c] + 1e-9)
+    fine = culling.cluster_receivers(v, t, cell_size=1.0, split_normals=26, normals=cn.reshape(-1, 3, 3).sum(1))
+    coarse = culling.cluster_receivers(v, t, cell_size=1.0, split_normals=True)
+    assert np.median(fine.corner_cones(cn)[1]) < np.median(coarse.corner_cones(cn)[1])   # finer: narrower
+    with pytest.raises(InvalidGeometryError):
+        fine.corner_cones(cn[:-3])
+
+
+def test_normal_classes_are_the_nearest_direction_and_separate_gets_its_own():
+    rng = np.random.default_rng(32)
+    for n in (6, 14, 26, 40):
+        d = culling.normal_class_directions(n)
+        assert d.shape == (n, 3)
+        np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0)
+        assert len(np.unique(np.round(d, 9), axis=0)) == n
+    v, t = grid_floor(6, 1.0)
+    normals = rng.normal(size=(len(t), 3))
+    cl = culling.cluster_receivers(v, t, target_clusters=1, split_normals=26, normals=normals)
+    d = culling.normal_class_directions(26)
+    nearest = np.argmax(normals @ d.T, axis=1)
+    for c in range(len(cl)):
+        assert len(np.unique(nearest[cl.triangles_of(c)])) == 1           # one class per cluster
+    assert len(cl) == len(np.unique(nearest))
+    sep = np.zeros(len(t), bool)
+    sep[::5] = True
+    cl2 = culling.cluster_receivers(v, t, target_clusters=1, split_normals=26, normals=normals, separate=sep)
+    for c in range(len(cl2)):
+        s = sep[cl2.triangles_of(c)]
+        assert s.all() or not s.any()
+    with pytest.raises(ValueError):
+        culling.normal_class_directions(1)
+
+
+def test_cone_e0_range_closed_form_and_samples():
+    """Constant sky c: E0 = pi c at every normal (closed form); with a sun the range brackets E0 at the
+    axis and the sphere maximum is at least E0 of any direction sampled independently."""
+    from shlight_addon.sh.zonal import clamped_cosine_zonal
+    axes = np.array([[0, 0, 1.0], [1.0, 0, 0], [0, 0, -1.0]])
+    half = np.radians([10.0, 40.0, 80.0])
+    lo, hi = culling.cone_e0_range(constant_sh(np.array([0.5, 0.2, 0.1]), 4), None, axes, half, 4)
+    np.testing.assert_allclose(lo, np.tile(pi * np.array([0.5, 0.2, 0.1]), (3, 1)), rtol=1e-9)
+    np.testing.assert_allclose(hi, lo, rtol=1e-9)
+    light = sky_and_sun()
+    lo, hi = culling.cone_e0_range(light, None, axes, half, 4)
+    l_band = np.concatenate([[ll] * (2 * ll + 1) for ll in range(4)])
+    hz = np.sqrt(4 * pi / (2 * l_band + 1)) * clamped_cosine_zonal(4)[l_band]
+    e_axis = (eval_basis(axes, 4) * hz) @ light
+    assert np.all(lo <= e_axis + 1e-12)
+    e_any = (eval_basis(fibonacci_sphere(5000), 4) * hz) @ light
+    assert np.all(hi[0] >= e_any.max(axis=0) * 0.98)
+    assert np.all(lo[0] > lo[2])                      # facing the sun is brighter than facing away
+
+
+def test_curved_receivers_cull_and_stay_within_one_percent():
+    """Standing cylinders (bodies) in a 3 x 3 crowd of sphere columns, corner-normal cones, finer normal
+    classes, exact below-horizon drop and folding gated by the unoccluded value: the CPU reference
+    shading at interpolated pixel normals on the cylinders changes by < 1% of the unoccluded value (max
+    and mean) against every sphere kept, and the lists are shorter than all spheres."""
+    from shlight_addon.shading.reference import SphereSet, shade
+    rng = np.random.default_rng(33)
+    sc, sr = _crowd(rng, 3.5, 3, 16)
+    light = sky_and_sun()
+    verts, tris, cns = [], [], []
+    off = 0
+    for x, y in ((0.0, -1.0), (3.5, 1.2), (-1.7, 1.75)):
+        v, t, n, cn = _cylinder(x, y)
+        verts.append(v)
+        tris.append(t + off)
+        cns.append(cn)
+        off += len(v)
+    v, t, cn = np.concatenate(verts), np.concatenate(tris), np.concatenate(cns)
+    cl = culling.cluster_receivers(v, t, cell_size=1.0, split_normals=26, normals=cn.reshape(-1, 3, 3).sum(1))
+    centres, radii = cl.bounds(v)
+    axes, half = cl.corner_cones(cn)
+    slabs = cl.slabs(v, centres, axes)
+    lists = culling.cull_frame(centres, radii, sc, sr, np.ones(len(sr)), culling.DEFAULT_THETA_MIN, None, light,
+                               None, 4, cone_axes=axes, cone_half_angles=half, slabs=slabs,
+                               fold_max_half=np.radians(60.0), fold_min_e0=0.05, exact_cones=True)
+    spheres = SphereSet(sc, sr, np.ones(len(sr)), np.array([""] * len(sr), dtype=object))
+    errs, count = [], []
+    w = rng.dirichlet(np.ones(3), size=len(t))
+    for c in range(len(cl)):
+        tri = cl.triangles_of(c)
+        p = np.einsum("tk,tkj->tj", w[tri], v[t[tri]])
+        nn = np.einsum("tk,tkj->tj", w[tri], cn.reshape(-1, 3, 3)[tri])
+        nn /= np.linalg.norm(nn, axis=1, keepdims=True)
+        keep = lists.of(c)
+        full = shade(p, nn, np.ones(3), light, 4, spheres=spheres)
+        sub = SphereSet(sc[keep], sr[keep], np.ones(len(keep)), spheres.source[keep])
+        culled = shade(p, nn, np.ones(3), lists.lighting[c], 4, spheres=sub)
+        open_sky = shade(p, nn, np.ones(3), light, 4)
+        errs.append((np.abs(culled - full) / open_sky).ravel())
+        count.append(np.full(len(tri), len(keep)))
+    err, count = np.concatenate(errs), np.concatenate(count)
+    print("curved culled: max %.3f%% mean %.4f%%, spheres per triangle %.1f of %d"
+          % (100 * err.max(), 100 * err.mean(), count.mean(), len(sr)))
+    assert err.max() < 0.01 and err.mean() < 0.01
+    assert count.mean() < 0.8 * len(sr)

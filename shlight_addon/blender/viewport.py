@@ -27,6 +27,16 @@ from .scene_arrays import MeshArrays, matrix_to_numpy
 
 RECEIVER_ROLES = ("STATIC", "STATIC_MOVING", "DYNAMIC")
 CLUSTER_CELL = culling.DEFAULT_CELL   # m: size-based cluster count (a walker 2, a 15 m floor 225)
+#: Normal classes each cell is split into (``culling.normal_class_directions``): narrow cones on bodies
+NORMAL_CLASSES = 26
+#: Widest corner-normal cone (radians) on which far spheres entirely above every tangent plane are
+#: folded (with exact corner cones; the 20 degree default of culling applies to vertex/face cones)
+FOLD_MAX_HALF = np.radians(60.0)
+#: Fold only where the cone's smallest unoccluded value is at least this fraction of the largest
+#: (measured: folding on dim body pixels, unoccluded ~2% of the floor's, reached 54% error there)
+FOLD_MIN_E0 = 0.05
+#: Triangles whose own corner normals spread wider than this (radians) get a class of their own
+WIDE_TRIANGLE = np.radians(30.0)
 SHADING_TYPES = ("SOLID", "MATERIAL")
 
 _state = {"handle": None, "clusters": {}, "last": None, "error": ""}
@@ -85,9 +95,11 @@ class DrawMesh:
     (object space, float32, the draw module's corner layout: corner ``3 t + k`` of loop triangle t):
     ``co (V, 3)``, ``corner_vert (3T,) int32`` vertex of each corner, ``corner_normals (3T, 3)`` split
     (custom) normals, ``loops (3T,) int32`` loop of each corner, ``loop_count``; ``uv (3T, 2)`` or None
-    when not read (draw.py reads it itself when its topology cache misses)."""
+    when not read (draw.py reads it itself when its topology cache misses); ``world_corner_normals
+    (3T, 3)`` float64 the corner normals in world space (inverse-transpose, not normalised; set by
+    ``read_receiver``, None otherwise): the normals the shader interpolates, for the culling cones."""
 
-    __slots__ = ("co", "corner_vert", "corner_normals", "loops", "loop_count", "uv")
+    __slots__ = ("co", "corner_vert", "corner_normals", "loops", "loop_count", "uv", "world_corner_normals")
 
 
 def read_receiver(obj, depsgraph):
@@ -119,6 +131,7 @@ def read_receiver(obj, depsgraph):
     if not (abs(det) > 1e-300 and np.isfinite(det)):
         raise InvalidGeometryError("%s has a singular (zero-scale) matrix" % obj.name)
     nrm = _times(vn.reshape(nv, 3), cof / det)   # n @ inv(M): the inverse transpose for normals
+    dm.world_corner_normals = _times(dm.corner_normals, cof / det)
     length = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None]
     nrm = np.divide(nrm, length, out=np.zeros_like(nrm), where=length > 0)
     tris = dm.corner_vert.reshape(nt, 3).astype(np.int64)
@@ -164,6 +177,7 @@ def read_draw_mesh(mesh):
     dm.loops = loops
     dm.loop_count = nl
     dm.uv = None
+    dm.world_corner_normals = None
     return dm
 
 
@@ -275,15 +289,26 @@ class FramePlan:
         return tot / cnt if cnt else 0.0
 
 
-def _clusters_for(obj, arrays):
+def _clusters_for(obj, arrays, corner_normals=None):
+    """Cached clusters of ``obj`` (1 m cells split into ``NORMAL_CLASSES`` classes of the triangles'
+    mean corner normal ``corner_normals (3T, 3)`` world, or the face normals without it)."""
     key = (obj.session_uid, len(arrays.vertices), len(arrays.triangles))
     cache = _state["clusters"]
     cl = cache.get(key)
     if cl is None:
         for k in [k for k in cache if k[0] == obj.session_uid]:
             del cache[k]
+        tri_n = wide = None
+        if corner_normals is not None and len(corner_normals) == 3 * len(arrays.triangles):
+            cn = np.asarray(corner_normals, float)
+            cn = cn / np.maximum(np.sqrt(np.einsum("ij,ij->i", cn, cn)), 1e-300)[:, None]
+            per = cn.reshape(-1, 3, 3)
+            tri_n = per.sum(axis=1)
+            if WIDE_TRIANGLE is not None:
+                m = tri_n / np.maximum(np.linalg.norm(tri_n, axis=1, keepdims=True), 1e-300)
+                wide = np.einsum("tkj,tj->tk", per, m).min(axis=1) < np.cos(WIDE_TRIANGLE)
         cl = culling.cluster_receivers(arrays.vertices, arrays.triangles, cell_size=CLUSTER_CELL,
-                                       split_normals=True)
+                                       split_normals=NORMAL_CLASSES, normals=tri_n, separate=wide)
         cache[key] = cl
     return cl
 
@@ -346,13 +371,19 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     t2 = time.perf_counter()
     S = len(spheres)
     clusters, centres, radii, axes, halves, slabs, owner = [], [], [], [], [], [], []
+    exact = True
     for k, (obj, arrays) in enumerate(arrays_list):
-        cl = _clusters_for(obj, arrays)
+        wcn = draw_meshes[k].world_corner_normals
+        cl = _clusters_for(obj, arrays, wcn)
         clusters.append(cl)
         if cull and S:
             c, r = cl.bounds(arrays.vertices)
-            a, h = cl.normal_cones_with_faces(arrays.vertices, arrays.triangles, arrays.normals,
-                                              only_below=culling.DEFAULT_FOLD_MAX_HALF)
+            if wcn is not None and len(wcn) == 3 * len(arrays.triangles):
+                a, h = cl.corner_cones(wcn)       # the normals the shader interpolates per pixel
+            else:
+                a, h = cl.normal_cones_with_faces(arrays.vertices, arrays.triangles, arrays.normals,
+                                                  only_below=FOLD_MAX_HALF)
+                exact = False
             slabs.append(cl.slabs(arrays.vertices, c, a))
             centres.append(c)
             radii.append(r)
@@ -372,7 +403,8 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         lists = culling.cull_frame(centres, np.concatenate(radii), spheres.centers, spheres.radii,
                                    spheres.opacity, theta_min, exclude, lighting.distant, local, order,
                                    fold=fold, cone_axes=np.concatenate(axes),
-                                   cone_half_angles=np.concatenate(halves), slabs=np.concatenate(slabs))
+                                   cone_half_angles=np.concatenate(halves), slabs=np.concatenate(slabs),
+                                   fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0, exact_cones=exact)
     else:
         lists = culling.keep_all(len(owner), S, exclude)
     for k, (obj, arrays) in enumerate(arrays_list):

@@ -148,6 +148,62 @@ class ReceiverClusters:
         return axes, half
 
 
+    def corner_cones(self, corner_normals):
+        """Cones ``axes (C, 3), half_angles (C,)`` (radians) containing every corner normal of every
+        triangle of each cluster: ``corner_normals (3T, 3)`` world space in the draw module's corner
+        layout (corner ``3 t + k`` of triangle t, the split / custom normals the shader interpolates).
+        A pixel's normal is a normalised convex combination of its triangle's corner normals, so it lies
+        in the cone whenever the cone is narrower than 90 degrees (pi when the normals cancel)."""
+        T = len(self.triangle_order)
+        cn = np.asarray(corner_normals, dtype=np.float64)
+        if cn.shape != (3 * T, 3):
+            raise InvalidGeometryError("expected %d x 3 corner normals, got shape %s" % (3 * T, cn.shape))
+        if not np.all(np.isfinite(cn)):
+            raise InvalidGeometryError("corner normals contain NaN or infinite values")
+        length = np.sqrt(np.einsum("ij,ij->i", cn, cn))
+        unit = np.divide(cn, length[:, None], out=np.zeros_like(cn), where=length[:, None] > 1e-300)
+        per = unit.reshape(T, 3, 3)[self.triangle_order]             # (T, 3 corners, 3) by cluster
+        starts = self.triangle_offsets[:-1]
+        counts = np.diff(self.triangle_offsets)
+        live = counts > 0
+        C = len(self)
+        mean = np.zeros((C, 3))
+        mean[live] = np.add.reduceat(per.sum(axis=1), starts[live], axis=0)
+        mlen = np.linalg.norm(mean, axis=1)
+        axes = np.divide(mean, mlen[:, None], out=np.tile([0.0, 0.0, 1.0], (C, 1)), where=mlen[:, None] > 1e-9)
+        cl = np.repeat(np.arange(C), counts)
+        cosang = np.einsum("tkj,tj->tk", per, axes[cl]).min(axis=1)
+        cosang = np.where(length.reshape(T, 3)[self.triangle_order].min(axis=1) > 1e-300, cosang, -1.0)
+        min_cos = np.ones(C)
+        min_cos[live] = np.minimum.reduceat(cosang, starts[live])
+        half = np.arccos(np.clip(min_cos, -1.0, 1.0))
+        half[mlen <= 1e-9] = pi
+        return axes, half
+
+
+def normal_class_directions(n):
+    """``(n, 3)`` unit directions the normal classes of ``cluster_receivers`` are built around: 6 the
+    +-axes, 14 axes + cube corners, 26 axes + corners + edge midpoints, otherwise a spherical Fibonacci
+    set. A class holds the triangles whose normal is closest to its direction."""
+    n = int(n)
+    if n < 2:
+        raise ValueError("need at least 2 normal classes, got %r" % (n,))
+    axes = np.concatenate([np.eye(3), -np.eye(3)])
+    g = np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij")).reshape(3, -1).T
+    nz = np.count_nonzero(g, axis=1)
+    if n == 6:
+        d = axes
+    elif n == 14:
+        d = np.concatenate([axes, g[nz == 3]])
+    elif n == 26:
+        d = g[nz > 0].astype(np.float64)
+    else:
+        from ..sh.sampling import fibonacci_sphere
+        d = fibonacci_sphere(n)
+    d = np.asarray(d, dtype=np.float64)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
 def _check_positions(arr, count):
     a = np.asarray(arr, dtype=np.float64)
     if a.shape != (count, 3):
@@ -172,7 +228,7 @@ def size_based_cluster_count(vertices, cell_size, max_clusters=MAX_CLUSTERS):
 
 
 def cluster_receivers(vertices, triangles, target_clusters=64, cell_size=None, max_clusters=MAX_CLUSTERS,
-                      split_normals=False):
+                      split_normals=False, normals=None, separate=None):
     """Split a triangle mesh into about ``target_clusters`` (at most) spatial clusters.
 
     vertices ``(V, 3)`` world or object space (only their layout matters), triangles ``(T, 3)`` int.
@@ -180,8 +236,13 @@ def cluster_receivers(vertices, triangles, target_clusters=64, cell_size=None, m
     few clusters, large floors many. A uniform grid over triangle centroids: the cell size is adjusted
     (a few passes) until the number of occupied cells is as large as possible without exceeding the
     target. Large triangles stay whole, so the granularity of the culling is limited by the mesh's own
-    tessellation. ``split_normals`` further splits every cell by the dominant axis of its faces' normals
-    (up to 6 clusters per cell; a flat floor stays as it is).
+    tessellation. ``split_normals`` further splits every cell by the class of its faces' normals: True
+    = the dominant axis (6 classes), an int n = the nearest of ``normal_class_directions(n)`` (finer
+    classes give curved receivers narrow normal cones, so the horizon test and folding apply to them);
+    ``normals`` optional ``(T, 3)`` per-triangle normals to classify by (e.g. the mean corner normal;
+    default the geometric face normals); ``separate`` optional ``(T,)`` bool: those triangles get a class
+    of their own in each cell (so a few strongly curved triangles do not widen every cone). A flat floor
+    stays as it is.
     """
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
@@ -198,12 +259,29 @@ def cluster_receivers(vertices, triangles, target_clusters=64, cell_size=None, m
     if split_normals:
         # split each cell by the dominant axis of the face normal (6 classes): the normal cones of a
         # curved receiver (a body) get at most ~55 degrees wide, so the horizon test can decide
-        fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
-        axis = np.argmax(np.abs(fn), axis=1)
-        cls = 2 * axis + (fn[np.arange(len(fn)), axis] < 0)
-        _, labels = np.unique(labels * 6 + cls, return_inverse=True)
+        if normals is not None:
+            fn = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+            if len(fn) != len(t) or not np.all(np.isfinite(fn)):
+                raise InvalidGeometryError("expected %d finite triangle normals, got shape %s" % (len(t), fn.shape))
+        else:
+            fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+        if split_normals is True:
+            axis = np.argmax(np.abs(fn), axis=1)
+            cls, n_cls = 2 * axis + (fn[np.arange(len(fn)), axis] < 0), 6
+        else:
+            dirs = normal_class_directions(int(split_normals))
+            cls, n_cls = np.argmax(_times3(fn, dirs.T), axis=1), len(dirs)
+        if separate is not None:         # e.g. triangles whose own corner normals spread widely
+            cls = np.where(np.asarray(separate, bool).reshape(-1), n_cls, cls)
+            n_cls += 1
+        _, labels = np.unique(labels * n_cls + cls, return_inverse=True)
         labels = labels.reshape(-1)
     return _build_clusters(labels, t, len(v))
+
+
+def _times3(a, m):
+    """``a @ m`` for ``a (N, 3)`` without BLAS (its thread pool stalls next to llvmpipe)."""
+    return a[:, 0:1] * m[0] + a[:, 1:2] * m[1] + a[:, 2:3] * m[2]
 
 
 def _grid_labels(v, t, target):
@@ -516,7 +594,7 @@ def horizon_classes(rho, axes, half, slab, v, sr):
 def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sphere_opacity,
                theta_min=DEFAULT_THETA_MIN, exclude=None, distant_sh=None, local_sh=None, order=4,
                fold=True, table=None, cone_axes=None, cone_half_angles=None, slabs=None,
-               fold_max_half=None):
+               fold_max_half=None, fold_min_e0=0.0, exact_cones=False):
     """Sphere lists of every cluster of every receiver in one ``(C, S)`` pass (``SphereLists``).
 
     cluster_centres ``(C, 3)``, cluster_radii ``(C,)`` (bounding balls, world, m); spheres ``(S, 3)``,
@@ -545,6 +623,15 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     normals (dropping "below" spheres measured 0.6% there). So curved clusters keep every sphere (the
     shader's own tangent-plane test skips the ones below at little cost). Without
     cones every far sphere is folded (right for flat, upward receivers like a floor).
+
+    ``exact_cones``: the cones contain every normal the shader uses (``ReceiverClusters.corner_cones``
+    of the split normals): spheres below every tangent plane are then dropped on every cluster whose
+    cone is narrower than 90 degrees (exact: the shader skips them at each of its pixels), not only on
+    flat ones. ``fold_min_e0`` (fraction, needs ``distant_sh``): a cluster folds only where the
+    unoccluded value at every sampled normal of its cone (``cone_e0_range``) is at least this fraction
+    of the largest over all directions: on dim pixels (a body's underside, where the value is a small
+    difference of SH ringing terms) the parallax of folded caps is large relative to the value, so those
+    clusters keep their far spheres.
     ``lighting (C, K, 3)`` and ``far_log (C, K)`` are set on the result.
     """
     order = check_order(order)
@@ -574,9 +661,14 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
         slab = (np.tile([-1.0, 1.0], (C, 1)) * rho[:, None] if slabs is None
                 else np.asarray(slabs, float).reshape(-1, 2))
         below, above = horizon_classes(rho, axes, np.asarray(cone_half_angles, float).reshape(-1), slab, v, sr)
-        flat = (np.asarray(cone_half_angles, float).reshape(-1) <= fold_max_half)[:, None]
-        below &= flat
-        above &= flat
+        half = np.asarray(cone_half_angles, float).reshape(-1)
+        flat = half <= fold_max_half
+        if fold_min_e0 > 0.0 and distant_sh is not None:
+            lo, hi = cone_e0_range(distant_sh, local_sh, axes, half, order)
+            flat &= np.all(lo >= float(fold_min_e0) * hi, axis=1)
+        if not exact_cones:
+            below &= flat[:, None]
+        above &= flat[:, None]
         kept &= ~below                       # the shader skips them at every pixel of the cluster: exact
         kept |= far & ~below & ~above        # far but straddling some tangent plane (the shader clips
         far &= above                         # them) or on a curved cluster; folded: entirely above
@@ -603,6 +695,47 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     lists.far_log = f_far
     lists.lighting = fold_lighting(f_far, distant_sh, local_sh, order)
     return lists
+
+
+def cone_e0_range(distant_sh, local_sh, axes, half, order, rings=2, per_ring=8, n_sphere=64):
+    """``(lo (C, 3), hi (C, 3))``: the smallest unoccluded value ``E0(n) = <L, H_n(n)>`` (RGB) over sampled
+    normals of each cone (axis ``axes (C, 3)``, half-angle ``half (C,)``: the axis and ``rings`` rings of
+    ``per_ring`` normals out to the half-angle, capped at pi) and the largest over ``n_sphere``
+    directions of the whole sphere. ``distant_sh (K', 3)``, ``local_sh (C, K', 3)`` or None."""
+    K = sh_count(order)
+    axes = np.asarray(axes, float).reshape(-1, 3)
+    C = len(axes)
+    half = np.minimum(np.asarray(half, float).reshape(-1), pi)
+    band = band_of_index(order)
+    hz = np.sqrt(4.0 * pi / (2 * band + 1)) * clamped_cosine_zonal(order)[band]      # (K,)
+    base = np.zeros((K, 3))
+    src = np.asarray(distant_sh, float).reshape(-1, 3)
+    base[:min(K, len(src))] = src[:K]
+    # orthonormal frames around the axes
+    helper = np.where(np.abs(axes[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    e1 = np.cross(axes, helper)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(axes, e1)
+    phi = np.arange(per_ring) * (2.0 * pi / per_ring)
+    frac = np.arange(1, rings + 1) / rings
+    t = half[:, None, None] * frac[None, :, None]                                    # (C, R, 1)
+    ring = (np.cos(t)[..., None] * axes[:, None, None]
+            + np.sin(t)[..., None] * (np.cos(phi)[None, None, :, None] * e1[:, None, None]
+                                      + np.sin(phi)[None, None, :, None] * e2[:, None, None]))
+    normals = np.concatenate([axes[:, None], ring.reshape(C, -1, 3)], axis=1)       # (C, N, 3)
+    y = eval_basis(normals.reshape(-1, 3), order).reshape(C, -1, K) * hz
+    from ..sh.sampling import fibonacci_sphere
+    ys = eval_basis(fibonacci_sphere(n_sphere), order) * hz                          # (M, K)
+    lo = np.einsum("cnk,kh->cnh", y, base)
+    hi = np.repeat((ys @ base).max(axis=0)[None], C, axis=0)
+    if local_sh is not None:
+        loc = np.zeros((C, K, 3))
+        src = np.asarray(local_sh, float)
+        k = min(K, src.shape[1])
+        loc[:, :k] = src[:, :k, :3]
+        lo = lo + np.einsum("cnk,ckh->cnh", y, loc)
+        hi = np.einsum("mk,ckh->cmh", ys, base[None] + loc).max(axis=1)
+    return lo.min(axis=1), hi
 
 
 def fold_lighting(far_log, distant_sh, local_sh, order):
