@@ -166,3 +166,57 @@ def test_demo_fast_pipeline(blank, tmp_path):
         cents[f] = c
     moved = cents[48] - cents[0]
     assert abs(moved[0] - WALK_DISTANCE) < 0.4 and abs(moved[1]) < 0.3, moved
+
+
+def test_room_darkens_the_walker_through_the_volume(blank, tmp_path):
+    """"A darker walker where the room occludes the sky": the walker (Dynamic) gets its static visibility
+    from the SH volume. Removing the volume must brighten exactly the walker's pixels (the Static room ignores
+    volumes), and by a clear margin, because seen from the walker's chest most of the sky is occluded by the
+    room — checked independently by casting rays against the room with Embree."""
+    require_gpu()
+    import demo
+    from demo_reference import first_hit_owner
+    from shlight_addon.bake.ray_engine import RayScene
+    from shlight_addon.blender import draw
+    from shlight_addon.blender.scene_arrays import evaluated_mesh_arrays
+    from shlight_addon.sh.sampling import fibonacci_sphere
+    out = tmp_path / "out"
+    fast = FAST + ["--frames", "24", "24", "--frame-step", "1", "--reference-samples", "0"]
+    assert demo.main(["demo.py", "--out", str(out)] + fast) == 0
+    bpy.ops.wm.open_mainfile(filepath=str(out / "demo.blend"))
+    scene = bpy.context.scene
+    scene.frame_set(24)
+    room, walker = bpy.data.objects["Holodeck"], bpy.data.objects["Cesium_Man"]
+    dg = bpy.context.evaluated_depsgraph_get()
+    # independent premise: from the walker's chest, the room hides most of the upper hemisphere
+    wa = evaluated_mesh_arrays(walker, dg, "WORLD")
+    chest = np.array([wa.vertices[:, 0].mean(), wa.vertices[:, 1].mean(),
+                      wa.vertices[:, 2].min() + 0.6 * np.ptp(wa.vertices[:, 2])])
+    ra = evaluated_mesh_arrays(room, dg, "WORLD")
+    dirs = fibonacci_sphere(4000)
+    up = dirs[dirs[:, 2] > 0]
+    escapes = ~RayScene(ra.vertices, ra.triangles).occluded(np.tile(chest, (len(up), 1)), up)
+    print("sky escape fraction at the walker's chest: %.3f" % escapes.mean())
+    assert escapes.mean() < 0.6, escapes.mean()
+
+    w, h = 192, 108
+    view, proj = draw.camera_matrices(scene, dg, w, h)
+    settings = draw.DrawSettings(4, "HDE", "SHADED")
+    with_volume, depth, _ = draw.render_offscreen(dg, view, proj, w, h, settings)
+    vol = next(o for o in scene.objects if o.shlight.kind == "VOLUME")
+    bpy.data.objects.remove(vol)
+    draw.clear_caches()
+    dg = bpy.context.evaluated_depsgraph_get()
+    without, _, _ = draw.render_offscreen(dg, view, proj, w, h, settings)
+    own = first_hit_owner([room, walker], view, proj, w, h)
+    walker_px = (own == 1) & (depth < 1.0)
+    assert walker_px.sum() > 50
+    lum_with = with_volume[..., :3].mean(-1)
+    lum_without = without[..., :3].mean(-1)
+    # room pixels: untouched by the volume
+    room_px = (own == 0) & (depth < 1.0)
+    assert np.abs(lum_with[room_px] - lum_without[room_px]).max() < 1e-4
+    # walker pixels: darker with the volume, clearly so on average
+    ratio = lum_with[walker_px].sum() / lum_without[walker_px].sum()
+    print("walker brightness with / without the volume: %.3f" % ratio)
+    assert ratio < 0.85, ratio
