@@ -62,14 +62,31 @@ class AreaLight:
 
 
 @dataclass
+class WorldCells:
+    """The world as M small distant cells: ``dirs`` (M, 3) unit, ``solid`` (M,) sr (sum 4 pi),
+    ``radiance`` (M, 3) RGB W/m^2/sr (the image box-filtered to about the cell size)."""
+
+    dirs: np.ndarray
+    solid: np.ndarray
+    radiance: np.ndarray
+
+
+@dataclass
 class Lighting:
     """Everything that lights a frame. ``distant`` (K, 3) is the world plus the suns (position
-    independent); local lights are evaluated per shaded point (``local_sh``)."""
+    independent); local lights are evaluated per shaded point (``local_sh``).
+
+    Cap model (``reference.shade``, issue 7 error budget): ``suns`` lists SunLights lit per pixel as caps
+    (exact cap irradiance x sphere-free fraction x sharpened static fraction) and ``world_cells`` a
+    :class:`WorldCells` lit cell by cell the same way; what is listed there must NOT also be in ``distant``
+    (:func:`cap_model_lighting` builds it so). Both empty = the SH model (as ``distant_lighting``)."""
 
     order: int
     distant: np.ndarray
     points: list = field(default_factory=list)
     areas: list = field(default_factory=list)
+    suns: list = field(default_factory=list)
+    world_cells: object = None
 
     def local_sh(self, positions):
         """RGB SH ``(N, K, 3)`` of the point and area lights seen from ``positions`` (N, 3)."""
@@ -130,6 +147,86 @@ def distant_lighting(order, world_sh=None, suns=()):
     for s in suns:
         total = total + sun_sh(s.direction, s.angle, s.irradiance, order)
     return total
+
+
+def edge_slope(order):
+    """Slope (1/rad) at the boundary of the order-``order`` SH projection of a half-space indicator
+    (0.5 on the boundary great circle; 1.406 at order 4). Central difference of the zonal series."""
+    order = check_order(order)
+    z = rotate_zonal(cap_zonal(0.5 * pi, order), np.array([[0.0, 0.0, 1.0]]))[0]
+    from ..sh.basis import eval_basis
+    h = 1e-4
+    t = np.array([0.5 * pi - h, 0.5 * pi + h])
+    v = eval_basis(np.stack([np.sin(t), np.zeros(2), np.cos(t)], 1), order) @ z
+    return float((v[0] - v[1]) / (2 * h))
+
+
+def sharpen_gain(alpha, order):
+    """Gain k >= 1 that maps the order-n static visibility at a cap's centre to the cap's free fraction
+    across a straight occluder edge: the free fraction of a cap of half-angle alpha crossing an edge rises
+    2 / (pi alpha) per radian, the order-n step :func:`edge_slope`, so ``k = max(1, 2 / (pi alpha slope))``
+    (2.6 for a 20 degree sun at order 4; 1 for caps wider than about 37 degrees). Arrays broadcast."""
+    a = np.maximum(np.asarray(alpha, float), 1e-6)
+    return np.maximum(1.0, 2.0 / (pi * a * edge_slope(order)))
+
+
+def sun_caps(suns):
+    """Suns as distant caps: list of ``(direction (3,) unit towards the sun, half-angle rad, radiance (3,))``
+    (half-angle angle/2, at least ``MIN_CAP_ANGLE``; radiance E / (pi sin^2 half))."""
+    out = []
+    for s in suns:
+        d = np.asarray(s.direction, dtype=np.float64).reshape(3)
+        n = np.linalg.norm(d)
+        if not np.isfinite(n) or n == 0:
+            raise ShlightError("sun direction is zero or not finite")
+        half = max(float(s.angle) * 0.5, MIN_CAP_ANGLE)
+        e = np.asarray(s.irradiance, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(e)):
+            raise ShlightError("sun irradiance is not finite")
+        out.append((d / n, half, e / (pi * np.sin(half) ** 2)))
+    return out
+
+
+def world_cells_equirect(pixels, count=128):
+    """:class:`WorldCells` of an equirect image ``pixels`` (H, W, >=3), Blender's mapping (row 0 at the
+    bottom, ``sh.projection.equirect_angles``): ``count`` Fibonacci directions, each given the radiance of the
+    image box-filtered to about the cell's size (nearest filtered pixel). NaN/inf pixels raise ShlightError."""
+    from ..sh.sampling import fibonacci_sphere
+    img = np.asarray(pixels, dtype=np.float64)
+    if img.ndim != 3 or img.shape[2] < 3 or img.shape[0] < 1 or img.shape[1] < 1:
+        raise ShlightError("environment image must be (H, W, 3 or 4), got %s" % (img.shape,))
+    img = img[..., :3]
+    if not np.all(np.isfinite(img)):
+        raise ShlightError("environment image contains NaN or infinite pixels")
+    count = int(count)
+    if count < 8:
+        raise ShlightError("world cells need at least 8 directions, got %d" % count)
+    rows = max(4, int(np.sqrt(count / 2.0)))
+    f = max(1, img.shape[0] // rows)
+    h, w = img.shape[0] // f * f, img.shape[1] // f * f
+    img = img[:h, :w].reshape(h // f, f, w // f, f, 3).mean(axis=(1, 3))
+    d = fibonacci_sphere(count)
+    u = (pi - np.arctan2(d[:, 1], d[:, 0])) / (2 * pi)
+    v = 1.0 - np.arccos(np.clip(d[:, 2], -1.0, 1.0)) / pi
+    r = np.clip((v * img.shape[0]).astype(int), 0, img.shape[0] - 1)
+    c = np.clip((u * img.shape[1]).astype(int), 0, img.shape[1] - 1)
+    return WorldCells(d, np.full(count, 4 * pi / count), img[r, c])
+
+
+def world_cells_constant(color, count=128):
+    """:class:`WorldCells` of a constant world radiance ``color`` (3,)."""
+    from ..sh.sampling import fibonacci_sphere
+    col = np.asarray(color, dtype=np.float64).reshape(3)
+    if not np.all(np.isfinite(col)):
+        raise ShlightError("world colour is not finite")
+    return WorldCells(fibonacci_sphere(int(count)), np.full(int(count), 4 * pi / int(count)),
+                      np.tile(col, (int(count), 1)))
+
+
+def cap_model_lighting(order, world_cells=None, suns=(), points=(), areas=()):
+    """A :class:`Lighting` for the cap model: the world as cells, the suns as caps, ``distant`` zero."""
+    return Lighting(check_order(order), np.zeros((sh_count(order), 3)), list(points), list(areas),
+                    list(suns), world_cells)
 
 
 def point_light_radiance(power, radius):

@@ -16,6 +16,11 @@ Per shaded point p with unit normal n (world space), receiver object name ``rece
    solid angle (:func:`cap_overlap`): sharp where order-4 SH would blur a lamp's shadow by ~30 degrees.
    Local lights get no V_s (it says whether a ray escapes the scene, so it would black out a lamp
    inside a room).
+   Cap model (``lighting.suns`` / ``lighting.world_cells``, built by ``lighting.cap_model_lighting``;
+   benchmarks/bench_shading_error_budget.py): each sun is a distant cap lit like the local lights and
+   additionally times its static fraction :func:`static_cap_fraction`; the world is M cells each lit the
+   same way, times the blocker ratio ``<V_s * V_b, T(n)> / <V_s, T(n)>`` (T(n) the cells' cosine-weighted
+   light projected to order n): :func:`distant_caps_light`, :func:`world_cells_light`.
    Display ``VISIBILITY`` returns ``<V_s * V_b, H(n)> / pi`` (1 where unoccluded) in all channels.
 
 Shapes: points/normals ``(N, 3)``, SH ``(N, K)``, colours ``(N, 3)``; all world space.
@@ -27,7 +32,7 @@ import numpy as np
 
 from ..errors import ShlightError
 from ..sh.basis import SQRT_4PI, band_of_index, check_order, eval_basis, sh_count
-from .lighting import cap_irradiance, local_light_caps
+from .lighting import cap_irradiance, local_light_caps, sharpen_gain, sun_caps
 
 
 @dataclass
@@ -234,6 +239,61 @@ def lit_lobes(normals, lighting_sh, order):
     return np.stack([triple(h, lsh[:, :, c]) for c in range(3)], axis=-1)
 
 
+def static_cap_fraction(vis_static, directions, alpha, order):
+    """Static-visible fraction (N,) or (N, M) of distant caps from order-n static visibility ``(N, K)``:
+    ``clamp(0.5 + k (V_s(d) - 0.5), 0, 1)``, V_s(d) the SH value at the cap centres ``directions`` (3,)
+    or (M, 3), k = ``lighting.sharpen_gain(alpha, order)`` (true visibility is binary; the gain matches
+    the order-n edge slope to the cap's, so a wall's shadow edge gets the cap's penumbra width)."""
+    d = np.asarray(directions, float)
+    y = eval_basis(d.reshape(-1, 3), order)
+    v = np.asarray(vis_static, float) @ y.T
+    k = np.broadcast_to(sharpen_gain(alpha, order), (y.shape[0],))
+    v = np.clip(0.5 + k[None] * (v - 0.5), 0.0, 1.0)
+    return v[:, 0] if d.ndim == 1 else v
+
+
+def distant_caps_light(normals, vis_static, caps, order, clipped=None):
+    """Irradiance-weighted radiance ``(N, 3)`` = sum over caps (dir (3,), half-angle, radiance (3,)) of
+    ``radiance * E * s_b * s_s``: E exact horizon-clipped cap irradiance, s_b the sphere-free fraction
+    (``clipped`` = (dirs, alpha, opacity, use) of :func:`clip_spheres`, or None), s_s
+    :func:`static_cap_fraction`."""
+    nrm = np.asarray(normals, float)
+    out = np.zeros((nrm.shape[0], 3))
+    for d, a, radiance in caps:
+        e = cap_irradiance(nrm @ d, a) * static_cap_fraction(vis_static, d, a, order)
+        if clipped is not None:
+            e = e * light_unblocked(np.broadcast_to(d, nrm.shape), np.full(nrm.shape[0], a), *clipped)
+        out += e[:, None] * np.asarray(radiance, float)[None]
+    return out
+
+
+def world_cells_light(normals, vis_static, vis_total, cells, order, chunk=1024):
+    """The world as cells: ``(N, 3)`` = sum_j L_j w_j max(0, n.w_j) static_cap_fraction(V_s, w_j) x the
+    blocker ratio clamp(<V_total, T(n)> / <V_s, T(n)>, 0, 1), ``T(n) = sum_j L_j w_j max(0, n.w_j) Y(w_j)``
+    (order n); vis_total = V_s * V_b or None (no blockers). Cell half-angle from its solid angle."""
+    nrm = np.asarray(normals, float)
+    dirs, solid, rad = (np.asarray(cells.dirs, float), np.asarray(cells.solid, float),
+                        np.asarray(cells.radiance, float))
+    if not (np.all(np.isfinite(dirs)) and np.all(np.isfinite(solid)) and np.all(np.isfinite(rad))):
+        raise ShlightError("world cells contain NaN or infinite values")
+    alpha = np.arccos(np.clip(1.0 - solid / (2 * pi), -1.0, 1.0))
+    y = eval_basis(dirs, order)
+    k = sharpen_gain(alpha, order)
+    out = np.zeros((nrm.shape[0], 3))
+    for s in range(0, nrm.shape[0], chunk):
+        cw = np.maximum(nrm[s:s + chunk] @ dirs.T, 0.0) * solid[None]           # (n, M)
+        v = np.clip(0.5 + k[None] * (vis_static[s:s + chunk] @ y.T - 0.5), 0.0, 1.0)
+        col = (v * cw) @ rad
+        if vis_total is not None:
+            t = np.einsum("nm,mk,mc->nkc", cw, y, rad)
+            num = np.einsum("nk,nkc->nc", vis_total[s:s + chunk], t)
+            den = np.einsum("nk,nkc->nc", vis_static[s:s + chunk], t)
+            ok = np.abs(den) > 1e-12
+            col = col * np.where(ok, np.clip(num / np.where(ok, den, 1.0), 0.0, 1.0), 1.0)
+        out[s:s + chunk] = col
+    return out
+
+
 def shade(points, normals, albedo, lighting, order=4, vis_static=None, receivers=None, spheres=None,
           exp_method="HDE", display_mode="SHADED", table=None, vis_volume=None):
     """The whole per-pixel shading (see the module docstring). Returns ``(N, 3)`` linear RGB.
@@ -254,6 +314,7 @@ def shade(points, normals, albedo, lighting, order=4, vis_static=None, receivers
     vs = static_visibility(n, order, vis_static, vis_volume)
     spheres = SphereSet.empty() if spheres is None else spheres
     clipped = None
+    vb = None
     if len(spheres):
         vb = exponentiate(blocker_log_sum(pts, nrm, receivers, spheres, order, table), exp_method)
         vis = triple(vs, vb)
@@ -278,4 +339,8 @@ def shade(points, normals, albedo, lighting, order=4, vis_static=None, receivers
         if clipped is not None:
             e = e * light_unblocked(dirs, alpha, *clipped)
         irr = irr + radiance * e[:, None]
+    if getattr(lighting, "suns", None):
+        irr = irr + distant_caps_light(nrm, vs, sun_caps(lighting.suns), order, clipped)
+    if getattr(lighting, "world_cells", None) is not None:
+        irr = irr + world_cells_light(nrm, vs, vis if vb is not None else None, lighting.world_cells, order)
     return np.broadcast_to(np.asarray(albedo, float), (n, 3)) / pi * irr
