@@ -14,8 +14,14 @@ walker pixels excluded, metric = mean |ours - Cycles| / mean Cycles pixel over t
 * **candidates** (all inside the model: SH visibility, no cosine or light baked in):
   ``sun_cap`` = suns lit like the local lights: exact horizon-clipped cap irradiance x the sphere-free
   fraction of the sun's cap (exact cap-cap overlaps) x the static-visible fraction ``<V_s, cap>/<1, cap>``;
-  ``hanning``/``lanczos`` = SH window on the distant lighting; ``world_sun_cap`` = sun_cap plus the
-  courtyard's own sun (its brightest pixels) taken out of the world SH and lit as one more cap.
+  ``_point`` = the static fraction is V_s at the cap centre; ``_edge`` = sharpened by
+  ``lighting.sharpen_gain`` (slope match of the order-4 step edge to the cap's); ``world_tn`` = the world as
+  T(n), the order-4 projection of L x exact cosine; ``world_sharp<M>`` = the world as M Fibonacci cells lit
+  like sharpened caps (blockers by the ratio <V_s V_b, T>/<V_s, T>); ``implemented_cap_model_128_cells`` =
+  the same through ``reference.shade`` + ``lighting.cap_model_lighting``; ``hanning``/``lanczos`` = SH window
+  on the distant lighting; ``world_sun_cap`` = the courtyard's brightest pixels taken out as one more cap.
+* oracles (static only, spheres off in both): quadrature with each factor exact or order 4, the sun's static
+  fraction ray traced in its cap.
 * the floor + ball scene (12 spheres, no PRT) with the same candidates.
 
 Prints ONE JSON object as the last line of stdout. ``SHL_BUDGET_CACHE=<dir>`` keeps the Cycles renders
