@@ -27,11 +27,14 @@ from .scene_arrays import MeshArrays, matrix_to_numpy
 
 RECEIVER_ROLES = ("STATIC", "STATIC_MOVING", "DYNAMIC")
 CLUSTER_CELL = culling.DEFAULT_CELL   # m: size-based cluster count (a walker 2, a 15 m floor 225)
-#: Normal classes each cell is split into (``culling.normal_class_directions``): narrow cones on bodies
-NORMAL_CLASSES = 26
+#: Normal classes each cell is split into (``culling.normal_class_directions``). 26 classes were tried for
+#: bodies: on low-poly CesiumMan the corner-normal cones stay wide (typically 59 deg), walker pixels kept 221
+#: instead of 236 spheres, and the extra clusters cost more CPU than the GPU saved (bench_viewport, quiet
+#: machine: crowd 447 ms with 26 classes vs 413 ms with 6).
+NORMAL_CLASSES = 6
 #: Widest corner-normal cone (radians) on which far spheres entirely above every tangent plane are
-#: folded (with exact corner cones; the 20 degree default of culling applies to vertex/face cones)
-FOLD_MAX_HALF = np.radians(60.0)
+#: folded (with exact corner cones)
+FOLD_MAX_HALF = np.radians(20.0)
 #: Fold only where the cone's smallest unoccluded value is at least this fraction of the largest
 #: (measured: folding on dim body pixels, unoccluded ~2% of the floor's, reached 54% error there)
 FOLD_MIN_E0 = 0.05
