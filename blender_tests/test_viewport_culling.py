@@ -88,76 +88,6 @@ def test_within_influence_is_conservative_against_brute_force():
         np.testing.assert_allclose(culling.influence_distance(sr, theta), reach)
 
 
-def _first_order_effect(points, normal, sc, sr, light, order, ndir=4000):
-    """Independent quadrature of ``|integral_cap G|`` per point and sphere, G = P_n(L * H_n(n . w)),
-    relative to the unoccluded value: ``(P, S)``."""
-    from shlight_addon.sh.zonal import clamped_cosine_zonal
-    dirs = fibonacci_sphere(20000)
-    w = 4 * pi / len(dirs)
-    y = eval_basis(dirs, order)
-    z = clamped_cosine_zonal(order)
-    l = np.concatenate([[ll] * (2 * ll + 1) for ll in range(order)])
-    hrot = eval_basis(normal[None], order)[0] * np.sqrt(4 * pi / (2 * l + 1)) * z[l]
-    h = y @ hrot                                  # H_n at every direction
-    rad = y @ light[:, 0]
-    g_coef = (y * (w * rad * h)[:, None]).sum(axis=0)
-    g = y @ g_coef
-    e0 = float(hrot @ light[:, 0])
-    out = np.zeros((len(points), len(sc)))
-    for i, p in enumerate(points):
-        v = sc - p
-        d = np.linalg.norm(v, axis=1)
-        cos_a = np.sqrt(np.maximum(0.0, 1.0 - np.minimum(1.0, sr / d) ** 2))
-        inside = (dirs @ (v / d[:, None]).T) >= cos_a[None]            # (Ndir, S)
-        out[i] = np.abs((g[:, None] * inside).sum(axis=0) * w) / e0
-    return out
-
-
-def test_contribution_bound_holds_against_quadrature():
-    rng = np.random.default_rng(5)
-    v, t = grid_floor(12, 2.0)
-    cl = culling.cluster_receivers(v, t, 9)
-    centres, radii = cl.bounds(v)
-    axes, half = cl.normal_cones(np.tile([0.0, 0.0, 1.0], (len(v), 1)))
-    sc, sr = walker_columns(rng.uniform(-3, 3, (3, 2)), rng, 8)
-    light = np.repeat(sky_and_sun()[:, :1], 3, axis=1)
-    bound = culling.contribution_bounds(centres, radii, axes, half, sc, sr, np.ones(len(sr)), light, 4)
-    for c in range(len(cl)):
-        pts = v[np.unique(t[cl.triangles_of(c)])][::3]
-        exact = _first_order_effect(pts, np.array([0, 0, 1.0]), sc, sr, light, 4).max(axis=0)
-        ok = np.isfinite(bound[c])
-        assert np.all(exact[ok] <= bound[c][ok] * 1.02 + 1e-6), c
-
-
-def test_culled_shading_matches_unculled_within_one_percent():
-    """The cluster lists change the CPU reference shading by < 1% of the unoccluded value, and cull."""
-    from shlight_addon.shading.reference import SphereSet, shade
-    rng = np.random.default_rng(11)
-    v, t = grid_floor(24, 4.0)
-    cl = culling.cluster_receivers(v, t, 36)
-    centres, radii = cl.bounds(v)
-    up = np.tile([0.0, 0.0, 1.0], (len(v), 1))
-    axes, half = cl.normal_cones(up)
-    walkers = np.array([[-2.5, -2.5], [2.5, -2.0], [-2.0, 2.5], [2.5, 2.5]])
-    sc, sr = walker_columns(walkers, rng, 12)
-    light = sky_and_sun()
-    lists = culling.cull_spheres(centres, radii, axes, half, sc, sr, np.ones(len(sr)), light, 4)
-    assert lists.counts.mean() < 0.8 * len(sr)        # it does cull
-    spheres = SphereSet(sc, sr, np.ones(len(sr)), np.array([""] * len(sr), dtype=object))
-    worst = 0.0
-    for c in range(0, len(cl), 3):
-        idx = np.unique(t[cl.triangles_of(c)])[::4]
-        p, n = v[idx], up[idx]
-        full = shade(p, n, np.ones(3), light, 4, spheres=spheres)
-        keep = lists.of(c)
-        sub = SphereSet(sc[keep], sr[keep], np.ones(len(keep)), spheres.source[keep])
-        culled = shade(p, n, np.ones(3), light, 4, spheres=sub)
-        open_sky = shade(p, n, np.ones(3), light, 4)
-        worst = max(worst, float(np.max(np.abs(full - culled) / open_sky)))
-    print("worst culled vs unculled", worst, "kept", lists.counts.mean(), "of", len(sr))
-    assert worst < 0.01, worst
-
-
 def test_excluded_and_transparent_spheres_are_dropped():
     v, t = grid_floor(4, 1.0)
     cl = culling.cluster_receivers(v, t, 4)
@@ -167,8 +97,8 @@ def test_excluded_and_transparent_spheres_are_dropped():
     sr = np.array([0.2, 0.2, 0.2])
     exclude = np.zeros((len(cl), 3), bool)
     exclude[:, 1] = True
-    lists = culling.cull_spheres(centres, radii, axes, half, sc, sr, [1.0, 1.0, 0.0], sky_and_sun(), 4,
-                                 exclude=exclude)
+    lists = culling.cull_frame(centres, radii, sc, sr, [1.0, 1.0, 0.0], exclude=exclude,
+                               distant_sh=sky_and_sun(), order=4)
     for c in range(len(cl)):
         assert list(lists.of(c)) == [0]       # close opaque sphere kept, own and transparent ones dropped
     every = culling.keep_all(len(cl), 3, exclude)

@@ -11,32 +11,14 @@ cluster; on flat clusters the others are folded into the cluster's lighting (the
 the cluster centre, exponentiated and multiplied into the light), spheres below every tangent plane
 are dropped and those straddling one are kept; curved clusters keep every sphere. theta_min = 3
 degrees and 1 m cells were chosen by measurement (culled vs unculled < 1% of the unoccluded value,
-tests and bench_viewport). ``cull_spheres`` below is the older, strictly conservative alternative
-(first-order Bernstein bound with a budget, no folding): it keeps ~all 256 spheres under a crowd.
+tests and bench_viewport). A strictly conservative alternative (a first-order Bernstein bound of each
+sphere's effect per cluster, spent against a 0.5% budget, no folding) was built first and removed: its
+bound was 7-17x looser than the measured error and it kept ~all 256 spheres under a crowd (git history).
 
 Geometry (all world space, metres). A sphere ``(c_j, r_j)`` seen from any point of a cluster
 ``(C_c, rho_c)`` has angular radius at most ``alpha_cj = asin(min(1, r_j / (|c_j - C_c| - rho_c)))``
 (the closest a cluster point can be); the influence distance of a sphere for an angular threshold
 theta_min is ``r_j / sin(theta_min)`` (``influence_distance``, ``within_influence``).
-
-Error bound (derivation; research-sh_algorithms.md sections 1.3-1.5 for the pipeline). The unified
-shading is ``E = <P_n(L * V), H_n(n)>`` with V = V_static * exp*(sum of sphere logs). Dropping sphere j
-(opacity o, cap visibility 1 - o*cap) changes E, to first order and with the other visibility ~ 1, by
-``o * integral_cap G(w) dw`` with ``G = P_n(L * H_n(n . w))`` (exact for band-limited G because
-``<P_n(cap), G> = <cap, G>``). G is a spherical polynomial of degree n-1, so along any great circle it
-is a trigonometric polynomial and Bernstein's inequality gives ``|G(w)| <= |G(u)| + (n-1) |G|max gamma``
-for directions within gamma of u. Hence, per cluster c and sphere j,
-
-    bound_cj = o_j * 2 pi (1 - cos alpha_cj) * min(|G|max, |G_c(u_cj)| + (n-1) |G|max gamma_cj) / E0min_c
-
-is an upper bound of the change relative to the unoccluded value E0 = <L, H_n(n)> anywhere in the
-cluster, where u_cj is the direction from the cluster centre to the sphere, ``gamma_cj`` covers the
-cap (alpha_cj), the cluster's extent (asin(rho_c / d)) and its normal spread (the cone half-angle),
-``|G|max`` comes from the coefficients (Cauchy-Schwarz with the addition theorem) and ``E0min_c`` from
-E0 at the cone axis minus its own Bernstein slack. Each cluster drops its weakest spheres while the
-sum of their bounds stays below ``budget`` (a fraction of the unoccluded value; the default 0.5%
-leaves half of the 1% target for the first-order and V ~ 1 approximations). Lighting enters as RGB SH
-radiance ``(K, 3)``, index ``l*l + l + m``; every channel is bounded separately.
 """
 from dataclasses import dataclass
 from math import pi, sqrt
@@ -45,10 +27,8 @@ import numpy as np
 
 from ..errors import InvalidGeometryError
 from ..sh.basis import band_of_index, check_order, eval_basis, sh_count
-from ..sh.zonal import clamped_cosine_zonal, legendre_table
+from ..sh.zonal import clamped_cosine_zonal
 
-#: Default culling budget: summed bound of the spheres a cluster drops, as a fraction of E0.
-DEFAULT_BUDGET = 0.005
 #: Most clusters one receiver is split into (each is one draw call with its own UBOs).
 MAX_CLUSTERS = 256
 
@@ -372,77 +352,7 @@ def _distances(a, b):
     return np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
 
 
-# ---------------------------------------------------------------- lighting bound
-
-def _gauss_sphere(degree):
-    """Product Gauss-Legendre x uniform-azimuth quadrature exact for polynomials of ``degree``:
-    directions ``(N, 3)`` and weights ``(N,)`` summing to 4 pi."""
-    nz = degree // 2 + 1
-    nphi = degree + 1
-    z, wz = np.polynomial.legendre.leggauss(nz)
-    phi = (np.arange(nphi) + 0.5) * (2.0 * pi / nphi)
-    zz, pp = np.meshgrid(z, phi, indexing="ij")
-    s = np.sqrt(np.maximum(0.0, 1.0 - zz * zz))
-    dirs = np.stack([s * np.cos(pp), s * np.sin(pp), zz], axis=-1).reshape(-1, 3)
-    w = (wz[:, None] * np.full(nphi, 2.0 * pi / nphi)[None, :]).reshape(-1)
-    return dirs, w
-
-
-def _coefficient_abs_bound(coeffs, order):
-    """Upper bound of ``|f(w)|`` over the sphere from SH coefficients ``(..., K, ch)``:
-    sum over bands of ``sqrt((2l+1)/(4 pi)) * ||f_l||`` (Cauchy-Schwarz + addition theorem)."""
-    band = band_of_index(order)
-    out = 0.0
-    for l in range(order):
-        norm_l = np.sqrt(np.sum(coeffs[..., band == l, :] ** 2, axis=-2))
-        out = out + sqrt((2 * l + 1) / (4.0 * pi)) * norm_l
-    return out
-
-
-def lighting_bounds(light_sh, axes, order):
-    """Per-cluster lighting factors for the bound, for cone axes ``(C, 3)``.
-
-    light_sh ``(K', 3)`` RGB SH radiance (world, truncated or zero-padded to order ``order``), or
-    ``(C, K', 3)`` one per cluster (distant plus local lights seen from the cluster centre).
-    Returns ``G (C, K, 3)`` the coefficients of ``P_n(L * H_n(a . w))``, ``g_abs (C, 3)`` a bound of
-    ``|G|``, ``e0 (C, 3)`` the unoccluded value ``<L, H_n(a)>`` at the axis and ``e0_abs (C, 3)`` a bound
-    of ``|E0(n)|`` over all normals.
-    """
-    order = check_order(order)
-    K = sh_count(order)
-    L = np.zeros((K, 3))
-    axes = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
-    src = np.asarray(light_sh, dtype=np.float64)
-    if src.ndim == 3:  # per cluster (C, K', ch): local lights seen from each cluster centre
-        L = np.zeros((len(axes), K, 3))
-        k = min(K, src.shape[1])
-        L[:, :k] = src[:, :k, :3] if src.shape[2] >= 3 else np.repeat(src[:, :k, :1], 3, axis=2)
-    else:
-        src = src.reshape(src.shape[0], -1)
-        if src.shape[1] == 1:
-            src = np.repeat(src, 3, axis=1)
-        k = min(K, src.shape[0])
-        L[:k] = src[:k, :3]
-        L = np.broadcast_to(L[None], (len(axes), K, 3))
-    if not np.all(np.isfinite(L)):
-        raise ValueError("lighting SH contains NaN or infinite values")
-    z = clamped_cosine_zonal(order)
-    band = band_of_index(order)
-    h_deg = max((l for l in range(order) if abs(z[l]) > 1e-12), default=0)
-    dirs, w = _gauss_sphere((order - 1) + h_deg + (order - 1))
-    y = eval_basis(dirs, order)                                   # (N, K)
-    radiance = np.einsum("nk,ckh->cnh", y, L)                     # (C, N, 3)
-    pl = legendre_table(axes @ dirs.T, order).reshape(len(axes), len(dirs), order + 1)[..., :order]
-    h = pl @ (z * np.sqrt((2 * np.arange(order) + 1) / (4.0 * pi)))  # (C, N) H_n(a . w)
-    G = np.einsum("cn,nk,cnh->ckh", h * w[None, :], y, radiance)
-    g_abs = _coefficient_abs_bound(G, order)
-    hrot = eval_basis(axes, order) * (np.sqrt(4.0 * pi / (2 * band + 1)) * z[band])[None, :]
-    e0 = np.einsum("ck,ckh->ch", hrot, L)
-    # E0(n) = sum_l sqrt(4pi/(2l+1)) z_l L_l . y_l(n): bound its magnitude with Cauchy-Schwarz
-    scaled = L * (np.sqrt(4.0 * pi / (2 * band + 1)) * z[band])[None, :, None]
-    e0_abs = _coefficient_abs_bound(scaled, order)
-    return G, g_abs, e0, e0_abs
-
+# ---------------------------------------------------------------- per-cluster sphere lists
 
 @dataclass
 class SphereLists:
@@ -475,75 +385,6 @@ class SphereLists:
     @property
     def counts(self):
         return np.diff(self.offsets)
-
-
-def contribution_bounds(cluster_centres, cluster_radii, cone_axes, cone_half_angles, sphere_centres,
-                        sphere_radii, sphere_opacity, light_sh, order):
-    """Bound ``(C, S)`` of each sphere's effect on each cluster, as a fraction of the cluster's
-    smallest unoccluded value (inf where that value may be <= 0). See the module docstring."""
-    order = check_order(order)
-    cc = np.asarray(cluster_centres, float).reshape(-1, 3)
-    rho = np.asarray(cluster_radii, float).reshape(-1)
-    sc = np.asarray(sphere_centres, float).reshape(-1, 3)
-    sr = np.asarray(sphere_radii, float).reshape(-1)
-    so = np.clip(np.asarray(sphere_opacity, float).reshape(-1), 0.0, 1.0)
-    C, S = len(cc), len(sc)
-    if C == 0 or S == 0:
-        return np.zeros((C, S))
-    G, g_abs, e0, e0_abs = lighting_bounds(light_sh, cone_axes, order)
-    beta = np.clip(np.asarray(cone_half_angles, float).reshape(-1), 0.0, pi)
-    deg = order - 1
-    e0_min = e0 - deg * e0_abs * beta[:, None]           # (C, 3), Bernstein on E0(n)
-    v = sc[None, :, :] - cc[:, None, :]
-    d = np.linalg.norm(v, axis=-1)
-    u = v / np.maximum(d, 1e-300)[..., None]
-    alpha = max_angular_radius(cc, rho, sc, sr)
-    ext = np.where(d > rho[:, None], np.arcsin(np.clip(rho[:, None] / np.maximum(d, 1e-300), 0.0, 1.0)), pi)
-    gamma = np.minimum(alpha + ext + beta[:, None], pi)
-    reach = alpha >= pi / 2 - 1e-12
-    yu = eval_basis(u.reshape(-1, 3), order).reshape(C, S, -1)
-    g_u = np.abs(np.einsum("csk,ckh->csh", yu, G))                # (C, S, 3)
-    g_cone = np.minimum(g_abs[:, None, :], g_u + deg * g_abs[:, None, :] * gamma[..., None])
-    omega = 2.0 * pi * (1.0 - np.cos(alpha))
-    effect = so[None, :, None] * omega[..., None] * g_cone
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rel = np.where(e0_min[:, None, :] > 0.0, effect / e0_min[:, None, :], np.inf)
-    rel = np.where(effect <= 0.0, 0.0, rel)
-    bound = rel.max(axis=-1)
-    return np.where(reach, np.where(so[None, :] > 0.0, np.inf, 0.0), bound)
-
-
-def cull_spheres(cluster_centres, cluster_radii, cone_axes, cone_half_angles, sphere_centres,
-                 sphere_radii, sphere_opacity, light_sh, order, budget=DEFAULT_BUDGET, exclude=None):
-    """Sphere lists per cluster (``SphereLists``).
-
-    ``exclude`` (C, S) bool marks pairs the shader skips anyway (a receiver's own spheres); they are
-    dropped at no cost. Each cluster then drops its weakest remaining spheres while the sum of their
-    bounds stays <= ``budget``; spheres with zero opacity are always dropped.
-    """
-    bound = contribution_bounds(cluster_centres, cluster_radii, cone_axes, cone_half_angles,
-                                sphere_centres, sphere_radii, sphere_opacity, light_sh, order)
-    C, S = bound.shape
-    b = bound.copy()
-    if exclude is not None:
-        b[np.asarray(exclude, bool).reshape(C, S)] = 0.0
-    if S:
-        idx = np.argsort(b, axis=1, kind="stable")
-        sorted_b = np.take_along_axis(b, idx, axis=1)
-        csum = np.cumsum(sorted_b, axis=1)
-        drop_sorted = csum <= float(budget)
-        drop = np.zeros_like(drop_sorted)
-        np.put_along_axis(drop, idx, drop_sorted, axis=1)
-        kept = ~drop
-        if exclude is not None:
-            kept &= ~np.asarray(exclude, bool).reshape(C, S)
-        dropped = np.where(drop_sorted, sorted_b, 0.0).sum(axis=1)
-    else:
-        kept = np.zeros((C, 0), bool)
-        dropped = np.zeros(C)
-    rows, cols = np.nonzero(kept)
-    offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=C))]).astype(np.int64)
-    return SphereLists(cols.astype(np.int32), offsets, kept, bound, dropped)
 
 
 def keep_all(n_clusters, n_spheres, exclude=None):
