@@ -2,7 +2,7 @@
 
 Scene: a PRT-baked Static floor, a Dynamic sphere receiver inside a probe volume (the shader samples it
 per pixel; some probes invalid so the renormalised trilinear path runs), 20 sphere blockers (some
-translucent, some belonging to the receiver), world colour + a sun + a point light. The CPU side casts the camera rays with
+translucent, some belonging to the receiver, one sinking into the floor like a planted foot), world colour + a sun + a point light. The CPU side casts the camera rays with
 Embree, interpolates the same per-corner data by barycentrics and runs ``shading.reference.shade``; pixels
 whose GPU depth matches the CPU hit are compared, error relative to the unoccluded value.
 """
@@ -76,6 +76,13 @@ def _build_scene(scene):
             e.location = (-0.8 + 0.3 * i, 0.4, 0.9)
             e.shlight.proxy_source = "Ball"
         scene.collection.objects.link(e)
+    # a "planted foot": a sphere sinking into the floor, so floor pixels inside it take the contact clip
+    foot = bpy.data.objects.new("Foot", None)
+    foot.empty_display_type = "SPHERE"
+    foot.empty_display_size = 0.3
+    foot.location = (1.0, -0.6, 0.12)
+    foot.shlight.kind = "BLOCKER"
+    scene.collection.objects.link(foot)
     _add_volume(scene, rng)
     world = bpy.data.worlds.new("W")
     world.use_nodes = True
@@ -184,6 +191,9 @@ def _cpu_reference(scene, dg, view, proj, exp_method):
     vs = np.zeros((len(pts), 16))
     vs[:, 0] = np.sqrt(4 * np.pi)
     m0 = own == 0
+    foot = np.array(bpy.data.objects["Foot"].location)
+    # floor pixels inside the sinking sphere (centre above the floor): the contact clip is exercised
+    assert (m0 & (np.linalg.norm(pts - foot, axis=1) < 0.3)).sum() >= 5
     vs[m0] = np.einsum("nc,nck->nk", bary[m0], floor_vis[local[m0]])
     # the Dynamic ball samples the volume at the shaded point (the Static floor uses its PRT only)
     grids = volume_storage.scene_grids(scene, 4)
@@ -213,7 +223,7 @@ def test_gpu_matches_cpu_reference(blank, exp_method):
     view, proj = draw.camera_matrices(scene, dg, W, H)
     settings = draw.DrawSettings(4, exp_method, "SHADED")
     rgba, depth, report = draw.render_offscreen(dg, view, proj, W, H, settings)
-    assert report.objects == 2 and report.spheres == 20
+    assert report.objects == 2 and report.spheres == 21
     pix, col, unocc, zref = _cpu_reference(scene, dg, view, proj, exp_method)
     gpu_px = rgba.reshape(-1, 4)[pix, :3]
     same = np.abs(depth.reshape(-1)[pix] - zref) < 2e-5

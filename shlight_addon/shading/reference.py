@@ -6,7 +6,8 @@ Per shaded point p with unit normal n (world space), receiver object name ``rece
    :func:`static_visibility`; object-space (self) bakes are first turned to world by :func:`prt_to_world`.
 2. ``V_b`` (K,): blocker visibility ``exp*(sum_s R_s log_table(alpha_s, opacity_s))`` over the spheres
    that may shadow p (``clip_spheres``: tangent-plane clipping with the continuity fade of
-   research-sh_algorithms.md section 1.6; spheres containing p and the receiver's own spheres skipped).
+   research-sh_algorithms.md section 1.6; spheres containing p with their centre behind its tangent plane,
+   and the receiver's own spheres, skipped).
 3. ``colour = albedo / pi * (<V_s * V_b, H(n) * L_distant> + sum_lights L_i E_i s_i)`` (``*`` = SH triple
    product truncated to order n, ``H(n)`` the clamped cosine rotated to n, per RGB channel), L_distant =
    world + suns. Point/area lights are caps seen from p (``lighting.local_light_caps``): ``E_i`` the exact
@@ -71,7 +72,10 @@ def clip_spheres(points, normals, centers, radii):
     points, normals ``(N, 3)``; centers ``(S, 3)``, radii ``(S,)``. Returns
     ``alpha (N, S)`` angular radius (rad), ``dirs (N, S, 3)`` unit directions to the (clipped) centre and
     ``use (N, S)`` bool. Rules (section 1.6 of the research notes): with v = c - p, h = v.n:
-    skip if ``h + r <= 0`` (below the plane) or ``|v| <= r`` (contains p); if ``|h| < r`` (straddles) use
+    skip if ``h + r <= 0`` (below the plane) or ``|v| <= r and h <= 0`` (contains p, centre behind the
+    plane); a sphere containing p with its centre above the plane is clipped like any straddling one, so
+    a proxy sinking into the floor darkens the contact continuously instead of popping to unshadowed;
+    if ``|h| < r`` (straddles) use
     centre ``((c + r n) + (c - h n)) / 2`` and radius ``(r + h) / 2``, and when ``h <= 0`` fade that radius
     by ``min(1, (|p - (c - h n)| - d) / d)``, ``d = sqrt(r^2 - h^2)``.
     """
@@ -82,7 +86,7 @@ def clip_spheres(points, normals, centers, radii):
     v = c - p
     h = np.sum(v * n, axis=-1)
     dist = np.linalg.norm(v, axis=-1)
-    use = (h + r > 0.0) & (dist > r)
+    use = (h + r > 0.0) & ~((dist <= r) & (h <= 0.0))
     straddle = np.abs(h) < r
     foot = c - h[..., None] * n                          # centre projected onto the tangent plane
     top = c + r[..., None] * n

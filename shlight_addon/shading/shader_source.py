@@ -118,7 +118,9 @@ bool shd_clip_sphere(vec3 p, vec3 n, int s, out vec3 dir, out float alpha) {
   vec3 v = c - p;
   float h = dot(v, n);
   float dist = length(v);
-  if (h + r <= 0.0 || dist <= r) { return false; }
+  /* below the plane, or containing p with its centre behind the plane: skipped; a sphere containing p
+     with its centre above the plane is clipped like any straddling one (no pop where it enters the floor) */
+  if (h + r <= 0.0 || (dist <= r && h <= 0.0)) { return false; }
   vec3 c2 = c; float r2 = r;
   if (abs(h) < r) {
     vec3 foot = c - h * n;
