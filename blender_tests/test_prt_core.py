@@ -248,3 +248,25 @@ def test_ray_counts_that_are_not_powers_of_two(plane_sphere, rays):
     sigma = mc_sigma(3, rays)
     assert np.all(np.abs(coeffs - ref) < 4 * sigma + 2e-3)
     assert np.all(np.abs(coeffs.mean(0) - ref) < 4 * sigma / sqrt(n_vert) + 2e-3)
+
+
+def test_bake_runs_blas_single_threaded_and_restores_it():
+    """The bake's workers use every core, so numpy's OpenBLAS is held to one thread while it runs (and
+    only then): checked through OpenBLAS's own getter, also when the bake is cancelled midway."""
+    from shlight_addon.bake import ray_engine
+    blas = ray_engine._openblas()
+    if not blas:
+        pytest.skip("numpy is not linked against OpenBLAS here")
+    before = int(blas[0]())
+    with ray_engine.single_threaded_blas():
+        assert int(blas[0]()) == 1
+    assert int(blas[0]()) == before
+    verts = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float)
+    scene = RayScene(verts, np.array([[0, 1, 2], [0, 2, 3]]))
+    pts = np.random.default_rng(0).uniform(-0.9, 0.9, (5000, 3)) * [1, 1, 0]
+    bake = VisibilityBake(scene, pts, np.tile([0.0, 0.0, 1.0], (len(pts), 1)), 4, 64, chunk_rays=1 << 12)
+    steps = bake.steps()
+    next(steps)
+    assert int(blas[0]()) == 1
+    steps.close()  # cancel
+    assert int(blas[0]()) == before and not bake.finished

@@ -37,6 +37,55 @@ def thread_pool():
     return _pool
 
 
+_blas = None  # (get, set) of numpy's OpenBLAS thread count, False when not found
+
+
+def _openblas():
+    global _blas
+    if _blas is None:
+        _blas = False
+        try:
+            import ctypes
+            import glob
+            libs = os.path.join(os.path.dirname(np.__file__) + ".libs", "libopenblas*")
+            for path in glob.glob(libs):
+                lib = ctypes.CDLL(path)
+                for suffix in ("64_", ""):
+                    get = getattr(lib, "openblas_get_num_threads" + suffix, None)
+                    put = getattr(lib, "openblas_set_num_threads" + suffix, None)
+                    if get is not None and put is not None:
+                        put.argtypes = [ctypes.c_int]
+                        _blas = (get, put)
+                        break
+                if _blas:
+                    break
+        except Exception:
+            _blas = False
+    return _blas
+
+
+class single_threaded_blas:
+    """Context manager: numpy's OpenBLAS uses one thread inside (restored on exit; no-op if not found).
+
+    The bake workers already keep every core busy; a BLAS call that spawns its own threads inside a
+    worker oversubscribes them (measured on the bunny bake core: 0.88 -> 0.93 of raw Embree throughput).
+    Process-wide while active, so it is held only for the duration of a bake.
+    """
+
+    def __enter__(self):
+        blas = _openblas()
+        self._saved = None
+        if blas:
+            self._saved = int(blas[0]())
+            blas[1](1)
+        return self
+
+    def __exit__(self, *exc):
+        if self._saved is not None:
+            _openblas()[1](self._saved)
+        return False
+
+
 def embree_status():
     """``(ok, message)``: whether embreex imported, and a plain message for the panel if it did not."""
     ok, message, _ = _load_embree()

@@ -31,7 +31,7 @@ import numpy as np
 from ..errors import CancelledError, InvalidGeometryError
 from ..sh.basis import check_order, eval_basis, sh_count
 from ..sh.sampling import fibonacci_sphere, random_rotations
-from .ray_engine import thread_count, thread_pool
+from .ray_engine import single_threaded_blas, thread_count, thread_pool
 
 #: number of randomly rotated direction sets shared by the vertices (vertex v uses set v mod POOL_SIZE)
 POOL_SIZE = 64
@@ -169,20 +169,21 @@ class VisibilityBake:
         pending = deque()
         done = 0
         total = max(1, self.n_vertices)
-        try:
-            for start, stop in self.chunks():
-                pending.append(pool.submit(self._work, start, stop))
-                if len(pending) >= in_flight:
+        with single_threaded_blas():  # the workers already use every core
+            try:
+                for start, stop in self.chunks():
+                    pending.append(pool.submit(self._work, start, stop))
+                    if len(pending) >= in_flight:
+                        done += self._collect(pending.popleft())
+                        yield done / total
+                while pending:
                     done += self._collect(pending.popleft())
                     yield done / total
-            while pending:
-                done += self._collect(pending.popleft())
-                yield done / total
-            self.finished = True
-        finally:
-            for fut in pending:
-                fut.cancel()
-            wait(pending)
+                self.finished = True
+            finally:
+                for fut in pending:
+                    fut.cancel()
+                wait(pending)
 
     def run(self, progress=None):
         """Run to the end; ``progress(fraction)`` may return True to cancel (raises :class:`CancelledError`)."""
