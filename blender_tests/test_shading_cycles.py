@@ -5,12 +5,16 @@ same world colour and a 20 degree sun (low-frequency light, as SH suits), white 
 The metric is the mean absolute error over pixels both cover, relative to Cycles' mean pixel value.
 """
 import os
+import sys
 
 import bpy
 import numpy as np
 
-from helpers import require_gpu
+from helpers import ROOT, require_gpu
 from shlight_addon.blender import draw
+
+sys.path.insert(0, os.path.join(ROOT, "docs", "examples"))
+from demo_reference import render_cycles  # noqa: E402  (one definition for tests, benchmarks and the demo)
 
 
 def build_scene(scene, n_spheres=12, sun_angle_deg=20.0, seed=3, width=160, height=90, point_light=False):
@@ -73,32 +77,6 @@ def build_scene(scene, n_spheres=12, sun_angle_deg=20.0, seed=3, width=160, heig
     scene.render.resolution_percentage = 100
     scene.view_settings.view_transform = "Standard"
     return floor, ball
-
-
-def render_cycles(scene, path, samples=64, seed=0):
-    """Direct-light-only Cycles render to linear EXR; returns (H, W, 4) bottom-up."""
-    scene.render.engine = "CYCLES"
-    c = scene.cycles
-    c.device = "CPU"
-    c.samples = samples
-    c.seed = seed
-    c.use_denoising = False
-    c.use_adaptive_sampling = False
-    c.max_bounces = 0
-    c.diffuse_bounces = c.glossy_bounces = c.transmission_bounces = c.volume_bounces = 0
-    c.transparent_max_bounces = 0
-    c.filter_width = 0.01
-    scene.render.film_transparent = True
-    scene.render.image_settings.file_format = "OPEN_EXR"
-    scene.render.image_settings.color_depth = "32"
-    scene.render.filepath = path
-    bpy.ops.render.render(write_still=True)
-    img = bpy.data.images.load(path, check_existing=False)
-    w, h = img.size
-    px = np.empty(w * h * 4, np.float32)
-    img.pixels.foreach_get(px)
-    bpy.data.images.remove(img)
-    return px.reshape(h, w, 4)
 
 
 def compare(scene, cycles_rgba, order=4, exp_method="HDE"):

@@ -20,15 +20,15 @@ from shlight_addon.bake.ray_engine import embree_status
 from test_shading_cycles import compare, render_cycles
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(REPO, "docs", "examples"))
+import demo_reference  # noqa: E402
+from demo_reference import noise_floor, refine_mesh, white_diffuse  # noqa: E402,F401  (also used by benchmarks)
 FRAME = 24                                      # mid-walk
 PATH_BOX = ((1.85, -0.65, 0.0), (4.45, 0.65, 1.95))  # world box around the walker's path (m)
 
 
 def _demo_module():
-    path = os.path.join(REPO, "docs", "examples")
-    if path not in sys.path:
-        sys.path.insert(0, path)
-    import demo_scene
+    import demo_scene  # docs/examples is on sys.path (above)
     return demo_scene
 
 
@@ -38,27 +38,6 @@ def _select(objects):
     for o in objects:
         o.select_set(True)
     bpy.context.view_layer.objects.active = objects[0]
-
-
-def refine_mesh(ob, max_edge):
-    """Split the mesh's edges longer than ``max_edge`` (m) until none is (triangulated; shape kept).
-
-    The holodeck's floor is one 6 x 4 m quad: per-vertex PRT needs vertices where the shadows are.
-    """
-    import bmesh
-    bm = bmesh.new()
-    bm.from_mesh(ob.data)
-    bmesh.ops.triangulate(bm, faces=bm.faces[:])
-    for _ in range(16):
-        long = [e for e in bm.edges if e.calc_length() > max_edge]
-        if not long:
-            break
-        bmesh.ops.subdivide_edges(bm, edges=long, cuts=1, use_grid_fill=False)
-        bmesh.ops.triangulate(bm, faces=[f for f in bm.faces if len(f.verts) > 3])
-    bm.to_mesh(ob.data)
-    bm.free()
-    ob.data.update()
-    return len(ob.data.vertices)
 
 
 def prepare_demo(spheres=24, prt_rays=256, volume_spacing=0.15, volume_rays=256, frame=FRAME, max_edge=0.25):
@@ -89,44 +68,9 @@ def prepare_demo(spheres=24, prt_rays=256, volume_spacing=0.15, volume_rays=256,
     return info
 
 
-def white_diffuse(albedo=0.8):
-    mat = bpy.data.materials.new("CompareWhite")
-    mat.use_nodes = True
-    nt = mat.node_tree
-    for n in list(nt.nodes):
-        if n.type != "OUTPUT_MATERIAL":
-            nt.nodes.remove(n)
-    dif = nt.nodes.new("ShaderNodeBsdfDiffuse")
-    dif.inputs["Color"].default_value = (albedo, albedo, albedo, 1)
-    nt.links.new(dif.outputs[0], nt.nodes["Material Output"].inputs["Surface"])
-    return mat
-
-
 def setup_comparison(info, width=160, height=90):
-    """One white diffuse material everywhere, sphere meshes at the blockers (hidden from the camera),
-    the walker not casting in Cycles. Returns the list of sphere mesh objects."""
-    from shlight_addon.blender.ops_spheres import read_blockers
-    scene = bpy.context.scene
-    white = white_diffuse()
-    for ob in scene.objects:
-        if ob.type == "MESH":
-            ob.data.materials.clear()
-            ob.data.materials.append(white)
-    blockers = read_blockers(scene)
-    meshes = []
-    for i, (c, r) in enumerate(zip(blockers.centers, blockers.radii)):
-        bpy.ops.mesh.primitive_uv_sphere_add(radius=float(r), location=tuple(c), segments=24, ring_count=12)
-        m = bpy.context.object
-        m.name = "CyclesSphere%d" % i
-        m.shlight.role = "IGNORE"
-        m.visible_camera = False
-        m.data.materials.append(white)
-        meshes.append(m)
-    bpy.data.objects[info["walker"]].visible_shadow = False
-    scene.render.resolution_x, scene.render.resolution_y = width, height
-    scene.render.resolution_percentage = 100
-    scene.view_settings.view_transform = "Standard"
-    return meshes
+    """``demo_reference.setup_comparison`` for the walker named in ``info``; returns the sphere meshes."""
+    return demo_reference.setup_comparison(info["walker"], width, height)
 
 
 def walker_pixels(info, width, height):
@@ -159,12 +103,6 @@ def mae_rel(scene, cycles_rgba, order=4, exclude=None, exp_method="HDE"):
         mask &= ~exclude
     mean = float(cycles_rgba[..., :3][mask].mean())
     return float(np.abs(ours[..., :3] - cycles_rgba[..., :3])[mask].mean() / mean), mean, int(mask.sum())
-
-
-def noise_floor(a, b):
-    """MAE between two Cycles renders of different seeds relative to their mean (the noise level)."""
-    m = (a[..., 3] > 0.999) & (b[..., 3] > 0.999)
-    return float(np.abs(a[..., :3] - b[..., :3])[m].mean() / (0.5 * (a[..., :3][m] + b[..., :3][m]).mean()))
 
 
 def real_walker_casts(info, meshes, on=True):
