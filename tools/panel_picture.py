@@ -350,21 +350,6 @@ def draw_commands(cmds, width, height):
     return px.reshape(height, width, 4)[::-1]
 
 
-def save_png(path, rgba):
-    """Write ``(H, W, 4)`` uint8 top-down pixels as PNG (through a byte image: no colour transform)."""
-    import bpy
-    import numpy as np
-    h, w = rgba.shape[:2]
-    img = bpy.data.images.new("shlight_panel_picture", w, h, alpha=True)
-    try:
-        img.pixels.foreach_set((rgba[::-1].astype(np.float32) / 255.0).ravel())
-        img.filepath_raw = path
-        img.file_format = "PNG"
-        img.save()
-    finally:
-        bpy.data.images.remove(img)
-
-
 def ensure_gpu():
     """A GPU context in background mode (one tiny Workbench render, as blender_tests/helpers.py)."""
     from shlight_addon.blender import ops_render
@@ -413,6 +398,7 @@ def main(argv=None):
         print("panel_picture: no object %r in %s" % (args.object, args.blend))
         return 1
     img = picture(demo_context(args.object), args.width)
+    from png_io import save_png  # tools/ (this script's folder)
     save_png(args.out, img)
     print("panel_picture: %dx%d -> %s" % (img.shape[1], img.shape[0], args.out))
     return 0

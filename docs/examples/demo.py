@@ -204,21 +204,6 @@ def load_png(path):
     return np.round(px.reshape(h, w, 4)[::-1] * 255.0).clip(0, 255).astype(np.uint8)
 
 
-def save_png(path, rgb):
-    """Write ``(H, W, 3|4) uint8`` top-down pixels as an 8-bit PNG (no colour transform)."""
-    rgb = np.asarray(rgb)
-    h, w = rgb.shape[:2]
-    a = np.concatenate([rgb[..., :3], np.full((h, w, 1), 255, np.uint8)], -1) if rgb.shape[2] == 3 else rgb
-    img = bpy.data.images.new("shlight_demo_png", w, h, alpha=True)
-    try:
-        img.pixels.foreach_set((a[::-1].astype(np.float32) / 255.0).ravel())
-        img.filepath_raw = path
-        img.file_format = "PNG"
-        img.save()
-    finally:
-        bpy.data.images.remove(img)
-
-
 def downscale(a, s):
     """Box-filter downscale of ``(H, W, C)`` uint8 by the integer ``s``."""
     if s <= 1:
@@ -269,6 +254,7 @@ def run(args):
     from demo_scene import build_demo_scene
     import demo_reference
     import gif
+    from png_io import save_png
     n_steps = 10
     report = {"order": args.order, "timings_s": {}}
     tm = report["timings_s"]
