@@ -115,14 +115,6 @@ def parse_args(argv):
 
 # ------------------------------------------------------------------------------------------- helpers
 
-def _select_only(objects):
-    for ob in bpy.context.view_layer.objects:
-        ob.select_set(False)
-    for ob in objects:
-        ob.select_set(True)
-    bpy.context.view_layer.objects.active = objects[0] if objects else None
-
-
 def _run(op, **kw):
     result = op(**kw)
     if "FINISHED" not in result:
@@ -251,7 +243,7 @@ def run(args):
     for p in (HERE, REPO, os.path.join(REPO, "tools")):
         if p not in sys.path:
             sys.path.insert(0, p)
-    from demo_scene import build_demo_scene
+    from demo_scene import build_demo_scene, select_only
     import demo_reference
     import gif
     from png_io import save_png
@@ -301,7 +293,7 @@ def run(args):
     log("step 3/%d: PRT visibility bake of %s (order %d, %d rays per vertex)"
         % (n_steps, room.name, args.order, args.prt_rays))
     scene.frame_set(start)
-    _select_only([room])
+    select_only([room])
     _run(bpy.ops.shlight.bake_visibility, order=args.order, rays=args.prt_rays, mode="SCENE")
     meta = read_meta(room.data)
     report["prt"] = {"object": room.name, "vertices": int(meta["vertices"]), "rays": int(meta["rays"]),
@@ -314,7 +306,7 @@ def run(args):
     t = time.perf_counter()
     log("step 4/%d: SH volume around the walking path (spacing %.2f m, %d rays per probe)"
         % (n_steps, args.probe_spacing, args.probe_rays))
-    _select_only([walker])
+    select_only([walker])
     _run(bpy.ops.shlight.add_volume)
     vol = bpy.context.view_layer.objects.active
     lo, hi = np.array(PATH_BOX[0]), np.array(PATH_BOX[1])
@@ -322,7 +314,7 @@ def run(args):
     vol.shlight.volume_use_spacing = True
     vol.shlight.volume_spacing = args.probe_spacing
     bpy.context.view_layer.update()
-    _select_only([vol])
+    select_only([vol])
     _run(bpy.ops.shlight.bake_volume, order=args.order, rays=args.probe_rays)
     data = vol[VOLUME_KEY]
     res = [int(x) for x in data["resolution"]]
@@ -338,7 +330,7 @@ def run(args):
     t = time.perf_counter()
     log("step 5/%d: fitting %d spheres to %s at frame %d" % (n_steps, args.spheres, walker.name, args.fit_frame))
     scene.frame_set(args.fit_frame)
-    _select_only([walker])
+    select_only([walker])
     _run(bpy.ops.shlight.fit_spheres, count=args.spheres)
     fit = dict(bpy.data.collections[collection_name(walker.name)][REPORT_KEY])
     blockers = read_blockers(scene)
@@ -354,7 +346,7 @@ def run(args):
     blend = os.path.join(out, "demo.blend")
     log("step 6/%d: saving %s" % (n_steps, blend))
     scene.frame_set(start)
-    _select_only([walker])
+    select_only([walker])
     bpy.ops.wm.save_as_mainfile(filepath=blend, check_existing=False)
     with open(os.path.join(out, "demo_scene.json"), "w") as fh:
         json.dump(params, fh, indent=1)

@@ -60,7 +60,8 @@ def _log(progress, msg):
         progress(msg)
 
 
-def _select_only(objects):
+def select_only(objects):
+    """Select exactly ``objects`` in the view layer and make the first one active (none: no active)."""
     for ob in bpy.context.view_layer.objects:
         ob.select_set(False)
     for ob in objects:
@@ -95,7 +96,7 @@ def import_room(assets=ASSETS):
     room = new[0]
     room.name = room.data.name = "Holodeck"
     room.scale = (ROOM_UNIT_SCALE,) * 3
-    _select_only([room])
+    select_only([room])
     bpy.ops.object.transform_apply(location=False, rotation=True, scale=True)
     room.shlight.role = "STATIC"
     return room
