@@ -104,6 +104,17 @@ def constant_sh(color, order):
     return out
 
 
+def _environment_rgb(pixels):
+    """``(H, W, 3) float64`` RGB of an equirect image ``(H, W, >=3)``; bad shapes and NaN/inf raise."""
+    img = np.asarray(pixels, dtype=np.float64)
+    if img.ndim != 3 or img.shape[2] < 3 or img.shape[0] < 1 or img.shape[1] < 1:
+        raise ShlightError("environment image must be (H, W, 3 or 4), got %s" % (img.shape,))
+    img = img[..., :3]
+    if not np.all(np.isfinite(img)):
+        raise ShlightError("environment image contains NaN or infinite pixels")
+    return img
+
+
 def project_blender_equirect(pixels, order, max_height=128):
     """RGB SH ``(K, 3)`` of an equirect image ``pixels`` (H, W, >=3), row 0 at the bottom (Blender's
     mapping, ``sh.projection.equirect_directions``: the image centre looks along +x).
@@ -112,12 +123,7 @@ def project_blender_equirect(pixels, order, max_height=128):
     box filter's tiny attenuation); NaN/inf pixels raise :class:`ShlightError`.
     """
     order = check_order(order)
-    img = np.asarray(pixels, dtype=np.float64)
-    if img.ndim != 3 or img.shape[2] < 3 or img.shape[0] < 1 or img.shape[1] < 1:
-        raise ShlightError("environment image must be (H, W, 3 or 4), got %s" % (img.shape,))
-    img = img[..., :3]
-    if not np.all(np.isfinite(img)):
-        raise ShlightError("environment image contains NaN or infinite pixels")
+    img = _environment_rgb(pixels)
     f = 1
     while img.shape[0] // (2 * f) >= max_height // 2 and img.shape[0] // f > max_height:
         f *= 2
@@ -192,12 +198,7 @@ def world_cells_equirect(pixels, count=128):
     bottom, ``sh.projection.equirect_angles``): ``count`` Fibonacci directions, each given the radiance of the
     image box-filtered to about the cell's size (nearest filtered pixel). NaN/inf pixels raise ShlightError."""
     from ..sh.sampling import fibonacci_sphere
-    img = np.asarray(pixels, dtype=np.float64)
-    if img.ndim != 3 or img.shape[2] < 3 or img.shape[0] < 1 or img.shape[1] < 1:
-        raise ShlightError("environment image must be (H, W, 3 or 4), got %s" % (img.shape,))
-    img = img[..., :3]
-    if not np.all(np.isfinite(img)):
-        raise ShlightError("environment image contains NaN or infinite pixels")
+    img = _environment_rgb(pixels)
     count = int(count)
     if count < 8:
         raise ShlightError("world cells need at least 8 directions, got %d" % count)
