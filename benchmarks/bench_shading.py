@@ -4,7 +4,9 @@
    against a *plain diffuse pass* of the same scene (``DrawSettings(display_mode='PLAIN')``: albedo x
    (ambient + n.l), same geometry and depth pre-pass), measured side by side; also the SH pass with no
    spheres.
-2. Cycles (direct light only) mean absolute error relative to the mean pixel, ``cycles_mae_rel[scene][order]``:
+2. Cycles (direct light only) mean absolute error relative to the mean pixel, ``cycles_mae_rel[scene][order]``
+   with the default cap model of the distant light (``Scene.shlight.light_model = 'CAPS'``) and
+   ``[scene]["order<n>_sh"]`` with the SH model:
    the floor + ball scene (sun 20 / 60 / 5 degrees) and the walker in the room (demo scene: PRT, volume,
    24 fitted spheres; spheres as hidden meshes in Cycles; walker pixels excluded, see
    ``test_shading_demo_cycles.walker_pixels``), the same with a sharper (5 deg) and a softer (45 deg) sun,
@@ -39,15 +41,17 @@ DEMO_SIZE = (160, 90)
 
 
 def frame_times(n_spheres, size=512, repeats=3):
-    """{mode: ms} of one offscreen frame of the floor + ball scene with ``n_spheres`` blockers."""
+    """{mode: ms} of one offscreen frame of the floor + ball scene with ``n_spheres`` blockers: PLAIN,
+    SHADED (cap model, the default) and SHADED_SH (SH light model)."""
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     scenes.build_scene(scene, n_spheres=n_spheres, width=size, height=size)
     dg = bpy.context.evaluated_depsgraph_get()
     view, proj = draw.camera_matrices(scene, dg, size, size)
     out = {}
-    for mode in ("PLAIN", "SHADED"):
-        st = draw.DrawSettings(4, "HDE", mode)
+    for mode in ("PLAIN", "SHADED", "SHADED_SH"):
+        st = (draw.DrawSettings(4, "HDE", "SHADED", "SH") if mode == "SHADED_SH"
+              else draw.DrawSettings(4, "HDE", mode, "CAPS"))
         draw.render_offscreen(dg, view, proj, size, size, st)  # warm-up: compile + caches
         t = time.perf_counter()
         for _ in range(repeats):
@@ -64,7 +68,9 @@ def floor_ball_errors(tmp):
         scene = bpy.context.scene
         scenes.build_scene(scene, n_spheres=ns, sun_angle_deg=ang, width=320, height=180)
         cyc = scenes.render_cycles(scene, os.path.join(tmp, "c.exr"), samples=64)
-        mae[label] = {"order%d" % o: round(scenes.compare(scene, cyc, o)[0], 4) for o in (2, 3, 4)}
+        mae[label] = {"order%d" % o: round(scenes.compare(scene, cyc, o, light_model="CAPS")[0], 4) for o in (2, 3, 4)}
+        mae[label].update({"order%d_sh" % o: round(scenes.compare(scene, cyc, o, light_model="SH")[0], 4)
+                           for o in (2, 4)})
     return mae
 
 
@@ -79,7 +85,11 @@ def demo_errors(tmp):
     path = os.path.join(tmp, "d.exr")
 
     def orders(cyc, exclude):
-        return {"order%d" % o: round(demo.mae_rel(scene, cyc, o, exclude)[0], 4) for o in (2, 3, 4)}
+        out = {"order%d" % o: round(demo.mae_rel(scene, cyc, o, exclude, light_model="CAPS")[0], 4)
+               for o in (2, 3, 4)}
+        out.update({"order%d_sh" % o: round(demo.mae_rel(scene, cyc, o, exclude, light_model="SH")[0], 4)
+                    for o in (2, 4)})
+        return out
 
     mae = {}
     c0 = scenes.render_cycles(scene, path, samples=DEMO_SAMPLES, seed=0)
@@ -118,9 +128,13 @@ def main():
     print(json.dumps({
         "device": "llvmpipe (CPU GL), Cycles CPU",
         "frame_ms_512": {"sh_0_spheres": round(base["SHADED"], 1), "plain_0_spheres": round(base["PLAIN"], 1),
+                         "sh_model_0_spheres": round(base["SHADED_SH"], 1),
                          **{"sh_%s_spheres" % k: round(v["SHADED"], 1) for k, v in timing.items()},
+                         **{"sh_model_%s_spheres" % k: round(v["SHADED_SH"], 1) for k, v in timing.items()},
                          **{"plain_%s_spheres" % k: round(v["PLAIN"], 1) for k, v in timing.items()}},
         "frame_ratio_vs_plain_diffuse": {k: round(v["SHADED"] / v["PLAIN"], 2) for k, v in timing.items()},
+        "frame_ratio_vs_plain_diffuse_sh_model": {k: round(v["SHADED_SH"] / v["PLAIN"], 2)
+                                                  for k, v in timing.items()},
         "frame_ratio_vs_sh_no_spheres": {k: round(v["SHADED"] / base["SHADED"], 2) for k, v in timing.items()},
         "cycles_mae_rel": mae,
         "cycles_noise_floor": {"demo_walker_room_%dspp" % DEMO_SAMPLES: noise},

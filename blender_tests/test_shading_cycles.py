@@ -79,12 +79,14 @@ def build_scene(scene, n_spheres=12, sun_angle_deg=20.0, seed=3, width=160, heig
     return floor, ball
 
 
-def compare(scene, cycles_rgba, order=4, exp_method="HDE"):
-    """(mae_rel, mean Cycles pixel, pixel count) of our linear render against Cycles."""
+def compare(scene, cycles_rgba, order=4, exp_method="HDE", light_model=None):
+    """(mae_rel, mean Cycles pixel, pixel count) of our linear render against Cycles (``light_model``
+    default: the scene's)."""
     dg = bpy.context.evaluated_depsgraph_get()
     w, h = scene.render.resolution_x, scene.render.resolution_y
     view, proj = draw.camera_matrices(scene, dg, w, h)
-    ours, depth, _report = draw.render_offscreen(dg, view, proj, w, h, draw.DrawSettings(order, exp_method, "SHADED"))
+    st = draw.DrawSettings(order, exp_method, "SHADED", light_model or scene.shlight.light_model)
+    ours, depth, _report = draw.render_offscreen(dg, view, proj, w, h, st)
     mask = (depth < 1.0) & (cycles_rgba[..., 3] > 0.999)
     diff = np.abs(ours[..., :3] - cycles_rgba[..., :3])[mask]
     mean = float(cycles_rgba[..., :3][mask].mean())

@@ -91,13 +91,15 @@ def walker_pixels(info, width, height):
     return out.reshape(height, width)
 
 
-def mae_rel(scene, cycles_rgba, order=4, exclude=None, exp_method="HDE"):
-    """(MAE / mean Cycles pixel, mean, pixel count) over pixels both cover, minus ``exclude`` (H, W)."""
+def mae_rel(scene, cycles_rgba, order=4, exclude=None, exp_method="HDE", light_model=None):
+    """(MAE / mean Cycles pixel, mean, pixel count) over pixels both cover, minus ``exclude`` (H, W);
+    ``light_model`` default: the scene's."""
     from shlight_addon.blender import draw
     dg = bpy.context.evaluated_depsgraph_get()
     w, h = scene.render.resolution_x, scene.render.resolution_y
     view, proj = draw.camera_matrices(scene, dg, w, h)
-    ours, depth, _ = draw.render_offscreen(dg, view, proj, w, h, draw.DrawSettings(order, exp_method, "SHADED"))
+    st = draw.DrawSettings(order, exp_method, "SHADED", light_model or scene.shlight.light_model)
+    ours, depth, _ = draw.render_offscreen(dg, view, proj, w, h, st)
     mask = (depth < 1.0) & (cycles_rgba[..., 3] > 0.999)
     if exclude is not None:
         mask &= ~exclude

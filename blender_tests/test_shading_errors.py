@@ -1,8 +1,9 @@
 """Bad or mismatched bakes in the draw module: clear warnings, and the pixels show exactly what is used.
 
 A white plane under a uniform world C = 0.2 seen from above: unshadowed, every pixel is C (SH is exact for a
-constant world); a constant visibility v (PRT or volume) gives v * C. So each case checks both the
-message and that the data was used or ignored as the message says.
+constant world); a constant visibility v (PRT or volume) gives v * C under the SH light model (the cap
+model sharpens visibility towards 0 or 1, see test_shading_sun.py, so these cases use 'SH'). So each case
+checks both the message and that the data was used or ignored as the message says.
 """
 import bpy
 import numpy as np
@@ -12,9 +13,14 @@ from helpers import require_gpu
 from shlight_addon.bake.probe_volume import ProbeGrid
 from shlight_addon.blender import draw, prt_storage, volume_storage
 from shlight_addon.shading.shader_source import ShaderBuildError
-from test_shading_render import _plane_scene
+from test_shading_render import _plane_scene as _render_plane_scene
 
 C = 0.2
+
+
+def _plane_scene(scene, color):
+    _render_plane_scene(scene, color)
+    scene.shlight.light_model = "SH"
 SQ = np.sqrt(4 * np.pi)
 
 
@@ -23,8 +29,8 @@ def _render(scene, clear=True, **kw):
         draw.clear_caches()
     dg = bpy.context.evaluated_depsgraph_get()
     view, proj = draw.camera_matrices(scene, dg, 8, 8)
-    rgba, depth, report = draw.render_offscreen(dg, view, proj, 8, 8, draw.DrawSettings(**kw) if kw else
-                                                draw.DrawSettings(4, "HDE", "SHADED"))
+    kw.setdefault("light_model", scene.shlight.light_model)
+    rgba, depth, report = draw.render_offscreen(dg, view, proj, 8, 8, draw.DrawSettings(**kw))
     assert (depth < 1).all(), (report.objects, report.warnings, depth.min())
     return rgba[..., :3], report
 

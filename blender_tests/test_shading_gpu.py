@@ -214,14 +214,17 @@ def _cpu_reference(scene, dg, view, proj, exp_method):
     return hits["pix"], col, unocc, hits["depth"]
 
 
-@pytest.mark.parametrize("exp_method", ["HDE", "OL"])
-def test_gpu_matches_cpu_reference(blank, exp_method):
+@pytest.mark.parametrize("exp_method,light_model", [("HDE", "CAPS"), ("OL", "CAPS"), ("HDE", "SH")])
+def test_gpu_matches_cpu_reference(blank, exp_method, light_model):
+    """The shader against the numpy reference, under both distant-light models (the cap model lights the
+    sun and 128 world cells per pixel; a shader that ignored them would lose nearly all its light)."""
     require_gpu()
     scene = blank
     _build_scene(scene)
+    scene.shlight.light_model = light_model
     dg = bpy.context.evaluated_depsgraph_get()
     view, proj = draw.camera_matrices(scene, dg, W, H)
-    settings = draw.DrawSettings(4, exp_method, "SHADED")
+    settings = draw.DrawSettings(4, exp_method, "SHADED", light_model)
     rgba, depth, report = draw.render_offscreen(dg, view, proj, W, H, settings)
     assert report.objects == 2 and report.spheres == 21
     pix, col, unocc, zref = _cpu_reference(scene, dg, view, proj, exp_method)

@@ -133,6 +133,8 @@ def test_static_moving_self_bake_gpu_cpu_and_quadrature(blank):
     if tris is None:
         ob.data.calc_loop_triangles()
         tris = np.array([t.vertices[:] for t in ob.data.loop_triangles])
+    # (the SH light model here: the quadrature integrates the same SH radiance, so only V is compared)
+    lit = lighting_arrays.scene_lighting(scene, dg, 4, "SH").lighting
     truth = _quadrature(pw, nw, verts_w, tris, lit)
     ours = reference.shade(pw, nw, ALBEDO, lit, 4, reference.prt_to_world(vis_obj[pick], rot, 4))
     unrot = reference.shade(pw, nw, ALBEDO, lit, 4, vis_obj[pick])

@@ -138,13 +138,15 @@ def first_hit_owner(objects, view, proj, width, height):
     return own.reshape(height, width)
 
 
-def sh_render(scene, order=4, exp_method="HDE"):
-    """shlight's linear offscreen render of the scene camera: ``(rgba (H, W, 4), depth (H, W))``."""
+def sh_render(scene, order=4, exp_method="HDE", light_model=None):
+    """shlight's linear offscreen render of the scene camera: ``(rgba (H, W, 4), depth (H, W))``
+    (``light_model`` 'CAPS' | 'SH', default the scene's ``shlight.light_model``)."""
     from shlight_addon.blender import draw
     dg = bpy.context.evaluated_depsgraph_get()
     w, h = scene.render.resolution_x, scene.render.resolution_y
     view, proj = draw.camera_matrices(scene, dg, w, h)
-    ours, depth, _ = draw.render_offscreen(dg, view, proj, w, h, draw.DrawSettings(order, exp_method, "SHADED"))
+    st = draw.DrawSettings(order, exp_method, "SHADED", light_model or scene.shlight.light_model)
+    ours, depth, _ = draw.render_offscreen(dg, view, proj, w, h, st)
     return ours, depth
 
 
@@ -184,8 +186,11 @@ def compare_frame(room_name, walker_name, tmp_dir, width=160, height=90, samples
                           width, height) == 1
     ours, depth = sh_render(scene, order)
     err, mean, n = mae_rel(ours, depth, cyc, own)
+    other = "SH" if scene.shlight.light_model == "CAPS" else "CAPS"
+    err_other = mae_rel(*sh_render(scene, order, light_model=other), cyc, own)[0]
     out = {"metric": "mean |SH - Cycles| / mean Cycles pixel, linear RGB, direct light only",
-           "order": int(order), "mae_rel": err, "mean_cycles_pixel": mean, "pixels": n,
+           "order": int(order), "light_model": scene.shlight.light_model, "mae_rel": err,
+           "mae_rel_light_model_%s" % other.lower(): err_other, "mean_cycles_pixel": mean, "pixels": n,
            "walker_pixels_excluded": int(own.sum()), "width": int(width), "height": int(height),
            "cycles_samples": int(samples), "spheres_as_meshes": len(meshes), "cycles_seconds": t_cycles}
     if noise:

@@ -49,11 +49,12 @@ class DrawSettings:
     order: int = 4
     exp_method: str = "HDE"
     display_mode: str = "SHADED"
+    light_model: str = "CAPS"
 
     @classmethod
     def from_scene(cls, scene):
         s = scene.shlight
-        return cls(int(s.order), s.exp_method, s.display_mode)
+        return cls(int(s.order), s.exp_method, s.display_mode, s.light_model)
 
 
 @dataclass
@@ -75,10 +76,12 @@ def _vertex_format():
     return fmt
 
 
-def _declare_common(info, defs, order, volume=False):
+def _declare_common(info, defs, order, volume=False, caps=False):
     for name, value in defs.items():
         info.define(name, value)
-    info.typedef_source(src.typedefs(order, volume))
+    info.typedef_source(src.typedefs(order, volume, caps))
+    if caps:
+        info.uniform_buf(src.CAPS_UBO_SLOT, "ShdCaps", "shd_caps")
     info.push_constant("MAT4", "shd_view_projection")
     info.push_constant("MAT4", "shd_model")
     info.uniform_buf(0, "ShdScene", "shd_scene")
@@ -92,16 +95,19 @@ def _declare_common(info, defs, order, volume=False):
     info.fragment_out(0, "VEC4", "frag_color")
 
 
-def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_only=False):
-    """Compiled shader of one variant (cached). Raises ShaderBuildError with a plain message."""
+def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_only=False, caps=False):
+    """Compiled shader of one variant (cached). Raises ShaderBuildError with a plain message.
+
+    ``caps``: the cap model of the distant light (``ShdCaps`` block, SHADED display only)."""
     if display_mode == "PLAIN" or depth_only:
         blockers = volume = False
-    key = (order, exp_method, display_mode, blockers, volume, depth_only)
+    caps = bool(caps) and display_mode == "SHADED" and not depth_only
+    key = (order, exp_method, display_mode, blockers, volume, depth_only, caps)
     if key in _shaders:
         return _shaders[key]
-    defs = src.defines(order, exp_method, display_mode, blockers, volume)
+    defs = src.defines(order, exp_method, display_mode, blockers, volume, caps)
     info = gpu.types.GPUShaderCreateInfo()
-    _declare_common(info, defs, order, volume and not depth_only)
+    _declare_common(info, defs, order, volume and not depth_only, caps)
     iface = gpu.types.GPUStageInterfaceInfo("shd_iface_%d" % len(_shaders))
     iface.smooth("VEC3", "shd_world_pos")
     iface.smooth("VEC3", "shd_world_nor")
@@ -409,7 +415,7 @@ def _plain_sun(light):
     """(irradiance scale, unit direction (3,)) of the band-1 gradient of the distant lighting's luminance
     (``f_1(w) = g.w``): the 'sun' of the PLAIN baseline pass."""
     from ..sh.basis import eval_basis
-    lum = np.asarray(light.distant, np.float64)[:, :3] @ np.array([0.2126, 0.7152, 0.0722])
+    lum = np.asarray(light.distant_full, np.float64)[:, :3] @ np.array([0.2126, 0.7152, 0.0722])
     if lum.shape[0] < 4:
         return 0.0, np.array([0.0, 0.0, 1.0])
     g = eval_basis(np.eye(3), 2)[:, 1:4] @ lum[1:4]
@@ -417,15 +423,16 @@ def _plain_sun(light):
     return (np.pi * n, g / n) if n > 0 else (0.0, np.array([0.0, 0.0, 1.0]))
 
 
-def _scene_ubo(light, order, spheres_n):
-    return gpu.types.GPUUniformBuf(_scene_array(light, order, spheres_n).tobytes())
+def _scene_ubo(light, order, spheres_n, plain=False):
+    return gpu.types.GPUUniformBuf(_scene_array(light, order, spheres_n, plain).tobytes())
 
 
-def _scene_array(light, order, spheres_n):
-    """``(rows, 4)`` float32 std140 contents of the ``ShdScene`` block (shader_source.typedefs)."""
+def _scene_array(light, order, spheres_n, plain=False):
+    """``(rows, 4)`` float32 std140 contents of the ``ShdScene`` block (shader_source.typedefs); ``light``
+    rows = the SH part of the distant light (all of it for the ``plain`` baseline pass)."""
     k = order * order
-    arr = np.zeros((k + 2 * src.MAX_POINT_LIGHTS + 3 * src.MAX_AREA_LIGHTS + 2, 4), np.float32)
-    arr[:k, :3] = light.distant[:k]
+    arr = np.zeros((k + 2 * src.MAX_POINT_LIGHTS + 3 * src.MAX_AREA_LIGHTS + 3, 4), np.float32)
+    arr[:k, :3] = (light.distant_full if plain else light.distant)[:k]
     pts = light.points[:src.MAX_POINT_LIGHTS]
     areas = light.areas[:src.MAX_AREA_LIGHTS]
     o = k
@@ -443,6 +450,7 @@ def _scene_array(light, order, spheres_n):
     arr[o] = (spheres_n, len(pts), len(areas), 0.0)
     e, d = _plain_sun(light)
     arr[o + 1] = (e, d[0], d[1], d[2])
+    arr[o + 2] = 1.0                                 # sun_far: nothing folded
     return arr
 
 
@@ -502,7 +510,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         plan = None                       # planned (and folded) for another order: draw unculled
     lit = getattr(plan, "lighting_report", None) if plan is not None else None
     if lit is None:
-        lit = lighting_arrays.scene_lighting(scene, depsgraph, order)
+        lit = lighting_arrays.scene_lighting(scene, depsgraph, order, settings.light_model)
     report.warnings.extend(lit.warnings)
     # the plan read the spheres and the lighting this frame already (one read of each per frame)
     spheres = SphereSet.from_blockers(plan.spheres) if plan is not None else scene_spheres(scene)
@@ -511,13 +519,16 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     plain = settings.display_mode == "PLAIN"
     blockers = len(spheres) > 0 and not plain
     volumes = None if plain else volume_textures(scene_volume_grids(scene, order, report), order)
-    shader = get_shader(order, settings.exp_method, settings.display_mode, blockers, volumes is not None)
+    caps = lit.lighting.cap_model and settings.display_mode == "SHADED"
+    caps_ubo = gpu.types.GPUUniformBuf(src.caps_array(lit.lighting, order).tobytes()) if caps else None
+    shader = get_shader(order, settings.exp_method, settings.display_mode, blockers, volumes is not None,
+                        caps=caps)
     depth_shader = get_shader(order, settings.exp_method, settings.display_mode, False, depth_only=True)
     if blockers:
         tbl_tex = blocker_texture(order)
     objects = receivers(depsgraph)
     source_ids = {ob.original.name: float(i) for i, ob in enumerate(objects)}
-    scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0)
+    scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0, plain)
     sph_ubo = _spheres_ubo(spheres, source_ids)
     vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
     items = []
@@ -572,6 +583,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         shader.uniform_sampler("shd_blocker_table", tbl_tex)
     if volumes is not None:
         volumes.bind(shader)
+    if caps_ubo is not None:
+        shader.uniform_block("shd_caps", caps_ubo)
     for (batch, model, obj_ubo, tex), cdraws in zip(items, cluster_draws):
         shader.uniform_float("shd_model", _mat(model))
         shader.uniform_block("shd_object", obj_ubo)
@@ -607,7 +620,7 @@ class _FrameUBOs:
     def __init__(self, lighting, order, spheres, source_ids):
         self.lighting, self.order, self.k = lighting, order, order * order
         self.template = _scene_array(lighting, order, 0)
-        self.count_row = self.template.shape[0] - 2          # the ``counts`` vec4 (x = spheres)
+        self.count_row = self.template.shape[0] - 3          # the ``counts`` vec4 (x = spheres)
         n = len(spheres)
         self.rows = np.zeros((n, 4), np.float32)
         self.info = np.zeros((n, 4), np.float32)
@@ -637,7 +650,10 @@ class _FrameUBOs:
         if ubo is None:
             arr = self.template.copy()
             if distant is not None:
-                arr[:self.k, :3] = np.asarray(distant)[:self.k]
+                distant = np.asarray(distant)
+                arr[:self.k, :3] = distant[:self.k]
+                if distant.shape[0] > self.k:     # cap model: the suns' far-sphere factors follow the SH
+                    arr[-1] = distant[self.k:].ravel()[:4]
             arr[self.count_row, 0] = float(count)
             ubo = self._scenes[key] = gpu.types.GPUUniformBuf(arr.tobytes())
         return ubo
@@ -710,7 +726,8 @@ def prepare_resources(depsgraph, settings=None):
     blockers = len(scene_spheres(scene)) > 0
     if blockers:
         blocker_texture(order)
-    get_shader(order, settings.exp_method, settings.display_mode, blockers, vols is not None)
+    get_shader(order, settings.exp_method, settings.display_mode, blockers, vols is not None,
+               caps=settings.light_model == "CAPS")
     get_shader(order, settings.exp_method, settings.display_mode, False, depth_only=True)
 
 

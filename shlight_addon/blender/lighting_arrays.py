@@ -15,7 +15,12 @@ import numpy as np
 from ..errors import ShlightError
 from ..shading import lighting as shl
 
-_world_cache = {}  # (image key, order) -> (K, 3) SH of the image at strength 1
+_world_cache = {}  # ("sh", image key, order) -> (K, 3) SH; ("cells", image key, count) -> WorldCells (strength 1)
+
+#: world cells of the cap model (``shading.shader_source.MAX_CELLS`` at most)
+WORLD_CELLS = 128
+#: lighting models (``Scene.shlight.light_model``)
+LIGHT_MODELS = ("CAPS", "SH")
 
 
 @dataclass
@@ -53,31 +58,30 @@ def image_pixels(image):
     return pix.reshape(h, w, image.channels)
 
 
-def world_sh(world, order, warnings=None):
-    """RGB SH ``(K, 3)`` of a world's background radiance (colour or Environment Texture) x strength."""
-    warnings = [] if warnings is None else warnings
-    k = order * order
+def _world_source(world, warnings):
+    """What the world's background emits: ``None`` (black), ``("color", rgb (3,))`` or
+    ``("image", key, pixels (H, W, C), strength)`` (an equirect Environment Texture; key for caches)."""
     if world is None:
-        return np.zeros((k, 3))
+        return None
     if not world.use_nodes or world.node_tree is None:
-        return shl.constant_sh(np.array(world.color[:3]), order)
+        return ("color", np.array(world.color[:3], dtype=np.float64))
     out = None
     for node in world.node_tree.nodes:
         if node.type == "OUTPUT_WORLD" and node.is_active_output and node.inputs["Surface"].links:
             out = node
             break
     if out is None:
-        return np.zeros((k, 3))
+        return None
     bg = out.inputs["Surface"].links[0].from_node
     if bg.type != "BACKGROUND":
         warnings.append("world surface is a %s node, not Background: treated as black" % bg.type)
-        return np.zeros((k, 3))
+        return None
     strength = float(bg.inputs["Strength"].default_value)
     if bg.inputs["Strength"].links:
         warnings.append("world strength is driven by nodes: its default value is used")
     col_in = bg.inputs["Color"]
     if not col_in.links:
-        return shl.constant_sh(np.array(col_in.default_value[:3]), order) * strength
+        return ("color", np.array(col_in.default_value[:3], dtype=np.float64) * strength)
     src = col_in.links[0].from_node
     if src.type == "TEX_ENVIRONMENT" and src.image is not None:
         if src.projection != "EQUIRECTANGULAR":
@@ -86,31 +90,72 @@ def world_sh(world, order, warnings=None):
         if src.inputs["Vector"].links:
             warnings.append("environment texture vector input (mapping) is ignored")
         key, pix = _image_key(src.image)
-        sh = _world_cache.get((key, order))
-        if sh is None:
-            w, h = src.image.size
-            if w == 0 or h == 0:
-                raise ShlightError("world image %r has no pixels (missing file?)" % src.image.name)
-            sh = shl.project_blender_equirect(pix.reshape(h, w, src.image.channels), order)
-            _world_cache[(key, order)] = sh
-        return sh * strength
+        w, h = src.image.size
+        if w == 0 or h == 0:
+            raise ShlightError("world image %r has no pixels (missing file?)" % src.image.name)
+        return ("image", key, pix.reshape(h, w, src.image.channels), strength)
     if src.type == "RGB":
-        return shl.constant_sh(np.array(src.outputs[0].default_value[:3]), order) * strength
+        return ("color", np.array(src.outputs[0].default_value[:3], dtype=np.float64) * strength)
     warnings.append("world colour comes from a %s node: its input default is used" % src.type)
-    return shl.constant_sh(np.array(col_in.default_value[:3]), order) * strength
+    return ("color", np.array(col_in.default_value[:3], dtype=np.float64) * strength)
+
+
+def _sh_of_source(source, order):
+    k = order * order
+    if source is None:
+        return np.zeros((k, 3))
+    if source[0] == "color":
+        return shl.constant_sh(source[1], order)
+    _, key, pix, strength = source
+    sh = _world_cache.get(("sh", key, order))
+    if sh is None:
+        sh = _world_cache[("sh", key, order)] = shl.project_blender_equirect(pix, order)
+    return sh * strength
+
+
+def _cells_of_source(source, count):
+    if source is None:
+        return shl.world_cells_constant(np.zeros(3), count)
+    if source[0] == "color":
+        return shl.world_cells_constant(source[1], count)
+    _, key, pix, strength = source
+    cells = _world_cache.get(("cells", key, count))
+    if cells is None:
+        cells = _world_cache[("cells", key, count)] = shl.world_cells_equirect(pix, count)
+    return shl.WorldCells(cells.dirs, cells.solid, cells.radiance * strength)
+
+
+def world_sh(world, order, warnings=None):
+    """RGB SH ``(K, 3)`` of a world's background radiance (colour or Environment Texture) x strength."""
+    warnings = [] if warnings is None else warnings
+    return _sh_of_source(_world_source(world, warnings), order)
+
+
+def world_cells(world, count=WORLD_CELLS, warnings=None):
+    """``shading.lighting.WorldCells`` of a world's background radiance (``count`` Fibonacci cells)."""
+    warnings = [] if warnings is None else warnings
+    return _cells_of_source(_world_source(world, warnings), count)
 
 
 def _light_color(light):
     return np.array(light.color[:3], dtype=np.float64) * float(light.energy)
 
 
-def scene_lighting(scene, depsgraph, order):
-    """Lighting of the evaluated scene: world + suns as one SH vector, point/area lights as lists.
+def scene_lighting(scene, depsgraph, order, model=None):
+    """Lighting of the evaluated scene (``shading.lighting.Lighting``), point/area lights as lists.
 
+    ``model`` (default ``scene.shlight.light_model``): 'SH' = world + suns as one SH vector; 'CAPS' = the
+    cap model (``lighting.cap_model_lighting``: the world as ``WORLD_CELLS`` cells, up to
+    ``shader_source.MAX_SUNS`` suns as caps; further suns go into the SH part, with a warning).
     Spot lights are treated as point lights (cone ignored) and reported in ``warnings``.
     """
     warnings = []
-    distant = world_sh(scene.world, order, warnings)
+    if model is None:
+        model = getattr(getattr(scene, "shlight", None), "light_model", "SH")
+    if model not in LIGHT_MODELS:
+        raise ShlightError("unknown light model %r (one of %s)" % (model, ", ".join(LIGHT_MODELS)))
+    source = _world_source(scene.world, warnings)
+    distant = _sh_of_source(source, order)
     suns, points, areas = [], [], []
     for inst in depsgraph.object_instances:
         ob = inst.object
@@ -131,6 +176,15 @@ def scene_lighting(scene, depsgraph, order):
             area = sx * sy * (pi / 4 if light.shape in ("DISK", "ELLIPSE") else 1.0)
             normal = -m[:3, 2] / max(np.linalg.norm(m[:3, 2]), 1e-12)
             areas.append(shl.AreaLight(m[:3, 3].copy(), normal, area, _light_color(light)))
+    if model == "CAPS":
+        from ..shading.shader_source import MAX_SUNS
+        if len(suns) > MAX_SUNS:
+            warnings.append("%d suns: %d are lit as caps, the rest through SH" % (len(suns), MAX_SUNS))
+        lit = shl.cap_model_lighting(order, _cells_of_source(source, WORLD_CELLS), suns[:MAX_SUNS], points,
+                                     areas, distant)
+        lit.full_sh = shl.distant_lighting(order, distant, suns)
+        lit.distant = shl.distant_lighting(order, None, suns[MAX_SUNS:])
+        return LightingReport(lit, warnings)
     distant = shl.distant_lighting(order, distant, suns)
     return LightingReport(shl.Lighting(order, distant, points, areas), warnings)
 

@@ -4,7 +4,7 @@ PNG goes through the scene's colour management (view transform, look, exposure, 
 Blender's own renders: the linear float pixels are put in a float image and written with
 ``Image.save_render(filepath, scene=scene)``. OPEN_EXR keeps the linear values. Works in
 ``blender --background`` (a GPU context is created with a tiny Workbench render when needed).
-Also the "Shading" sub-panel (Scene.shlight.order / exp_method / display_mode).
+Also the "Shading" sub-panel (Scene.shlight.order / exp_method / light_model / display_mode).
 """
 import os
 
@@ -154,6 +154,7 @@ class SHLIGHT_PT_shading(SubPanel, bpy.types.Panel):
         col = layout.column()
         col.prop(s, "order")
         col.prop(s, "exp_method")
+        col.prop(s, "light_model")
         col.prop(s, "display_mode")
         op = col.operator(SHLIGHT_OT_render_preview.bl_idname, icon="RENDER_STILL")
         op.frame_start = context.scene.frame_current

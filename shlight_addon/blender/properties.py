@@ -72,6 +72,13 @@ class SHLIGHT_PG_scene(bpy.types.PropertyGroup):
                              description="How the summed log visibility of the spheres is exponentiated",
                              update=_tag_redraw)
     display_mode: EnumProperty(name="Display", items=DISPLAY_ITEMS, default="SHADED", update=_tag_redraw)
+    light_model: EnumProperty(
+        name="Distant light", default="CAPS", update=_tag_redraw,
+        items=(("CAPS", "Caps", "Suns and 128 world cells lit per pixel as caps with sharpened static "
+                "visibility: crisper sun shadows, closest to Cycles"),
+               ("SH", "SH", "Suns and world projected to SH and integrated by the triple product: "
+                "softer, faster")),
+        description="How the world and the suns are integrated against the visibility")
     viewport_enabled: BoolProperty(name="SH shadows in viewport", default=False,
                                    description="Draw receivers with SH soft shadows in the 3D viewport",
                                    update=_tag_redraw)

@@ -337,6 +337,47 @@ def _frame_lighting_report(scene, depsgraph, order):
     return scene_lighting(scene, depsgraph, order)
 
 
+def _fold_sh(lighting, without_cap_suns=False):
+    """All the distant light as SH (``Lighting.distant_full``: world + suns, also under the cap model);
+    ``without_cap_suns``: minus the suns the cap model lights per pixel (their far spheres are folded as
+    exact cap-overlap factors instead, :func:`_cap_model_fold`)."""
+    full = np.asarray(getattr(lighting, "distant_full", lighting.distant), float)
+    if without_cap_suns and getattr(lighting, "suns", None):
+        from ..shading.lighting import distant_lighting
+        full = full - distant_lighting(lighting.order, None, lighting.suns)[:len(full)]
+    return full
+
+
+def _cap_model_fold(lists, lighting, centres, spheres, local, order):
+    """Per-cluster group light ``(C, K + 2, 3)`` of the cap model (docs/architecture.md, issue 8 + 7).
+
+    Rows ``:K``: the shader's SH light ``distant`` plus the change folding the far spheres makes to the
+    world's SH (``culling.fold_lighting`` on ``_fold_sh(lighting, True)``, ``local`` the local lights' SH
+    at the cluster centres or None; ``cull_frame`` itself folded into all of it). Rows ``K:K+2`` (flattened, first ``MAX_SUNS`` values): for
+    each cap sun, the fraction of its cap the cluster's far spheres leave free seen from the cluster centre
+    (``reference.light_unblocked``, exact cap overlaps: what the shader does per pixel for kept spheres);
+    1 where a cluster folds nothing. draw.py writes them into ``ShdScene.sun_far``."""
+    from ..shading.lighting import sun_caps
+    from ..shading.reference import light_unblocked
+    from ..shading.shader_source import MAX_SUNS
+    base = _fold_sh(lighting, True)
+    sh = culling.fold_lighting(lists.far_log, base, local, order) + (np.asarray(lighting.distant, float)
+                                                                    - base)[None]
+    C = len(sh)
+    factors = np.ones((C, 6))
+    far = lists.far
+    if far is not None and far.any() and lighting.suns:
+        rows = np.flatnonzero(far.any(axis=1))
+        v = np.asarray(spheres.centers, float)[None] - np.asarray(centres, float)[rows, None]
+        d = np.maximum(np.linalg.norm(v, axis=-1), 1e-12)
+        alpha = np.arcsin(np.clip(np.asarray(spheres.radii, float)[None] / d, 0.0, 1.0))
+        for i, (sd, half, _rad) in enumerate(sun_caps(lighting.suns[:MAX_SUNS])):
+            factors[rows, i] = light_unblocked(np.broadcast_to(sd, (len(rows), 3)), np.full(len(rows), half),
+                                               v / d[..., None], alpha, np.asarray(spheres.opacity, float),
+                                               far[rows])
+    return np.concatenate([sh, factors.reshape(C, 2, 3)], axis=1)
+
+
 def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_MIN, view_layer=None, fold=True):
     """CPU side of one viewport frame (``FramePlan``): spheres, skinned receivers, clusters, culling.
 
@@ -404,10 +445,12 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         if getattr(lighting, "points", None) or getattr(lighting, "areas", None):
             local = lighting.local_sh(centres)
         lists = culling.cull_frame(centres, np.concatenate(radii), spheres.centers, spheres.radii,
-                                   spheres.opacity, theta_min, exclude, lighting.distant, local, order,
+                                   spheres.opacity, theta_min, exclude, _fold_sh(lighting), local, order,
                                    fold=fold, cone_axes=np.concatenate(axes),
                                    cone_half_angles=np.concatenate(halves), slabs=np.concatenate(slabs),
                                    fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0, exact_cones=exact)
+        if lists.lighting is not None and getattr(lighting, "full_sh", None) is not None:
+            lists.lighting = _cap_model_fold(lists, lighting, centres, spheres, local, order)
     else:
         lists = culling.keep_all(len(owner), S, exclude)
     for k, (obj, arrays) in enumerate(arrays_list):

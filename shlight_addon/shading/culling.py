@@ -369,6 +369,8 @@ class SphereLists:
     lighting: np.ndarray = None
     #: ``(C, K)`` summed log-SH of the folded far spheres seen from each cluster centre, or None
     far_log: np.ndarray = None
+    #: ``(C, S)`` bool: the folded (far) pairs, or None (``cull_frame`` with folding)
+    far: np.ndarray = None
 
     def of(self, c):
         return self.flat[self.offsets[c]:self.offsets[c + 1]]
@@ -534,6 +536,7 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
         starts = np.flatnonzero(np.r_[True, fr[1:] != fr[:-1]])     # fr is sorted (row-major nonzero)
         f_far[fr[starts]] = np.add.reduceat(f, starts, axis=0)
     lists.far_log = f_far
+    lists.far = far
     lists.lighting = fold_lighting(f_far, distant_sh, local_sh, order)
     return lists
 

@@ -79,7 +79,9 @@ class Lighting:
     Cap model (``reference.shade``, issue 7 error budget): ``suns`` lists SunLights lit per pixel as caps
     (exact cap irradiance x sphere-free fraction x sharpened static fraction) and ``world_cells`` a
     :class:`WorldCells` lit cell by cell the same way; what is listed there must NOT also be in ``distant``
-    (:func:`cap_model_lighting` builds it so). Both empty = the SH model (as ``distant_lighting``)."""
+    (:func:`cap_model_lighting` builds it so). Both empty = the SH model (as ``distant_lighting``).
+    ``full_sh`` (K, 3): ALL the distant light (world + suns) as SH whatever the model, or None (= ``distant``);
+    read it through :attr:`distant_full` (culling folds far spheres into it; the PLAIN baseline pass)."""
 
     order: int
     distant: np.ndarray
@@ -87,6 +89,17 @@ class Lighting:
     areas: list = field(default_factory=list)
     suns: list = field(default_factory=list)
     world_cells: object = None
+    full_sh: np.ndarray = None
+
+    @property
+    def distant_full(self):
+        """``(K, 3)`` RGB SH of all distant light (world + suns), also under the cap model."""
+        return self.distant if self.full_sh is None else self.full_sh
+
+    @property
+    def cap_model(self):
+        """True when suns or world cells are lit as caps (``suns`` / ``world_cells`` set)."""
+        return bool(self.suns) or self.world_cells is not None
 
     def local_sh(self, positions):
         """RGB SH ``(N, K, 3)`` of the point and area lights seen from ``positions`` (N, 3)."""
@@ -224,10 +237,12 @@ def world_cells_constant(color, count=128):
                       np.tile(col, (int(count), 1)))
 
 
-def cap_model_lighting(order, world_cells=None, suns=(), points=(), areas=()):
-    """A :class:`Lighting` for the cap model: the world as cells, the suns as caps, ``distant`` zero."""
-    return Lighting(check_order(order), np.zeros((sh_count(order), 3)), list(points), list(areas),
-                    list(suns), world_cells)
+def cap_model_lighting(order, world_cells=None, suns=(), points=(), areas=(), world_sh=None):
+    """A :class:`Lighting` for the cap model: the world as cells, the suns as caps, ``distant`` zero;
+    ``full_sh`` = ``distant_lighting(order, world_sh, suns)`` (``world_sh`` (K, 3) the world's SH, or None)."""
+    order = check_order(order)
+    return Lighting(order, np.zeros((sh_count(order), 3)), list(points), list(areas),
+                    list(suns), world_cells, distant_lighting(order, world_sh, suns))
 
 
 def point_light_radiance(power, radius):

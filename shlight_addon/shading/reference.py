@@ -272,9 +272,11 @@ def distant_caps_light(normals, vis_static, caps, order, clipped=None):
 
 
 def world_cells_light(normals, vis_static, vis_total, cells, order, chunk=1024):
-    """The world as cells: ``(N, 3)`` = sum_j L_j w_j max(0, n.w_j) static_cap_fraction(V_s, w_j) x the
+    """The world as cells: ``(N, 3)`` = c(n) sum_j L_j w_j max(0, n.w_j) static_cap_fraction(V_s, w_j) x the
     blocker ratio clamp(<V_total, T(n)> / <V_s, T(n)>, 0, 1), ``T(n) = sum_j L_j w_j max(0, n.w_j) Y(w_j)``
-    (order n); vis_total = V_s * V_b or None (no blockers). Cell half-angle from its solid angle."""
+    (order n); vis_total = V_s * V_b or None (no blockers). Cell half-angle from its solid angle.
+    ``c(n) = pi / sum_j w_j max(0, n.w_j)`` corrects the cells' quadrature of the cosine to the exact pi
+    (128 Fibonacci cells alone are off by up to 0.6%), so a uniform unshadowed world is exact."""
     nrm = np.asarray(normals, float)
     dirs, solid, rad = (np.asarray(cells.dirs, float), np.asarray(cells.solid, float),
                         np.asarray(cells.radiance, float))
@@ -287,7 +289,7 @@ def world_cells_light(normals, vis_static, vis_total, cells, order, chunk=1024):
     for s in range(0, nrm.shape[0], chunk):
         cw = np.maximum(nrm[s:s + chunk] @ dirs.T, 0.0) * solid[None]           # (n, M)
         v = np.clip(0.5 + k[None] * (vis_static[s:s + chunk] @ y.T - 0.5), 0.0, 1.0)
-        col = (v * cw) @ rad
+        col = (v * cw) @ rad * (pi / np.maximum(cw.sum(axis=1), 1e-12))[:, None]
         if vis_total is not None:
             t = np.einsum("nm,mk,mc->nkc", cw, y, rad)
             num = np.einsum("nk,nkc->nc", vis_total[s:s + chunk], t)

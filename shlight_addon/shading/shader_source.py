@@ -9,18 +9,23 @@ clamped-cosine constants, the per-vertex PRT rotation and the ``main`` functions
 The fragment shader mirrors :mod:`shading.reference` step by step:
 V_s (PRT varyings, object-space self bakes rotated to world per vertex; times the volume sample at the
 pixel for Static-moving / Dynamic receivers) -> V_b (spheres: clip, table log, zonal rotation, sum, exp)
--> ``vis = V_s * V_b`` -> ``colour = albedo/pi (<vis * H(n), L_distant> + sum_i L_i E_i s_i)``:
+-> ``vis = V_s * V_b`` -> ``colour = albedo/pi (<vis * H(n), L_distant> + sum_i L_i E_i s_i [+ caps])``:
 L_distant = world + suns (uniform); point/area lights are caps per pixel with the exact unshadowed cap
 irradiance E_i (``shd_cap_irradiance`` = ``lighting.cap_irradiance``) times the unblocked fraction of the
 light's cap by the clipped sphere caps (``shd_cap_overlap`` = ``reference.cap_overlap``), blockers only:
 V_s is "the ray escapes the scene" visibility,
 which would black out a lamp hanging inside a room (every ray from a wall towards it goes on to hit the
 opposite wall).
+Cap model (``SHD_CAPS``, ``lighting.Lighting.cap_model``; ``reference.distant_caps_light`` and
+``reference.world_cells_light``): suns lit like the local lights times the sharpened static fraction
+``clamp(0.5 + k (V_s(d) - 0.5), 0, 1)``, the world as up to ``MAX_CELLS`` cells lit the same way times the
+blocker ratio ``<V_s V_b, T(n)> / <V_s, T(n)>`` (computed as sums over the cells of ``w_j L_j cos_j V(w_j)``,
+the same quantity); the cells' basis values are precomputed in the ``ShdCaps`` block (:func:`caps_array`).
 
 Resources (declared by ``blender/draw.py``, names fixed here):
 push constants ``MAT4 shd_view_projection, MAT4 shd_model``; UBOs ``ShdScene shd_scene`` (slot 0),
 ``ShdSpheres shd_spheres`` (slot 1), ``ShdObject shd_object`` (slot 2), ``ShlVolumeBlock shl_vol`` (slot 3,
-with volumes); samplers ``shd_albedo_tex`` (0), ``shd_blocker_table`` (1, with blockers),
+with volumes), ``ShdCaps shd_caps`` (slot 4, cap model); samplers ``shd_albedo_tex`` (0), ``shd_blocker_table`` (1, with blockers),
 ``shl_vol_tex0..3`` (2..5, with volumes).
 """
 from math import pi, sqrt
@@ -28,7 +33,7 @@ from math import pi, sqrt
 import numpy as np
 
 from ..errors import ShlightError
-from ..sh.basis import check_order
+from ..sh.basis import check_order, eval_basis
 from ..sh.glsl import _lit, glsl_library
 from ..sh.zonal import clamped_cosine_zonal
 from . import volume_glsl
@@ -40,6 +45,9 @@ VERTEX_VIS_SLOTS = 4   # vec4 PRT attributes vis0..3 (16 coefficients, order 4)
 #: first sampler slot and UBO slot of the volume resources
 VOLUME_SAMPLER_SLOT = 2
 VOLUME_UBO_SLOT = 3
+CAPS_UBO_SLOT = 4
+MAX_SUNS = 4           # ShdCaps: suns lit as caps
+MAX_CELLS = 128        # ShdCaps: world cells (128 x (2 + ceil(K/4)) vec4 = 12 KiB at order 4)
 DISPLAY_MODES = ("SHADED", "VISIBILITY", "PLAIN")
 
 
@@ -231,6 +239,50 @@ vec3 shd_local_lights(vec3 p, vec3 n, float vb[SHL_K], bool shadowed) {
   return irr;
 }
 
+#ifdef SHD_CAPS
+/* cap model of the distant light (reference.distant_caps_light + reference.world_cells_light) */
+vec3 shd_cap_lights(vec3 p, vec3 n, float vs[SHL_K], float vis[SHL_K], float vb[SHL_K], bool shadowed) {
+  vec3 irr = vec3(0.0);
+  int ns = int(shd_caps.counts.x);
+  for (int i = 0; i < ns; i++) {
+    vec4 sd = shd_caps.sun_dir[i];
+    vec4 sr = shd_caps.sun_rad[i];
+    float y[SHL_K];
+    shl_basis(sd.xyz, y);
+    float f = clamp(0.5 + sr.w * (shl_dot(vs, y) - 0.5), 0.0, 1.0);
+    f *= shd_scene.sun_far[i];  /* far spheres folded by the viewport's culling (1 otherwise) */
+    if (f > 0.0) { irr += f * shd_light(p, n, sd.xyz, sd.w, sr.rgb, vb, shadowed); }
+  }
+  int nc = int(shd_caps.counts.y);
+  vec3 col = vec3(0.0), num = vec3(0.0), den = vec3(0.0);
+  float wsum = 0.0;
+  for (int j = 0; j < nc; j++) {
+    vec4 cd = shd_caps.cell_dir[j];
+    float cw = dot(n, cd.xyz);
+    if (cw <= 0.0) { continue; }
+    wsum += cw * cd.w;
+    vec4 cr = shd_caps.cell_rad[j];
+    float a = 0.0, b = 0.0;
+    for (int i = 0; i < SHL_K; i++) {
+      float y = shd_caps.cell_y[j * SHD_CELL_VEC + i / 4][i % 4];
+      a += vs[i] * y;
+      b += vis[i] * y;
+    }
+    vec3 w = (cw * cd.w) * cr.rgb;
+    col += clamp(0.5 + cr.w * (a - 0.5), 0.0, 1.0) * w;
+    num += b * w;
+    den += a * w;
+  }
+  col *= SHD_PI / max(wsum, 1e-12);  /* the cells' cosine quadrature corrected to exactly pi */
+  if (shadowed) {  /* blocker ratio <V_s V_b, T(n)> / <V_s, T(n)>, per channel */
+    vec3 ok = step(vec3(1e-12), abs(den));
+    vec3 ratio = clamp(num / mix(vec3(1.0), den, ok), 0.0, 1.0);
+    col *= mix(vec3(1.0), ratio, ok);
+  }
+  return irr + col;
+}
+#endif
+
 void main() {
   vec3 p = shd_world_pos;
   vec3 n = normalize(shd_world_nor);
@@ -278,6 +330,9 @@ void main() {
   if (shd_scene.counts.y + shd_scene.counts.z > 0.5) {  /* local lights: exact cap irradiance x blockers */
     irr += shd_local_lights(p, n, vb, any_used);
   }
+#ifdef SHD_CAPS
+  irr += shd_cap_lights(p, n, vs, vis, vb, any_used);
+#endif
   vec3 albedo = shd_object.albedo.rgb;
   if (shd_object.albedo.w > 0.5) { albedo *= texture(shd_albedo_tex, shd_uv).rgb; }
   frag_color = vec4(albedo / SHD_PI * irr, 1.0);
@@ -302,8 +357,9 @@ void main() {
 DEPTH_FRAGMENT = "void main() { frag_color = vec4(0.0); }\n"
 
 
-def typedefs(order, volume=False):
-    """UBO struct declarations (std140; vec4 members only), plus the volume block's when ``volume``."""
+def typedefs(order, volume=False, caps=False):
+    """UBO struct declarations (std140; vec4 members only), plus the volume block's when ``volume`` and
+    the cap model's (:func:`caps_typedef`) when ``caps``."""
     own = (
         "struct ShdScene {\n"
         "  vec4 light[%d];\n"                         # rgb radiance SH of world + suns (K rows)
@@ -311,6 +367,7 @@ def typedefs(order, volume=False):
         "  vec4 area_pos[%d];\n  vec4 area_nor[%d];\n  vec4 area_power[%d];\n"
         "  vec4 counts;\n"                            # x spheres, y point lights, z area lights
         "  vec4 params;\n"                            # x sun irradiance, yzw sun direction (PLAIN pass)
+        "  vec4 sun_far;\n"                           # cap suns' free fraction left by folded far spheres
         "};\n"
         "struct ShdSpheres {\n  vec4 sphere[%d];\n  vec4 info[%d];\n};\n"   # xyz r ; opacity, source id
         "struct ShdObject {\n"
@@ -319,10 +376,63 @@ def typedefs(order, volume=False):
         "  vec4 rot[21];\n"                           # SH rotation blocks l=1..3 (9+25+49 floats)
         "};\n" % (order * order, MAX_POINT_LIGHTS, MAX_POINT_LIGHTS, MAX_AREA_LIGHTS, MAX_AREA_LIGHTS,
                   MAX_AREA_LIGHTS, MAX_SPHERES, MAX_SPHERES))
-    return own + (volume_glsl.typedef_source() if volume else "")
+    return own + (volume_glsl.typedef_source() if volume else "") + (caps_typedef(order) if caps else "")
 
 
-def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volume=False):
+def cell_vec4s(order):
+    """vec4 rows per world cell holding its basis values ``Y(w_j)`` in ``ShdCaps.cell_y`` (ceil(K/4))."""
+    return -(-order * order // 4)
+
+
+def caps_typedef(order):
+    """``ShdCaps`` (std140, vec4 members): counts (x suns, y cells); per sun the direction towards it + its
+    half-angle, RGB radiance + sharpening gain; per cell the direction + solid angle, RGB radiance + gain, and
+    ``cell_vec4s(order)`` rows of basis values (coefficient i of cell j in row j*ceil(K/4) + i/4, channel i%4)."""
+    return ("struct ShdCaps {\n  vec4 counts;\n  vec4 sun_dir[%d];\n  vec4 sun_rad[%d];\n"
+            "  vec4 cell_dir[%d];\n  vec4 cell_rad[%d];\n  vec4 cell_y[%d];\n};\n"
+            % (MAX_SUNS, MAX_SUNS, MAX_CELLS, MAX_CELLS, MAX_CELLS * cell_vec4s(order)))
+
+
+def caps_array(lighting, order):
+    """``(rows, 4)`` float32 contents of the ``ShdCaps`` block for a cap-model ``lighting.Lighting``.
+
+    Suns beyond ``MAX_SUNS`` or cells beyond ``MAX_CELLS`` raise :class:`ShaderBuildError` (the caller
+    reports it); the gains are ``lighting.sharpen_gain`` of each cap's half-angle (cells: from the solid
+    angle), as in ``reference.static_cap_fraction``."""
+    from .lighting import sharpen_gain, sun_caps
+    order = check_order(order, 2, 4)
+    nv = cell_vec4s(order)
+    rows = 1 + 2 * MAX_SUNS + 2 * MAX_CELLS + MAX_CELLS * nv
+    arr = np.zeros((rows, 4), np.float64)
+    caps = sun_caps(lighting.suns)
+    if len(caps) > MAX_SUNS:
+        raise ShaderBuildError("%d suns: the shader lights at most %d as caps" % (len(caps), MAX_SUNS))
+    cells = lighting.world_cells
+    m = 0 if cells is None else len(cells.dirs)
+    if m > MAX_CELLS:
+        raise ShaderBuildError("%d world cells: the shader takes at most %d" % (m, MAX_CELLS))
+    arr[0, :2] = (len(caps), m)
+    for i, (d, half, radiance) in enumerate(caps):
+        arr[1 + i, :3], arr[1 + i, 3] = d, half
+        arr[1 + MAX_SUNS + i, :3], arr[1 + MAX_SUNS + i, 3] = radiance, sharpen_gain(half, order)
+    if m:
+        dirs, solid, rad = (np.asarray(cells.dirs, float), np.asarray(cells.solid, float),
+                            np.asarray(cells.radiance, float))
+        if not (np.all(np.isfinite(dirs)) and np.all(np.isfinite(solid)) and np.all(np.isfinite(rad))):
+            raise ShaderBuildError("world cells contain NaN or infinite values")
+        alpha = np.arccos(np.clip(1.0 - solid / (2 * pi), -1.0, 1.0))
+        o = 1 + 2 * MAX_SUNS
+        arr[o:o + m, :3], arr[o:o + m, 3] = dirs, solid
+        arr[o + MAX_CELLS:o + MAX_CELLS + m, :3] = rad
+        arr[o + MAX_CELLS:o + MAX_CELLS + m, 3] = sharpen_gain(alpha, order)
+        y = np.zeros((m, 4 * nv))
+        y[:, :order * order] = eval_basis(dirs, order)
+        o += 2 * MAX_CELLS
+        arr[o:o + m * nv] = y.reshape(m * nv, 4)
+    return arr.astype(np.float32)
+
+
+def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volume=False, caps=False):
     """``{name: value}`` preprocessor defines of one shader variant (the SHL_* ones come with the library)."""
     order = check_order(order, 2, 4)
     d = {"SHD_PI": _lit(pi), "SHD_MIN_CAP": _lit(np.radians(0.5))}
@@ -337,6 +447,9 @@ def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volum
         d["SHD_EXP"] = "shl_exp_hde" if exp_method == "HDE" else "shl_exp_ol"
     if volume:
         d["SHD_VOLUME"] = "1"
+    if caps and display_mode == "SHADED":
+        d["SHD_CAPS"] = "1"
+        d["SHD_CELL_VEC"] = str(cell_vec4s(order))
     return d
 
 
