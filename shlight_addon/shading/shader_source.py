@@ -254,6 +254,15 @@ vec3 shd_cap_lights(vec3 p, vec3 n, float vs[SHL_K], float vis[SHL_K], float vb[
     if (f > 0.0) { irr += f * shd_light(p, n, sd.xyz, sd.w, sr.rgb, vb, shadowed); }
   }
   int nc = int(shd_caps.counts.y);
+  vec4 vs4[SHD_CELL_VEC], vis4[SHD_CELL_VEC];  /* the coefficients packed like cell_y (zero padded) */
+  for (int q = 0; q < SHD_CELL_VEC; q++) {
+    vec4 u = vec4(0.0), t = vec4(0.0);
+    for (int c = 0; c < 4; c++) {
+      int i = 4 * q + c;
+      if (i < SHL_K) { u[c] = vs[i]; t[c] = vis[i]; }
+    }
+    vs4[q] = u; vis4[q] = t;
+  }
   vec3 col = vec3(0.0), num = vec3(0.0), den = vec3(0.0);
   float wsum = 0.0;
   for (int j = 0; j < nc; j++) {
@@ -263,10 +272,10 @@ vec3 shd_cap_lights(vec3 p, vec3 n, float vs[SHL_K], float vis[SHL_K], float vb[
     wsum += cw * cd.w;
     vec4 cr = shd_caps.cell_rad[j];
     float a = 0.0, b = 0.0;
-    for (int i = 0; i < SHL_K; i++) {
-      float y = shd_caps.cell_y[j * SHD_CELL_VEC + i / 4][i % 4];
-      a += vs[i] * y;
-      b += vis[i] * y;
+    for (int q = 0; q < SHD_CELL_VEC; q++) {
+      vec4 y = shd_caps.cell_y[j * SHD_CELL_VEC + q];
+      a += dot(vs4[q], y);
+      b += dot(vis4[q], y);
     }
     vec3 w = (cw * cd.w) * cr.rgb;
     col += clamp(0.5 + cr.w * (a - 0.5), 0.0, 1.0) * w;
