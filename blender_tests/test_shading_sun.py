@@ -150,3 +150,25 @@ def test_bad_input():
     bad = shl.WorldCells(np.array([[0, 0, 1.0]]), np.array([np.nan]), np.ones((1, 3)))
     with pytest.raises(ShlightError):
         ref.shade(np.zeros((1, 3)), np.array([[0, 0, 1.0]]), np.ones(3), shl.cap_model_lighting(ORDER, bad), ORDER)
+
+
+@pytest.mark.parametrize("count", [32, 97, 128])
+def test_world_cells_keep_the_energy_of_a_small_bright_patch(count):
+    """An HDR 'sun' of 2 x 2 pixels on a dim sky: the cells' total radiant energy sum(solid x radiance)
+    equals the closed-form integral of the image (pixel rows are bands of known polar angle) for any cell
+    count, and the patch's energy lands in the cell nearest to it (Voronoi assignment)."""
+    h, w = 64, 128
+    img = np.full((h, w, 3), 0.05)
+    img[40:42, 10:12] = 500.0
+    edges = np.pi * (1 - np.arange(h + 1) / h)            # theta at the row edges (row 0 at the bottom)
+    band = (2 * np.pi / w) * (np.cos(edges[1:]) - np.cos(edges[:-1]))
+    exact = 0.05 * 4 * np.pi + (500.0 - 0.05) * 2 * band[40:42].sum()
+    cells = shl.world_cells_equirect(img, count)
+    total = (cells.solid[:, None] * cells.radiance).sum(axis=0)
+    np.testing.assert_allclose(total, exact, rtol=1e-9)
+    assert cells.solid.sum() == pytest.approx(4 * np.pi, rel=1e-9)
+    t = np.pi * (1 - 41.0 / h)
+    p = np.pi - 2 * np.pi * 11.0 / w                        # Blender's u = (pi - phi) / (2 pi)
+    patch_dir = np.array([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)])
+    brightest = int(np.argmax(cells.radiance[:, 0] * cells.solid))
+    assert brightest == int(np.argmax(cells.dirs @ patch_dir))

@@ -18,7 +18,7 @@ from ..shading import lighting as shl
 _world_cache = {}  # ("sh", image key, order) -> (K, 3) SH; ("cells", image key, count) -> WorldCells (strength 1)
 
 #: world cells of the cap model (``shading.shader_source.MAX_CELLS`` at most)
-WORLD_CELLS = 128
+WORLD_CELLS = 64
 #: lighting models (``Scene.shlight.light_model``)
 LIGHT_MODELS = ("CAPS", "SH")
 

@@ -74,7 +74,7 @@ class SHLIGHT_PG_scene(bpy.types.PropertyGroup):
     display_mode: EnumProperty(name="Display", items=DISPLAY_ITEMS, default="SHADED", update=_tag_redraw)
     light_model: EnumProperty(
         name="Distant light", default="CAPS", update=_tag_redraw,
-        items=(("CAPS", "Caps", "Suns and 128 world cells lit per pixel as caps with sharpened static "
+        items=(("CAPS", "Caps", "Suns and 64 world cells lit per pixel as caps with sharpened static "
                 "visibility: crisper sun shadows, closest to Cycles"),
                ("SH", "SH", "Suns and world projected to SH and integrated by the triple product: "
                 "softer, faster")),

@@ -136,14 +136,18 @@ def project_blender_equirect(pixels, order, max_height=128):
     box filter's tiny attenuation); NaN/inf pixels raise :class:`ShlightError`.
     """
     order = check_order(order)
-    img = _environment_rgb(pixels)
+    return project_equirect(_downsample(_environment_rgb(pixels), max_height), order)
+
+
+def _downsample(img, max_height):
+    """Box-downsample an equirect ``(H, W, 3)`` by a power of two to at most ``max_height`` rows."""
     f = 1
     while img.shape[0] // (2 * f) >= max_height // 2 and img.shape[0] // f > max_height:
         f *= 2
     if f > 1:
         h, w = img.shape[0] // f * f, img.shape[1] // f * f
         img = img[:h, :w].reshape(h // f, f, w // f, f, 3).mean(axis=(1, 3))
-    return project_equirect(img, order)
+    return img
 
 
 def sun_sh(direction, angle, irradiance, order):
@@ -206,25 +210,35 @@ def sun_caps(suns):
     return out
 
 
-def world_cells_equirect(pixels, count=128):
+def world_cells_equirect(pixels, count=128, max_height=128):
     """:class:`WorldCells` of an equirect image ``pixels`` (H, W, >=3), Blender's mapping (row 0 at the
-    bottom, ``sh.projection.equirect_angles``): ``count`` Fibonacci directions, each given the radiance of the
-    image box-filtered to about the cell's size (nearest filtered pixel). NaN/inf pixels raise ShlightError."""
+    bottom, ``sh.projection.equirect_directions``): ``count`` Fibonacci directions; every pixel of the image
+    (box-downsampled to at most ``max_height`` rows) goes to its nearest direction (a spherical Voronoi
+    cell), the cell's solid angle is that of its pixels (exact pixel solid angles) and its radiance their
+    solid-angle-weighted mean, so the world's energy is exact for any count (a cell's direction stays its
+    Fibonacci centre). NaN/inf pixels raise ShlightError."""
+    from ..sh.projection import equirect_directions, equirect_solid_angles
     from ..sh.sampling import fibonacci_sphere
-    img = _environment_rgb(pixels)
+    img = _downsample(_environment_rgb(pixels), max_height)
     count = int(count)
     if count < 8:
         raise ShlightError("world cells need at least 8 directions, got %d" % count)
-    rows = max(4, int(np.sqrt(count / 2.0)))
-    f = max(1, img.shape[0] // rows)
-    h, w = img.shape[0] // f * f, img.shape[1] // f * f
-    img = img[:h, :w].reshape(h // f, f, w // f, f, 3).mean(axis=(1, 3))
-    d = fibonacci_sphere(count)
-    u = (pi - np.arctan2(d[:, 1], d[:, 0])) / (2 * pi)
-    v = 1.0 - np.arccos(np.clip(d[:, 2], -1.0, 1.0)) / pi
-    r = np.clip((v * img.shape[0]).astype(int), 0, img.shape[0] - 1)
-    c = np.clip((u * img.shape[1]).astype(int), 0, img.shape[1] - 1)
-    return WorldCells(d, np.full(count, 4 * pi / count), img[r, c])
+    h, w = img.shape[:2]
+    dirs = equirect_directions(h, w).reshape(-1, 3)
+    omega = np.repeat(equirect_solid_angles(h, w), w)
+    rad = img.reshape(-1, 3)
+    centres = fibonacci_sphere(count)
+    nearest = np.concatenate([np.argmax(dirs[i:i + 8192] @ centres.T, axis=1) for i in range(0, len(dirs), 8192)])
+    solid = np.bincount(nearest, omega, minlength=count)
+    energy = np.stack([np.bincount(nearest, omega * rad[:, c], minlength=count) for c in range(3)], axis=1)
+    radiance = energy / np.maximum(solid, 1e-300)[:, None]
+    # each cell looks from the luminance-weighted centroid of its pixels (its Fibonacci centre when dark)
+    wl = omega * np.maximum(rad @ np.array([0.2126, 0.7152, 0.0722]), 0.0)
+    cen = np.stack([np.bincount(nearest, wl * dirs[:, c], minlength=count) for c in range(3)], axis=1)
+    length = np.linalg.norm(cen, axis=1)
+    good = length > 1e-12 * max(float(wl.sum()), 1e-300)
+    cdirs = np.where(good[:, None], cen / np.maximum(length, 1e-300)[:, None], centres)
+    return WorldCells(cdirs, solid, np.where(solid[:, None] > 0, radiance, 0.0))
 
 
 def world_cells_constant(color, count=128):
