@@ -11,7 +11,8 @@
    24 fitted spheres; spheres as hidden meshes in Cycles; walker pixels excluded, see
    ``test_shading_demo_cycles.walker_pixels``), the same with a sharper (5 deg) and a softer (45 deg) sun,
    and the end-to-end error with the real walker mesh casting in Cycles instead of its spheres (all pixels).
-   ``cycles_noise_floor`` = MAE between two Cycles seeds at the same sample count.
+   ``cycles_noise_floor`` = MAE between two Cycles seeds at the same sample count; the walker room is also
+   compared with a 4x-sample Cycles render (``..._vs_1024spp``), closer to the converged image.
 
 Prints ONE JSON object as the last line of stdout (Cycles output on fd 1 is redirected to stderr).
 """
@@ -96,6 +97,9 @@ def demo_errors(tmp):
     c1 = scenes.render_cycles(scene, path, samples=DEMO_SAMPLES, seed=1)
     noise = round(demo.noise_floor(c0, c1), 4)
     mae["demo_walker_room_sun20"] = orders(c0, own)
+    # the same against a 4x less noisy Cycles reference (its own noise adds to the MAE above)
+    mae["demo_walker_room_sun20_vs_%dspp" % (4 * DEMO_SAMPLES)] = orders(
+        scenes.render_cycles(scene, path, samples=4 * DEMO_SAMPLES, seed=2), own)
     mae["demo_walker_room_sun20_all_pixels"] = orders(c0, None)
     demo.real_walker_casts(info, meshes, True)
     mae["demo_walker_room_sun20_real_walker_end_to_end"] = orders(

@@ -101,12 +101,19 @@ def test_units_and_soft_shadows_match_cycles(blank, tmp_path):
     mae, mean, n = compare(scene, render_cycles(scene, str(tmp_path / "c0.exr"), samples=32), 4)
     assert n > 0.5 * 160 * 90 and mean > 0.05
     assert mae < 0.05, (mae, mean)
-    # 12 blockers under a 60 degree sun (measured 3.8%; with a 20 degree sun it is 6.4%, see the benchmark)
-    bpy.ops.wm.read_homefile(use_empty=True)
-    scene = bpy.context.scene
-    build_scene(scene, n_spheres=12, sun_angle_deg=60.0)
-    mae, mean, n = compare(scene, render_cycles(scene, str(tmp_path / "c1.exr"), samples=32), 4)
-    assert mae < 0.05, (mae, mean)
+    # 12 blockers under a 60, a 20 and a sharp 5 degree sun: the cap model (default) stays within 5%
+    # (measured 3.2% / 2.7% / 2.6% at 32 samples); the SH light model blurs the sun and its sphere
+    # shadows (3.8% / 6.4% / 7.5%): it must stay clearly worse under the sharp suns, or the caps do nothing
+    for k, angle in enumerate((60.0, 20.0, 5.0)):
+        bpy.ops.wm.read_homefile(use_empty=True)
+        scene = bpy.context.scene
+        build_scene(scene, n_spheres=12, sun_angle_deg=angle)
+        cyc = render_cycles(scene, str(tmp_path / ("c%d.exr" % (k + 1))), samples=32)
+        caps = compare(scene, cyc, 4, light_model="CAPS")[0]
+        assert caps < 0.05, (angle, caps)
+        if angle < 30.0:
+            sh = compare(scene, cyc, 4, light_model="SH")[0]
+            assert caps < 0.6 * sh, (angle, caps, sh)
 
 
 def test_local_light_units_match_cycles(blank, tmp_path):

@@ -115,14 +115,13 @@ def real_walker_casts(info, meshes, on=True):
 
 
 def test_demo_scene_against_cycles(blank, tmp_path):
-    """Order 2..4 against Cycles on the walker in the room.
+    """Order 2..4 against Cycles on the walker in the room, both light models.
 
-    The issue's target (MAE within 5% of the mean pixel at order 4) is NOT reached on this scene:
-    measured 8.3% at 256 samples (Cycles noise floor 2.4%; 9.1% with the walker pixels); the error
-    falls with the order (24% / 15% / 8% at orders 2 / 3 / 4), i.e. it is SH truncation of the sharp
-    occlusion edges (the open ceiling, walls, the wall panel) under the 20 degree sun and the courtyard's
-    own sun. Asserted here: the error really falls with the order and order 4 stays under 12% at 64 samples
-    (a regression guard, not the target); the benchmark reports the figures.
+    With the cap model (default) the benchmark measures about 5.0% at order 4 against one 256-sample
+    Cycles render and 4.7% against two (the issue's target is 5%); the SH light model 8.3%. At the 64
+    samples used here Cycles' own noise adds to both. Asserted: the error falls with the order, the cap
+    model beats the SH model by a clear margin on the same Cycles image, and order 4 stays under 7.5%
+    (a regression guard above the noise; the benchmark reports the figures).
     """
     require_gpu()
     ok, why = embree_status()
@@ -134,8 +133,12 @@ def test_demo_scene_against_cycles(blank, tmp_path):
     cyc = render_cycles(scene, str(tmp_path / "demo.exr"), samples=64, seed=0)
     own = walker_pixels(info, 160, 90)
     assert 20 < own.sum() < 0.1 * own.size
-    mae = {o: mae_rel(scene, cyc, o, own) for o in (2, 3, 4)}
+    mae = {o: mae_rel(scene, cyc, o, own, light_model="CAPS") for o in (2, 3, 4)}
+    sh4 = mae_rel(scene, cyc, 4, own, light_model="SH")[0]
+    print("demo vs Cycles 64 spp, order 2/3/4 caps: %.4f %.4f %.4f, order 4 SH model %.4f"
+          % (mae[2][0], mae[3][0], mae[4][0], sh4))
     n, mean = mae[4][2], mae[4][1]
     assert n > 0.5 * 160 * 90 and mean > 0.05, (n, mean)
     assert mae[4][0] < mae[3][0] < mae[2][0], mae
-    assert mae[4][0] < 0.12, mae
+    assert mae[4][0] < 0.8 * sh4, (mae[4][0], sh4)
+    assert mae[4][0] < 0.075, mae
