@@ -198,7 +198,17 @@ vec3 shd_light(vec3 p, vec3 n, vec3 dir, float alpha, vec3 rad, float vb[SHL_K],
     float sh = sin(0.5 * alpha);
     float area = 4.0 * SHD_PI * sh * sh;  /* 2 pi (1 - cos), without float32 cancellation */
     int count = int(shd_scene.counts.x);
+    float ca = cos(alpha), sa0 = sin(alpha);
     for (int s = 0; s < count; s++) {
+      /* exact quick reject: the clipped sphere lies inside the sphere, so if the sphere's whole cap (angular
+         radius b, sin b = r / |v|) misses the light's cap (angle to the centre >= alpha + b) nothing overlaps */
+      vec4 sph = shd_spheres.sphere[s];
+      vec3 v = sph.xyz - p;
+      float dist = length(v);
+      if (dist > sph.w) {
+        float sb = sph.w / dist, cb = sqrt(max(1.0 - sb * sb, 0.0));
+        if (dot(v, dir) < dist * (ca * cb - sa0 * sb)) { continue; }   /* alpha, b <= pi/2 */
+      }
       vec3 sd; float sa;
       if (!shd_clip_sphere(p, n, s, sd, sa)) { continue; }
       float sep = atan(length(cross(dir, sd)), dot(dir, sd));  /* well conditioned, unlike acos near 1 */
