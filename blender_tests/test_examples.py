@@ -186,6 +186,17 @@ def test_bake_all_then_render_preview(blank, tmp_path):
         lum = fr[..., :3][covered].mean(axis=1)
         assert 0.02 < np.median(lum) < 0.98 and lum.std() > 0.01  # lit, not blown out, not flat
     assert np.abs(frames[0][..., :3] - frames[1][..., :3]).max() > 0.1  # the ball moved
+    # --light-model SH renders frame 1 with the other distant-light model: same coverage, other shading
+    res = run_example(blend, "render_preview.py", "--out", "//sh_####", "--start", 1, "--end", 1,
+                      "--light-model", "SH")
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    img = bpy.data.images.load(str(tmp_path / "sh_0001.png"), check_existing=False)
+    px = np.empty(64 * 36 * 4, np.float32)
+    img.pixels.foreach_get(px)
+    bpy.data.images.remove(img)
+    sh = px.reshape(36, 64, 4)
+    np.testing.assert_array_equal(sh[..., 3] > 0.99, frames[0][..., 3] > 0.99)
+    assert np.abs(sh[..., :3] - frames[0][..., :3]).max() > 0.02
 
 
 def test_render_preview_without_camera_fails_cleanly(blank, tmp_path):

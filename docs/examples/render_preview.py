@@ -1,10 +1,11 @@
 """Render a frame range of the open .blend with shlight's SH shading (offscreen, no GPU window needed).
 
     blender --background scene.blend --python docs/examples/render_preview.py -- \
-            [--out //preview_####] [--start 1] [--end 1] [--format PNG|OPEN_EXR]
+            [--out //preview_####] [--start 1] [--end 1] [--format PNG|OPEN_EXR] [--light-model CAPS|SH]
 
 Frames go to ``--out`` ('#' are replaced by the frame number, '//' is the .blend's folder).
-Uses the scene camera and render resolution. Exits with status 1 if the render failed.
+Uses the scene camera and render resolution; ``--light-model`` sets ``Scene.shlight.light_model`` for the
+render (default: the file's). Exits with status 1 if the render failed.
 """
 import argparse
 import os
@@ -23,8 +24,11 @@ def main(argv=None):
     p.add_argument("--start", type=int, default=scene.frame_start)
     p.add_argument("--end", type=int, default=None)
     p.add_argument("--format", default="PNG", choices=("PNG", "OPEN_EXR"))
+    p.add_argument("--light-model", default=None, choices=("CAPS", "SH"))
     args = p.parse_args(script_args(argv))
     ensure_shlight()
+    if args.light_model:
+        scene.shlight.light_model = args.light_model
     end = args.start if args.end is None else args.end
     try:
         result = bpy.ops.shlight.render_preview(filepath=args.out, frame_start=args.start, frame_end=end,
