@@ -101,3 +101,46 @@ def test_cap_overlap_matches_quadrature(d, a1, a2):
     ref = float(((DIRS[:, 2] > np.cos(a1)) & (DIRS @ c2 > np.cos(a2))).sum() * W)
     got = float(cap_overlap(d, a1, a2))
     assert abs(got - ref) < 5e-3 * max(ref, 0.01) + 2e-4, (got, ref)
+
+
+def test_scene_lighting_models_and_too_many_suns(blank):
+    """Blender scene -> Lighting under both models: the SH model puts world + suns in ``distant``; the cap
+    model keeps at most MAX_SUNS suns as caps (the rest in ``distant``, with a warning), the world as cells
+    whose energy is the world's (constant colour: sum of solid x radiance = 4 pi C), and ``distant_full``
+    equal to the SH model's distant light."""
+    import bpy
+    from shlight_addon.blender import lighting_arrays
+    from shlight_addon.shading.shader_source import MAX_SUNS, caps_array
+    scene = blank
+    world = bpy.data.worlds.new("W")
+    world.use_nodes = True
+    world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.2, 0.3, 0.4, 1)
+    world.node_tree.nodes["Background"].inputs["Strength"].default_value = 1.5
+    scene.world = world
+    for i in range(MAX_SUNS + 1):
+        ob = bpy.data.objects.new("Sun%d" % i, bpy.data.lights.new("Sun%d" % i, "SUN"))
+        ob.data.energy = 1.0 + i
+        ob.rotation_euler = (0.3 * i, 0.2, 0.0)
+        scene.collection.objects.link(ob)
+    dg = bpy.context.evaluated_depsgraph_get()
+    sh = lighting_arrays.scene_lighting(scene, dg, 4, "SH")
+    caps = lighting_arrays.scene_lighting(scene, dg, 4, "CAPS")
+    assert not sh.lighting.cap_model and caps.lighting.cap_model
+    assert len(caps.lighting.suns) == MAX_SUNS
+    assert any("suns" in w for w in caps.warnings) and not sh.warnings
+    np.testing.assert_allclose(caps.lighting.distant_full, sh.lighting.distant, atol=1e-12)
+    extra = caps.lighting.distant                 # only the fifth sun: its irradiance on a facing plane
+    d = np.asarray(dg.objects["Sun%d" % MAX_SUNS].matrix_world)[:3, 2]
+    cos = np.maximum(DIRS @ (d / np.linalg.norm(d)), 0.0)
+    irr = (eval_basis(DIRS, 4) @ extra[:, 0] * cos).sum() * W
+    assert irr == pytest.approx(1.0 + MAX_SUNS, rel=0.08)      # order-4 cosine lobe: within 8%
+    cells = caps.lighting.world_cells
+    np.testing.assert_allclose((cells.solid[:, None] * cells.radiance).sum(0),
+                               4 * pi * 1.5 * np.array([0.2, 0.3, 0.4]), rtol=1e-6)  # float32 colour
+    arr = caps_array(caps.lighting, 4)            # the UBO holds what the shader reads
+    assert arr[0, 0] == MAX_SUNS and arr[0, 1] == len(cells.dirs)
+    bad = lighting.Lighting(4, np.zeros((16, 3)), suns=caps.lighting.suns * 2)
+    with pytest.raises(ShlightError):
+        caps_array(bad, 4)
+    with pytest.raises(ShlightError):
+        lighting_arrays.scene_lighting(scene, dg, 4, "NOPE")
