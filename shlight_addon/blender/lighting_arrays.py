@@ -100,41 +100,39 @@ def _world_source(world, warnings):
     return ("color", np.array(col_in.default_value[:3], dtype=np.float64) * strength)
 
 
-def _sh_of_source(source, order):
-    k = order * order
-    if source is None:
-        return np.zeros((k, 3))
-    if source[0] == "color":
-        return shl.constant_sh(source[1], order)
-    _, key, pix, strength = source
-    sh = _world_cache.get(("sh", key, order))
-    if sh is None:
-        sh = _world_cache[("sh", key, order)] = shl.project_blender_equirect(pix, order)
-    return sh * strength
+#: per kind of world data: (from a constant colour, from an image at strength 1, scaled by the strength)
+_FROM_SOURCE = {
+    "sh": (shl.constant_sh, shl.project_blender_equirect, lambda sh, strength: sh * strength),
+    "cells": (shl.world_cells_constant, shl.world_cells_equirect,
+              lambda c, strength: shl.WorldCells(c.dirs, c.solid, c.radiance * strength)),
+}
 
 
-def _cells_of_source(source, count):
+def _from_source(source, kind, arg):
+    """World data of ``kind`` 'sh' (``arg`` = order: (K, 3) SH) or 'cells' (``arg`` = count: WorldCells)
+    from a :func:`_world_source`; image results are cached per image key at strength 1."""
+    constant, from_image, scaled = _FROM_SOURCE[kind]
     if source is None:
-        return shl.world_cells_constant(np.zeros(3), count)
+        return constant(np.zeros(3), arg)
     if source[0] == "color":
-        return shl.world_cells_constant(source[1], count)
+        return constant(source[1], arg)
     _, key, pix, strength = source
-    cells = _world_cache.get(("cells", key, count))
-    if cells is None:
-        cells = _world_cache[("cells", key, count)] = shl.world_cells_equirect(pix, count)
-    return shl.WorldCells(cells.dirs, cells.solid, cells.radiance * strength)
+    value = _world_cache.get((kind, key, arg))
+    if value is None:
+        value = _world_cache[(kind, key, arg)] = from_image(pix, arg)
+    return scaled(value, strength)
 
 
 def world_sh(world, order, warnings=None):
     """RGB SH ``(K, 3)`` of a world's background radiance (colour or Environment Texture) x strength."""
     warnings = [] if warnings is None else warnings
-    return _sh_of_source(_world_source(world, warnings), order)
+    return _from_source(_world_source(world, warnings), "sh", order)
 
 
 def world_cells(world, count=WORLD_CELLS, warnings=None):
     """``shading.lighting.WorldCells`` of a world's background radiance (``count`` Fibonacci cells)."""
     warnings = [] if warnings is None else warnings
-    return _cells_of_source(_world_source(world, warnings), count)
+    return _from_source(_world_source(world, warnings), "cells", count)
 
 
 def _light_color(light):
@@ -155,7 +153,7 @@ def scene_lighting(scene, depsgraph, order, model=None):
     if model not in LIGHT_MODELS:
         raise ShlightError("unknown light model %r (one of %s)" % (model, ", ".join(LIGHT_MODELS)))
     source = _world_source(scene.world, warnings)
-    distant = _sh_of_source(source, order)
+    distant = _from_source(source, "sh", order)
     suns, points, areas = [], [], []
     for inst in depsgraph.object_instances:
         ob = inst.object
@@ -180,7 +178,7 @@ def scene_lighting(scene, depsgraph, order, model=None):
         from ..shading.shader_source import MAX_SUNS
         if len(suns) > MAX_SUNS:
             warnings.append("%d suns: %d are lit as caps, the rest through SH" % (len(suns), MAX_SUNS))
-        lit = shl.cap_model_lighting(order, _cells_of_source(source, WORLD_CELLS), suns[:MAX_SUNS], points,
+        lit = shl.cap_model_lighting(order, _from_source(source, "cells", WORLD_CELLS), suns[:MAX_SUNS], points,
                                      areas, distant)
         lit.full_sh = shl.distant_lighting(order, distant, suns)
         lit.distant = shl.distant_lighting(order, None, suns[MAX_SUNS:])
