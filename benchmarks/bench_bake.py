@@ -106,7 +106,8 @@ def bench_throughput(obj):
     scene = RayScene(*job.casters)
     rec = job.receivers[0]
     ref = VisibilityBake(scene, rec.points, rec.normals, ORDER, RAYS, 0)
-    rays = [ref.chunk_rays(s, e)[:2] for s, e in ref.chunks()]
+    # the bake's own rays, packed into contiguous (N, 3) float32 arrays (Embree's plain input) before timing
+    rays = [tuple(np.ascontiguousarray(a) for a in ref.chunk_rays(s, e)[:2]) for s, e in ref.chunks()]
     n_rays = sum(len(o) for o, _ in rays)
     times = {"raw": [], "op": [], "core": [], "scene": []}
     ratios, core_ratios = [], []

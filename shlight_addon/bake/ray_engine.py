@@ -11,6 +11,7 @@ Conventions:
 * embreex is imported lazily; :func:`embree_status` tells the UI whether baking is possible and why not.
 """
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -129,12 +130,26 @@ def validate_mesh(vertices, faces, what="mesh"):
         raise InvalidGeometryError("%s has %d vertices with NaN or infinite coordinates" % (what, bad))
     if f.min() < 0 or f.max() >= v.shape[0]:
         raise InvalidGeometryError("%s has face indices outside its vertex list" % what)
-    area2 = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
-    scale = float(np.ptp(v, axis=0).max()) if v.shape[0] else 0.0
-    keep = area2 > (1e-12 * max(scale, 1e-30) ** 2)
+    a = v[f[:, 0]]
+    e1, e2 = v[f[:, 1]] - a, v[f[:, 2]] - a
+    # |e1 x e2|^2 by components (np.cross + norm cost ~3x more)
+    cx = e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]
+    cy = e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]
+    cz = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    area2_sq = cx * cx + cy * cy + cz * cz
+    scale = float((v.max(axis=0) - v.min(axis=0)).max()) if v.shape[0] else 0.0
+    keep = area2_sq > (1e-12 * max(scale, 1e-30) ** 2) ** 2
     if not keep.any():
         raise InvalidGeometryError("%s has only zero-area faces" % what)
     return v, f, keep
+
+
+def _rays32(a):
+    """``(N, 3) float32`` for Embree: float32 2-D input as it is (any strides), anything else converted."""
+    a = np.asarray(a)
+    if a.dtype != np.float32 or a.ndim != 2 or a.shape[1:] != (3,):
+        a = np.ascontiguousarray(a, dtype=np.float32).reshape(-1, 3)
+    return a
 
 
 class RayScene:
@@ -144,7 +159,7 @@ class RayScene:
     returned by :meth:`intersect` index the *input* ``faces``.
     """
 
-    def __init__(self, vertices, faces, batch=DEFAULT_BATCH):
+    def __init__(self, vertices, faces, batch=DEFAULT_BATCH, commit=True):
         rtcore_scene, TriangleMesh = require_embree()
         v, f, keep = validate_mesh(vertices, faces, "caster geometry")
         self.face_index = np.nonzero(keep)[0]
@@ -152,7 +167,9 @@ class RayScene:
         self.vertices = v.astype(np.float32)
         self.faces = f.astype(np.int32)
         self.batch = int(batch)
-        used = v[np.unique(f)]  # bounds of the vertices that triangles use (one sort, not two)
+        used = np.zeros(v.shape[0], dtype=bool)  # bounds of the vertices that triangles use
+        used[f.ravel()] = True
+        used = v if used.all() else v[used]
         lo, hi = used.min(axis=0), used.max(axis=0)
         self.bounds = np.stack([lo, hi])
         #: scene size (bounding-box diagonal) in the geometry's units; epsilons scale with it
@@ -160,9 +177,26 @@ class RayScene:
         self._scene = rtcore_scene.EmbreeScene()
         TriangleMesh(self._scene, self.vertices, self.faces)
         self.n_triangles = int(f.shape[0])
-        # embreex builds the BVH (rtcCommitScene) lazily inside the first run(); two worker threads
-        # making that first call at once would commit concurrently, which Embree does not allow
-        self._scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32), query="OCCLUDED")
+        self._commit_lock = threading.Lock()
+        self.committed = False
+        if commit:
+            self.commit()
+
+    def commit(self):
+        """Build Embree's BVH now (idempotent, thread-safe; every query does it first if needed).
+
+        embreex builds the BVH (rtcCommitScene, one thread, without the GIL) lazily inside the first
+        ``run``; two threads making that first call at once would commit concurrently, which Embree does
+        not allow, hence the lock. ``RayScene(..., commit=False)`` leaves it to a worker thread so that
+        the caller can prepare rays meanwhile.
+        """
+        if self.committed:
+            return
+        with self._commit_lock:
+            if not self.committed:
+                self._scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32),
+                                query="OCCLUDED")
+                self.committed = True
 
     def ray_epsilon(self):
         """Origin offset along the normal that avoids self-intersection acne (relative to scene size)."""
@@ -170,9 +204,13 @@ class RayScene:
 
     # -- single-thread kernels (run inside worker threads) -------------------------------------
     def occluded_batch(self, origins, dirs, tfar=None):
-        """Occlusion of one batch in the calling thread: ``(N,) bool``, True where something is hit."""
-        o = np.ascontiguousarray(origins, dtype=np.float32)
-        d = np.ascontiguousarray(dirs, dtype=np.float32)
+        """Occlusion of one batch in the calling thread: ``(N,) bool``, True where something is hit.
+
+        float32 ``(N, 3)`` inputs go to Embree as they are, any row stride (no copy); others are converted.
+        """
+        o, d = _rays32(origins), _rays32(dirs)
+        if not self.committed:
+            self.commit()
         if o.shape[0] == 0:
             return np.zeros(0, dtype=bool)
         if tfar is None:
@@ -186,6 +224,8 @@ class RayScene:
         """First hits of one batch: ``(prim (N,) int64, -1 = miss; t (N,) float; backface (N,) bool)``."""
         o = np.ascontiguousarray(origins, dtype=np.float32)
         d = np.ascontiguousarray(dirs, dtype=np.float32)
+        if not self.committed:
+            self.commit()
         if o.shape[0] == 0:
             return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, bool)
         r = self._scene.run(o, d, output=1)
@@ -204,6 +244,8 @@ class RayScene:
         """
         o = np.ascontiguousarray(origins, dtype=np.float32)
         d = np.ascontiguousarray(dirs, dtype=np.float32)
+        if not self.committed:
+            self.commit()
         if o.shape[0] == 0:
             return np.zeros(0, bool), np.zeros(0, bool)
         r = self._scene.run(o, d, output=1)

@@ -21,8 +21,8 @@ import bpy
 import numpy as np
 from bpy.props import EnumProperty, IntProperty
 
-from ..bake.ray_engine import RayScene, embree_status, validate_mesh
-from ..bake.visibility_bake import VisibilityBake, snap_to_surface
+from ..bake.ray_engine import RayScene, embree_status, thread_pool, validate_mesh
+from ..bake.visibility_bake import DirectionPool, VisibilityBake, snap_to_surface
 from ..errors import BakeDataError, InvalidGeometryError, MissingDependencyError
 from . import prt_storage
 from .jobs import Job, JobOperatorMixin, ensure_object_mode
@@ -112,18 +112,22 @@ class BakeVisibilityJob(Job):
         shared = None
         if self.mode == "SCENE":
             self.status = "building the ray scene"
-            shared = RayScene(*self.casters)
+            shared = RayScene(*self.casters, commit=False)
+            # Embree's BVH build runs on a worker (one thread, no GIL) while this thread makes the
+            # direction pool and the first rays (VisibilityBake.steps)
+            thread_pool().submit(shared.commit)
+        directions = DirectionPool(self.rays, self.order, self.seed)  # shared by every receiver
         for i, rec in enumerate(self.receivers):
             self.status = "object %d/%d: %s" % (i + 1, len(self.receivers), rec.object_name)
             t0 = time.perf_counter()
             ev = rec.evaluated
-            scene = shared if shared is not None else RayScene(ev.vertices, ev.triangles)
+            scene = shared if shared is not None else RayScene(ev.vertices, ev.triangles, commit=False)
             points = rec.points
             if rec.placement == "SNAPPED":
                 own = scene if shared is None else RayScene(ev.vertices, ev.triangles)
                 points, moved = snap_to_surface(own, rec.points, rec.normals, rec.max_snap)
                 rec.snapped = int(moved.sum())
-            bake = VisibilityBake(scene, points, rec.normals, self.order, self.rays, self.seed)
+            bake = VisibilityBake(scene, points, rec.normals, self.order, self.rays, self.seed, pool=directions)
             gen = bake.steps()
             try:
                 for frac in gen:
