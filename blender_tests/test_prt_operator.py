@@ -395,3 +395,31 @@ def test_storage_rejects_bad_data_before_writing_and_detects_missing_attributes(
     assert prt_storage.read_visibility(mesh) is None
     ok, message = prt_storage.bake_status(plane)
     assert not ok and "shl_vis_3" in message
+
+
+@pytest.mark.parametrize("shape", ["triangles", "quads", "ngons", "mixed"])
+def test_mesh_reader_matches_per_item_rna_paths(blank, shape):
+    """The fast attribute reads of ``scene_arrays`` (``position``, ``.corner_vert``, the all-triangles
+    path) against Blender's per-item RNA paths (``vertices.co``, ``loop_triangles.vertices``)."""
+    from shlight_addon.blender.scene_arrays import mesh_arrays_from_mesh
+    if shape == "triangles":
+        bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=3)
+    elif shape == "quads":
+        bpy.ops.mesh.primitive_cube_add()
+    elif shape == "ngons":
+        bpy.ops.mesh.primitive_cylinder_add(vertices=9)  # quads around, 9-gons at the caps
+    else:
+        bpy.ops.mesh.primitive_uv_sphere_add(segments=12, ring_count=6)  # quads + triangle fans at the poles
+    obj = bpy.context.active_object
+    mesh = obj.data
+    m = np.array([[0.0, -2, 0, 1], [1, 0, 0, 2], [0, 0, 3, -1], [0, 0, 0, 1]])
+    arrays = mesh_arrays_from_mesh(mesh, m, obj.name)
+    nv = len(mesh.vertices)
+    co = np.array([v.co[:] for v in mesh.vertices])
+    np.testing.assert_allclose(arrays.vertices, co @ m[:3, :3].T + m[:3, 3], atol=1e-6)
+    mesh.calc_loop_triangles()
+    ref = np.array([t.vertices[:] for t in mesh.loop_triangles])
+    np.testing.assert_array_equal(arrays.triangles, ref)
+    assert arrays.triangles.dtype == np.int64 and arrays.vertices.shape == (nv, 3)
+    n = np.array([v.normal[:] for v in mesh.vertices]) @ np.linalg.inv(m[:3, :3])
+    np.testing.assert_allclose(arrays.normals, n / np.linalg.norm(n, axis=1, keepdims=True), atol=1e-6)

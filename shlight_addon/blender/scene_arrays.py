@@ -30,28 +30,58 @@ def matrix_to_numpy(matrix):
     return np.array([list(row) for row in matrix], dtype=np.float64)
 
 
+def _read_positions(mesh, nv):
+    """``(V*3,) float32`` vertex positions: the ``position`` attribute (one copy; ~100x the per-item
+    ``vertices.co`` path), ``vertices.co`` if it is not exposed."""
+    co = np.empty(nv * 3, dtype=np.float32)
+    pos = mesh.attributes.get("position")
+    if pos is not None and pos.data_type == "FLOAT_VECTOR" and pos.domain == "POINT":
+        pos.data.foreach_get("vector", co)
+    else:
+        mesh.vertices.foreach_get("co", co)
+    return co
+
+
+def _read_triangles(mesh):
+    """``(T, 3) int32`` vertex indices of Blender's corner triangles (``loop_triangles`` order).
+
+    Every face a triangle (corners = 3 x faces): the triangles are the faces' own corners in order, read
+    from the ``.corner_vert`` attribute in one copy. Otherwise ``loop_triangles.loops`` through it
+    (both much faster than the per-item ``loop_triangles.vertices`` path).
+    """
+    nl, nf = len(mesh.loops), len(mesh.polygons)
+    corner_vert = np.empty(nl, dtype=np.int32)
+    cv = mesh.attributes.get(".corner_vert")
+    if cv is not None and cv.data_type == "INT" and cv.domain == "CORNER":
+        cv.data.foreach_get("value", corner_vert)
+    else:
+        mesh.loops.foreach_get("vertex_index", corner_vert)
+    if nf and nl == 3 * nf:
+        return corner_vert.reshape(nf, 3)
+    mesh.calc_loop_triangles()
+    nt = len(mesh.loop_triangles)
+    loops = np.empty(nt * 3, dtype=np.int32)
+    if nt:
+        mesh.loop_triangles.foreach_get("loops", loops)
+    return corner_vert[loops].reshape(nt, 3)
+
+
 def mesh_arrays_from_mesh(mesh, matrix=None, name=""):
     """Arrays of a ``bpy.types.Mesh``; ``matrix`` (4, 4) transforms positions and normals if given."""
     nv = len(mesh.vertices)
-    co = np.empty(nv * 3, dtype=np.float32)
-    mesh.vertices.foreach_get("co", co)
-    co = co.reshape(nv, 3).astype(np.float64)
+    co = _read_positions(mesh, nv).reshape(nv, 3).astype(np.float64)
     nrm = np.empty(nv * 3, dtype=np.float32)
     if nv:
         mesh.vertex_normals.foreach_get("vector", nrm)
     nrm = nrm.reshape(nv, 3).astype(np.float64)
-    mesh.calc_loop_triangles()
-    nt = len(mesh.loop_triangles)
-    tris = np.empty(nt * 3, dtype=np.int32)
-    mesh.loop_triangles.foreach_get("vertices", tris)
-    tris = tris.reshape(nt, 3).astype(np.int64)
+    tris = _read_triangles(mesh).astype(np.int64)
     if matrix is not None:
         m = np.asarray(matrix, dtype=np.float64)
         co = co @ m[:3, :3].T + m[:3, 3]
         nrm = nrm @ np.linalg.inv(m[:3, :3])  # inverse transpose for normals
         if np.linalg.det(m[:3, :3]) < 0.0:
             tris = tris[:, ::-1].copy()  # mirrored: keep triangles front-facing outwards
-    length = np.linalg.norm(nrm, axis=1, keepdims=True)
+    length = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None]
     nrm = np.divide(nrm, length, out=np.zeros_like(nrm), where=length > 0)
     return MeshArrays(name, co, tris, nrm, np.eye(4) if matrix is None else np.asarray(matrix, float),
                       "WORLD" if matrix is not None else "OBJECT")
