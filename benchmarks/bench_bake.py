@@ -9,7 +9,8 @@ Prints one JSON object on the last line:
   whole wall time, Embree scene build included; ``scene_build_s`` shows that part).
   ``core_rays_per_s``: the numpy core alone (no Blender I/O, no scene build). Measured side by side
   (raw, operator, core, raw) ``REPEATS`` times; throughputs are medians, ratios the median of the
-  per-repeat ratios (the machine is shared: ``load_average`` is reported). ``core_cpu_overhead``: worker
+  per-repeat ratios (the machine is shared: ``load_average`` at the end, ``load_average_start``, and the
+  per-repeat spread ``ratio_repeats`` / ``ratio_worst`` / ``raw_s_repeats`` are reported). ``core_cpu_overhead``: worker
   CPU time of ray generation + projection over Embree's (what limits the ratio on idle cores).
 * ``cycles_ao_s`` / ``cycles_ao_adaptive_s``: ``bpy.ops.object.bake(type='AO', target='VERTEX_COLORS')`` on the
   same mesh, 256 samples, AO distance far beyond the mesh, adaptive sampling off / on;
@@ -110,6 +111,7 @@ def bench_throughput(obj):
     rays = [tuple(np.ascontiguousarray(a) for a in ref.chunk_rays(s, e)[:2]) for s, e in ref.chunks()]
     n_rays = sum(len(o) for o, _ in rays)
     times = {"raw": [], "op": [], "core": [], "scene": []}
+    load_start = os.getloadavg()[0]
     ratios, core_ratios = [], []
     traced, cpu = 0, None
 
@@ -146,6 +148,9 @@ def bench_throughput(obj):
     return {
         "bake_rays_per_s": traced / med["op"], "embree_raw_rays_per_s": n_rays / med["raw"],
         "ratio": float(np.median(ratios)), "ratio_best": float(np.max(ratios)),
+        "ratio_worst": float(np.min(ratios)), "ratio_repeats": [round(float(r), 4) for r in ratios],
+        "raw_s_repeats": [round(float(t), 4) for t in times["raw"]],
+        "load_average_start": load_start,
         "core_rays_per_s": n_rays / med["core"], "core_ratio": float(np.median(core_ratios)),
         "core_cpu_overhead": (cpu["generate"] + cpu["project"]) / cpu["trace"],
         "bake_s": med["op"], "scene_build_s": med["scene"], "vertices": len(obj.data.vertices),

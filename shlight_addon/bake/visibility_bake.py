@@ -150,9 +150,21 @@ class VisibilityBake:
 
     # -- per-chunk kernels (run in worker threads) -----------------------------------------------
     def chunks(self):
-        """``[(start, stop), ...]`` vertex ranges of the worker chunks (``start`` a multiple of M)."""
-        c = self.chunk_vertices
-        return [(s, min(s + c, self.n_vertices)) for s in range(0, self.n_vertices, c)]
+        """``[(start, stop), ...]`` vertex ranges of the worker chunks (``start`` a multiple of M).
+
+        ``chunk_vertices`` each, except towards the end, where a chunk takes a ``1 / (2 threads)`` share
+        of what is left (rounded up to whole groups of M): the cores then finish at about the same time
+        instead of one waiting for the other's last full chunk.
+        """
+        c, m_count, n = self.chunk_vertices, self.pool_size, self.n_vertices
+        share = 2 * thread_count()
+        out, start = [], 0
+        while start < n:
+            left = n - start
+            size = min(c, -(-(-(-left // share)) // m_count) * m_count)
+            out.append((start, min(start + size, n)))
+            start += size
+        return out
 
     def chunk_rays(self, start, stop):
         """Rays of vertices ``start:stop``: ``(origins (N,3) f32, dirs (N,3) f32, traced (N,) int64, counts)``.
