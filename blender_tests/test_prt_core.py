@@ -270,3 +270,27 @@ def test_bake_runs_blas_single_threaded_and_restores_it():
     assert int(blas[0]()) == 1
     steps.close()  # cancel
     assert int(blas[0]()) == before and not bake.finished
+
+
+def test_deferred_commit_and_checked_geometry_give_the_same_hits():
+    """RayScene(commit=False) builds its BVH on the first (threaded) query, behind a lock, and
+    RayScene(checked=True) keeps zero-area triangles (never hit): the same first hits as the default
+    scene, face ids indexing the input faces in both."""
+    v, f = merge(quad((0, 0, 0), (50, 0, 0), (0, 50, 0)), uv_sphere((0, 0, 3.0), 1.5))
+    v = np.concatenate([v, [[0, 0, 1.0], [1, 0, 1.0], [2, 0, 1.0]]])  # a zero-area triangle at the front
+    f = np.concatenate([[[len(v) - 3, len(v) - 2, len(v) - 1]], f])
+    ref = RayScene(v, f)
+    rng = np.random.default_rng(5)
+    d = rng.normal(size=(200000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = np.tile([0.0, 0.0, 1.0], (len(d), 1)) + rng.uniform(-1, 1, (len(d), 3)) * [2, 2, 0.5]
+    prim_ref, t_ref, _ = ref.intersect(o, d)
+    assert 0 < (prim_ref >= 0).mean() < 1 and not np.any(prim_ref == 0)  # the zero-area face is never hit
+    for kwargs in ({"commit": False}, {"checked": True}, {"commit": False, "checked": True}):
+        scene = RayScene(v, f, batch=4096, **kwargs)
+        assert scene.committed == kwargs.get("commit", True)
+        np.testing.assert_array_equal(scene.occluded(o, d), prim_ref >= 0)  # many batches at once
+        assert scene.committed
+        prim, t, _ = scene.intersect(o, d)
+        np.testing.assert_array_equal(prim, prim_ref)
+        np.testing.assert_array_equal(t, t_ref)

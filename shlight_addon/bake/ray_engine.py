@@ -156,14 +156,24 @@ class RayScene:
     """An Embree scene over one triangle soup, with threaded batch queries.
 
     vertices ``(V, 3)``, faces ``(F, 3)`` int. Zero-area triangles are dropped. ``primitive_ids``
-    returned by :meth:`intersect` index the *input* ``faces``.
+    returned by :meth:`intersect` index the *input* ``faces``. ``checked=True``: the caller has run
+    :func:`validate_mesh` on this geometry (or on each of its parts) already; the zero-area pass is
+    skipped and such triangles stay in the scene (Embree never reports a hit on them).
+    ``commit=False`` defers the BVH build to :meth:`commit` (or the first query).
     """
 
-    def __init__(self, vertices, faces, batch=DEFAULT_BATCH, commit=True):
+    def __init__(self, vertices, faces, batch=DEFAULT_BATCH, commit=True, checked=False):
         rtcore_scene, TriangleMesh = require_embree()
-        v, f, keep = validate_mesh(vertices, faces, "caster geometry")
-        self.face_index = np.nonzero(keep)[0]
-        f = f[keep]
+        if checked:
+            v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+            f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+            if f.shape[0] == 0:
+                raise InvalidGeometryError("caster geometry has no faces")
+            self.face_index = np.arange(f.shape[0])
+        else:
+            v, f, keep = validate_mesh(vertices, faces, "caster geometry")
+            self.face_index = np.nonzero(keep)[0]
+            f = f[keep]
         self.vertices = v.astype(np.float32)
         self.faces = f.astype(np.int32)
         self.batch = int(batch)

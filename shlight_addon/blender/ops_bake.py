@@ -112,7 +112,7 @@ class BakeVisibilityJob(Job):
         shared = None
         if self.mode == "SCENE":
             self.status = "building the ray scene"
-            shared = RayScene(*self.casters, commit=False)
+            shared = RayScene(*self.casters, commit=False, checked=True)
             # Embree's BVH build runs on a worker (one thread, no GIL) while this thread makes the
             # direction pool and the first rays (VisibilityBake.steps)
             thread_pool().submit(shared.commit)
@@ -121,10 +121,10 @@ class BakeVisibilityJob(Job):
             self.status = "object %d/%d: %s" % (i + 1, len(self.receivers), rec.object_name)
             t0 = time.perf_counter()
             ev = rec.evaluated
-            scene = shared if shared is not None else RayScene(ev.vertices, ev.triangles, commit=False)
+            scene = shared if shared is not None else RayScene(ev.vertices, ev.triangles, commit=False, checked=True)
             points = rec.points
             if rec.placement == "SNAPPED":
-                own = scene if shared is None else RayScene(ev.vertices, ev.triangles)
+                own = scene if shared is None else RayScene(ev.vertices, ev.triangles, checked=True)
                 points, moved = snap_to_surface(own, rec.points, rec.normals, rec.max_snap)
                 rec.snapped = int(moved.sum())
             bake = VisibilityBake(scene, points, rec.normals, self.order, self.rays, self.seed, pool=directions)
@@ -229,6 +229,8 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0):
         verts, tris, _ = concatenate([r.evaluated for r in receivers] + others)
         if len(tris) == 0:
             raise InvalidGeometryError("Nothing casts shadows: no visible Static mesh with faces")
+        # every part is checked already (receivers by validate_mesh, the others finite with faces):
+        # the job's RayScene skips a second zero-area pass (checked=True)
         casters = (verts, tris)
     return BakeVisibilityJob(receivers, casters, mode, order, rays, seed, notes)
 
