@@ -130,14 +130,18 @@ def validate_mesh(vertices, faces, what="mesh"):
         raise InvalidGeometryError("%s has %d vertices with NaN or infinite coordinates" % (what, bad))
     if f.min() < 0 or f.max() >= v.shape[0]:
         raise InvalidGeometryError("%s has face indices outside its vertex list" % what)
-    a = v[f[:, 0]]
-    e1, e2 = v[f[:, 1]] - a, v[f[:, 2]] - a
-    # |e1 x e2|^2 by components (np.cross + norm cost ~3x more)
-    cx = e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]
-    cy = e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]
-    cz = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    # |e1 x e2|^2 by coordinate columns (~8x faster than row gathers + np.cross + norm)
+    x, y, z = np.ascontiguousarray(v.T)
+    i0, i1, i2 = np.ascontiguousarray(f.T)
+    ax, ay, az = x[i0], y[i0], z[i0]
+    e1x, e1y, e1z = x[i1] - ax, y[i1] - ay, z[i1] - az
+    e2x, e2y, e2z = x[i2] - ax, y[i2] - ay, z[i2] - az
+    cx = e1y * e2z - e1z * e2y
+    cy = e1z * e2x - e1x * e2z
+    cz = e1x * e2y - e1y * e2x
     area2_sq = cx * cx + cy * cy + cz * cz
-    scale = float((v.max(axis=0) - v.min(axis=0)).max()) if v.shape[0] else 0.0
+    # per-column reductions: axis-0 reductions of a (V, 3) array are ~20x slower
+    scale = max(float(c.max() - c.min()) for c in (x, y, z)) if v.shape[0] else 0.0
     keep = area2_sq > (1e-12 * max(scale, 1e-30) ** 2) ** 2
     if not keep.any():
         raise InvalidGeometryError("%s has only zero-area faces" % what)
@@ -179,8 +183,8 @@ class RayScene:
         self.batch = int(batch)
         used = np.zeros(v.shape[0], dtype=bool)  # bounds of the vertices that triangles use
         used[f.ravel()] = True
-        used = v if used.all() else v[used]
-        lo, hi = used.min(axis=0), used.max(axis=0)
+        cols = np.ascontiguousarray((v if used.all() else v[used]).T)  # per-column reductions (fast)
+        lo, hi = cols.min(axis=1), cols.max(axis=1)
         self.bounds = np.stack([lo, hi])
         #: scene size (bounding-box diagonal) in the geometry's units; epsilons scale with it
         self.size = float(np.linalg.norm(hi - lo)) or 1.0
