@@ -162,6 +162,27 @@ def test_bake_status_detects_missing_and_stale(blank):
     assert not ok and "vertices" in message
 
 
+
+@pytest.mark.parametrize("edit", ["vertex", "move"])
+def test_an_edit_during_the_bake_leaves_it_stale(blank, edit):
+    """The stored geometry hash is the one of the geometry that was gathered and baked: a mesh edited
+    (or an object moved) while the job runs is reported stale afterwards, not fresh."""
+    plane = grid("Edited", 6, 2.0)
+    select_only(plane)
+    job = make_bake_job(bpy.context, "SCENE", 2, 32)
+    if edit == "vertex":
+        plane.data.vertices[7].co.z += 0.05
+    else:
+        plane.location.y += 0.5
+        bpy.context.view_layer.update()
+    run_job(job)
+    job.commit(bpy.context)
+    ok, message = prt_storage.bake_status(plane)
+    assert not ok and "stale" in message, message
+    bpy.ops.shlight.bake_visibility(order=2, rays=32, mode="SCENE")  # baked as it is now: fresh
+    assert prt_storage.bake_status(plane)[0]
+
+
 def _car(name):
     """A floor quad (2 x 2) with a roof quad (2 x 2, facing down) 1 above it: one object."""
     verts = [(-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0), (-1, -1, 1), (-1, 1, 1), (1, 1, 1), (1, -1, 1),

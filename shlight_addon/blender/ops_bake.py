@@ -53,7 +53,8 @@ class _Receiver:
         self.rays_traced = 0
         self.invalid_normals = 0
         self.snapped = 0
-        self.hash = None
+        self.hash = None                # prt_storage.geometry_hash when gathered (edits during the bake
+                                        # then show as stale, not as fresh)
 
 
 def _longest_incident_edge(mesh, points):
@@ -162,7 +163,7 @@ class BakeVisibilityJob(Job):
             meta = {
                 "order": self.order, "rays": self.rays, "mode": self.mode, "seconds": float(rec.seconds),
                 "vertices": rec.n_vertices, "baked_at": stamp,
-                "geometry_hash": prt_storage.geometry_hash(obj, self.mode),
+                "geometry_hash": rec.hash or prt_storage.geometry_hash(obj, self.mode),
                 "seed": self.seed, "rays_traced": int(rec.rays_traced), "placement": rec.placement,
             }
             prt_storage.write_visibility(obj.data, rec.coeffs, meta)
@@ -213,6 +214,7 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0):
             skipped.append("%s (%s)" % (obj.name, exc))
             continue
         seen_meshes[obj.data.name] = obj.name
+        rec.hash = prt_storage.geometry_hash(obj, mode)  # of the geometry as gathered (and baked)
         receivers.append(rec)
     if not receivers:
         what = ("select mesh objects or set objects' role to %s"
