@@ -97,9 +97,9 @@ def _load_embree():
     global _embree_state
     if _embree_state is None:
         try:
-            from embreex import rtcore_scene
+            from embreex import rtcore, rtcore_scene
             from embreex.mesh_construction import TriangleMesh
-            _embree_state = (True, "Embree ray tracing available", (rtcore_scene, TriangleMesh))
+            _embree_state = (True, "Embree ray tracing available", (rtcore_scene, TriangleMesh, rtcore))
         except Exception as exc:  # ImportError, or OSError from a wheel built for another system
             _embree_state = (False, "Baking unavailable: the embreex ray tracer failed to load (%s). "
                              "Install shlight's build for this platform (embreex wheels exist for "
@@ -109,10 +109,135 @@ def _load_embree():
 
 def require_embree():
     """Return ``(rtcore_scene, TriangleMesh)`` or raise :class:`MissingDependencyError`."""
+    return _require_modules()[:2]
+
+
+def _require_modules():
     ok, message, modules = _load_embree()
     if not ok:
         raise MissingDependencyError(message)
     return modules
+
+
+# -- direct geometry upload -------------------------------------------------------------------------
+#: Upload scene geometry straight into Embree's own buffers (one memcpy each) instead of through
+#: embreex's ``TriangleMesh``, which copies element by element with Python-level indexing while holding
+#: the GIL (~35 ms for the bunny's 35k vertices / 69k triangles, the largest fixed cost of a bake).
+#: Used only when the Embree library embreex loaded is found and the layout checks of
+#: :func:`_embree_handles` pass; otherwise (or with this set False) ``TriangleMesh`` is used.
+DIRECT_GEOMETRY = True
+_direct_api = None  # ctypes functions of the loaded Embree library, or False
+
+_RTC_GEOMETRY_TYPE_TRIANGLE, _RTC_BUFFER_TYPE_INDEX, _RTC_BUFFER_TYPE_VERTEX = 0, 0, 1
+_RTC_FORMAT_UINT3, _RTC_FORMAT_FLOAT3 = 0x5003, 0x9003  # embree4/rtcore_common.h
+_RTC_DEVICE_PROPERTY_VERSION = 0
+
+
+def _embree_api():
+    """ctypes bindings of the Embree library embreex itself uses, or False.
+
+    That is the ``libembree4`` in embreex's own ``embreex.libs`` folder, and only if it is already
+    mapped (``/proc/self/maps``: no second copy is loaded) and no other Embree (Blender bundles one)
+    provides the same symbols in the global scope, where embreex's calls could bind to it instead.
+    """
+    global _direct_api
+    if _direct_api is None:
+        _direct_api = False
+        try:
+            import ctypes
+            import embreex
+            libs = os.path.realpath(os.path.dirname(embreex.__file__)) + ".libs" + os.sep
+            with open("/proc/self/maps") as maps:
+                paths = {line.split()[-1] for line in maps if "libembree4" in line}
+            paths = [p for p in paths if os.path.realpath(p).startswith(libs) and os.path.isfile(p)]
+            lib = ctypes.CDLL(paths[0]) if len(paths) == 1 else None
+            if lib is not None:
+                try:
+                    public = ctypes.cast(ctypes.CDLL(None).rtcNewGeometry, ctypes.c_void_p).value
+                except AttributeError:
+                    public = None
+                if public is not None and public != ctypes.cast(lib.rtcNewGeometry, ctypes.c_void_p).value:
+                    lib = None
+            if lib is not None:
+                vp, sz = ctypes.c_void_p, ctypes.c_size_t
+                sig = {"rtcNewGeometry": (vp, [vp, ctypes.c_int]),
+                       "rtcSetNewGeometryBuffer": (vp, [vp, ctypes.c_int, ctypes.c_uint, ctypes.c_int, sz, sz]),
+                       "rtcCommitGeometry": (None, [vp]), "rtcAttachGeometry": (ctypes.c_uint, [vp, vp]),
+                       "rtcReleaseGeometry": (None, [vp]), "rtcGetDeviceError": (ctypes.c_int, [vp]),
+                       "rtcGetDeviceProperty": (ctypes.c_ssize_t, [vp, ctypes.c_int]),
+                       "rtcGetSceneDevice": (vp, [vp]), "rtcReleaseDevice": (None, [vp])}
+                for name, (res, args) in sig.items():
+                    fn = getattr(lib, name)
+                    fn.restype, fn.argtypes = res, args
+                _direct_api = lib
+        except Exception:
+            _direct_api = False
+    return _direct_api
+
+
+def _embree_handles(scene, device, rtcore_scene, rtcore):
+    """``(RTCScene, RTCDevice)`` handles inside embreex's objects, or None if the layout is not the known one.
+
+    embreex keeps them in Cython struct fields (``EmbreeScene {RTCScene scene_i; int is_committed;
+    EmbreeDevice device}``, ``EmbreeDevice {RTCDevice device}``) after the 16-byte object header. Checked
+    before any handle is used: the struct sizes, the device object's address in the scene, the
+    ``is_committed`` field moving with the attribute, then Embree itself: the device reports a version
+    4.x and the scene belongs to that device.
+    """
+    import ctypes
+    api = _embree_api()
+    if not api or type(scene) is not rtcore_scene.EmbreeScene or type(device) is not rtcore.EmbreeDevice:
+        return None
+    if rtcore_scene.EmbreeScene.__basicsize__ != 40 or rtcore.EmbreeDevice.__basicsize__ != 24:
+        return None
+    words = (ctypes.c_uint64 * 5).from_address(id(scene))
+    if words[4] != id(device):
+        return None
+    saved = scene.is_committed
+    try:
+        scene.is_committed = 0x5A17
+        if words[3] & 0xFFFFFFFF != 0x5A17:
+            return None
+    finally:
+        scene.is_committed = saved
+    scene_h = words[2]
+    device_h = ctypes.c_uint64.from_address(id(device) + 16).value
+    if not scene_h or not device_h:
+        return None
+    if not 40000 <= api.rtcGetDeviceProperty(device_h, _RTC_DEVICE_PROPERTY_VERSION) < 50000:
+        return None
+    owner = api.rtcGetSceneDevice(scene_h)
+    if owner:
+        api.rtcReleaseDevice(owner)  # rtcGetSceneDevice retains it
+    if owner != device_h or api.rtcGetDeviceError(device_h) != 0:
+        return None
+    return scene_h, device_h
+
+
+def _upload_triangles(scene_h, device_h, vertices, faces):
+    """One triangle geometry from ``vertices (V, 3) float32`` and ``faces (F, 3) int32``; True if attached."""
+    import ctypes
+    api = _embree_api()
+    v4 = np.zeros((len(vertices), 4), dtype=np.float32)  # embreex's layout: 16-byte vertex stride
+    v4[:, :3] = vertices
+    tri = np.ascontiguousarray(faces, dtype=np.int32)
+    geom = api.rtcNewGeometry(device_h, _RTC_GEOMETRY_TYPE_TRIANGLE)
+    if not geom:
+        return False
+    try:
+        vb = api.rtcSetNewGeometryBuffer(geom, _RTC_BUFFER_TYPE_VERTEX, 0, _RTC_FORMAT_FLOAT3, 16, len(v4))
+        ib = api.rtcSetNewGeometryBuffer(geom, _RTC_BUFFER_TYPE_INDEX, 0, _RTC_FORMAT_UINT3, 12, len(tri))
+        if not vb or not ib or api.rtcGetDeviceError(device_h) != 0:
+            return False
+        ctypes.memmove(vb, v4.ctypes.data, v4.nbytes)
+        ctypes.memmove(ib, tri.ctypes.data, tri.nbytes)
+        api.rtcCommitGeometry(geom)
+        if api.rtcGetDeviceError(device_h) != 0:
+            return False
+        api.rtcAttachGeometry(scene_h, geom)
+        return api.rtcGetDeviceError(device_h) == 0
+    finally:
+        api.rtcReleaseGeometry(geom)  # the scene holds its own reference once attached
 
 
 def validate_mesh(vertices, faces, what="mesh"):
@@ -167,7 +292,7 @@ class RayScene:
     """
 
     def __init__(self, vertices, faces, batch=DEFAULT_BATCH, commit=True, checked=False):
-        rtcore_scene, TriangleMesh = require_embree()
+        rtcore_scene, TriangleMesh, rtcore = _require_modules()
         if checked:
             v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
             f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
@@ -188,8 +313,16 @@ class RayScene:
         self.bounds = np.stack([lo, hi])
         #: scene size (bounding-box diagonal) in the geometry's units; epsilons scale with it
         self.size = float(np.linalg.norm(hi - lo)) or 1.0
-        self._scene = rtcore_scene.EmbreeScene()
-        TriangleMesh(self._scene, self.vertices, self.faces)
+        self._device = rtcore.EmbreeDevice()
+        self._scene = rtcore_scene.EmbreeScene(self._device)
+        #: how the geometry reached Embree: "direct" (:func:`_upload_triangles`) or "embreex" (TriangleMesh)
+        self.upload = "embreex"
+        handles = _embree_handles(self._scene, self._device, rtcore_scene, rtcore) if DIRECT_GEOMETRY else None
+        if handles is not None and _upload_triangles(*handles, self.vertices, self.faces):
+            self.upload = "direct"
+        else:
+            self._scene = rtcore_scene.EmbreeScene(self._device)  # nothing half-attached is kept
+            TriangleMesh(self._scene, self.vertices, self.faces)
         self.n_triangles = int(f.shape[0])
         self._commit_lock = threading.Lock()
         self.committed = False
