@@ -160,8 +160,8 @@ class VisibilityBake:
         share = 2 * thread_count()
         out, start = [], 0
         while start < n:
-            left = n - start
-            size = min(c, -(-(-(-left // share)) // m_count) * m_count)
+            part = -(-(n - start) // share)                     # ceil(left / share) vertices
+            size = min(c, -(-part // m_count) * m_count)        # ... rounded up to whole groups
             out.append((start, min(start + size, n)))
             start += size
         return out
@@ -238,7 +238,7 @@ class VisibilityBake:
         with single_threaded_blas():  # the workers already use every core
             try:
                 ahead = []
-                if chunks and not self.scene.committed:
+                if chunks and not getattr(self.scene, "committed", True):
                     # Embree builds its BVH on one worker without the GIL: prepare the first chunks'
                     # rays on this thread meanwhile (the other core would otherwise wait)
                     commit = pool.submit(self.scene.commit)
