@@ -8,9 +8,12 @@ Prints one JSON object on the last line:
   threaded raw ``occluded`` calls over all cores, nothing else. ``ratio`` = bake / raw (the operator's
   whole wall time, Embree scene build included; ``scene_build_s`` shows that part).
   ``core_rays_per_s``: the numpy core alone (no Blender I/O, no scene build). Measured side by side
-  (raw, operator, core, raw) ``REPEATS`` times; throughputs are medians, ratios the median of the
-  per-repeat ratios (the machine is shared: ``load_average`` at the end, ``load_average_start``, and the
-  per-repeat spread ``ratio_repeats`` / ``ratio_worst`` / ``raw_s_repeats`` are reported). ``core_cpu_overhead``: worker
+  (raw, operator, raw, core, raw) ``REPEATS`` times (``--repeats N``); throughputs are medians, ``ratio``
+  the median of the per-repeat ratios (operator against the mean of the raw runs on either side). The
+  machine is shared, so also: ``load_average`` (end) and ``load_average_start``, the per-repeat spread
+  (``ratio_repeats``, ``ratio_worst``, ``raw_s_repeats``, ``op_s_repeats``), ``ratio_steady`` = the median
+  over the ``steady_repeats`` whose two raw runs agree within 10% (no load change across the operator),
+  and ``ratio_of_min`` = fastest raw / fastest operator run. ``core_cpu_overhead``: worker
   CPU time of ray generation + projection over Embree's (what limits the ratio on idle cores).
 * ``cycles_ao_s`` / ``cycles_ao_adaptive_s``: ``bpy.ops.object.bake(type='AO', target='VERTEX_COLORS')`` on the
   same mesh, 256 samples, AO distance far beyond the mesh, adaptive sampling off / on;
@@ -102,7 +105,7 @@ def load_bunny():
     return obj
 
 
-def bench_throughput(obj):
+def bench_throughput(obj, repeats=REPEATS):
     job = make_bake_job(bpy.context, "SCENE", ORDER, RAYS, 0)
     scene = RayScene(*job.casters)
     rec = job.receivers[0]
@@ -120,7 +123,8 @@ def bench_throughput(obj):
         list(thread_pool().map(lambda r: scene.occluded_batch(*r), rays))
         return time.perf_counter() - t0
 
-    for _ in range(REPEATS):  # side by side: raw, operator, core, raw again; ratios per repeat
+    stable = []
+    for _ in range(repeats):  # side by side: raw, operator, raw, core, raw; ratios per repeat
         raw_before = raw()
         with QuietStdout():  # the operator's percentage lines
             t0 = time.perf_counter()
@@ -128,6 +132,7 @@ def bench_throughput(obj):
             op = time.perf_counter() - t0
         assert result == {"FINISHED"}
         traced = prt_storage.read_meta(obj.data)["rays_traced"]
+        raw_between = raw()
         t0 = time.perf_counter()
         core_bake = VisibilityBake(scene, rec.points, rec.normals, ORDER, RAYS, 0)
         core_bake.run()
@@ -137,19 +142,25 @@ def bench_throughput(obj):
         t0 = time.perf_counter()
         RayScene(*job.casters)
         times["scene"].append(time.perf_counter() - t0)
-        raw_mean = 0.5 * (raw_before + raw_after)
-        times["raw"] += [raw_before, raw_after]
+        raw_op = 0.5 * (raw_before + raw_between)
+        times["raw"] += [raw_before, raw_between, raw_after]
         times["op"].append(op)
         times["core"].append(core)
-        ratios.append(raw_mean / op)
-        core_ratios.append(raw_mean / core)
+        ratios.append(raw_op / op)
+        core_ratios.append(0.5 * (raw_between + raw_after) / core)
+        # the raw runs on both sides of the operator agree within 10%: no load change in between
+        stable.append(abs(raw_before - raw_between) <= 0.1 * raw_op)
     assert traced == n_rays, (traced, n_rays)  # exactly the same rays
     med = {k: float(np.median(v)) for k, v in times.items()}
+    steady = [r for r, ok in zip(ratios, stable) if ok]
     return {
         "bake_rays_per_s": traced / med["op"], "embree_raw_rays_per_s": n_rays / med["raw"],
         "ratio": float(np.median(ratios)), "ratio_best": float(np.max(ratios)),
         "ratio_worst": float(np.min(ratios)), "ratio_repeats": [round(float(r), 4) for r in ratios],
+        "ratio_steady": float(np.median(steady)) if steady else None, "steady_repeats": len(steady),
+        "ratio_of_min": float(np.min(times["raw"]) / np.min(times["op"])),
         "raw_s_repeats": [round(float(t), 4) for t in times["raw"]],
+        "op_s_repeats": [round(float(t), 4) for t in times["op"]],
         "load_average_start": load_start,
         "core_rays_per_s": n_rays / med["core"], "core_ratio": float(np.median(core_ratios)),
         "core_cpu_overhead": (cpu["generate"] + cpu["project"]) / cpu["trace"],
@@ -219,8 +230,9 @@ def bench_memory():
 
 def main():
     quick = "--quick" in sys.argv  # throughput only (no Cycles, no 1M-vertex memory run)
+    repeats = int(sys.argv[sys.argv.index("--repeats") + 1]) if "--repeats" in sys.argv else REPEATS
     obj = load_bunny()
-    result = bench_throughput(obj)
+    result = bench_throughput(obj, repeats)
     if not quick:
         result.update(bench_cycles(obj))
         result["speedup_vs_cycles"] = result["cycles_ao_s"] / result["bake_s"]
