@@ -21,8 +21,8 @@ import bpy
 import numpy as np
 from bpy.props import EnumProperty, IntProperty
 
-from ..bake.ray_engine import RayScene, embree_status, validate_mesh
-from ..bake.visibility_bake import VisibilityBake, snap_to_surface
+from ..bake.ray_engine import RayScene, embree_status, thread_pool, validate_mesh
+from ..bake.visibility_bake import DirectionPool, VisibilityBake, snap_to_surface
 from ..errors import BakeDataError, InvalidGeometryError, MissingDependencyError
 from . import prt_storage
 from .jobs import Job, JobOperatorMixin, ensure_object_mode
@@ -53,7 +53,8 @@ class _Receiver:
         self.rays_traced = 0
         self.invalid_normals = 0
         self.snapped = 0
-        self.hash = None
+        self.hash = None                # prt_storage.geometry_hash when gathered (edits during the bake
+                                        # then show as stale, not as fresh)
 
 
 def _longest_incident_edge(mesh, points):
@@ -112,18 +113,22 @@ class BakeVisibilityJob(Job):
         shared = None
         if self.mode == "SCENE":
             self.status = "building the ray scene"
-            shared = RayScene(*self.casters)
+            shared = RayScene(*self.casters, commit=False, checked=True)
+            # Embree's BVH build runs on a worker (one thread, no GIL) while this thread makes the
+            # direction pool and the first rays (VisibilityBake.steps)
+            thread_pool().submit(shared.commit)
+        directions = DirectionPool(self.rays, self.order, self.seed)  # shared by every receiver
         for i, rec in enumerate(self.receivers):
             self.status = "object %d/%d: %s" % (i + 1, len(self.receivers), rec.object_name)
             t0 = time.perf_counter()
             ev = rec.evaluated
-            scene = shared if shared is not None else RayScene(ev.vertices, ev.triangles)
+            scene = shared if shared is not None else RayScene(ev.vertices, ev.triangles, commit=False, checked=True)
             points = rec.points
             if rec.placement == "SNAPPED":
-                own = scene if shared is None else RayScene(ev.vertices, ev.triangles)
+                own = scene if shared is None else RayScene(ev.vertices, ev.triangles, checked=True)
                 points, moved = snap_to_surface(own, rec.points, rec.normals, rec.max_snap)
                 rec.snapped = int(moved.sum())
-            bake = VisibilityBake(scene, points, rec.normals, self.order, self.rays, self.seed)
+            bake = VisibilityBake(scene, points, rec.normals, self.order, self.rays, self.seed, pool=directions)
             gen = bake.steps()
             try:
                 for frac in gen:
@@ -158,7 +163,7 @@ class BakeVisibilityJob(Job):
             meta = {
                 "order": self.order, "rays": self.rays, "mode": self.mode, "seconds": float(rec.seconds),
                 "vertices": rec.n_vertices, "baked_at": stamp,
-                "geometry_hash": prt_storage.geometry_hash(obj, self.mode),
+                "geometry_hash": rec.hash or prt_storage.geometry_hash(obj, self.mode),
                 "seed": self.seed, "rays_traced": int(rec.rays_traced), "placement": rec.placement,
             }
             prt_storage.write_visibility(obj.data, rec.coeffs, meta)
@@ -209,6 +214,7 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0):
             skipped.append("%s (%s)" % (obj.name, exc))
             continue
         seen_meshes[obj.data.name] = obj.name
+        rec.hash = prt_storage.geometry_hash(obj, mode)  # of the geometry as gathered (and baked)
         receivers.append(rec)
     if not receivers:
         what = ("select mesh objects or set objects' role to %s"
@@ -225,6 +231,8 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0):
         verts, tris, _ = concatenate([r.evaluated for r in receivers] + others)
         if len(tris) == 0:
             raise InvalidGeometryError("Nothing casts shadows: no visible Static mesh with faces")
+        # every part is checked already (receivers by validate_mesh, the others finite with faces):
+        # the job's RayScene skips a second zero-area pass (checked=True)
         casters = (verts, tris)
     return BakeVisibilityJob(receivers, casters, mode, order, rays, seed, notes)
 
