@@ -190,6 +190,39 @@ def test_folded_lighting_matches_quadrature_of_the_far_caps():
     assert biggest > 2e-3            # the far spheres matter (>0.2% of E0): folding is not a no-op
 
 
+def test_planar_cluster_folds_far_straddlers_as_the_reference_clips_them():
+    """A flat floor patch (one tangent plane at every pixel): far spheres sunk into it (centre above and
+    below the plane) are not kept but folded as the sphere ``reference.clip_spheres`` makes of them, so the
+    folded log-SH equals the reference's clipped log-SH at the cluster centre; a slightly tilted corner
+    normal (no longer planar) keeps them for the shader to clip per pixel."""
+    from shlight_addon.shading.reference import SphereSet, blocker_log_sum
+    v, t = grid_floor(4, 0.5)
+    cl = culling.cluster_receivers(v, t, target_clusters=1)
+    centres, radii = cl.bounds(v)
+    corner = np.tile([0.0, 0.0, 1.0], (3 * len(t), 1))
+    sc = np.array([[3.0, 0.5, 0.03], [-2.5, 2.0, -0.04], [0.3, -3.2, 0.5], [2.0, 2.2, -0.5]])
+    sr = np.array([0.08, 0.09, 0.1, 0.1])          # straddling, straddling, above, below
+    light = sky_and_sun()
+
+    def cull(cn):
+        axes, half = cl.corner_cones(cn)
+        return culling.cull_frame(centres, radii, sc, sr, np.ones(4), culling.DEFAULT_THETA_MIN, None, light,
+                                  None, 4, cone_axes=axes, cone_half_angles=half, slabs=cl.slabs(v, centres, axes),
+                                  exact_cones=True)
+    lists = cull(corner)
+    assert lists.kept.sum() == 0
+    spheres = SphereSet(sc, sr, np.ones(4), np.array([""] * 4, dtype=object))
+    ref = blocker_log_sum(centres, [[0.0, 0.0, 1.0]], None, spheres, 4)
+    np.testing.assert_allclose(lists.far_log, ref, rtol=1e-6, atol=1e-9)
+    tilted = corner.copy()
+    tilted[0] = [0.0, np.sin(np.radians(2.0)), np.cos(np.radians(2.0))]
+    lists = cull(tilted)
+    assert list(lists.of(0)) == [0, 1]               # the straddlers are kept, the one below dropped
+    only_above = SphereSet(sc[2:3], sr[2:3], np.ones(1), np.array([""], dtype=object))
+    np.testing.assert_allclose(lists.far_log, blocker_log_sum(centres, [[0.0, 0.0, 1.0]], None, only_above, 4),
+                               rtol=1e-6, atol=1e-9)
+
+
 def test_fold_lighting_without_far_spheres_is_the_distant_light():
     light = sky_and_sun()
     out = culling.fold_lighting(np.zeros((3, 16)), light, None, 4)

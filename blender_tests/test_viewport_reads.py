@@ -144,8 +144,64 @@ def test_each_receiver_is_read_once_per_frame(blank, monkeypatch):
                 gpu.state.active_framebuffer_get().clear(color=(0, 0, 0, 0), depth=1.0)
                 plan = viewport.draw_frame(scene, bpy.context.evaluated_depsgraph_get(), view, proj)
             assert len(plan.receivers) == 3
-            assert len(reads) == 3, reads               # two walkers and the floor: one read each
+            # two walkers and the floor: one read each on the first frame; the static floor's read is
+            # cached after it (its positions, matrix and counts are unchanged)
+            assert len(reads) == (3 if frame == 1 else 2), reads
             assert draw_reads == []
             assert len(uv_reads) == 3                   # frame 1 only: UVs for the topology cache
     finally:
         off.free()
+
+
+def test_static_receivers_are_read_once_and_reread_when_they_change(blank, monkeypatch):
+    """A static receiver's read and cluster geometry are reused across frames while its positions,
+    matrix and counts stay; moving a vertex, moving the object or adding a modifier re-reads it, and
+    every plan's arrays equal a fresh uncached read."""
+    from test_viewport_culling import grid_floor
+    v, t = grid_floor(6, 2.0)
+    floor = make_mesh_object("Floor", v, t)
+    floor.shlight.role = "STATIC"
+    e = bpy.data.objects.new("S", None)
+    bpy.context.scene.collection.objects.link(e)
+    e.empty_display_type, e.empty_display_size, e.location = "SPHERE", 0.2, (0.3, 0.2, 0.5)
+    e.shlight.kind = "BLOCKER"
+    scene = bpy.context.scene
+    reads = []
+    real_read = viewport.read_receiver
+    monkeypatch.setattr(viewport, "read_receiver", lambda *a: reads.append(1) or real_read(*a))
+
+    def plan_matches_fresh_read():
+        dg = bpy.context.evaluated_depsgraph_get()
+        plan = viewport.prepare_frame(scene, dg)
+        fresh, fresh_dm = real_read(floor, dg)
+        rp = plan.by_name()["Floor"]
+        np.testing.assert_array_equal(rp.vertices, fresh.vertices)
+        np.testing.assert_array_equal(rp.draw_mesh.co, fresh_dm.co)
+        np.testing.assert_array_equal(rp.draw_mesh.world_corner_normals, fresh_dm.world_corner_normals)
+        cached = dict(viewport._state["static"])
+        viewport._state["static"].clear()                  # the same frame planned without the cache
+        n = len(reads)
+        again = viewport.prepare_frame(scene, dg).by_name()["Floor"]
+        del reads[n:]
+        viewport._state["static"].update(cached)
+        np.testing.assert_array_equal(rp.lists.kept, again.lists.kept)
+        np.testing.assert_array_equal(rp.lists.lighting, again.lists.lighting)
+        return plan
+    plan_matches_fresh_read()
+    assert len(reads) == 1
+    plan_matches_fresh_read()
+    assert len(reads) == 1                                  # cached
+    floor.data.vertices[0].co.z += 0.5                     # an edit without any depsgraph handler
+    floor.data.update()
+    plan_matches_fresh_read()
+    assert len(reads) == 2
+    floor.location.x += 1.0
+    plan_matches_fresh_read()
+    assert len(reads) == 3
+    plan_matches_fresh_read()
+    assert len(reads) == 3
+    floor.modifiers.new("Wave", "WAVE")                    # deforms: read every frame
+    plan_matches_fresh_read()
+    plan_matches_fresh_read()
+    assert len(reads) == 5
+    assert not viewport._state["static"]

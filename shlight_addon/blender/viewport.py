@@ -42,7 +42,7 @@ FOLD_MIN_E0 = 0.05
 WIDE_TRIANGLE = np.radians(30.0)
 SHADING_TYPES = ("SOLID", "MATERIAL")
 
-_state = {"handle": None, "clusters": {}, "last": None, "error": ""}
+_state = {"handle": None, "clusters": {}, "static": {}, "last": None, "error": ""}
 
 
 # ---------------------------------------------------------------- data
@@ -141,6 +141,68 @@ def read_receiver(obj, depsgraph):
     if det < 0.0:
         tris = tris[:, ::-1].copy()            # mirrored: keep triangles front-facing outwards
     return MeshArrays(obj.name, verts, tris, nrm, matrix, "WORLD"), dm
+
+
+class _StaticRead:
+    """A receiver that does not deform, read once: ``key`` (object / mesh uid, world matrix, counts),
+    ``co`` (V, 3) float32 object-space positions it was read with, ``arrays``, ``draw_mesh`` and
+    ``geometry`` (clusters, their bounds, cones and slabs) filled by ``prepare_frame``."""
+
+    __slots__ = ("key", "co", "arrays", "draw_mesh", "geometry")
+
+
+def _static_key(obj, ob_eval):
+    """Cache key of a receiver whose evaluated mesh is its own mesh (not Dynamic, no modifiers or shape
+    keys, not in edit mode), else None: its world arrays and cluster geometry only change with the key,
+    the positions (checked every frame, one ``foreach_get``) or an edit (``depsgraph_update_post``)."""
+    me = obj.data
+    if (obj.shlight.role == "DYNAMIC" or len(obj.modifiers) or obj.mode == "EDIT" or me is None
+            or me.shape_keys is not None or getattr(me, "is_editmode", False)):
+        return None
+    m = matrix_to_numpy(ob_eval.matrix_world)
+    return (obj.session_uid, me.session_uid, m.tobytes(), len(me.vertices), len(me.loops), len(me.polygons))
+
+
+def _original_positions(me):
+    co = np.empty(len(me.vertices) * 3, np.float32)
+    pos = me.attributes.get("position")
+    if pos is not None and pos.data_type == "FLOAT_VECTOR" and pos.domain == "POINT":
+        pos.data.foreach_get("vector", co)
+    else:
+        me.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3)
+
+
+def read_receiver_cached(obj, depsgraph):
+    """``read_receiver`` with a cache for receivers that do not deform (``_static_key``): returns
+    ``(MeshArrays, DrawMesh, _StaticRead or None)``; a hit costs one position read and compare."""
+    ob_eval = obj.evaluated_get(depsgraph)
+    key = _static_key(obj, ob_eval)
+    cache = _state["static"]
+    if key is None:
+        cache.pop(obj.session_uid, None)
+        arrays, dm = read_receiver(obj, depsgraph)
+        return arrays, dm, None
+    entry = cache.get(obj.session_uid)
+    co = _original_positions(obj.data)
+    if entry is not None and entry.key == key and np.array_equal(entry.co, co):
+        return entry.arrays, entry.draw_mesh, entry
+    arrays, dm = read_receiver(obj, depsgraph)
+    entry = _StaticRead()
+    entry.key, entry.co, entry.arrays, entry.draw_mesh, entry.geometry = key, co, arrays, dm, None
+    if dm.co.shape == co.shape and np.array_equal(dm.co, co):    # the evaluated mesh is the original
+        cache[obj.session_uid] = entry
+        return arrays, dm, entry
+    cache.pop(obj.session_uid, None)
+    return arrays, dm, None
+
+
+def forget_static(ids):
+    """Drop cached static reads of the objects / meshes with these ``session_uid``s."""
+    ids = set(ids)
+    cache = _state["static"]
+    for uid in [u for u, e in cache.items() if u in ids or e.key[1] in ids]:
+        del cache[uid]
 
 
 def read_draw_mesh(mesh):
@@ -356,10 +418,11 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     light_report = _frame_lighting_report(scene, depsgraph, order)
     lighting = light_report.lighting if light_report is not None else _frame_lighting(scene, depsgraph, order)
     t_light = time.perf_counter()
-    receivers, skipped, arrays_list, draw_meshes = [], [], [], []
+    receivers, skipped, arrays_list, draw_meshes, statics = [], [], [], [], []
     for obj in receiver_objects(scene, view_layer):
         try:
-            arrays, draw_mesh = read_receiver(obj, depsgraph)   # the frame's only read of this mesh
+            # the frame's only read of this mesh (none for an unchanged static receiver)
+            arrays, draw_mesh, static = read_receiver_cached(obj, depsgraph)
         except ShlightError as exc:
             skipped.append((obj.name, str(exc)))
             continue
@@ -371,6 +434,7 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
             continue
         arrays_list.append((obj, arrays))
         draw_meshes.append(draw_mesh)
+        statics.append(static)
     t2 = time.perf_counter()
     S = len(spheres)
     clusters, centres, radii, axes, halves, slabs, owner = [], [], [], [], [], [], []
@@ -380,14 +444,22 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         cl = _clusters_for(obj, arrays, wcn)
         clusters.append(cl)
         if cull and S:
-            c, r = cl.bounds(arrays.vertices)
-            if wcn is not None and len(wcn) == 3 * len(arrays.triangles):
-                a, h = cl.corner_cones(wcn)       # the normals the shader interpolates per pixel
-            else:
-                a, h = cl.normal_cones_with_faces(arrays.vertices, arrays.triangles, arrays.normals,
-                                                  only_below=FOLD_MAX_HALF)
-                exact = False
-            slabs.append(cl.slabs(arrays.vertices, c, a))
+            geom = statics[k].geometry if statics[k] is not None else None
+            if geom is None or geom[0] is not cl:
+                c, r = cl.bounds(arrays.vertices)
+                if wcn is not None and len(wcn) == 3 * len(arrays.triangles):
+                    a, h = cl.corner_cones(wcn)       # the normals the shader interpolates per pixel
+                    ex = True
+                else:
+                    a, h = cl.normal_cones_with_faces(arrays.vertices, arrays.triangles, arrays.normals,
+                                                      only_below=FOLD_MAX_HALF)
+                    ex = False
+                geom = (cl, c, r, a, h, cl.slabs(arrays.vertices, c, a), ex)
+                if statics[k] is not None:
+                    statics[k].geometry = geom        # static receiver: the same next frame
+            _cl, c, r, a, h, slab, ex = geom
+            exact = exact and ex
+            slabs.append(slab)
             centres.append(c)
             radii.append(r)
             axes.append(a)
@@ -476,6 +548,11 @@ def shl_viewport_frame_change(scene, depsgraph=None):
 
 @bpy.app.handlers.persistent
 def shl_viewport_depsgraph_update(scene, depsgraph=None):
+    if _state["static"] and depsgraph is not None:     # edited meshes: their cached static reads are stale
+        ids = [u.id.original.session_uid for u in depsgraph.updates
+               if u.is_updated_geometry and isinstance(u.id, (bpy.types.Object, bpy.types.Mesh))]
+        if ids:
+            forget_static(ids)
     if scene.shlight.viewport_enabled:
         _tag_view3d_redraw()
 
@@ -488,6 +565,7 @@ def shl_viewport_load_post(*_args):
 def clear_caches():
     """Drop cluster caches, the last frame plan and the draw module's GPU caches (after a file load)."""
     _state["clusters"].clear()
+    _state["static"].clear()
     _state["last"] = None
     _state["error"] = ""
     try:

@@ -407,6 +407,10 @@ DEFAULT_THETA_MIN = np.radians(3.0)
 DEFAULT_FOLD_MAX_HALF = np.radians(20.0)
 #: Default cluster cell size (m) for size-based clustering.
 DEFAULT_CELL = 1.0
+#: A cluster is planar (one tangent plane at all its pixels, ``cull_frame``) when its normal cone is at most
+#: this wide (radians; float32 normals of a flat mesh) and its vertices lie within this thickness (m).
+PLANAR_HALF = np.radians(0.1)
+PLANAR_THICKNESS = 1e-3
 
 
 def horizon_classes(rho, axes, half, slab, v, sr):
@@ -432,10 +436,40 @@ def horizon_classes(rho, axes, half, slab, v, sr):
     return ok & (h_max <= -r), ok & (h_min >= r)
 
 
+def planar_clip(v, sr, axes, slab, rho, pick):
+    """``(ok (C, S) bool, centre (C, S, 3), radius (C, S))``: the sphere the shader's tangent-plane clip
+    (``shader_source.shd_clip_sphere``, ``reference.clip_spheres``) makes of each picked straddling
+    sphere on a planar cluster (normal ``axes``, plane ``(p - C) . a = slab``; centre relative to the
+    cluster centre, like ``v (C, S, 3)``). With ``h`` the height of the sphere centre above the plane:
+    centre ``c + (r - h) a / 2``, radius ``(r + h) / 2``; for ``h <= 0`` the shader also shrinks the
+    radius by ``clamp((|p - foot| - d) / d, 0, 1)`` (``d`` the radius of the intersection circle), 1 at
+    every point of the cluster when its ball stays ``2 d`` from the foot: only then is ``ok`` True."""
+    C, S = pick.shape
+    ok = np.zeros((C, S), bool)
+    cen = np.zeros((C, S, 3))
+    rad = np.zeros((C, S))
+    pr, pc = np.nonzero(pick)
+    if pr.size == 0:
+        return ok, cen, rad
+    a = axes[pr]
+    vv = v[pr, pc]
+    r = sr[pc]
+    h = np.einsum("nk,nk->n", vv, a) - 0.5 * (slab[pr, 0] + slab[pr, 1])
+    foot = vv - h[:, None] * a
+    d = np.sqrt(np.maximum(r * r - h * h, 0.0))
+    good = (np.abs(h) < r) & ((h > 0.0) | (np.linalg.norm(foot, axis=1) - rho[pr] >= 2.0 * d))
+    ok[pr, pc] = good
+    cen[pr, pc] = vv + (0.5 * (r - h))[:, None] * a
+    rad[pr, pc] = 0.5 * (r + h)
+    ok &= rad > 0.0
+    return ok, cen, rad
+
+
 def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sphere_opacity,
                theta_min=DEFAULT_THETA_MIN, exclude=None, distant_sh=None, local_sh=None, order=4,
                fold=True, table=None, cone_axes=None, cone_half_angles=None, slabs=None,
-               fold_max_half=None, fold_min_e0=0.0, exact_cones=False):
+               fold_max_half=None, fold_min_e0=0.0, exact_cones=False, planar_half=PLANAR_HALF,
+               planar_thickness=PLANAR_THICKNESS):
     """Sphere lists of every cluster of every receiver in one ``(C, S)`` pass (``SphereLists``).
 
     cluster_centres ``(C, 3)``, cluster_radii ``(C,)`` (bounding balls, world, m); spheres ``(S, 3)``,
@@ -473,6 +507,10 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     of the largest over all directions: on dim pixels (a body's underside, where the value is a small
     difference of SH ringing terms) the parallax of folded caps is large relative to the value, so those
     clusters keep their far spheres.
+    Planar clusters (cone at most ``planar_half`` wide and slab at most ``planar_thickness`` thick, a
+    floor): every pixel has the same tangent plane, so the shader clips a straddling sphere to the same
+    smaller sphere at each of them (``planar_clip``); far straddlers are folded as that clipped sphere
+    (a walker's feet in the floor no longer cost every floor cluster).
     ``lighting (C, K, 3)`` and ``far_log (C, K)`` are set on the result.
     """
     order = check_order(order)
@@ -497,6 +535,7 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     d = np.sqrt(np.einsum("csk,csk->cs", v, v))
     kept = live & (d - rho[:, None] <= sr[None, :] / s_min)
     far = live & ~kept
+    clip = None
     if cone_axes is not None:
         axes = np.asarray(cone_axes, float).reshape(-1, 3)
         slab = (np.tile([-1.0, 1.0], (C, 1)) * rho[:, None] if slabs is None
@@ -511,8 +550,15 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
             below &= flat[:, None]
         above &= flat[:, None]
         kept &= ~below                       # the shader skips them at every pixel of the cluster: exact
-        kept |= far & ~below & ~above        # far but straddling some tangent plane (the shader clips
+        straddle = far & ~below & ~above
+        if fold and distant_sh is not None:  # planar clusters: the shader's clip is the same at each pixel
+            planar = flat & (half <= planar_half) & (slab[:, 1] - slab[:, 0] <= planar_thickness)
+            clip = planar_clip(v, sr, axes, slab, rho, straddle & planar[:, None])
+            straddle &= ~clip[0]
+        kept |= straddle                     # far but straddling some tangent plane (the shader clips
         far &= above                         # them) or on a curved cluster; folded: entirely above
+        if clip is not None:
+            far |= clip[0]                   # ... or straddling a planar cluster's one plane: clipped
     rows, cols = np.nonzero(kept)
     offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=C))]).astype(np.int64)
     zero = np.zeros((C, S))
@@ -525,12 +571,21 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
         if table is None:
             from ..sh.tables import blocker_log_table
             table = blocker_log_table(order)
-        dist = d[fr, fc]
-        alpha = np.arcsin(np.clip(sr[fc] / dist, 0.0, 1.0))
+        vec = v[fr, fc]
+        rad = sr[fc]
+        if clip is not None and clip[0].any():
+            # planar straddlers: the clipped sphere (centre c2, radius r2) the shader uses at every pixel
+            sel = clip[0][fr, fc]
+            vec = vec.copy()
+            rad = rad.copy()
+            vec[sel] = clip[1][fr[sel], fc[sel]]
+            rad[sel] = clip[2][fr[sel], fc[sel]]
+        dist = np.sqrt(np.einsum("nk,nk->n", vec, vec))
+        alpha = np.arcsin(np.clip(rad / dist, 0.0, 1.0))
         z = np.asarray(table.lookup(alpha, so[fc]), dtype=np.float64).reshape(-1, order)
         band = band_of_index(order)
         scale = np.sqrt(4.0 * pi / (2 * band + 1))
-        f = eval_basis(v[fr, fc] / dist[:, None], order) * scale[None] * z[:, band]
+        f = eval_basis(vec / dist[:, None], order) * scale[None] * z[:, band]
         starts = np.flatnonzero(np.r_[True, fr[1:] != fr[:-1]])     # fr is sorted (row-major nonzero)
         f_far[fr[starts]] = np.add.reduceat(f, starts, axis=0)
     lists.far_log = f_far
