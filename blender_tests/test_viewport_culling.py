@@ -483,3 +483,142 @@ def test_curved_receivers_cull_and_stay_within_one_percent():
           % (100 * err.max(), 100 * err.mean(), count.mean(), len(sr)))
     assert err.max() < 0.01 and err.mean() < 0.01
     assert count.mean() < 0.8 * len(sr)
+
+
+def test_sphere_proxies_are_nested_halves_that_keep_the_summed_area():
+    """Against brute force: each level partitions every source's spheres into nodes of consecutive ranks
+    along the source's principal axis, parents contain their children, a node's ``o r^2`` is its members'
+    sum, its opacity their largest and its extent ball contains every member sphere."""
+    rng = np.random.default_rng(5)
+    c = np.concatenate([rng.normal([0, 0, 0.8], [0.1, 0.1, 0.5], (13, 3)), rng.normal([3, 1, 0.8], 0.3, (16, 3)),
+                        rng.normal([-2, 2, 1.0], 0.2, (1, 3))])
+    r = rng.uniform(0.05, 0.15, len(c))
+    o = rng.uniform(0.3, 1.0, len(c))
+    src = np.array(["a"] * 13 + ["b"] * 16 + ["c"], dtype=object)
+    px = culling.sphere_proxies(c, r, o, src, levels=4)
+    members = []
+    for L in range(4):
+        a, b = px.level_offsets[L], px.level_offsets[L + 1]
+        st = np.concatenate([px.starts[L], [len(c)]])
+        level = [px.perm[st[i]:st[i + 1]] for i in range(b - a)]
+        assert sorted(np.concatenate(level)) == list(range(len(c)))          # a partition
+        for i, m in enumerate(level):
+            g = a + i
+            assert len(set(src[m])) == 1 and px.source[g] == src[m][0]
+            np.testing.assert_allclose(px.opacity[g] * px.radii[g] ** 2, np.sum(o[m] * r[m] ** 2))
+            assert px.opacity[g] == o[m].max()
+            assert np.all(np.linalg.norm(c[m] - px.centres[g], axis=1) + r[m] <= px.extent[g] + 1e-12)
+            if L:
+                assert set(m) <= set(members[L - 1][px.parents[L][i]])
+        members.append(level)
+    for name, n in (("a", 13), ("b", 16)):                                  # principal-axis ranks
+        idx = np.flatnonzero(src == name)
+        d = c[idx] - c[idx].mean(0)
+        axis = np.linalg.svd(d)[2][0]
+        proj = dict(zip(idx, d @ axis))
+        halves = [m for m in members[1] if src[m][0] == name]
+        assert len(halves) == 2 and {len(h) for h in halves} <= {n // 2, n - n // 2}
+        lo, hi = sorted(halves, key=lambda m: np.mean([proj[j] for j in m]))
+        assert max(proj[j] for j in lo) <= min(proj[j] for j in hi) or \
+            min(proj[j] for j in lo) >= max(proj[j] for j in hi)             # either sign of the axis
+
+
+def test_proxy_cut_against_brute_force():
+    """Per cluster the used nodes are exactly the coarsest ones with a small enough extent, every member
+    replaceable, at least two counted, and no used ancestor (brute-force loop over the tree)."""
+    rng = np.random.default_rng(8)
+    sc, sr = _crowd(rng, 3.0, 3, 8)
+    src = np.repeat(np.arange(9).astype(str), 8).astype(object)
+    px = culling.sphere_proxies(sc, sr, np.ones(len(sr)), src, levels=3)
+    cc = rng.uniform(-4, 4, (40, 3)) * [1, 1, 0.3]
+    rho = rng.uniform(0.1, 0.8, 40)
+    replaceable = rng.random((40, len(sr))) < 0.9
+    counted = replaceable & (rng.random((40, len(sr))) < 0.8)
+    angle = np.radians(10.0)
+    used, replaced = culling.proxy_cut(px, cc, rho, replaceable, counted, angle)
+    level_of = np.repeat(np.arange(3), np.diff(px.level_offsets))
+    mem = []
+    for L in range(3):
+        st = np.concatenate([px.starts[L], [len(sr)]])
+        mem += [px.perm[st[i]:st[i + 1]] for i in range(len(px.starts[L]))]
+    for c in range(40):
+        want = np.zeros(len(px), bool)
+        for g in range(len(px)):
+            ok = ((np.linalg.norm(px.centres[g] - cc[c]) - rho[c]) * np.tan(angle) >= px.extent[g]
+                  and replaceable[c, mem[g]].all() and counted[c, mem[g]].sum() >= 2)
+            anc = [h for h in range(len(px)) if level_of[h] < level_of[g] and set(mem[g]) <= set(mem[h])]
+            want[g] = ok and not any(want[h] for h in anc)
+        assert np.array_equal(used[c], want)
+        rep = np.zeros(len(sr), bool)
+        for g in np.flatnonzero(want):
+            rep[mem[g]] = True
+        assert np.array_equal(replaced[c], rep)
+    assert used.any() and not used.all()
+
+
+def test_curved_receivers_with_proxies_stay_within_one_percent():
+    """Standing cylinders (bodies) among 16 sphere columns (walkers, each its own source), with the
+    viewport's settings (6 normal classes, corner cones, 20 deg folding, proxies): the far spheres the
+    curved clusters would keep are merged into proxies, and the CPU reference shading at interpolated
+    pixel normals stays within 1% of the unoccluded value of every other sphere kept, with far shorter lists."""
+    from shlight_addon.shading.reference import SphereSet, shade
+    rng = np.random.default_rng(12)
+    sc, sr = _crowd(rng, 3.5, 4, 16)
+    src = np.repeat(["w%02d" % k for k in range(16)], 16).astype(object)
+    light = sky_and_sun()
+    bodies = (0, 5, 10, 15)
+    verts, tris, cns, owner = [], [], [], []
+    off = 0
+    for k in bodies:
+        x, y = sc[16 * k:16 * k + 16, :2].mean(0)
+        v, t, n, cn = _cylinder(x, y)
+        verts.append(v)
+        tris.append(t + off)
+        cns.append(cn)
+        owner += ["w%02d" % k] * len(t)
+        off += len(v)
+    v, t, cn = np.concatenate(verts), np.concatenate(tris), np.concatenate(cns)
+    owner = np.array(owner, dtype=object)
+    cl = culling.cluster_receivers(v, t, cell_size=1.0, split_normals=6, normals=cn.reshape(-1, 3, 3).sum(1))
+    labels = np.empty(len(t), np.int64)
+    labels[cl.triangle_order] = np.repeat(np.arange(len(cl)), np.diff(cl.triangle_offsets))
+    # one receiver per body (as in the viewport): clusters never mix two bodies
+    cl = culling.clusters_from_labels(labels * 16 + np.array([int(o[1:]) for o in owner]), t, len(v))
+    tri_owner = owner[cl.triangle_order[cl.triangle_offsets[:-1]]]
+    centres, radii = cl.bounds(v)
+    axes, half = cl.corner_cones(cn)
+    exclude = tri_owner[:, None] == src[None, :]
+    common = dict(cone_axes=axes, cone_half_angles=half, slabs=cl.slabs(v, centres, axes),
+                  fold_max_half=np.radians(20.0), fold_min_e0=0.05, exact_cones=True)
+    plain = culling.cull_frame(centres, radii, sc, sr, np.ones(len(sr)), culling.DEFAULT_THETA_MIN, exclude,
+                               light, None, 4, **common)
+    lists = culling.cull_frame(centres, radii, sc, sr, np.ones(len(sr)), culling.DEFAULT_THETA_MIN, exclude,
+                               light, None, 4, sphere_source=src, proxy_angle=culling.DEFAULT_PROXY_ANGLE,
+                               **common)
+    px = lists.proxies
+    rows_c = np.concatenate([sc, px.centres])
+    rows_r = np.concatenate([sr, px.radii])
+    rows_o = np.concatenate([np.ones(len(sr)), px.opacity])
+    rows_s = np.concatenate([src, px.source])
+    spheres = SphereSet(sc, sr, np.ones(len(sr)), src)
+    errs, count, before = [], [], []
+    w = rng.dirichlet(np.ones(3), size=len(t))
+    for c in range(len(cl)):
+        tri = cl.triangles_of(c)
+        p = np.einsum("tk,tkj->tj", w[tri], v[t[tri]])
+        nn = np.einsum("tk,tkj->tj", w[tri], cn.reshape(-1, 3, 3)[tri])
+        nn /= np.linalg.norm(nn, axis=1, keepdims=True)
+        recv = np.array([tri_owner[c]] * len(tri), dtype=object)
+        keep = lists.of(c)
+        full = shade(p, nn, np.ones(3), light, 4, receivers=recv, spheres=spheres)
+        sub = SphereSet(rows_c[keep], rows_r[keep], rows_o[keep], rows_s[keep])
+        culled = shade(p, nn, np.ones(3), lists.lighting[c], 4, receivers=recv, spheres=sub)
+        open_sky = shade(p, nn, np.ones(3), light, 4)
+        errs.append((np.abs(culled - full) / open_sky).ravel())
+        count.append(np.full(len(tri), len(keep)))
+        before.append(np.full(len(tri), len(plain.of(c))))
+    err, count, before = np.concatenate(errs), np.concatenate(count), np.concatenate(before)
+    print("curved with proxies: max %.3f%% mean %.4f%%, spheres per triangle %.1f (without proxies %.1f) of %d"
+          % (100 * err.max(), 100 * err.mean(), count.mean(), before.mean(), len(sr)))
+    assert err.max() < 0.01
+    assert count.mean() < 0.25 * before.mean()

@@ -105,6 +105,7 @@ def test_walker_plan_follows_the_walk_and_culling_keeps_the_image(blank):
         assert fp.lists.counts.min() < fp_full.lists.counts.min()
         sp = plan.spheres
         spheres = SphereSet(sp.centers, sp.radii, sp.opacity, sp.source)
+        dsp = plan.draw_spheres              # what the lists index: the spheres, then any merged proxies
         light = viewport._frame_lighting(scene, dg, 4)
         verts, up = fp.vertices, np.tile([0.0, 0.0, 1.0], (len(fp.vertices), 1))
         unocc = shade(verts, up, np.ones(3), light, 4)
@@ -113,7 +114,7 @@ def test_walker_plan_follows_the_walk_and_culling_keeps_the_image(blank):
         for c in range(len(fp.clusters)):
             vid = np.unique(fp.triangles[fp.clusters.triangles_of(c)])
             keep = fp.lists.of(c)
-            sub = SphereSet(sp.centers[keep], sp.radii[keep], sp.opacity[keep], sp.source[keep])
+            sub = SphereSet(dsp.centers[keep], dsp.radii[keep], dsp.opacity[keep], dsp.source[keep])
             light_c = dataclasses.replace(light, distant=fp.lists.lighting[c])   # far spheres folded in
             culled[vid] = shade(verts[vid], up[vid], np.ones(3), light_c, 4, spheres=sub)
         err = np.abs(culled - ref) / unocc

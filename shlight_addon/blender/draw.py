@@ -523,7 +523,9 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     items = []
     cluster_draws = []  # issue 8: per receiver None or [(index batch, scene ubo, spheres ubo)]
     planned = plan.by_name() if plan is not None else {}
-    frame_ubos = _FrameUBOs(lit.lighting, order, plan.spheres, source_ids) if (plan is not None and blockers) else None
+    # issue 8: the plan's lists index plan.draw_spheres (its spheres, then culling's merged proxies)
+    frame_ubos = (_FrameUBOs(lit.lighting, order, getattr(plan, "draw_spheres", plan.spheres), source_ids)
+                  if (plan is not None and blockers) else None)
     for i, ob in enumerate(objects):
         orig = ob.original
         rp = planned.get(orig.name)

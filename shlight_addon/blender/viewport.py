@@ -41,6 +41,9 @@ FOLD_MIN_E0 = 0.05
 #: Triangles whose own corner normals spread wider than this (radians) get a class of their own
 WIDE_TRIANGLE = np.radians(30.0)
 SHADING_TYPES = ("SOLID", "MATERIAL")
+#: Far spheres a cluster keeps are replaced by merged proxies of their walker whose extent subtends at most
+#: this (``culling.cull_frame(proxy_angle=)``; None: no proxies)
+PROXY_ANGLE = culling.DEFAULT_PROXY_ANGLE
 
 _state = {"handle": None, "clusters": {}, "static": {}, "last": None, "error": ""}
 
@@ -337,6 +340,8 @@ class FramePlan:
         self.skipped = skipped
         #: ``lighting_arrays.scene_lighting`` report of this frame (draw.py reuses it), or None
         self.lighting_report = None
+        #: the rows the sphere lists index (``spheres``, then the culling's proxy nodes when it made any)
+        self.draw_spheres = spheres
         self._by_name = None
 
     def by_name(self):
@@ -479,7 +484,8 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
                                    spheres.opacity, theta_min, exclude, lighting.distant, local, order,
                                    fold=fold, cone_axes=np.concatenate(axes),
                                    cone_half_angles=np.concatenate(halves), slabs=np.concatenate(slabs),
-                                   fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0, exact_cones=exact)
+                                   fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0, exact_cones=exact,
+                                   sphere_source=spheres.source, proxy_angle=PROXY_ANGLE)
     else:
         lists = culling.keep_all(len(owner), S, exclude)
     for k, (obj, arrays) in enumerate(arrays_list):
@@ -491,6 +497,13 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
                "culling_ms": 1e3 * (t4 - t3), "cpu_ms": 1e3 * (t4 - t0)}
     plan = FramePlan(spheres, receivers, order, cull, timings, skipped)
     plan.lighting_report = light_report
+    px = lists.proxies
+    if px is not None and len(px):      # the lists index spheres, then proxy nodes (draw.py's UBO rows)
+        plan.draw_spheres = SphereArrays(np.concatenate([spheres.centers, px.centres]),
+                                         np.concatenate([spheres.radii, px.radii]),
+                                         np.concatenate([spheres.opacity, px.opacity]),
+                                         np.concatenate([spheres.source, px.source]),
+                                         list(spheres.names) + [""] * len(px))
     return plan
 
 

@@ -369,6 +369,8 @@ class SphereLists:
     lighting: np.ndarray = None
     #: ``(C, K)`` summed log-SH of the folded far spheres seen from each cluster centre, or None
     far_log: np.ndarray = None
+    #: ``SphereProxies`` whose nodes are the columns ``S..S+G-1`` of ``kept`` (``cull_frame(proxies=)``), or None
+    proxies: object = None
 
     def of(self, c):
         return self.flat[self.offsets[c]:self.offsets[c + 1]]
@@ -380,7 +382,7 @@ class SphereLists:
         offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=len(sub)))]).astype(np.int64)
         pick = (lambda a: None if a is None else a[start:stop])
         return SphereLists(cols.astype(np.int32), offsets, sub, self.bound[start:stop],
-                           self.dropped_bound[start:stop], pick(self.lighting), pick(self.far_log))
+                           self.dropped_bound[start:stop], pick(self.lighting), pick(self.far_log), self.proxies)
 
     @property
     def counts(self):
@@ -411,6 +413,127 @@ DEFAULT_CELL = 1.0
 #: this wide (radians; float32 normals of a flat mesh) and its vertices lie within this thickness (m).
 PLANAR_HALF = np.radians(0.1)
 PLANAR_THICKNESS = 1e-3
+
+
+#: Largest angle (radians) a proxy node's extent may subtend from a cluster (``cull_frame(proxy_angle=)``):
+#: measured on the 16-walker crowd (CPU reference at walker pixels, frame 9): 8 deg max 0.64% / mean 0.025%
+#: of the unoccluded value with 22 spheres per walker pixel instead of 232; 12 deg already 1.15% max.
+DEFAULT_PROXY_ANGLE = np.radians(8.0)
+#: Levels of the proxy tree per source object (1, 2, 4, 8 nodes).
+DEFAULT_PROXY_LEVELS = 4
+
+
+@dataclass
+class SphereProxies:
+    """A binary tree of merged spheres per source object (``sphere_proxies``), level by level.
+
+    ``centres (G, 3)``, ``radii (G,)``, ``opacity (G,)``, ``extent (G,)`` (the largest ``|c_j - c_g| + r_j``
+    over the members: the node's spheres lie in that ball), ``source (G,)`` the source label of each
+    node; ``perm (S,)`` the spheres sorted by source and position along the source's principal axis;
+    per level ``L``: nodes ``level_offsets[L]:level_offsets[L+1]``, their first entries in ``perm``
+    ``starts[L]`` and their parents ``parents[L]`` (indices into level ``L-1``'s nodes, level 0: -1)."""
+
+    centres: np.ndarray
+    radii: np.ndarray
+    opacity: np.ndarray
+    extent: np.ndarray
+    source: np.ndarray
+    perm: np.ndarray
+    level_offsets: np.ndarray
+    starts: list
+    parents: list
+
+    def __len__(self):
+        return len(self.radii)
+
+
+def sphere_proxies(centres, radii, opacity, source, levels=DEFAULT_PROXY_LEVELS):
+    """Merged proxy spheres of each source object's spheres, ``SphereProxies`` (vectorised).
+
+    The spheres of one source (labels ``source (S,)``, e.g. the walker each belongs to) are ranked along
+    the principal axis of their centres; node ``i`` of level ``L`` holds ranks ``k`` with
+    ``floor(k 2^L / n) = i`` (nested halves). A node's sphere has the total ``o r^2`` of its members
+    (their summed small-cap log-SH, which is linear in solid angle, seen from afar), opacity the largest
+    member's and centre the ``o r^2``-weighted mean of theirs."""
+    c = np.asarray(centres, float).reshape(-1, 3)
+    r = np.asarray(radii, float).reshape(-1)
+    o = np.clip(np.asarray(opacity, float).reshape(-1), 0.0, 1.0)
+    S = len(r)
+    labels, sid = np.unique(np.asarray(source).astype(str), return_inverse=True)
+    sid = sid.reshape(-1)
+    n_src = np.bincount(sid, minlength=len(labels))
+    w = o * r * r
+    ws = np.maximum(np.bincount(sid, weights=w, minlength=len(labels)), 1e-300)
+    mean = np.stack([np.bincount(sid, weights=c[:, k], minlength=len(labels)) for k in range(3)], 1)
+    mean /= np.maximum(n_src, 1)[:, None]
+    d = c - mean[sid]
+    cov = np.zeros((len(labels), 3, 3))
+    np.add.at(cov, sid, d[:, :, None] * d[:, None, :])
+    axis = np.linalg.eigh(cov)[1][:, :, 2]                      # largest principal axis per source
+    proj = np.einsum("sk,sk->s", d, axis[sid])
+    perm = np.lexsort((proj, sid))
+    rank = np.empty(S, np.int64)
+    first = np.concatenate([[0], np.cumsum(n_src)[:-1]])
+    rank[perm] = np.arange(S) - first[sid[perm]]
+    cen, rad, opa, ext, src, starts, parents, offsets = [], [], [], [], [], [], [], [0]
+    prev_key = None
+    for L in range(int(levels)):
+        node = (rank * (1 << L)) // np.maximum(n_src[sid], 1)
+        key = sid * (1 << L) + node
+        ukey, inv = np.unique(key, return_inverse=True)
+        inv = inv.reshape(-1)
+        G = len(ukey)
+        wg = np.maximum(np.bincount(inv, weights=w, minlength=G), 1e-300)
+        cg = np.stack([np.bincount(inv, weights=w * c[:, k], minlength=G) for k in range(3)], 1) / wg[:, None]
+        og = np.zeros(G)
+        np.maximum.at(og, inv, o)
+        eg = np.zeros(G)
+        np.maximum.at(eg, inv, np.linalg.norm(c - cg[inv], axis=1) + r)
+        cen.append(cg)
+        rad.append(np.sqrt(wg / np.maximum(og, 1e-300)))
+        opa.append(og)
+        ext.append(eg)
+        src.append(labels[ukey >> L])
+        starts.append(np.searchsorted(key[perm], ukey))          # key is sorted along perm
+        if prev_key is None:
+            parents.append(np.full(G, -1, np.int64))
+        else:
+            parents.append(np.searchsorted(prev_key, (ukey >> L) * (1 << (L - 1)) + ((ukey & ((1 << L) - 1)) >> 1)))
+        prev_key = ukey
+        offsets.append(offsets[-1] + G)
+    return SphereProxies(np.concatenate(cen), np.concatenate(rad), np.concatenate(opa), np.concatenate(ext),
+                         np.concatenate(src).astype(object), perm, np.array(offsets), starts, parents)
+
+
+def proxy_cut(proxies, cc, rho, replaceable, usable_count, angle):
+    """``(used (C, G) bool, replaced (C, S) bool)``: per cluster the coarsest proxy nodes that may stand
+    for their members: the node's extent subtends at most ``angle`` from every point of the cluster ball
+    (``(|C - c_g| - rho) tan(angle) >= extent_g``), every member is ``replaceable (C, S)`` (kept although
+    beyond its influence distance, or not live) and at least two are ``usable_count`` (kept); a node
+    whose ancestor is used is not. ``replaced`` marks the members of used nodes."""
+    C, S = replaceable.shape
+    pm = proxies.perm
+    bad = (~replaceable[:, pm]).astype(np.int32)
+    cnt = usable_count[:, pm].astype(np.int32)
+    used_levels = []
+    replaced_sorted = np.zeros((C, S), bool)
+    covered = None
+    tan = np.tan(float(angle))
+    for L, st in enumerate(proxies.starts):
+        a, b = proxies.level_offsets[L], proxies.level_offsets[L + 1]
+        gap = np.linalg.norm(proxies.centres[a:b][None] - cc[:, None], axis=2) - rho[:, None]
+        ok = (gap * tan >= proxies.extent[a:b][None]) & (np.add.reduceat(bad, st, axis=1) == 0)             & (np.add.reduceat(cnt, st, axis=1) >= 2)
+        if covered is not None:
+            ok &= ~covered[:, proxies.parents[L]]
+            covered = covered[:, proxies.parents[L]] | ok
+        else:
+            covered = ok.copy()
+        used_levels.append(ok)
+        lengths = np.diff(np.concatenate([st, [S]]))
+        replaced_sorted |= np.repeat(ok, lengths, axis=1)
+    replaced = np.zeros((C, S), bool)
+    replaced[:, pm] = replaced_sorted
+    return np.concatenate(used_levels, axis=1), replaced
 
 
 def horizon_classes(rho, axes, half, slab, v, sr):
@@ -469,7 +592,8 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
                theta_min=DEFAULT_THETA_MIN, exclude=None, distant_sh=None, local_sh=None, order=4,
                fold=True, table=None, cone_axes=None, cone_half_angles=None, slabs=None,
                fold_max_half=None, fold_min_e0=0.0, exact_cones=False, planar_half=PLANAR_HALF,
-               planar_thickness=PLANAR_THICKNESS):
+               planar_thickness=PLANAR_THICKNESS, sphere_source=None, proxy_angle=None,
+               proxy_levels=DEFAULT_PROXY_LEVELS):
     """Sphere lists of every cluster of every receiver in one ``(C, S)`` pass (``SphereLists``).
 
     cluster_centres ``(C, 3)``, cluster_radii ``(C,)`` (bounding balls, world, m); spheres ``(S, 3)``,
@@ -511,6 +635,13 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     floor): every pixel has the same tangent plane, so the shader clips a straddling sphere to the same
     smaller sphere at each of them (``planar_clip``); far straddlers are folded as that clipped sphere
     (a walker's feet in the floor no longer cost every floor cluster).
+    Proxies (``proxy_angle`` radians and ``sphere_source (S,)`` labels, e.g. the walker each sphere is
+    fitted to): far spheres that stay kept (straddling, or on curved clusters, where nothing is folded)
+    are replaced per cluster by the coarsest merged spheres of their source (``sphere_proxies``,
+    ``proxy_cut``) whose extent subtends at most ``proxy_angle`` from the cluster; the shader clips a
+    proxy per pixel like any sphere. The result's ``kept`` then has ``S + G`` columns, the lists index
+    spheres then proxy nodes, and ``proxies`` holds the nodes (low-poly bodies in a crowd, whose wide
+    normal cones fold nothing, loop over ~22 instead of ~232 spheres).
     ``lighting (C, K, 3)`` and ``far_log (C, K)`` are set on the result.
     """
     order = check_order(order)
@@ -535,6 +666,7 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     d = np.sqrt(np.einsum("csk,csk->cs", v, v))
     kept = live & (d - rho[:, None] <= sr[None, :] / s_min)
     far = live & ~kept
+    beyond = far.copy()                  # beyond the influence distance (whatever happens to them below)
     clip = None
     if cone_axes is not None:
         axes = np.asarray(cone_axes, float).reshape(-1, 3)
@@ -559,10 +691,15 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
         far &= above                         # them) or on a curved cluster; folded: entirely above
         if clip is not None:
             far |= clip[0]                   # ... or straddling a planar cluster's one plane: clipped
+    proxies = None
+    if proxy_angle is not None and sphere_source is not None and S:
+        proxies = sphere_proxies(sc, sr, so, sphere_source, proxy_levels)
+        used, replaced = proxy_cut(proxies, cc, rho, (kept & beyond) | ~live, kept & beyond, proxy_angle)
+        kept = np.concatenate([kept & ~replaced, used], axis=1)
     rows, cols = np.nonzero(kept)
     offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=C))]).astype(np.int64)
-    zero = np.zeros((C, S))
-    lists = SphereLists(cols.astype(np.int32), offsets, kept, zero, np.zeros(C))
+    zero = np.zeros(kept.shape)
+    lists = SphereLists(cols.astype(np.int32), offsets, kept, zero, np.zeros(C), proxies=proxies)
     if not fold or distant_sh is None:
         return lists
     f_far = np.zeros((C, K))
