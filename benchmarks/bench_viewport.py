@@ -4,8 +4,10 @@
 Both scenes stand on the same 15 m floor (96 x 96 squares, 225 clusters of 1 m). Per configuration
 and frame: CPU ms of the frame plan per stage (spheres, lighting, skinned receivers, clusters,
 culling), draw submission ms (draw.py: VBOs from the plan's one mesh read, per-group UBOs) and the GPU wait (frame
-minus both), frame ms (plan + draw + read-back of one pixel, i.e. GPU work finished), spheres per
-pixel (all receivers and the floor alone), with and without culling, side by side in this run; and
+minus both), frame ms (plan + draw + read-back of one pixel, i.e. GPU work finished), the process CPU time per frame
+(all threads: llvmpipe rasterises on this process's threads; less sensitive to other load on the shared
+cores), draw groups, spheres per pixel (all receivers, the floor, the walkers: their clusters' lists and
+the lists actually drawn), with and without culling, side by side in this run; and
 the culled vs unculled image difference per pixel relative to the unoccluded value (max and mean);
 the load average at start and end (``os.getloadavg``: the machine is shared).
 Prints one JSON object last.
@@ -30,6 +32,7 @@ shlight_addon.register()
 from helpers import require_gpu  # noqa: E402
 from shlight_addon.blender import viewport  # noqa: E402
 from test_viewport_handler import crowd_scene  # noqa: E402
+from shlight_addon.shading.shader_source import MAX_SPHERES  # noqa: E402
 
 SIZE = 512
 FRAMES = (1, 5, 9, 13, 17)
@@ -53,9 +56,11 @@ def camera():
     return np.array(view), proj
 
 
-def pixel_weighted_spheres(plan, view, proj, only=None, skip=None):
+def pixel_weighted_spheres(plan, view, proj, only=None, skip=None, drawn=False):
     """Spheres per covered pixel: each triangle's kept-list length weighted by its projected area in
-    pixels (front and back faces, occlusion between receivers ignored); ``only`` one receiver's name."""
+    pixels (front and back faces, occlusion between receivers ignored); ``only`` one receiver's name;
+    ``drawn``: the list of the triangle's draw group instead (what the shader loops over: merged groups
+    of small receivers use the union of their clusters' lists)."""
     vp = np.asarray(proj) @ np.asarray(view)
     tot = area_sum = 0.0
     for r in plan.receivers:
@@ -71,7 +76,12 @@ def pixel_weighted_spheres(plan, view, proj, only=None, skip=None):
         inside = np.all(ok[tri], axis=1) & np.all(np.abs(xy[tri]) <= 0.5 * SIZE, axis=(1, 2))
         area = np.where(inside, area, 0.0)
         per_tri = np.empty(len(tri))
-        per_tri[r.clusters.triangle_order] = np.repeat(r.lists.counts, np.diff(r.clusters.triangle_offsets))
+        if drawn:
+            per_tri[:] = 0.0
+            for _m, tris, keep, _d in r.draw_group_members(MAX_SPHERES):
+                per_tri[tris] = len(keep)
+        else:
+            per_tri[r.clusters.triangle_order] = np.repeat(r.lists.counts, np.diff(r.clusters.triangle_offsets))
         tot += float((area * per_tri).sum())
         area_sum += float(area.sum())
     return tot / area_sum if area_sum else 0.0
@@ -120,18 +130,22 @@ def measure(scene, cull):
     view, proj = camera()
     off = gpu.types.GPUOffScreen(SIZE, SIZE, format="RGBA32F")
     frame, spp, spp_floor, spp_walk, spt, stages = [], [], [], [], [], []
+    proc, draws, drawn_walk = [], [], []
     try:
         for rep, fr in enumerate((FRAMES[0],) + FRAMES):   # first pass warms shaders and caches
             scene.frame_set(fr)
             with off.bind():
                 fb = gpu.state.active_framebuffer_get()
                 fb.clear(color=(0, 0, 0, 0), depth=1.0)
-                t0 = time.perf_counter()
+                t0, p0 = time.perf_counter(), time.process_time()
                 plan = viewport.draw_frame(scene, bpy.context.evaluated_depsgraph_get(), view, proj, cull)
                 fb.read_color(SIZE // 2, SIZE // 2, 1, 1, 4, 0, "FLOAT")
-                dt = time.perf_counter() - t0
+                dt, dp = time.perf_counter() - t0, time.process_time() - p0
             if rep:
                 frame.append(1e3 * dt)
+                proc.append(1e3 * dp)
+                draws.append(sum(len(r.draw_group_members(MAX_SPHERES)) for r in plan.receivers))
+                drawn_walk.append(pixel_weighted_spheres(plan, view, proj, skip="Floor", drawn=True))
                 t = dict(plan.timings)
                 t["gpu_wait_ms"] = 1e3 * dt - t["cpu_ms"] - t["draw_submit_ms"]
                 stages.append(t)
@@ -143,6 +157,8 @@ def measure(scene, cull):
         off.free()
     med = {k: float(np.median([s[k] for s in stages])) for k in stages[0]}
     return {"frame_ms": float(np.median(frame)), "frame_ms_min": float(np.min(frame)), "cpu_ms": med["cpu_ms"],
+            "frame_process_cpu_ms": float(np.median(proc)), "draws": float(np.median(draws)),
+            "walker_spheres_per_pixel_drawn": float(np.mean(drawn_walk)),
             "stages_ms": med, "floor_spheres_per_pixel": float(np.mean(spp_floor)),
             "walker_spheres_per_pixel": float(np.mean(spp_walk)),
             "spheres": len(plan.spheres), "clusters": int(sum(len(r.clusters) for r in plan.receivers)),
@@ -188,6 +204,10 @@ def main():
     out["crowd_over_one_culled_per_round"] = [a / b for a, b in zip(c["frame_ms_per_round"]["culled"],
                                                                      o["frame_ms_per_round"]["culled"])]
     out["crowd_over_one_culled_min_frames"] = c["culled"]["frame_ms_min"] / o["culled"]["frame_ms_min"]
+    # CPU time of this process per frame (main thread + llvmpipe's rasteriser threads): the work, which
+    # other agents' load on the shared cores inflates much less than wall time
+    out["crowd_over_one_culled_process_cpu"] = (c["culled"]["frame_process_cpu_ms"]
+                                                / o["culled"]["frame_process_cpu_ms"])
     out["note"] = ("frame_ms = median over frames of the best of %d alternating rounds (min frame also given); "
                    "the machine is shared, so ratios vary between runs; spheres_per_pixel weights each "
                    "triangle's list by its projected area" % ROUNDS)
@@ -200,6 +220,9 @@ def main():
     out["target_met"] = bool(out["crowd_over_one_culled"] <= 2.0)
     gpu_c, gpu_o = c["culled"]["stages_ms"]["gpu_wait_ms"], o["culled"]["stages_ms"]["gpu_wait_ms"]
     out["crowd_over_one_culled_gpu_wait"] = gpu_c / gpu_o      # what is left if the CPU side were free
+    cpu_c = c["culled"]["cpu_ms"] + c["culled"]["stages_ms"]["draw_submit_ms"]
+    cpu_o = o["culled"]["cpu_ms"] + o["culled"]["stages_ms"]["draw_submit_ms"]
+    out["crowd_over_one_culled_cpu_side"] = cpu_c / cpu_o       # plan + draw submission (main thread)
     out["load_average_end"] = list(os.getloadavg())
     print(json.dumps(out))
 

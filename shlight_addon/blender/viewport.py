@@ -250,9 +250,17 @@ def read_draw_mesh(mesh):
 
 
 def _times(a, m):
-    """``a @ m`` for ``a (N, 3)``, ``m (3, 3)`` without BLAS (whose thread pool stalls next to llvmpipe)."""
-    a = np.asarray(a, np.float64)
-    return a[:, 0:1] * m[0] + a[:, 1:2] * m[1] + a[:, 2:3] * m[2]
+    """``a @ m`` (float64 ``(N, 3)``) for ``a (N, 3)``, ``m (3, 3)`` without BLAS (whose thread pool stalls
+    next to llvmpipe): on the transposed, contiguous ``(3, N)`` copy (strided column products of the
+    ``(N, 3)`` layout cost ~6x more)."""
+    t = np.asarray(a, np.float64).T.copy()
+    m = np.asarray(m, np.float64)
+    out = np.empty((3, t.shape[1]))
+    for j in range(3):
+        np.multiply(t[0], m[0, j], out=out[j])
+        out[j] += t[1] * m[1, j]
+        out[j] += t[2] * m[2, j]
+    return out.T.copy()
 
 
 def _det_cofactors(m):
@@ -472,9 +480,10 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         owner.append(np.full(len(cl), k))
     starts = np.concatenate([[0], np.cumsum([len(cl) for cl in clusters])]).astype(np.int64)
     t3 = time.perf_counter()
-    names = np.array([obj.name for obj, _ in arrays_list] + [None], dtype=object)
     owner = np.concatenate(owner) if owner else np.zeros(0, np.int64)
-    exclude = names[owner][:, None] == spheres.source[None, :]         # (C_total, S) own spheres
+    index = {obj.name: k for k, (obj, _) in enumerate(arrays_list)}
+    src_id = np.array([index.get(n, -1) for n in spheres.source], np.int64)   # receiver of each sphere
+    exclude = owner[:, None] == src_id[None, :]                        # (C_total, S) own spheres
     if cull and S and len(owner):
         centres = np.concatenate(centres)
         local = None

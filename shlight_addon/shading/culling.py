@@ -142,23 +142,35 @@ class ReceiverClusters:
             raise InvalidGeometryError("corner normals contain NaN or infinite values")
         length = np.sqrt(np.einsum("ij,ij->i", cn, cn))
         unit = np.divide(cn, length[:, None], out=np.zeros_like(cn), where=length[:, None] > 1e-300)
-        per = unit.reshape(T, 3, 3)[self.triangle_order]             # (T, 3 corners, 3) by cluster
+        u0, u1, u2 = unit[0::3], unit[1::3], unit[2::3]              # (T, 3) corners of each triangle
+        order = self.triangle_order
         starts = self.triangle_offsets[:-1]
         counts = np.diff(self.triangle_offsets)
         live = counts > 0
         C = len(self)
         mean = np.zeros((C, 3))
-        mean[live] = np.add.reduceat(per.sum(axis=1), starts[live], axis=0)
+        mean[live] = np.add.reduceat((u0 + u1 + u2)[order], starts[live], axis=0)
         mlen = np.linalg.norm(mean, axis=1)
         axes = np.divide(mean, mlen[:, None], out=np.tile([0.0, 0.0, 1.0], (C, 1)), where=mlen[:, None] > 1e-9)
-        cl = np.repeat(np.arange(C), counts)
-        cosang = np.einsum("tkj,tj->tk", per, axes[cl]).min(axis=1)
-        cosang = np.where(length.reshape(T, 3)[self.triangle_order].min(axis=1) > 1e-300, cosang, -1.0)
+        ax = axes[self.triangle_cluster()]                            # (T, 3) in triangle order
+        cosang = np.minimum(np.minimum(np.einsum("ij,ij->i", u0, ax), np.einsum("ij,ij->i", u1, ax)),
+                            np.einsum("ij,ij->i", u2, ax))
+        lt = length.reshape(T, 3)
+        cosang = np.where(np.minimum(np.minimum(lt[:, 0], lt[:, 1]), lt[:, 2]) > 1e-300, cosang, -1.0)
         min_cos = np.ones(C)
-        min_cos[live] = np.minimum.reduceat(cosang, starts[live])
+        min_cos[live] = np.minimum.reduceat(cosang[order], starts[live])
         half = np.arccos(np.clip(min_cos, -1.0, 1.0))
         half[mlen <= 1e-9] = pi
         return axes, half
+
+    def triangle_cluster(self):
+        """``(T,)`` cluster of each triangle (cached)."""
+        tc = getattr(self, "_triangle_cluster", None)
+        if tc is None:
+            tc = np.empty(len(self.triangle_order), np.int64)
+            tc[self.triangle_order] = np.repeat(np.arange(len(self)), np.diff(self.triangle_offsets))
+            self._triangle_cluster = tc
+        return tc
 
 
 def normal_class_directions(n):
@@ -512,6 +524,16 @@ def proxy_cut(proxies, cc, rho, replaceable, usable_count, angle):
     beyond its influence distance, or not live) and at least two are ``usable_count`` (kept); a node
     whose ancestor is used is not. ``replaced`` marks the members of used nodes."""
     C, S = replaceable.shape
+    used = np.zeros((C, len(proxies)), bool)
+    replaced = np.zeros((C, S), bool)
+    rows = np.flatnonzero(np.count_nonzero(usable_count, axis=1) >= 2)   # only these can use a node
+    if rows.size == 0:
+        return used, replaced
+    if rows.size < C:
+        u, r = proxy_cut(proxies, np.asarray(cc)[rows], np.asarray(rho)[rows], replaceable[rows],
+                         usable_count[rows], angle)
+        used[rows], replaced[rows] = u, r
+        return used, replaced
     pm = proxies.perm
     bad = (~replaceable[:, pm]).astype(np.int32)
     cnt = usable_count[:, pm].astype(np.int32)
