@@ -318,10 +318,12 @@ def test_horizon_classes_against_brute_force():
         assert np.all(h.min(axis=(0, 1))[above[c]] >= sr[above[c]] - 1e-9)
 
 
-def test_point_light_occlusion_is_folded_too():
+@pytest.mark.parametrize("guard", [False, True])
+def test_point_light_occlusion_is_folded_too(guard):
     """With a point light over a 2 x 2 crowd the folded per-cluster lighting (world + sun + the point
     light seen from the cluster centre) keeps culled shading within 1% of unculled (CPU reference,
-    which evaluates the point light per shaded point)."""
+    which evaluates the point light per shaded point). With the light guard (``light_spheres``, what the
+    viewport passes) far spheres that may cover the lamp are kept and only the distant light is folded."""
     import dataclasses
     from shlight_addon.shading.lighting import Lighting, PointLight
     from shlight_addon.shading.reference import SphereSet, shade
@@ -331,8 +333,9 @@ def test_point_light_occlusion_is_folded_too():
     centres, radii = cl.bounds(v)
     sc, sr = _crowd(rng, 3.5, 2, 16)
     light = Lighting(4, sky_and_sun(), [PointLight(np.array([0.5, 0.3, 3.0]), 0.2, np.array([300.0] * 3))])
+    lamp = (np.array([[0.5, 0.3, 3.0]]), np.array([0.2])) if guard else None
     lists = culling.cull_frame(centres, radii, sc, sr, np.ones(len(sr)), culling.DEFAULT_THETA_MIN, None,
-                               light.distant, light.local_sh(centres), 4)
+                               light.distant, light.local_sh(centres), 4, light_spheres=lamp)
     spheres = SphereSet(sc, sr, np.ones(len(sr)), np.array([""] * len(sr), dtype=object))
     up = np.tile([0.0, 0.0, 1.0], (len(v), 1))
     full = shade(v, up, np.ones(3), light, 4, spheres=spheres)
@@ -556,16 +559,23 @@ def test_proxy_cut_against_brute_force():
     assert used.any() and not used.all()
 
 
-def test_curved_receivers_with_proxies_stay_within_one_percent():
+@pytest.mark.parametrize("lamp", [False, True])
+def test_curved_receivers_with_proxies_stay_within_one_percent(lamp):
     """Standing cylinders (bodies) among 16 sphere columns (walkers, each its own source), with the
     viewport's settings (6 normal classes, corner cones, 20 deg folding, proxies): the far spheres the
     curved clusters would keep are merged into proxies, and the CPU reference shading at interpolated
-    pixel normals stays within 1% of the unoccluded value of every other sphere kept, with far shorter lists."""
+    pixel normals stays within 1% of the unoccluded value of every other sphere kept, with far shorter
+    lists. With a point light inside the crowd (``lamp``) no node that may cover it is used (its sharp
+    shadow is per sphere): without that guard the error there exceeds 1%."""
+    import dataclasses
+    from shlight_addon.shading.lighting import Lighting, PointLight
     from shlight_addon.shading.reference import SphereSet, shade
     rng = np.random.default_rng(12)
     sc, sr = _crowd(rng, 3.5, 4, 16)
     src = np.repeat(["w%02d" % k for k in range(16)], 16).astype(object)
-    light = sky_and_sun()
+    lights = Lighting(4, sky_and_sun(), [PointLight(np.array([3.5, 1.75, 1.0]), 0.1, np.array([400.0] * 3))]
+                      if lamp else [])
+    light = lights.distant
     bodies = (0, 5, 10, 15)
     verts, tris, cns, owner = [], [], [], []
     off = 0
@@ -590,35 +600,49 @@ def test_curved_receivers_with_proxies_stay_within_one_percent():
     exclude = tri_owner[:, None] == src[None, :]
     common = dict(cone_axes=axes, cone_half_angles=half, slabs=cl.slabs(v, centres, axes),
                   fold_max_half=np.radians(20.0), fold_min_e0=0.05, exact_cones=True)
+    local = lights.local_sh(centres) if lamp else None
+    guard = (np.array([p.position for p in lights.points]), np.array([p.radius for p in lights.points])) \
+        if lamp else None
     plain = culling.cull_frame(centres, radii, sc, sr, np.ones(len(sr)), culling.DEFAULT_THETA_MIN, exclude,
-                               light, None, 4, **common)
-    lists = culling.cull_frame(centres, radii, sc, sr, np.ones(len(sr)), culling.DEFAULT_THETA_MIN, exclude,
-                               light, None, 4, sphere_source=src, proxy_angle=culling.DEFAULT_PROXY_ANGLE,
-                               **common)
+                               light, local, 4, **common)
+
+    def cull(guard):
+        return culling.cull_frame(centres, radii, sc, sr, np.ones(len(sr)), culling.DEFAULT_THETA_MIN, exclude,
+                                  light, local, 4, sphere_source=src, proxy_angle=culling.DEFAULT_PROXY_ANGLE,
+                                  light_spheres=guard, **common)
+    lists = cull(guard)
     px = lists.proxies
     rows_c = np.concatenate([sc, px.centres])
     rows_r = np.concatenate([sr, px.radii])
     rows_o = np.concatenate([np.ones(len(sr)), px.opacity])
     rows_s = np.concatenate([src, px.source])
     spheres = SphereSet(sc, sr, np.ones(len(sr)), src)
-    errs, count, before = [], [], []
     w = rng.dirichlet(np.ones(3), size=len(t))
-    for c in range(len(cl)):
-        tri = cl.triangles_of(c)
-        p = np.einsum("tk,tkj->tj", w[tri], v[t[tri]])
-        nn = np.einsum("tk,tkj->tj", w[tri], cn.reshape(-1, 3, 3)[tri])
-        nn /= np.linalg.norm(nn, axis=1, keepdims=True)
-        recv = np.array([tri_owner[c]] * len(tri), dtype=object)
-        keep = lists.of(c)
-        full = shade(p, nn, np.ones(3), light, 4, receivers=recv, spheres=spheres)
-        sub = SphereSet(rows_c[keep], rows_r[keep], rows_o[keep], rows_s[keep])
-        culled = shade(p, nn, np.ones(3), lists.lighting[c], 4, receivers=recv, spheres=sub)
-        open_sky = shade(p, nn, np.ones(3), light, 4)
-        errs.append((np.abs(culled - full) / open_sky).ravel())
-        count.append(np.full(len(tri), len(keep)))
-        before.append(np.full(len(tri), len(plain.of(c))))
-    err, count, before = np.concatenate(errs), np.concatenate(count), np.concatenate(before)
-    print("curved with proxies: max %.3f%% mean %.4f%%, spheres per triangle %.1f (without proxies %.1f) of %d"
-          % (100 * err.max(), 100 * err.mean(), count.mean(), before.mean(), len(sr)))
+
+    def errors(lists):
+        errs, count, before = [], [], []
+        for c in range(len(cl)):
+            tri = cl.triangles_of(c)
+            p = np.einsum("tk,tkj->tj", w[tri], v[t[tri]])
+            nn = np.einsum("tk,tkj->tj", w[tri], cn.reshape(-1, 3, 3)[tri])
+            nn /= np.linalg.norm(nn, axis=1, keepdims=True)
+            recv = np.array([tri_owner[c]] * len(tri), dtype=object)
+            keep = lists.of(c)
+            full = shade(p, nn, np.ones(3), lights, 4, receivers=recv, spheres=spheres)
+            sub = SphereSet(rows_c[keep], rows_r[keep], rows_o[keep], rows_s[keep])
+            lc = dataclasses.replace(lights, distant=lists.lighting[c])
+            culled = shade(p, nn, np.ones(3), lc, 4, receivers=recv, spheres=sub)
+            open_sky = shade(p, nn, np.ones(3), lights, 4)
+            errs.append((np.abs(culled - full) / open_sky).ravel())
+            count.append(np.full(len(tri), len(keep)))
+            before.append(np.full(len(tri), len(plain.of(c))))
+        return np.concatenate(errs), np.concatenate(count), np.concatenate(before)
+    err, count, before = errors(lists)
+    print("curved with proxies%s: max %.3f%% mean %.4f%%, spheres per triangle %.1f (without proxies %.1f) of %d"
+          % (" and a lamp" if lamp else "", 100 * err.max(), 100 * err.mean(), count.mean(), before.mean(), len(sr)))
     assert err.max() < 0.01
-    assert count.mean() < 0.25 * before.mean()
+    assert count.mean() < 0.3 * before.mean()
+    if lamp:
+        unguarded = errors(cull(None))[0]
+        print("  without the lamp guard: max %.3f%%" % (100 * unguarded.max()))
+        assert unguarded.max() > 0.01

@@ -412,6 +412,19 @@ def _frame_lighting_report(scene, depsgraph, order):
     return scene_lighting(scene, depsgraph, order)
 
 
+def _light_spheres(lighting):
+    """``(centres (P, 3), radii (P,))`` of the frame's point lights and area lights (an area light as the
+    disc of its area, which bounds the cap the shader lights it as), for ``culling.proxy_cut``; None
+    without local lights."""
+    pts = list(getattr(lighting, "points", None) or [])
+    areas = list(getattr(lighting, "areas", None) or [])
+    if not pts and not areas:
+        return None
+    c = [np.asarray(p.position, float) for p in pts] + [np.asarray(a.position, float) for a in areas]
+    r = [float(p.radius) for p in pts] + [float(np.sqrt(max(a.area, 0.0) / np.pi)) for a in areas]
+    return np.array(c).reshape(-1, 3), np.array(r)
+
+
 def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_MIN, view_layer=None, fold=True):
     """CPU side of one viewport frame (``FramePlan``): spheres, skinned receivers, clusters, culling.
 
@@ -494,7 +507,8 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
                                    fold=fold, cone_axes=np.concatenate(axes),
                                    cone_half_angles=np.concatenate(halves), slabs=np.concatenate(slabs),
                                    fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0, exact_cones=exact,
-                                   sphere_source=spheres.source, proxy_angle=PROXY_ANGLE)
+                                   sphere_source=spheres.source, proxy_angle=PROXY_ANGLE,
+                                   light_spheres=_light_spheres(lighting))
     else:
         lists = culling.keep_all(len(owner), S, exclude)
     for k, (obj, arrays) in enumerate(arrays_list):

@@ -428,9 +428,10 @@ PLANAR_THICKNESS = 1e-3
 
 
 #: Largest angle (radians) a proxy node's extent may subtend from a cluster (``cull_frame(proxy_angle=)``):
-#: measured on the 16-walker crowd (CPU reference at walker pixels, frame 9): 8 deg max 0.64% / mean 0.025%
-#: of the unoccluded value with 22 spheres per walker pixel instead of 232; 12 deg already 1.15% max.
-DEFAULT_PROXY_ANGLE = np.radians(8.0)
+#: measured on the 16-walker crowd (bench_viewport scene, GPU, frames 1/9/17, max over walker pixels of
+#: |culled - unculled| / unoccluded): 4 deg 0.27%, 6 deg 0.44%, 8 deg 0.75% (22-34 spheres per walker pixel
+#: at 8 deg, 32-60 at 6 deg, 232 without proxies); CPU reference: 12 deg already 1.15%.
+DEFAULT_PROXY_ANGLE = np.radians(6.0)
 #: Levels of the proxy tree per source object (1, 2, 4, 8 nodes).
 DEFAULT_PROXY_LEVELS = 4
 
@@ -517,12 +518,17 @@ def sphere_proxies(centres, radii, opacity, source, levels=DEFAULT_PROXY_LEVELS)
                          np.concatenate(src).astype(object), perm, np.array(offsets), starts, parents)
 
 
-def proxy_cut(proxies, cc, rho, replaceable, usable_count, angle):
+def proxy_cut(proxies, cc, rho, replaceable, usable_count, angle, lights=None):
     """``(used (C, G) bool, replaced (C, S) bool)``: per cluster the coarsest proxy nodes that may stand
     for their members: the node's extent subtends at most ``angle`` from every point of the cluster ball
     (``(|C - c_g| - rho) tan(angle) >= extent_g``), every member is ``replaceable (C, S)`` (kept although
     beyond its influence distance, or not live) and at least two are ``usable_count`` (kept); a node
-    whose ancestor is used is not. ``replaced`` marks the members of used nodes."""
+    whose ancestor is used is not. ``replaced`` marks the members of used nodes.
+
+    ``lights`` ``(centres (P, 3), radii (P,))`` local lights as spheres (a point light, an area light's
+    disc; a point light's cap is at least ``LIGHT_MIN_CAP`` wide as in the shader): a node whose cone from the cluster ball (its extent plus the parallax ``asin(rho / d)``) may
+    overlap a light's cone is not used there, because the shader occludes a local light by the exact
+    overlap of each sphere with the light's cap (a merged sphere would blur that sharp shadow)."""
     C, S = replaceable.shape
     used = np.zeros((C, len(proxies)), bool)
     replaced = np.zeros((C, S), bool)
@@ -531,7 +537,7 @@ def proxy_cut(proxies, cc, rho, replaceable, usable_count, angle):
         return used, replaced
     if rows.size < C:
         u, r = proxy_cut(proxies, np.asarray(cc)[rows], np.asarray(rho)[rows], replaceable[rows],
-                         usable_count[rows], angle)
+                         usable_count[rows], angle, lights)
         used[rows], replaced[rows] = u, r
         return used, replaced
     pm = proxies.perm
@@ -541,10 +547,24 @@ def proxy_cut(proxies, cc, rho, replaceable, usable_count, angle):
     replaced_sorted = np.zeros((C, S), bool)
     covered = None
     tan = np.tan(float(angle))
+    light_dir = light_cone = None
+    if lights is not None and len(lights[1]):
+        lv = np.asarray(lights[0], float).reshape(-1, 3)[None] - cc[:, None]          # (C, P, 3)
+        ld = np.linalg.norm(lv, axis=2)
+        light_dir = lv / np.maximum(ld, 1e-12)[..., None]
+        light_cone = _cone_angle(np.asarray(lights[1], float)[None], ld, rho, LIGHT_MIN_CAP)  # (C, P)
     for L, st in enumerate(proxies.starts):
         a, b = proxies.level_offsets[L], proxies.level_offsets[L + 1]
-        gap = np.linalg.norm(proxies.centres[a:b][None] - cc[:, None], axis=2) - rho[:, None]
-        ok = (gap * tan >= proxies.extent[a:b][None]) & (np.add.reduceat(bad, st, axis=1) == 0)             & (np.add.reduceat(cnt, st, axis=1) >= 2)
+        gv = proxies.centres[a:b][None] - cc[:, None]                                 # (C, G_L, 3)
+        gd = np.linalg.norm(gv, axis=2)
+        gap = gd - rho[:, None]
+        ok = ((gap * tan >= proxies.extent[a:b][None]) & (np.add.reduceat(bad, st, axis=1) == 0)
+              & (np.add.reduceat(cnt, st, axis=1) >= 2))
+        if light_dir is not None:
+            cosang = np.einsum("cgk,cpk->cgp", gv / np.maximum(gd, 1e-12)[..., None], light_dir)
+            sep = np.arccos(np.clip(cosang, -1.0, 1.0))
+            reach = _cone_angle(proxies.extent[a:b][None], gd, rho)[..., None] + light_cone[:, None, :]
+            ok &= ~np.any(sep <= reach, axis=2)
         if covered is not None:
             ok &= ~covered[:, proxies.parents[L]]
             covered = covered[:, proxies.parents[L]] | ok
@@ -556,6 +576,22 @@ def proxy_cut(proxies, cc, rho, replaceable, usable_count, angle):
     replaced = np.zeros((C, S), bool)
     replaced[:, pm] = replaced_sorted
     return np.concatenate(used_levels, axis=1), replaced
+
+
+#: Smallest angular radius the shader gives a point light's cap (``shader_source.defines``, SHD_MIN_CAP).
+LIGHT_MIN_CAP = np.radians(0.5)
+
+
+def _cone_angle(radius, dist, rho, min_angle=0.0):
+    """Half-angle (radians) of a cone around the direction from a cluster centre to a ball (``radius``,
+    ``dist`` away; ``rho (C,)`` broadcast along the first axis) that contains the ball seen from any
+    point of the cluster ball: ``max(asin(radius / (dist - rho)), min_angle) + asin(rho / dist)`` (pi when
+    they touch)."""
+    rho = np.asarray(rho, float).reshape((-1,) + (1,) * (np.ndim(dist) - 1))
+    gap = dist - rho
+    size = np.maximum(np.arcsin(np.clip(radius / np.maximum(gap, 1e-12), 0.0, 1.0)), min_angle)
+    par = np.arcsin(np.clip(rho / np.maximum(dist, 1e-12), 0.0, 1.0))
+    return np.where(gap > radius, size + par, pi)
 
 
 def horizon_classes(rho, axes, half, slab, v, sr):
@@ -615,7 +651,7 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
                fold=True, table=None, cone_axes=None, cone_half_angles=None, slabs=None,
                fold_max_half=None, fold_min_e0=0.0, exact_cones=False, planar_half=PLANAR_HALF,
                planar_thickness=PLANAR_THICKNESS, sphere_source=None, proxy_angle=None,
-               proxy_levels=DEFAULT_PROXY_LEVELS):
+               proxy_levels=DEFAULT_PROXY_LEVELS, light_spheres=None):
     """Sphere lists of every cluster of every receiver in one ``(C, S)`` pass (``SphereLists``).
 
     cluster_centres ``(C, 3)``, cluster_radii ``(C,)`` (bounding balls, world, m); spheres ``(S, 3)``,
@@ -663,7 +699,11 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     ``proxy_cut``) whose extent subtends at most ``proxy_angle`` from the cluster; the shader clips a
     proxy per pixel like any sphere. The result's ``kept`` then has ``S + G`` columns, the lists index
     spheres then proxy nodes, and ``proxies`` holds the nodes (low-poly bodies in a crowd, whose wide
-    normal cones fold nothing, loop over ~22 instead of ~232 spheres).
+    normal cones fold nothing, loop over ~32 instead of ~232 spheres). ``light_spheres`` ``(centres,
+    radii)`` of the local lights (point lights, area lights' discs): a far sphere or a proxy node that may
+    overlap a light's cap seen from the cluster is kept as it is (the shader occludes local lights by each
+    sphere's exact cap overlap: folding or merging such spheres blurred a lamp's shadow by up to 65% of the
+    unoccluded value on small body clusters next to a lamp, test_viewport_culling).
     ``lighting (C, K, 3)`` and ``far_log (C, K)`` are set on the result.
     """
     order = check_order(order)
@@ -688,6 +728,7 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     d = np.sqrt(np.einsum("csk,csk->cs", v, v))
     kept = live & (d - rho[:, None] <= sr[None, :] / s_min)
     far = live & ~kept
+    guarded = light_spheres is not None and len(light_spheres[1]) > 0 and fold and distant_sh is not None
     beyond = far.copy()                  # beyond the influence distance (whatever happens to them below)
     clip = None
     if cone_axes is not None:
@@ -698,7 +739,8 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
         half = np.asarray(cone_half_angles, float).reshape(-1)
         flat = half <= fold_max_half
         if fold_min_e0 > 0.0 and distant_sh is not None:
-            lo, hi = cone_e0_range(distant_sh, local_sh, axes, half, order)
+            # with the light guard only the distant light is folded: gate on its own unoccluded value
+            lo, hi = cone_e0_range(distant_sh, None if guarded else local_sh, axes, half, order)
             flat &= np.all(lo >= float(fold_min_e0) * hi, axis=1)
         if not exact_cones:
             below &= flat[:, None]
@@ -713,10 +755,26 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
         far &= above                         # them) or on a curved cluster; folded: entirely above
         if clip is not None:
             far |= clip[0]                   # ... or straddling a planar cluster's one plane: clipped
+    if guarded:
+        # the shader occludes a local light by each sphere's exact overlap with its cap: a far sphere that
+        # may cover a light's cap from the cluster is kept, not smeared into the folded light
+        fr, fc = np.nonzero(far)
+        if fr.size:
+            lv = np.asarray(light_spheres[0], float).reshape(-1, 3)[None] - cc[:, None]   # (C, P, 3)
+            ld = np.linalg.norm(lv, axis=2)
+            ldir = lv / np.maximum(ld, 1e-12)[..., None]
+            lcone = _cone_angle(np.asarray(light_spheres[1], float)[None], ld, rho, LIGHT_MIN_CAP)
+            sdir = v[fr, fc] / np.maximum(d[fr, fc], 1e-12)[:, None]
+            sep = np.arccos(np.clip(np.einsum("nk,npk->np", sdir, ldir[fr]), -1.0, 1.0))
+            scone = _cone_angle(sr[fc], d[fr, fc], rho[fr])
+            hit = np.any(sep <= scone[:, None] + lcone[fr], axis=1)
+            kept[fr[hit], fc[hit]] = True
+            far[fr[hit], fc[hit]] = False
     proxies = None
     if proxy_angle is not None and sphere_source is not None and S:
         proxies = sphere_proxies(sc, sr, so, sphere_source, proxy_levels)
-        used, replaced = proxy_cut(proxies, cc, rho, (kept & beyond) | ~live, kept & beyond, proxy_angle)
+        used, replaced = proxy_cut(proxies, cc, rho, (kept & beyond) | ~live, kept & beyond, proxy_angle,
+                                   light_spheres)
         kept = np.concatenate([kept & ~replaced, used], axis=1)
     rows, cols = np.nonzero(kept)
     offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=C))]).astype(np.int64)
@@ -748,7 +806,10 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
         starts = np.flatnonzero(np.r_[True, fr[1:] != fr[:-1]])     # fr is sorted (row-major nonzero)
         f_far[fr[starts]] = np.add.reduceat(f, starts, axis=0)
     lists.far_log = f_far
-    lists.lighting = fold_lighting(f_far, distant_sh, local_sh, order)
+    # with the light guard no folded sphere can overlap a local light's cap at any pixel of its cluster,
+    # so the local lights are exactly unoccluded by them: fold them into the distant light only (folding
+    # their SH as well spread each lamp's occlusion over its blurred order-n lobe)
+    lists.lighting = fold_lighting(f_far, distant_sh, None if guarded else local_sh, order)
     return lists
 
 
