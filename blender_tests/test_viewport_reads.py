@@ -168,7 +168,7 @@ def test_static_receivers_are_read_once_and_reread_when_they_change(blank, monke
     scene = bpy.context.scene
     reads = []
     real_read = viewport.read_receiver
-    monkeypatch.setattr(viewport, "read_receiver", lambda *a: reads.append(1) or real_read(*a))
+    monkeypatch.setattr(viewport, "read_receiver", lambda *a, **k: reads.append(1) or real_read(*a, **k))
 
     def plan_matches_fresh_read():
         dg = bpy.context.evaluated_depsgraph_get()

@@ -108,14 +108,16 @@ class DrawMesh:
     __slots__ = ("co", "corner_vert", "corner_normals", "loops", "loop_count", "uv", "world_corner_normals")
 
 
-def read_receiver(obj, depsgraph):
+def read_receiver(obj, depsgraph, vertex_normals=True):
     """One read of ``obj``'s evaluated mesh: ``(MeshArrays in world space, DrawMesh)``.
 
     The world arrays follow ``scene_arrays.mesh_arrays_from_mesh`` (vertices ``(V, 3)`` float64,
     unit vertex normals, triangles ``(T, 3)`` int64, winding reversed under a mirroring matrix); the
     ``DrawMesh`` keeps the object-space float32 data the draw module turns into its vertex buffer, so
     a deforming receiver is read (``to_mesh`` + ``foreach_get``) once per frame, not once by the plan
-    and again by the draw. Raises ``InvalidGeometryError`` for non-mesh objects.
+    and again by the draw. ``vertex_normals=False`` leaves ``MeshArrays.normals`` None (the frame plan
+    bounds its cones with the corner normals; ~0.6 ms per skinned walker). Raises
+    ``InvalidGeometryError`` for non-mesh objects.
     """
     if obj.type != "MESH":
         raise InvalidGeometryError("%s is not a mesh (it is a %s)" % (obj.name, obj.type.lower()))
@@ -125,8 +127,8 @@ def read_receiver(obj, depsgraph):
         matrix = matrix_to_numpy(ob_eval.matrix_world)
         dm = read_draw_mesh(mesh)
         nv = len(dm.co)
-        vn = np.empty(nv * 3, np.float32)
-        if nv:
+        vn = np.empty(nv * 3 if vertex_normals else 0, np.float32)
+        if nv and vertex_normals:
             mesh.vertex_normals.foreach_get("vector", vn)
     finally:
         ob_eval.to_mesh_clear()
@@ -136,10 +138,12 @@ def read_receiver(obj, depsgraph):
     det, cof = _det_cofactors(m3)
     if not (abs(det) > 1e-300 and np.isfinite(det)):
         raise InvalidGeometryError("%s has a singular (zero-scale) matrix" % obj.name)
-    nrm = _times(vn.reshape(nv, 3), cof / det)   # n @ inv(M): the inverse transpose for normals
     dm.world_corner_normals = _times(dm.corner_normals, cof / det)
-    length = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None]
-    nrm = np.divide(nrm, length, out=np.zeros_like(nrm), where=length > 0)
+    nrm = None
+    if vertex_normals:
+        nrm = _times(vn.reshape(nv, 3), cof / det)   # n @ inv(M): the inverse transpose for normals
+        length = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None]
+        nrm = np.divide(nrm, length, out=np.zeros_like(nrm), where=length > 0)
     tris = dm.corner_vert.reshape(nt, 3).astype(np.int64)
     if det < 0.0:
         tris = tris[:, ::-1].copy()            # mirrored: keep triangles front-facing outwards
@@ -177,20 +181,21 @@ def _original_positions(me):
 
 
 def read_receiver_cached(obj, depsgraph):
-    """``read_receiver`` with a cache for receivers that do not deform (``_static_key``): returns
-    ``(MeshArrays, DrawMesh, _StaticRead or None)``; a hit costs one position read and compare."""
+    """``read_receiver(vertex_normals=False)`` with a cache for receivers that do not deform
+    (``_static_key``): returns ``(MeshArrays, DrawMesh, _StaticRead or None)``; a hit costs one position
+    read and compare."""
     ob_eval = obj.evaluated_get(depsgraph)
     key = _static_key(obj, ob_eval)
     cache = _state["static"]
     if key is None:
         cache.pop(obj.session_uid, None)
-        arrays, dm = read_receiver(obj, depsgraph)
+        arrays, dm = read_receiver(obj, depsgraph, vertex_normals=False)
         return arrays, dm, None
     entry = cache.get(obj.session_uid)
     co = _original_positions(obj.data)
     if entry is not None and entry.key == key and np.array_equal(entry.co, co):
         return entry.arrays, entry.draw_mesh, entry
-    arrays, dm = read_receiver(obj, depsgraph)
+    arrays, dm = read_receiver(obj, depsgraph, vertex_normals=False)
     entry = _StaticRead()
     entry.key, entry.co, entry.arrays, entry.draw_mesh, entry.geometry = key, co, arrays, dm, None
     if dm.co.shape == co.shape and np.array_equal(dm.co, co):    # the evaluated mesh is the original
@@ -270,8 +275,8 @@ def _det_cofactors(m):
 
 
 class ReceiverPlan:
-    """One receiver this frame: ``name``, ``session_uid``, world ``vertices (V, 3)``, ``normals``,
-    ``triangles (T, 3)``, ``clusters`` (culling.ReceiverClusters), ``lists`` (culling.SphereLists) and
+    """One receiver this frame: ``name``, ``session_uid``, world ``vertices (V, 3)``, ``normals`` (None:
+    the plan reads no vertex normals, its cones use the corner normals), ``triangles (T, 3)``, ``clusters`` (culling.ReceiverClusters), ``lists`` (culling.SphereLists) and
     ``draw_mesh`` (``DrawMesh``, the same read, for draw.py's vertex buffer)."""
 
     def __init__(self, obj, arrays, clusters, lists, draw_mesh=None):
@@ -476,8 +481,9 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
                 if wcn is not None and len(wcn) == 3 * len(arrays.triangles):
                     a, h = cl.corner_cones(wcn)       # the normals the shader interpolates per pixel
                     ex = True
-                else:
-                    a, h = cl.normal_cones_with_faces(arrays.vertices, arrays.triangles, arrays.normals,
+                else:                                 # (a DrawMesh without world corner normals)
+                    nrm = arrays.normals if arrays.normals is not None else np.zeros_like(arrays.vertices)
+                    a, h = cl.normal_cones_with_faces(arrays.vertices, arrays.triangles, nrm,
                                                       only_below=FOLD_MAX_HALF)
                     ex = False
                 geom = (cl, c, r, a, h, cl.slabs(arrays.vertices, c, a), ex)
