@@ -276,8 +276,9 @@ def _det_cofactors(m):
 
 class ReceiverPlan:
     """One receiver this frame: ``name``, ``session_uid``, world ``vertices (V, 3)``, ``normals`` (None:
-    the plan reads no vertex normals, its cones use the corner normals), ``triangles (T, 3)``, ``clusters`` (culling.ReceiverClusters), ``lists`` (culling.SphereLists) and
-    ``draw_mesh`` (``DrawMesh``, the same read, for draw.py's vertex buffer)."""
+    the plan reads no vertex normals, its cones use the corner normals), ``triangles (T, 3)``,
+    ``clusters`` (culling.ReceiverClusters), ``lists`` (culling.SphereLists, indexing
+    ``FramePlan.draw_spheres``) and ``draw_mesh`` (``DrawMesh``, the same read, for draw.py's vbo)."""
 
     def __init__(self, obj, arrays, clusters, lists, draw_mesh=None):
         self.name = obj.name

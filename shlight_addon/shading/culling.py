@@ -476,7 +476,6 @@ def sphere_proxies(centres, radii, opacity, source, levels=DEFAULT_PROXY_LEVELS)
     sid = sid.reshape(-1)
     n_src = np.bincount(sid, minlength=len(labels))
     w = o * r * r
-    ws = np.maximum(np.bincount(sid, weights=w, minlength=len(labels)), 1e-300)
     mean = np.stack([np.bincount(sid, weights=c[:, k], minlength=len(labels)) for k in range(3)], 1)
     mean /= np.maximum(n_src, 1)[:, None]
     d = c - mean[sid]
@@ -511,7 +510,8 @@ def sphere_proxies(centres, radii, opacity, source, levels=DEFAULT_PROXY_LEVELS)
         if prev_key is None:
             parents.append(np.full(G, -1, np.int64))
         else:
-            parents.append(np.searchsorted(prev_key, (ukey >> L) * (1 << (L - 1)) + ((ukey & ((1 << L) - 1)) >> 1)))
+            parent_key = (ukey >> L) * (1 << (L - 1)) + ((ukey & ((1 << L) - 1)) >> 1)
+            parents.append(np.searchsorted(prev_key, parent_key))
         prev_key = ukey
         offsets.append(offsets[-1] + G)
     return SphereProxies(np.concatenate(cen), np.concatenate(rad), np.concatenate(opa), np.concatenate(ext),
@@ -526,8 +526,9 @@ def proxy_cut(proxies, cc, rho, replaceable, usable_count, angle, lights=None):
     whose ancestor is used is not. ``replaced`` marks the members of used nodes.
 
     ``lights`` ``(centres (P, 3), radii (P,))`` local lights as spheres (a point light, an area light's
-    disc; a point light's cap is at least ``LIGHT_MIN_CAP`` wide as in the shader): a node whose cone from the cluster ball (its extent plus the parallax ``asin(rho / d)``) may
-    overlap a light's cone is not used there, because the shader occludes a local light by the exact
+    disc; a point light's cap is at least ``LIGHT_MIN_CAP`` wide, as in the shader): a node whose cone
+    from the cluster ball (its extent plus the parallax ``asin(rho / d)``) may overlap a light's cone is
+    not used there, because the shader occludes a local light by the exact
     overlap of each sphere with the light's cap (a merged sphere would blur that sharp shadow)."""
     C, S = replaceable.shape
     used = np.zeros((C, len(proxies)), bool)
