@@ -190,6 +190,39 @@ def test_folded_lighting_matches_quadrature_of_the_far_caps():
     assert biggest > 2e-3            # the far spheres matter (>0.2% of E0): folding is not a no-op
 
 
+def test_planar_cluster_folds_far_straddlers_as_the_reference_clips_them():
+    """A flat floor patch (one tangent plane at every pixel): far spheres sunk into it (centre above and
+    below the plane) are not kept but folded as the sphere ``reference.clip_spheres`` makes of them, so the
+    folded log-SH equals the reference's clipped log-SH at the cluster centre; a slightly tilted corner
+    normal (no longer planar) keeps them for the shader to clip per pixel."""
+    from shlight_addon.shading.reference import SphereSet, blocker_log_sum
+    v, t = grid_floor(4, 0.5)
+    cl = culling.cluster_receivers(v, t, target_clusters=1)
+    centres, radii = cl.bounds(v)
+    corner = np.tile([0.0, 0.0, 1.0], (3 * len(t), 1))
+    sc = np.array([[3.0, 0.5, 0.03], [-2.5, 2.0, -0.04], [0.3, -3.2, 0.5], [2.0, 2.2, -0.5]])
+    sr = np.array([0.08, 0.09, 0.1, 0.1])          # straddling, straddling, above, below
+    light = sky_and_sun()
+
+    def cull(cn):
+        axes, half = cl.corner_cones(cn)
+        return culling.cull_frame(centres, radii, sc, sr, np.ones(4), culling.DEFAULT_THETA_MIN, None, light,
+                                  None, 4, cone_axes=axes, cone_half_angles=half, slabs=cl.slabs(v, centres, axes),
+                                  exact_cones=True)
+    lists = cull(corner)
+    assert lists.kept.sum() == 0
+    spheres = SphereSet(sc, sr, np.ones(4), np.array([""] * 4, dtype=object))
+    ref = blocker_log_sum(centres, [[0.0, 0.0, 1.0]], None, spheres, 4)
+    np.testing.assert_allclose(lists.far_log, ref, rtol=1e-6, atol=1e-9)
+    tilted = corner.copy()
+    tilted[0] = [0.0, np.sin(np.radians(2.0)), np.cos(np.radians(2.0))]
+    lists = cull(tilted)
+    assert list(lists.of(0)) == [0, 1]               # the straddlers are kept, the one below dropped
+    only_above = SphereSet(sc[2:3], sr[2:3], np.ones(1), np.array([""], dtype=object))
+    np.testing.assert_allclose(lists.far_log, blocker_log_sum(centres, [[0.0, 0.0, 1.0]], None, only_above, 4),
+                               rtol=1e-6, atol=1e-9)
+
+
 def test_fold_lighting_without_far_spheres_is_the_distant_light():
     light = sky_and_sun()
     out = culling.fold_lighting(np.zeros((3, 16)), light, None, 4)
@@ -285,10 +318,12 @@ def test_horizon_classes_against_brute_force():
         assert np.all(h.min(axis=(0, 1))[above[c]] >= sr[above[c]] - 1e-9)
 
 
-def test_point_light_occlusion_is_folded_too():
+@pytest.mark.parametrize("guard", [False, True])
+def test_point_light_occlusion_is_folded_too(guard):
     """With a point light over a 2 x 2 crowd the folded per-cluster lighting (world + sun + the point
     light seen from the cluster centre) keeps culled shading within 1% of unculled (CPU reference,
-    which evaluates the point light per shaded point)."""
+    which evaluates the point light per shaded point). With the light guard (``light_spheres``, what the
+    viewport passes) far spheres that may cover the lamp are kept and only the distant light is folded."""
     import dataclasses
     from shlight_addon.shading.lighting import Lighting, PointLight
     from shlight_addon.shading.reference import SphereSet, shade
@@ -298,8 +333,9 @@ def test_point_light_occlusion_is_folded_too():
     centres, radii = cl.bounds(v)
     sc, sr = _crowd(rng, 3.5, 2, 16)
     light = Lighting(4, sky_and_sun(), [PointLight(np.array([0.5, 0.3, 3.0]), 0.2, np.array([300.0] * 3))])
+    lamp = (np.array([[0.5, 0.3, 3.0]]), np.array([0.2])) if guard else None
     lists = culling.cull_frame(centres, radii, sc, sr, np.ones(len(sr)), culling.DEFAULT_THETA_MIN, None,
-                               light.distant, light.local_sh(centres), 4)
+                               light.distant, light.local_sh(centres), 4, light_spheres=lamp)
     spheres = SphereSet(sc, sr, np.ones(len(sr)), np.array([""] * len(sr), dtype=object))
     up = np.tile([0.0, 0.0, 1.0], (len(v), 1))
     full = shade(v, up, np.ones(3), light, 4, spheres=spheres)
@@ -450,3 +486,163 @@ def test_curved_receivers_cull_and_stay_within_one_percent():
           % (100 * err.max(), 100 * err.mean(), count.mean(), len(sr)))
     assert err.max() < 0.01 and err.mean() < 0.01
     assert count.mean() < 0.8 * len(sr)
+
+
+def test_sphere_proxies_are_nested_halves_that_keep_the_summed_area():
+    """Against brute force: each level partitions every source's spheres into nodes of consecutive ranks
+    along the source's principal axis, parents contain their children, a node's ``o r^2`` is its members'
+    sum, its opacity their largest and its extent ball contains every member sphere."""
+    rng = np.random.default_rng(5)
+    c = np.concatenate([rng.normal([0, 0, 0.8], [0.1, 0.1, 0.5], (13, 3)), rng.normal([3, 1, 0.8], 0.3, (16, 3)),
+                        rng.normal([-2, 2, 1.0], 0.2, (1, 3))])
+    r = rng.uniform(0.05, 0.15, len(c))
+    o = rng.uniform(0.3, 1.0, len(c))
+    src = np.array(["a"] * 13 + ["b"] * 16 + ["c"], dtype=object)
+    px = culling.sphere_proxies(c, r, o, src, levels=4)
+    members = []
+    for L in range(4):
+        a, b = px.level_offsets[L], px.level_offsets[L + 1]
+        st = np.concatenate([px.starts[L], [len(c)]])
+        level = [px.perm[st[i]:st[i + 1]] for i in range(b - a)]
+        assert sorted(np.concatenate(level)) == list(range(len(c)))          # a partition
+        for i, m in enumerate(level):
+            g = a + i
+            assert len(set(src[m])) == 1 and px.source[g] == src[m][0]
+            np.testing.assert_allclose(px.opacity[g] * px.radii[g] ** 2, np.sum(o[m] * r[m] ** 2))
+            assert px.opacity[g] == o[m].max()
+            assert np.all(np.linalg.norm(c[m] - px.centres[g], axis=1) + r[m] <= px.extent[g] + 1e-12)
+            if L:
+                assert set(m) <= set(members[L - 1][px.parents[L][i]])
+        members.append(level)
+    for name, n in (("a", 13), ("b", 16)):                                  # principal-axis ranks
+        idx = np.flatnonzero(src == name)
+        d = c[idx] - c[idx].mean(0)
+        axis = np.linalg.svd(d)[2][0]
+        proj = dict(zip(idx, d @ axis))
+        halves = [m for m in members[1] if src[m][0] == name]
+        assert len(halves) == 2 and {len(h) for h in halves} <= {n // 2, n - n // 2}
+        lo, hi = sorted(halves, key=lambda m: np.mean([proj[j] for j in m]))
+        assert max(proj[j] for j in lo) <= min(proj[j] for j in hi) or \
+            min(proj[j] for j in lo) >= max(proj[j] for j in hi)             # either sign of the axis
+
+
+def test_proxy_cut_against_brute_force():
+    """Per cluster the used nodes are exactly the coarsest ones with a small enough extent, every member
+    replaceable, at least two counted, and no used ancestor (brute-force loop over the tree)."""
+    rng = np.random.default_rng(8)
+    sc, sr = _crowd(rng, 3.0, 3, 8)
+    src = np.repeat(np.arange(9).astype(str), 8).astype(object)
+    px = culling.sphere_proxies(sc, sr, np.ones(len(sr)), src, levels=3)
+    cc = rng.uniform(-4, 4, (40, 3)) * [1, 1, 0.3]
+    rho = rng.uniform(0.1, 0.8, 40)
+    replaceable = rng.random((40, len(sr))) < 0.9
+    counted = replaceable & (rng.random((40, len(sr))) < 0.8)
+    angle = np.radians(10.0)
+    used, replaced = culling.proxy_cut(px, cc, rho, replaceable, counted, angle)
+    level_of = np.repeat(np.arange(3), np.diff(px.level_offsets))
+    mem = []
+    for L in range(3):
+        st = np.concatenate([px.starts[L], [len(sr)]])
+        mem += [px.perm[st[i]:st[i + 1]] for i in range(len(px.starts[L]))]
+    for c in range(40):
+        want = np.zeros(len(px), bool)
+        for g in range(len(px)):
+            ok = ((np.linalg.norm(px.centres[g] - cc[c]) - rho[c]) * np.tan(angle) >= px.extent[g]
+                  and replaceable[c, mem[g]].all() and counted[c, mem[g]].sum() >= 2)
+            anc = [h for h in range(len(px)) if level_of[h] < level_of[g] and set(mem[g]) <= set(mem[h])]
+            want[g] = ok and not any(want[h] for h in anc)
+        assert np.array_equal(used[c], want)
+        rep = np.zeros(len(sr), bool)
+        for g in np.flatnonzero(want):
+            rep[mem[g]] = True
+        assert np.array_equal(replaced[c], rep)
+    assert used.any() and not used.all()
+
+
+@pytest.mark.parametrize("lamp", [False, True])
+def test_curved_receivers_with_proxies_stay_within_one_percent(lamp):
+    """Standing cylinders (bodies) among 16 sphere columns (walkers, each its own source), with the
+    viewport's settings (6 normal classes, corner cones, 20 deg folding, proxies): the far spheres the
+    curved clusters would keep are merged into proxies, and the CPU reference shading at interpolated
+    pixel normals stays within 1% of the unoccluded value of every other sphere kept, with far shorter
+    lists. With a point light inside the crowd (``lamp``) no node that may cover it is used (its sharp
+    shadow is per sphere): without that guard the error there exceeds 1%."""
+    import dataclasses
+    from shlight_addon.shading.lighting import Lighting, PointLight
+    from shlight_addon.shading.reference import SphereSet, shade
+    rng = np.random.default_rng(12)
+    sc, sr = _crowd(rng, 3.5, 4, 16)
+    src = np.repeat(["w%02d" % k for k in range(16)], 16).astype(object)
+    lights = Lighting(4, sky_and_sun(), [PointLight(np.array([3.5, 1.75, 1.0]), 0.1, np.array([400.0] * 3))]
+                      if lamp else [])
+    light = lights.distant
+    bodies = (0, 5, 10, 15)
+    verts, tris, cns, owner = [], [], [], []
+    off = 0
+    for k in bodies:
+        x, y = sc[16 * k:16 * k + 16, :2].mean(0)
+        v, t, n, cn = _cylinder(x, y)
+        verts.append(v)
+        tris.append(t + off)
+        cns.append(cn)
+        owner += ["w%02d" % k] * len(t)
+        off += len(v)
+    v, t, cn = np.concatenate(verts), np.concatenate(tris), np.concatenate(cns)
+    owner = np.array(owner, dtype=object)
+    cl = culling.cluster_receivers(v, t, cell_size=1.0, split_normals=6, normals=cn.reshape(-1, 3, 3).sum(1))
+    labels = np.empty(len(t), np.int64)
+    labels[cl.triangle_order] = np.repeat(np.arange(len(cl)), np.diff(cl.triangle_offsets))
+    # one receiver per body (as in the viewport): clusters never mix two bodies
+    cl = culling.clusters_from_labels(labels * 16 + np.array([int(o[1:]) for o in owner]), t, len(v))
+    tri_owner = owner[cl.triangle_order[cl.triangle_offsets[:-1]]]
+    centres, radii = cl.bounds(v)
+    axes, half = cl.corner_cones(cn)
+    exclude = tri_owner[:, None] == src[None, :]
+    common = dict(cone_axes=axes, cone_half_angles=half, slabs=cl.slabs(v, centres, axes),
+                  fold_max_half=np.radians(20.0), fold_min_e0=0.05, exact_cones=True)
+    local = lights.local_sh(centres) if lamp else None
+    guard = (np.array([p.position for p in lights.points]), np.array([p.radius for p in lights.points])) \
+        if lamp else None
+    plain = culling.cull_frame(centres, radii, sc, sr, np.ones(len(sr)), culling.DEFAULT_THETA_MIN, exclude,
+                               light, local, 4, **common)
+
+    def cull(guard):
+        return culling.cull_frame(centres, radii, sc, sr, np.ones(len(sr)), culling.DEFAULT_THETA_MIN, exclude,
+                                  light, local, 4, sphere_source=src, proxy_angle=culling.DEFAULT_PROXY_ANGLE,
+                                  light_spheres=guard, **common)
+    lists = cull(guard)
+    px = lists.proxies
+    rows_c = np.concatenate([sc, px.centres])
+    rows_r = np.concatenate([sr, px.radii])
+    rows_o = np.concatenate([np.ones(len(sr)), px.opacity])
+    rows_s = np.concatenate([src, px.source])
+    spheres = SphereSet(sc, sr, np.ones(len(sr)), src)
+    w = rng.dirichlet(np.ones(3), size=len(t))
+
+    def errors(lists):
+        errs, count, before = [], [], []
+        for c in range(len(cl)):
+            tri = cl.triangles_of(c)
+            p = np.einsum("tk,tkj->tj", w[tri], v[t[tri]])
+            nn = np.einsum("tk,tkj->tj", w[tri], cn.reshape(-1, 3, 3)[tri])
+            nn /= np.linalg.norm(nn, axis=1, keepdims=True)
+            recv = np.array([tri_owner[c]] * len(tri), dtype=object)
+            keep = lists.of(c)
+            full = shade(p, nn, np.ones(3), lights, 4, receivers=recv, spheres=spheres)
+            sub = SphereSet(rows_c[keep], rows_r[keep], rows_o[keep], rows_s[keep])
+            lc = dataclasses.replace(lights, distant=lists.lighting[c])
+            culled = shade(p, nn, np.ones(3), lc, 4, receivers=recv, spheres=sub)
+            open_sky = shade(p, nn, np.ones(3), lights, 4)
+            errs.append((np.abs(culled - full) / open_sky).ravel())
+            count.append(np.full(len(tri), len(keep)))
+            before.append(np.full(len(tri), len(plain.of(c))))
+        return np.concatenate(errs), np.concatenate(count), np.concatenate(before)
+    err, count, before = errors(lists)
+    print("curved with proxies%s: max %.3f%% mean %.4f%%, spheres per triangle %.1f (without proxies %.1f) of %d"
+          % (" and a lamp" if lamp else "", 100 * err.max(), 100 * err.mean(), count.mean(), before.mean(), len(sr)))
+    assert err.max() < 0.01
+    assert count.mean() < 0.3 * before.mean()
+    if lamp:
+        unguarded = errors(cull(None))[0]
+        print("  without the lamp guard: max %.3f%%" % (100 * unguarded.max()))
+        assert unguarded.max() > 0.01

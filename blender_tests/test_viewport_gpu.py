@@ -1,6 +1,7 @@
 """The draw callback's drawing code (viewport.draw_frame) offscreen over a played walk (GPU)."""
 import bpy
 import numpy as np
+import pytest
 
 from helpers import require_gpu
 from shlight_addon.blender import viewport
@@ -78,15 +79,18 @@ def test_shadow_follows_the_walker_and_culling_keeps_the_image(blank):
     np.testing.assert_allclose(shadow_x, walker_x, atol=0.4)
 
 
-def test_crowd_culled_frame_matches_unculled_within_one_percent(blank):
+@pytest.mark.parametrize("light_model", ["CAPS", "SH"])
+def test_crowd_culled_frame_matches_unculled_within_one_percent(blank, light_model):
     """3 x 3 walkers (144 spheres) on a 9 m floor, top view: culled (+ folded far spheres) vs unculled
     frames differ by < 1% of the unoccluded value at every covered pixel (max; mean printed), while a
-    pixel loops over far fewer spheres."""
+    pixel loops over far fewer spheres; under both distant-light models (under CAPS the sun is a cap the
+    shader occludes sphere by sphere, and the culling guards it)."""
     require_gpu()
     g = np.array([-3.0, 0.0, 3.0])
     gx, gy = np.meshgrid(g, g)
     crowd_scene(np.stack([gx.ravel(), gy.ravel()], 1), 48, 4.5)
     scene = bpy.context.scene
+    scene.shlight.light_model = light_model
     scene.frame_set(9)
     view, proj = _top_camera(4.5)
     culled, plan = _render(scene, view, proj, True)
@@ -101,8 +105,8 @@ def test_crowd_culled_frame_matches_unculled_within_one_percent(blank):
     shadowed = full[..., 1][covered] < 0.9 * open_sky[..., 1][covered]
     fl = plan.by_name()["Floor"]
     floor_spt = float((fl.lists.counts * np.diff(fl.clusters.triangle_offsets)).sum() / len(fl.triangles))
-    print("crowd GPU culled vs unculled: max %.3f%% mean %.4f%%, spheres per triangle %.1f (floor %.1f) of %d"
-          % (100 * rel.max(), 100 * rel.mean(), plan.mean_spheres_per_triangle(), floor_spt, len(plan.spheres)))
+    print("crowd GPU (%s) culled vs unculled: max %.3f%% mean %.4f%%, spheres per triangle %.1f (floor %.1f) of %d"
+          % (light_model, 100 * rel.max(), 100 * rel.mean(), plan.mean_spheres_per_triangle(), floor_spt, len(plan.spheres)))
     assert shadowed.mean() > 0.02                      # there are shadows to get wrong
     assert rel.max() < 0.01
     assert floor_spt < len(plan.spheres) / 3.0         # the floor under the crowd culls

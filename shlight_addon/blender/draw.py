@@ -431,7 +431,7 @@ def _scene_array(light, order, spheres_n, plain=False):
     """``(rows, 4)`` float32 std140 contents of the ``ShdScene`` block (shader_source.typedefs); ``light``
     rows = the SH part of the distant light (all of it for the ``plain`` baseline pass)."""
     k = order * order
-    arr = np.zeros((k + 2 * src.MAX_POINT_LIGHTS + 3 * src.MAX_AREA_LIGHTS + 3, 4), np.float32)
+    arr = np.zeros((k + 2 * src.MAX_POINT_LIGHTS + 3 * src.MAX_AREA_LIGHTS + 2, 4), np.float32)
     arr[:k, :3] = (light.distant_full if plain else light.distant)[:k]
     pts = light.points[:src.MAX_POINT_LIGHTS]
     areas = light.areas[:src.MAX_AREA_LIGHTS]
@@ -450,7 +450,6 @@ def _scene_array(light, order, spheres_n, plain=False):
     arr[o] = (spheres_n, len(pts), len(areas), 0.0)
     e, d = _plain_sun(light)
     arr[o + 1] = (e, d[0], d[1], d[2])
-    arr[o + 2] = 1.0                                 # sun_far: nothing folded
     return arr
 
 
@@ -534,7 +533,9 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     items = []
     cluster_draws = []  # issue 8: per receiver None or [(index batch, scene ubo, spheres ubo)]
     planned = plan.by_name() if plan is not None else {}
-    frame_ubos = _FrameUBOs(lit.lighting, order, plan.spheres, source_ids) if (plan is not None and blockers) else None
+    # issue 8: the plan's lists index plan.draw_spheres (its spheres, then culling's merged proxies)
+    frame_ubos = (_FrameUBOs(lit.lighting, order, getattr(plan, "draw_spheres", plan.spheres), source_ids)
+                  if (plan is not None and blockers) else None)
     for i, ob in enumerate(objects):
         orig = ob.original
         rp = planned.get(orig.name)
@@ -620,7 +621,7 @@ class _FrameUBOs:
     def __init__(self, lighting, order, spheres, source_ids):
         self.lighting, self.order, self.k = lighting, order, order * order
         self.template = _scene_array(lighting, order, 0)
-        self.count_row = self.template.shape[0] - 3          # the ``counts`` vec4 (x = spheres)
+        self.count_row = self.template.shape[0] - 2          # the ``counts`` vec4 (x = spheres)
         n = len(spheres)
         self.rows = np.zeros((n, 4), np.float32)
         self.info = np.zeros((n, 4), np.float32)
@@ -650,10 +651,7 @@ class _FrameUBOs:
         if ubo is None:
             arr = self.template.copy()
             if distant is not None:
-                distant = np.asarray(distant)
-                arr[:self.k, :3] = distant[:self.k]
-                if distant.shape[0] > self.k:     # cap model: the suns' far-sphere factors follow the SH
-                    arr[-1] = distant[self.k:].ravel()[:4]
+                arr[:self.k, :3] = np.asarray(distant)[:self.k]
             arr[self.count_row, 0] = float(count)
             ubo = self._scenes[key] = gpu.types.GPUUniformBuf(arr.tobytes())
         return ubo

@@ -41,8 +41,11 @@ FOLD_MIN_E0 = 0.05
 #: Triangles whose own corner normals spread wider than this (radians) get a class of their own
 WIDE_TRIANGLE = np.radians(30.0)
 SHADING_TYPES = ("SOLID", "MATERIAL")
+#: Far spheres a cluster keeps are replaced by merged proxies of their walker whose extent subtends at most
+#: this (``culling.cull_frame(proxy_angle=)``; None: no proxies)
+PROXY_ANGLE = culling.DEFAULT_PROXY_ANGLE
 
-_state = {"handle": None, "clusters": {}, "last": None, "error": ""}
+_state = {"handle": None, "clusters": {}, "static": {}, "last": None, "error": ""}
 
 
 # ---------------------------------------------------------------- data
@@ -105,14 +108,16 @@ class DrawMesh:
     __slots__ = ("co", "corner_vert", "corner_normals", "loops", "loop_count", "uv", "world_corner_normals")
 
 
-def read_receiver(obj, depsgraph):
+def read_receiver(obj, depsgraph, vertex_normals=True):
     """One read of ``obj``'s evaluated mesh: ``(MeshArrays in world space, DrawMesh)``.
 
     The world arrays follow ``scene_arrays.mesh_arrays_from_mesh`` (vertices ``(V, 3)`` float64,
     unit vertex normals, triangles ``(T, 3)`` int64, winding reversed under a mirroring matrix); the
     ``DrawMesh`` keeps the object-space float32 data the draw module turns into its vertex buffer, so
     a deforming receiver is read (``to_mesh`` + ``foreach_get``) once per frame, not once by the plan
-    and again by the draw. Raises ``InvalidGeometryError`` for non-mesh objects.
+    and again by the draw. ``vertex_normals=False`` leaves ``MeshArrays.normals`` None (the frame plan
+    bounds its cones with the corner normals; ~0.6 ms per skinned walker). Raises
+    ``InvalidGeometryError`` for non-mesh objects.
     """
     if obj.type != "MESH":
         raise InvalidGeometryError("%s is not a mesh (it is a %s)" % (obj.name, obj.type.lower()))
@@ -122,8 +127,8 @@ def read_receiver(obj, depsgraph):
         matrix = matrix_to_numpy(ob_eval.matrix_world)
         dm = read_draw_mesh(mesh)
         nv = len(dm.co)
-        vn = np.empty(nv * 3, np.float32)
-        if nv:
+        vn = np.empty(nv * 3 if vertex_normals else 0, np.float32)
+        if nv and vertex_normals:
             mesh.vertex_normals.foreach_get("vector", vn)
     finally:
         ob_eval.to_mesh_clear()
@@ -133,14 +138,79 @@ def read_receiver(obj, depsgraph):
     det, cof = _det_cofactors(m3)
     if not (abs(det) > 1e-300 and np.isfinite(det)):
         raise InvalidGeometryError("%s has a singular (zero-scale) matrix" % obj.name)
-    nrm = _times(vn.reshape(nv, 3), cof / det)   # n @ inv(M): the inverse transpose for normals
     dm.world_corner_normals = _times(dm.corner_normals, cof / det)
-    length = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None]
-    nrm = np.divide(nrm, length, out=np.zeros_like(nrm), where=length > 0)
+    nrm = None
+    if vertex_normals:
+        nrm = _times(vn.reshape(nv, 3), cof / det)   # n @ inv(M): the inverse transpose for normals
+        length = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None]
+        nrm = np.divide(nrm, length, out=np.zeros_like(nrm), where=length > 0)
     tris = dm.corner_vert.reshape(nt, 3).astype(np.int64)
     if det < 0.0:
         tris = tris[:, ::-1].copy()            # mirrored: keep triangles front-facing outwards
     return MeshArrays(obj.name, verts, tris, nrm, matrix, "WORLD"), dm
+
+
+class _StaticRead:
+    """A receiver that does not deform, read once: ``key`` (object / mesh uid, world matrix, counts),
+    ``co`` (V, 3) float32 object-space positions it was read with, ``arrays``, ``draw_mesh`` and
+    ``geometry`` (clusters, their bounds, cones and slabs) filled by ``prepare_frame``."""
+
+    __slots__ = ("key", "co", "arrays", "draw_mesh", "geometry")
+
+
+def _static_key(obj, ob_eval):
+    """Cache key of a receiver whose evaluated mesh is its own mesh (not Dynamic, no modifiers or shape
+    keys, not in edit mode), else None: its world arrays and cluster geometry only change with the key,
+    the positions (checked every frame, one ``foreach_get``) or an edit (``depsgraph_update_post``)."""
+    me = obj.data
+    if (obj.shlight.role == "DYNAMIC" or len(obj.modifiers) or obj.mode == "EDIT" or me is None
+            or me.shape_keys is not None or getattr(me, "is_editmode", False)):
+        return None
+    m = matrix_to_numpy(ob_eval.matrix_world)
+    return (obj.session_uid, me.session_uid, m.tobytes(), len(me.vertices), len(me.loops), len(me.polygons))
+
+
+def _original_positions(me):
+    co = np.empty(len(me.vertices) * 3, np.float32)
+    pos = me.attributes.get("position")
+    if pos is not None and pos.data_type == "FLOAT_VECTOR" and pos.domain == "POINT":
+        pos.data.foreach_get("vector", co)
+    else:
+        me.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3)
+
+
+def read_receiver_cached(obj, depsgraph):
+    """``read_receiver(vertex_normals=False)`` with a cache for receivers that do not deform
+    (``_static_key``): returns ``(MeshArrays, DrawMesh, _StaticRead or None)``; a hit costs one position
+    read and compare."""
+    ob_eval = obj.evaluated_get(depsgraph)
+    key = _static_key(obj, ob_eval)
+    cache = _state["static"]
+    if key is None:
+        cache.pop(obj.session_uid, None)
+        arrays, dm = read_receiver(obj, depsgraph, vertex_normals=False)
+        return arrays, dm, None
+    entry = cache.get(obj.session_uid)
+    co = _original_positions(obj.data)
+    if entry is not None and entry.key == key and np.array_equal(entry.co, co):
+        return entry.arrays, entry.draw_mesh, entry
+    arrays, dm = read_receiver(obj, depsgraph, vertex_normals=False)
+    entry = _StaticRead()
+    entry.key, entry.co, entry.arrays, entry.draw_mesh, entry.geometry = key, co, arrays, dm, None
+    if dm.co.shape == co.shape and np.array_equal(dm.co, co):    # the evaluated mesh is the original
+        cache[obj.session_uid] = entry
+        return arrays, dm, entry
+    cache.pop(obj.session_uid, None)
+    return arrays, dm, None
+
+
+def forget_static(ids):
+    """Drop cached static reads of the objects / meshes with these ``session_uid``s."""
+    ids = set(ids)
+    cache = _state["static"]
+    for uid in [u for u, e in cache.items() if u in ids or e.key[1] in ids]:
+        del cache[uid]
 
 
 def read_draw_mesh(mesh):
@@ -185,9 +255,17 @@ def read_draw_mesh(mesh):
 
 
 def _times(a, m):
-    """``a @ m`` for ``a (N, 3)``, ``m (3, 3)`` without BLAS (whose thread pool stalls next to llvmpipe)."""
-    a = np.asarray(a, np.float64)
-    return a[:, 0:1] * m[0] + a[:, 1:2] * m[1] + a[:, 2:3] * m[2]
+    """``a @ m`` (float64 ``(N, 3)``) for ``a (N, 3)``, ``m (3, 3)`` without BLAS (whose thread pool stalls
+    next to llvmpipe): on the transposed, contiguous ``(3, N)`` copy (strided column products of the
+    ``(N, 3)`` layout cost ~6x more)."""
+    t = np.asarray(a, np.float64).T.copy()
+    m = np.asarray(m, np.float64)
+    out = np.empty((3, t.shape[1]))
+    for j in range(3):
+        np.multiply(t[0], m[0, j], out=out[j])
+        out[j] += t[1] * m[1, j]
+        out[j] += t[2] * m[2, j]
+    return out.T.copy()
 
 
 def _det_cofactors(m):
@@ -197,9 +275,10 @@ def _det_cofactors(m):
 
 
 class ReceiverPlan:
-    """One receiver this frame: ``name``, ``session_uid``, world ``vertices (V, 3)``, ``normals``,
-    ``triangles (T, 3)``, ``clusters`` (culling.ReceiverClusters), ``lists`` (culling.SphereLists) and
-    ``draw_mesh`` (``DrawMesh``, the same read, for draw.py's vertex buffer)."""
+    """One receiver this frame: ``name``, ``session_uid``, world ``vertices (V, 3)``, ``normals`` (None:
+    the plan reads no vertex normals, its cones use the corner normals), ``triangles (T, 3)``,
+    ``clusters`` (culling.ReceiverClusters), ``lists`` (culling.SphereLists, indexing
+    ``FramePlan.draw_spheres``) and ``draw_mesh`` (``DrawMesh``, the same read, for draw.py's vbo)."""
 
     def __init__(self, obj, arrays, clusters, lists, draw_mesh=None):
         self.name = obj.name
@@ -275,6 +354,8 @@ class FramePlan:
         self.skipped = skipped
         #: ``lighting_arrays.scene_lighting`` report of this frame (draw.py reuses it), or None
         self.lighting_report = None
+        #: the rows the sphere lists index (``spheres``, then the culling's proxy nodes when it made any)
+        self.draw_spheres = spheres
         self._by_name = None
 
     def by_name(self):
@@ -337,45 +418,39 @@ def _frame_lighting_report(scene, depsgraph, order):
     return scene_lighting(scene, depsgraph, order)
 
 
-def _fold_sh(lighting, without_cap_suns=False):
-    """All the distant light as SH (``Lighting.distant_full``: world + suns, also under the cap model);
-    ``without_cap_suns``: minus the suns the cap model lights per pixel (their far spheres are folded as
-    exact cap-overlap factors instead, :func:`_cap_model_fold`)."""
+def _fold_sh(lighting):
+    """The distant light the culling folds far spheres into (SH ``(K, 3)``): all of it under the SH model;
+    under the cap model (``lighting.full_sh`` set) the world (+ any suns beyond the shader's caps) only,
+    since the cap suns are guarded (``_sun_cones``) and lit per pixel; ``prepare_frame`` then gives the
+    shader's SH part only the fold's change (``lighting.distant`` + folded - this)."""
     full = np.asarray(getattr(lighting, "distant_full", lighting.distant), float)
-    if without_cap_suns and getattr(lighting, "suns", None):
+    if getattr(lighting, "full_sh", None) is not None and getattr(lighting, "suns", None):
         from ..shading.lighting import distant_lighting
         full = full - distant_lighting(lighting.order, None, lighting.suns)[:len(full)]
     return full
 
 
-def _cap_model_fold(lists, lighting, centres, spheres, local, order):
-    """Per-cluster group light ``(C, K + 2, 3)`` of the cap model (docs/architecture.md, issue 8 + 7).
-
-    Rows ``:K``: the shader's SH light ``distant`` plus the change folding the far spheres makes to the
-    world's SH (``culling.fold_lighting`` on ``_fold_sh(lighting, True)``, ``local`` the local lights' SH
-    at the cluster centres or None; ``cull_frame`` itself folded into all of it). Rows ``K:K+2`` (flattened, first ``MAX_SUNS`` values): for
-    each cap sun, the fraction of its cap the cluster's far spheres leave free seen from the cluster centre
-    (``reference.light_unblocked``, exact cap overlaps: what the shader does per pixel for kept spheres);
-    1 where a cluster folds nothing. draw.py writes them into ``ShdScene.sun_far``."""
+def _sun_cones(lighting):
+    """``(dirs (L, 3) towards the suns, half-angles (L,))`` of the cap model's suns (guarded by the culling
+    like local lights: far spheres that may cover one stay in the lists), or None."""
+    if getattr(lighting, "full_sh", None) is None or not getattr(lighting, "suns", None):
+        return None
     from ..shading.lighting import sun_caps
-    from ..shading.reference import light_unblocked
-    from ..shading.shader_source import MAX_SUNS
-    base = _fold_sh(lighting, True)
-    sh = culling.fold_lighting(lists.far_log, base, local, order) + (np.asarray(lighting.distant, float)
-                                                                    - base)[None]
-    C = len(sh)
-    factors = np.ones((C, 6))
-    far = lists.far
-    if far is not None and far.any() and lighting.suns:
-        rows = np.flatnonzero(far.any(axis=1))
-        v = np.asarray(spheres.centers, float)[None] - np.asarray(centres, float)[rows, None]
-        d = np.maximum(np.linalg.norm(v, axis=-1), 1e-12)
-        alpha = np.arcsin(np.clip(np.asarray(spheres.radii, float)[None] / d, 0.0, 1.0))
-        for i, (sd, half, _rad) in enumerate(sun_caps(lighting.suns[:MAX_SUNS])):
-            factors[rows, i] = light_unblocked(np.broadcast_to(sd, (len(rows), 3)), np.full(len(rows), half),
-                                               v / d[..., None], alpha, np.asarray(spheres.opacity, float),
-                                               far[rows])
-    return np.concatenate([sh, factors.reshape(C, 2, 3)], axis=1)
+    caps = sun_caps(lighting.suns)
+    return np.array([c[0] for c in caps]).reshape(-1, 3), np.array([c[1] for c in caps])
+
+
+def _light_spheres(lighting):
+    """``(centres (P, 3), radii (P,))`` of the frame's point lights and area lights (an area light as the
+    disc of its area, which bounds the cap the shader lights it as), for ``culling.proxy_cut``; None
+    without local lights."""
+    pts = list(getattr(lighting, "points", None) or [])
+    areas = list(getattr(lighting, "areas", None) or [])
+    if not pts and not areas:
+        return None
+    c = [np.asarray(p.position, float) for p in pts] + [np.asarray(a.position, float) for a in areas]
+    r = [float(p.radius) for p in pts] + [float(np.sqrt(max(a.area, 0.0) / np.pi)) for a in areas]
+    return np.array(c).reshape(-1, 3), np.array(r)
 
 
 def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_MIN, view_layer=None, fold=True):
@@ -397,10 +472,11 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     light_report = _frame_lighting_report(scene, depsgraph, order)
     lighting = light_report.lighting if light_report is not None else _frame_lighting(scene, depsgraph, order)
     t_light = time.perf_counter()
-    receivers, skipped, arrays_list, draw_meshes = [], [], [], []
+    receivers, skipped, arrays_list, draw_meshes, statics = [], [], [], [], []
     for obj in receiver_objects(scene, view_layer):
         try:
-            arrays, draw_mesh = read_receiver(obj, depsgraph)   # the frame's only read of this mesh
+            # the frame's only read of this mesh (none for an unchanged static receiver)
+            arrays, draw_mesh, static = read_receiver_cached(obj, depsgraph)
         except ShlightError as exc:
             skipped.append((obj.name, str(exc)))
             continue
@@ -412,6 +488,7 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
             continue
         arrays_list.append((obj, arrays))
         draw_meshes.append(draw_mesh)
+        statics.append(static)
     t2 = time.perf_counter()
     S = len(spheres)
     clusters, centres, radii, axes, halves, slabs, owner = [], [], [], [], [], [], []
@@ -421,14 +498,23 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         cl = _clusters_for(obj, arrays, wcn)
         clusters.append(cl)
         if cull and S:
-            c, r = cl.bounds(arrays.vertices)
-            if wcn is not None and len(wcn) == 3 * len(arrays.triangles):
-                a, h = cl.corner_cones(wcn)       # the normals the shader interpolates per pixel
-            else:
-                a, h = cl.normal_cones_with_faces(arrays.vertices, arrays.triangles, arrays.normals,
-                                                  only_below=FOLD_MAX_HALF)
-                exact = False
-            slabs.append(cl.slabs(arrays.vertices, c, a))
+            geom = statics[k].geometry if statics[k] is not None else None
+            if geom is None or geom[0] is not cl:
+                c, r = cl.bounds(arrays.vertices)
+                if wcn is not None and len(wcn) == 3 * len(arrays.triangles):
+                    a, h = cl.corner_cones(wcn)       # the normals the shader interpolates per pixel
+                    ex = True
+                else:                                 # (a DrawMesh without world corner normals)
+                    nrm = arrays.normals if arrays.normals is not None else np.zeros_like(arrays.vertices)
+                    a, h = cl.normal_cones_with_faces(arrays.vertices, arrays.triangles, nrm,
+                                                      only_below=FOLD_MAX_HALF)
+                    ex = False
+                geom = (cl, c, r, a, h, cl.slabs(arrays.vertices, c, a), ex)
+                if statics[k] is not None:
+                    statics[k].geometry = geom        # static receiver: the same next frame
+            _cl, c, r, a, h, slab, ex = geom
+            exact = exact and ex
+            slabs.append(slab)
             centres.append(c)
             radii.append(r)
             axes.append(a)
@@ -436,9 +522,10 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         owner.append(np.full(len(cl), k))
     starts = np.concatenate([[0], np.cumsum([len(cl) for cl in clusters])]).astype(np.int64)
     t3 = time.perf_counter()
-    names = np.array([obj.name for obj, _ in arrays_list] + [None], dtype=object)
     owner = np.concatenate(owner) if owner else np.zeros(0, np.int64)
-    exclude = names[owner][:, None] == spheres.source[None, :]         # (C_total, S) own spheres
+    index = {obj.name: k for k, (obj, _) in enumerate(arrays_list)}
+    src_id = np.array([index.get(n, -1) for n in spheres.source], np.int64)   # receiver of each sphere
+    exclude = owner[:, None] == src_id[None, :]                        # (C_total, S) own spheres
     if cull and S and len(owner):
         centres = np.concatenate(centres)
         local = None
@@ -448,9 +535,12 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
                                    spheres.opacity, theta_min, exclude, _fold_sh(lighting), local, order,
                                    fold=fold, cone_axes=np.concatenate(axes),
                                    cone_half_angles=np.concatenate(halves), slabs=np.concatenate(slabs),
-                                   fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0, exact_cones=exact)
+                                   fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0, exact_cones=exact,
+                                   sphere_source=spheres.source, proxy_angle=PROXY_ANGLE,
+                                   light_spheres=_light_spheres(lighting), sun_cones=_sun_cones(lighting))
         if lists.lighting is not None and getattr(lighting, "full_sh", None) is not None:
-            lists.lighting = _cap_model_fold(lists, lighting, centres, spheres, local, order)
+            # cap model: the shader's SH part is ``distant``; it gets only the change the fold made
+            lists.lighting = lists.lighting + (np.asarray(lighting.distant, float) - _fold_sh(lighting))[None]
     else:
         lists = culling.keep_all(len(owner), S, exclude)
     for k, (obj, arrays) in enumerate(arrays_list):
@@ -462,6 +552,13 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
                "culling_ms": 1e3 * (t4 - t3), "cpu_ms": 1e3 * (t4 - t0)}
     plan = FramePlan(spheres, receivers, order, cull, timings, skipped)
     plan.lighting_report = light_report
+    px = lists.proxies
+    if px is not None and len(px):      # the lists index spheres, then proxy nodes (draw.py's UBO rows)
+        plan.draw_spheres = SphereArrays(np.concatenate([spheres.centers, px.centres]),
+                                         np.concatenate([spheres.radii, px.radii]),
+                                         np.concatenate([spheres.opacity, px.opacity]),
+                                         np.concatenate([spheres.source, px.source]),
+                                         list(spheres.names) + [""] * len(px))
     return plan
 
 
@@ -519,6 +616,11 @@ def shl_viewport_frame_change(scene, depsgraph=None):
 
 @bpy.app.handlers.persistent
 def shl_viewport_depsgraph_update(scene, depsgraph=None):
+    if _state["static"] and depsgraph is not None:     # edited meshes: their cached static reads are stale
+        ids = [u.id.original.session_uid for u in depsgraph.updates
+               if u.is_updated_geometry and isinstance(u.id, (bpy.types.Object, bpy.types.Mesh))]
+        if ids:
+            forget_static(ids)
     if scene.shlight.viewport_enabled:
         _tag_view3d_redraw()
 
@@ -531,6 +633,7 @@ def shl_viewport_load_post(*_args):
 def clear_caches():
     """Drop cluster caches, the last frame plan and the draw module's GPU caches (after a file load)."""
     _state["clusters"].clear()
+    _state["static"].clear()
     _state["last"] = None
     _state["error"] = ""
     try:

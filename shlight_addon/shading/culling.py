@@ -142,23 +142,35 @@ class ReceiverClusters:
             raise InvalidGeometryError("corner normals contain NaN or infinite values")
         length = np.sqrt(np.einsum("ij,ij->i", cn, cn))
         unit = np.divide(cn, length[:, None], out=np.zeros_like(cn), where=length[:, None] > 1e-300)
-        per = unit.reshape(T, 3, 3)[self.triangle_order]             # (T, 3 corners, 3) by cluster
+        u0, u1, u2 = unit[0::3], unit[1::3], unit[2::3]              # (T, 3) corners of each triangle
+        order = self.triangle_order
         starts = self.triangle_offsets[:-1]
         counts = np.diff(self.triangle_offsets)
         live = counts > 0
         C = len(self)
         mean = np.zeros((C, 3))
-        mean[live] = np.add.reduceat(per.sum(axis=1), starts[live], axis=0)
+        mean[live] = np.add.reduceat((u0 + u1 + u2)[order], starts[live], axis=0)
         mlen = np.linalg.norm(mean, axis=1)
         axes = np.divide(mean, mlen[:, None], out=np.tile([0.0, 0.0, 1.0], (C, 1)), where=mlen[:, None] > 1e-9)
-        cl = np.repeat(np.arange(C), counts)
-        cosang = np.einsum("tkj,tj->tk", per, axes[cl]).min(axis=1)
-        cosang = np.where(length.reshape(T, 3)[self.triangle_order].min(axis=1) > 1e-300, cosang, -1.0)
+        ax = axes[self.triangle_cluster()]                            # (T, 3) in triangle order
+        cosang = np.minimum(np.minimum(np.einsum("ij,ij->i", u0, ax), np.einsum("ij,ij->i", u1, ax)),
+                            np.einsum("ij,ij->i", u2, ax))
+        lt = length.reshape(T, 3)
+        cosang = np.where(np.minimum(np.minimum(lt[:, 0], lt[:, 1]), lt[:, 2]) > 1e-300, cosang, -1.0)
         min_cos = np.ones(C)
-        min_cos[live] = np.minimum.reduceat(cosang, starts[live])
+        min_cos[live] = np.minimum.reduceat(cosang[order], starts[live])
         half = np.arccos(np.clip(min_cos, -1.0, 1.0))
         half[mlen <= 1e-9] = pi
         return axes, half
+
+    def triangle_cluster(self):
+        """``(T,)`` cluster of each triangle (cached)."""
+        tc = getattr(self, "_triangle_cluster", None)
+        if tc is None:
+            tc = np.empty(len(self.triangle_order), np.int64)
+            tc[self.triangle_order] = np.repeat(np.arange(len(self)), np.diff(self.triangle_offsets))
+            self._triangle_cluster = tc
+        return tc
 
 
 def normal_class_directions(n):
@@ -369,8 +381,8 @@ class SphereLists:
     lighting: np.ndarray = None
     #: ``(C, K)`` summed log-SH of the folded far spheres seen from each cluster centre, or None
     far_log: np.ndarray = None
-    #: ``(C, S)`` bool: the folded (far) pairs, or None (``cull_frame`` with folding)
-    far: np.ndarray = None
+    #: ``SphereProxies`` whose nodes are the columns ``S..S+G-1`` of ``kept`` (``cull_frame(proxies=)``), or None
+    proxies: object = None
 
     def of(self, c):
         return self.flat[self.offsets[c]:self.offsets[c + 1]]
@@ -382,7 +394,7 @@ class SphereLists:
         offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=len(sub)))]).astype(np.int64)
         pick = (lambda a: None if a is None else a[start:stop])
         return SphereLists(cols.astype(np.int32), offsets, sub, self.bound[start:stop],
-                           self.dropped_bound[start:stop], pick(self.lighting), pick(self.far_log))
+                           self.dropped_bound[start:stop], pick(self.lighting), pick(self.far_log), self.proxies)
 
     @property
     def counts(self):
@@ -409,6 +421,196 @@ DEFAULT_THETA_MIN = np.radians(3.0)
 DEFAULT_FOLD_MAX_HALF = np.radians(20.0)
 #: Default cluster cell size (m) for size-based clustering.
 DEFAULT_CELL = 1.0
+#: A cluster is planar (one tangent plane at all its pixels, ``cull_frame``) when its normal cone is at most
+#: this wide (radians; float32 normals of a flat mesh) and its vertices lie within this thickness (m).
+PLANAR_HALF = np.radians(0.1)
+PLANAR_THICKNESS = 1e-3
+
+
+#: Largest angle (radians) a proxy node's extent may subtend from a cluster (``cull_frame(proxy_angle=)``):
+#: measured on the 16-walker crowd (bench_viewport scene, GPU, frames 1/9/17, max over walker pixels of
+#: |culled - unculled| / unoccluded): 4 deg 0.27%, 6 deg 0.44%, 8 deg 0.75% (22-34 spheres per walker pixel
+#: at 8 deg, 32-60 at 6 deg, 232 without proxies); CPU reference: 12 deg already 1.15%.
+DEFAULT_PROXY_ANGLE = np.radians(6.0)
+#: Levels of the proxy tree per source object (1, 2, 4, 8 nodes).
+DEFAULT_PROXY_LEVELS = 4
+
+
+@dataclass
+class SphereProxies:
+    """A binary tree of merged spheres per source object (``sphere_proxies``), level by level.
+
+    ``centres (G, 3)``, ``radii (G,)``, ``opacity (G,)``, ``extent (G,)`` (the largest ``|c_j - c_g| + r_j``
+    over the members: the node's spheres lie in that ball), ``source (G,)`` the source label of each
+    node; ``perm (S,)`` the spheres sorted by source and position along the source's principal axis;
+    per level ``L``: nodes ``level_offsets[L]:level_offsets[L+1]``, their first entries in ``perm``
+    ``starts[L]`` and their parents ``parents[L]`` (indices into level ``L-1``'s nodes, level 0: -1)."""
+
+    centres: np.ndarray
+    radii: np.ndarray
+    opacity: np.ndarray
+    extent: np.ndarray
+    source: np.ndarray
+    perm: np.ndarray
+    level_offsets: np.ndarray
+    starts: list
+    parents: list
+
+    def __len__(self):
+        return len(self.radii)
+
+
+def sphere_proxies(centres, radii, opacity, source, levels=DEFAULT_PROXY_LEVELS):
+    """Merged proxy spheres of each source object's spheres, ``SphereProxies`` (vectorised).
+
+    The spheres of one source (labels ``source (S,)``, e.g. the walker each belongs to) are ranked along
+    the principal axis of their centres; node ``i`` of level ``L`` holds ranks ``k`` with
+    ``floor(k 2^L / n) = i`` (nested halves). A node's sphere has the total ``o r^2`` of its members
+    (their summed small-cap log-SH, which is linear in solid angle, seen from afar), opacity the largest
+    member's and centre the ``o r^2``-weighted mean of theirs."""
+    c = np.asarray(centres, float).reshape(-1, 3)
+    r = np.asarray(radii, float).reshape(-1)
+    o = np.clip(np.asarray(opacity, float).reshape(-1), 0.0, 1.0)
+    S = len(r)
+    labels, sid = np.unique(np.asarray(source).astype(str), return_inverse=True)
+    sid = sid.reshape(-1)
+    n_src = np.bincount(sid, minlength=len(labels))
+    w = o * r * r
+    mean = np.stack([np.bincount(sid, weights=c[:, k], minlength=len(labels)) for k in range(3)], 1)
+    mean /= np.maximum(n_src, 1)[:, None]
+    d = c - mean[sid]
+    cov = np.zeros((len(labels), 3, 3))
+    np.add.at(cov, sid, d[:, :, None] * d[:, None, :])
+    axis = np.linalg.eigh(cov)[1][:, :, 2]                      # largest principal axis per source
+    proj = np.einsum("sk,sk->s", d, axis[sid])
+    perm = np.lexsort((proj, sid))
+    rank = np.empty(S, np.int64)
+    first = np.concatenate([[0], np.cumsum(n_src)[:-1]])
+    rank[perm] = np.arange(S) - first[sid[perm]]
+    cen, rad, opa, ext, src, starts, parents, offsets = [], [], [], [], [], [], [], [0]
+    prev_key = None
+    for L in range(int(levels)):
+        node = (rank * (1 << L)) // np.maximum(n_src[sid], 1)
+        key = sid * (1 << L) + node
+        ukey, inv = np.unique(key, return_inverse=True)
+        inv = inv.reshape(-1)
+        G = len(ukey)
+        wg = np.maximum(np.bincount(inv, weights=w, minlength=G), 1e-300)
+        cg = np.stack([np.bincount(inv, weights=w * c[:, k], minlength=G) for k in range(3)], 1) / wg[:, None]
+        og = np.zeros(G)
+        np.maximum.at(og, inv, o)
+        eg = np.zeros(G)
+        np.maximum.at(eg, inv, np.linalg.norm(c - cg[inv], axis=1) + r)
+        cen.append(cg)
+        rad.append(np.sqrt(wg / np.maximum(og, 1e-300)))
+        opa.append(og)
+        ext.append(eg)
+        src.append(labels[ukey >> L])
+        starts.append(np.searchsorted(key[perm], ukey))          # key is sorted along perm
+        if prev_key is None:
+            parents.append(np.full(G, -1, np.int64))
+        else:
+            parent_key = (ukey >> L) * (1 << (L - 1)) + ((ukey & ((1 << L) - 1)) >> 1)
+            parents.append(np.searchsorted(prev_key, parent_key))
+        prev_key = ukey
+        offsets.append(offsets[-1] + G)
+    return SphereProxies(np.concatenate(cen), np.concatenate(rad), np.concatenate(opa), np.concatenate(ext),
+                         np.concatenate(src).astype(object), perm, np.array(offsets), starts, parents)
+
+
+def proxy_cut(proxies, cc, rho, replaceable, usable_count, angle, cones=None):
+    """``(used (C, G) bool, replaced (C, S) bool)``: per cluster the coarsest proxy nodes that may stand
+    for their members: the node's extent subtends at most ``angle`` from every point of the cluster ball
+    (``(|C - c_g| - rho) tan(angle) >= extent_g``), every member is ``replaceable (C, S)`` (kept although
+    beyond its influence distance, or not live) and at least two are ``usable_count`` (kept); a node
+    whose ancestor is used is not. ``replaced`` marks the members of used nodes.
+
+    ``cones`` ``(dirs (C, P, 3), half-angles (C, P))`` of the lights the shader occludes sphere by sphere
+    (``light_cones``: local lights seen from each cluster ball, cap suns): a node whose cone from the
+    cluster ball (its extent plus the parallax ``asin(rho / d)``) may overlap a light's cone is not used
+    there, because the shader occludes such a light by the exact overlap of each sphere with the light's
+    cap (a merged sphere would blur that sharp shadow)."""
+    C, S = replaceable.shape
+    used = np.zeros((C, len(proxies)), bool)
+    replaced = np.zeros((C, S), bool)
+    rows = np.flatnonzero(np.count_nonzero(usable_count, axis=1) >= 2)   # only these can use a node
+    if rows.size == 0:
+        return used, replaced
+    if rows.size < C:
+        u, r = proxy_cut(proxies, np.asarray(cc)[rows], np.asarray(rho)[rows], replaceable[rows],
+                         usable_count[rows], angle, None if cones is None else (cones[0][rows], cones[1][rows]))
+        used[rows], replaced[rows] = u, r
+        return used, replaced
+    pm = proxies.perm
+    bad = (~replaceable[:, pm]).astype(np.int32)
+    cnt = usable_count[:, pm].astype(np.int32)
+    used_levels = []
+    replaced_sorted = np.zeros((C, S), bool)
+    covered = None
+    tan = np.tan(float(angle))
+    light_dir, light_cone = (None, None) if cones is None else cones
+    for L, st in enumerate(proxies.starts):
+        a, b = proxies.level_offsets[L], proxies.level_offsets[L + 1]
+        gv = proxies.centres[a:b][None] - cc[:, None]                                 # (C, G_L, 3)
+        gd = np.linalg.norm(gv, axis=2)
+        gap = gd - rho[:, None]
+        ok = ((gap * tan >= proxies.extent[a:b][None]) & (np.add.reduceat(bad, st, axis=1) == 0)
+              & (np.add.reduceat(cnt, st, axis=1) >= 2))
+        if light_dir is not None:
+            cosang = np.einsum("cgk,cpk->cgp", gv / np.maximum(gd, 1e-12)[..., None], light_dir)
+            sep = np.arccos(np.clip(cosang, -1.0, 1.0))
+            reach = _cone_angle(proxies.extent[a:b][None], gd, rho)[..., None] + light_cone[:, None, :]
+            ok &= ~np.any(sep <= reach, axis=2)
+        if covered is not None:
+            ok &= ~covered[:, proxies.parents[L]]
+            covered = covered[:, proxies.parents[L]] | ok
+        else:
+            covered = ok.copy()
+        used_levels.append(ok)
+        lengths = np.diff(np.concatenate([st, [S]]))
+        replaced_sorted |= np.repeat(ok, lengths, axis=1)
+    replaced = np.zeros((C, S), bool)
+    replaced[:, pm] = replaced_sorted
+    return np.concatenate(used_levels, axis=1), replaced
+
+
+#: Smallest angular radius the shader gives a point light's cap (``shader_source.defines``, SHD_MIN_CAP).
+LIGHT_MIN_CAP = np.radians(0.5)
+
+
+def light_cones(cc, rho, light_spheres=None, sun_cones=None):
+    """``(dirs (C, P, 3), half-angles (C, P))``: the cones, seen from each cluster ball (centres ``cc (C, 3)``,
+    radii ``rho (C,)``), of the lights the shader occludes by each sphere's exact cap overlap, or None:
+    ``light_spheres (centres (P, 3), radii (P,))`` local lights (their cone contains the light from any
+    point of the ball, ``_cone_angle``; at least ``LIGHT_MIN_CAP``) and ``sun_cones (dirs (L, 3), half-angles
+    (L,))`` distant caps lit per pixel (the cap model's suns: the same from every point)."""
+    cc = np.asarray(cc, float).reshape(-1, 3)
+    dirs, halves = [], []
+    if light_spheres is not None and len(light_spheres[1]):
+        lv = np.asarray(light_spheres[0], float).reshape(-1, 3)[None] - cc[:, None]   # (C, P, 3)
+        ld = np.linalg.norm(lv, axis=2)
+        dirs.append(lv / np.maximum(ld, 1e-12)[..., None])
+        halves.append(_cone_angle(np.asarray(light_spheres[1], float)[None], ld, rho, LIGHT_MIN_CAP))
+    if sun_cones is not None and len(sun_cones[1]):
+        sd = np.asarray(sun_cones[0], float).reshape(-1, 3)
+        sd = sd / np.maximum(np.linalg.norm(sd, axis=1, keepdims=True), 1e-12)
+        dirs.append(np.broadcast_to(sd[None], (len(cc),) + sd.shape))
+        halves.append(np.broadcast_to(np.asarray(sun_cones[1], float).reshape(1, -1), (len(cc), len(sd))))
+    if not dirs:
+        return None
+    return np.concatenate(dirs, axis=1), np.concatenate(halves, axis=1)
+
+
+def _cone_angle(radius, dist, rho, min_angle=0.0):
+    """Half-angle (radians) of a cone around the direction from a cluster centre to a ball (``radius``,
+    ``dist`` away; ``rho (C,)`` broadcast along the first axis) that contains the ball seen from any
+    point of the cluster ball: ``max(asin(radius / (dist - rho)), min_angle) + asin(rho / dist)`` (pi when
+    they touch)."""
+    rho = np.asarray(rho, float).reshape((-1,) + (1,) * (np.ndim(dist) - 1))
+    gap = dist - rho
+    size = np.maximum(np.arcsin(np.clip(radius / np.maximum(gap, 1e-12), 0.0, 1.0)), min_angle)
+    par = np.arcsin(np.clip(rho / np.maximum(dist, 1e-12), 0.0, 1.0))
+    return np.where(gap > radius, size + par, pi)
 
 
 def horizon_classes(rho, axes, half, slab, v, sr):
@@ -434,10 +636,41 @@ def horizon_classes(rho, axes, half, slab, v, sr):
     return ok & (h_max <= -r), ok & (h_min >= r)
 
 
+def planar_clip(v, sr, axes, slab, rho, pick):
+    """``(ok (C, S) bool, centre (C, S, 3), radius (C, S))``: the sphere the shader's tangent-plane clip
+    (``shader_source.shd_clip_sphere``, ``reference.clip_spheres``) makes of each picked straddling
+    sphere on a planar cluster (normal ``axes``, plane ``(p - C) . a = slab``; centre relative to the
+    cluster centre, like ``v (C, S, 3)``). With ``h`` the height of the sphere centre above the plane:
+    centre ``c + (r - h) a / 2``, radius ``(r + h) / 2``; for ``h <= 0`` the shader also shrinks the
+    radius by ``clamp((|p - foot| - d) / d, 0, 1)`` (``d`` the radius of the intersection circle), 1 at
+    every point of the cluster when its ball stays ``2 d`` from the foot: only then is ``ok`` True."""
+    C, S = pick.shape
+    ok = np.zeros((C, S), bool)
+    cen = np.zeros((C, S, 3))
+    rad = np.zeros((C, S))
+    pr, pc = np.nonzero(pick)
+    if pr.size == 0:
+        return ok, cen, rad
+    a = axes[pr]
+    vv = v[pr, pc]
+    r = sr[pc]
+    h = np.einsum("nk,nk->n", vv, a) - 0.5 * (slab[pr, 0] + slab[pr, 1])
+    foot = vv - h[:, None] * a
+    d = np.sqrt(np.maximum(r * r - h * h, 0.0))
+    good = (np.abs(h) < r) & ((h > 0.0) | (np.linalg.norm(foot, axis=1) - rho[pr] >= 2.0 * d))
+    ok[pr, pc] = good
+    cen[pr, pc] = vv + (0.5 * (r - h))[:, None] * a
+    rad[pr, pc] = 0.5 * (r + h)
+    ok &= rad > 0.0
+    return ok, cen, rad
+
+
 def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sphere_opacity,
                theta_min=DEFAULT_THETA_MIN, exclude=None, distant_sh=None, local_sh=None, order=4,
                fold=True, table=None, cone_axes=None, cone_half_angles=None, slabs=None,
-               fold_max_half=None, fold_min_e0=0.0, exact_cones=False):
+               fold_max_half=None, fold_min_e0=0.0, exact_cones=False, planar_half=PLANAR_HALF,
+               planar_thickness=PLANAR_THICKNESS, sphere_source=None, proxy_angle=None,
+               proxy_levels=DEFAULT_PROXY_LEVELS, light_spheres=None, sun_cones=None):
     """Sphere lists of every cluster of every receiver in one ``(C, S)`` pass (``SphereLists``).
 
     cluster_centres ``(C, 3)``, cluster_radii ``(C,)`` (bounding balls, world, m); spheres ``(S, 3)``,
@@ -475,6 +708,23 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     of the largest over all directions: on dim pixels (a body's underside, where the value is a small
     difference of SH ringing terms) the parallax of folded caps is large relative to the value, so those
     clusters keep their far spheres.
+    Planar clusters (cone at most ``planar_half`` wide and slab at most ``planar_thickness`` thick, a
+    floor): every pixel has the same tangent plane, so the shader clips a straddling sphere to the same
+    smaller sphere at each of them (``planar_clip``); far straddlers are folded as that clipped sphere
+    (a walker's feet in the floor no longer cost every floor cluster).
+    Proxies (``proxy_angle`` radians and ``sphere_source (S,)`` labels, e.g. the walker each sphere is
+    fitted to): far spheres that stay kept (straddling, or on curved clusters, where nothing is folded)
+    are replaced per cluster by the coarsest merged spheres of their source (``sphere_proxies``,
+    ``proxy_cut``) whose extent subtends at most ``proxy_angle`` from the cluster; the shader clips a
+    proxy per pixel like any sphere. The result's ``kept`` then has ``S + G`` columns, the lists index
+    spheres then proxy nodes, and ``proxies`` holds the nodes (low-poly bodies in a crowd, whose wide
+    normal cones fold nothing, loop over ~32 instead of ~232 spheres). ``light_spheres`` ``(centres,
+    radii)`` of the local lights (point lights, area lights' discs): a far sphere or a proxy node that may
+    overlap a light's cap seen from the cluster is kept as it is (the shader occludes local lights by each
+    sphere's exact cap overlap: folding or merging such spheres blurred a lamp's shadow by up to 65% of the
+    unoccluded value on small body clusters next to a lamp, test_viewport_culling). ``sun_cones`` ``(dirs
+    (L, 3) towards the suns, half-angles (L,))``: the cap model's suns, guarded the same way (the shader
+    lights them as caps occluded sphere by sphere; ``distant_sh`` must then not contain them).
     ``lighting (C, K, 3)`` and ``far_log (C, K)`` are set on the result.
     """
     order = check_order(order)
@@ -499,6 +749,10 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     d = np.sqrt(np.einsum("csk,csk->cs", v, v))
     kept = live & (d - rho[:, None] <= sr[None, :] / s_min)
     far = live & ~kept
+    guarded = light_spheres is not None and len(light_spheres[1]) > 0 and fold and distant_sh is not None
+    cones = light_cones(cc, rho, light_spheres, sun_cones) if (fold and distant_sh is not None) else None
+    beyond = far.copy()                  # beyond the influence distance (whatever happens to them below)
+    clip = None
     if cone_axes is not None:
         axes = np.asarray(cone_axes, float).reshape(-1, 3)
         slab = (np.tile([-1.0, 1.0], (C, 1)) * rho[:, None] if slabs is None
@@ -507,18 +761,44 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
         half = np.asarray(cone_half_angles, float).reshape(-1)
         flat = half <= fold_max_half
         if fold_min_e0 > 0.0 and distant_sh is not None:
-            lo, hi = cone_e0_range(distant_sh, local_sh, axes, half, order)
+            # with the light guard only the distant light is folded: gate on its own unoccluded value
+            lo, hi = cone_e0_range(distant_sh, None if guarded else local_sh, axes, half, order)
             flat &= np.all(lo >= float(fold_min_e0) * hi, axis=1)
         if not exact_cones:
             below &= flat[:, None]
         above &= flat[:, None]
         kept &= ~below                       # the shader skips them at every pixel of the cluster: exact
-        kept |= far & ~below & ~above        # far but straddling some tangent plane (the shader clips
+        straddle = far & ~below & ~above
+        if fold and distant_sh is not None:  # planar clusters: the shader's clip is the same at each pixel
+            planar = flat & (half <= planar_half) & (slab[:, 1] - slab[:, 0] <= planar_thickness)
+            clip = planar_clip(v, sr, axes, slab, rho, straddle & planar[:, None])
+            straddle &= ~clip[0]
+        kept |= straddle                     # far but straddling some tangent plane (the shader clips
         far &= above                         # them) or on a curved cluster; folded: entirely above
+        if clip is not None:
+            far |= clip[0]                   # ... or straddling a planar cluster's one plane: clipped
+    if cones is not None:
+        # the shader occludes a local light (or a cap sun) by each sphere's exact overlap with its cap: a
+        # far sphere that may cover a light's cap from the cluster is kept, not smeared into the folded light
+        fr, fc = np.nonzero(far)
+        if fr.size:
+            ldir, lcone = cones
+            sdir = v[fr, fc] / np.maximum(d[fr, fc], 1e-12)[:, None]
+            sep = np.arccos(np.clip(np.einsum("nk,npk->np", sdir, ldir[fr]), -1.0, 1.0))
+            scone = _cone_angle(sr[fc], d[fr, fc], rho[fr])
+            hit = np.any(sep <= scone[:, None] + lcone[fr], axis=1)
+            kept[fr[hit], fc[hit]] = True
+            far[fr[hit], fc[hit]] = False
+    proxies = None
+    if proxy_angle is not None and sphere_source is not None and S:
+        proxies = sphere_proxies(sc, sr, so, sphere_source, proxy_levels)
+        used, replaced = proxy_cut(proxies, cc, rho, (kept & beyond) | ~live, kept & beyond, proxy_angle,
+                                   cones if cones is not None else light_cones(cc, rho, light_spheres, sun_cones))
+        kept = np.concatenate([kept & ~replaced, used], axis=1)
     rows, cols = np.nonzero(kept)
     offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=C))]).astype(np.int64)
-    zero = np.zeros((C, S))
-    lists = SphereLists(cols.astype(np.int32), offsets, kept, zero, np.zeros(C))
+    zero = np.zeros(kept.shape)
+    lists = SphereLists(cols.astype(np.int32), offsets, kept, zero, np.zeros(C), proxies=proxies)
     if not fold or distant_sh is None:
         return lists
     f_far = np.zeros((C, K))
@@ -527,17 +807,28 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
         if table is None:
             from ..sh.tables import blocker_log_table
             table = blocker_log_table(order)
-        dist = d[fr, fc]
-        alpha = np.arcsin(np.clip(sr[fc] / dist, 0.0, 1.0))
+        vec = v[fr, fc]
+        rad = sr[fc]
+        if clip is not None and clip[0].any():
+            # planar straddlers: the clipped sphere (centre c2, radius r2) the shader uses at every pixel
+            sel = clip[0][fr, fc]
+            vec = vec.copy()
+            rad = rad.copy()
+            vec[sel] = clip[1][fr[sel], fc[sel]]
+            rad[sel] = clip[2][fr[sel], fc[sel]]
+        dist = np.sqrt(np.einsum("nk,nk->n", vec, vec))
+        alpha = np.arcsin(np.clip(rad / dist, 0.0, 1.0))
         z = np.asarray(table.lookup(alpha, so[fc]), dtype=np.float64).reshape(-1, order)
         band = band_of_index(order)
         scale = np.sqrt(4.0 * pi / (2 * band + 1))
-        f = eval_basis(v[fr, fc] / dist[:, None], order) * scale[None] * z[:, band]
+        f = eval_basis(vec / dist[:, None], order) * scale[None] * z[:, band]
         starts = np.flatnonzero(np.r_[True, fr[1:] != fr[:-1]])     # fr is sorted (row-major nonzero)
         f_far[fr[starts]] = np.add.reduceat(f, starts, axis=0)
     lists.far_log = f_far
-    lists.far = far
-    lists.lighting = fold_lighting(f_far, distant_sh, local_sh, order)
+    # with the light guard no folded sphere can overlap a local light's cap at any pixel of its cluster,
+    # so the local lights are exactly unoccluded by them: fold them into the distant light only (folding
+    # their SH as well spread each lamp's occlusion over its blurred order-n lobe)
+    lists.lighting = fold_lighting(f_far, distant_sh, None if guarded else local_sh, order)
     return lists
 
 

@@ -260,7 +260,6 @@ vec3 shd_cap_lights(vec3 p, vec3 n, float vs[SHL_K], float vis[SHL_K], float vb[
     float y[SHL_K];
     shl_basis(sd.xyz, y);
     float f = clamp(0.5 + sr.w * (shl_dot(vs, y) - 0.5), 0.0, 1.0);
-    f *= shd_scene.sun_far[i];  /* far spheres folded by the viewport's culling (1 otherwise) */
     if (f > 0.0) { irr += f * shd_light(p, n, sd.xyz, sd.w, sr.rgb, vb, shadowed); }
   }
   int nc = int(shd_caps.counts.y);
@@ -386,7 +385,6 @@ def typedefs(order, volume=False, caps=False):
         "  vec4 area_pos[%d];\n  vec4 area_nor[%d];\n  vec4 area_power[%d];\n"
         "  vec4 counts;\n"                            # x spheres, y point lights, z area lights
         "  vec4 params;\n"                            # x sun irradiance, yzw sun direction (PLAIN pass)
-        "  vec4 sun_far;\n"                           # cap suns' free fraction left by folded far spheres
         "};\n"
         "struct ShdSpheres {\n  vec4 sphere[%d];\n  vec4 info[%d];\n};\n"   # xyz r ; opacity, source id
         "struct ShdObject {\n"
