@@ -9,7 +9,9 @@ minus both), frame ms (plan + draw + read-back of one pixel, i.e. GPU work finis
 cores), draw groups, spheres per pixel (all receivers, the floor, the walkers: their clusters' lists and
 the lists actually drawn), with and without culling, side by side in this run; and
 the culled vs unculled image difference per pixel relative to the unoccluded value (max and mean);
-the load average at start and end (``os.getloadavg``: the machine is shared).
+the load average at start and end (``os.getloadavg``: the machine is shared). Everything is measured under
+the default cap model of the distant light (top-level keys) and again under the SH light model
+(``sh_light_model``: the caps' per-pixel cell loop costs llvmpipe a constant ~150-200 ms at 512x512).
 Prints one JSON object last.
 """
 import json
@@ -39,10 +41,11 @@ FRAMES = (1, 5, 9, 13, 17)
 ROUNDS = 2
 
 
-def build(walkers):
+def build(walkers, light_model="CAPS"):
     """The same 15 m floor (96 x 96 squares, 18432 triangles) for both scenes, walkers at ``walkers``."""
     bpy.ops.wm.read_homefile(use_empty=True)
     crowd_scene(walkers, 96, 7.5)
+    bpy.context.scene.shlight.light_model = light_model
     return bpy.context.scene
 
 
@@ -165,6 +168,44 @@ def measure(scene, cull):
             "spheres_per_pixel": float(np.mean(spp)), "spheres_per_triangle": float(np.mean(spt))}
 
 
+def bench(light_model):
+    """Both scenes, culled and unculled, under ``light_model``: results and the frame ratios."""
+    gx, gy = np.meshgrid(np.arange(4) * 3.5 - 5.25, np.arange(4) * 3.5 - 5.25)
+    scenes = (("one_walker", [(0.0, 0.0)]), ("crowd_16x16", list(zip(gx.ravel(), gy.ravel()))))
+    rounds = {name: [] for name, _ in scenes}
+    errors = {}
+    for k in range(ROUNDS):            # alternate the scenes so that load drift hits both alike
+        for name, walkers in scenes:
+            sc = build(walkers, light_model)
+            viewport.clear_caches()
+            rounds[name].append({"culled": measure(sc, True), "unculled": measure(sc, False)})
+            if k == ROUNDS - 1:
+                errors[name] = image_error(sc, FRAMES[2])
+    results = {}
+    for name, walkers in scenes:
+        best = {m: min((r[m] for r in rounds[name]), key=lambda x: x["frame_ms"]) for m in ("culled", "unculled")}
+        best["culled_vs_unculled"] = errors[name]
+        best["frame_ms_per_round"] = {m: [r[m]["frame_ms"] for r in rounds[name]] for m in ("culled", "unculled")}
+        results[name] = best
+    out = dict(results)
+    c, o = results["crowd_16x16"], results["one_walker"]
+    out["crowd_over_one_culled"] = c["culled"]["frame_ms"] / o["culled"]["frame_ms"]
+    out["crowd_over_one_unculled"] = c["unculled"]["frame_ms"] / o["unculled"]["frame_ms"]
+    out["crowd_over_one_culled_per_round"] = [a / b for a, b in zip(c["frame_ms_per_round"]["culled"],
+                                                                     o["frame_ms_per_round"]["culled"])]
+    out["crowd_over_one_culled_min_frames"] = c["culled"]["frame_ms_min"] / o["culled"]["frame_ms_min"]
+    # CPU time of this process per frame (main thread + llvmpipe's rasteriser threads): the work, which
+    # other agents' load on the shared cores inflates much less than wall time
+    out["crowd_over_one_culled_process_cpu"] = (c["culled"]["frame_process_cpu_ms"]
+                                                / o["culled"]["frame_process_cpu_ms"])
+    gpu_c, gpu_o = c["culled"]["stages_ms"]["gpu_wait_ms"], o["culled"]["stages_ms"]["gpu_wait_ms"]
+    out["crowd_over_one_culled_gpu_wait"] = gpu_c / gpu_o      # what is left if the CPU side were free
+    cpu_c = c["culled"]["cpu_ms"] + c["culled"]["stages_ms"]["draw_submit_ms"]
+    cpu_o = o["culled"]["cpu_ms"] + o["culled"]["stages_ms"]["draw_submit_ms"]
+    out["crowd_over_one_culled_cpu_side"] = cpu_c / cpu_o       # plan + draw submission (main thread)
+    return out
+
+
 def main():
     require_gpu_ok = True
     try:
@@ -180,34 +221,9 @@ def main():
         return
     import gpu
     out["gpu"] = gpu.platform.renderer_get()
-    gx, gy = np.meshgrid(np.arange(4) * 3.5 - 5.25, np.arange(4) * 3.5 - 5.25)
-    scenes = (("one_walker", [(0.0, 0.0)]), ("crowd_16x16", list(zip(gx.ravel(), gy.ravel()))))
-    rounds = {name: [] for name, _ in scenes}
-    errors = {}
-    for k in range(ROUNDS):            # alternate the scenes so that load drift hits both alike
-        for name, walkers in scenes:
-            sc = build(walkers)
-            viewport.clear_caches()
-            rounds[name].append({"culled": measure(sc, True), "unculled": measure(sc, False)})
-            if k == ROUNDS - 1:
-                errors[name] = image_error(sc, FRAMES[2])
-    results = {}
-    for name, walkers in scenes:
-        best = {m: min((r[m] for r in rounds[name]), key=lambda x: x["frame_ms"]) for m in ("culled", "unculled")}
-        best["culled_vs_unculled"] = errors[name]
-        best["frame_ms_per_round"] = {m: [r[m]["frame_ms"] for r in rounds[name]] for m in ("culled", "unculled")}
-        results[name] = best
-    out.update(results)
-    c, o = results["crowd_16x16"], results["one_walker"]
-    out["crowd_over_one_culled"] = c["culled"]["frame_ms"] / o["culled"]["frame_ms"]
-    out["crowd_over_one_unculled"] = c["unculled"]["frame_ms"] / o["unculled"]["frame_ms"]
-    out["crowd_over_one_culled_per_round"] = [a / b for a, b in zip(c["frame_ms_per_round"]["culled"],
-                                                                     o["frame_ms_per_round"]["culled"])]
-    out["crowd_over_one_culled_min_frames"] = c["culled"]["frame_ms_min"] / o["culled"]["frame_ms_min"]
-    # CPU time of this process per frame (main thread + llvmpipe's rasteriser threads): the work, which
-    # other agents' load on the shared cores inflates much less than wall time
-    out["crowd_over_one_culled_process_cpu"] = (c["culled"]["frame_process_cpu_ms"]
-                                                / o["culled"]["frame_process_cpu_ms"])
+    out.update(bench("CAPS"))              # the default distant-light model
+    out["light_model"] = "CAPS"
+    out["sh_light_model"] = bench("SH")    # the same with the SH light model (cheaper per pixel on llvmpipe)
     out["note"] = ("frame_ms = median over frames of the best of %d alternating rounds (min frame also given); "
                    "the machine is shared, so ratios vary between runs; spheres_per_pixel weights each "
                    "triangle's list by its projected area" % ROUNDS)
@@ -218,11 +234,7 @@ def main():
     out["fold_min_e0"] = float(viewport.FOLD_MIN_E0)
     out["target_crowd_over_one_culled"] = 2.0
     out["target_met"] = bool(out["crowd_over_one_culled"] <= 2.0)
-    gpu_c, gpu_o = c["culled"]["stages_ms"]["gpu_wait_ms"], o["culled"]["stages_ms"]["gpu_wait_ms"]
-    out["crowd_over_one_culled_gpu_wait"] = gpu_c / gpu_o      # what is left if the CPU side were free
-    cpu_c = c["culled"]["cpu_ms"] + c["culled"]["stages_ms"]["draw_submit_ms"]
-    cpu_o = o["culled"]["cpu_ms"] + o["culled"]["stages_ms"]["draw_submit_ms"]
-    out["crowd_over_one_culled_cpu_side"] = cpu_c / cpu_o       # plan + draw submission (main thread)
+    out["target_met_sh_light_model"] = bool(out["sh_light_model"]["crowd_over_one_culled"] <= 2.0)
     out["load_average_end"] = list(os.getloadavg())
     print(json.dumps(out))
 

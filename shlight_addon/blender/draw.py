@@ -95,27 +95,32 @@ def _declare_common(info, defs, order, volume=False, caps=False):
     info.fragment_out(0, "VEC4", "frag_color")
 
 
-def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_only=False, caps=False):
+def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_only=False, caps=False,
+               rotate=False):
     """Compiled shader of one variant (cached). Raises ShaderBuildError with a plain message.
 
-    ``caps``: the cap model of the distant light (``ShdCaps`` block, SHADED display only)."""
+    ``caps``: the cap model of the distant light (``ShdCaps`` block, SHADED display only); ``rotate``: the
+    vertex shader rotates self-baked (object-space) PRT to world (only receivers that need it use it).
+    ``depth_only``: the pre-pass (position-only vertex shader, empty fragment)."""
     if display_mode == "PLAIN" or depth_only:
         blockers = volume = False
     caps = bool(caps) and display_mode == "SHADED" and not depth_only
-    key = (order, exp_method, display_mode, blockers, volume, depth_only, caps)
+    rotate = bool(rotate) and not depth_only
+    key = (order, exp_method, display_mode, blockers, volume, depth_only, caps, rotate)
     if key in _shaders:
         return _shaders[key]
-    defs = src.defines(order, exp_method, display_mode, blockers, volume, caps)
+    defs = src.defines(order, exp_method, display_mode, blockers, volume, caps, rotate)
     info = gpu.types.GPUShaderCreateInfo()
     _declare_common(info, defs, order, volume and not depth_only, caps)
-    iface = gpu.types.GPUStageInterfaceInfo("shd_iface_%d" % len(_shaders))
-    iface.smooth("VEC3", "shd_world_pos")
-    iface.smooth("VEC3", "shd_world_nor")
-    iface.smooth("VEC2", "shd_uv")
-    for a in range(src.VERTEX_VIS_SLOTS):
-        iface.smooth("VEC4", "shd_vis%d" % a)
-    info.vertex_out(iface)
-    info.vertex_source(src.vertex_source())
+    if not depth_only:
+        iface = gpu.types.GPUStageInterfaceInfo("shd_iface_%d" % len(_shaders))
+        iface.smooth("VEC3", "shd_world_pos")
+        iface.smooth("VEC3", "shd_world_nor")
+        iface.smooth("VEC2", "shd_uv")
+        for a in range(src.VERTEX_VIS_SLOTS):
+            iface.smooth("VEC4", "shd_vis%d" % a)
+        info.vertex_out(iface)
+    info.vertex_source(src.vertex_source(depth_only))
     if depth_only:
         info.fragment_source(src.DEPTH_FRAGMENT)
     else:
@@ -463,8 +468,15 @@ def _spheres_ubo(spheres, source_ids):
     return gpu.types.GPUUniformBuf(arr.tobytes())
 
 
-def _object_ubo(albedo, use_tex, has_prt, receiver_id, rotation, order, use_volume=False):
-    arr = np.zeros((23, 4), np.float32)
+def _object_ubo(albedo, use_tex, has_prt, receiver_id, rotation, order, use_volume=False, model=None):
+    """``ShdObject``: albedo, flags, the SH rotation blocks of a self bake, the normal matrix of ``model``."""
+    arr = np.zeros((26, 4), np.float32)
+    m3 = np.eye(3) if model is None else np.asarray(model, np.float64)[:3, :3]
+    try:
+        nmat = np.linalg.inv(m3).T
+    except np.linalg.LinAlgError:           # a zero scale: no usable normals, keep the shader finite
+        nmat = np.eye(3)
+    arr[23:26, :3] = nmat.T                  # columns (GLSL mat3(c0, c1, c2))
     arr[0, :3] = albedo
     arr[0, 3] = 1.0 if use_tex else 0.0
     arr[1] = (1.0 if has_prt else 0.0, 1.0 if use_volume else 0.0, receiver_id,
@@ -558,7 +570,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         use_volume = volumes is not None and orig.shlight.role in VOLUME_ROLES
         color, tex = _albedo(orig, report)
         items.append((batch, model, _object_ubo(color, tex is not None, has_prt, float(i), rotation, order,
-                                                use_volume), tex))
+                                                use_volume, model), tex, rotation is not None))
         cluster_draws.append(_cluster_draws(entry, rp, frame_ubos) if (rp is not None and frame_ubos) else None)
     report.objects = len(items)
     report.spheres = len(spheres)
@@ -569,24 +581,32 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     depth_shader.uniform_float("shd_view_projection", _mat(vp))
     depth_shader.uniform_block("shd_scene", scene_ubo)
     depth_shader.uniform_block("shd_spheres", sph_ubo)
-    for batch, model, obj_ubo, tex in items:
+    for batch, model, obj_ubo, tex, _rot in items:
         depth_shader.uniform_float("shd_model", _mat(model))
         depth_shader.uniform_block("shd_object", obj_ubo)
         batch.draw(depth_shader)
     gpu.state.color_mask_set(True, True, True, True)
     gpu.state.depth_mask_set(False)
     gpu.state.depth_test_set("EQUAL")
-    shader.bind()
-    shader.uniform_float("shd_view_projection", _mat(vp))
-    shader.uniform_block("shd_scene", scene_ubo)
-    shader.uniform_block("shd_spheres", sph_ubo)
-    if blockers:
-        shader.uniform_sampler("shd_blocker_table", tbl_tex)
-    if volumes is not None:
-        volumes.bind(shader)
-    if caps_ubo is not None:
-        shader.uniform_block("shd_caps", caps_ubo)
-    for (batch, model, obj_ubo, tex), cdraws in zip(items, cluster_draws):
+    variants = {False: shader}
+    if any(it[4] for it in items):     # self-baked receivers: the variant that rotates their PRT to world
+        variants[True] = get_shader(order, settings.exp_method, settings.display_mode, blockers,
+                                    volumes is not None, caps=caps, rotate=True)
+    draws = sorted(zip(items, cluster_draws), key=lambda d: d[0][4])    # one shader switch at most
+    current = None
+    for (batch, model, obj_ubo, tex, rot), cdraws in draws:
+        if variants[rot] is not current:
+            current = shader = variants[rot]
+            shader.bind()
+            shader.uniform_float("shd_view_projection", _mat(vp))
+            shader.uniform_block("shd_scene", scene_ubo)
+            shader.uniform_block("shd_spheres", sph_ubo)
+            if blockers:
+                shader.uniform_sampler("shd_blocker_table", tbl_tex)
+            if volumes is not None:
+                volumes.bind(shader)
+            if caps_ubo is not None:
+                shader.uniform_block("shd_caps", caps_ubo)
         shader.uniform_float("shd_model", _mat(model))
         shader.uniform_block("shd_object", obj_ubo)
         shader.uniform_sampler("shd_albedo_tex", tex if tex is not None else _white())

@@ -81,13 +81,13 @@ VERTEX_MAIN = """
 void main() {
   vec4 wp = shd_model * vec4(pos, 1.0);
   shd_world_pos = wp.xyz;
-  mat3 nm = transpose(inverse(mat3(shd_model)));
-  shd_world_nor = nm * nor;
+  shd_world_nor = mat3(shd_object.nmat[0].xyz, shd_object.nmat[1].xyz, shd_object.nmat[2].xyz) * nor;
   shd_uv = uv;
   float v[16];
   vec4 a0 = vis0, a1 = vis1, a2 = vis2, a3 = vis3;
   v[0] = a0.x; v[1] = a0.y; v[2] = a0.z; v[3] = a0.w; v[4] = a1.x; v[5] = a1.y; v[6] = a1.z; v[7] = a1.w;
   v[8] = a2.x; v[9] = a2.y; v[10] = a2.z; v[11] = a2.w; v[12] = a3.x; v[13] = a3.y; v[14] = a3.z; v[15] = a3.w;
+#ifdef SHD_ROTATE_PRT
   if (shd_object.flags.w > 0.5) {
     /* object-space (self) PRT to world: block-diagonal SH rotation r_l = D_l v_l, D_l row-major in rot[] */
     float r[16];
@@ -107,6 +107,7 @@ void main() {
     }
     for (int i = 0; i < 16; i++) { v[i] = r[i]; }
   }
+#endif
   shd_vis0 = vec4(v[0], v[1], v[2], v[3]); shd_vis1 = vec4(v[4], v[5], v[6], v[7]);
   shd_vis2 = vec4(v[8], v[9], v[10], v[11]); shd_vis3 = vec4(v[12], v[13], v[14], v[15]);
   gl_Position = shd_view_projection * wp;
@@ -391,6 +392,7 @@ def typedefs(order, volume=False, caps=False):
         "  vec4 albedo;\n"                            # rgb, w = use texture
         "  vec4 flags;\n"                             # x PRT, y volume, z receiver id, w rotate PRT
         "  vec4 rot[21];\n"                           # SH rotation blocks l=1..3 (9+25+49 floats)
+        "  vec4 nmat[3];\n"                           # normal matrix (inverse transpose of the model's 3x3), columns
         "};\n" % (order * order, MAX_POINT_LIGHTS, MAX_POINT_LIGHTS, MAX_AREA_LIGHTS, MAX_AREA_LIGHTS,
                   MAX_AREA_LIGHTS, MAX_SPHERES, MAX_SPHERES))
     return own + (volume_glsl.typedef_source() if volume else "") + (caps_typedef(order) if caps else "")
@@ -449,7 +451,8 @@ def caps_array(lighting, order):
     return arr.astype(np.float32)
 
 
-def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volume=False, caps=False):
+def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volume=False, caps=False,
+            rotate=False):
     """``{name: value}`` preprocessor defines of one shader variant (the SHL_* ones come with the library)."""
     order = check_order(order, 2, 4)
     d = {"SHD_PI": _lit(pi), "SHD_MIN_CAP": _lit(np.radians(0.5))}
@@ -464,6 +467,8 @@ def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volum
         d["SHD_EXP"] = "shl_exp_hde" if exp_method == "HDE" else "shl_exp_ol"
     if volume:
         d["SHD_VOLUME"] = "1"
+    if rotate:
+        d["SHD_ROTATE_PRT"] = "1"
     if caps and display_mode == "SHADED":
         d["SHD_CAPS"] = "1"
         d["SHD_CELL_VEC"] = str(cell_vec4s(order))
@@ -482,5 +487,11 @@ def fragment_source(order, blockers=True, volume=False, display_mode="SHADED"):
     return "\n".join(parts)
 
 
-def vertex_source():
-    return VERTEX_MAIN
+#: depth pre-pass vertex shader: the position only (no PRT varyings, no normal, no rotation)
+DEPTH_VERTEX = "void main() { gl_Position = shd_view_projection * (shd_model * vec4(pos, 1.0)); }\n"
+
+
+def vertex_source(depth_only=False):
+    """The vertex shader: ``VERTEX_MAIN`` (rotates self-baked PRT only when ``SHD_ROTATE_PRT`` is defined,
+    a separate variant: llvmpipe runs masked branches anyway) or, for the depth pre-pass, ``DEPTH_VERTEX``."""
+    return DEPTH_VERTEX if depth_only else VERTEX_MAIN
