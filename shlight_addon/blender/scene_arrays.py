@@ -30,6 +30,23 @@ def matrix_to_numpy(matrix):
     return np.array([list(row) for row in matrix], dtype=np.float64)
 
 
+def read_positions(mesh):
+    """``(V, 3) float32`` vertex positions of a ``bpy.types.Mesh`` (``_read_positions``)."""
+    return _read_positions(mesh, len(mesh.vertices)).reshape(-1, 3)
+
+
+def read_corner_vertices(mesh):
+    """``(L,) int32`` vertex of every corner: the ``.corner_vert`` attribute (one copy), or
+    ``loops.vertex_index`` if it is not exposed."""
+    corner_vert = np.empty(len(mesh.loops), dtype=np.int32)
+    cv = mesh.attributes.get(".corner_vert")
+    if cv is not None and cv.data_type == "INT" and cv.domain == "CORNER":
+        cv.data.foreach_get("value", corner_vert)
+    else:
+        mesh.loops.foreach_get("vertex_index", corner_vert)
+    return corner_vert
+
+
 def _read_positions(mesh, nv):
     """``(V*3,) float32`` vertex positions: the ``position`` attribute (one copy; ~100x the per-item
     ``vertices.co`` path), ``vertices.co`` if it is not exposed."""
@@ -50,12 +67,7 @@ def _read_triangles(mesh):
     (both much faster than the per-item ``loop_triangles.vertices`` path).
     """
     nl, nf = len(mesh.loops), len(mesh.polygons)
-    corner_vert = np.empty(nl, dtype=np.int32)
-    cv = mesh.attributes.get(".corner_vert")
-    if cv is not None and cv.data_type == "INT" and cv.domain == "CORNER":
-        cv.data.foreach_get("value", corner_vert)
-    else:
-        mesh.loops.foreach_get("vertex_index", corner_vert)
+    corner_vert = read_corner_vertices(mesh)
     if nf and nl == 3 * nf:
         return corner_vert.reshape(nf, 3)
     mesh.calc_loop_triangles()

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..errors import InvalidGeometryError, ShlightError
 from ..shading import culling
-from .scene_arrays import MeshArrays, matrix_to_numpy
+from .scene_arrays import MeshArrays, matrix_to_numpy, read_corner_vertices, read_positions
 
 RECEIVER_ROLES = ("STATIC", "STATIC_MOVING", "DYNAMIC")
 CLUSTER_CELL = culling.DEFAULT_CELL   # m: size-based cluster count (a walker 2, a 15 m floor 225)
@@ -170,16 +170,6 @@ def _static_key(obj, ob_eval):
     return (obj.session_uid, me.session_uid, m.tobytes(), len(me.vertices), len(me.loops), len(me.polygons))
 
 
-def _original_positions(me):
-    co = np.empty(len(me.vertices) * 3, np.float32)
-    pos = me.attributes.get("position")
-    if pos is not None and pos.data_type == "FLOAT_VECTOR" and pos.domain == "POINT":
-        pos.data.foreach_get("vector", co)
-    else:
-        me.vertices.foreach_get("co", co)
-    return co.reshape(-1, 3)
-
-
 def read_receiver_cached(obj, depsgraph):
     """``read_receiver(vertex_normals=False)`` with a cache for receivers that do not deform
     (``_static_key``): returns ``(MeshArrays, DrawMesh, _StaticRead or None)``; a hit costs one position
@@ -192,7 +182,7 @@ def read_receiver_cached(obj, depsgraph):
         arrays, dm = read_receiver(obj, depsgraph, vertex_normals=False)
         return arrays, dm, None
     entry = cache.get(obj.session_uid)
-    co = _original_positions(obj.data)
+    co = read_positions(obj.data)
     if entry is not None and entry.key == key and np.array_equal(entry.co, co):
         return entry.arrays, entry.draw_mesh, entry
     arrays, dm = read_receiver(obj, depsgraph, vertex_normals=False)
@@ -219,19 +209,8 @@ def read_draw_mesh(mesh):
     than the per-item RNA paths); the triangles' corners from ``loop_triangles`` unless every face is a
     triangle, where Blender's corner triangles are the faces' own corners in order."""
     nv, nl = len(mesh.vertices), len(mesh.loops)
-    attrs = mesh.attributes
-    co = np.empty(nv * 3, np.float32)
-    pos = attrs.get("position")
-    if pos is not None and pos.data_type == "FLOAT_VECTOR" and pos.domain == "POINT":
-        pos.data.foreach_get("vector", co)
-    else:
-        mesh.vertices.foreach_get("co", co)
-    corner_vert = np.empty(nl, np.int32)
-    cv = attrs.get(".corner_vert")
-    if cv is not None and cv.data_type == "INT" and cv.domain == "CORNER":
-        cv.data.foreach_get("value", corner_vert)
-    else:
-        mesh.loops.foreach_get("vertex_index", corner_vert)
+    co = read_positions(mesh).reshape(-1)
+    corner_vert = read_corner_vertices(mesh)
     mesh.calc_loop_triangles()
     nt = len(mesh.loop_triangles)
     if nt and nl == 3 * nt and len(mesh.polygons) == nt:
