@@ -129,12 +129,6 @@ def world_sh(world, order, warnings=None):
     return _from_source(_world_source(world, warnings), "sh", order)
 
 
-def world_cells(world, count=WORLD_CELLS, warnings=None):
-    """``shading.lighting.WorldCells`` of a world's background radiance (``count`` Fibonacci cells)."""
-    warnings = [] if warnings is None else warnings
-    return _from_source(_world_source(world, warnings), "cells", count)
-
-
 def _light_color(light):
     return np.array(light.color[:3], dtype=np.float64) * float(light.energy)
 
