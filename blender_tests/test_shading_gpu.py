@@ -182,7 +182,7 @@ def camera_hits(objs, view, proj, w, h):
                 tris=[tv - s0 for tv, s0 in zip(tris, np.cumsum([0] + [len(v) for v in verts]))], depth=depth)
 
 
-def _cpu_reference(scene, dg, view, proj, exp_method):
+def _cpu_reference(scene, dg, view, proj, exp_method, order=4):
     objs = [bpy.data.objects["Floor"], bpy.data.objects["Ball"]]
     hits = camera_hits(objs, view, proj, W, H)
     pts, nrm, bary, own, local = hits["pts"], hits["nrm"], hits["bary"], hits["own"], hits["local"]
@@ -196,26 +196,27 @@ def _cpu_reference(scene, dg, view, proj, exp_method):
     assert (m0 & (np.linalg.norm(pts - foot, axis=1) < 0.3)).sum() >= 5
     vs[m0] = np.einsum("nc,nck->nk", bary[m0], floor_vis[local[m0]])
     # the Dynamic ball samples the volume at the shaded point (the Static floor uses its PRT only)
-    grids = volume_storage.scene_grids(scene, 4)
+    grids = volume_storage.scene_grids(scene, order)
     assert len(grids) == 1
-    vv, inside = sample_volumes(grids, pts, 4)
+    vv, inside = sample_volumes(grids, pts, order)
     vvol = np.where((own == 1)[:, None], vv, 0.0)
     vvol[own == 0, 0] = np.sqrt(4 * np.pi)
     assert inside[own == 1].mean() > 0.9
-    lit = lighting_arrays.scene_lighting(scene, dg, 4).lighting
+    lit = lighting_arrays.scene_lighting(scene, dg, order).lighting
     spheres = draw.scene_spheres(scene)
     names = np.array(["Floor", "Ball"], dtype=object)[own]
     albedo = np.stack(alb)[own]
-    col = reference.shade(pts, nrm, albedo, lit, 4, vs, names, spheres, exp_method, vis_volume=vvol)
-    unocc = reference.shade(pts, nrm, albedo, lit, 4, None, None, None, exp_method)
+    col = reference.shade(pts, nrm, albedo, lit, order, vs, names, spheres, exp_method, vis_volume=vvol)
+    unocc = reference.shade(pts, nrm, albedo, lit, order, None, None, None, exp_method)
     b = own == 1  # the volume really darkens the ball (so a shader ignoring it fails the comparison)
-    no_vol = reference.shade(pts[b], nrm[b], albedo[b], lit, 4, vs[b], names[b], spheres, exp_method)
+    no_vol = reference.shade(pts[b], nrm[b], albedo[b], lit, order, vs[b], names[b], spheres, exp_method)
     assert (np.abs(no_vol - col[b]) > 0.05 * unocc[b]).any(axis=1).mean() > 0.2
     return hits["pix"], col, unocc, hits["depth"]
 
 
-@pytest.mark.parametrize("exp_method,light_model", [("HDE", "CAPS"), ("OL", "CAPS"), ("HDE", "SH")])
-def test_gpu_matches_cpu_reference(blank, exp_method, light_model):
+@pytest.mark.parametrize("exp_method,light_model,order", [("HDE", "CAPS", 4), ("OL", "CAPS", 4), ("HDE", "SH", 4),
+                                                         ("HDE", "CAPS", 3), ("OL", "SH", 2)])
+def test_gpu_matches_cpu_reference(blank, exp_method, light_model, order):
     """The shader against the numpy reference, under both distant-light models (the cap model lights the
     sun and 128 world cells per pixel; a shader that ignored them would lose nearly all its light)."""
     require_gpu()
@@ -224,10 +225,11 @@ def test_gpu_matches_cpu_reference(blank, exp_method, light_model):
     scene.shlight.light_model = light_model
     dg = bpy.context.evaluated_depsgraph_get()
     view, proj = draw.camera_matrices(scene, dg, W, H)
-    settings = draw.DrawSettings(4, exp_method, "SHADED", light_model)
+    scene.shlight.order = order
+    settings = draw.DrawSettings(order, exp_method, "SHADED", light_model)
     rgba, depth, report = draw.render_offscreen(dg, view, proj, W, H, settings)
     assert report.objects == 2 and report.spheres == 21
-    pix, col, unocc, zref = _cpu_reference(scene, dg, view, proj, exp_method)
+    pix, col, unocc, zref = _cpu_reference(scene, dg, view, proj, exp_method, order)
     gpu_px = rgba.reshape(-1, 4)[pix, :3]
     same = np.abs(depth.reshape(-1)[pix] - zref) < 2e-5
     assert same.mean() > 0.95, same.mean()
