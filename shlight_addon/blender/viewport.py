@@ -723,6 +723,7 @@ class SHLIGHT_PT_viewport(bpy.types.Panel):
         col = layout.column(align=True)
         col.prop(s, "order")
         col.prop(s, "exp_method")
+        col.prop(s, "light_model")
         col.prop(s, "display_mode")
         box = layout.box()
         for icon, text in status_lines(context):
