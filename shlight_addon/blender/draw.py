@@ -286,7 +286,9 @@ def read_prt(orig, order, report, evaluated_vertices=None):
 
 class _MeshEntry:
     __slots__ = ("topo", "corner_vert", "uv", "vis", "vis_slots", "batch", "static_key", "has_prt", "prt_mode",
-                 "vbo", "warnings", "groups", "groups_owner")
+                 "vbo", "warnings", "groups", "groups_owner", "rep", "inv", "ibo")
+    # rep (U,) corner standing for each distinct (vertex, uv, normal) corner, inv (3T,) its distinct id
+    # (the vbo holds U vertices; ibo / group index buffers index them: llvmpipe shades each once)
     # vbo: issue 8 per-cluster index batches share it; groups: {member clusters bytes: [GPUIndexBuf,
     # GPUBatch or None (static: cached with the vbo)]} for the cluster set ``groups_owner``
 
@@ -387,17 +389,22 @@ def _mesh_entry(ob, orig, order, report, pre=None):
         entry.has_prt = prt is not None
         entry.prt_mode = (meta or {}).get("mode", "SCENE")
         entry.vis = prt[tri_v] if prt is not None else np.zeros((nt * 3, 16), np.float32)
-        entry.vis_slots = [np.ascontiguousarray(entry.vis[:, 4 * a:4 * a + 4]) for a in range(src.VERTEX_VIS_SLOTS)]
+        entry.vis_slots = None
+        entry.rep = entry.inv = entry.ibo = None
         entry.groups, entry.groups_owner = {}, None
         _meshes[key] = entry
     report.warnings.extend(entry.warnings)
-    vbo = gpu.types.GPUVertBuf(_vertex_format(), nt * 3)
-    vbo.attr_fill("pos", np.ascontiguousarray(read.co[tri_v]))
-    vbo.attr_fill("nor", np.ascontiguousarray(read.corner_normals, np.float32))
-    vbo.attr_fill("uv", entry.uv)
+    nrm = np.asarray(read.corner_normals, np.float32)
+    if entry.rep is None or not np.array_equal(nrm[entry.rep][entry.inv], nrm):
+        _share_corners(entry, nrm)              # first frame, or merged corners' normals now differ
+    rep = entry.rep
+    vbo = gpu.types.GPUVertBuf(_vertex_format(), len(rep))
+    vbo.attr_fill("pos", np.ascontiguousarray(read.co[tri_v[rep]]))
+    vbo.attr_fill("nor", np.ascontiguousarray(nrm[rep]))
+    vbo.attr_fill("uv", entry.uv[rep])
     for a in range(src.VERTEX_VIS_SLOTS):
         vbo.attr_fill("vis%d" % a, entry.vis_slots[a])
-    batch = gpu.types.GPUBatch(type="TRIS", buf=vbo)
+    batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=entry.ibo)
     if entry.vbo is not None and entry.groups:      # batches of the old vbo are stale; index buffers stay
         for g in entry.groups.values():
             g[1] = None
@@ -405,6 +412,24 @@ def _mesh_entry(ob, orig, order, report, pre=None):
     entry.static_key = static_key
     entry.batch = None if deforms else batch
     return entry, batch
+
+
+def _share_corners(entry, corner_normals):
+    """Merge the corners that carry the same vertex, UV and normal (``entry.rep`` / ``entry.inv``; exact
+    float equality, so a merged vertex draws exactly what each corner did) and rebuild what indexes them:
+    the PRT slots, the full index buffer and the per-group index buffers."""
+    cv = entry.corner_vert
+    key = np.empty((cv.size, 6), np.float32)
+    key[:, 0] = cv.view(np.float32) if cv.dtype == np.int32 else cv.astype(np.int32).view(np.float32)
+    key[:, 1:3] = entry.uv
+    key[:, 3:6] = corner_normals
+    rows = np.ascontiguousarray(key).view(np.dtype((np.void, 24))).reshape(-1)
+    _, rep, inv = np.unique(rows, return_index=True, return_inverse=True)
+    entry.rep, entry.inv = rep.astype(np.int64), inv.reshape(-1).astype(np.int32)
+    vis = entry.vis[entry.rep]
+    entry.vis_slots = [np.ascontiguousarray(vis[:, 4 * a:4 * a + 4]) for a in range(src.VERTEX_VIS_SLOTS)]
+    entry.ibo = gpu.types.GPUIndexBuf(type="TRIS", seq=entry.inv.reshape(-1, 3))
+    entry.groups = {}                            # group index buffers index the old vertices
 
 
 def clear_caches():
@@ -700,7 +725,7 @@ def _cluster_draws(entry, rp, frame_ubos):
         gkey = members.tobytes()
         cached = entry.groups.get(gkey)
         if cached is None:
-            idx = 3 * tris.astype(np.int32)[:, None] + corners
+            idx = entry.inv[3 * tris.astype(np.int64)[:, None] + corners]
             cached = entry.groups[gkey] = [gpu.types.GPUIndexBuf(type="TRIS", seq=idx), None]
         batch = cached[1]
         if batch is None:
