@@ -110,3 +110,47 @@ def test_crowd_culled_frame_matches_unculled_within_one_percent(blank, light_mod
     assert shadowed.mean() > 0.02                      # there are shadows to get wrong
     assert rel.max() < 0.01
     assert floor_spt < len(plan.spheres) / 3.0         # the floor under the crowd culls
+
+
+def test_perspective_crowd_with_small_clusters_keeps_every_pixel(blank, monkeypatch):
+    """The benchmark's crowd (16 walkers on a 15 m floor, perspective view, 512 x 512) with 0.5 m clusters:
+    many small draw groups per walker (and a depth pre-pass per shader variant). Culled and unculled
+    frames still differ by < 1% of the open-sky value at every covered pixel."""
+    require_gpu()
+    from mathutils import Matrix, Vector
+    monkeypatch.setattr(viewport, "CLUSTER_CELL", 0.5)
+    viewport.clear_caches()
+    gx, gy = np.meshgrid(np.arange(4) * 3.5 - 5.25, np.arange(4) * 3.5 - 5.25)
+    crowd_scene(np.stack([gx.ravel(), gy.ravel()], 1), 96, 7.5)
+    scene = bpy.context.scene
+    scene.shlight.light_model = "SH"
+    scene.frame_set(9)
+    eye, target = Vector((0.0, -13.0, 11.0)), Vector((0.0, 0.0, 0.0))
+    rot = (target - eye).to_track_quat("-Z", "Y").to_matrix().to_4x4()
+    view = np.array((Matrix.Translation(eye) @ rot).inverted())
+    f, n, fa = 1.0 / np.tan(np.radians(25.0)), 0.1, 100.0
+    proj = np.array([[f, 0, 0, 0], [0, f, 0, 0], [0, 0, (fa + n) / (n - fa), 2 * fa * n / (n - fa)], [0, 0, -1, 0]])
+    size = 512
+    culled, _ = _render_size(scene, view, proj, True, size)
+    full, _ = _render_size(scene, view, proj, False, size)
+    for b in [o for o in scene.objects if o.shlight.kind == "BLOCKER"]:
+        b.shlight.blocker_enabled = False
+    open_sky, _ = _render_size(scene, view, proj, False, size)
+    covered = open_sky[..., 3] > 0.5
+    assert covered.mean() > 0.5
+    rel = np.abs(culled[..., 1] - full[..., 1])[covered] / np.maximum(open_sky[..., 1][covered], 1e-6)
+    assert rel.max() < 0.01, (rel.max(), int((rel > 0.01).sum()))
+
+
+def _render_size(scene, view, proj, cull, size):
+    import gpu
+    off = gpu.types.GPUOffScreen(size, size, format="RGBA32F")
+    try:
+        with off.bind():
+            fb = gpu.state.active_framebuffer_get()
+            fb.clear(color=(0, 0, 0, 0), depth=1.0)
+            plan = viewport.draw_frame(scene, bpy.context.evaluated_depsgraph_get(), view, proj, cull)
+            rgba = np.array(fb.read_color(0, 0, size, size, 4, 0, "FLOAT").to_list(), dtype=np.float32)
+    finally:
+        off.free()
+    return rgba.reshape(size, size, 4), plan

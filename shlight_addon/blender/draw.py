@@ -101,26 +101,26 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
 
     ``caps``: the cap model of the distant light (``ShdCaps`` block, SHADED display only); ``rotate``: the
     vertex shader rotates self-baked (object-space) PRT to world (only receivers that need it use it).
-    ``depth_only``: the pre-pass (position-only vertex shader, empty fragment)."""
+    ``depth_only``: the pre-pass (the same vertex shader as the shading variant with this ``rotate``, so
+    that the EQUAL depth test holds; empty fragment)."""
     if display_mode == "PLAIN" or depth_only:
         blockers = volume = False
     caps = bool(caps) and display_mode == "SHADED" and not depth_only
-    rotate = bool(rotate) and not depth_only
+    rotate = bool(rotate)
     key = (order, exp_method, display_mode, blockers, volume, depth_only, caps, rotate)
     if key in _shaders:
         return _shaders[key]
     defs = src.defines(order, exp_method, display_mode, blockers, volume, caps, rotate)
     info = gpu.types.GPUShaderCreateInfo()
     _declare_common(info, defs, order, volume and not depth_only, caps)
-    if not depth_only:
-        iface = gpu.types.GPUStageInterfaceInfo("shd_iface_%d" % len(_shaders))
-        iface.smooth("VEC3", "shd_world_pos")
-        iface.smooth("VEC3", "shd_world_nor")
-        iface.smooth("VEC2", "shd_uv")
-        for a in range(src.VERTEX_VIS_SLOTS):
-            iface.smooth("VEC4", "shd_vis%d" % a)
-        info.vertex_out(iface)
-    info.vertex_source(src.vertex_source(depth_only))
+    iface = gpu.types.GPUStageInterfaceInfo("shd_iface_%d" % len(_shaders))
+    iface.smooth("VEC3", "shd_world_pos")
+    iface.smooth("VEC3", "shd_world_nor")
+    iface.smooth("VEC2", "shd_uv")
+    for a in range(src.VERTEX_VIS_SLOTS):
+        iface.smooth("VEC4", "shd_vis%d" % a)
+    info.vertex_out(iface)
+    info.vertex_source(src.vertex_source())
     if depth_only:
         info.fragment_source(src.DEPTH_FRAGMENT)
     else:
@@ -602,11 +602,18 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     gpu.state.depth_test_set("LESS_EQUAL")
     gpu.state.depth_mask_set(True)
     gpu.state.color_mask_set(False, False, False, False)
-    depth_shader.bind()
-    depth_shader.uniform_float("shd_view_projection", _mat(vp))
-    depth_shader.uniform_block("shd_scene", scene_ubo)
-    depth_shader.uniform_block("shd_spheres", sph_ubo)
-    for batch, model, obj_ubo, tex, _rot in items:
+    depth_variants = {False: depth_shader}
+    if any(it[4] for it in items):
+        depth_variants[True] = get_shader(order, settings.exp_method, settings.display_mode, False,
+                                          depth_only=True, rotate=True)
+    current = None
+    for batch, model, obj_ubo, tex, rot in sorted(items, key=lambda it: it[4]):
+        if depth_variants[rot] is not current:
+            current = depth_shader = depth_variants[rot]
+            depth_shader.bind()
+            depth_shader.uniform_float("shd_view_projection", _mat(vp))
+            depth_shader.uniform_block("shd_scene", scene_ubo)
+            depth_shader.uniform_block("shd_spheres", sph_ubo)
         depth_shader.uniform_float("shd_model", _mat(model))
         depth_shader.uniform_block("shd_object", obj_ubo)
         batch.draw(depth_shader)

@@ -487,11 +487,10 @@ def fragment_source(order, blockers=True, volume=False, display_mode="SHADED"):
     return "\n".join(parts)
 
 
-#: depth pre-pass vertex shader: the position only (no PRT varyings, no normal, no rotation)
-DEPTH_VERTEX = "void main() { gl_Position = shd_view_projection * (shd_model * vec4(pos, 1.0)); }\n"
-
-
-def vertex_source(depth_only=False):
-    """The vertex shader: ``VERTEX_MAIN`` (rotates self-baked PRT only when ``SHD_ROTATE_PRT`` is defined,
-    a separate variant: llvmpipe runs masked branches anyway) or, for the depth pre-pass, ``DEPTH_VERTEX``."""
-    return DEPTH_VERTEX if depth_only else VERTEX_MAIN
+def vertex_source():
+    """The vertex shader ``VERTEX_MAIN``; it rotates self-baked PRT only when ``SHD_ROTATE_PRT`` is defined
+    (a separate variant: llvmpipe runs masked branches anyway). The depth pre-pass uses the very same
+    source with the same defines: the shading pass tests depth EQUAL, and GLSL only promises identical
+    gl_Position from identical code (a position-only pre-pass shader would need ``invariant``, whose
+    support through Blender's Metal translation is not verified here)."""
+    return VERTEX_MAIN
