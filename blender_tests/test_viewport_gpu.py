@@ -10,32 +10,24 @@ from test_viewport_handler import _walker_scene, crowd_scene
 W = H = 96
 
 
-def _render(scene, view, proj, cull):
+def _render(scene, view, proj, cull, theta_min=None, size=W):
+    """``viewport.draw_frame`` into a ``size`` x ``size`` float offscreen: ``(rgba (size, size, 4), plan)``."""
     import gpu
-    off = gpu.types.GPUOffScreen(W, H, format="RGBA32F")
+    off = gpu.types.GPUOffScreen(size, size, format="RGBA32F")
+    extra = () if theta_min is None else (theta_min,)
     try:
         with off.bind():
             fb = gpu.state.active_framebuffer_get()
             fb.clear(color=(0, 0, 0, 0), depth=1.0)
-            plan = viewport.draw_frame(scene, bpy.context.evaluated_depsgraph_get(), view, proj, cull)
-            rgba = np.array(fb.read_color(0, 0, W, H, 4, 0, "FLOAT").to_list(), dtype=np.float32)
+            plan = viewport.draw_frame(scene, bpy.context.evaluated_depsgraph_get(), view, proj, cull, *extra)
+            rgba = np.array(fb.read_color(0, 0, size, size, 4, 0, "FLOAT").to_list(), dtype=np.float32)
     finally:
         off.free()
-    return rgba.reshape(H, W, 4), plan
+    return rgba.reshape(size, size, 4), plan
 
 
 def _render_th(scene, view, proj, theta_deg):
-    import gpu
-    off = gpu.types.GPUOffScreen(W, H, format="RGBA32F")
-    try:
-        with off.bind():
-            fb = gpu.state.active_framebuffer_get()
-            fb.clear(color=(0, 0, 0, 0), depth=1.0)
-            plan = viewport.draw_frame(scene, bpy.context.evaluated_depsgraph_get(), view, proj, True, np.radians(theta_deg))
-            rgba = np.array(fb.read_color(0, 0, W, H, 4, 0, "FLOAT").to_list(), dtype=np.float32)
-    finally:
-        off.free()
-    return rgba.reshape(H, W, 4), plan
+    return _render(scene, view, proj, True, np.radians(theta_deg))
 
 
 def _top_camera(half=3.0):
@@ -131,26 +123,13 @@ def test_perspective_crowd_with_small_clusters_keeps_every_pixel(blank, monkeypa
     f, n, fa = 1.0 / np.tan(np.radians(25.0)), 0.1, 100.0
     proj = np.array([[f, 0, 0, 0], [0, f, 0, 0], [0, 0, (fa + n) / (n - fa), 2 * fa * n / (n - fa)], [0, 0, -1, 0]])
     size = 512
-    culled, _ = _render_size(scene, view, proj, True, size)
-    full, _ = _render_size(scene, view, proj, False, size)
+    culled, _ = _render(scene, view, proj, True, size=size)
+    full, _ = _render(scene, view, proj, False, size=size)
     for b in [o for o in scene.objects if o.shlight.kind == "BLOCKER"]:
         b.shlight.blocker_enabled = False
-    open_sky, _ = _render_size(scene, view, proj, False, size)
+    open_sky, _ = _render(scene, view, proj, False, size=size)
     covered = open_sky[..., 3] > 0.5
     assert covered.mean() > 0.5
     rel = np.abs(culled[..., 1] - full[..., 1])[covered] / np.maximum(open_sky[..., 1][covered], 1e-6)
     assert rel.max() < 0.01, (rel.max(), int((rel > 0.01).sum()))
 
-
-def _render_size(scene, view, proj, cull, size):
-    import gpu
-    off = gpu.types.GPUOffScreen(size, size, format="RGBA32F")
-    try:
-        with off.bind():
-            fb = gpu.state.active_framebuffer_get()
-            fb.clear(color=(0, 0, 0, 0), depth=1.0)
-            plan = viewport.draw_frame(scene, bpy.context.evaluated_depsgraph_get(), view, proj, cull)
-            rgba = np.array(fb.read_color(0, 0, size, size, 4, 0, "FLOAT").to_list(), dtype=np.float32)
-    finally:
-        off.free()
-    return rgba.reshape(size, size, 4), plan

@@ -44,7 +44,8 @@ _textures = {}
 @dataclass
 class DrawSettings:
     """Shader choices: ``order`` 2..4, ``exp_method`` 'HDE'|'OL', ``display_mode`` 'SHADED'|'VISIBILITY'
-    (or 'PLAIN': albedo x (ambient + n.l), no SH; the benchmark's baseline pass)."""
+    (or 'PLAIN': albedo x (ambient + n.l), no SH; the benchmark's baseline pass), ``light_model``
+    'CAPS'|'SH' (``lighting_arrays.scene_lighting``)."""
 
     order: int = 4
     exp_method: str = "HDE"
@@ -602,10 +603,16 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     gpu.state.depth_test_set("LESS_EQUAL")
     gpu.state.depth_mask_set(True)
     gpu.state.color_mask_set(False, False, False, False)
-    depth_variants = {False: depth_shader}
-    if any(it[4] for it in items):
-        depth_variants[True] = get_shader(order, settings.exp_method, settings.display_mode, False,
-                                          depth_only=True, rotate=True)
+    rotated = any(it[4] for it in items)   # self-baked receivers: the variants that rotate their PRT
+
+    def variants(base, **kw):
+        """``{rotate: shader}``: ``base`` and, when a receiver needs it, its rotating twin."""
+        out = {False: base}
+        if rotated:
+            out[True] = get_shader(order, settings.exp_method, settings.display_mode, rotate=True, **kw)
+        return out
+
+    depth_variants = variants(depth_shader, blockers=False, depth_only=True)
     current = None
     for batch, model, obj_ubo, tex, rot in sorted(items, key=lambda it: it[4]):
         if depth_variants[rot] is not current:
@@ -620,15 +627,12 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     gpu.state.color_mask_set(True, True, True, True)
     gpu.state.depth_mask_set(False)
     gpu.state.depth_test_set("EQUAL")
-    variants = {False: shader}
-    if any(it[4] for it in items):     # self-baked receivers: the variant that rotates their PRT to world
-        variants[True] = get_shader(order, settings.exp_method, settings.display_mode, blockers,
-                                    volumes is not None, caps=caps, rotate=True)
+    shade_variants = variants(shader, blockers=blockers, volume=volumes is not None, caps=caps)
     draws = sorted(zip(items, cluster_draws), key=lambda d: d[0][4])    # one shader switch at most
     current = None
     for (batch, model, obj_ubo, tex, rot), cdraws in draws:
-        if variants[rot] is not current:
-            current = shader = variants[rot]
+        if shade_variants[rot] is not current:
+            current = shader = shade_variants[rot]
             shader.bind()
             shader.uniform_float("shd_view_projection", _mat(vp))
             shader.uniform_block("shd_scene", scene_ubo)

@@ -1,7 +1,8 @@
 """Blender world, lights and materials to plain data for the SH shading (the only reader of them).
 
-* :func:`scene_lighting` -> ``shading.lighting.Lighting`` (world SH + suns, point and area lights), in
-  Blender/Cycles units; the world image's SH is cached per image (name, file, size, pixel checksum).
+* :func:`scene_lighting` -> ``shading.lighting.Lighting`` (world SH + suns, or under the cap model world
+  cells + cap suns; point and area lights), in Blender/Cycles units; the world image's SH and cells are
+  cached per image (name, file, size, pixel checksum).
 * :func:`material_albedo` -> :class:`Albedo`: the Principled BSDF (or Diffuse BSDF) base colour value
   or, when an Image Texture feeds it, the image pixels (sampled through the mesh UVs by the shader).
 

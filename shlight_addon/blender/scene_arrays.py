@@ -30,33 +30,29 @@ def matrix_to_numpy(matrix):
     return np.array([list(row) for row in matrix], dtype=np.float64)
 
 
+def _attribute_or(mesh, name, data_type, domain, field, out, items, item_field):
+    """Fill ``out`` from the generic attribute ``name`` (one copy; ~100x the per-item RNA path) when it is
+    exposed with this type and domain, else from ``items.foreach_get(item_field)``; returns ``out``."""
+    attr = mesh.attributes.get(name)
+    if attr is not None and attr.data_type == data_type and attr.domain == domain:
+        attr.data.foreach_get(field, out)
+    else:
+        items.foreach_get(item_field, out)
+    return out
+
+
 def read_positions(mesh):
-    """``(V, 3) float32`` vertex positions of a ``bpy.types.Mesh`` (``_read_positions``)."""
-    return _read_positions(mesh, len(mesh.vertices)).reshape(-1, 3)
+    """``(V, 3) float32`` vertex positions of a ``bpy.types.Mesh``: the ``position`` attribute, or
+    ``vertices.co`` if it is not exposed."""
+    co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+    return _attribute_or(mesh, "position", "FLOAT_VECTOR", "POINT", "vector", co, mesh.vertices, "co").reshape(-1, 3)
 
 
 def read_corner_vertices(mesh):
-    """``(L,) int32`` vertex of every corner: the ``.corner_vert`` attribute (one copy), or
-    ``loops.vertex_index`` if it is not exposed."""
-    corner_vert = np.empty(len(mesh.loops), dtype=np.int32)
-    cv = mesh.attributes.get(".corner_vert")
-    if cv is not None and cv.data_type == "INT" and cv.domain == "CORNER":
-        cv.data.foreach_get("value", corner_vert)
-    else:
-        mesh.loops.foreach_get("vertex_index", corner_vert)
-    return corner_vert
-
-
-def _read_positions(mesh, nv):
-    """``(V*3,) float32`` vertex positions: the ``position`` attribute (one copy; ~100x the per-item
-    ``vertices.co`` path), ``vertices.co`` if it is not exposed."""
-    co = np.empty(nv * 3, dtype=np.float32)
-    pos = mesh.attributes.get("position")
-    if pos is not None and pos.data_type == "FLOAT_VECTOR" and pos.domain == "POINT":
-        pos.data.foreach_get("vector", co)
-    else:
-        mesh.vertices.foreach_get("co", co)
-    return co
+    """``(L,) int32`` vertex of every corner: the ``.corner_vert`` attribute, or ``loops.vertex_index`` if it
+    is not exposed."""
+    cv = np.empty(len(mesh.loops), dtype=np.int32)
+    return _attribute_or(mesh, ".corner_vert", "INT", "CORNER", "value", cv, mesh.loops, "vertex_index")
 
 
 def _read_triangles(mesh):
@@ -81,7 +77,7 @@ def _read_triangles(mesh):
 def mesh_arrays_from_mesh(mesh, matrix=None, name=""):
     """Arrays of a ``bpy.types.Mesh``; ``matrix`` (4, 4) transforms positions and normals if given."""
     nv = len(mesh.vertices)
-    co = _read_positions(mesh, nv).reshape(nv, 3).astype(np.float64)
+    co = read_positions(mesh).astype(np.float64)
     nrm = np.empty(nv * 3, dtype=np.float32)
     if nv:
         mesh.vertex_normals.foreach_get("vector", nrm)
