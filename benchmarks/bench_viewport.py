@@ -81,7 +81,7 @@ def pixel_weighted_spheres(plan, view, proj, only=None, skip=None, drawn=False):
         per_tri = np.empty(len(tri))
         if drawn:
             per_tri[:] = 0.0
-            for _m, tris, keep, _d in r.draw_group_members(MAX_SPHERES):
+            for _m, tris, keep, _d, _s in r.draw_group_members(MAX_SPHERES):
                 per_tri[tris] = len(keep)
         else:
             per_tri[r.clusters.triangle_order] = np.repeat(r.lists.counts, np.diff(r.clusters.triangle_offsets))

@@ -646,3 +646,64 @@ def test_curved_receivers_with_proxies_stay_within_one_percent(lamp):
         unguarded = errors(cull(None))[0]
         print("  without the lamp guard: max %.3f%%" % (100 * unguarded.max()))
         assert unguarded.max() > 0.01
+
+
+def test_sun_reach_contains_every_sphere_the_shader_tests_against_a_sun():
+    """The shader's sun loop rejects a sphere at a pixel p exactly when angle(c - p, sun) >= sun half-angle
+    + asin(r / |c - p|) (and p is outside the sphere); ``sun_reach`` must flag every pair that some point of
+    the cluster ball does not reject (brute force over points sampled in and on the ball), and still reject
+    most of the random pairs here (else the sun loop would gain nothing)."""
+    rng = np.random.default_rng(11)
+    C, S = 24, 80
+    cc = rng.uniform(-3.0, 3.0, (C, 3))
+    rho = rng.uniform(0.1, 0.8, C)
+    sc = rng.uniform(-4.0, 4.0, (S, 3))
+    sr = rng.uniform(0.03, 0.4, S)
+    dirs = np.array([[0.3, 0.2, 1.0], [-0.5, 0.1, 0.6]])
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    half = np.radians([15.0, 2.0])
+    kept = rng.random((C, S)) < 0.8
+    got = culling.sun_reach(cc, rho, kept, sc, sr, (dirs, half))
+    assert not np.any(got & ~kept)
+    u = fibonacci_sphere(200)
+    pts = np.concatenate([u, 0.5 * u, 0.95 * u, np.zeros((1, 3))])               # in the unit ball
+    need = np.zeros((C, S), bool)
+    for c in range(C):
+        p = cc[c] + rho[c] * pts                                                 # (P, 3)
+        w = sc[None] - p[:, None]                                                # (P, S, 3)
+        dist = np.linalg.norm(w, axis=2)
+        b = np.arcsin(np.clip(sr[None] / dist, 0.0, 1.0))
+        ang = np.arccos(np.clip(np.einsum("psk,lk->psl", w / dist[..., None], dirs), -1.0, 1.0))
+        tested = (dist <= sr[None]) | np.any(ang < half[None, None] + b[..., None], axis=2)
+        need[c] = tested.any(axis=0)
+    need &= kept
+    assert need.any()
+    assert np.all(got[need])                                     # conservative: nothing the shader tests is cut
+    assert np.count_nonzero(got) < 0.6 * np.count_nonzero(kept)  # and it does cut
+
+
+def test_cull_frame_lists_the_sun_spheres_first():
+    """With cap suns each cluster's list starts with exactly its ``sun`` spheres (ascending), then the rest
+    (ascending); ``sun_counts`` counts them; without suns the lists are plain ascending."""
+    rng = np.random.default_rng(5)
+    v, t = grid_floor(12, 3.0)
+    cl = culling.cluster_receivers(v, t, cell_size=1.0)
+    centres, radii = cl.bounds(v)
+    sc, sr = _crowd(rng, 2.5, 2, 6)
+    so = np.ones(len(sr))
+    sun = (np.array([[0.6, 0.0, 0.8]]), np.radians([4.0]))
+    lists = culling.cull_frame(centres, radii, sc, sr, so, np.radians(3.0), None, sky_and_sun(), None, 4,
+                               sun_cones=sun)
+    plain = culling.cull_frame(centres, radii, sc, sr, so, np.radians(3.0), None, sky_and_sun(), None, 4)
+    assert np.array_equal(lists.kept, plain.kept) and plain.sun is None
+    expect_sun = culling.sun_reach(centres, radii, lists.kept, sc, sr, sun)
+    assert 0 < np.count_nonzero(expect_sun) < np.count_nonzero(lists.kept)
+    for c in range(len(cl)):
+        first = list(np.flatnonzero(expect_sun[c]))
+        rest = list(np.flatnonzero(lists.kept[c] & ~expect_sun[c]))
+        assert list(lists.of(c)) == first + rest
+        assert lists.sun_counts[c] == len(first)
+        assert list(plain.of(c)) == sorted(first + rest)
+    sub = lists.rows(3, 9)
+    for c in range(6):
+        assert list(sub.of(c)) == list(lists.of(c + 3)) and sub.sun_counts[c] == lists.sun_counts[c + 3]

@@ -102,6 +102,10 @@ def test_crowd_culled_frame_matches_unculled_within_one_percent(blank, light_mod
     assert shadowed.mean() > 0.02                      # there are shadows to get wrong
     assert rel.max() < 0.01
     assert floor_spt < len(plan.spheres) / 3.0         # the floor under the crowd culls
+    if light_model == "CAPS":                          # and its sun loop tests only the spheres near the sun
+        sun_spt = float((fl.lists.sun_counts * np.diff(fl.clusters.triangle_offsets)).sum() / len(fl.triangles))
+        print("floor sun loop: %.1f spheres per triangle" % sun_spt)
+        assert sun_spt < 0.5 * floor_spt
 
 
 def test_perspective_crowd_with_small_clusters_keeps_every_pixel(blank, monkeypatch):

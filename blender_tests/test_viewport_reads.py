@@ -88,14 +88,16 @@ def _grouped_by_dict(rp, max_spheres):
         if cl.triangle_offsets[c + 1] == cl.triangle_offsets[c]:
             continue
         lit = folded is not None and far is not None and bool(far[c])
-        key = (lists.kept[c].tobytes(), folded[c].tobytes() if lit else b"")
+        key = (lists.kept[c].tobytes(), folded[c].tobytes() if lit else b"",
+               b"" if lists.sun is None else (lists.sun[c] & lists.kept[c]).tobytes())
         groups.setdefault(key, []).append(c)
     out = []
     for members in groups.values():
         c0 = members[0]
         lit = folded is not None and far is not None and bool(far[c0])
         out.append((np.array(members), np.concatenate([cl.triangles_of(c) for c in members]),
-                    lists.of(c0)[:max_spheres], folded[c0] if lit else None))
+                    lists.of(c0)[:max_spheres], folded[c0] if lit else None,
+                    min(int(lists.sun_counts[c0]), max_spheres)))
     return out
 
 
@@ -111,7 +113,8 @@ def test_draw_group_members_equal_the_dictionary_grouping(blank):
             got, ref = rp.draw_group_members(20), _grouped_by_dict(rp, 20)
             assert len(got) == len(ref)
             merged += len(rp.clusters) - len(got)
-            for (m, t, k, d), (m2, t2, k2, d2) in zip(got, ref):
+            for (m, t, k, d, n), (m2, t2, k2, d2, n2) in zip(got, ref):
+                assert n == n2
                 np.testing.assert_array_equal(m, m2)
                 np.testing.assert_array_equal(t, t2)
                 np.testing.assert_array_equal(k, k2)

@@ -478,7 +478,7 @@ def _scene_array(light, order, spheres_n, plain=False):
         arr[o + src.MAX_AREA_LIGHTS + i, :3] = a.normal
         arr[o + 2 * src.MAX_AREA_LIGHTS + i, :3] = a.power
     o += 3 * src.MAX_AREA_LIGHTS
-    arr[o] = (spheres_n, len(pts), len(areas), 0.0)
+    arr[o] = (spheres_n, len(pts), len(areas), spheres_n)   # w: the spheres the cap suns test (all)
     e, d = _plain_sun(light)
     arr[o + 1] = (e, d[0], d[1], d[2])
     return arr
@@ -677,7 +677,7 @@ class _FrameUBOs:
     def __init__(self, lighting, order, spheres, source_ids):
         self.lighting, self.order, self.k = lighting, order, order * order
         self.template = _scene_array(lighting, order, 0)
-        self.count_row = self.template.shape[0] - 2          # the ``counts`` vec4 (x = spheres)
+        self.count_row = self.template.shape[0] - 2          # the ``counts`` vec4 (x spheres, w sun spheres)
         n = len(spheres)
         self.rows = np.zeros((n, 4), np.float32)
         self.info = np.zeros((n, 4), np.float32)
@@ -701,14 +701,18 @@ class _FrameUBOs:
             ubo = self._spheres[key] = gpu.types.GPUUniformBuf(arr.tobytes())
         return ubo
 
-    def scene(self, distant, count):
-        key = (b"" if distant is None else np.asarray(distant, np.float32).tobytes(), int(count))
+    def scene(self, distant, count, sun_count=None):
+        """Scene block with ``distant`` (None: the scene's), ``count`` spheres, of which the first
+        ``sun_count`` (default all) may overlap a cap sun's cap (the shader's ``counts.w``)."""
+        sun_count = int(count) if sun_count is None else min(int(sun_count), int(count))
+        key = (b"" if distant is None else np.asarray(distant, np.float32).tobytes(), int(count), sun_count)
         ubo = self._scenes.get(key)
         if ubo is None:
             arr = self.template.copy()
             if distant is not None:
                 arr[:self.k, :3] = np.asarray(distant)[:self.k]
             arr[self.count_row, 0] = float(count)
+            arr[self.count_row, 3] = float(sun_count)
             ubo = self._scenes[key] = gpu.types.GPUUniformBuf(arr.tobytes())
         return ubo
 
@@ -732,7 +736,7 @@ def _cluster_draws(entry, rp, frame_ubos):
     out = []
     # clusters sharing a sphere list and lighting are merged (viewport.ReceiverPlan.draw_group_members);
     # distant: (K, 3) light with the far spheres folded in, or None for the scene's own
-    for members, tris, keep, distant in rp.draw_group_members(src.MAX_SPHERES):
+    for members, tris, keep, distant, sun_count in rp.draw_group_members(src.MAX_SPHERES):
         gkey = members.tobytes()
         cached = entry.groups.get(gkey)
         if cached is None:
@@ -743,7 +747,7 @@ def _cluster_draws(entry, rp, frame_ubos):
             batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=cached[0])
             if entry.batch is not None:          # static receiver: the vbo stays, keep the batch
                 cached[1] = batch
-        out.append((batch, frame_ubos.scene(distant, len(keep)), frame_ubos.spheres(keep)))
+        out.append((batch, frame_ubos.scene(distant, len(keep), sun_count), frame_ubos.spheres(keep)))
     return out
 
 

@@ -275,12 +275,14 @@ class ReceiverPlan:
         clusters merged into one draw each where they share the same sphere list and lighting
         (``distant`` None = the scene's own, no far sphere folded in). Curved receivers whose clusters
         all keep the same spheres become one draw."""
-        return [(tris, keep, distant) for _m, tris, keep, distant in self.draw_group_members(max_spheres)]
+        return [(tris, keep, distant) for _m, tris, keep, distant, _s in self.draw_group_members(max_spheres)]
 
     def draw_group_members(self, max_spheres=None):
-        """``draw_groups`` with the member clusters first: ``[(members (M_g,) int64 ascending, triangles,
-        keep, distant)]``, groups in order of their first cluster. Vectorised (one ``np.unique`` over
-        packed per-cluster keys); draw.py caches index buffers by ``members``."""
+        """``draw_groups`` with the member clusters first and the cap suns' sphere count last: ``[(members
+        (M_g,) int64 ascending, triangles, keep, distant, sun_count)]`` (``keep[:sun_count]`` are the spheres
+        that may overlap a cap sun, ``culling.SphereLists.sun_counts``), groups in order of their first
+        cluster. Vectorised (one ``np.unique`` over packed per-cluster keys); draw.py caches index buffers
+        by ``members``."""
         lists, cl = self.lists, self.clusters
         C = len(cl)
         tri_counts = np.diff(cl.triangle_offsets)
@@ -293,6 +295,9 @@ class ReceiverPlan:
         else:
             lit = np.zeros(C, bool)
         parts = [np.packbits(np.asarray(lists.kept, bool), axis=1).reshape(C, -1), lit[:, None].view(np.uint8)]
+        if lists.sun is not None:
+            parts.append(np.packbits(np.asarray(lists.sun, bool) & lists.kept, axis=1).reshape(C, -1))
+        sun_counts = lists.sun_counts
         if folded is not None and lit.any():
             light = np.where(lit[:, None, None], folded, 0.0).astype(np.float64)
             parts.append(np.ascontiguousarray(light.reshape(C, -1)).view(np.uint8))
@@ -317,7 +322,8 @@ class ReceiverPlan:
             c0 = int(members[0])
             keep = lists.of(c0) if max_spheres is None else lists.of(c0)[:max_spheres]
             out.append((members, tris_all[g_offsets[g]:g_offsets[g + 1]], keep,
-                        folded[c0] if (folded is not None and lit[c0]) else None))
+                        folded[c0] if (folded is not None and lit[c0]) else None,
+                        min(int(sun_counts[c0]), len(keep))))
         return out
 
 

@@ -368,9 +368,10 @@ def _distances(a, b):
 
 @dataclass
 class SphereLists:
-    """Kept spheres per cluster: ``flat`` (N,) int32 sphere indices grouped by cluster (ascending
-    within a cluster), ``offsets`` (C+1,), ``kept`` (C, S) bool, ``bound`` (C, S) the error bound of
-    each pair (fraction of the unoccluded value), ``dropped_bound`` (C,) summed bound of what was cut."""
+    """Kept spheres per cluster: ``flat`` (N,) int32 sphere indices grouped by cluster (within a cluster
+    the ones marked in ``sun`` first, then the others, each part ascending), ``offsets`` (C+1,), ``kept``
+    (C, S) bool, ``bound`` (C, S) the error bound of each pair (fraction of the unoccluded value),
+    ``dropped_bound`` (C,) summed bound of what was cut."""
 
     flat: np.ndarray
     offsets: np.ndarray
@@ -383,6 +384,9 @@ class SphereLists:
     far_log: np.ndarray = None
     #: ``SphereProxies`` whose nodes are the columns ``S..S+G-1`` of ``kept`` (``cull_frame(proxies=)``), or None
     proxies: object = None
+    #: ``(C, S)`` bool: kept spheres that may overlap a cap sun's cap from some point of the cluster (listed
+    #: first; the shader's sun loop tests only those, ``sun_counts``), or None: every kept sphere may
+    sun: np.ndarray = None
 
     def of(self, c):
         return self.flat[self.offsets[c]:self.offsets[c + 1]]
@@ -390,15 +394,61 @@ class SphereLists:
     def rows(self, start, stop):
         """The lists of clusters ``start:stop`` (one receiver's slice of a frame-wide cull)."""
         sub = self.kept[start:stop]
-        rows, cols = np.nonzero(sub)
-        offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=len(sub)))]).astype(np.int64)
         pick = (lambda a: None if a is None else a[start:stop])
-        return SphereLists(cols.astype(np.int32), offsets, sub, self.bound[start:stop],
-                           self.dropped_bound[start:stop], pick(self.lighting), pick(self.far_log), self.proxies)
+        flat, offsets = ordered_lists(sub, pick(self.sun))
+        return SphereLists(flat, offsets, sub, self.bound[start:stop], self.dropped_bound[start:stop],
+                           pick(self.lighting), pick(self.far_log), self.proxies, pick(self.sun))
 
     @property
     def counts(self):
         return np.diff(self.offsets)
+
+    @property
+    def sun_counts(self):
+        """``(C,)`` how many of each list's first spheres the cap suns test (all kept when ``sun`` is None)."""
+        if self.sun is None:
+            return self.counts
+        return np.count_nonzero(self.kept & self.sun, axis=1)
+
+
+def ordered_lists(kept, sun=None):
+    """``(flat (N,) int32, offsets (C+1,) int64)`` of a ``(C, S)`` kept mask: each cluster's kept columns,
+    those also marked in ``sun`` first (each part ascending)."""
+    kept = np.asarray(kept, bool)
+    C = len(kept)
+    if sun is None:
+        rows, cols = np.nonzero(kept)
+    else:
+        sun = np.asarray(sun, bool) & kept
+        r1, c1 = np.nonzero(sun)
+        r2, c2 = np.nonzero(kept & ~sun)
+        rows, cols = np.concatenate([r1, r2]), np.concatenate([c1, c2])
+        o = np.argsort(rows, kind="stable")          # within a cluster: its sun part came first
+        rows, cols = rows[o], cols[o]
+    offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=C))]).astype(np.int64)
+    return cols.astype(np.int32), offsets
+
+
+def sun_reach(cc, rho, kept, centres, radii, sun_cones, margin=1e-6):
+    """``(C, S)`` bool: the kept balls (``centres (S, 3)``, ``radii (S,)``) whose cap may overlap the cap of
+    some sun (``sun_cones (dirs (L, 3) towards the suns, half-angles (L,))``) seen from some point of the
+    cluster ball (``cc (C, 3)``, ``rho (C,)``): angle(sphere, sun) <= ``_cone_angle`` + half-angle. The
+    others are rejected at every pixel of the cluster by the shader's exact test (angle from the pixel >=
+    sun half-angle + the sphere's angular radius there), so testing only these gives the same image."""
+    kept = np.asarray(kept, bool)
+    out = np.zeros(kept.shape, bool)
+    rows, cols = np.nonzero(kept)
+    if rows.size == 0:
+        return out
+    sd = np.asarray(sun_cones[0], float).reshape(-1, 3)
+    sd = sd / np.maximum(np.linalg.norm(sd, axis=1, keepdims=True), 1e-12)
+    half = np.asarray(sun_cones[1], float).reshape(-1)
+    v = np.asarray(centres, float).reshape(-1, 3)[cols] - np.asarray(cc, float).reshape(-1, 3)[rows]
+    d = np.sqrt(np.einsum("nk,nk->n", v, v))
+    cone = _cone_angle(np.asarray(radii, float).reshape(-1)[cols], d, np.asarray(rho, float).reshape(-1)[rows])
+    sep = np.arccos(np.clip((v / np.maximum(d, 1e-12)[:, None]) @ sd.T, -1.0, 1.0))     # (n, L)
+    out[rows, cols] = np.any(sep <= cone[:, None] + half[None, :] + margin, axis=1)
+    return out
 
 
 def keep_all(n_clusters, n_spheres, exclude=None):
@@ -724,7 +774,9 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     sphere's exact cap overlap: folding or merging such spheres blurred a lamp's shadow by up to 65% of the
     unoccluded value on small body clusters next to a lamp, test_viewport_culling). ``sun_cones`` ``(dirs
     (L, 3) towards the suns, half-angles (L,))``: the cap model's suns, guarded the same way (the shader
-    lights them as caps occluded sphere by sphere; ``distant_sh`` must then not contain them).
+    lights them as caps occluded sphere by sphere; ``distant_sh`` must then not contain them); each list
+    then starts with the spheres that may overlap a sun's cap (``sun_reach``, the result's ``sun`` and
+    ``sun_counts``): the shader's sun loop tests only those (a floor under a crowd: ~2 of ~21).
     ``lighting (C, K, 3)`` and ``far_log (C, K)`` are set on the result.
     """
     order = check_order(order)
@@ -795,10 +847,14 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
         used, replaced = proxy_cut(proxies, cc, rho, (kept & beyond) | ~live, kept & beyond, proxy_angle,
                                    cones if cones is not None else light_cones(cc, rho, light_spheres, sun_cones))
         kept = np.concatenate([kept & ~replaced, used], axis=1)
-    rows, cols = np.nonzero(kept)
-    offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=C))]).astype(np.int64)
+    sun = None
+    if sun_cones is not None and len(sun_cones[1]):
+        ec, er = (sc, sr) if proxies is None else (np.concatenate([sc, proxies.centres]),
+                                                   np.concatenate([sr, proxies.radii]))
+        sun = sun_reach(cc, rho, kept, ec, er, sun_cones)
+    flat, offsets = ordered_lists(kept, sun)
     zero = np.zeros(kept.shape)
-    lists = SphereLists(cols.astype(np.int32), offsets, kept, zero, np.zeros(C), proxies=proxies)
+    lists = SphereLists(flat, offsets, kept, zero, np.zeros(C), proxies=proxies, sun=sun)
     if not fold or distant_sh is None:
         return lists
     f_far = np.zeros((C, K))

@@ -191,14 +191,15 @@ float shd_cap_irradiance(float c, float alpha) {
   return max((c * acos(y) - x * st_y) * s2 + atan(st_y, x), 0.0);
 }
 
-/* irradiance of one cap light, times the fraction of the cap the (clipped) spheres leave free */
-vec3 shd_light(vec3 p, vec3 n, vec3 dir, float alpha, vec3 rad, float vb[SHL_K], bool shadowed) {
+/* irradiance of one cap light, times the fraction of the cap the (clipped) spheres leave free; only the
+   first ``count`` spheres are tested (all of them for local lights; for the cap suns ``counts.w``: the
+   culling puts the spheres that may overlap a sun's cap from the cluster first, culling.cull_frame) */
+vec3 shd_light(vec3 p, vec3 n, vec3 dir, float alpha, vec3 rad, float vb[SHL_K], bool shadowed, int count) {
   float e = shd_cap_irradiance(dot(n, dir), alpha);
 #ifdef SHD_BLOCKERS
   if (e > 0.0) {
     float sh = sin(0.5 * alpha);
     float area = 4.0 * SHD_PI * sh * sh;  /* 2 pi (1 - cos), without float32 cancellation */
-    int count = int(shd_scene.counts.x);
     float ca = cos(alpha), sa0 = sin(alpha);
     for (int s = 0; s < count; s++) {
       /* exact quick reject: the clipped sphere lies inside the sphere, so if the sphere's whole cap (angular
@@ -232,7 +233,7 @@ vec3 shd_local_lights(vec3 p, vec3 n, float vb[SHL_K], bool shadowed) {
     float r = max(pl.w, 1e-4);
     float alpha = max(asin(min(1.0, r / d)), SHD_MIN_CAP);
     vec3 e = pw / (4.0 * SHD_PI * max(d, r) * max(d, r));
-    irr += shd_light(p, n, v / d, alpha, e / (SHD_PI * sin(alpha) * sin(alpha)), vb, shadowed);
+    irr += shd_light(p, n, v / d, alpha, e / (SHD_PI * sin(alpha) * sin(alpha)), vb, shadowed, int(shd_scene.counts.x));
   }
   int na = int(shd_scene.counts.z);
   for (int i = 0; i < na; i++) {
@@ -245,7 +246,7 @@ vec3 shd_local_lights(vec3 p, vec3 n, float vb[SHL_K], bool shadowed) {
     float cos_l = max(0.0, -dot(w, an.xyz));
     float solid = min(2.0 * SHD_PI, ap.w * cos_l / (d * d));
     float alpha = acos(clamp(1.0 - solid / (2.0 * SHD_PI), -1.0, 1.0));
-    if (solid > 0.0) { irr += shd_light(p, n, w, alpha, pw / (SHD_PI * max(ap.w, 1e-8)), vb, shadowed); }
+    if (solid > 0.0) { irr += shd_light(p, n, w, alpha, pw / (SHD_PI * max(ap.w, 1e-8)), vb, shadowed, int(shd_scene.counts.x)); }
   }
   return irr;
 }
@@ -261,7 +262,7 @@ vec3 shd_cap_lights(vec3 p, vec3 n, float vs[SHL_K], float vis[SHL_K], float vb[
     float y[SHL_K];
     shl_basis(sd.xyz, y);
     float f = clamp(0.5 + sr.w * (shl_dot(vs, y) - 0.5), 0.0, 1.0);
-    if (f > 0.0) { irr += f * shd_light(p, n, sd.xyz, sd.w, sr.rgb, vb, shadowed); }
+    if (f > 0.0) { irr += f * shd_light(p, n, sd.xyz, sd.w, sr.rgb, vb, shadowed, int(shd_scene.counts.w)); }
   }
   int nc = int(shd_caps.counts.y);
   vec4 vs4[SHD_CELL_VEC], vis4[SHD_CELL_VEC];  /* the coefficients packed like cell_y (zero padded) */
@@ -384,7 +385,7 @@ def typedefs(order, volume=False, caps=False):
         "  vec4 light[%d];\n"                         # rgb radiance SH of world + suns (K rows)
         "  vec4 point_pos[%d];\n  vec4 point_power[%d];\n"
         "  vec4 area_pos[%d];\n  vec4 area_nor[%d];\n  vec4 area_power[%d];\n"
-        "  vec4 counts;\n"                            # x spheres, y point lights, z area lights
+        "  vec4 counts;\n"                            # x spheres, y point lights, z area lights, w spheres for the cap suns
         "  vec4 params;\n"                            # x sun irradiance, yzw sun direction (PLAIN pass)
         "};\n"
         "struct ShdSpheres {\n  vec4 sphere[%d];\n  vec4 info[%d];\n};\n"   # xyz r ; opacity, source id
