@@ -224,8 +224,9 @@ def read_draw_mesh(mesh):
         mesh.corner_normals.foreach_get("vector", cn)
     dm = DrawMesh()
     dm.co = co.reshape(nv, 3)
-    dm.corner_vert = corner_vert[loops]
-    dm.corner_normals = cn.reshape(nl, 3)[loops]
+    identity = nl == 3 * nt and len(mesh.polygons) == nt       # loops == arange: no gather
+    dm.corner_vert = corner_vert if identity else corner_vert[loops]
+    dm.corner_normals = cn.reshape(nl, 3) if identity else cn.reshape(nl, 3)[loops]
     dm.loops = loops
     dm.loop_count = nl
     dm.uv = None
@@ -249,8 +250,11 @@ def _times(a, m):
 
 def _det_cofactors(m):
     """``(det, C)`` of a 3x3 matrix with ``inv(m) = C / det`` (closed form, no LAPACK)."""
-    c = np.array([np.cross(m[1], m[2]), np.cross(m[2], m[0]), np.cross(m[0], m[1])]).T
-    return float(m[0] @ c[:, 0]), c
+    (a, b, c), (d, e, f), (g, h, i) = np.asarray(m, np.float64).tolist()
+    cof = np.array([[e * i - f * h, c * h - b * i, b * f - c * e],
+                    [f * g - d * i, a * i - c * g, c * d - a * f],
+                    [d * h - e * g, b * g - a * h, a * e - b * d]])     # rows x cols of m's adjugate
+    return a * cof[0, 0] + b * cof[1, 0] + c * cof[2, 0], cof
 
 
 class ReceiverPlan:

@@ -64,15 +64,27 @@ def _k_lm(l, m):
 def eval_basis(dirs, order):
     """Evaluate all basis functions at unit directions.
 
-    dirs: ``(N, 3)`` unit vectors (not re-normalised). Returns ``(N, order**2)`` float64.
+    dirs: ``(N, 3)`` unit vectors (not re-normalised). Returns ``(N, order**2)`` float64 (the transpose
+    of :func:`eval_basis_rows`).
+    """
+    rows = eval_basis_rows(dirs, order)
+    out = np.empty(rows.shape[::-1])
+    out[...] = rows.T
+    return out
+
+
+def eval_basis_rows(dirs, order):
+    """All basis functions at unit directions ``dirs (N, 3)`` as rows: ``(order**2, N)`` float64 (each row
+    contiguous; ~4x faster than filling the columns of an ``(N, K)`` array for large N).
+
     Uses the associated-Legendre recurrence on ``Q_l^m = P_l^m / sin^m(t)`` (a polynomial in z)
     times ``Re/Im (x + i y)^m``, so no trigonometric functions and no pole singularities.
     """
     order = check_order(order)
     d = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
-    x, y, z = d[:, 0], d[:, 1], d[:, 2]
+    x, y, z = (np.ascontiguousarray(d[:, i]) for i in range(3))
     n = d.shape[0]
-    out = np.empty((n, order * order), dtype=np.float64)
+    out = np.empty((order * order, n), dtype=np.float64)
     # (x + i y)^m as real and imaginary parts, by repeated complex multiplication.
     cos_m = [np.ones(n)]
     sin_m = [np.zeros(n)]
@@ -85,22 +97,23 @@ def eval_basis(dirs, order):
         if m > 0:
             q_mm = -q_mm * (2 * m - 1)
         q_prev2 = None
-        q_prev = np.full(n, q_mm)
+        q_prev = q_mm                     # Q_l^m for l = m is the constant q_mm
         for l in range(m, order):
             if l == m:
-                q = q_prev
+                q = q_mm
             elif l == m + 1:
-                q = z * (2 * m + 1) * q_mm
+                q = z * ((2 * m + 1) * q_mm)
             else:
                 q = ((2 * l - 1) * z * q_prev - (l + m - 1) * q_prev2) / (l - m)
             if l > m:
                 q_prev2, q_prev = q_prev, q
             k = _k_lm(l, m)
             if m == 0:
-                out[:, sh_index(l, 0)] = k * q
+                out[sh_index(l, 0)] = k * q
             else:
-                out[:, sh_index(l, m)] = sqrt(2.0) * k * q * cos_m[m]
-                out[:, sh_index(l, -m)] = sqrt(2.0) * k * q * sin_m[m]
+                kq = (sqrt(2.0) * k) * q
+                np.multiply(cos_m[m], kq, out=out[sh_index(l, m)])
+                np.multiply(sin_m[m], kq, out=out[sh_index(l, -m)])
     return out
 
 

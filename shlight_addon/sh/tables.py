@@ -79,12 +79,32 @@ class BlockerLogTable:
         o = np.broadcast_to(np.asarray(opacity, dtype=np.float64).reshape(-1), a.shape)
         if not (np.all(np.isfinite(a)) and np.all(np.isfinite(o))):
             raise SHInputError("blocker angle or opacity contains NaN or infinite values")
-        ia, ta = _uniform_lerp(a, self.alpha.size, ALPHA_MAX)
-        io, to = _uniform_lerp(o, self.opacity.size, 1.0)
-        v = self.values.astype(np.float64)
-        ta, to = ta[:, None], to[:, None]
-        lo = v[io, ia] * (1.0 - ta) + v[io, ia + 1] * ta
-        hi = v[io + 1, ia] * (1.0 - ta) + v[io + 1, ia + 1] * ta
+        out = np.empty((a.size, self.order))
+        out[...] = self._lerp_rows(a, o).T
+        return out
+
+    def lookup_rows(self, alpha, opacity=1.0):
+        """:meth:`lookup` as rows: ``(order, M)`` float64 (contiguous rows; what the frame culling sums)."""
+        a = np.asarray(alpha, dtype=np.float64).reshape(-1)
+        o = np.broadcast_to(np.asarray(opacity, dtype=np.float64).reshape(-1), a.shape)
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(o))):
+            raise SHInputError("blocker angle or opacity contains NaN or infinite values")
+        return self._lerp_rows(a, o)
+
+    def _lerp_rows(self, a, o):
+        n_a = self.alpha.size
+        rows = getattr(self, "_rows64", None)
+        if rows is None:        # (order, n_op * n_alpha) float64 copy of the float32 table
+            rows = self._rows64 = np.ascontiguousarray(self.values.astype(np.float64).reshape(-1, self.order).T)
+        ia, ta = _uniform_lerp(a, n_a, ALPHA_MAX)
+        if o.size and np.all(o == o[0]):                  # one opacity (the usual case): one row pair
+            io, to = _uniform_lerp(o[:1], self.opacity.size, 1.0)
+            io, to = int(io[0]), float(to[0])
+        else:
+            io, to = _uniform_lerp(o, self.opacity.size, 1.0)
+        i = io * n_a + ia
+        lo = np.take(rows, i, axis=1) * (1.0 - ta) + np.take(rows, i + 1, axis=1) * ta
+        hi = np.take(rows, i + n_a, axis=1) * (1.0 - ta) + np.take(rows, i + n_a + 1, axis=1) * ta
         return lo * (1.0 - to) + hi * to
 
     @property

@@ -26,7 +26,7 @@ from math import pi, sqrt
 import numpy as np
 
 from ..errors import InvalidGeometryError
-from ..sh.basis import band_of_index, check_order, eval_basis, sh_count
+from ..sh.basis import band_of_index, check_order, eval_basis, eval_basis_rows, sh_count
 from ..sh.zonal import clamped_cosine_zonal
 
 #: Most clusters one receiver is split into (each is one draw call with its own UBOs).
@@ -874,12 +874,13 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
             rad[sel] = clip[2][fr[sel], fc[sel]]
         dist = np.sqrt(np.einsum("nk,nk->n", vec, vec))
         alpha = np.arcsin(np.clip(rad / dist, 0.0, 1.0))
-        z = np.asarray(table.lookup(alpha, so[fc]), dtype=np.float64).reshape(-1, order)
         band = band_of_index(order)
         scale = np.sqrt(4.0 * pi / (2 * band + 1))
-        f = eval_basis(vec / dist[:, None], order) * scale[None] * z[:, band]
+        # (K, n) rows: the rotated zonal log of each far pair, summed per cluster
+        f = eval_basis_rows(vec / dist[:, None], order)
+        f *= np.asarray(table.lookup_rows(alpha, so[fc]), dtype=np.float64)[band] * scale[:, None]
         starts = np.flatnonzero(np.r_[True, fr[1:] != fr[:-1]])     # fr is sorted (row-major nonzero)
-        f_far[fr[starts]] = np.add.reduceat(f, starts, axis=0)
+        f_far[fr[starts]] = np.add.reduceat(f, starts, axis=1).T
     lists.far_log = f_far
     # with the light guard no folded sphere can overlap a local light's cap at any pixel of its cluster,
     # so the local lights are exactly unoccluded by them: fold them into the distant light only (folding
