@@ -8,7 +8,10 @@ minus both), frame ms (plan + draw + read-back of one pixel, i.e. GPU work finis
 (all threads: llvmpipe rasterises on this process's threads; less sensitive to other load on the shared
 cores), draw groups, spheres per pixel (all receivers, the floor, the walkers: their clusters' lists and
 the lists actually drawn), with and without culling, side by side in this run; and
-the culled vs unculled image difference per pixel relative to the unoccluded value (max and mean);
+the culled vs unculled image difference per pixel relative to the unoccluded value (max, mean, and the
+pixels over 1%: with 0.5 m clusters a single walker pixel can differ where a skinning fold lays a back face
+on a front face within depth precision, and the EQUAL shading pass keeps whichever is drawn last, which
+depends on the draw groups; docs/architecture.md);
 the load average at start and end (``os.getloadavg``: the machine is shared). Everything is measured under
 the default cap model of the distant light (top-level keys) and again under the SH light model
 (``sh_light_model``: the caps' per-pixel cell loop costs llvmpipe a constant ~150-200 ms at 512x512).
@@ -123,6 +126,7 @@ def image_error(scene, frame):
     floor_px = covered & (np.abs(open_sky[..., 1] - np.median(open_sky[..., 1][covered])) < 1e-3)
     rel_floor = (np.abs(culled[..., 1] - full[..., 1])[floor_px] / open_sky[..., 1][floor_px])
     return {"max_pct": 100 * float(rel.max()), "mean_pct": 100 * float(rel.mean()),
+            "pixels_over_1pct": int(np.count_nonzero(rel > 0.01)),
             "p999_pct": 100 * float(np.quantile(rel, 0.999)), "covered_pixels": int(covered.sum()),
             "floor_max_pct": 100 * float(rel_floor.max()) if rel_floor.size else None,
             "min_unoccluded_over_median": float(open_sky[..., 1][covered].min() / np.median(open_sky[..., 1][covered]))}

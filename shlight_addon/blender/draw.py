@@ -596,7 +596,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         use_volume = volumes is not None and orig.shlight.role in VOLUME_ROLES
         color, tex = _albedo(orig, report)
         items.append((batch, model, _object_ubo(color, tex is not None, has_prt, float(i), rotation, order,
-                                                use_volume, model), tex, rotation is not None))
+                                                use_volume, model), tex, rotation is not None,
+                      bool(np.linalg.det(model[:3, :3]) < 0.0), _culls_back_faces(orig)))
         cluster_draws.append(_cluster_draws(entry, rp, frame_ubos) if (rp is not None and frame_ubos) else None)
     report.objects = len(items)
     report.spheres = len(spheres)
@@ -614,7 +615,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
 
     depth_variants = variants(depth_shader, blockers=False, depth_only=True)
     current = None
-    for batch, model, obj_ubo, tex, rot in sorted(items, key=lambda it: it[4]):
+    for batch, model, obj_ubo, tex, rot, mirrored, cull in sorted(items, key=lambda it: it[4]):
+        _set_facing(mirrored, cull)
         if depth_variants[rot] is not current:
             current = depth_shader = depth_variants[rot]
             depth_shader.bind()
@@ -630,7 +632,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     shade_variants = variants(shader, blockers=blockers, volume=volumes is not None, caps=caps)
     draws = sorted(zip(items, cluster_draws), key=lambda d: d[0][4])    # one shader switch at most
     current = None
-    for (batch, model, obj_ubo, tex, rot), cdraws in draws:
+    for (batch, model, obj_ubo, tex, rot, mirrored, cull), cdraws in draws:
+        _set_facing(mirrored, cull)
         if shade_variants[rot] is not current:
             current = shader = shade_variants[rot]
             shader.bind()
@@ -661,7 +664,23 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         shader.uniform_block("shd_spheres", sph_ubo)
     gpu.state.depth_test_set("NONE")
     gpu.state.depth_mask_set(False)
+    _set_facing(False, False)
     return report
+
+
+def _set_facing(mirrored, cull_back):
+    """GPU face state of one receiver: a mirrored model matrix (negative determinant) turns its front faces
+    clockwise on screen (the shader's ``gl_FrontFacing`` two-sided normal flip must still see them as
+    front), and ``cull_back`` skips the faces pointing away (the material's Backface Culling)."""
+    gpu.state.front_facing_set(bool(mirrored))
+    gpu.state.face_culling_set("BACK" if cull_back else "NONE")
+
+
+def _culls_back_faces(orig):
+    """True when every material slot of ``orig`` holds a material with Backface Culling on (the setting
+    Material Preview and EEVEE honour; one draw per receiver, so a mixed mesh is drawn two-sided)."""
+    mats = [slot.material for slot in getattr(orig, "material_slots", ())]
+    return bool(mats) and all(m is not None and m.use_backface_culling for m in mats)
 
 
 # ---- issue 8 (viewport.py): per-cluster sphere lists ----------------------------------------------------
