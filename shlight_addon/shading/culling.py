@@ -395,9 +395,10 @@ class SphereLists:
         """The lists of clusters ``start:stop`` (one receiver's slice of a frame-wide cull)."""
         sub = self.kept[start:stop]
         pick = (lambda a: None if a is None else a[start:stop])
-        flat, offsets = ordered_lists(sub, pick(self.sun))
-        return SphereLists(flat, offsets, sub, self.bound[start:stop], self.dropped_bound[start:stop],
-                           pick(self.lighting), pick(self.far_log), self.proxies, pick(self.sun))
+        o0, o1 = int(self.offsets[start]), int(self.offsets[stop])     # the lists are grouped by cluster
+        return SphereLists(self.flat[o0:o1], self.offsets[start:stop + 1] - o0, sub, self.bound[start:stop],
+                           self.dropped_bound[start:stop], pick(self.lighting), pick(self.far_log), self.proxies,
+                           pick(self.sun))
 
     @property
     def counts(self):
