@@ -293,6 +293,16 @@ def test_blocker_table_grid_interpolation_and_texture_layout(order):
     assert tex.shape == (16 * rows, 1024, 4) and tex.dtype == np.float32
     io, ia, l = 5, 700, order - 1
     assert tex[io * rows + l // 4, ia, l % 4] == tab.values[io, ia, l]
+    # row sets at given opacities: the table interpolated in opacity; on a grid value exactly its row
+    ops = np.array([tab.opacity[5], 0.37, 1.0])
+    tex_o = tab.texture_data(ops)
+    assert tex_o.shape == (3 * rows, 1024, 4)
+    assert tex_o[0 * rows + l // 4, ia, l % 4] == tab.values[5, ia, l]
+    assert tex_o[2 * rows + l // 4, ia, l % 4] == tab.values[-1, ia, l]
+    i0 = int(0.37 * 15)
+    t = 0.37 * 15 - i0
+    mid = (1 - t) * tab.values[i0, ia, l].astype(np.float64) + t * tab.values[i0 + 1, ia, l]
+    assert abs(tex_o[1 * rows + l // 4, ia, l % 4] - mid) <= 1e-6 * max(1.0, abs(mid))
     with pytest.raises(SHInputError):
         tab.lookup([np.nan])
 

@@ -16,7 +16,7 @@ ORDERS_FULL = (4,)
 ORDERS_COMPILE = (2, 3, 5, 6)
 
 
-def _run(order, n_in, n_out, body, inputs, with_table=False):
+def _run(order, n_in, n_out, body, inputs, with_table=False, table_opacities=(1.0,)):
     """Run ``body`` (GLSL using ``float inp[n_in]`` and filling ``float outv[n_out]``) for each row of inputs."""
     import gpu
     from gpu_extras.batch import batch_for_shader
@@ -55,7 +55,7 @@ void main() {
                                   data=gpu.types.Buffer("FLOAT", tex_data.size, tex_data.ravel()))
     table_tex = None
     if with_table:
-        td = glsl.blocker_table_texture(order)
+        td = glsl.blocker_table_texture(order, table_opacities)
         table_tex = gpu.types.GPUTexture((td.shape[1], td.shape[0]), format="RGBA32F",
                                          data=gpu.types.Buffer("FLOAT", td.size, td.ravel()))
     off = gpu.types.GPUOffScreen(n_cases, out_rows, format="RGBA32F")
@@ -171,7 +171,11 @@ def test_blocker_table_lookup_on_gpu(gpu_ready, order):
     n = 40
     alpha = rng.uniform(0.0, pi / 2, n)
     opacity = rng.uniform(0.0, 1.0, n)
-    body = "float z[SHL_N]; shl_blocker_zonal(shlTable, inp[0], inp[1], z); " + _store("z", order)
-    got = _run(order, 2, order, body, np.stack([alpha, opacity], axis=1), with_table=True)
+    opacity[:4] = (0.0, 1.0, 1.0, 0.5)                  # the ends, a repeat and a grid value
+    # the GPU reads the table interpolated in opacity on the CPU (one row set per case, row = case index)
+    # and interpolates in alpha; the reference is the CPU's own bilinear lookup in both
+    body = "float z[SHL_N]; shl_blocker_zonal_row(shlTable, inp[0], inp[1], z); " + _store("z", order)
+    got = _run(order, 2, order, body, np.stack([alpha, np.arange(n, dtype=float)], axis=1), with_table=True,
+               table_opacities=opacity)
     ref = tables.blocker_log_table(order).lookup(alpha, opacity)
     assert np.abs(got - ref).max() <= 1e-4 * max(1.0, np.abs(ref).max())

@@ -151,10 +151,28 @@ def _texture(key, data):
     return tex
 
 
-def blocker_texture(order):
-    """The blocker log table GPU texture read by ``shl_blocker_zonal`` (``sh.glsl.blocker_table_texture``)."""
+def blocker_texture(order, opacities=(1.0,)):
+    """``(texture, distinct (R,) float32)``: the blocker log table read by ``shl_blocker_zonal_row``, one
+    row set per distinct value of ``opacities`` (clipped to [0, 1]; ``sh.glsl.blocker_table_texture``);
+    a sphere's row is the position of its opacity in ``distinct`` (``opacity_rows``). The last four row
+    sets stay cached (a scene's opacities rarely change; proxy nodes take their members' largest)."""
     from ..sh.glsl import blocker_table_texture
-    return _texture(("blocker", order), blocker_table_texture(order))
+    distinct = np.unique(np.clip(np.asarray(opacities, np.float32).reshape(-1), 0.0, 1.0))
+    if distinct.size == 0:
+        distinct = np.ones(1, np.float32)
+    key = ("blocker", order, distinct.tobytes())
+    if key not in _textures:
+        for k in [k for k in _textures if k[0] == "blocker"][:-3]:
+            del _textures[k]
+    return _texture(key, blocker_table_texture(order, distinct)), distinct
+
+
+def opacity_rows(distinct, opacities):
+    """``(N,) float32`` row of each opacity in the row sets of ``blocker_texture`` (``distinct``)."""
+    o = np.clip(np.asarray(opacities, np.float32).reshape(-1), 0.0, 1.0)
+    if o.size == 0:
+        return np.zeros(0, np.float32)
+    return np.minimum(np.searchsorted(distinct, o), len(distinct) - 1).astype(np.float32)
 
 
 def volume_textures(grids, order):
@@ -484,13 +502,16 @@ def _scene_array(light, order, spheres_n, plain=False):
     return arr
 
 
-def _spheres_ubo(spheres, source_ids):
+def _spheres_ubo(spheres, source_ids, rows=None):
+    """``ShdSpheres``: centre + radius; opacity, source id, opacity row (``opacity_rows``) per sphere."""
     arr = np.zeros((2 * src.MAX_SPHERES, 4), np.float32)
     n = min(len(spheres), src.MAX_SPHERES)
     arr[:n, :3] = spheres.centers[:n]
     arr[:n, 3] = spheres.radii[:n]
     arr[src.MAX_SPHERES:src.MAX_SPHERES + n, 0] = spheres.opacity[:n]
     arr[src.MAX_SPHERES:src.MAX_SPHERES + n, 1] = [source_ids.get(s, -1.0) for s in spheres.source[:n]]
+    if rows is not None:
+        arr[src.MAX_SPHERES:src.MAX_SPHERES + n, 2] = np.asarray(rows, np.float32)[:n]
     return gpu.types.GPUUniformBuf(arr.tobytes())
 
 
@@ -561,18 +582,21 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     shader = get_shader(order, settings.exp_method, settings.display_mode, blockers, volumes is not None,
                         caps=caps)
     depth_shader = get_shader(order, settings.exp_method, settings.display_mode, False, depth_only=True)
+    # issue 8: the plan's lists index plan.draw_spheres (its spheres, then culling's merged proxies)
+    drawn = getattr(plan, "draw_spheres", plan.spheres) if plan is not None else None
+    distinct = np.ones(1, np.float32)
     if blockers:
-        tbl_tex = blocker_texture(order)
+        tbl_tex, distinct = blocker_texture(order, np.concatenate(
+            [spheres.opacity] + ([np.asarray(drawn.opacity, float)] if drawn is not None else [])))
     objects = receivers(depsgraph)
     source_ids = {ob.original.name: float(i) for i, ob in enumerate(objects)}
     scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0, plain)
-    sph_ubo = _spheres_ubo(spheres, source_ids)
+    sph_ubo = _spheres_ubo(spheres, source_ids, opacity_rows(distinct, spheres.opacity))
     vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
     items = []
     cluster_draws = []  # issue 8: per receiver None or [(index batch, scene ubo, spheres ubo)]
     planned = plan.by_name() if plan is not None else {}
-    # issue 8: the plan's lists index plan.draw_spheres (its spheres, then culling's merged proxies)
-    frame_ubos = (_FrameUBOs(lit.lighting, order, getattr(plan, "draw_spheres", plan.spheres), source_ids)
+    frame_ubos = (_FrameUBOs(lit.lighting, order, drawn, source_ids, distinct)
                   if (plan is not None and blockers) else None)
     for i, ob in enumerate(objects):
         orig = ob.original
@@ -693,7 +717,7 @@ class _FrameUBOs:
     its kept rows. Groups with the same kept list (or the same lighting and count) share one UBO.
     """
 
-    def __init__(self, lighting, order, spheres, source_ids):
+    def __init__(self, lighting, order, spheres, source_ids, distinct=None):
         self.lighting, self.order, self.k = lighting, order, order * order
         self.template = _scene_array(lighting, order, 0)
         self.count_row = self.template.shape[0] - 2          # the ``counts`` vec4 (x spheres, w sun spheres)
@@ -707,6 +731,8 @@ class _FrameUBOs:
             names = np.asarray(spheres.source, dtype=object)
             uniq, inv = np.unique(names.astype(str), return_inverse=True)
             self.info[:, 1] = np.array([source_ids.get(u, -1.0) for u in uniq], np.float32)[inv]
+            if distinct is not None:
+                self.info[:, 2] = opacity_rows(distinct, spheres.opacity)
         self._spheres, self._scenes = {}, {}
 
     def spheres(self, keep):
@@ -800,9 +826,10 @@ def prepare_resources(depsgraph, settings=None):
     if settings.display_mode == "PLAIN":
         return
     vols = volume_textures(scene_volume_grids(scene, order, DrawReport()), order)
-    blockers = len(scene_spheres(scene)) > 0
+    sph = scene_spheres(scene)
+    blockers = len(sph) > 0
     if blockers:
-        blocker_texture(order)
+        blocker_texture(order, sph.opacity)
     get_shader(order, settings.exp_method, settings.display_mode, blockers, vols is not None,
                caps=settings.light_model == "CAPS")
     get_shader(order, settings.exp_method, settings.display_mode, False, depth_only=True)

@@ -16,9 +16,12 @@ arrays of ``SHL_K = order*order`` floats (index l*l + l + m, :mod:`basis` conven
   g[SHL_K])`` (at most ``SHL_HDE_MAX`` squarings, threshold ``SHL_HDE_TAU``), as :mod:`logexp`.
 * ``float shl_dot(float a[SHL_K], float b[SHL_K])``: the integral of a product (lighting integral
   ``dot(L H, V)``).
-* ``void shl_blocker_zonal(sampler2D table, float alpha, float opacity, out float z[SHL_N])``: bilinear
-  lookup of the blocker log table texture (layout of :meth:`tables.BlockerLogTable.texture_data`:
-  width n_alpha, height n_op * ceil(order/4), RGBA32F) with texelFetch (no sampler state needed).
+* ``void shl_blocker_zonal_row(sampler2D rows, float alpha, float row, out float z[SHL_N])``: the blocker
+  log table at angular radius alpha for the opacity of row set ``row``: a texture of
+  :meth:`tables.BlockerLogTable.texture_data` with ``opacities`` (the table already interpolated in
+  opacity on the CPU, one row set per distinct opacity of the frame; width n_alpha, height
+  R * ceil(order/4), RGBA32F), linear in alpha with two texelFetch per four coefficients (no sampler
+  state needed; the full bilinear lookup took four, the largest part of a sphere's cost on llvmpipe).
 One order per shader: the names carry no order suffix.
 """
 from math import ceil, pi, sqrt
@@ -157,24 +160,18 @@ def _blocker_source(order):
     rows = tab.rows_per_opacity
     lines = [
         "#define SHL_TABLE_N_ALPHA %d" % tab.alpha.size,
-        "#define SHL_TABLE_N_OPACITY %d" % tab.opacity.size,
         "#define SHL_TABLE_ROWS %d" % rows,
-        "void shl_blocker_zonal(sampler2D table, float alpha, float opacity, out float z[SHL_N]) {",
+        "void shl_blocker_zonal_row(sampler2D rows, float alpha, float row, out float z[SHL_N]) {",
         "  float fx = clamp(alpha / %s, 0.0, 1.0) * float(SHL_TABLE_N_ALPHA - 1);" % _lit(ALPHA_MAX),
         "  int ia = min(int(floor(fx)), SHL_TABLE_N_ALPHA - 2);",
         "  float ta = fx - float(ia);",
-        "  float fo = clamp(opacity, 0.0, 1.0) * float(SHL_TABLE_N_OPACITY - 1);",
-        "  int io = min(int(floor(fo)), SHL_TABLE_N_OPACITY - 2);",
-        "  float to = fo - float(io);",
+        "  int y = int(row + 0.5) * SHL_TABLE_ROWS;",
     ]
     for q in range(rows):
         lines += [
             "  {",
-            "    vec4 v00 = texelFetch(table, ivec2(ia, io * SHL_TABLE_ROWS + %d), 0);" % q,
-            "    vec4 v10 = texelFetch(table, ivec2(ia + 1, io * SHL_TABLE_ROWS + %d), 0);" % q,
-            "    vec4 v01 = texelFetch(table, ivec2(ia, (io + 1) * SHL_TABLE_ROWS + %d), 0);" % q,
-            "    vec4 v11 = texelFetch(table, ivec2(ia + 1, (io + 1) * SHL_TABLE_ROWS + %d), 0);" % q,
-            "    vec4 v = mix(mix(v00, v10, ta), mix(v01, v11, ta), to);",
+            "    vec4 v = mix(texelFetch(rows, ivec2(ia, y + %d), 0), texelFetch(rows, ivec2(ia + 1, y + %d), 0), ta);"
+            % (q, q),
         ]
         for c in range(4):
             if 4 * q + c < order:
@@ -205,9 +202,10 @@ def glsl_library(order, tau=HDE_TAU):
                       _ol_source(order), _blocker_source(order)]) + "\n"
 
 
-def blocker_table_texture(order):
-    """``(height, width, 4) float32`` texture data of the blocker log table read by ``shl_blocker_zonal``."""
-    return blocker_log_table(order).texture_data()
+def blocker_table_texture(order, opacities):
+    """``(height, width, 4) float32`` texture data read by ``shl_blocker_zonal_row``: one row set per
+    opacity of ``opacities (R,)`` (row index r = the position in ``opacities``)."""
+    return blocker_log_table(order).texture_data(opacities)
 
 
 def table_rows(order):

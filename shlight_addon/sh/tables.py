@@ -112,17 +112,32 @@ class BlockerLogTable:
         """Texture rows per opacity sample: ``ceil(order / 4)`` RGBA texels hold the order coefficients."""
         return int(ceil(self.order / 4.0))
 
-    def texture_data(self):
-        """RGBA32F texture array ``(height, width, 4) float32`` for the GPU.
+    def opacity_rows(self, opacities):
+        """``(R, n_alpha, order) float32``: the table interpolated in opacity (linearly, as :meth:`lookup`) at
+        each of ``opacities (R,)``; what is left per pixel is the linear interpolation in alpha (two
+        texels instead of four on the GPU, ``shl_blocker_zonal_row``)."""
+        o = np.asarray(opacities, dtype=np.float64).reshape(-1)
+        if not np.all(np.isfinite(o)):
+            raise SHInputError("blocker opacity contains NaN or infinite values")
+        io, to = _uniform_lerp(o, self.opacity.size, 1.0)
+        v = self.values.astype(np.float64)
+        to = to[:, None, None]
+        return (v[io] * (1.0 - to) + v[io + 1] * to).astype(np.float32)
 
-        Layout: ``width = n_alpha``, ``height = n_op * ceil(order/4)``; texel (x = alpha index,
-        y = opacity_index * ceil(order/4) + q), channel c holds ``f_{l = 4q + c}`` (unused channels 0).
-        Row y = 0 is the first row uploaded (texelFetch(ivec2(x, y))). Flatten C-order for gpu.types.Buffer.
+    def texture_data(self, opacities=None):
+        """RGBA32F texture array ``(height, width, 4) float32`` for the GPU: the table's own opacity samples,
+        or with ``opacities (R,)`` one row set per given opacity (:meth:`opacity_rows`).
+
+        Layout: ``width = n_alpha``, ``height = n_op * ceil(order/4)`` (n_op = R with ``opacities``); texel
+        (x = alpha index, y = opacity_index * ceil(order/4) + q), channel c holds ``f_{l = 4q + c}`` (unused
+        channels 0). Row y = 0 is the first row uploaded (texelFetch(ivec2(x, y))). Flatten C-order for
+        gpu.types.Buffer.
         """
         rows = self.rows_per_opacity
-        n_op, n_a, order = self.values.shape
+        values = self.values if opacities is None else self.opacity_rows(opacities)
+        n_op, n_a, order = values.shape
         padded = np.zeros((n_op, n_a, rows * 4), dtype=np.float32)
-        padded[:, :, :order] = self.values
+        padded[:, :, :order] = values
         tex = padded.reshape(n_op, n_a, rows, 4).transpose(0, 2, 1, 3).reshape(n_op * rows, n_a, 4)
         return np.ascontiguousarray(tex)
 

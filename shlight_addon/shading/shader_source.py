@@ -1,7 +1,7 @@
 """GLSL sources of the unified SH shader (pure strings; the Blender layer builds the create-info).
 
 All SH code comes from ONE generator, :func:`sh.glsl.glsl_library` (``shl_basis``, ``shl_add_rotated_zonal``,
-``shl_triple``, ``shl_dot``, ``shl_blocker_zonal``, ``shl_exp_hde`` / ``shl_exp_ol``), and the volume lookup
+``shl_triple``, ``shl_dot``, ``shl_blocker_zonal_row``, ``shl_exp_hde`` / ``shl_exp_ol``), and the volume lookup
 from :func:`shading.volume_glsl.library_source` (``shl_volume_sample``). This module adds only what is
 specific to the shader: the cap zonal closed form (:func:`sh.zonal.cap_zonal`) for local lights, the
 clamped-cosine constants, the per-vertex PRT rotation and the ``main`` functions.
@@ -155,7 +155,7 @@ void shd_sphere_logs(vec3 p, vec3 n, inout float f[SHL_K], out bool any_used) {
     vec3 dir; float alpha;
     if (!shd_clip_sphere(p, n, s, dir, alpha)) { continue; }
     float zc[SHL_N];
-    shl_blocker_zonal(shd_blocker_table, alpha, shd_spheres.info[s].x, zc);
+    shl_blocker_zonal_row(shd_blocker_table, alpha, shd_spheres.info[s].z, zc);  /* z: opacity row */
     shl_add_rotated_zonal(zc, dir, f);
     any_used = true;
   }
@@ -388,7 +388,7 @@ def typedefs(order, volume=False, caps=False):
         "  vec4 counts;\n"                            # x spheres, y point lights, z area lights, w spheres for the cap suns
         "  vec4 params;\n"                            # x sun irradiance, yzw sun direction (PLAIN pass)
         "};\n"
-        "struct ShdSpheres {\n  vec4 sphere[%d];\n  vec4 info[%d];\n};\n"   # xyz r ; opacity, source id
+        "struct ShdSpheres {\n  vec4 sphere[%d];\n  vec4 info[%d];\n};\n"   # xyz r ; opacity, source id, opacity row
         "struct ShdObject {\n"
         "  vec4 albedo;\n"                            # rgb, w = use texture
         "  vec4 flags;\n"                             # x PRT, y volume, z receiver id, w rotate PRT
