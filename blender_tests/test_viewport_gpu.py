@@ -137,33 +137,3 @@ def test_perspective_crowd_with_small_clusters_keeps_every_pixel(blank, monkeypa
     rel = np.abs(culled[..., 1] - full[..., 1])[covered] / np.maximum(open_sky[..., 1][covered], 1e-6)
     assert rel.max() < 0.01, (rel.max(), int((rel > 0.01).sum()))
 
-
-
-@pytest.mark.parametrize("light_model", ["CAPS", "SH"])
-def test_per_cluster_lighting_merges_draws_and_keeps_the_image(blank, monkeypatch, light_model):
-    """One walker on a 9 m floor: far spheres fold into each floor cluster's own lighting, which used to cost
-    one draw per cluster. With ``ShdClusterLight`` the floor's clusters that share a sphere list are one
-    draw, each pixel reading its cluster's lighting: the frame must be the same as with one draw per
-    cluster (float32 rounding only), with far fewer draws."""
-    require_gpu()
-    from shlight_addon.blender import draw
-    crowd_scene(np.array([[0.3, -0.2]]), 48, 4.5)
-    scene = bpy.context.scene
-    scene.shlight.light_model = light_model
-    scene.frame_set(5)
-    view, proj = _top_camera(4.5)
-    monkeypatch.setattr(draw, "PER_CLUSTER_LIGHT", False)
-    viewport.clear_caches()
-    separate, plan_sep = _render(scene, view, proj, True)
-    monkeypatch.setattr(draw, "PER_CLUSTER_LIGHT", True)
-    viewport.clear_caches()
-    merged, plan_mrg = _render(scene, view, proj, True)
-    covered = separate[..., 3] > 0.5
-    assert covered.mean() > 0.5 and np.array_equal(covered, merged[..., 3] > 0.5)
-    folded = plan_mrg.by_name()["Floor"].lists.far_log
-    assert np.count_nonzero(np.any(folded != 0.0, axis=1)) > 50      # many clusters carry their own light
-    rel = np.abs(merged[..., :3] - separate[..., :3])[covered] / max(float(separate[..., 1][covered].max()), 1e-6)
-    print("per-cluster lighting (%s): draws %d -> %d, max diff %.2e" % (light_model, plan_sep.draws,
-                                                                      plan_mrg.draws, rel.max()))
-    assert rel.max() < 1e-6                          # the same numbers, only grouped differently
-    assert plan_mrg.draws * 3 < plan_sep.draws

@@ -62,8 +62,6 @@ class DrawSettings:
 class DrawReport:
     objects: int = 0
     spheres: int = 0
-    #: draw calls of the shading pass (one per receiver, or per draw group of a frame plan)
-    draws: int = 0
     warnings: list = field(default_factory=list)
 
 
@@ -76,19 +74,15 @@ def _vertex_format():
     fmt.attr_add(id="uv", comp_type="F32", len=2, fetch_mode="FLOAT")
     for a in range(src.VERTEX_VIS_SLOTS):
         fmt.attr_add(id="vis%d" % a, comp_type="F32", len=4, fetch_mode="FLOAT")
-    fmt.attr_add(id="cl", comp_type="F32", len=1, fetch_mode="FLOAT")   # cluster of the vertex (or 0)
     return fmt
 
 
-def _declare_common(info, defs, order, volume=False, caps=False, cluster_light=False):
+def _declare_common(info, defs, order, volume=False, caps=False):
     for name, value in defs.items():
         info.define(name, value)
-    info.typedef_source(src.typedefs(order, volume, caps)
-                        + (src.cluster_light_typedef(order) if cluster_light else ""))
+    info.typedef_source(src.typedefs(order, volume, caps))
     if caps:
         info.uniform_buf(src.CAPS_UBO_SLOT, "ShdCaps", "shd_caps")
-    if cluster_light:
-        info.uniform_buf(src.CLUSTER_LIGHT_UBO_SLOT, "ShdClusterLight", "shd_cluster_light")
     info.push_constant("MAT4", "shd_view_projection")
     info.push_constant("MAT4", "shd_model")
     info.uniform_buf(0, "ShdScene", "shd_scene")
@@ -99,38 +93,33 @@ def _declare_common(info, defs, order, volume=False, caps=False, cluster_light=F
     info.vertex_in(2, "VEC2", "uv")
     for a in range(src.VERTEX_VIS_SLOTS):
         info.vertex_in(3 + a, "VEC4", "vis%d" % a)
-    info.vertex_in(3 + src.VERTEX_VIS_SLOTS, "FLOAT", "cl")
     info.fragment_out(0, "VEC4", "frag_color")
 
 
 def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_only=False, caps=False,
-               rotate=False, cluster_light=False):
+               rotate=False):
     """Compiled shader of one variant (cached). Raises ShaderBuildError with a plain message.
 
     ``caps``: the cap model of the distant light (``ShdCaps`` block, SHADED display only); ``rotate``: the
     vertex shader rotates self-baked (object-space) PRT to world (only receivers that need it use it).
     ``depth_only``: the pre-pass (the same vertex shader as the shading variant with this ``rotate``, so
-    that the EQUAL depth test holds; empty fragment). ``cluster_light``: the distant SH comes per cluster
-    from ``ShdClusterLight`` by the vertex attribute ``cl`` (merged draw groups, ``_cluster_draws``)."""
+    that the EQUAL depth test holds; empty fragment)."""
     if display_mode == "PLAIN" or depth_only:
         blockers = volume = False
     caps = bool(caps) and display_mode == "SHADED" and not depth_only
     rotate = bool(rotate)
-    cluster_light = bool(cluster_light) and display_mode != "PLAIN"
-    key = (order, exp_method, display_mode, blockers, volume, depth_only, caps, rotate, cluster_light)
+    key = (order, exp_method, display_mode, blockers, volume, depth_only, caps, rotate)
     if key in _shaders:
         return _shaders[key]
-    defs = src.defines(order, exp_method, display_mode, blockers, volume, caps, rotate, cluster_light)
+    defs = src.defines(order, exp_method, display_mode, blockers, volume, caps, rotate)
     info = gpu.types.GPUShaderCreateInfo()
-    _declare_common(info, defs, order, volume and not depth_only, caps, cluster_light and not depth_only)
+    _declare_common(info, defs, order, volume and not depth_only, caps)
     iface = gpu.types.GPUStageInterfaceInfo("shd_iface_%d" % len(_shaders))
     iface.smooth("VEC3", "shd_world_pos")
     iface.smooth("VEC3", "shd_world_nor")
     iface.smooth("VEC2", "shd_uv")
     for a in range(src.VERTEX_VIS_SLOTS):
         iface.smooth("VEC4", "shd_vis%d" % a)
-    if cluster_light:
-        iface.flat("FLOAT", "shd_cl")
     info.vertex_out(iface)
     info.vertex_source(src.vertex_source())
     if depth_only:
@@ -316,13 +305,11 @@ def read_prt(orig, order, report, evaluated_vertices=None):
 
 class _MeshEntry:
     __slots__ = ("topo", "corner_vert", "uv", "vis", "vis_slots", "batch", "static_key", "has_prt", "prt_mode",
-                 "vbo", "warnings", "groups", "groups_owner", "rep", "inv", "ibo", "cluster_owner", "vert_cluster")
+                 "vbo", "warnings", "groups", "groups_owner", "rep", "inv", "ibo")
     # rep (U,) corner standing for each distinct (vertex, uv, normal) corner, inv (3T,) its distinct id
     # (the vbo holds U vertices; ibo / group index buffers index them: llvmpipe shades each once)
     # vbo: issue 8 per-cluster index batches share it; groups: {member clusters bytes: [GPUIndexBuf,
-    # GPUBatch or None (static: cached with the vbo)]} for the cluster set ``groups_owner``; cluster_owner:
-    # the clustering whose clusters never share a vertex in the vbo (static receivers of a frame plan), its
-    # cluster id per vbo vertex ``vert_cluster`` (the ``cl`` attribute; SHD_CLUSTER_LIGHT draws)
+    # GPUBatch or None (static: cached with the vbo)]} for the cluster set ``groups_owner``
 
 
 def _read_mesh(ob, orig, report, with_uv, full=True):
@@ -377,14 +364,11 @@ def _uv_of(ob, read):
         ob.to_mesh_clear()
 
 
-def _mesh_entry(ob, orig, order, report, pre=None, clusters=None):
+def _mesh_entry(ob, orig, order, report, pre=None):
     """Cached per-object data; returns (entry, batch) with the batch valid for this frame.
 
     ``pre``: the frame plan's ``viewport.DrawMesh`` of this object (issue 8: the mesh was read once this
-    frame, by the plan); without it the evaluated mesh is read here. ``clusters``: the plan's
-    ``culling.ReceiverClusters`` of this object; a receiver that does not deform then gets a vbo whose
-    vertices are never shared between clusters, with each vertex's cluster in ``cl`` (merged draw groups
-    with per-cluster lighting, ``_cluster_draws``).
+    frame, by the plan); without it the evaluated mesh is read here.
     """
     key = (orig.name, orig.session_uid)
     deforms = _deforms(orig)
@@ -404,10 +388,8 @@ def _mesh_entry(ob, orig, order, report, pre=None, clusters=None):
     topo = (nv, nt, int(np.sum(tri_v[::max(1, nt // 64)], dtype=np.int64)), order,
             str(meta.get("baked_at", "")), int(meta.get("order", 0)), str(meta.get("mode", "")))
     static_key = (topo, orig.data.session_uid, getattr(orig.data, "is_editmode", False))
-    want = clusters if (clusters is not None and not deforms
-                        and 3 * len(clusters.triangle_order) == tri_v.size) else None
     if entry is not None and entry.topo == topo and not deforms and entry.batch is not None \
-            and entry.static_key == static_key and (want is None or entry.cluster_owner is want):
+            and entry.static_key == static_key:
         report.warnings.extend(entry.warnings)
         return entry, entry.batch
     if read.co.shape[1] != 3:                        # partial read (static cache check) missed: read all
@@ -429,15 +411,11 @@ def _mesh_entry(ob, orig, order, report, pre=None, clusters=None):
         entry.vis_slots = None
         entry.rep = entry.inv = entry.ibo = None
         entry.groups, entry.groups_owner = {}, None
-        entry.cluster_owner = entry.vert_cluster = None
         _meshes[key] = entry
     report.warnings.extend(entry.warnings)
     nrm = np.asarray(read.corner_normals, np.float32)
-    if (entry.rep is None or not np.array_equal(nrm[entry.rep][entry.inv], nrm)
-            or (want is not None and entry.cluster_owner is not want)):
-        # first frame, merged corners' normals now differ, or a (new) clustering to keep apart
-        _share_corners(entry, nrm, None if want is None else np.repeat(want.triangle_cluster(), 3))
-        entry.cluster_owner = want
+    if entry.rep is None or not np.array_equal(nrm[entry.rep][entry.inv], nrm):
+        _share_corners(entry, nrm)              # first frame, or merged corners' normals now differ
     rep = entry.rep
     vbo = gpu.types.GPUVertBuf(_vertex_format(), len(rep))
     vbo.attr_fill("pos", np.ascontiguousarray(read.co[tri_v[rep]]))
@@ -445,7 +423,6 @@ def _mesh_entry(ob, orig, order, report, pre=None, clusters=None):
     vbo.attr_fill("uv", entry.uv[rep])
     for a in range(src.VERTEX_VIS_SLOTS):
         vbo.attr_fill("vis%d" % a, entry.vis_slots[a])
-    vbo.attr_fill("cl", entry.vert_cluster if entry.vert_cluster is not None else np.zeros(len(rep), np.float32))
     batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=entry.ibo)
     if entry.vbo is not None and entry.groups:      # batches of the old vbo are stale; index buffers stay
         for g in entry.groups.values():
@@ -456,24 +433,18 @@ def _mesh_entry(ob, orig, order, report, pre=None, clusters=None):
     return entry, batch
 
 
-def _share_corners(entry, corner_normals, corner_cluster=None):
+def _share_corners(entry, corner_normals):
     """Merge the corners that carry the same vertex, UV and normal (``entry.rep`` / ``entry.inv``; exact
-    float equality, so a merged vertex draws exactly what each corner did) and, with ``corner_cluster (3T,)``,
-    the same cluster, and rebuild what indexes them: the PRT slots, the full index buffer and the per-group
-    index buffers (``entry.vert_cluster``: the cluster of each vertex, or None)."""
+    float equality, so a merged vertex draws exactly what each corner did) and rebuild what indexes them:
+    the PRT slots, the full index buffer and the per-group index buffers."""
     cv = entry.corner_vert
-    cols = 6 if corner_cluster is None else 7
-    key = np.empty((cv.size, cols), np.float32)
+    key = np.empty((cv.size, 6), np.float32)
     key[:, 0] = cv.view(np.float32) if cv.dtype == np.int32 else cv.astype(np.int32).view(np.float32)
     key[:, 1:3] = entry.uv
     key[:, 3:6] = corner_normals
-    if corner_cluster is not None:
-        key[:, 6] = np.asarray(corner_cluster, np.int32).view(np.float32)
-    rows = np.ascontiguousarray(key).view(np.dtype((np.void, 4 * cols))).reshape(-1)
+    rows = np.ascontiguousarray(key).view(np.dtype((np.void, 24))).reshape(-1)
     _, rep, inv = np.unique(rows, return_index=True, return_inverse=True)
     entry.rep, entry.inv = rep.astype(np.int64), inv.reshape(-1).astype(np.int32)
-    entry.vert_cluster = (None if corner_cluster is None
-                          else np.ascontiguousarray(np.asarray(corner_cluster)[entry.rep], np.float32))
     vis = entry.vis[entry.rep]
     entry.vis_slots = [np.ascontiguousarray(vis[:, 4 * a:4 * a + 4]) for a in range(src.VERTEX_VIS_SLOTS)]
     entry.ibo = gpu.types.GPUIndexBuf(type="TRIS", seq=entry.inv.reshape(-1, 3))
@@ -632,9 +603,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         rp = planned.get(orig.name)
         if rp is not None and rp.session_uid != orig.session_uid:
             rp = None
-        entry, batch = _mesh_entry(ob, orig, order, report, getattr(rp, "draw_mesh", None) if rp else None,
-                                   rp.clusters if (rp is not None and frame_ubos is not None and PER_CLUSTER_LIGHT)
-                                   else None)
+        entry, batch = _mesh_entry(ob, orig, order, report, getattr(rp, "draw_mesh", None) if rp else None)
         if entry is None:
             continue
         model = matrix_to_numpy(ob.matrix_world)
@@ -650,28 +619,30 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
                                        "(ignored)" % orig.name)
         use_volume = volumes is not None and orig.shlight.role in VOLUME_ROLES
         color, tex = _albedo(orig, report)
-        cdraws, per_cluster = (_cluster_draws(entry, rp, frame_ubos) if (rp is not None and frame_ubos)
-                               else (None, False))
         items.append((batch, model, _object_ubo(color, tex is not None, has_prt, float(i), rotation, order,
                                                 use_volume, model), tex, rotation is not None,
-                      bool(np.linalg.det(model[:3, :3]) < 0.0), _culls_back_faces(orig), per_cluster))
-        cluster_draws.append(cdraws)
+                      bool(np.linalg.det(model[:3, :3]) < 0.0), _culls_back_faces(orig)))
+        cluster_draws.append(_cluster_draws(entry, rp, frame_ubos) if (rp is not None and frame_ubos) else None)
     report.objects = len(items)
     report.spheres = len(spheres)
     gpu.state.depth_test_set("LESS_EQUAL")
     gpu.state.depth_mask_set(True)
     gpu.state.color_mask_set(False, False, False, False)
-    # shader variants in use: (rotate self-baked PRT, per-cluster lighting); the depth pre-pass of each uses
-    # the same vertex shader as its shading pass (EQUAL depth test)
-    kinds = sorted({(it[4], it[7]) for it in items})
-    depth_variants = {(r, c): get_shader(order, settings.exp_method, settings.display_mode, False, depth_only=True,
-                                         rotate=r, cluster_light=c) for r, c in kinds}
-    kind = (lambda it: (it[4], it[7]))
+    rotated = any(it[4] for it in items)   # self-baked receivers: the variants that rotate their PRT
+
+    def variants(base, **kw):
+        """``{rotate: shader}``: ``base`` and, when a receiver needs it, its rotating twin."""
+        out = {False: base}
+        if rotated:
+            out[True] = get_shader(order, settings.exp_method, settings.display_mode, rotate=True, **kw)
+        return out
+
+    depth_variants = variants(depth_shader, blockers=False, depth_only=True)
     current = None
-    for batch, model, obj_ubo, tex, rot, mirrored, cull, per_cluster in sorted(items, key=kind):
+    for batch, model, obj_ubo, tex, rot, mirrored, cull in sorted(items, key=lambda it: it[4]):
         _set_facing(mirrored, cull)
-        if depth_variants[(rot, per_cluster)] is not current:
-            current = depth_shader = depth_variants[(rot, per_cluster)]
+        if depth_variants[rot] is not current:
+            current = depth_shader = depth_variants[rot]
             depth_shader.bind()
             depth_shader.uniform_float("shd_view_projection", _mat(vp))
             depth_shader.uniform_block("shd_scene", scene_ubo)
@@ -682,15 +653,13 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     gpu.state.color_mask_set(True, True, True, True)
     gpu.state.depth_mask_set(False)
     gpu.state.depth_test_set("EQUAL")
-    shade_variants = {(r, c): get_shader(order, settings.exp_method, settings.display_mode, blockers,
-                                         volumes is not None, caps=caps, rotate=r, cluster_light=c)
-                      for r, c in kinds}
-    draws = sorted(zip(items, cluster_draws), key=lambda d: kind(d[0]))    # a shader switch per kind
+    shade_variants = variants(shader, blockers=blockers, volume=volumes is not None, caps=caps)
+    draws = sorted(zip(items, cluster_draws), key=lambda d: d[0][4])    # one shader switch at most
     current = None
-    for (batch, model, obj_ubo, tex, rot, mirrored, cull, per_cluster), cdraws in draws:
+    for (batch, model, obj_ubo, tex, rot, mirrored, cull), cdraws in draws:
         _set_facing(mirrored, cull)
-        if shade_variants[(rot, per_cluster)] is not current:
-            current = shader = shade_variants[(rot, per_cluster)]
+        if shade_variants[rot] is not current:
+            current = shader = shade_variants[rot]
             shader.bind()
             shader.uniform_float("shd_view_projection", _mat(vp))
             shader.uniform_block("shd_scene", scene_ubo)
@@ -706,19 +675,15 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         shader.uniform_sampler("shd_albedo_tex", tex if tex is not None else _white())
         if cdraws is None:
             batch.draw(shader)
-            report.draws += 1
             continue
         bound = (None, None)
-        for cbatch, c_scene_ubo, c_sph_ubo, c_light_ubo in cdraws:  # issue 8: one draw per group, its spheres
+        for cbatch, c_scene_ubo, c_sph_ubo in cdraws:  # issue 8: one draw per group, its own spheres
             if c_scene_ubo is not bound[0]:
                 shader.uniform_block("shd_scene", c_scene_ubo)
             if c_sph_ubo is not bound[1]:
                 shader.uniform_block("shd_spheres", c_sph_ubo)
-            if c_light_ubo is not None:
-                shader.uniform_block("shd_cluster_light", c_light_ubo)
             bound = (c_scene_ubo, c_sph_ubo)
             cbatch.draw(shader)
-            report.draws += 1
         shader.uniform_block("shd_scene", scene_ubo)
         shader.uniform_block("shd_spheres", sph_ubo)
     gpu.state.depth_test_set("NONE")
@@ -781,17 +746,6 @@ class _FrameUBOs:
             ubo = self._spheres[key] = gpu.types.GPUUniformBuf(arr.tobytes())
         return ubo
 
-    def cluster_light(self, rp, members, slots):
-        """``ShdClusterLight`` of one merged group: the distant SH of each member cluster in slot
-        ``c - base`` (``base = (members[0] // slots) * slots``; all members lie in that block)."""
-        base = (int(members[0]) // slots) * slots
-        arr = np.zeros((slots * self.k + 1, 4), np.float32)
-        light = rp.cluster_lighting(members, self.template[:self.k, :3])
-        rows = ((members - base)[:, None] * self.k + np.arange(self.k)[None]).reshape(-1)
-        arr[rows, :3] = light.reshape(-1, 3)
-        arr[-1, 0] = float(base)
-        return gpu.types.GPUUniformBuf(arr.tobytes())
-
     def scene(self, distant, count, sun_count=None):
         """Scene block with ``distant`` (None: the scene's), ``count`` spheres, of which the first
         ``sun_count`` (default all) may overlap a cap sun's cap (the shader's ``counts.w``)."""
@@ -809,37 +763,25 @@ class _FrameUBOs:
 
 
 _MAX_CACHED_GROUPS = 4096
-#: merge a non-deforming receiver's draw groups whatever their folded lighting (``ShdClusterLight``); False
-#: gives one draw per distinct (spheres, lighting) as before (tests compare the two)
-PER_CLUSTER_LIGHT = True
 
 
 def _cluster_draws(entry, rp, frame_ubos):
-    """``([(index batch, scene UBO, spheres UBO, cluster-light UBO or None)], per_cluster)`` per draw group of
-    the receiver plan ``rp`` (``viewport.ReceiverPlan``), or ``(None, False)`` when the plan does not cover
-    the receiver's current topology.
+    """``[(index batch, scene UBO, spheres UBO)]`` per draw group of the receiver plan ``rp``
+    (``viewport.ReceiverPlan``), or None when the plan does not cover the receiver's current topology.
 
-    ``per_cluster``: the receiver's vbo keeps its clusters apart (``_mesh_entry(clusters=)``, receivers
-    that do not deform) and some far spheres were folded: clusters that share a sphere list are merged
-    whatever their folded lighting, which each pixel then reads from the group's ``ShdClusterLight`` block
-    by its vertex's cluster (a floor under one walker: ~217 draws -> ~20). Otherwise groups also need the
-    same lighting (``ShdScene.light``).
     Index buffers are cached per receiver by the member clusters of a group (their triangles only change
     with the clustering); for receivers that do not deform the batches are cached with them (same vbo).
     """
     vbo = getattr(entry, "vbo", None)
     if rp is None or vbo is None or 3 * len(rp.triangles) != entry.corner_vert.size:
-        return None, False
+        return None
     if entry.groups_owner is not rp.clusters or len(entry.groups) > _MAX_CACHED_GROUPS:
         entry.groups, entry.groups_owner = {}, rp.clusters     # reclustered: index buffers are stale
-    per_cluster = PER_CLUSTER_LIGHT and entry.cluster_owner is rp.clusters and rp.lists.lighting is not None
-    slots = src.cluster_slots(frame_ubos.order) if per_cluster else None
     corners = np.arange(3, dtype=np.int32)[None, :]
     out = []
-    # clusters sharing a sphere list (and, without per-cluster lighting, the lighting) are merged
-    # (viewport.ReceiverPlan.draw_group_members); distant: (K, 3) light with the far spheres folded in, or
-    # None for the scene's own
-    for members, tris, keep, distant, sun_count in rp.draw_group_members(src.MAX_SPHERES, slots):
+    # clusters sharing a sphere list and lighting are merged (viewport.ReceiverPlan.draw_group_members);
+    # distant: (K, 3) light with the far spheres folded in, or None for the scene's own
+    for members, tris, keep, distant, sun_count in rp.draw_group_members(src.MAX_SPHERES):
         gkey = members.tobytes()
         cached = entry.groups.get(gkey)
         if cached is None:
@@ -850,9 +792,8 @@ def _cluster_draws(entry, rp, frame_ubos):
             batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=cached[0])
             if entry.batch is not None:          # static receiver: the vbo stays, keep the batch
                 cached[1] = batch
-        light_ubo = frame_ubos.cluster_light(rp, members, slots) if per_cluster else None
-        out.append((batch, frame_ubos.scene(distant, len(keep), sun_count), frame_ubos.spheres(keep), light_ubo))
-    return out, per_cluster
+        out.append((batch, frame_ubos.scene(distant, len(keep), sun_count), frame_ubos.spheres(keep)))
+    return out
 
 
 def _mat(m):

@@ -281,14 +281,12 @@ class ReceiverPlan:
         all keep the same spheres become one draw."""
         return [(tris, keep, distant) for _m, tris, keep, distant, _s in self.draw_group_members(max_spheres)]
 
-    def draw_group_members(self, max_spheres=None, slots=None):
+    def draw_group_members(self, max_spheres=None):
         """``draw_groups`` with the member clusters first and the cap suns' sphere count last: ``[(members
         (M_g,) int64 ascending, triangles, keep, distant, sun_count)]`` (``keep[:sun_count]`` are the spheres
         that may overlap a cap sun, ``culling.SphereLists.sun_counts``), groups in order of their first
         cluster. Vectorised (one ``np.unique`` over packed per-cluster keys); draw.py caches index buffers
-        by ``members``. ``slots``: the lighting comes per cluster from a block of ``slots`` clusters
-        (``SHD_CLUSTER_LIGHT``): clusters then merge whatever their folded lighting, within the same block
-        ``c // slots``, and ``distant`` is None (``cluster_lighting`` gives each member's)."""
+        by ``members``."""
         lists, cl = self.lists, self.clusters
         C = len(cl)
         tri_counts = np.diff(cl.triangle_offsets)
@@ -304,9 +302,7 @@ class ReceiverPlan:
         if lists.sun is not None:
             parts.append(np.packbits(np.asarray(lists.sun, bool) & lists.kept, axis=1).reshape(C, -1))
         sun_counts = lists.sun_counts
-        if slots is not None:
-            parts.append(np.ascontiguousarray((np.arange(C, dtype=np.int64) // int(slots))[:, None]).view(np.uint8))
-        elif folded is not None and lit.any():
+        if folded is not None and lit.any():
             light = np.where(lit[:, None, None], folded, 0.0).astype(np.float64)
             parts.append(np.ascontiguousarray(light.reshape(C, -1)).view(np.uint8))
         key = np.ascontiguousarray(np.concatenate(parts, axis=1)[live])
@@ -330,19 +326,8 @@ class ReceiverPlan:
             c0 = int(members[0])
             keep = lists.of(c0) if max_spheres is None else lists.of(c0)[:max_spheres]
             out.append((members, tris_all[g_offsets[g]:g_offsets[g + 1]], keep,
-                        folded[c0] if (slots is None and folded is not None and lit[c0]) else None,
+                        folded[c0] if (folded is not None and lit[c0]) else None,
                         min(int(sun_counts[c0]), len(keep))))
-        return out
-
-    def cluster_lighting(self, members, default):
-        """``(M, K, 3)`` distant SH of clusters ``members``: the folded lighting of those with far spheres
-        folded in, ``default (K, 3)`` (the scene's own) for the others (as ``draw_group_members`` does)."""
-        lists = self.lists
-        out = np.repeat(np.asarray(default, float)[None], len(members), axis=0)
-        if lists.lighting is not None and lists.far_log is not None:
-            lit = np.any(lists.far_log[members] != 0.0, axis=1)
-            k = out.shape[1]
-            out[lit] = lists.lighting[members[lit]][:, :k, :3]
         return out
 
 
@@ -360,8 +345,6 @@ class FramePlan:
         self.lighting_report = None
         #: the rows the sphere lists index (``spheres``, then the culling's proxy nodes when it made any)
         self.draw_spheres = spheres
-        #: draw calls of the shading pass (set by ``draw_frame``)
-        self.draws = 0
         self._by_name = None
 
     def by_name(self):
@@ -580,9 +563,8 @@ def draw_frame(scene, depsgraph, view_matrix, projection_matrix, cull=True, thet
         raise ShlightError("the draw module (blender/draw.py) is not available: %s" % exc)
     plan = prepare_frame(scene, depsgraph, cull, theta_min)
     t0 = time.perf_counter()
-    report = draw.draw_scene(depsgraph, view_matrix, projection_matrix, scene.shlight, sphere_lists=plan)
+    draw.draw_scene(depsgraph, view_matrix, projection_matrix, scene.shlight, sphere_lists=plan)
     plan.timings["draw_submit_ms"] = 1e3 * (time.perf_counter() - t0)
-    plan.draws = int(getattr(report, "draws", 0))
     return plan
 
 

@@ -46,8 +46,6 @@ VERTEX_VIS_SLOTS = 4   # vec4 PRT attributes vis0..3 (16 coefficients, order 4)
 VOLUME_SAMPLER_SLOT = 2
 VOLUME_UBO_SLOT = 3
 CAPS_UBO_SLOT = 4
-#: ``ShdClusterLight`` (per-cluster distant SH of a merged draw group, ``SHD_CLUSTER_LIGHT``)
-CLUSTER_LIGHT_UBO_SLOT = 5
 MAX_SUNS = 4           # ShdCaps: suns lit as caps
 MAX_CELLS = 128        # ShdCaps: world cells (128 x (2 + ceil(K/4)) vec4 = 12 KiB at order 4)
 DISPLAY_MODES = ("SHADED", "VISIBILITY", "PLAIN")
@@ -112,9 +110,6 @@ void main() {
 #endif
   shd_vis0 = vec4(v[0], v[1], v[2], v[3]); shd_vis1 = vec4(v[4], v[5], v[6], v[7]);
   shd_vis2 = vec4(v[8], v[9], v[10], v[11]); shd_vis3 = vec4(v[12], v[13], v[14], v[15]);
-#ifdef SHD_CLUSTER_LIGHT
-  shd_cl = cl;
-#endif
   gl_Position = shd_view_projection * wp;
 }
 """
@@ -348,18 +343,9 @@ void main() {
   float vh[SHL_K];
   shl_triple(vis, hz, vh);
   float lr[SHL_K], lg[SHL_K], lb[SHL_K];
-#ifdef SHD_CLUSTER_LIGHT
-  /* merged draw group: each cluster's own distant SH (far spheres folded in), by the vertex's cluster */
-  int slot = clamp(int(shd_cl + 0.5) - int(shd_cluster_light.base.x + 0.5), 0, SHD_SLOTS - 1) * SHL_K;
-  for (int i = 0; i < SHL_K; i++) {
-    vec4 l = shd_cluster_light.light[slot + i];
-    lr[i] = l.r; lg[i] = l.g; lb[i] = l.b;
-  }
-#else
   for (int i = 0; i < SHL_K; i++) {
     lr[i] = shd_scene.light[i].r; lg[i] = shd_scene.light[i].g; lb[i] = shd_scene.light[i].b;
   }
-#endif
   vec3 irr = vec3(shl_dot(vh, lr), shl_dot(vh, lg), shl_dot(vh, lb));
   if (shd_scene.counts.y + shd_scene.counts.z > 0.5) {  /* local lights: exact cap irradiance x blockers */
     irr += shd_local_lights(p, n, vb, any_used);
@@ -411,20 +397,6 @@ def typedefs(order, volume=False, caps=False):
         "};\n" % (order * order, MAX_POINT_LIGHTS, MAX_POINT_LIGHTS, MAX_AREA_LIGHTS, MAX_AREA_LIGHTS,
                   MAX_AREA_LIGHTS, MAX_SPHERES, MAX_SPHERES))
     return own + (volume_glsl.typedef_source() if volume else "") + (caps_typedef(order) if caps else "")
-
-
-def cluster_slots(order):
-    """Clusters one ``ShdClusterLight`` block holds: ``slots * K + 1`` vec4 rows within 16 KiB (order 4: 63)."""
-    k = check_order(order, 2, 4) ** 2
-    return min(255, (1024 - 1) // k)
-
-
-def cluster_light_typedef(order):
-    """``ShdClusterLight`` (std140): ``light[slots * K]`` the distant SH (rgb) of each cluster of a merged draw
-    group, cluster ``c`` in slot ``c - base.x`` (rows ``slot * K .. slot * K + K - 1``); the vertex attribute
-    ``cl`` carries each vertex's cluster (a vertex is never shared between clusters in this mode)."""
-    return ("struct ShdClusterLight {\n  vec4 light[%d];\n  vec4 base;\n};\n"
-            % (cluster_slots(order) * order * order))
 
 
 def cell_vec4s(order):
@@ -481,7 +453,7 @@ def caps_array(lighting, order):
 
 
 def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volume=False, caps=False,
-            rotate=False, cluster_light=False):
+            rotate=False):
     """``{name: value}`` preprocessor defines of one shader variant (the SHL_* ones come with the library)."""
     order = check_order(order, 2, 4)
     d = {"SHD_PI": _lit(pi), "SHD_MIN_CAP": _lit(np.radians(0.5))}
@@ -498,9 +470,6 @@ def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volum
         d["SHD_VOLUME"] = "1"
     if rotate:
         d["SHD_ROTATE_PRT"] = "1"
-    if cluster_light:
-        d["SHD_CLUSTER_LIGHT"] = "1"
-        d["SHD_SLOTS"] = str(cluster_slots(order))
     if caps and display_mode == "SHADED":
         d["SHD_CAPS"] = "1"
         d["SHD_CELL_VEC"] = str(cell_vec4s(order))
