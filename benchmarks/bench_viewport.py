@@ -151,7 +151,7 @@ def measure(scene, cull):
             if rep:
                 frame.append(1e3 * dt)
                 proc.append(1e3 * dp)
-                draws.append(sum(len(r.draw_group_members(MAX_SPHERES)) for r in plan.receivers))
+                draws.append(plan.draws)                      # the shading pass's draw calls
                 drawn_walk.append(pixel_weighted_spheres(plan, view, proj, skip="Floor", drawn=True))
                 t = dict(plan.timings)
                 t["gpu_wait_ms"] = 1e3 * dt - t["cpu_ms"] - t["draw_submit_ms"]

@@ -62,6 +62,8 @@ class DrawSettings:
 class DrawReport:
     objects: int = 0
     spheres: int = 0
+    #: draw calls of the shading pass (one per receiver, or per draw group of a frame plan)
+    draws: int = 0
     warnings: list = field(default_factory=list)
 
 
@@ -675,6 +677,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         shader.uniform_sampler("shd_albedo_tex", tex if tex is not None else _white())
         if cdraws is None:
             batch.draw(shader)
+            report.draws += 1
             continue
         bound = (None, None)
         for cbatch, c_scene_ubo, c_sph_ubo in cdraws:  # issue 8: one draw per group, its own spheres
@@ -684,6 +687,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
                 shader.uniform_block("shd_spheres", c_sph_ubo)
             bound = (c_scene_ubo, c_sph_ubo)
             cbatch.draw(shader)
+            report.draws += 1
         shader.uniform_block("shd_scene", scene_ubo)
         shader.uniform_block("shd_spheres", sph_ubo)
     gpu.state.depth_test_set("NONE")

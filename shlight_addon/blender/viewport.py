@@ -345,6 +345,8 @@ class FramePlan:
         self.lighting_report = None
         #: the rows the sphere lists index (``spheres``, then the culling's proxy nodes when it made any)
         self.draw_spheres = spheres
+        #: draw calls of the shading pass (set by ``draw_frame``)
+        self.draws = 0
         self._by_name = None
 
     def by_name(self):
@@ -563,8 +565,9 @@ def draw_frame(scene, depsgraph, view_matrix, projection_matrix, cull=True, thet
         raise ShlightError("the draw module (blender/draw.py) is not available: %s" % exc)
     plan = prepare_frame(scene, depsgraph, cull, theta_min)
     t0 = time.perf_counter()
-    draw.draw_scene(depsgraph, view_matrix, projection_matrix, scene.shlight, sphere_lists=plan)
+    report = draw.draw_scene(depsgraph, view_matrix, projection_matrix, scene.shlight, sphere_lists=plan)
     plan.timings["draw_submit_ms"] = 1e3 * (time.perf_counter() - t0)
+    plan.draws = int(getattr(report, "draws", 0))
     return plan
 
 
