@@ -137,3 +137,38 @@ def test_perspective_crowd_with_small_clusters_keeps_every_pixel(blank, monkeypa
     rel = np.abs(culled[..., 1] - full[..., 1])[covered] / np.maximum(open_sky[..., 1][covered], 1e-6)
     assert rel.max() < 0.01, (rel.max(), int((rel > 0.01).sum()))
 
+
+
+@pytest.mark.parametrize("light_model", ["CAPS", "SH"])
+def test_one_opacity_table_block_gives_the_texture_path_image(blank, monkeypatch, light_model):
+    """When every sphere of the frame has the same opacity the shader reads that opacity's table row from a
+    uniform block (``SHD_TABLE_UBO``) instead of the row-set texture: the same samples and arithmetic, so
+    the 3 x 3 crowd's culled frame must come out the same (float32 rounding only); with two opacities the
+    texture path stays (and is held to the CPU reference by test_shading_gpu)."""
+    require_gpu()
+    from shlight_addon.blender import draw
+    g = np.array([-3.0, 0.0, 3.0])
+    gx, gy = np.meshgrid(g, g)
+    crowd_scene(np.stack([gx.ravel(), gy.ravel()], 1), 48, 4.5)
+    scene = bpy.context.scene
+    scene.shlight.light_model = light_model
+    scene.frame_set(9)
+    view, proj = _top_camera(4.5)
+    used = []
+    real = draw.blocker_table_ubo
+    monkeypatch.setattr(draw, "blocker_table_ubo", lambda *a: used.append(1) or real(*a))
+    monkeypatch.setattr(draw, "TABLE_UBO", False)
+    texture, _ = _render(scene, view, proj, True)
+    assert not used
+    monkeypatch.setattr(draw, "TABLE_UBO", True)
+    block, _ = _render(scene, view, proj, True)
+    assert used                                          # the block path really ran
+    covered = texture[..., 3] > 0.5
+    assert covered.mean() > 0.5
+    rel = np.abs(block[..., :3] - texture[..., :3])[covered] / float(texture[..., 1][covered].max())
+    assert rel.max() < 1e-6, rel.max()
+    blockers = [o for o in scene.objects if o.shlight.kind == "BLOCKER"]
+    blockers[0].shlight.opacity = 0.5                    # two opacities: back to the texture
+    used.clear()
+    _render(scene, view, proj, True)
+    assert not used

@@ -79,12 +79,14 @@ def _vertex_format():
     return fmt
 
 
-def _declare_common(info, defs, order, volume=False, caps=False):
+def _declare_common(info, defs, order, volume=False, caps=False, table_ubo=False):
     for name, value in defs.items():
         info.define(name, value)
-    info.typedef_source(src.typedefs(order, volume, caps))
+    info.typedef_source(src.typedefs(order, volume, caps) + (src.table_typedef() if table_ubo else ""))
     if caps:
         info.uniform_buf(src.CAPS_UBO_SLOT, "ShdCaps", "shd_caps")
+    if table_ubo:
+        info.uniform_buf(src.TABLE_UBO_SLOT, "ShdTable", "shd_table")
     info.push_constant("MAT4", "shd_view_projection")
     info.push_constant("MAT4", "shd_model")
     info.uniform_buf(0, "ShdScene", "shd_scene")
@@ -99,23 +101,26 @@ def _declare_common(info, defs, order, volume=False, caps=False):
 
 
 def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_only=False, caps=False,
-               rotate=False):
+               rotate=False, table_ubo=False):
     """Compiled shader of one variant (cached). Raises ShaderBuildError with a plain message.
 
     ``caps``: the cap model of the distant light (``ShdCaps`` block, SHADED display only); ``rotate``: the
     vertex shader rotates self-baked (object-space) PRT to world (only receivers that need it use it).
     ``depth_only``: the pre-pass (the same vertex shader as the shading variant with this ``rotate``, so
-    that the EQUAL depth test holds; empty fragment)."""
+    that the EQUAL depth test holds; empty fragment). ``table_ubo``: the blocker table's one opacity row
+    comes from the ``ShdTable`` block instead of the row-set texture (frames whose spheres share one
+    opacity, ``draw_scene``)."""
     if display_mode == "PLAIN" or depth_only:
         blockers = volume = False
     caps = bool(caps) and display_mode == "SHADED" and not depth_only
     rotate = bool(rotate)
-    key = (order, exp_method, display_mode, blockers, volume, depth_only, caps, rotate)
+    table_ubo = bool(table_ubo) and blockers and display_mode != "PLAIN"
+    key = (order, exp_method, display_mode, blockers, volume, depth_only, caps, rotate, table_ubo)
     if key in _shaders:
         return _shaders[key]
-    defs = src.defines(order, exp_method, display_mode, blockers, volume, caps, rotate)
+    defs = src.defines(order, exp_method, display_mode, blockers, volume, caps, rotate, table_ubo)
     info = gpu.types.GPUShaderCreateInfo()
-    _declare_common(info, defs, order, volume and not depth_only, caps)
+    _declare_common(info, defs, order, volume and not depth_only, caps, table_ubo)
     iface = gpu.types.GPUStageInterfaceInfo("shd_iface_%d" % len(_shaders))
     iface.smooth("VEC3", "shd_world_pos")
     iface.smooth("VEC3", "shd_world_nor")
@@ -128,7 +133,7 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
         info.fragment_source(src.DEPTH_FRAGMENT)
     else:
         info.sampler(0, "FLOAT_2D", "shd_albedo_tex")
-        if blockers and display_mode != "PLAIN":
+        if blockers and display_mode != "PLAIN" and not table_ubo:
             info.sampler(1, "FLOAT_2D", "shd_blocker_table")
         if volume and display_mode != "PLAIN":
             from . import volume_gpu
@@ -167,6 +172,23 @@ def blocker_texture(order, opacities=(1.0,)):
         for k in [k for k in _textures if k[0] == "blocker"][:-3]:
             del _textures[k]
     return _texture(key, blocker_table_texture(order, distinct)), distinct
+
+
+#: frames whose spheres share one opacity read its table row from a uniform block (``SHD_TABLE_UBO``)
+TABLE_UBO = True
+
+
+def blocker_table_ubo(order, distinct):
+    """``ShdTable`` uniform block of the one opacity in ``distinct (1,)`` (cached with the textures)."""
+    from ..sh.glsl import blocker_table_texture
+    key = ("blocker_ubo", order, np.asarray(distinct, np.float32).tobytes())
+    ubo = _textures.get(key)
+    if ubo is None:
+        for k in [k for k in _textures if k[0] == "blocker_ubo"]:
+            del _textures[k]
+        data = blocker_table_texture(order, distinct)          # (1, n_alpha, 4): one vec4 per sample
+        ubo = _textures[key] = gpu.types.GPUUniformBuf(np.ascontiguousarray(data, np.float32).tobytes())
+    return ubo
 
 
 def opacity_rows(distinct, opacities):
@@ -581,15 +603,18 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     volumes = None if plain else volume_textures(scene_volume_grids(scene, order, report), order)
     caps = lit.lighting.cap_model and settings.display_mode == "SHADED"
     caps_ubo = gpu.types.GPUUniformBuf(src.caps_array(lit.lighting, order).tobytes()) if caps else None
-    shader = get_shader(order, settings.exp_method, settings.display_mode, blockers, volumes is not None,
-                        caps=caps)
-    depth_shader = get_shader(order, settings.exp_method, settings.display_mode, False, depth_only=True)
     # issue 8: the plan's lists index plan.draw_spheres (its spheres, then culling's merged proxies)
     drawn = getattr(plan, "draw_spheres", plan.spheres) if plan is not None else None
     distinct = np.ones(1, np.float32)
+    table_ubo = None
     if blockers:
         tbl_tex, distinct = blocker_texture(order, np.concatenate(
             [spheres.opacity] + ([np.asarray(drawn.opacity, float)] if drawn is not None else [])))
+        if TABLE_UBO and len(distinct) == 1:          # one opacity: its row as a uniform block
+            table_ubo = blocker_table_ubo(order, distinct)
+    shader = get_shader(order, settings.exp_method, settings.display_mode, blockers, volumes is not None,
+                        caps=caps, table_ubo=table_ubo is not None)
+    depth_shader = get_shader(order, settings.exp_method, settings.display_mode, False, depth_only=True)
     objects = receivers(depsgraph)
     source_ids = {ob.original.name: float(i) for i, ob in enumerate(objects)}
     scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0, plain)
@@ -655,7 +680,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     gpu.state.color_mask_set(True, True, True, True)
     gpu.state.depth_mask_set(False)
     gpu.state.depth_test_set("EQUAL")
-    shade_variants = variants(shader, blockers=blockers, volume=volumes is not None, caps=caps)
+    shade_variants = variants(shader, blockers=blockers, volume=volumes is not None, caps=caps,
+                              table_ubo=table_ubo is not None)
     draws = sorted(zip(items, cluster_draws), key=lambda d: d[0][4])    # one shader switch at most
     current = None
     for (batch, model, obj_ubo, tex, rot, mirrored, cull), cdraws in draws:
@@ -666,7 +692,9 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             shader.uniform_float("shd_view_projection", _mat(vp))
             shader.uniform_block("shd_scene", scene_ubo)
             shader.uniform_block("shd_spheres", sph_ubo)
-            if blockers:
+            if table_ubo is not None:
+                shader.uniform_block("shd_table", table_ubo)
+            elif blockers:
                 shader.uniform_sampler("shd_blocker_table", tbl_tex)
             if volumes is not None:
                 volumes.bind(shader)

@@ -35,6 +35,7 @@ import numpy as np
 from ..errors import ShlightError
 from ..sh.basis import check_order, eval_basis
 from ..sh.glsl import _lit, glsl_library
+from ..sh.tables import ALPHA_MAX
 from ..sh.zonal import clamped_cosine_zonal
 from . import volume_glsl
 
@@ -46,6 +47,8 @@ VERTEX_VIS_SLOTS = 4   # vec4 PRT attributes vis0..3 (16 coefficients, order 4)
 VOLUME_SAMPLER_SLOT = 2
 VOLUME_UBO_SLOT = 3
 CAPS_UBO_SLOT = 4
+#: ``ShdTable``: the blocker table's one opacity row of the frame as a uniform block (``SHD_TABLE_UBO``)
+TABLE_UBO_SLOT = 5
 MAX_SUNS = 4           # ShdCaps: suns lit as caps
 MAX_CELLS = 128        # ShdCaps: world cells (128 x (2 + ceil(K/4)) vec4 = 12 KiB at order 4)
 DISPLAY_MODES = ("SHADED", "VISIBILITY", "PLAIN")
@@ -74,6 +77,17 @@ def glsl_shader_extras(order):
         "  for (int l = 1; l < SHL_N; l++) { zc[l] = sqrt(%s / float(2 * l + 1)) * (p[l - 1] - p[l + 1]); }" % _lit(pi),
         "}",
         "void shd_zero(out float f[SHL_K]) { for (int i = 0; i < SHL_K; i++) { f[i] = 0.0; } }",
+        "#ifdef SHD_TABLE_UBO",
+        "/* shl_blocker_zonal_row for a frame whose spheres share one opacity: the row from a uniform block",
+        "   (same arithmetic; on llvmpipe two block reads cost far less than two texelFetch) */",
+        "void shd_table_zonal(float alpha, out float z[SHL_N]) {",
+        "  float fx = clamp(alpha / %s, 0.0, 1.0) * float(SHL_TABLE_N_ALPHA - 1);" % _lit(ALPHA_MAX),
+        "  int ia = min(int(floor(fx)), SHL_TABLE_N_ALPHA - 2);",
+        "  float ta = fx - float(ia);",
+        "  vec4 v = mix(shd_table.row[ia], shd_table.row[ia + 1], ta);",
+        "  for (int l = 0; l < SHL_N; l++) { z[l] = v[l]; }",
+        "}",
+        "#endif",
     ])
 
 
@@ -155,7 +169,11 @@ void shd_sphere_logs(vec3 p, vec3 n, inout float f[SHL_K], out bool any_used) {
     vec3 dir; float alpha;
     if (!shd_clip_sphere(p, n, s, dir, alpha)) { continue; }
     float zc[SHL_N];
+#ifdef SHD_TABLE_UBO
+    shd_table_zonal(alpha, zc);                    /* the frame's spheres share one opacity */
+#else
     shl_blocker_zonal_row(shd_blocker_table, alpha, shd_spheres.info[s].z, zc);  /* z: opacity row */
+#endif
     shl_add_rotated_zonal(zc, dir, f);
     any_used = true;
   }
@@ -399,6 +417,14 @@ def typedefs(order, volume=False, caps=False):
     return own + (volume_glsl.typedef_source() if volume else "") + (caps_typedef(order) if caps else "")
 
 
+def table_typedef():
+    """``ShdTable`` (std140): ``row[n_alpha]`` the blocker log table at the frame's one opacity, coefficient l
+    of sample i in ``row[i][l]`` (``tables.BlockerLogTable.texture_data(opacities=[o])``, orders <= 4:
+    1024 vec4 = 16 KiB)."""
+    from ..sh.tables import N_ALPHA
+    return "struct ShdTable {\n  vec4 row[%d];\n};\n" % N_ALPHA
+
+
 def cell_vec4s(order):
     """vec4 rows per world cell holding its basis values ``Y(w_j)`` in ``ShdCaps.cell_y`` (ceil(K/4))."""
     return -(-order * order // 4)
@@ -453,7 +479,7 @@ def caps_array(lighting, order):
 
 
 def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volume=False, caps=False,
-            rotate=False):
+            rotate=False, table_ubo=False):
     """``{name: value}`` preprocessor defines of one shader variant (the SHL_* ones come with the library)."""
     order = check_order(order, 2, 4)
     d = {"SHD_PI": _lit(pi), "SHD_MIN_CAP": _lit(np.radians(0.5))}
@@ -466,6 +492,8 @@ def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volum
             raise ShaderBuildError("unknown exponentiation method %r (HDE or OL)" % (exp_method,))
         d["SHD_BLOCKERS"] = "1"
         d["SHD_EXP"] = "shl_exp_hde" if exp_method == "HDE" else "shl_exp_ol"
+        if table_ubo:
+            d["SHD_TABLE_UBO"] = "1"
     if volume:
         d["SHD_VOLUME"] = "1"
     if rotate:
