@@ -71,8 +71,8 @@ def test_shadow_follows_the_walker_and_culling_keeps_the_image(blank):
     np.testing.assert_allclose(shadow_x, walker_x, atol=0.4)
 
 
-@pytest.mark.parametrize("light_model", ["CAPS", "SH"])
-def test_crowd_culled_frame_matches_unculled_within_one_percent(blank, light_model):
+@pytest.mark.parametrize("light_model, lamp", [("CAPS", False), ("SH", False), ("CAPS", True), ("SH", True)])
+def test_crowd_culled_frame_matches_unculled_within_one_percent(blank, light_model, lamp):
     """3 x 3 walkers (144 spheres) on a 9 m floor, top view: culled (+ folded far spheres) vs unculled
     frames differ by < 1% of the unoccluded value at every covered pixel (max; mean printed), while a
     pixel loops over far fewer spheres; under both distant-light models (under CAPS the sun is a cap the
@@ -83,6 +83,12 @@ def test_crowd_culled_frame_matches_unculled_within_one_percent(blank, light_mod
     crowd_scene(np.stack([gx.ravel(), gy.ravel()], 1), 48, 4.5)
     scene = bpy.context.scene
     scene.shlight.light_model = light_model
+    if lamp:                       # a point light among the walkers: occluded sphere by sphere, like the suns
+        pl = bpy.data.lights.new("Lamp", "POINT")
+        pl.energy, pl.shadow_soft_size = 400.0, 0.15
+        lamp_ob = bpy.data.objects.new("Lamp", pl)
+        lamp_ob.location = (1.5, 1.4, 1.2)
+        scene.collection.objects.link(lamp_ob)
     scene.frame_set(9)
     view, proj = _top_camera(4.5)
     culled, plan = _render(scene, view, proj, True)
@@ -101,7 +107,8 @@ def test_crowd_culled_frame_matches_unculled_within_one_percent(blank, light_mod
           % (light_model, 100 * rel.max(), 100 * rel.mean(), plan.mean_spheres_per_triangle(), floor_spt, len(plan.spheres)))
     assert shadowed.mean() > 0.02                      # there are shadows to get wrong
     assert rel.max() < 0.01
-    assert floor_spt < len(plan.spheres) / 3.0         # the floor under the crowd culls
+    # the floor under the crowd culls (less with a lamp among the walkers: spheres that may cover it stay)
+    assert floor_spt < len(plan.spheres) / (1.5 if lamp else 3.0)
     if light_model == "CAPS":                          # and its sun loop tests only the spheres near the sun
         sun_spt = float((fl.lists.sun_counts * np.diff(fl.clusters.triangle_offsets)).sum() / len(fl.triangles))
         print("floor sun loop: %.1f spheres per triangle" % sun_spt)
