@@ -179,3 +179,45 @@ def test_one_opacity_table_block_gives_the_texture_path_image(blank, monkeypatch
     used.clear()
     _render(scene, view, proj, True)
     assert not used
+
+
+@pytest.mark.parametrize("camera", ["top", "below", "perspective"])
+def test_world_cell_subsets_keep_the_image(blank, monkeypatch, camera):
+    """Cap model: a floor group whose pixels all face up (planar, wound with its normals, the camera above)
+    loops over the world cells above its horizon only (the others add exactly zero): the frame must be the
+    same as with all cells, and the subset really used. Seen from below (the two-sided floor's back faces,
+    whose shading normal flips) no subset may be used, and the frame must again be the same."""
+    require_gpu()
+    from shlight_addon.blender import draw
+    g = np.array([-3.0, 0.0, 3.0])
+    gx, gy = np.meshgrid(g, g)
+    crowd_scene(np.stack([gx.ravel(), gy.ravel()], 1), 48, 4.5)
+    scene = bpy.context.scene
+    scene.shlight.light_model = "CAPS"
+    scene.frame_set(9)
+    view, proj = _top_camera(4.5)
+    below = camera == "below"
+    if below:                                   # camera at z = -10 looking up +Z (x mirrored)
+        view = np.diag([-1.0, 1.0, -1.0, 1.0])
+        view[2, 3] = -10.0
+    elif camera == "perspective":
+        from mathutils import Matrix, Vector
+        eye = Vector((0.0, -7.0, 6.0))
+        rot = (Vector((0.0, 0.0, 0.0)) - eye).to_track_quat("-Z", "Y").to_matrix().to_4x4()
+        view = np.array((Matrix.Translation(eye) @ rot).inverted())
+        f, n, fa = 1.0 / np.tan(np.radians(30.0)), 0.1, 100.0
+        proj = np.array([[f, 0, 0, 0], [0, f, 0, 0], [0, 0, (fa + n) / (n - fa), 2 * fa * n / (n - fa)], [0, 0, -1, 0]])
+    used = []
+    real = draw._group_cells
+    monkeypatch.setattr(draw, "_group_cells",
+                        lambda m, f, rp, cv: (lambda r: used.append(rp.name == "Floor" and r is not None) or r)(
+                            real(m, f, rp, cv)))
+    monkeypatch.setattr(draw, "CELL_SUBSETS", False)
+    full, _ = _render(scene, view, proj, True)
+    monkeypatch.setattr(draw, "CELL_SUBSETS", True)
+    sub, _ = _render(scene, view, proj, True)
+    covered = full[..., 3] > 0.5
+    assert covered.mean() > 0.5
+    rel = np.abs(sub[..., :3] - full[..., :3])[covered] / float(full[..., 1][covered].max())
+    assert rel.max() < 1e-5, rel.max()
+    assert any(used) != below                   # above: the floor's groups use a subset; below: none

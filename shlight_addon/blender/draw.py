@@ -329,7 +329,7 @@ def read_prt(orig, order, report, evaluated_vertices=None):
 
 class _MeshEntry:
     __slots__ = ("topo", "corner_vert", "uv", "vis", "vis_slots", "batch", "static_key", "has_prt", "prt_mode",
-                 "vbo", "warnings", "groups", "groups_owner", "rep", "inv", "ibo")
+                 "vbo", "warnings", "groups", "groups_owner", "rep", "inv", "ibo", "winding")
     # rep (U,) corner standing for each distinct (vertex, uv, normal) corner, inv (3T,) its distinct id
     # (the vbo holds U vertices; ibo / group index buffers index them: llvmpipe shades each once)
     # vbo: issue 8 per-cluster index batches share it; groups: {member clusters bytes: [GPUIndexBuf,
@@ -435,6 +435,7 @@ def _mesh_entry(ob, orig, order, report, pre=None):
         entry.vis_slots = None
         entry.rep = entry.inv = entry.ibo = None
         entry.groups, entry.groups_owner = {}, None
+        entry.winding = None
         _meshes[key] = entry
     report.warnings.extend(entry.warnings)
     nrm = np.asarray(read.corner_normals, np.float32)
@@ -603,6 +604,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     volumes = None if plain else volume_textures(scene_volume_grids(scene, order, report), order)
     caps = lit.lighting.cap_model and settings.display_mode == "SHADED"
     caps_ubo = gpu.types.GPUUniformBuf(src.caps_array(lit.lighting, order).tobytes()) if caps else None
+    # issue 8 + caps: draw groups whose pixels all face away from some world cells loop over the others only
+    cell_view = _cell_view(lit.lighting, view_matrix, projection_matrix) if (caps and CELL_SUBSETS) else None
     # issue 8: the plan's lists index plan.draw_spheres (its spheres, then culling's merged proxies)
     drawn = getattr(plan, "draw_spheres", plan.spheres) if plan is not None else None
     distinct = np.ones(1, np.float32)
@@ -649,7 +652,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         items.append((batch, model, _object_ubo(color, tex is not None, has_prt, float(i), rotation, order,
                                                 use_volume, model), tex, rotation is not None,
                       bool(np.linalg.det(model[:3, :3]) < 0.0), _culls_back_faces(orig)))
-        cluster_draws.append(_cluster_draws(entry, rp, frame_ubos) if (rp is not None and frame_ubos) else None)
+        cluster_draws.append(_cluster_draws(entry, rp, frame_ubos, cell_view, _culls_back_faces(orig))
+                             if (rp is not None and frame_ubos) else None)
     report.objects = len(items)
     report.spheres = len(spheres)
     gpu.state.depth_test_set("LESS_EQUAL")
@@ -707,17 +711,22 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             batch.draw(shader)
             report.draws += 1
             continue
-        bound = (None, None)
-        for cbatch, c_scene_ubo, c_sph_ubo in cdraws:  # issue 8: one draw per group, its own spheres
+        bound = (None, None, caps_ubo)
+        for cbatch, c_scene_ubo, c_sph_ubo, c_caps_ubo in cdraws:  # issue 8: one draw per group, its spheres
             if c_scene_ubo is not bound[0]:
                 shader.uniform_block("shd_scene", c_scene_ubo)
             if c_sph_ubo is not bound[1]:
                 shader.uniform_block("shd_spheres", c_sph_ubo)
-            bound = (c_scene_ubo, c_sph_ubo)
+            c_caps_ubo = c_caps_ubo if c_caps_ubo is not None else caps_ubo
+            if c_caps_ubo is not bound[2]:
+                shader.uniform_block("shd_caps", c_caps_ubo)
+            bound = (c_scene_ubo, c_sph_ubo, c_caps_ubo)
             cbatch.draw(shader)
             report.draws += 1
         shader.uniform_block("shd_scene", scene_ubo)
         shader.uniform_block("shd_spheres", sph_ubo)
+        if bound[2] is not caps_ubo:
+            shader.uniform_block("shd_caps", caps_ubo)
     gpu.state.depth_test_set("NONE")
     gpu.state.depth_mask_set(False)
     _set_facing(False, False)
@@ -765,7 +774,7 @@ class _FrameUBOs:
             self.info[:, 1] = np.array([source_ids.get(u, -1.0) for u in uniq], np.float32)[inv]
             if distinct is not None:
                 self.info[:, 2] = opacity_rows(distinct, spheres.opacity)
-        self._spheres, self._scenes = {}, {}
+        self._spheres, self._scenes, self._caps = {}, {}, {}
 
     def spheres(self, keep):
         key = keep.tobytes()
@@ -776,6 +785,14 @@ class _FrameUBOs:
             arr[:n] = self.rows[keep[:n]]
             arr[src.MAX_SPHERES:src.MAX_SPHERES + n] = self.info[keep[:n]]
             ubo = self._spheres[key] = gpu.types.GPUUniformBuf(arr.tobytes())
+        return ubo
+
+    def caps(self, cells):
+        """``ShdCaps`` with only the world cells ``cells`` (indices; shared by the groups that need the same)."""
+        key = np.asarray(cells, np.int64).tobytes()
+        ubo = self._caps.get(key)
+        if ubo is None:
+            ubo = self._caps[key] = gpu.types.GPUUniformBuf(src.caps_array(self.lighting, self.order, cells).tobytes())
         return ubo
 
     def scene(self, distant, count, sun_count=None):
@@ -797,7 +814,68 @@ class _FrameUBOs:
 _MAX_CACHED_GROUPS = 4096
 
 
-def _cluster_draws(entry, rp, frame_ubos):
+#: draw groups facing away from some world cells get a ``ShdCaps`` without them (exact; tests turn it off)
+CELL_SUBSETS = True
+
+
+def _cell_view(lighting, view_matrix, projection_matrix):
+    """``(cell dirs (M, 3), eye (3,) or None, towards the camera (3,) or None)`` for ``_group_cells``: the cap
+    model's world cells and where the camera is (perspective: its position; orthographic: the direction
+    towards it), or None without cells."""
+    cells = getattr(lighting, "world_cells", None)
+    if cells is None or len(cells.dirs) == 0:
+        return None
+    inv = np.linalg.inv(np.asarray(view_matrix, np.float64))
+    proj = np.asarray(projection_matrix, np.float64)
+    if abs(proj[3, 3] - 1.0) < 1e-9 and np.allclose(proj[3, :3], 0.0):      # orthographic
+        return np.asarray(cells.dirs, float), None, inv[:3, 2] / np.linalg.norm(inv[:3, 2])
+    return np.asarray(cells.dirs, float), inv[:3, 3], None
+
+
+def _front_clusters(entry, rp, cull_back, cell_view):
+    """``(C,) bool``: clusters of ``rp`` all of whose drawn pixels are front facing with a normal inside the
+    cluster's exact corner cone (``rp.cones``): every cluster when the receiver culls back faces; else the
+    planar ones (cone <= ``culling.PLANAR_HALF``) whose every triangle winds with the cone's axis and that
+    lie wholly on the camera's side (ball beyond the plane towards the eye)."""
+    axes, half, centres, radii, exact = rp.cones
+    C = len(half)
+    if not exact:
+        return np.zeros(C, bool)
+    if cull_back:
+        return np.ones(C, bool)
+    from ..shading.culling import PLANAR_HALF
+    planar = half <= PLANAR_HALF
+    if not planar.any():
+        return planar
+    cached = getattr(entry, "winding", None)
+    if cached is not None and cached[0] is rp.clusters and cached[1] is axes:
+        wound = cached[2]                                 # static receiver: the same geometry arrays
+    else:
+        v, t = rp.vertices, rp.triangles
+        fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+        tc = rp.clusters.triangle_cluster()
+        bad = np.einsum("ij,ij->i", fn, axes[tc]) <= 0.0
+        wound = np.bincount(tc[bad], minlength=C) == 0
+        entry.winding = (rp.clusters, axes, wound)
+    _dirs, eye, towards = cell_view
+    if eye is not None:
+        side = np.einsum("ij,ij->i", eye[None] - centres, axes) > radii
+    else:
+        side = axes @ towards > 0.0
+    return planar & wound & side
+
+
+def _group_cells(members, front, rp, cell_view):
+    """Indices of the world cells a draw group's pixels can face (``shader_source.cells_facing`` of its
+    member clusters' cones), or None when some member is not known to face front or all cells are needed."""
+    if not np.all(front[members]):
+        return None
+    axes, half = rp.cones[0], rp.cones[1]
+    need = src.cells_facing(cell_view[0], axes[members], half[members])
+    return None if need.all() else np.flatnonzero(need)
+
+
+def _cluster_draws(entry, rp, frame_ubos, cell_view=None, cull_back=False):
     """``[(index batch, scene UBO, spheres UBO)]`` per draw group of the receiver plan ``rp``
     (``viewport.ReceiverPlan``), or None when the plan does not cover the receiver's current topology.
 
@@ -811,6 +889,8 @@ def _cluster_draws(entry, rp, frame_ubos):
         entry.groups, entry.groups_owner = {}, rp.clusters     # reclustered: index buffers are stale
     corners = np.arange(3, dtype=np.int32)[None, :]
     out = []
+    front = (_front_clusters(entry, rp, cull_back, cell_view)
+             if (cell_view is not None and getattr(rp, "cones", None) is not None) else None)
     # clusters sharing a sphere list and lighting are merged (viewport.ReceiverPlan.draw_group_members);
     # distant: (K, 3) light with the far spheres folded in, or None for the scene's own
     for members, tris, keep, distant, sun_count in rp.draw_group_members(src.MAX_SPHERES):
@@ -824,7 +904,9 @@ def _cluster_draws(entry, rp, frame_ubos):
             batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=cached[0])
             if entry.batch is not None:          # static receiver: the vbo stays, keep the batch
                 cached[1] = batch
-        out.append((batch, frame_ubos.scene(distant, len(keep), sun_count), frame_ubos.spheres(keep)))
+        cells = _group_cells(members, front, rp, cell_view) if front is not None else None
+        out.append((batch, frame_ubos.scene(distant, len(keep), sun_count), frame_ubos.spheres(keep),
+                    None if cells is None else frame_ubos.caps(cells)))
     return out
 
 

@@ -263,7 +263,7 @@ class ReceiverPlan:
     ``clusters`` (culling.ReceiverClusters), ``lists`` (culling.SphereLists, indexing
     ``FramePlan.draw_spheres``) and ``draw_mesh`` (``DrawMesh``, the same read, for draw.py's vbo)."""
 
-    def __init__(self, obj, arrays, clusters, lists, draw_mesh=None):
+    def __init__(self, obj, arrays, clusters, lists, draw_mesh=None, cones=None):
         self.name = obj.name
         self.session_uid = obj.session_uid
         self.vertices = arrays.vertices
@@ -272,6 +272,9 @@ class ReceiverPlan:
         self.clusters = clusters
         self.lists = lists
         self.draw_mesh = draw_mesh
+        #: ``(axes (C, 3), half-angles (C,), centres (C, 3), radii (C,), exact)`` of the clusters this frame
+        #: (normal cones and bounding balls; exact: the cones hold every corner normal), or None (unculled)
+        self.cones = cones
 
 
     def draw_groups(self, max_spheres=None):
@@ -534,9 +537,14 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
             lists.lighting = lists.lighting + (np.asarray(lighting.distant, float) - _fold_sh(lighting))[None]
     else:
         lists = culling.keep_all(len(owner), S, exclude)
+    culled_geometry = cull and S and len(axes) == len(arrays_list)
     for k, (obj, arrays) in enumerate(arrays_list):
+        cones = None
+        if culled_geometry:
+            c0, c1 = starts[k], starts[k + 1]
+            cones = (axes[k], halves[k], centres[c0:c1], radii[k], exact)
         receivers.append(ReceiverPlan(obj, arrays, clusters[k], lists.rows(starts[k], starts[k + 1]),
-                                      draw_meshes[k]))
+                                      draw_meshes[k], cones))
     t4 = time.perf_counter()
     timings = {"spheres_ms": 1e3 * (t1 - t0), "lighting_ms": 1e3 * (t_light - t1),
                "receivers_ms": 1e3 * (t2 - t_light), "clusters_ms": 1e3 * (t3 - t2),

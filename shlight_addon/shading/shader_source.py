@@ -439,12 +439,14 @@ def caps_typedef(order):
             % (MAX_SUNS, MAX_SUNS, MAX_CELLS, MAX_CELLS, MAX_CELLS * cell_vec4s(order)))
 
 
-def caps_array(lighting, order):
+def caps_array(lighting, order, cell_subset=None):
     """``(rows, 4)`` float32 contents of the ``ShdCaps`` block for a cap-model ``lighting.Lighting``.
 
     Suns beyond ``MAX_SUNS`` or cells beyond ``MAX_CELLS`` raise :class:`ShaderBuildError` (the caller
     reports it); the gains are ``lighting.sharpen_gain`` of each cap's half-angle (cells: from the solid
-    angle), as in ``reference.static_cap_fraction``."""
+    angle), as in ``reference.static_cap_fraction``. ``cell_subset``: indices of the world cells to include (a draw
+    group whose normals all face away from the others: those add exactly zero to every sum of the cell loop,
+    ``cells_facing``), default all."""
     from .lighting import sharpen_gain, sun_caps
     order = check_order(order, 2, 4)
     nv = cell_vec4s(order)
@@ -461,9 +463,13 @@ def caps_array(lighting, order):
     for i, (d, half, radiance) in enumerate(caps):
         arr[1 + i, :3], arr[1 + i, 3] = d, half
         arr[1 + MAX_SUNS + i, :3], arr[1 + MAX_SUNS + i, 3] = radiance, sharpen_gain(half, order)
+    pick = np.arange(m) if cell_subset is None else np.asarray(cell_subset, np.int64).reshape(-1)
+    m = len(pick)
+    arr[0, 1] = m
     if m:
-        dirs, solid, rad = (np.asarray(cells.dirs, float), np.asarray(cells.solid, float),
-                            np.asarray(cells.radiance, float))
+        dirs, solid, rad = (np.asarray(lighting.world_cells.dirs, float)[pick],
+                            np.asarray(lighting.world_cells.solid, float)[pick],
+                            np.asarray(lighting.world_cells.radiance, float)[pick])
         if not (np.all(np.isfinite(dirs)) and np.all(np.isfinite(solid)) and np.all(np.isfinite(rad))):
             raise ShaderBuildError("world cells contain NaN or infinite values")
         alpha = np.arccos(np.clip(1.0 - solid / (2 * pi), -1.0, 1.0))
@@ -476,6 +482,19 @@ def caps_array(lighting, order):
         o += 2 * MAX_CELLS
         arr[o:o + m * nv] = y.reshape(m * nv, 4)
     return arr.astype(np.float32)
+
+
+def cells_facing(cell_dirs, axes, half_angles, margin=1e-6):
+    """``(M,) bool``: the world cells (unit directions ``cell_dirs (M, 3)``) some normal of some cone (axes
+    ``(C, 3)``, half-angles ``(C,)``) can face (angle < 90 deg + half-angle); the others have
+    ``max(0, n . d) = 0`` at every such normal and add nothing to the cell loop (exact)."""
+    d = np.asarray(cell_dirs, float).reshape(-1, 3)
+    a = np.asarray(axes, float).reshape(-1, 3)
+    h = np.minimum(np.asarray(half_angles, float).reshape(-1), pi)
+    if len(d) == 0 or len(a) == 0:
+        return np.ones(len(d), bool)
+    a = a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-12)
+    return np.any(d @ a.T > -np.sin(np.minimum(h, pi / 2))[None, :] - margin, axis=1) | np.any(h >= pi / 2)
 
 
 def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volume=False, caps=False,
