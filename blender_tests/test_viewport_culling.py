@@ -707,3 +707,29 @@ def test_cull_frame_lists_the_sun_spheres_first():
     sub = lists.rows(3, 9)
     for c in range(6):
         assert list(sub.of(c)) == list(lists.of(c + 3)) and sub.sun_counts[c] == lists.sun_counts[c + 3]
+
+
+def test_cells_facing_against_sampled_normals():
+    """A world cell is left out of a cone's loop only if every normal of the cone has max(0, n . d) = 0:
+    brute force over normals sampled in the cones (axis, rings out to the half-angle)."""
+    from shlight_addon.shading.shader_source import cells_facing
+    rng = np.random.default_rng(2)
+    dirs = fibonacci_sphere(64)
+    axes = rng.normal(size=(12, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    half = np.radians(np.r_[0.0, 0.1, 5.0, 20.0, 45.0, 80.0, 89.0, 90.0, 100.0, 180.0, 3.0, 60.0])
+    got = cells_facing(dirs, axes, half)
+    assert got.shape == (12, 64)
+    for c in range(12):
+        e1 = np.cross(axes[c], [0.0, 0.0, 1.0] if abs(axes[c, 2]) < 0.9 else [1.0, 0.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(axes[c], e1)
+        t = np.linspace(0.0, min(half[c], np.pi), 40)[:, None]
+        phi = np.linspace(0.0, 2 * np.pi, 73)[None, :]
+        nrm = (np.cos(t)[..., None] * axes[c] + np.sin(t)[..., None] * (np.cos(phi)[..., None] * e1
+                                                                          + np.sin(phi)[..., None] * e2))
+        faced = np.any(nrm.reshape(-1, 3) @ dirs.T > 1e-9, axis=0)
+        assert np.all(got[c][faced])                   # every cell some sampled normal faces is kept
+        if half[c] < np.radians(80.0):
+            assert not got[c].all()                    # and a narrow cone leaves some out
+        assert got[c].sum() <= faced.sum() + 6         # tight up to the sampling near the horizon

@@ -208,10 +208,13 @@ def test_world_cell_subsets_keep_the_image(blank, monkeypatch, camera):
         f, n, fa = 1.0 / np.tan(np.radians(30.0)), 0.1, 100.0
         proj = np.array([[f, 0, 0, 0], [0, f, 0, 0], [0, 0, (fa + n) / (n - fa), 2 * fa * n / (n - fa)], [0, 0, -1, 0]])
     used = []
-    real = draw._group_cells
-    monkeypatch.setattr(draw, "_group_cells",
-                        lambda m, f, rp, cv: (lambda r: used.append(rp.name == "Floor" and r is not None) or r)(
-                            real(m, f, rp, cv)))
+    real_cd = draw._cluster_draws
+
+    def spy(entry, rp, *a):                      # which receiver's groups got a cell subset
+        out = real_cd(entry, rp, *a)
+        used.extend(rp.name == "Floor" and g[3] is not None for g in (out or ()))
+        return out
+    monkeypatch.setattr(draw, "_cluster_draws", spy)
     monkeypatch.setattr(draw, "CELL_SUBSETS", False)
     full, _ = _render(scene, view, proj, True)
     monkeypatch.setattr(draw, "CELL_SUBSETS", True)

@@ -329,7 +329,7 @@ def read_prt(orig, order, report, evaluated_vertices=None):
 
 class _MeshEntry:
     __slots__ = ("topo", "corner_vert", "uv", "vis", "vis_slots", "batch", "static_key", "has_prt", "prt_mode",
-                 "vbo", "warnings", "groups", "groups_owner", "rep", "inv", "ibo", "winding")
+                 "vbo", "warnings", "groups", "groups_owner", "rep", "inv", "ibo", "winding", "cells")
     # rep (U,) corner standing for each distinct (vertex, uv, normal) corner, inv (3T,) its distinct id
     # (the vbo holds U vertices; ibo / group index buffers index them: llvmpipe shades each once)
     # vbo: issue 8 per-cluster index batches share it; groups: {member clusters bytes: [GPUIndexBuf,
@@ -435,7 +435,7 @@ def _mesh_entry(ob, orig, order, report, pre=None):
         entry.vis_slots = None
         entry.rep = entry.inv = entry.ibo = None
         entry.groups, entry.groups_owner = {}, None
-        entry.winding = None
+        entry.winding = entry.cells = None
         _meshes[key] = entry
     report.warnings.extend(entry.warnings)
     nrm = np.asarray(read.corner_normals, np.float32)
@@ -865,14 +865,28 @@ def _front_clusters(entry, rp, cull_back, cell_view):
     return planar & wound & side
 
 
-def _group_cells(members, front, rp, cell_view):
-    """Indices of the world cells a draw group's pixels can face (``shader_source.cells_facing`` of its
-    member clusters' cones), or None when some member is not known to face front or all cells are needed."""
-    if not np.all(front[members]):
-        return None
+def _cluster_cells(entry, rp, cull_back, cell_view):
+    """``(C, M) bool`` or None: per cluster of ``rp`` the world cells its pixels can face (``False`` rows are
+    never used: clusters not known to face front get all cells), from ``_front_clusters`` and
+    ``shader_source.cells_facing``; cached on the entry while the clusters' cone arrays are the same objects
+    (receivers that do not deform)."""
+    cached = getattr(entry, "cells", None)
     axes, half = rp.cones[0], rp.cones[1]
-    need = src.cells_facing(cell_view[0], axes[members], half[members])
-    return None if need.all() else np.flatnonzero(need)
+    if cached is not None and cached[0] is rp.clusters and cached[1] is axes and cached[2] is cell_view[0]:
+        return cached[3]
+    front = _front_clusters(entry, rp, cull_back, cell_view)
+    need = np.ones((len(half), len(cell_view[0])), bool)
+    if front.any():
+        need[front] = src.cells_facing(cell_view[0], axes[front], half[front])
+    entry.cells = (rp.clusters, axes, cell_view[0], need)
+    return need
+
+
+def _group_cells(members, need):
+    """Indices of the world cells a draw group's pixels can face (the union of its members' rows of
+    ``_cluster_cells``, as ``shader_source.cells_facing``), or None when it needs all of them."""
+    g = need[members[0]] if len(members) == 1 else need[members].any(axis=0)
+    return None if g.all() else np.flatnonzero(g)
 
 
 def _cluster_draws(entry, rp, frame_ubos, cell_view=None, cull_back=False):
@@ -889,8 +903,8 @@ def _cluster_draws(entry, rp, frame_ubos, cell_view=None, cull_back=False):
         entry.groups, entry.groups_owner = {}, rp.clusters     # reclustered: index buffers are stale
     corners = np.arange(3, dtype=np.int32)[None, :]
     out = []
-    front = (_front_clusters(entry, rp, cull_back, cell_view)
-             if (cell_view is not None and getattr(rp, "cones", None) is not None) else None)
+    need = (_cluster_cells(entry, rp, cull_back, cell_view)
+            if (cell_view is not None and getattr(rp, "cones", None) is not None) else None)
     # clusters sharing a sphere list and lighting are merged (viewport.ReceiverPlan.draw_group_members);
     # distant: (K, 3) light with the far spheres folded in, or None for the scene's own
     for members, tris, keep, distant, sun_count in rp.draw_group_members(src.MAX_SPHERES):
@@ -904,7 +918,7 @@ def _cluster_draws(entry, rp, frame_ubos, cell_view=None, cull_back=False):
             batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=cached[0])
             if entry.batch is not None:          # static receiver: the vbo stays, keep the batch
                 cached[1] = batch
-        cells = _group_cells(members, front, rp, cell_view) if front is not None else None
+        cells = _group_cells(members, need) if need is not None else None
         out.append((batch, frame_ubos.scene(distant, len(keep), sun_count), frame_ubos.spheres(keep),
                     None if cells is None else frame_ubos.caps(cells)))
     return out

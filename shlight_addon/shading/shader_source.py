@@ -485,16 +485,15 @@ def caps_array(lighting, order, cell_subset=None):
 
 
 def cells_facing(cell_dirs, axes, half_angles, margin=1e-6):
-    """``(M,) bool``: the world cells (unit directions ``cell_dirs (M, 3)``) some normal of some cone (axes
+    """``(C, M) bool``: the world cells (unit directions ``cell_dirs (M, 3)``) some normal of each cone (axes
     ``(C, 3)``, half-angles ``(C,)``) can face (angle < 90 deg + half-angle); the others have
     ``max(0, n . d) = 0`` at every such normal and add nothing to the cell loop (exact)."""
     d = np.asarray(cell_dirs, float).reshape(-1, 3)
     a = np.asarray(axes, float).reshape(-1, 3)
-    h = np.minimum(np.asarray(half_angles, float).reshape(-1), pi)
-    if len(d) == 0 or len(a) == 0:
-        return np.ones(len(d), bool)
+    h = np.asarray(half_angles, float).reshape(-1)
+    d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
     a = a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-12)
-    return np.any(d @ a.T > -np.sin(np.minimum(h, pi / 2))[None, :] - margin, axis=1) | np.any(h >= pi / 2)
+    return (a @ d.T > -np.sin(np.minimum(h, pi / 2))[:, None] - margin) | (h >= pi / 2)[:, None]
 
 
 def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volume=False, caps=False,
