@@ -14,7 +14,8 @@ on a front face within depth precision, and the EQUAL shading pass keeps whichev
 depends on the draw groups; docs/architecture.md);
 the load average at start and end (``os.getloadavg``: the machine is shared). Everything is measured under
 the default cap model of the distant light (top-level keys) and again under the SH light model
-(``sh_light_model``: the caps' per-pixel cell loop costs llvmpipe a constant ~150-200 ms at 512x512).
+(``sh_light_model``: the caps' per-pixel cell loop costs llvmpipe ~180 ms at 512x512 over all 64 cells; draw
+groups facing one way loop over the cells above their horizon only, the floor over 32).
 Prints one JSON object last.
 """
 import json
