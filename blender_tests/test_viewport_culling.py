@@ -113,6 +113,16 @@ def _crowd(rng, spacing=3.5, n=3, count=16):
     return walker_columns(np.stack([gx.ravel(), gy.ravel()], 1), rng, count)
 
 
+def _small_floor_and_crowd(seed):
+    """A 6 m grid floor in 1 m clusters (vertices, triangles, clusters, their balls) and a 2 x 2 crowd of
+    6-sphere columns 2.5 m apart (centres, radii)."""
+    v, t = grid_floor(12, 3.0)
+    cl = culling.cluster_receivers(v, t, cell_size=1.0)
+    centres, radii = cl.bounds(v)
+    sc, sr = _crowd(np.random.default_rng(seed), 2.5, 2, 6)
+    return v, t, cl, centres, radii, sc, sr
+
+
 def test_size_based_cluster_count():
     v, t = grid_floor(30, 7.5)                       # 15 m floor
     assert culling.size_based_cluster_count(v, 1.0) == 225
@@ -128,11 +138,7 @@ def test_size_based_cluster_count():
 def test_cull_frame_keeps_exactly_the_spheres_within_influence():
     """Against brute force over the cluster points: a sphere is kept iff some point of the cluster ball
     is within r / sin(theta); own and transparent spheres never are."""
-    rng = np.random.default_rng(7)
-    v, t = grid_floor(12, 3.0)
-    cl = culling.cluster_receivers(v, t, cell_size=1.0)
-    centres, radii = cl.bounds(v)
-    sc, sr = _crowd(rng, 2.5, 2, 6)
+    v, t, cl, centres, radii, sc, sr = _small_floor_and_crowd(7)
     so = np.ones(len(sr))
     so[3] = 0.0
     exclude = np.zeros((len(cl), len(sr)), bool)
@@ -685,11 +691,7 @@ def test_sun_reach_contains_every_sphere_the_shader_tests_against_a_sun():
 def test_cull_frame_lists_the_sun_spheres_first():
     """With cap suns each cluster's list starts with exactly its ``sun`` spheres (ascending), then the rest
     (ascending); ``sun_counts`` counts them; without suns the lists are plain ascending."""
-    rng = np.random.default_rng(5)
-    v, t = grid_floor(12, 3.0)
-    cl = culling.cluster_receivers(v, t, cell_size=1.0)
-    centres, radii = cl.bounds(v)
-    sc, sr = _crowd(rng, 2.5, 2, 6)
+    v, t, cl, centres, radii, sc, sr = _small_floor_and_crowd(5)
     so = np.ones(len(sr))
     sun = (np.array([[0.6, 0.0, 0.8]]), np.radians([4.0]))
     lists = culling.cull_frame(centres, radii, sc, sr, so, np.radians(3.0), None, sky_and_sun(), None, 4,

@@ -30,6 +30,16 @@ def _render_th(scene, view, proj, theta_deg):
     return _render(scene, view, proj, True, np.radians(theta_deg))
 
 
+def _crowd_3x3(light_model):
+    """3 x 3 walkers 3 m apart (144 spheres) on a 9 m floor of 48 x 48 squares, under ``light_model``."""
+    g = np.array([-3.0, 0.0, 3.0])
+    gx, gy = np.meshgrid(g, g)
+    crowd_scene(np.stack([gx.ravel(), gy.ravel()], 1), 48, 4.5)
+    scene = bpy.context.scene
+    scene.shlight.light_model = light_model
+    return scene
+
+
 def _top_camera(half=3.0):
     """Orthographic top view of a floor of half-size ``half`` (m): world (x, y) -> pixel column/row linearly."""
     view = np.eye(4)
@@ -78,11 +88,7 @@ def test_crowd_culled_frame_matches_unculled_within_one_percent(blank, light_mod
     pixel loops over far fewer spheres; under both distant-light models (under CAPS the sun is a cap the
     shader occludes sphere by sphere, and the culling guards it)."""
     require_gpu()
-    g = np.array([-3.0, 0.0, 3.0])
-    gx, gy = np.meshgrid(g, g)
-    crowd_scene(np.stack([gx.ravel(), gy.ravel()], 1), 48, 4.5)
-    scene = bpy.context.scene
-    scene.shlight.light_model = light_model
+    scene = _crowd_3x3(light_model)
     if lamp:                       # a point light among the walkers: occluded sphere by sphere, like the suns
         pl = bpy.data.lights.new("Lamp", "POINT")
         pl.energy, pl.shadow_soft_size = 400.0, 0.15
@@ -154,11 +160,7 @@ def test_one_opacity_table_block_gives_the_texture_path_image(blank, monkeypatch
     texture path stays (and is held to the CPU reference by test_shading_gpu)."""
     require_gpu()
     from shlight_addon.blender import draw
-    g = np.array([-3.0, 0.0, 3.0])
-    gx, gy = np.meshgrid(g, g)
-    crowd_scene(np.stack([gx.ravel(), gy.ravel()], 1), 48, 4.5)
-    scene = bpy.context.scene
-    scene.shlight.light_model = light_model
+    scene = _crowd_3x3(light_model)
     scene.frame_set(9)
     view, proj = _top_camera(4.5)
     used = []
@@ -189,11 +191,7 @@ def test_world_cell_subsets_keep_the_image(blank, monkeypatch, camera):
     whose shading normal flips) no subset may be used, and the frame must again be the same."""
     require_gpu()
     from shlight_addon.blender import draw
-    g = np.array([-3.0, 0.0, 3.0])
-    gx, gy = np.meshgrid(g, g)
-    crowd_scene(np.stack([gx.ravel(), gy.ravel()], 1), 48, 4.5)
-    scene = bpy.context.scene
-    scene.shlight.light_model = "CAPS"
+    scene = _crowd_3x3("CAPS")
     scene.frame_set(9)
     view, proj = _top_camera(4.5)
     below = camera == "below"
