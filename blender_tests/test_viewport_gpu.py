@@ -222,3 +222,13 @@ def test_world_cell_subsets_keep_the_image(blank, monkeypatch, camera):
     rel = np.abs(sub[..., :3] - full[..., :3])[covered] / float(full[..., 1][covered].max())
     assert rel.max() < 1e-5, rel.max()
     assert any(used) != below                   # above: the floor's groups use a subset; below: none
+    if camera == "top":                         # then from below with the caches of the view from above
+        view = np.diag([-1.0, 1.0, -1.0, 1.0])
+        view[2, 3] = -10.0
+        used.clear()
+        sub_below, _ = _render(scene, view, proj, True)
+        monkeypatch.setattr(draw, "CELL_SUBSETS", False)
+        full_below, _ = _render(scene, view, proj, True)
+        cov = full_below[..., 3] > 0.5
+        rel = np.abs(sub_below[..., :3] - full_below[..., :3])[cov] / float(full_below[..., 1][cov].max())
+        assert rel.max() < 1e-5 and not any(used)

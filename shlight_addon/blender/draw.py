@@ -329,7 +329,7 @@ def read_prt(orig, order, report, evaluated_vertices=None):
 
 class _MeshEntry:
     __slots__ = ("topo", "corner_vert", "uv", "vis", "vis_slots", "batch", "static_key", "has_prt", "prt_mode",
-                 "vbo", "warnings", "groups", "groups_owner", "rep", "inv", "ibo", "winding", "cells")
+                 "vbo", "warnings", "groups", "groups_owner", "rep", "inv", "ibo", "winding")
     # rep (U,) corner standing for each distinct (vertex, uv, normal) corner, inv (3T,) its distinct id
     # (the vbo holds U vertices; ibo / group index buffers index them: llvmpipe shades each once)
     # vbo: issue 8 per-cluster index batches share it; groups: {member clusters bytes: [GPUIndexBuf,
@@ -435,7 +435,7 @@ def _mesh_entry(ob, orig, order, report, pre=None):
         entry.vis_slots = None
         entry.rep = entry.inv = entry.ibo = None
         entry.groups, entry.groups_owner = {}, None
-        entry.winding = entry.cells = None
+        entry.winding = None
         _meshes[key] = entry
     report.warnings.extend(entry.warnings)
     nrm = np.asarray(read.corner_normals, np.float32)
@@ -866,19 +866,14 @@ def _front_clusters(entry, rp, cull_back, cell_view):
 
 
 def _cluster_cells(entry, rp, cull_back, cell_view):
-    """``(C, M) bool`` or None: per cluster of ``rp`` the world cells its pixels can face (``False`` rows are
-    never used: clusters not known to face front get all cells), from ``_front_clusters`` and
-    ``shader_source.cells_facing``; cached on the entry while the clusters' cone arrays are the same objects
-    (receivers that do not deform)."""
-    cached = getattr(entry, "cells", None)
+    """``(C, M) bool``: per cluster of ``rp`` the world cells its pixels can face this frame (clusters not
+    known to face front get all cells), from ``_front_clusters`` (camera dependent; its winding part is
+    cached on the entry) and ``shader_source.cells_facing``."""
     axes, half = rp.cones[0], rp.cones[1]
-    if cached is not None and cached[0] is rp.clusters and cached[1] is axes and cached[2] is cell_view[0]:
-        return cached[3]
     front = _front_clusters(entry, rp, cull_back, cell_view)
     need = np.ones((len(half), len(cell_view[0])), bool)
     if front.any():
         need[front] = src.cells_facing(cell_view[0], axes[front], half[front])
-    entry.cells = (rp.clusters, axes, cell_view[0], need)
     return need
 
 
