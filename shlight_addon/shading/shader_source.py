@@ -25,7 +25,8 @@ the same quantity); the cells' basis values are precomputed in the ``ShdCaps`` b
 Resources (declared by ``blender/draw.py``, names fixed here):
 push constants ``MAT4 shd_view_projection, MAT4 shd_model``; UBOs ``ShdScene shd_scene`` (slot 0),
 ``ShdSpheres shd_spheres`` (slot 1), ``ShdObject shd_object`` (slot 2), ``ShlVolumeBlock shl_vol`` (slot 3,
-with volumes), ``ShdCaps shd_caps`` (slot 4, cap model); samplers ``shd_albedo_tex`` (0), ``shd_blocker_table`` (1, with blockers),
+with volumes), ``ShdCaps shd_caps`` (slot 4, cap model), ``ShdTable shd_table`` (slot 5, ``SHD_TABLE_UBO``: the frame's
+spheres share one opacity); samplers ``shd_albedo_tex`` (0), ``shd_blocker_table`` (1, with blockers, not with SHD_TABLE_UBO),
 ``shl_vol_tex0..3`` (2..5, with volumes).
 """
 from math import pi, sqrt
