@@ -191,6 +191,13 @@ def blocker_table_ubo(order, distinct):
     return ubo
 
 
+def _blocker_table(order, opacities):
+    """``(row-set texture, distinct opacities, ShdTable block or None)`` of a frame's sphere ``opacities``:
+    the block when they are all one value (``TABLE_UBO``), which selects the ``table_ubo`` shader variant."""
+    tex, distinct = blocker_texture(order, opacities)
+    return tex, distinct, (blocker_table_ubo(order, distinct) if TABLE_UBO and len(distinct) == 1 else None)
+
+
 def opacity_rows(distinct, opacities):
     """``(N,) float32`` row of each opacity in the row sets of ``blocker_texture`` (``distinct``)."""
     o = np.clip(np.asarray(opacities, np.float32).reshape(-1), 0.0, 1.0)
@@ -608,13 +615,10 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     cell_view = _cell_view(lit.lighting, view_matrix, projection_matrix) if (caps and CELL_SUBSETS) else None
     # issue 8: the plan's lists index plan.draw_spheres (its spheres, then culling's merged proxies)
     drawn = getattr(plan, "draw_spheres", plan.spheres) if plan is not None else None
-    distinct = np.ones(1, np.float32)
-    table_ubo = None
+    distinct, tbl_tex, table_ubo = np.ones(1, np.float32), None, None
     if blockers:
-        tbl_tex, distinct = blocker_texture(order, np.concatenate(
+        tbl_tex, distinct, table_ubo = _blocker_table(order, np.concatenate(
             [spheres.opacity] + ([np.asarray(drawn.opacity, float)] if drawn is not None else [])))
-        if TABLE_UBO and len(distinct) == 1:          # one opacity: its row as a uniform block
-            table_ubo = blocker_table_ubo(order, distinct)
     shader = get_shader(order, settings.exp_method, settings.display_mode, blockers, volumes is not None,
                         caps=caps, table_ubo=table_ubo is not None)
     depth_shader = get_shader(order, settings.exp_method, settings.display_mode, False, depth_only=True)
@@ -624,7 +628,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     sph_ubo = _spheres_ubo(spheres, source_ids, opacity_rows(distinct, spheres.opacity))
     vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
     items = []
-    cluster_draws = []  # issue 8: per receiver None or [(index batch, scene ubo, spheres ubo)]
+    cluster_draws = []  # issue 8: per receiver None or [(index batch, scene, spheres, caps ubo or None)]
     planned = plan.by_name() if plan is not None else {}
     frame_ubos = (_FrameUBOs(lit.lighting, order, drawn, source_ids, distinct)
                   if (plan is not None and blockers) else None)
@@ -649,10 +653,11 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
                                        "(ignored)" % orig.name)
         use_volume = volumes is not None and orig.shlight.role in VOLUME_ROLES
         color, tex = _albedo(orig, report)
+        cull_back = _culls_back_faces(orig)
         items.append((batch, model, _object_ubo(color, tex is not None, has_prt, float(i), rotation, order,
                                                 use_volume, model), tex, rotation is not None,
-                      bool(np.linalg.det(model[:3, :3]) < 0.0), _culls_back_faces(orig)))
-        cluster_draws.append(_cluster_draws(entry, rp, frame_ubos, cell_view, _culls_back_faces(orig))
+                      bool(np.linalg.det(model[:3, :3]) < 0.0), cull_back))
+        cluster_draws.append(_cluster_draws(entry, rp, frame_ubos, cell_view, cull_back)
                              if (rp is not None and frame_ubos) else None)
     report.objects = len(items)
     report.spheres = len(spheres)
@@ -674,10 +679,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         _set_facing(mirrored, cull)
         if depth_variants[rot] is not current:
             current = depth_shader = depth_variants[rot]
-            depth_shader.bind()
-            depth_shader.uniform_float("shd_view_projection", _mat(vp))
-            depth_shader.uniform_block("shd_scene", scene_ubo)
-            depth_shader.uniform_block("shd_spheres", sph_ubo)
+            _bind_frame(depth_shader, vp, scene_ubo, sph_ubo)
         depth_shader.uniform_float("shd_model", _mat(model))
         depth_shader.uniform_block("shd_object", obj_ubo)
         batch.draw(depth_shader)
@@ -692,10 +694,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         _set_facing(mirrored, cull)
         if shade_variants[rot] is not current:
             current = shader = shade_variants[rot]
-            shader.bind()
-            shader.uniform_float("shd_view_projection", _mat(vp))
-            shader.uniform_block("shd_scene", scene_ubo)
-            shader.uniform_block("shd_spheres", sph_ubo)
+            _bind_frame(shader, vp, scene_ubo, sph_ubo)
             if table_ubo is not None:
                 shader.uniform_block("shd_table", table_ubo)
             elif blockers:
@@ -731,6 +730,14 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     gpu.state.depth_mask_set(False)
     _set_facing(False, False)
     return report
+
+
+def _bind_frame(shader, vp, scene_ubo, sph_ubo):
+    """Bind ``shader`` with what every receiver of the frame shares: view-projection, scene and spheres."""
+    shader.bind()
+    shader.uniform_float("shd_view_projection", _mat(vp))
+    shader.uniform_block("shd_scene", scene_ubo)
+    shader.uniform_block("shd_spheres", sph_ubo)
 
 
 def _set_facing(mirrored, cull_back):
@@ -885,8 +892,9 @@ def _group_cells(members, need):
 
 
 def _cluster_draws(entry, rp, frame_ubos, cell_view=None, cull_back=False):
-    """``[(index batch, scene UBO, spheres UBO)]`` per draw group of the receiver plan ``rp``
-    (``viewport.ReceiverPlan``), or None when the plan does not cover the receiver's current topology.
+    """``[(index batch, scene UBO, spheres UBO, ShdCaps of a world-cell subset or None)]`` per draw group of
+    the receiver plan ``rp`` (``viewport.ReceiverPlan``), or None when the plan does not cover the
+    receiver's current topology. ``cell_view`` (``_cell_view``) and ``cull_back`` decide the cell subsets.
 
     Index buffers are cached per receiver by the member clusters of a group (their triangles only change
     with the clustering); for receivers that do not deform the batches are cached with them (same vbo).
@@ -951,10 +959,9 @@ def prepare_resources(depsgraph, settings=None):
     vols = volume_textures(scene_volume_grids(scene, order, DrawReport()), order)
     sph = scene_spheres(scene)
     blockers = len(sph) > 0
-    if blockers:
-        blocker_texture(order, sph.opacity)
+    table_ubo = _blocker_table(order, sph.opacity)[2] if blockers else None
     get_shader(order, settings.exp_method, settings.display_mode, blockers, vols is not None,
-               caps=settings.light_model == "CAPS")
+               caps=settings.light_model == "CAPS", table_ubo=table_ubo is not None)
     get_shader(order, settings.exp_method, settings.display_mode, False, depth_only=True)
 
 

@@ -485,8 +485,7 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         statics.append(static)
     t2 = time.perf_counter()
     S = len(spheres)
-    clusters, centres, radii, axes, halves, slabs, owner = [], [], [], [], [], [], []
-    exact = True
+    clusters, geoms, owner = [], [], []
     for k, (obj, arrays) in enumerate(arrays_list):
         wcn = draw_meshes[k].world_corner_normals
         cl = _clusters_for(obj, arrays, wcn)
@@ -506,13 +505,7 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
                 geom = (cl, c, r, a, h, cl.slabs(arrays.vertices, c, a), ex)
                 if statics[k] is not None:
                     statics[k].geometry = geom        # static receiver: the same next frame
-            _cl, c, r, a, h, slab, ex = geom
-            exact = exact and ex
-            slabs.append(slab)
-            centres.append(c)
-            radii.append(r)
-            axes.append(a)
-            halves.append(h)
+            geoms.append(geom)
         owner.append(np.full(len(cl), k))
     starts = np.concatenate([[0], np.cumsum([len(cl) for cl in clusters])]).astype(np.int64)
     t3 = time.perf_counter()
@@ -520,29 +513,28 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     index = {obj.name: k for k, (obj, _) in enumerate(arrays_list)}
     src_id = np.array([index.get(n, -1) for n in spheres.source], np.int64)   # receiver of each sphere
     exclude = owner[:, None] == src_id[None, :]                        # (C_total, S) own spheres
-    if cull and S and len(owner):
+    if geoms and len(owner):
+        _cl, centres, radii, axes, halves, slabs, exacts = zip(*geoms)
         centres = np.concatenate(centres)
         local = None
         if getattr(lighting, "points", None) or getattr(lighting, "areas", None):
             local = lighting.local_sh(centres)
+        fold_sh = _fold_sh(lighting)
         lists = culling.cull_frame(centres, np.concatenate(radii), spheres.centers, spheres.radii,
-                                   spheres.opacity, theta_min, exclude, _fold_sh(lighting), local, order,
+                                   spheres.opacity, theta_min, exclude, fold_sh, local, order,
                                    fold=fold, cone_axes=np.concatenate(axes),
                                    cone_half_angles=np.concatenate(halves), slabs=np.concatenate(slabs),
-                                   fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0, exact_cones=exact,
+                                   fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0, exact_cones=all(exacts),
                                    sphere_source=spheres.source, proxy_angle=PROXY_ANGLE,
                                    light_spheres=_light_spheres(lighting), sun_cones=_sun_cones(lighting))
         if lists.lighting is not None and getattr(lighting, "full_sh", None) is not None:
             # cap model: the shader's SH part is ``distant``; it gets only the change the fold made
-            lists.lighting = lists.lighting + (np.asarray(lighting.distant, float) - _fold_sh(lighting))[None]
+            lists.lighting = lists.lighting + (np.asarray(lighting.distant, float) - fold_sh)[None]
     else:
         lists = culling.keep_all(len(owner), S, exclude)
-    culled_geometry = cull and S and len(axes) == len(arrays_list)
     for k, (obj, arrays) in enumerate(arrays_list):
-        cones = None
-        if culled_geometry:
-            c0, c1 = starts[k], starts[k + 1]
-            cones = (axes[k], halves[k], centres[c0:c1], radii[k], exact)
+        # (axes, half-angles, centres, radii, exact) of this receiver's clusters: draw.py's cell subsets
+        cones = (geoms[k][3], geoms[k][4], geoms[k][1], geoms[k][2], geoms[k][6]) if geoms else None
         receivers.append(ReceiverPlan(obj, arrays, clusters[k], lists.rows(starts[k], starts[k + 1]),
                                       draw_meshes[k], cones))
     t4 = time.perf_counter()

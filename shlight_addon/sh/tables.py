@@ -75,12 +75,9 @@ class BlockerLogTable:
         Returns ``(M, order)`` float64 zonal log coefficients (from the float32 table, as the GPU sees it).
         Linear in alpha on the uniform grid with index ``alpha / (pi/2) * (n_alpha - 1)``, same in opacity.
         """
-        a = np.asarray(alpha, dtype=np.float64).reshape(-1)
-        o = np.broadcast_to(np.asarray(opacity, dtype=np.float64).reshape(-1), a.shape)
-        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(o))):
-            raise SHInputError("blocker angle or opacity contains NaN or infinite values")
-        out = np.empty((a.size, self.order))
-        out[...] = self._lerp_rows(a, o).T
+        rows = self.lookup_rows(alpha, opacity)
+        out = np.empty(rows.shape[::-1])
+        out[...] = rows.T
         return out
 
     def lookup_rows(self, alpha, opacity=1.0):
@@ -89,9 +86,6 @@ class BlockerLogTable:
         o = np.broadcast_to(np.asarray(opacity, dtype=np.float64).reshape(-1), a.shape)
         if not (np.all(np.isfinite(a)) and np.all(np.isfinite(o))):
             raise SHInputError("blocker angle or opacity contains NaN or infinite values")
-        return self._lerp_rows(a, o)
-
-    def _lerp_rows(self, a, o):
         n_a = self.alpha.size
         rows = getattr(self, "_rows64", None)
         if rows is None:        # (order, n_op * n_alpha) float64 copy of the float32 table

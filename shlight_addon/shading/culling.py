@@ -446,10 +446,20 @@ def sun_reach(cc, rho, kept, centres, radii, sun_cones, margin=1e-6):
     half = np.asarray(sun_cones[1], float).reshape(-1)
     v = np.asarray(centres, float).reshape(-1, 3)[cols] - np.asarray(cc, float).reshape(-1, 3)[rows]
     d = np.sqrt(np.einsum("nk,nk->n", v, v))
-    cone = _cone_angle(np.asarray(radii, float).reshape(-1)[cols], d, np.asarray(rho, float).reshape(-1)[rows])
-    sep = np.arccos(np.clip((v / np.maximum(d, 1e-12)[:, None]) @ sd.T, -1.0, 1.0))     # (n, L)
-    out[rows, cols] = np.any(sep <= cone[:, None] + half[None, :] + margin, axis=1)
+    out[rows, cols] = _cones_meet(v, d, np.asarray(radii, float).reshape(-1)[cols],
+                                  np.asarray(rho, float).reshape(-1)[rows], sd, half, margin)
     return out
+
+
+def _cones_meet(v, d, radius, rho, light_dirs, light_half, margin=0.0):
+    """``(n,) bool``: the ball ``radius`` at ``v (n, 3)`` (``d (n,)`` its length) from a cluster centre may
+    overlap, seen from some point of the cluster ball ``rho (n,)``, one of the light cones ``light_dirs``
+    (unit, ``(L, 3)`` shared or ``(n, L, 3)`` per pair) of half-angles ``light_half`` (``(L,)`` or ``(n, L)``):
+    angle(ball, light) <= ``_cone_angle`` + the light's half-angle (+ ``margin``)."""
+    u = v / np.maximum(d, 1e-12)[:, None]
+    cosang = u @ light_dirs.T if light_dirs.ndim == 2 else np.einsum("nk,npk->np", u, light_dirs)
+    sep = np.arccos(np.clip(cosang, -1.0, 1.0))
+    return np.any(sep <= _cone_angle(radius, d, rho)[:, None] + light_half + margin, axis=1)
 
 
 def keep_all(n_clusters, n_spheres, exclude=None):
@@ -835,11 +845,7 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
         # far sphere that may cover a light's cap from the cluster is kept, not smeared into the folded light
         fr, fc = np.nonzero(far)
         if fr.size:
-            ldir, lcone = cones
-            sdir = v[fr, fc] / np.maximum(d[fr, fc], 1e-12)[:, None]
-            sep = np.arccos(np.clip(np.einsum("nk,npk->np", sdir, ldir[fr]), -1.0, 1.0))
-            scone = _cone_angle(sr[fc], d[fr, fc], rho[fr])
-            hit = np.any(sep <= scone[:, None] + lcone[fr], axis=1)
+            hit = _cones_meet(v[fr, fc], d[fr, fc], sr[fc], rho[fr], cones[0][fr], cones[1][fr])
             kept[fr[hit], fc[hit]] = True
             far[fr[hit], fc[hit]] = False
     proxies = None
