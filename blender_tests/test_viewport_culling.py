@@ -735,3 +735,134 @@ def test_cells_facing_against_sampled_normals():
         if half[c] < np.radians(80.0):
             assert not got[c].all()                    # and a narrow cone leaves some out
         assert got[c].sum() <= faced.sum() + 6         # tight up to the sampling near the horizon
+
+
+def _cone_normals(axis, half, n, rng):
+    """``n`` unit normals uniformly in the cone (axis, half-angle), the axis and its rim included."""
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(axis, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    t = np.arccos(1.0 - rng.uniform(0.0, 1.0, n) * (1.0 - np.cos(half)))
+    t[:8] = half                                          # the rim, where the bounds are reached
+    t[8] = 0.0
+    phi = rng.uniform(0.0, 2 * pi, n)
+    return (np.cos(t)[:, None] * axis + np.sin(t)[:, None] * (np.cos(phi)[:, None] * e1
+                                                             + np.sin(phi)[:, None] * e2))
+
+
+def test_fold_shares_bound_the_world_share_of_the_reference_shading():
+    """``culling.fold_shares`` against the CPU reference (``reference.world_cells_light`` and
+    ``distant_caps_light`` at sampled normals of each cone, no static visibility): never below the largest
+    sampled world share, equal to it on a zero-width cone, 1 for clusters marked not free or with cones of
+    90 degrees or more; a black world gives 0, a sun below the horizon of the whole cone 1."""
+    from shlight_addon.shading.lighting import SunLight, sun_caps, world_cells_equirect
+    from shlight_addon.shading.reference import distant_caps_light, world_cells_light
+    rng = np.random.default_rng(21)
+    img = rng.uniform(0.02, 0.3, (16, 32, 3))
+    img[12:14, 5:8] = 4.0                                 # a bright patch in the sky
+    cells = world_cells_equirect(img, 64)
+    suns = [SunLight(np.array([0.3, -0.2, 0.9]) / np.linalg.norm([0.3, -0.2, 0.9]), np.radians(10.0),
+                     np.array([3.0, 2.7, 2.4])),
+            SunLight(np.array([-0.6, 0.1, 0.4]) / np.linalg.norm([-0.6, 0.1, 0.4]), np.radians(40.0),
+                     np.array([0.5, 0.6, 0.7]))]
+    caps = sun_caps(suns)
+    axes = rng.normal(size=(40, 3))
+    axes[0] = (0.0, 0.0, 1.0)
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    half = rng.uniform(0.0, np.radians(70.0), 40)
+    half[:2] = 0.0
+    half[2] = np.radians(95.0)
+    free = np.ones(40, bool)
+    free[3] = False
+    share = culling.fold_shares(axes, half, caps, cells, free)
+    unit = np.zeros((1, 16))
+    unit[0, 0] = np.sqrt(4 * pi)
+    worst = np.zeros(40)
+    for c in range(40):
+        nn = _cone_normals(axes[c], min(half[c], np.radians(89.0)), 400, rng) if half[c] > 0 else axes[c][None]
+        vs = np.repeat(unit, len(nn), axis=0)
+        e_w = world_cells_light(nn, vs, None, cells, 4)
+        e_s = distant_caps_light(nn, vs, caps, 4)
+        tot = e_w + e_s
+        worst[c] = np.where(tot > 0, e_w / np.where(tot > 0, tot, 1.0), 1.0).max()
+    print("fold shares: bound - sampled max %.4f (zero-width cones %.2e)"
+          % ((share - worst)[4:].max(), np.abs(share - worst)[:2].max()))
+    assert np.all(share >= worst - 1e-9)
+    np.testing.assert_allclose(share[:2], worst[:2], rtol=1e-9, atol=1e-12)
+    assert share[2] == 1.0 and share[3] == 1.0
+    assert np.median(share[4:] - worst[4:]) < 0.1          # a bound that is used, not just 1
+    black = type(cells)(cells.dirs, cells.solid, np.zeros_like(cells.radiance))
+    assert np.all(culling.fold_shares(axes[:2], half[:2], caps, black) == 0.0)
+    down = culling.fold_shares(np.array([[0.0, 0.0, -1.0]]), np.zeros(1), caps[:1], cells)
+    assert down[0] == 1.0
+    th = culling.fold_threshold(np.radians(3.0), np.array([1.0, 0.125, 1e-6, 0.0]))
+    np.testing.assert_allclose(np.degrees(th), [3.0, 6.0, 9.0, 9.0])
+
+
+def test_crowd_under_a_sun_folds_by_the_world_share_within_one_percent():
+    """The 3 x 3 crowd on a floor under the cap model (a 20 degree sun cap and a dim sky of cells): with
+    ``fold_share`` from ``fold_shares`` the floor folds spheres up to ~2x the angular radius, its lists are
+    less than half as long, and the CPU reference shading of the culled + folded frame stays within 1% of
+    the unoccluded value of the unculled one; every sphere that may cover the sun stays (the guard). Under a
+    bright sky and a weak sun the true share (~1) keeps the error below 1% and claiming share 0 there
+    exceeds it: the bound is what makes the wider threshold sound."""
+    import dataclasses
+    from shlight_addon.shading.lighting import SunLight, cap_model_lighting, sun_caps, world_cells_constant
+    from shlight_addon.shading.reference import SphereSet, shade
+    rng = np.random.default_rng(4)
+    v, t = grid_floor(40, 5.0)
+    cl = culling.cluster_receivers(v, t, cell_size=culling.DEFAULT_CELL)
+    centres, radii = cl.bounds(v)
+    sc, sr = _crowd(rng, 3.5, 3, 16)
+    sd = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
+    suns = [SunLight(sd, np.radians(20.0), np.array([3.0, 2.8, 2.6]))]
+    cells = world_cells_constant(np.array([0.08, 0.09, 0.1]), 64)
+    world_sh = constant_sh(np.array([0.08, 0.09, 0.1]), 4)
+    light = cap_model_lighting(4, cells, suns, world_sh=world_sh)
+    cones = (np.array([sd]), np.array([np.radians(10.0)]))
+    axes = np.tile([0.0, 0.0, 1.0], (len(cl), 1))
+    half = np.zeros(len(cl))
+    share = culling.fold_shares(axes, half, sun_caps(suns), cells)
+    common = dict(cone_axes=axes, cone_half_angles=half, slabs=cl.slabs(v, centres, axes))
+
+    def cull(share):
+        return culling.cull_frame(centres, radii, sc, sr, np.ones(len(sr)), culling.DEFAULT_THETA_MIN, None,
+                                  world_sh, None, 4, sun_cones=cones, fold_share=share, **common)
+    spheres = SphereSet(sc, sr, np.ones(len(sr)), np.array([""] * len(sr), dtype=object))
+    up = np.tile([0.0, 0.0, 1.0], (len(v), 1))
+    full = shade(v, up, np.ones(3), light, 4, spheres=spheres)
+    open_sky = shade(v, up, np.ones(3), light, 4)
+
+    def error(lists):
+        culled = np.empty_like(full)
+        count = np.zeros(len(v))
+        for c in range(len(cl)):
+            vid = np.unique(t[cl.triangles_of(c)])
+            keep = lists.of(c)
+            sub = SphereSet(sc[keep], sr[keep], np.ones(len(keep)), spheres.source[keep])
+            lc = dataclasses.replace(light, distant=lists.lighting[c] - world_sh)   # the fold's change only
+            culled[vid] = shade(v[vid], up[vid], np.ones(3), lc, 4, spheres=sub)
+            count[vid] = len(keep)
+        return (np.abs(culled - full) / open_sky).max(), count.mean()
+    err0, n0 = error(cull(None))
+    err1, n1 = error(cull(share))
+    print("cap model crowd: world share %.3f; plain threshold max %.3f%% %.1f spheres per point, by share "
+          "max %.3f%% %.1f" % (share.max(), 100 * err0, n0, 100 * err1, n1))
+    assert share.max() < 0.15
+    assert err1 < 0.01 and n1 < 0.5 * n0
+    np.testing.assert_array_equal(cull(share).sun_counts, cull(None).sun_counts)
+    # the bound matters: under a bright sky and a weak sun (share ~1) claiming share 0 breaks the 1%
+    bright = dataclasses.replace(light, world_cells=world_cells_constant(np.array([0.8, 0.9, 1.0]), 64),
+                                 suns=[dataclasses.replace(suns[0], irradiance=np.array([0.3, 0.28, 0.26]))])
+    light, world_sh = bright, constant_sh(np.array([0.8, 0.9, 1.0]), 4)
+    full = shade(v, up, np.ones(3), light, 4, spheres=spheres)
+    open_sky = shade(v, up, np.ones(3), light, 4)
+    true_share = culling.fold_shares(axes, half, sun_caps(light.suns), light.world_cells)
+    err_true, _ = error(cull(true_share))
+    err_lie, _ = error(cull(np.zeros(len(cl))))
+    print("  bright sky: share %.3f, max %.3f%%; claiming share 0: max %.3f%%"
+          % (true_share.min(), 100 * err_true, 100 * err_lie))
+    assert true_share.min() > 0.7 and err_true < 0.01
+    assert err_lie > 0.01

@@ -82,11 +82,13 @@ def test_shadow_follows_the_walker_and_culling_keeps_the_image(blank):
 
 
 @pytest.mark.parametrize("light_model, lamp", [("CAPS", False), ("SH", False), ("CAPS", True), ("SH", True)])
-def test_crowd_culled_frame_matches_unculled_within_one_percent(blank, light_model, lamp):
+def test_crowd_culled_frame_matches_unculled_within_one_percent(blank, monkeypatch, light_model, lamp):
     """3 x 3 walkers (144 spheres) on a 9 m floor, top view: culled (+ folded far spheres) vs unculled
     frames differ by < 1% of the unoccluded value at every covered pixel (max; mean printed), while a
     pixel loops over far fewer spheres; under both distant-light models (under CAPS the sun is a cap the
-    shader occludes sphere by sphere, and the culling guards it)."""
+    shader occludes sphere by sphere, and the culling guards it). Under CAPS the floor's threshold follows
+    the world's share of its value (``culling.fold_shares``): its lists are shorter than with the plain
+    threshold while every sphere its sun loop tests stays."""
     require_gpu()
     scene = _crowd_3x3(light_model)
     if lamp:                       # a point light among the walkers: occluded sphere by sphere, like the suns
@@ -99,6 +101,9 @@ def test_crowd_culled_frame_matches_unculled_within_one_percent(blank, light_mod
     view, proj = _top_camera(4.5)
     culled, plan = _render(scene, view, proj, True)
     full, _ = _render(scene, view, proj, False)
+    with monkeypatch.context() as m:                   # the plain threshold everywhere
+        m.setattr(viewport, "_fold_share", lambda *args: None)
+        plain = viewport.prepare_frame(scene, bpy.context.evaluated_depsgraph_get(), True).by_name()["Floor"]
     blockers = [o for o in scene.objects if o.shlight.kind == "BLOCKER"]
     for b in blockers:
         b.shlight.blocker_enabled = False
@@ -117,8 +122,38 @@ def test_crowd_culled_frame_matches_unculled_within_one_percent(blank, light_mod
     assert floor_spt < len(plan.spheres) / (1.5 if lamp else 3.0)
     if light_model == "CAPS":                          # and its sun loop tests only the spheres near the sun
         sun_spt = float((fl.lists.sun_counts * np.diff(fl.clusters.triangle_offsets)).sum() / len(fl.triangles))
-        print("floor sun loop: %.1f spheres per triangle" % sun_spt)
-        assert sun_spt < 0.5 * floor_spt
+        plain_spt = float((plain.lists.counts * np.diff(plain.clusters.triangle_offsets)).sum() / len(fl.triangles))
+        print("floor sun loop: %.1f spheres per triangle; with the plain threshold %.1f per triangle"
+              % (sun_spt, plain_spt))
+        assert sun_spt < floor_spt
+        np.testing.assert_array_equal(fl.lists.sun_counts, plain.lists.sun_counts)
+        assert floor_spt < (0.9 if lamp else 0.5) * plain_spt   # a lamp among them: its guard keeps most
+
+
+def test_world_share_is_used_only_where_the_floor_is_seen_from_its_front(blank, monkeypatch):
+    """Under CAPS a two-sided floor folds by the world's share only when this frame's camera sees its front
+    (its flipped back faces have the sun below their horizon): from above its lists are shorter than with
+    the plain threshold; from below, or without a camera, they are the plain ones (CPU plan only)."""
+    scene = _crowd_3x3("CAPS")
+    scene.frame_set(9)
+    dg = bpy.context.evaluated_depsgraph_get()
+    top_view, proj = _top_camera(4.5)
+    below_view = np.diag([1.0, -1.0, -1.0, 1.0])
+    below_view[2, 3] = -10.0                           # at z = -10 looking up +Z
+
+    def floor_counts(view=None):
+        plan = viewport.prepare_frame(scene, dg, True, view_matrix=view, projection_matrix=None if view is None
+                                      else proj)
+        return plan.by_name()["Floor"].lists.counts
+    with monkeypatch.context() as m:
+        m.setattr(viewport, "_fold_share", lambda *args: None)
+        plain = floor_counts(top_view)
+    above, below, blind = floor_counts(top_view), floor_counts(below_view), floor_counts()
+    print("floor spheres per cluster: plain %.1f, seen from above %.1f, from below %.1f, no camera %.1f"
+          % (plain.mean(), above.mean(), below.mean(), blind.mean()))
+    assert above.mean() < 0.6 * plain.mean()
+    np.testing.assert_array_equal(below, plain)
+    np.testing.assert_array_equal(blind, plain)
 
 
 def test_perspective_crowd_with_small_clusters_keeps_every_pixel(blank, monkeypatch):

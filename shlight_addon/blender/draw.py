@@ -31,7 +31,7 @@ from ..errors import ShlightError
 from ..sh.basis import SQRT_4PI
 from ..shading import shader_source as src
 from . import lighting_arrays
-from .scene_arrays import matrix_to_numpy
+from .scene_arrays import culls_back_faces, matrix_to_numpy
 
 #: roles whose receivers sample the probe volumes at the pixel (Static receivers use their PRT bake)
 VOLUME_ROLES = ("STATIC_MOVING", "DYNAMIC")
@@ -653,7 +653,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
                                        "(ignored)" % orig.name)
         use_volume = volumes is not None and orig.shlight.role in VOLUME_ROLES
         color, tex = _albedo(orig, report)
-        cull_back = _culls_back_faces(orig)
+        cull_back = culls_back_faces(orig)
         items.append((batch, model, _object_ubo(color, tex is not None, has_prt, float(i), rotation, order,
                                                 use_volume, model), tex, rotation is not None,
                       bool(np.linalg.det(model[:3, :3]) < 0.0), cull_back))
@@ -748,13 +748,6 @@ def _set_facing(mirrored, cull_back):
     gpu.state.face_culling_set("BACK" if cull_back else "NONE")
 
 
-def _culls_back_faces(orig):
-    """True when every material slot of ``orig`` holds a material with Backface Culling on (the setting
-    Material Preview and EEVEE honour; one draw per receiver, so a mixed mesh is drawn two-sided)."""
-    mats = [slot.material for slot in getattr(orig, "material_slots", ())]
-    return bool(mats) and all(m is not None and m.use_backface_culling for m in mats)
-
-
 # ---- issue 8 (viewport.py): per-cluster sphere lists ----------------------------------------------------
 class _FrameUBOs:
     """Per-frame builder of the per-group UBOs (issue 8), vectorised and de-duplicated.
@@ -827,49 +820,28 @@ CELL_SUBSETS = True
 
 def _cell_view(lighting, view_matrix, projection_matrix):
     """``(cell dirs (M, 3), eye (3,) or None, towards the camera (3,) or None)`` for ``_group_cells``: the cap
-    model's world cells and where the camera is (perspective: its position; orthographic: the direction
-    towards it), or None without cells."""
+    model's world cells and where the camera is (``culling.camera_side``), or None without cells."""
     cells = getattr(lighting, "world_cells", None)
     if cells is None or len(cells.dirs) == 0:
         return None
-    inv = np.linalg.inv(np.asarray(view_matrix, np.float64))
-    proj = np.asarray(projection_matrix, np.float64)
-    if abs(proj[3, 3] - 1.0) < 1e-9 and np.allclose(proj[3, :3], 0.0):      # orthographic
-        return np.asarray(cells.dirs, float), None, inv[:3, 2] / np.linalg.norm(inv[:3, 2])
-    return np.asarray(cells.dirs, float), inv[:3, 3], None
+    from ..shading.culling import camera_side
+    return (np.asarray(cells.dirs, float),) + camera_side(view_matrix, projection_matrix)
 
 
 def _front_clusters(entry, rp, cull_back, cell_view):
-    """``(C,) bool``: clusters of ``rp`` all of whose drawn pixels are front facing with a normal inside the
-    cluster's exact corner cone (``rp.cones``): every cluster when the receiver culls back faces; else the
-    planar ones (cone <= ``culling.PLANAR_HALF``) whose every triangle winds with the cone's axis and that
-    lie wholly on the camera's side (ball beyond the plane towards the eye)."""
+    """``culling.front_clusters`` of the receiver plan ``rp`` for this frame's camera; the winding of a
+    static receiver's clusters is cached on its ``entry``."""
+    from ..shading import culling
     axes, half, centres, radii, exact = rp.cones
-    C = len(half)
-    if not exact:
-        return np.zeros(C, bool)
-    if cull_back:
-        return np.ones(C, bool)
-    from ..shading.culling import PLANAR_HALF
-    planar = half <= PLANAR_HALF
-    if not planar.any():
-        return planar
-    cached = getattr(entry, "winding", None)
-    if cached is not None and cached[0] is rp.clusters and cached[1] is axes:
-        wound = cached[2]                                 # static receiver: the same geometry arrays
-    else:
-        v, t = rp.vertices, rp.triangles
-        fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
-        tc = rp.clusters.triangle_cluster()
-        bad = np.einsum("ij,ij->i", fn, axes[tc]) <= 0.0
-        wound = np.bincount(tc[bad], minlength=C) == 0
-        entry.winding = (rp.clusters, axes, wound)
-    _dirs, eye, towards = cell_view
-    if eye is not None:
-        side = np.einsum("ij,ij->i", eye[None] - centres, axes) > radii
-    else:
-        side = axes @ towards > 0.0
-    return planar & wound & side
+    wound = None
+    if exact and not cull_back and np.any(half <= culling.PLANAR_HALF):
+        cached = getattr(entry, "winding", None)
+        if cached is not None and cached[0] is rp.clusters and cached[1] is axes:
+            wound = cached[2]                                 # static receiver: the same geometry arrays
+        else:
+            wound = culling.cluster_winding(rp.vertices, rp.triangles, rp.clusters, axes)
+            entry.winding = (rp.clusters, axes, wound)
+    return culling.front_clusters(axes, half, centres, radii, exact, cull_back, wound, cell_view[1], cell_view[2])
 
 
 def _cluster_cells(entry, rp, cull_back, cell_view):

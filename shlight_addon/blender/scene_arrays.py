@@ -170,3 +170,10 @@ def static_caster_arrays(scene, depsgraph, view_layer=None):
     parts, objects, skipped = static_caster_parts(scene, depsgraph, view_layer)
     v, t, owner = concatenate(parts)
     return v, t, owner, objects, skipped
+
+
+def culls_back_faces(obj):
+    """True when every material slot of ``obj`` holds a material with Backface Culling on (the setting
+    Material Preview and EEVEE honour; shlight draws a receiver in one draw, so a mixed mesh is two-sided)."""
+    mats = [slot.material for slot in getattr(obj, "material_slots", ())]
+    return bool(mats) and all(m is not None and m.use_backface_culling for m in mats)

@@ -153,9 +153,10 @@ def read_receiver(obj, depsgraph, vertex_normals=True):
 class _StaticRead:
     """A receiver that does not deform, read once: ``key`` (object / mesh uid, world matrix, counts),
     ``co`` (V, 3) float32 object-space positions it was read with, ``arrays``, ``draw_mesh`` and
-    ``geometry`` (clusters, their bounds, cones and slabs) filled by ``prepare_frame``."""
+    ``geometry`` (clusters, their bounds, cones and slabs) and ``winding`` (``(cones tuple, culling.cluster_winding)``)
+    filled by ``prepare_frame``."""
 
-    __slots__ = ("key", "co", "arrays", "draw_mesh", "geometry")
+    __slots__ = ("key", "co", "arrays", "draw_mesh", "geometry", "winding")
 
 
 def _static_key(obj, ob_eval):
@@ -188,6 +189,7 @@ def read_receiver_cached(obj, depsgraph):
     arrays, dm = read_receiver(obj, depsgraph, vertex_normals=False)
     entry = _StaticRead()
     entry.key, entry.co, entry.arrays, entry.draw_mesh, entry.geometry = key, co, arrays, dm, None
+    entry.winding = None
     if dm.co.shape == co.shape and np.array_equal(dm.co, co):    # the evaluated mesh is the original
         cache[obj.session_uid] = entry
         return arrays, dm, entry
@@ -447,7 +449,45 @@ def _light_spheres(lighting):
     return np.array(c).reshape(-1, 3), np.array(r)
 
 
-def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_MIN, view_layer=None, fold=True):
+def _fold_share(scene, lighting, arrays_list, geoms, statics, camera):
+    """``(C_total,)`` ``culling.fold_shares`` of every cluster of the frame under the cap model (None under the
+    SH model, where the suns are folded too): clusters of receivers without static visibility (no PRT bake,
+    no volume sampling) whose pixels all face front with a normal in their exact cone this frame
+    (``culling.front_clusters``; ``camera`` = ``culling.camera_side`` or None) get the world's share of their
+    unoccluded value, the others 1."""
+    if getattr(lighting, "full_sh", None) is None or not getattr(lighting, "suns", None) or not geoms:
+        return None
+    from ..shading.lighting import sun_caps
+    from . import prt_storage
+    from .draw import VOLUME_ROLES
+    from .scene_arrays import culls_back_faces
+    from .volume_storage import volume_objects
+    volumes = bool(volume_objects(scene))
+    eye, towards = camera if camera is not None else (None, None)
+    free = []
+    for k, (obj, arrays) in enumerate(arrays_list):
+        cl, c, r, a, h, _slabs, exact = geoms[k]
+        if prt_storage.read_meta(obj.data) is not None or (volumes and obj.shlight.role in VOLUME_ROLES):
+            free.append(np.zeros(len(cl), bool))
+            continue
+        cull_back = culls_back_faces(obj)
+        wound = None
+        if exact and not cull_back and camera is not None and np.any(h <= culling.PLANAR_HALF):
+            st = statics[k]
+            if st is not None and st.winding is not None and st.winding[0] is geoms[k]:
+                wound = st.winding[1]
+            else:
+                wound = culling.cluster_winding(arrays.vertices, arrays.triangles, cl, a)
+                if st is not None:
+                    st.winding = (geoms[k], wound)
+        free.append(culling.front_clusters(a, h, c, r, exact, cull_back, wound, eye, towards))
+    axes = np.concatenate([g[3] for g in geoms])
+    halves = np.concatenate([g[4] for g in geoms])
+    return culling.fold_shares(axes, halves, sun_caps(lighting.suns), lighting.world_cells, np.concatenate(free))
+
+
+def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_MIN, view_layer=None, fold=True,
+                  view_matrix=None, projection_matrix=None):
     """CPU side of one viewport frame (``FramePlan``): spheres, skinned receivers, clusters, culling.
 
     All clusters of all receivers are culled in one ``(C_total, S)`` pass (``culling.cull_frame``):
@@ -455,7 +495,10 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     others are folded into its lighting (``fold``); in the VISIBILITY display mode (no lighting to fold
     into) nothing is culled. Receivers with no faces or invalid coordinates are
     skipped and listed in ``plan.skipped``. ``plan.timings`` (ms): spheres, lighting, receivers,
-    clusters (bounds, cache), culling, cpu (total).
+    clusters (bounds, cache), culling, cpu (total). Under the cap model each cluster's threshold follows the
+    share of its value the world has (``_fold_share``, ``culling.fold_threshold``); ``view_matrix`` /
+    ``projection_matrix`` (the frame's camera, optional) let two-sided planar clusters seen from their front
+    use it too.
     """
     t0 = time.perf_counter()
     order = int(scene.shlight.order)
@@ -520,13 +563,17 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         if getattr(lighting, "points", None) or getattr(lighting, "areas", None):
             local = lighting.local_sh(centres)
         fold_sh = _fold_sh(lighting)
+        camera = (culling.camera_side(view_matrix, projection_matrix)
+                  if view_matrix is not None and projection_matrix is not None else None)
+        share = _fold_share(scene, lighting, arrays_list, geoms, statics, camera) if fold else None
         lists = culling.cull_frame(centres, np.concatenate(radii), spheres.centers, spheres.radii,
                                    spheres.opacity, theta_min, exclude, fold_sh, local, order,
                                    fold=fold, cone_axes=np.concatenate(axes),
                                    cone_half_angles=np.concatenate(halves), slabs=np.concatenate(slabs),
                                    fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0, exact_cones=all(exacts),
                                    sphere_source=spheres.source, proxy_angle=PROXY_ANGLE,
-                                   light_spheres=_light_spheres(lighting), sun_cones=_sun_cones(lighting))
+                                   light_spheres=_light_spheres(lighting), sun_cones=_sun_cones(lighting),
+                                   fold_share=share)
         if lists.lighting is not None and getattr(lighting, "full_sh", None) is not None:
             # cap model: the shader's SH part is ``distant``; it gets only the change the fold made
             lists.lighting = lists.lighting + (np.asarray(lighting.distant, float) - fold_sh)[None]
@@ -563,7 +610,8 @@ def draw_frame(scene, depsgraph, view_matrix, projection_matrix, cull=True, thet
         from . import draw
     except ImportError as exc:
         raise ShlightError("the draw module (blender/draw.py) is not available: %s" % exc)
-    plan = prepare_frame(scene, depsgraph, cull, theta_min)
+    plan = prepare_frame(scene, depsgraph, cull, theta_min, view_matrix=view_matrix,
+                         projection_matrix=projection_matrix)
     t0 = time.perf_counter()
     report = draw.draw_scene(depsgraph, view_matrix, projection_matrix, scene.shlight, sphere_lists=plan)
     plan.timings["draw_submit_ms"] = 1e3 * (time.perf_counter() - t0)

@@ -488,6 +488,117 @@ PLANAR_HALF = np.radians(0.1)
 PLANAR_THICKNESS = 1e-3
 
 
+#: Most the fold share widens theta_min by (``fold_threshold``): spheres up to 3x the angular radius may be
+#: folded where the light they can still occlude is a small share of the value (a floor under a sun).
+FOLD_SHARE_MAX_FACTOR = 3.0
+
+
+def fold_threshold(theta_min, share, max_factor=FOLD_SHARE_MAX_FACTOR):
+    """Per-cluster angular threshold (radians, ``(C,)``) for spheres folded into a light that is at most
+    ``share (C,)`` (in [0, 1]) of each cluster's unoccluded value: ``theta_min * share**(-1/3)``, at most
+    ``max_factor * theta_min``. Why the cube root: folding a sphere of radius r at distance d keeps its
+    effect at the cluster centre; what is left is its parallax over the cluster ball (rho), about
+    ``E_folded pi alpha^2 rho / d`` with ``alpha = r / d``, i.e. ``share * alpha^3 * rho / r`` relative to the
+    unoccluded value, so the same relative error allows ``alpha^3`` to grow by ``1 / share``."""
+    s = np.clip(np.asarray(share, float).reshape(-1), 0.0, 1.0)
+    factor = np.minimum(np.cbrt(1.0 / np.maximum(s, 1e-300)), float(max_factor))
+    return np.minimum(float(theta_min) * np.maximum(factor, 1.0), pi / 2 - 1e-6)
+
+
+def fold_shares(cone_axes, cone_half_angles, sun_caps, world_cells, free=None):
+    """``(C,)`` upper bound, over the normals of each cluster's cone, of the share the world has of the
+    unoccluded value under the cap model, ``E_w(n) / (E_w(n) + E_sun(n))`` (largest over RGB); with the
+    suns and lamps guarded (``cull_frame(sun_cones=, light_spheres=)``) the world is all a folded sphere
+    can occlude. ``sun_caps``: ``lighting.sun_caps`` list (direction, half-angle, radiance (3,));
+    ``world_cells``: ``lighting.WorldCells`` or None (no world: share 0); ``free (C,)`` bool: clusters
+    whose receiver has no static visibility (no PRT, no volume), where the shader lights a sun cap at its
+    full horizon-clipped irradiance; elsewhere static occlusion may remove the sun, so the share is 1.
+    Cones of 90 degrees or more (normals unknown) get 1.
+
+    Bounds (exact, not sampled): the sun's cap irradiance ``cap_irradiance`` falls with the angle to the
+    normal, so its least over the cone is at ``angle(axis, sun) + half``; the world, lit as cells
+    ``pi sum_j L_j w_j max(0, n.d_j) / sum_j w_j max(0, n.d_j)`` (the shader's quadrature corrected to pi), is
+    at most ``pi`` times the brightest cell some normal of the cone faces, and at most ``pi sum_j L_j w_j
+    cos+(angle(axis, d_j) - half) / sum_j w_j cos+(angle(axis, d_j) + half)``."""
+    from .lighting import cap_irradiance
+    a = np.asarray(cone_axes, float).reshape(-1, 3)
+    a = a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-300)
+    h = np.asarray(cone_half_angles, float).reshape(-1)
+    C = len(a)
+    ok = (h < pi / 2) if free is None else ((h < pi / 2) & np.asarray(free, bool).reshape(-1))
+    if world_cells is None or len(world_cells.dirs) == 0:
+        e_w = np.zeros((C, 3))
+    else:
+        d = np.asarray(world_cells.dirs, float).reshape(-1, 3)
+        d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
+        w = np.asarray(world_cells.solid, float).reshape(-1)
+        rad = np.maximum(np.asarray(world_cells.radiance, float).reshape(-1, 3), 0.0)
+        ca = a[:, 0:1] * d[:, 0] + a[:, 1:2] * d[:, 1] + a[:, 2:3] * d[:, 2]        # (C, M) cos(axis, d_j)
+        sa = np.sqrt(np.maximum(1.0 - ca * ca, 0.0))
+        ch, sh = np.cos(h)[:, None], np.sin(h)[:, None]
+        hi = np.where(ca >= ch, 1.0, np.maximum(ca * ch + sa * sh, 0.0))    # max over the cone of n.d_j
+        lo = np.maximum(ca * ch - sa * sh, 0.0)                              # min over the cone of n.d_j (>= 0)
+        facing = hi > 0.0
+        peak = pi * np.stack([np.where(facing, rad[:, k], 0.0).max(axis=1) for k in range(3)], axis=1)
+        hw, lw = hi * w, lo * w
+        ratio = pi * np.stack([(hw * rad[:, k]).sum(axis=1) for k in range(3)], axis=1) \
+            / np.maximum(lw.sum(axis=1), 1e-300)[:, None]
+        e_w = np.minimum(peak, ratio)
+    e_s = np.zeros((C, 3))
+    for sd, half, radiance in sun_caps:
+        sd = np.asarray(sd, float) / max(np.linalg.norm(sd), 1e-300)
+        worst = np.minimum(np.arccos(np.clip(a[:, 0] * sd[0] + a[:, 1] * sd[1] + a[:, 2] * sd[2], -1.0, 1.0)) + h, pi)
+        e_s += cap_irradiance(np.cos(worst), half)[:, None] * np.maximum(np.asarray(radiance, float), 0.0)[None]
+    tot = e_w + e_s
+    share = np.where(tot > 0.0, e_w / np.where(tot > 0.0, tot, 1.0), 1.0).max(axis=1)
+    return np.where(ok, share, 1.0)
+
+
+def cluster_winding(vertices, triangles, clusters, axes):
+    """``(C,) bool``: every triangle of the cluster winds with its cone axis (face normal . axis > 0), so on a
+    planar cluster seen from the axis side every pixel is front facing."""
+    v = np.asarray(vertices, float)
+    t = np.asarray(triangles, np.int64).reshape(-1, 3)
+    fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    tc = clusters.triangle_cluster()
+    bad = np.einsum("ij,ij->i", fn, np.asarray(axes, float)[tc]) <= 0.0
+    return np.bincount(tc[bad], minlength=len(clusters)) == 0
+
+
+def front_clusters(axes, half, centres, radii, exact, cull_back, wound=None, eye=None, towards=None):
+    """``(C,) bool``: clusters all of whose drawn pixels face front with a normal inside the cluster's exact
+    corner cone (``exact``; the shader flips a back face's normal, which leaves the cone): all of them when
+    the receiver culls back faces; else the planar ones (cone <= ``PLANAR_HALF``) whose triangles all wind
+    with the axis (``wound``, ``cluster_winding``) and that lie wholly on the camera's side: perspective
+    ``(eye - c) . a > rho``, orthographic ``a . towards > 0`` (``towards`` the direction to the camera);
+    without a camera none of those."""
+    half = np.asarray(half, float).reshape(-1)
+    C = len(half)
+    if not exact:
+        return np.zeros(C, bool)
+    if cull_back:
+        return np.ones(C, bool)
+    planar = half <= PLANAR_HALF
+    if not planar.any() or wound is None or (eye is None and towards is None):
+        return np.zeros(C, bool)
+    axes = np.asarray(axes, float).reshape(-1, 3)
+    if eye is not None:
+        side = np.einsum("ij,ij->i", np.asarray(eye, float)[None] - np.asarray(centres, float), axes) > radii
+    else:
+        side = axes @ np.asarray(towards, float) > 0.0
+    return planar & np.asarray(wound, bool) & side
+
+
+def camera_side(view_matrix, projection_matrix):
+    """``(eye (3,) or None, towards (3,) or None)``: the camera position (perspective) or the unit direction
+    towards it (orthographic, ``proj[3] == (0, 0, 0, 1)``) for ``front_clusters``."""
+    inv = np.linalg.inv(np.asarray(view_matrix, np.float64))
+    proj = np.asarray(projection_matrix, np.float64)
+    if abs(proj[3, 3] - 1.0) < 1e-9 and np.allclose(proj[3, :3], 0.0):
+        return None, inv[:3, 2] / np.linalg.norm(inv[:3, 2])
+    return inv[:3, 3], None
+
+
 #: Largest angle (radians) a proxy node's extent may subtend from a cluster (``cull_frame(proxy_angle=)``):
 #: measured on the 16-walker crowd (bench_viewport scene, GPU, frames 1/9/17, max over walker pixels of
 #: |culled - unculled| / unoccluded): 4 deg 0.27%, 6 deg 0.44%, 8 deg 0.75% (22-34 spheres per walker pixel
@@ -731,7 +842,7 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
                fold=True, table=None, cone_axes=None, cone_half_angles=None, slabs=None,
                fold_max_half=None, fold_min_e0=0.0, exact_cones=False, planar_half=PLANAR_HALF,
                planar_thickness=PLANAR_THICKNESS, sphere_source=None, proxy_angle=None,
-               proxy_levels=DEFAULT_PROXY_LEVELS, light_spheres=None, sun_cones=None):
+               proxy_levels=DEFAULT_PROXY_LEVELS, light_spheres=None, sun_cones=None, fold_share=None):
     """Sphere lists of every cluster of every receiver in one ``(C, S)`` pass (``SphereLists``).
 
     cluster_centres ``(C, 3)``, cluster_radii ``(C,)`` (bounding balls, world, m); spheres ``(S, 3)``,
@@ -788,6 +899,11 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     lights them as caps occluded sphere by sphere; ``distant_sh`` must then not contain them); each list
     then starts with the spheres that may overlap a sun's cap (``sun_reach``, the result's ``sun`` and
     ``sun_counts``): the shader's sun loop tests only those (a floor under a crowd: ~2 of ~21).
+    ``fold_share (C,)`` (with folding and the light guard, ``fold_shares``): an upper bound of the share of
+    each cluster's unoccluded value that comes from the light folded spheres can still occlude (the cap
+    model's world when its suns and every lamp are guarded); the cluster's influence threshold becomes
+    ``fold_threshold(theta_min, share)`` (a floor under a sun: the world is ~11% of the value, so spheres are
+    folded from ~6.3 degrees instead of 3; spheres that may cover a sun or lamp stay kept by the guard).
     ``lighting (C, K, 3)`` and ``far_log (C, K)`` are set on the result.
     """
     order = check_order(order)
@@ -810,10 +926,16 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
         live = live & ~np.asarray(exclude, bool).reshape(C, S)
     v = sc[None, :, :] - cc[:, None, :]                          # (C, S, 3)
     d = np.sqrt(np.einsum("csk,csk->cs", v, v))
-    kept = live & (d - rho[:, None] <= sr[None, :] / s_min)
-    far = live & ~kept
     guarded = light_spheres is not None and len(light_spheres[1]) > 0 and fold and distant_sh is not None
     cones = light_cones(cc, rho, light_spheres, sun_cones) if (fold and distant_sh is not None) else None
+    reach = np.full((C, 1), 1.0 / s_min)
+    if fold_share is not None and cones is not None:   # the guard keeps what may cover a sun or lamp
+        share = np.asarray(fold_share, float).reshape(-1)
+        if len(share) != C or not np.all(np.isfinite(share)):
+            raise InvalidGeometryError("fold_share needs one finite value per cluster")
+        reach = 1.0 / np.sin(fold_threshold(theta_min, share))[:, None]
+    kept = live & (d - rho[:, None] <= sr[None, :] * reach)
+    far = live & ~kept
     beyond = far.copy()                  # beyond the influence distance (whatever happens to them below)
     clip = None
     if cone_axes is not None:
