@@ -156,6 +156,28 @@ def test_world_share_is_used_only_where_the_floor_is_seen_from_its_front(blank, 
     np.testing.assert_array_equal(blind, plain)
 
 
+def test_cell_subsets_kept_across_frames_follow_a_lighting_change(blank, monkeypatch):
+    """The world-cell subset blocks are reused by later frames while the lighting is the same
+    (``draw._caps_subsets``); after the world turns orange and the sun dims, a frame drawn with the reused
+    cache equals one drawn with all cells (and differs from the frame before the change)."""
+    require_gpu()
+    from shlight_addon.blender import draw
+    scene = _crowd_3x3("CAPS")
+    scene.frame_set(9)
+    view, proj = _top_camera(4.5)
+    before, _ = _render(scene, view, proj, True)
+    assert draw._caps_subsets["ubos"]                  # the floor's groups used subsets, now cached
+    scene.world.color = (0.3, 0.15, 0.02)
+    scene.objects["Sun"].data.energy = 1.0
+    after, _ = _render(scene, view, proj, True)
+    monkeypatch.setattr(draw, "CELL_SUBSETS", False)
+    full, _ = _render(scene, view, proj, True)
+    covered = full[..., 3] > 0.5
+    scale = float(full[..., 1][covered].max())
+    assert np.abs(after[..., :3] - full[..., :3])[covered].max() / scale < 1e-5
+    assert np.abs(before[..., :3] - full[..., :3])[covered].max() / scale > 0.05
+
+
 def test_perspective_crowd_with_small_clusters_keeps_every_pixel(blank, monkeypatch):
     """The benchmark's crowd (16 walkers on a 15 m floor, perspective view, 512 x 512) with 0.5 m clusters:
     many small draw groups per walker (and a depth pre-pass per shader variant). Culled and unculled

@@ -38,6 +38,10 @@ VOLUME_ROLES = ("STATIC_MOVING", "DYNAMIC")
 
 _shaders = {}
 _meshes = {}
+#: ``ShdCaps`` UBOs of world-cell subsets, kept across frames while the frame's full caps block is unchanged
+#: (the lighting of a played animation rarely changes): {"full": bytes or None, "ubos": {subset bytes: UBO}}
+_caps_subsets = {"full": None, "ubos": {}}
+_MAX_CAPS_SUBSETS = 512
 _textures = {}
 
 
@@ -336,7 +340,7 @@ def read_prt(orig, order, report, evaluated_vertices=None):
 
 class _MeshEntry:
     __slots__ = ("topo", "corner_vert", "uv", "vis", "vis_slots", "batch", "static_key", "has_prt", "prt_mode",
-                 "vbo", "warnings", "groups", "groups_owner", "rep", "inv", "ibo", "winding")
+                 "vbo", "warnings", "groups", "groups_owner", "rep", "inv", "ibo", "winding", "rep_of", "uv_rep")
     # rep (U,) corner standing for each distinct (vertex, uv, normal) corner, inv (3T,) its distinct id
     # (the vbo holds U vertices; ibo / group index buffers index them: llvmpipe shades each once)
     # vbo: issue 8 per-cluster index batches share it; groups: {member clusters bytes: [GPUIndexBuf,
@@ -440,19 +444,20 @@ def _mesh_entry(ob, orig, order, report, pre=None):
         entry.prt_mode = (meta or {}).get("mode", "SCENE")
         entry.vis = prt[tri_v] if prt is not None else np.zeros((nt * 3, 16), np.float32)
         entry.vis_slots = None
-        entry.rep = entry.inv = entry.ibo = None
+        entry.rep = entry.inv = entry.ibo = entry.rep_of = entry.uv_rep = None
         entry.groups, entry.groups_owner = {}, None
         entry.winding = None
         _meshes[key] = entry
     report.warnings.extend(entry.warnings)
-    nrm = np.asarray(read.corner_normals, np.float32)
-    if entry.rep is None or not np.array_equal(nrm[entry.rep][entry.inv], nrm):
+    nrm = np.ascontiguousarray(read.corner_normals, np.float32)
+    bits = nrm.view(np.int32)                   # exact comparison, as the merge keys (np.take: ~4x fancy indexing)
+    if entry.rep is None or not np.array_equal(np.take(bits, entry.rep_of, axis=0), bits):
         _share_corners(entry, nrm)              # first frame, or merged corners' normals now differ
     rep = entry.rep
     vbo = gpu.types.GPUVertBuf(_vertex_format(), len(rep))
-    vbo.attr_fill("pos", np.ascontiguousarray(read.co[tri_v[rep]]))
-    vbo.attr_fill("nor", np.ascontiguousarray(nrm[rep]))
-    vbo.attr_fill("uv", entry.uv[rep])
+    vbo.attr_fill("pos", np.take(np.asarray(read.co, np.float32), np.take(tri_v, rep), axis=0))
+    vbo.attr_fill("nor", np.take(nrm, rep, axis=0))
+    vbo.attr_fill("uv", entry.uv_rep)
     for a in range(src.VERTEX_VIS_SLOTS):
         vbo.attr_fill("vis%d" % a, entry.vis_slots[a])
     batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=entry.ibo)
@@ -477,6 +482,8 @@ def _share_corners(entry, corner_normals):
     rows = np.ascontiguousarray(key).view(np.dtype((np.void, 24))).reshape(-1)
     _, rep, inv = np.unique(rows, return_index=True, return_inverse=True)
     entry.rep, entry.inv = rep.astype(np.int64), inv.reshape(-1).astype(np.int32)
+    entry.rep_of = entry.rep[entry.inv]         # (3T,) the corner each corner is drawn as
+    entry.uv_rep = np.ascontiguousarray(entry.uv[entry.rep])
     vis = entry.vis[entry.rep]
     entry.vis_slots = [np.ascontiguousarray(vis[:, 4 * a:4 * a + 4]) for a in range(src.VERTEX_VIS_SLOTS)]
     entry.ibo = gpu.types.GPUIndexBuf(type="TRIS", seq=entry.inv.reshape(-1, 3))
@@ -488,6 +495,8 @@ def clear_caches():
     _meshes.clear()
     _textures.clear()
     _shaders.clear()
+    _caps_subsets["full"] = None
+    _caps_subsets["ubos"] = {}
 
 
 # ----------------------------------------------------------------------------------------------- UBOs
@@ -610,7 +619,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     blockers = len(spheres) > 0 and not plain
     volumes = None if plain else volume_textures(scene_volume_grids(scene, order, report), order)
     caps = lit.lighting.cap_model and settings.display_mode == "SHADED"
-    caps_ubo = gpu.types.GPUUniformBuf(src.caps_array(lit.lighting, order).tobytes()) if caps else None
+    caps_bytes = src.caps_array(lit.lighting, order).tobytes() if caps else None
+    caps_ubo = gpu.types.GPUUniformBuf(caps_bytes) if caps else None
     # issue 8 + caps: draw groups whose pixels all face away from some world cells loop over the others only
     cell_view = _cell_view(lit.lighting, view_matrix, projection_matrix) if (caps and CELL_SUBSETS) else None
     # issue 8: the plan's lists index plan.draw_spheres (its spheres, then culling's merged proxies)
@@ -630,7 +640,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     items = []
     cluster_draws = []  # issue 8: per receiver None or [(index batch, scene, spheres, caps ubo or None)]
     planned = plan.by_name() if plan is not None else {}
-    frame_ubos = (_FrameUBOs(lit.lighting, order, drawn, source_ids, distinct)
+    frame_ubos = (_FrameUBOs(lit.lighting, order, drawn, source_ids, distinct, caps_bytes)
                   if (plan is not None and blockers) else None)
     for i, ob in enumerate(objects):
         orig = ob.original
@@ -758,7 +768,7 @@ class _FrameUBOs:
     its kept rows. Groups with the same kept list (or the same lighting and count) share one UBO.
     """
 
-    def __init__(self, lighting, order, spheres, source_ids, distinct=None):
+    def __init__(self, lighting, order, spheres, source_ids, distinct=None, caps_full=None):
         self.lighting, self.order, self.k = lighting, order, order * order
         self.template = _scene_array(lighting, order, 0)
         self.count_row = self.template.shape[0] - 2          # the ``counts`` vec4 (x spheres, w sun spheres)
@@ -774,7 +784,9 @@ class _FrameUBOs:
             self.info[:, 1] = np.array([source_ids.get(u, -1.0) for u in uniq], np.float32)[inv]
             if distinct is not None:
                 self.info[:, 2] = opacity_rows(distinct, spheres.opacity)
-        self._spheres, self._scenes, self._caps = {}, {}, {}
+        self._spheres, self._scenes = {}, {}
+        self.caps_full = caps_full                             # the frame's full ShdCaps bytes (``caps``)
+        self._caps_checked = False
 
     def spheres(self, keep):
         key = keep.tobytes()
@@ -788,11 +800,19 @@ class _FrameUBOs:
         return ubo
 
     def caps(self, cells):
-        """``ShdCaps`` with only the world cells ``cells`` (indices; shared by the groups that need the same)."""
+        """``ShdCaps`` with only the world cells ``cells`` (indices; shared by the groups that need the same,
+        and by later frames while the full caps block is the same, ``_caps_subsets``)."""
+        if not self._caps_checked:
+            self._caps_checked = True
+            if self.caps_full is None:
+                self.caps_full = src.caps_array(self.lighting, self.order).tobytes()
+            if _caps_subsets["full"] != self.caps_full or len(_caps_subsets["ubos"]) > _MAX_CAPS_SUBSETS:
+                _caps_subsets["full"], _caps_subsets["ubos"] = self.caps_full, {}
         key = np.asarray(cells, np.int64).tobytes()
-        ubo = self._caps.get(key)
+        ubo = _caps_subsets["ubos"].get(key)
         if ubo is None:
-            ubo = self._caps[key] = gpu.types.GPUUniformBuf(src.caps_array(self.lighting, self.order, cells).tobytes())
+            ubo = _caps_subsets["ubos"][key] = gpu.types.GPUUniformBuf(
+                src.caps_array(self.lighting, self.order, cells).tobytes())
         return ubo
 
     def scene(self, distant, count, sun_count=None):

@@ -536,16 +536,15 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         if cull and S:
             geom = statics[k].geometry if statics[k] is not None else None
             if geom is None or geom[0] is not cl:
-                c, r = cl.bounds(arrays.vertices)
                 if wcn is not None and len(wcn) == 3 * len(arrays.triangles):
-                    a, h = cl.corner_cones(wcn)       # the normals the shader interpolates per pixel
-                    ex = True
+                    # cones of the normals the shader interpolates per pixel; vertices gathered once
+                    geom = (cl,) + cl.frame_geometry(arrays.vertices, wcn) + (True,)
                 else:                                 # (a DrawMesh without world corner normals)
+                    c, r = cl.bounds(arrays.vertices)
                     nrm = arrays.normals if arrays.normals is not None else np.zeros_like(arrays.vertices)
                     a, h = cl.normal_cones_with_faces(arrays.vertices, arrays.triangles, nrm,
                                                       only_below=FOLD_MAX_HALF)
-                    ex = False
-                geom = (cl, c, r, a, h, cl.slabs(arrays.vertices, c, a), ex)
+                    geom = (cl, c, r, a, h, cl.slabs(arrays.vertices, c, a), False)
                 if statics[k] is not None:
                     statics[k].geometry = geom        # static receiver: the same next frame
             geoms.append(geom)

@@ -62,13 +62,34 @@ class ReceiverClusters:
         Centre = mean of the cluster's vertices, radius = farthest vertex: the ball contains every
         vertex, hence (being convex) every triangle of the cluster.
         """
-        pos = _check_positions(vertices, self.vertex_count)[self.vertex_index]
+        return self._bounds(self._gather(vertices))[:2]
+
+    def _gather(self, vertices):
+        """``(M, 3)`` float64 positions of each cluster's vertices (``vertex_index`` order)."""
+        return np.take(_check_positions(vertices, self.vertex_count), self.vertex_index, axis=0)
+
+    def _bounds(self, pos):
+        """``(centres, radii, offsets (M, 3) of each gathered vertex from its cluster's centre)``."""
         starts = self.vertex_offsets[:-1]
         counts = np.diff(self.vertex_offsets)
         centres = np.add.reduceat(pos, starts, axis=0) / counts[:, None]
-        dist = np.linalg.norm(pos - centres[self.vertex_cluster], axis=1)
+        off = pos - np.take(centres, self.vertex_cluster, axis=0)
+        dist = np.sqrt(np.einsum("ij,ij->i", off, off))
         radii = np.maximum.reduceat(dist, starts) * (1.0 + 1e-9) + 1e-12
-        return centres, radii
+        return centres, radii, off
+
+    def frame_geometry(self, vertices, corner_normals):
+        """``(centres, radii, axes, half_angles, slabs)`` of ``bounds``, ``corner_cones`` and ``slabs`` in one
+        pass (the vertices gathered once): what the viewport needs of a deforming receiver per frame."""
+        centres, radii, off = self._bounds(self._gather(vertices))
+        axes, half = self.corner_cones(corner_normals)
+        return (centres, radii, axes, half, self._slabs(off, axes))
+
+    def _slabs(self, off, axes):
+        t = np.einsum("mk,mk->m", off, np.take(axes, self.vertex_cluster, axis=0))
+        starts = self.vertex_offsets[:-1]
+        eps = 1e-9 * (1.0 + np.abs(t).max(initial=0.0))
+        return np.stack([np.minimum.reduceat(t, starts) - eps, np.maximum.reduceat(t, starts) + eps], axis=1)
 
     def normal_cones(self, normals):
         """Normal cones ``axes (C, 3), half_angles (C,)`` (radians) from vertex normals ``(V, 3)``.
@@ -92,11 +113,8 @@ class ReceiverClusters:
 
     def slabs(self, vertices, centres, axes):
         """``(C, 2)`` min and max of ``(p - centre) . axis`` over each cluster's vertices ``(V, 3)``."""
-        pos = _check_positions(vertices, self.vertex_count)[self.vertex_index]
-        t = np.einsum("mk,mk->m", pos - centres[self.vertex_cluster], axes[self.vertex_cluster])
-        starts = self.vertex_offsets[:-1]
-        eps = 1e-9 * (1.0 + np.abs(t).max(initial=0.0))
-        return np.stack([np.minimum.reduceat(t, starts) - eps, np.maximum.reduceat(t, starts) + eps], axis=1)
+        off = self._gather(vertices) - np.take(np.asarray(centres, float), self.vertex_cluster, axis=0)
+        return self._slabs(off, np.asarray(axes, float))
 
     def normal_cones_with_faces(self, vertices, triangles, normals, only_below=None):
         """Cones ``axes (C, 3), half_angles (C,)`` containing both the vertex normals ``(V, 3)`` and the
@@ -141,24 +159,25 @@ class ReceiverClusters:
         if not np.all(np.isfinite(cn)):
             raise InvalidGeometryError("corner normals contain NaN or infinite values")
         length = np.sqrt(np.einsum("ij,ij->i", cn, cn))
-        unit = np.divide(cn, length[:, None], out=np.zeros_like(cn), where=length[:, None] > 1e-300)
-        u0, u1, u2 = unit[0::3], unit[1::3], unit[2::3]              # (T, 3) corners of each triangle
+        unit = cn * (1.0 / np.maximum(length, 1e-300))[:, None]      # zero vectors stay zero
+        per = unit.reshape(T, 9)
+        u0, u1, u2 = per[:, 0:3], per[:, 3:6], per[:, 6:9]            # (T, 3) corners of each triangle
         order = self.triangle_order
         starts = self.triangle_offsets[:-1]
         counts = np.diff(self.triangle_offsets)
         live = counts > 0
         C = len(self)
         mean = np.zeros((C, 3))
-        mean[live] = np.add.reduceat((u0 + u1 + u2)[order], starts[live], axis=0)
+        mean[live] = np.add.reduceat(np.take(u0 + u1 + u2, order, axis=0), starts[live], axis=0)
         mlen = np.linalg.norm(mean, axis=1)
         axes = np.divide(mean, mlen[:, None], out=np.tile([0.0, 0.0, 1.0], (C, 1)), where=mlen[:, None] > 1e-9)
-        ax = axes[self.triangle_cluster()]                            # (T, 3) in triangle order
+        ax = np.take(axes, self.triangle_cluster(), axis=0)           # (T, 3) in triangle order
         cosang = np.minimum(np.minimum(np.einsum("ij,ij->i", u0, ax), np.einsum("ij,ij->i", u1, ax)),
                             np.einsum("ij,ij->i", u2, ax))
         lt = length.reshape(T, 3)
         cosang = np.where(np.minimum(np.minimum(lt[:, 0], lt[:, 1]), lt[:, 2]) > 1e-300, cosang, -1.0)
         min_cos = np.ones(C)
-        min_cos[live] = np.minimum.reduceat(cosang[order], starts[live])
+        min_cos[live] = np.minimum.reduceat(np.take(cosang, order), starts[live])
         half = np.arccos(np.clip(min_cos, -1.0, 1.0))
         half[mlen <= 1e-9] = pi
         return axes, half
@@ -947,8 +966,11 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
         flat = half <= fold_max_half
         if fold_min_e0 > 0.0 and distant_sh is not None:
             # with the light guard only the distant light is folded: gate on its own unoccluded value
-            lo, hi = cone_e0_range(distant_sh, None if guarded else local_sh, axes, half, order)
-            flat &= np.all(lo >= float(fold_min_e0) * hi, axis=1)
+            rows = np.flatnonzero(flat)              # only the clusters narrow enough to fold at all
+            if rows.size:
+                loc = None if (guarded or local_sh is None) else np.asarray(local_sh)[rows]
+                lo, hi = cone_e0_range(distant_sh, loc, axes[rows], half[rows], order)
+                flat[rows] = np.all(lo >= float(fold_min_e0) * hi, axis=1)
         if not exact_cones:
             below &= flat[:, None]
         above &= flat[:, None]
