@@ -133,7 +133,8 @@ def test_crowd_culled_frame_matches_unculled_within_one_percent(blank, monkeypat
 def test_world_share_is_used_only_where_the_floor_is_seen_from_its_front(blank, monkeypatch):
     """Under CAPS a two-sided floor folds by the world's share only when this frame's camera sees its front
     (its flipped back faces have the sun below their horizon): from above its lists are shorter than with
-    the plain threshold; from below, or without a camera, they are the plain ones (CPU plan only)."""
+    the plain threshold; from below, without a camera, or with more suns than the shader lights as caps (the
+    rest are SH, folded like the world but not guarded), they are the plain ones (CPU plan only)."""
     scene = _crowd_3x3("CAPS")
     scene.frame_set(9)
     dg = bpy.context.evaluated_depsgraph_get()
@@ -154,6 +155,16 @@ def test_world_share_is_used_only_where_the_floor_is_seen_from_its_front(blank, 
     assert above.mean() < 0.6 * plain.mean()
     np.testing.assert_array_equal(below, plain)
     np.testing.assert_array_equal(blind, plain)
+    from shlight_addon.shading.shader_source import MAX_SUNS
+    for k in range(MAX_SUNS):                          # one sun more than the caps: it goes into the SH part,
+        sun = bpy.data.lights.new("Extra%d" % k, "SUN")  # which folding would occlude unguarded
+        sun.energy = 0.2
+        scene.collection.objects.link(bpy.data.objects.new("Extra%d" % k, sun))
+    dg = bpy.context.evaluated_depsgraph_get()
+    with monkeypatch.context() as m:
+        m.setattr(viewport, "_fold_share", lambda *args: None)
+        plain = floor_counts(top_view)
+    np.testing.assert_array_equal(floor_counts(top_view), plain)
 
 
 def test_cell_subsets_kept_across_frames_follow_a_lighting_change(blank, monkeypatch):

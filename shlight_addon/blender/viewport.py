@@ -451,12 +451,14 @@ def _light_spheres(lighting):
 
 def _fold_share(scene, lighting, arrays_list, geoms, statics, camera):
     """``(C_total,)`` ``culling.fold_shares`` of every cluster of the frame under the cap model (None under the
-    SH model, where the suns are folded too): clusters of receivers without static visibility (no PRT bake,
+    SH model, where the suns are folded too, and when suns beyond ``MAX_SUNS`` are in the SH part): clusters of receivers without static visibility (no PRT bake,
     no volume sampling) whose pixels all face front with a normal in their exact cone this frame
     (``culling.front_clusters``; ``camera`` = ``culling.camera_side`` or None) get the world's share of their
     unoccluded value, the others 1."""
     if getattr(lighting, "full_sh", None) is None or not getattr(lighting, "suns", None) or not geoms:
         return None
+    if np.any(np.asarray(lighting.distant) != 0.0):
+        return None         # suns beyond the shader's caps went into the SH part: folded, not guarded
     from ..shading.lighting import sun_caps
     from . import prt_storage
     from .draw import VOLUME_ROLES
