@@ -142,3 +142,28 @@ def test_demo_scene_against_cycles(blank, tmp_path):
     assert mae[4][0] < mae[3][0] < mae[2][0], mae
     assert mae[4][0] < 0.8 * sh4, (mae[4][0], sh4)
     assert mae[4][0] < 0.075, mae
+    render_plan_is_exact(scene)
+
+
+def render_plan_is_exact(scene):
+    """The renderer's exact frame plan (``draw.render_plan``: clusters with world-cell subsets and the
+    spheres near a cap sun first) draws the same image as one draw per receiver with every sphere, under
+    both light models, on the baked demo (PRT room, volume-sampled walker, 24 spheres, sun, lamp, HDR)."""
+    from shlight_addon.blender import draw
+    dg = bpy.context.evaluated_depsgraph_get()
+    w, h = scene.render.resolution_x, scene.render.resolution_y
+    view, proj = draw.camera_matrices(scene, dg, w, h)
+    for model in ("CAPS", "SH"):
+        st = draw.DrawSettings(4, "HDE", "SHADED", model)
+        planned, depth, rep = draw.render_offscreen(dg, view, proj, w, h, st)
+        draw.RENDER_PLAN = False
+        try:
+            whole, _depth, rep0 = draw.render_offscreen(dg, view, proj, w, h, st)
+        finally:
+            draw.RENDER_PLAN = True
+        cov = depth < 1.0
+        rel = np.abs(planned[..., :3] - whole[..., :3])[cov].max() / float(whole[..., :3][cov].max())
+        print("render plan (%s): %d draws instead of %d, max difference %.2e of the brightest pixel"
+              % (model, rep.draws, rep0.draws, rel))
+        assert rel < 1e-5
+        assert rep.draws > rep0.draws if model == "CAPS" else rep.draws >= rep0.draws   # CAPS: cell subsets

@@ -957,17 +957,37 @@ def prepare_resources(depsgraph, settings=None):
     get_shader(order, settings.exp_method, settings.display_mode, False, depth_only=True)
 
 
+#: the offscreen renderer draws through an exact frame plan (``render_plan``; tests compare it with False)
+RENDER_PLAN = True
+
+
+def render_plan(depsgraph, view_matrix, projection_matrix, settings=None):
+    """The renderer's frame plan: ``viewport.prepare_frame(cull=False, exact=True)`` with the render's order and
+    light model: every sphere at every pixel as without a plan, but drawn cluster by cluster so that draw
+    groups facing away from world cells skip them and the cap suns test only the spheres that may cover
+    them (both exact: the same image). None when ``RENDER_PLAN`` is off or the display is not SHADED."""
+    settings = settings or DrawSettings.from_scene(depsgraph.scene)
+    if not RENDER_PLAN or getattr(settings, "display_mode", "SHADED") != "SHADED":
+        return None
+    from . import viewport
+    return viewport.prepare_frame(depsgraph.scene, depsgraph, cull=False, view_layer=depsgraph.view_layer,
+                                  view_matrix=view_matrix, projection_matrix=projection_matrix, exact=True,
+                                  order=int(settings.order), light_model=getattr(settings, "light_model", None))
+
+
 def render_offscreen(depsgraph, view_matrix, projection_matrix, width, height, settings=None,
                      background=(0.0, 0.0, 0.0, 0.0)):
-    """Render into a float offscreen: returns ``(rgba (H, W, 4) float32 bottom-up, depth (H, W), report)``."""
+    """Render into a float offscreen: returns ``(rgba (H, W, 4) float32 bottom-up, depth (H, W), report)``
+    (through ``render_plan``)."""
     off = gpu.types.GPUOffScreen(int(width), int(height), format="RGBA32F")
     prepare_resources(depsgraph, settings)
+    plan = render_plan(depsgraph, view_matrix, projection_matrix, settings)
     try:
         for attempt in range(2):
             with off.bind():
                 fb = gpu.state.active_framebuffer_get()
                 fb.clear(color=background, depth=1.0)
-                report = draw_scene(depsgraph, view_matrix, projection_matrix, settings)
+                report = draw_scene(depsgraph, view_matrix, projection_matrix, settings, sphere_lists=plan)
                 # np.array(Buffer) mis-strides multi-dimensional buffers in 5.0.1: go through to_list()
                 rgba = np.array(fb.read_color(0, 0, int(width), int(height), 4, 0, "FLOAT").to_list(), np.float32)
                 depth = np.array(fb.read_depth(0, 0, int(width), int(height)).to_list(), np.float32)

@@ -405,13 +405,14 @@ def _frame_lighting(scene, depsgraph, order):
     return Lighting(order, dist)
 
 
-def _frame_lighting_report(scene, depsgraph, order):
-    """``lighting_arrays.scene_lighting`` (lighting + warnings), or None without that module."""
+def _frame_lighting_report(scene, depsgraph, order, model=None):
+    """``lighting_arrays.scene_lighting`` (lighting + warnings; ``model`` default the scene's), or None
+    without that module."""
     try:
         from .lighting_arrays import scene_lighting
     except ImportError:
         return None
-    return scene_lighting(scene, depsgraph, order)
+    return scene_lighting(scene, depsgraph, order, model)
 
 
 def _fold_sh(lighting):
@@ -489,7 +490,7 @@ def _fold_share(scene, lighting, arrays_list, geoms, statics, camera):
 
 
 def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_MIN, view_layer=None, fold=True,
-                  view_matrix=None, projection_matrix=None):
+                  view_matrix=None, projection_matrix=None, exact=False, order=None, light_model=None):
     """CPU side of one viewport frame (``FramePlan``): spheres, skinned receivers, clusters, culling.
 
     All clusters of all receivers are culled in one ``(C_total, S)`` pass (``culling.cull_frame``):
@@ -500,15 +501,18 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     clusters (bounds, cache), culling, cpu (total). Under the cap model each cluster's threshold follows the
     share of its value the world has (``_fold_share``, ``culling.fold_threshold``); ``view_matrix`` /
     ``projection_matrix`` (the frame's camera, optional) let two-sided planar clusters seen from their front
-    use it too.
+    use it too. ``exact`` (with ``cull=False``, the offscreen renderer): every sphere is kept, but the
+    clusters still get their cones (draw.py's world-cell subsets) and the spheres that may cover a cap sun
+    are listed first: the same image as one draw per receiver, with less per-pixel work. ``order`` /
+    ``light_model``: override the scene's (a render with its own settings).
     """
     t0 = time.perf_counter()
-    order = int(scene.shlight.order)
+    order = int(scene.shlight.order) if order is None else int(order)
     if getattr(scene.shlight, "display_mode", "SHADED") == "VISIBILITY":
         cull = False     # folding compensates far spheres through the light, which VISIBILITY ignores
     spheres = read_spheres(scene)
     t1 = time.perf_counter()
-    light_report = _frame_lighting_report(scene, depsgraph, order)
+    light_report = _frame_lighting_report(scene, depsgraph, order, light_model)
     lighting = light_report.lighting if light_report is not None else _frame_lighting(scene, depsgraph, order)
     t_light = time.perf_counter()
     receivers, skipped, arrays_list, draw_meshes, statics = [], [], [], [], []
@@ -535,7 +539,7 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         wcn = draw_meshes[k].world_corner_normals
         cl = _clusters_for(obj, arrays, wcn)
         clusters.append(cl)
-        if cull and S:
+        if (cull or exact) and S:
             geom = statics[k].geometry if statics[k] is not None else None
             if geom is None or geom[0] is not cl:
                 if wcn is not None and len(wcn) == 3 * len(arrays.triangles):
@@ -557,7 +561,15 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     index = {obj.name: k for k, (obj, _) in enumerate(arrays_list)}
     src_id = np.array([index.get(n, -1) for n in spheres.source], np.int64)   # receiver of each sphere
     exclude = owner[:, None] == src_id[None, :]                        # (C_total, S) own spheres
-    if geoms and len(owner):
+    if geoms and len(owner) and not cull:         # exact: all spheres, those near a cap sun first
+        sun_cones = _sun_cones(lighting)
+        sun = None
+        if sun_cones is not None:
+            kept = ~exclude
+            sun = culling.sun_reach(np.concatenate([g[1] for g in geoms]), np.concatenate([g[2] for g in geoms]),
+                                    kept, spheres.centers, spheres.radii, sun_cones)
+        lists = culling.keep_all(len(owner), S, exclude, sun)
+    elif geoms and len(owner):
         _cl, centres, radii, axes, halves, slabs, exacts = zip(*geoms)
         centres = np.concatenate(centres)
         local = None

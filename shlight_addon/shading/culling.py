@@ -481,15 +481,15 @@ def _cones_meet(v, d, radius, rho, light_dirs, light_half, margin=0.0):
     return np.any(sep <= _cone_angle(radius, d, rho)[:, None] + light_half + margin, axis=1)
 
 
-def keep_all(n_clusters, n_spheres, exclude=None):
-    """``SphereLists`` that keep every sphere for every cluster (the unculled reference)."""
+def keep_all(n_clusters, n_spheres, exclude=None, sun=None):
+    """``SphereLists`` that keep every sphere for every cluster (the unculled reference); ``sun (C, S)``
+    optional (``sun_reach``): those spheres listed first for the cap suns' loop (the same image, exact)."""
     kept = np.ones((n_clusters, n_spheres), bool)
     if exclude is not None:
         kept &= ~np.asarray(exclude, bool)
-    rows, cols = np.nonzero(kept)
-    offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n_clusters))]).astype(np.int64)
-    return SphereLists(cols.astype(np.int32), offsets, kept, np.full(kept.shape, np.inf),
-                       np.zeros(n_clusters))
+    flat, offsets = ordered_lists(kept, sun)
+    return SphereLists(flat, offsets, kept, np.full(kept.shape, np.inf), np.zeros(n_clusters),
+                       sun=None if sun is None else np.asarray(sun, bool) & kept)
 
 
 # ---------------------------------------------------------------- frame-wide cull with folding
