@@ -866,3 +866,57 @@ def test_crowd_under_a_sun_folds_by_the_world_share_within_one_percent():
           % (true_share.min(), 100 * err_true, 100 * err_lie))
     assert true_share.min() > 0.7 and err_true < 0.01
     assert err_lie > 0.01
+
+
+def _look_at(eye, target):
+    """World -> view matrix of a camera at ``eye`` looking at ``target`` (+Z up unless looking along it)."""
+    f = np.asarray(target, float) - eye
+    f /= np.linalg.norm(f)
+    up = np.array([0.0, 0.0, 1.0]) if abs(f[2]) < 0.99 else np.array([0.0, 1.0, 0.0])
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    view = np.eye(4)
+    view[0, :3], view[1, :3], view[2, :3] = r, u, -f
+    view[:3, 3] = -view[:3, :3] @ eye
+    return view
+
+
+def test_facing_clusters_against_screen_space_winding():
+    """``culling.facing_clusters`` against the rasteriser's own rule: a triangle is front facing when its
+    projected (clip -> NDC) corners wind counter-clockwise. Over a bumpy two-sided terrain seen by
+    perspective cameras from above and below and by orthographic ones, every cluster it calls facing has
+    only counter-clockwise triangles, and it finds most of the clusters that have."""
+    rng = np.random.default_rng(8)
+    v, t = grid_floor(30, 3.0)
+    v[:, 2] = 0.25 * np.sin(1.7 * v[:, 0]) * np.cos(1.3 * v[:, 1]) + rng.normal(0, 0.01, len(v))
+    cl = culling.cluster_receivers(v, t, cell_size=0.5, split_normals=6)
+    planes = culling.FacePlanes(v, t)
+    tc = cl.triangle_cluster()
+    found = possible = 0
+    for k in range(12):
+        below = k % 3 == 2
+        eye = np.array([rng.uniform(-2, 2), rng.uniform(-2, 2), -4.0 if below else rng.uniform(1.5, 6.0)])
+        view = _look_at(eye, np.array([0.0, 0.0, 0.0]))
+        ortho = k % 4 == 3
+        if ortho:
+            proj = np.diag([0.2, 0.2, -0.1, 1.0])
+        else:
+            fo, n, fa = 1.0 / np.tan(np.radians(40.0)), 0.05, 50.0
+            proj = np.array([[fo, 0, 0, 0], [0, fo, 0, 0], [0, 0, (fa + n) / (n - fa), 2 * fa * n / (n - fa)],
+                             [0, 0, -1, 0]])
+        h = np.c_[v, np.ones(len(v))] @ (proj @ view).T
+        assert np.all(h[:, 3] > 0)
+        ndc = h[:, :2] / h[:, 3:4]
+        a, b, c = ndc[t[:, 0]], ndc[t[:, 1]], ndc[t[:, 2]]
+        area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+        eye_w, towards = culling.camera_side(view, proj)
+        facing = culling.facing_clusters(planes, cl, eye_w, towards)
+        ccw = np.bincount(tc[area <= 0.0], minlength=len(cl)) == 0
+        assert not np.any(facing & ~ccw), k
+        found += int(facing.sum())
+        possible += int(ccw.sum())
+        if below:
+            assert not facing.any()
+    print("facing clusters: %d found of %d whose triangles all wind counter-clockwise" % (found, possible))
+    assert found > 0.95 * possible

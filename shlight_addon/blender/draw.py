@@ -849,24 +849,27 @@ def _cell_view(lighting, view_matrix, projection_matrix):
 
 
 def _front_clusters(entry, rp, cull_back, cell_view):
-    """``culling.front_clusters`` of the receiver plan ``rp`` for this frame's camera; the winding of a
-    static receiver's clusters is cached on its ``entry``."""
+    """``culling.front_clusters`` of the receiver plan ``rp`` for this frame's camera: its face planes come
+    with the plan (``rp.planes``) or are made here and kept on ``entry`` while the geometry is the same."""
     from ..shading import culling
-    axes, half, centres, radii, exact = rp.cones
-    wound = None
-    if exact and not cull_back and np.any(half <= culling.PLANAR_HALF):
-        cached = getattr(entry, "winding", None)
-        if cached is not None and cached[0] is rp.clusters and cached[1] is axes:
-            wound = cached[2]                                 # static receiver: the same geometry arrays
-        else:
-            wound = culling.cluster_winding(rp.vertices, rp.triangles, rp.clusters, axes)
-            entry.winding = (rp.clusters, axes, wound)
-    return culling.front_clusters(axes, half, centres, radii, exact, cull_back, wound, cell_view[1], cell_view[2])
+    _axes, half, _centres, _radii, exact = rp.cones
+    facing = None
+    if exact and not cull_back:
+        planes = getattr(rp, "planes", None)
+        if planes is None:
+            cached = getattr(entry, "winding", None)
+            if cached is not None and cached[0] is rp.vertices:
+                planes = cached[1]                           # static receiver: the same vertex array
+            else:
+                planes = culling.FacePlanes(rp.vertices, rp.triangles)
+                entry.winding = (rp.vertices, planes)
+        facing = culling.facing_clusters(planes, rp.clusters, cell_view[1], cell_view[2])
+    return culling.front_clusters(exact, cull_back, len(half), facing)
 
 
 def _cluster_cells(entry, rp, cull_back, cell_view):
     """``(C, M) bool``: per cluster of ``rp`` the world cells its pixels can face this frame (clusters not
-    known to face front get all cells), from ``_front_clusters`` (camera dependent; its winding part is
+    known to face front get all cells), from ``_front_clusters`` (camera dependent; its face planes are
     cached on the entry) and ``shader_source.cells_facing``."""
     axes, half = rp.cones[0], rp.cones[1]
     front = _front_clusters(entry, rp, cull_back, cell_view)
@@ -881,6 +884,35 @@ def _group_cells(members, need):
     ``_cluster_cells``, as ``shader_source.cells_facing``), or None when it needs all of them."""
     g = need[members[0]] if len(members) == 1 else need[members].any(axis=0)
     return None if g.all() else np.flatnonzero(g)
+
+
+def _split_by_cells(rp, need, groups):
+    """``groups`` (``ReceiverPlan.draw_group_members``) with each group split by its members' world-cell needs
+    (``_cluster_cells`` rows; None: unchanged): members needing the same cells draw together, so a group
+    mixing clusters that face different ways (a room's walls and floor, all with one sphere list) loops over
+    each part's cells rather than their union. A group whose parts would all need every cell stays whole."""
+    if need is None:
+        yield from groups
+        return
+    offsets = rp.clusters.triangle_offsets
+    order = rp.clusters.triangle_order
+    for members, tris, keep, distant, sun_count in groups:
+        if len(members) < 2:
+            yield members, tris, keep, distant, sun_count
+            continue
+        rows = need[members]
+        if rows.all():
+            yield members, tris, keep, distant, sun_count
+            continue
+        _, label = np.unique(np.packbits(rows, axis=1), axis=0, return_inverse=True)
+        label = label.reshape(-1)
+        if label.max() == 0:
+            yield members, tris, keep, distant, sun_count
+            continue
+        for g in range(label.max() + 1):
+            sub = members[label == g]
+            parts = [order[offsets[c]:offsets[c + 1]] for c in sub]
+            yield sub, np.concatenate(parts), keep, distant, sun_count
 
 
 def _cluster_draws(entry, rp, frame_ubos, cell_view=None, cull_back=False):
@@ -902,7 +934,7 @@ def _cluster_draws(entry, rp, frame_ubos, cell_view=None, cull_back=False):
             if (cell_view is not None and getattr(rp, "cones", None) is not None) else None)
     # clusters sharing a sphere list and lighting are merged (viewport.ReceiverPlan.draw_group_members);
     # distant: (K, 3) light with the far spheres folded in, or None for the scene's own
-    for members, tris, keep, distant, sun_count in rp.draw_group_members(src.MAX_SPHERES):
+    for members, tris, keep, distant, sun_count in _split_by_cells(rp, need, rp.draw_group_members(src.MAX_SPHERES)):
         gkey = members.tobytes()
         cached = entry.groups.get(gkey)
         if cached is None:

@@ -153,10 +153,10 @@ def read_receiver(obj, depsgraph, vertex_normals=True):
 class _StaticRead:
     """A receiver that does not deform, read once: ``key`` (object / mesh uid, world matrix, counts),
     ``co`` (V, 3) float32 object-space positions it was read with, ``arrays``, ``draw_mesh`` and
-    ``geometry`` (clusters, their bounds, cones and slabs) and ``winding`` (``(cones tuple, culling.cluster_winding)``)
+    ``geometry`` (clusters, their bounds, cones and slabs) and ``planes`` (``(arrays, culling.FacePlanes)``)
     filled by ``prepare_frame``."""
 
-    __slots__ = ("key", "co", "arrays", "draw_mesh", "geometry", "winding")
+    __slots__ = ("key", "co", "arrays", "draw_mesh", "geometry", "planes")
 
 
 def _static_key(obj, ob_eval):
@@ -189,7 +189,7 @@ def read_receiver_cached(obj, depsgraph):
     arrays, dm = read_receiver(obj, depsgraph, vertex_normals=False)
     entry = _StaticRead()
     entry.key, entry.co, entry.arrays, entry.draw_mesh, entry.geometry = key, co, arrays, dm, None
-    entry.winding = None
+    entry.planes = None
     if dm.co.shape == co.shape and np.array_equal(dm.co, co):    # the evaluated mesh is the original
         cache[obj.session_uid] = entry
         return arrays, dm, entry
@@ -265,7 +265,7 @@ class ReceiverPlan:
     ``clusters`` (culling.ReceiverClusters), ``lists`` (culling.SphereLists, indexing
     ``FramePlan.draw_spheres``) and ``draw_mesh`` (``DrawMesh``, the same read, for draw.py's vbo)."""
 
-    def __init__(self, obj, arrays, clusters, lists, draw_mesh=None, cones=None):
+    def __init__(self, obj, arrays, clusters, lists, draw_mesh=None, cones=None, planes=None):
         self.name = obj.name
         self.session_uid = obj.session_uid
         self.vertices = arrays.vertices
@@ -277,6 +277,8 @@ class ReceiverPlan:
         #: ``(axes (C, 3), half-angles (C,), centres (C, 3), radii (C,), exact)`` of the clusters this frame
         #: (normal cones and bounding balls; exact: the cones hold every corner normal), or None (unculled)
         self.cones = cones
+        #: ``culling.FacePlanes`` of its triangles when the plan made them (draw.py's facing test), or None
+        self.planes = planes
 
 
     def draw_groups(self, max_spheres=None):
@@ -450,7 +452,17 @@ def _light_spheres(lighting):
     return np.array(c).reshape(-1, 3), np.array(r)
 
 
-def _fold_share(scene, lighting, arrays_list, geoms, statics, camera):
+def receiver_planes(arrays, static=None):
+    """``culling.FacePlanes`` of a receiver's world triangles; a static receiver's (``_StaticRead``) are kept."""
+    if static is not None and static.planes is not None and static.planes[0] is arrays:
+        return static.planes[1]
+    planes = culling.FacePlanes(arrays.vertices, arrays.triangles)
+    if static is not None:
+        static.planes = (arrays, planes)
+    return planes
+
+
+def _fold_share(scene, lighting, arrays_list, geoms, statics, camera, planes_out=None):
     """``(C_total,)`` ``culling.fold_shares`` of every cluster of the frame under the cap model (None under the
     SH model, where the suns are folded too, and when suns beyond ``MAX_SUNS`` are in the SH part): clusters of receivers without static visibility (no PRT bake,
     no volume sampling) whose pixels all face front with a normal in their exact cone this frame
@@ -474,16 +486,13 @@ def _fold_share(scene, lighting, arrays_list, geoms, statics, camera):
             free.append(np.zeros(len(cl), bool))
             continue
         cull_back = culls_back_faces(obj)
-        wound = None
-        if exact and not cull_back and camera is not None and np.any(h <= culling.PLANAR_HALF):
-            st = statics[k]
-            if st is not None and st.winding is not None and st.winding[0] is geoms[k]:
-                wound = st.winding[1]
-            else:
-                wound = culling.cluster_winding(arrays.vertices, arrays.triangles, cl, a)
-                if st is not None:
-                    st.winding = (geoms[k], wound)
-        free.append(culling.front_clusters(a, h, c, r, exact, cull_back, wound, eye, towards))
+        facing = None
+        if exact and not cull_back and camera is not None:
+            planes = receiver_planes(arrays, statics[k])
+            if planes_out is not None:
+                planes_out[k] = planes
+            facing = culling.facing_clusters(planes, cl, eye, towards)
+        free.append(culling.front_clusters(exact, cull_back, len(cl), facing))
     axes = np.concatenate([g[3] for g in geoms])
     halves = np.concatenate([g[4] for g in geoms])
     return culling.fold_shares(axes, halves, sun_caps(lighting.suns), lighting.world_cells, np.concatenate(free))
@@ -556,6 +565,7 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
             geoms.append(geom)
         owner.append(np.full(len(cl), k))
     starts = np.concatenate([[0], np.cumsum([len(cl) for cl in clusters])]).astype(np.int64)
+    planes = {}                        # receiver index -> culling.FacePlanes made this frame (for draw.py)
     t3 = time.perf_counter()
     owner = np.concatenate(owner) if owner else np.zeros(0, np.int64)
     index = {obj.name: k for k, (obj, _) in enumerate(arrays_list)}
@@ -578,7 +588,7 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         fold_sh = _fold_sh(lighting)
         camera = (culling.camera_side(view_matrix, projection_matrix)
                   if view_matrix is not None and projection_matrix is not None else None)
-        share = _fold_share(scene, lighting, arrays_list, geoms, statics, camera) if fold else None
+        share = _fold_share(scene, lighting, arrays_list, geoms, statics, camera, planes) if fold else None
         lists = culling.cull_frame(centres, np.concatenate(radii), spheres.centers, spheres.radii,
                                    spheres.opacity, theta_min, exclude, fold_sh, local, order,
                                    fold=fold, cone_axes=np.concatenate(axes),
@@ -596,7 +606,7 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         # (axes, half-angles, centres, radii, exact) of this receiver's clusters: draw.py's cell subsets
         cones = (geoms[k][3], geoms[k][4], geoms[k][1], geoms[k][2], geoms[k][6]) if geoms else None
         receivers.append(ReceiverPlan(obj, arrays, clusters[k], lists.rows(starts[k], starts[k + 1]),
-                                      draw_meshes[k], cones))
+                                      draw_meshes[k], cones, planes.get(k)))
     t4 = time.perf_counter()
     timings = {"spheres_ms": 1e3 * (t1 - t0), "lighting_ms": 1e3 * (t_light - t1),
                "receivers_ms": 1e3 * (t2 - t_light), "clusters_ms": 1e3 * (t3 - t2),

@@ -573,39 +573,53 @@ def fold_shares(cone_axes, cone_half_angles, sun_caps, world_cells, free=None):
     return np.where(ok, share, 1.0)
 
 
-def cluster_winding(vertices, triangles, clusters, axes):
-    """``(C,) bool``: every triangle of the cluster winds with its cone axis (face normal . axis > 0), so on a
-    planar cluster seen from the axis side every pixel is front facing."""
-    v = np.asarray(vertices, float)
-    t = np.asarray(triangles, np.int64).reshape(-1, 3)
-    fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
-    tc = clusters.triangle_cluster()
-    bad = np.einsum("ij,ij->i", fn, np.asarray(axes, float)[tc]) <= 0.0
-    return np.bincount(tc[bad], minlength=len(clusters)) == 0
+class FacePlanes:
+    """The plane of every triangle of a receiver (world): ``normal (T, 3)`` by winding (unnormalised, the side
+    OpenGL calls front), ``offset (T,)`` = normal . first vertex, ``length (T,)`` |normal| and ``reach`` the
+    largest |vertex| (for the tolerance of ``facing_clusters``). Static receivers keep theirs across frames."""
+
+    __slots__ = ("normal", "offset", "length", "reach")
+
+    def __init__(self, vertices, triangles):
+        v = np.asarray(vertices, float)
+        t = np.asarray(triangles, np.int64).reshape(-1, 3)
+        v0 = np.take(v, t[:, 0], axis=0)
+        self.normal = np.cross(np.take(v, t[:, 1], axis=0) - v0, np.take(v, t[:, 2], axis=0) - v0)
+        self.offset = np.einsum("ij,ij->i", self.normal, v0)
+        self.length = np.sqrt(np.einsum("ij,ij->i", self.normal, self.normal))
+        self.reach = float(np.abs(v).max(initial=0.0)) * sqrt(3.0)
 
 
-def front_clusters(axes, half, centres, radii, exact, cull_back, wound=None, eye=None, towards=None):
-    """``(C,) bool``: clusters all of whose drawn pixels face front with a normal inside the cluster's exact
-    corner cone (``exact``; the shader flips a back face's normal, which leaves the cone): all of them when
-    the receiver culls back faces; else the planar ones (cone <= ``PLANAR_HALF``) whose triangles all wind
-    with the axis (``wound``, ``cluster_winding``) and that lie wholly on the camera's side: perspective
-    ``(eye - c) . a > rho``, orthographic ``a . towards > 0`` (``towards`` the direction to the camera);
-    without a camera none of those."""
-    half = np.asarray(half, float).reshape(-1)
-    C = len(half)
-    if not exact:
+def facing_clusters(planes, clusters, eye=None, towards=None, rel_tol=1e-6):
+    """``(C,) bool``: the camera is strictly on the front side of every triangle of the cluster (``FacePlanes``),
+    so the rasteriser calls every one of its pixels front facing: perspective ``n . eye - offset > tol``,
+    orthographic ``n . towards > tol`` (``towards`` unit, to the camera), ``tol = rel_tol |n| (|eye| + reach)``;
+    degenerate triangles (no pixels) count as facing. Without a camera: none."""
+    C = len(clusters)
+    if eye is None and towards is None:
         return np.zeros(C, bool)
-    if cull_back:
-        return np.ones(C, bool)
-    planar = half <= PLANAR_HALF
-    if not planar.any() or wound is None or (eye is None and towards is None):
-        return np.zeros(C, bool)
-    axes = np.asarray(axes, float).reshape(-1, 3)
+    n = planes.normal
     if eye is not None:
-        side = np.einsum("ij,ij->i", np.asarray(eye, float)[None] - np.asarray(centres, float), axes) > radii
+        e = np.asarray(eye, float).reshape(3)
+        side = n[:, 0] * e[0] + n[:, 1] * e[1] + n[:, 2] * e[2] - planes.offset
+        tol = rel_tol * planes.length * (float(np.linalg.norm(e)) + planes.reach)
     else:
-        side = axes @ np.asarray(towards, float) > 0.0
-    return planar & np.asarray(wound, bool) & side
+        d = np.asarray(towards, float).reshape(3)
+        side = n[:, 0] * d[0] + n[:, 1] * d[1] + n[:, 2] * d[2]
+        tol = rel_tol * planes.length
+    bad = (side <= tol) & (planes.length > 0.0)
+    return np.bincount(clusters.triangle_cluster()[bad], minlength=C) == 0
+
+
+def front_clusters(exact, cull_back, n_clusters, facing=None):
+    """``(C,) bool``: clusters all of whose drawn pixels face front with a normal inside the cluster's exact
+    corner cone (``exact``; the shader flips a back face's normal, which would leave the cone): all of them
+    when the receiver culls back faces, else those ``facing`` the camera this frame (``facing_clusters``)."""
+    if not exact:
+        return np.zeros(n_clusters, bool)
+    if cull_back:
+        return np.ones(n_clusters, bool)
+    return np.zeros(n_clusters, bool) if facing is None else np.asarray(facing, bool)
 
 
 def camera_side(view_matrix, projection_matrix):
