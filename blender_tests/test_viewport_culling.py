@@ -242,6 +242,22 @@ def test_cull_frame_rejects_bad_input():
         culling.cull_frame([[0, 0, 0]], [1.0], [[0, 0, 1.0]], [0.1], [1.0], theta_min=0.0)
 
 
+def _shade_by_cluster(v, t, cl, lists, spheres, lighting_of):
+    """CPU reference shading of an upward floor ``(v, t)`` cluster by cluster, each with its own kept spheres
+    (``lists``) and lighting ``lighting_of(c)``: ``(shaded (V, 3), spheres per vertex (V,))``."""
+    from shlight_addon.shading.reference import SphereSet, shade
+    up = np.tile([0.0, 0.0, 1.0], (len(v), 1))
+    out = np.zeros((len(v), 3))
+    count = np.zeros(len(v))
+    for c in range(len(cl)):
+        vid = np.unique(t[cl.triangles_of(c)])
+        keep = lists.of(c)
+        sub = SphereSet(spheres.centers[keep], spheres.radii[keep], spheres.opacity[keep], spheres.source[keep])
+        out[vid] = shade(v[vid], up[vid], np.ones(3), lighting_of(c), 4, spheres=sub)
+        count[vid] = len(keep)
+    return out, count
+
+
 def test_crowd_culled_and_folded_shading_within_one_percent():
     """A 3 x 3 crowd (144 spheres) on a floor: per-cluster lists + folded lighting change the CPU
     reference shading by < 1% of the unoccluded value (max over points; the mean is reported), and
@@ -259,25 +275,13 @@ def test_crowd_culled_and_folded_shading_within_one_percent():
     up = np.tile([0.0, 0.0, 1.0], (len(v), 1))
     full = shade(v, up, np.ones(3), light, 4, spheres=spheres)
     open_sky = shade(v, up, np.ones(3), light, 4)
-    culled = np.empty_like(full)
-    count = np.zeros(len(v))
-    for c in range(len(cl)):
-        vid = np.unique(t[cl.triangles_of(c)])
-        keep = lists.of(c)
-        sub = SphereSet(sc[keep], sr[keep], np.ones(len(keep)), spheres.source[keep])
-        culled[vid] = shade(v[vid], up[vid], np.ones(3), lists.lighting[c], 4, spheres=sub)
-        count[vid] = len(keep)
+    culled, count = _shade_by_cluster(v, t, cl, lists, spheres, lambda c: lists.lighting[c])
     err = np.abs(culled - full) / open_sky
     print("crowd culled+folded: max %.3f%% mean %.3f%%, spheres per point %.1f of %d"
           % (100 * err.max(), 100 * err.mean(), count.mean(), len(sr)))
     assert err.max() < 0.01
     assert count.mean() < 0.25 * len(sr)
-    unfolded = np.empty_like(full)                     # folding is what makes this cull honest
-    for c in range(len(cl)):
-        vid = np.unique(t[cl.triangles_of(c)])
-        keep = lists.of(c)
-        sub = SphereSet(sc[keep], sr[keep], np.ones(len(keep)), spheres.source[keep])
-        unfolded[vid] = shade(v[vid], up[vid], np.ones(3), light, 4, spheres=sub)
+    unfolded, _ = _shade_by_cluster(v, t, cl, lists, spheres, lambda c: light)   # folding makes it honest
     assert (np.abs(unfolded - full) / open_sky).max() > 0.01
 
 
@@ -835,16 +839,9 @@ def test_crowd_under_a_sun_folds_by_the_world_share_within_one_percent():
     full = shade(v, up, np.ones(3), light, 4, spheres=spheres)
     open_sky = shade(v, up, np.ones(3), light, 4)
 
-    def error(lists):
-        culled = np.empty_like(full)
-        count = np.zeros(len(v))
-        for c in range(len(cl)):
-            vid = np.unique(t[cl.triangles_of(c)])
-            keep = lists.of(c)
-            sub = SphereSet(sc[keep], sr[keep], np.ones(len(keep)), spheres.source[keep])
-            lc = dataclasses.replace(light, distant=lists.lighting[c] - world_sh)   # the fold's change only
-            culled[vid] = shade(v[vid], up[vid], np.ones(3), lc, 4, spheres=sub)
-            count[vid] = len(keep)
+    def error(lists):          # the cap model's SH part gets only the fold's change
+        culled, count = _shade_by_cluster(v, t, cl, lists, spheres,
+                                          lambda c: dataclasses.replace(light, distant=lists.lighting[c] - world_sh))
         return (np.abs(culled - full) / open_sky).max(), count.mean()
     err0, n0 = error(cull(None))
     err1, n1 = error(cull(share))
