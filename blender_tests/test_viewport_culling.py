@@ -760,7 +760,7 @@ def test_fold_shares_bound_the_world_share_of_the_reference_shading():
     """``culling.fold_shares`` against the CPU reference (``reference.world_cells_light`` and
     ``distant_caps_light`` at sampled normals of each cone, no static visibility): never below the largest
     sampled world share, equal to it on a zero-width cone, 1 for clusters marked not free or with cones of
-    90 degrees or more; a black world gives 0, a sun below the horizon of the whole cone 1."""
+    90 degrees or more; a black world gives 0, a sun below the horizon of the whole cone 1, a NaN cell 1."""
     from shlight_addon.shading.lighting import SunLight, sun_caps, world_cells_equirect
     from shlight_addon.shading.reference import distant_caps_light, world_cells_light
     rng = np.random.default_rng(21)
@@ -801,6 +801,9 @@ def test_fold_shares_bound_the_world_share_of_the_reference_shading():
     assert np.all(culling.fold_shares(axes[:2], half[:2], caps, black) == 0.0)
     down = culling.fold_shares(np.array([[0.0, 0.0, -1.0]]), np.zeros(1), caps[:1], cells)
     assert down[0] == 1.0
+    bad = type(cells)(cells.dirs, cells.solid, cells.radiance.copy())
+    bad.radiance[5] = np.nan                             # broken light data: no relaxation, no NaN
+    assert np.all(culling.fold_shares(axes[:4], half[:4], caps, bad) == 1.0)
     th = culling.fold_threshold(np.radians(3.0), np.array([1.0, 0.125, 1e-6, 0.0]))
     np.testing.assert_allclose(np.degrees(th), [3.0, 6.0, 9.0, 9.0])
 

@@ -570,7 +570,7 @@ def fold_shares(cone_axes, cone_half_angles, sun_caps, world_cells, free=None):
         e_s += cap_irradiance(np.cos(worst), half)[:, None] * np.maximum(np.asarray(radiance, float), 0.0)[None]
     tot = e_w + e_s
     share = np.where(tot > 0.0, e_w / np.where(tot > 0.0, tot, 1.0), 1.0).max(axis=1)
-    return np.where(ok, share, 1.0)
+    return np.where(ok & np.isfinite(share), share, 1.0)         # NaN / inf light: no relaxation
 
 
 class FacePlanes:
