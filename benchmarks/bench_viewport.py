@@ -212,6 +212,9 @@ def bench(light_model):
     cpu_c = c["culled"]["cpu_ms"] + c["culled"]["stages_ms"]["draw_submit_ms"]
     cpu_o = o["culled"]["cpu_ms"] + o["culled"]["stages_ms"]["draw_submit_ms"]
     out["crowd_over_one_culled_cpu_side"] = cpu_c / cpu_o       # plan + draw submission (main thread)
+    # what the 15 extra walkers and 240 extra spheres add to the frame (a fixed per-pixel saving lowers both
+    # frames alike, which raises the ratio but leaves this unchanged)
+    out["crowd_minus_one_culled_ms"] = c["culled"]["frame_ms"] - o["culled"]["frame_ms"]
     return out
 
 
