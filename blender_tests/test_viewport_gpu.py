@@ -189,6 +189,36 @@ def test_cell_subsets_kept_across_frames_follow_a_lighting_change(blank, monkeyp
     assert np.abs(before[..., :3] - full[..., :3])[covered].max() / scale > 0.05
 
 
+@pytest.mark.parametrize("light_model", ["CAPS", "SH"])
+def test_unit_visibility_variant_draws_the_same_frame(blank, monkeypatch, light_model):
+    """Receivers with no PRT bake that sample no volume (the floor and walkers here) are drawn with the
+    ``unit_vs`` variant (V_s = 1: no visibility varyings, no static fractions of the suns and cells); the
+    3 x 3 crowd's culled frame must equal the general variant's (float rounding only)."""
+    require_gpu()
+    from shlight_addon.blender import draw
+    scene = _crowd_3x3(light_model)
+    scene.frame_set(9)
+    view, proj = _top_camera(4.5)
+    used = []
+    real = draw.get_shader
+
+    def spy(*args, **kw):
+        used.append(bool(kw.get("unit_vs")))
+        return real(*args, **kw)
+    monkeypatch.setattr(draw, "get_shader", spy)
+    unit, _ = _render(scene, view, proj, True)
+    assert any(used)
+    monkeypatch.setattr(draw, "UNIT_VS_VARIANT", False)
+    used.clear()
+    general, _ = _render(scene, view, proj, True)
+    assert not any(used)
+    covered = general[..., 3] > 0.5
+    assert covered.mean() > 0.5
+    rel = np.abs(unit[..., :3] - general[..., :3])[covered].max() / float(general[..., :3][covered].max())
+    print("unit V_s variant (%s): max difference %.2e of the brightest pixel" % (light_model, rel))
+    assert rel < 1e-5
+
+
 def test_perspective_crowd_with_small_clusters_keeps_every_pixel(blank, monkeypatch):
     """The benchmark's crowd (16 walkers on a 15 m floor, perspective view, 512 x 512) with 0.5 m clusters:
     many small draw groups per walker (and a depth pre-pass per shader variant). Culled and unculled

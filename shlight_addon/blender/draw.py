@@ -83,7 +83,7 @@ def _vertex_format():
     return fmt
 
 
-def _declare_common(info, defs, order, volume=False, caps=False, table_ubo=False):
+def _declare_common(info, defs, order, volume=False, caps=False, table_ubo=False, vis=True):
     for name, value in defs.items():
         info.define(name, value)
     info.typedef_source(src.typedefs(order, volume, caps) + (src.table_typedef() if table_ubo else ""))
@@ -99,13 +99,13 @@ def _declare_common(info, defs, order, volume=False, caps=False, table_ubo=False
     info.vertex_in(0, "VEC3", "pos")
     info.vertex_in(1, "VEC3", "nor")
     info.vertex_in(2, "VEC2", "uv")
-    for a in range(src.VERTEX_VIS_SLOTS):
+    for a in range(src.VERTEX_VIS_SLOTS if vis else 0):    # (the vbo always carries them)
         info.vertex_in(3 + a, "VEC4", "vis%d" % a)
     info.fragment_out(0, "VEC4", "frag_color")
 
 
 def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_only=False, caps=False,
-               rotate=False, table_ubo=False):
+               rotate=False, table_ubo=False, unit_vs=False):
     """Compiled shader of one variant (cached). Raises ShaderBuildError with a plain message.
 
     ``caps``: the cap model of the distant light (``ShdCaps`` block, SHADED display only); ``rotate``: the
@@ -113,23 +113,25 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
     ``depth_only``: the pre-pass (the same vertex shader as the shading variant with this ``rotate``, so
     that the EQUAL depth test holds; empty fragment). ``table_ubo``: the blocker table's one opacity row
     comes from the ``ShdTable`` block instead of the row-set texture (frames whose spheres share one
-    opacity, ``draw_scene``)."""
+    opacity, ``draw_scene``). ``unit_vs``: receivers without a PRT bake that sample no volume (V_s = 1;
+    ``shader_source.defines``); its depth twin shares its vertex shader."""
     if display_mode == "PLAIN" or depth_only:
         blockers = volume = False
     caps = bool(caps) and display_mode == "SHADED" and not depth_only
-    rotate = bool(rotate)
+    unit_vs = bool(unit_vs) and display_mode != "PLAIN"
+    rotate = bool(rotate) and not unit_vs
     table_ubo = bool(table_ubo) and blockers and display_mode != "PLAIN"
-    key = (order, exp_method, display_mode, blockers, volume, depth_only, caps, rotate, table_ubo)
+    key = (order, exp_method, display_mode, blockers, volume, depth_only, caps, rotate, table_ubo, unit_vs)
     if key in _shaders:
         return _shaders[key]
-    defs = src.defines(order, exp_method, display_mode, blockers, volume, caps, rotate, table_ubo)
+    defs = src.defines(order, exp_method, display_mode, blockers, volume, caps, rotate, table_ubo, unit_vs)
     info = gpu.types.GPUShaderCreateInfo()
-    _declare_common(info, defs, order, volume and not depth_only, caps, table_ubo)
+    _declare_common(info, defs, order, volume and not depth_only, caps, table_ubo, vis=not unit_vs)
     iface = gpu.types.GPUStageInterfaceInfo("shd_iface_%d" % len(_shaders))
     iface.smooth("VEC3", "shd_world_pos")
     iface.smooth("VEC3", "shd_world_nor")
     iface.smooth("VEC2", "shd_uv")
-    for a in range(src.VERTEX_VIS_SLOTS):
+    for a in range(0 if unit_vs else src.VERTEX_VIS_SLOTS):
         iface.smooth("VEC4", "shd_vis%d" % a)
     info.vertex_out(iface)
     info.vertex_source(src.vertex_source())
@@ -629,9 +631,6 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     if blockers:
         tbl_tex, distinct, table_ubo = _blocker_table(order, np.concatenate(
             [spheres.opacity] + ([np.asarray(drawn.opacity, float)] if drawn is not None else [])))
-    shader = get_shader(order, settings.exp_method, settings.display_mode, blockers, volumes is not None,
-                        caps=caps, table_ubo=table_ubo is not None)
-    depth_shader = get_shader(order, settings.exp_method, settings.display_mode, False, depth_only=True)
     objects = receivers(depsgraph)
     source_ids = {ob.original.name: float(i) for i, ob in enumerate(objects)}
     scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0, plain)
@@ -664,26 +663,28 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         use_volume = volumes is not None and orig.shlight.role in VOLUME_ROLES
         color, tex = _albedo(orig, report)
         cull_back = culls_back_faces(orig)
+        kind = (rotation is not None, UNIT_VS_VARIANT and not has_prt and not use_volume)   # (rotate, unit V_s)
         items.append((batch, model, _object_ubo(color, tex is not None, has_prt, float(i), rotation, order,
-                                                use_volume, model), tex, rotation is not None,
+                                                use_volume, model), tex, kind,
                       bool(np.linalg.det(model[:3, :3]) < 0.0), cull_back))
         cluster_draws.append(_cluster_draws(entry, rp, frame_ubos, cell_view, cull_back)
                              if (rp is not None and frame_ubos) else None)
     report.objects = len(items)
     report.spheres = len(spheres)
+    kinds = sorted({it[4] for it in items})  # (rotate, unit V_s): self-baked receivers rotate their PRT;
+    # receivers with neither a bake nor a volume sample skip the static visibility
+
+    def variants(**kw):
+        """``{(rotate, unit V_s): shader}`` of the variants this frame's receivers need."""
+        return {k: get_shader(order, settings.exp_method, settings.display_mode, rotate=k[0], unit_vs=k[1], **kw)
+                for k in kinds}
+
+    depth_variants = variants(blockers=False, depth_only=True)    # all compiled before any state or draw
+    shade_variants = variants(blockers=blockers, volume=volumes is not None, caps=caps,
+                              table_ubo=table_ubo is not None)
     gpu.state.depth_test_set("LESS_EQUAL")
     gpu.state.depth_mask_set(True)
     gpu.state.color_mask_set(False, False, False, False)
-    rotated = any(it[4] for it in items)   # self-baked receivers: the variants that rotate their PRT
-
-    def variants(base, **kw):
-        """``{rotate: shader}``: ``base`` and, when a receiver needs it, its rotating twin."""
-        out = {False: base}
-        if rotated:
-            out[True] = get_shader(order, settings.exp_method, settings.display_mode, rotate=True, **kw)
-        return out
-
-    depth_variants = variants(depth_shader, blockers=False, depth_only=True)
     current = None
     for batch, model, obj_ubo, tex, rot, mirrored, cull in sorted(items, key=lambda it: it[4]):
         _set_facing(mirrored, cull)
@@ -696,9 +697,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     gpu.state.color_mask_set(True, True, True, True)
     gpu.state.depth_mask_set(False)
     gpu.state.depth_test_set("EQUAL")
-    shade_variants = variants(shader, blockers=blockers, volume=volumes is not None, caps=caps,
-                              table_ubo=table_ubo is not None)
-    draws = sorted(zip(items, cluster_draws), key=lambda d: d[0][4])    # one shader switch at most
+    draws = sorted(zip(items, cluster_draws), key=lambda d: d[0][4])    # one shader switch per kind
     current = None
     for (batch, model, obj_ubo, tex, rot, mirrored, cull), cdraws in draws:
         _set_facing(mirrored, cull)
@@ -984,10 +983,14 @@ def prepare_resources(depsgraph, settings=None):
     sph = scene_spheres(scene)
     blockers = len(sph) > 0
     table_ubo = _blocker_table(order, sph.opacity)[2] if blockers else None
-    get_shader(order, settings.exp_method, settings.display_mode, blockers, vols is not None,
-               caps=settings.light_model == "CAPS", table_ubo=table_ubo is not None)
-    get_shader(order, settings.exp_method, settings.display_mode, False, depth_only=True)
+    for unit_vs in (False, True):        # receivers with and without static visibility
+        get_shader(order, settings.exp_method, settings.display_mode, blockers, vols is not None,
+                   caps=settings.light_model == "CAPS", table_ubo=table_ubo is not None, unit_vs=unit_vs)
+        get_shader(order, settings.exp_method, settings.display_mode, False, depth_only=True, unit_vs=unit_vs)
 
+
+#: receivers with no PRT bake that sample no volume use the ``unit_vs`` shader variant (tests compare with False)
+UNIT_VS_VARIANT = True
 
 #: the offscreen renderer draws through an exact frame plan (``render_plan``; tests compare it with False)
 RENDER_PLAN = True

@@ -98,6 +98,7 @@ void main() {
   shd_world_pos = wp.xyz;
   shd_world_nor = mat3(shd_object.nmat[0].xyz, shd_object.nmat[1].xyz, shd_object.nmat[2].xyz) * nor;
   shd_uv = uv;
+#ifndef SHD_UNIT_VS
   float v[16];
   vec4 a0 = vis0, a1 = vis1, a2 = vis2, a3 = vis3;
   v[0] = a0.x; v[1] = a0.y; v[2] = a0.z; v[3] = a0.w; v[4] = a1.x; v[5] = a1.y; v[6] = a1.z; v[7] = a1.w;
@@ -125,6 +126,7 @@ void main() {
 #endif
   shd_vis0 = vec4(v[0], v[1], v[2], v[3]); shd_vis1 = vec4(v[4], v[5], v[6], v[7]);
   shd_vis2 = vec4(v[8], v[9], v[10], v[11]); shd_vis3 = vec4(v[12], v[13], v[14], v[15]);
+#endif
   gl_Position = shd_view_projection * wp;
 }
 """
@@ -278,9 +280,13 @@ vec3 shd_cap_lights(vec3 p, vec3 n, float vs[SHL_K], float vis[SHL_K], float vb[
   for (int i = 0; i < ns; i++) {
     vec4 sd = shd_caps.sun_dir[i];
     vec4 sr = shd_caps.sun_rad[i];
+#ifdef SHD_UNIT_VS
+    float f = 1.0;  /* <V_s, Y(d)> = 1 and the gain is >= 1 */
+#else
     float y[SHL_K];
     shl_basis(sd.xyz, y);
     float f = clamp(0.5 + sr.w * (shl_dot(vs, y) - 0.5), 0.0, 1.0);
+#endif
     if (f > 0.0) { irr += f * shd_light(p, n, sd.xyz, sd.w, sr.rgb, vb, shadowed, int(shd_scene.counts.w)); }
   }
   int nc = int(shd_caps.counts.y);
@@ -301,16 +307,25 @@ vec3 shd_cap_lights(vec3 p, vec3 n, float vs[SHL_K], float vis[SHL_K], float vb[
     if (cw <= 0.0) { continue; }
     wsum += cw * cd.w;
     vec4 cr = shd_caps.cell_rad[j];
+    vec3 w = (cw * cd.w) * cr.rgb;
+#ifdef SHD_UNIT_VS
+    /* V_s = 1: <V_s, Y(w_j)> = 1, its sharpened fraction 1 (gain >= 1) */
+    float b = 0.0;
+    for (int q = 0; q < SHD_CELL_VEC; q++) { b += dot(vis4[q], shd_caps.cell_y[j * SHD_CELL_VEC + q]); }
+    col += w;
+    num += b * w;
+    den += w;
+#else
     float a = 0.0, b = 0.0;
     for (int q = 0; q < SHD_CELL_VEC; q++) {
       vec4 y = shd_caps.cell_y[j * SHD_CELL_VEC + q];
       a += dot(vs4[q], y);
       b += dot(vis4[q], y);
     }
-    vec3 w = (cw * cd.w) * cr.rgb;
     col += clamp(0.5 + cr.w * (a - 0.5), 0.0, 1.0) * w;
     num += b * w;
     den += a * w;
+#endif
   }
   col *= SHD_PI / max(wsum, 1e-12);  /* the cells' cosine quadrature corrected to exactly pi */
   if (shadowed) {  /* blocker ratio <V_s V_b, T(n)> / <V_s, T(n)>, per channel */
@@ -327,12 +342,18 @@ void main() {
   vec3 n = normalize(shd_world_nor);
   if (!gl_FrontFacing) { n = -n; }
   float vs[SHL_K];
+#ifdef SHD_UNIT_VS
+  /* a receiver without PRT that samples no volume (no visibility attributes in this variant): V_s = 1 */
+  shd_zero(vs);
+  vs[0] = SHL_SQRT_4PI;
+#else
   float vall[16] = float[16](shd_vis0.x, shd_vis0.y, shd_vis0.z, shd_vis0.w, shd_vis1.x, shd_vis1.y,
                              shd_vis1.z, shd_vis1.w, shd_vis2.x, shd_vis2.y, shd_vis2.z, shd_vis2.w,
                              shd_vis3.x, shd_vis3.y, shd_vis3.z, shd_vis3.w);
   for (int i = 0; i < SHL_K; i++) { vs[i] = (shd_object.flags.x > 0.5) ? vall[i] : 0.0; }
   if (shd_object.flags.x <= 0.5) { vs[0] = SHL_SQRT_4PI; }
-#ifdef SHD_VOLUME
+#endif
+#if defined(SHD_VOLUME) && !defined(SHD_UNIT_VS)
   if (shd_object.flags.y > 0.5) {
     float vv[SHL_VOL_K];
     shl_volume_sample(p, vv);
@@ -350,7 +371,11 @@ void main() {
   shd_sphere_logs(p, n, f, any_used);
   if (any_used) {
     SHD_EXP(f, vb);
+#ifdef SHD_UNIT_VS
+    vis = vb;  /* the product with the constant 1 */
+#else
     shl_triple(vs, vb, vis);
+#endif
   }
 #endif
   float hz[SHL_K]; shd_zero(hz);
@@ -498,8 +523,10 @@ def cells_facing(cell_dirs, axes, half_angles, margin=1e-6):
 
 
 def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volume=False, caps=False,
-            rotate=False, table_ubo=False):
-    """``{name: value}`` preprocessor defines of one shader variant (the SHL_* ones come with the library)."""
+            rotate=False, table_ubo=False, unit_vs=False):
+    """``{name: value}`` preprocessor defines of one shader variant (the SHL_* ones come with the library).
+    ``unit_vs``: the variant for receivers with no PRT bake that sample no volume (V_s = 1: no visibility
+    attributes or varyings, and the cap model's static fractions, 1, are not computed)."""
     order = check_order(order, 2, 4)
     d = {"SHD_PI": _lit(pi), "SHD_MIN_CAP": _lit(np.radians(0.5))}
     if display_mode not in DISPLAY_MODES:
@@ -515,7 +542,9 @@ def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volum
             d["SHD_TABLE_UBO"] = "1"
     if volume:
         d["SHD_VOLUME"] = "1"
-    if rotate:
+    if unit_vs:
+        d["SHD_UNIT_VS"] = "1"
+    elif rotate:
         d["SHD_ROTATE_PRT"] = "1"
     if caps and display_mode == "SHADED":
         d["SHD_CAPS"] = "1"
