@@ -747,8 +747,10 @@ def proxy_cut(proxies, cc, rho, replaceable, usable_count, angle, cones=None):
         used[rows], replaced[rows] = u, r
         return used, replaced
     pm = proxies.perm
-    bad = (~replaceable[:, pm]).astype(np.int32)
-    cnt = usable_count[:, pm].astype(np.int32)
+    # members of a node are a contiguous run of the permuted columns: per-node sums from one running sum
+    zero = np.zeros((C, 1), np.int32)
+    bad = np.concatenate([zero, np.cumsum(~replaceable[:, pm], axis=1, dtype=np.int32)], axis=1)
+    cnt = np.concatenate([zero, np.cumsum(usable_count[:, pm], axis=1, dtype=np.int32)], axis=1)
     used_levels = []
     replaced_sorted = np.zeros((C, S), bool)
     covered = None
@@ -757,10 +759,11 @@ def proxy_cut(proxies, cc, rho, replaceable, usable_count, angle, cones=None):
     for L, st in enumerate(proxies.starts):
         a, b = proxies.level_offsets[L], proxies.level_offsets[L + 1]
         gv = proxies.centres[a:b][None] - cc[:, None]                                 # (C, G_L, 3)
-        gd = np.linalg.norm(gv, axis=2)
+        gd = np.sqrt(np.einsum("cgk,cgk->cg", gv, gv))
         gap = gd - rho[:, None]
-        ok = ((gap * tan >= proxies.extent[a:b][None]) & (np.add.reduceat(bad, st, axis=1) == 0)
-              & (np.add.reduceat(cnt, st, axis=1) >= 2))
+        end = np.append(st[1:], S)
+        ok = ((gap * tan >= proxies.extent[a:b][None]) & (bad[:, end] == bad[:, st])
+              & (cnt[:, end] - cnt[:, st] >= 2))
         if light_dir is not None:
             cosang = np.einsum("cgk,cpk->cgp", gv / np.maximum(gd, 1e-12)[..., None], light_dir)
             sep = np.arccos(np.clip(cosang, -1.0, 1.0))
