@@ -342,7 +342,7 @@ def read_prt(orig, order, report, evaluated_vertices=None):
 
 class _MeshEntry:
     __slots__ = ("topo", "corner_vert", "uv", "vis", "vis_slots", "batch", "static_key", "has_prt", "prt_mode",
-                 "vbo", "warnings", "groups", "groups_owner", "rep", "inv", "ibo", "winding", "rep_of", "uv_rep")
+                 "vbo", "warnings", "groups", "groups_owner", "rep", "inv", "ibo", "planes", "rep_of", "uv_rep")
     # rep (U,) corner standing for each distinct (vertex, uv, normal) corner, inv (3T,) its distinct id
     # (the vbo holds U vertices; ibo / group index buffers index them: llvmpipe shades each once)
     # vbo: issue 8 per-cluster index batches share it; groups: {member clusters bytes: [GPUIndexBuf,
@@ -448,7 +448,7 @@ def _mesh_entry(ob, orig, order, report, pre=None):
         entry.vis_slots = None
         entry.rep = entry.inv = entry.ibo = entry.rep_of = entry.uv_rep = None
         entry.groups, entry.groups_owner = {}, None
-        entry.winding = None
+        entry.planes = None
         _meshes[key] = entry
     report.warnings.extend(entry.warnings)
     nrm = np.ascontiguousarray(read.corner_normals, np.float32)
@@ -856,12 +856,12 @@ def _front_clusters(entry, rp, cull_back, cell_view):
     if exact and not cull_back:
         planes = getattr(rp, "planes", None)
         if planes is None:
-            cached = getattr(entry, "winding", None)
+            cached = getattr(entry, "planes", None)
             if cached is not None and cached[0] is rp.vertices:
                 planes = cached[1]                           # static receiver: the same vertex array
             else:
                 planes = culling.FacePlanes(rp.vertices, rp.triangles)
-                entry.winding = (rp.vertices, planes)
+                entry.planes = (rp.vertices, planes)
         facing = culling.facing_clusters(planes, rp.clusters, cell_view[1], cell_view[2])
     return culling.front_clusters(exact, cull_back, len(half), facing)
 

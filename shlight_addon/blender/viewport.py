@@ -464,10 +464,11 @@ def receiver_planes(arrays, static=None):
 
 def _fold_share(scene, lighting, arrays_list, geoms, statics, camera, planes_out=None):
     """``(C_total,)`` ``culling.fold_shares`` of every cluster of the frame under the cap model (None under the
-    SH model, where the suns are folded too, and when suns beyond ``MAX_SUNS`` are in the SH part): clusters of receivers without static visibility (no PRT bake,
-    no volume sampling) whose pixels all face front with a normal in their exact cone this frame
-    (``culling.front_clusters``; ``camera`` = ``culling.camera_side`` or None) get the world's share of their
-    unoccluded value, the others 1."""
+    SH model, where the suns are folded too, and when suns beyond ``MAX_SUNS`` are in the SH part): clusters
+    of receivers without static visibility (no PRT bake, no volume sampling) whose pixels all face front
+    with a normal in their exact cone this frame (``culling.front_clusters``; ``camera`` =
+    ``culling.camera_side`` or None) get the world's share of their unoccluded value, the others 1. The face
+    planes it makes go into ``planes_out`` (receiver index -> ``culling.FacePlanes``) for draw.py."""
     if getattr(lighting, "full_sh", None) is None or not getattr(lighting, "suns", None) or not geoms:
         return None
     if np.any(np.asarray(lighting.distant) != 0.0):
@@ -509,8 +510,8 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     skipped and listed in ``plan.skipped``. ``plan.timings`` (ms): spheres, lighting, receivers,
     clusters (bounds, cache), culling, cpu (total). Under the cap model each cluster's threshold follows the
     share of its value the world has (``_fold_share``, ``culling.fold_threshold``); ``view_matrix`` /
-    ``projection_matrix`` (the frame's camera, optional) let two-sided planar clusters seen from their front
-    use it too. ``exact`` (with ``cull=False``, the offscreen renderer): every sphere is kept, but the
+    ``projection_matrix`` (the frame's camera, optional) let clusters of two-sided receivers that face the
+    camera use it too. ``exact`` (with ``cull=False``, the offscreen renderer): every sphere is kept, but the
     clusters still get their cones (draw.py's world-cell subsets) and the spheres that may cover a cap sun
     are listed first: the same image as one draw per receiver, with less per-pixel work. ``order`` /
     ``light_model``: override the scene's (a render with its own settings).
