@@ -40,6 +40,14 @@ def _crowd_3x3(light_model):
     return scene
 
 
+def _crowd_top_view(light_model):
+    """The 3 x 3 crowd at frame 9 and the orthographic top view of its floor: ``(scene, view, proj)``."""
+    scene = _crowd_3x3(light_model)
+    scene.frame_set(9)
+    view, proj = _top_camera(4.5)
+    return scene, view, proj
+
+
 def _top_camera(half=3.0):
     """Orthographic top view of a floor of half-size ``half`` (m): world (x, y) -> pixel column/row linearly."""
     view = np.eye(4)
@@ -196,9 +204,7 @@ def test_unit_visibility_variant_draws_the_same_frame(blank, monkeypatch, light_
     3 x 3 crowd's culled frame must equal the general variant's (float rounding only)."""
     require_gpu()
     from shlight_addon.blender import draw
-    scene = _crowd_3x3(light_model)
-    scene.frame_set(9)
-    view, proj = _top_camera(4.5)
+    scene, view, proj = _crowd_top_view(light_model)
     used = []
     real = draw.get_shader
 
@@ -258,9 +264,7 @@ def test_one_opacity_table_block_gives_the_texture_path_image(blank, monkeypatch
     texture path stays (and is held to the CPU reference by test_shading_gpu)."""
     require_gpu()
     from shlight_addon.blender import draw
-    scene = _crowd_3x3(light_model)
-    scene.frame_set(9)
-    view, proj = _top_camera(4.5)
+    scene, view, proj = _crowd_top_view(light_model)
     used = []
     real = draw.blocker_table_ubo
     monkeypatch.setattr(draw, "blocker_table_ubo", lambda *a: used.append(1) or real(*a))
