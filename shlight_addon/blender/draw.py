@@ -1005,9 +1005,12 @@ def render_plan(depsgraph, view_matrix, projection_matrix, settings=None):
     if not RENDER_PLAN or getattr(settings, "display_mode", "SHADED") != "SHADED":
         return None
     from . import viewport
-    return viewport.prepare_frame(depsgraph.scene, depsgraph, cull=False, view_layer=depsgraph.view_layer,
-                                  view_matrix=view_matrix, projection_matrix=projection_matrix, exact=True,
-                                  order=int(settings.order), light_model=getattr(settings, "light_model", None))
+    try:
+        return viewport.prepare_frame(depsgraph.scene, depsgraph, cull=False, view_layer=depsgraph.view_layer,
+                                      view_matrix=view_matrix, projection_matrix=projection_matrix, exact=True,
+                                      order=int(settings.order), light_model=getattr(settings, "light_model", None))
+    except ShlightError:
+        return None          # the plan is only a speed-up: draw receiver by receiver (draw_scene reports)
 
 
 def render_offscreen(depsgraph, view_matrix, projection_matrix, width, height, settings=None,
