@@ -200,3 +200,42 @@ def test_visibility_display_mode_does_not_cull(blank):
     assert not plan.culled
     assert np.all(plan.by_name()["Floor"].lists.counts == 16)
     assert np.all(plan.by_name()[body.name].lists.counts == 0)     # its own spheres are skipped
+
+
+def test_panel_status_says_what_is_active_and_why_something_is_off(blank, monkeypatch):
+    """The Viewport sub-panel's lines (``viewport.status_lines``): off when the toggle is off; the receiver and
+    sphere counts (counted here from the objects' roles and kinds), order, method and light model; the wrong
+    shading mode; a Static receiver without a PRT bake; after a frame, the spheres its lists use (each list
+    entry checked against the plan) and the CPU / draw times."""
+    import types
+    floor, body, carrier = _walker_scene()
+    scene = bpy.context.scene
+    ctx = types.SimpleNamespace(scene=scene, view_layer=bpy.context.view_layer, space_data=None)
+    scene.shlight.viewport_enabled = False
+    assert viewport.status_lines(ctx) == [("INFO", "SH shadows are off in the viewport")]
+    scene.shlight.viewport_enabled = True
+    scene.shlight.light_model = "CAPS"
+    receivers = [o for o in scene.objects if o.type == "MESH" and o.shlight.role != "IGNORE"
+                 and o.visible_get() and o.shlight.kind == "NONE"]
+    blockers = [o for o in scene.objects if o.shlight.kind == "BLOCKER"]
+    text = [t for _icon, t in viewport.status_lines(ctx)]
+    assert "%d receivers, %d spheres" % (len(receivers), len(blockers)) in text
+    assert "Order 4 (K=16), %s, Caps light" % scene.shlight.exp_method in text
+    assert "Floor: no PRT bake" in text
+    assert not any("Switch to Solid" in t for t in text)
+    ctx.space_data = types.SimpleNamespace(shading=types.SimpleNamespace(type="WIREFRAME"))
+    assert "Switch to Solid or Material Preview shading" in [t for _i, t in viewport.status_lines(ctx)]
+    ctx.space_data = None
+    scene.frame_set(9)
+    plan = viewport.prepare_frame(scene, bpy.context.evaluated_depsgraph_get(), True)
+    plan.timings["draw_submit_ms"], plan.draws = 12.5, 7
+    monkeypatch.setitem(viewport._state, "last", plan)
+    used = set()
+    for rp in plan.receivers:
+        for c in range(len(rp.clusters)):
+            used.update(int(i) for i in rp.lists.of(c) if i < len(plan.spheres))
+    text = [t for _icon, t in viewport.status_lines(ctx)]
+    line = next(t for t in text if t.startswith("Last frame:"))
+    assert line.startswith("Last frame: %d of %d spheres in use" % (len(used), len(blockers))), line
+    assert 0 < len(used) <= len(blockers)
+    assert "CPU %.1f ms plan + 12.5 ms draw, 7 draws" % plan.timings["cpu_ms"] in text

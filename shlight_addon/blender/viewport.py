@@ -762,11 +762,19 @@ def status_lines(context):
     recv = receiver_objects(scene, context.view_layer)
     spheres = read_spheres(scene)
     lines.append(("MESH_DATA", "%d receivers, %d spheres" % (len(recv), len(spheres))))
-    lines.append(("SHADING_RENDERED", "Order %d (K=%d), %s" % (s.order, s.order * s.order, s.exp_method)))
+    light = {"CAPS": "Caps", "SH": "SH"}.get(getattr(s, "light_model", "SH"), str(getattr(s, "light_model", "")))
+    lines.append(("SHADING_RENDERED", "Order %d (K=%d), %s, %s light" % (s.order, s.order * s.order, s.exp_method,
+                                                                        light)))
     plan = _state["last"]
     if plan is not None:
-        lines.append(("VIEW_CAMERA", "%.1f spheres per pixel (of %d), CPU %.1f ms"
-                      % (plan.mean_spheres_per_triangle(), len(plan.spheres), plan.timings["cpu_ms"])))
+        S = len(plan.spheres)
+        used = [rp.lists.flat[rp.lists.flat < S] for rp in plan.receivers if rp.lists is not None]
+        in_use = len(np.unique(np.concatenate(used))) if used else 0
+        lines.append(("VIEW_CAMERA", "Last frame: %d of %d spheres in use, %.1f per triangle%s"
+                      % (in_use, S, plan.mean_spheres_per_triangle(), "" if plan.culled else " (unculled)")))
+        t = plan.timings
+        lines.append(("TIME", "CPU %.1f ms plan + %.1f ms draw, %d draws"
+                      % (t.get("cpu_ms", 0.0), t.get("draw_submit_ms", 0.0), int(getattr(plan, "draws", 0)))))
         for name, why in plan.skipped:
             lines.append(("ERROR", "%s skipped: %s" % (name, why)))
     if _state["error"]:
