@@ -886,7 +886,8 @@ def test_facing_clusters_against_screen_space_winding():
     """``culling.facing_clusters`` against the rasteriser's own rule: a triangle is front facing when its
     projected (clip -> NDC) corners wind counter-clockwise. Over a bumpy two-sided terrain seen by
     perspective cameras from above and below and by orthographic ones, every cluster it calls facing has
-    only counter-clockwise triangles, and it finds most of the clusters that have."""
+    only counter-clockwise triangles (with ``back=True``: only clockwise ones), and it finds most of the
+    clusters that have."""
     rng = np.random.default_rng(8)
     v, t = grid_floor(30, 3.0)
     v[:, 2] = 0.25 * np.sin(1.7 * v[:, 0]) * np.cos(1.3 * v[:, 1]) + rng.normal(0, 0.01, len(v))
@@ -912,11 +913,14 @@ def test_facing_clusters_against_screen_space_winding():
         area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
         eye_w, towards = culling.camera_side(view, proj)
         facing = culling.facing_clusters(planes, cl, eye_w, towards)
+        backing = culling.facing_clusters(planes, cl, eye_w, towards, back=True)
         ccw = np.bincount(tc[area <= 0.0], minlength=len(cl)) == 0
+        cw = np.bincount(tc[area >= 0.0], minlength=len(cl)) == 0
         assert not np.any(facing & ~ccw), k
-        found += int(facing.sum())
-        possible += int(ccw.sum())
+        assert not np.any(backing & ~cw), k
+        found += int(facing.sum()) + int(backing.sum())
+        possible += int(ccw.sum()) + int(cw.sum())
         if below:
-            assert not facing.any()
-    print("facing clusters: %d found of %d whose triangles all wind counter-clockwise" % (found, possible))
+            assert not facing.any() and backing.any()
+    print("facing clusters: %d found of %d whose triangles all wind one way" % (found, possible))
     assert found > 0.95 * possible

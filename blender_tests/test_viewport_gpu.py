@@ -138,41 +138,83 @@ def test_crowd_culled_frame_matches_unculled_within_one_percent(blank, monkeypat
         assert floor_spt < (0.9 if lamp else 0.5) * plain_spt   # a lamp among them: its guard keeps most
 
 
+@pytest.mark.parametrize("light_model", ["CAPS", "SH"])
+def test_floor_above_the_crowd_seen_from_below_keeps_its_shadows(blank, light_model):
+    """A two-sided floor 2 m above the 3 x 3 crowd (a balcony), seen from below: the shader flips the back
+    faces' normals, so the spheres under the floor shadow its underside. The culling must see those clusters
+    with their cone flipped (before this it dropped those spheres as below the up-facing cone: 10% / 18% of the
+    unoccluded value off under CAPS / SH): culled vs unculled < 1% at every covered pixel, with shadows."""
+    require_gpu()
+    scene = _crowd_3x3(light_model)
+    scene.objects["Floor"].location.z += 2.0
+    scene.frame_set(9)
+    _view, proj = _top_camera(4.5)
+    view = np.diag([-1.0, 1.0, -1.0, 1.0])            # at z = -10 looking up +Z (x mirrored)
+    view[2, 3] = -10.0
+    culled, plan = _render(scene, view, proj, True)
+    full, _ = _render(scene, view, proj, False)
+    for b in [o for o in scene.objects if o.shlight.kind == "BLOCKER"]:
+        b.shlight.blocker_enabled = False
+    open_sky, _ = _render(scene, view, proj, True)
+    covered = open_sky[..., 3] > 0.5
+    assert covered.mean() > 0.5
+    rel = np.abs(culled[..., 1] - full[..., 1])[covered] / open_sky[..., 1][covered]
+    shadow = 1.0 - full[..., 1][covered] / open_sky[..., 1][covered]
+    fl = plan.by_name()["Floor"]
+    print("floor above the crowd from below (%s): max %.3f%%, shadow up to %.2f, %.1f spheres per floor cluster"
+          % (light_model, 100 * rel.max(), shadow.max(), fl.lists.counts.mean()))
+    assert shadow.max() > 0.05
+    assert rel.max() < 0.01
+    assert fl.lists.counts.mean() < len(plan.spheres)      # it still culls
+
+
 def test_world_share_is_used_only_where_the_floor_is_seen_from_its_front(blank, monkeypatch):
     """Under CAPS a two-sided floor folds by the world's share only when this frame's camera sees its front
-    (its flipped back faces have the sun below their horizon): from above its lists are shorter than with
-    the plain threshold; from below, without a camera, or with more suns than the shader lights as caps (the
-    rest are SH, folded like the world but not guarded), they are the plain ones (CPU plan only)."""
+    (its flipped back faces have the sun below their horizon): from above its shares are the world's (~0.1)
+    and its lists shorter than with the plain threshold; from below, without a camera, or with more suns
+    than the shader lights as caps (the rest are SH, folded like the world but not guarded) its shares are 1
+    (CPU plan only)."""
     scene = _crowd_3x3("CAPS")
     scene.frame_set(9)
     dg = bpy.context.evaluated_depsgraph_get()
     top_view, proj = _top_camera(4.5)
     below_view = np.diag([1.0, -1.0, -1.0, 1.0])
     below_view[2, 3] = -10.0                           # at z = -10 looking up +Z
+    real = viewport._fold_share
+    got = {}
 
-    def floor_counts(view=None):
+    def spy(*args):
+        got["share"] = real(*args)
+        return got["share"]
+    monkeypatch.setattr(viewport, "_fold_share", spy)
+
+    def floor_plan(view=None):
+        got["share"] = None
         plan = viewport.prepare_frame(scene, dg, True, view_matrix=view, projection_matrix=None if view is None
                                       else proj)
-        return plan.by_name()["Floor"].lists.counts
+        names = [rp.name for rp in plan.receivers]
+        sizes = [len(rp.clusters) for rp in plan.receivers]
+        k = names.index("Floor")
+        share = got["share"]
+        rows = slice(sum(sizes[:k]), sum(sizes[:k + 1]))
+        return plan.by_name()["Floor"].lists.counts, (None if share is None else share[rows])
     with monkeypatch.context() as m:
         m.setattr(viewport, "_fold_share", lambda *args: None)
-        plain = floor_counts(top_view)
-    above, below, blind = floor_counts(top_view), floor_counts(below_view), floor_counts()
-    print("floor spheres per cluster: plain %.1f, seen from above %.1f, from below %.1f, no camera %.1f"
-          % (plain.mean(), above.mean(), below.mean(), blind.mean()))
-    assert above.mean() < 0.6 * plain.mean()
-    np.testing.assert_array_equal(below, plain)
-    np.testing.assert_array_equal(blind, plain)
+        plain, _ = floor_plan(top_view)
+    above, share_above = floor_plan(top_view)
+    _below, share_below = floor_plan(below_view)
+    _blind, share_blind = floor_plan()
+    print("floor: plain %.1f spheres per cluster, by share %.1f; shares above %.3f, below %.3f, no camera %.3f"
+          % (plain.mean(), above.mean(), share_above.max(), share_below.min(), share_blind.min()))
+    assert share_above.max() < 0.15 and above.mean() < 0.6 * plain.mean()
+    assert np.all(share_below == 1.0) and np.all(share_blind == 1.0)
     from shlight_addon.shading.shader_source import MAX_SUNS
     for k in range(MAX_SUNS):                          # one sun more than the caps: it goes into the SH part,
         sun = bpy.data.lights.new("Extra%d" % k, "SUN")  # which folding would occlude unguarded
         sun.energy = 0.2
         scene.collection.objects.link(bpy.data.objects.new("Extra%d" % k, sun))
     dg = bpy.context.evaluated_depsgraph_get()
-    with monkeypatch.context() as m:
-        m.setattr(viewport, "_fold_share", lambda *args: None)
-        plain = floor_counts(top_view)
-    np.testing.assert_array_equal(floor_counts(top_view), plain)
+    assert floor_plan(top_view)[1] is None
 
 
 def test_cell_subsets_kept_across_frames_follow_a_lighting_change(blank, monkeypatch):

@@ -36,8 +36,9 @@ NORMAL_CLASSES = 6
 #: folded (with exact corner cones)
 FOLD_MAX_HALF = np.radians(20.0)
 #: Fold only where the cone's smallest unoccluded value is at least this fraction of the largest
-#: (measured: folding on dim body pixels, unoccluded ~2% of the floor's, reached 54% error there)
-FOLD_MIN_E0 = 0.05
+#: (measured: folding on dim body pixels, unoccluded ~2% of the floor's, reached 54% error there; the underside
+#: of a floor above the 3 x 3 crowd, under the SH model ~5-10% of the top's, reached 2.1% at 0.05, 0.12% at 0.1)
+FOLD_MIN_E0 = 0.1
 #: Triangles whose own corner normals spread wider than this (radians) get a class of their own
 WIDE_TRIANGLE = np.radians(30.0)
 SHADING_TYPES = ("SOLID", "MATERIAL")
@@ -462,6 +463,35 @@ def receiver_planes(arrays, static=None):
     return planes
 
 
+def _culling_cones(arrays_list, geoms, statics, camera, planes_out):
+    """``(axes, half-angles, slabs)`` of every cluster of the frame as the culling must see them. A receiver
+    drawn two-sided shows back faces, whose normal the shader flips: a cluster the camera sees only from
+    the back (``culling.facing_clusters(back=True)``) is culled with its cone and slab flipped, one it may
+    see from both sides (or any, without a camera) with a cone that decides nothing (pi: no spheres
+    dropped below it, nothing folded). Front-facing and back-face-culled clusters keep their own."""
+    from .scene_arrays import culls_back_faces
+    eye, towards = camera if camera is not None else (None, None)
+    axes, halves, slabs = [], [], []
+    for k, (obj, arrays) in enumerate(arrays_list):
+        a, h, sl = geoms[k][3], geoms[k][4], geoms[k][5]
+        if not culls_back_faces(obj):
+            front = back = np.zeros(len(h), bool)
+            if camera is not None:
+                planes = receiver_planes(arrays, statics[k])
+                planes_out[k] = planes
+                front = culling.facing_clusters(planes, geoms[k][0], eye, towards)
+                back = culling.facing_clusters(planes, geoms[k][0], eye, towards, back=True) & ~front
+            if not front.all():
+                a, h, sl = a.copy(), h.copy(), sl.copy()
+                a[back] = -a[back]
+                sl[back] = -sl[back][:, ::-1]
+                h[~front & ~back] = np.pi
+        axes.append(a)
+        halves.append(h)
+        slabs.append(sl)
+    return np.concatenate(axes), np.concatenate(halves), np.concatenate(slabs)
+
+
 def _fold_share(scene, lighting, arrays_list, geoms, statics, camera, planes_out=None):
     """``(C_total,)`` ``culling.fold_shares`` of every cluster of the frame under the cap model (None under the
     SH model, where the suns are folded too, and when suns beyond ``MAX_SUNS`` are in the SH part): clusters
@@ -590,10 +620,11 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         camera = (culling.camera_side(view_matrix, projection_matrix)
                   if view_matrix is not None and projection_matrix is not None else None)
         share = _fold_share(scene, lighting, arrays_list, geoms, statics, camera, planes) if fold else None
+        cull_axes, cull_halves, cull_slabs = _culling_cones(arrays_list, geoms, statics, camera, planes)
         lists = culling.cull_frame(centres, np.concatenate(radii), spheres.centers, spheres.radii,
                                    spheres.opacity, theta_min, exclude, fold_sh, local, order,
-                                   fold=fold, cone_axes=np.concatenate(axes),
-                                   cone_half_angles=np.concatenate(halves), slabs=np.concatenate(slabs),
+                                   fold=fold, cone_axes=cull_axes,
+                                   cone_half_angles=cull_halves, slabs=cull_slabs,
                                    fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0, exact_cones=all(exacts),
                                    sphere_source=spheres.source, proxy_angle=PROXY_ANGLE,
                                    light_spheres=_light_spheres(lighting), sun_cones=_sun_cones(lighting),

@@ -590,11 +590,12 @@ class FacePlanes:
         self.reach = float(np.abs(v).max(initial=0.0)) * sqrt(3.0)
 
 
-def facing_clusters(planes, clusters, eye=None, towards=None, rel_tol=1e-6):
+def facing_clusters(planes, clusters, eye=None, towards=None, rel_tol=1e-6, back=False):
     """``(C,) bool``: the camera is strictly on the front side of every triangle of the cluster (``FacePlanes``),
     so the rasteriser calls every one of its pixels front facing: perspective ``n . eye - offset > tol``,
     orthographic ``n . towards > tol`` (``towards`` unit, to the camera), ``tol = rel_tol |n| (|eye| + reach)``;
-    degenerate triangles (no pixels) count as facing. Without a camera: none."""
+    degenerate triangles (no pixels) count as facing. ``back``: strictly on the back side of every triangle
+    instead (every pixel back facing; the shader flips its normal). Without a camera: none."""
     C = len(clusters)
     if eye is None and towards is None:
         return np.zeros(C, bool)
@@ -607,7 +608,7 @@ def facing_clusters(planes, clusters, eye=None, towards=None, rel_tol=1e-6):
         d = np.asarray(towards, float).reshape(3)
         side = n[:, 0] * d[0] + n[:, 1] * d[1] + n[:, 2] * d[2]
         tol = rel_tol * planes.length
-    bad = (side <= tol) & (planes.length > 0.0)
+    bad = ((-side if back else side) <= tol) & (planes.length > 0.0)
     return np.bincount(clusters.triangle_cluster()[bad], minlength=C) == 0
 
 
