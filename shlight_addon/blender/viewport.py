@@ -477,7 +477,7 @@ def _culling_cones(arrays_list, geoms, statics, camera, planes_out):
         if not culls_back_faces(obj):
             front = back = np.zeros(len(h), bool)
             if camera is not None:
-                planes = receiver_planes(arrays, statics[k])
+                planes = planes_out.get(k) or receiver_planes(arrays, statics[k])   # (made once per frame)
                 planes_out[k] = planes
                 front = culling.facing_clusters(planes, geoms[k][0], eye, towards)
                 back = culling.facing_clusters(planes, geoms[k][0], eye, towards, back=True) & ~front
@@ -519,7 +519,7 @@ def _fold_share(scene, lighting, arrays_list, geoms, statics, camera, planes_out
         cull_back = culls_back_faces(obj)
         facing = None
         if exact and not cull_back and camera is not None:
-            planes = receiver_planes(arrays, statics[k])
+            planes = (planes_out or {}).get(k) or receiver_planes(arrays, statics[k])
             if planes_out is not None:
                 planes_out[k] = planes
             facing = culling.facing_clusters(planes, cl, eye, towards)
