@@ -138,15 +138,21 @@ def test_crowd_culled_frame_matches_unculled_within_one_percent(blank, monkeypat
         assert floor_spt < (0.9 if lamp else 0.5) * plain_spt   # a lamp among them: its guard keeps most
 
 
-@pytest.mark.parametrize("light_model", ["CAPS", "SH"])
-def test_floor_above_the_crowd_seen_from_below_keeps_its_shadows(blank, light_model):
+@pytest.mark.parametrize("light_model, sun_below", [("CAPS", False), ("SH", False), ("CAPS", True)])
+def test_floor_above_the_crowd_seen_from_below_keeps_its_shadows(blank, monkeypatch, light_model, sun_below):
     """A two-sided floor 2 m above the 3 x 3 crowd (a balcony), seen from below: the shader flips the back
     faces' normals, so the spheres under the floor shadow its underside. The culling must see those clusters
     with their cone flipped (before this it dropped those spheres as below the up-facing cone: 10% / 18% of the
-    unoccluded value off under CAPS / SH): culled vs unculled < 1% at every covered pixel, with shadows."""
+    unoccluded value off under CAPS / SH): culled vs unculled < 1% at every covered pixel, with shadows. With
+    the sun below the floor (shining up) the flipped clusters also fold by the world's share (< 1 there)."""
     require_gpu()
     scene = _crowd_3x3(light_model)
     scene.objects["Floor"].location.z += 2.0
+    if sun_below:
+        scene.objects["Sun"].rotation_euler = (np.pi, 0.0, 0.0)     # shining along +Z, onto the underside
+    shares = []
+    real = viewport._fold_share
+    monkeypatch.setattr(viewport, "_fold_share", lambda *a: shares.append(real(*a)) or shares[-1])
     scene.frame_set(9)
     _view, proj = _top_camera(4.5)
     view = np.diag([-1.0, 1.0, -1.0, 1.0])            # at z = -10 looking up +Z (x mirrored)
@@ -161,11 +167,13 @@ def test_floor_above_the_crowd_seen_from_below_keeps_its_shadows(blank, light_mo
     rel = np.abs(culled[..., 1] - full[..., 1])[covered] / open_sky[..., 1][covered]
     shadow = 1.0 - full[..., 1][covered] / open_sky[..., 1][covered]
     fl = plan.by_name()["Floor"]
-    print("floor above the crowd from below (%s): max %.3f%%, shadow up to %.2f, %.1f spheres per floor cluster"
-          % (light_model, 100 * rel.max(), shadow.max(), fl.lists.counts.mean()))
+    print("floor above the crowd from below (%s%s): max %.3f%%, shadow up to %.2f, %.1f spheres per floor cluster"
+          % (light_model, ", sun below" if sun_below else "", 100 * rel.max(), shadow.max(), fl.lists.counts.mean()))
     assert shadow.max() > 0.05
     assert rel.max() < 0.01
     assert fl.lists.counts.mean() < len(plan.spheres)      # it still culls
+    if sun_below:
+        assert shares[0] is not None and shares[0].min() < 0.5   # the flipped floor clusters' world share
 
 
 def test_world_share_is_used_only_where_the_floor_is_seen_from_its_front(blank, monkeypatch):
@@ -329,10 +337,11 @@ def test_one_opacity_table_block_gives_the_texture_path_image(blank, monkeypatch
 
 @pytest.mark.parametrize("camera", ["top", "below", "perspective"])
 def test_world_cell_subsets_keep_the_image(blank, monkeypatch, camera):
-    """Cap model: a floor group whose pixels all face up (planar, wound with its normals, the camera above)
+    """Cap model: a floor group whose pixels all face up (the camera strictly in front of all its triangles)
     loops over the world cells above its horizon only (the others add exactly zero): the frame must be the
     same as with all cells, and the subset really used. Seen from below (the two-sided floor's back faces,
-    whose shading normal flips) no subset may be used, and the frame must again be the same."""
+    whose shading normal flips) the groups loop over the cells below the floor instead (the flipped cone),
+    and the frame must again be the same."""
     require_gpu()
     from shlight_addon.blender import draw
     scene = _crowd_3x3("CAPS")
@@ -365,7 +374,7 @@ def test_world_cell_subsets_keep_the_image(blank, monkeypatch, camera):
     assert covered.mean() > 0.5
     rel = np.abs(sub[..., :3] - full[..., :3])[covered] / float(full[..., 1][covered].max())
     assert rel.max() < 1e-5, rel.max()
-    assert any(used) != below                   # above: the floor's groups use a subset; below: none
+    assert any(used)                            # the floor's groups use a subset (from below: the flipped one)
     if camera == "top":                         # then from below with the caches of the view from above
         view = np.diag([-1.0, 1.0, -1.0, 1.0])
         view[2, 3] = -10.0
@@ -375,4 +384,4 @@ def test_world_cell_subsets_keep_the_image(blank, monkeypatch, camera):
         full_below, _ = _render(scene, view, proj, True)
         cov = full_below[..., 3] > 0.5
         rel = np.abs(sub_below[..., :3] - full_below[..., :3])[cov] / float(full_below[..., 1][cov].max())
-        assert rel.max() < 1e-5 and not any(used)
+        assert rel.max() < 1e-5 and any(used)

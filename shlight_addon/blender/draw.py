@@ -848,11 +848,14 @@ def _cell_view(lighting, view_matrix, projection_matrix):
 
 
 def _front_clusters(entry, rp, cull_back, cell_view):
-    """``culling.front_clusters`` of the receiver plan ``rp`` for this frame's camera: its face planes come
-    with the plan (``rp.planes``) or are made here and kept on ``entry`` while the geometry is the same."""
+    """``(front (C,) bool, back (C,) bool)``: ``culling.front_clusters`` of the receiver plan ``rp`` for this
+    frame's camera, and (two-sided receivers, exact cones) the clusters it sees only from behind, whose
+    pixels all have the flipped normals of the flipped cone. The face planes come with the plan
+    (``rp.planes``) or are made here and kept on ``entry`` while the geometry is the same."""
     from ..shading import culling
     _axes, half, _centres, _radii, exact = rp.cones
     facing = None
+    back = np.zeros(len(half), bool)
     if exact and not cull_back:
         planes = getattr(rp, "planes", None)
         if planes is None:
@@ -863,18 +866,21 @@ def _front_clusters(entry, rp, cull_back, cell_view):
                 planes = culling.FacePlanes(rp.vertices, rp.triangles)
                 entry.planes = (rp.vertices, planes)
         facing = culling.facing_clusters(planes, rp.clusters, cell_view[1], cell_view[2])
-    return culling.front_clusters(exact, cull_back, len(half), facing)
+        back = culling.facing_clusters(planes, rp.clusters, cell_view[1], cell_view[2], back=True) & ~facing
+    return culling.front_clusters(exact, cull_back, len(half), facing), back
 
 
 def _cluster_cells(entry, rp, cull_back, cell_view):
     """``(C, M) bool``: per cluster of ``rp`` the world cells its pixels can face this frame (clusters not
-    known to face front get all cells), from ``_front_clusters`` (camera dependent; its face planes are
-    cached on the entry) and ``shader_source.cells_facing``."""
+    known to face one way get all cells), from ``_front_clusters`` (camera dependent; its face planes are
+    cached on the entry) and ``shader_source.cells_facing`` (of the flipped cone where seen from behind)."""
     axes, half = rp.cones[0], rp.cones[1]
-    front = _front_clusters(entry, rp, cull_back, cell_view)
+    front, back = _front_clusters(entry, rp, cull_back, cell_view)
     need = np.ones((len(half), len(cell_view[0])), bool)
     if front.any():
         need[front] = src.cells_facing(cell_view[0], axes[front], half[front])
+    if back.any():
+        need[back] = src.cells_facing(cell_view[0], -axes[back], half[back])
     return need
 
 

@@ -463,42 +463,54 @@ def receiver_planes(arrays, static=None):
     return planes
 
 
-def _culling_cones(arrays_list, geoms, statics, camera, planes_out):
-    """``(axes, half-angles, slabs)`` of every cluster of the frame as the culling must see them. A receiver
-    drawn two-sided shows back faces, whose normal the shader flips: a cluster the camera sees only from
-    the back (``culling.facing_clusters(back=True)``) is culled with its cone and slab flipped, one it may
-    see from both sides (or any, without a camera) with a cone that decides nothing (pi: no spheres
-    dropped below it, nothing folded). Front-facing and back-face-culled clusters keep their own."""
+def _view_sides(arrays_list, geoms, statics, camera, planes_out):
+    """Per receiver ``(front (C,) bool, back (C,) bool)`` this frame: the clusters whose pixels all face front,
+    and those the camera sees only from behind (every pixel back facing: the shader flips its normal).
+    A receiver that culls back faces is all front; a two-sided one is tested triangle by triangle
+    (``culling.facing_clusters``; its face planes go into ``planes_out`` for draw.py); without a camera
+    neither is known."""
     from .scene_arrays import culls_back_faces
     eye, towards = camera if camera is not None else (None, None)
-    axes, halves, slabs = [], [], []
+    sides = []
     for k, (obj, arrays) in enumerate(arrays_list):
-        a, h, sl = geoms[k][3], geoms[k][4], geoms[k][5]
-        if not culls_back_faces(obj):
-            front = back = np.zeros(len(h), bool)
-            if camera is not None:
-                planes = planes_out.get(k) or receiver_planes(arrays, statics[k])   # (made once per frame)
-                planes_out[k] = planes
-                front = culling.facing_clusters(planes, geoms[k][0], eye, towards)
-                back = culling.facing_clusters(planes, geoms[k][0], eye, towards, back=True) & ~front
-            if not front.all():
-                a, h, sl = a.copy(), h.copy(), sl.copy()
-                a[back] = -a[back]
-                sl[back] = -sl[back][:, ::-1]
-                h[~front & ~back] = np.pi
+        C = len(geoms[k][0])
+        if culls_back_faces(obj):
+            sides.append((np.ones(C, bool), np.zeros(C, bool)))
+            continue
+        front = back = np.zeros(C, bool)
+        if camera is not None:
+            planes = receiver_planes(arrays, statics[k])
+            planes_out[k] = planes
+            front = culling.facing_clusters(planes, geoms[k][0], eye, towards)
+            back = culling.facing_clusters(planes, geoms[k][0], eye, towards, back=True) & ~front
+        sides.append((front, back))
+    return sides
+
+
+def _culling_cones(geoms, sides):
+    """``(axes, half-angles, slabs)`` of every cluster of the frame as the culling must see them
+    (``_view_sides``): a cluster seen only from behind is culled with its cone and slab flipped, one seen
+    from both sides (or when that is not known) with a cone that decides nothing (pi: no spheres dropped
+    below it, nothing folded); front-facing clusters keep their own."""
+    axes, halves, slabs = [], [], []
+    for (_cl, _c, _r, a, h, sl, _ex), (front, back) in zip(geoms, sides):
+        if not front.all():
+            a, h, sl = a.copy(), h.copy(), sl.copy()
+            a[back] = -a[back]
+            sl[back] = -sl[back][:, ::-1]
+            h[~front & ~back] = np.pi
         axes.append(a)
         halves.append(h)
         slabs.append(sl)
     return np.concatenate(axes), np.concatenate(halves), np.concatenate(slabs)
 
 
-def _fold_share(scene, lighting, arrays_list, geoms, statics, camera, planes_out=None):
+def _fold_share(scene, lighting, arrays_list, geoms, sides):
     """``(C_total,)`` ``culling.fold_shares`` of every cluster of the frame under the cap model (None under the
     SH model, where the suns are folded too, and when suns beyond ``MAX_SUNS`` are in the SH part): clusters
-    of receivers without static visibility (no PRT bake, no volume sampling) whose pixels all face front
-    with a normal in their exact cone this frame (``culling.front_clusters``; ``camera`` =
-    ``culling.camera_side`` or None) get the world's share of their unoccluded value, the others 1. The face
-    planes it makes go into ``planes_out`` (receiver index -> ``culling.FacePlanes``) for draw.py."""
+    of receivers without static visibility (no PRT bake, no volume sampling) whose pixels all face one way
+    this frame (``_view_sides``) with a normal in their exact cone (flipped for those seen from behind) get
+    the world's share of their unoccluded value, the others 1."""
     if getattr(lighting, "full_sh", None) is None or not getattr(lighting, "suns", None) or not geoms:
         return None
     if np.any(np.asarray(lighting.distant) != 0.0):
@@ -506,27 +518,18 @@ def _fold_share(scene, lighting, arrays_list, geoms, statics, camera, planes_out
     from ..shading.lighting import sun_caps
     from . import prt_storage
     from .draw import VOLUME_ROLES
-    from .scene_arrays import culls_back_faces
     from .volume_storage import volume_objects
     volumes = bool(volume_objects(scene))
-    eye, towards = camera if camera is not None else (None, None)
-    free = []
-    for k, (obj, arrays) in enumerate(arrays_list):
-        cl, c, r, a, h, _slabs, exact = geoms[k]
-        if prt_storage.read_meta(obj.data) is not None or (volumes and obj.shlight.role in VOLUME_ROLES):
-            free.append(np.zeros(len(cl), bool))
-            continue
-        cull_back = culls_back_faces(obj)
-        facing = None
-        if exact and not cull_back and camera is not None:
-            planes = (planes_out or {}).get(k) or receiver_planes(arrays, statics[k])
-            if planes_out is not None:
-                planes_out[k] = planes
-            facing = culling.facing_clusters(planes, cl, eye, towards)
-        free.append(culling.front_clusters(exact, cull_back, len(cl), facing))
-    axes = np.concatenate([g[3] for g in geoms])
+    free, axes = [], []
+    for k, (obj, _arrays) in enumerate(arrays_list):
+        cl, a, exact = geoms[k][0], geoms[k][3], geoms[k][6]
+        front, back = sides[k]
+        static_vis = prt_storage.read_meta(obj.data) is not None or (volumes and obj.shlight.role in VOLUME_ROLES)
+        free.append((front | back) & bool(exact) & (not static_vis))
+        axes.append(np.where(back[:, None], -a, a))
     halves = np.concatenate([g[4] for g in geoms])
-    return culling.fold_shares(axes, halves, sun_caps(lighting.suns), lighting.world_cells, np.concatenate(free))
+    return culling.fold_shares(np.concatenate(axes), halves, sun_caps(lighting.suns), lighting.world_cells,
+                               np.concatenate(free))
 
 
 def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_MIN, view_layer=None, fold=True,
@@ -619,8 +622,9 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         fold_sh = _fold_sh(lighting)
         camera = (culling.camera_side(view_matrix, projection_matrix)
                   if view_matrix is not None and projection_matrix is not None else None)
-        share = _fold_share(scene, lighting, arrays_list, geoms, statics, camera, planes) if fold else None
-        cull_axes, cull_halves, cull_slabs = _culling_cones(arrays_list, geoms, statics, camera, planes)
+        sides = _view_sides(arrays_list, geoms, statics, camera, planes)
+        share = _fold_share(scene, lighting, arrays_list, geoms, sides) if fold else None
+        cull_axes, cull_halves, cull_slabs = _culling_cones(geoms, sides)
         lists = culling.cull_frame(centres, np.concatenate(radii), spheres.centers, spheres.radii,
                                    spheres.opacity, theta_min, exclude, fold_sh, local, order,
                                    fold=fold, cone_axes=cull_axes,
