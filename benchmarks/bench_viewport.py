@@ -249,6 +249,7 @@ def main(argv=None):
                    "triangle's list by its projected area" % ROUNDS)
     out["theta_min_deg"] = float(np.degrees(viewport.culling.DEFAULT_THETA_MIN))
     out["cluster_cell_m"] = float(viewport.CLUSTER_CELL)
+    out["deforming_cluster_cell_m"] = float(viewport.DEFORMING_CLUSTER_CELL)
     out["normal_classes"] = int(viewport.NORMAL_CLASSES)
     out["fold_max_half_deg"] = float(np.degrees(viewport.FOLD_MAX_HALF))
     out["fold_min_e0"] = float(viewport.FOLD_MIN_E0)

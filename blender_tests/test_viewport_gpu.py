@@ -282,6 +282,7 @@ def test_perspective_crowd_with_small_clusters_keeps_every_pixel(blank, monkeypa
     require_gpu()
     from mathutils import Matrix, Vector
     monkeypatch.setattr(viewport, "CLUSTER_CELL", 0.5)
+    monkeypatch.setattr(viewport, "DEFORMING_CLUSTER_CELL", 0.5)
     viewport.clear_caches()
     gx, gy = np.meshgrid(np.arange(4) * 3.5 - 5.25, np.arange(4) * 3.5 - 5.25)
     crowd_scene(np.stack([gx.ravel(), gy.ravel()], 1), 96, 7.5)

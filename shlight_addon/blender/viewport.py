@@ -26,7 +26,11 @@ from ..shading import culling
 from .scene_arrays import MeshArrays, matrix_to_numpy, read_corner_vertices, read_positions
 
 RECEIVER_ROLES = ("STATIC", "STATIC_MOVING", "DYNAMIC")
-CLUSTER_CELL = culling.DEFAULT_CELL   # m: size-based cluster count (a walker 2, a 15 m floor 225)
+CLUSTER_CELL = culling.DEFAULT_CELL   # m: size-based cluster count (a 15 m floor 225)
+#: m: the same for receivers that deform (re-bounded, culled and drawn cluster by cluster every frame): a walker
+#: is one cell split into its normal classes, 7 clusters instead of 14. bench_viewport crowd, four alternated
+#: pairs (after the unit-V_s variant): frame 307-377 -> 294-316 ms, plan -12 ms, submission -11 ms, GPU the same
+DEFORMING_CLUSTER_CELL = 3.0
 #: Normal classes each cell is split into (``culling.normal_class_directions``). 26 classes were tried for
 #: bodies: on low-poly CesiumMan the corner-normal cones stay wide (typically 59 deg), walker pixels kept 221
 #: instead of 236 spheres, and the extra clusters cost more CPU than the GPU saved (bench_viewport, quiet
@@ -372,10 +376,12 @@ class FramePlan:
         return tot / cnt if cnt else 0.0
 
 
-def _clusters_for(obj, arrays, corner_normals=None):
-    """Cached clusters of ``obj`` (1 m cells split into ``NORMAL_CLASSES`` classes of the triangles'
-    mean corner normal ``corner_normals (3T, 3)`` world, or the face normals without it)."""
-    key = (obj.session_uid, len(arrays.vertices), len(arrays.triangles))
+def _clusters_for(obj, arrays, corner_normals=None, cell=None):
+    """Cached clusters of ``obj`` (``cell`` m cells, default ``CLUSTER_CELL``, split into ``NORMAL_CLASSES``
+    classes of the triangles' mean corner normal ``corner_normals (3T, 3)`` world, or the face normals
+    without it)."""
+    cell = CLUSTER_CELL if cell is None else float(cell)
+    key = (obj.session_uid, len(arrays.vertices), len(arrays.triangles), cell)
     cache = _state["clusters"]
     cl = cache.get(key)
     if cl is None:
@@ -390,7 +396,7 @@ def _clusters_for(obj, arrays, corner_normals=None):
             if WIDE_TRIANGLE is not None:
                 m = tri_n / np.maximum(np.linalg.norm(tri_n, axis=1, keepdims=True), 1e-300)
                 wide = np.einsum("tkj,tj->tk", per, m).min(axis=1) < np.cos(WIDE_TRIANGLE)
-        cl = culling.cluster_receivers(arrays.vertices, arrays.triangles, cell_size=CLUSTER_CELL,
+        cl = culling.cluster_receivers(arrays.vertices, arrays.triangles, cell_size=cell,
                                        split_normals=NORMAL_CLASSES, normals=tri_n, separate=wide)
         cache[key] = cl
     return cl
@@ -580,7 +586,7 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     clusters, geoms, owner = [], [], []
     for k, (obj, arrays) in enumerate(arrays_list):
         wcn = draw_meshes[k].world_corner_normals
-        cl = _clusters_for(obj, arrays, wcn)
+        cl = _clusters_for(obj, arrays, wcn, CLUSTER_CELL if statics[k] is not None else DEFORMING_CLUSTER_CELL)
         clusters.append(cl)
         if (cull or exact) and S:
             geom = statics[k].geometry if statics[k] is not None else None
