@@ -857,17 +857,26 @@ def _front_clusters(entry, rp, cull_back, cell_view):
     facing = None
     back = np.zeros(len(half), bool)
     if exact and not cull_back:
-        planes = getattr(rp, "planes", None)
-        if planes is None:
-            cached = getattr(entry, "planes", None)
-            if cached is not None and cached[0] is rp.vertices:
-                planes = cached[1]                           # static receiver: the same vertex array
-            else:
-                planes = culling.FacePlanes(rp.vertices, rp.triangles)
-                entry.planes = (rp.vertices, planes)
-        facing = culling.facing_clusters(planes, rp.clusters, cell_view[1], cell_view[2])
-        back = culling.facing_clusters(planes, rp.clusters, cell_view[1], cell_view[2], back=True) & ~facing
+        sides = getattr(rp, "sides", None)
+        if sides is not None and _same_camera(sides[0], cell_view[1:]):
+            facing, back = sides[1], sides[2]                # the plan's, made for this camera
+        else:
+            planes = getattr(rp, "planes", None)
+            if planes is None:
+                cached = getattr(entry, "planes", None)
+                if cached is not None and cached[0] is rp.vertices:
+                    planes = cached[1]                       # static receiver: the same vertex array
+                else:
+                    planes = culling.FacePlanes(rp.vertices, rp.triangles)
+                    entry.planes = (rp.vertices, planes)
+            facing, back = culling.cluster_sides(planes, rp.clusters, cell_view[1], cell_view[2])
     return culling.front_clusters(exact, cull_back, len(half), facing), back
+
+
+def _same_camera(a, b):
+    """Whether two ``culling.camera_side`` results ``(eye, towards)`` are the same camera."""
+    return all((x is None and y is None) or (x is not None and y is not None and np.array_equal(x, y))
+               for x, y in zip(a, b))
 
 
 def _cluster_cells(entry, rp, cull_back, cell_view):

@@ -270,7 +270,7 @@ class ReceiverPlan:
     ``clusters`` (culling.ReceiverClusters), ``lists`` (culling.SphereLists, indexing
     ``FramePlan.draw_spheres``) and ``draw_mesh`` (``DrawMesh``, the same read, for draw.py's vbo)."""
 
-    def __init__(self, obj, arrays, clusters, lists, draw_mesh=None, cones=None, planes=None):
+    def __init__(self, obj, arrays, clusters, lists, draw_mesh=None, cones=None, planes=None, sides=None):
         self.name = obj.name
         self.session_uid = obj.session_uid
         self.vertices = arrays.vertices
@@ -284,6 +284,9 @@ class ReceiverPlan:
         self.cones = cones
         #: ``culling.FacePlanes`` of its triangles when the plan made them (draw.py's facing test), or None
         self.planes = planes
+        #: ``(camera, front, back)``: ``culling.cluster_sides`` for the camera (``culling.camera_side``) the plan
+        #: was made for, or None (draw.py reuses them when it draws from the same camera)
+        self.sides = sides
 
 
     def draw_groups(self, max_spheres=None):
@@ -487,8 +490,7 @@ def _view_sides(arrays_list, geoms, statics, camera, planes_out):
         if camera is not None:
             planes = receiver_planes(arrays, statics[k])
             planes_out[k] = planes
-            front = culling.facing_clusters(planes, geoms[k][0], eye, towards)
-            back = culling.facing_clusters(planes, geoms[k][0], eye, towards, back=True) & ~front
+            front, back = culling.cluster_sides(planes, geoms[k][0], eye, towards)
         sides.append((front, back))
     return sides
 
@@ -528,7 +530,7 @@ def _fold_share(scene, lighting, arrays_list, geoms, sides):
     volumes = bool(volume_objects(scene))
     free, axes = [], []
     for k, (obj, _arrays) in enumerate(arrays_list):
-        cl, a, exact = geoms[k][0], geoms[k][3], geoms[k][6]
+        a, exact = geoms[k][3], geoms[k][6]
         front, back = sides[k]
         static_vis = prt_storage.read_meta(obj.data) is not None or (volumes and obj.shlight.role in VOLUME_ROLES)
         free.append((front | back) & bool(exact) & (not static_vis))
@@ -606,6 +608,7 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         owner.append(np.full(len(cl), k))
     starts = np.concatenate([[0], np.cumsum([len(cl) for cl in clusters])]).astype(np.int64)
     planes = {}                        # receiver index -> culling.FacePlanes made this frame (for draw.py)
+    sides, camera = None, None         # culling.cluster_sides per receiver for this frame's camera
     t3 = time.perf_counter()
     owner = np.concatenate(owner) if owner else np.zeros(0, np.int64)
     index = {obj.name: k for k, (obj, _) in enumerate(arrays_list)}
@@ -648,7 +651,8 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         # (axes, half-angles, centres, radii, exact) of this receiver's clusters: draw.py's cell subsets
         cones = (geoms[k][3], geoms[k][4], geoms[k][1], geoms[k][2], geoms[k][6]) if geoms else None
         receivers.append(ReceiverPlan(obj, arrays, clusters[k], lists.rows(starts[k], starts[k + 1]),
-                                      draw_meshes[k], cones, planes.get(k)))
+                                      draw_meshes[k], cones, planes.get(k),
+                                      (camera,) + sides[k] if sides is not None and camera is not None else None))
     t4 = time.perf_counter()
     timings = {"spheres_ms": 1e3 * (t1 - t0), "lighting_ms": 1e3 * (t_light - t1),
                "receivers_ms": 1e3 * (t2 - t_light), "clusters_ms": 1e3 * (t3 - t2),

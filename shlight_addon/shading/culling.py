@@ -612,6 +612,13 @@ def facing_clusters(planes, clusters, eye=None, towards=None, rel_tol=1e-6, back
     return np.bincount(clusters.triangle_cluster()[bad], minlength=C) == 0
 
 
+def cluster_sides(planes, clusters, eye=None, towards=None):
+    """``(front (C,) bool, back (C,) bool)`` of ``facing_clusters``: the clusters whose every triangle faces
+    the camera, and those it sees only from behind (every pixel back facing). Without a camera: neither."""
+    front = facing_clusters(planes, clusters, eye, towards)
+    return front, facing_clusters(planes, clusters, eye, towards, back=True) & ~front
+
+
 def front_clusters(exact, cull_back, n_clusters, facing=None):
     """``(C,) bool``: clusters all of whose drawn pixels face front with a normal inside the cluster's exact
     corner cone (``exact``; the shader flips a back face's normal, which would leave the cone): all of them
@@ -625,7 +632,7 @@ def front_clusters(exact, cull_back, n_clusters, facing=None):
 
 def camera_side(view_matrix, projection_matrix):
     """``(eye (3,) or None, towards (3,) or None)``: the camera position (perspective) or the unit direction
-    towards it (orthographic, ``proj[3] == (0, 0, 0, 1)``) for ``front_clusters``."""
+    towards it (orthographic, ``proj[3] == (0, 0, 0, 1)``) for ``facing_clusters``."""
     inv = np.linalg.inv(np.asarray(view_matrix, np.float64))
     proj = np.asarray(projection_matrix, np.float64)
     if abs(proj[3, 3] - 1.0) < 1e-9 and np.allclose(proj[3, :3], 0.0):
