@@ -38,7 +38,9 @@ def _mesh_world(ob):
     return co.astype(np.float64), tv.reshape(-1, 3), nrm.reshape(-1, 3, 3)
 
 
-def _build_scene(scene):
+def _build_scene(scene, static_visibility=True):
+    """Floor (PRT-baked) + ball (samples a volume) + 21 spheres, sun, lamp, world; without
+    ``static_visibility`` neither the bake nor the volume (both receivers then have V_s = 1)."""
     rng = np.random.default_rng(7)
     bpy.ops.mesh.primitive_grid_add(x_subdivisions=24, y_subdivisions=24, size=6.0)
     floor = bpy.context.object
@@ -49,7 +51,7 @@ def _build_scene(scene):
     v = np.array([0.5, 0.0, 1.2]) - co
     d = np.linalg.norm(v, axis=1)
     vis = rotate_zonal(sphere_visibility_zonal(np.arcsin(np.minimum(1, 0.6 / d)), 4), v / d[:, None])
-    prt_storage.write_visibility(floor.data, vis, {"order": 4, "rays": 0, "mode": "SCENE", "seconds": 0.0,
+    static_visibility and prt_storage.write_visibility(floor.data, vis, {"order": 4, "rays": 0, "mode": "SCENE", "seconds": 0.0,
                                                    "vertices": len(co), "baked_at": "test",
                                                    "geometry_hash": ""})
     mat = bpy.data.materials.new("Grey")
@@ -83,7 +85,8 @@ def _build_scene(scene):
     foot.location = (1.0, -0.6, 0.12)
     foot.shlight.kind = "BLOCKER"
     scene.collection.objects.link(foot)
-    _add_volume(scene, rng)
+    if static_visibility:
+        _add_volume(scene, rng)
     world = bpy.data.worlds.new("W")
     world.use_nodes = True
     world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.3, 0.4, 0.5, 1)
@@ -236,4 +239,35 @@ def test_gpu_matches_cpu_reference(blank, exp_method, light_model, order):
     err = np.abs(gpu_px - col)[same] / np.maximum(unocc[same], 1e-3)
     shadowed = (col[same] < 0.9 * unocc[same]).any(axis=1)
     assert shadowed.mean() > 0.1  # the blockers and the bake really darken parts of the image
+    assert np.percentile(err, 99.9) < 1e-3 and err.max() < 1e-2, (err.max(), np.percentile(err, 99.9))
+
+
+@pytest.mark.parametrize("light_model", ["CAPS", "SH"])
+def test_screen_space_resolve_matches_cpu_reference(blank, light_model):
+    """The same scene with neither the floor's bake nor the ball's volume: both receivers have V_s = 1, so the
+    renderer shades them in screen space (draw._draw_resolved, from a G-buffer) instead of triangle by
+    triangle; held to the numpy reference like the forward pass above."""
+    require_gpu()
+    scene = blank
+    _build_scene(scene, static_visibility=False)
+    scene.shlight.light_model = light_model
+    scene.shlight.order = 4
+    dg = bpy.context.evaluated_depsgraph_get()
+    view, proj = draw.camera_matrices(scene, dg, W, H)
+    rgba, depth, report = draw.render_offscreen(dg, view, proj, W, H, draw.DrawSettings(4, "HDE", "SHADED",
+                                                                                     light_model))
+    assert report.objects == 2 and report.resolved == 2
+    objs = [bpy.data.objects["Floor"], bpy.data.objects["Ball"]]
+    hits = camera_hits(objs, view, proj, W, H)
+    pts, nrm, own = hits["pts"], hits["nrm"], hits["own"]
+    albedo = np.stack([np.array(lighting_arrays.material_albedo(ob.active_material).color) for ob in objs])[own]
+    lit = lighting_arrays.scene_lighting(scene, dg, 4).lighting
+    names = np.array(["Floor", "Ball"], dtype=object)[own]
+    col = reference.shade(pts, nrm, albedo, lit, 4, None, names, draw.scene_spheres(scene), "HDE")
+    unocc = reference.shade(pts, nrm, albedo, lit, 4, None, None, None, "HDE")
+    same = np.abs(depth.reshape(-1)[hits["pix"]] - hits["depth"]) < 2e-5
+    assert same.mean() > 0.95, same.mean()
+    gpu_px = rgba.reshape(-1, 4)[hits["pix"], :3]
+    err = np.abs(gpu_px - col)[same] / np.maximum(unocc[same], 1e-3)
+    assert ((col[same] < 0.9 * unocc[same]).any(axis=1)).mean() > 0.1      # the spheres really shadow
     assert np.percentile(err, 99.9) < 1e-3 and err.max() < 1e-2, (err.max(), np.percentile(err, 99.9))

@@ -68,6 +68,8 @@ class DrawReport:
     spheres: int = 0
     #: draw calls of the shading pass (one per receiver, or per draw group of a frame plan)
     draws: int = 0
+    #: receivers shaded in screen space (``_draw_resolved``: unit V_s, drawn from a frame plan)
+    resolved: int = 0
     warnings: list = field(default_factory=list)
 
 
@@ -83,29 +85,49 @@ def _vertex_format():
     return fmt
 
 
-def _declare_common(info, defs, order, volume=False, caps=False, table_ubo=False, vis=True):
+def _declare_common(info, defs, order, volume=False, caps=False, table_ubo=False, vis=True, quad=False,
+                    outputs=("frag_color",)):
+    """Resources shared by the shader variants; ``quad``: the screen rectangle of the resolve (one ``corner``
+    attribute, ``shd_rect`` / ``shd_rect_z`` push constants) instead of the mesh attributes."""
     for name, value in defs.items():
         info.define(name, value)
-    info.typedef_source(src.typedefs(order, volume, caps) + (src.table_typedef() if table_ubo else ""))
+    info.typedef_source(src.typedefs(order, volume, caps) + (src.table_typedef() if table_ubo else "")
+                        + (src.group_typedef() if len(outputs) > 1 else ""))
     if caps:
         info.uniform_buf(src.CAPS_UBO_SLOT, "ShdCaps", "shd_caps")
     if table_ubo:
         info.uniform_buf(src.TABLE_UBO_SLOT, "ShdTable", "shd_table")
-    info.push_constant("MAT4", "shd_view_projection")
-    info.push_constant("MAT4", "shd_model")
+    if not quad:
+        info.push_constant("MAT4", "shd_view_projection")
+        info.push_constant("MAT4", "shd_model")
     info.uniform_buf(0, "ShdScene", "shd_scene")
     info.uniform_buf(1, "ShdSpheres", "shd_spheres")
     info.uniform_buf(2, "ShdObject", "shd_object")
-    info.vertex_in(0, "VEC3", "pos")
-    info.vertex_in(1, "VEC3", "nor")
-    info.vertex_in(2, "VEC2", "uv")
-    for a in range(src.VERTEX_VIS_SLOTS if vis else 0):    # (the vbo always carries them)
-        info.vertex_in(3 + a, "VEC4", "vis%d" % a)
-    info.fragment_out(0, "VEC4", "frag_color")
+    if quad:
+        _declare_quad(info)
+    else:
+        info.vertex_in(0, "VEC3", "pos")
+        info.vertex_in(1, "VEC3", "nor")
+        info.vertex_in(2, "VEC2", "uv")
+        for a in range(src.VERTEX_VIS_SLOTS if vis else 0):    # (the vbo always carries them)
+            info.vertex_in(3 + a, "VEC4", "vis%d" % a)
+    for k, name in enumerate(outputs):
+        info.fragment_out(k, "VEC4", name)
+
+
+def _declare_quad(info):
+    info.push_constant("VEC4", "shd_rect")
+    info.push_constant("FLOAT", "shd_rect_z")
+    info.vertex_in(0, "VEC2", "corner")
+
+
+def _declare_gbuf(info, slots=(0, 1, 2)):
+    for k in slots:
+        info.sampler(src.GBUF_SAMPLER_SLOTS[k], "FLOAT_2D", "shd_gbuf%d" % k)
 
 
 def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_only=False, caps=False,
-               rotate=False, table_ubo=False, unit_vs=False):
+               rotate=False, table_ubo=False, unit_vs=False, stage="SHADE"):
     """Compiled shader of one variant (cached). Raises ShaderBuildError with a plain message.
 
     ``caps``: the cap model of the distant light (``ShdCaps`` block, SHADED display only); ``rotate``: the
@@ -114,31 +136,58 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
     that the EQUAL depth test holds; empty fragment). ``table_ubo``: the blocker table's one opacity row
     comes from the ``ShdTable`` block instead of the row-set texture (frames whose spheres share one
     opacity, ``draw_scene``). ``unit_vs``: receivers without a PRT bake that sample no volume (V_s = 1;
-    ``shader_source.defines``); its depth twin shares its vertex shader."""
+    ``shader_source.defines``); its depth twin shares its vertex shader.
+    ``stage`` (unit-V_s receivers, the screen-space resolve, ``shader_source`` GBUFFER_FRAGMENT): ``"GBUFFER"``
+    the G-buffer pass (the unit-V_s vertex shader), ``"RESOLVE"`` the shading of one draw group's screen
+    rectangle from the G-buffer (the same fragment code as the forward pass), ``"GROUP_DEPTH"`` /
+    ``"COMPOSITE"`` the two full-screen steps around it (``_resolve_shader``)."""
+    if stage in ("GROUP_DEPTH", "COMPOSITE"):
+        return _resolve_shader(stage)
+    resolve = stage == "RESOLVE"
+    if stage == "GBUFFER" or display_mode == "PLAIN":
+        resolve = False
+    if stage == "GBUFFER":
+        blockers = volume = caps = table_ubo = False
+        unit_vs, rotate = True, False
+    if resolve:
+        unit_vs, volume, rotate = True, False, False
     if display_mode == "PLAIN" or depth_only:
         blockers = volume = False
     caps = bool(caps) and display_mode == "SHADED" and not depth_only
     unit_vs = bool(unit_vs) and display_mode != "PLAIN"
     rotate = bool(rotate) and not unit_vs
     table_ubo = bool(table_ubo) and blockers and display_mode != "PLAIN"
-    key = (order, exp_method, display_mode, blockers, volume, depth_only, caps, rotate, table_ubo, unit_vs)
+    gbuffer = stage == "GBUFFER" and display_mode != "PLAIN"
+    key = (order, exp_method, display_mode, blockers, volume, depth_only, caps, rotate, table_ubo, unit_vs,
+           resolve, gbuffer)
     if key in _shaders:
         return _shaders[key]
-    defs = src.defines(order, exp_method, display_mode, blockers, volume, caps, rotate, table_ubo, unit_vs)
+    defs = src.defines(order, exp_method, display_mode, blockers, volume, caps, rotate, table_ubo, unit_vs,
+                       resolve)
     info = gpu.types.GPUShaderCreateInfo()
-    _declare_common(info, defs, order, volume and not depth_only, caps, table_ubo, vis=not unit_vs)
-    iface = gpu.types.GPUStageInterfaceInfo("shd_iface_%d" % len(_shaders))
-    iface.smooth("VEC3", "shd_world_pos")
-    iface.smooth("VEC3", "shd_world_nor")
-    iface.smooth("VEC2", "shd_uv")
-    for a in range(0 if unit_vs else src.VERTEX_VIS_SLOTS):
-        iface.smooth("VEC4", "shd_vis%d" % a)
-    info.vertex_out(iface)
-    info.vertex_source(src.vertex_source())
-    if depth_only:
+    _declare_common(info, defs, order, volume and not depth_only, caps, table_ubo, vis=not unit_vs, quad=resolve,
+                    outputs=("shd_g0", "shd_g1", "shd_g2") if gbuffer else ("frag_color",))
+    if resolve:
+        _declare_gbuf(info)
+        info.vertex_source(src.QUAD_VERTEX)
+    else:
+        iface = gpu.types.GPUStageInterfaceInfo("shd_iface_%d" % len(_shaders))
+        iface.smooth("VEC3", "shd_world_pos")
+        iface.smooth("VEC3", "shd_world_nor")
+        iface.smooth("VEC2", "shd_uv")
+        for a in range(0 if unit_vs else src.VERTEX_VIS_SLOTS):
+            iface.smooth("VEC4", "shd_vis%d" % a)
+        info.vertex_out(iface)
+        info.vertex_source(src.vertex_source())
+    if gbuffer:
+        info.uniform_buf(src.GROUP_UBO_SLOT, "ShdGroup", "shd_group")   # (push constants are full: 2 MAT4)
+        info.sampler(0, "FLOAT_2D", "shd_albedo_tex")
+        info.fragment_source(src.GBUFFER_FRAGMENT)
+    elif depth_only:
         info.fragment_source(src.DEPTH_FRAGMENT)
     else:
-        info.sampler(0, "FLOAT_2D", "shd_albedo_tex")
+        if not resolve:
+            info.sampler(0, "FLOAT_2D", "shd_albedo_tex")
         if blockers and display_mode != "PLAIN" and not table_ubo:
             info.sampler(1, "FLOAT_2D", "shd_blocker_table")
         if volume and display_mode != "PLAIN":
@@ -150,6 +199,33 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
     except Exception as exc:  # Blender raises a bare Exception; the GLSL log goes to stderr
         raise src.ShaderBuildError("SH shader (order %d, %s%s) failed to compile: %s (GLSL log on the console)"
                                    % (order, exp_method, ", depth" if depth_only else "", exc)) from exc
+    _shaders[key] = shader
+    return shader
+
+
+def _resolve_shader(stage):
+    """The resolve's full-screen steps (no SH): ``"GROUP_DEPTH"`` writes each G-buffer pixel's draw group as
+    its depth, ``"COMPOSITE"`` copies the resolved colours with the surface depth (``shader_source``)."""
+    key = ("resolve", stage)
+    if key in _shaders:
+        return _shaders[key]
+    info = gpu.types.GPUShaderCreateInfo()
+    _declare_quad(info)
+    info.fragment_out(0, "VEC4", "frag_color")
+    info.depth_write("ANY")
+    if stage == "GROUP_DEPTH":
+        _declare_gbuf(info, (1,))
+        info.fragment_source(src.GROUP_DEPTH_FRAGMENT)
+    else:
+        _declare_gbuf(info, (0, 1))
+        info.sampler(src.RESOLVED_SAMPLER_SLOT, "FLOAT_2D", "shd_resolved")
+        info.fragment_source(src.COMPOSITE_FRAGMENT)
+    info.vertex_source(src.QUAD_VERTEX)
+    try:
+        shader = gpu.shader.create_from_info(info)
+    except Exception as exc:
+        raise src.ShaderBuildError("screen-space resolve shader (%s) failed to compile: %s (GLSL log on the "
+                                   "console)" % (stage.lower(), exc)) from exc
     _shaders[key] = shader
     return shader
 
@@ -499,6 +575,8 @@ def clear_caches():
     _shaders.clear()
     _caps_subsets["full"] = None
     _caps_subsets["ubos"] = {}
+    _resolve_textures.clear()
+    _group_ubos.clear()
 
 
 # ----------------------------------------------------------------------------------------------- UBOs
@@ -637,7 +715,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     sph_ubo = _spheres_ubo(spheres, source_ids, opacity_rows(distinct, spheres.opacity))
     vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
     items = []
-    cluster_draws = []  # issue 8: per receiver None or [(index batch, scene, spheres, caps ubo or None)]
+    cluster_draws = []  # issue 8: per receiver None or [(index batch, scene, spheres, caps ubo or None, members)]
+    cones = []          # per receiver the plan's cluster cones and balls (ReceiverPlan.cones) or None
     planned = plan.by_name() if plan is not None else {}
     frame_ubos = (_FrameUBOs(lit.lighting, order, drawn, source_ids, distinct, caps_bytes)
                   if (plan is not None and blockers) else None)
@@ -669,6 +748,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
                       bool(np.linalg.det(model[:3, :3]) < 0.0), cull_back))
         cluster_draws.append(_cluster_draws(entry, rp, frame_ubos, cell_view, cull_back)
                              if (rp is not None and frame_ubos) else None)
+        cones.append(getattr(rp, "cones", None) if rp is not None else None)
     report.objects = len(items)
     report.spheres = len(spheres)
     kinds = sorted({it[4] for it in items})  # (rotate, unit V_s): self-baked receivers rotate their PRT;
@@ -679,9 +759,20 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         return {k: get_shader(order, settings.exp_method, settings.display_mode, rotate=k[0], unit_vs=k[1], **kw)
                 for k in kinds}
 
+    draws = sorted(zip(items, cluster_draws, cones), key=lambda d: d[0][4])    # one shader switch per kind
+    # unit-V_s receivers drawn from a plan are shaded in screen space, each pixel once (_draw_resolved)
+    resolve = [d for d in draws if SCREEN_RESOLVE and d[1] and d[0][4] == (False, True)
+               and settings.display_mode != "PLAIN"]
+    resolved_ids = {id(d) for d in resolve}
+    draws = [d for d in draws if id(d) not in resolved_ids]
     depth_variants = variants(blockers=False, depth_only=True)    # all compiled before any state or draw
     shade_variants = variants(blockers=blockers, volume=volumes is not None, caps=caps,
                               table_ubo=table_ubo is not None)
+    resolve_shaders = None
+    if resolve:
+        resolve_shaders = {stage: get_shader(order, settings.exp_method, settings.display_mode, blockers, caps=caps,
+                                             table_ubo=table_ubo is not None, unit_vs=True, stage=stage)
+                           for stage in ("GBUFFER", "RESOLVE", "GROUP_DEPTH", "COMPOSITE")}
     gpu.state.depth_test_set("LESS_EQUAL")
     gpu.state.depth_mask_set(True)
     gpu.state.color_mask_set(False, False, False, False)
@@ -697,9 +788,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     gpu.state.color_mask_set(True, True, True, True)
     gpu.state.depth_mask_set(False)
     gpu.state.depth_test_set("EQUAL")
-    draws = sorted(zip(items, cluster_draws), key=lambda d: d[0][4])    # one shader switch per kind
     current = None
-    for (batch, model, obj_ubo, tex, rot, mirrored, cull), cdraws in draws:
+    for (batch, model, obj_ubo, tex, rot, mirrored, cull), cdraws, _cones in draws:
         _set_facing(mirrored, cull)
         if shade_variants[rot] is not current:
             current = shader = shade_variants[rot]
@@ -720,7 +810,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             report.draws += 1
             continue
         bound = (None, None, caps_ubo)
-        for cbatch, c_scene_ubo, c_sph_ubo, c_caps_ubo in cdraws:  # issue 8: one draw per group, its spheres
+        for cbatch, c_scene_ubo, c_sph_ubo, c_caps_ubo, _m in cdraws:  # issue 8: one draw per group, its spheres
             if c_scene_ubo is not bound[0]:
                 shader.uniform_block("shd_scene", c_scene_ubo)
             if c_sph_ubo is not bound[1]:
@@ -735,10 +825,186 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         shader.uniform_block("shd_spheres", sph_ubo)
         if bound[2] is not caps_ubo:
             shader.uniform_block("shd_caps", caps_ubo)
+    if resolve:
+        frame = dict(vp=vp, scene_ubo=scene_ubo, sph_ubo=sph_ubo, caps_ubo=caps_ubo, table_ubo=table_ubo,
+                     tbl_tex=tbl_tex, blockers=blockers)
+        report.draws += _draw_resolved(resolve, frame, resolve_shaders)
+        report.resolved = len(resolve)
     gpu.state.depth_test_set("NONE")
     gpu.state.depth_mask_set(False)
     _set_facing(False, False)
     return report
+
+
+#: unit-V_s receivers drawn from a frame plan are shaded once per pixel in screen space (``_draw_resolved``;
+#: the same image as the forward pass; tests turn it off to compare)
+SCREEN_RESOLVE = True
+_resolve_textures = {}      # (width, height) -> _ResolveTextures (a few sizes: several 3D views)
+_MAX_RESOLVE_SIZES = 4
+_BOX = np.array([[sx, sy, sz] for sx in (-1.0, 1.0) for sy in (-1.0, 1.0) for sz in (-1.0, 1.0)])
+
+
+class _ResolveTextures:
+    """The screen-space resolve's targets at one size: the G-buffer (``gbuf`` three RGBA32F: position + depth,
+    normal + draw group, albedo; ``gbuf_depth``) and the resolved colours (``color``) with the group depth
+    (``group_depth``). Textures are shared between GPU contexts; the framebuffers are made per frame."""
+
+    def __init__(self, width, height):
+        size = (int(width), int(height))
+        self.gbuf = [gpu.types.GPUTexture(size, format="RGBA32F") for _ in range(3)]
+        self.gbuf_depth = gpu.types.GPUTexture(size, format="DEPTH_COMPONENT32F")
+        self.color = gpu.types.GPUTexture(size, format="RGBA32F")
+        self.group_depth = gpu.types.GPUTexture(size, format="DEPTH_COMPONENT32F")
+
+
+def _resolve_targets(width, height):
+    key = (int(width), int(height))
+    tex = _resolve_textures.get(key)
+    if tex is None:
+        if len(_resolve_textures) >= _MAX_RESOLVE_SIZES:
+            _resolve_textures.clear()
+        tex = _resolve_textures[key] = _ResolveTextures(*key)
+    return tex
+
+
+_group_ubos = []            # ShdGroup blocks of group indices 0, 1, ... (the same every frame)
+
+
+def _group_ubo(g):
+    """The ``ShdGroup`` block holding draw group index ``g`` (made once per index)."""
+    while len(_group_ubos) <= g:
+        _group_ubos.append(gpu.types.GPUUniformBuf(np.array([len(_group_ubos), 0, 0, 0], np.float32).tobytes()))
+    return _group_ubos[g]
+
+
+def _quad_batch():
+    """Two triangles over the unit square (``corner``), placed by the quad shaders' ``shd_rect``."""
+    fmt = gpu.types.GPUVertFormat()
+    fmt.attr_add(id="corner", comp_type="F32", len=2, fetch_mode="FLOAT")
+    vbo = gpu.types.GPUVertBuf(fmt, 6)
+    vbo.attr_fill("corner", [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 0.0), (1.0, 1.0), (0.0, 1.0)])
+    return gpu.types.GPUBatch(type="TRIS", buf=vbo)
+
+
+def cluster_rects(centres, radii, view_projection, pad=(0.0, 0.0)):
+    """``(C, 4)`` NDC rectangles ``(x0, y0, x1, y1)`` holding the screen projection of each bounding ball
+    (``centres (C, 3)``, ``radii (C,)``, world; ``view_projection (4, 4)`` world -> clip): the projected box of
+    the ball's 8 corners, widened by ``pad`` (NDC x, y), clamped to the screen; the whole screen for a ball
+    whose box reaches the eye plane."""
+    c = np.asarray(centres, float).reshape(-1, 3)
+    r = np.asarray(radii, float).reshape(-1)
+    m = np.asarray(view_projection, float)
+    pts = c[:, None, :] + r[:, None, None] * _BOX[None]                               # (C, 8, 3)
+    clip = np.einsum("cpk,jk->cpj", pts, m[:, :3]) + m[:, 3]                         # no BLAS (llvmpipe)
+    w = clip[..., 3]
+    behind = np.any(w <= 1e-6, axis=1)
+    ndc = clip[..., :2] / np.where(w > 1e-6, w, 1.0)[..., None]
+    lo = ndc.min(axis=1) - np.asarray(pad, float)
+    hi = ndc.max(axis=1) + np.asarray(pad, float)
+    lo[behind], hi[behind] = -1.0, 1.0
+    return np.clip(np.concatenate([lo, hi], axis=1), -1.0, 1.0)
+
+
+def _draw_resolved(resolve, frame, shaders):
+    """Shade the unit-V_s receivers of ``resolve`` (``draw_scene``'s ``(item, cluster draws, cones)``) once per
+    pixel (``shader_source``, the resolve's four steps): a G-buffer pass of their draw groups, the groups as
+    depths, one screen rectangle per group tested EQUAL against its depth and shaded with the group's uniform
+    blocks, and the composite into the bound framebuffer (whose depth already holds the pre-pass: the colours
+    land where these surfaces are the nearest). Returns the number of group draws."""
+    x, y, w, h = gpu.state.viewport_get()
+    if w <= 0 or h <= 0:
+        return 0
+    tex = _resolve_targets(x + w, y + h)
+    vp = frame["vp"]
+    pad = (4.0 / w, 4.0 / h)                      # two pixels: the rectangles are conservative
+    quad = _quad_batch()
+    full = (-1.0, -1.0, 1.0, 1.0)
+    groups = []                                   # (rect, object UBO, scene UBO, spheres UBO, caps UBO or None)
+    gbuf_fb = gpu.types.GPUFrameBuffer(depth_slot=tex.gbuf_depth, color_slots=tuple(tex.gbuf))
+    resolve_fb = gpu.types.GPUFrameBuffer(depth_slot=tex.group_depth, color_slots=(tex.color,))
+    gb, rs, gd, cp = (shaders[k] for k in ("GBUFFER", "RESOLVE", "GROUP_DEPTH", "COMPOSITE"))
+    try:
+        with gbuf_fb.bind():
+            gpu.state.viewport_set(x, y, w, h)
+            gbuf_fb.clear(color=(0.0, 0.0, 0.0, -1.0), depth=1.0)
+            gpu.state.depth_test_set("LESS_EQUAL")
+            gpu.state.depth_mask_set(True)
+            gb.bind()
+            gb.uniform_float("shd_view_projection", _mat(vp))
+            for (batch, model, obj_ubo, albedo_tex, _rot, mirrored, cull), cdraws, cones in resolve:
+                _set_facing(mirrored, cull)
+                gb.uniform_float("shd_model", _mat(model))
+                gb.uniform_block("shd_object", obj_ubo)
+                gb.uniform_sampler("shd_albedo_tex", albedo_tex if albedo_tex is not None else _white())
+                rects = cluster_rects(cones[2], cones[3], vp, pad) if cones is not None else None
+                for cbatch, c_scene_ubo, c_sph_ubo, c_caps_ubo, members in cdraws:
+                    if len(groups) >= src.MAX_RESOLVE_GROUPS:
+                        break                     # (65534 groups: not reached by any plan's clusters)
+                    gb.uniform_block("shd_group", _group_ubo(len(groups)))
+                    cbatch.draw(gb)
+                    if rects is None or len(members) == 0:
+                        rect = full
+                    else:
+                        sub = rects[members]
+                        rect = (float(sub[:, 0].min()), float(sub[:, 1].min()), float(sub[:, 2].max()),
+                                float(sub[:, 3].max()))
+                    groups.append((rect, obj_ubo, c_scene_ubo, c_sph_ubo, c_caps_ubo))
+        _set_facing(False, False)
+        if not groups:
+            return 0
+        r = np.array([g[0] for g in groups])
+        union = (float(r[:, 0].min()), float(r[:, 1].min()), float(r[:, 2].max()), float(r[:, 3].max()))
+        draws = 0
+        with resolve_fb.bind():
+            gpu.state.viewport_set(x, y, w, h)
+            resolve_fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
+            gpu.state.depth_test_set("ALWAYS")
+            gpu.state.depth_mask_set(True)
+            gd.bind()
+            gd.uniform_sampler("shd_gbuf1", tex.gbuf[1])
+            gd.uniform_float("shd_rect", union)
+            gd.uniform_float("shd_rect_z", 0.0)
+            quad.draw(gd)
+            gpu.state.depth_test_set("EQUAL")      # early depth test: only the group's own pixels are shaded
+            gpu.state.depth_mask_set(False)
+            rs.bind()
+            if frame["table_ubo"] is not None:
+                rs.uniform_block("shd_table", frame["table_ubo"])
+            elif frame["blockers"]:
+                rs.uniform_sampler("shd_blocker_table", frame["tbl_tex"])
+            for k in range(3):
+                rs.uniform_sampler("shd_gbuf%d" % k, tex.gbuf[k])
+            caps_ubo = frame["caps_ubo"]
+            bound = (None, None, None, None)
+            for g, (rect, obj_ubo, c_scene_ubo, c_sph_ubo, c_caps_ubo) in enumerate(groups):
+                if rect[0] >= rect[2] or rect[1] >= rect[3]:
+                    continue                      # off screen: the group has no pixels
+                c_caps_ubo = c_caps_ubo if c_caps_ubo is not None else caps_ubo
+                if obj_ubo is not bound[0]:
+                    rs.uniform_block("shd_object", obj_ubo)
+                if c_scene_ubo is not bound[1]:
+                    rs.uniform_block("shd_scene", c_scene_ubo)
+                if c_sph_ubo is not bound[2]:
+                    rs.uniform_block("shd_spheres", c_sph_ubo)
+                if c_caps_ubo is not None and c_caps_ubo is not bound[3]:
+                    rs.uniform_block("shd_caps", c_caps_ubo)
+                bound = (obj_ubo, c_scene_ubo, c_sph_ubo, c_caps_ubo)
+                rs.uniform_float("shd_rect", rect)
+                rs.uniform_float("shd_rect_z", src.group_rect_depth(g))
+                quad.draw(rs)
+                draws += 1
+    finally:
+        gpu.state.viewport_set(x, y, w, h)
+    gpu.state.depth_test_set("LESS_EQUAL")       # the bound framebuffer's depth: Blender's scene + the pre-pass
+    gpu.state.depth_mask_set(False)
+    cp.bind()
+    cp.uniform_sampler("shd_gbuf0", tex.gbuf[0])
+    cp.uniform_sampler("shd_gbuf1", tex.gbuf[1])
+    cp.uniform_sampler("shd_resolved", tex.color)
+    cp.uniform_float("shd_rect", union)
+    cp.uniform_float("shd_rect_z", 0.0)
+    quad.draw(cp)
+    return draws
 
 
 def _bind_frame(shader, vp, scene_ubo, sph_ubo):
@@ -930,7 +1196,8 @@ def _split_by_cells(rp, need, groups):
 
 
 def _cluster_draws(entry, rp, frame_ubos, cell_view=None, cull_back=False):
-    """``[(index batch, scene UBO, spheres UBO, ShdCaps of a world-cell subset or None)]`` per draw group of
+    """``[(index batch, scene UBO, spheres UBO, ShdCaps of a world-cell subset or None, member clusters)]`` per
+    draw group of
     the receiver plan ``rp`` (``viewport.ReceiverPlan``), or None when the plan does not cover the
     receiver's current topology. ``cell_view`` (``_cell_view``) and ``cull_back`` decide the cell subsets.
 
@@ -961,7 +1228,7 @@ def _cluster_draws(entry, rp, frame_ubos, cell_view=None, cull_back=False):
                 cached[1] = batch
         cells = _group_cells(members, need) if need is not None else None
         out.append((batch, frame_ubos.scene(distant, len(keep), sun_count), frame_ubos.spheres(keep),
-                    None if cells is None else frame_ubos.caps(cells)))
+                    None if cells is None else frame_ubos.caps(cells), members))
     return out
 
 

@@ -27,7 +27,9 @@ push constants ``MAT4 shd_view_projection, MAT4 shd_model``; UBOs ``ShdScene shd
 ``ShdSpheres shd_spheres`` (slot 1), ``ShdObject shd_object`` (slot 2), ``ShlVolumeBlock shl_vol`` (slot 3,
 with volumes), ``ShdCaps shd_caps`` (slot 4, cap model), ``ShdTable shd_table`` (slot 5, ``SHD_TABLE_UBO``: the frame's
 spheres share one opacity); samplers ``shd_albedo_tex`` (0), ``shd_blocker_table`` (1, with blockers, not with SHD_TABLE_UBO),
-``shl_vol_tex0..3`` (2..5, with volumes).
+``shl_vol_tex0..3`` (2..5, with volumes). The screen-space resolve (below, ``SHD_RESOLVE``) adds
+``ShdGroup shd_group`` (slot 6, G-buffer pass), samplers ``shd_gbuf0..2`` (6..8) and ``shd_resolved`` (9), and
+the quad shaders' push constants ``VEC4 shd_rect, FLOAT shd_rect_z`` with the one attribute ``corner``.
 """
 from math import pi, sqrt
 
@@ -338,9 +340,16 @@ vec3 shd_cap_lights(vec3 p, vec3 n, float vs[SHL_K], float vis[SHL_K], float vb[
 #endif
 
 void main() {
+#ifdef SHD_RESOLVE
+  /* screen-space resolve: the pixel's position, normal and albedo from the G-buffer pass (GBUFFER_FRAGMENT) */
+  ivec2 shd_px = ivec2(gl_FragCoord.xy);
+  vec3 p = texelFetch(shd_gbuf0, shd_px, 0).xyz;
+  vec3 n = texelFetch(shd_gbuf1, shd_px, 0).xyz;
+#else
   vec3 p = shd_world_pos;
   vec3 n = normalize(shd_world_nor);
   if (!gl_FrontFacing) { n = -n; }
+#endif
   float vs[SHL_K];
 #ifdef SHD_UNIT_VS
   /* a receiver without PRT that samples no volume (no visibility attributes in this variant): V_s = 1 */
@@ -397,8 +406,12 @@ void main() {
 #ifdef SHD_CAPS
   irr += shd_cap_lights(p, n, vs, vis, vb, any_used);
 #endif
+#ifdef SHD_RESOLVE
+  vec3 albedo = texelFetch(shd_gbuf2, shd_px, 0).rgb;
+#else
   vec3 albedo = shd_object.albedo.rgb;
   if (shd_object.albedo.w > 0.5) { albedo *= texture(shd_albedo_tex, shd_uv).rgb; }
+#endif
   frag_color = vec4(albedo / SHD_PI * irr, 1.0);
 #endif
 }
@@ -419,6 +432,62 @@ void main() {
 """
 
 DEPTH_FRAGMENT = "void main() { frag_color = vec4(0.0); }\n"
+
+# ---- screen-space resolve (receivers of the unit-V_s variant drawn from a frame plan, blender/draw.py) ----
+# llvmpipe (and, less, any GPU) runs the fragment shader on whole pixel blocks (2x2 quads on GPUs), so a
+# body of ~1 px triangles shades each visible pixel many times over. The resolve shades each pixel once:
+# (1) GBUFFER_FRAGMENT writes what the shading needs of the nearest surface (position, normal after the
+# two-sided flip, albedo after the texture) and the pixel's draw group; (2) GROUP_DEPTH_FRAGMENT turns the
+# group into a depth value, ``(g + 1) * GROUP_DEPTH_STEP`` (exact in float32); (3) each draw group draws a
+# screen rectangle at its own depth with the EQUAL test, so the early depth test keeps only its pixels, and
+# FRAGMENT_MAIN under SHD_RESOLVE shades them with the group's uniform blocks exactly as the forward pass
+# would; (4) COMPOSITE_FRAGMENT copies the colours into the target framebuffer with the surface depth, so
+# the target's depth (Blender's scene, the other receivers) hides what is behind.
+GROUP_UBO_SLOT = 6                 # ShdGroup shd_group (G-buffer pass): x = the draw group's index
+GBUF_SAMPLER_SLOTS = (6, 7, 8)     # shd_gbuf0 (position, depth), shd_gbuf1 (normal, group), shd_gbuf2 (albedo)
+RESOLVED_SAMPLER_SLOT = 9          # shd_resolved: the resolved colours (composite)
+GROUP_DEPTH_STEP = 2.0 ** -16      # group g is depth (g + 1) * step: at most 2**16 - 2 groups per frame
+MAX_RESOLVE_GROUPS = 2 ** 16 - 2
+
+GBUFFER_FRAGMENT = """
+void main() {
+  vec3 n = normalize(shd_world_nor);
+  if (!gl_FrontFacing) { n = -n; }
+  vec3 albedo = shd_object.albedo.rgb;
+  if (shd_object.albedo.w > 0.5) { albedo *= texture(shd_albedo_tex, shd_uv).rgb; }
+  shd_g0 = vec4(shd_world_pos, gl_FragCoord.z);
+  shd_g1 = vec4(n, shd_group.id.x);
+  shd_g2 = vec4(albedo, 1.0);
+}
+"""
+
+#: screen rectangle ``shd_rect`` (NDC x0 y0 x1 y1) at NDC depth ``shd_rect_z``
+QUAD_VERTEX = """
+void main() { gl_Position = vec4(mix(shd_rect.xy, shd_rect.zw, corner), shd_rect_z, 1.0); }
+"""
+
+GROUP_DEPTH_FRAGMENT = """
+void main() {
+  float g = texelFetch(shd_gbuf1, ivec2(gl_FragCoord.xy), 0).w;
+  gl_FragDepth = (g >= 0.0) ? (g + 1.0) * %s : 1.0;
+  frag_color = vec4(0.0);
+}
+""" % repr(GROUP_DEPTH_STEP)
+
+COMPOSITE_FRAGMENT = """
+void main() {
+  ivec2 px = ivec2(gl_FragCoord.xy);
+  if (texelFetch(shd_gbuf1, px, 0).w < 0.0) { discard; }
+  gl_FragDepth = texelFetch(shd_gbuf0, px, 0).w;
+  frag_color = texelFetch(shd_resolved, px, 0);
+}
+"""
+
+
+def group_rect_depth(group):
+    """NDC depth of draw group ``group``'s resolve rectangle: the window depth ``(g + 1) * GROUP_DEPTH_STEP``
+    that GROUP_DEPTH_FRAGMENT writes (both exact in float32, so the EQUAL test selects the group's pixels)."""
+    return 2.0 * (int(group) + 1) * GROUP_DEPTH_STEP - 1.0
 
 
 def typedefs(order, volume=False, caps=False):
@@ -441,6 +510,11 @@ def typedefs(order, volume=False, caps=False):
         "};\n" % (order * order, MAX_POINT_LIGHTS, MAX_POINT_LIGHTS, MAX_AREA_LIGHTS, MAX_AREA_LIGHTS,
                   MAX_AREA_LIGHTS, MAX_SPHERES, MAX_SPHERES))
     return own + (volume_glsl.typedef_source() if volume else "") + (caps_typedef(order) if caps else "")
+
+
+def group_typedef():
+    """``ShdGroup``: the G-buffer pass's draw group index (``id.x``)."""
+    return "struct ShdGroup {\n  vec4 id;\n};\n"
 
 
 def table_typedef():
@@ -523,10 +597,11 @@ def cells_facing(cell_dirs, axes, half_angles, margin=1e-6):
 
 
 def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volume=False, caps=False,
-            rotate=False, table_ubo=False, unit_vs=False):
+            rotate=False, table_ubo=False, unit_vs=False, resolve=False):
     """``{name: value}`` preprocessor defines of one shader variant (the SHL_* ones come with the library).
     ``unit_vs``: the variant for receivers with no PRT bake that sample no volume (V_s = 1: no visibility
-    attributes or varyings, and the cap model's static fractions, 1, are not computed)."""
+    attributes or varyings, and the cap model's static fractions, 1, are not computed); ``resolve`` (with
+    ``unit_vs`` only): its screen-space resolve, the pixel's inputs read from the G-buffer (``SHD_RESOLVE``)."""
     order = check_order(order, 2, 4)
     d = {"SHD_PI": _lit(pi), "SHD_MIN_CAP": _lit(np.radians(0.5))}
     if display_mode not in DISPLAY_MODES:
@@ -544,6 +619,10 @@ def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volum
         d["SHD_VOLUME"] = "1"
     if unit_vs:
         d["SHD_UNIT_VS"] = "1"
+        if resolve:
+            d["SHD_RESOLVE"] = "1"
+    elif resolve:
+        raise ShaderBuildError("the screen-space resolve is for receivers without PRT or volume (unit V_s)")
     elif rotate:
         d["SHD_ROTATE_PRT"] = "1"
     if caps and display_mode == "SHADED":
