@@ -924,3 +924,47 @@ def test_facing_clusters_against_screen_space_winding():
             assert not facing.any() and backing.any()
     print("facing clusters: %d found of %d whose triangles all wind one way" % (found, possible))
     assert found > 0.95 * possible
+
+
+@pytest.mark.parametrize("workers", [2, 3])
+def test_cull_frame_in_threads_gives_the_one_pass_lists(workers):
+    """``cull_frame(workers=)`` culls row blocks of the clusters in threads: the lists, their sun prefixes, the
+    folded lighting and the fold logs must be those of one pass (every row depends only on its own cluster),
+    here with everything on: curved and flat clusters, own spheres excluded, a lamp (light guard), a cap sun,
+    proxies, the fold share and the cone gate."""
+    from shlight_addon.shading.lighting import SunLight, sun_caps, world_cells_constant
+    rng = np.random.default_rng(11)
+    v, t = grid_floor(60, 8.0)
+    cl = culling.cluster_receivers(v, t, cell_size=culling.DEFAULT_CELL)
+    fc, fr = cl.bounds(v)
+    sc, sr = _crowd(rng, 3.5, 3, 16)
+    src = np.repeat(np.array(["w%d" % k for k in range(9)], dtype=object), 16)
+    bodies = sc[::16] + rng.normal(0.0, 0.05, (9, 3)) + [0.0, 0.0, 0.4]       # 9 body clusters, curved
+    cc = np.concatenate([fc, bodies])
+    rho = np.concatenate([fr, np.full(9, 0.5)])
+    axes = np.concatenate([np.tile([0.0, 0.0, 1.0], (len(fr), 1)), rng.normal(size=(9, 3))])
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    half = np.concatenate([np.zeros(len(fr)), np.full(9, np.radians(70.0))])
+    slabs = np.concatenate([cl.slabs(v, fc, axes[:len(fr)]), np.tile([-0.5, 0.5], (9, 1))])
+    owner = np.concatenate([np.full(len(fr), ""), np.array(["w%d" % k for k in range(9)])]).astype(object)
+    exclude = owner[:, None] == src[None, :]
+    sd = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
+    suns = [SunLight(sd, np.radians(20.0), np.array([3.0, 2.8, 2.6]))]
+    cells = world_cells_constant(np.array([0.08, 0.09, 0.1]), 64)
+    share = np.clip(culling.fold_shares(axes, half, sun_caps(suns), cells), 0.0, 1.0)
+    args = (cc, rho, sc, sr, np.ones(len(sr)), culling.DEFAULT_THETA_MIN, exclude, sky_and_sun(), None, 4)
+    kw = dict(cone_axes=axes, cone_half_angles=half, slabs=slabs, fold_min_e0=0.05, exact_cones=True,
+              sphere_source=src, proxy_angle=culling.DEFAULT_PROXY_ANGLE,
+              light_spheres=(np.array([[1.0, -1.0, 2.5]]), np.array([0.2])),
+              sun_cones=(np.array([sd]), np.array([np.radians(10.0)])), fold_share=share)
+    one = culling.cull_frame(*args, **kw)
+    many = culling.cull_frame(*args, workers=workers, **kw)
+    assert len(cc) >= workers * culling.PARALLEL_MIN_ROWS          # really split
+    assert one.counts.sum() > len(cc) and one.far_log is not None and np.any(one.far_log != 0.0)
+    for name in ("flat", "offsets", "kept", "bound", "dropped_bound", "lighting", "far_log", "sun"):
+        a, b = getattr(one, name), getattr(many, name)
+        assert (a is None) == (b is None), name
+        if a is not None:
+            np.testing.assert_array_equal(a, b, err_msg=name)
+    np.testing.assert_array_equal(one.sun_counts, many.sun_counts)
+    assert len(one.proxies) == len(many.proxies) > 0

@@ -51,8 +51,10 @@ class BlockerSet:
         return len(self.radii)
 
 
-def _blocker_visible(obj, view_layer, show_all):
-    if view_layer.objects.get(obj.name) is None:
+def _blocker_visible(obj, view_layer, show_all, in_layer=None):
+    """Whether blocker ``obj`` casts in ``view_layer``; ``in_layer`` (optional) the set of the layer's object
+    names (one ``keys()`` read for many blockers instead of one lookup each)."""
+    if (obj.name not in in_layer) if in_layer is not None else (view_layer.objects.get(obj.name) is None):
         return False
     if obj.visible_get(view_layer=view_layer):
         return True
@@ -64,13 +66,18 @@ def read_blockers(scene, view_layer=None):
     """World-space sphere blockers of ``scene`` that are enabled and visible: a :class:`BlockerSet`."""
     view_layer = view_layer or bpy.context.view_layer
     show_all = bool(scene.shlight.show_spheres)
-    objs = [o for o in scene.objects if o.type == "EMPTY" and o.shlight.kind == "BLOCKER"
-            and o.shlight.blocker_enabled and _blocker_visible(o, view_layer, show_all)]
-    n = len(objs)
+    in_layer = set(view_layer.objects.keys())
+    every = scene.objects
+    pick = [i for i, o in enumerate(every) if o.type == "EMPTY" and o.shlight.kind == "BLOCKER"
+            and o.shlight.blocker_enabled and _blocker_visible(o, view_layer, show_all, in_layer)]
+    n = len(pick)
     if n == 0:
         z = np.zeros(0)
         return BlockerSet(np.zeros((0, 3)), z, z.copy(), np.zeros(0, object), np.zeros(0, object))
-    mats = np.array([o.matrix_world for o in objs], dtype=np.float64)  # (S, 4, 4)
+    objs = [every[i] for i in pick]
+    flat = np.empty(len(every) * 16, np.float32)
+    every.foreach_get("matrix_world", flat)       # all objects in one read (column-major 4 x 4 each)
+    mats = flat.reshape(-1, 4, 4).transpose(0, 2, 1)[pick].astype(np.float64)       # (S, 4, 4)
     size = np.array([o.empty_display_size for o in objs], dtype=np.float64)
     scale = np.linalg.norm(mats[:, :3, :3], axis=1).max(axis=1)  # column norms = axis scales
     return BlockerSet(mats[:, :3, 3].copy(), size * scale,

@@ -91,9 +91,16 @@ class BlockerLogTable:
         if rows is None:        # (order, n_op * n_alpha) float64 copy of the float32 table
             rows = self._rows64 = np.ascontiguousarray(self.values.astype(np.float64).reshape(-1, self.order).T)
         ia, ta = _uniform_lerp(a, n_a, ALPHA_MAX)
-        if o.size and np.all(o == o[0]):                  # one opacity (the usual case): one row pair
+        if o.size and np.all(o == o[0]):                  # one opacity (the usual case): one row, made once
             io, to = _uniform_lerp(o[:1], self.opacity.size, 1.0)
-            io, to = int(io[0]), float(to[0])
+            key = (int(io[0]), float(to[0]))
+            cache = self.__dict__.setdefault("_opacity_rows", {})
+            row = cache.get(key)
+            if row is None:      # interpolated in opacity first, as the shader's rows (``opacity_rows``)
+                i0 = key[0] * n_a
+                row = cache[key] = np.ascontiguousarray(rows[:, i0:i0 + n_a] * (1.0 - key[1])
+                                                        + rows[:, i0 + n_a:i0 + 2 * n_a] * key[1])
+            return np.take(row, ia, axis=1) * (1.0 - ta) + np.take(row, ia + 1, axis=1) * ta
         else:
             io, to = _uniform_lerp(o, self.opacity.size, 1.0)
         i = io * n_a + ia

@@ -476,7 +476,8 @@ def _cones_meet(v, d, radius, rho, light_dirs, light_half, margin=0.0):
     (unit, ``(L, 3)`` shared or ``(n, L, 3)`` per pair) of half-angles ``light_half`` (``(L,)`` or ``(n, L)``):
     angle(ball, light) <= ``_cone_angle`` + the light's half-angle (+ ``margin``)."""
     u = v / np.maximum(d, 1e-12)[:, None]
-    cosang = u @ light_dirs.T if light_dirs.ndim == 2 else np.einsum("nk,npk->np", u, light_dirs)
+    cosang = (np.einsum("nk,pk->np", u, light_dirs) if light_dirs.ndim == 2         # (no BLAS: llvmpipe)
+              else np.einsum("nk,npk->np", u, light_dirs))
     sep = np.arccos(np.clip(cosang, -1.0, 1.0))
     return np.any(sep <= _cone_angle(radius, d, rho)[:, None] + light_half + margin, axis=1)
 
@@ -886,8 +887,14 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
                fold=True, table=None, cone_axes=None, cone_half_angles=None, slabs=None,
                fold_max_half=None, fold_min_e0=0.0, exact_cones=False, planar_half=PLANAR_HALF,
                planar_thickness=PLANAR_THICKNESS, sphere_source=None, proxy_angle=None,
-               proxy_levels=DEFAULT_PROXY_LEVELS, light_spheres=None, sun_cones=None, fold_share=None):
+               proxy_levels=DEFAULT_PROXY_LEVELS, light_spheres=None, sun_cones=None, fold_share=None,
+               workers=1, proxies=None):
     """Sphere lists of every cluster of every receiver in one ``(C, S)`` pass (``SphereLists``).
+
+    ``workers`` > 1: the clusters are split into that many row blocks culled in threads (numpy releases the
+    GIL in its loops; each row's result depends only on its own cluster, so the lists are the same as one
+    pass, ``_cull_rows_parallel``). ``proxies``: the ``sphere_proxies`` of these spheres when the caller has
+    them (made here otherwise).
 
     cluster_centres ``(C, 3)``, cluster_radii ``(C,)`` (bounding balls, world, m); spheres ``(S, 3)``,
     ``(S,)``, opacity ``(S,)``; ``exclude (C, S)`` bool marks pairs the shader skips (a receiver's own
@@ -952,6 +959,12 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     """
     order = check_order(order)
     K = sh_count(order)
+    if int(workers) > 1 and len(np.asarray(cluster_radii).reshape(-1)) >= 2 * PARALLEL_MIN_ROWS:
+        return _cull_rows_parallel(int(workers), cluster_centres, cluster_radii, sphere_centres, sphere_radii,
+                                   sphere_opacity, theta_min, exclude, distant_sh, local_sh, order, fold, table,
+                                   cone_axes, cone_half_angles, slabs, fold_max_half, fold_min_e0, exact_cones,
+                                   planar_half, planar_thickness, sphere_source, proxy_angle, proxy_levels,
+                                   light_spheres, sun_cones, fold_share, proxies)
     cc = np.asarray(cluster_centres, float).reshape(-1, 3)
     rho = np.asarray(cluster_radii, float).reshape(-1)
     sc = np.asarray(sphere_centres, float).reshape(-1, 3)
@@ -1014,12 +1027,16 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
         # far sphere that may cover a light's cap from the cluster is kept, not smeared into the folded light
         fr, fc = np.nonzero(far)
         if fr.size:
-            hit = _cones_meet(v[fr, fc], d[fr, fc], sr[fc], rho[fr], cones[0][fr], cones[1][fr])
+            if light_spheres is None or not len(light_spheres[1]):    # suns only: the same cones everywhere
+                hit = _cones_meet(v[fr, fc], d[fr, fc], sr[fc], rho[fr], cones[0][0], cones[1][0])
+            else:
+                hit = _cones_meet(v[fr, fc], d[fr, fc], sr[fc], rho[fr], cones[0][fr], cones[1][fr])
             kept[fr[hit], fc[hit]] = True
             far[fr[hit], fc[hit]] = False
     proxies = None
     if proxy_angle is not None and sphere_source is not None and S:
-        proxies = sphere_proxies(sc, sr, so, sphere_source, proxy_levels)
+        if proxies is None:
+            proxies = sphere_proxies(sc, sr, so, sphere_source, proxy_levels)
         used, replaced = proxy_cut(proxies, cc, rho, (kept & beyond) | ~live, kept & beyond, proxy_angle,
                                    cones if cones is not None else light_cones(cc, rho, light_spheres, sun_cones))
         kept = np.concatenate([kept & ~replaced, used], axis=1)
@@ -1050,11 +1067,11 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
             rad[sel] = clip[2][fr[sel], fc[sel]]
         dist = np.sqrt(np.einsum("nk,nk->n", vec, vec))
         alpha = np.arcsin(np.clip(rad / dist, 0.0, 1.0))
-        band = band_of_index(order)
-        scale = np.sqrt(4.0 * pi / (2 * band + 1))
         # (K, n) rows: the rotated zonal log of each far pair, summed per cluster
         f = eval_basis_rows(vec / dist[:, None], order)
-        f *= np.asarray(table.lookup_rows(alpha, so[fc]), dtype=np.float64)[band] * scale[:, None]
+        zonal = np.asarray(table.lookup_rows(alpha, so[fc]), dtype=np.float64)         # (order, n)
+        for l in range(order):
+            f[l * l:(l + 1) * (l + 1)] *= zonal[l] * sqrt(4.0 * pi / (2 * l + 1))
         starts = np.flatnonzero(np.r_[True, fr[1:] != fr[:-1]])     # fr is sorted (row-major nonzero)
         f_far[fr[starts]] = np.add.reduceat(f, starts, axis=1).T
     lists.far_log = f_far
@@ -1065,11 +1082,89 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     return lists
 
 
+#: fewest cluster rows per thread of a parallel ``cull_frame`` (below this one pass is cheaper)
+PARALLEL_MIN_ROWS = 48
+_POOL = {}
+
+
+def _pool(workers):
+    from concurrent.futures import ThreadPoolExecutor
+    pool = _POOL.get(workers)
+    if pool is None:
+        pool = _POOL[workers] = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="shlight_cull")
+    return pool
+
+
+def _cull_rows_parallel(workers, cc, rho, sc, sr, so, theta_min, exclude, distant_sh, local_sh, order, fold, table,
+                        cone_axes, cone_half_angles, slabs, fold_max_half, fold_min_e0, exact_cones, planar_half,
+                        planar_thickness, sphere_source, proxy_angle, proxy_levels, light_spheres, sun_cones,
+                        fold_share, proxies):
+    """``cull_frame`` over ``workers`` row blocks of the clusters in threads, joined into one ``SphereLists``
+    (the same lists, lighting and fold logs as one pass: every row depends only on its own cluster and the
+    shared spheres, lights and proxies)."""
+    cc = np.asarray(cc, float).reshape(-1, 3)
+    C = len(cc)
+    if table is None and fold and distant_sh is not None:
+        from ..sh.tables import blocker_log_table
+        table = blocker_log_table(order)
+    if proxies is None and proxy_angle is not None and sphere_source is not None and len(np.asarray(sr).reshape(-1)):
+        proxies = sphere_proxies(sc, sr, so, sphere_source, proxy_levels)
+    blocks = min(int(workers), max(1, C // PARALLEL_MIN_ROWS))      # (more, smaller blocks measured slower)
+    edges = np.linspace(0, C, blocks + 1).round().astype(int)
+
+    def rows(a, lo, hi):
+        return None if a is None else np.asarray(a)[lo:hi]
+
+    def run(lo, hi):
+        return cull_frame(cc[lo:hi], rows(rho, lo, hi), sc, sr, so, theta_min,
+                          None if exclude is None else np.asarray(exclude, bool).reshape(C, -1)[lo:hi],
+                          distant_sh, rows(local_sh, lo, hi), order, fold, table,
+                          rows(None if cone_axes is None else np.asarray(cone_axes, float).reshape(-1, 3), lo, hi),
+                          rows(None if cone_half_angles is None else np.asarray(cone_half_angles, float).reshape(-1),
+                               lo, hi),
+                          rows(None if slabs is None else np.asarray(slabs, float).reshape(-1, 2), lo, hi),
+                          fold_max_half, fold_min_e0, exact_cones, planar_half, planar_thickness, sphere_source,
+                          proxy_angle, proxy_levels, light_spheres, sun_cones,
+                          rows(None if fold_share is None else np.asarray(fold_share, float).reshape(-1), lo, hi),
+                          workers=1, proxies=proxies)
+
+    futures = [_pool(int(workers)).submit(run, int(lo), int(hi)) for lo, hi in zip(edges[:-1], edges[1:])]
+    parts = [f.result() for f in futures]
+    starts = np.cumsum([0] + [len(p.flat) for p in parts[:-1]])
+    offsets = np.concatenate([parts[0].offsets[:1]] + [p.offsets[1:] + s0 for p, s0 in zip(parts, starts)])
+
+    def join(name):
+        vals = [getattr(p, name) for p in parts]
+        return None if vals[0] is None else np.concatenate(vals)
+
+    return SphereLists(np.concatenate([p.flat for p in parts]), offsets.astype(np.int64), join("kept"), join("bound"),
+                       join("dropped_bound"), join("lighting"), join("far_log"), parts[0].proxies, join("sun"))
+
+
+_E0_CACHE = {}          # cone_e0_range results of recent inputs (a static floor under a steady light)
+
+
 def cone_e0_range(distant_sh, local_sh, axes, half, order, rings=2, per_ring=8, n_sphere=64):
     """``(lo (C, 3), hi (C, 3))``: the smallest unoccluded value ``E0(n) = <L, H_n(n)>`` (RGB) over sampled
     normals of each cone (axis ``axes (C, 3)``, half-angle ``half (C,)``: the axis and ``rings`` rings of
     ``per_ring`` normals out to the half-angle, capped at pi) and the largest over ``n_sphere``
     directions of the whole sphere. ``distant_sh (K', 3)``, ``local_sh (C, K', 3)`` or None."""
+    key = None
+    if local_sh is None:        # same lighting and cones as a recent frame: the same answer
+        key = (np.asarray(distant_sh, float).tobytes(), np.asarray(axes, float).tobytes(),
+               np.asarray(half, float).tobytes(), int(order), rings, per_ring, n_sphere)
+        hit = _E0_CACHE.get(key)
+        if hit is not None:
+            return hit[0].copy(), hit[1].copy()
+    lo, hi = _cone_e0_range(distant_sh, local_sh, axes, half, order, rings, per_ring, n_sphere)
+    if key is not None:
+        if len(_E0_CACHE) >= 8:
+            _E0_CACHE.clear()
+        _E0_CACHE[key] = (lo.copy(), hi.copy())
+    return lo, hi
+
+
+def _cone_e0_range(distant_sh, local_sh, axes, half, order, rings, per_ring, n_sphere):
     K = sh_count(order)
     axes = np.asarray(axes, float).reshape(-1, 3)
     C = len(axes)
