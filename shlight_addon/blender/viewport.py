@@ -16,7 +16,6 @@ Handlers: ``frame_change_post`` and ``depsgraph_update_post`` tag VIEW_3D areas 
 scrubbing, edits); a persistent ``load_post`` drops GPU and cluster caches. All are added in
 ``register_extra`` and removed in ``unregister_extra`` (idempotent: never two of each).
 """
-import os
 import time
 
 import bpy
@@ -50,8 +49,6 @@ SHADING_TYPES = ("SOLID", "MATERIAL")
 #: Far spheres a cluster keeps are replaced by merged proxies of their walker whose extent subtends at most
 #: this (``culling.cull_frame(proxy_angle=)``; None: no proxies)
 PROXY_ANGLE = culling.DEFAULT_PROXY_ANGLE
-#: threads of the frame-wide cull (row blocks; the same lists as one pass, ``culling.cull_frame(workers=)``)
-CULL_WORKERS = max(1, min(2, os.cpu_count() or 1))
 
 _state = {"handle": None, "clusters": {}, "static": {}, "last": None, "error": ""}
 
@@ -644,7 +641,7 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
                                    fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0, exact_cones=all(exacts),
                                    sphere_source=spheres.source, proxy_angle=PROXY_ANGLE,
                                    light_spheres=_light_spheres(lighting), sun_cones=_sun_cones(lighting),
-                                   fold_share=share, workers=CULL_WORKERS)
+                                   fold_share=share)
         if lists.lighting is not None and getattr(lighting, "full_sh", None) is not None:
             # cap model: the shader's SH part is ``distant``; it gets only the change the fold made
             lists.lighting = lists.lighting + (np.asarray(lighting.distant, float) - fold_sh)[None]

@@ -887,14 +887,9 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
                fold=True, table=None, cone_axes=None, cone_half_angles=None, slabs=None,
                fold_max_half=None, fold_min_e0=0.0, exact_cones=False, planar_half=PLANAR_HALF,
                planar_thickness=PLANAR_THICKNESS, sphere_source=None, proxy_angle=None,
-               proxy_levels=DEFAULT_PROXY_LEVELS, light_spheres=None, sun_cones=None, fold_share=None,
-               workers=1, proxies=None):
+               proxy_levels=DEFAULT_PROXY_LEVELS, light_spheres=None, sun_cones=None, fold_share=None):
     """Sphere lists of every cluster of every receiver in one ``(C, S)`` pass (``SphereLists``).
 
-    ``workers`` > 1: the clusters are split into that many row blocks culled in threads (numpy releases the
-    GIL in its loops; each row's result depends only on its own cluster, so the lists are the same as one
-    pass, ``_cull_rows_parallel``). ``proxies``: the ``sphere_proxies`` of these spheres when the caller has
-    them (made here otherwise).
 
     cluster_centres ``(C, 3)``, cluster_radii ``(C,)`` (bounding balls, world, m); spheres ``(S, 3)``,
     ``(S,)``, opacity ``(S,)``; ``exclude (C, S)`` bool marks pairs the shader skips (a receiver's own
@@ -959,12 +954,6 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     """
     order = check_order(order)
     K = sh_count(order)
-    if int(workers) > 1 and len(np.asarray(cluster_radii).reshape(-1)) >= 2 * PARALLEL_MIN_ROWS:
-        return _cull_rows_parallel(int(workers), cluster_centres, cluster_radii, sphere_centres, sphere_radii,
-                                   sphere_opacity, theta_min, exclude, distant_sh, local_sh, order, fold, table,
-                                   cone_axes, cone_half_angles, slabs, fold_max_half, fold_min_e0, exact_cones,
-                                   planar_half, planar_thickness, sphere_source, proxy_angle, proxy_levels,
-                                   light_spheres, sun_cones, fold_share, proxies)
     cc = np.asarray(cluster_centres, float).reshape(-1, 3)
     rho = np.asarray(cluster_radii, float).reshape(-1)
     sc = np.asarray(sphere_centres, float).reshape(-1, 3)
@@ -1035,8 +1024,7 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
             far[fr[hit], fc[hit]] = False
     proxies = None
     if proxy_angle is not None and sphere_source is not None and S:
-        if proxies is None:
-            proxies = sphere_proxies(sc, sr, so, sphere_source, proxy_levels)
+        proxies = sphere_proxies(sc, sr, so, sphere_source, proxy_levels)
         used, replaced = proxy_cut(proxies, cc, rho, (kept & beyond) | ~live, kept & beyond, proxy_angle,
                                    cones if cones is not None else light_cones(cc, rho, light_spheres, sun_cones))
         kept = np.concatenate([kept & ~replaced, used], axis=1)
@@ -1080,65 +1068,6 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     # their SH as well spread each lamp's occlusion over its blurred order-n lobe)
     lists.lighting = fold_lighting(f_far, distant_sh, None if guarded else local_sh, order)
     return lists
-
-
-#: fewest cluster rows per thread of a parallel ``cull_frame`` (below this one pass is cheaper)
-PARALLEL_MIN_ROWS = 48
-_POOL = {}
-
-
-def _pool(workers):
-    from concurrent.futures import ThreadPoolExecutor
-    pool = _POOL.get(workers)
-    if pool is None:
-        pool = _POOL[workers] = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="shlight_cull")
-    return pool
-
-
-def _cull_rows_parallel(workers, cc, rho, sc, sr, so, theta_min, exclude, distant_sh, local_sh, order, fold, table,
-                        cone_axes, cone_half_angles, slabs, fold_max_half, fold_min_e0, exact_cones, planar_half,
-                        planar_thickness, sphere_source, proxy_angle, proxy_levels, light_spheres, sun_cones,
-                        fold_share, proxies):
-    """``cull_frame`` over ``workers`` row blocks of the clusters in threads, joined into one ``SphereLists``
-    (the same lists, lighting and fold logs as one pass: every row depends only on its own cluster and the
-    shared spheres, lights and proxies)."""
-    cc = np.asarray(cc, float).reshape(-1, 3)
-    C = len(cc)
-    if table is None and fold and distant_sh is not None:
-        from ..sh.tables import blocker_log_table
-        table = blocker_log_table(order)
-    if proxies is None and proxy_angle is not None and sphere_source is not None and len(np.asarray(sr).reshape(-1)):
-        proxies = sphere_proxies(sc, sr, so, sphere_source, proxy_levels)
-    blocks = min(int(workers), max(1, C // PARALLEL_MIN_ROWS))      # (more, smaller blocks measured slower)
-    edges = np.linspace(0, C, blocks + 1).round().astype(int)
-
-    def rows(a, lo, hi):
-        return None if a is None else np.asarray(a)[lo:hi]
-
-    def run(lo, hi):
-        return cull_frame(cc[lo:hi], rows(rho, lo, hi), sc, sr, so, theta_min,
-                          None if exclude is None else np.asarray(exclude, bool).reshape(C, -1)[lo:hi],
-                          distant_sh, rows(local_sh, lo, hi), order, fold, table,
-                          rows(None if cone_axes is None else np.asarray(cone_axes, float).reshape(-1, 3), lo, hi),
-                          rows(None if cone_half_angles is None else np.asarray(cone_half_angles, float).reshape(-1),
-                               lo, hi),
-                          rows(None if slabs is None else np.asarray(slabs, float).reshape(-1, 2), lo, hi),
-                          fold_max_half, fold_min_e0, exact_cones, planar_half, planar_thickness, sphere_source,
-                          proxy_angle, proxy_levels, light_spheres, sun_cones,
-                          rows(None if fold_share is None else np.asarray(fold_share, float).reshape(-1), lo, hi),
-                          workers=1, proxies=proxies)
-
-    futures = [_pool(int(workers)).submit(run, int(lo), int(hi)) for lo, hi in zip(edges[:-1], edges[1:])]
-    parts = [f.result() for f in futures]
-    starts = np.cumsum([0] + [len(p.flat) for p in parts[:-1]])
-    offsets = np.concatenate([parts[0].offsets[:1]] + [p.offsets[1:] + s0 for p, s0 in zip(parts, starts)])
-
-    def join(name):
-        vals = [getattr(p, name) for p in parts]
-        return None if vals[0] is None else np.concatenate(vals)
-
-    return SphereLists(np.concatenate([p.flat for p in parts]), offsets.astype(np.int64), join("kept"), join("bound"),
-                       join("dropped_bound"), join("lighting"), join("far_log"), parts[0].proxies, join("sun"))
 
 
 _E0_CACHE = {}          # cone_e0_range results of recent inputs (a static floor under a steady light)
