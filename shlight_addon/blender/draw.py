@@ -905,6 +905,23 @@ def cluster_rects(centres, radii, view_projection, pad=(0.0, 0.0)):
     return np.clip(np.concatenate([lo, hi], axis=1), -1.0, 1.0)
 
 
+def _group_rects(rects, members):
+    """``[(x0, y0, x1, y1)]`` per draw group: the union of its member clusters' rectangles (``rects (C, 4)``
+    from ``cluster_rects``; None, or a group without members: the whole screen)."""
+    full = (-1.0, -1.0, 1.0, 1.0)
+    if rects is None or not members:
+        return [full] * len(members)
+    counts = np.array([len(m) for m in members])
+    if np.any(counts == 0):
+        return [full if len(m) == 0 else tuple(map(float, np.concatenate([rects[m, :2].min(0), rects[m, 2:].max(0)])))
+                for m in members]
+    sub = rects[np.concatenate(members)]
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    out = np.concatenate([np.minimum.reduceat(sub[:, :2], starts, axis=0),
+                          np.maximum.reduceat(sub[:, 2:], starts, axis=0)], axis=1)
+    return [tuple(r) for r in out.tolist()]
+
+
 def _draw_resolved(resolve, frame, shaders):
     """Shade the unit-V_s receivers of ``resolve`` (``draw_scene``'s ``(item, cluster draws, cones)``) once per
     pixel (``shader_source``, the resolve's four steps): a G-buffer pass of their draw groups, the groups as
@@ -918,7 +935,6 @@ def _draw_resolved(resolve, frame, shaders):
     vp = frame["vp"]
     pad = (4.0 / w, 4.0 / h)                      # two pixels: the rectangles are conservative
     quad = _quad_batch()
-    full = (-1.0, -1.0, 1.0, 1.0)
     groups = []                                   # (rect, object UBO, scene UBO, spheres UBO, caps UBO or None)
     gbuf_fb = gpu.types.GPUFrameBuffer(depth_slot=tex.gbuf_depth, color_slots=tuple(tex.gbuf))
     resolve_fb = gpu.types.GPUFrameBuffer(depth_slot=tex.group_depth, color_slots=(tex.color,))
@@ -936,18 +952,13 @@ def _draw_resolved(resolve, frame, shaders):
                 gb.uniform_float("shd_model", _mat(model))
                 gb.uniform_block("shd_object", obj_ubo)
                 gb.uniform_sampler("shd_albedo_tex", albedo_tex if albedo_tex is not None else _white())
-                rects = cluster_rects(cones[2], cones[3], vp, pad) if cones is not None else None
-                for cbatch, c_scene_ubo, c_sph_ubo, c_caps_ubo, members in cdraws:
+                rects = _group_rects(cluster_rects(cones[2], cones[3], vp, pad) if cones is not None else None,
+                                     [d[4] for d in cdraws])
+                for (cbatch, c_scene_ubo, c_sph_ubo, c_caps_ubo, _members), rect in zip(cdraws, rects):
                     if len(groups) >= src.MAX_RESOLVE_GROUPS:
                         break                     # (65534 groups: not reached by any plan's clusters)
                     gb.uniform_block("shd_group", _group_ubo(len(groups)))
                     cbatch.draw(gb)
-                    if rects is None or len(members) == 0:
-                        rect = full
-                    else:
-                        sub = rects[members]
-                        rect = (float(sub[:, 0].min()), float(sub[:, 1].min()), float(sub[:, 2].max()),
-                                float(sub[:, 3].max()))
                     groups.append((rect, obj_ubo, c_scene_ubo, c_sph_ubo, c_caps_ubo))
         _set_facing(False, False)
         if not groups:
