@@ -777,7 +777,10 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     gpu.state.depth_mask_set(True)
     gpu.state.color_mask_set(False, False, False, False)
     current = None
-    for batch, model, obj_ubo, tex, rot, mirrored, cull in sorted(items, key=lambda it: it[4]):
+    resolved_items = {id(d[0]) for d in resolve}
+    for batch, model, obj_ubo, tex, rot, mirrored, cull in sorted((it for it in items if id(it) not in resolved_items),
+                                                                  key=lambda it: it[4]):
+        # (the resolved receivers' depth comes with their composite, which writes it: no pre-pass for them)
         _set_facing(mirrored, cull)
         if depth_variants[rot] is not current:
             current = depth_shader = depth_variants[rot]
@@ -1006,8 +1009,10 @@ def _draw_resolved(resolve, frame, shaders):
                 draws += 1
     finally:
         gpu.state.viewport_set(x, y, w, h)
-    gpu.state.depth_test_set("LESS_EQUAL")       # the bound framebuffer's depth: Blender's scene + the pre-pass
-    gpu.state.depth_mask_set(False)
+    # the bound framebuffer's depth: Blender's scene and the forward receivers' pre-pass; the composite writes
+    # the resolved surfaces' depth into it (what Blender draws after the handler is tested against them)
+    gpu.state.depth_test_set("LESS_EQUAL")
+    gpu.state.depth_mask_set(True)
     cp.bind()
     cp.uniform_sampler("shd_gbuf0", tex.gbuf[0])
     cp.uniform_sampler("shd_gbuf1", tex.gbuf[1])
@@ -1015,6 +1020,7 @@ def _draw_resolved(resolve, frame, shaders):
     cp.uniform_float("shd_rect", union)
     cp.uniform_float("shd_rect_z", 0.0)
     quad.draw(cp)
+    gpu.state.depth_mask_set(False)
     return draws
 
 
