@@ -925,3 +925,36 @@ def test_facing_clusters_against_screen_space_winding():
     print("facing clusters: %d found of %d whose triangles all wind one way" % (found, possible))
     assert found > 0.95 * possible
 
+
+
+def test_cones_made_in_object_space_and_turned_hold_every_world_normal():
+    """``frame_geometry(rotation=)``: under a similarity (rotation or mirror times a uniform scale) the cones of
+    the object-space corner normals, turned, are the world-space cones (same angles), and they contain every
+    world corner normal; ``viewport.similarity_rotation`` finds the rotation of such a normal matrix and
+    refuses a non-uniform scale, whose cones must be made from the world normals."""
+    from shlight_addon.blender.viewport import SIMILARITY_TOLERANCE, similarity_rotation, _det_cofactors, _times
+    rng = np.random.default_rng(5)
+    v = rng.normal(size=(400, 3))
+    t = rng.integers(0, 400, size=(600, 3))
+    t = t[(t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 0] != t[:, 2])]
+    cn = rng.normal(size=(3 * len(t), 3)) + [0.0, 0.0, 2.0]                 # object-space corner normals
+    cl = culling.cluster_receivers(v, t, target_clusters=12)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    for m3 in (2.5 * q, -0.7 * q, np.diag([1.0, 1.0, 3.0]) @ q):            # rotation, mirror, non-uniform
+        det, cof = _det_cofactors(m3)
+        nm = cof / det                                                      # world rows: n @ nm
+        world_n = _times(cn, nm)
+        world_v = v @ m3.T
+        rot = similarity_rotation(nm)
+        if np.allclose(np.abs(np.linalg.svd(m3)[1] / np.linalg.svd(m3)[1][0]), 1.0):
+            assert rot is not None
+            c1, r1, a1, h1, s1 = cl.frame_geometry(world_v, cn, rot, SIMILARITY_TOLERANCE)
+            c0, r0, a0, h0, s0 = cl.frame_geometry(world_v, world_n)
+            np.testing.assert_allclose(a1, a0, atol=1e-9)
+            assert np.all(h1 >= h0) and np.all(h1 - h0 <= SIMILARITY_TOLERANCE + 1e-9)
+            unit = world_n / np.linalg.norm(world_n, axis=1, keepdims=True)
+            tc = cl.triangle_cluster()
+            cos = np.einsum("nk,nk->n", unit, a1[np.repeat(tc, 3)])
+            assert np.all(np.arccos(np.clip(cos, -1, 1)) <= h1[np.repeat(tc, 3)] + 1e-12)
+        else:
+            assert rot is None

@@ -180,7 +180,7 @@ def test_static_receivers_are_read_once_and_reread_when_they_change(blank, monke
         rp = plan.by_name()["Floor"]
         np.testing.assert_array_equal(rp.vertices, fresh.vertices)
         np.testing.assert_array_equal(rp.draw_mesh.co, fresh_dm.co)
-        np.testing.assert_array_equal(rp.draw_mesh.world_corner_normals, fresh_dm.world_corner_normals)
+        np.testing.assert_array_equal(rp.draw_mesh.world_normals(), fresh_dm.world_normals())
         cached = dict(viewport._state["static"])
         viewport._state["static"].clear()                  # the same frame planned without the cache
         n = len(reads)

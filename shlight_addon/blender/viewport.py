@@ -110,7 +110,32 @@ class DrawMesh:
     (3T, 3)`` float64 the corner normals in world space (inverse-transpose, not normalised; set by
     ``read_receiver``, None otherwise): the normals the shader interpolates, for the culling cones."""
 
-    __slots__ = ("co", "corner_vert", "corner_normals", "loops", "loop_count", "uv", "world_corner_normals")
+    __slots__ = ("co", "corner_vert", "corner_normals", "loops", "loop_count", "uv", "world_corner_normals",
+                 "normal_matrix")
+
+    def world_normals(self):
+        """``world_corner_normals``, made on first use from ``normal_matrix`` (None without either)."""
+        if self.world_corner_normals is None and getattr(self, "normal_matrix", None) is not None:
+            self.world_corner_normals = _times(self.corner_normals, self.normal_matrix)
+        return self.world_corner_normals
+
+
+#: a normal matrix counts as a similarity (rotation / mirror times a uniform scale) within this relative error
+#: of its Gram matrix (matrix_world is float32: ~1e-7); the cones rotated from object space get this margin
+SIMILARITY_TOLERANCE = 1e-5
+
+
+def similarity_rotation(normal_matrix):
+    """``R`` (3, 3) orthogonal with ``n_world ~ R n_object`` (column vectors) up to a positive scale, when the
+    normal matrix (``DrawMesh.normal_matrix``: world rows are ``n @ normal_matrix``) is a similarity (rotation
+    or mirror times a uniform scale, within ``SIMILARITY_TOLERANCE``), else None: then the normal cones of a
+    cluster can be made in object space and turned by ``R`` (the angles are kept)."""
+    m = np.asarray(normal_matrix, float).reshape(3, 3)
+    g = np.einsum("ki,kj->ij", m, m)
+    s2 = float(np.trace(g)) / 3.0
+    if not (s2 > 0.0 and np.isfinite(s2)) or np.abs(g - s2 * np.eye(3)).max() > SIMILARITY_TOLERANCE * s2:
+        return None
+    return m.T / np.sqrt(s2)
 
 
 def read_receiver(obj, depsgraph, vertex_normals=True):
@@ -143,7 +168,7 @@ def read_receiver(obj, depsgraph, vertex_normals=True):
     det, cof = _det_cofactors(m3)
     if not (abs(det) > 1e-300 and np.isfinite(det)):
         raise InvalidGeometryError("%s has a singular (zero-scale) matrix" % obj.name)
-    dm.world_corner_normals = _times(dm.corner_normals, cof / det)
+    dm.normal_matrix = cof / det             # world corner normals on demand (DrawMesh.world_normals)
     nrm = None
     if vertex_normals:
         nrm = _times(vn.reshape(nv, 3), cof / det)   # n @ inv(M): the inverse transpose for normals
@@ -238,6 +263,7 @@ def read_draw_mesh(mesh):
     dm.loop_count = nl
     dm.uv = None
     dm.world_corner_normals = None
+    dm.normal_matrix = None
     return dm
 
 
@@ -381,13 +407,15 @@ class FramePlan:
 
 def _clusters_for(obj, arrays, corner_normals=None, cell=None):
     """Cached clusters of ``obj`` (``cell`` m cells, default ``CLUSTER_CELL``, split into ``NORMAL_CLASSES``
-    classes of the triangles' mean corner normal ``corner_normals (3T, 3)`` world, or the face normals
-    without it)."""
+    classes of the triangles' mean corner normal ``corner_normals (3T, 3)`` world, or a callable returning
+    them (called only when the clusters are made), or the face normals without them)."""
     cell = CLUSTER_CELL if cell is None else float(cell)
     key = (obj.session_uid, len(arrays.vertices), len(arrays.triangles), cell)
     cache = _state["clusters"]
     cl = cache.get(key)
     if cl is None:
+        if callable(corner_normals):
+            corner_normals = corner_normals()
         for k in [k for k in cache if k[0] == obj.session_uid]:
             del cache[k]
         tri_n = wide = None
@@ -587,15 +615,21 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     S = len(spheres)
     clusters, geoms, owner = [], [], []
     for k, (obj, arrays) in enumerate(arrays_list):
-        wcn = draw_meshes[k].world_corner_normals
-        cl = _clusters_for(obj, arrays, wcn, CLUSTER_CELL if statics[k] is not None else DEFORMING_CLUSTER_CELL)
+        dm = draw_meshes[k]
+        cl = _clusters_for(obj, arrays, dm.world_normals, CLUSTER_CELL if statics[k] is not None
+                           else DEFORMING_CLUSTER_CELL)
         clusters.append(cl)
         if (cull or exact) and S:
             geom = statics[k].geometry if statics[k] is not None else None
             if geom is None or geom[0] is not cl:
-                if wcn is not None and len(wcn) == 3 * len(arrays.triangles):
-                    # cones of the normals the shader interpolates per pixel; vertices gathered once
-                    geom = (cl,) + cl.frame_geometry(arrays.vertices, wcn) + (True,)
+                rot = similarity_rotation(dm.normal_matrix) if dm.normal_matrix is not None else None
+                if rot is not None and len(dm.corner_normals) == 3 * len(arrays.triangles):
+                    # the cones of the normals the shader interpolates, made in object space and turned to
+                    # world (a similarity keeps their angles); vertices gathered once
+                    geom = (cl,) + cl.frame_geometry(arrays.vertices, dm.corner_normals, rot,
+                                                     SIMILARITY_TOLERANCE) + (True,)
+                elif dm.world_normals() is not None and len(dm.world_normals()) == 3 * len(arrays.triangles):
+                    geom = (cl,) + cl.frame_geometry(arrays.vertices, dm.world_normals()) + (True,)
                 else:                                 # (a DrawMesh without world corner normals)
                     c, r = cl.bounds(arrays.vertices)
                     nrm = arrays.normals if arrays.normals is not None else np.zeros_like(arrays.vertices)

@@ -78,11 +78,18 @@ class ReceiverClusters:
         radii = np.maximum.reduceat(dist, starts) * (1.0 + 1e-9) + 1e-12
         return centres, radii, off
 
-    def frame_geometry(self, vertices, corner_normals):
+    def frame_geometry(self, vertices, corner_normals, rotation=None, margin=0.0):
         """``(centres, radii, axes, half_angles, slabs)`` of ``bounds``, ``corner_cones`` and ``slabs`` in one
-        pass (the vertices gathered once): what the viewport needs of a deforming receiver per frame."""
+        pass (the vertices gathered once): what the viewport needs of a deforming receiver per frame.
+        ``rotation`` (3, 3) orthogonal: ``corner_normals`` are in object space and the world normals are
+        ``rotation @ n`` up to a positive scale (a similarity): the cones are made there and turned (their
+        angles are the same), half-angles widened by ``margin`` (radians) for the rounding of ``rotation``."""
         centres, radii, off = self._bounds(self._gather(vertices))
         axes, half = self.corner_cones(corner_normals)
+        if rotation is not None:
+            axes = np.einsum("ck,jk->cj", axes, np.asarray(rotation, float))
+            axes /= np.maximum(np.linalg.norm(axes, axis=1, keepdims=True), 1e-300)
+            half = np.minimum(half + float(margin), pi)
         return (centres, radii, axes, half, self._slabs(off, axes))
 
     def _slabs(self, off, axes):
