@@ -75,12 +75,13 @@ class DrawReport:
 
 # ----------------------------------------------------------------------------------------------- shaders
 
-def _vertex_format():
+def _vertex_format(vis=True):
+    """Receiver vertex format: ``pos``, ``nor``, ``uv`` and (``vis``) the PRT slots ``vis0..3``."""
     fmt = gpu.types.GPUVertFormat()
     fmt.attr_add(id="pos", comp_type="F32", len=3, fetch_mode="FLOAT")
     fmt.attr_add(id="nor", comp_type="F32", len=3, fetch_mode="FLOAT")
     fmt.attr_add(id="uv", comp_type="F32", len=2, fetch_mode="FLOAT")
-    for a in range(src.VERTEX_VIS_SLOTS):
+    for a in range(src.VERTEX_VIS_SLOTS if vis else 0):
         fmt.attr_add(id="vis%d" % a, comp_type="F32", len=4, fetch_mode="FLOAT")
     return fmt
 
@@ -477,11 +478,13 @@ def _uv_of(ob, read):
         ob.to_mesh_clear()
 
 
-def _mesh_entry(ob, orig, order, report, pre=None):
+def _mesh_entry(ob, orig, order, report, pre=None, unit_vs=False):
     """Cached per-object data; returns (entry, batch) with the batch valid for this frame.
 
     ``pre``: the frame plan's ``viewport.DrawMesh`` of this object (issue 8: the mesh was read once this
-    frame, by the plan); without it the evaluated mesh is read here.
+    frame, by the plan); without it the evaluated mesh is read here. ``unit_vs``: the receiver samples no
+    volume this frame, so a deforming receiver without a PRT bake (whose vertex buffer is new every frame) is
+    drawn by the unit-V_s variants only and its buffer leaves out the (zero) PRT slots.
     """
     key = (orig.name, orig.session_uid)
     deforms = _deforms(orig)
@@ -532,11 +535,12 @@ def _mesh_entry(ob, orig, order, report, pre=None):
     if entry.rep is None or not np.array_equal(np.take(bits, entry.rep_of, axis=0), bits):
         _share_corners(entry, nrm)              # first frame, or merged corners' normals now differ
     rep = entry.rep
-    vbo = gpu.types.GPUVertBuf(_vertex_format(), len(rep))
+    vis = not (deforms and unit_vs and UNIT_VS_VARIANT and not entry.has_prt)
+    vbo = gpu.types.GPUVertBuf(_vertex_format(vis), len(rep))
     vbo.attr_fill("pos", np.take(np.asarray(read.co, np.float32), np.take(tri_v, rep), axis=0))
     vbo.attr_fill("nor", np.take(nrm, rep, axis=0))
     vbo.attr_fill("uv", entry.uv_rep)
-    for a in range(src.VERTEX_VIS_SLOTS):
+    for a in range(src.VERTEX_VIS_SLOTS if vis else 0):
         vbo.attr_fill("vis%d" % a, entry.vis_slots[a])
     batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=entry.ibo)
     if entry.vbo is not None and entry.groups:      # batches of the old vbo are stale; index buffers stay
@@ -725,7 +729,9 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         rp = planned.get(orig.name)
         if rp is not None and rp.session_uid != orig.session_uid:
             rp = None
-        entry, batch = _mesh_entry(ob, orig, order, report, getattr(rp, "draw_mesh", None) if rp else None)
+        use_volume = volumes is not None and orig.shlight.role in VOLUME_ROLES
+        entry, batch = _mesh_entry(ob, orig, order, report, getattr(rp, "draw_mesh", None) if rp else None,
+                                   unit_vs=not use_volume)
         if entry is None:
             continue
         model = matrix_to_numpy(ob.matrix_world)
@@ -739,7 +745,6 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
                 has_prt = False
                 report.warnings.append("%s: shear or mirror in its matrix; its self PRT bake cannot be rotated "
                                        "(ignored)" % orig.name)
-        use_volume = volumes is not None and orig.shlight.role in VOLUME_ROLES
         color, tex = _albedo(orig, report)
         cull_back = culls_back_faces(orig)
         kind = (rotation is not None, UNIT_VS_VARIANT and not has_prt and not use_volume)   # (rotate, unit V_s)
