@@ -56,7 +56,7 @@ def _scene(light_model):
     return scene
 
 
-def _frame(scene, view, proj, resolve, depth_quad=None):
+def _frame(scene, view, proj, resolve, depth_quad=None, blend="NONE"):
     """The plan's frame drawn with (or without) the resolve into a float offscreen: (rgba, report)."""
     dg = bpy.context.evaluated_depsgraph_get()
     plan = viewport.prepare_frame(scene, dg, True, view_matrix=view, projection_matrix=proj)
@@ -69,7 +69,10 @@ def _frame(scene, view, proj, resolve, depth_quad=None):
             fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
             if depth_quad is not None:
                 _depth_only_quad(*depth_quad)
+            gpu.state.blend_set(blend)           # whatever the viewport left: the draw must not blend
             report = draw.draw_scene(dg, view, proj, scene.shlight, sphere_lists=plan)
+            assert gpu.state.blend_get() == blend
+            gpu.state.blend_set("NONE")
             rgba = np.array(fb.read_color(0, 0, SIZE, SIZE, 4, 0, "FLOAT").to_list(), np.float32)
     finally:
         draw.SCREEN_RESOLVE = old
@@ -110,7 +113,7 @@ def test_resolve_gives_the_forward_frame(blank, light_model, display, eye):
     scene.shlight.display_mode = display
     view, proj = _camera(eye)
     forward, rep_f = _frame(scene, view, proj, False)
-    resolved, rep_r = _frame(scene, view, proj, True)
+    resolved, rep_r = _frame(scene, view, proj, True, blend="ALPHA")
     receivers = rep_f.objects
     assert rep_f.resolved == 0 and rep_r.resolved == receivers == 4      # floor, two walkers, ball
     covered = forward[..., 3] > 0.5

@@ -778,6 +778,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         resolve_shaders = {stage: get_shader(order, settings.exp_method, settings.display_mode, blockers, caps=caps,
                                              table_ubo=table_ubo is not None, unit_vs=True, stage=stage)
                            for stage in ("GBUFFER", "RESOLVE", "GROUP_DEPTH", "COMPOSITE")}
+    blend = gpu.state.blend_get()
+    gpu.state.blend_set("NONE")           # opaque colours; the G-buffer's fourth channels are data, not alpha
     gpu.state.depth_test_set("LESS_EQUAL")
     gpu.state.depth_mask_set(True)
     gpu.state.color_mask_set(False, False, False, False)
@@ -841,6 +843,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     gpu.state.depth_test_set("NONE")
     gpu.state.depth_mask_set(False)
     _set_facing(False, False)
+    gpu.state.blend_set(blend)
     return report
 
 
