@@ -12,23 +12,19 @@ import bpy
 import gpu
 import numpy as np
 import pytest
-from mathutils import Matrix, Vector
+from mathutils import Matrix
 
 from helpers import make_mesh_object, require_gpu
 from shlight_addon.blender import draw, viewport
 from test_viewport_culling import grid_floor
+from test_draw_facing import _camera as facing_camera
 from test_viewport_handler import add_walker
 
 SIZE = 160
 
 
 def _camera(eye, target=(0.0, 0.0, 0.6)):
-    eye, target = Vector(eye), Vector(target)
-    rot = (target - eye).to_track_quat("-Z", "Y").to_matrix().to_4x4()
-    view = np.array((Matrix.Translation(eye) @ rot).inverted())
-    f, n, fa = 1.0 / np.tan(np.radians(22.0)), 0.1, 60.0
-    proj = np.array([[f, 0, 0, 0], [0, f, 0, 0], [0, 0, (fa + n) / (n - fa), 2 * fa * n / (n - fa)], [0, 0, -1, 0]])
-    return view, proj
+    return facing_camera(eye, target)
 
 
 def _scene(light_model):

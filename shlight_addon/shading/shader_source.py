@@ -133,6 +133,24 @@ void main() {
 }
 """
 
+#: the pixel's surface from the mesh passes' varyings: the shading normal (two-sided: a back face is shaded
+#: with the flipped normal) and the albedo (times the texture); one definition for the forward, plain and
+#: G-buffer passes (the resolve reads what the G-buffer pass wrote with them)
+SURFACE_FUNCTIONS = """
+#ifndef SHD_RESOLVE
+vec3 shd_surface_normal() {
+  vec3 n = normalize(shd_world_nor);
+  if (!gl_FrontFacing) { n = -n; }
+  return n;
+}
+vec3 shd_surface_albedo() {
+  vec3 albedo = shd_object.albedo.rgb;
+  if (shd_object.albedo.w > 0.5) { albedo *= texture(shd_albedo_tex, shd_uv).rgb; }
+  return albedo;
+}
+#endif
+"""
+
 FRAGMENT_MAIN = """
 #ifdef SHD_BLOCKERS
 /* sphere s seen from p (normal n), clipped to the tangent plane: false if skipped (reference.clip_spheres) */
@@ -347,8 +365,7 @@ void main() {
   vec3 n = texelFetch(shd_gbuf1, shd_px, 0).xyz;
 #else
   vec3 p = shd_world_pos;
-  vec3 n = normalize(shd_world_nor);
-  if (!gl_FrontFacing) { n = -n; }
+  vec3 n = shd_surface_normal();
 #endif
   float vs[SHL_K];
 #ifdef SHD_UNIT_VS
@@ -409,8 +426,7 @@ void main() {
 #ifdef SHD_RESOLVE
   vec3 albedo = texelFetch(shd_gbuf2, shd_px, 0).rgb;
 #else
-  vec3 albedo = shd_object.albedo.rgb;
-  if (shd_object.albedo.w > 0.5) { albedo *= texture(shd_albedo_tex, shd_uv).rgb; }
+  vec3 albedo = shd_surface_albedo();
 #endif
   frag_color = vec4(albedo / SHD_PI * irr, 1.0);
 #endif
@@ -421,10 +437,8 @@ void main() {
 #: ambient = mean world radiance (light[0] / sqrt(4 pi)), l / E = params.yzw / params.x (draw.py)
 PLAIN_FRAGMENT = """
 void main() {
-  vec3 n = normalize(shd_world_nor);
-  if (!gl_FrontFacing) { n = -n; }
-  vec3 albedo = shd_object.albedo.rgb;
-  if (shd_object.albedo.w > 0.5) { albedo *= texture(shd_albedo_tex, shd_uv).rgb; }
+  vec3 n = shd_surface_normal();
+  vec3 albedo = shd_surface_albedo();
   vec3 ambient = shd_scene.light[0].rgb / SHL_SQRT_4PI;
   float ndl = max(0.0, dot(n, shd_scene.params.yzw));
   frag_color = vec4(albedo * (ambient + shd_scene.params.x / SHD_PI * ndl), 1.0);
@@ -449,12 +463,10 @@ RESOLVED_SAMPLER_SLOT = 9          # shd_resolved: the resolved colours (composi
 GROUP_DEPTH_STEP = 2.0 ** -16      # group g is depth (g + 1) * step: at most 2**16 - 2 groups per frame
 MAX_RESOLVE_GROUPS = 2 ** 16 - 2
 
-GBUFFER_FRAGMENT = """
+GBUFFER_FRAGMENT = SURFACE_FUNCTIONS + """
 void main() {
-  vec3 n = normalize(shd_world_nor);
-  if (!gl_FrontFacing) { n = -n; }
-  vec3 albedo = shd_object.albedo.rgb;
-  if (shd_object.albedo.w > 0.5) { albedo *= texture(shd_albedo_tex, shd_uv).rgb; }
+  vec3 n = shd_surface_normal();
+  vec3 albedo = shd_surface_albedo();
   shd_g0 = vec4(shd_world_pos, gl_FragCoord.z);
   shd_g1 = vec4(n, shd_group.id.x);
   shd_g2 = vec4(albedo, 1.0);
@@ -634,7 +646,7 @@ def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volum
 def fragment_source(order, blockers=True, volume=False, display_mode="SHADED"):
     """Fragment source: the SH library, the extras, the volume lookup (when ``volume``) and the main."""
     order = check_order(order, 2, 4)
-    parts = [glsl_library(order), glsl_shader_extras(order)]
+    parts = [glsl_library(order), glsl_shader_extras(order), SURFACE_FUNCTIONS]
     if display_mode == "PLAIN":
         return "\n".join(parts + [PLAIN_FRAGMENT])
     if volume:
