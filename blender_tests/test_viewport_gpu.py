@@ -316,6 +316,7 @@ def test_one_opacity_table_block_gives_the_texture_path_image(blank, monkeypatch
     require_gpu()
     from shlight_addon.blender import draw
     scene, view, proj = _crowd_top_view(light_model)
+    monkeypatch.setattr(viewport, "WIDE_CONES", np.pi)   # both renders plan the walkers alike (real cones)
     used = []
     real = draw.blocker_table_ubo
     monkeypatch.setattr(draw, "blocker_table_ubo", lambda *a: used.append(1) or real(*a))
@@ -386,3 +387,51 @@ def test_world_cell_subsets_keep_the_image(blank, monkeypatch, camera):
         cov = full_below[..., 3] > 0.5
         rel = np.abs(sub_below[..., :3] - full_below[..., :3])[cov] / float(full_below[..., 1][cov].max())
         assert rel.max() < 1e-5 and any(used)
+
+
+@pytest.mark.parametrize("light_model", ["CAPS", "SH"])
+def test_wide_coned_walkers_skip_the_cone_pass_and_keep_the_image(blank, monkeypatch, light_model):
+    """Deforming receivers whose cluster cones were all wider than ``viewport.WIDE_CONES`` (bodies) take cones of
+    pi on the next frames (``_skip_cones``: exact, they decide nothing): the walkers' second plan has them, the
+    frame is the one with real cones (within the culling's own budget) and within 1% of the unculled frame,
+    and a flat deforming receiver (a plane with a shape key) keeps making real cones."""
+    require_gpu()
+    scene = _crowd_3x3(light_model)
+    bpy.ops.mesh.primitive_plane_add(size=1.0, location=(1.5, 1.5, 0.3))
+    flag = bpy.context.active_object
+    flag.shape_key_add(name="Basis")
+    flag.shape_key_add(name="Lift").data[0].co.z += 0.01        # deforming, still (nearly) flat
+    flag.data.shape_keys.key_blocks["Lift"].value = 1.0
+    flag.shlight.role = "DYNAMIC"
+    view, proj = _top_camera(4.5)
+    cones = {}
+    real = viewport.ReceiverPlan.__init__
+
+    def spy(self, obj, arrays, clusters, lists, draw_mesh=None, cones_=None, *a, **k):
+        cones.setdefault(obj.name, []).append(None if cones_ is None else cones_[1].copy())
+        real(self, obj, arrays, clusters, lists, draw_mesh, cones_, *a, **k)
+    monkeypatch.setattr(viewport.ReceiverPlan, "__init__", spy)
+    frames = []
+    for fr in (8, 9):
+        scene.frame_set(fr)
+        frames.append(_render(scene, view, proj, True)[0])
+    walkers = [n for n in cones if n.startswith("Cesium")]
+    assert len(walkers) == 9
+    for n in walkers:
+        first, second = cones[n][0], cones[n][1]
+        assert first.min() > viewport.WIDE_CONES and np.all(first < np.pi)     # a real pass: all wide
+        assert np.all(second == np.pi)                                          # then skipped
+    assert np.all(cones[flag.name][1] < np.radians(5.0))                        # the flat one: real cones
+    monkeypatch.setattr(viewport, "WIDE_CONES", np.pi)                          # never skip
+    viewport.clear_caches()
+    scene.frame_set(9)
+    with_cones, _ = _render(scene, view, proj, True)
+    full, _ = _render(scene, view, proj, False)
+    for b in [o for o in scene.objects if o.shlight.kind == "BLOCKER"]:
+        b.shlight.blocker_enabled = False
+    open_sky, _ = _render(scene, view, proj, True)
+    covered = open_sky[..., 3] > 0.5
+    ref = open_sky[..., 1][covered]
+    skipped = frames[1][..., 1][covered]
+    assert (np.abs(skipped - full[..., 1][covered]) / ref).max() < 0.01
+    assert (np.abs(skipped - with_cones[..., 1][covered]) / ref).max() < 0.01

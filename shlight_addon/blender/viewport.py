@@ -405,6 +405,30 @@ class FramePlan:
         return tot / cnt if cnt else 0.0
 
 
+#: a deforming receiver whose clusters' normal cones are all wider than this (a body: ~70-80 degrees with six
+#: normal classes) gets cones of pi on the next frames: measured on the bench crowd, its cones dropped no
+#: sphere (lists the same) and their world-cell subsets save little once each pixel is shaded once, while
+#: making them costs ~0.6 ms per walker per frame; narrower cones (a waving flag) are made every frame
+WIDE_CONES = np.radians(60.0)
+WIDE_CONES_RECHECK = 32          # frames between two real cone passes of such a receiver
+
+
+def _skip_cones(cl):
+    """Whether the deforming receiver's clusters ``cl`` take cones of pi this frame (``_note_cones``)."""
+    left = getattr(cl, "wide_frames_left", 0)
+    if left > 0:
+        cl.wide_frames_left = left - 1
+        return True
+    return False
+
+
+def _note_cones(cl, half):
+    """After a real cone pass of a deforming receiver: skip the next ``WIDE_CONES_RECHECK`` passes when every
+    cone is wider than ``WIDE_CONES``."""
+    half = np.asarray(half, float)
+    cl.wide_frames_left = WIDE_CONES_RECHECK if (half.size and half.min() > WIDE_CONES) else 0
+
+
 def _clusters_for(obj, arrays, corner_normals=None, cell=None):
     """Cached clusters of ``obj`` (``cell`` m cells, default ``CLUSTER_CELL``, split into ``NORMAL_CLASSES``
     classes of the triangles' mean corner normal ``corner_normals (3T, 3)`` world, or a callable returning
@@ -623,7 +647,14 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
             geom = statics[k].geometry if statics[k] is not None else None
             if geom is None or geom[0] is not cl:
                 rot = similarity_rotation(dm.normal_matrix) if dm.normal_matrix is not None else None
-                if rot is not None and len(dm.corner_normals) == 3 * len(arrays.triangles):
+                skip = statics[k] is None and _skip_cones(cl)
+                if skip:
+                    # a deforming receiver whose cones were all wide when last made: cones of pi (they decide
+                    # nothing, which is exact) save the corner-normal pass; re-made every WIDE_CONES_RECHECK
+                    c, r = cl.bounds(arrays.vertices)
+                    geom = (cl, c, r, np.tile([0.0, 0.0, 1.0], (len(c), 1)), np.full(len(c), np.pi),
+                            np.stack([-r, r], axis=1), True)
+                elif rot is not None and len(dm.corner_normals) == 3 * len(arrays.triangles):
                     # the cones of the normals the shader interpolates, made in object space and turned to
                     # world (a similarity keeps their angles); vertices gathered once
                     geom = (cl,) + cl.frame_geometry(arrays.vertices, dm.corner_normals, rot,
@@ -638,6 +669,8 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
                     geom = (cl, c, r, a, h, cl.slabs(arrays.vertices, c, a), False)
                 if statics[k] is not None:
                     statics[k].geometry = geom        # static receiver: the same next frame
+                elif not skip:
+                    _note_cones(cl, geom[4])
             geoms.append(geom)
         owner.append(np.full(len(cl), k))
     starts = np.concatenate([[0], np.cumsum([len(cl) for cl in clusters])]).astype(np.int64)
