@@ -6,6 +6,7 @@ evaluated mesh for ``viewport.read_receiver``; the plain dictionary grouping of 
 """
 import bpy
 import numpy as np
+import pytest
 from mathutils import Matrix
 
 from helpers import make_mesh_object, require_gpu
@@ -101,7 +102,9 @@ def _grouped_by_dict(rp, max_spheres):
     return out
 
 
-def test_draw_group_members_equal_the_dictionary_grouping(blank):
+@pytest.mark.parametrize("small", [0, 10 ** 6])          # the vectorised grouping, and the small-receiver path
+def test_draw_group_members_equal_the_dictionary_grouping(blank, monkeypatch, small):
+    monkeypatch.setattr(viewport, "SMALL_GROUPING", small)
     crowd_scene([(-1.5, -1.0), (1.5, 1.0), (1.5, -1.5)], 24, 3.0)
     scene = bpy.context.scene
     scene.frame_set(5)

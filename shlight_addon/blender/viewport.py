@@ -290,6 +290,10 @@ def _det_cofactors(m):
     return a * cof[0, 0] + b * cof[1, 0] + c * cof[2, 0], cof
 
 
+#: receivers with at most this many clusters group them with a dictionary (``draw_group_members``)
+SMALL_GROUPING = 24
+
+
 class ReceiverPlan:
     """One receiver this frame: ``name``, ``session_uid``, world ``vertices (V, 3)``, ``normals`` (None:
     the plan reads no vertex normals, its cones use the corner normals), ``triangles (T, 3)``,
@@ -347,6 +351,21 @@ class ReceiverPlan:
             light = np.where(lit[:, None, None], folded, 0.0).astype(np.float64)
             parts.append(np.ascontiguousarray(light.reshape(C, -1)).view(np.uint8))
         key = np.ascontiguousarray(np.concatenate(parts, axis=1)[live])
+        if len(live) <= SMALL_GROUPING:       # a few clusters (a body): a dictionary beats a dozen array calls
+            by_key = {}
+            for c, row in zip(live.tolist(), key):
+                by_key.setdefault(row.tobytes(), []).append(c)
+            off, order_t = cl.triangle_offsets, cl.triangle_order
+            out = []
+            for members in by_key.values():  # insertion order: groups by first cluster
+                c0 = members[0]
+                tris = (order_t[off[c0]:off[c0 + 1]] if len(members) == 1
+                        else np.concatenate([order_t[off[c]:off[c + 1]] for c in members]))
+                keep = lists.of(c0) if max_spheres is None else lists.of(c0)[:max_spheres]
+                out.append((np.array(members, np.int64), tris, keep,
+                            folded[c0] if (folded is not None and lit[c0]) else None,
+                            min(int(sun_counts[c0]), len(keep))))
+            return out
         _, first, inverse = np.unique(key.view(np.dtype((np.void, key.shape[1]))).reshape(-1),
                                       return_index=True, return_inverse=True)
         rank = np.empty(len(first), np.int64)

@@ -489,6 +489,30 @@ def _cones_meet(v, d, radius, rho, light_dirs, light_half, margin=0.0):
     return np.any(sep <= _cone_angle(radius, d, rho)[:, None] + light_half + margin, axis=1)
 
 
+def _root_of(proxies, S):
+    """``(S,)`` the level-0 node (one per source: the ball holding all its spheres) of each sphere."""
+    root = np.empty(S, np.int64)
+    st = np.append(np.asarray(proxies.starts[0], np.int64), S)
+    root[proxies.perm] = np.repeat(np.arange(len(st) - 1), np.diff(st))
+    return root
+
+
+def _root_balls_meet(proxies, S, cc, rho, cones, shared):
+    """``(C, G0) bool``: ``_cones_meet`` of each source's root ball (``SphereProxies`` level 0: centre and
+    ``extent``) from each cluster ball with the light cones (``light_cones``; ``shared``: the same for every
+    cluster). False means no sphere of that source can meet a light's cone from that cluster."""
+    a, b = proxies.level_offsets[0], proxies.level_offsets[1]
+    gv = proxies.centres[a:b][None] - cc[:, None]                                   # (C, G0, 3)
+    C, G0 = gv.shape[:2]
+    gd = np.sqrt(np.einsum("cgk,cgk->cg", gv, gv))
+    ext = np.broadcast_to(proxies.extent[a:b][None], (C, G0)).reshape(-1)
+    r = np.broadcast_to(np.asarray(rho, float).reshape(-1, 1), (C, G0)).reshape(-1)
+    if shared:
+        return _cones_meet(gv.reshape(-1, 3), gd.reshape(-1), ext, r, cones[0][0], cones[1][0]).reshape(C, G0)
+    rows = np.repeat(np.arange(C), G0)
+    return _cones_meet(gv.reshape(-1, 3), gd.reshape(-1), ext, r, cones[0][rows], cones[1][rows]).reshape(C, G0)
+
+
 def keep_all(n_clusters, n_spheres, exclude=None, sun=None):
     """``SphereLists`` that keep every sphere for every cluster (the unculled reference); ``sun (C, S)``
     optional (``sun_reach``): those spheres listed first for the cap suns' loop (the same image, exact)."""
@@ -1018,20 +1042,26 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
         far &= above                         # them) or on a curved cluster; folded: entirely above
         if clip is not None:
             far |= clip[0]                   # ... or straddling a planar cluster's one plane: clipped
+    proxies = None
+    if proxy_angle is not None and sphere_source is not None and S:
+        proxies = sphere_proxies(sc, sr, so, sphere_source, proxy_levels)
     if cones is not None:
         # the shader occludes a local light (or a cap sun) by each sphere's exact overlap with its cap: a
         # far sphere that may cover a light's cap from the cluster is kept, not smeared into the folded light
         fr, fc = np.nonzero(far)
+        shared = light_spheres is None or not len(light_spheres[1])     # suns only: the same cones everywhere
+        if fr.size and proxies is not None:
+            # a sphere can only meet a light's cone where its source's root ball (which holds it) can
+            cand = _root_balls_meet(proxies, S, cc, rho, cones, shared)[fr, _root_of(proxies, S)[fc]]
+            fr, fc = fr[cand], fc[cand]
         if fr.size:
-            if light_spheres is None or not len(light_spheres[1]):    # suns only: the same cones everywhere
+            if shared:
                 hit = _cones_meet(v[fr, fc], d[fr, fc], sr[fc], rho[fr], cones[0][0], cones[1][0])
             else:
                 hit = _cones_meet(v[fr, fc], d[fr, fc], sr[fc], rho[fr], cones[0][fr], cones[1][fr])
             kept[fr[hit], fc[hit]] = True
             far[fr[hit], fc[hit]] = False
-    proxies = None
-    if proxy_angle is not None and sphere_source is not None and S:
-        proxies = sphere_proxies(sc, sr, so, sphere_source, proxy_levels)
+    if proxies is not None:
         used, replaced = proxy_cut(proxies, cc, rho, (kept & beyond) | ~live, kept & beyond, proxy_angle,
                                    cones if cones is not None else light_cones(cc, rho, light_spheres, sun_cones))
         kept = np.concatenate([kept & ~replaced, used], axis=1)
