@@ -167,3 +167,22 @@ def test_cluster_rects_hold_the_projected_vertices():
     assert np.all(rects[reach] == [-1.0, -1.0, 1.0, 1.0])
     small = ~reach & np.all(front, axis=1)
     assert np.mean((rects[small, 2] - rects[small, 0]) < 1.0) > 0.5            # and they are not all full
+
+
+def test_a_resolve_shader_that_fails_to_build_falls_back_to_the_forward_pass(blank, monkeypatch):
+    """If a screen-space resolve shader does not compile (a driver's GLSL quirk), the frame is drawn triangle by
+    triangle instead, the same image, with a warning in the report; nothing else is lost."""
+    require_gpu()
+    from shlight_addon.shading.shader_source import ShaderBuildError
+    scene = _scene("CAPS")
+    view, proj = _camera((2.5, -6.5, 4.0))
+    forward, _ = _frame(scene, view, proj, False)
+
+    def broken(stage):
+        raise ShaderBuildError("screen-space resolve shader (%s) failed to compile: test" % stage.lower())
+    monkeypatch.setattr(draw, "_resolve_shader", broken)
+    draw._shaders.clear()
+    fallback, rep = _frame(scene, view, proj, True)
+    assert rep.resolved == 0 and rep.objects == 4
+    assert any("failed to compile" in w and "triangle by triangle" in w for w in rep.warnings)
+    np.testing.assert_array_equal(fallback, forward)

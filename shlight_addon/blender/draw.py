@@ -775,9 +775,15 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
                               table_ubo=table_ubo is not None)
     resolve_shaders = None
     if resolve:
-        resolve_shaders = {stage: get_shader(order, settings.exp_method, settings.display_mode, blockers, caps=caps,
-                                             table_ubo=table_ubo is not None, unit_vs=True, stage=stage)
-                           for stage in ("GBUFFER", "RESOLVE", "GROUP_DEPTH", "COMPOSITE")}
+        try:
+            resolve_shaders = {stage: get_shader(order, settings.exp_method, settings.display_mode, blockers,
+                                                 caps=caps, table_ubo=table_ubo is not None, unit_vs=True,
+                                                 stage=stage)
+                               for stage in ("GBUFFER", "RESOLVE", "GROUP_DEPTH", "COMPOSITE")}
+        except src.ShaderBuildError as exc:      # the forward pass draws the same frame, only slower
+            report.warnings.append("%s; shading triangle by triangle instead" % exc)
+            draws = sorted(draws + resolve, key=lambda d: d[0][4])
+            resolve = []
     blend = gpu.state.blend_get()
     gpu.state.blend_set("NONE")           # opaque colours; the G-buffer's fourth channels are data, not alpha
     gpu.state.depth_test_set("LESS_EQUAL")
@@ -1343,4 +1349,5 @@ def render_offscreen(depsgraph, view_matrix, projection_matrix, width, height, s
                 break
     finally:
         off.free()
+        _resolve_textures.pop((int(width), int(height)), None)   # a one-off size: do not keep its targets
     return rgba.reshape(int(height), int(width), 4), depth.reshape(int(height), int(width)), report
