@@ -26,6 +26,13 @@ def _render(scene, view, proj, cull, theta_min=None, size=W):
     return rgba.reshape(size, size, 4), plan
 
 
+def _open_sky(scene, view, proj, size=W):
+    """The unoccluded frame (every blocker disabled, left so): the reference the 1% budget is relative to."""
+    for b in [o for o in scene.objects if o.shlight.kind == "BLOCKER"]:
+        b.shlight.blocker_enabled = False
+    return _render(scene, view, proj, True, size=size)[0]
+
+
 def _render_th(scene, view, proj, theta_deg):
     return _render(scene, view, proj, True, np.radians(theta_deg))
 
@@ -159,9 +166,7 @@ def test_floor_above_the_crowd_seen_from_below_keeps_its_shadows(blank, monkeypa
     view[2, 3] = -10.0
     culled, plan = _render(scene, view, proj, True)
     full, _ = _render(scene, view, proj, False)
-    for b in [o for o in scene.objects if o.shlight.kind == "BLOCKER"]:
-        b.shlight.blocker_enabled = False
-    open_sky, _ = _render(scene, view, proj, True)
+    open_sky = _open_sky(scene, view, proj)
     covered = open_sky[..., 3] > 0.5
     assert covered.mean() > 0.5
     rel = np.abs(culled[..., 1] - full[..., 1])[covered] / open_sky[..., 1][covered]
@@ -427,9 +432,7 @@ def test_wide_coned_walkers_skip_the_cone_pass_and_keep_the_image(blank, monkeyp
     scene.frame_set(9)
     with_cones, _ = _render(scene, view, proj, True)
     full, _ = _render(scene, view, proj, False)
-    for b in [o for o in scene.objects if o.shlight.kind == "BLOCKER"]:
-        b.shlight.blocker_enabled = False
-    open_sky, _ = _render(scene, view, proj, True)
+    open_sky = _open_sky(scene, view, proj)
     covered = open_sky[..., 3] > 0.5
     ref = open_sky[..., 1][covered]
     skipped = frames[1][..., 1][covered]
