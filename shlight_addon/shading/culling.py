@@ -921,7 +921,6 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
                proxy_levels=DEFAULT_PROXY_LEVELS, light_spheres=None, sun_cones=None, fold_share=None):
     """Sphere lists of every cluster of every receiver in one ``(C, S)`` pass (``SphereLists``).
 
-
     cluster_centres ``(C, 3)``, cluster_radii ``(C,)`` (bounding balls, world, m); spheres ``(S, 3)``,
     ``(S,)``, opacity ``(S,)``; ``exclude (C, S)`` bool marks pairs the shader skips (a receiver's own
     spheres). A sphere is kept for a cluster when some point of the cluster ball is within its influence
@@ -1117,7 +1116,7 @@ def cone_e0_range(distant_sh, local_sh, axes, half, order, rings=2, per_ring=8, 
     directions of the whole sphere. ``distant_sh (K', 3)``, ``local_sh (C, K', 3)`` or None."""
     key = None
     if local_sh is None:        # same lighting and cones as a recent frame: the same answer
-        key = (np.asarray(distant_sh, float).tobytes(), np.asarray(axes, float).tobytes(),
+        key = (np.shape(distant_sh), np.asarray(distant_sh, float).tobytes(), np.asarray(axes, float).tobytes(),
                np.asarray(half, float).tobytes(), int(order), rings, per_ring, n_sphere)
         hit = _E0_CACHE.get(key)
         if hit is not None:
