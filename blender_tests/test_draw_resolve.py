@@ -186,3 +186,17 @@ def test_a_resolve_shader_that_fails_to_build_falls_back_to_the_forward_pass(bla
     assert rep.resolved == 0 and rep.objects == 4
     assert any("failed to compile" in w and "triangle by triangle" in w for w in rep.warnings)
     np.testing.assert_array_equal(fallback, forward)
+
+
+def test_receivers_beyond_the_group_depth_range_are_drawn_forward(blank, monkeypatch):
+    """The group depths hold at most ``MAX_RESOLVE_GROUPS`` draw groups a frame: receivers whose groups would go
+    beyond are drawn by the forward pass instead (the frame is the same, nothing is left unshaded)."""
+    require_gpu()
+    from shlight_addon.shading import shader_source
+    scene = _scene("SH")
+    view, proj = _camera((2.5, -6.5, 4.0))
+    forward, _ = _frame(scene, view, proj, False)
+    monkeypatch.setattr(shader_source, "MAX_RESOLVE_GROUPS", 3)
+    mixed, rep = _frame(scene, view, proj, True)
+    assert 0 < rep.resolved < rep.objects
+    assert np.abs(mixed - forward)[..., :3].max() <= 1e-5 * forward[..., :3].max()

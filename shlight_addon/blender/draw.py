@@ -766,8 +766,12 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
 
     draws = sorted(zip(items, cluster_draws, cones), key=lambda d: d[0][4])    # one shader switch per kind
     # unit-V_s receivers drawn from a plan are shaded in screen space, each pixel once (_draw_resolved)
-    resolve = [d for d in draws if SCREEN_RESOLVE and d[1] and d[0][4] == (False, True)
-               and settings.display_mode != "PLAIN"]
+    resolve, groups = [], 0
+    for d in draws:
+        if (SCREEN_RESOLVE and d[1] and d[0][4] == (False, True) and settings.display_mode != "PLAIN"
+                and groups + len(d[1]) <= src.MAX_RESOLVE_GROUPS):   # (group depths are 16-bit: the rest forward)
+            resolve.append(d)
+            groups += len(d[1])
     resolved_ids = {id(d) for d in resolve}
     draws = [d for d in draws if id(d) not in resolved_ids]
     depth_variants = variants(blockers=False, depth_only=True)    # all compiled before any state or draw
@@ -972,9 +976,7 @@ def _draw_resolved(resolve, frame, shaders):
                 rects = _group_rects(cluster_rects(cones[2], cones[3], vp, pad) if cones is not None else None,
                                      [d[4] for d in cdraws])
                 for (cbatch, c_scene_ubo, c_sph_ubo, c_caps_ubo, _members), rect in zip(cdraws, rects):
-                    if len(groups) >= src.MAX_RESOLVE_GROUPS:
-                        break                     # (65534 groups: not reached by any plan's clusters)
-                    gb.uniform_block("shd_group", _group_ubo(len(groups)))
+                    gb.uniform_block("shd_group", _group_ubo(len(groups)))   # (draw_scene keeps them < 2**16 - 1)
                     cbatch.draw(gb)
                     groups.append((rect, obj_ubo, c_scene_ubo, c_sph_ubo, c_caps_ubo))
         _set_facing(False, False)
