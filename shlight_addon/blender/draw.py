@@ -110,7 +110,7 @@ def _declare_common(info, defs, order, volume=False, caps=False, table_ubo=False
         info.vertex_in(0, "VEC3", "pos")
         info.vertex_in(1, "VEC3", "nor")
         info.vertex_in(2, "VEC2", "uv")
-        for a in range(src.VERTEX_VIS_SLOTS if vis else 0):    # (the vbo always carries them)
+        for a in range(src.VERTEX_VIS_SLOTS if vis else 0):
             info.vertex_in(3 + a, "VEC4", "vis%d" % a)
     for k, name in enumerate(outputs):
         info.fragment_out(k, "VEC4", name)
@@ -764,16 +764,16 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         return {k: get_shader(order, settings.exp_method, settings.display_mode, rotate=k[0], unit_vs=k[1], **kw)
                 for k in kinds}
 
-    draws = sorted(zip(items, cluster_draws, cones), key=lambda d: d[0][4])    # one shader switch per kind
-    # unit-V_s receivers drawn from a plan are shaded in screen space, each pixel once (_draw_resolved)
-    resolve, groups = [], 0
-    for d in draws:
+    # unit-V_s receivers drawn from a plan are shaded in screen space, each pixel once (_draw_resolved); the
+    # others (and any past the 16-bit group depths) forward, sorted for one shader switch per kind
+    draws, resolve, groups = [], [], 0
+    for d in sorted(zip(items, cluster_draws, cones), key=lambda d: d[0][4]):
         if (SCREEN_RESOLVE and d[1] and d[0][4] == (False, True) and settings.display_mode != "PLAIN"
-                and groups + len(d[1]) <= src.MAX_RESOLVE_GROUPS):   # (group depths are 16-bit: the rest forward)
+                and groups + len(d[1]) <= src.MAX_RESOLVE_GROUPS):
             resolve.append(d)
             groups += len(d[1])
-    resolved_ids = {id(d) for d in resolve}
-    draws = [d for d in draws if id(d) not in resolved_ids]
+        else:
+            draws.append(d)
     depth_variants = variants(blockers=False, depth_only=True)    # all compiled before any state or draw
     shade_variants = variants(blockers=blockers, volume=volumes is not None, caps=caps,
                               table_ubo=table_ubo is not None)
@@ -846,8 +846,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         if bound[2] is not caps_ubo:
             shader.uniform_block("shd_caps", caps_ubo)
     if resolve:
-        frame = dict(vp=vp, scene_ubo=scene_ubo, sph_ubo=sph_ubo, caps_ubo=caps_ubo, table_ubo=table_ubo,
-                     tbl_tex=tbl_tex, blockers=blockers)
+        frame = dict(vp=vp, caps_ubo=caps_ubo, table_ubo=table_ubo, tbl_tex=tbl_tex, blockers=blockers)
         report.draws += _draw_resolved(resolve, frame, resolve_shaders)
         report.resolved = len(resolve)
     gpu.state.depth_test_set("NONE")

@@ -51,10 +51,10 @@ class BlockerSet:
         return len(self.radii)
 
 
-def _blocker_visible(obj, view_layer, show_all, in_layer=None):
-    """Whether blocker ``obj`` casts in ``view_layer``; ``in_layer`` (optional) the set of the layer's object
-    names (one ``keys()`` read for many blockers instead of one lookup each)."""
-    if (obj.name not in in_layer) if in_layer is not None else (view_layer.objects.get(obj.name) is None):
+def _blocker_visible(obj, view_layer, show_all, in_layer):
+    """Whether blocker ``obj`` casts in ``view_layer``; ``in_layer`` the set of the layer's object names (one
+    ``keys()`` read for all blockers instead of one lookup each)."""
+    if obj.name not in in_layer:
         return False
     if obj.visible_get(view_layer=view_layer):
         return True

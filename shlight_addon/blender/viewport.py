@@ -106,9 +106,10 @@ class DrawMesh:
     (object space, float32, the draw module's corner layout: corner ``3 t + k`` of loop triangle t):
     ``co (V, 3)``, ``corner_vert (3T,) int32`` vertex of each corner, ``corner_normals (3T, 3)`` split
     (custom) normals, ``loops (3T,) int32`` loop of each corner, ``loop_count``; ``uv (3T, 2)`` or None
-    when not read (draw.py reads it itself when its topology cache misses); ``world_corner_normals
-    (3T, 3)`` float64 the corner normals in world space (inverse-transpose, not normalised; set by
-    ``read_receiver``, None otherwise): the normals the shader interpolates, for the culling cones."""
+    when not read (draw.py reads it itself when its topology cache misses); ``normal_matrix (3, 3)`` (set by
+    ``read_receiver``, None otherwise: world rows are ``n @ normal_matrix``, the inverse transpose) and
+    ``world_corner_normals (3T, 3)`` float64 the corner normals in world space (not normalised; made on first
+    use by ``world_normals``): the normals the shader interpolates, for the culling cones."""
 
     __slots__ = ("co", "corner_vert", "corner_normals", "loops", "loop_count", "uv", "world_corner_normals",
                  "normal_matrix")
@@ -665,8 +666,10 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         if (cull or exact) and S:
             geom = statics[k].geometry if statics[k] is not None else None
             if geom is None or geom[0] is not cl:
-                rot = similarity_rotation(dm.normal_matrix) if dm.normal_matrix is not None else None
                 skip = statics[k] is None and _skip_cones(cl)
+                rot = (similarity_rotation(dm.normal_matrix)
+                       if not skip and dm.normal_matrix is not None else None)
+                wcn = None if (skip or rot is not None) else dm.world_normals()
                 if skip:
                     # a deforming receiver whose cones were all wide when last made: cones of pi (they decide
                     # nothing, which is exact) save the corner-normal pass; re-made every WIDE_CONES_RECHECK
@@ -678,8 +681,8 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
                     # world (a similarity keeps their angles); vertices gathered once
                     geom = (cl,) + cl.frame_geometry(arrays.vertices, dm.corner_normals, rot,
                                                      SIMILARITY_TOLERANCE) + (True,)
-                elif dm.world_normals() is not None and len(dm.world_normals()) == 3 * len(arrays.triangles):
-                    geom = (cl,) + cl.frame_geometry(arrays.vertices, dm.world_normals()) + (True,)
+                elif wcn is not None and len(wcn) == 3 * len(arrays.triangles):
+                    geom = (cl,) + cl.frame_geometry(arrays.vertices, wcn) + (True,)
                 else:                                 # (a DrawMesh without world corner normals)
                     c, r = cl.bounds(arrays.vertices)
                     nrm = arrays.normals if arrays.normals is not None else np.zeros_like(arrays.vertices)
