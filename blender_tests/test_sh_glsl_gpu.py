@@ -16,8 +16,9 @@ ORDERS_FULL = (4,)
 ORDERS_COMPILE = (2, 3, 5, 6)
 
 
-def _run(order, n_in, n_out, body, inputs, with_table=False, table_opacities=(1.0,)):
-    """Run ``body`` (GLSL using ``float inp[n_in]`` and filling ``float outv[n_out]``) for each row of inputs."""
+def _run(order, n_in, n_out, body, inputs, with_table=False, table_opacities=(1.0,), extra=""):
+    """Run ``body`` (GLSL using ``float inp[n_in]`` and filling ``float outv[n_out]``) for each row of inputs;
+    ``extra``: GLSL placed after the library (functions the body calls)."""
     import gpu
     from gpu_extras.batch import batch_for_shader
     n_cases = inputs.shape[0]
@@ -33,7 +34,7 @@ def _run(order, n_in, n_out, body, inputs, with_table=False, table_opacities=(1.
     info.vertex_in(0, "VEC2", "pos")
     info.fragment_out(0, "VEC4", "fragColor")
     info.vertex_source("void main() { gl_Position = vec4(pos, 0.0, 1.0); }")
-    src = glsl.glsl_library(order) + """
+    src = glsl.glsl_library(order) + extra + """
 void main() {
   int cs = int(gl_FragCoord.x);
   int row = int(gl_FragCoord.y);
@@ -179,3 +180,47 @@ def test_blocker_table_lookup_on_gpu(gpu_ready, order):
                table_opacities=opacity)
     ref = tables.blocker_log_table(order).lookup(alpha, opacity)
     assert np.abs(got - ref).max() <= 1e-4 * max(1.0, np.abs(ref).max())
+
+
+def test_cap_overlap_on_gpu_matches_the_reference(gpu_ready):
+    """``shader_source.CAP_OVERLAP_FUNCTION`` (the vector form without trigonometry the shader's light loops
+    use) against ``reference.cap_overlap`` (float64, L'Huilier; itself held to quadrature in
+    test_shading_lighting) over lights of 0.26 (Blender's default sun) to 60 degrees and sphere caps of 0.1 to
+    89 degrees, apart, crossing, nearly tangent and contained: within 1e-4 of the smaller cap's solid angle at
+    99% of the cases and 3e-3 at all (the worst: a 0.1 degree cap a 5000th of its width from being inside a
+    60 degree light, where the rim crossing's height is a square root of a float32 difference; the angle form
+    it replaced was off by up to 9x the small cap there)."""
+    from shlight_addon.shading import shader_source
+    from shlight_addon.shading.reference import cap_overlap
+    rng = np.random.default_rng(11)
+    rows = []
+    for a1 in np.radians([0.26, 2.0, 20.0, 60.0]):
+        for a2 in np.radians([0.1, 1.0, 10.0, 45.0, 89.0]):
+            lo, hi = abs(a1 - a2), a1 + a2
+            ds = np.concatenate([np.linspace(0.0, min(hi * 1.2, pi), 24), lo + (hi - lo) * np.array([1e-3, 0.5, 0.999]),
+                                 rng.uniform(lo, min(hi, pi), 8)])
+            for d in ds:
+                rows.append((a1, a2, d))
+    a1, a2, d = np.array(rows).T
+    axis = _unit(rng, len(d))
+    side = np.cross(axis, _unit(rng, len(d)))
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    light = axis.astype(np.float32)
+    u = (np.cos(d)[:, None] * axis + np.sin(d)[:, None] * side)
+    u = (u / np.linalg.norm(u, axis=1, keepdims=True)).astype(np.float32)
+    l64, u64 = light.astype(np.float64), u.astype(np.float64)
+    l64 /= np.linalg.norm(l64, axis=1, keepdims=True)
+    u64 /= np.linalg.norm(u64, axis=1, keepdims=True)
+    d_in = 2.0 * np.arcsin(np.clip(np.linalg.norm(l64 - u64, axis=1) / 2.0, 0.0, 1.0))   # what the GPU is given
+    ref = cap_overlap(d_in, a1, a2)
+    inputs = np.c_[light, np.sin(a1), 2.0 * np.sin(0.5 * a1) ** 2, u, np.sin(a2)]
+    extra = "#define SHD_PI %r\n" % pi + shader_source.CAP_OVERLAP_FUNCTION
+    body = ("outv[0] = shd_cap_overlap(vec3(inp[0], inp[1], inp[2]), inp[3], inp[4], "
+            "vec3(inp[5], inp[6], inp[7]), inp[8]);")
+    got = _run(4, 9, 1, body, inputs, extra=extra)[:, 0]
+    small = 2.0 * pi * (1.0 - np.cos(np.minimum(a1, a2)))
+    err = np.abs(got - ref) / small
+    print("cap overlap on the GPU: %d cases, max error %.2e of the smaller cap (partial cases %d)"
+          % (len(d), err.max(), int(np.count_nonzero((ref > 0) & (ref < small * 0.999)))))
+    assert np.count_nonzero((ref > 0) & (ref < 0.999 * small)) > 200     # the crossing cases are there
+    assert np.percentile(err, 99) < 1e-4 and err.max() < 3e-3

@@ -68,13 +68,16 @@ def read_blockers(scene, view_layer=None):
     show_all = bool(scene.shlight.show_spheres)
     in_layer = set(view_layer.objects.keys())
     every = scene.objects
-    pick = [i for i, o in enumerate(every) if o.type == "EMPTY" and o.shlight.kind == "BLOCKER"
-            and o.shlight.blocker_enabled and _blocker_visible(o, view_layer, show_all, in_layer)]
-    n = len(pick)
+    # (index, object) pairs in one pass: indexing the collection (``every[i]``) walks it from the start
+    # each time (2.5 ms for 256 blockers among 338 objects)
+    found = [(i, o) for i, o in enumerate(every) if o.type == "EMPTY" and o.shlight.kind == "BLOCKER"
+             and o.shlight.blocker_enabled and _blocker_visible(o, view_layer, show_all, in_layer)]
+    n = len(found)
     if n == 0:
         z = np.zeros(0)
         return BlockerSet(np.zeros((0, 3)), z, z.copy(), np.zeros(0, object), np.zeros(0, object))
-    objs = [every[i] for i in pick]
+    pick = [i for i, _ in found]
+    objs = [o for _, o in found]
     flat = np.empty(len(every) * 16, np.float32)
     every.foreach_get("matrix_world", flat)       # all objects in one read (column-major 4 x 4 each)
     mats = flat.reshape(-1, 4, 4).transpose(0, 2, 1)[pick].astype(np.float64)       # (S, 4, 4)

@@ -151,14 +151,43 @@ vec3 shd_surface_albedo() {
 #endif
 """
 
+#: ``shd_cap_overlap``: the solid angle of the intersection of two caps, ``reference.cap_overlap`` in a vector
+#: form without trigonometry but three ``atan`` (llvmpipe spends most of a shadowed pixel's sun loop on the
+#: angle form's ~20 transcendentals). Cap 1 (a light): unit centre ``l``, ``sin`` and ``1 - cos`` of its
+#: half-angle; cap 2 (a sphere): unit centre ``u`` and the sine of its half-angle (both at most 90 degrees).
+#: The sectors ``2 t_i (1 - cos a_i)`` less twice the excess E of the triangle (l, u, a rim crossing X), with
+#: every quantity from ``1 - cos`` terms (``1 - cos d = |l - u|^2 / 2``), which float32 keeps for small caps:
+#: ``cos t_1 ~ cos a2 - cos d cos a1``, ``sin t_1 ~ sqrt(G)`` (both times ``sin d sin a1``), G the Gram
+#: determinant of (l, u, X), ``(sin d sin a1)^2 - (cos a2 - cos d cos a1)^2``; ``tan(E / 2) = sqrt(G) / (1 +
+#: cos d + cos a1 + cos a2)`` (Van Oosterom and Strackee). Apart / contained: ``1 - cos d`` against ``1 -
+#: cos(a1 +- a2)``.
+CAP_OVERLAP_FUNCTION = """
+float shd_cap_overlap(vec3 l, float s1, float hv1, vec3 u, float s2) {
+  float c2 = sqrt(max(1.0 - s2 * s2, 0.0));
+  float hv2 = s2 * s2 / (1.0 + c2);            /* 1 - cos a2 */
+  vec3 w = l - u;
+  float hvd = 0.5 * dot(w, w);                 /* 1 - cos d */
+  float base = hv1 + hv2 - hv1 * hv2;          /* 1 - cos a1 cos a2 */
+  if (hvd >= base + s1 * s2) { return 0.0; }   /* d >= a1 + a2 */
+  if (hvd <= base - s1 * s2) { return 2.0 * SHD_PI * min(hv1, hv2); }   /* d <= |a1 - a2|: the smaller cap */
+  float g = length(cross(l, u)) * s1;          /* sin d sin a1 */
+  float n1 = hvd + hv1 - hv2 - hvd * hv1;      /* cos a2 - cos d cos a1 */
+  float n2 = hvd + hv2 - hv1 - hvd * hv2;      /* cos a1 - cos d cos a2 */
+  float r = sqrt(max(g * g - n1 * n1, 0.0));   /* sqrt(G) */
+  float e = 2.0 * atan(r, (1.0 - hvd) + (1.0 - hv1) + (1.0 - hv2) + 1.0);
+  return max(2.0 * (atan(r, n1) * hv1 + atan(r, n2) * hv2 - e), 0.0);
+}
+"""
+
 FRAGMENT_MAIN = """
 #ifdef SHD_BLOCKERS
-/* sphere s seen from p (normal n), clipped to the tangent plane: false if skipped (reference.clip_spheres) */
-bool shd_clip_sphere(vec3 p, vec3 n, int s, out vec3 dir, out float alpha) {
+/* sphere s seen from p (normal n), clipped to the tangent plane: its direction and the sine of its angular
+   radius (reference.clip_spheres: alpha = asin(sin_alpha)); false if skipped */
+bool shd_clip_sphere(vec3 p, vec3 n, int s, out vec3 dir, out float sin_alpha) {
   vec4 sph = shd_spheres.sphere[s];
   vec4 info = shd_spheres.info[s];
   float receiver = shd_object.flags.z;
-  dir = vec3(0.0, 0.0, 1.0); alpha = 0.0;
+  dir = vec3(0.0, 0.0, 1.0); sin_alpha = 0.0;
   if (info.y == receiver && receiver >= 0.0) { return false; }  /* the receiver's own spheres */
   vec3 c = sph.xyz; float r = sph.w;
   vec3 v = c - p;
@@ -180,7 +209,7 @@ bool shd_clip_sphere(vec3 p, vec3 n, int s, out vec3 dir, out float alpha) {
   if (r2 <= 0.0) { return false; }
   vec3 v2 = c2 - p;
   float d2 = length(v2);
-  alpha = asin(clamp(r2 / max(d2, 1e-12), 0.0, 1.0));
+  sin_alpha = clamp(r2 / max(d2, 1e-12), 0.0, 1.0);
   dir = v2 / max(d2, 1e-12);
   return true;
 }
@@ -189,8 +218,9 @@ void shd_sphere_logs(vec3 p, vec3 n, inout float f[SHL_K], out bool any_used) {
   any_used = false;
   int count = int(shd_scene.counts.x);
   for (int s = 0; s < count; s++) {
-    vec3 dir; float alpha;
-    if (!shd_clip_sphere(p, n, s, dir, alpha)) { continue; }
+    vec3 dir; float sin_alpha;
+    if (!shd_clip_sphere(p, n, s, dir, sin_alpha)) { continue; }
+    float alpha = asin(sin_alpha);
     float zc[SHL_N];
 #ifdef SHD_TABLE_UBO
     shd_table_zonal(alpha, zc);                    /* the frame's spheres share one opacity */
@@ -202,19 +232,7 @@ void shd_sphere_logs(vec3 p, vec3 n, inout float f[SHL_K], out bool any_used) {
   }
 }
 
-/* solid angle of the intersection of two caps (half-angles a1, a2, centres d apart): reference.cap_overlap */
-float shd_cap_overlap(float d, float a1, float a2) {
-  if (d >= a1 + a2) { return 0.0; }
-  if (d <= abs(a1 - a2)) { float h = sin(0.5 * min(a1, a2)); return 4.0 * SHD_PI * h * h; }
-  float cd = cos(d), c1 = cos(a1), c2 = cos(a2), s1 = sin(a1), s2 = sin(a2), sd = sin(d);
-  float t1 = acos(clamp((c2 - cd * c1) / max(sd * s1, 1e-30), -1.0, 1.0));
-  float t2 = acos(clamp((c1 - cd * c2) / max(sd * s2, 1e-30), -1.0, 1.0));
-  float s = 0.5 * (d + a1 + a2);
-  float q = tan(0.5 * s) * tan(0.5 * (s - d)) * tan(0.5 * (s - a1)) * tan(0.5 * (s - a2));
-  float excess = 4.0 * atan(sqrt(max(q, 0.0)));  /* L'Huilier: no cancellation for small caps */
-  float h1 = sin(0.5 * a1), h2 = sin(0.5 * a2);
-  return max(4.0 * t1 * h1 * h1 + 4.0 * t2 * h2 * h2 - 2.0 * excess, 0.0);
-}
+SHD_CAP_OVERLAP_FUNCTION
 #endif
 
 
@@ -240,7 +258,8 @@ vec3 shd_light(vec3 p, vec3 n, vec3 dir, float alpha, vec3 rad, float vb[SHL_K],
 #ifdef SHD_BLOCKERS
   if (e > 0.0) {
     float sh = sin(0.5 * alpha);
-    float area = 4.0 * SHD_PI * sh * sh;  /* 2 pi (1 - cos), without float32 cancellation */
+    float hv = 2.0 * sh * sh;             /* 1 - cos alpha, without float32 cancellation */
+    float area = 2.0 * SHD_PI * hv;
     float ca = cos(alpha), sa0 = sin(alpha);
     for (int s = 0; s < count; s++) {
       /* exact quick reject: the clipped sphere lies inside the sphere, so if the sphere's whole cap (angular
@@ -252,10 +271,9 @@ vec3 shd_light(vec3 p, vec3 n, vec3 dir, float alpha, vec3 rad, float vb[SHL_K],
         float sb = sph.w / dist, cb = sqrt(max(1.0 - sb * sb, 0.0));
         if (dot(v, dir) < dist * (ca * cb - sa0 * sb)) { continue; }   /* alpha, b <= pi/2 */
       }
-      vec3 sd; float sa;
-      if (!shd_clip_sphere(p, n, s, sd, sa)) { continue; }
-      float sep = atan(length(cross(dir, sd)), dot(dir, sd));  /* well conditioned, unlike acos near 1 */
-      float frac = shd_cap_overlap(sep, alpha, sa) / max(area, 1e-30);
+      vec3 sd; float ss;
+      if (!shd_clip_sphere(p, n, s, sd, ss)) { continue; }
+      float frac = shd_cap_overlap(dir, sa0, hv, sd, ss) / max(area, 1e-30);
       e *= 1.0 - shd_spheres.info[s].x * clamp(frac, 0.0, 1.0);
     }
   }
@@ -651,7 +669,7 @@ def fragment_source(order, blockers=True, volume=False, display_mode="SHADED"):
         return "\n".join(parts + [PLAIN_FRAGMENT])
     if volume:
         parts.append(volume_glsl.library_source(order))
-    parts.append(FRAGMENT_MAIN)
+    parts.append(FRAGMENT_MAIN.replace("SHD_CAP_OVERLAP_FUNCTION", CAP_OVERLAP_FUNCTION))
     return "\n".join(parts)
 
 
