@@ -261,15 +261,29 @@ vec3 shd_light(vec3 p, vec3 n, vec3 dir, float alpha, vec3 rad, float vb[SHL_K],
     float hv = 2.0 * sh * sh;             /* 1 - cos alpha, without float32 cancellation */
     float area = 2.0 * SHD_PI * hv;
     float ca = cos(alpha), sa0 = sin(alpha);
+    /* exact quick reject: the clipped sphere lies inside the sphere, so if the sphere's whole cap (angular
+       radius b, sin b = r / |v|) misses the light's cap (angle to the centre >= alpha + b) nothing overlaps.
+       A first, cheap pass finds the first and last spheres that pass it: llvmpipe runs a loop's body on every
+       lane whatever its branches say, until no lane is left in the loop, so the full loop covers only that
+       range (unshadowed blocks of pixels run it at most once instead of once per listed sphere) */
+    int first = count, last = 0;
     for (int s = 0; s < count; s++) {
-      /* exact quick reject: the clipped sphere lies inside the sphere, so if the sphere's whole cap (angular
-         radius b, sin b = r / |v|) misses the light's cap (angle to the centre >= alpha + b) nothing overlaps */
+      vec4 sph = shd_spheres.sphere[s];
+      vec3 v = sph.xyz - p;
+      float dist = length(v);
+      float sb = sph.w / max(dist, 1e-30), cb = sqrt(max(1.0 - sb * sb, 0.0));
+      if (dist <= sph.w || dot(v, dir) >= dist * (ca * cb - sa0 * sb)) {   /* alpha, b <= pi/2 */
+        first = min(first, s);
+        last = s + 1;
+      }
+    }
+    for (int s = first; s < last; s++) {
       vec4 sph = shd_spheres.sphere[s];
       vec3 v = sph.xyz - p;
       float dist = length(v);
       if (dist > sph.w) {
         float sb = sph.w / dist, cb = sqrt(max(1.0 - sb * sb, 0.0));
-        if (dot(v, dir) < dist * (ca * cb - sa0 * sb)) { continue; }   /* alpha, b <= pi/2 */
+        if (dot(v, dir) < dist * (ca * cb - sa0 * sb)) { continue; }
       }
       vec3 sd; float ss;
       if (!shd_clip_sphere(p, n, s, sd, ss)) { continue; }
