@@ -438,3 +438,62 @@ def test_wide_coned_walkers_skip_the_cone_pass_and_keep_the_image(blank, monkeyp
     skipped = frames[1][..., 1][covered]
     assert (np.abs(skipped - full[..., 1][covered]) / ref).max() < 0.01
     assert (np.abs(skipped - with_cones[..., 1][covered]) / ref).max() < 0.01
+
+
+def test_off_screen_receivers_are_left_out_and_the_frame_is_the_same(blank, monkeypatch):
+    """Receivers whose evaluated bounds lie outside the view frustum are neither read nor culled nor drawn
+    (``viewport.off_screen_bounds``), while their spheres still cast: three walkers under a sun from +X,
+    one in view, one beside the view (its shadow falls into it) and one behind the camera. The plan leaves
+    out exactly the two whose evaluated vertices all project outside the frustum (projected here), the
+    frame equals the one drawn with the test off, the side walker's shadow is in it (the frame changes when
+    its spheres are disabled), and the evaluated bounding box the test uses follows the skinning."""
+    from test_draw_facing import _camera
+    require_gpu()
+    scene = bpy.context.scene
+    crowd_scene([(0.0, 0.0), (4.0, 0.0), (0.0, -9.0)], 32, 4.0)
+    sun = next(o for o in scene.objects if o.type == "LIGHT")
+    sun.rotation_euler = (0.0, np.radians(50.0), 0.0)          # light travelling towards -X, 50 deg from zenith
+    scene.frame_set(13)
+    view, proj = _camera((0.0, -6.0, 4.0), (0.0, 0.0, 0.5))
+    dg = bpy.context.evaluated_depsgraph_get()
+    bodies = sorted((o for o in scene.objects if o.type == "MESH" and o.shlight.role == "DYNAMIC"),
+                    key=lambda o: o.name)
+    vp = np.asarray(proj) @ np.asarray(view)
+    inside = {}
+    for o in bodies:
+        arrays, _dm = viewport.read_receiver(o, dg)
+        clip = np.c_[arrays.vertices, np.ones(len(arrays.vertices))] @ vp.T
+        ndc = clip[:, :3] / clip[:, 3:4]
+        inside[o.name] = int(np.count_nonzero((clip[:, 3] > 0) & np.all(np.abs(ndc) <= 1.0, axis=1)))
+        ev = o.evaluated_get(dg)                                  # the bounds follow the skinned vertices
+        m = np.array(ev.matrix_world)
+        box = np.array([tuple(c) for c in ev.bound_box]) @ m[:3, :3].T + m[:3, 3]
+        np.testing.assert_allclose(box.min(axis=0), arrays.vertices.min(axis=0), atol=1e-4)
+        np.testing.assert_allclose(box.max(axis=0), arrays.vertices.max(axis=0), atol=1e-4)
+    expected_off = {n for n, k in inside.items() if k == 0}
+    assert len(expected_off) == 2 and len(inside) == 3
+    culled, plan = _render(scene, view, proj, True, size=128)
+    assert plan.off_screen == expected_off
+    assert {r.name for r in plan.receivers} == {"Floor"} | (set(inside) - expected_off)
+    import types                                              # the panel says so
+    monkeypatch.setitem(viewport._state, "last", plan)
+    scene.shlight.viewport_enabled = True
+    ctx = types.SimpleNamespace(scene=scene, view_layer=bpy.context.view_layer, space_data=None)
+    assert "2 receivers outside the view (not drawn; their spheres still cast)" in [
+        t for _i, t in viewport.status_lines(ctx)]
+    monkeypatch.setattr(viewport, "FRUSTUM_CULLING", False)
+    full, plan_all = _render(scene, view, proj, True, size=128)
+    assert not plan_all.off_screen and len(plan_all.receivers) == 4
+    covered = full[..., 3] > 0.5
+    assert covered.mean() > 0.5
+    np.testing.assert_allclose(culled, full, atol=1e-6 * float(full[..., :3].max()))
+    side = next(n for n in expected_off if viewport.read_receiver(bpy.data.objects[n], dg)[0].vertices[:, 0].min() > 2.0)
+    monkeypatch.setattr(viewport, "FRUSTUM_CULLING", True)
+    for b in scene.objects:
+        if b.shlight.kind == "BLOCKER" and b.shlight.proxy_source == side:
+            b.shlight.blocker_enabled = False
+    no_side, _ = _render(scene, view, proj, True, size=128)
+    change = np.abs(no_side[..., 1] - culled[..., 1])[covered] / np.maximum(no_side[..., 1][covered], 1e-6)
+    print("off screen: %s; the side walker's shadow changes %.1f%% of the in-view pixels by up to %.1f%%"
+          % (sorted(expected_off), 100 * np.mean(change > 0.01), 100 * change.max()))
+    assert change.max() > 0.05

@@ -715,6 +715,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             [spheres.opacity] + ([np.asarray(drawn.opacity, float)] if drawn is not None else [])))
     objects = receivers(depsgraph)
     source_ids = {ob.original.name: float(i) for i, ob in enumerate(objects)}
+    skip = _plan_off_screen(plan, view_matrix, projection_matrix)
     scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0, plain)
     sph_ubo = _spheres_ubo(spheres, source_ids, opacity_rows(distinct, spheres.opacity))
     vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
@@ -726,6 +727,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
                   if (plan is not None and blockers) else None)
     for i, ob in enumerate(objects):
         orig = ob.original
+        if orig.name in skip:
+            continue                           # outside the view frustum (the plan's bounds test)
         rp = planned.get(orig.name)
         if rp is not None and rp.session_uid != orig.session_uid:
             rp = None
@@ -854,6 +857,15 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     _set_facing(False, False)
     gpu.state.blend_set(blend)
     return report
+
+
+def _plan_off_screen(plan, view_matrix, projection_matrix):
+    """The receivers ``plan`` left out as off screen (``viewport.FramePlan.off_screen``), when the plan was made
+    for this view-projection (else none: a plan made for another view must not hide what this one sees)."""
+    if plan is None or not getattr(plan, "off_screen", None) or getattr(plan, "view_projection", None) is None:
+        return frozenset()
+    vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
+    return plan.off_screen if np.array_equal(vp, plan.view_projection) else frozenset()
 
 
 #: unit-V_s receivers drawn from a frame plan are shaded once per pixel in screen space (``_draw_resolved``;

@@ -139,6 +139,25 @@ def similarity_rotation(normal_matrix):
     return m.T / np.sqrt(s2)
 
 
+#: receivers whose evaluated bounds lie outside the view frustum are left out of the frame (``prepare_frame``)
+FRUSTUM_CULLING = True
+
+
+def off_screen_bounds(ob_eval, view_projection):
+    """Whether the evaluated object's bounding box (``bound_box``: 8 corners, object space, of the evaluated
+    geometry, so deformations are in it) lies entirely outside one clip plane of ``view_projection`` (world
+    -> clip, OpenGL: ``-w <= x, y, z <= w``): then no pixel of it can be seen (conservative: a box crossing
+    the frustum's corner regions counts as visible)."""
+    corners = np.asarray([tuple(c) for c in ob_eval.bound_box], float).reshape(-1, 3)
+    if corners.shape[0] != 8 or not np.all(np.isfinite(corners)):
+        return False
+    m = matrix_to_numpy(ob_eval.matrix_world)
+    clip = (np.c_[corners, np.ones(8)] @ m.T) @ np.asarray(view_projection, float).T        # (8, 4)
+    w = clip[:, 3:4]
+    outside = np.concatenate([clip[:, :3] < -w, clip[:, :3] > w], axis=1)               # (8, 6) planes
+    return bool(np.any(np.all(outside, axis=0)))
+
+
 def read_receiver(obj, depsgraph, vertex_normals=True):
     """One read of ``obj``'s evaluated mesh: ``(MeshArrays in world space, DrawMesh)``.
 
@@ -408,6 +427,11 @@ class FramePlan:
         self.draw_spheres = spheres
         #: draw calls of the shading pass (set by ``draw_frame``)
         self.draws = 0
+        #: names of the receivers left out because their evaluated bounds lie outside the view frustum
+        #: (``off_screen``), and the ``(4, 4)`` view-projection that decided it (None without a camera):
+        #: draw.py leaves them out only when it draws with that same matrix
+        self.off_screen = frozenset()
+        self.view_projection = None
         self._by_name = None
 
     def by_name(self):
@@ -639,7 +663,13 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     lighting = light_report.lighting if light_report is not None else _frame_lighting(scene, depsgraph, order)
     t_light = time.perf_counter()
     receivers, skipped, arrays_list, draw_meshes, statics = [], [], [], [], []
+    vp = (np.asarray(projection_matrix, float) @ np.asarray(view_matrix, float)
+          if view_matrix is not None and projection_matrix is not None else None)
+    off_screen = []
     for obj in receiver_objects(scene, view_layer):
+        if vp is not None and FRUSTUM_CULLING and off_screen_bounds(obj.evaluated_get(depsgraph), vp):
+            off_screen.append(obj.name)       # none of its pixels can be seen: not read, culled or drawn
+            continue
         try:
             # the frame's only read of this mesh (none for an unchanged static receiver)
             arrays, draw_mesh, static = read_receiver_cached(obj, depsgraph)
@@ -748,6 +778,7 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
                "culling_ms": 1e3 * (t4 - t3), "cpu_ms": 1e3 * (t4 - t0)}
     plan = FramePlan(spheres, receivers, order, cull, timings, skipped)
     plan.lighting_report = light_report
+    plan.off_screen, plan.view_projection = frozenset(off_screen), vp
     px = lists.proxies
     if px is not None and len(px):      # the lists index spheres, then proxy nodes (draw.py's UBO rows)
         plan.draw_spheres = SphereArrays(np.concatenate([spheres.centers, px.centres]),
@@ -906,6 +937,9 @@ def status_lines(context):
         in_use = len(np.unique(np.concatenate(used))) if used else 0
         lines.append(("VIEW_CAMERA", "Last frame: %d of %d spheres in use, %.1f per triangle%s"
                       % (in_use, S, plan.mean_spheres_per_triangle(), "" if plan.culled else " (unculled)")))
+        if plan.off_screen:
+            lines.append(("HIDE_ON", "%d receiver%s outside the view (not drawn; their spheres still cast)"
+                          % (len(plan.off_screen), "" if len(plan.off_screen) == 1 else "s")))
         t = plan.timings
         lines.append(("TIME", "CPU %.1f ms plan + %.1f ms draw, %d draws"
                       % (t.get("cpu_ms", 0.0), t.get("draw_submit_ms", 0.0), int(getattr(plan, "draws", 0)))))
