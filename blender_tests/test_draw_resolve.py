@@ -1,4 +1,4 @@
-"""The screen-space resolve (draw._draw_resolved): receivers without PRT or volume drawn from a frame plan are
+"""The screen-space resolve (draw._resolve_gbuffer, draw._resolve_shade): receivers without PRT or volume drawn from a frame plan are
 shaded once per pixel from a G-buffer instead of once per covered pixel block of each triangle.
 
 It is an exact reorganisation of the forward pass (the same fragment code on the same position, normal and
@@ -189,14 +189,17 @@ def test_a_resolve_shader_that_fails_to_build_falls_back_to_the_forward_pass(bla
 
 
 def test_receivers_beyond_the_group_depth_range_are_drawn_forward(blank, monkeypatch):
-    """The group depths hold at most ``MAX_RESOLVE_GROUPS`` draw groups a frame: receivers whose groups would go
-    beyond are drawn by the forward pass instead (the frame is the same, nothing is left unshaded)."""
+    """The group depths hold at most ``MAX_RESOLVE_GROUPS`` clusters a frame (one depth each): receivers whose
+    clusters would go beyond are drawn by the forward pass instead (the frame is the same, nothing is left
+    unshaded). With the limit at the smallest receiver's cluster count, that one is resolved, not all."""
     require_gpu()
     from shlight_addon.shading import shader_source
     scene = _scene("SH")
     view, proj = _camera((2.5, -6.5, 4.0))
     forward, _ = _frame(scene, view, proj, False)
-    monkeypatch.setattr(shader_source, "MAX_RESOLVE_GROUPS", 3)
+    plan = viewport.prepare_frame(scene, bpy.context.evaluated_depsgraph_get(), True, view_matrix=view,
+                                  projection_matrix=proj)
+    monkeypatch.setattr(shader_source, "MAX_RESOLVE_GROUPS", min(len(r.clusters) for r in plan.receivers))
     mixed, rep = _frame(scene, view, proj, True)
     assert 0 < rep.resolved < rep.objects
     assert np.abs(mixed - forward)[..., :3].max() <= 1e-5 * forward[..., :3].max()

@@ -368,8 +368,8 @@ def test_world_cell_subsets_keep_the_image(blank, monkeypatch, camera):
     used = []
     real_cd = draw._cluster_draws
 
-    def spy(entry, rp, *a):                      # which receiver's groups got a cell subset
-        out = real_cd(entry, rp, *a)
+    def spy(entry, rp, *a, **k):                 # which receiver's groups got a cell subset
+        out = real_cd(entry, rp, *a, **k)
         used.extend(rp.name == "Floor" and g[3] is not None for g in (out or ()))
         return out
     monkeypatch.setattr(draw, "_cluster_draws", spy)
@@ -497,3 +497,37 @@ def test_off_screen_receivers_are_left_out_and_the_frame_is_the_same(blank, monk
     print("off screen: %s; the side walker's shadow changes %.1f%% of the in-view pixels by up to %.1f%%"
           % (sorted(expected_off), 100 * np.mean(change > 0.01), 100 * change.max()))
     assert change.max() > 0.05
+
+
+def test_deferred_cull_gives_the_same_plan_and_frame(blank, monkeypatch):
+    """``prepare_frame(defer=True)`` (what ``draw_frame`` uses: the cull runs once draw.py has queued the
+    resolve's G-buffer pass) gives the same sphere lists, folded lighting and proxies as the eager plan, made
+    on first use of a receiver's lists, with its time added to the plan's culling and CPU times; and the
+    frame drawn that way is the eager frame, bit for bit."""
+    require_gpu()
+    scene, view, proj = _crowd_top_view("CAPS")
+    dg = bpy.context.evaluated_depsgraph_get()
+    # a first plan settles what plans carry from frame to frame (the walkers' wide cones: viewport._skip_cones)
+    viewport.prepare_frame(scene, dg, True, view_matrix=view, projection_matrix=proj)
+    eager = viewport.prepare_frame(scene, dg, True, view_matrix=view, projection_matrix=proj)
+    late = viewport.prepare_frame(scene, dg, True, view_matrix=view, projection_matrix=proj, defer=True)
+    assert late.pending and not eager.pending
+    before = dict(late.timings)
+    floor = late.by_name()["Floor"]
+    assert floor.lists is not None and not late.pending          # first use ran the cull
+    assert late.timings["deferred_ms"] > 0.0
+    assert late.timings["culling_ms"] == pytest.approx(before["culling_ms"] + late.timings["deferred_ms"])
+    for a, b in zip(eager.receivers, late.receivers):
+        assert a.name == b.name
+        np.testing.assert_array_equal(a.lists.flat, b.lists.flat)
+        np.testing.assert_array_equal(a.lists.offsets, b.lists.offsets)
+        np.testing.assert_array_equal(a.lists.lighting, b.lists.lighting)
+    np.testing.assert_array_equal(eager.draw_spheres.radii, late.draw_spheres.radii)
+    assert len(late.draw_spheres) > len(late.spheres)            # the proxies came with the late cull
+    monkeypatch.setattr(viewport, "DEFER_CULLING", False)
+    frame_eager, p1 = _render(scene, view, proj, True, size=128)
+    monkeypatch.setattr(viewport, "DEFER_CULLING", True)
+    frame_late, p2 = _render(scene, view, proj, True, size=128)
+    assert "deferred_ms" in p2.timings and "deferred_ms" not in p1.timings
+    assert (frame_eager[..., 3] > 0.5).mean() > 0.5
+    np.testing.assert_array_equal(frame_late, frame_eager)

@@ -68,7 +68,7 @@ class DrawReport:
     spheres: int = 0
     #: draw calls of the shading pass (one per receiver, or per draw group of a frame plan)
     draws: int = 0
-    #: receivers shaded in screen space (``_draw_resolved``: unit V_s, drawn from a frame plan)
+    #: receivers shaded in screen space (``_resolve_gbuffer`` + ``_resolve_shade``: unit V_s, drawn from a frame plan)
     resolved: int = 0
     warnings: list = field(default_factory=list)
 
@@ -216,6 +216,7 @@ def _resolve_shader(stage):
     info.depth_write("ANY")
     if stage == "GROUP_DEPTH":
         _declare_gbuf(info, (1,))
+        info.sampler(src.CLUSTER_GROUP_SAMPLER_SLOT, "FLOAT_2D", "shd_cluster_group")
         info.fragment_source(src.GROUP_DEPTH_FRAGMENT)
     else:
         _declare_gbuf(info, (0, 1))
@@ -679,7 +680,9 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     """Draw all receivers into the bound framebuffer (colour + depth; caller clears). Returns DrawReport.
 
     sphere_lists: optional ``viewport.FramePlan`` (issue 8): receivers it covers are shaded cluster by
-    cluster, each with only its culled spheres (``_cluster_draws``).
+    cluster, each with only its culled spheres (``_cluster_draws``). A plan whose cull was deferred
+    (``prepare_frame(defer=True)``) is finished here once the screen-space resolve's G-buffer pass is queued,
+    so the software rasteriser draws it while the cull runs.
 
     view_matrix / projection_matrix: mathutils.Matrix or (4, 4) arrays (world -> view -> clip).
     """
@@ -707,24 +710,20 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     caps_ubo = gpu.types.GPUUniformBuf(caps_bytes) if caps else None
     # issue 8 + caps: draw groups whose pixels all face away from some world cells loop over the others only
     cell_view = _cell_view(lit.lighting, view_matrix, projection_matrix) if (caps and CELL_SUBSETS) else None
-    # issue 8: the plan's lists index plan.draw_spheres (its spheres, then culling's merged proxies)
-    drawn = getattr(plan, "draw_spheres", plan.spheres) if plan is not None else None
     distinct, tbl_tex, table_ubo = np.ones(1, np.float32), None, None
     if blockers:
-        tbl_tex, distinct, table_ubo = _blocker_table(order, np.concatenate(
-            [spheres.opacity] + ([np.asarray(drawn.opacity, float)] if drawn is not None else [])))
+        # the culling's proxy nodes take the largest of their members' opacities, so the spheres' own
+        # opacities are every row the lists can need (the plan's cull may not have run yet)
+        tbl_tex, distinct, table_ubo = _blocker_table(order, spheres.opacity)
     objects = receivers(depsgraph)
     source_ids = {ob.original.name: float(i) for i, ob in enumerate(objects)}
     skip = _plan_off_screen(plan, view_matrix, projection_matrix)
     scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0, plain)
     sph_ubo = _spheres_ubo(spheres, source_ids, opacity_rows(distinct, spheres.opacity))
     vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
-    items = []
-    cluster_draws = []  # issue 8: per receiver None or [(index batch, scene, spheres, caps ubo or None, members)]
-    cones = []          # per receiver the plan's cluster cones and balls (ReceiverPlan.cones) or None
+    items = []          # (batch, model, object UBO, albedo texture, kind, mirrored, cull back)
+    plans, entries = [], []   # per item: its viewport.ReceiverPlan (issue 8) or None, and its _MeshEntry
     planned = plan.by_name() if plan is not None else {}
-    frame_ubos = (_FrameUBOs(lit.lighting, order, drawn, source_ids, distinct, caps_bytes)
-                  if (plan is not None and blockers) else None)
     for i, ob in enumerate(objects):
         orig = ob.original
         if orig.name in skip:
@@ -754,9 +753,10 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         items.append((batch, model, _object_ubo(color, tex is not None, has_prt, float(i), rotation, order,
                                                 use_volume, model), tex, kind,
                       bool(np.linalg.det(model[:3, :3]) < 0.0), cull_back))
-        cluster_draws.append(_cluster_draws(entry, rp, frame_ubos, cell_view, cull_back)
-                             if (rp is not None and frame_ubos) else None)
-        cones.append(getattr(rp, "cones", None) if rp is not None else None)
+        covered = (rp is not None and blockers and getattr(entry, "vbo", None) is not None
+                   and 3 * len(rp.triangles) == entry.corner_vert.size)   # the plan covers its topology
+        plans.append(rp if covered else None)
+        entries.append(entry)
     report.objects = len(items)
     report.spheres = len(spheres)
     kinds = sorted({it[4] for it in items})  # (rotate, unit V_s): self-baked receivers rotate their PRT;
@@ -767,21 +767,21 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         return {k: get_shader(order, settings.exp_method, settings.display_mode, rotate=k[0], unit_vs=k[1], **kw)
                 for k in kinds}
 
-    # unit-V_s receivers drawn from a plan are shaded in screen space, each pixel once (_draw_resolved); the
+    # unit-V_s receivers drawn from a plan are shaded in screen space, each pixel once (_resolve_gbuffer, _resolve_shade),
+    # chosen by their cluster count (each cluster is one group depth; the groups come with the cull); the
     # others (and any past the 16-bit group depths) forward, sorted for one shader switch per kind
-    draws, resolve, groups = [], [], 0
-    for d in sorted(zip(items, cluster_draws, cones), key=lambda d: d[0][4]):
-        if (SCREEN_RESOLVE and d[1] and d[0][4] == (False, True) and settings.display_mode != "PLAIN"
-                and groups + len(d[1]) <= src.MAX_RESOLVE_GROUPS):
-            resolve.append(d)
-            groups += len(d[1])
-        else:
-            draws.append(d)
+    resolved, clusters = [], 0
+    for k, (it, rp) in enumerate(zip(items, plans)):
+        if (SCREEN_RESOLVE and rp is not None and it[4] == (False, True) and settings.display_mode != "PLAIN"
+                and np.any(np.diff(rp.clusters.triangle_offsets) > 0)
+                and clusters + len(rp.clusters) <= src.MAX_RESOLVE_GROUPS):
+            resolved.append(k)
+            clusters += len(rp.clusters)
     depth_variants = variants(blockers=False, depth_only=True)    # all compiled before any state or draw
     shade_variants = variants(blockers=blockers, volume=volumes is not None, caps=caps,
                               table_ubo=table_ubo is not None)
     resolve_shaders = None
-    if resolve:
+    if resolved:
         try:
             resolve_shaders = {stage: get_shader(order, settings.exp_method, settings.display_mode, blockers,
                                                  caps=caps, table_ubo=table_ubo is not None, unit_vs=True,
@@ -789,73 +789,91 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
                                for stage in ("GBUFFER", "RESOLVE", "GROUP_DEPTH", "COMPOSITE")}
         except src.ShaderBuildError as exc:      # the forward pass draws the same frame, only slower
             report.warnings.append("%s; shading triangle by triangle instead" % exc)
-            draws = sorted(draws + resolve, key=lambda d: d[0][4])
-            resolve = []
+            resolved = []
     blend = gpu.state.blend_get()
     gpu.state.blend_set("NONE")           # opaque colours; the G-buffer's fourth channels are data, not alpha
-    gpu.state.depth_test_set("LESS_EQUAL")
-    gpu.state.depth_mask_set(True)
-    gpu.state.color_mask_set(False, False, False, False)
-    current = None
-    resolved_items = {id(d[0]) for d in resolve}
-    for batch, model, obj_ubo, tex, rot, mirrored, cull in sorted((it for it in items if id(it) not in resolved_items),
-                                                                  key=lambda it: it[4]):
+    try:
+        gbuffer = None
+        if resolved:                      # queued first: llvmpipe rasterises it while the cull below runs
+            gbuffer = _resolve_gbuffer([(items[k], plans[k], entries[k]) for k in resolved], vp,
+                                       resolve_shaders["GBUFFER"])
+        if plan is not None:
+            plan.finish()                 # the deferred frame-wide cull, if any
+        # issue 8: the plan's lists index plan.draw_spheres (its spheres, then culling's merged proxies)
+        drawn = getattr(plan, "draw_spheres", plan.spheres) if plan is not None else None
+        frame_ubos = (_FrameUBOs(lit.lighting, order, drawn, source_ids, distinct, caps_bytes)
+                      if (plan is not None and blockers) else None)
+        in_resolve = set(resolved)
+        cluster_draws = []  # per item None or [(index batch or None, scene, spheres, caps ubo or None, members)]
+        for k, (it, rp, entry) in enumerate(zip(items, plans, entries)):
+            cluster_draws.append(_cluster_draws(entry, rp, frame_ubos, cell_view, it[6], batches=k not in in_resolve)
+                                 if (rp is not None and frame_ubos) else None)
+        draws = sorted(((items[k], cluster_draws[k]) for k in range(len(items)) if k not in in_resolve),
+                       key=lambda d: d[0][4])
+        gpu.state.depth_test_set("LESS_EQUAL")
+        gpu.state.depth_mask_set(True)
+        gpu.state.color_mask_set(False, False, False, False)
+        current = None
         # (the resolved receivers' depth comes with their composite, which writes it: no pre-pass for them)
-        _set_facing(mirrored, cull)
-        if depth_variants[rot] is not current:
-            current = depth_shader = depth_variants[rot]
-            _bind_frame(depth_shader, vp, scene_ubo, sph_ubo)
-        depth_shader.uniform_float("shd_model", _mat(model))
-        depth_shader.uniform_block("shd_object", obj_ubo)
-        batch.draw(depth_shader)
-    gpu.state.color_mask_set(True, True, True, True)
-    gpu.state.depth_mask_set(False)
-    gpu.state.depth_test_set("EQUAL")
-    current = None
-    for (batch, model, obj_ubo, tex, rot, mirrored, cull), cdraws, _cones in draws:
-        _set_facing(mirrored, cull)
-        if shade_variants[rot] is not current:
-            current = shader = shade_variants[rot]
-            _bind_frame(shader, vp, scene_ubo, sph_ubo)
-            if table_ubo is not None:
-                shader.uniform_block("shd_table", table_ubo)
-            elif blockers:
-                shader.uniform_sampler("shd_blocker_table", tbl_tex)
-            if volumes is not None:
-                volumes.bind(shader)
-            if caps_ubo is not None:
+        for (batch, model, obj_ubo, tex, rot, mirrored, cull), _cd in draws:
+            _set_facing(mirrored, cull)
+            if depth_variants[rot] is not current:
+                current = depth_shader = depth_variants[rot]
+                _bind_frame(depth_shader, vp, scene_ubo, sph_ubo)
+            depth_shader.uniform_float("shd_model", _mat(model))
+            depth_shader.uniform_block("shd_object", obj_ubo)
+            batch.draw(depth_shader)
+        gpu.state.color_mask_set(True, True, True, True)
+        gpu.state.depth_mask_set(False)
+        gpu.state.depth_test_set("EQUAL")
+        current = None
+        for (batch, model, obj_ubo, tex, rot, mirrored, cull), cdraws in draws:
+            _set_facing(mirrored, cull)
+            if shade_variants[rot] is not current:
+                current = shader = shade_variants[rot]
+                _bind_frame(shader, vp, scene_ubo, sph_ubo)
+                if table_ubo is not None:
+                    shader.uniform_block("shd_table", table_ubo)
+                elif blockers:
+                    shader.uniform_sampler("shd_blocker_table", tbl_tex)
+                if volumes is not None:
+                    volumes.bind(shader)
+                if caps_ubo is not None:
+                    shader.uniform_block("shd_caps", caps_ubo)
+            shader.uniform_float("shd_model", _mat(model))
+            shader.uniform_block("shd_object", obj_ubo)
+            shader.uniform_sampler("shd_albedo_tex", tex if tex is not None else _white())
+            if cdraws is None:
+                batch.draw(shader)
+                report.draws += 1
+                continue
+            bound = (None, None, caps_ubo)
+            for cbatch, c_scene_ubo, c_sph_ubo, c_caps_ubo, _m in cdraws:  # issue 8: one draw per group
+                if c_scene_ubo is not bound[0]:
+                    shader.uniform_block("shd_scene", c_scene_ubo)
+                if c_sph_ubo is not bound[1]:
+                    shader.uniform_block("shd_spheres", c_sph_ubo)
+                c_caps_ubo = c_caps_ubo if c_caps_ubo is not None else caps_ubo
+                if c_caps_ubo is not bound[2]:
+                    shader.uniform_block("shd_caps", c_caps_ubo)
+                bound = (c_scene_ubo, c_sph_ubo, c_caps_ubo)
+                cbatch.draw(shader)
+                report.draws += 1
+            shader.uniform_block("shd_scene", scene_ubo)
+            shader.uniform_block("shd_spheres", sph_ubo)
+            if bound[2] is not caps_ubo:
                 shader.uniform_block("shd_caps", caps_ubo)
-        shader.uniform_float("shd_model", _mat(model))
-        shader.uniform_block("shd_object", obj_ubo)
-        shader.uniform_sampler("shd_albedo_tex", tex if tex is not None else _white())
-        if cdraws is None:
-            batch.draw(shader)
-            report.draws += 1
-            continue
-        bound = (None, None, caps_ubo)
-        for cbatch, c_scene_ubo, c_sph_ubo, c_caps_ubo, _m in cdraws:  # issue 8: one draw per group, its spheres
-            if c_scene_ubo is not bound[0]:
-                shader.uniform_block("shd_scene", c_scene_ubo)
-            if c_sph_ubo is not bound[1]:
-                shader.uniform_block("shd_spheres", c_sph_ubo)
-            c_caps_ubo = c_caps_ubo if c_caps_ubo is not None else caps_ubo
-            if c_caps_ubo is not bound[2]:
-                shader.uniform_block("shd_caps", c_caps_ubo)
-            bound = (c_scene_ubo, c_sph_ubo, c_caps_ubo)
-            cbatch.draw(shader)
-            report.draws += 1
-        shader.uniform_block("shd_scene", scene_ubo)
-        shader.uniform_block("shd_spheres", sph_ubo)
-        if bound[2] is not caps_ubo:
-            shader.uniform_block("shd_caps", caps_ubo)
-    if resolve:
-        frame = dict(vp=vp, caps_ubo=caps_ubo, table_ubo=table_ubo, tbl_tex=tbl_tex, blockers=blockers)
-        report.draws += _draw_resolved(resolve, frame, resolve_shaders)
-        report.resolved = len(resolve)
-    gpu.state.depth_test_set("NONE")
-    gpu.state.depth_mask_set(False)
-    _set_facing(False, False)
-    gpu.state.blend_set(blend)
+        if gbuffer is not None:
+            frame = dict(vp=vp, caps_ubo=caps_ubo, table_ubo=table_ubo, tbl_tex=tbl_tex, blockers=blockers)
+            report.draws += _resolve_shade(gbuffer, [(items[k], cluster_draws[k], plans[k].cones) for k in resolved],
+                                           frame, resolve_shaders)
+            report.resolved = len(resolved)
+    finally:
+        gpu.state.depth_test_set("NONE")
+        gpu.state.depth_mask_set(False)
+        gpu.state.color_mask_set(True, True, True, True)
+        _set_facing(False, False)
+        gpu.state.blend_set(blend)
     return report
 
 
@@ -868,7 +886,7 @@ def _plan_off_screen(plan, view_matrix, projection_matrix):
     return plan.off_screen if np.array_equal(vp, plan.view_projection) else frozenset()
 
 
-#: unit-V_s receivers drawn from a frame plan are shaded once per pixel in screen space (``_draw_resolved``;
+#: unit-V_s receivers drawn from a frame plan are shaded once per pixel in screen space (``_resolve_shade``;
 #: the same image as the forward pass; tests turn it off to compare)
 SCREEN_RESOLVE = True
 _resolve_textures = {}      # (width, height) -> _ResolveTextures (a few sizes: several 3D views)
@@ -887,6 +905,7 @@ class _ResolveTextures:
         self.gbuf_depth = gpu.types.GPUTexture(size, format="DEPTH_COMPONENT32F")
         self.color = gpu.types.GPUTexture(size, format="RGBA32F")
         self.group_depth = gpu.types.GPUTexture(size, format="DEPTH_COMPONENT32F")
+        self.flush = gpu.types.GPUTexture((4, 4), format="RGBA8")   # _flush's own target
 
 
 def _resolve_targets(width, height):
@@ -954,23 +973,28 @@ def _group_rects(rects, members):
     return [tuple(r) for r in out.tolist()]
 
 
-def _draw_resolved(resolve, frame, shaders):
-    """Shade the unit-V_s receivers of ``resolve`` (``draw_scene``'s ``(item, cluster draws, cones)``) once per
-    pixel (``shader_source``, the resolve's four steps): a G-buffer pass of their draw groups, the groups as
-    depths, one screen rectangle per group tested EQUAL against its depth and shaded with the group's uniform
-    blocks, and the composite into the bound framebuffer (whose depth already holds the pre-pass: the colours
-    land where these surfaces are the nearest). Returns the number of group draws."""
+class _GBuffer:
+    """The queued G-buffer pass of a frame's resolve (``_resolve_gbuffer``): targets, viewport, the screen
+    rectangle of each cluster drawn into it (global cluster index = ``offsets[receiver] + cluster``)."""
+
+    __slots__ = ("tex", "viewport", "rects", "offsets", "union")
+
+
+def _resolve_gbuffer(resolve, vp, gb):
+    """Step (1) of the resolve for ``resolve`` (``[(item, ReceiverPlan, _MeshEntry)]``): the G-buffer pass, one
+    draw per cluster writing its global cluster index (``_resolve_shade`` maps it to the cluster's draw
+    group), then ``_flush`` hands the queued pass to llvmpipe's rasteriser threads so it runs while the
+    caller culls. Needs nothing of the cull; returns a ``_GBuffer`` for ``_resolve_shade``, or None when the
+    viewport is empty."""
     x, y, w, h = gpu.state.viewport_get()
     if w <= 0 or h <= 0:
-        return 0
-    tex = _resolve_targets(x + w, y + h)
-    vp = frame["vp"]
+        return None
+    out = _GBuffer()
+    out.tex = tex = _resolve_targets(x + w, y + h)
+    out.viewport = (x, y, w, h)
     pad = (4.0 / w, 4.0 / h)                      # two pixels: the rectangles are conservative
-    quad = _quad_batch()
-    groups = []                                   # (rect, object UBO, scene UBO, spheres UBO, caps UBO or None)
+    rects, offsets, offset = [], [], 0
     gbuf_fb = gpu.types.GPUFrameBuffer(depth_slot=tex.gbuf_depth, color_slots=tuple(tex.gbuf))
-    resolve_fb = gpu.types.GPUFrameBuffer(depth_slot=tex.group_depth, color_slots=(tex.color,))
-    gb, rs, gd, cp = (shaders[k] for k in ("GBUFFER", "RESOLVE", "GROUP_DEPTH", "COMPOSITE"))
     try:
         with gbuf_fb.bind():
             gpu.state.viewport_set(x, y, w, h)
@@ -979,31 +1003,102 @@ def _draw_resolved(resolve, frame, shaders):
             gpu.state.depth_mask_set(True)
             gb.bind()
             gb.uniform_float("shd_view_projection", _mat(vp))
-            for (batch, model, obj_ubo, albedo_tex, _rot, mirrored, cull), cdraws, cones in resolve:
+            for (batch, model, obj_ubo, albedo_tex, _rot, mirrored, cull), rp, entry in resolve:
                 _set_facing(mirrored, cull)
                 gb.uniform_float("shd_model", _mat(model))
                 gb.uniform_block("shd_object", obj_ubo)
                 gb.uniform_sampler("shd_albedo_tex", albedo_tex if albedo_tex is not None else _white())
-                rects = _group_rects(cluster_rects(cones[2], cones[3], vp, pad) if cones is not None else None,
-                                     [d[4] for d in cdraws])
-                for (cbatch, c_scene_ubo, c_sph_ubo, c_caps_ubo, _members), rect in zip(cdraws, rects):
-                    gb.uniform_block("shd_group", _group_ubo(len(groups)))   # (draw_scene keeps them < 2**16 - 1)
+                for cbatch, c in _cluster_batches(entry, rp):
+                    gb.uniform_block("shd_group", _group_ubo(offset + c))     # (< 2**16 - 1: draw_scene)
                     cbatch.draw(gb)
-                    groups.append((rect, obj_ubo, c_scene_ubo, c_sph_ubo, c_caps_ubo))
+                # each cluster's bounding ball (the plan's, or made here for a plan without cones: unculled)
+                balls = (rp.cones[2], rp.cones[3]) if rp.cones is not None else rp.clusters.bounds(rp.vertices)
+                rects.append(cluster_rects(balls[0], balls[1], vp, pad))
+                offsets.append(offset)
+                offset += len(rp.clusters)
         _set_facing(False, False)
-        if not groups:
-            return 0
-        r = np.array([g[0] for g in groups])
-        union = (float(r[:, 0].min()), float(r[:, 1].min()), float(r[:, 2].max()), float(r[:, 3].max()))
-        draws = 0
+        resolve_fb = gpu.types.GPUFrameBuffer(depth_slot=tex.group_depth, color_slots=(tex.color,))
         with resolve_fb.bind():
             gpu.state.viewport_set(x, y, w, h)
-            resolve_fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
+            resolve_fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)     # (and the G-buffer pass is queued)
+        _flush(tex)
+    finally:
+        gpu.state.viewport_set(x, y, w, h)
+    out.rects, out.offsets = rects, offsets
+    r = np.concatenate(rects) if rects else np.zeros((0, 4))
+    out.union = ((float(r[:, 0].min()), float(r[:, 1].min()), float(r[:, 2].max()), float(r[:, 3].max()))
+                 if len(r) else (-1.0, -1.0, 1.0, 1.0))
+    return out
+
+
+_flush_batch = {}
+
+
+def _flush(tex):
+    """Hand what is queued to the rasteriser without waiting: a one-pixel triangle drawn into a small target of
+    its own (``tex.flush``; llvmpipe starts a queued pass when a draw goes to another framebuffer, and the
+    Python gpu module has no flush). Identity matrices, so the viewport's own stack does not move it."""
+    from mathutils import Matrix
+    t = _flush_batch.get("tri")
+    if t is None:
+        from gpu_extras.batch import batch_for_shader
+        sh = gpu.shader.from_builtin("UNIFORM_COLOR")
+        t = _flush_batch["tri"] = (sh, batch_for_shader(sh, "TRIS", {"pos": [(-1, -1, 0), (1, -1, 0), (-1, 1, 0)]}))
+    sh, batch = t
+    fb = gpu.types.GPUFrameBuffer(color_slots=(tex.flush,))
+    with fb.bind():
+        vp = gpu.state.viewport_get()
+        gpu.state.viewport_set(0, 0, 4, 4)
+        with gpu.matrix.push_pop(), gpu.matrix.push_pop_projection():
+            gpu.matrix.load_identity()
+            gpu.matrix.load_projection_matrix(Matrix.Identity(4))
+            sh.bind()
+            sh.uniform_float("color", (0.0, 0.0, 0.0, 1.0))
+            batch.draw(sh)
+        gpu.state.viewport_set(*vp)
+
+
+def _resolve_shade(gbuffer, resolve, frame, shaders):
+    """Steps (2)-(4) of the resolve: each G-buffer pixel's draw group as a depth (GROUP_DEPTH_FRAGMENT: the
+    pixel's cluster, looked up in a per-frame cluster -> group texture made from the cull's groups), one
+    screen rectangle per group tested EQUAL against it and shaded with the group's uniform blocks (``resolve``:
+    ``[(item, cluster draws, cones)]`` in ``_resolve_gbuffer``'s order), and the composite into the bound
+    framebuffer (whose depth already holds the pre-pass: the colours land where these surfaces are the
+    nearest). Returns the number of group draws."""
+    if gbuffer is None:
+        return 0
+    x, y, w, h = gbuffer.viewport
+    tex = gbuffer.tex
+    quad = _quad_batch()
+    resolve_fb = gpu.types.GPUFrameBuffer(depth_slot=tex.group_depth, color_slots=(tex.color,))
+    rs, gd, cp = (shaders[k] for k in ("RESOLVE", "GROUP_DEPTH", "COMPOSITE"))
+    # the draw groups the cull made: each cluster's group (the group depth step reads it by cluster), and the
+    # rectangle of each group (the union of its clusters')
+    total = (gbuffer.offsets[-1] + len(gbuffer.rects[-1])) if gbuffer.offsets else 0
+    cluster_group = np.full(max(total, 1), -1.0, np.float32)
+    groups = []                                   # (rect, object UBO, scene UBO, spheres UBO, caps UBO or None)
+    for ((_b, _m, obj_ubo, _t, _r, _mi, _c), cdraws, _cones), rects, offset in zip(resolve, gbuffer.rects,
+                                                                                  gbuffer.offsets):
+        members = [d[4] for d in cdraws]
+        for (_cb, c_scene_ubo, c_sph_ubo, c_caps_ubo, mem), rect in zip(cdraws, _group_rects(rects, members)):
+            cluster_group[offset + mem] = len(groups)
+            groups.append((rect, obj_ubo, c_scene_ubo, c_sph_ubo, c_caps_ubo))
+    width = min(len(cluster_group), 4096)
+    height = -(-len(cluster_group) // width)
+    data = np.full(width * height, -1.0, np.float32)
+    data[:len(cluster_group)] = cluster_group
+    map_tex = gpu.types.GPUTexture((width, height), format="R32F",
+                                   data=gpu.types.Buffer("FLOAT", data.size, data))
+    draws = 0
+    try:
+        with resolve_fb.bind():
+            gpu.state.viewport_set(x, y, w, h)
             gpu.state.depth_test_set("ALWAYS")
             gpu.state.depth_mask_set(True)
             gd.bind()
             gd.uniform_sampler("shd_gbuf1", tex.gbuf[1])
-            gd.uniform_float("shd_rect", union)
+            gd.uniform_sampler("shd_cluster_group", map_tex)
+            gd.uniform_float("shd_rect", gbuffer.union)
             gd.uniform_float("shd_rect_z", 0.0)
             quad.draw(gd)
             gpu.state.depth_test_set("EQUAL")      # early depth test: only the group's own pixels are shaded
@@ -1044,11 +1139,36 @@ def _draw_resolved(resolve, frame, shaders):
     cp.uniform_sampler("shd_gbuf0", tex.gbuf[0])
     cp.uniform_sampler("shd_gbuf1", tex.gbuf[1])
     cp.uniform_sampler("shd_resolved", tex.color)
-    cp.uniform_float("shd_rect", union)
+    cp.uniform_float("shd_rect", gbuffer.union)
     cp.uniform_float("shd_rect_z", 0.0)
     quad.draw(cp)
     gpu.state.depth_mask_set(False)
     return draws
+
+
+def _cluster_batches(entry, rp):
+    """``[(batch, cluster)]``: one index batch per cluster of ``rp`` that has triangles (the resolve's G-buffer
+    pass). Index buffers are cached with the group ones (a one-cluster group's key), batches with them for
+    receivers that do not deform (same vbo)."""
+    if entry.groups_owner is not rp.clusters or len(entry.groups) > _MAX_CACHED_GROUPS:
+        entry.groups, entry.groups_owner = {}, rp.clusters     # reclustered: index buffers are stale
+    cl = rp.clusters
+    off, order_t = cl.triangle_offsets, cl.triangle_order
+    corners = np.arange(3, dtype=np.int32)[None, :]
+    out = []
+    for c in np.flatnonzero(np.diff(off) > 0).tolist():
+        gkey = np.array([c], np.int64).tobytes()
+        cached = entry.groups.get(gkey)
+        if cached is None:
+            idx = entry.inv[3 * order_t[off[c]:off[c + 1]].astype(np.int64)[:, None] + corners]
+            cached = entry.groups[gkey] = [gpu.types.GPUIndexBuf(type="TRIS", seq=idx), None]
+        batch = cached[1]
+        if batch is None:
+            batch = gpu.types.GPUBatch(type="TRIS", buf=entry.vbo, elem=cached[0])
+            if entry.batch is not None:          # static receiver: the vbo stays, keep the batch
+                cached[1] = batch
+        out.append((batch, c))
+    return out
 
 
 def _bind_frame(shader, vp, scene_ubo, sph_ubo):
@@ -1239,7 +1359,7 @@ def _split_by_cells(rp, need, groups):
             yield sub, np.concatenate(parts), keep, distant, sun_count
 
 
-def _cluster_draws(entry, rp, frame_ubos, cell_view=None, cull_back=False):
+def _cluster_draws(entry, rp, frame_ubos, cell_view=None, cull_back=False, batches=True):
     """``[(index batch, scene UBO, spheres UBO, ShdCaps of a world-cell subset or None, member clusters)]`` per
     draw group of
     the receiver plan ``rp`` (``viewport.ReceiverPlan``), or None when the plan does not cover the
@@ -1247,6 +1367,7 @@ def _cluster_draws(entry, rp, frame_ubos, cell_view=None, cull_back=False):
 
     Index buffers are cached per receiver by the member clusters of a group (their triangles only change
     with the clustering); for receivers that do not deform the batches are cached with them (same vbo).
+    ``batches=False`` (resolved receivers, whose G-buffer is drawn by cluster): the batch is None.
     """
     vbo = getattr(entry, "vbo", None)
     if rp is None or vbo is None or 3 * len(rp.triangles) != entry.corner_vert.size:
@@ -1260,16 +1381,18 @@ def _cluster_draws(entry, rp, frame_ubos, cell_view=None, cull_back=False):
     # clusters sharing a sphere list and lighting are merged (viewport.ReceiverPlan.draw_group_members);
     # distant: (K, 3) light with the far spheres folded in, or None for the scene's own
     for members, tris, keep, distant, sun_count in _split_by_cells(rp, need, rp.draw_group_members(src.MAX_SPHERES)):
-        gkey = members.tobytes()
-        cached = entry.groups.get(gkey)
-        if cached is None:
-            idx = entry.inv[3 * tris.astype(np.int64)[:, None] + corners]
-            cached = entry.groups[gkey] = [gpu.types.GPUIndexBuf(type="TRIS", seq=idx), None]
-        batch = cached[1]
-        if batch is None:
-            batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=cached[0])
-            if entry.batch is not None:          # static receiver: the vbo stays, keep the batch
-                cached[1] = batch
+        batch = None
+        if batches:
+            gkey = members.tobytes()
+            cached = entry.groups.get(gkey)
+            if cached is None:
+                idx = entry.inv[3 * tris.astype(np.int64)[:, None] + corners]
+                cached = entry.groups[gkey] = [gpu.types.GPUIndexBuf(type="TRIS", seq=idx), None]
+            batch = cached[1]
+            if batch is None:
+                batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=cached[0])
+                if entry.batch is not None:          # static receiver: the vbo stays, keep the batch
+                    cached[1] = batch
         cells = _group_cells(members, need) if need is not None else None
         out.append((batch, frame_ubos.scene(distant, len(keep), sun_count), frame_ubos.spheres(keep),
                     None if cells is None else frame_ubos.caps(cells), members))

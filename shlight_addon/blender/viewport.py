@@ -141,6 +141,8 @@ def similarity_rotation(normal_matrix):
 
 #: receivers whose evaluated bounds lie outside the view frustum are left out of the frame (``prepare_frame``)
 FRUSTUM_CULLING = True
+#: ``draw_frame`` defers the frame-wide cull until draw.py has queued the G-buffer pass (``prepare_frame(defer=)``)
+DEFER_CULLING = True
 
 
 def off_screen_bounds(ob_eval, view_projection):
@@ -327,7 +329,8 @@ class ReceiverPlan:
         self.normals = arrays.normals
         self.triangles = arrays.triangles
         self.clusters = clusters
-        self.lists = lists
+        self._lists = lists
+        self._finish = None             # the plan's deferred cull (``FramePlan.defer``), run on first use
         self.draw_mesh = draw_mesh
         #: ``(axes (C, 3), half-angles (C,), centres (C, 3), radii (C,), exact)`` of the clusters this frame
         #: (normal cones and bounding balls; exact: the cones hold every corner normal), or None (unculled)
@@ -338,6 +341,17 @@ class ReceiverPlan:
         #: was made for, or None (draw.py reuses them when it draws from the same camera)
         self.sides = sides
 
+
+    @property
+    def lists(self):
+        """``culling.SphereLists`` of its clusters (made now if the plan deferred the cull)."""
+        if self._lists is None and self._finish is not None:
+            self._finish()
+        return self._lists
+
+    @lists.setter
+    def lists(self, value):
+        self._lists, self._finish = value, None
 
     def draw_groups(self, max_spheres=None):
         """``[(triangles (T_g,) int, keep (N_g,) sphere indices, distant (K, 3) or None)]``: the
@@ -427,6 +441,7 @@ class FramePlan:
         self.draw_spheres = spheres
         #: draw calls of the shading pass (set by ``draw_frame``)
         self.draws = 0
+        self._pending = None
         #: names of the receivers left out because their evaluated bounds lie outside the view frustum
         #: (``off_screen``), and the ``(4, 4)`` view-projection that decided it (None without a camera):
         #: draw.py leaves them out only when it draws with that same matrix
@@ -438,6 +453,45 @@ class FramePlan:
         if self._by_name is None:
             self._by_name = {r.name: r for r in self.receivers}
         return self._by_name
+
+    def attach(self, lists, starts):
+        """Give each receiver its rows of the frame-wide ``lists`` (``starts``: cluster offsets per receiver)
+        and set ``draw_spheres`` (the spheres, then the culling's proxy nodes when it made any)."""
+        for k, rp in enumerate(self.receivers):
+            rp._lists, rp._finish = lists.rows(starts[k], starts[k + 1]), None
+        px = lists.proxies
+        if px is not None and len(px):      # the lists index spheres, then proxy nodes (draw.py's UBO rows)
+            sp = self.spheres
+            self.draw_spheres = SphereArrays(np.concatenate([sp.centers, px.centres]),
+                                             np.concatenate([sp.radii, px.radii]),
+                                             np.concatenate([sp.opacity, px.opacity]),
+                                             np.concatenate([sp.source, px.source]),
+                                             list(sp.names) + [""] * len(px))
+        self._pending = None
+
+    def defer(self, make_lists, starts):
+        """Leave the frame-wide cull (``make_lists()``, a ``culling.SphereLists``) for ``finish``."""
+        self._pending = (make_lists, starts)
+        for rp in self.receivers:
+            rp._finish = self.finish
+
+    def finish(self):
+        """Run the deferred cull now, if any (the receivers' ``lists`` and ``draw_spheres`` then exist)."""
+        if self._pending is None:
+            return
+        make_lists, starts = self._pending
+        t = time.perf_counter()
+        lists = make_lists()
+        self.attach(lists, starts)
+        dt = 1e3 * (time.perf_counter() - t)
+        self.timings["culling_ms"] += dt
+        self.timings["cpu_ms"] += dt
+        self.timings["deferred_ms"] = dt
+
+    @property
+    def pending(self):
+        """Whether the frame-wide cull is still to run (``defer``)."""
+        return self._pending is not None
 
     def mean_spheres_per_triangle(self):
         """Triangle-weighted mean length of the cluster sphere lists (what a pixel loops over)."""
@@ -637,7 +691,7 @@ def _fold_share(scene, lighting, arrays_list, geoms, sides):
 
 
 def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_MIN, view_layer=None, fold=True,
-                  view_matrix=None, projection_matrix=None, exact=False, order=None, light_model=None):
+                  view_matrix=None, projection_matrix=None, exact=False, order=None, light_model=None, defer=False):
     """CPU side of one viewport frame (``FramePlan``): spheres, skinned receivers, clusters, culling.
 
     All clusters of all receivers are culled in one ``(C_total, S)`` pass (``culling.cull_frame``):
@@ -651,7 +705,10 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     camera use it too. ``exact`` (with ``cull=False``, the offscreen renderer): every sphere is kept, but the
     clusters still get their cones (draw.py's world-cell subsets) and the spheres that may cover a cap sun
     are listed first: the same image as one draw per receiver, with less per-pixel work. ``order`` /
-    ``light_model``: override the scene's (a render with its own settings).
+    ``light_model``: override the scene's (a render with its own settings). ``defer``: the frame-wide cull
+    runs on the first use of a receiver's ``lists`` (``FramePlan.finish``; draw.py calls it once the
+    G-buffer pass is queued, so llvmpipe rasterises it meanwhile); its time is added to ``culling_ms`` and
+    ``cpu_ms`` then, and kept as ``deferred_ms``.
     """
     t0 = time.perf_counter()
     order = int(scene.shlight.order) if order is None else int(order)
@@ -753,23 +810,28 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         sides = _view_sides(arrays_list, geoms, statics, camera, planes)
         share = _fold_share(scene, lighting, arrays_list, geoms, sides) if fold else None
         cull_axes, cull_halves, cull_slabs = _culling_cones(geoms, sides)
-        lists = culling.cull_frame(centres, np.concatenate(radii), spheres.centers, spheres.radii,
-                                   spheres.opacity, theta_min, exclude, fold_sh, local, order,
-                                   fold=fold, cone_axes=cull_axes,
-                                   cone_half_angles=cull_halves, slabs=cull_slabs,
-                                   fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0, exact_cones=all(exacts),
-                                   sphere_source=spheres.source, proxy_angle=PROXY_ANGLE,
-                                   light_spheres=_light_spheres(lighting), sun_cones=_sun_cones(lighting),
-                                   fold_share=share)
-        if lists.lighting is not None and getattr(lighting, "full_sh", None) is not None:
-            # cap model: the shader's SH part is ``distant``; it gets only the change the fold made
-            lists.lighting = lists.lighting + (np.asarray(lighting.distant, float) - fold_sh)[None]
+
+        def frame_lists():
+            out = culling.cull_frame(centres, np.concatenate(radii), spheres.centers, spheres.radii,
+                                     spheres.opacity, theta_min, exclude, fold_sh, local, order,
+                                     fold=fold, cone_axes=cull_axes,
+                                     cone_half_angles=cull_halves, slabs=cull_slabs,
+                                     fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0, exact_cones=all(exacts),
+                                     sphere_source=spheres.source, proxy_angle=PROXY_ANGLE,
+                                     light_spheres=_light_spheres(lighting), sun_cones=_sun_cones(lighting),
+                                     fold_share=share)
+            if out.lighting is not None and getattr(lighting, "full_sh", None) is not None:
+                # cap model: the shader's SH part is ``distant``; it gets only the change the fold made
+                out.lighting = out.lighting + (np.asarray(lighting.distant, float) - fold_sh)[None]
+            return out
+        lists = None if defer else frame_lists()
     else:
         lists = culling.keep_all(len(owner), S, exclude)
     for k, (obj, arrays) in enumerate(arrays_list):
         # (axes, half-angles, centres, radii, exact) of this receiver's clusters: draw.py's cell subsets
         cones = (geoms[k][3], geoms[k][4], geoms[k][1], geoms[k][2], geoms[k][6]) if geoms else None
-        receivers.append(ReceiverPlan(obj, arrays, clusters[k], lists.rows(starts[k], starts[k + 1]),
+        receivers.append(ReceiverPlan(obj, arrays, clusters[k], None if lists is None else
+                                      lists.rows(starts[k], starts[k + 1]),
                                       draw_meshes[k], cones, planes.get(k),
                                       (camera,) + sides[k] if sides is not None and camera is not None else None))
     t4 = time.perf_counter()
@@ -779,13 +841,10 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     plan = FramePlan(spheres, receivers, order, cull, timings, skipped)
     plan.lighting_report = light_report
     plan.off_screen, plan.view_projection = frozenset(off_screen), vp
-    px = lists.proxies
-    if px is not None and len(px):      # the lists index spheres, then proxy nodes (draw.py's UBO rows)
-        plan.draw_spheres = SphereArrays(np.concatenate([spheres.centers, px.centres]),
-                                         np.concatenate([spheres.radii, px.radii]),
-                                         np.concatenate([spheres.opacity, px.opacity]),
-                                         np.concatenate([spheres.source, px.source]),
-                                         list(spheres.names) + [""] * len(px))
+    if lists is None:
+        plan.defer(frame_lists, starts)
+    else:
+        plan.attach(lists, starts)
     return plan
 
 
@@ -800,10 +859,12 @@ def draw_frame(scene, depsgraph, view_matrix, projection_matrix, cull=True, thet
     except ImportError as exc:
         raise ShlightError("the draw module (blender/draw.py) is not available: %s" % exc)
     plan = prepare_frame(scene, depsgraph, cull, theta_min, view_matrix=view_matrix,
-                         projection_matrix=projection_matrix)
+                         projection_matrix=projection_matrix, defer=DEFER_CULLING)
     t0 = time.perf_counter()
     report = draw.draw_scene(depsgraph, view_matrix, projection_matrix, scene.shlight, sphere_lists=plan)
-    plan.timings["draw_submit_ms"] = 1e3 * (time.perf_counter() - t0)
+    plan.finish()                     # (a no-op once draw_scene ran it)
+    # the draw's own time: the deferred cull (counted in the plan's culling_ms / cpu_ms) ran inside it
+    plan.timings["draw_submit_ms"] = 1e3 * (time.perf_counter() - t0) - plan.timings.get("deferred_ms", 0.0)
     plan.draws = int(getattr(report, "draws", 0))
     return plan
 

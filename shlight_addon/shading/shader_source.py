@@ -489,8 +489,8 @@ DEPTH_FRAGMENT = "void main() { frag_color = vec4(0.0); }\n"
 # FRAGMENT_MAIN under SHD_RESOLVE shades them with the group's uniform blocks exactly as the forward pass
 # would; (4) COMPOSITE_FRAGMENT copies the colours into the target framebuffer with the surface depth, so
 # the target's depth (Blender's scene, the other receivers) hides what is behind.
-GROUP_UBO_SLOT = 6                 # ShdGroup shd_group (G-buffer pass): x = the draw group's index
-GBUF_SAMPLER_SLOTS = (6, 7, 8)     # shd_gbuf0 (position, depth), shd_gbuf1 (normal, group), shd_gbuf2 (albedo)
+GROUP_UBO_SLOT = 6                 # ShdGroup shd_group (G-buffer pass): x = the cluster's global index
+GBUF_SAMPLER_SLOTS = (6, 7, 8)     # shd_gbuf0 (position, depth), shd_gbuf1 (normal, cluster), shd_gbuf2 (albedo)
 RESOLVED_SAMPLER_SLOT = 9          # shd_resolved: the resolved colours (composite)
 GROUP_DEPTH_STEP = 2.0 ** -16      # group g is depth (g + 1) * step: at most 2**16 - 2 groups per frame
 MAX_RESOLVE_GROUPS = 2 ** 16 - 2
@@ -510,9 +510,19 @@ QUAD_VERTEX = """
 void main() { gl_Position = vec4(mix(shd_rect.xy, shd_rect.zw, corner), shd_rect_z, 1.0); }
 """
 
+CLUSTER_GROUP_SAMPLER_SLOT = 10    # shd_cluster_group (group depth step): the draw group of each cluster
+
+#: the G-buffer holds the pixel's cluster (global index; -1: no surface); its draw group comes from the
+#: cull, in ``shd_cluster_group`` (R32F, cluster i at texel (i % width, i / width))
 GROUP_DEPTH_FRAGMENT = """
 void main() {
-  float g = texelFetch(shd_gbuf1, ivec2(gl_FragCoord.xy), 0).w;
+  float c = texelFetch(shd_gbuf1, ivec2(gl_FragCoord.xy), 0).w;
+  float g = -1.0;
+  if (c >= 0.0) {
+    int i = int(c + 0.5);
+    int w = textureSize(shd_cluster_group, 0).x;
+    g = texelFetch(shd_cluster_group, ivec2(i %% w, i / w), 0).r;
+  }
   gl_FragDepth = (g >= 0.0) ? (g + 1.0) * %s : 1.0;
   frag_color = vec4(0.0);
 }
