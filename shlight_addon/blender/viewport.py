@@ -341,7 +341,6 @@ class ReceiverPlan:
         #: was made for, or None (draw.py reuses them when it draws from the same camera)
         self.sides = sides
 
-
     @property
     def lists(self):
         """``culling.SphereLists`` of its clusters (made now if the plan deferred the cull)."""
@@ -830,8 +829,7 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     for k, (obj, arrays) in enumerate(arrays_list):
         # (axes, half-angles, centres, radii, exact) of this receiver's clusters: draw.py's cell subsets
         cones = (geoms[k][3], geoms[k][4], geoms[k][1], geoms[k][2], geoms[k][6]) if geoms else None
-        receivers.append(ReceiverPlan(obj, arrays, clusters[k], None if lists is None else
-                                      lists.rows(starts[k], starts[k + 1]),
+        receivers.append(ReceiverPlan(obj, arrays, clusters[k], None,      # lists: plan.attach / defer
                                       draw_meshes[k], cones, planes.get(k),
                                       (camera,) + sides[k] if sides is not None and camera is not None else None))
     t4 = time.perf_counter()
