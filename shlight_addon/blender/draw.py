@@ -581,6 +581,7 @@ def clear_caches():
     _caps_subsets["full"] = None
     _caps_subsets["ubos"] = {}
     _resolve_textures.clear()
+    _resolve_batches.clear()
     _group_ubos.clear()
 
 
@@ -717,10 +718,10 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         tbl_tex, distinct, table_ubo = _blocker_table(order, spheres.opacity)
     objects = receivers(depsgraph)
     source_ids = {ob.original.name: float(i) for i, ob in enumerate(objects)}
-    skip = _plan_off_screen(plan, view_matrix, projection_matrix)
+    vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
+    skip = _plan_off_screen(plan, vp)
     scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0, plain)
     sph_ubo = _spheres_ubo(spheres, source_ids, opacity_rows(distinct, spheres.opacity))
-    vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
     items = []          # (batch, model, object UBO, albedo texture, kind, mirrored, cull back)
     plans, entries = [], []   # per item: its viewport.ReceiverPlan (issue 8) or None, and its _MeshEntry
     planned = plan.by_name() if plan is not None else {}
@@ -753,9 +754,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         items.append((batch, model, _object_ubo(color, tex is not None, has_prt, float(i), rotation, order,
                                                 use_volume, model), tex, kind,
                       bool(np.linalg.det(model[:3, :3]) < 0.0), cull_back))
-        covered = (rp is not None and blockers and getattr(entry, "vbo", None) is not None
-                   and 3 * len(rp.triangles) == entry.corner_vert.size)   # the plan covers its topology
-        plans.append(rp if covered else None)
+        plans.append(rp if (blockers and _plan_covers(entry, rp)) else None)
         entries.append(entry)
     report.objects = len(items)
     report.spheres = len(spheres)
@@ -865,8 +864,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
                 shader.uniform_block("shd_caps", caps_ubo)
         if gbuffer is not None:
             frame = dict(vp=vp, caps_ubo=caps_ubo, table_ubo=table_ubo, tbl_tex=tbl_tex, blockers=blockers)
-            report.draws += _resolve_shade(gbuffer, [(items[k], cluster_draws[k], plans[k].cones) for k in resolved],
-                                           frame, resolve_shaders)
+            report.draws += _resolve_shade(gbuffer, [(items[k], cluster_draws[k]) for k in resolved], frame,
+                                           resolve_shaders)
             report.resolved = len(resolved)
     finally:
         gpu.state.depth_test_set("NONE")
@@ -877,12 +876,12 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     return report
 
 
-def _plan_off_screen(plan, view_matrix, projection_matrix):
+def _plan_off_screen(plan, vp):
     """The receivers ``plan`` left out as off screen (``viewport.FramePlan.off_screen``), when the plan was made
-    for this view-projection (else none: a plan made for another view must not hide what this one sees)."""
+    for this view-projection ``vp`` (else none: a plan made for another view must not hide what this one
+    sees)."""
     if plan is None or not getattr(plan, "off_screen", None) or getattr(plan, "view_projection", None) is None:
         return frozenset()
-    vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
     return plan.off_screen if np.array_equal(vp, plan.view_projection) else frozenset()
 
 
@@ -896,7 +895,7 @@ _BOX = np.array([[sx, sy, sz] for sx in (-1.0, 1.0) for sy in (-1.0, 1.0) for sz
 
 class _ResolveTextures:
     """The screen-space resolve's targets at one size: the G-buffer (``gbuf`` three RGBA32F: position + depth,
-    normal + draw group, albedo; ``gbuf_depth``) and the resolved colours (``color``) with the group depth
+    normal + cluster index, albedo; ``gbuf_depth``) and the resolved colours (``color``) with the group depth
     (``group_depth``). Textures are shared between GPU contexts; the framebuffers are made per frame."""
 
     def __init__(self, width, height):
@@ -918,23 +917,28 @@ def _resolve_targets(width, height):
     return tex
 
 
-_group_ubos = []            # ShdGroup blocks of group indices 0, 1, ... (the same every frame)
+_resolve_batches = {}       # "quad": _quad_batch, "tri": _flush's shader and triangle (made once)
+_group_ubos = []            # ShdGroup blocks of cluster indices 0, 1, ... (the same every frame)
 
 
 def _group_ubo(g):
-    """The ``ShdGroup`` block holding draw group index ``g`` (made once per index)."""
+    """The ``ShdGroup`` block holding the (cluster) index ``g`` the G-buffer writes (made once per index)."""
     while len(_group_ubos) <= g:
         _group_ubos.append(gpu.types.GPUUniformBuf(np.array([len(_group_ubos), 0, 0, 0], np.float32).tobytes()))
     return _group_ubos[g]
 
 
 def _quad_batch():
-    """Two triangles over the unit square (``corner``), placed by the quad shaders' ``shd_rect``."""
+    """Two triangles over the unit square (``corner``), placed by the quad shaders' ``shd_rect`` (made once)."""
+    batch = _resolve_batches.get("quad")
+    if batch is not None:
+        return batch
     fmt = gpu.types.GPUVertFormat()
     fmt.attr_add(id="corner", comp_type="F32", len=2, fetch_mode="FLOAT")
     vbo = gpu.types.GPUVertBuf(fmt, 6)
     vbo.attr_fill("corner", [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 0.0), (1.0, 1.0), (0.0, 1.0)])
-    return gpu.types.GPUBatch(type="TRIS", buf=vbo)
+    batch = _resolve_batches["quad"] = gpu.types.GPUBatch(type="TRIS", buf=vbo)
+    return batch
 
 
 def cluster_rects(centres, radii, view_projection, pad=(0.0, 0.0)):
@@ -1031,19 +1035,16 @@ def _resolve_gbuffer(resolve, vp, gb):
     return out
 
 
-_flush_batch = {}
-
-
 def _flush(tex):
     """Hand what is queued to the rasteriser without waiting: a one-pixel triangle drawn into a small target of
     its own (``tex.flush``; llvmpipe starts a queued pass when a draw goes to another framebuffer, and the
     Python gpu module has no flush). Identity matrices, so the viewport's own stack does not move it."""
     from mathutils import Matrix
-    t = _flush_batch.get("tri")
+    t = _resolve_batches.get("tri")
     if t is None:
         from gpu_extras.batch import batch_for_shader
         sh = gpu.shader.from_builtin("UNIFORM_COLOR")
-        t = _flush_batch["tri"] = (sh, batch_for_shader(sh, "TRIS", {"pos": [(-1, -1, 0), (1, -1, 0), (-1, 1, 0)]}))
+        t = _resolve_batches["tri"] = (sh, batch_for_shader(sh, "TRIS", {"pos": [(-1, -1, 0), (1, -1, 0), (-1, 1, 0)]}))
     sh, batch = t
     fb = gpu.types.GPUFrameBuffer(color_slots=(tex.flush,))
     with fb.bind():
@@ -1062,7 +1063,7 @@ def _resolve_shade(gbuffer, resolve, frame, shaders):
     """Steps (2)-(4) of the resolve: each G-buffer pixel's draw group as a depth (GROUP_DEPTH_FRAGMENT: the
     pixel's cluster, looked up in a per-frame cluster -> group texture made from the cull's groups), one
     screen rectangle per group tested EQUAL against it and shaded with the group's uniform blocks (``resolve``:
-    ``[(item, cluster draws, cones)]`` in ``_resolve_gbuffer``'s order), and the composite into the bound
+    ``[(item, cluster draws)]`` in ``_resolve_gbuffer``'s order), and the composite into the bound
     framebuffer (whose depth already holds the pre-pass: the colours land where these surfaces are the
     nearest). Returns the number of group draws."""
     if gbuffer is None:
@@ -1077,8 +1078,8 @@ def _resolve_shade(gbuffer, resolve, frame, shaders):
     total = (gbuffer.offsets[-1] + len(gbuffer.rects[-1])) if gbuffer.offsets else 0
     cluster_group = np.full(max(total, 1), -1.0, np.float32)
     groups = []                                   # (rect, object UBO, scene UBO, spheres UBO, caps UBO or None)
-    for ((_b, _m, obj_ubo, _t, _r, _mi, _c), cdraws, _cones), rects, offset in zip(resolve, gbuffer.rects,
-                                                                                  gbuffer.offsets):
+    for ((_b, _m, obj_ubo, _t, _r, _mi, _c), cdraws), rects, offset in zip(resolve, gbuffer.rects,
+                                                                          gbuffer.offsets):
         members = [d[4] for d in cdraws]
         for (_cb, c_scene_ubo, c_sph_ubo, c_caps_ubo, mem), rect in zip(cdraws, _group_rects(rects, members)):
             cluster_group[offset + mem] = len(groups)
@@ -1146,29 +1147,43 @@ def _resolve_shade(gbuffer, resolve, frame, shaders):
     return draws
 
 
-def _cluster_batches(entry, rp):
-    """``[(batch, cluster)]``: one index batch per cluster of ``rp`` that has triangles (the resolve's G-buffer
-    pass). Index buffers are cached with the group ones (a one-cluster group's key), batches with them for
-    receivers that do not deform (same vbo)."""
+def _plan_covers(entry, rp):
+    """Whether the receiver plan ``rp`` can draw this mesh entry cluster by cluster: a vertex buffer and the
+    plan's triangles are the entry's current topology."""
+    return (rp is not None and getattr(entry, "vbo", None) is not None
+            and 3 * len(rp.triangles) == entry.corner_vert.size)
+
+
+def _own_groups(entry, rp):
+    """Keep ``entry``'s cached group index buffers only while they belong to ``rp``'s clustering."""
     if entry.groups_owner is not rp.clusters or len(entry.groups) > _MAX_CACHED_GROUPS:
         entry.groups, entry.groups_owner = {}, rp.clusters     # reclustered: index buffers are stale
-    cl = rp.clusters
-    off, order_t = cl.triangle_offsets, cl.triangle_order
-    corners = np.arange(3, dtype=np.int32)[None, :]
-    out = []
-    for c in np.flatnonzero(np.diff(off) > 0).tolist():
-        gkey = np.array([c], np.int64).tobytes()
-        cached = entry.groups.get(gkey)
-        if cached is None:
-            idx = entry.inv[3 * order_t[off[c]:off[c + 1]].astype(np.int64)[:, None] + corners]
-            cached = entry.groups[gkey] = [gpu.types.GPUIndexBuf(type="TRIS", seq=idx), None]
-        batch = cached[1]
-        if batch is None:
-            batch = gpu.types.GPUBatch(type="TRIS", buf=entry.vbo, elem=cached[0])
-            if entry.batch is not None:          # static receiver: the vbo stays, keep the batch
-                cached[1] = batch
-        out.append((batch, c))
-    return out
+
+
+def _group_batch(entry, members, tris):
+    """The index batch of the triangles ``tris`` of the member clusters ``members`` (int64): index buffers
+    cached per receiver by the members (``_own_groups``), batches with them for receivers that do not deform
+    (same vbo)."""
+    gkey = members.tobytes()
+    cached = entry.groups.get(gkey)
+    if cached is None:
+        idx = entry.inv[3 * np.asarray(tris, np.int64)[:, None] + np.arange(3, dtype=np.int64)[None, :]]
+        cached = entry.groups[gkey] = [gpu.types.GPUIndexBuf(type="TRIS", seq=idx), None]
+    batch = cached[1]
+    if batch is None:
+        batch = gpu.types.GPUBatch(type="TRIS", buf=entry.vbo, elem=cached[0])
+        if entry.batch is not None:              # static receiver: the vbo stays, keep the batch
+            cached[1] = batch
+    return batch
+
+
+def _cluster_batches(entry, rp):
+    """``[(batch, cluster)]``: one index batch per cluster of ``rp`` that has triangles (the resolve's G-buffer
+    pass; a one-cluster group's batch)."""
+    _own_groups(entry, rp)
+    off, order_t = rp.clusters.triangle_offsets, rp.clusters.triangle_order
+    return [(_group_batch(entry, np.array([c], np.int64), order_t[off[c]:off[c + 1]]), c)
+            for c in np.flatnonzero(np.diff(off) > 0).tolist()]
 
 
 def _bind_frame(shader, vp, scene_ubo, sph_ubo):
@@ -1369,30 +1384,16 @@ def _cluster_draws(entry, rp, frame_ubos, cell_view=None, cull_back=False, batch
     with the clustering); for receivers that do not deform the batches are cached with them (same vbo).
     ``batches=False`` (resolved receivers, whose G-buffer is drawn by cluster): the batch is None.
     """
-    vbo = getattr(entry, "vbo", None)
-    if rp is None or vbo is None or 3 * len(rp.triangles) != entry.corner_vert.size:
+    if not _plan_covers(entry, rp):
         return None
-    if entry.groups_owner is not rp.clusters or len(entry.groups) > _MAX_CACHED_GROUPS:
-        entry.groups, entry.groups_owner = {}, rp.clusters     # reclustered: index buffers are stale
-    corners = np.arange(3, dtype=np.int32)[None, :]
+    _own_groups(entry, rp)
     out = []
     need = (_cluster_cells(entry, rp, cull_back, cell_view)
             if (cell_view is not None and getattr(rp, "cones", None) is not None) else None)
     # clusters sharing a sphere list and lighting are merged (viewport.ReceiverPlan.draw_group_members);
     # distant: (K, 3) light with the far spheres folded in, or None for the scene's own
     for members, tris, keep, distant, sun_count in _split_by_cells(rp, need, rp.draw_group_members(src.MAX_SPHERES)):
-        batch = None
-        if batches:
-            gkey = members.tobytes()
-            cached = entry.groups.get(gkey)
-            if cached is None:
-                idx = entry.inv[3 * tris.astype(np.int64)[:, None] + corners]
-                cached = entry.groups[gkey] = [gpu.types.GPUIndexBuf(type="TRIS", seq=idx), None]
-            batch = cached[1]
-            if batch is None:
-                batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=cached[0])
-                if entry.batch is not None:          # static receiver: the vbo stays, keep the batch
-                    cached[1] = batch
+        batch = _group_batch(entry, members, tris) if batches else None
         cells = _group_cells(members, need) if need is not None else None
         out.append((batch, frame_ubos.scene(distant, len(keep), sun_count), frame_ubos.spheres(keep),
                     None if cells is None else frame_ubos.caps(cells), members))
