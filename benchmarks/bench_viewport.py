@@ -77,7 +77,7 @@ def pixel_weighted_spheres(plan, view, proj, only=None, skip=None, drawn=False):
     for r in plan.receivers:
         if (only is not None and r.name != only) or (skip is not None and r.name == skip):
             continue
-        h = np.c_[r.vertices, np.ones(len(r.vertices))] @ vp.T
+        h = np.einsum("ij,kj->ik", np.c_[r.vertices, np.ones(len(r.vertices))], vp)   # (no BLAS: its pool spins)
         ok = h[:, 3] > 1e-6
         half = 0.5 * np.array([WIDTH, HEIGHT], float)
         xy = h[:, :2] / np.where(ok, h[:, 3], 1.0)[:, None] * half

@@ -932,7 +932,8 @@ def test_cones_made_in_object_space_and_turned_hold_every_world_normal():
     the object-space corner normals, turned, are the world-space cones (same angles), and they contain every
     world corner normal; ``viewport.similarity_rotation`` finds the rotation of such a normal matrix and
     refuses a non-uniform scale, whose cones must be made from the world normals."""
-    from shlight_addon.blender.viewport import SIMILARITY_TOLERANCE, similarity_rotation, _det_cofactors, _times
+    from shlight_addon.blender.viewport import SIMILARITY_TOLERANCE, similarity_rotation, _times
+    from shlight_addon.small_linalg import det_cofactors3 as _det_cofactors
     rng = np.random.default_rng(5)
     v = rng.normal(size=(400, 3))
     t = rng.integers(0, 400, size=(600, 3))

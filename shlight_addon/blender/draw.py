@@ -30,6 +30,7 @@ import numpy as np
 from ..errors import ShlightError
 from ..sh.basis import SQRT_4PI
 from ..shading import shader_source as src
+from ..small_linalg import det3, inv3, inv4
 from . import lighting_arrays
 from .scene_arrays import culls_back_faces, matrix_to_numpy
 
@@ -647,7 +648,7 @@ def _object_ubo(albedo, use_tex, has_prt, receiver_id, rotation, order, use_volu
     arr = np.zeros((26, 4), np.float32)
     m3 = np.eye(3) if model is None else np.asarray(model, np.float64)[:3, :3]
     try:
-        nmat = np.linalg.inv(m3).T
+        nmat = inv3(m3).T
     except np.linalg.LinAlgError:           # a zero scale: no usable normals, keep the shader finite
         nmat = np.eye(3)
     arr[23:26, :3] = nmat.T                  # columns (GLSL mat3(c0, c1, c2))
@@ -742,7 +743,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         has_prt = entry.has_prt
         if has_prt and entry.prt_mode == "SELF":  # object-space bake: rotate it to world
             r3 = model[:3, :3] / np.maximum(np.linalg.norm(model[:3, :3], axis=0), 1e-30)[None]
-            if np.linalg.det(r3) > 0 and np.allclose(r3 @ r3.T, np.eye(3), atol=1e-4):
+            if det3(r3) > 0 and np.allclose(r3 @ r3.T, np.eye(3), atol=1e-4):
                 rotation = r3
             else:
                 has_prt = False
@@ -753,7 +754,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         kind = (rotation is not None, UNIT_VS_VARIANT and not has_prt and not use_volume)   # (rotate, unit V_s)
         items.append((batch, model, _object_ubo(color, tex is not None, has_prt, float(i), rotation, order,
                                                 use_volume, model), tex, kind,
-                      bool(np.linalg.det(model[:3, :3]) < 0.0), cull_back))
+                      bool(det3(model[:3, :3]) < 0.0), cull_back))
         plans.append(rp if (blockers and _plan_covers(entry, rp)) else None)
         entries.append(entry)
     report.objects = len(items)
@@ -1412,7 +1413,7 @@ def camera_matrices(scene, depsgraph, width, height):
     if cam is None:
         raise ShlightError("the scene has no camera")
     cam_eval = cam.evaluated_get(depsgraph)
-    view = np.linalg.inv(matrix_to_numpy(cam_eval.matrix_world))
+    view = inv4(matrix_to_numpy(cam_eval.matrix_world))
     proj = matrix_to_numpy(cam_eval.calc_matrix_camera(depsgraph, x=int(width), y=int(height)))
     return view, proj
 

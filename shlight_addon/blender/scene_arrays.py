@@ -11,6 +11,7 @@ import bpy
 import numpy as np
 
 from ..errors import InvalidGeometryError
+from ..small_linalg import det3, inv3
 
 
 @dataclass
@@ -86,8 +87,8 @@ def mesh_arrays_from_mesh(mesh, matrix=None, name=""):
     if matrix is not None:
         m = np.asarray(matrix, dtype=np.float64)
         co = co @ m[:3, :3].T + m[:3, 3]
-        nrm = nrm @ np.linalg.inv(m[:3, :3])  # inverse transpose for normals
-        if np.linalg.det(m[:3, :3]) < 0.0:
+        nrm = nrm @ inv3(m[:3, :3])  # inverse transpose for normals
+        if det3(m[:3, :3]) < 0.0:
             tris = tris[:, ::-1].copy()  # mirrored: keep triangles front-facing outwards
     length = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None]
     nrm = np.divide(nrm, length, out=np.zeros_like(nrm), where=length > 0)

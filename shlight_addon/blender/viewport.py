@@ -23,6 +23,7 @@ import numpy as np
 
 from ..errors import InvalidGeometryError, ShlightError
 from ..shading import culling
+from ..small_linalg import det_cofactors3
 from .scene_arrays import MeshArrays, matrix_to_numpy, read_corner_vertices, read_positions
 
 RECEIVER_ROLES = ("STATIC", "STATIC_MOVING", "DYNAMIC")
@@ -187,7 +188,7 @@ def read_receiver(obj, depsgraph, vertex_normals=True):
     nt = dm.corner_vert.size // 3
     m3 = matrix[:3, :3]
     verts = _times(dm.co, m3.T) + matrix[:3, 3]
-    det, cof = _det_cofactors(m3)
+    det, cof = det_cofactors3(m3)
     if not (abs(det) > 1e-300 and np.isfinite(det)):
         raise InvalidGeometryError("%s has a singular (zero-scale) matrix" % obj.name)
     dm.normal_matrix = cof / det             # world corner normals on demand (DrawMesh.world_normals)
@@ -301,15 +302,6 @@ def _times(a, m):
         out[j] += t[1] * m[1, j]
         out[j] += t[2] * m[2, j]
     return out.T.copy()
-
-
-def _det_cofactors(m):
-    """``(det, C)`` of a 3x3 matrix with ``inv(m) = C / det`` (closed form, no LAPACK)."""
-    (a, b, c), (d, e, f), (g, h, i) = np.asarray(m, np.float64).tolist()
-    cof = np.array([[e * i - f * h, c * h - b * i, b * f - c * e],
-                    [f * g - d * i, a * i - c * g, c * d - a * f],
-                    [d * h - e * g, b * g - a * h, a * e - b * d]])     # rows x cols of m's adjugate
-    return a * cof[0, 0] + b * cof[1, 0] + c * cof[2, 0], cof
 
 
 #: receivers with at most this many clusters group them with a dictionary (``draw_group_members``)

@@ -26,6 +26,7 @@ from math import pi, sqrt
 import numpy as np
 
 from ..errors import InvalidGeometryError
+from ..small_linalg import inv4
 from ..sh.basis import band_of_index, check_order, eval_basis, eval_basis_rows, sh_count
 from ..sh.zonal import clamped_cosine_zonal
 
@@ -665,7 +666,7 @@ def front_clusters(exact, cull_back, n_clusters, facing=None):
 def camera_side(view_matrix, projection_matrix):
     """``(eye (3,) or None, towards (3,) or None)``: the camera position (perspective) or the unit direction
     towards it (orthographic, ``proj[3] == (0, 0, 0, 1)``) for ``facing_clusters``."""
-    inv = np.linalg.inv(np.asarray(view_matrix, np.float64))
+    inv = inv4(view_matrix)                    # (not LAPACK: small_linalg)
     proj = np.asarray(projection_matrix, np.float64)
     if abs(proj[3, 3] - 1.0) < 1e-9 and np.allclose(proj[3, :3], 0.0):
         return None, inv[:3, 2] / np.linalg.norm(inv[:3, 2])

@@ -31,6 +31,7 @@ import numpy as np
 
 from ..bake.probe_volume import INSIDE_EPS
 from ..sh.basis import SQRT_4PI, check_order, sh_count
+from ..small_linalg import inv4
 
 MAX_VOLUMES = 4
 UBO_TYPE = "ShlVolumeBlock"
@@ -84,7 +85,7 @@ def uniform_block_data(grids):
     mats = np.zeros((MAX_VOLUMES, 4, 4), dtype=np.float32)
     res = np.zeros((MAX_VOLUMES, 4), dtype=np.float32)
     for i, g in enumerate(grids[:MAX_VOLUMES]):
-        inv = np.linalg.inv(np.asarray(g.matrix, dtype=np.float64))
+        inv = inv4(g.matrix)
         mats[i] = inv.T  # GLSL matrices are column-major: store columns contiguously
         res[i, :3] = g.resolution
     info = np.array([min(len(grids), MAX_VOLUMES), 0, 0, 0], dtype=np.float32)
