@@ -658,6 +658,104 @@ def test_curved_receivers_with_proxies_stay_within_one_percent(lamp):
         assert unguarded.max() > 0.01
 
 
+@pytest.mark.parametrize("sky", ["dim", "bright"])
+@pytest.mark.parametrize("pi_cones", [False, True])
+def test_curved_receivers_log_fold_under_the_cap_model_stays_within_one_percent(sky, pi_cones):
+    """Cap model (a 20 degree sun cap, a sky of 64 cells): standing cylinders (bodies) among 16 sphere columns
+    with the viewport's settings and ``log_fold``: the far spheres of the curved clusters leave the lists
+    (``pixel_log`` holds their summed log-SH seen from the cluster centre) and the CPU reference shading that
+    adds it to each pixel's log sum (``shade(extra_log=)``) stays within 1% of the unoccluded value of every
+    sphere shaded per pixel, under a dim and a bright (world-lit) sky, with the bodies' real corner cones and
+    with cones of pi (what the viewport gives wide-coned bodies); the lists are much shorter than with
+    proxies, every sphere that may cover the sun stays listed (the guard), and leaving the far log out breaks
+    the 1%: it carries real occlusion."""
+    import dataclasses
+    from shlight_addon.shading.lighting import SunLight, cap_model_lighting, world_cells_constant
+    from shlight_addon.shading.reference import SphereSet, shade
+    rng = np.random.default_rng(12)
+    sc, sr = _crowd(rng, 3.5, 4, 16)
+    src = np.repeat(["w%02d" % k for k in range(16)], 16).astype(object)
+    sd = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
+    sky_rgb = np.array([0.08, 0.09, 0.1]) if sky == "dim" else np.array([0.8, 0.9, 1.0])
+    sun_rgb = np.array([3.0, 2.8, 2.6]) if sky == "dim" else np.array([0.3, 0.28, 0.26])
+    suns = [SunLight(sd, np.radians(20.0), sun_rgb)]
+    world_sh = constant_sh(sky_rgb, 4)
+    lights = cap_model_lighting(4, world_cells_constant(sky_rgb, 64), suns, world_sh=world_sh)
+    cones = (np.array([sd]), np.array([np.radians(10.0)]))
+    verts, tris, cns, owner, off = [], [], [], [], 0
+    for k in (0, 5, 10, 15):
+        x, y = sc[16 * k:16 * k + 16, :2].mean(0)
+        v, t, n, cn = _cylinder(x, y)
+        verts.append(v)
+        tris.append(t + off)
+        cns.append(cn)
+        owner += ["w%02d" % k] * len(t)
+        off += len(v)
+    v, t, cn = np.concatenate(verts), np.concatenate(tris), np.concatenate(cns)
+    owner = np.array(owner, dtype=object)
+    cl = culling.cluster_receivers(v, t, cell_size=1.0, split_normals=6, normals=cn.reshape(-1, 3, 3).sum(1))
+    labels = np.empty(len(t), np.int64)
+    labels[cl.triangle_order] = np.repeat(np.arange(len(cl)), np.diff(cl.triangle_offsets))
+    cl = culling.clusters_from_labels(labels * 16 + np.array([int(o[1:]) for o in owner]), t, len(v))
+    tri_owner = owner[cl.triangle_order[cl.triangle_offsets[:-1]]]
+    centres, radii = cl.bounds(v)
+    axes, half = cl.corner_cones(cn)
+    slabs = cl.slabs(v, centres, axes)
+    if pi_cones:
+        axes, half = np.tile([0.0, 0.0, 1.0], (len(cl), 1)), np.full(len(cl), np.pi)
+        slabs = np.stack([-radii, radii], axis=1)
+    exclude = tri_owner[:, None] == src[None, :]
+    common = dict(cone_axes=axes, cone_half_angles=half, slabs=slabs, fold_max_half=np.radians(20.0),
+                  fold_min_e0=0.05, exact_cones=True, sphere_source=src, proxy_angle=culling.DEFAULT_PROXY_ANGLE,
+                  sun_cones=cones)
+
+    def cull(log_fold):
+        return culling.cull_frame(centres, radii, sc, sr, np.ones(len(sr)), culling.DEFAULT_THETA_MIN, exclude,
+                                  world_sh, None, 4, log_fold=log_fold, **common)
+    lists, proxied = cull(True), cull(False)
+    assert proxied.pixel_log is None and lists.pixel_log is not None
+    logged, lit = np.any(lists.pixel_log != 0.0, axis=1), np.any(lists.far_log != 0.0, axis=1)
+    assert not np.any(logged & lit)               # a cluster folds into its lighting or into its pixels' log
+    assert np.all(half[logged] > np.radians(20.0)) and logged.sum() > 0.3 * len(cl)
+    # the guard: what may cover the sun is listed the same as without the log fold
+    np.testing.assert_array_equal(lists.sun[:, :len(sr)] & lists.kept[:, :len(sr)],
+                                  proxied.sun[:, :len(sr)] & proxied.kept[:, :len(sr)])
+    spheres = SphereSet(sc, sr, np.ones(len(sr)), src)
+    px = lists.proxies
+    rows_c, rows_r = np.concatenate([sc, px.centres]), np.concatenate([sr, px.radii])
+    rows_o, rows_s = np.concatenate([np.ones(len(sr)), px.opacity]), np.concatenate([src, px.source])
+    w = rng.dirichlet(np.ones(3), size=len(t))
+    errs, errs_without, count, count_proxied = [], [], [], []
+    for c in range(len(cl)):
+        tri = cl.triangles_of(c)
+        p = np.einsum("tk,tkj->tj", w[tri], v[t[tri]])
+        nn = np.einsum("tk,tkj->tj", w[tri], cn.reshape(-1, 3, 3)[tri])
+        nn /= np.linalg.norm(nn, axis=1, keepdims=True)
+        recv = np.array([tri_owner[c]] * len(tri), dtype=object)
+        keep = lists.of(c)
+        if logged[c]:
+            assert np.all(keep < len(sr))             # folded, not merged: no proxy node is listed
+        full = shade(p, nn, np.ones(3), lights, 4, receivers=recv, spheres=spheres)
+        sub = SphereSet(rows_c[keep], rows_r[keep], rows_o[keep], rows_s[keep])
+        lc = dataclasses.replace(lights, distant=lists.lighting[c] - world_sh)   # (the fold's change only)
+        culled = shade(p, nn, np.ones(3), lc, 4, receivers=recv, spheres=sub, extra_log=lists.pixel_log[c])
+        without = shade(p, nn, np.ones(3), lc, 4, receivers=recv, spheres=sub)
+        open_sky = shade(p, nn, np.ones(3), lights, 4)
+        errs.append((np.abs(culled - full) / open_sky).ravel())
+        errs_without.append((np.abs(without - full) / open_sky).ravel())
+        count.append(np.full(len(tri), len(keep)))
+        count_proxied.append(np.full(len(tri), len(proxied.of(c))))
+    err, err_without = np.concatenate(errs), np.concatenate(errs_without)
+    count, count_proxied = np.concatenate(count), np.concatenate(count_proxied)
+    print("curved, log fold (%s sky, %s cones): max %.3f%% mean %.4f%% (without the far log %.2f%%), spheres "
+          "per triangle %.1f (proxies %.1f) of %d" % (sky, "pi" if pi_cones else "real", 100 * err.max(),
+                                                       100 * err.mean(), 100 * err_without.max(), count.mean(),
+                                                       count_proxied.mean(), len(sr)))
+    assert err.max() < 0.01
+    assert err_without.max() > 0.01
+    assert count.mean() < 0.5 * count_proxied.mean()
+
+
 def test_sun_reach_contains_every_sphere_the_shader_tests_against_a_sun():
     """The shader's sun loop rejects a sphere at a pixel p exactly when angle(c - p, sun) >= sun half-angle
     + asin(r / |c - p|) (and p is outside the sphere); ``sun_reach`` must flag every pair that some point of

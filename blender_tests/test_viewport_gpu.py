@@ -145,6 +145,61 @@ def test_crowd_culled_frame_matches_unculled_within_one_percent(blank, monkeypat
         assert floor_spt < (0.9 if lamp else 0.5) * plain_spt   # a lamp among them: its guard keeps most
 
 
+@pytest.mark.parametrize("lamp", [False, True])
+def test_log_fold_shortens_the_walkers_lists_and_keeps_the_image(blank, monkeypatch, lamp):
+    """Cap model, 3 x 3 crowd in perspective: with ``viewport.LOG_FOLD`` the walkers' clusters (curved) list only
+    their near spheres and start each pixel's log sum with the far ones' (``SphereLists.pixel_log``): their
+    lists are far shorter than with proxies, and the frame stays within 1% of the unoccluded value of the
+    unculled one at every covered pixel (with a lamp among the walkers too: what may cover it stays listed).
+    The SH light model (its distant SH holds the sun) does not fold into the log."""
+    require_gpu()
+    scene = _crowd_3x3("CAPS")
+    if lamp:
+        pl = bpy.data.lights.new("Lamp", "POINT")
+        pl.energy, pl.shadow_soft_size = 400.0, 0.15
+        lamp_ob = bpy.data.objects.new("Lamp", pl)
+        lamp_ob.location = (1.5, 1.4, 1.2)
+        scene.collection.objects.link(lamp_ob)
+    scene.frame_set(9)
+    from mathutils import Matrix, Vector
+    eye = Vector((0.0, -8.0, 5.0))
+    rot = (Vector((0.0, 0.0, 0.5)) - eye).to_track_quat("-Z", "Y").to_matrix().to_4x4()
+    view = np.array((Matrix.Translation(eye) @ rot).inverted())
+    f, n, fa = 1.0 / np.tan(np.radians(30.0)), 0.1, 100.0
+    proj = np.array([[f, 0, 0, 0], [0, f, 0, 0], [0, 0, (fa + n) / (n - fa), 2 * fa * n / (n - fa)], [0, 0, -1, 0]])
+
+    def walker_spt(plan):
+        rs = [r for r in plan.receivers if r.name != "Floor"]
+        return float(sum((r.lists.counts * np.diff(r.clusters.triangle_offsets)).sum() for r in rs)
+                     / sum(len(r.triangles) for r in rs))
+    folded, plan = _render(scene, view, proj, True)
+    walkers = [r for r in plan.receivers if r.name != "Floor"]
+    assert all(r.lists.pixel_log is not None and np.any(r.lists.pixel_log != 0.0) for r in walkers)
+    with monkeypatch.context() as m:
+        m.setattr(viewport, "LOG_FOLD", False)
+        proxied, plan_p = _render(scene, view, proj, True)
+    full, _ = _render(scene, view, proj, False)
+    for b in [o for o in scene.objects if o.shlight.kind == "BLOCKER"]:
+        b.shlight.blocker_enabled = False
+    open_sky, _ = _render(scene, view, proj, True)
+    covered = open_sky[..., 3] > 0.5
+    rel = np.abs(folded[..., 1] - full[..., 1])[covered] / open_sky[..., 1][covered]
+    rel_p = np.abs(proxied[..., 1] - full[..., 1])[covered] / open_sky[..., 1][covered]
+    print("log fold%s: walker spheres per triangle %.1f (proxies %.1f); culled vs unculled max %.3f%% "
+          "(proxies %.3f%%)" % (" with a lamp" if lamp else "", walker_spt(plan), walker_spt(plan_p),
+                                100 * rel.max(), 100 * rel_p.max()))
+    assert covered.mean() > 0.3
+    assert rel.max() < 0.01
+    # (a lamp among the walkers: the spheres that may cover it from a cluster stay listed, most of them here)
+    assert walker_spt(plan) < (0.9 if lamp else 0.5) * walker_spt(plan_p)
+    scene.shlight.light_model = "SH"
+    for b in [o for o in scene.objects if o.shlight.kind == "BLOCKER"]:
+        b.shlight.blocker_enabled = True
+    sh_plan = viewport.prepare_frame(scene, bpy.context.evaluated_depsgraph_get(), True, view_matrix=view,
+                                     projection_matrix=proj)
+    assert all(r.lists.pixel_log is None for r in sh_plan.receivers)
+
+
 @pytest.mark.parametrize("light_model, sun_below", [("CAPS", False), ("SH", False), ("CAPS", True)])
 def test_floor_above_the_crowd_seen_from_below_keeps_its_shadows(blank, monkeypatch, light_model, sun_below):
     """A two-sided floor 2 m above the 3 x 3 crowd (a balcony), seen from below: the shader flips the back
@@ -256,9 +311,13 @@ def test_cell_subsets_kept_across_frames_follow_a_lighting_change(blank, monkeyp
 def test_unit_visibility_variant_draws_the_same_frame(blank, monkeypatch, light_model):
     """Receivers with no PRT bake that sample no volume (the floor and walkers here) are drawn with the
     ``unit_vs`` variant (V_s = 1: no visibility varyings, no static fractions of the suns and cells); the
-    3 x 3 crowd's culled frame must equal the general variant's (float rounding only)."""
+    3 x 3 crowd's culled frame must equal the general variant's (float rounding only). Both frames are planned
+    with real cones (``WIDE_CONES`` = pi: no skip on the second frame): with the log fold, cones of pi also fold
+    a walker cluster's far spheres below its horizon, which the exact cones drop (~7e-5 of the brightest
+    pixel here), and this test is about the variant."""
     require_gpu()
     from shlight_addon.blender import draw
+    monkeypatch.setattr(viewport, "WIDE_CONES", np.pi)
     scene, view, proj = _crowd_top_view(light_model)
     used = []
     real = draw.get_shader
@@ -348,9 +407,11 @@ def test_world_cell_subsets_keep_the_image(blank, monkeypatch, camera):
     loops over the world cells above its horizon only (the others add exactly zero): the frame must be the
     same as with all cells, and the subset really used. Seen from below (the two-sided floor's back faces,
     whose shading normal flips) the groups loop over the cells below the floor instead (the flipped cone),
-    and the frame must again be the same."""
+    and the frame must again be the same. Every frame is planned with real cones (as in
+    ``test_unit_visibility_variant_draws_the_same_frame``)."""
     require_gpu()
     from shlight_addon.blender import draw
+    monkeypatch.setattr(viewport, "WIDE_CONES", np.pi)
     scene = _crowd_3x3("CAPS")
     scene.frame_set(9)
     view, proj = _top_camera(4.5)

@@ -92,7 +92,8 @@ def _grouped_by_dict(rp, max_spheres):
             continue
         lit = folded is not None and far is not None and bool(far[c])
         key = (lists.kept[c].tobytes(), folded[c].tobytes() if lit else b"",
-               b"" if lists.sun is None else (lists.sun[c] & lists.kept[c]).tobytes())
+               b"" if lists.sun is None else (lists.sun[c] & lists.kept[c]).tobytes(),
+               b"" if lists.pixel_log is None else np.asarray(lists.pixel_log[c], np.float32).tobytes())
         groups.setdefault(key, []).append(c)
     out = []
     for members in groups.values():
@@ -111,7 +112,10 @@ def test_draw_group_members_equal_the_dictionary_grouping(blank, monkeypatch, sm
     scene = bpy.context.scene
     scene.frame_set(5)
     dg = bpy.context.evaluated_depsgraph_get()
-    for cull in (True, False):
+    # with the log fold every walker cluster has its own far log, so only clusters of the floor can merge;
+    # without it (and unculled) the walkers' clusters that keep the same spheres share a draw too
+    for cull, log_fold in ((True, True), (True, False), (False, True)):
+        monkeypatch.setattr(viewport, "LOG_FOLD", log_fold)
         plan = viewport.prepare_frame(scene, dg, cull=cull)
         merged = 0
         for rp in plan.receivers:
@@ -126,7 +130,8 @@ def test_draw_group_members_equal_the_dictionary_grouping(blank, monkeypatch, sm
                 assert (d is None) == (d2 is None)
                 if d is not None:
                     np.testing.assert_array_equal(d, d2)
-        assert merged > 0                      # some clusters do share a draw
+        if not (cull and log_fold):
+            assert merged > 0                  # some clusters do share a draw
 
 
 def test_each_receiver_is_read_once_per_frame(blank, monkeypatch):

@@ -1233,14 +1233,19 @@ class _FrameUBOs:
         self.caps_full = caps_full                             # the frame's full ShdCaps bytes (``caps``)
         self._caps_checked = False
 
-    def spheres(self, keep):
-        key = keep.tobytes()
+    def spheres(self, keep, pixel_log=None):
+        """Spheres block of the rows ``keep``; ``pixel_log (K,)`` (``culling.SphereLists.pixel_log`` of the
+        group's clusters, or None) goes in ``info[i].w``, where the shader starts each pixel's log sum."""
+        plog = None if pixel_log is None or not np.any(pixel_log) else np.asarray(pixel_log, np.float32)
+        key = keep.tobytes() if plog is None else keep.tobytes() + b"|" + plog.tobytes()
         ubo = self._spheres.get(key)
         if ubo is None:
             arr = np.zeros((2 * src.MAX_SPHERES, 4), np.float32)
             n = min(len(keep), src.MAX_SPHERES)
             arr[:n] = self.rows[keep[:n]]
             arr[src.MAX_SPHERES:src.MAX_SPHERES + n] = self.info[keep[:n]]
+            if plog is not None:
+                arr[src.MAX_SPHERES:src.MAX_SPHERES + len(plog), 3] = plog
             ubo = self._spheres[key] = gpu.types.GPUUniformBuf(arr.tobytes())
         return ubo
 
@@ -1393,10 +1398,12 @@ def _cluster_draws(entry, rp, frame_ubos, cell_view=None, cull_back=False, batch
             if (cell_view is not None and getattr(rp, "cones", None) is not None) else None)
     # clusters sharing a sphere list and lighting are merged (viewport.ReceiverPlan.draw_group_members);
     # distant: (K, 3) light with the far spheres folded in, or None for the scene's own
+    plog = rp.lists.pixel_log            # per cluster, the same within a group (draw_group_members)
     for members, tris, keep, distant, sun_count in _split_by_cells(rp, need, rp.draw_group_members(src.MAX_SPHERES)):
         batch = _group_batch(entry, members, tris) if batches else None
         cells = _group_cells(members, need) if need is not None else None
-        out.append((batch, frame_ubos.scene(distant, len(keep), sun_count), frame_ubos.spheres(keep),
+        out.append((batch, frame_ubos.scene(distant, len(keep), sun_count),
+                    frame_ubos.spheres(keep, None if plog is None else plog[members[0]]),
                     None if cells is None else frame_ubos.caps(cells), members))
     return out
 

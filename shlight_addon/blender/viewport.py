@@ -50,6 +50,11 @@ SHADING_TYPES = ("SOLID", "MATERIAL")
 #: Far spheres a cluster keeps are replaced by merged proxies of their walker whose extent subtends at most
 #: this (``culling.cull_frame(proxy_angle=)``; None: no proxies)
 PROXY_ANGLE = culling.DEFAULT_PROXY_ANGLE
+#: under the cap model, curved clusters (a body) start each pixel's log sum with their far spheres' log-SH seen
+#: from the cluster centre instead of looping over them (``culling.cull_frame(log_fold=)``; tests turn it off
+#: to compare). Not under the SH model, whose distant SH holds the suns: there the folded spheres' sun
+#: shadows moved with the parallax across the cluster (29.8% of the unoccluded value on the bench crowd)
+LOG_FOLD = True
 
 _state = {"handle": None, "clusters": {}, "static": {}, "last": None, "error": ""}
 
@@ -371,6 +376,8 @@ class ReceiverPlan:
         parts = [np.packbits(np.asarray(lists.kept, bool), axis=1).reshape(C, -1), lit[:, None].view(np.uint8)]
         if lists.sun is not None:
             parts.append(np.packbits(np.asarray(lists.sun, bool) & lists.kept, axis=1).reshape(C, -1))
+        if lists.pixel_log is not None:        # clusters with their own far log draw apart
+            parts.append(np.ascontiguousarray(np.asarray(lists.pixel_log, np.float32)).view(np.uint8))
         sun_counts = lists.sun_counts
         if folded is not None and lit.any():
             light = np.where(lit[:, None, None], folded, 0.0).astype(np.float64)
@@ -810,7 +817,8 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
                                      fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0, exact_cones=all(exacts),
                                      sphere_source=spheres.source, proxy_angle=PROXY_ANGLE,
                                      light_spheres=_light_spheres(lighting), sun_cones=_sun_cones(lighting),
-                                     fold_share=share)
+                                     fold_share=share,
+                                     log_fold=LOG_FOLD and bool(getattr(lighting, "cap_model", False)))
             if out.lighting is not None and getattr(lighting, "full_sh", None) is not None:
                 # cap model: the shader's SH part is ``distant``; it gets only the change the fold made
                 out.lighting = out.lighting + (np.asarray(lighting.distant, float) - fold_sh)[None]

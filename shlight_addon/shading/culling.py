@@ -414,6 +414,10 @@ class SphereLists:
     #: ``(C, S)`` bool: kept spheres that may overlap a cap sun's cap from some point of the cluster (listed
     #: first; the shader's sun loop tests only those, ``sun_counts``), or None: every kept sphere may
     sun: np.ndarray = None
+    #: ``(C, K)`` summed log-SH of the far spheres of curved clusters seen from each cluster centre
+    #: (``cull_frame(log_fold=True)``): the shader starts each pixel's log sum with it (its lighting stays the
+    #: scene's own), or None
+    pixel_log: np.ndarray = None
 
     def of(self, c):
         return self.flat[self.offsets[c]:self.offsets[c + 1]]
@@ -425,7 +429,7 @@ class SphereLists:
         o0, o1 = int(self.offsets[start]), int(self.offsets[stop])     # the lists are grouped by cluster
         return SphereLists(self.flat[o0:o1], self.offsets[start:stop + 1] - o0, sub, self.bound[start:stop],
                            self.dropped_bound[start:stop], pick(self.lighting), pick(self.far_log), self.proxies,
-                           pick(self.sun))
+                           pick(self.sun), pick(self.pixel_log))
 
     @property
     def counts(self):
@@ -919,7 +923,8 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
                fold=True, table=None, cone_axes=None, cone_half_angles=None, slabs=None,
                fold_max_half=None, fold_min_e0=0.0, exact_cones=False, planar_half=PLANAR_HALF,
                planar_thickness=PLANAR_THICKNESS, sphere_source=None, proxy_angle=None,
-               proxy_levels=DEFAULT_PROXY_LEVELS, light_spheres=None, sun_cones=None, fold_share=None):
+               proxy_levels=DEFAULT_PROXY_LEVELS, light_spheres=None, sun_cones=None, fold_share=None,
+               log_fold=False):
     """Sphere lists of every cluster of every receiver in one ``(C, S)`` pass (``SphereLists``).
 
     cluster_centres ``(C, 3)``, cluster_radii ``(C,)`` (bounding balls, world, m); spheres ``(S, 3)``,
@@ -1015,6 +1020,7 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     far = live & ~kept
     beyond = far.copy()                  # beyond the influence distance (whatever happens to them below)
     clip = None
+    logfar = None                        # (C, S) far spheres of curved clusters folded into the pixels' log
     if cone_axes is not None:
         axes = np.asarray(cone_axes, float).reshape(-1, 3)
         slab = (np.tile([-1.0, 1.0], (C, 1)) * rho[:, None] if slabs is None
@@ -1034,6 +1040,11 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
         above &= flat[:, None]
         kept &= ~below                       # the shader skips them at every pixel of the cluster: exact
         straddle = far & ~below & ~above
+        if log_fold and fold and distant_sh is not None:
+            # curved clusters: the far spheres' log-SH seen from the cluster centre starts each pixel's log
+            # sum (``far_pixel_log``) instead of a folded lighting or a proxy per pixel
+            logfar = straddle & ~flat[:, None]
+            straddle &= ~logfar
         if fold and distant_sh is not None:  # planar clusters: the shader's clip is the same at each pixel
             planar = flat & (half <= planar_half) & (slab[:, 1] - slab[:, 0] <= planar_thickness)
             clip = planar_clip(v, sr, axes, slab, rho, straddle & planar[:, None])
@@ -1048,7 +1059,7 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     if cones is not None:
         # the shader occludes a local light (or a cap sun) by each sphere's exact overlap with its cap: a
         # far sphere that may cover a light's cap from the cluster is kept, not smeared into the folded light
-        fr, fc = np.nonzero(far)
+        fr, fc = np.nonzero(far if logfar is None else (far | logfar))
         shared = light_spheres is None or not len(light_spheres[1])     # suns only: the same cones everywhere
         if fr.size and proxies is not None:
             # a sphere can only meet a light's cone where its source's root ball (which holds it) can
@@ -1061,6 +1072,8 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
                 hit = _cones_meet(v[fr, fc], d[fr, fc], sr[fc], rho[fr], cones[0][fr], cones[1][fr])
             kept[fr[hit], fc[hit]] = True
             far[fr[hit], fc[hit]] = False
+            if logfar is not None:
+                logfar[fr[hit], fc[hit]] = False
     if proxies is not None:
         used, replaced = proxy_cut(proxies, cc, rho, (kept & beyond) | ~live, kept & beyond, proxy_angle,
                                    cones if cones is not None else light_cones(cc, rho, light_spheres, sun_cones))
@@ -1076,7 +1089,7 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     if not fold or distant_sh is None:
         return lists
     f_far = np.zeros((C, K))
-    fr, fc = np.nonzero(far)
+    fr, fc = np.nonzero(far if logfar is None else (far | logfar))
     if fr.size:
         if table is None:
             from ..sh.tables import blocker_log_table
@@ -1099,6 +1112,10 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
             f[l * l:(l + 1) * (l + 1)] *= zonal[l] * sqrt(4.0 * pi / (2 * l + 1))
         starts = np.flatnonzero(np.r_[True, fr[1:] != fr[:-1]])     # fr is sorted (row-major nonzero)
         f_far[fr[starts]] = np.add.reduceat(f, starts, axis=1).T
+    if logfar is not None:
+        curved = np.any(logfar, axis=1)
+        lists.pixel_log = np.where(curved[:, None], f_far, 0.0)
+        f_far = np.where(curved[:, None], 0.0, f_far)
     lists.far_log = f_far
     # with the light guard no folded sphere can overlap a local light's cap at any pixel of its cluster,
     # so the local lights are exactly unoccluded by them: fold them into the distant light only (folding

@@ -301,13 +301,15 @@ def world_cells_light(normals, vis_static, vis_total, cells, order, chunk=1024):
 
 
 def shade(points, normals, albedo, lighting, order=4, vis_static=None, receivers=None, spheres=None,
-          exp_method="HDE", display_mode="SHADED", table=None, vis_volume=None):
+          exp_method="HDE", display_mode="SHADED", table=None, vis_volume=None, extra_log=None):
     """The whole per-pixel shading (see the module docstring). Returns ``(N, 3)`` linear RGB.
 
     points/normals (N, 3) world; albedo (N, 3) or (3,); lighting: a ``lighting.Lighting`` or an SH
     array (K, 3) / (N, K, 3) at ``order``; vis_static (N, K) world-space PRT or None; vis_volume (N, K)
     the probe-volume sample at the points (``bake.probe_volume.sample_volumes``) or None; V_s is their
-    product (:func:`static_visibility`); spheres: ``SphereSet`` or None.
+    product (:func:`static_visibility`); spheres: ``SphereSet`` or None; extra_log (K,) or (N, K): log-SH
+    added to the spheres' sum before the exponentiation (a culled cluster's far spheres seen from its centre,
+    ``culling.SphereLists.pixel_log``; they occlude the SH and world-cell light only, not the caps).
     """
     order = check_order(order, 2, 4)
     pts = np.asarray(points, float).reshape(-1, 3)
@@ -321,15 +323,20 @@ def shade(points, normals, albedo, lighting, order=4, vis_static=None, receivers
     spheres = SphereSet.empty() if spheres is None else spheres
     clipped = None
     vb = None
-    if len(spheres):
-        vb = exponentiate(blocker_log_sum(pts, nrm, receivers, spheres, order, table), exp_method)
+    extra = None if extra_log is None else np.broadcast_to(np.asarray(extra_log, float), (n, k))
+    if extra is not None and not np.any(extra):
+        extra = None
+    if len(spheres) or extra is not None:
+        f = blocker_log_sum(pts, nrm, receivers, spheres, order, table)
+        vb = exponentiate(f if extra is None else f + extra, exp_method)
         vis = triple(vs, vb)
+    else:
+        vis = vs
+    if len(spheres):
         s_alpha, s_dirs, s_use = clip_spheres(pts, nrm, spheres.centers, spheres.radii)
         if receivers is not None:
             s_use &= ~(np.asarray(receivers, dtype=object)[:, None] == spheres.source[None, :])
         clipped = (s_dirs, s_alpha, spheres.opacity, s_use)
-    else:
-        vis = vs
     if display_mode == "VISIBILITY":
         v = np.sum(vis * cosine_lobes(nrm, order), axis=1) / pi
         return np.repeat(v[:, None], 3, axis=1)

@@ -425,8 +425,11 @@ void main() {
   shd_zero(vb);
 #ifdef SHD_BLOCKERS
   float f[SHL_K];
-  shd_zero(f);
+  /* the draw group's far spheres, their log-SH seen from the cluster centre (culling: pixel_log, in the
+     spheres block's info[i].w; zero without), start the pixel's log sum */
+  for (int i = 0; i < SHL_K; i++) { f[i] = shd_spheres.info[i].w; }
   shd_sphere_logs(p, n, f, any_used);
+  any_used = any_used || shd_spheres.info[0].w != 0.0;
   if (any_used) {
     SHD_EXP(f, vb);
 #ifdef SHD_UNIT_VS
@@ -555,7 +558,7 @@ def typedefs(order, volume=False, caps=False):
         "  vec4 counts;\n"                            # x spheres, y point lights, z area lights, w spheres for the cap suns
         "  vec4 params;\n"                            # x sun irradiance, yzw sun direction (PLAIN pass)
         "};\n"
-        "struct ShdSpheres {\n  vec4 sphere[%d];\n  vec4 info[%d];\n};\n"   # xyz r ; opacity, source id, opacity row
+        "struct ShdSpheres {\n  vec4 sphere[%d];\n  vec4 info[%d];\n};\n"   # xyz r ; opacity, source id, opacity row, pixel_log[i]
         "struct ShdObject {\n"
         "  vec4 albedo;\n"                            # rgb, w = use texture
         "  vec4 flags;\n"                             # x PRT, y volume, z receiver id, w rotate PRT
