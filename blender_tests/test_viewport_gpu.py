@@ -592,3 +592,50 @@ def test_deferred_cull_gives_the_same_plan_and_frame(blank, monkeypatch):
     assert "deferred_ms" in p2.timings and "deferred_ms" not in p1.timings
     assert (frame_eager[..., 3] > 0.5).mean() > 0.5
     np.testing.assert_array_equal(frame_late, frame_eager)
+
+
+def test_cull_in_parts_gives_the_plan_and_the_two_part_resolve_the_frame(blank, monkeypatch):
+    """``FramePlan.finish(names)`` culls only those receivers' clusters (the others wait): culling the floor
+    first and the walkers after gives exactly the lists (kept spheres, order, folded lighting, far logs, sun
+    parts) and proxies of the one-pass cull; and ``draw.TWO_PART_RESOLVE`` (the floor culled, its groups'
+    blocks made and its shading queued and started before the walkers are culled) draws the one-part frame
+    bit for bit, in two parts, the second one's group depth over the walkers' rectangles only."""
+    require_gpu()
+    from shlight_addon.blender import draw
+    scene, view, proj = _crowd_top_view("CAPS")
+    dg = bpy.context.evaluated_depsgraph_get()
+    viewport.prepare_frame(scene, dg, True, view_matrix=view, projection_matrix=proj)   # (settle _skip_cones)
+    whole = viewport.prepare_frame(scene, dg, True, view_matrix=view, projection_matrix=proj)
+    parts = viewport.prepare_frame(scene, dg, True, view_matrix=view, projection_matrix=proj, defer=True)
+    parts.finish(["Floor"])
+    assert parts.pending                                            # the walkers wait
+    assert parts.by_name()["Floor"]._lists is not None
+    assert all(r._lists is None for r in parts.receivers if r.name != "Floor")
+    first_ms = parts.timings["deferred_ms"]
+    parts.finish()
+    assert not parts.pending and parts.timings["deferred_ms"] > first_ms
+    for a, b in zip(whole.receivers, parts.receivers):
+        assert a.name == b.name
+        for field in ("flat", "offsets", "kept", "lighting", "far_log", "pixel_log", "sun"):
+            x, y = getattr(a.lists, field), getattr(b.lists, field)
+            assert (x is None) == (y is None), field
+            if x is not None:
+                np.testing.assert_array_equal(x, y)
+    assert any(r.lists.pixel_log is not None and np.any(r.lists.pixel_log) for r in parts.receivers)
+    np.testing.assert_array_equal(whole.draw_spheres.centers, parts.draw_spheres.centers)
+    calls = []
+    real = draw._ResolveShade.shade
+
+    def spy(self, items):
+        calls.append([it[0] for it in items])
+        return real(self, items)
+    monkeypatch.setattr(draw._ResolveShade, "shade", spy)
+    monkeypatch.setattr(draw, "TWO_PART_RESOLVE", False)
+    one, _ = _render(scene, view, proj, True)
+    assert len(calls) == 1
+    calls.clear()
+    monkeypatch.setattr(draw, "TWO_PART_RESOLVE", True)
+    two, plan = _render(scene, view, proj, True)
+    assert len(calls) == 2 and len(calls[0]) == 1 and len(calls[1]) == 9      # the floor, then the 9 walkers
+    assert (one[..., 3] > 0.5).mean() > 0.5
+    np.testing.assert_array_equal(two, one)

@@ -797,17 +797,35 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         if resolved:                      # queued first: llvmpipe rasterises it while the cull below runs
             gbuffer = _resolve_gbuffer([(items[k], plans[k], entries[k]) for k in resolved], vp,
                                        resolve_shaders["GBUFFER"])
-        if plan is not None:
-            plan.finish()                 # the deferred frame-wide cull, if any
-        # issue 8: the plan's lists index plan.draw_spheres (its spheres, then culling's merged proxies)
-        drawn = getattr(plan, "draw_spheres", plan.spheres) if plan is not None else None
-        frame_ubos = (_FrameUBOs(lit.lighting, order, drawn, source_ids, distinct, caps_bytes)
-                      if (plan is not None and blockers) else None)
+        frame = dict(vp=vp, caps_ubo=caps_ubo, table_ubo=table_ubo, tbl_tex=tbl_tex, blockers=blockers)
+        shading = _ResolveShade(gbuffer, frame, resolve_shaders) if gbuffer is not None else None
         in_resolve = set(resolved)
-        cluster_draws = []  # per item None or [(index batch or None, scene, spheres, caps ubo or None, members)]
-        for k, (it, rp, entry) in enumerate(zip(items, plans, entries)):
-            cluster_draws.append(_cluster_draws(entry, rp, frame_ubos, cell_view, it[6], batches=k not in in_resolve)
-                                 if (rp is not None and frame_ubos) else None)
+        cluster_draws = [None] * len(items)  # per item None or [(index batch or None, scene, spheres, caps ubo or
+        frame_ubos = None                    # None, members)]
+        # the resolved receivers that do not deform (a floor) first: their part of the deferred cull, their
+        # groups' blocks, then their shading is queued and started, and llvmpipe shades them while the CPU
+        # culls the others (walkers) and makes their blocks
+        early = ([k for k in resolved if plans[k].static] if (TWO_PART_RESOLVE and shading is not None and blockers)
+                 else [])
+        if len(early) == len(resolved):
+            early = []                        # nothing to overlap: one part
+        for part in ((early, True), ([k for k in range(len(items)) if k not in early], False)):
+            ks, first = part
+            if not ks and first:
+                continue
+            if plan is not None:
+                plan.finish([plans[k].name for k in ks] if first else None)   # the deferred cull, if any
+            if frame_ubos is None and plan is not None and blockers:
+                # issue 8: the plan's lists index plan.draw_spheres (its spheres, then culling's merged proxies)
+                frame_ubos = _FrameUBOs(lit.lighting, order, getattr(plan, "draw_spheres", plan.spheres),
+                                        source_ids, distinct, caps_bytes)
+            for k in ks:
+                it, rp, entry = items[k], plans[k], entries[k]
+                cluster_draws[k] = (_cluster_draws(entry, rp, frame_ubos, cell_view, it[6], batches=k not in in_resolve)
+                                    if (rp is not None and frame_ubos) else None)
+            if first:
+                shading.shade([(resolved.index(k), items[k], cluster_draws[k]) for k in ks])
+                _flush(gbuffer.tex)
         draws = sorted(((items[k], cluster_draws[k]) for k in range(len(items)) if k not in in_resolve),
                        key=lambda d: d[0][4])
         gpu.state.depth_test_set("LESS_EQUAL")
@@ -863,10 +881,10 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             shader.uniform_block("shd_spheres", sph_ubo)
             if bound[2] is not caps_ubo:
                 shader.uniform_block("shd_caps", caps_ubo)
-        if gbuffer is not None:
-            frame = dict(vp=vp, caps_ubo=caps_ubo, table_ubo=table_ubo, tbl_tex=tbl_tex, blockers=blockers)
-            report.draws += _resolve_shade(gbuffer, [(items[k], cluster_draws[k]) for k in resolved], frame,
-                                           resolve_shaders)
+        if shading is not None:
+            shading.shade([(i, items[k], cluster_draws[k]) for i, k in enumerate(resolved) if k not in early])
+            shading.composite()
+            report.draws += shading.draws
             report.resolved = len(resolved)
     finally:
         gpu.state.depth_test_set("NONE")
@@ -889,6 +907,9 @@ def _plan_off_screen(plan, vp):
 #: unit-V_s receivers drawn from a frame plan are shaded once per pixel in screen space (``_resolve_shade``;
 #: the same image as the forward pass; tests turn it off to compare)
 SCREEN_RESOLVE = True
+#: the resolved receivers that do not deform are culled and shaded first, while the CPU culls the others
+#: (``_ResolveShade`` in two parts; the same image; tests turn it off to compare)
+TWO_PART_RESOLVE = True
 _resolve_textures = {}      # (width, height) -> _ResolveTextures (a few sizes: several 3D views)
 _MAX_RESOLVE_SIZES = 4
 _BOX = np.array([[sx, sy, sz] for sx in (-1.0, 1.0) for sy in (-1.0, 1.0) for sz in (-1.0, 1.0)])
@@ -1060,92 +1081,130 @@ def _flush(tex):
         gpu.state.viewport_set(*vp)
 
 
+class _ResolveShade:
+    """Steps (2)-(4) of the resolve, in one or more parts: each G-buffer pixel's draw group as a depth
+    (GROUP_DEPTH_FRAGMENT: the pixel's cluster, looked up in a per-frame cluster -> group texture made from the
+    cull's groups), one screen rectangle per group tested EQUAL against it and shaded with the group's uniform
+    blocks, and the composite into the bound framebuffer (whose depth already holds the pre-pass: the colours
+    land where these surfaces are the nearest).
+
+    ``shade(parts)`` takes ``[(k, item, cluster draws)]`` (``k``: the receiver's index in ``_resolve_gbuffer``'s
+    order) of receivers whose groups are known: it writes the group depth of every pixel whose cluster has a
+    group so far (the others stay at the far depth, where no rectangle lands) and shades those groups only.
+    A later ``shade`` appends its groups (the earlier ones keep their depths, and the colours they wrote: its
+    group depth pass writes depth only), so receivers whose lists come first (a static floor) are shaded
+    while the CPU culls the others. ``composite()`` ends the frame's resolve. ``draws``: group draws so far."""
+
+    def __init__(self, gbuffer, frame, shaders):
+        self.gbuffer, self.frame, self.shaders = gbuffer, frame, shaders
+        total = (gbuffer.offsets[-1] + len(gbuffer.rects[-1])) if gbuffer.offsets else 0
+        self.cluster_group = np.full(max(total, 1), -1.0, np.float32)
+        self.groups = []            # (rect, object UBO, scene UBO, spheres UBO, caps UBO or None)
+        self.draws = 0
+        self.parts = 0
+
+    def shade(self, parts):
+        gbuffer, frame = self.gbuffer, self.frame
+        x, y, w, h = gbuffer.viewport
+        tex = gbuffer.tex
+        quad = _quad_batch()
+        rs, gd = self.shaders["RESOLVE"], self.shaders["GROUP_DEPTH"]
+        first = len(self.groups)
+        areas = []                       # the part's receivers' screen rectangles (the group depth pass)
+        for k, (_b, _m, obj_ubo, _t, _r, _mi, _c), cdraws in parts:
+            rects, offset = gbuffer.rects[k], gbuffer.offsets[k]
+            if len(rects):
+                areas.append((float(rects[:, 0].min()), float(rects[:, 1].min()), float(rects[:, 2].max()),
+                              float(rects[:, 3].max())))
+            members = [d[4] for d in cdraws]
+            for (_cb, c_scene_ubo, c_sph_ubo, c_caps_ubo, mem), rect in zip(cdraws, _group_rects(rects, members)):
+                self.cluster_group[offset + mem] = len(self.groups)
+                self.groups.append((rect, obj_ubo, c_scene_ubo, c_sph_ubo, c_caps_ubo))
+        cluster_group = self.cluster_group
+        width = min(len(cluster_group), 4096)
+        height = -(-len(cluster_group) // width)
+        data = np.full(width * height, -1.0, np.float32)
+        data[:len(cluster_group)] = cluster_group
+        map_tex = gpu.types.GPUTexture((width, height), format="R32F",
+                                       data=gpu.types.Buffer("FLOAT", data.size, data))
+        resolve_fb = gpu.types.GPUFrameBuffer(depth_slot=tex.group_depth, color_slots=(tex.color,))
+        try:
+            with resolve_fb.bind():
+                gpu.state.viewport_set(x, y, w, h)
+                gpu.state.depth_test_set("ALWAYS")
+                gpu.state.depth_mask_set(True)
+                if self.parts:                 # the colours of the earlier parts stay
+                    gpu.state.color_mask_set(False, False, False, False)
+                gd.bind()
+                gd.uniform_sampler("shd_gbuf1", tex.gbuf[1])
+                gd.uniform_sampler("shd_cluster_group", map_tex)
+                gd.uniform_float("shd_rect_z", 0.0)
+                # the first part writes every pixel (the others' clusters at the far depth); a later one only
+                # the rectangles of its receivers, where its pixels are
+                for area in ([gbuffer.union] if not self.parts else areas):
+                    gd.uniform_float("shd_rect", area)
+                    quad.draw(gd)
+                gpu.state.color_mask_set(True, True, True, True)
+                gpu.state.depth_test_set("EQUAL")      # early depth test: only the group's own pixels are shaded
+                gpu.state.depth_mask_set(False)
+                rs.bind()
+                if frame["table_ubo"] is not None:
+                    rs.uniform_block("shd_table", frame["table_ubo"])
+                elif frame["blockers"]:
+                    rs.uniform_sampler("shd_blocker_table", frame["tbl_tex"])
+                for q in range(3):
+                    rs.uniform_sampler("shd_gbuf%d" % q, tex.gbuf[q])
+                caps_ubo = frame["caps_ubo"]
+                bound = (None, None, None, None)
+                for g in range(first, len(self.groups)):
+                    rect, obj_ubo, c_scene_ubo, c_sph_ubo, c_caps_ubo = self.groups[g]
+                    if rect[0] >= rect[2] or rect[1] >= rect[3]:
+                        continue                      # off screen: the group has no pixels
+                    c_caps_ubo = c_caps_ubo if c_caps_ubo is not None else caps_ubo
+                    if obj_ubo is not bound[0]:
+                        rs.uniform_block("shd_object", obj_ubo)
+                    if c_scene_ubo is not bound[1]:
+                        rs.uniform_block("shd_scene", c_scene_ubo)
+                    if c_sph_ubo is not bound[2]:
+                        rs.uniform_block("shd_spheres", c_sph_ubo)
+                    if c_caps_ubo is not None and c_caps_ubo is not bound[3]:
+                        rs.uniform_block("shd_caps", c_caps_ubo)
+                    bound = (obj_ubo, c_scene_ubo, c_sph_ubo, c_caps_ubo)
+                    rs.uniform_float("shd_rect", rect)
+                    rs.uniform_float("shd_rect_z", src.group_rect_depth(g))
+                    quad.draw(rs)
+                    self.draws += 1
+        finally:
+            gpu.state.color_mask_set(True, True, True, True)
+            gpu.state.viewport_set(x, y, w, h)
+        self.parts += 1
+
+    def composite(self):
+        """The resolved surfaces into the bound framebuffer: its depth holds Blender's scene and the forward
+        receivers' pre-pass; the composite writes the resolved surfaces' depth into it (what Blender draws
+        after the handler is tested against them)."""
+        tex, quad, cp = self.gbuffer.tex, _quad_batch(), self.shaders["COMPOSITE"]
+        gpu.state.depth_test_set("LESS_EQUAL")
+        gpu.state.depth_mask_set(True)
+        cp.bind()
+        cp.uniform_sampler("shd_gbuf0", tex.gbuf[0])
+        cp.uniform_sampler("shd_gbuf1", tex.gbuf[1])
+        cp.uniform_sampler("shd_resolved", tex.color)
+        cp.uniform_float("shd_rect", self.gbuffer.union)
+        cp.uniform_float("shd_rect_z", 0.0)
+        quad.draw(cp)
+        gpu.state.depth_mask_set(False)
+
+
 def _resolve_shade(gbuffer, resolve, frame, shaders):
-    """Steps (2)-(4) of the resolve: each G-buffer pixel's draw group as a depth (GROUP_DEPTH_FRAGMENT: the
-    pixel's cluster, looked up in a per-frame cluster -> group texture made from the cull's groups), one
-    screen rectangle per group tested EQUAL against it and shaded with the group's uniform blocks (``resolve``:
-    ``[(item, cluster draws)]`` in ``_resolve_gbuffer``'s order), and the composite into the bound
-    framebuffer (whose depth already holds the pre-pass: the colours land where these surfaces are the
-    nearest). Returns the number of group draws."""
+    """Steps (2)-(4) of the resolve in one part (``_ResolveShade``) for ``resolve`` (``[(item, cluster
+    draws)]`` in ``_resolve_gbuffer``'s order); returns the number of group draws."""
     if gbuffer is None:
         return 0
-    x, y, w, h = gbuffer.viewport
-    tex = gbuffer.tex
-    quad = _quad_batch()
-    resolve_fb = gpu.types.GPUFrameBuffer(depth_slot=tex.group_depth, color_slots=(tex.color,))
-    rs, gd, cp = (shaders[k] for k in ("RESOLVE", "GROUP_DEPTH", "COMPOSITE"))
-    # the draw groups the cull made: each cluster's group (the group depth step reads it by cluster), and the
-    # rectangle of each group (the union of its clusters')
-    total = (gbuffer.offsets[-1] + len(gbuffer.rects[-1])) if gbuffer.offsets else 0
-    cluster_group = np.full(max(total, 1), -1.0, np.float32)
-    groups = []                                   # (rect, object UBO, scene UBO, spheres UBO, caps UBO or None)
-    for ((_b, _m, obj_ubo, _t, _r, _mi, _c), cdraws), rects, offset in zip(resolve, gbuffer.rects,
-                                                                          gbuffer.offsets):
-        members = [d[4] for d in cdraws]
-        for (_cb, c_scene_ubo, c_sph_ubo, c_caps_ubo, mem), rect in zip(cdraws, _group_rects(rects, members)):
-            cluster_group[offset + mem] = len(groups)
-            groups.append((rect, obj_ubo, c_scene_ubo, c_sph_ubo, c_caps_ubo))
-    width = min(len(cluster_group), 4096)
-    height = -(-len(cluster_group) // width)
-    data = np.full(width * height, -1.0, np.float32)
-    data[:len(cluster_group)] = cluster_group
-    map_tex = gpu.types.GPUTexture((width, height), format="R32F",
-                                   data=gpu.types.Buffer("FLOAT", data.size, data))
-    draws = 0
-    try:
-        with resolve_fb.bind():
-            gpu.state.viewport_set(x, y, w, h)
-            gpu.state.depth_test_set("ALWAYS")
-            gpu.state.depth_mask_set(True)
-            gd.bind()
-            gd.uniform_sampler("shd_gbuf1", tex.gbuf[1])
-            gd.uniform_sampler("shd_cluster_group", map_tex)
-            gd.uniform_float("shd_rect", gbuffer.union)
-            gd.uniform_float("shd_rect_z", 0.0)
-            quad.draw(gd)
-            gpu.state.depth_test_set("EQUAL")      # early depth test: only the group's own pixels are shaded
-            gpu.state.depth_mask_set(False)
-            rs.bind()
-            if frame["table_ubo"] is not None:
-                rs.uniform_block("shd_table", frame["table_ubo"])
-            elif frame["blockers"]:
-                rs.uniform_sampler("shd_blocker_table", frame["tbl_tex"])
-            for k in range(3):
-                rs.uniform_sampler("shd_gbuf%d" % k, tex.gbuf[k])
-            caps_ubo = frame["caps_ubo"]
-            bound = (None, None, None, None)
-            for g, (rect, obj_ubo, c_scene_ubo, c_sph_ubo, c_caps_ubo) in enumerate(groups):
-                if rect[0] >= rect[2] or rect[1] >= rect[3]:
-                    continue                      # off screen: the group has no pixels
-                c_caps_ubo = c_caps_ubo if c_caps_ubo is not None else caps_ubo
-                if obj_ubo is not bound[0]:
-                    rs.uniform_block("shd_object", obj_ubo)
-                if c_scene_ubo is not bound[1]:
-                    rs.uniform_block("shd_scene", c_scene_ubo)
-                if c_sph_ubo is not bound[2]:
-                    rs.uniform_block("shd_spheres", c_sph_ubo)
-                if c_caps_ubo is not None and c_caps_ubo is not bound[3]:
-                    rs.uniform_block("shd_caps", c_caps_ubo)
-                bound = (obj_ubo, c_scene_ubo, c_sph_ubo, c_caps_ubo)
-                rs.uniform_float("shd_rect", rect)
-                rs.uniform_float("shd_rect_z", src.group_rect_depth(g))
-                quad.draw(rs)
-                draws += 1
-    finally:
-        gpu.state.viewport_set(x, y, w, h)
-    # the bound framebuffer's depth: Blender's scene and the forward receivers' pre-pass; the composite writes
-    # the resolved surfaces' depth into it (what Blender draws after the handler is tested against them)
-    gpu.state.depth_test_set("LESS_EQUAL")
-    gpu.state.depth_mask_set(True)
-    cp.bind()
-    cp.uniform_sampler("shd_gbuf0", tex.gbuf[0])
-    cp.uniform_sampler("shd_gbuf1", tex.gbuf[1])
-    cp.uniform_sampler("shd_resolved", tex.color)
-    cp.uniform_float("shd_rect", gbuffer.union)
-    cp.uniform_float("shd_rect_z", 0.0)
-    quad.draw(cp)
-    gpu.state.depth_mask_set(False)
-    return draws
+    rs = _ResolveShade(gbuffer, frame, shaders)
+    rs.shade([(k, it, cd) for k, (it, cd) in enumerate(resolve)])
+    rs.composite()
+    return rs.draws
 
 
 def _plan_covers(entry, rp):

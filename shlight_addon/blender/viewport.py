@@ -337,6 +337,8 @@ class ReceiverPlan:
         #: ``(camera, front, back)``: ``culling.cluster_sides`` for the camera (``culling.camera_side``) the plan
         #: was made for, or None (draw.py reuses them when it draws from the same camera)
         self.sides = sides
+        #: whether its mesh was a cached static read (it does not deform: draw.py culls and shades it first)
+        self.static = False
 
     @property
     def lists(self):
@@ -457,7 +459,10 @@ class FramePlan:
         and set ``draw_spheres`` (the spheres, then the culling's proxy nodes when it made any)."""
         for k, rp in enumerate(self.receivers):
             rp._lists, rp._finish = lists.rows(starts[k], starts[k + 1]), None
-        px = lists.proxies
+        self._set_draw_spheres(lists.proxies)
+        self._pending = None
+
+    def _set_draw_spheres(self, px):
         if px is not None and len(px):      # the lists index spheres, then proxy nodes (draw.py's UBO rows)
             sp = self.spheres
             self.draw_spheres = SphereArrays(np.concatenate([sp.centers, px.centres]),
@@ -465,26 +470,44 @@ class FramePlan:
                                              np.concatenate([sp.opacity, px.opacity]),
                                              np.concatenate([sp.source, px.source]),
                                              list(sp.names) + [""] * len(px))
-        self._pending = None
 
     def defer(self, make_lists, starts):
-        """Leave the frame-wide cull (``make_lists()``, a ``culling.SphereLists``) for ``finish``."""
-        self._pending = (make_lists, starts)
+        """Leave the frame-wide cull (``make_lists(rows=None, proxies=None)``, a ``culling.SphereLists`` of
+        those cluster rows) for ``finish``."""
+        self._pending = (make_lists, starts, set(range(len(self.receivers))), None)
         for rp in self.receivers:
             rp._finish = self.finish
 
-    def finish(self):
-        """Run the deferred cull now, if any (the receivers' ``lists`` and ``draw_spheres`` then exist)."""
+    def finish(self, names=None):
+        """Run the deferred cull now, if any: of all receivers still waiting, or (``names``) of those among
+        them only (their clusters' rows; the others wait for the next call). The receivers' ``lists`` and
+        ``draw_spheres`` then exist; the time goes to ``culling_ms`` / ``cpu_ms`` and ``deferred_ms``."""
         if self._pending is None:
             return
-        make_lists, starts = self._pending
+        make_lists, starts, waiting, proxies = self._pending
+        ks = sorted(waiting if names is None else
+                    {k for k in waiting if self.receivers[k].name in set(names)})
+        if not ks:
+            return
         t = time.perf_counter()
-        lists = make_lists()
-        self.attach(lists, starts)
+        if len(ks) == len(self.receivers):
+            self.attach(make_lists(), starts)
+        else:
+            rows = np.concatenate([np.arange(starts[k], starts[k + 1]) for k in ks]).astype(np.int64)
+            lists = make_lists(rows, proxies)
+            off = 0
+            for k in ks:                   # each receiver's rows of this block
+                n = int(starts[k + 1] - starts[k])
+                rp = self.receivers[k]
+                rp._lists, rp._finish = lists.rows(off, off + n), None
+                off += n
+            self._set_draw_spheres(lists.proxies)
+            waiting = waiting - set(ks)
+            self._pending = (make_lists, starts, waiting, lists.proxies) if waiting else None
         dt = 1e3 * (time.perf_counter() - t)
         self.timings["culling_ms"] += dt
         self.timings["cpu_ms"] += dt
-        self.timings["deferred_ms"] = dt
+        self.timings["deferred_ms"] = self.timings.get("deferred_ms", 0.0) + dt
 
     @property
     def pending(self):
@@ -809,16 +832,22 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         share = _fold_share(scene, lighting, arrays_list, geoms, sides) if fold else None
         cull_axes, cull_halves, cull_slabs = _culling_cones(geoms, sides)
 
-        def frame_lists():
-            out = culling.cull_frame(centres, np.concatenate(radii), spheres.centers, spheres.radii,
-                                     spheres.opacity, theta_min, exclude, fold_sh, local, order,
-                                     fold=fold, cone_axes=cull_axes,
-                                     cone_half_angles=cull_halves, slabs=cull_slabs,
+        radii = np.concatenate(radii)
+
+        def frame_lists(rows=None, proxies=None):
+            # ``rows``: the clusters to cull (global indices; None: all); the cull is row by row, so blocks of
+            # rows give the rows of the whole (``FramePlan.finish``); ``proxies``: another block's nodes
+            pick = (lambda a: a) if rows is None else (lambda a: None if a is None else np.asarray(a)[rows])
+            out = culling.cull_frame(pick(centres), pick(radii), spheres.centers, spheres.radii,
+                                     spheres.opacity, theta_min, pick(exclude), fold_sh, pick(local), order,
+                                     fold=fold, cone_axes=pick(cull_axes),
+                                     cone_half_angles=pick(cull_halves), slabs=pick(cull_slabs),
                                      fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0, exact_cones=all(exacts),
                                      sphere_source=spheres.source, proxy_angle=PROXY_ANGLE,
                                      light_spheres=_light_spheres(lighting), sun_cones=_sun_cones(lighting),
-                                     fold_share=share,
-                                     log_fold=LOG_FOLD and bool(getattr(lighting, "cap_model", False)))
+                                     fold_share=pick(share),
+                                     log_fold=LOG_FOLD and bool(getattr(lighting, "cap_model", False)),
+                                     proxies=proxies)
             if out.lighting is not None and getattr(lighting, "full_sh", None) is not None:
                 # cap model: the shader's SH part is ``distant``; it gets only the change the fold made
                 out.lighting = out.lighting + (np.asarray(lighting.distant, float) - fold_sh)[None]
@@ -832,6 +861,7 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         receivers.append(ReceiverPlan(obj, arrays, clusters[k], None,      # lists: plan.attach / defer
                                       draw_meshes[k], cones, planes.get(k),
                                       (camera,) + sides[k] if sides is not None and camera is not None else None))
+        receivers[-1].static = statics[k] is not None
     t4 = time.perf_counter()
     timings = {"spheres_ms": 1e3 * (t1 - t0), "lighting_ms": 1e3 * (t_light - t1),
                "receivers_ms": 1e3 * (t2 - t_light), "clusters_ms": 1e3 * (t3 - t2),

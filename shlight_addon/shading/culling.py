@@ -924,7 +924,7 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
                fold_max_half=None, fold_min_e0=0.0, exact_cones=False, planar_half=PLANAR_HALF,
                planar_thickness=PLANAR_THICKNESS, sphere_source=None, proxy_angle=None,
                proxy_levels=DEFAULT_PROXY_LEVELS, light_spheres=None, sun_cones=None, fold_share=None,
-               log_fold=False):
+               log_fold=False, proxies=None):
     """Sphere lists of every cluster of every receiver in one ``(C, S)`` pass (``SphereLists``).
 
     cluster_centres ``(C, 3)``, cluster_radii ``(C,)`` (bounding balls, world, m); spheres ``(S, 3)``,
@@ -986,6 +986,10 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     model's world when its suns and every lamp are guarded); the cluster's influence threshold becomes
     ``fold_threshold(theta_min, share)`` (a floor under a sun: the world is ~11% of the value, so spheres are
     folded from ~6.3 degrees instead of 3; spheres that may cover a sun or lamp stay kept by the guard).
+    ``log_fold`` (with folding): curved clusters (the ones not folded into their lighting) take their far
+    spheres out of the lists into ``pixel_log`` instead (the shader starts each pixel's log sum with it).
+    Every output row depends only on its own cluster's inputs, so blocks of rows culled apart give the rows of
+    one cull (``proxies``: the ``SphereProxies`` another block of the same spheres made, reused).
     ``lighting (C, K, 3)`` and ``far_log (C, K)`` are set on the result.
     """
     order = check_order(order)
@@ -1053,8 +1057,9 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
         far &= above                         # them) or on a curved cluster; folded: entirely above
         if clip is not None:
             far |= clip[0]                   # ... or straddling a planar cluster's one plane: clipped
-    proxies = None
-    if proxy_angle is not None and sphere_source is not None and S:
+    if proxy_angle is None or sphere_source is None or not S:
+        proxies = None
+    elif proxies is None:              # (given: another block of rows of this frame's cull made them)
         proxies = sphere_proxies(sc, sr, so, sphere_source, proxy_levels)
     if cones is not None:
         # the shader occludes a local light (or a cap sun) by each sphere's exact overlap with its cap: a
