@@ -599,7 +599,8 @@ def test_cull_in_parts_gives_the_plan_and_the_two_part_resolve_the_frame(blank, 
     first and the walkers after gives exactly the lists (kept spheres, order, folded lighting, far logs, sun
     parts) and proxies of the one-pass cull; and ``draw.TWO_PART_RESOLVE`` (the floor culled, its groups'
     blocks made and its shading queued and started before the walkers are culled) draws the one-part frame
-    bit for bit, in two parts, the second one's group depth over the walkers' rectangles only."""
+    bit for bit, in two parts, the second one's group depth over the walkers' rectangles only; the walkers'
+    items and G-buffer draws come after the floor's shading has started (``draw._postponed``)."""
     require_gpu()
     from shlight_addon.blender import draw
     scene, view, proj = _crowd_top_view("CAPS")
@@ -630,12 +631,23 @@ def test_cull_in_parts_gives_the_plan_and_the_two_part_resolve_the_frame(blank, 
         calls.append([it[0] for it in items])
         return real(self, items)
     monkeypatch.setattr(draw._ResolveShade, "shade", spy)
+    gbuf_calls = []
+    real_gb = draw._resolve_gbuffer
+
+    def spy_gb(resolve, vp, gb, append=None):
+        gbuf_calls.append((len(resolve), append is not None))
+        return real_gb(resolve, vp, gb, append)
+    monkeypatch.setattr(draw, "_resolve_gbuffer", spy_gb)
     monkeypatch.setattr(draw, "TWO_PART_RESOLVE", False)
     one, _ = _render(scene, view, proj, True)
-    assert len(calls) == 1
+    assert len(calls) == 1 and gbuf_calls == [(10, False)]
     calls.clear()
+    gbuf_calls.clear()
     monkeypatch.setattr(draw, "TWO_PART_RESOLVE", True)
     two, plan = _render(scene, view, proj, True)
     assert len(calls) == 2 and len(calls[0]) == 1 and len(calls[1]) == 9      # the floor, then the 9 walkers
+    # the walkers (deforming, no bake, no volume) got their items and G-buffer draws after the floor's
+    # shading had started: a second G-buffer pass appended to the first
+    assert gbuf_calls == [(1, False), (9, True)]
     assert (one[..., 3] > 0.5).mean() > 0.5
     np.testing.assert_array_equal(two, one)

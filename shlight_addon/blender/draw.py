@@ -726,62 +726,88 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     items = []          # (batch, model, object UBO, albedo texture, kind, mirrored, cull back)
     plans, entries = [], []   # per item: its viewport.ReceiverPlan (issue 8) or None, and its _MeshEntry
     planned = plan.by_name() if plan is not None else {}
-    for i, ob in enumerate(objects):
-        orig = ob.original
-        if orig.name in skip:
-            continue                           # outside the view frustum (the plan's bounds test)
-        rp = planned.get(orig.name)
-        if rp is not None and rp.session_uid != orig.session_uid:
-            rp = None
-        use_volume = volumes is not None and orig.shlight.role in VOLUME_ROLES
-        entry, batch = _mesh_entry(ob, orig, order, report, getattr(rp, "draw_mesh", None) if rp else None,
-                                   unit_vs=not use_volume)
-        if entry is None:
-            continue
-        model = matrix_to_numpy(ob.matrix_world)
-        rotation = None
-        has_prt = entry.has_prt
-        if has_prt and entry.prt_mode == "SELF":  # object-space bake: rotate it to world
-            r3 = model[:3, :3] / np.maximum(np.linalg.norm(model[:3, :3], axis=0), 1e-30)[None]
-            if det3(r3) > 0 and np.allclose(r3 @ r3.T, np.eye(3), atol=1e-4):
-                rotation = r3
-            else:
-                has_prt = False
-                report.warnings.append("%s: shear or mirror in its matrix; its self PRT bake cannot be rotated "
-                                       "(ignored)" % orig.name)
-        color, tex = _albedo(orig, report)
-        cull_back = culls_back_faces(orig)
-        kind = (rotation is not None, UNIT_VS_VARIANT and not has_prt and not use_volume)   # (rotate, unit V_s)
-        items.append((batch, model, _object_ubo(color, tex is not None, has_prt, float(i), rotation, order,
-                                                use_volume, model), tex, kind,
-                      bool(det3(model[:3, :3]) < 0.0), cull_back))
-        plans.append(rp if (blockers and _plan_covers(entry, rp)) else None)
-        entries.append(entry)
-    report.objects = len(items)
+    indexed = list(enumerate(objects))
+    # deforming receivers of the plan with neither a bake nor a volume (walkers) get their items (a new
+    # vertex buffer each frame) and G-buffer draws after the receivers that do not deform have been culled
+    # and their shading started (TWO_PART_RESOLVE): llvmpipe shades the floor meanwhile
+    later = [(i, ob) for i, ob in indexed if _postponed(ob.original, planned.get(ob.original.name), volumes)] \
+        if (TWO_PART_RESOLVE and SCREEN_RESOLVE and blockers and UNIT_VS_VARIANT) else []
+    later_ids = {i for i, _ob in later}
+
+    def add_items(objs):
+        """Append the items of ``objs`` (``[(receiver id, evaluated object)]``); returns their indices."""
+        added = []
+        for i, ob in objs:
+            orig = ob.original
+            if orig.name in skip:
+                continue                           # outside the view frustum (the plan's bounds test)
+            rp = planned.get(orig.name)
+            if rp is not None and rp.session_uid != orig.session_uid:
+                rp = None
+            use_volume = volumes is not None and orig.shlight.role in VOLUME_ROLES
+            entry, batch = _mesh_entry(ob, orig, order, report, getattr(rp, "draw_mesh", None) if rp else None,
+                                       unit_vs=not use_volume)
+            if entry is None:
+                continue
+            model = matrix_to_numpy(ob.matrix_world)
+            rotation = None
+            has_prt = entry.has_prt
+            if has_prt and entry.prt_mode == "SELF":  # object-space bake: rotate it to world
+                r3 = model[:3, :3] / np.maximum(np.linalg.norm(model[:3, :3], axis=0), 1e-30)[None]
+                if det3(r3) > 0 and np.allclose(r3 @ r3.T, np.eye(3), atol=1e-4):
+                    rotation = r3
+                else:
+                    has_prt = False
+                    report.warnings.append("%s: shear or mirror in its matrix; its self PRT bake cannot be rotated "
+                                           "(ignored)" % orig.name)
+            color, tex = _albedo(orig, report)
+            cull_back = culls_back_faces(orig)
+            kind = (rotation is not None, UNIT_VS_VARIANT and not has_prt and not use_volume)   # (rotate, unit V_s)
+            items.append((batch, model, _object_ubo(color, tex is not None, has_prt, float(i), rotation, order,
+                                                    use_volume, model), tex, kind,
+                          bool(det3(model[:3, :3]) < 0.0), cull_back))
+            plans.append(rp if (blockers and _plan_covers(entry, rp)) else None)
+            entries.append(entry)
+            added.append(len(items) - 1)
+        return added
+    add_items([(i, ob) for i, ob in indexed if i not in later_ids])
     report.spheres = len(spheres)
-    kinds = sorted({it[4] for it in items})  # (rotate, unit V_s): self-baked receivers rotate their PRT;
-    # receivers with neither a bake nor a volume sample skip the static visibility
+    kinds = sorted({it[4] for it in items} | ({(False, True)} if later else set()))  # (rotate, unit V_s):
+    # self-baked receivers rotate their PRT; receivers with neither a bake nor a volume sample skip the static
+    # visibility (the postponed ones: that kind)
 
     def variants(**kw):
-        """``{(rotate, unit V_s): shader}`` of the variants this frame's receivers need."""
-        return {k: get_shader(order, settings.exp_method, settings.display_mode, rotate=k[0], unit_vs=k[1], **kw)
-                for k in kinds}
+        """``{(rotate, unit V_s): shader}`` of the variants this frame's receivers need (one a postponed
+        receiver turns out to need is made when it is drawn)."""
+        out = _Variants(lambda k: get_shader(order, settings.exp_method, settings.display_mode, rotate=k[0],
+                                             unit_vs=k[1], **kw))
+        for k in kinds:
+            out[k]
+        return out
 
     # unit-V_s receivers drawn from a plan are shaded in screen space, each pixel once (_resolve_gbuffer, _resolve_shade),
     # chosen by their cluster count (each cluster is one group depth; the groups come with the cull); the
     # others (and any past the 16-bit group depths) forward, sorted for one shader switch per kind
-    resolved, clusters = [], 0
-    for k, (it, rp) in enumerate(zip(items, plans)):
-        if (SCREEN_RESOLVE and rp is not None and it[4] == (False, True) and settings.display_mode != "PLAIN"
-                and np.any(np.diff(rp.clusters.triangle_offsets) > 0)
-                and clusters + len(rp.clusters) <= src.MAX_RESOLVE_GROUPS):
-            resolved.append(k)
-            clusters += len(rp.clusters)
+    resolved, budget = [], [0]
+
+    def resolve_of(ks):
+        """Those of the items ``ks`` shaded in screen space (appended to ``resolved``)."""
+        out = []
+        for k in ks:
+            it, rp = items[k], plans[k]
+            if (SCREEN_RESOLVE and rp is not None and it[4] == (False, True) and settings.display_mode != "PLAIN"
+                    and np.any(np.diff(rp.clusters.triangle_offsets) > 0)
+                    and budget[0] + len(rp.clusters) <= src.MAX_RESOLVE_GROUPS):
+                out.append(k)
+                budget[0] += len(rp.clusters)
+        resolved.extend(out)
+        return out
+    resolve_of(range(len(items)))
     depth_variants = variants(blockers=False, depth_only=True)    # all compiled before any state or draw
     shade_variants = variants(blockers=blockers, volume=volumes is not None, caps=caps,
                               table_ubo=table_ubo is not None)
     resolve_shaders = None
-    if resolved:
+    if resolved or later:
         try:
             resolve_shaders = {stage: get_shader(order, settings.exp_method, settings.display_mode, blockers,
                                                  caps=caps, table_ubo=table_ubo is not None, unit_vs=True,
@@ -789,7 +815,9 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
                                for stage in ("GBUFFER", "RESOLVE", "GROUP_DEPTH", "COMPOSITE")}
         except src.ShaderBuildError as exc:      # the forward pass draws the same frame, only slower
             report.warnings.append("%s; shading triangle by triangle instead" % exc)
-            resolved = []
+            resolved.clear()
+            add_items(later)                     # (no part to overlap)
+            later = []
     blend = gpu.state.blend_get()
     gpu.state.blend_set("NONE")           # opaque colours; the G-buffer's fourth channels are data, not alpha
     try:
@@ -799,26 +827,41 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
                                        resolve_shaders["GBUFFER"])
         frame = dict(vp=vp, caps_ubo=caps_ubo, table_ubo=table_ubo, tbl_tex=tbl_tex, blockers=blockers)
         shading = _ResolveShade(gbuffer, frame, resolve_shaders) if gbuffer is not None else None
-        in_resolve = set(resolved)
         cluster_draws = [None] * len(items)  # per item None or [(index batch or None, scene, spheres, caps ubo or
         frame_ubos = None                    # None, members)]
         # the resolved receivers that do not deform (a floor) first: their part of the deferred cull, their
         # groups' blocks, then their shading is queued and started, and llvmpipe shades them while the CPU
-        # culls the others (walkers) and makes their blocks
+        # reads the postponed receivers' vertex buffers, draws their G-buffer, culls the others (walkers) and
+        # makes their blocks
         early = ([k for k in resolved if plans[k].static] if (TWO_PART_RESOLVE and shading is not None and blockers)
                  else [])
-        if len(early) == len(resolved):
+        if len(early) == len(resolved) and not later:
             early = []                        # nothing to overlap: one part
-        for part in ((early, True), ([k for k in range(len(items)) if k not in early], False)):
-            ks, first = part
-            if not ks and first:
-                continue
+        for first in (True, False):
+            if first:
+                ks = early
+                if not ks:
+                    continue
+            else:
+                if later:                     # the postponed receivers: items, then their G-buffer draws
+                    new = resolve_of(add_items(later))
+                    cluster_draws.extend([None] * (len(items) - len(cluster_draws)))
+                    if new:
+                        if gbuffer is None:
+                            gbuffer = _resolve_gbuffer([(items[k], plans[k], entries[k]) for k in new], vp,
+                                                       resolve_shaders["GBUFFER"])
+                            shading = _ResolveShade(gbuffer, frame, resolve_shaders)
+                        else:
+                            _resolve_gbuffer([(items[k], plans[k], entries[k]) for k in new], vp,
+                                             resolve_shaders["GBUFFER"], gbuffer)
+                ks = [k for k in range(len(items)) if k not in early]
             if plan is not None:
                 plan.finish([plans[k].name for k in ks] if first else None)   # the deferred cull, if any
             if frame_ubos is None and plan is not None and blockers:
                 # issue 8: the plan's lists index plan.draw_spheres (its spheres, then culling's merged proxies)
                 frame_ubos = _FrameUBOs(lit.lighting, order, getattr(plan, "draw_spheres", plan.spheres),
                                         source_ids, distinct, caps_bytes)
+            in_resolve = set(resolved)
             for k in ks:
                 it, rp, entry = items[k], plans[k], entries[k]
                 cluster_draws[k] = (_cluster_draws(entry, rp, frame_ubos, cell_view, it[6], batches=k not in in_resolve)
@@ -826,6 +869,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             if first:
                 shading.shade([(resolved.index(k), items[k], cluster_draws[k]) for k in ks])
                 _flush(gbuffer.tex)
+        report.objects = len(items)
         draws = sorted(((items[k], cluster_draws[k]) for k in range(len(items)) if k not in in_resolve),
                        key=lambda d: d[0][4])
         gpu.state.depth_test_set("LESS_EQUAL")
@@ -893,6 +937,30 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         _set_facing(False, False)
         gpu.state.blend_set(blend)
     return report
+
+
+class _Variants(dict):
+    """Shader variants by kind, made on first use."""
+
+    def __init__(self, make):
+        super().__init__()
+        self.make = make
+
+    def __missing__(self, key):
+        value = self[key] = self.make(key)
+        return value
+
+
+def _postponed(orig, rp, volumes):
+    """Whether ``draw_scene`` makes the item of ``orig`` (planned as ``rp``) after the static receivers'
+    shading has started: a deforming receiver of the plan with no PRT bake and no volume sampling (a walker,
+    drawn by the unit-V_s variants, its vertex buffer new each frame)."""
+    if rp is None or getattr(rp, "static", True) or rp.session_uid != orig.session_uid:
+        return False
+    if volumes is not None and orig.shlight.role in VOLUME_ROLES:
+        return False
+    from . import prt_storage
+    return not prt_storage.read_meta(orig.data)
 
 
 def _plan_off_screen(plan, vp):
@@ -1006,25 +1074,33 @@ class _GBuffer:
     __slots__ = ("tex", "viewport", "rects", "offsets", "union")
 
 
-def _resolve_gbuffer(resolve, vp, gb):
+def _resolve_gbuffer(resolve, vp, gb, append=None):
     """Step (1) of the resolve for ``resolve`` (``[(item, ReceiverPlan, _MeshEntry)]``): the G-buffer pass, one
     draw per cluster writing its global cluster index (``_resolve_shade`` maps it to the cluster's draw
     group), then ``_flush`` hands the queued pass to llvmpipe's rasteriser threads so it runs while the
     caller culls. Needs nothing of the cull; returns a ``_GBuffer`` for ``_resolve_shade``, or None when the
-    viewport is empty."""
-    x, y, w, h = gpu.state.viewport_get()
+    viewport is empty. ``append``: a ``_GBuffer`` of this frame to add these receivers to (depth tested against
+    what it holds, their clusters numbered after its own; nothing cleared)."""
+    x, y, w, h = gpu.state.viewport_get() if append is None else append.viewport
     if w <= 0 or h <= 0:
         return None
-    out = _GBuffer()
-    out.tex = tex = _resolve_targets(x + w, y + h)
-    out.viewport = (x, y, w, h)
+    if append is None:
+        out = _GBuffer()
+        out.tex = tex = _resolve_targets(x + w, y + h)
+        out.viewport = (x, y, w, h)
+        out.rects, out.offsets = [], []
+        offset = 0
+    else:
+        out, tex = append, append.tex
+        offset = (out.offsets[-1] + len(out.rects[-1])) if out.offsets else 0
     pad = (4.0 / w, 4.0 / h)                      # two pixels: the rectangles are conservative
-    rects, offsets, offset = [], [], 0
+    rects, offsets = out.rects, out.offsets
     gbuf_fb = gpu.types.GPUFrameBuffer(depth_slot=tex.gbuf_depth, color_slots=tuple(tex.gbuf))
     try:
         with gbuf_fb.bind():
             gpu.state.viewport_set(x, y, w, h)
-            gbuf_fb.clear(color=(0.0, 0.0, 0.0, -1.0), depth=1.0)
+            if append is None:
+                gbuf_fb.clear(color=(0.0, 0.0, 0.0, -1.0), depth=1.0)
             gpu.state.depth_test_set("LESS_EQUAL")
             gpu.state.depth_mask_set(True)
             gb.bind()
@@ -1043,14 +1119,14 @@ def _resolve_gbuffer(resolve, vp, gb):
                 offsets.append(offset)
                 offset += len(rp.clusters)
         _set_facing(False, False)
-        resolve_fb = gpu.types.GPUFrameBuffer(depth_slot=tex.group_depth, color_slots=(tex.color,))
-        with resolve_fb.bind():
-            gpu.state.viewport_set(x, y, w, h)
-            resolve_fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)     # (and the G-buffer pass is queued)
+        if append is None:
+            resolve_fb = gpu.types.GPUFrameBuffer(depth_slot=tex.group_depth, color_slots=(tex.color,))
+            with resolve_fb.bind():
+                gpu.state.viewport_set(x, y, w, h)
+                resolve_fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)     # (and the G-buffer pass is queued)
         _flush(tex)
     finally:
         gpu.state.viewport_set(x, y, w, h)
-    out.rects, out.offsets = rects, offsets
     r = np.concatenate(rects) if rects else np.zeros((0, 4))
     out.union = ((float(r[:, 0].min()), float(r[:, 1].min()), float(r[:, 2].max()), float(r[:, 3].max()))
                  if len(r) else (-1.0, -1.0, 1.0, 1.0))
@@ -1110,6 +1186,10 @@ class _ResolveShade:
         quad = _quad_batch()
         rs, gd = self.shaders["RESOLVE"], self.shaders["GROUP_DEPTH"]
         first = len(self.groups)
+        total = (gbuffer.offsets[-1] + len(gbuffer.rects[-1])) if gbuffer.offsets else 0
+        if total > len(self.cluster_group):       # receivers appended to the G-buffer since
+            self.cluster_group = np.concatenate([self.cluster_group,
+                                                 np.full(total - len(self.cluster_group), -1.0, np.float32)])
         areas = []                       # the part's receivers' screen rectangles (the group depth pass)
         for k, (_b, _m, obj_ubo, _t, _r, _mi, _c), cdraws in parts:
             rects, offset = gbuffer.rects[k], gbuffer.offsets[k]
