@@ -251,19 +251,21 @@ def test_world_share_is_used_only_where_the_floor_is_seen_from_its_front(blank, 
     real = viewport._fold_share
     got = {}
 
-    def spy(*args):
-        got["share"] = real(*args)
-        return got["share"]
+    def spy(*args):                                    # one call per part of the plan, in receiver order
+        out = real(*args)
+        got["share"].append(out)
+        return out
     monkeypatch.setattr(viewport, "_fold_share", spy)
 
     def floor_plan(view=None):
-        got["share"] = None
+        got["share"] = []
         plan = viewport.prepare_frame(scene, dg, True, view_matrix=view, projection_matrix=None if view is None
                                       else proj)
         names = [rp.name for rp in plan.receivers]
         sizes = [len(rp.clusters) for rp in plan.receivers]
         k = names.index("Floor")
-        share = got["share"]
+        share = (None if not got["share"] or any(x is None for x in got["share"])
+                 else np.concatenate(got["share"]))
         rows = slice(sum(sizes[:k]), sum(sizes[:k + 1]))
         return plan.by_name()["Floor"].lists.counts, (None if share is None else share[rows])
     with monkeypatch.context() as m:
@@ -564,7 +566,8 @@ def test_deferred_cull_gives_the_same_plan_and_frame(blank, monkeypatch):
     """``prepare_frame(defer=True)`` (what ``draw_frame`` uses: the cull runs once draw.py has queued the
     resolve's G-buffer pass) gives the same sphere lists, folded lighting and proxies as the eager plan, made
     on first use of a receiver's lists, with its time added to the plan's culling and CPU times; and the
-    frame drawn that way is the eager frame, bit for bit."""
+    frame drawn that way is the eager frame, bit for bit. The deforming receivers' reads wait as well
+    (``FramePlan.read_rest``)."""
     require_gpu()
     scene, view, proj = _crowd_top_view("CAPS")
     dg = bpy.context.evaluated_depsgraph_get()
@@ -573,6 +576,10 @@ def test_deferred_cull_gives_the_same_plan_and_frame(blank, monkeypatch):
     eager = viewport.prepare_frame(scene, dg, True, view_matrix=view, projection_matrix=proj)
     late = viewport.prepare_frame(scene, dg, True, view_matrix=view, projection_matrix=proj, defer=True)
     assert late.pending and not eager.pending
+    # the walkers (deforming) are read when the plan needs them (draw.py: once the floor's shading started)
+    assert late.reads_pending and [r.name for r in late.by_name(read=False).values()] == ["Floor"]
+    late.read_rest()
+    assert not late.reads_pending and late.timings["staged_ms"] > 0.0 and late.pending
     before = dict(late.timings)
     floor = late.by_name()["Floor"]
     assert floor.lists is not None and not late.pending          # first use ran the cull

@@ -720,19 +720,32 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     objects = receivers(depsgraph)
     source_ids = {ob.original.name: float(i) for i, ob in enumerate(objects)}
     vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
-    skip = _plan_off_screen(plan, vp)
+    skip = set(_plan_off_screen(plan, vp))
     scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0, plain)
     sph_ubo = _spheres_ubo(spheres, source_ids, opacity_rows(distinct, spheres.opacity))
     items = []          # (batch, model, object UBO, albedo texture, kind, mirrored, cull back)
     plans, entries = [], []   # per item: its viewport.ReceiverPlan (issue 8) or None, and its _MeshEntry
-    planned = plan.by_name() if plan is not None else {}
     indexed = list(enumerate(objects))
+    two_part = TWO_PART_RESOLVE and SCREEN_RESOLVE and blockers and UNIT_VS_VARIANT and plan is not None
+    if plan is not None and not two_part:
+        plan.read_rest()                      # (a plan whose deforming receivers were not read yet)
+    planned = plan.by_name(read=False) if plan is not None else {}
     # deforming receivers of the plan with neither a bake nor a volume (walkers) get their items (a new
     # vertex buffer each frame) and G-buffer draws after the receivers that do not deform have been culled
-    # and their shading started (TWO_PART_RESOLVE): llvmpipe shades the floor meanwhile
-    later = [(i, ob) for i, ob in indexed if _postponed(ob.original, planned.get(ob.original.name), volumes)] \
-        if (TWO_PART_RESOLVE and SCREEN_RESOLVE and blockers and UNIT_VS_VARIANT) else []
+    # and their shading started (TWO_PART_RESOLVE): llvmpipe shades the floor meanwhile; so do the receivers
+    # the plan has not read yet (``FramePlan.read_rest``: their reads wait until then too)
+    unread = plan.reads_pending if plan is not None else False
+    later = [(i, ob) for i, ob in indexed
+             if (unread and ob.original.name not in planned)
+             or _postponed(ob.original, planned.get(ob.original.name), volumes)] if two_part else []
     later_ids = {i for i, _ob in later}
+
+    def read_later():
+        """The plan's deforming receivers' reads, clusters and cull inputs, if they still wait."""
+        if plan is not None and plan.reads_pending:
+            plan.read_rest()
+            planned.update(plan.by_name(read=False))
+            skip.update(_plan_off_screen(plan, vp))
 
     def add_items(objs):
         """Append the items of ``objs`` (``[(receiver id, evaluated object)]``); returns their indices."""
@@ -816,6 +829,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         except src.ShaderBuildError as exc:      # the forward pass draws the same frame, only slower
             report.warnings.append("%s; shading triangle by triangle instead" % exc)
             resolved.clear()
+            read_later()
             add_items(later)                     # (no part to overlap)
             later = []
     blend = gpu.state.blend_get()
@@ -844,6 +858,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
                     continue
             else:
                 if later:                     # the postponed receivers: items, then their G-buffer draws
+                    read_later()
                     new = resolve_of(add_items(later))
                     cluster_draws.extend([None] * (len(items) - len(cluster_draws)))
                     if new:

@@ -149,6 +149,9 @@ def similarity_rotation(normal_matrix):
 FRUSTUM_CULLING = True
 #: ``draw_frame`` defers the frame-wide cull until draw.py has queued the G-buffer pass (``prepare_frame(defer=)``)
 DEFER_CULLING = True
+#: with ``defer``, the deforming receivers are read when draw.py needs them (``FramePlan.read_rest``: after the
+#: receivers that do not deform have been culled and their shading started)
+POSTPONE_READS = True
 
 
 def off_screen_bounds(ob_eval, view_projection):
@@ -425,23 +428,36 @@ class ReceiverPlan:
         return out
 
 
+class _PlanPart:
+    """One part of a frame plan (``prepare_frame``): ``receivers`` (``ReceiverPlan``), ``skipped``,
+    ``off_screen`` names, ``starts`` (cluster offsets per receiver), ``make_lists(rows=None, proxies=None)``
+    (the cull of those cluster rows of the part) or None with ``lists`` ready (unculled), CPU ``timings``."""
+
+    __slots__ = ("receivers", "skipped", "off_screen", "starts", "make_lists", "lists", "timings", "waiting")
+
+
 class FramePlan:
-    """Everything the draw module needs for one frame, plus CPU timings in ms (``timings``)."""
+    """Everything the draw module needs for one frame, plus CPU timings in ms (``timings``).
+
+    Made in parts (``prepare_frame``): the receivers that do not deform, then the others, whose reads may wait
+    (``read_rest``; ``receivers`` reads them first); each part's cull waits for ``finish``."""
 
     def __init__(self, spheres, receivers, order, culled, timings, skipped):
         self.spheres = spheres
-        self.receivers = receivers
+        self._receivers = list(receivers)
         self.order = order
         self.culled = culled
         self.timings = timings
-        self.skipped = skipped
+        self.skipped = list(skipped)
         #: ``lighting_arrays.scene_lighting`` report of this frame (draw.py reuses it), or None
         self.lighting_report = None
         #: the rows the sphere lists index (``spheres``, then the culling's proxy nodes when it made any)
         self.draw_spheres = spheres
         #: draw calls of the shading pass (set by ``draw_frame``)
         self.draws = 0
-        self._pending = None
+        self._parts = []
+        self._rest = None             # () -> _PlanPart of the receivers still to read, or None
+        self._proxies = None
         #: names of the receivers left out because their evaluated bounds lie outside the view frustum
         #: (``off_screen``), and the ``(4, 4)`` view-projection that decided it (None without a camera):
         #: draw.py leaves them out only when it draws with that same matrix
@@ -449,18 +465,77 @@ class FramePlan:
         self.view_projection = None
         self._by_name = None
 
-    def by_name(self):
+    @property
+    def receivers(self):
+        """Every receiver of the frame (reads the ones still waiting, ``read_rest``)."""
+        self.read_rest()
+        return self._receivers
+
+    def by_name(self, read=True):
+        """``{name: ReceiverPlan}``; ``read=False``: of the receivers read so far only."""
+        if read:
+            self.read_rest()
         if self._by_name is None:
-            self._by_name = {r.name: r for r in self.receivers}
+            self._by_name = {r.name: r for r in self._receivers}
         return self._by_name
 
-    def attach(self, lists, starts):
-        """Give each receiver its rows of the frame-wide ``lists`` (``starts``: cluster offsets per receiver)
-        and set ``draw_spheres`` (the spheres, then the culling's proxy nodes when it made any)."""
-        for k, rp in enumerate(self.receivers):
-            rp._lists, rp._finish = lists.rows(starts[k], starts[k + 1]), None
+    @property
+    def reads_pending(self):
+        """Whether some receivers (the deforming ones) are still to be read (``read_rest``)."""
+        return self._rest is not None
+
+    def read_rest(self):
+        """Read, cluster and prepare the cull of the receivers that wait (``prepare_frame(defer=True)``: the
+        deforming ones); their time goes to ``receivers_ms`` / ``clusters_ms`` / ``culling_ms`` / ``cpu_ms``
+        and ``staged_ms``."""
+        if self._rest is None:
+            return
+        make, self._rest = self._rest, None
+        t = time.perf_counter()
+        part = make()
+        self._receivers.extend(part.receivers)
+        self.skipped.extend(part.skipped)
+        self.off_screen = self.off_screen | frozenset(part.off_screen)
+        self._by_name = None
+        self._add_part(part)
+        dt = 1e3 * (time.perf_counter() - t)
+        for key in ("receivers_ms", "clusters_ms", "culling_ms"):
+            self.timings[key] += part.timings[key]
+        self.timings["cpu_ms"] += dt
+        self.timings["staged_ms"] = self.timings.get("staged_ms", 0.0) + dt
+
+    def _add_part(self, part):
+        part.waiting = set(range(len(part.receivers)))
+        self._parts.append(part)
+        if part.make_lists is None:           # unculled: lists made with the part
+            if part.lists is not None:
+                self._attach_part(part, part.lists, range(len(part.receivers)))
+            part.waiting = set()
+        for k in part.waiting:
+            part.receivers[k]._finish = self.finish
+
+    def _attach_part(self, part, lists, ks, block=False):
+        """Give receivers ``ks`` of ``part`` their rows of ``lists`` (of the whole part, or with ``block``
+        of just those receivers' rows, in order)."""
+        off = 0
+        for k in ks:
+            n = int(part.starts[k + 1] - part.starts[k])
+            lo = off if block else int(part.starts[k])
+            rp = part.receivers[k]
+            rp._lists, rp._finish = lists.rows(lo, lo + n), None
+            off += n
+        if lists.proxies is not None:
+            self._proxies = lists.proxies
         self._set_draw_spheres(lists.proxies)
-        self._pending = None
+
+    def attach(self, lists, starts):
+        """Give each receiver read so far its rows of the frame-wide ``lists`` (``starts``: cluster offsets per
+        receiver) and set ``draw_spheres`` (the spheres, then the culling's proxy nodes when it made any)."""
+        for k, rp in enumerate(self._receivers):
+            rp._lists, rp._finish = lists.rows(starts[k], starts[k + 1]), None
+        for part in self._parts:
+            part.waiting = set()
+        self._set_draw_spheres(lists.proxies)
 
     def _set_draw_spheres(self, px):
         if px is not None and len(px):      # the lists index spheres, then proxy nodes (draw.py's UBO rows)
@@ -471,39 +546,29 @@ class FramePlan:
                                              np.concatenate([sp.source, px.source]),
                                              list(sp.names) + [""] * len(px))
 
-    def defer(self, make_lists, starts):
-        """Leave the frame-wide cull (``make_lists(rows=None, proxies=None)``, a ``culling.SphereLists`` of
-        those cluster rows) for ``finish``."""
-        self._pending = (make_lists, starts, set(range(len(self.receivers))), None)
-        for rp in self.receivers:
-            rp._finish = self.finish
-
     def finish(self, names=None):
-        """Run the deferred cull now, if any: of all receivers still waiting, or (``names``) of those among
-        them only (their clusters' rows; the others wait for the next call). The receivers' ``lists`` and
-        ``draw_spheres`` then exist; the time goes to ``culling_ms`` / ``cpu_ms`` and ``deferred_ms``."""
-        if self._pending is None:
-            return
-        make_lists, starts, waiting, proxies = self._pending
-        ks = sorted(waiting if names is None else
-                    {k for k in waiting if self.receivers[k].name in set(names)})
-        if not ks:
-            return
+        """Run the deferred cull now: of every receiver still waiting (reading the ones not read yet,
+        ``read_rest``), or (``names``) of those among the receivers read so far only (their clusters' rows;
+        the others wait for the next call). The receivers' ``lists`` and ``draw_spheres`` then exist; the time
+        goes to ``culling_ms`` / ``cpu_ms`` and ``deferred_ms``."""
+        if names is None:
+            self.read_rest()
+        want = None if names is None else set(names)
         t = time.perf_counter()
-        if len(ks) == len(self.receivers):
-            self.attach(make_lists(), starts)
-        else:
-            rows = np.concatenate([np.arange(starts[k], starts[k + 1]) for k in ks]).astype(np.int64)
-            lists = make_lists(rows, proxies)
-            off = 0
-            for k in ks:                   # each receiver's rows of this block
-                n = int(starts[k + 1] - starts[k])
-                rp = self.receivers[k]
-                rp._lists, rp._finish = lists.rows(off, off + n), None
-                off += n
-            self._set_draw_spheres(lists.proxies)
-            waiting = waiting - set(ks)
-            self._pending = (make_lists, starts, waiting, lists.proxies) if waiting else None
+        ran = False
+        for part in self._parts:
+            ks = sorted(k for k in part.waiting if want is None or part.receivers[k].name in want)
+            if not ks:
+                continue
+            ran = True
+            if len(ks) == len(part.receivers):
+                self._attach_part(part, part.make_lists(None, self._proxies), ks)
+            else:
+                rows = np.concatenate([np.arange(part.starts[k], part.starts[k + 1]) for k in ks]).astype(np.int64)
+                self._attach_part(part, part.make_lists(rows, self._proxies), ks, block=True)
+            part.waiting -= set(ks)
+        if not ran:
+            return
         dt = 1e3 * (time.perf_counter() - t)
         self.timings["culling_ms"] += dt
         self.timings["cpu_ms"] += dt
@@ -511,8 +576,8 @@ class FramePlan:
 
     @property
     def pending(self):
-        """Whether the frame-wide cull is still to run (``defer``)."""
-        return self._pending is not None
+        """Whether some of the frame's cull is still to run (``defer``), or some receivers to read."""
+        return self._rest is not None or any(part.waiting for part in self._parts)
 
     def mean_spheres_per_triangle(self):
         """Triangle-weighted mean length of the cluster sphere lists (what a pixel loops over)."""
@@ -740,139 +805,163 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     light_report = _frame_lighting_report(scene, depsgraph, order, light_model)
     lighting = light_report.lighting if light_report is not None else _frame_lighting(scene, depsgraph, order)
     t_light = time.perf_counter()
-    receivers, skipped, arrays_list, draw_meshes, statics = [], [], [], [], []
+    def part(objs):
+        """Reads, clusters and cull inputs of the receivers ``objs`` (``_PlanPart``); their cull is
+        row by row, so the parts of a frame give the lists of one cull over all of them."""
+        t_start = time.perf_counter()
+        receivers, skipped, arrays_list, draw_meshes, statics = [], [], [], [], []
+        off_screen = []
+        for obj in objs:
+            if vp is not None and FRUSTUM_CULLING and off_screen_bounds(obj.evaluated_get(depsgraph), vp):
+                off_screen.append(obj.name)       # none of its pixels can be seen: not read, culled or drawn
+                continue
+            try:
+                # the frame's only read of this mesh (none for an unchanged static receiver)
+                arrays, draw_mesh, static = read_receiver_cached(obj, depsgraph)
+            except ShlightError as exc:
+                skipped.append((obj.name, str(exc)))
+                continue
+            if len(arrays.triangles) == 0:
+                skipped.append((obj.name, "no faces"))
+                continue
+            if not (np.all(np.isfinite(arrays.vertices)) and np.all(np.isfinite(draw_mesh.co))):
+                skipped.append((obj.name, "NaN or infinite coordinates"))
+                continue
+            arrays_list.append((obj, arrays))
+            draw_meshes.append(draw_mesh)
+            statics.append(static)
+        t2 = time.perf_counter()
+        S = len(spheres)
+        clusters, geoms, owner = [], [], []
+        for k, (obj, arrays) in enumerate(arrays_list):
+            dm = draw_meshes[k]
+            cl = _clusters_for(obj, arrays, dm.world_normals, CLUSTER_CELL if statics[k] is not None
+                               else DEFORMING_CLUSTER_CELL)
+            clusters.append(cl)
+            if (cull or exact) and S:
+                geom = statics[k].geometry if statics[k] is not None else None
+                if geom is None or geom[0] is not cl:
+                    skip = statics[k] is None and _skip_cones(cl)
+                    rot = (similarity_rotation(dm.normal_matrix)
+                           if not skip and dm.normal_matrix is not None else None)
+                    wcn = None if (skip or rot is not None) else dm.world_normals()
+                    if skip:
+                        # a deforming receiver whose cones were all wide when last made: cones of pi (they decide
+                        # nothing, which is exact) save the corner-normal pass; re-made every WIDE_CONES_RECHECK
+                        c, r = cl.bounds(arrays.vertices)
+                        geom = (cl, c, r, np.tile([0.0, 0.0, 1.0], (len(c), 1)), np.full(len(c), np.pi),
+                                np.stack([-r, r], axis=1), True)
+                    elif rot is not None and len(dm.corner_normals) == 3 * len(arrays.triangles):
+                        # the cones of the normals the shader interpolates, made in object space and turned to
+                        # world (a similarity keeps their angles); vertices gathered once
+                        geom = (cl,) + cl.frame_geometry(arrays.vertices, dm.corner_normals, rot,
+                                                         SIMILARITY_TOLERANCE) + (True,)
+                    elif wcn is not None and len(wcn) == 3 * len(arrays.triangles):
+                        geom = (cl,) + cl.frame_geometry(arrays.vertices, wcn) + (True,)
+                    else:                                 # (a DrawMesh without world corner normals)
+                        c, r = cl.bounds(arrays.vertices)
+                        nrm = arrays.normals if arrays.normals is not None else np.zeros_like(arrays.vertices)
+                        a, h = cl.normal_cones_with_faces(arrays.vertices, arrays.triangles, nrm,
+                                                          only_below=FOLD_MAX_HALF)
+                        geom = (cl, c, r, a, h, cl.slabs(arrays.vertices, c, a), False)
+                    if statics[k] is not None:
+                        statics[k].geometry = geom        # static receiver: the same next frame
+                    elif not skip:
+                        _note_cones(cl, geom[4])
+                geoms.append(geom)
+            owner.append(np.full(len(cl), k))
+        starts = np.concatenate([[0], np.cumsum([len(cl) for cl in clusters])]).astype(np.int64)
+        planes = {}                        # receiver index -> culling.FacePlanes made this frame (for draw.py)
+        sides, camera = None, None         # culling.cluster_sides per receiver for this frame's camera
+        t3 = time.perf_counter()
+        owner = np.concatenate(owner) if owner else np.zeros(0, np.int64)
+        index = {obj.name: k for k, (obj, _) in enumerate(arrays_list)}
+        src_id = np.array([index.get(n, -1) for n in spheres.source], np.int64)   # receiver of each sphere
+        exclude = owner[:, None] == src_id[None, :]                        # (C_total, S) own spheres
+        if geoms and len(owner) and not cull:         # exact: all spheres, those near a cap sun first
+            sun_cones = _sun_cones(lighting)
+            sun = None
+            if sun_cones is not None:
+                kept = ~exclude
+                sun = culling.sun_reach(np.concatenate([g[1] for g in geoms]), np.concatenate([g[2] for g in geoms]),
+                                        kept, spheres.centers, spheres.radii, sun_cones)
+            lists = culling.keep_all(len(owner), S, exclude, sun)
+        elif geoms and len(owner):
+            _cl, centres_list, radii, axes, halves, slabs, exacts = zip(*geoms)
+            centres = np.concatenate(centres_list)
+            local = None
+            if getattr(lighting, "points", None) or getattr(lighting, "areas", None):
+                local = lighting.local_sh(centres)
+            fold_sh = _fold_sh(lighting)
+            camera = (culling.camera_side(view_matrix, projection_matrix)
+                      if view_matrix is not None and projection_matrix is not None else None)
+            sides = _view_sides(arrays_list, geoms, statics, camera, planes)
+            share = _fold_share(scene, lighting, arrays_list, geoms, sides) if fold else None
+            cull_axes, cull_halves, cull_slabs = _culling_cones(geoms, sides)
+
+            radii = np.concatenate(radii)
+
+            def frame_lists(rows=None, proxies=None):
+                # ``rows``: the clusters to cull (global indices; None: all); the cull is row by row, so blocks of
+                # rows give the rows of the whole (``FramePlan.finish``); ``proxies``: another block's nodes
+                pick = (lambda a: a) if rows is None else (lambda a: None if a is None else np.asarray(a)[rows])
+                out = culling.cull_frame(pick(centres), pick(radii), spheres.centers, spheres.radii,
+                                         spheres.opacity, theta_min, pick(exclude), fold_sh, pick(local), order,
+                                         fold=fold, cone_axes=pick(cull_axes),
+                                         cone_half_angles=pick(cull_halves), slabs=pick(cull_slabs),
+                                         fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0, exact_cones=np.repeat(np.array(exacts, bool), [len(c) for c in centres_list]),
+                                         sphere_source=spheres.source, proxy_angle=PROXY_ANGLE,
+                                         light_spheres=_light_spheres(lighting), sun_cones=_sun_cones(lighting),
+                                         fold_share=pick(share),
+                                         log_fold=LOG_FOLD and bool(getattr(lighting, "cap_model", False)),
+                                         proxies=proxies)
+                if out.lighting is not None and getattr(lighting, "full_sh", None) is not None:
+                    # cap model: the shader's SH part is ``distant``; it gets only the change the fold made
+                    out.lighting = out.lighting + (np.asarray(lighting.distant, float) - fold_sh)[None]
+                return out
+            lists = None                   # culled by the plan (FramePlan.finish)
+        else:
+            lists = culling.keep_all(len(owner), S, exclude)
+        for k, (obj, arrays) in enumerate(arrays_list):
+            # (axes, half-angles, centres, radii, exact) of this receiver's clusters: draw.py's cell subsets
+            cones = (geoms[k][3], geoms[k][4], geoms[k][1], geoms[k][2], geoms[k][6]) if geoms else None
+            receivers.append(ReceiverPlan(obj, arrays, clusters[k], None,      # lists: plan.attach / defer
+                                          draw_meshes[k], cones, planes.get(k),
+                                          (camera,) + sides[k] if sides is not None and camera is not None else None))
+            receivers[-1].static = statics[k] is not None
+        out = _PlanPart()
+        out.receivers, out.skipped, out.off_screen, out.starts = receivers, skipped, off_screen, starts
+        out.make_lists = frame_lists if (lists is None and geoms and len(owner)) else None
+        out.lists = lists
+        t_end = time.perf_counter()
+        out.timings = {"receivers_ms": 1e3 * (t2 - t_start), "clusters_ms": 1e3 * (t3 - t2),
+                       "culling_ms": 1e3 * (t_end - t3)}
+        return out
+
     vp = (np.asarray(projection_matrix, float) @ np.asarray(view_matrix, float)
           if view_matrix is not None and projection_matrix is not None else None)
-    off_screen = []
-    for obj in receiver_objects(scene, view_layer):
-        if vp is not None and FRUSTUM_CULLING and off_screen_bounds(obj.evaluated_get(depsgraph), vp):
-            off_screen.append(obj.name)       # none of its pixels can be seen: not read, culled or drawn
-            continue
-        try:
-            # the frame's only read of this mesh (none for an unchanged static receiver)
-            arrays, draw_mesh, static = read_receiver_cached(obj, depsgraph)
-        except ShlightError as exc:
-            skipped.append((obj.name, str(exc)))
-            continue
-        if len(arrays.triangles) == 0:
-            skipped.append((obj.name, "no faces"))
-            continue
-        if not (np.all(np.isfinite(arrays.vertices)) and np.all(np.isfinite(draw_mesh.co))):
-            skipped.append((obj.name, "NaN or infinite coordinates"))
-            continue
-        arrays_list.append((obj, arrays))
-        draw_meshes.append(draw_mesh)
-        statics.append(static)
-    t2 = time.perf_counter()
-    S = len(spheres)
-    clusters, geoms, owner = [], [], []
-    for k, (obj, arrays) in enumerate(arrays_list):
-        dm = draw_meshes[k]
-        cl = _clusters_for(obj, arrays, dm.world_normals, CLUSTER_CELL if statics[k] is not None
-                           else DEFORMING_CLUSTER_CELL)
-        clusters.append(cl)
-        if (cull or exact) and S:
-            geom = statics[k].geometry if statics[k] is not None else None
-            if geom is None or geom[0] is not cl:
-                skip = statics[k] is None and _skip_cones(cl)
-                rot = (similarity_rotation(dm.normal_matrix)
-                       if not skip and dm.normal_matrix is not None else None)
-                wcn = None if (skip or rot is not None) else dm.world_normals()
-                if skip:
-                    # a deforming receiver whose cones were all wide when last made: cones of pi (they decide
-                    # nothing, which is exact) save the corner-normal pass; re-made every WIDE_CONES_RECHECK
-                    c, r = cl.bounds(arrays.vertices)
-                    geom = (cl, c, r, np.tile([0.0, 0.0, 1.0], (len(c), 1)), np.full(len(c), np.pi),
-                            np.stack([-r, r], axis=1), True)
-                elif rot is not None and len(dm.corner_normals) == 3 * len(arrays.triangles):
-                    # the cones of the normals the shader interpolates, made in object space and turned to
-                    # world (a similarity keeps their angles); vertices gathered once
-                    geom = (cl,) + cl.frame_geometry(arrays.vertices, dm.corner_normals, rot,
-                                                     SIMILARITY_TOLERANCE) + (True,)
-                elif wcn is not None and len(wcn) == 3 * len(arrays.triangles):
-                    geom = (cl,) + cl.frame_geometry(arrays.vertices, wcn) + (True,)
-                else:                                 # (a DrawMesh without world corner normals)
-                    c, r = cl.bounds(arrays.vertices)
-                    nrm = arrays.normals if arrays.normals is not None else np.zeros_like(arrays.vertices)
-                    a, h = cl.normal_cones_with_faces(arrays.vertices, arrays.triangles, nrm,
-                                                      only_below=FOLD_MAX_HALF)
-                    geom = (cl, c, r, a, h, cl.slabs(arrays.vertices, c, a), False)
-                if statics[k] is not None:
-                    statics[k].geometry = geom        # static receiver: the same next frame
-                elif not skip:
-                    _note_cones(cl, geom[4])
-            geoms.append(geom)
-        owner.append(np.full(len(cl), k))
-    starts = np.concatenate([[0], np.cumsum([len(cl) for cl in clusters])]).astype(np.int64)
-    planes = {}                        # receiver index -> culling.FacePlanes made this frame (for draw.py)
-    sides, camera = None, None         # culling.cluster_sides per receiver for this frame's camera
-    t3 = time.perf_counter()
-    owner = np.concatenate(owner) if owner else np.zeros(0, np.int64)
-    index = {obj.name: k for k, (obj, _) in enumerate(arrays_list)}
-    src_id = np.array([index.get(n, -1) for n in spheres.source], np.int64)   # receiver of each sphere
-    exclude = owner[:, None] == src_id[None, :]                        # (C_total, S) own spheres
-    if geoms and len(owner) and not cull:         # exact: all spheres, those near a cap sun first
-        sun_cones = _sun_cones(lighting)
-        sun = None
-        if sun_cones is not None:
-            kept = ~exclude
-            sun = culling.sun_reach(np.concatenate([g[1] for g in geoms]), np.concatenate([g[2] for g in geoms]),
-                                    kept, spheres.centers, spheres.radii, sun_cones)
-        lists = culling.keep_all(len(owner), S, exclude, sun)
-    elif geoms and len(owner):
-        _cl, centres, radii, axes, halves, slabs, exacts = zip(*geoms)
-        centres = np.concatenate(centres)
-        local = None
-        if getattr(lighting, "points", None) or getattr(lighting, "areas", None):
-            local = lighting.local_sh(centres)
-        fold_sh = _fold_sh(lighting)
-        camera = (culling.camera_side(view_matrix, projection_matrix)
-                  if view_matrix is not None and projection_matrix is not None else None)
-        sides = _view_sides(arrays_list, geoms, statics, camera, planes)
-        share = _fold_share(scene, lighting, arrays_list, geoms, sides) if fold else None
-        cull_axes, cull_halves, cull_slabs = _culling_cones(geoms, sides)
-
-        radii = np.concatenate(radii)
-
-        def frame_lists(rows=None, proxies=None):
-            # ``rows``: the clusters to cull (global indices; None: all); the cull is row by row, so blocks of
-            # rows give the rows of the whole (``FramePlan.finish``); ``proxies``: another block's nodes
-            pick = (lambda a: a) if rows is None else (lambda a: None if a is None else np.asarray(a)[rows])
-            out = culling.cull_frame(pick(centres), pick(radii), spheres.centers, spheres.radii,
-                                     spheres.opacity, theta_min, pick(exclude), fold_sh, pick(local), order,
-                                     fold=fold, cone_axes=pick(cull_axes),
-                                     cone_half_angles=pick(cull_halves), slabs=pick(cull_slabs),
-                                     fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0, exact_cones=all(exacts),
-                                     sphere_source=spheres.source, proxy_angle=PROXY_ANGLE,
-                                     light_spheres=_light_spheres(lighting), sun_cones=_sun_cones(lighting),
-                                     fold_share=pick(share),
-                                     log_fold=LOG_FOLD and bool(getattr(lighting, "cap_model", False)),
-                                     proxies=proxies)
-            if out.lighting is not None and getattr(lighting, "full_sh", None) is not None:
-                # cap model: the shader's SH part is ``distant``; it gets only the change the fold made
-                out.lighting = out.lighting + (np.asarray(lighting.distant, float) - fold_sh)[None]
-            return out
-        lists = None if defer else frame_lists()
-    else:
-        lists = culling.keep_all(len(owner), S, exclude)
-    for k, (obj, arrays) in enumerate(arrays_list):
-        # (axes, half-angles, centres, radii, exact) of this receiver's clusters: draw.py's cell subsets
-        cones = (geoms[k][3], geoms[k][4], geoms[k][1], geoms[k][2], geoms[k][6]) if geoms else None
-        receivers.append(ReceiverPlan(obj, arrays, clusters[k], None,      # lists: plan.attach / defer
-                                      draw_meshes[k], cones, planes.get(k),
-                                      (camera,) + sides[k] if sides is not None and camera is not None else None))
-        receivers[-1].static = statics[k] is not None
+    objs = list(receiver_objects(scene, view_layer))
+    # receivers that do not deform first (their reads are cached); with ``defer`` the others are read when the
+    # plan needs them (``FramePlan.read_rest``: draw.py, once the first ones' shading is started)
+    still = [o for o in objs if _static_key(o, o.evaluated_get(depsgraph)) is not None]
+    moving = [o for o in objs if _static_key(o, o.evaluated_get(depsgraph)) is None]
+    first = part(still)
     t4 = time.perf_counter()
     timings = {"spheres_ms": 1e3 * (t1 - t0), "lighting_ms": 1e3 * (t_light - t1),
-               "receivers_ms": 1e3 * (t2 - t_light), "clusters_ms": 1e3 * (t3 - t2),
-               "culling_ms": 1e3 * (t4 - t3), "cpu_ms": 1e3 * (t4 - t0)}
-    plan = FramePlan(spheres, receivers, order, cull, timings, skipped)
+               "receivers_ms": first.timings["receivers_ms"], "clusters_ms": first.timings["clusters_ms"],
+               "culling_ms": first.timings["culling_ms"], "cpu_ms": 1e3 * (t4 - t0)}
+    plan = FramePlan(spheres, first.receivers, order, cull, timings, first.skipped)
     plan.lighting_report = light_report
-    plan.off_screen, plan.view_projection = frozenset(off_screen), vp
-    if lists is None:
-        plan.defer(frame_lists, starts)
-    else:
-        plan.attach(lists, starts)
+    plan.off_screen, plan.view_projection = frozenset(first.off_screen), vp
+    plan._add_part(first)
+    if defer and POSTPONE_READS and moving:
+        plan._rest = lambda: part(moving)
+    elif moving:
+        plan._rest = lambda: part(moving)
+        plan.read_rest()
+    if not defer:
+        plan.finish()
+        plan.timings.pop("deferred_ms", None)     # (the cull ran inside the plan: in culling_ms and cpu_ms)
     return plan
 
 
@@ -891,8 +980,9 @@ def draw_frame(scene, depsgraph, view_matrix, projection_matrix, cull=True, thet
     t0 = time.perf_counter()
     report = draw.draw_scene(depsgraph, view_matrix, projection_matrix, scene.shlight, sphere_lists=plan)
     plan.finish()                     # (a no-op once draw_scene ran it)
-    # the draw's own time: the deferred cull (counted in the plan's culling_ms / cpu_ms) ran inside it
-    plan.timings["draw_submit_ms"] = 1e3 * (time.perf_counter() - t0) - plan.timings.get("deferred_ms", 0.0)
+    # the draw's own time: the deferred cull and reads (counted in the plan's times) ran inside it
+    plan.timings["draw_submit_ms"] = (1e3 * (time.perf_counter() - t0) - plan.timings.get("deferred_ms", 0.0)
+                                      - plan.timings.get("staged_ms", 0.0))
     plan.draws = int(getattr(report, "draws", 0))
     return plan
 

@@ -954,7 +954,7 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     shader's own tangent-plane test skips the ones below at little cost). Without
     cones every far sphere is folded (right for flat, upward receivers like a floor).
 
-    ``exact_cones``: the cones contain every normal the shader uses (``ReceiverClusters.corner_cones``
+    ``exact_cones`` (bool, or ``(C,)`` per cluster): the cones contain every normal the shader uses (``ReceiverClusters.corner_cones``
     of the split normals): spheres below every tangent plane are then dropped on every cluster whose
     cone is narrower than 90 degrees (exact: the shader skips them at each of its pixels), not only on
     flat ones. ``fold_min_e0`` (fraction, needs ``distant_sh``): a cluster folds only where the
@@ -1039,8 +1039,9 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
                 loc = None if (guarded or local_sh is None) else np.asarray(local_sh)[rows]
                 lo, hi = cone_e0_range(distant_sh, loc, axes[rows], half[rows], order)
                 flat[rows] = np.all(lo >= float(fold_min_e0) * hi, axis=1)
-        if not exact_cones:
-            below &= flat[:, None]
+        exact_rows = np.broadcast_to(np.asarray(exact_cones, bool).reshape(-1), (C,))
+        if not exact_rows.all():             # (per cluster: its receiver's cones hold every normal, or not)
+            below &= (flat | exact_rows)[:, None]
         above &= flat[:, None]
         kept &= ~below                       # the shader skips them at every pixel of the cluster: exact
         straddle = far & ~below & ~above
