@@ -569,6 +569,38 @@ def test_proxy_cut_against_brute_force():
     assert used.any() and not used.all()
 
 
+def _cluster_pixels(v, t, cn, w, cl, c, tri_owner):
+    """One pixel per triangle of cluster ``c`` at the barycentric weights ``w`` (T, 3): ``(triangles, points,
+    interpolated unit corner normals, receiver names)``."""
+    tri = cl.triangles_of(c)
+    p = np.einsum("tk,tkj->tj", w[tri], v[t[tri]])
+    nn = np.einsum("tk,tkj->tj", w[tri], cn.reshape(-1, 3, 3)[tri])
+    nn /= np.linalg.norm(nn, axis=1, keepdims=True)
+    return tri, p, nn, np.array([tri_owner[c]] * len(tri), dtype=object)
+
+
+def _bodies_among_columns(sc, bodies=(0, 5, 10, 15)):
+    """Standing cylinders (``_cylinder``) at the columns ``bodies`` of a 16-sphere-per-walker crowd ``sc``, one
+    receiver per body, clustered as the viewport does (1 m cells, 6 normal classes; clusters never mix two
+    bodies): ``(v, t, corner normals, clusters, owner of each cluster)``."""
+    verts, tris, cns, owner, off = [], [], [], [], 0
+    for k in bodies:
+        x, y = sc[16 * k:16 * k + 16, :2].mean(0)
+        v, t, _n, cn = _cylinder(x, y)
+        verts.append(v)
+        tris.append(t + off)
+        cns.append(cn)
+        owner += ["w%02d" % k] * len(t)
+        off += len(v)
+    v, t, cn = np.concatenate(verts), np.concatenate(tris), np.concatenate(cns)
+    owner = np.array(owner, dtype=object)
+    cl = culling.cluster_receivers(v, t, cell_size=1.0, split_normals=6, normals=cn.reshape(-1, 3, 3).sum(1))
+    labels = np.empty(len(t), np.int64)
+    labels[cl.triangle_order] = np.repeat(np.arange(len(cl)), np.diff(cl.triangle_offsets))
+    cl = culling.clusters_from_labels(labels * 16 + np.array([int(o[1:]) for o in owner]), t, len(v))
+    return v, t, cn, cl, owner[cl.triangle_order[cl.triangle_offsets[:-1]]]
+
+
 @pytest.mark.parametrize("lamp", [False, True])
 def test_curved_receivers_with_proxies_stay_within_one_percent(lamp):
     """Standing cylinders (bodies) among 16 sphere columns (walkers, each its own source), with the
@@ -586,25 +618,7 @@ def test_curved_receivers_with_proxies_stay_within_one_percent(lamp):
     lights = Lighting(4, sky_and_sun(), [PointLight(np.array([3.5, 1.75, 1.0]), 0.1, np.array([400.0] * 3))]
                       if lamp else [])
     light = lights.distant
-    bodies = (0, 5, 10, 15)
-    verts, tris, cns, owner = [], [], [], []
-    off = 0
-    for k in bodies:
-        x, y = sc[16 * k:16 * k + 16, :2].mean(0)
-        v, t, n, cn = _cylinder(x, y)
-        verts.append(v)
-        tris.append(t + off)
-        cns.append(cn)
-        owner += ["w%02d" % k] * len(t)
-        off += len(v)
-    v, t, cn = np.concatenate(verts), np.concatenate(tris), np.concatenate(cns)
-    owner = np.array(owner, dtype=object)
-    cl = culling.cluster_receivers(v, t, cell_size=1.0, split_normals=6, normals=cn.reshape(-1, 3, 3).sum(1))
-    labels = np.empty(len(t), np.int64)
-    labels[cl.triangle_order] = np.repeat(np.arange(len(cl)), np.diff(cl.triangle_offsets))
-    # one receiver per body (as in the viewport): clusters never mix two bodies
-    cl = culling.clusters_from_labels(labels * 16 + np.array([int(o[1:]) for o in owner]), t, len(v))
-    tri_owner = owner[cl.triangle_order[cl.triangle_offsets[:-1]]]
+    v, t, cn, cl, tri_owner = _bodies_among_columns(sc)     # one receiver per body (as in the viewport)
     centres, radii = cl.bounds(v)
     axes, half = cl.corner_cones(cn)
     exclude = tri_owner[:, None] == src[None, :]
@@ -632,11 +646,7 @@ def test_curved_receivers_with_proxies_stay_within_one_percent(lamp):
     def errors(lists):
         errs, count, before = [], [], []
         for c in range(len(cl)):
-            tri = cl.triangles_of(c)
-            p = np.einsum("tk,tkj->tj", w[tri], v[t[tri]])
-            nn = np.einsum("tk,tkj->tj", w[tri], cn.reshape(-1, 3, 3)[tri])
-            nn /= np.linalg.norm(nn, axis=1, keepdims=True)
-            recv = np.array([tri_owner[c]] * len(tri), dtype=object)
+            tri, p, nn, recv = _cluster_pixels(v, t, cn, w, cl, c, tri_owner)
             keep = lists.of(c)
             full = shade(p, nn, np.ones(3), lights, 4, receivers=recv, spheres=spheres)
             sub = SphereSet(rows_c[keep], rows_r[keep], rows_o[keep], rows_s[keep])
@@ -682,22 +692,7 @@ def test_curved_receivers_log_fold_under_the_cap_model_stays_within_one_percent(
     world_sh = constant_sh(sky_rgb, 4)
     lights = cap_model_lighting(4, world_cells_constant(sky_rgb, 64), suns, world_sh=world_sh)
     cones = (np.array([sd]), np.array([np.radians(10.0)]))
-    verts, tris, cns, owner, off = [], [], [], [], 0
-    for k in (0, 5, 10, 15):
-        x, y = sc[16 * k:16 * k + 16, :2].mean(0)
-        v, t, n, cn = _cylinder(x, y)
-        verts.append(v)
-        tris.append(t + off)
-        cns.append(cn)
-        owner += ["w%02d" % k] * len(t)
-        off += len(v)
-    v, t, cn = np.concatenate(verts), np.concatenate(tris), np.concatenate(cns)
-    owner = np.array(owner, dtype=object)
-    cl = culling.cluster_receivers(v, t, cell_size=1.0, split_normals=6, normals=cn.reshape(-1, 3, 3).sum(1))
-    labels = np.empty(len(t), np.int64)
-    labels[cl.triangle_order] = np.repeat(np.arange(len(cl)), np.diff(cl.triangle_offsets))
-    cl = culling.clusters_from_labels(labels * 16 + np.array([int(o[1:]) for o in owner]), t, len(v))
-    tri_owner = owner[cl.triangle_order[cl.triangle_offsets[:-1]]]
+    v, t, cn, cl, tri_owner = _bodies_among_columns(sc)
     centres, radii = cl.bounds(v)
     axes, half = cl.corner_cones(cn)
     slabs = cl.slabs(v, centres, axes)
@@ -727,11 +722,7 @@ def test_curved_receivers_log_fold_under_the_cap_model_stays_within_one_percent(
     w = rng.dirichlet(np.ones(3), size=len(t))
     errs, errs_without, count, count_proxied = [], [], [], []
     for c in range(len(cl)):
-        tri = cl.triangles_of(c)
-        p = np.einsum("tk,tkj->tj", w[tri], v[t[tri]])
-        nn = np.einsum("tk,tkj->tj", w[tri], cn.reshape(-1, 3, 3)[tri])
-        nn /= np.linalg.norm(nn, axis=1, keepdims=True)
-        recv = np.array([tri_owner[c]] * len(tri), dtype=object)
+        tri, p, nn, recv = _cluster_pixels(v, t, cn, w, cl, c, tri_owner)
         keep = lists.of(c)
         if logged[c]:
             assert np.all(keep < len(sr))             # folded, not merged: no proxy node is listed

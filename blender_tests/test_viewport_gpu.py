@@ -55,6 +55,15 @@ def _crowd_top_view(light_model):
     return scene, view, proj
 
 
+def _add_lamp(scene):
+    """A 400 W point light (0.15 m) among the 3 x 3 crowd's walkers."""
+    pl = bpy.data.lights.new("Lamp", "POINT")
+    pl.energy, pl.shadow_soft_size = 400.0, 0.15
+    lamp_ob = bpy.data.objects.new("Lamp", pl)
+    lamp_ob.location = (1.5, 1.4, 1.2)
+    scene.collection.objects.link(lamp_ob)
+
+
 def _top_camera(half=3.0):
     """Orthographic top view of a floor of half-size ``half`` (m): world (x, y) -> pixel column/row linearly."""
     view = np.eye(4)
@@ -107,11 +116,7 @@ def test_crowd_culled_frame_matches_unculled_within_one_percent(blank, monkeypat
     require_gpu()
     scene = _crowd_3x3(light_model)
     if lamp:                       # a point light among the walkers: occluded sphere by sphere, like the suns
-        pl = bpy.data.lights.new("Lamp", "POINT")
-        pl.energy, pl.shadow_soft_size = 400.0, 0.15
-        lamp_ob = bpy.data.objects.new("Lamp", pl)
-        lamp_ob.location = (1.5, 1.4, 1.2)
-        scene.collection.objects.link(lamp_ob)
+        _add_lamp(scene)
     scene.frame_set(9)
     view, proj = _top_camera(4.5)
     culled, plan = _render(scene, view, proj, True)
@@ -155,11 +160,7 @@ def test_log_fold_shortens_the_walkers_lists_and_keeps_the_image(blank, monkeypa
     require_gpu()
     scene = _crowd_3x3("CAPS")
     if lamp:
-        pl = bpy.data.lights.new("Lamp", "POINT")
-        pl.energy, pl.shadow_soft_size = 400.0, 0.15
-        lamp_ob = bpy.data.objects.new("Lamp", pl)
-        lamp_ob.location = (1.5, 1.4, 1.2)
-        scene.collection.objects.link(lamp_ob)
+        _add_lamp(scene)
     scene.frame_set(9)
     from mathutils import Matrix, Vector
     eye = Vector((0.0, -8.0, 5.0))
