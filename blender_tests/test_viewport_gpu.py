@@ -461,7 +461,8 @@ def test_world_cell_subsets_keep_the_image(blank, monkeypatch, camera):
 @pytest.mark.parametrize("light_model", ["CAPS", "SH"])
 def test_wide_coned_walkers_skip_the_cone_pass_and_keep_the_image(blank, monkeypatch, light_model):
     """Deforming receivers whose cluster cones were all wider than ``viewport.WIDE_CONES`` (bodies) take cones of
-    pi on the next frames (``_skip_cones``: exact, they decide nothing): the walkers' second plan has them, the
+    pi on the next frames (``_skip_cones``: they drop no listed sphere; under the log fold they also fold the
+    far spheres below a cluster's horizon, within the culling's budget): the walkers' second plan has them, the
     frame is the one with real cones (within the culling's own budget) and within 1% of the unculled frame,
     and a flat deforming receiver (a plane with a shape key) keeps making real cones."""
     require_gpu()

@@ -591,8 +591,10 @@ class FramePlan:
 
 #: a deforming receiver whose clusters' normal cones are all wider than this (a body: ~70-80 degrees with six
 #: normal classes) gets cones of pi on the next frames: measured on the bench crowd, its cones dropped no
-#: sphere (lists the same) and their world-cell subsets save little once each pixel is shaded once, while
-#: making them costs ~0.6 ms per walker per frame; narrower cones (a waving flag) are made every frame
+#: listed sphere and their world-cell subsets save little once each pixel is shaded once, while making them
+#: costs ~0.6 ms per walker per frame; narrower cones (a waving flag) are made every frame. With the log fold
+#: (``LOG_FOLD``) pi cones also fold the far spheres below every tangent plane of a cluster, which real cones
+#: drop: ~7e-5 of the brightest pixel on the 3 x 3 crowd, within the culling's budget
 WIDE_CONES = np.radians(60.0)
 WIDE_CONES_RECHECK = 32          # frames between two real cone passes of such a receiver
 
@@ -846,8 +848,9 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
                            if not skip and dm.normal_matrix is not None else None)
                     wcn = None if (skip or rot is not None) else dm.world_normals()
                     if skip:
-                        # a deforming receiver whose cones were all wide when last made: cones of pi (they decide
-                        # nothing, which is exact) save the corner-normal pass; re-made every WIDE_CONES_RECHECK
+                        # a deforming receiver whose cones were all wide when last made: cones of pi (they drop
+                        # no listed sphere; see WIDE_CONES) save the corner-normal pass; re-made every
+                        # WIDE_CONES_RECHECK
                         c, r = cl.bounds(arrays.vertices)
                         geom = (cl, c, r, np.tile([0.0, 0.0, 1.0], (len(c), 1)), np.full(len(c), np.pi),
                                 np.stack([-r, r], axis=1), True)
