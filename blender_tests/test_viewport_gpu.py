@@ -193,6 +193,13 @@ def test_log_fold_shortens_the_walkers_lists_and_keeps_the_image(blank, monkeypa
     assert rel.max() < 0.01
     # (a lamp among the walkers: the spheres that may cover it from a cluster stay listed, most of them here)
     assert walker_spt(plan) < (0.9 if lamp else 0.5) * walker_spt(plan_p)
+    import types                                       # the panel says how many patches fold into the log
+    monkeypatch.setitem(viewport._state, "last", plan)
+    scene.shlight.viewport_enabled = True
+    ctx = types.SimpleNamespace(scene=scene, view_layer=bpy.context.view_layer, space_data=None)
+    n = sum(int(np.count_nonzero(np.any(r.lists.pixel_log != 0.0, axis=1))) for r in walkers)
+    assert "%d curved patches sum their far spheres once per patch" % n in [t for _i, t in
+                                                                           viewport.status_lines(ctx)]
     scene.shlight.light_model = "SH"
     for b in [o for o in scene.objects if o.shlight.kind == "BLOCKER"]:
         b.shlight.blocker_enabled = True

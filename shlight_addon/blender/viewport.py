@@ -1119,6 +1119,11 @@ def status_lines(context):
         in_use = len(np.unique(np.concatenate(used))) if used else 0
         lines.append(("VIEW_CAMERA", "Last frame: %d of %d spheres in use, %.1f per triangle%s"
                       % (in_use, S, plan.mean_spheres_per_triangle(), "" if plan.culled else " (unculled)")))
+        logged = sum(int(np.count_nonzero(np.any(rp.lists.pixel_log != 0.0, axis=1))) for rp in plan.receivers
+                     if rp.lists is not None and rp.lists.pixel_log is not None)
+        if logged:                              # the log fold (Caps): far spheres summed once per cluster
+            lines.append(("SHADING_SOLID", "%d curved patch%s sum their far spheres once per patch"
+                          % (logged, "" if logged == 1 else "es")))
         if plan.off_screen:
             lines.append(("HIDE_ON", "%d receiver%s outside the view (not drawn; their spheres still cast)"
                           % (len(plan.off_screen), "" if len(plan.off_screen) == 1 else "s")))
