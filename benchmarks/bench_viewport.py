@@ -4,7 +4,8 @@
 is lent and bpy can run there, ``--rounds N``), perspective view of the floor (25 degrees half-angle vertically).
 Both scenes stand on the same 15 m floor (96 x 96 squares, 225 clusters of 1 m). Per configuration
 and frame: CPU ms of the frame plan per stage (spheres, lighting, skinned receivers, clusters,
-culling), draw submission ms (draw.py: VBOs from the plan's one mesh read, per-group UBOs; with the screen-space
+culling; the plan's deferred cull ``deferred_ms`` and postponed reads of the deforming receivers ``staged_ms``
+run inside the draw, beside the floor's shading, and are counted here, not in the draw), draw submission ms (draw.py: VBOs from the plan's one mesh read, per-group UBOs; with the screen-space
 resolve of the unbaked floor and walkers, whose framebuffer switches make llvmpipe finish each step, it holds
 nearly all the GPU work too) and the GPU wait (frame minus both), frame ms (plan + draw + read-back of one pixel, i.e. GPU work finished), the process CPU time per frame
 (all threads: llvmpipe rasterises on this process's threads; less sensitive to other load on the shared
