@@ -620,14 +620,19 @@ def test_cull_in_parts_gives_the_plan_and_the_two_part_resolve_the_frame(blank, 
     require_gpu()
     from shlight_addon.blender import draw
     scene, view, proj = _crowd_top_view("CAPS")
+    # a second receiver that does not deform (a box on the floor): the floor alone is a strict part of the
+    # first part's rows
+    bpy.ops.mesh.primitive_cube_add(size=0.6, location=(1.5, -1.5, 0.3))
+    bpy.context.active_object.shlight.role = "STATIC_MOVING"
     dg = bpy.context.evaluated_depsgraph_get()
     viewport.prepare_frame(scene, dg, True, view_matrix=view, projection_matrix=proj)   # (settle _skip_cones)
     whole = viewport.prepare_frame(scene, dg, True, view_matrix=view, projection_matrix=proj)
     parts = viewport.prepare_frame(scene, dg, True, view_matrix=view, projection_matrix=proj, defer=True)
     parts.finish(["Floor"])
-    assert parts.pending                                            # the walkers wait
-    assert parts.by_name()["Floor"]._lists is not None
-    assert all(r._lists is None for r in parts.receivers if r.name != "Floor")
+    assert parts.pending                                            # the box and the walkers wait
+    assert parts.by_name(read=False)["Floor"]._lists is not None
+    assert all(r._lists is None for r in parts.by_name(read=False).values() if r.name != "Floor")
+    assert parts.reads_pending and "Cube" in parts.by_name(read=False)
     first_ms = parts.timings["deferred_ms"]
     parts.finish()
     assert not parts.pending and parts.timings["deferred_ms"] > first_ms
@@ -656,14 +661,14 @@ def test_cull_in_parts_gives_the_plan_and_the_two_part_resolve_the_frame(blank, 
     monkeypatch.setattr(draw, "_resolve_gbuffer", spy_gb)
     monkeypatch.setattr(draw, "TWO_PART_RESOLVE", False)
     one, _ = _render(scene, view, proj, True)
-    assert len(calls) == 1 and gbuf_calls == [(10, False)]
+    assert len(calls) == 1 and gbuf_calls == [(11, False)]
     calls.clear()
     gbuf_calls.clear()
     monkeypatch.setattr(draw, "TWO_PART_RESOLVE", True)
     two, plan = _render(scene, view, proj, True)
-    assert len(calls) == 2 and len(calls[0]) == 1 and len(calls[1]) == 9      # the floor, then the 9 walkers
+    assert len(calls) == 2 and len(calls[0]) == 2 and len(calls[1]) == 9  # floor and box, then the 9 walkers
     # the walkers (deforming, no bake, no volume) got their items and G-buffer draws after the floor's
     # shading had started: a second G-buffer pass appended to the first
-    assert gbuf_calls == [(1, False), (9, True)]
+    assert gbuf_calls == [(2, False), (9, True)]
     assert (one[..., 3] > 0.5).mean() > 0.5
     np.testing.assert_array_equal(two, one)

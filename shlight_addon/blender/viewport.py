@@ -903,16 +903,18 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
             cull_axes, cull_halves, cull_slabs = _culling_cones(geoms, sides)
 
             radii = np.concatenate(radii)
+            exact_rows = np.repeat(np.array(exacts, bool), [len(c) for c in centres_list])   # per cluster
 
             def frame_lists(rows=None, proxies=None):
-                # ``rows``: the clusters to cull (global indices; None: all); the cull is row by row, so blocks of
-                # rows give the rows of the whole (``FramePlan.finish``); ``proxies``: another block's nodes
+                # ``rows``: the part's clusters to cull (None: all); the cull is row by row, so blocks of rows
+                # give the rows of the whole (``FramePlan.finish``); ``proxies``: another block's nodes
                 pick = (lambda a: a) if rows is None else (lambda a: None if a is None else np.asarray(a)[rows])
                 out = culling.cull_frame(pick(centres), pick(radii), spheres.centers, spheres.radii,
                                          spheres.opacity, theta_min, pick(exclude), fold_sh, pick(local), order,
                                          fold=fold, cone_axes=pick(cull_axes),
                                          cone_half_angles=pick(cull_halves), slabs=pick(cull_slabs),
-                                         fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0, exact_cones=np.repeat(np.array(exacts, bool), [len(c) for c in centres_list]),
+                                         fold_max_half=FOLD_MAX_HALF, fold_min_e0=FOLD_MIN_E0,
+                                         exact_cones=pick(exact_rows),
                                          sphere_source=spheres.source, proxy_angle=PROXY_ANGLE,
                                          light_spheres=_light_spheres(lighting), sun_cones=_sun_cones(lighting),
                                          fold_share=pick(share),
