@@ -954,10 +954,10 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
     shader's own tangent-plane test skips the ones below at little cost). Without
     cones every far sphere is folded (right for flat, upward receivers like a floor).
 
-    ``exact_cones`` (bool, or ``(C,)`` per cluster): the cones contain every normal the shader uses (``ReceiverClusters.corner_cones``
-    of the split normals): spheres below every tangent plane are then dropped on every cluster whose
-    cone is narrower than 90 degrees (exact: the shader skips them at each of its pixels), not only on
-    flat ones. ``fold_min_e0`` (fraction, needs ``distant_sh``): a cluster folds only where the
+    ``exact_cones`` (bool, or ``(C,)`` per cluster): the cones contain every normal the shader uses
+    (``ReceiverClusters.corner_cones`` of the split normals): spheres below every tangent plane are then
+    dropped on every cluster whose cone is narrower than 90 degrees (exact: the shader skips them at each of
+    its pixels), not only on flat ones. ``fold_min_e0`` (fraction, needs ``distant_sh``): a cluster folds only where the
     unoccluded value at every sampled normal of its cone (``cone_e0_range``) is at least this fraction
     of the largest over all directions: on dim pixels (a body's underside, where the value is a small
     difference of SH ringing terms) the parallax of folded caps is large relative to the value, so those
@@ -1047,7 +1047,7 @@ def cull_frame(cluster_centres, cluster_radii, sphere_centres, sphere_radii, sph
         straddle = far & ~below & ~above
         if log_fold and fold and distant_sh is not None:
             # curved clusters: the far spheres' log-SH seen from the cluster centre starts each pixel's log
-            # sum (``far_pixel_log``) instead of a folded lighting or a proxy per pixel
+            # sum (``SphereLists.pixel_log``) instead of a folded lighting or a proxy per pixel
             logfar = straddle & ~flat[:, None]
             straddle &= ~logfar
         if fold and distant_sh is not None:  # planar clusters: the shader's clip is the same at each pixel
