@@ -1,4 +1,4 @@
-"""The screen-space resolve (draw._resolve_gbuffer, draw._resolve_shade): receivers without PRT or volume drawn from a frame plan are
+"""The screen-space resolve (draw._resolve_gbuffer, draw._ResolveShade): receivers without PRT or volume drawn from a frame plan are
 shaded once per pixel from a G-buffer instead of once per covered pixel block of each triangle.
 
 It is an exact reorganisation of the forward pass (the same fragment code on the same position, normal and

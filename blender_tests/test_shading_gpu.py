@@ -245,7 +245,7 @@ def test_gpu_matches_cpu_reference(blank, exp_method, light_model, order):
 @pytest.mark.parametrize("light_model", ["CAPS", "SH"])
 def test_screen_space_resolve_matches_cpu_reference(blank, light_model):
     """The same scene with neither the floor's bake nor the ball's volume: both receivers have V_s = 1, so the
-    renderer shades them in screen space (draw._resolve_shade, from a G-buffer) instead of triangle by
+    renderer shades them in screen space (draw._ResolveShade, from a G-buffer) instead of triangle by
     triangle; held to the numpy reference like the forward pass above."""
     require_gpu()
     scene = blank

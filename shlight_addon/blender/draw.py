@@ -69,7 +69,7 @@ class DrawReport:
     spheres: int = 0
     #: draw calls of the shading pass (one per receiver, or per draw group of a frame plan)
     draws: int = 0
-    #: receivers shaded in screen space (``_resolve_gbuffer`` + ``_resolve_shade``: unit V_s, drawn from a frame plan)
+    #: receivers shaded in screen space (``_resolve_gbuffer`` + ``_ResolveShade``: unit V_s, drawn from a frame plan)
     resolved: int = 0
     warnings: list = field(default_factory=list)
 
@@ -798,21 +798,22 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             out[k]
         return out
 
-    # unit-V_s receivers drawn from a plan are shaded in screen space, each pixel once (_resolve_gbuffer, _resolve_shade),
+    # unit-V_s receivers drawn from a plan are shaded in screen space, each pixel once (_resolve_gbuffer, _ResolveShade),
     # chosen by their cluster count (each cluster is one group depth; the groups come with the cull); the
     # others (and any past the 16-bit group depths) forward, sorted for one shader switch per kind
-    resolved, budget = [], [0]
+    resolved, budget = [], 0
 
     def resolve_of(ks):
         """Those of the items ``ks`` shaded in screen space (appended to ``resolved``)."""
+        nonlocal budget
         out = []
         for k in ks:
             it, rp = items[k], plans[k]
             if (SCREEN_RESOLVE and rp is not None and it[4] == (False, True) and settings.display_mode != "PLAIN"
                     and np.any(np.diff(rp.clusters.triangle_offsets) > 0)
-                    and budget[0] + len(rp.clusters) <= src.MAX_RESOLVE_GROUPS):
+                    and budget + len(rp.clusters) <= src.MAX_RESOLVE_GROUPS):
                 out.append(k)
-                budget[0] += len(rp.clusters)
+                budget += len(rp.clusters)
         resolved.extend(out)
         return out
     resolve_of(range(len(items)))
@@ -851,27 +852,11 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
                  else [])
         if len(early) == len(resolved) and not later:
             early = []                        # nothing to overlap: one part
-        for first in (True, False):
-            if first:
-                ks = early
-                if not ks:
-                    continue
-            else:
-                if later:                     # the postponed receivers: items, then their G-buffer draws
-                    read_later()
-                    new = resolve_of(add_items(later))
-                    cluster_draws.extend([None] * (len(items) - len(cluster_draws)))
-                    if new:
-                        if gbuffer is None:
-                            gbuffer = _resolve_gbuffer([(items[k], plans[k], entries[k]) for k in new], vp,
-                                                       resolve_shaders["GBUFFER"])
-                            shading = _ResolveShade(gbuffer, frame, resolve_shaders)
-                        else:
-                            _resolve_gbuffer([(items[k], plans[k], entries[k]) for k in new], vp,
-                                             resolve_shaders["GBUFFER"], gbuffer)
-                ks = [k for k in range(len(items)) if k not in early]
+        def make_groups(ks, names):
+            """The plan's cull of ``names`` (None: all still waiting), then the draw groups of the items ``ks``."""
+            nonlocal frame_ubos
             if plan is not None:
-                plan.finish([plans[k].name for k in ks] if first else None)   # the deferred cull, if any
+                plan.finish(names)                 # the deferred cull, if any
             if frame_ubos is None and plan is not None and blockers:
                 # issue 8: the plan's lists index plan.draw_spheres (its spheres, then culling's merged proxies)
                 frame_ubos = _FrameUBOs(lit.lighting, order, getattr(plan, "draw_spheres", plan.spheres),
@@ -881,9 +866,20 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
                 it, rp, entry = items[k], plans[k], entries[k]
                 cluster_draws[k] = (_cluster_draws(entry, rp, frame_ubos, cell_view, it[6], batches=k not in in_resolve)
                                     if (rp is not None and frame_ubos) else None)
-            if first:
-                shading.shade([(resolved.index(k), items[k], cluster_draws[k]) for k in ks])
-                _flush(gbuffer.tex)
+        if early:
+            make_groups(early, [plans[k].name for k in early])
+            shading.shade([(resolved.index(k), items[k], cluster_draws[k]) for k in early])
+            _flush(gbuffer.tex)
+        if later:                                  # the postponed receivers: items, then their G-buffer draws
+            read_later()
+            new = resolve_of(add_items(later))
+            cluster_draws.extend([None] * (len(items) - len(cluster_draws)))
+            if new:
+                gbuffer = _resolve_gbuffer([(items[k], plans[k], entries[k]) for k in new], vp,
+                                           resolve_shaders["GBUFFER"], gbuffer)
+                shading = shading or _ResolveShade(gbuffer, frame, resolve_shaders)
+        make_groups([k for k in range(len(items)) if k not in early], None)
+        in_resolve = set(resolved)
         report.objects = len(items)
         draws = sorted(((items[k], cluster_draws[k]) for k in range(len(items)) if k not in in_resolve),
                        key=lambda d: d[0][4])
@@ -987,7 +983,7 @@ def _plan_off_screen(plan, vp):
     return plan.off_screen if np.array_equal(vp, plan.view_projection) else frozenset()
 
 
-#: unit-V_s receivers drawn from a frame plan are shaded once per pixel in screen space (``_resolve_shade``;
+#: unit-V_s receivers drawn from a frame plan are shaded once per pixel in screen space (``_ResolveShade``;
 #: the same image as the forward pass; tests turn it off to compare)
 SCREEN_RESOLVE = True
 #: the resolved receivers that do not deform are culled and shaded first, while the CPU culls the others
@@ -1091,9 +1087,9 @@ class _GBuffer:
 
 def _resolve_gbuffer(resolve, vp, gb, append=None):
     """Step (1) of the resolve for ``resolve`` (``[(item, ReceiverPlan, _MeshEntry)]``): the G-buffer pass, one
-    draw per cluster writing its global cluster index (``_resolve_shade`` maps it to the cluster's draw
+    draw per cluster writing its global cluster index (``_ResolveShade`` maps it to the cluster's draw
     group), then ``_flush`` hands the queued pass to llvmpipe's rasteriser threads so it runs while the
-    caller culls. Needs nothing of the cull; returns a ``_GBuffer`` for ``_resolve_shade``, or None when the
+    caller culls. Needs nothing of the cull; returns a ``_GBuffer`` for ``_ResolveShade``, or None when the
     viewport is empty. ``append``: a ``_GBuffer`` of this frame to add these receivers to (depth tested against
     what it holds, their clusters numbered after its own; nothing cleared)."""
     x, y, w, h = gpu.state.viewport_get() if append is None else append.viewport
@@ -1289,17 +1285,6 @@ class _ResolveShade:
         cp.uniform_float("shd_rect_z", 0.0)
         quad.draw(cp)
         gpu.state.depth_mask_set(False)
-
-
-def _resolve_shade(gbuffer, resolve, frame, shaders):
-    """Steps (2)-(4) of the resolve in one part (``_ResolveShade``) for ``resolve`` (``[(item, cluster
-    draws)]`` in ``_resolve_gbuffer``'s order); returns the number of group draws."""
-    if gbuffer is None:
-        return 0
-    rs = _ResolveShade(gbuffer, frame, shaders)
-    rs.shade([(k, it, cd) for k, (it, cd) in enumerate(resolve)])
-    rs.composite()
-    return rs.draws
 
 
 def _plan_covers(entry, rp):

@@ -524,18 +524,9 @@ class FramePlan:
             rp = part.receivers[k]
             rp._lists, rp._finish = lists.rows(lo, lo + n), None
             off += n
-        if lists.proxies is not None:
+        if lists.proxies is not None and lists.proxies is not self._proxies:   # (later parts reuse the nodes)
             self._proxies = lists.proxies
-        self._set_draw_spheres(lists.proxies)
-
-    def attach(self, lists, starts):
-        """Give each receiver read so far its rows of the frame-wide ``lists`` (``starts``: cluster offsets per
-        receiver) and set ``draw_spheres`` (the spheres, then the culling's proxy nodes when it made any)."""
-        for k, rp in enumerate(self._receivers):
-            rp._lists, rp._finish = lists.rows(starts[k], starts[k + 1]), None
-        for part in self._parts:
-            part.waiting = set()
-        self._set_draw_spheres(lists.proxies)
+            self._set_draw_spheres(lists.proxies)
 
     def _set_draw_spheres(self, px):
         if px is not None and len(px):      # the lists index spheres, then proxy nodes (draw.py's UBO rows)
@@ -948,8 +939,9 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     objs = list(receiver_objects(scene, view_layer))
     # receivers that do not deform first (their reads are cached); with ``defer`` the others are read when the
     # plan needs them (``FramePlan.read_rest``: draw.py, once the first ones' shading is started)
-    still = [o for o in objs if _static_key(o, o.evaluated_get(depsgraph)) is not None]
-    moving = [o for o in objs if _static_key(o, o.evaluated_get(depsgraph)) is None]
+    deforms = [_static_key(o, o.evaluated_get(depsgraph)) is None for o in objs]
+    still = [o for o, d in zip(objs, deforms) if not d]
+    moving = [o for o, d in zip(objs, deforms) if d]
     first = part(still)
     t4 = time.perf_counter()
     timings = {"spheres_ms": 1e3 * (t1 - t0), "lighting_ms": 1e3 * (t_light - t1),
