@@ -15,7 +15,11 @@ the culled vs unculled image difference per pixel relative to the unoccluded val
 pixels over 1%: with 0.5 m clusters a single walker pixel can differ where a skinning fold lays a back face
 on a front face within depth precision, and the EQUAL shading pass keeps whichever is drawn last, which
 depends on the draw groups; docs/architecture.md);
-the load average at start and end (``os.getloadavg``: the machine is shared). Everything is measured under
+the main thread's CPU per frame outside the calls that run or wait for the rasteriser (``main_thread_cpu_ms``
+under each scene's ``culled`` and in a top-level summary per light model: the frame's ``time.thread_time``
+minus the thread time inside the gpu module's draw, dispatch, clear, read-back and framebuffer-switch calls,
+summed by a ``sys.setprofile`` hook in a second, profiled pass of the same frame, so the hook's own overhead
+is not in the figure; what no GPU can hide), the load average at start and end (``os.getloadavg``: the machine is shared). Everything is measured under
 the default cap model of the distant light (top-level keys) and again under the SH light model
 (``sh_light_model``: the caps' per-pixel cell loop costs llvmpipe ~180 ms at 512x512 over all 64 cells; draw
 groups facing one way loop over the cells above their horizon only, the floor over 32).
@@ -139,25 +143,76 @@ def image_error(scene, frame):
             "min_unoccluded_over_median": float(open_sky[..., 1][covered].min() / np.median(open_sky[..., 1][covered]))}
 
 
+# The gpu module's calls that run or wait for the rasteriser: draws, dispatches, clears, read-backs and
+# framebuffer switches (on llvmpipe a switch finishes the queued work). Everything else the main thread does
+# in a frame (Python, Blender API reads, uploads, uniform packing) is what no GPU can hide.
+RASTER_CALLS = frozenset(("draw", "draw_instanced", "draw_range", "dispatch", "clear", "read_color",
+                          "read_depth", "read", "bind", "unbind", "__enter__", "__exit__"))
+
+
+class RasterCallTimer:
+    """``sys.setprofile`` hook summing the main thread's CPU time (``time.thread_time``) spent inside
+    :data:`RASTER_CALLS` of ``gpu`` objects (C calls). The hook slows the Python around those calls, so the
+    frame whose main-thread CPU is reported is timed without it; this one only gives the time to subtract."""
+
+    def __init__(self):
+        self.inside = 0.0
+        self._stack = []
+
+    def _hook(self, _frame, event, arg):
+        if event == "c_call":
+            owner = getattr(arg, "__self__", None)
+            hit = arg.__name__ in RASTER_CALLS and (type(owner).__name__.startswith("GPU")
+                                                     or getattr(arg, "__module__", None) == "gpu.compute")
+            self._stack.append(time.thread_time() if hit else None)
+        elif event in ("c_return", "c_exception") and self._stack:
+            t0 = self._stack.pop()
+            if t0 is not None:
+                self.inside += time.thread_time() - t0
+
+    def __enter__(self):
+        self.inside, self._stack = 0.0, []
+        sys.setprofile(self._hook)
+        return self
+
+    def __exit__(self, *exc):
+        sys.setprofile(None)
+
+
+def raster_call_ms(scene, fr, view, proj, cull, off):
+    """Main-thread CPU ms inside the rasteriser calls of one frame at ``fr`` (profiled pass)."""
+    import gpu
+    scene.frame_set(fr)
+    with off.bind():
+        fb = gpu.state.active_framebuffer_get()
+        fb.clear(color=(0, 0, 0, 0), depth=1.0)
+        with RasterCallTimer() as timer:
+            viewport.draw_frame(scene, bpy.context.evaluated_depsgraph_get(), view, proj, cull)
+            fb.read_color(WIDTH // 2, HEIGHT // 2, 1, 1, 4, 0, "FLOAT")
+    return 1e3 * timer.inside
+
+
 def measure(scene, cull):
     import gpu
     view, proj = camera()
     off = gpu.types.GPUOffScreen(WIDTH, HEIGHT, format="RGBA32F")
     frame, spp, spp_floor, spp_walk, spt, stages = [], [], [], [], [], []
-    proc, draws, drawn_walk = [], [], []
+    proc, draws, drawn_walk, main_cpu = [], [], [], []
     try:
         for rep, fr in enumerate((FRAMES[0],) + FRAMES):   # first pass warms shaders and caches
             scene.frame_set(fr)
             with off.bind():
                 fb = gpu.state.active_framebuffer_get()
                 fb.clear(color=(0, 0, 0, 0), depth=1.0)
-                t0, p0 = time.perf_counter(), time.process_time()
+                t0, p0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
                 plan = viewport.draw_frame(scene, bpy.context.evaluated_depsgraph_get(), view, proj, cull)
                 fb.read_color(WIDTH // 2, HEIGHT // 2, 1, 1, 4, 0, "FLOAT")
-                dt, dp = time.perf_counter() - t0, time.process_time() - p0
+                dt, dp, dm = time.perf_counter() - t0, time.process_time() - p0, time.thread_time() - m0
             if rep:
                 frame.append(1e3 * dt)
                 proc.append(1e3 * dp)
+                if cull:
+                    main_cpu.append(1e3 * dm - raster_call_ms(scene, fr, view, proj, cull, off))
                 draws.append(plan.draws)                      # the shading pass's draw calls
                 drawn_walk.append(pixel_weighted_spheres(plan, view, proj, skip="Floor", drawn=True))
                 t = dict(plan.timings)
@@ -171,6 +226,7 @@ def measure(scene, cull):
         off.free()
     med = {k: float(np.median([s[k] for s in stages])) for k in stages[0]}
     return {"frame_ms": float(np.median(frame)), "frame_ms_min": float(np.min(frame)), "cpu_ms": med["cpu_ms"],
+            "main_thread_cpu_ms": float(np.median(main_cpu)) if main_cpu else None,
             "frame_process_cpu_ms": float(np.median(proc)), "draws": float(np.median(draws)),
             "walker_spheres_per_pixel_drawn": float(np.mean(drawn_walk)),
             "stages_ms": med, "floor_spheres_per_pixel": float(np.mean(spp_floor)),
@@ -264,6 +320,11 @@ def main(argv=None):
     # the issue's target on a real GPU at 1920x1080: 60 frames per second for the culled crowd
     out["crowd_fps_culled"] = {"CAPS": 1e3 / out["crowd_16x16"]["culled"]["frame_ms"],
                                "SH": 1e3 / out["sh_light_model"]["crowd_16x16"]["culled"]["frame_ms"]}
+    # main-thread CPU per frame outside the rasteriser calls (what a real GPU cannot hide): issue goal
+    out["main_thread_cpu_ms"] = {
+        m: {k: r[k]["culled"]["main_thread_cpu_ms"] for k in ("one_walker", "crowd_16x16")}
+        for m, r in (("CAPS", out), ("SH", out["sh_light_model"]))}
+    out["target_main_thread_cpu_ms"] = {"one_walker": 4.0, "crowd_16x16": 10.0}
     out["load_average_end"] = list(os.getloadavg())
     print(json.dumps(out))
 
