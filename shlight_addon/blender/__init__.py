@@ -13,7 +13,8 @@ MODULE_NAMES = (
     "ops_bake",      # PRT visibility bake            (issue 4)
     "ops_volume",    # SH volume probes               (issue 5)
     "ops_spheres",   # sphere proxies                 (issue 6)
-    "ops_render",    # offscreen SH preview renders   (issue 7)
+    "render_engine", # the SH Light render engine     (issue 21)
+    "ops_render",    # render_preview: script wrapper over the engine (issue 7)
     "viewport",      # live viewport draw handler     (issue 8)
 )
 

@@ -355,16 +355,17 @@ def _deforms(orig):
     return False
 
 
-def scene_spheres(scene):
+def scene_spheres(scene, depsgraph=None):
     """World-space sphere blockers: ``reference.SphereSet`` (from ops_spheres.read_blockers when present,
-    otherwise from the BLOCKER empties as stored per docs/architecture.md)."""
+    otherwise from the BLOCKER empties as stored per docs/architecture.md); ``depsgraph``: see
+    ``read_blockers`` (a render's own depsgraph)."""
     from ..shading.reference import SphereSet
     try:
         from .ops_spheres import read_blockers
     except ImportError:
         read_blockers = None
     if read_blockers is not None:
-        return SphereSet.from_blockers(read_blockers(scene))
+        return SphereSet.from_blockers(read_blockers(scene, depsgraph=depsgraph))
     c, r, o, s = [], [], [], []
     for ob in scene.objects:
         if ob.shlight.kind != "BLOCKER" or not ob.shlight.blocker_enabled:
@@ -701,7 +702,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         lit = lighting_arrays.scene_lighting(scene, depsgraph, order, settings.light_model)
     report.warnings.extend(lit.warnings)
     # the plan read the spheres and the lighting this frame already (one read of each per frame)
-    spheres = SphereSet.from_blockers(plan.spheres) if plan is not None else scene_spheres(scene)
+    spheres = SphereSet.from_blockers(plan.spheres) if plan is not None else scene_spheres(scene, depsgraph)
     if len(spheres) > src.MAX_SPHERES:
         report.warnings.append("%d spheres: only the first %d cast" % (len(spheres), src.MAX_SPHERES))
     plain = settings.display_mode == "PLAIN"
@@ -1611,9 +1612,10 @@ def render_plan(depsgraph, view_matrix, projection_matrix, settings=None):
 
 
 def render_offscreen(depsgraph, view_matrix, projection_matrix, width, height, settings=None,
-                     background=(0.0, 0.0, 0.0, 0.0)):
+                     background=(0.0, 0.0, 0.0, 0.0), after=None):
     """Render into a float offscreen: returns ``(rgba (H, W, 4) float32 bottom-up, depth (H, W), report)``
-    (through ``render_plan``)."""
+    (through ``render_plan``). ``after(view_matrix, projection_matrix)``, when given, draws into the same
+    offscreen after the receivers, before the read-back (the render engine's world background)."""
     off = gpu.types.GPUOffScreen(int(width), int(height), format="RGBA32F")
     prepare_resources(depsgraph, settings)
     plan = render_plan(depsgraph, view_matrix, projection_matrix, settings)
@@ -1623,6 +1625,8 @@ def render_offscreen(depsgraph, view_matrix, projection_matrix, width, height, s
                 fb = gpu.state.active_framebuffer_get()
                 fb.clear(color=background, depth=1.0)
                 report = draw_scene(depsgraph, view_matrix, projection_matrix, settings, sphere_lists=plan)
+                if after is not None:
+                    after(view_matrix, projection_matrix)
                 # np.array(Buffer) mis-strides multi-dimensional buffers in 5.0.1: go through to_list()
                 rgba = np.array(fb.read_color(0, 0, int(width), int(height), 4, 0, "FLOAT").to_list(), np.float32)
                 depth = np.array(fb.read_depth(0, 0, int(width), int(height)).to_list(), np.float32)

@@ -1,97 +1,93 @@
-"""``bpy.ops.shlight.render_preview``: the scene camera's view with SH shading, offscreen, to PNG or EXR.
+"""``bpy.ops.shlight.render_preview``: a script's one-call render through the SH Light engine.
 
-PNG goes through the scene's colour management (view transform, look, exposure, gamma) exactly as
-Blender's own renders: the linear float pixels are put in a float image and written with
-``Image.save_render(filepath, scene=scene)``. OPEN_EXR keeps the linear values. Works in
-``blender --background`` (a GPU context is created with a tiny Workbench render when needed).
-Also the "Shading" sub-panel (Scene.shlight.order / exp_method / light_model / display_mode).
+A thin wrapper over ``bpy.ops.render.render(animation=True)`` with the ``SHLIGHT`` engine
+(``render_engine``): for the call it sets the scene's engine, output path, frame range (step 1) and file
+format (PNG: 8-bit through the scene's colour management; OpenEXR: 32-bit linear; OpenEXR multilayer:
+every pass), lets Blender render and write the frames, and puts the scene's settings back. Paths follow
+Blender's rules (``//`` relative to the .blend, ``#`` runs are the zero-padded frame, the frame number is
+appended when there is no ``#``, the extension is added).
+
+Before anything is drawn the output folder is checked (:func:`output_problem`): a folder that cannot be
+created, a path under a file, or a folder without write permission gives one error report and writes
+nothing. Also the "Shading" sub-panel (Scene.shlight.order / exp_method / light_model / display_mode).
 """
 import os
+import tempfile
 
 import bpy
-import numpy as np
 from bpy.props import EnumProperty, IntProperty, StringProperty
 
-from ..errors import ShlightError
-from . import draw
 from .panel import SubPanel
+from .render_engine import ENGINE_ID
 
-_gpu_ready = False
+#: file formats of the operator: (Blender file format, colour depth)
+FORMATS = {"PNG": ("PNG", "8"), "OPEN_EXR": ("OPEN_EXR", "32"), "OPEN_EXR_MULTILAYER": ("OPEN_EXR_MULTILAYER", "32")}
 
 
-def ensure_gpu():
-    """Make sure the gpu module has a context (background mode needs one render to create it)."""
-    global _gpu_ready
-    if _gpu_ready:
-        return
-    import gpu
+#: Blender 5.0 groups file formats by media type (which must be set first); 4.2 to 4.5 have none
+MEDIA_TYPES = {"OPEN_EXR_MULTILAYER": "MULTI_LAYER_IMAGE", "FFMPEG": "VIDEO"}
+
+
+def set_file_format(image_settings, file_format):
+    """``image_settings.file_format = file_format`` on every supported Blender (media type first in 5.0)."""
+    if hasattr(image_settings, "media_type"):
+        image_settings.media_type = MEDIA_TYPES.get(file_format, "IMAGE")
+    image_settings.file_format = file_format
+
+
+def output_problem(path):
+    """Why no file can be written at ``path`` (absolute), or None.
+
+    Checks without leaving anything behind: ``path`` is not a folder; the nearest existing folder above it
+    is a folder (not a file) and a file can really be created in it (a probe file, removed at once; so
+    read-only mounts, immutable folders and missing permissions are found even when running as root).
+    """
+    if os.path.isdir(path):
+        return "the output path %s is a folder, not a file name" % path
+    folder = os.path.dirname(path) or "."
+    probe = folder
+    while not os.path.exists(probe):
+        parent = os.path.dirname(probe)
+        if parent == probe:
+            break
+        probe = parent
+    if not os.path.isdir(probe):
+        return "the output folder %s cannot be created: %s is a file" % (folder, probe)
     try:
-        gpu.types.GPUOffScreen(4, 4).free()
-        _gpu_ready = True
-        return
-    except Exception:
-        pass
-    scene = bpy.data.scenes.new("shlight_gpu_init")
-    cam_data = bpy.data.cameras.new("shlight_gpu_init")
-    cam = bpy.data.objects.new("shlight_gpu_init", cam_data)
-    try:
-        scene.collection.objects.link(cam)
-        scene.camera = cam
-        scene.render.engine = "BLENDER_WORKBENCH"
-        scene.render.resolution_x = scene.render.resolution_y = 4
-        bpy.ops.render.render(write_still=False, scene=scene.name)
-        gpu.types.GPUOffScreen(4, 4).free()
-        _gpu_ready = True
-    finally:
-        bpy.data.scenes.remove(scene)
-        bpy.data.objects.remove(cam)
-        bpy.data.cameras.remove(cam_data)
+        fd, tmp = tempfile.mkstemp(prefix=".shlight-write-check-", dir=probe)
+    except OSError as exc:
+        return "cannot write into %s: %s" % (probe, exc.strerror or exc)
+    os.close(fd)
+    os.remove(tmp)
+    return None
 
 
-def frame_path(filepath, frame, file_format):
-    """Absolute output path: '#' runs replaced by the zero-padded frame, '//' resolved, extension added."""
-    path = bpy.path.abspath(filepath)
-    if "#" in path:
-        start = path.index("#")
-        end = start
-        while end < len(path) and path[end] == "#":
-            end += 1
-        path = path[:start] + str(frame).zfill(end - start) + path[end:]
-    ext = ".png" if file_format == "PNG" else ".exr"
-    if not path.lower().endswith(ext):
-        path += ext
-    return path
+class _SceneOutput:
+    """The scene settings the operator changes for one call, put back on exit."""
 
+    FIELDS = (("render", "engine"), ("render", "filepath"), ("render", "use_file_extension"),
+              ("render", "frame_map_old"), ("render", "frame_map_new"), ("scene", "frame_start"),
+              ("scene", "frame_end"), ("scene", "frame_step"), ("image", "media_type"), ("image", "file_format"),
+              ("image", "color_depth"), ("image", "color_mode"))
 
-def save_pixels(scene, rgba, path, file_format):
-    """Write float ``rgba (H, W, 4)`` (bottom-up, linear) through the scene's colour management."""
-    h, w = rgba.shape[:2]
-    img = bpy.data.images.new("shlight_preview_tmp", w, h, alpha=True, float_buffer=True)
-    settings = scene.render.image_settings
-    saved = (settings.file_format, settings.color_depth, settings.color_mode)
-    try:
-        img.pixels.foreach_set(np.ascontiguousarray(rgba, np.float32).ravel())
-        settings.file_format = file_format
-        settings.color_mode = "RGBA"
-        settings.color_depth = "8" if file_format == "PNG" else "32"
-        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-        img.save_render(path, scene=scene)
-    finally:
-        settings.file_format, settings.color_depth, settings.color_mode = saved
-        bpy.data.images.remove(img)
+    def __init__(self, scene):
+        self.owners = {"render": scene.render, "scene": scene, "image": scene.render.image_settings}
+        self.saved = [(o, f, getattr(self.owners[o], f)) for o, f in self.FIELDS if hasattr(self.owners[o], f)]
 
+    def __enter__(self):
+        return self
 
-def render_frame(context, scene, width, height, settings=None):
-    """Render the current frame of ``scene``: ``(rgba (H, W, 4), DrawReport)``."""
-    ensure_gpu()
-    depsgraph = context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, depsgraph, width, height)
-    rgba, _depth, report = draw.render_offscreen(depsgraph, view, proj, width, height, settings)
-    return rgba, report
+    def __exit__(self, *exc):
+        for owner, name, value in self.saved:
+            try:
+                setattr(self.owners[owner], name, value)
+            except (TypeError, ValueError):     # e.g. a colour depth the restored format does not offer
+                pass
+        return False
 
 
 class SHLIGHT_OT_render_preview(bpy.types.Operator):
-    """Render the scene camera's view with SH soft shadows to PNG (colour managed) or linear OpenEXR"""
+    """Render frames of the scene camera's view with the SH Light engine to PNG (colour managed) or OpenEXR"""
 
     bl_idname = "shlight.render_preview"
     bl_label = "Render SH Preview"
@@ -102,7 +98,9 @@ class SHLIGHT_OT_render_preview(bpy.types.Operator):
     frame_start: IntProperty(name="Start", default=1)
     frame_end: IntProperty(name="End", default=1)
     file_format: EnumProperty(name="Format", items=(("PNG", "PNG", "8-bit, scene view transform"),
-                                                    ("OPEN_EXR", "OpenEXR", "32-bit float, linear")),
+                                                    ("OPEN_EXR", "OpenEXR", "32-bit float, linear"),
+                                                    ("OPEN_EXR_MULTILAYER", "OpenEXR multilayer",
+                                                     "32-bit float, linear, every pass")),
                               default="PNG")
 
     def execute(self, context):
@@ -113,33 +111,34 @@ class SHLIGHT_OT_render_preview(bpy.types.Operator):
         if self.frame_end < self.frame_start:
             self.report({"ERROR"}, "End frame %d is before start frame %d" % (self.frame_end, self.frame_start))
             return {"CANCELLED"}
-        r = scene.render
-        width = max(1, int(r.resolution_x * r.resolution_percentage / 100))
-        height = max(1, int(r.resolution_y * r.resolution_percentage / 100))
-        old_frame = scene.frame_current
-        written, warned = [], set()
-        try:
-            ensure_gpu()
-            n = self.frame_end - self.frame_start + 1
-            for i, frame in enumerate(range(self.frame_start, self.frame_end + 1)):
-                scene.frame_set(frame)
-                rgba, report = render_frame(context, scene, width, height)
-                for w in report.warnings:
-                    if w not in warned:
-                        warned.add(w)
-                        self.report({"WARNING"}, w)
-                path = frame_path(self.filepath, frame, self.file_format)
-                save_pixels(scene, rgba, path, self.file_format)
-                written.append(path)
-                print("shlight render_preview: frame %d (%d/%d) -> %s" % (frame, i + 1, n, path), flush=True)
-        except ShlightError as exc:
-            self.report({"ERROR"}, str(exc))
+        frames = range(self.frame_start, self.frame_end + 1)
+        with _SceneOutput(scene):
+            r = scene.render
+            r.engine = ENGINE_ID
+            r.filepath = self.filepath
+            r.use_file_extension = True
+            r.frame_map_old = r.frame_map_new = 100
+            fmt, depth = FORMATS[self.file_format]
+            set_file_format(r.image_settings, fmt)
+            r.image_settings.color_mode = "RGBA"
+            r.image_settings.color_depth = depth
+            paths = [r.frame_path(frame=f) for f in frames]
+            for folder_path in {os.path.dirname(p): p for p in paths}.values():
+                problem = output_problem(folder_path)
+                if problem:
+                    self.report({"ERROR"}, "Nothing rendered: %s" % problem)
+                    return {"CANCELLED"}
+            scene.frame_start, scene.frame_end, scene.frame_step = self.frame_start, self.frame_end, 1
+            try:
+                bpy.ops.render.render(animation=True, scene=scene.name)
+            except RuntimeError as exc:     # the engine's or Blender's error report (write failures too)
+                self.report({"ERROR"}, str(exc).strip())
+                return {"CANCELLED"}
+        written = [p for p in paths if os.path.exists(p)]
+        if len(written) != len(paths):
+            self.report({"ERROR"}, "Rendered %d of %d frame(s) to %s" % (len(written), len(paths),
+                                                                         os.path.dirname(paths[0])))
             return {"CANCELLED"}
-        except RuntimeError as exc:  # file writing, GPU context
-            self.report({"ERROR"}, "SH preview render failed: %s" % exc)
-            return {"CANCELLED"}
-        finally:
-            scene.frame_set(old_frame)
         self.report({"INFO"}, "Rendered %d frame(s) to %s" % (len(written), os.path.dirname(written[-1])))
         return {"FINISHED"}
 

@@ -62,8 +62,12 @@ def _blocker_visible(obj, view_layer, show_all, in_layer):
     return not show_all and not obj.hide_get(view_layer=view_layer) and not obj.hide_viewport
 
 
-def read_blockers(scene, view_layer=None):
-    """World-space sphere blockers of ``scene`` that are enabled and visible: a :class:`BlockerSet`."""
+def read_blockers(scene, view_layer=None, depsgraph=None):
+    """World-space sphere blockers of ``scene`` that are enabled and visible: a :class:`BlockerSet`.
+
+    ``depsgraph``: a render's own depsgraph (``mode == 'RENDER'``) is evaluated apart from the objects'
+    ``matrix_world`` (which follow the view layer's depsgraph): the matrices are then read from its
+    evaluated copies."""
     view_layer = view_layer or bpy.context.view_layer
     show_all = bool(scene.shlight.show_spheres)
     in_layer = set(view_layer.objects.keys())
@@ -81,6 +85,8 @@ def read_blockers(scene, view_layer=None):
     flat = np.empty(len(every) * 16, np.float32)
     every.foreach_get("matrix_world", flat)       # all objects in one read (column-major 4 x 4 each)
     mats = flat.reshape(-1, 4, 4).transpose(0, 2, 1)[pick].astype(np.float64)       # (S, 4, 4)
+    if depsgraph is not None and depsgraph.mode == "RENDER":
+        mats = np.array([np.array(o.evaluated_get(depsgraph).matrix_world) for o in objs], dtype=np.float64)
     size = np.array([o.empty_display_size for o in objs], dtype=np.float64)
     scale = np.linalg.norm(mats[:, :3, :3], axis=1).max(axis=1)  # column norms = axis scales
     return BlockerSet(mats[:, :3, 3].copy(), size * scale,

@@ -76,15 +76,16 @@ class SphereArrays:
         return len(self.radii)
 
 
-def read_spheres(scene):
+def read_spheres(scene, depsgraph=None):
     """Sphere blockers of ``scene``: ``ops_spheres.read_blockers`` when present, else the BLOCKER empties
-    (enabled, opacity > 0, world radius = empty_display_size x largest world scale axis)."""
+    (enabled, opacity > 0, world radius = empty_display_size x largest world scale axis); ``depsgraph``: see
+    ``read_blockers`` (a render's own depsgraph)."""
     try:
         from .ops_spheres import read_blockers
     except ImportError:
         read_blockers = None
     if read_blockers is not None:
-        b = read_blockers(scene)
+        b = read_blockers(scene, depsgraph=depsgraph)
         names = list(getattr(b, "names", [""] * len(np.asarray(b.radii).reshape(-1))))
         return SphereArrays(b.centers, b.radii, b.opacity, b.source, names)
     objs = [o for o in scene.objects if o.type == "EMPTY" and o.shlight.kind == "BLOCKER"
@@ -793,7 +794,7 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     order = int(scene.shlight.order) if order is None else int(order)
     if getattr(scene.shlight, "display_mode", "SHADED") == "VISIBILITY":
         cull = False     # folding compensates far spheres through the light, which VISIBILITY ignores
-    spheres = read_spheres(scene)
+    spheres = read_spheres(scene, depsgraph)
     t1 = time.perf_counter()
     light_report = _frame_lighting_report(scene, depsgraph, order, light_model)
     lighting = light_report.lighting if light_report is not None else _frame_lighting(scene, depsgraph, order)

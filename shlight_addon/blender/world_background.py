@@ -1,0 +1,113 @@
+"""The world behind the receivers, as Blender draws it: one full-screen pass at the far plane.
+
+Each pixel looks along its camera ray; the background is the world's Background node: a constant colour
+times its strength, or an equirectangular Environment Texture (Blender's mapping,
+``sh.projection.equirect_angles``: ``u = 0.5 - atan2(y, x) / 2 pi``, ``v = 0.5 + asin(z) / pi``, bilinear, wrapping in u)
+times the strength. The world is read by ``lighting_arrays._world_source`` (the same reader as the SH lighting),
+so what the receivers are lit by is what is drawn behind them. The pass is drawn after the receivers
+with the depth test LESS_EQUAL at depth 1.0, so it fills only the pixels no receiver covered.
+"""
+import gpu
+import numpy as np
+
+from . import draw, lighting_arrays
+
+_FRAGMENT = """
+void main()
+{
+  vec4 far = shd_inv_vp * vec4(ndc, 1.0, 1.0);
+  vec4 near = shd_inv_vp * vec4(ndc, -1.0, 1.0);
+  vec3 d = normalize(far.xyz / far.w - near.xyz / near.w);
+  vec3 c = shd_color.rgb;
+  if (shd_use_image != 0) {
+    float u = 0.5 - atan(d.y, d.x) / 6.283185307179586;
+    float v = 0.5 + asin(clamp(d.z, -1.0, 1.0)) / 3.141592653589793;
+    /* bilinear, wrapping around in u (as the Environment Texture's Linear interpolation) */
+    ivec2 size = textureSize(shd_image, 0);
+    vec2 p = vec2(u * float(size.x), v * float(size.y)) - 0.5;
+    vec2 f = fract(p);
+    ivec2 i0 = ivec2(floor(p));
+    int x0 = ((i0.x % size.x) + size.x) % size.x;
+    int x1 = (x0 + 1) % size.x;
+    int y0 = clamp(i0.y, 0, size.y - 1);
+    int y1 = clamp(i0.y + 1, 0, size.y - 1);
+    vec3 bottom = mix(texelFetch(shd_image, ivec2(x0, y0), 0).rgb, texelFetch(shd_image, ivec2(x1, y0), 0).rgb, f.x);
+    vec3 top = mix(texelFetch(shd_image, ivec2(x0, y1), 0).rgb, texelFetch(shd_image, ivec2(x1, y1), 0).rgb, f.x);
+    c *= mix(bottom, top, f.y);
+  }
+  frag_color = vec4(c, 1.0);
+}
+"""
+
+
+def _build_shader():
+    """The background shader and its full-screen batch. Built per frame: a shader built inside one render's
+    GPU context was seen to crash (llvmpipe, bpy 5.0.1) when drawn in the next render's context."""
+    from gpu_extras.batch import batch_for_shader
+    iface = gpu.types.GPUStageInterfaceInfo("shlight_world_iface")
+    iface.smooth("VEC2", "ndc")
+    info = gpu.types.GPUShaderCreateInfo()
+    info.push_constant("MAT4", "shd_inv_vp")
+    info.push_constant("VEC4", "shd_color")
+    info.push_constant("INT", "shd_use_image")
+    info.sampler(0, "FLOAT_2D", "shd_image")
+    info.vertex_in(0, "VEC2", "pos")
+    info.vertex_out(iface)
+    info.fragment_out(0, "VEC4", "frag_color")
+    info.vertex_source("void main() { ndc = pos; gl_Position = vec4(pos, 1.0, 1.0); }")
+    info.fragment_source(_FRAGMENT)
+    shader = gpu.shader.create_from_info(info)
+    return shader, batch_for_shader(shader, "TRI_STRIP", {"pos": ((-1, -1), (1, -1), (-1, 1), (1, 1))})
+
+
+def _environment_image(world):
+    """The Environment Texture's bpy Image feeding the world's Background colour, or None."""
+    for node in world.node_tree.nodes if world is not None and world.use_nodes and world.node_tree else ():
+        if node.type == "OUTPUT_WORLD" and node.is_active_output and node.inputs["Surface"].links:
+            bg = node.inputs["Surface"].links[0].from_node
+            links = bg.inputs["Color"].links if bg.type == "BACKGROUND" else ()
+            src = links[0].from_node if links else None
+            return src.image if src is not None and src.type == "TEX_ENVIRONMENT" else None
+    return None
+
+
+class WorldBackground:
+    """What to draw behind a frame's receivers: ``color`` (3,) linear RGB (x strength) and ``image`` (a bpy
+    Image sampled along the camera ray, multiplied by ``color``) or None; ``warnings`` as the lighting's."""
+
+    def __init__(self, world):
+        self.warnings = []
+        source = lighting_arrays._world_source(world, self.warnings)
+        self._shader, self._batch = _build_shader()     # before an offscreen is bound, as the textures
+        self.image = None
+        # a 1 x 1 white texture unless the world is an image (created before an offscreen is bound)
+        self.texture = draw._texture(("world_background_white",), np.ones((1, 1, 4), np.float32))
+        if source is None:
+            self.color = np.zeros(3)
+        elif source[0] == "color":
+            self.color = np.asarray(source[1], np.float64)
+        else:
+            self.image = _environment_image(world)
+            self.color = np.full(3, float(source[3]))
+            pix = source[2]
+            if pix.shape[2] != 4:
+                pix = np.concatenate([pix[..., :3], np.ones(pix.shape[:2] + (1,), pix.dtype)], -1)
+            # created here, before an offscreen is bound (draw.prepare_resources); cached per image key
+            self.texture = draw._texture(("world_background",) + tuple(source[1]), pix)
+
+    def draw(self, view_matrix, projection_matrix):
+        """Draw into the bound framebuffer (its depth buffer decides which pixels are background)."""
+        from mathutils import Matrix
+        shader, batch = self._shader, self._batch
+        inv_vp = np.linalg.inv(np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64))
+        gpu.state.depth_test_set("LESS_EQUAL")
+        gpu.state.depth_mask_set(False)
+        gpu.state.blend_set("NONE")
+        shader.bind()
+        shader.uniform_float("shd_inv_vp", Matrix(inv_vp.tolist()))
+        shader.uniform_float("shd_color", tuple(float(c) for c in self.color) + (1.0,))
+        shader.uniform_int("shd_use_image", 1 if self.image is not None else 0)
+        shader.uniform_sampler("shd_image", self.texture)
+        batch.draw(shader)
+        gpu.state.depth_test_set("NONE")
+
