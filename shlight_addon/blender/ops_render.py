@@ -35,15 +35,18 @@ def set_file_format(image_settings, file_format):
     image_settings.file_format = file_format
 
 
-def output_problem(path):
+def output_problem(path, check_folder=True):
     """Why no file can be written at ``path`` (absolute), or None.
 
     Checks without leaving anything behind: ``path`` is not a folder; the nearest existing folder above it
     is a folder (not a file) and a file can really be created in it (a probe file, removed at once; so
     read-only mounts, immutable folders and missing permissions are found even when running as root).
+    ``check_folder`` False checks only the first point (the folder was checked for another frame).
     """
     if os.path.isdir(path):
         return "the output path %s is a folder, not a file name" % path
+    if not check_folder:
+        return None
     folder = os.path.dirname(path) or "."
     probe = folder
     while not os.path.exists(probe):
@@ -123,8 +126,10 @@ class SHLIGHT_OT_render_preview(bpy.types.Operator):
             r.image_settings.color_mode = "RGBA"
             r.image_settings.color_depth = depth
             paths = [r.frame_path(frame=f) for f in frames]
-            for folder_path in {os.path.dirname(p): p for p in paths}.values():
-                problem = output_problem(folder_path)
+            checked = set()
+            for path in paths:
+                problem = output_problem(path, check_folder=os.path.dirname(path) not in checked)
+                checked.add(os.path.dirname(path))
                 if problem:
                     self.report({"ERROR"}, "Nothing rendered: %s" % problem)
                     return {"CANCELLED"}
@@ -132,7 +137,8 @@ class SHLIGHT_OT_render_preview(bpy.types.Operator):
             try:
                 bpy.ops.render.render(animation=True, scene=scene.name)
             except RuntimeError as exc:     # the engine's or Blender's error report (write failures too)
-                self.report({"ERROR"}, str(exc).strip())
+                msg = str(exc).strip()
+                self.report({"ERROR"}, msg[len("Error: "):] if msg.startswith("Error: ") else msg)
                 return {"CANCELLED"}
         written = [p for p in paths if os.path.exists(p)]
         if len(written) != len(paths):
