@@ -3,7 +3,8 @@
 The pipeline test runs ``demo.main`` in this process with 5 frames (0, 12, ..., 48) at 192 x 108, few rays,
 8 spheres and a tiny Cycles reference, then checks what it wrote against facts that do not come from the
 demo's own report: the saved .blend (room vertex count, volume resolution, bone-parented spheres), the PNGs
-(size, frames differ), the GIF (decoded by Blender's ffmpeg reader too), and the walker's shadow: the SH
+(size, frames differ), the GIF and the MP4 (read back by Blender's FFmpeg reader: frame count, size, the
+GIF's first frame against the first PNG), the saved engine settings, and the walker's shadow: the SH
 render with the spheres on minus the render with them off, on the floor, unprojected to world space, must
 sit next to the walker and travel with it along +X by the scene's walk distance.
 """
@@ -18,12 +19,8 @@ import numpy as np
 from helpers import ROOT, require_gpu
 
 EXAMPLES = os.path.join(ROOT, "docs", "examples")
-TOOLS = os.path.join(ROOT, "tools")
-for _p in (EXAMPLES, TOOLS):
-    if _p not in sys.path:
-        sys.path.insert(0, _p)
-
-import gif  # noqa: E402
+if EXAMPLES not in sys.path:
+    sys.path.insert(0, EXAMPLES)
 
 FAST = ["--frames", "0", "48", "--frame-step", "12", "--size", "192", "108", "--prt-rays", "32",
         "--probe-rays", "32", "--probe-spacing", "0.3", "--spheres", "8", "--max-edge", "0.5",
@@ -39,34 +36,17 @@ def _load_rgba(path):
     return px.reshape(h, w, 4)
 
 
-def test_gif_writer_round_trip(tmp_path):
-    """64-colour frames come back exactly (from our decoder for every frame and Blender's ffmpeg reader
-    for the first); 200 x 150 noise runs the LZW table past 4096 codes (clear codes)."""
-    rng = np.random.default_rng(3)
-    levels = np.array([0, 85, 170, 255], np.uint8)
-    frames = [levels[rng.integers(0, 4, (150, 200, 3))] for _ in range(3)]
-    yy, xx = np.mgrid[0:150, 0:200]
-    frames.append(np.stack([levels[(xx // 50) % 4], levels[(yy // 40) % 4], levels[((xx + yy) // 90) % 4]], -1))
-    path = tmp_path / "t.gif"
-    info = gif.write_gif(str(path), frames, fps=24)
-    assert info["frames"] == 4 and info["colors"] <= 64 and (info["width"], info["height"]) == (200, 150)
-    dec, delays, loop = gif.decode_gif(str(path))
-    assert dec.shape == (4, 150, 200, 3) and loop == 0 and delays == [4] * 4
-    assert all(np.array_equal(d, f) for d, f in zip(dec, frames))
-    img = bpy.data.images.load(str(path), check_existing=False)  # ffmpeg decodes GIFs as a movie
+def _movie(path):
+    """(frame count, (w, h), first frame (H, W, 3) top-down) of a movie or GIF through Blender's FFmpeg reader."""
+    img = bpy.data.images.load(str(path), check_existing=False)
     try:
-        assert img.source == "MOVIE" and img.frame_duration == 4
-        px = np.empty(200 * 150 * 4, np.float32)
+        assert img.source == "MOVIE"
+        w, h = img.size
+        px = np.empty(w * h * 4, np.float32)
         img.pixels.foreach_get(px)
+        return img.frame_duration, (w, h), px.reshape(h, w, 4)[::-1, :, :3]
     finally:
         bpy.data.images.remove(img)
-    first = np.round(px.reshape(150, 200, 4)[::-1, :, :3] * 255).astype(np.uint8)
-    assert np.array_equal(first, frames[0])
-    # more colours than the palette: median cut keeps the error small on a smooth image
-    smooth = np.stack([xx * 255 // 199, yy * 255 // 149, (xx + yy) * 255 // 348], -1).astype(np.uint8)
-    gif.write_gif(str(tmp_path / "s.gif"), [smooth], colors=256)
-    back = gif.decode_gif(str(tmp_path / "s.gif"))[0][0]
-    assert np.abs(back.astype(int) - smooth).mean() < 4.0
 
 
 def _world_points(depth, view, proj):
@@ -121,8 +101,13 @@ def test_demo_fast_pipeline(blank, tmp_path):
     assert all(0.05 < np.median(i[..., :3]) < 0.95 for i in imgs)  # neither black nor blown out
     assert all((i[..., 3] > 0.99).all() for i in imgs)  # the sky is drawn behind the room
 
-    dec, _delays, _loop = gif.decode_gif(str(d / "walk.gif"))
-    assert dec.shape == (5, 54, 96, 3)
+    n, size, first = _movie(d / "walk.gif")
+    assert n == 5 and size == (96, 54)
+    png0 = imgs[0][::-1, :, :3].reshape(54, 2, 96, 2, 3).mean(axis=(1, 3))      # the GIF is half size
+    assert np.abs(first - png0).mean() < 0.03                                      # (palette, box filter)
+    clip = bpy.data.movieclips.load(str(d / "walk.mp4"))
+    assert clip.frame_duration == 5 and tuple(clip.size) == (192, 108)
+    bpy.data.movieclips.remove(clip)
     sheet = _load_rgba(d / "contact_sheet.png")
     assert sheet.shape[:2] == (2 * 108 + 3 * 6, 3 * 192 + 4 * 6)
 
@@ -146,6 +131,8 @@ def test_demo_fast_pipeline(blank, tmp_path):
     for section, key in (("prt", "rays_per_second"), ("volume", "rays_per_second"), ("prt", "bake_seconds"),
                          ("volume", "bake_seconds"), ("spheres", "fit_seconds")):
         assert math.isfinite(rep[section][key]) and rep[section][key] > 0, (section, key)
+    assert scene.render.engine == "SHLIGHT" and rep["render"]["engine"] == "SHLIGHT"
+    assert rep["mp4"]["frames"] == 5
     r = rep["render"]
     assert r["frames"] == 5 and len(r["frame_seconds"]) == 5 and all(t > 0 for t in r["frame_seconds"])
     assert sum(r["frame_seconds"]) <= rep["timings_s"]["render"] + 1e-6

@@ -16,11 +16,12 @@ Steps, each printing a ``[demo]`` line (the long ones also print the operators' 
 6. save ``<out>/demo.blend`` (bakes, volume and spheres inside: open it with the add-on and play),
    ``<out>/demo_scene.json`` (the scene's names and frame range) and a Workbench still
    ``<out>/demo_scene.png`` of the fit frame (Blender's own look, beside the SH frames);
-7. render every frame with the SH shading offscreen to ``<out>/demo/frame_0000.png`` ... (960 x 540 by
-   default); the courtyard sky is drawn behind the receivers where the open ceiling shows it (a lookup of
-   the world's own equirectangular image along each pixel's camera ray, times the world strength);
-8. ``<out>/demo/walk.gif`` (``tools/gif.py``, half size) and ``walk.mp4`` when an ``ffmpeg`` binary is on
-   PATH; ``<out>/demo/contact_sheet.png`` (six frames, 3 x 2);
+7. render the walk with the SH Light render engine (``SHLIGHT``, ``bpy.ops.render.render(animation=True)``)
+   to ``<out>/demo/frame_0000.png`` ... (960 x 540 by default): Blender writes the frames through the
+   scene's colour management, the engine draws the courtyard world behind the room where the open
+   ceiling shows it; then the same render with Blender's FFmpeg writer to ``<out>/demo/walk.mp4``
+   (H.264, checked by reading it back as a movie clip);
+8. ``<out>/demo/walk.gif`` (Pillow, half size) and ``<out>/demo/contact_sheet.png`` (six frames, 3 x 2);
 9. accuracy on one frame against Cycles direct light (``demo_reference.compare_frame``; changes the
    scene's materials, so it runs after the save);
 10. ``<out>/demo/report.json``: every timing, throughput and error above, measured in this run.
@@ -31,8 +32,6 @@ import argparse
 import json
 import math
 import os
-import shutil
-import subprocess
 import sys
 import time
 
@@ -76,10 +75,14 @@ def ensure_addon():
 
 
 def render_still(scene, path, frame):
-    """Workbench render of ``frame`` to ``path`` (PNG), the scene's own engine settings."""
+    """Workbench render of ``frame`` to ``path`` (PNG); the scene's engine and output path are put back."""
     scene.frame_set(frame)
-    scene.render.filepath = path
-    bpy.ops.render.render(write_still=True, scene=scene.name)
+    saved = scene.render.engine, scene.render.filepath
+    scene.render.engine, scene.render.filepath = "BLENDER_WORKBENCH", path
+    try:
+        bpy.ops.render.render(write_still=True, scene=scene.name)
+    finally:
+        scene.render.engine, scene.render.filepath = saved
     if not os.path.exists(path):
         raise RuntimeError("the render did not write %s" % path)
 
@@ -139,94 +142,71 @@ def set_lights(sun, lamp):
         lamp.data.energy = LAMP_POWER_W
 
 
-def world_image(scene):
-    """``(image (H, W, 3) float32 linear, rows bottom-up as Blender stores them, strength)`` of the world's
-    Environment Texture, or None when the world is not one image into a Background node."""
-    world = scene.world
-    if world is None or world.node_tree is None:
-        return None
-    env = next((n for n in world.node_tree.nodes if n.type == "TEX_ENVIRONMENT" and n.image), None)
-    bg = next((n for n in world.node_tree.nodes if n.type == "BACKGROUND"), None)
-    if env is None or bg is None:
-        return None
-    img = env.image
-    w, h = img.size
-    px = np.empty(w * h * img.channels, np.float32)
-    img.pixels.foreach_get(px)
-    return px.reshape(h, w, img.channels)[..., :3], float(bg.inputs["Strength"].default_value)
+def render_animation(scene, filepath, frames, file_format, log_frames=True):
+    """Render ``frames`` (start, end, step) of ``scene`` with the SH Light engine through Blender's pipeline
+    (``bpy.ops.render.render(animation=True)``) to ``filepath`` (Blender's output path rules) as
+    ``file_format`` ('PNG' or 'FFMPEG', H.264 in MPEG-4). Returns the engine's per-frame stats."""
+    from shlight_addon.blender import render_engine
+    from shlight_addon.blender.ops_render import set_file_format
+    r = scene.render
+    r.engine = render_engine.ENGINE_ID
+    r.film_transparent = False
+    r.filepath = filepath
+    r.use_file_extension = True
+    set_file_format(r.image_settings, file_format)
+    if file_format == "FFMPEG":
+        r.ffmpeg.format, r.ffmpeg.codec = "MPEG4", "H264"
+        r.ffmpeg.constant_rate_factor = "HIGH"
+    else:
+        r.image_settings.color_mode, r.image_settings.color_depth = "RGBA", "8"
+    scene.frame_start, scene.frame_end, scene.frame_step = frames
+    render_engine.frame_stats.clear()
+    done = []
 
+    def after_frame(sc, *_args):
+        st = render_engine.frame_stats[-1] if render_engine.frame_stats else None
+        done.append(sc.frame_current)
+        if log_frames and st is not None:
+            log("  frame %d (%d): %.2f s, %d spheres" % (st["frame"], len(done), st["seconds"], st["spheres"]))
 
-def sky_behind(rgba, view, proj, sky):
-    """Composite the world image behind the receivers: ``rgba (H, W, 4)`` linear premultiplied, bottom-up.
-
-    Blender's equirectangular mapping: u = atan2(d_y, -d_x) / 2 pi + 0.5, v = atan2(d_z, |d_xy|) / pi + 0.5
-    (bilinear).
-    """
-    sys.path.insert(0, HERE)
-    from demo_reference import camera_rays
-    img, strength = sky
-    h, w = rgba.shape[:2]
-    _o, d = camera_rays(view, proj, w, h)
-    u = np.arctan2(d[:, 1], -d[:, 0]) / (2 * math.pi) + 0.5
-    v = np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])) / math.pi + 0.5
-    ih, iw = img.shape[:2]
-    x, y = u * iw - 0.5, np.clip(v * ih - 0.5, 0, ih - 1)  # bilinear, wrapping in u
-    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
-    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    x0, x1 = x0 % iw, (x0 + 1) % iw
-    y1 = np.minimum(y0 + 1, ih - 1)
-    col = ((img[y0, x0] * (1 - fx) + img[y0, x1] * fx) * (1 - fy)
-           + (img[y1, x0] * (1 - fx) + img[y1, x1] * fx) * fy) * strength
-    out = rgba.copy()
-    a = out[..., 3:4]
-    out[..., :3] += (1.0 - a) * col.reshape(h, w, 3)
-    out[..., 3] = 1.0
-    return out
-
-
-def load_png(path):
-    """``(H, W, 4) uint8`` top-down pixels of a PNG (Blender's loader; byte images keep their stored values)."""
-    img = bpy.data.images.load(path, check_existing=False)
+    bpy.app.handlers.render_write.append(after_frame)
     try:
-        w, h = img.size
-        px = np.empty(w * h * 4, np.float32)
-        img.pixels.foreach_get(px)
+        bpy.ops.render.render(animation=True, scene=scene.name)
     finally:
-        bpy.data.images.remove(img)
-    return np.round(px.reshape(h, w, 4)[::-1] * 255.0).clip(0, 255).astype(np.uint8)
+        bpy.app.handlers.render_write.remove(after_frame)
+    return list(render_engine.frame_stats)
 
 
-def downscale(a, s):
-    """Box-filter downscale of ``(H, W, C)`` uint8 by the integer ``s``."""
-    if s <= 1:
-        return a
-    h, w = a.shape[0] // s * s, a.shape[1] // s * s
-    b = a[:h, :w].astype(np.float32).reshape(h // s, s, w // s, s, -1).mean(axis=(1, 3))
-    return np.round(b).astype(np.uint8)
-
-
-def contact_sheet(frames, cols=3, scale=2, gap=6):
-    """Frames (uint8, top-down) downscaled and tiled ``cols`` per row with ``gap`` px dark borders."""
-    tiles = [downscale(f[..., :3], scale) for f in frames]
-    th, tw = tiles[0].shape[:2]
+def contact_sheet(paths, cols=3, scale=2, gap=6):
+    """Pillow image: the frames at ``paths`` downscaled by ``scale`` and tiled ``cols`` per row with
+    ``gap`` px dark borders."""
+    from PIL import Image
+    tiles = [Image.open(p).convert("RGB").reduce(scale) for p in paths]
+    tw, th = tiles[0].size
     rows = int(math.ceil(len(tiles) / cols))
-    sheet = np.full((rows * th + (rows + 1) * gap, cols * tw + (cols + 1) * gap, 3), 24, np.uint8)
+    sheet = Image.new("RGB", (cols * tw + (cols + 1) * gap, rows * th + (rows + 1) * gap), (24, 24, 24))
     for i, t in enumerate(tiles):
         r, c = divmod(i, cols)
-        y, x = gap + r * (th + gap), gap + c * (tw + gap)
-        sheet[y:y + th, x:x + tw] = t
+        sheet.paste(t, (gap + c * (tw + gap), gap + r * (th + gap)))
     return sheet
 
 
-def write_mp4(frame_pattern, fps, path):
-    """MP4 (H.264) from the PNG sequence with an ``ffmpeg`` binary; returns the path or None when absent."""
-    exe = shutil.which("ffmpeg")
-    if exe is None:
-        return None
-    cmd = [exe, "-y", "-loglevel", "error", "-framerate", str(fps), "-start_number", "0", "-i", frame_pattern,
-           "-c:v", "libx264", "-pix_fmt", "yuv420p", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", path]
-    subprocess.run(cmd, check=True)
-    return path
+def write_gif(paths, fps, scale, path):
+    """Animated GIF of the PNG frames at ``paths`` (Pillow: box-filter downscale, adaptive palette per
+    frame, looping); returns its frame count and size."""
+    from PIL import Image
+    frames = [Image.open(p).convert("RGB").reduce(scale) for p in paths]
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(round(1000.0 / fps)), loop=0)
+    return {"frames": len(frames), "width": frames[0].size[0], "height": frames[0].size[1]}
+
+
+def movie_frames(path):
+    """Frame count of a movie file as Blender reads it back (``bpy.data.movieclips.load``)."""
+    clip = bpy.data.movieclips.load(path)
+    try:
+        return int(clip.frame_duration)
+    finally:
+        bpy.data.movieclips.remove(clip)
 
 
 # ---------------------------------------------------------------------------------------------- steps
@@ -245,8 +225,6 @@ def run(args):
             sys.path.insert(0, p)
     from demo_scene import build_demo_scene, select_only
     import demo_reference
-    import gif
-    from png_io import save_png
     n_steps = 10
     report = {"order": args.order, "timings_s": {}}
     tm = report["timings_s"]
@@ -255,7 +233,8 @@ def run(args):
         bpy.ops.wm.read_factory_settings(use_empty=True)
     log("step 1/%d: add-on %s" % (n_steps, ensure_addon()))
     from shlight_addon.bake.ray_engine import embree_status, thread_count
-    from shlight_addon.blender import draw, ops_render
+    from shlight_addon.blender.ops_render import set_file_format
+    from shlight_addon.blender.render_engine import ENGINE_ID
     from shlight_addon.blender.prt_storage import read_meta
     from shlight_addon.blender.volume_storage import KEY as VOLUME_KEY
     from shlight_addon.blender.ops_spheres import REPORT_KEY, collection_name, read_blockers
@@ -347,6 +326,10 @@ def run(args):
     log("step 6/%d: saving %s" % (n_steps, blend))
     scene.frame_set(start)
     select_only([walker])
+    # F12 / Ctrl F12 in demo.blend: the SH Light engine, frames where make demo writes them
+    scene.render.engine = ENGINE_ID
+    scene.render.filepath = "//demo/frame_####"
+    scene.frame_start, scene.frame_end, scene.frame_step = start, end, args.frame_step
     bpy.ops.wm.save_as_mainfile(filepath=blend, check_existing=False)
     with open(os.path.join(out, "demo_scene.json"), "w") as fh:
         json.dump(params, fh, indent=1)
@@ -362,53 +345,48 @@ def run(args):
 
     t = time.perf_counter()
     w, h = args.size
-    log("step 7/%d: rendering %d frames (%d-%d) with SH shading at %dx%d"
-        % (n_steps, len(frame_list), start, end, w, h))
-    ops_render.ensure_gpu()
-    sky = world_image(scene)
-    per_frame, shade_times, paths, warnings = [], [], [], set()
-    settings = draw.DrawSettings(args.order, "HDE", "SHADED")
-    for i, frame in enumerate(frame_list):
-        tf = time.perf_counter()
-        scene.frame_set(frame)
-        dg = bpy.context.evaluated_depsgraph_get()
-        view, proj = draw.camera_matrices(scene, dg, w, h)
-        ts = time.perf_counter()
-        rgba, _depth, rep = draw.render_offscreen(dg, view, proj, w, h, settings)
-        shade_times.append(time.perf_counter() - ts)
-        warnings.update(rep.warnings)
-        if sky is not None:
-            rgba = sky_behind(rgba, view, proj, sky)
-        path = os.path.join(demo_dir, "frame_%04d.png" % frame)
-        ops_render.save_pixels(scene, rgba, path, "PNG")
-        paths.append(path)
-        per_frame.append(time.perf_counter() - tf)
-        log("  frame %d (%d/%d): %.2f s, %d spheres -> %s"
-            % (frame, i + 1, len(frame_list), per_frame[-1], rep.spheres, os.path.basename(path)))
-    if warnings:
-        for wmsg in sorted(warnings):
-            log("  warning: %s" % wmsg)
-    report["render"] = {"frames": len(paths), "width": w, "height": h, "order": args.order, "exp_method": "HDE",
-                        "frame_seconds_mean": float(np.mean(per_frame)), "frame_seconds_max": float(np.max(per_frame)),
-                        "shading_seconds_mean": float(np.mean(shade_times)),
-                        "shading_seconds_median": float(np.median(shade_times)),
-                        "frame_seconds": [float(x) for x in per_frame], "warnings": sorted(warnings),
-                        "gpu": _gpu_name(), "sky_drawn": sky is not None}
+    log("step 7/%d: rendering %d frames (%d-%d, step %d) with the SH Light engine at %dx%d"
+        % (n_steps, len(frame_list), start, end, args.frame_step, w, h))
+    stats = render_animation(scene, os.path.join(demo_dir, "frame_####"), (start, end, args.frame_step), "PNG")
+    paths = [os.path.join(demo_dir, "frame_%04d.png" % f) for f in frame_list]
+    missing = [p for p in paths if not os.path.exists(p)]
+    if missing or len(stats) != len(frame_list):
+        raise RuntimeError("the engine rendered %d of %d frames (missing %s)" % (len(stats), len(frame_list), missing[:3]))
+    warnings = sorted({wmsg for st in stats for wmsg in st["warnings"]})
+    for wmsg in warnings:
+        log("  warning: %s" % wmsg)
+    per_frame = [st["seconds"] for st in stats]
     tm["render"] = time.perf_counter() - t
+    t = time.perf_counter()
+    mp4 = os.path.join(demo_dir, "walk.mp4")
+    for name in os.listdir(demo_dir):            # an earlier run's movie
+        if name.startswith("walk") and name.endswith(".mp4"):
+            os.remove(os.path.join(demo_dir, name))
+    log("  walk.mp4: the same frames through Blender's FFmpeg writer (H.264)")
+    render_animation(scene, os.path.join(demo_dir, "walk"), (start, end, args.frame_step), "FFMPEG", log_frames=False)
+    written = [n for n in os.listdir(demo_dir) if n.startswith("walk") and n.endswith(".mp4")]
+    if not written:
+        raise RuntimeError("Blender's FFmpeg writer wrote no .mp4 into %s" % demo_dir)
+    os.replace(os.path.join(demo_dir, written[0]), mp4)   # Blender names it walk<start>-<end>.mp4
+    mp4_frames = movie_frames(mp4)
+    if mp4_frames != len(frame_list):
+        raise RuntimeError("walk.mp4 reads back as %d frames, not %d" % (mp4_frames, len(frame_list)))
+    tm["mp4"] = time.perf_counter() - t
+    set_file_format(scene.render.image_settings, "PNG")
+    report["render"] = {"frames": len(paths), "width": w, "height": h, "order": args.order, "exp_method": "HDE",
+                        "engine": scene.render.engine,
+                        "frame_seconds_mean": float(np.mean(per_frame)), "frame_seconds_max": float(np.max(per_frame)),
+                        "frame_seconds": [float(x) for x in per_frame], "warnings": warnings,
+                        "gpu": _gpu_name(), "world_drawn": not scene.render.film_transparent}
+    report["mp4"] = {"path": mp4, "frames": mp4_frames, "seconds": tm["mp4"]}
 
     t = time.perf_counter()
-    log("step 8/%d: walk.gif, contact sheet%s" % (n_steps, ", walk.mp4 (ffmpeg)" if shutil.which("ffmpeg") else
-                                                 " (no ffmpeg on PATH: no MP4)"))
-    frames = [load_png(p) for p in paths]
+    log("step 8/%d: walk.gif, contact sheet" % n_steps)
     gif_path = os.path.join(demo_dir, "walk.gif")
-    report["gif"] = gif.write_gif(gif_path, [downscale(f[..., :3], args.gif_scale) for f in frames],
-                                  fps=scene.render.fps)
-    mp4 = None if args.frame_step != 1 else write_mp4(os.path.join(demo_dir, "frame_%04d.png"), scene.render.fps, os.path.join(demo_dir, "walk.mp4"))
-    report["mp4"] = mp4 is not None
-    pick = np.unique(np.round(np.linspace(0, len(frames) - 1, min(CONTACT_FRAMES, len(frames)))).astype(int))
-    sheet = contact_sheet([frames[i] for i in pick], scale=2 if w >= 640 else 1)
+    report["gif"] = write_gif(paths, scene.render.fps / scene.render.fps_base, args.gif_scale, gif_path)
+    pick = np.unique(np.round(np.linspace(0, len(paths) - 1, min(CONTACT_FRAMES, len(paths)))).astype(int))
     sheet_path = os.path.join(demo_dir, "contact_sheet.png")
-    save_png(sheet_path, sheet)
+    contact_sheet([paths[i] for i in pick], scale=2 if w >= 640 else 1).save(sheet_path)
     report["contact_sheet_frames"] = [frame_list[int(i)] for i in pick]
     tm["gif_sheet"] = time.perf_counter() - t
 

@@ -20,6 +20,9 @@ frame's result is written; errors (no camera, a shader that fails to build) go t
 ``view_update`` / ``view_draw`` draw the Rendered viewport with the same code into an offscreen of the
 region's size, shown through Blender's display-space shader (colour management of the viewport).
 """
+import collections
+import time
+
 import bpy
 import gpu
 import numpy as np
@@ -33,6 +36,10 @@ from .world_background import WorldBackground
 ENGINE_ID = "SHLIGHT"
 #: Depth written where no receiver is drawn (Cycles' value for the background)
 FAR_DEPTH = 1.0e10
+
+#: the last frames rendered (newest last, at most 1000): dicts with ``frame``, ``seconds`` (the
+#: frame's draw and read-back), ``objects``, ``spheres``, ``warnings``; scripts read their timings from it
+frame_stats = collections.deque(maxlen=1000)
 
 #: extra cancel requests besides Esc: callables ``(scene) -> bool`` asked before a frame is drawn and before
 #: its result is written; True stops the render as Esc does (scripts: time limits; tests: a cancel at frame N)
@@ -61,8 +68,9 @@ class FramePasses:
     """One rendered frame: ``combined (H, W, 4)``, ``visibility (H, W, 3)`` or None, ``depth (H, W)``,
     all bottom-up float32 as a render result stores them; ``warnings`` of the draw and the world."""
 
-    def __init__(self, combined, visibility, depth, warnings):
+    def __init__(self, combined, visibility, depth, warnings, report=None):
         self.combined, self.visibility, self.depth, self.warnings = combined, visibility, depth, warnings
+        self.report = report
 
 
 def render_passes(depsgraph, width, height, settings=None, transparent=None, visibility=False):
@@ -85,7 +93,7 @@ def render_passes(depsgraph, width, height, settings=None, transparent=None, vis
         vis_rgba, _d, vis_report = draw.render_offscreen(depsgraph, view, proj, width, height, vis_settings)
         vis = vis_rgba[..., :3]
         warnings += [w for w in vis_report.warnings if w not in warnings]
-    return FramePasses(rgba, vis, linear_depth(depth, proj), warnings)
+    return FramePasses(rgba, vis, linear_depth(depth, proj), warnings, report)
 
 
 def _cancel_requested(engine, scene):
@@ -134,6 +142,7 @@ class SHLIGHT_RE_engine(bpy.types.RenderEngine):
             self._stop(frame)
             return
         use_vis = bool(getattr(layer, "shlight_use_pass_visibility", False))
+        t0 = time.perf_counter()
         try:
             passes = render_passes(depsgraph, width, height, visibility=use_vis)
         except ShaderBuildError as exc:
@@ -157,6 +166,8 @@ class SHLIGHT_RE_engine(bpy.types.RenderEngine):
         if "Depth" in rl.passes:
             rl.passes["Depth"].rect = passes.depth.reshape(-1, 1)
         self.end_result(result)
+        frame_stats.append({"frame": frame, "seconds": time.perf_counter() - t0, "warnings": passes.warnings,
+                            "objects": passes.report.objects, "spheres": passes.report.spheres})
         self.update_progress(1.0)
         self.update_stats("", "SH Light | frame %d | done" % frame)
 
