@@ -344,3 +344,93 @@ def test_blender_panels_show_for_the_engine(blank):
         assert render_engine.ENGINE_ID in getattr(bpy.types, name).COMPAT_ENGINES, name
     blank.render.engine = render_engine.ENGINE_ID          # the engine menu offers it
     assert blank.render.engine == "SHLIGHT" and render_engine.SHLIGHT_RE_engine.bl_label == "SH Light"
+
+
+# -------------------------------------------------------------------------------- Rendered viewport
+
+def test_rendered_viewport_draws_the_sh_shading_and_world(blank):
+    """``view_draw`` (the Rendered shading mode) with a stand-in region and engine: what it puts into the
+    framebuffer bound before the call (as Blender binds the region's) equals the draw module's render plus the
+    world behind, in linear values (Blender's viewport applies the view transform after the engine draws)."""
+    require_gpu()
+    import gpu
+    from types import SimpleNamespace
+    from mathutils import Matrix
+    scene = blank
+    world_color = (0.2, 0.25, 0.3)
+    _scene(scene, world_color, floor_half=0.5)
+    dg = bpy.context.evaluated_depsgraph_get()
+    view, proj = draw.camera_matrices(scene, dg, W, H)
+    ref = _reference(scene, 1)
+    covered = ref[..., 3] > 0.5
+    stand_in = SimpleNamespace(_view_offscreen=None, bind_display_space_shader=lambda scene: None,
+                               unbind_display_space_shader=lambda: None, update_stats=lambda a, b: None)
+    ctx = SimpleNamespace(region=SimpleNamespace(width=W, height=H),
+                          region_data=SimpleNamespace(view_matrix=Matrix(view.tolist()),
+                                                      window_matrix=Matrix(proj.tolist())))
+    draw.prepare_resources(dg)
+    outer = gpu.types.GPUOffScreen(W, H, format="RGBA32F")
+    try:
+        render_engine.SHLIGHT_RE_engine.view_update(stand_in, ctx, dg)
+        with outer.bind():
+            fb = gpu.state.active_framebuffer_get()
+            fb.clear(color=(0, 0, 0, 0), depth=1.0)
+            with gpu.matrix.push_pop(), gpu.matrix.push_pop_projection():   # the viewport's pixel space
+                gpu.matrix.load_identity()
+                gpu.matrix.load_projection_matrix(Matrix(((2 / W, 0, 0, -1), (0, 2 / H, 0, -1),
+                                                          (0, 0, 1, 0), (0, 0, 0, 1))))
+                render_engine.SHLIGHT_RE_engine.view_draw(stand_in, ctx, dg)
+            px = np.array(fb.read_color(0, 0, W, H, 4, 0, "FLOAT").to_list(), np.float32).reshape(H, W, 4)
+    finally:
+        outer.free()
+        if stand_in._view_offscreen is not None:
+            stand_in._view_offscreen.free()
+    np.testing.assert_allclose(px[covered], ref[covered], atol=2e-3)          # RGBA16F viewport buffer
+    np.testing.assert_allclose(px[~covered][:, :3], np.broadcast_to(world_color, (int((~covered).sum()), 3)),
+                               atol=2e-3)
+
+
+# -------------------------------------------------------------------------------------- command line
+
+RUNNER = r"""
+import sys, bpy
+sys.path.insert(0, sys.argv[1])
+import shlight_addon
+shlight_addon.register()                       # the extension, installed and enabled
+bpy.ops.wm.open_mainfile(filepath=sys.argv[2])
+scene = bpy.context.scene
+scene.render.engine = "SHLIGHT"                # -E SHLIGHT
+if sys.argv[3] == "-f":
+    scene.frame_set(int(sys.argv[4]))           # -f N
+    scene.render.filepath = scene.render.frame_path(frame=int(sys.argv[4]))
+    bpy.ops.render.render(write_still=True)
+else:
+    bpy.ops.render.render(animation=True)        # -a
+"""
+
+
+def test_command_line_frame_and_animation(blank, tmp_path):
+    """What ``blender -b file.blend -E SHLIGHT -f 1`` and ``-a`` do (there is no ``blender`` binary beside the
+    bpy wheel): a fresh process with the add-on enabled opens the file, selects the engine by its id and
+    renders through the file's own output settings."""
+    require_gpu()
+    import subprocess
+    import sys
+    from helpers import ROOT
+    scene = blank
+    _scene(scene)
+    scene.render.engine = "BLENDER_WORKBENCH"       # the file's own engine: -E overrides it
+    scene.render.film_transparent = True
+    _exr_settings(scene)
+    scene.render.filepath = "//cli_####"
+    blend = tmp_path / "cli.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    for args, frames in ((["-f", "2"], [2]), (["-a"], [1, 2, 3])):
+        for f in tmp_path.glob("cli_*.exr"):
+            f.unlink()
+        res = subprocess.run([sys.executable, "-c", RUNNER, ROOT, str(blend)] + args, capture_output=True,
+                             text=True, timeout=300)
+        assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+        assert sorted(p.name for p in tmp_path.glob("cli_*.exr")) == ["cli_%04d.exr" % f for f in frames]
+    for f in (1, 2, 3):
+        np.testing.assert_allclose(_load(tmp_path / ("cli_%04d.exr" % f)), _reference(scene, f), atol=1e-3)

@@ -351,9 +351,28 @@ def draw_commands(cmds, width, height):
 
 
 def ensure_gpu():
-    """A GPU context in background mode (one tiny Workbench render, as blender_tests/helpers.py)."""
-    from shlight_addon.blender import ops_render
-    ops_render.ensure_gpu()
+    """A GPU context in background mode for drawing outside a render (one tiny Workbench render of a
+    throw-away scene, as blender_tests/helpers.py does)."""
+    import bpy
+    import gpu
+    try:
+        gpu.types.GPUOffScreen(4, 4).free()
+        return
+    except Exception:
+        pass
+    scene = bpy.data.scenes.new("panel_picture_gpu")
+    cam = bpy.data.objects.new("panel_picture_gpu", bpy.data.cameras.new("panel_picture_gpu"))
+    try:
+        scene.collection.objects.link(cam)
+        scene.camera = cam
+        scene.render.engine = "BLENDER_WORKBENCH"
+        scene.render.resolution_x = scene.render.resolution_y = 4
+        bpy.ops.render.render(write_still=False, scene=scene.name)
+    finally:
+        cam_data = cam.data
+        bpy.data.scenes.remove(scene)
+        bpy.data.objects.remove(cam)
+        bpy.data.cameras.remove(cam_data)
 
 
 def picture(context, width=320):

@@ -188,30 +188,42 @@ class SHLIGHT_RE_engine(bpy.types.RenderEngine):
         width, height = region.width, region.height
         view = np.array(rv3d.view_matrix, np.float64)
         proj = np.array(rv3d.window_matrix, np.float64)
+        # Creating an offscreen (or textures) unbinds the framebuffer Blender draws the region into: note it
+        # first and draw the result inside it again.
+        target = gpu.state.active_framebuffer_get()
         off = self._view_offscreen
         if off is None or (off.width, off.height) != (width, height):
             if off is not None:
                 off.free()
             off = self._view_offscreen = gpu.types.GPUOffScreen(width, height, format="RGBA16F")
         settings = draw.DrawSettings.from_scene(scene)
-        world = None if scene.render.film_transparent else WorldBackground(scene.world)
-        draw.prepare_resources(depsgraph, settings)
         try:
-            with off.bind():
-                fb = gpu.state.active_framebuffer_get()
-                fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
-                draw.draw_scene(depsgraph, view, proj, settings)
-                if world is not None:
-                    world.draw(view, proj)
+            world = None if scene.render.film_transparent else WorldBackground(scene.world)
+            draw.prepare_resources(depsgraph, settings)
         except (ShlightError, ShaderBuildError) as exc:
             self.update_stats("", "SH Light: %s" % exc)
             return
-        from gpu_extras.presets import draw_texture_2d
-        gpu.state.blend_set("ALPHA_PREMULT")
-        self.bind_display_space_shader(scene)
-        draw_texture_2d(off.texture_color, (0, 0), width, height)
-        self.unbind_display_space_shader()
-        gpu.state.blend_set("NONE")
+        with target.bind():
+            try:
+                with off.bind():
+                    fb = gpu.state.active_framebuffer_get()
+                    fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
+                    draw.draw_scene(depsgraph, view, proj, settings)
+                    if world is not None:
+                        world.draw(view, proj)
+            except (ShlightError, ShaderBuildError) as exc:
+                self.update_stats("", "SH Light: %s" % exc)
+                return
+            from gpu_extras.presets import draw_texture_2d
+            gpu.state.face_culling_set("NONE")         # the receivers' draw leaves its facing state behind
+            gpu.state.front_facing_set(False)
+            gpu.state.depth_test_set("NONE")
+            gpu.state.depth_mask_set(False)
+            gpu.state.blend_set("ALPHA_PREMULT")
+            self.bind_display_space_shader(scene)
+            draw_texture_2d(off.texture_color, (0, 0), width, height)   # linear: Blender's viewport applies
+            self.unbind_display_space_shader()                          # the view transform after engines draw
+            gpu.state.blend_set("NONE")
 
 
 # ------------------------------------------------------------------------------------------- panels
