@@ -111,3 +111,15 @@ def test_good_path_after_errors_writes_every_frame(blank, tmp_path):
                                           file_format="PNG") == {"FINISHED"}
     assert sorted(os.listdir(tmp_path / "new")) == ["f_03.png", "f_04.png"]
     assert blank.render.engine == "BLENDER_WORKBENCH" and blank.render.filepath == "//user_output_"
+
+
+def test_one_frame_without_hash_is_written_to_that_file(blank, tmp_path):
+    require_gpu()
+    _scene(blank)
+    assert bpy.ops.shlight.render_preview(filepath=str(tmp_path / "walk_07.png"), frame_start=7, frame_end=7,
+                                          file_format="PNG") == {"FINISHED"}
+    assert os.listdir(tmp_path) == ["walk_07.png"]
+    assert bpy.ops.shlight.render_preview(filepath=str(tmp_path / "still"), frame_start=2, frame_end=2,
+                                          file_format="OPEN_EXR") == {"FINISHED"}
+    assert sorted(os.listdir(tmp_path)) == ["still.exr", "walk_07.png"]
+    assert blank.frame_current == 1

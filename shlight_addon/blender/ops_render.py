@@ -5,7 +5,8 @@ A thin wrapper over ``bpy.ops.render.render(animation=True)`` with the ``SHLIGHT
 format (PNG: 8-bit through the scene's colour management; OpenEXR: 32-bit linear; OpenEXR multilayer:
 every pass), lets Blender render and write the frames, and puts the scene's settings back. Paths follow
 Blender's rules (``//`` relative to the .blend, ``#`` runs are the zero-padded frame, the frame number is
-appended when there is no ``#``, the extension is added).
+appended when there is no ``#``, the extension is added); one frame with no ``#`` is written to that very
+file (a still).
 
 Before anything is drawn the output folder is checked (:func:`output_problem`): a folder that cannot be
 created, a path under a file, or a folder without write permission gives one error report and writes
@@ -125,7 +126,14 @@ class SHLIGHT_OT_render_preview(bpy.types.Operator):
             set_file_format(r.image_settings, fmt)
             r.image_settings.color_mode = "RGBA"
             r.image_settings.color_depth = depth
-            paths = [r.frame_path(frame=f) for f in frames]
+            # one frame and no '#' in the path: that file, as a still (as the operator always did); otherwise
+            # Blender's frame paths (the frame number appended when there is no '#')
+            still = len(frames) == 1 and "#" not in self.filepath
+            if still:
+                path = bpy.path.abspath(self.filepath)
+                paths = [path if path.lower().endswith(r.file_extension) else path + r.file_extension]
+            else:
+                paths = [r.frame_path(frame=f) for f in frames]
             checked = set()
             for path in paths:
                 problem = output_problem(path, check_folder=os.path.dirname(path) not in checked)
@@ -135,7 +143,16 @@ class SHLIGHT_OT_render_preview(bpy.types.Operator):
                     return {"CANCELLED"}
             scene.frame_start, scene.frame_end, scene.frame_step = self.frame_start, self.frame_end, 1
             try:
-                bpy.ops.render.render(animation=True, scene=scene.name)
+                if still:
+                    old_frame = scene.frame_current
+                    scene.frame_set(self.frame_start)
+                    r.filepath = paths[0]
+                    try:
+                        bpy.ops.render.render(write_still=True, scene=scene.name)
+                    finally:
+                        scene.frame_set(old_frame)
+                else:
+                    bpy.ops.render.render(animation=True, scene=scene.name)
             except RuntimeError as exc:     # the engine's or Blender's error report (write failures too)
                 msg = str(exc).strip()
                 self.report({"ERROR"}, msg[len("Error: "):] if msg.startswith("Error: ") else msg)
