@@ -1,8 +1,11 @@
-"""Render a frame range of the open .blend with shlight's SH shading (offscreen, no GPU window needed).
+"""Render a frame range of the open .blend with the SH Light render engine (no GPU window needed).
 
     blender --background scene.blend --python docs/examples/render_preview.py -- \
-            [--out //preview_####] [--start 1] [--end 1] [--format PNG|OPEN_EXR] [--light-model CAPS|SH]
+            [--out //preview_####] [--start 1] [--end 1] [--format PNG|OPEN_EXR|OPEN_EXR_MULTILAYER] \
+            [--light-model CAPS|SH]
 
+The same as ``blender -b scene.blend -E SHLIGHT -o //preview_#### -s 1 -e 1 -a`` plus the light model: the
+script calls ``bpy.ops.shlight.render_preview``, which renders through Blender's pipeline with the engine.
 Frames go to ``--out`` ('#' are replaced by the frame number, '//' is the .blend's folder).
 Uses the scene camera and render resolution; ``--light-model`` sets ``Scene.shlight.light_model`` for the
 render (default: the file's). Exits with status 1 if the render failed.
@@ -23,7 +26,7 @@ def main(argv=None):
     p.add_argument("--out", default="//preview_####")
     p.add_argument("--start", type=int, default=scene.frame_start)
     p.add_argument("--end", type=int, default=None)
-    p.add_argument("--format", default="PNG", choices=("PNG", "OPEN_EXR"))
+    p.add_argument("--format", default="PNG", choices=("PNG", "OPEN_EXR", "OPEN_EXR_MULTILAYER"))
     p.add_argument("--light-model", default=None, choices=("CAPS", "SH"))
     args = p.parse_args(script_args(argv))
     ensure_shlight()

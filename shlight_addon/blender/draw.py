@@ -1627,9 +1627,13 @@ def render_offscreen(depsgraph, view_matrix, projection_matrix, width, height, s
                 report = draw_scene(depsgraph, view_matrix, projection_matrix, settings, sphere_lists=plan)
                 if after is not None:
                     after(view_matrix, projection_matrix)
-                # np.array(Buffer) mis-strides multi-dimensional buffers in 5.0.1: go through to_list()
-                rgba = np.array(fb.read_color(0, 0, int(width), int(height), 4, 0, "FLOAT").to_list(), np.float32)
-                depth = np.array(fb.read_depth(0, 0, int(width), int(height)).to_list(), np.float32)
+                # np.array(Buffer) mis-strides multi-dimensional buffers in 5.0.1, and to_list() takes ~1 s at
+                # 960 x 540: read into flat (1-D) buffers, which convert directly (~30 ms)
+                n = int(width) * int(height)
+                color_buf, depth_buf = gpu.types.Buffer("FLOAT", n * 4), gpu.types.Buffer("FLOAT", n)
+                fb.read_color(0, 0, int(width), int(height), 4, 0, "FLOAT", data=color_buf)
+                fb.read_depth(0, 0, int(width), int(height), data=depth_buf)
+                rgba, depth = np.array(color_buf, np.float32), np.array(depth_buf, np.float32)
             # Seen on llvmpipe after a Cycles render in the same session: the first draw of a freshly built
             # shader variant can be lost (nothing drawn, depth all 1.0). Draw once more in that case; a view
             # that really shows no receiver costs one extra (empty) pass.

@@ -160,11 +160,12 @@ class SHLIGHT_RE_engine(bpy.types.RenderEngine):
             self.add_pass("Visibility", 3, "RGB", layer=layer.name)
         result = self.begin_result(0, 0, width, height, layer=layer.name)
         rl = result.layers[0]
-        rl.passes["Combined"].rect = passes.combined.reshape(-1, 4)
+        # foreach_set: ~2 ms at 960 x 540, where assigning ``rect`` a sequence takes ~0.8 s
+        rl.passes["Combined"].rect.foreach_set(np.ascontiguousarray(passes.combined, np.float32).ravel())
         if use_vis and "Visibility" in rl.passes:
-            rl.passes["Visibility"].rect = passes.visibility.reshape(-1, 3)
+            rl.passes["Visibility"].rect.foreach_set(np.ascontiguousarray(passes.visibility, np.float32).ravel())
         if "Depth" in rl.passes:
-            rl.passes["Depth"].rect = passes.depth.reshape(-1, 1)
+            rl.passes["Depth"].rect.foreach_set(np.ascontiguousarray(passes.depth, np.float32).ravel())
         self.end_result(result)
         frame_stats.append({"frame": frame, "seconds": time.perf_counter() - t0, "warnings": passes.warnings,
                             "objects": passes.report.objects, "spheres": passes.report.spheres})
