@@ -340,7 +340,7 @@ def test_missing_bake_is_a_warning_and_the_frame_renders(blank, tmp_path):
 def test_blender_panels_show_for_the_engine(blank):
     for name in ("RENDER_PT_format", "RENDER_PT_output", "RENDER_PT_frame_range", "RENDER_PT_stamp",
                  "RENDER_PT_color_management", "RENDER_PT_opengl_film", "VIEWLAYER_PT_layer_passes",
-                 "RENDER_PT_encoding"):
+                 "RENDER_PT_encoding", "EEVEE_WORLD_PT_surface", "EEVEE_MATERIAL_PT_surface"):
         assert render_engine.ENGINE_ID in getattr(bpy.types, name).COMPAT_ENGINES, name
     blank.render.engine = render_engine.ENGINE_ID          # the engine menu offers it
     assert blank.render.engine == "SHLIGHT" and render_engine.SHLIGHT_RE_engine.bl_label == "SH Light"

@@ -107,6 +107,7 @@ class SHLIGHT_RE_engine(bpy.types.RenderEngine):
     bl_use_postprocess = True       # compositor and sequencer
     bl_use_preview = False
     bl_use_eevee_viewport = False
+    bl_use_shading_nodes_custom = False     # materials and worlds are Blender's own nodes (Principled, Background)
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -232,7 +233,9 @@ class SHLIGHT_RE_engine(bpy.types.RenderEngine):
 #: Blender's own panels shown for this engine besides those that list the legacy 'BLENDER_RENDER' engine
 #: (Output, Format, Frame Range, Stamp, Color Management, Post Processing, materials, lights, cameras...)
 EXTRA_PANELS = ("RENDER_PT_opengl_film", "VIEWLAYER_PT_layer_passes", "VIEWLAYER_PT_workbench_layer_passes_data",
-                "RENDER_PT_color_management", "RENDER_PT_color_management_curves")
+                "RENDER_PT_color_management", "RENDER_PT_color_management_curves",
+                "EEVEE_WORLD_PT_surface", "EEVEE_MATERIAL_PT_context_material", "EEVEE_MATERIAL_PT_surface",
+                "EEVEE_MATERIAL_PT_settings", "EEVEE_MATERIAL_PT_settings_surface", "DATA_PT_EEVEE_light")
 #: panels of other engines' settings that list 'BLENDER_RENDER' but do nothing for this one
 EXCLUDED_PANELS = ("VIEWLAYER_PT_filter", "VIEWLAYER_PT_layer_passes_aov", "VIEWLAYER_PT_layer_passes_cryptomatte")
 
