@@ -182,7 +182,10 @@ class SHLIGHT_RE_engine(bpy.types.RenderEngine):
 
     # --------------------------------------------------------------------------------- Rendered viewport
     def view_update(self, context, depsgraph):
-        draw.prepare_resources(depsgraph)
+        try:
+            draw.prepare_resources(depsgraph)
+        except (ShlightError, ShaderBuildError) as exc:     # view_draw reports it in the viewport's stats
+            self.update_stats("", "SH Light: %s" % exc)
 
     def view_draw(self, context, depsgraph):
         region, rv3d = context.region, context.region_data
