@@ -1,7 +1,9 @@
 """The SH Light render engine through ``bpy.ops.render.render``: stills and animations equal the draw module's
-offscreen output, the passes in a multilayer EXR (Depth against the closed-form camera distance), Film >
+offscreen output, the passes in a multilayer EXR (Depth against the closed-form camera distance) and in the
+compositor, Film >
 Transparent, the world drawn behind (against a Cycles render of the same world), FFmpeg movies read back
-frame by frame, cancel and error behaviour, and the panels Blender shows for the engine.
+frame by frame, cancel and error behaviour, the panels Blender shows for the engine, the Rendered viewport
+(``view_draw`` with a stand-in region) and the command line's ``-E`` / ``-f`` / ``-a`` in a fresh process.
 
 The scene: a white 10 m floor at z = 0, a sun, a sphere blocker (an SH Light BLOCKER empty) moving over
 the floor between frames 1 and 3 so that its soft shadow moves, a camera 3 m above looking straight down,
@@ -185,6 +187,45 @@ def test_multilayer_exr_holds_the_three_passes(blank, tmp_path):
     vis = np.stack([ch[layer + ".Visibility." + c] for c in "RGB"], -1)
     np.testing.assert_allclose(vis, vis_ref[..., :3], atol=1e-3)
     assert vis.min() < 0.9 * vis.max()                        # the blocker's shadow is in it
+
+
+def _compositor_output(scene, pass_name):
+    """Route the Render Layers node's ``pass_name`` output to the compositor's result (5.0: a compositor node
+    group with a Group Output; 4.2 to 4.5: the scene's node tree with a Composite node). Returns the outputs
+    the Render Layers node offers."""
+    if hasattr(scene, "compositing_node_group"):
+        tree = bpy.data.node_groups.new("Comp", "CompositorNodeTree")
+        tree.interface.new_socket("Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+        out = tree.nodes.new("NodeGroupOutput")
+        scene.compositing_node_group = tree
+    else:
+        scene.use_nodes = True
+        tree = scene.node_tree
+        tree.nodes.clear()
+        out = tree.nodes.new("CompositorNodeComposite")
+    rl = tree.nodes.new("CompositorNodeRLayers")
+    rl.scene = scene
+    tree.links.new(rl.outputs[pass_name], out.inputs[0])
+    scene.render.use_compositing = True
+    return [o.name for o in rl.outputs if o.enabled]
+
+
+def test_passes_reach_the_compositor(blank, tmp_path):
+    """The Visibility pass, routed by the compositor to the output image, is the draw module's visibility look."""
+    require_gpu()
+    scene = blank
+    _scene(scene)
+    scene.view_layers[0].use_pass_z = True
+    scene.view_layers[0].shlight_use_pass_visibility = True
+    offered = _compositor_output(scene, "Visibility")
+    assert {"Image", "Alpha", "Visibility", "Depth"} <= set(offered), offered
+    _exr_settings(scene)
+    scene.render.filepath = str(tmp_path / "comp")
+    assert bpy.ops.render.render(write_still=True) == {"FINISHED"}
+    img = _load(tmp_path / "comp.exr")
+    scene.shlight.display_mode = "VISIBILITY"
+    scene.render.film_transparent = True
+    np.testing.assert_allclose(img[..., :3], _reference(scene, 1)[..., :3], atol=1e-3)
 
 
 # ------------------------------------------------------------------------------------- film and world
