@@ -1,7 +1,6 @@
 """The SH Light render engine through ``bpy.ops.render.render``: stills and animations equal the draw module's
 offscreen output, the passes in a multilayer EXR (Depth against the closed-form camera distance) and in the
-compositor, Film >
-Transparent, the world drawn behind (against a Cycles render of the same world), FFmpeg movies read back
+compositor, Film > Transparent, the world drawn behind (against a Cycles render of the same world), FFmpeg movies read back
 frame by frame, cancel and error behaviour, the panels Blender shows for the engine, the Rendered viewport
 (``view_draw`` with a stand-in region) and the command line's ``-E`` / ``-f`` / ``-a`` in a fresh process.
 
