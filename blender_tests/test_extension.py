@@ -215,7 +215,7 @@ def test_install_zip_like_blender(linux_zip):
             assert getattr(getattr(bpy.ops, category), name).get_rna_type() is not None
         obj = bpy.data.objects.new("shlight_ext_probe", None)
         try:
-            assert obj.shlight.role == "STATIC"
+            assert obj.shlight.role == "AUTO"
             obj.shlight.role = "DYNAMIC"
             assert obj.shlight.role == "DYNAMIC"
         finally:

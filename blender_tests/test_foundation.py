@@ -13,11 +13,11 @@ def _our_classes():
 def test_properties_exist_and_default(blank):
     obj = bpy.data.objects.new("E", None)
     blank.collection.objects.link(obj)
-    assert obj.shlight.role == "STATIC"
+    assert obj.shlight.role == "AUTO"
     obj.shlight.role = "DYNAMIC"
     assert obj.shlight.role == "DYNAMIC"
     assert {i.identifier for i in obj.shlight.bl_rna.properties["role"].enum_items} == {
-        "STATIC", "STATIC_MOVING", "DYNAMIC", "IGNORE"}
+        "AUTO", "STATIC", "STATIC_MOVING", "DYNAMIC", "IGNORE"}
     assert blank.shlight.order == 4
     assert blank.shlight.exp_method in {"HDE", "OL"}
 

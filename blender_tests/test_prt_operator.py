@@ -141,7 +141,7 @@ def test_storage_order3_channels_and_lower_order_rebake(blank):
 
 def test_bake_status_detects_missing_and_stale(blank):
     plane = grid("P", 3, 2.0)
-    assert prt_storage.bake_status(plane) == (False, "no PRT bake")
+    assert prt_storage.bake_status(plane) == (False, "no visibility bake")
     select_only(plane)
     bpy.ops.shlight.bake_visibility(order=2, rays=32, mode="SCENE")
     assert prt_storage.bake_status(plane)[0]

@@ -71,7 +71,7 @@ def test_prt_bake_problems_are_reported_and_ignored(blank):
     wall = bpy.data.objects["Wall"]
     wall.shlight.role = "STATIC"
     px, rep = _render(scene)
-    assert _has(rep, "Wall", "no PRT bake")
+    assert _has(rep, "Wall", "no visibility bake")
     np.testing.assert_allclose(px, C, atol=1e-5)
     # an order-5 bake in an order-4 scene: used (truncated), reported
     _const_prt(wall, 0.5, 5)
@@ -100,7 +100,7 @@ def test_static_moving_bake_modes_and_shear(blank):
     wall = bpy.data.objects["Wall"]
     wall.shlight.role = "STATIC_MOVING"
     _px, rep = _render(scene)
-    assert _has(rep, "no self PRT bake")
+    assert _has(rep, "no self visibility bake")
     _const_prt(wall, 0.5, 4, "SCENE")
     px, rep = _render(scene)
     assert _has(rep, "Scene mode")

@@ -141,7 +141,7 @@ def test_bake_probe_inside_closed_object_is_invalid(blank):
 
 
 def test_bake_bad_input_reports_and_changes_nothing(blank):
-    with pytest.raises(RuntimeError, match="No SH volume"):
+    with pytest.raises(RuntimeError, match="No SH Volume"):
         bpy.ops.shlight.bake_volume()
     vol = ceiling_scene()
     vol.shlight.volume_use_spacing = True

@@ -29,7 +29,7 @@ def _select_only(objects):
 
 def _meshes(role):
     return [ob for ob in bpy.context.scene.objects
-            if ob.type == "MESH" and ob.shlight.kind == "NONE" and ob.shlight.role == role
+            if ob.type == "MESH" and ob.shlight.kind == "NONE" and ob.shlight.resolved_role == role
             and ob.visible_get()]
 
 

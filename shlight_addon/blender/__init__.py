@@ -8,13 +8,17 @@ import importlib
 
 MODULE_NAMES = (
     "properties",    # Object.shlight / Scene.shlight
+    "roles",         # resolved_role (Auto) + the Set Role operator
     "jobs",          # shared long-job runner (progress, Esc, undo)
+    "bake_cache",    # cached visibility-bake stale checks for drawing
     "panel",         # SH Light sidebar tab (feature modules add sub-panels)
     "ops_bake",      # PRT visibility bake            (issue 4)
     "ops_volume",    # SH volume probes               (issue 5)
-    "ops_spheres",   # sphere proxies                 (issue 6)
+    "ops_spheres",   # Shadow Spheres                 (issue 6)
     "ops_render",    # offscreen SH preview renders   (issue 7)
     "viewport",      # live viewport draw handler     (issue 8)
+    "presets",       # Draft / Final bake and volume presets
+    "menus",         # Object > SH Light submenu (F3 search)
 )
 
 _registered = []

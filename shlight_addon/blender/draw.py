@@ -32,6 +32,7 @@ from ..sh.basis import SQRT_4PI
 from ..shading import shader_source as src
 from ..small_linalg import det3, inv3, inv4
 from . import lighting_arrays
+from .roles import resolved_role
 from .scene_arrays import culls_back_faces, matrix_to_numpy
 
 #: roles whose receivers sample the probe volumes at the pixel (Static receivers use their PRT bake)
@@ -50,17 +51,19 @@ _textures = {}
 class DrawSettings:
     """Shader choices: ``order`` 2..4, ``exp_method`` 'HDE'|'OL', ``display_mode`` 'SHADED'|'VISIBILITY'
     (or 'PLAIN': albedo x (ambient + n.l), no SH; the benchmark's baseline pass), ``light_model``
-    'CAPS'|'SH' (``lighting_arrays.scene_lighting``)."""
+    'CAPS'|'SH' (``lighting_arrays.scene_lighting``), ``shadow_strength`` in [0, 1] (the picture mixed
+    towards the unshadowed one: ``reference.shade(strength=)``)."""
 
     order: int = 4
     exp_method: str = "HDE"
     display_mode: str = "SHADED"
     light_model: str = "CAPS"
+    shadow_strength: float = 1.0
 
     @classmethod
     def from_scene(cls, scene):
         s = scene.shlight
-        return cls(int(s.order), s.exp_method, s.display_mode, s.light_model)
+        return cls(int(s.order), s.exp_method, s.display_mode, s.light_model, float(s.shadow_strength))
 
 
 @dataclass
@@ -341,7 +344,7 @@ def receivers(depsgraph, view_layer=None):
         if ob.type != "MESH" or inst.is_instance:
             continue
         orig = ob.original
-        if orig.shlight.kind != "NONE" or orig.shlight.role == "IGNORE":
+        if orig.shlight.kind != "NONE" or resolved_role(orig) == "IGNORE":
             continue
         if not orig.visible_get(view_layer=view_layer or depsgraph.view_layer):
             continue
@@ -350,7 +353,7 @@ def receivers(depsgraph, view_layer=None):
 
 
 def _deforms(orig):
-    if orig.shlight.role == "DYNAMIC" or len(orig.modifiers) or orig.data.shape_keys is not None:
+    if resolved_role(orig) == "DYNAMIC" or len(orig.modifiers) or orig.data.shape_keys is not None:
         return True
     return False
 
@@ -387,30 +390,30 @@ def read_prt(orig, order, report, evaluated_vertices=None):
     from . import prt_storage
     mesh = orig.data
     meta = prt_storage.read_meta(mesh)
-    role = orig.shlight.role
+    role = resolved_role(orig)
     if meta is None:
         if role == "STATIC":
-            report.warnings.append("%s: no PRT bake (shading without static shadows)" % orig.name)
+            report.warnings.append("%s: no visibility bake (shading without static shadows)" % orig.name)
         elif role == "STATIC_MOVING":
-            report.warnings.append("%s: no self PRT bake (bake it in Self mode for its own shadows)" % orig.name)
+            report.warnings.append("%s: no self visibility bake (Bake Self for its own shadows)" % orig.name)
         return None, None
     if role == "STATIC_MOVING" and meta.get("mode", "SCENE") != "SELF":
-        report.warnings.append("%s: Static moving but baked in Scene mode; its shadows stay where it was baked "
-                               "(bake Self)" % orig.name)
+        report.warnings.append("%s: Static Moving but baked in Scene mode; its shadows stay where it was baked "
+                               "(Bake Self)" % orig.name)
     bake_order = int(meta.get("order", 0))
     if bake_order < order:
-        report.warnings.append("%s: PRT bake order %d is below the scene order %d: re-bake (ignored)"
+        report.warnings.append("%s: visibility bake order %d is below the scene SH Order %d: re-bake (ignored)"
                                % (orig.name, bake_order, order))
         return None, meta
     if bake_order != order:
-        report.warnings.append("%s: PRT bake order %d differs from the scene order %d (truncated)"
+        report.warnings.append("%s: visibility bake order %d differs from the scene SH Order %d (truncated)"
                                % (orig.name, bake_order, order))
     vis = prt_storage.read_visibility(mesh)
     if vis is None or not np.all(np.isfinite(vis)):
-        report.warnings.append("%s: PRT attributes missing or invalid (ignored)" % orig.name)
+        report.warnings.append("%s: visibility bake attributes missing or invalid (ignored)" % orig.name)
         return None, meta
     if evaluated_vertices is not None and vis.shape[0] != evaluated_vertices:
-        report.warnings.append("%s: PRT bake has %d vertices, the evaluated mesh %d (a modifier changes the "
+        report.warnings.append("%s: visibility bake has %d vertices, the evaluated mesh %d (a modifier changes the "
                                "vertex count): bake ignored" % (orig.name, vis.shape[0], evaluated_vertices))
         return None, meta
     out = np.zeros((vis.shape[0], 16), np.float32)
@@ -600,16 +603,18 @@ def _plain_sun(light):
     return (np.pi * n, g / n) if n > 0 else (0.0, np.array([0.0, 0.0, 1.0]))
 
 
-def _scene_ubo(light, order, spheres_n, plain=False):
-    return gpu.types.GPUUniformBuf(_scene_array(light, order, spheres_n, plain).tobytes())
+def _scene_ubo(light, order, spheres_n, plain=False, strength=1.0):
+    return gpu.types.GPUUniformBuf(_scene_array(light, order, spheres_n, plain, strength).tobytes())
 
 
-def _scene_array(light, order, spheres_n, plain=False):
+def _scene_array(light, order, spheres_n, plain=False, strength=1.0):
     """``(rows, 4)`` float32 std140 contents of the ``ShdScene`` block (shader_source.typedefs); ``light``
-    rows = the SH part of the distant light (all of it for the ``plain`` baseline pass)."""
+    rows = the SH part of the distant light (all of it for the ``plain`` baseline pass), ``light[0].w`` the
+    shadow strength."""
     k = order * order
     arr = np.zeros((k + 2 * src.MAX_POINT_LIGHTS + 3 * src.MAX_AREA_LIGHTS + 2, 4), np.float32)
     arr[:k, :3] = (light.distant_full if plain else light.distant)[:k]
+    arr[0, 3] = min(max(float(strength), 0.0), 1.0)
     pts = light.points[:src.MAX_POINT_LIGHTS]
     areas = light.areas[:src.MAX_AREA_LIGHTS]
     o = k
@@ -721,7 +726,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     source_ids = {ob.original.name: float(i) for i, ob in enumerate(objects)}
     vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
     skip = set(_plan_off_screen(plan, vp))
-    scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0, plain)
+    scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0, plain,
+                           getattr(settings, "shadow_strength", 1.0))
     sph_ubo = _spheres_ubo(spheres, source_ids, opacity_rows(distinct, spheres.opacity))
     items = []          # (batch, model, object UBO, albedo texture, kind, mirrored, cull back)
     plans, entries = [], []   # per item: its viewport.ReceiverPlan (issue 8) or None, and its _MeshEntry
@@ -757,7 +763,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             rp = planned.get(orig.name)
             if rp is not None and rp.session_uid != orig.session_uid:
                 rp = None
-            use_volume = volumes is not None and orig.shlight.role in VOLUME_ROLES
+            use_volume = volumes is not None and resolved_role(orig) in VOLUME_ROLES
             entry, batch = _mesh_entry(ob, orig, order, report, getattr(rp, "draw_mesh", None) if rp else None,
                                        unit_vs=not use_volume)
             if entry is None:
@@ -860,7 +866,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             if frame_ubos is None and plan is not None and blockers:
                 # issue 8: the plan's lists index plan.draw_spheres (its spheres, then culling's merged proxies)
                 frame_ubos = _FrameUBOs(lit.lighting, order, getattr(plan, "draw_spheres", plan.spheres),
-                                        source_ids, distinct, caps_bytes)
+                                        source_ids, distinct, caps_bytes, getattr(settings, "shadow_strength", 1.0))
             in_resolve = set(resolved)
             for k in ks:
                 it, rp, entry = items[k], plans[k], entries[k]
@@ -968,7 +974,7 @@ def _postponed(orig, rp, volumes):
     drawn by the unit-V_s variants, its vertex buffer new each frame)."""
     if rp is None or getattr(rp, "static", True) or rp.session_uid != orig.session_uid:
         return False
-    if volumes is not None and orig.shlight.role in VOLUME_ROLES:
+    if volumes is not None and resolved_role(orig) in VOLUME_ROLES:
         return False
     from . import prt_storage
     return not prt_storage.read_meta(orig.data)
@@ -1352,9 +1358,9 @@ class _FrameUBOs:
     its kept rows. Groups with the same kept list (or the same lighting and count) share one UBO.
     """
 
-    def __init__(self, lighting, order, spheres, source_ids, distinct=None, caps_full=None):
+    def __init__(self, lighting, order, spheres, source_ids, distinct=None, caps_full=None, strength=1.0):
         self.lighting, self.order, self.k = lighting, order, order * order
-        self.template = _scene_array(lighting, order, 0)
+        self.template = _scene_array(lighting, order, 0, strength=strength)
         self.count_row = self.template.shape[0] - 2          # the ``counts`` vec4 (x spheres, w sun spheres)
         n = len(spheres)
         self.rows = np.zeros((n, 4), np.float32)

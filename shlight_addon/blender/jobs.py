@@ -7,12 +7,17 @@ every object exactly as it was, and an operator with ``{'UNDO'}`` gets one undo 
 Operators mix in :class:`JobOperatorMixin` and implement ``make_job(context)``:
 
 * UI (``invoke``): runs modally on a timer, in time slices, with the cursor progress bar and status
-  text; Esc or right-click cancels.
+  text; Esc cancels (a right-click does not: it passes through to the rest of the interface). Any exception
+  (shlight's own or not) removes the timer, ends the progress bar, clears the status text and is reported.
 * Background / ``bpy.ops`` ``execute``: runs synchronously, printing a line per 10 % progress.
   A script can stop it from another thread or a handler with :func:`request_cancel`.
+
+Job operators are ``{'UNDO'}`` without ``'REGISTER'``: no Adjust Last Operation panel, so a redo never
+re-runs a multi-second job through ``execute`` without progress; their settings live in the panels.
 """
 import sys
 import time
+import traceback
 
 import bpy
 
@@ -89,29 +94,43 @@ def ensure_object_mode(context):
         bpy.ops.object.mode_set(mode="OBJECT")
 
 
+def failure_message(job_title, exc):
+    """The report of a job that failed: shlight's own errors as they are, others with their type."""
+    if isinstance(exc, ShlightError):
+        return str(exc)
+    return "%s failed: %s: %s (see the system console)" % (job_title, type(exc).__name__, exc)
+
+
 class JobOperatorMixin:
     """Mixin for ``bpy.types.Operator`` subclasses that run a :class:`Job`."""
 
-    bl_options = {"REGISTER", "UNDO"}
+    bl_options = {"UNDO"}
+    #: events that cancel a running job (a right-click does not: menus and the view need it)
+    cancel_events = frozenset(("ESC",))
     time_slice = 0.08  # seconds of work per timer tick in the UI
 
     def make_job(self, context):
         raise NotImplementedError
 
+    def _fail(self, title, exc):
+        if not isinstance(exc, ShlightError):
+            traceback.print_exception(type(exc), exc, exc.__traceback__)
+        self.report({"ERROR"}, failure_message(title, exc))
+        return {"CANCELLED"}
+
     def _make(self, context):
         try:
             return self.make_job(context)
-        except ShlightError as exc:
-            self.report({"ERROR"}, str(exc))
+        except Exception as exc:
+            self._fail(getattr(self, "bl_label", "Job"), exc)
             return None
 
     def _finish(self, context, job):
         try:
             ensure_object_mode(context)
             summary = job.commit(context)
-        except ShlightError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        except Exception as exc:
+            return self._fail(job.title, exc)
         for level, message in getattr(job, "notes", ()):
             self.report({level}, message)
         if summary:
@@ -127,9 +146,8 @@ class JobOperatorMixin:
         except CancelledError as exc:
             self.report({"WARNING"}, "%s; nothing was changed" % exc)
             return {"CANCELLED"}
-        except ShlightError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        except Exception as exc:
+            return self._fail(job.title, exc)
         return self._finish(context, job)
 
     def invoke(self, context, event):
@@ -141,11 +159,16 @@ class JobOperatorMixin:
         self._job = job
         self._gen = job.steps()
         self._frac = 0.0
+        self._timer = None
         wm = context.window_manager
-        self._timer = wm.event_timer_add(0.01, window=context.window)
-        wm.progress_begin(0, 1000)
-        wm.modal_handler_add(self)
-        self._status(context)
+        try:
+            self._timer = wm.event_timer_add(0.01, window=context.window)
+            wm.progress_begin(0, 1000)
+            wm.modal_handler_add(self)
+            self._status(context)
+        except Exception as exc:
+            self._cleanup(context)
+            return self._fail(job.title, exc)
         return {"RUNNING_MODAL"}
 
     def _status(self, context, text=None):
@@ -160,32 +183,52 @@ class JobOperatorMixin:
         context.workspace.status_text_set(text)
 
     def _cleanup(self, context):
+        """Remove the timer, end the progress bar, clear the status text, close the job: each step runs
+        even when an earlier one raises (the first error is raised after all of them)."""
         wm = context.window_manager
-        wm.event_timer_remove(self._timer)
-        wm.progress_end()
-        self._status(context, text="")
-        self._gen.close()
+        timer, self._timer = self._timer, None
+        steps = [lambda: wm.progress_end(), lambda: self._status(context, text=""), self._gen.close]
+        if timer is not None:
+            steps.insert(0, lambda: wm.event_timer_remove(timer))
+        first = None
+        for step in steps:
+            try:
+                step()
+            except Exception as exc:
+                first = first or exc
+        if first is not None:
+            raise first
+
+    def _stop(self, context, exc):
+        """Clean up after ``exc`` (any exception) and report it."""
+        try:
+            self._cleanup(context)
+        except Exception as cleanup_exc:
+            traceback.print_exception(type(cleanup_exc), cleanup_exc, cleanup_exc.__traceback__)
+        return self._fail(self._job.title, exc)
 
     def modal(self, context, event):
-        if event.type in {"ESC", "RIGHTMOUSE"} and event.value == "PRESS":
-            self._cleanup(context)
+        if event.type in self.cancel_events and event.value == "PRESS":
+            try:
+                self._cleanup(context)
+            except Exception as exc:
+                return self._fail(self._job.title, exc)
             self.report({"WARNING"}, "%s cancelled; nothing was changed" % self._job.title)
             return {"CANCELLED"}
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
         end = time.perf_counter() + self.time_slice
         try:
-            while time.perf_counter() < end:
-                self._frac = next(self._gen)
-        except StopIteration:
-            self._cleanup(context)
-            return self._finish(context, self._job)
-        except ShlightError as exc:
-            self._cleanup(context)
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        context.window_manager.progress_update(int(self._frac * 1000))
-        self._status(context)
+            try:
+                while time.perf_counter() < end:
+                    self._frac = next(self._gen)
+            except StopIteration:
+                self._cleanup(context)
+                return self._finish(context, self._job)
+            context.window_manager.progress_update(int(self._frac * 1000))
+            self._status(context)
+        except Exception as exc:
+            return self._stop(context, exc)
         return {"RUNNING_MODAL"}
 
 

@@ -1,4 +1,4 @@
-"""PRT visibility bake operator (``bpy.ops.shlight.bake_visibility``) and its "PRT bake" sub-panel.
+"""PRT visibility bake operator (``bpy.ops.shlight.bake_visibility``) and its "Visibility Bake" sub-panel.
 
 Receivers: the selected mesh objects, or (nothing selected) every visible object whose role is Static
 (mode SCENE) or Static moving (mode SELF).
@@ -24,11 +24,12 @@ from bpy.props import EnumProperty, IntProperty
 from ..bake.ray_engine import RayScene, embree_status, thread_pool, validate_mesh
 from ..bake.visibility_bake import DirectionPool, VisibilityBake, snap_to_surface
 from ..errors import BakeDataError, InvalidGeometryError, MissingDependencyError
-from . import prt_storage
+from . import bake_cache, prt_storage
 from .jobs import Job, JobOperatorMixin, ensure_object_mode
 from .scene_arrays import (concatenate, evaluated_mesh_arrays, mesh_arrays_from_mesh, objects_with_role,
                            static_caster_parts)
 from .panel import SubPanel
+from .roles import resolved_role
 
 MODE_ITEMS = (
     ("SCENE", "Scene", "World space: shadows from every visible Static mesh (and the receiver itself)"),
@@ -97,7 +98,7 @@ def _gather_receiver(obj, depsgraph, mode, notes):
 class BakeVisibilityJob(Job):
     """Bakes every receiver (generator :meth:`steps`), writes all of them in :meth:`commit`."""
 
-    title = "PRT bake"
+    title = "Visibility bake"
 
     def __init__(self, receivers, casters, mode, order, rays, seed, notes):
         self.receivers = receivers
@@ -173,7 +174,7 @@ class BakeVisibilityJob(Job):
                                    % (rec.object_name, rec.invalid_normals)))
         verts = sum(r.n_vertices for r in self.receivers)
         secs = sum(r.seconds for r in self.receivers)
-        return "PRT %s bake: %d object%s, %d vertices, order %d, %d rays, %.2f s" % (
+        return "Visibility bake (%s): %d object%s, %d vertices, SH order %d, %d rays, %.2f s" % (
             self.mode.lower(), len(targets), "" if len(targets) == 1 else "s", verts, self.order, self.rays, secs)
 
 
@@ -237,43 +238,68 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0):
     return BakeVisibilityJob(receivers, casters, mode, order, rays, seed, notes)
 
 
+def bake_poll_problem(context):
+    """Why no visibility bake can run in ``context`` (a sentence for ``poll_message_set``), or None."""
+    ok, message = embree_status()
+    if not ok:
+        return message
+    if any(o.type == "MESH" for o in context.selected_objects):
+        return None
+    scene = context.scene
+    if any(o.type == "MESH" and o.shlight.kind == "NONE" and resolved_role(o) in ("STATIC", "STATIC_MOVING")
+           for o in scene.objects):
+        return None
+    return "Nothing to bake: select meshes, or give meshes the role Static or Static Moving"
+
+
 class SHLIGHT_OT_bake_visibility(JobOperatorMixin, bpy.types.Operator):
-    """Bake per-vertex SH visibility (PRT) of the selected meshes, or of every Static object"""
+    """Bake per-vertex SH visibility of the selected meshes, or of every Static (Scene) or Static Moving (Self) mesh"""
 
     bl_idname = "shlight.bake_visibility"
-    bl_label = "Bake PRT Visibility"
-    bl_options = {"REGISTER", "UNDO"}
+    bl_label = "Bake Visibility"
 
-    order: IntProperty(name="Order", default=4, min=2, max=6,
+    order: IntProperty(name="SH Order", default=4, min=2, max=6,
                        description="SH order (bands 0..order-1, order^2 coefficients per vertex)")
-    rays: IntProperty(name="Rays", default=256, min=16, max=4096,
+    rays: IntProperty(name="Rays per Vertex", default=256, min=16, max=4096,
                       description="Rays traced per vertex (directions above its tangent plane)")
     mode: EnumProperty(name="Mode", items=MODE_ITEMS, default="SCENE")
     seed: IntProperty(name="Seed", default=0, min=0, description="Seed of the per-vertex ray rotations")
+
+    @classmethod
+    def poll(cls, context):
+        problem = bake_poll_problem(context)
+        if problem:
+            cls.poll_message_set(problem)
+            return False
+        return True
 
     def make_job(self, context):
         return make_bake_job(context, self.mode, self.order, self.rays, self.seed)
 
 
 class SHLIGHT_PT_prt_bake(SubPanel, bpy.types.Panel):
+    """Visibility bake: the shadows of Static geometry, baked per vertex (PRT, precomputed radiance transfer)"""
+
     bl_idname = "SHLIGHT_PT_prt_bake"
-    bl_label = "PRT bake"
+    bl_label = "Visibility Bake"
+
+    def draw_header_preset(self, context):
+        from .presets import SHLIGHT_PT_bake_presets
+        SHLIGHT_PT_bake_presets.draw_panel_header(self.layout)
 
     def draw(self, context):
         layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
         settings = context.scene.shlight
-        col = layout.column(align=True)
-        col.prop(settings, "bake_order")
-        col.prop(settings, "bake_rays")
-        ok, _message = embree_status()
+        layout.prop(settings, "bake_rays")
         row = layout.row(align=True)
-        row.enabled = ok
-        for mode, label in (("SCENE", "Bake Scene"), ("SELF", "Bake Self")):
-            op = row.operator(SHLIGHT_OT_bake_visibility.bl_idname, text=label, icon="RENDER_STILL")
-            op.mode, op.order, op.rays = mode, settings.bake_order, settings.bake_rays
+        for mode, label, icon in (("SCENE", "Bake Scene", "SCENE_DATA"), ("SELF", "Bake Self", "OBJECT_DATA")):
+            op = row.operator(SHLIGHT_OT_bake_visibility.bl_idname, text=label, icon=icon)
+            op.mode, op.order, op.rays = mode, settings.order, settings.bake_rays
         obj = context.object
         if obj is not None and obj.type == "MESH":
-            good, message = prt_storage.bake_status(obj, settings.order)
+            good, message = bake_cache.bake_status(obj, settings.order)
             layout.label(text=message, icon="CHECKMARK" if good else "ERROR")
 
 

@@ -4,7 +4,8 @@ PNG goes through the scene's colour management (view transform, look, exposure, 
 Blender's own renders: the linear float pixels are put in a float image and written with
 ``Image.save_render(filepath, scene=scene)``. OPEN_EXR keeps the linear values. Works in
 ``blender --background`` (a GPU context is created with a tiny Workbench render when needed).
-Also the "Shading" sub-panel (Scene.shlight.order / exp_method / light_model / display_mode).
+Also the "Shading" sub-panel (the one place of Scene.shlight.order / shadow_strength / light_model /
+exp_method / display_mode) and the "Render" sub-panel.
 """
 import os
 
@@ -95,7 +96,8 @@ class SHLIGHT_OT_render_preview(bpy.types.Operator):
 
     bl_idname = "shlight.render_preview"
     bl_label = "Render SH Preview"
-    bl_options = {"REGISTER"}
+    # no REGISTER: a redo panel would render (and write) every frame again through execute
+    bl_options = set()
 
     filepath: StringProperty(name="File path", default="//preview_####", subtype="FILE_PATH",
                              description="Output path; '#' are replaced by the frame number")
@@ -104,6 +106,13 @@ class SHLIGHT_OT_render_preview(bpy.types.Operator):
     file_format: EnumProperty(name="Format", items=(("PNG", "PNG", "8-bit, scene view transform"),
                                                     ("OPEN_EXR", "OpenEXR", "32-bit float, linear")),
                               default="PNG")
+
+    @classmethod
+    def poll(cls, context):
+        if context.scene is None or context.scene.camera is None:
+            cls.poll_message_set("The scene has no camera to render from: set one in Scene Properties > Scene")
+            return False
+        return True
 
     def execute(self, context):
         scene = context.scene
@@ -145,20 +154,38 @@ class SHLIGHT_OT_render_preview(bpy.types.Operator):
 
 
 class SHLIGHT_PT_shading(SubPanel, bpy.types.Panel):
+    """The one place of the shading settings (used by the viewport and by Render SH Preview)"""
+
     bl_idname = "SHLIGHT_PT_shading"
     bl_label = "Shading"
 
     def draw(self, context):
         layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
         s = context.scene.shlight
         col = layout.column()
         col.prop(s, "order")
-        col.prop(s, "exp_method")
+        col.prop(s, "shadow_strength", slider=True)
         col.prop(s, "light_model")
+        col.prop(s, "exp_method")
         col.prop(s, "display_mode")
-        op = col.operator(SHLIGHT_OT_render_preview.bl_idname, icon="RENDER_STILL")
-        op.frame_start = context.scene.frame_current
-        op.frame_end = context.scene.frame_current
 
 
-classes = (SHLIGHT_OT_render_preview, SHLIGHT_PT_shading)
+class SHLIGHT_PT_render(SubPanel, bpy.types.Panel):
+    bl_idname = "SHLIGHT_PT_render"
+    bl_label = "Render"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        scene = context.scene
+        op = layout.operator(SHLIGHT_OT_render_preview.bl_idname, icon="RENDER_STILL")
+        op.frame_start = op.frame_end = scene.frame_current
+        op = layout.operator(SHLIGHT_OT_render_preview.bl_idname, text="Render SH Animation", icon="RENDER_ANIMATION")
+        op.frame_start, op.frame_end = scene.frame_start, scene.frame_end
+        if scene.camera is not None:
+            layout.label(text="Camera: %s" % scene.camera.name, icon="CAMERA_DATA")
+
+
+classes = (SHLIGHT_OT_render_preview, SHLIGHT_PT_shading, SHLIGHT_PT_render)

@@ -1,5 +1,5 @@
-"""Sphere proxies in Blender: ``shlight.fit_spheres``, ``shlight.clear_spheres``, ``shlight.show_spheres``,
-the "Sphere proxies" sub-panel, and :func:`read_blockers` (what the shading reads every frame).
+"""Shadow Spheres (sphere blockers) in Blender: ``shlight.fit_spheres``, ``shlight.clear_spheres``,
+``shlight.show_spheres``, the "Shadow Spheres" sub-panel, and :func:`read_blockers` (what the shading reads every frame).
 
 Storage (docs/architecture.md): one empty per sphere, ``empty_display_type='SPHERE'``, world radius =
 ``empty_display_size x`` the largest world-scale axis, ``shlight.kind='BLOCKER'``, ``opacity``,
@@ -343,75 +343,120 @@ def _source_of(obj):
     return obj.name
 
 
+def set_spheres_shown(show):
+    """Show or hide the Shadow Spheres' collections in the viewport (``Scene.shlight.show_spheres``'s update)."""
+    root = bpy.data.collections.get(ROOT_COLLECTION)
+    if root is not None:
+        for coll in [root] + list(root.children):
+            coll.hide_viewport = not show
+
+
+def _fit_target_problem(obj):
+    """Why Fit Spheres cannot run on ``obj`` (a sentence), or None."""
+    if obj is None:
+        return "Make the mesh to fit spheres to the active object"
+    if obj.type != "MESH":
+        return "%s is not a mesh: Shadow Spheres are fitted to meshes" % obj.name
+    if obj.shlight.kind != "NONE":
+        return "%s is shlight's own empty: make the mesh to fit spheres to the active object" % obj.name
+    return None
+
+
+def _has_spheres(name):
+    return any(o.type == "EMPTY" and o.shlight.kind == "BLOCKER" and o.shlight.proxy_source == name
+               for o in bpy.data.objects)
+
+
 class SHLIGHT_OT_fit_spheres(JobOperatorMixin, bpy.types.Operator):
-    """Approximate the active mesh by bounding spheres (sphere blockers) that follow its armature"""
+    """Fit Shadow Spheres to the active mesh; on a character they follow its armature's bones"""
     bl_idname = "shlight.fit_spheres"
-    bl_label = "Fit Spheres"
-    bl_options = {"REGISTER", "UNDO"}
+    bl_label = "Fit Shadow Spheres"
 
     count: IntProperty(name="Spheres", default=24, min=1, max=1024, description="Number of spheres")
     seed: IntProperty(name="Seed", default=0, min=0)
 
+    @classmethod
+    def poll(cls, context):
+        problem = _fit_target_problem(context.active_object)
+        if problem:
+            cls.poll_message_set(problem)
+            return False
+        return True
+
     def make_job(self, context):
         obj = context.active_object
-        if obj is None:
-            raise InvalidGeometryError("no active object: select the mesh to fit spheres to")
-        if obj.type != "MESH":
-            raise InvalidGeometryError("%s is not a mesh (it is a %s)" % (obj.name, obj.type.lower()))
+        problem = _fit_target_problem(obj)
+        if problem:
+            raise InvalidGeometryError(problem)
         return FitSpheresJob(obj, self.count, self.seed)
 
 
 class SHLIGHT_OT_clear_spheres(bpy.types.Operator):
-    """Delete the sphere proxies of the active object (or of the active sphere's object)"""
+    """Delete the Shadow Spheres of the active object (or of the active sphere's object)"""
     bl_idname = "shlight.clear_spheres"
-    bl_label = "Clear Spheres"
+    bl_label = "Clear Shadow Spheres"
     bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        name = _source_of(context.active_object)
+        if name is None:
+            cls.poll_message_set("No active object: select the object whose Shadow Spheres to delete")
+            return False
+        if not _has_spheres(name):
+            cls.poll_message_set("%s has no Shadow Spheres" % name)
+            return False
+        return True
 
     def execute(self, context):
         name = _source_of(context.active_object)
         if name is None:
-            self.report({"ERROR"}, "no active object")
+            self.report({"ERROR"}, "No active object")
             return {"CANCELLED"}
         n = remove_spheres(name)
-        self.report({"INFO"}, "removed %d spheres of %s" % (n, name))
+        self.report({"INFO"}, "Removed %d Shadow Spheres of %s" % (n, name))
         return {"FINISHED"}
 
 
 class SHLIGHT_OT_show_spheres(bpy.types.Operator):
-    """Show or hide the sphere proxies in the viewport (hidden spheres still cast shadows)"""
+    """Show or hide the Shadow Spheres in the viewport (hidden spheres still cast shadows)"""
     bl_idname = "shlight.show_spheres"
-    bl_label = "Show Spheres"
+    bl_label = "Show Shadow Spheres"
     bl_options = {"REGISTER", "UNDO"}
 
     show: BoolProperty(name="Show", default=True)
 
+    @classmethod
+    def poll(cls, context):
+        if bpy.data.collections.get(ROOT_COLLECTION) is None:
+            cls.poll_message_set("There are no Shadow Spheres: fit some first (Fit Shadow Spheres)")
+            return False
+        return True
+
     def execute(self, context):
         context.scene.shlight.show_spheres = self.show
-        root = bpy.data.collections.get(ROOT_COLLECTION)
-        if root is not None:
-            for coll in [root] + list(root.children):
-                coll.hide_viewport = not self.show
+        set_spheres_shown(self.show)  # also when the setting already had this value
         return {"FINISHED"}
 
 
 class SHLIGHT_PT_spheres(SubPanel, bpy.types.Panel):
     bl_idname = "SHLIGHT_PT_spheres"
-    bl_label = "Sphere proxies"
+    bl_label = "Shadow Spheres"
 
     def draw(self, context):
         layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
         scene = context.scene
         obj = context.active_object
+        col = layout.column(align=True)
+        col.prop(scene.shlight, "sphere_count")
+        col.prop(scene.shlight, "sphere_seed")
         row = layout.row(align=True)
-        row.prop(scene.shlight, "sphere_count")
-        row.prop(scene.shlight, "sphere_seed")
-        row = layout.row(align=True)
-        op = row.operator("shlight.fit_spheres", icon="SPHERE")
+        op = row.operator("shlight.fit_spheres", icon="MESH_UVSPHERE", text="Fit")
         op.count, op.seed = scene.shlight.sphere_count, scene.shlight.sphere_seed
-        row.operator("shlight.clear_spheres", icon="X", text="Clear")
-        show = scene.shlight.show_spheres
-        layout.operator("shlight.show_spheres", text="Hide spheres" if show else "Show spheres",
-                        icon="HIDE_OFF" if show else "HIDE_ON").show = not show
+        row.operator("shlight.clear_spheres", icon="TRASH", text="Clear")
+        layout.prop(scene.shlight, "show_spheres")
         if obj is not None and obj.shlight.kind == "BLOCKER":
             box = layout.box()
             box.label(text=obj.name, icon="SPHERE")
@@ -423,11 +468,11 @@ class SHLIGHT_PT_spheres(SubPanel, bpy.types.Panel):
         report = coll.get(REPORT_KEY) if coll is not None else None
         if report:
             box = layout.box()
-            box.label(text="%d spheres%s" % (report.get("count", 0), " (bones)" if report.get("skinned") else ""))
-            box.label(text="Outside volume: %.3f" % report.get("outside_volume", 0.0))
+            box.label(text="%d Spheres%s" % (report.get("count", 0), " (on Bones)" if report.get("skinned") else ""))
+            box.label(text="Outside Volume: %.3f" % report.get("outside_volume", 0.0))
             box.label(text="Uncovered: %.2f %%" % (100.0 * report.get("uncovered", 0.0)))
-            box.label(text="Protrusion mean %.3g, max %.3g" % (report.get("mean_protrusion", 0.0),
-                                                              report.get("max_protrusion", 0.0)))
+            box.label(text="Protrusion: Mean %.3g, Max %.3g" % (report.get("mean_protrusion", 0.0),
+                                                                report.get("max_protrusion", 0.0)))
             box.label(text="Interior: %s" % report.get("solid_method", "?"))
 
 

@@ -55,6 +55,15 @@ def fit_box(lo, hi, margin):
     return (np.asarray(lo) + np.asarray(hi)) * 0.5, ext * 0.5 + pad
 
 
+def _volume_fit_objects(context):
+    """The meshes Add SH Volume fits its box to: the selected ones, or every visible Static mesh."""
+    selected = [o for o in context.selected_objects if o.type == "MESH" and o.shlight.kind == "NONE"]
+    return selected or objects_with_role(context.scene, "STATIC", context.view_layer)
+
+
+NOTHING_TO_FIT = "Nothing to fit the volume to: select meshes, or give the room's meshes the role Static"
+
+
 class SHLIGHT_OT_add_volume(bpy.types.Operator):
     """Add an SH Volume (a box of visibility probes) fitted to the selected meshes, or to every Static mesh"""
 
@@ -65,12 +74,20 @@ class SHLIGHT_OT_add_volume(bpy.types.Operator):
     margin: FloatProperty(name="Margin", default=0.02, min=0.0, max=1.0, subtype="FACTOR",
                           description="Extra room around the bounds, as a fraction of their largest side")
 
+    @classmethod
+    def poll(cls, context):
+        if context.mode != "OBJECT":
+            cls.poll_message_set("Switch to Object Mode to add an SH Volume")
+            return False
+        if not _volume_fit_objects(context):
+            cls.poll_message_set(NOTHING_TO_FIT)
+            return False
+        return True
+
     def execute(self, context):
-        scene = context.scene
-        selected = [o for o in context.selected_objects if o.type == "MESH" and o.shlight.kind == "NONE"]
-        objects = selected or objects_with_role(scene, "STATIC", context.view_layer)
+        objects = _volume_fit_objects(context)
         if not objects:
-            self.report({"ERROR"}, "Nothing to fit the volume to: select meshes or mark meshes as Static")
+            self.report({"ERROR"}, NOTHING_TO_FIT)
             return {"CANCELLED"}
         try:
             lo, hi = world_bounds(objects, context.evaluated_depsgraph_get())
@@ -97,14 +114,15 @@ class SHLIGHT_OT_add_volume(bpy.types.Operator):
 
 # -- bake ---------------------------------------------------------------------------------------------
 
-def volume_resolution(empty):
-    """Probes per axis of an SH Volume empty from its settings (explicit or from the spacing)."""
+def volume_resolution(empty, order=4):
+    """Probes per axis of an SH Volume empty from its settings (explicit or from the spacing), checked for
+    a bake at SH ``order``."""
     settings = empty.shlight
     if settings.volume_use_spacing:
         res = resolution_from_spacing(matrix_to_numpy(empty.matrix_world), settings.volume_spacing)
     else:
         res = np.array(tuple(settings.volume_resolution), dtype=np.int64)
-    return check_resolution(res, settings.volume_order)
+    return check_resolution(res, order)
 
 
 class VolumeBakeJob(Job):
@@ -182,13 +200,23 @@ class SHLIGHT_OT_bake_volume(JobOperatorMixin, bpy.types.Operator):
 
     bl_idname = "shlight.bake_volume"
     bl_label = "Bake SH Volumes"
-    bl_options = {"REGISTER", "UNDO"}
 
-    order: IntProperty(name="Order", default=4, min=2, max=6,
-                       description="SH order (when not set, each volume's own setting is used)")
-    rays: IntProperty(name="Rays", default=256, min=16, max=4096,
-                      description="Rays per probe (when not set, each volume's own setting is used)")
+    order: IntProperty(name="SH Order", default=4, min=2, max=6,
+                       description="SH order (when not set, the scene's SH Order)")
+    rays: IntProperty(name="Rays per Probe", default=256, min=16, max=4096,
+                      description="Rays per probe (when not set, each volume's own Rays per Probe)")
     seed: IntProperty(name="Seed", default=0, min=0, description="Seed of the random rotation of the ray set")
+
+    @classmethod
+    def poll(cls, context):
+        ok, message = embree_status()
+        if not ok:
+            cls.poll_message_set(message)
+            return False
+        if not volume_objects(context.scene):
+            cls.poll_message_set("No SH Volume to bake: add one first (Add SH Volume)")
+            return False
+        return True
 
     def make_job(self, context):
         ok, message = embree_status()
@@ -205,10 +233,10 @@ class SHLIGHT_OT_bake_volume(JobOperatorMixin, bpy.types.Operator):
                 check_matrix(matrix)
             except InvalidGeometryError as exc:
                 raise InvalidGeometryError("%s: %s" % (empty.name, exc)) from None
-            order = self.order if self.properties.is_property_set("order") else empty.shlight.volume_order
+            order = self.order if self.properties.is_property_set("order") else scene.shlight.order
             rays = self.rays if self.properties.is_property_set("rays") else empty.shlight.volume_rays
             try:
-                res = volume_resolution(empty)
+                res = volume_resolution(empty, order)
             except InvalidSettingsError as exc:
                 raise InvalidSettingsError("%s: %s" % (empty.name, exc)) from None
             targets.append({"name": empty.name, "matrix": matrix, "resolution": res,
@@ -216,8 +244,8 @@ class SHLIGHT_OT_bake_volume(JobOperatorMixin, bpy.types.Operator):
         vertices, triangles, _, objects, skipped = static_caster_arrays(
             scene, context.evaluated_depsgraph_get(), context.view_layer)
         if len(triangles) == 0:
-            raise InvalidGeometryError("No Static casters: mark the room's meshes as Static (Object > SH Light "
-                                       "> Role) before baking volumes")
+            raise InvalidGeometryError("No Static casters: give the room's meshes the role Static (Object > "
+                                       "SH Light > Set Role) before baking volumes")
         job = VolumeBakeJob(targets, vertices, triangles, seed=self.seed)
         job.notes = [("WARNING", "%s skipped: %s" % (name, why)) for name, why in skipped]
         return job
@@ -354,17 +382,25 @@ def _draw_callback():
 
 class SHLIGHT_PT_volumes(SubPanel, bpy.types.Panel):
     bl_idname = "SHLIGHT_PT_volumes"
-    bl_label = "SH volumes"
+    bl_label = "SH Volumes"
+
+    def draw_header_preset(self, context):
+        if is_volume(context.object):
+            from .presets import SHLIGHT_PT_volume_presets
+            SHLIGHT_PT_volume_presets.draw_panel_header(self.layout)
 
     def draw(self, context):
         layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
         row = layout.row(align=True)
-        row.operator("shlight.add_volume", icon="CUBE")
-        row.operator("shlight.bake_volume", icon="RENDER_STILL")
+        row.operator("shlight.add_volume", icon="ADD", text="Add")
+        row.operator("shlight.bake_volume", icon="LIGHTPROBE_VOLUME", text="Bake")
         layout.prop(context.scene.shlight, "show_probes")
         obj = context.object
         if not is_volume(obj):
-            layout.label(text="%d volume(s) in the scene" % len(volume_objects(context.scene)))
+            n = len(volume_objects(context.scene))
+            layout.label(text="%d SH Volume%s in the scene" % (n, "" if n == 1 else "s"), icon="INFO")
             return
         s = obj.shlight
         col = layout.column(align=True)
@@ -374,7 +410,6 @@ class SHLIGHT_PT_volumes(SubPanel, bpy.types.Panel):
         else:
             col.prop(s, "volume_resolution")
         col.prop(s, "volume_rays")
-        col.prop(s, "volume_order")
         ok, message = grid_status(obj, context.scene.shlight.order)
         layout.label(text=message, icon="CHECKMARK" if ok else "ERROR")
 

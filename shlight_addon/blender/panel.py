@@ -3,6 +3,7 @@
 import bpy
 
 from ..bake.ray_engine import embree_status
+from .roles import auto_role
 
 PANEL_CATEGORY = "SH Light"
 
@@ -25,22 +26,30 @@ class SHLIGHT_PT_main(bpy.types.Panel):
 
     def draw(self, context):
         layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
         ok, message = embree_status()
         if not ok:
             box = layout.box()
-            box.label(text="Baking unavailable", icon="ERROR")
+            box.label(text="Baking Unavailable", icon="ERROR")
             for line in _wrap(message, 40):
                 box.label(text=line)
         obj = context.object
         if obj is None:
             layout.label(text="No active object", icon="INFO")
             return
-        col = layout.column(align=True)
-        col.label(text=obj.name, icon="OBJECT_DATA")
-        if obj.shlight.kind == "NONE":
-            col.prop(obj.shlight, "role")
-        else:
-            col.label(text=obj.shlight.bl_rna.properties["kind"].enum_items[obj.shlight.kind].name)
+        layout.label(text=obj.name, icon="OBJECT_DATA")
+        if obj.shlight.kind != "NONE":
+            layout.label(text=obj.shlight.bl_rna.properties["kind"].enum_items[obj.shlight.kind].name,
+                         icon="SPHERE" if obj.shlight.kind == "BLOCKER" else "LIGHTPROBE_VOLUME")
+            return
+        layout.prop(obj.shlight, "role")
+        if obj.shlight.role == "AUTO":
+            role, why = auto_role(obj)
+            name = obj.shlight.bl_rna.properties["resolved_role"].enum_items[role].name
+            layout.label(text="%s (%s)" % (name, why), icon="DECORATE_LINKED")
+        if len(context.selected_objects) > 1:
+            layout.operator_menu_enum("shlight.set_role", "role", text="Set Role of Selected", icon="GROUP")
 
 
 def _wrap(text, width):

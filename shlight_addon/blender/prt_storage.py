@@ -143,27 +143,28 @@ def geometry_hash(obj, mode):
     return h.hexdigest()
 
 
-def bake_status(obj, scene_order=None):
+def bake_status(obj, scene_order=None, hash_fn=None):
     """``(ok, message)`` for the PRT bake of ``obj``: missing, stale, order mismatch, or usable.
 
     Stale: the vertex count or :func:`geometry_hash` changed since the bake. Order mismatch: the bake's
     order is below ``scene_order`` (a higher bake order is fine: the shader uses its lower bands).
+    ``hash_fn(obj, mode)`` replaces :func:`geometry_hash` (``bake_cache`` passes its cached one).
     """
     if obj is None or getattr(obj, "type", None) != "MESH":
         return False, "not a mesh"
     mesh = obj.data
     meta = read_meta(mesh)
     if meta is None or not all(k in meta for k in ("order", "vertices", "mode")):
-        return False, "no PRT bake"
+        return False, "no visibility bake"
     order = int(meta["order"])
     if any(mesh.attributes.get(n) is None for n in attribute_names(order)):
-        return False, "PRT bake incomplete: attributes %s missing" % ", ".join(
+        return False, "visibility bake incomplete: attributes %s missing" % ", ".join(
             n for n in attribute_names(order) if mesh.attributes.get(n) is None)
     if int(meta["vertices"]) != len(mesh.vertices):
-        return False, "stale PRT bake: %d vertices baked, mesh has %d" % (int(meta["vertices"]), len(mesh.vertices))
-    if meta.get("geometry_hash") and meta["geometry_hash"] != geometry_hash(obj, meta["mode"]):
+        return False, "stale visibility bake: %d vertices baked, mesh has %d" % (int(meta["vertices"]), len(mesh.vertices))
+    if meta.get("geometry_hash") and meta["geometry_hash"] != (hash_fn or geometry_hash)(obj, meta["mode"]):
         what = "geometry or placement" if meta["mode"] == "SCENE" else "geometry"
-        return False, "stale PRT bake: the %s changed since the bake" % what
+        return False, "stale visibility bake: the %s changed since the bake" % what
     if scene_order is not None and order < int(scene_order):
-        return False, "PRT baked at order %d, shading needs order %d: re-bake" % (order, int(scene_order))
-    return True, "PRT %s bake, order %d, %d rays" % (meta["mode"].lower(), order, int(meta.get("rays", 0)))
+        return False, "visibility baked at SH order %d, shading needs order %d: re-bake" % (order, int(scene_order))
+    return True, "Visibility bake (%s), SH order %d, %d rays" % (meta["mode"].lower(), order, int(meta.get("rays", 0)))

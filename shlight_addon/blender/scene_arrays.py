@@ -12,6 +12,7 @@ import numpy as np
 
 from ..errors import InvalidGeometryError
 from ..small_linalg import det3, inv3
+from .roles import resolved_role
 
 
 @dataclass
@@ -113,13 +114,14 @@ def evaluated_mesh_arrays(obj, depsgraph, space="WORLD"):
 
 
 def objects_with_role(scene, role, view_layer=None, meshes_only=True):
-    """Visible objects of ``scene`` whose ``shlight.role`` is ``role`` (sphere/volume empties excluded)."""
+    """Visible objects of ``scene`` whose resolved role (:func:`.roles.resolved_role`) is ``role`` (sphere/volume
+    empties excluded)."""
     view_layer = view_layer or bpy.context.view_layer
     out = []
     for obj in scene.objects:
         if meshes_only and obj.type != "MESH":
             continue
-        if obj.shlight.kind != "NONE" or obj.shlight.role != role:
+        if obj.shlight.kind != "NONE" or resolved_role(obj) != role:
             continue
         if not obj.visible_get(view_layer=view_layer):
             continue

@@ -25,6 +25,7 @@ from ..errors import InvalidGeometryError, ShlightError
 from ..shading import culling
 from ..small_linalg import det_cofactors3
 from .scene_arrays import MeshArrays, matrix_to_numpy, read_corner_vertices, read_positions
+from .roles import resolved_role
 
 RECEIVER_ROLES = ("STATIC", "STATIC_MOVING", "DYNAMIC")
 CLUSTER_CELL = culling.DEFAULT_CELL   # m: size-based cluster count (a 15 m floor 225)
@@ -104,7 +105,7 @@ def receiver_objects(scene, view_layer=None):
     """Visible mesh objects whose role makes them shlight receivers."""
     view_layer = view_layer or bpy.context.view_layer
     return [o for o in scene.objects if o.type == "MESH" and o.shlight.kind == "NONE"
-            and o.shlight.role in RECEIVER_ROLES and o.visible_get(view_layer=view_layer)]
+            and resolved_role(o) in RECEIVER_ROLES and o.visible_get(view_layer=view_layer)]
 
 
 class DrawMesh:
@@ -225,7 +226,7 @@ def _static_key(obj, ob_eval):
     keys, not in edit mode), else None: its world arrays and cluster geometry only change with the key,
     the positions (checked every frame, one ``foreach_get``) or an edit (``depsgraph_update_post``)."""
     me = obj.data
-    if (obj.shlight.role == "DYNAMIC" or len(obj.modifiers) or obj.mode == "EDIT" or me is None
+    if (resolved_role(obj) == "DYNAMIC" or len(obj.modifiers) or obj.mode == "EDIT" or me is None
             or me.shape_keys is not None or getattr(me, "is_editmode", False)):
         return None
     m = matrix_to_numpy(ob_eval.matrix_world)
@@ -761,7 +762,7 @@ def _fold_share(scene, lighting, arrays_list, geoms, sides):
     for k, (obj, _arrays) in enumerate(arrays_list):
         a, exact = geoms[k][3], geoms[k][6]
         front, back = sides[k]
-        static_vis = prt_storage.read_meta(obj.data) is not None or (volumes and obj.shlight.role in VOLUME_ROLES)
+        static_vis = prt_storage.read_meta(obj.data) is not None or (volumes and resolved_role(obj) in VOLUME_ROLES)
         free.append((front | back) & bool(exact) & (not static_vis))
         axes.append(np.where(back[:, None], -a, a))
     halves = np.concatenate([g[4] for g in geoms])
@@ -1103,9 +1104,9 @@ def status_lines(context):
     recv = receiver_objects(scene, context.view_layer)
     spheres = read_spheres(scene)
     lines.append(("MESH_DATA", "%d receivers, %d spheres" % (len(recv), len(spheres))))
-    light = {"CAPS": "Caps", "SH": "SH"}.get(getattr(s, "light_model", "SH"), str(getattr(s, "light_model", "")))
-    lines.append(("SHADING_RENDERED", "Order %d (K=%d), %s, %s light" % (s.order, s.order * s.order, s.exp_method,
-                                                                        light)))
+    names = {p: {i.identifier: i.name for i in s.bl_rna.properties[p].enum_items} for p in ("light_model", "exp_method")}
+    lines.append(("SHADING_RENDERED", "SH Order %d, %s Sun and Sky, %s Sphere Shadows"
+                  % (s.order, names["light_model"][s.light_model], names["exp_method"][s.exp_method])))
     plan = _state["last"]
     if plan is not None:
         S = len(plan.spheres)
@@ -1129,12 +1130,12 @@ def status_lines(context):
     if _state["error"]:
         lines.append(("ERROR", _state["error"][:120]))
     try:
-        from .prt_storage import bake_status
+        from .bake_cache import bake_status    # cached: no per-vertex work per redraw
     except ImportError:
         bake_status = None
     if bake_status is not None:
         for obj in recv:
-            if obj.shlight.role in ("STATIC", "STATIC_MOVING"):
+            if resolved_role(obj) in ("STATIC", "STATIC_MOVING"):
                 ok, msg = bake_status(obj, s.order)
                 if not ok:
                     lines.append(("ERROR", "%s: %s" % (obj.name, msg)))
@@ -1158,15 +1159,11 @@ class SHLIGHT_PT_viewport(bpy.types.Panel):
     bl_region_type = "UI"
     bl_category = "SH Light"
 
+    def draw_header(self, context):
+        self.layout.prop(context.scene.shlight, "viewport_enabled", text="")
+
     def draw(self, context):
-        layout = self.layout
-        s = context.scene.shlight
-        layout.prop(s, "viewport_enabled")
-        col = layout.column(align=True)
-        col.prop(s, "order")
-        col.prop(s, "exp_method")
-        col.prop(s, "light_model")
-        col.prop(s, "display_mode")
+        layout = self.layout                   # the settings are in the Shading panel (one place each)
         box = layout.box()
         for icon, text in status_lines(context):
             box.label(text=text, icon=icon)

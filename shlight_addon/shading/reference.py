@@ -301,7 +301,7 @@ def world_cells_light(normals, vis_static, vis_total, cells, order, chunk=1024):
 
 
 def shade(points, normals, albedo, lighting, order=4, vis_static=None, receivers=None, spheres=None,
-          exp_method="HDE", display_mode="SHADED", table=None, vis_volume=None, extra_log=None):
+          exp_method="HDE", display_mode="SHADED", table=None, vis_volume=None, extra_log=None, strength=1.0):
     """The whole per-pixel shading (see the module docstring). Returns ``(N, 3)`` linear RGB.
 
     points/normals (N, 3) world; albedo (N, 3) or (3,); lighting: a ``lighting.Lighting`` or an SH
@@ -309,8 +309,14 @@ def shade(points, normals, albedo, lighting, order=4, vis_static=None, receivers
     the probe-volume sample at the points (``bake.probe_volume.sample_volumes``) or None; V_s is their
     product (:func:`static_visibility`); spheres: ``SphereSet`` or None; extra_log (K,) or (N, K): log-SH
     added to the spheres' sum before the exponentiation (a culled cluster's far spheres seen from its centre,
-    ``culling.SphereLists.pixel_log``; they occlude the SH and world-cell light only, not the caps).
+    ``culling.SphereLists.pixel_log``; they occlude the SH and world-cell light only, not the caps);
+    strength in [0, 1]: the result mixed towards the unshadowed one (no visibility, no spheres), 1 = as is.
     """
+    if strength < 1.0:
+        open_ = shade(points, normals, albedo, lighting, order, display_mode=display_mode)
+        shadowed = shade(points, normals, albedo, lighting, order, vis_static, receivers, spheres, exp_method,
+                         display_mode, table, vis_volume, extra_log)
+        return open_ + max(float(strength), 0.0) * (shadowed - open_)
     order = check_order(order, 2, 4)
     pts = np.asarray(points, float).reshape(-1, 3)
     nrm = np.asarray(normals, float).reshape(-1, 3)

@@ -252,8 +252,11 @@ float shd_cap_irradiance(float c, float alpha) {
 
 /* irradiance of one cap light, times the fraction of the cap the (clipped) spheres leave free; only the
    first ``count`` spheres are tested (all of them for local lights; for the cap suns ``counts.w``: the
-   culling puts the spheres that may overlap a sun's cap from the cluster first, culling.cull_frame) */
+   culling puts the spheres that may overlap a sun's cap from the cluster first, culling.cull_frame);
+   none while ``shd_open`` (the unshadowed picture of the shadow strength) */
+bool shd_open = false;
 vec3 shd_light(vec3 p, vec3 n, vec3 dir, float alpha, vec3 rad, float vb[SHL_K], bool shadowed, int count) {
+  if (shd_open) { count = 0; }
   float e = shd_cap_irradiance(dot(n, dir), alpha);
 #ifdef SHD_BLOCKERS
   if (e > 0.0) {
@@ -441,8 +444,15 @@ void main() {
 #endif
   float hz[SHL_K]; shd_zero(hz);
   shl_add_rotated_zonal(SHD_COS_ZONAL, n, hz);
+  /* shadow strength (light[0].w, Scene.shlight.shadow_strength): the result mixed towards the unshadowed
+     one (V_s = V_b = 1, no sphere on any light); 1 leaves it as it is */
+  float shd_strength = shd_scene.light[0].w;
+  float one[SHL_K];
+  shd_zero(one);
+  one[0] = SHL_SQRT_4PI;
 #ifdef SHD_DISPLAY_VISIBILITY
   float ao = shl_dot(vis, hz) / SHD_PI;
+  if (shd_strength < 1.0) { ao = mix(shl_dot(one, hz) / SHD_PI, ao, shd_strength); }
   frag_color = vec4(ao, ao, ao, 1.0);
 #else
   float vh[SHL_K];
@@ -458,6 +468,15 @@ void main() {
 #ifdef SHD_CAPS
   irr += shd_cap_lights(p, n, vs, vis, vb, any_used);
 #endif
+  if (shd_strength < 1.0) {
+    shd_open = true;
+    vec3 open = vec3(shl_dot(hz, lr), shl_dot(hz, lg), shl_dot(hz, lb));
+    if (shd_scene.counts.y + shd_scene.counts.z > 0.5) { open += shd_local_lights(p, n, one, false); }
+#ifdef SHD_CAPS
+    open += shd_cap_lights(p, n, one, one, one, false);
+#endif
+    irr = mix(open, irr, shd_strength);
+  }
 #ifdef SHD_RESOLVE
   vec3 albedo = texelFetch(shd_gbuf2, shd_px, 0).rgb;
 #else
@@ -552,7 +571,7 @@ def typedefs(order, volume=False, caps=False):
     the cap model's (:func:`caps_typedef`) when ``caps``."""
     own = (
         "struct ShdScene {\n"
-        "  vec4 light[%d];\n"                         # rgb radiance SH of world + suns (K rows)
+        "  vec4 light[%d];\n"                         # rgb radiance SH of world + suns (K rows); light[0].w shadow strength
         "  vec4 point_pos[%d];\n  vec4 point_power[%d];\n"
         "  vec4 area_pos[%d];\n  vec4 area_nor[%d];\n  vec4 area_power[%d];\n"
         "  vec4 counts;\n"                            # x spheres, y point lights, z area lights, w spheres for the cap suns
