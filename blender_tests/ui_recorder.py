@@ -40,8 +40,23 @@ class Recorder:
         return [a[0] for a, _k in self.of("operator")] + [a[0] for a, _k in self.of("operator_menu_enum")]
 
 
+class _Self:
+    """``self`` of a panel or menu draw: ``layout`` plus the class's attributes and methods."""
+
+    def __init__(self, cls, layout):
+        self._cls, self.layout = cls, layout
+        self.bl_idname = getattr(cls, "bl_idname", getattr(cls, "__name__", ""))
+
+    def __getattr__(self, name):
+        value = getattr(self._cls, name)
+        if callable(value) and not isinstance(value, type) and hasattr(value, "__get__"):
+            return value.__get__(self)
+        return value
+
+
 def draw(cls, context, method="draw"):
     """Run ``cls.<method>`` (a Panel or Menu class) against a :class:`Recorder`; returns it."""
     layout = Recorder()
-    getattr(cls, method)(types.SimpleNamespace(layout=layout, bl_label=getattr(cls, "bl_label", "")), context)
+    fn = cls.__dict__.get(method) or getattr(cls, method)
+    fn(_Self(cls, layout), context)
     return layout

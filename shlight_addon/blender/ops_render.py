@@ -99,7 +99,7 @@ class SHLIGHT_OT_render_preview(bpy.types.Operator):
     # no REGISTER: a redo panel would render (and write) every frame again through execute
     bl_options = set()
 
-    filepath: StringProperty(name="File path", default="//preview_####", subtype="FILE_PATH",
+    filepath: StringProperty(name="File Path", default="//preview_####", subtype="FILE_PATH",
                              description="Output path; '#' are replaced by the frame number")
     frame_start: IntProperty(name="Start", default=1)
     frame_end: IntProperty(name="End", default=1)

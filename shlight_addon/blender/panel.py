@@ -48,7 +48,7 @@ class SHLIGHT_PT_main(bpy.types.Panel):
             role, why = auto_role(obj)
             name = obj.shlight.bl_rna.properties["resolved_role"].enum_items[role].name
             layout.label(text="%s (%s)" % (name, why), icon="DECORATE_LINKED")
-        if len(context.selected_objects) > 1:
+        if context.selected_objects:
             layout.operator_menu_enum("shlight.set_role", "role", text="Set Role of Selected", icon="GROUP")
 
 

@@ -69,7 +69,7 @@ class SHLIGHT_PG_object(bpy.types.PropertyGroup):
     resolved_role: EnumProperty(name="Resolved Role", items=RESOLVED_ROLE_ITEMS, get=_get_resolved_role,
                                 description="The role this object plays: its Role, or what Auto chose")
     kind: EnumProperty(name="Kind", items=KIND_ITEMS, default="NONE",
-                       description="Marks shlight's own empties (sphere blockers, SH volumes)")
+                       description="Marks SH Light's own empties (Shadow Spheres, SH Volumes)")
     # Shadow Spheres
     opacity: FloatProperty(name="Opacity", default=1.0, min=0.0, max=1.0, subtype="FACTOR",
                            description="1 = opaque; below 1 the sphere lets light through "
