@@ -34,7 +34,7 @@ THEME = {
     "tab": (0.157, 0.157, 0.157, 1.0),
 }
 ICON_COLOURS = {"ERROR": (0.93, 0.55, 0.20, 1.0), "CHECKMARK": (0.38, 0.75, 0.38, 1.0),
-                "INFO": (0.45, 0.65, 0.95, 1.0)}
+                "INFO": (0.45, 0.65, 0.95, 1.0), "PRESET": (0.70, 0.70, 0.70, 1.0)}
 ROW_H, PAD, GAP, FONT = 22, 8, 2, 11
 
 
@@ -58,6 +58,7 @@ class RecordingLayout:
     def _child(self, kind, align=False):
         c = RecordingLayout(kind, align)
         c.enabled = self.enabled
+        c.use_property_split = self.use_property_split
         self.items.append(c)
         return c
 
@@ -87,13 +88,21 @@ class RecordingLayout:
 
     def prop(self, data, property, text=None, icon="NONE", expand=False, toggle=-1, **_kw):
         self.items.append({"type": "prop", "data": data, "property": property, "text": text, "icon": icon,
-                           "enabled": self.enabled})
+                           "enabled": self.enabled, "split": self.use_property_split and text != ""})
 
     def operator(self, operator, text=None, icon="NONE", **_kw):
         props = SimpleNamespace()
         self.items.append({"type": "operator", "idname": operator, "text": text, "icon": icon,
                            "props": props, "enabled": self.enabled})
         return props
+
+    def operator_menu_enum(self, operator, property, text=None, icon="NONE", **_kw):
+        """A menu button listing an operator's enum values: drawn as a button with a menu arrow."""
+        self.operator(operator, text=text, icon=icon)
+        self.items[-1]["menu"] = True
+
+    def popover(self, panel, text="", icon="NONE", **_kw):
+        self.items.append({"type": "popover", "panel": panel, "icon": icon})
 
     def __getattr__(self, name):
         if name.startswith("_"):
@@ -116,13 +125,34 @@ def sh_light_panels():
     return [(p, [c for c in classes if getattr(c, "bl_parent_id", "") == p.bl_idname]) for p in top]
 
 
-def record(panel_cls, context):
-    """Run ``panel_cls.draw`` against a :class:`RecordingLayout`; returns the layout."""
+def record(panel_cls, context, method="draw"):
+    """Run ``panel_cls.<method>`` (``draw``, ``draw_header``, ``draw_header_preset``) against a
+    :class:`RecordingLayout`; returns the layout (None when the panel's poll refuses or it has no such
+    method)."""
     layout = RecordingLayout()
     if hasattr(panel_cls, "poll") and not panel_cls.poll(context):
         return None
-    panel_cls.draw(SimpleNamespace(layout=layout, bl_label=panel_cls.bl_label), context)
+    if not hasattr(panel_cls, method):
+        return None
+    getattr(panel_cls, method)(SimpleNamespace(layout=layout, bl_label=panel_cls.bl_label), context)
     return layout
+
+
+def _header(panel_cls, context, x, y, w, label_x, cmds):
+    """The header's own widgets (a check box before the title, a preset icon at the right); returns the
+    title's x."""
+    head = record(panel_cls, context, "draw_header")
+    for it in (head.items if head else ()):
+        if isinstance(it, dict) and it["type"] == "prop" and prop_widgets(it)[0] == "bool":
+            on = prop_widgets(it)[2]
+            cmds.append(("rect", label_x, y + 6, 14, 14, THEME["check"] if on else THEME["field"]))
+            if on:
+                cmds.append(("text", label_x + 2, y + 17, "v", THEME["text"]))
+            label_x += 20
+    preset = record(panel_cls, context, "draw_header_preset")
+    if preset is not None and any(isinstance(i, dict) and i["type"] == "popover" for i in preset.items):
+        cmds.append(("icon", x + w - 20, y + 8, "PRESET"))
+    return label_x
 
 
 # ------------------------------------------------------------------------------------------ text of items
@@ -207,6 +237,40 @@ def _item(it, x, y, w, out):
         out.append(("rect", x, y + 1, w, ROW_H - 2, THEME["button"]))
         label = it["text"] if it["text"] is not None else _operator_label(it["idname"])
         out.append(("text_c", x + w / 2, y + 15, label, text_col, it["icon"]))
+        if it.get("menu"):
+            out.append(("text_r", x + w - 5, y + 15, "v", THEME["text_dim"]))
+        return ROW_H
+    if t == "popover":
+        return 0
+    if t == "prop" and it.get("split"):
+        # property split: the label right-aligned in the left 40 %, the widget in the rest
+        kind, label, value = prop_widgets(it)
+        lw = w * 0.4
+        if kind == "bool":      # a check box in the right column, its name after it (as Blender draws it)
+            out.append(("rect", x + lw + 2, y + 4, 14, 14, THEME["check"] if value else THEME["field"]))
+            if value:
+                out.append(("text", x + lw + 4, y + 15, "v", THEME["text"]))
+            out.append(("text", x + lw + 22, y + 15, label, text_col))
+            return ROW_H
+        if kind != "vector":
+            out.append(("text_r", x + lw - 6, y + 15, label, text_col))
+        if kind == "vector":
+            for i, v in enumerate(value):
+                out.append(("text_r", x + lw - 6, y + i * ROW_H + 15, (label if i == 0 else "XYZ"[i % 3]),
+                            text_col))
+                out.append(("rect", x + lw, y + i * ROW_H + 1, w - lw, ROW_H - 2, THEME["field"]))
+                out.append(("text_c", x + lw + (w - lw) / 2, y + i * ROW_H + 15, v, text_col, "NONE"))
+            return ROW_H * len(value)
+        out.append(("rect", x + lw, y + 1, w - lw, ROW_H - 2, THEME["button" if kind == "enum" else "field"]))
+        if kind == "enum":
+            out.append(("text", x + lw + 6, y + 15, value, text_col))
+            out.append(("text_r", x + w - 5, y + 15, "v", THEME["text_dim"]))
+        elif getattr(it["data"].bl_rna.properties[it["property"]], "subtype", "") == "FACTOR":
+            frac = float(getattr(it["data"], it["property"]))
+            out.append(("rect", x + lw, y + 1, (w - lw) * frac, ROW_H - 2, THEME["check"]))
+            out.append(("text_c", x + lw + (w - lw) / 2, y + 15, value, text_col, "NONE"))
+        else:
+            out.append(("text_c", x + lw + (w - lw) / 2, y + 15, value, text_col, "NONE"))
         return ROW_H
     if t == "prop":
         kind, label, value = prop_widgets(it)
@@ -258,8 +322,13 @@ def layout_panels(context, width):
             if sl is None:
                 continue
             sub_cmds.append(("rect", x0 + 4, yy, w - 8, 24, THEME["sub_header"]))
-            sub_cmds.append(("tri", x0 + 12, yy + 12))
-            sub_cmds.append(("text", x0 + 26, yy + 16, sp.bl_label, THEME["text"]))
+            closed = "DEFAULT_CLOSED" in getattr(sp, "bl_options", ())
+            sub_cmds.append(("tri_r" if closed else "tri", x0 + 12, yy + 12))
+            tx = _header(sp, context, x0 + 4, yy - 2, w - 8, x0 + 24, sub_cmds)
+            sub_cmds.append(("text", tx + 2, yy + 16, sp.bl_label, THEME["text"]))
+            if closed:
+                yy += 24 + GAP * 2
+                continue
             sh = _rows(sl, x0 + PAD + 6, yy + 24 + PAD, w - 2 * PAD - 12, sub_cmds)
             yy += 24 + PAD + sh + PAD
         out.append(("rect", x0, y, w, yy - y + 4, THEME["panel"]))
@@ -336,9 +405,10 @@ def draw_commands(cmds, width, height):
                             text(x, c[2], s, c[4])
                         elif kind == "icon":
                             rect(c[1], c[2], 11, 11, ICON_COLOURS.get(c[3], (0.75, 0.75, 0.75, 1.0)))
-                        elif kind == "tri":
+                        elif kind in ("tri", "tri_r"):
                             x, y = c[1], c[2]
-                            v = ((x - 4, y - 2), (x + 4, y - 2), (x, y + 3))
+                            v = (((x - 4, y - 2), (x + 4, y - 2), (x, y + 3)) if kind == "tri" else
+                                 ((x - 2, y - 4), (x - 2, y + 4), (x + 3, y)))
                             batch = batch_for_shader(shader, "TRIS", {"pos": v})
                             shader.bind()
                             shader.uniform_float("color", THEME["text_dim"])
@@ -369,7 +439,8 @@ def demo_context(obj_name=None):
     scene = bpy.context.scene
     obj = bpy.data.objects.get(obj_name) if obj_name else bpy.context.view_layer.objects.active
     return SimpleNamespace(scene=scene, object=obj, active_object=obj, view_layer=bpy.context.view_layer,
-                           screen=None, window=None, selected_objects=[obj] if obj else [],
+                           screen=None, window=None, selected_objects=[obj] if obj else [], mode="OBJECT",
+                           space_data=None,
                            collection=scene.collection, evaluated_depsgraph_get=bpy.context.evaluated_depsgraph_get)
 
 
