@@ -55,42 +55,50 @@ class SHLIGHT_PT_volume_presets(_PresetPopover, bpy.types.Panel):
     preset_add_operator = "shlight.volume_preset_add"
 
 
-class SHLIGHT_OT_bake_preset_add(AddPresetBase, bpy.types.Operator):
-    """Add or remove a bake preset (SH Order, Rays per Vertex)"""
+class _AddPreset(AddPresetBase):
+    """``AddPresetBase`` for the preset ``kind`` of a subclass (its id, popover and folder follow from it),
+    with a poll that says why it is unavailable (``unavailable(context)``: a sentence, or None)."""
 
-    bl_idname = "shlight.bake_preset_add"
-    bl_label = "Add Bake Preset"
-    preset_menu = "SHLIGHT_PT_bake_presets"
-    preset_subdir = "shlight/bake"
-    preset_defines = ["settings = bpy.context.scene.shlight"]
-    preset_values = ["settings.order", "settings.bake_rays"]
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        cls.bl_idname = "shlight.%s_preset_add" % cls.kind
+        cls.preset_menu = "SHLIGHT_PT_%s_presets" % cls.kind
+        cls.preset_subdir = "shlight/" + cls.kind
 
     @classmethod
     def poll(cls, context):
-        if getattr(context, "scene", None) is None:
-            cls.poll_message_set("No scene")
-            return False
-        return True
+        problem = cls.unavailable(context)
+        if problem:
+            cls.poll_message_set(problem)
+        return not problem
 
 
-class SHLIGHT_OT_volume_preset_add(AddPresetBase, bpy.types.Operator):
+class SHLIGHT_OT_bake_preset_add(_AddPreset, bpy.types.Operator):
+    """Add or remove a bake preset (SH Order, Rays per Vertex)"""
+
+    kind = "bake"
+    bl_label = "Add Bake Preset"
+    preset_defines = ["settings = bpy.context.scene.shlight"]
+    preset_values = ["settings.order", "settings.bake_rays"]
+
+    @staticmethod
+    def unavailable(context):
+        return None if getattr(context, "scene", None) is not None else "No scene"
+
+
+class SHLIGHT_OT_volume_preset_add(_AddPreset, bpy.types.Operator):
     """Add or remove an SH Volume preset (resolution or spacing, Rays per Probe of the active volume)"""
 
-    bl_idname = "shlight.volume_preset_add"
+    kind = "volume"
     bl_label = "Add SH Volume Preset"
-    preset_menu = "SHLIGHT_PT_volume_presets"
-    preset_subdir = "shlight/volume"
     preset_defines = ["volume = bpy.context.object.shlight"]
     preset_values = ["volume.volume_use_spacing", "volume.volume_spacing", "volume.volume_resolution",
                      "volume.volume_rays"]
 
-    @classmethod
-    def poll(cls, context):
+    @staticmethod
+    def unavailable(context):
         obj = getattr(context, "object", None)
-        if obj is None or obj.shlight.kind != "VOLUME":
-            cls.poll_message_set("Make an SH Volume the active object")
-            return False
-        return True
+        return None if obj is not None and obj.shlight.kind == "VOLUME" else "Make an SH Volume the active object"
 
 
 classes = (SHLIGHT_PT_bake_presets, SHLIGHT_PT_volume_presets, SHLIGHT_OT_bake_preset_add,
