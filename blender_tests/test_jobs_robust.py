@@ -197,3 +197,20 @@ def test_long_jobs_have_no_redo_panel():
         assert issubclass(cls, jobs.JobOperatorMixin)
         assert cls.bl_options == {"UNDO"}, cls
     assert "REGISTER" not in ops_render.SHLIGHT_OT_render_preview.bl_options
+
+
+def test_a_failing_start_leaves_nothing_behind(monkeypatch):
+    """``invoke`` itself: when adding the modal handler fails, the timer and the progress bar it already
+    started are removed again."""
+    monkeypatch.setattr(jobs, "bpy", types.SimpleNamespace(app=types.SimpleNamespace(background=False)))
+    ctx = _context()
+
+    def refuse(op):
+        raise RuntimeError("no modal handler")
+
+    ctx.window_manager.modal_handler_add = refuse
+    job = _Job()
+    op = _Operator(job)
+    assert op.invoke(ctx, _event("LEFTMOUSE", "PRESS")) == {"CANCELLED"}
+    _nothing_left(ctx)
+    assert not job.committed and "no modal handler" in op.reports[-1][1]

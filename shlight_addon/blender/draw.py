@@ -402,11 +402,11 @@ def read_prt(orig, order, report, evaluated_vertices=None):
                                "(Bake Self)" % orig.name)
     bake_order = int(meta.get("order", 0))
     if bake_order < order:
-        report.warnings.append("%s: visibility bake order %d is below the scene SH Order %d: re-bake (ignored)"
+        report.warnings.append("%s: visibility bake order %d is below the scene order %d (SH Order): re-bake (ignored)"
                                % (orig.name, bake_order, order))
         return None, meta
     if bake_order != order:
-        report.warnings.append("%s: visibility bake order %d differs from the scene SH Order %d (truncated)"
+        report.warnings.append("%s: visibility bake order %d differs from the scene order %d (SH Order; truncated)"
                                % (orig.name, bake_order, order))
     vis = prt_storage.read_visibility(mesh)
     if vis is None or not np.all(np.isfinite(vis)):

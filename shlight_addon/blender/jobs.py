@@ -167,8 +167,7 @@ class JobOperatorMixin:
             wm.modal_handler_add(self)
             self._status(context)
         except Exception as exc:
-            self._cleanup(context)
-            return self._fail(job.title, exc)
+            return self._stop(context, exc)
         return {"RUNNING_MODAL"}
 
     def _status(self, context, text=None):
