@@ -220,7 +220,8 @@ def test_panel_status_says_what_is_active_and_why_something_is_off(blank, monkey
     blockers = [o for o in scene.objects if o.shlight.kind == "BLOCKER"]
     text = [t for _icon, t in viewport.status_lines(ctx)]
     assert "%d receivers, %d spheres" % (len(receivers), len(blockers)) in text
-    assert "SH Order 4, Sharp Sun and Sky, %s Sphere Shadows" % {"HDE": "Accurate", "OL": "Fast"}[scene.shlight.exp_method] in text
+    method = {"HDE": "Accurate", "OL": "Fast"}[scene.shlight.exp_method]
+    assert "SH Order 4, Sharp Sun and Sky, %s Sphere Shadows" % method in text
     assert "Floor: no visibility bake" in text
     assert not any("Switch to Solid" in t for t in text)
     ctx.space_data = types.SimpleNamespace(shading=types.SimpleNamespace(type="WIREFRAME"))

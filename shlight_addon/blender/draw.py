@@ -402,8 +402,8 @@ def read_prt(orig, order, report, evaluated_vertices=None):
                                "(Bake Self)" % orig.name)
     bake_order = int(meta.get("order", 0))
     if bake_order < order:
-        report.warnings.append("%s: visibility bake order %d is below the scene order %d (SH Order): re-bake (ignored)"
-                               % (orig.name, bake_order, order))
+        report.warnings.append("%s: visibility bake order %d is below the scene order %d (SH Order): re-bake "
+                               "(ignored)" % (orig.name, bake_order, order))
         return None, meta
     if bake_order != order:
         report.warnings.append("%s: visibility bake order %d differs from the scene order %d (SH Order; truncated)"

@@ -1,5 +1,6 @@
 """Shadow Spheres (sphere blockers) in Blender: ``shlight.fit_spheres``, ``shlight.clear_spheres``,
-``shlight.show_spheres``, the "Shadow Spheres" sub-panel, and :func:`read_blockers` (what the shading reads every frame).
+``shlight.show_spheres``, the "Shadow Spheres" sub-panel, and :func:`read_blockers` (what the shading reads
+every frame).
 
 Storage (docs/architecture.md): one empty per sphere, ``empty_display_type='SPHERE'``, world radius =
 ``empty_display_size x`` the largest world-scale axis, ``shlight.kind='BLOCKER'``, ``opacity``,

@@ -161,7 +161,8 @@ def bake_status(obj, scene_order=None, hash_fn=None):
         return False, "visibility bake incomplete: attributes %s missing" % ", ".join(
             n for n in attribute_names(order) if mesh.attributes.get(n) is None)
     if int(meta["vertices"]) != len(mesh.vertices):
-        return False, "stale visibility bake: %d vertices baked, mesh has %d" % (int(meta["vertices"]), len(mesh.vertices))
+        return False, "stale visibility bake: %d vertices baked, mesh has %d" % (int(meta["vertices"]),
+                                                                                  len(mesh.vertices))
     if meta.get("geometry_hash") and meta["geometry_hash"] != (hash_fn or geometry_hash)(obj, meta["mode"]):
         what = "geometry or placement" if meta["mode"] == "SCENE" else "geometry"
         return False, "stale visibility bake: the %s changed since the bake" % what

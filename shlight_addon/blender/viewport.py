@@ -1104,7 +1104,8 @@ def status_lines(context):
     recv = receiver_objects(scene, context.view_layer)
     spheres = read_spheres(scene)
     lines.append(("MESH_DATA", "%d receivers, %d spheres" % (len(recv), len(spheres))))
-    names = {p: {i.identifier: i.name for i in s.bl_rna.properties[p].enum_items} for p in ("light_model", "exp_method")}
+    names = {p: {i.identifier: i.name for i in s.bl_rna.properties[p].enum_items}
+             for p in ("light_model", "exp_method")}
     lines.append(("SHADING_RENDERED", "SH Order %d, %s Sun and Sky, %s Sphere Shadows"
                   % (s.order, names["light_model"][s.light_model], names["exp_method"][s.exp_method])))
     plan = _state["last"]

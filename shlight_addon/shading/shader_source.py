@@ -571,7 +571,7 @@ def typedefs(order, volume=False, caps=False):
     the cap model's (:func:`caps_typedef`) when ``caps``."""
     own = (
         "struct ShdScene {\n"
-        "  vec4 light[%d];\n"                         # rgb radiance SH of world + suns (K rows); light[0].w shadow strength
+        "  vec4 light[%d];\n"                         # rgb radiance SH of world + suns (K rows); [0].w strength
         "  vec4 point_pos[%d];\n  vec4 point_power[%d];\n"
         "  vec4 area_pos[%d];\n  vec4 area_nor[%d];\n  vec4 area_power[%d];\n"
         "  vec4 counts;\n"                            # x spheres, y point lights, z area lights, w spheres for the cap suns
