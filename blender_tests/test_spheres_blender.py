@@ -38,8 +38,8 @@ def test_fit_static_mesh_storage_and_follow(blank):
     assert bpy.ops.shlight.fit_spheres(count=6) == {"FINISHED"}
     spheres = _spheres_of("Box")
     assert len(spheres) == 6
-    coll = bpy.data.collections["SH Blockers / Box"]
-    assert coll.name in bpy.data.collections["SH Blockers"].children
+    coll = bpy.data.collections["Shadow Spheres / Box"]
+    assert coll.name in bpy.data.collections["Shadow Spheres"].children
     assert all(s.empty_display_type == "SPHERE" and s.parent == obj and s.shlight.opacity == 1.0
                and s.shlight.blocker_enabled and s.name in coll.objects for s in spheres)
     report = coll[ops_spheres.REPORT_KEY]
@@ -69,7 +69,7 @@ def test_fit_static_mesh_storage_and_follow(blank):
     assert len(_spheres_of("Box")) == 4
     _activate(_spheres_of("Box")[0])  # clear from a selected sphere works too
     assert bpy.ops.shlight.clear_spheres() == {"FINISHED"}
-    assert _spheres_of("Box") == [] and "SH Blockers / Box" not in bpy.data.collections
+    assert _spheres_of("Box") == [] and "Shadow Spheres / Box" not in bpy.data.collections
     assert obj.name in bpy.data.objects
 
 
@@ -114,7 +114,7 @@ def test_bad_input_leaves_nothing(blank):
     with pytest.raises(RuntimeError, match="no deform bones"):
         bpy.ops.shlight.fit_spheres(count=2)
     assert [o for o in bpy.data.objects if o.shlight.kind == "BLOCKER"] == []
-    assert "SH Blockers" not in bpy.data.collections
+    assert "Shadow Spheres" not in bpy.data.collections
 
 
 def test_cancel_midway_writes_nothing(blank):

@@ -298,3 +298,24 @@ def test_stale_checks_are_cached_for_redraws_and_redone_after_an_edit(blank, mon
     redraw()
     assert len(calls) == 3
     bake_cache.clear()
+
+
+def test_shadow_spheres_of_an_older_file_are_found_and_renamed(blank):
+    """Files saved before the name "Shadow Spheres" keep their spheres in "SH Blockers / <object>": show and
+    hide, the panel's fit report and a new fit find them; the new fit gives the collections the new name."""
+    from shlight_addon.blender import ops_spheres
+    box = _cube("Box")
+    _select(box, active=box)
+    assert bpy.ops.shlight.fit_spheres(count=3) == {"FINISHED"}
+    root = bpy.data.collections["Shadow Spheres"]
+    coll = bpy.data.collections["Shadow Spheres / Box"]
+    root.name, coll.name = "SH Blockers", "SH Blockers / Box"          # as an older file has them
+    assert ops_spheres.fit_collection("Box") == coll
+    assert bpy.ops.shlight.show_spheres(show=False) == {"FINISHED"}
+    assert root.hide_viewport and coll.hide_viewport
+    texts = [k.get("text") for _a, k in draw(bpy.types.SHLIGHT_PT_spheres, _context(blank, box, [box])).of("label")]
+    assert "3 Spheres" in texts
+    assert bpy.ops.shlight.fit_spheres(count=2) == {"FINISHED"}
+    assert "SH Blockers" not in bpy.data.collections and "SH Blockers / Box" not in bpy.data.collections
+    assert len(bpy.data.collections["Shadow Spheres / Box"].objects) == 2
+    assert bpy.data.collections["Shadow Spheres / Box"].name in bpy.data.collections["Shadow Spheres"].children

@@ -4,7 +4,9 @@ every frame).
 
 Storage (docs/architecture.md): one empty per sphere, ``empty_display_type='SPHERE'``, world radius =
 ``empty_display_size x`` the largest world-scale axis, ``shlight.kind='BLOCKER'``, ``opacity``,
-``blocker_enabled``, ``proxy_source``; collection ``"SH Blockers / <object>"`` inside ``"SH Blockers"``.
+``blocker_enabled``, ``proxy_source``; collection ``"Shadow Spheres / <object>"`` inside ``"Shadow Spheres"``
+(files from before the name carry ``"SH Blockers"``: found by :func:`fit_collection` and
+:func:`root_collections`, renamed when the object is fitted again).
 The collection holds the fit report as ID property ``shl_sphere_fit`` (dict).
 
 Skinned meshes (an Armature modifier): vertices of the *rest* shape are grouped by their dominant deform
@@ -29,12 +31,24 @@ from .jobs import Job, JobOperatorMixin
 from .scene_arrays import evaluated_mesh_arrays, matrix_to_numpy, mesh_arrays_from_mesh
 from .panel import SubPanel
 
-ROOT_COLLECTION = "SH Blockers"
+ROOT_COLLECTION = "Shadow Spheres"
+LEGACY_ROOT = "SH Blockers"   # the collections' name in files saved before "Shadow Spheres"
 REPORT_KEY = "shl_sphere_fit"
 
 
-def collection_name(obj_name):
-    return "%s / %s" % (ROOT_COLLECTION, obj_name)
+def collection_name(obj_name, root=ROOT_COLLECTION):
+    return "%s / %s" % (root, obj_name)
+
+
+def fit_collection(obj_name):
+    """The collection holding ``obj_name``'s spheres (or its legacy-named one), or None."""
+    return (bpy.data.collections.get(collection_name(obj_name))
+            or bpy.data.collections.get(collection_name(obj_name, LEGACY_ROOT)))
+
+
+def root_collections():
+    """The top collections of the spheres: ``"Shadow Spheres"`` and a legacy ``"SH Blockers"`` if present."""
+    return [c for c in (bpy.data.collections.get(n) for n in (ROOT_COLLECTION, LEGACY_ROOT)) if c is not None]
 
 
 @dataclass
@@ -59,7 +73,7 @@ def _blocker_visible(obj, view_layer, show_all, in_layer):
         return False
     if obj.visible_get(view_layer=view_layer):
         return True
-    # "Show spheres" off hides the SH Blockers collection in the viewport only: they still cast
+    # "Show Shadow Spheres" off hides their collections in the viewport only: they still cast
     return not show_all and not obj.hide_get(view_layer=view_layer) and not obj.hide_viewport
 
 
@@ -305,15 +319,16 @@ def _in_thread(work, lo, hi, poll=0.01):
 
 
 def _ensure_collection(scene, obj_name):
-    root = bpy.data.collections.get(ROOT_COLLECTION)
-    if root is None:
-        root = bpy.data.collections.new(ROOT_COLLECTION)
+    roots = root_collections()
+    root = roots[0] if roots else bpy.data.collections.new(ROOT_COLLECTION)
+    root.name = ROOT_COLLECTION               # a legacy "SH Blockers" takes the new name
     if root.name not in scene.collection.children:
         scene.collection.children.link(root)
     name = collection_name(obj_name)
-    coll = bpy.data.collections.get(name)
+    coll = fit_collection(obj_name)
     if coll is None:
         coll = bpy.data.collections.new(name)
+    coll.name = name
     if coll.name not in root.children:
         root.children.link(coll)
     return coll
@@ -326,7 +341,7 @@ def remove_spheres(obj_name):
               and o.shlight.proxy_source == obj_name]:
         bpy.data.objects.remove(o, do_unlink=True)
         n += 1
-    coll = bpy.data.collections.get(collection_name(obj_name))
+    coll = fit_collection(obj_name)
     if coll is not None:
         scene = bpy.context.scene
         for o in list(coll.objects):  # anything else the user put there is kept in the scene
@@ -346,8 +361,7 @@ def _source_of(obj):
 
 def set_spheres_shown(show):
     """Show or hide the Shadow Spheres' collections in the viewport (``Scene.shlight.show_spheres``'s update)."""
-    root = bpy.data.collections.get(ROOT_COLLECTION)
-    if root is not None:
+    for root in root_collections():
         for coll in [root] + list(root.children):
             coll.hide_viewport = not show
 
@@ -429,7 +443,7 @@ class SHLIGHT_OT_show_spheres(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if bpy.data.collections.get(ROOT_COLLECTION) is None:
+        if not root_collections():
             cls.poll_message_set("There are no Shadow Spheres: fit some first (Fit Shadow Spheres)")
             return False
         return True
@@ -465,7 +479,7 @@ class SHLIGHT_PT_spheres(SubPanel, bpy.types.Panel):
             box.prop(obj.shlight, "blocker_enabled")
             box.label(text="Fitted to %s" % obj.shlight.proxy_source)
         name = _source_of(obj)
-        coll = bpy.data.collections.get(collection_name(name)) if name else None
+        coll = fit_collection(name) if name else None
         report = coll.get(REPORT_KEY) if coll is not None else None
         if report:
             box = layout.box()
