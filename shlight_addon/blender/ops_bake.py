@@ -243,7 +243,7 @@ def bake_poll_problem(context):
     ok, message = embree_status()
     if not ok:
         return message
-    if any(o.type == "MESH" for o in context.selected_objects):
+    if any(o.type == "MESH" for o in getattr(context, "selected_objects", None) or ()):
         return None
     scene = context.scene
     if any(o.type == "MESH" and o.shlight.kind == "NONE" and resolved_role(o) in ("STATIC", "STATIC_MOVING")

@@ -392,7 +392,7 @@ class SHLIGHT_OT_fit_spheres(JobOperatorMixin, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        problem = _fit_target_problem(context.active_object)
+        problem = _fit_target_problem(getattr(context, "active_object", None))
         if problem:
             cls.poll_message_set(problem)
             return False
@@ -414,7 +414,7 @@ class SHLIGHT_OT_clear_spheres(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        name = _source_of(context.active_object)
+        name = _source_of(getattr(context, "active_object", None))
         if name is None:
             cls.poll_message_set("No active object: select the object whose Shadow Spheres to delete")
             return False

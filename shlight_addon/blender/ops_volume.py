@@ -57,7 +57,8 @@ def fit_box(lo, hi, margin):
 
 def _volume_fit_objects(context):
     """The meshes Add SH Volume fits its box to: the selected ones, or every visible Static mesh."""
-    selected = [o for o in context.selected_objects if o.type == "MESH" and o.shlight.kind == "NONE"]
+    selected = [o for o in getattr(context, "selected_objects", None) or ()
+                if o.type == "MESH" and o.shlight.kind == "NONE"]
     return selected or objects_with_role(context.scene, "STATIC", context.view_layer)
 
 
@@ -76,7 +77,7 @@ class SHLIGHT_OT_add_volume(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if context.mode != "OBJECT":
+        if getattr(context, "mode", "OBJECT") != "OBJECT":
             cls.poll_message_set("Switch to Object Mode to add an SH Volume")
             return False
         if not _volume_fit_objects(context):
