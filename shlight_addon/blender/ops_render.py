@@ -10,7 +10,8 @@ file (a still).
 
 Before anything is drawn the output folder is checked (:func:`output_problem`): a folder that cannot be
 created, a path under a file, or a folder without write permission gives one error report and writes
-nothing. Also the "Shading" sub-panel (Scene.shlight.order / exp_method / light_model / display_mode).
+nothing. Also the "Shading" sub-panel (the one place of Scene.shlight.order / shadow_strength / light_model /
+exp_method / display_mode) and the "Render" sub-panel.
 """
 import os
 import tempfile
@@ -95,9 +96,10 @@ class SHLIGHT_OT_render_preview(bpy.types.Operator):
 
     bl_idname = "shlight.render_preview"
     bl_label = "Render SH Preview"
-    bl_options = {"REGISTER"}
+    # no REGISTER: a redo panel would render (and write) every frame again through execute
+    bl_options = set()
 
-    filepath: StringProperty(name="File path", default="//preview_####", subtype="FILE_PATH",
+    filepath: StringProperty(name="File Path", default="//preview_####", subtype="FILE_PATH",
                              description="Output path; '#' are replaced by the frame number")
     frame_start: IntProperty(name="Start", default=1)
     frame_end: IntProperty(name="End", default=1)
@@ -106,6 +108,13 @@ class SHLIGHT_OT_render_preview(bpy.types.Operator):
                                                     ("OPEN_EXR_MULTILAYER", "OpenEXR multilayer",
                                                      "32-bit float, linear, every pass")),
                               default="PNG")
+
+    @classmethod
+    def poll(cls, context):
+        if context.scene is None or context.scene.camera is None:
+            cls.poll_message_set("The scene has no camera to render from: set one in Scene Properties > Scene")
+            return False
+        return True
 
     def execute(self, context):
         scene = context.scene
@@ -167,20 +176,38 @@ class SHLIGHT_OT_render_preview(bpy.types.Operator):
 
 
 class SHLIGHT_PT_shading(SubPanel, bpy.types.Panel):
+    """The one place of the shading settings (used by the viewport and by Render SH Preview)"""
+
     bl_idname = "SHLIGHT_PT_shading"
     bl_label = "Shading"
 
     def draw(self, context):
         layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
         s = context.scene.shlight
         col = layout.column()
         col.prop(s, "order")
-        col.prop(s, "exp_method")
+        col.prop(s, "shadow_strength", slider=True)
         col.prop(s, "light_model")
+        col.prop(s, "exp_method")
         col.prop(s, "display_mode")
-        op = col.operator(SHLIGHT_OT_render_preview.bl_idname, icon="RENDER_STILL")
-        op.frame_start = context.scene.frame_current
-        op.frame_end = context.scene.frame_current
 
 
-classes = (SHLIGHT_OT_render_preview, SHLIGHT_PT_shading)
+class SHLIGHT_PT_render(SubPanel, bpy.types.Panel):
+    bl_idname = "SHLIGHT_PT_render"
+    bl_label = "Render"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        scene = context.scene
+        op = layout.operator(SHLIGHT_OT_render_preview.bl_idname, icon="RENDER_STILL")
+        op.frame_start = op.frame_end = scene.frame_current
+        op = layout.operator(SHLIGHT_OT_render_preview.bl_idname, text="Render SH Animation", icon="RENDER_ANIMATION")
+        op.frame_start, op.frame_end = scene.frame_start, scene.frame_end
+        if scene.camera is not None:
+            layout.label(text="Camera: %s" % scene.camera.name, icon="CAMERA_DATA")
+
+
+classes = (SHLIGHT_OT_render_preview, SHLIGHT_PT_shading, SHLIGHT_PT_render)
