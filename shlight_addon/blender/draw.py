@@ -32,7 +32,7 @@ from ..sh.basis import SQRT_4PI
 from ..shading import shader_source as src
 from ..small_linalg import det3, inv3, inv4
 from . import lighting_arrays
-from .scene_arrays import culls_back_faces, matrix_to_numpy
+from .scene_arrays import culls_back_faces, instance_receivers, matrix_to_numpy
 
 #: roles whose receivers sample the probe volumes at the pixel (Static receivers use their PRT bake)
 VOLUME_ROLES = ("STATIC_MOVING", "DYNAMIC")
@@ -784,6 +784,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             added.append(len(items) - 1)
         return added
     add_items([(i, ob) for i, ob in indexed if i not in later_ids])
+    _add_instance_items(depsgraph, order, report, volumes, len(objects), items, plans, entries)
     report.spheres = len(spheres)
     kinds = sorted({it[4] for it in items} | ({(False, True)} if later else set()))  # (rotate, unit V_s):
     # self-baked receivers rotate their PRT; receivers with neither a bake nor a volume sample skip the static
@@ -948,6 +949,41 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         _set_facing(False, False)
         gpu.state.blend_set(blend)
     return report
+
+
+def _add_instance_items(depsgraph, order, report, volumes, first_id, items, plans, entries):
+    """Append draw items for the mesh instances of the evaluated depsgraph (collection and geometry-nodes
+    instances; ``scene_arrays.instance_receivers``). An instance has no per-place bake: it is lit by the SH
+    volumes (when the scene has any) and the blockers, times its source's SELF bake rotated by the instance's
+    matrix when the source has one (as Static-moving receivers are); a SCENE bake of the source belongs to the
+    source's own place and is not used. Drawn forward (no frame plan covers them)."""
+    inst, left = instance_receivers(depsgraph)
+    for name in sorted(set(left)):
+        report.warnings.append("%s: geometry-nodes instances of geometry that is not an object are not drawn "
+                               "(Realize Instances to draw them)" % name)
+    made = {}
+    for j, (orig, model, _parent) in enumerate(inst):
+        use_volume = volumes is not None
+        key = orig.name
+        if key not in made:
+            entry, batch = _mesh_entry(orig.evaluated_get(depsgraph), orig, order, report, None,
+                                       unit_vs=not use_volume)
+            made[key] = (entry, batch, _albedo(orig, report), culls_back_faces(orig))
+        entry, batch, (color, tex), cull_back = made[key]
+        if entry is None:
+            continue
+        rotation = None
+        if entry.has_prt and entry.prt_mode == "SELF":
+            r3 = model[:3, :3] / np.maximum(np.linalg.norm(model[:3, :3], axis=0), 1e-30)[None]
+            if det3(r3) > 0 and np.allclose(r3 @ r3.T, np.eye(3), atol=1e-4):
+                rotation = r3
+        has_prt = rotation is not None
+        kind = (has_prt, UNIT_VS_VARIANT and not has_prt and not use_volume)
+        items.append((batch, model, _object_ubo(color, tex is not None, has_prt, float(first_id + j), rotation, order,
+                                                use_volume, model), tex, kind,
+                      bool(det3(model[:3, :3]) < 0.0), cull_back))
+        plans.append(None)
+        entries.append(entry)
 
 
 class _Variants(dict):

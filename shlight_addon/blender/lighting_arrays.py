@@ -61,7 +61,8 @@ def image_pixels(image):
 
 def _world_source(world, warnings):
     """What the world's background emits: ``None`` (black), ``("color", rgb (3,))`` or
-    ``("image", key, pixels (H, W, C), strength)`` (an equirect Environment Texture; key for caches)."""
+    ``("image", key, pixels (H, W, C), strength, rotation)`` (an equirect Environment Texture; key for caches;
+    ``rotation`` None or the ``(3, 3)`` of a world Mapping node, :func:`_mapping_rotation`)."""
     if world is None:
         return None
     if not world.use_nodes or world.node_tree is None:
@@ -88,17 +89,70 @@ def _world_source(world, warnings):
         if src.projection != "EQUIRECTANGULAR":
             warnings.append("environment projection %s is not supported: treated as equirectangular"
                             % src.projection)
-        if src.inputs["Vector"].links:
-            warnings.append("environment texture vector input (mapping) is ignored")
+        rotation = _mapping_rotation(src.inputs["Vector"], warnings)
         key, pix = _image_key(src.image)
         w, h = src.image.size
         if w == 0 or h == 0:
             raise ShlightError("world image %r has no pixels (missing file?)" % src.image.name)
-        return ("image", key, pix.reshape(h, w, src.image.channels), strength)
+        return ("image", key, pix.reshape(h, w, src.image.channels), strength, rotation)
     if src.type == "RGB":
         return ("color", np.array(src.outputs[0].default_value[:3], dtype=np.float64) * strength)
     warnings.append("world colour comes from a %s node: its input default is used" % src.type)
     return ("color", np.array(col_in.default_value[:3], dtype=np.float64) * strength)
+
+
+def _euler_xyz(angles):
+    """``(3, 3)`` rotation of Blender's XYZ Euler angles (``Rz @ Ry @ Rx``, as mathutils and Cycles)."""
+    (cx, cy, cz), (sx, sy, sz) = np.cos(angles), np.sin(angles)
+    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def _mapping_rotation(vector_input, warnings):
+    """``R (3, 3)`` with which the environment texture is looked up at ``R d`` for the view direction ``d``
+    (a Mapping node between the world's generated coordinates and the texture), or None (no mapping).
+
+    Handled: Texture Coordinate (Generated, or none) -> Mapping (Point / Vector / Normal: its rotation; Texture:
+    the inverse) -> Environment Texture, with unit (or uniform) scale and, for Point / Texture, no location
+    (a location does not move a direction rigidly); other set-ups are ignored with a warning."""
+    if not vector_input.links:
+        return None
+    node = vector_input.links[0].from_node
+    if node.type == "TEX_COORD" and vector_input.links[0].from_socket.name == "Generated":
+        return None
+    if node.type != "MAPPING":
+        warnings.append("environment texture vector comes from a %s node: ignored" % node.type)
+        return None
+    inputs = node.inputs
+    src_in = inputs["Vector"]
+    if src_in.links and not (src_in.links[0].from_node.type == "TEX_COORD"
+                             and src_in.links[0].from_socket.name == "Generated"):
+        warnings.append("the world mapping's vector is not the generated coordinate: mapping ignored")
+        return None
+    if any(inputs[name].links for name in ("Location", "Rotation", "Scale") if name in inputs):
+        warnings.append("the world mapping is driven by nodes: mapping ignored")
+        return None
+    scale = np.array(inputs["Scale"].default_value[:]) if "Scale" in inputs else np.ones(3)
+    if not (np.all(scale > 0) and np.ptp(scale) <= 1e-6 * np.max(np.abs(scale))):
+        warnings.append("the world mapping's scale is not uniform: its rotation alone is used")
+    if node.vector_type in ("POINT", "TEXTURE") and np.any(np.array(inputs["Location"].default_value[:]) != 0.0):
+        warnings.append("the world mapping's location is ignored (a direction has no position)")
+    rot = _euler_xyz(np.array(inputs["Rotation"].default_value[:], dtype=np.float64))
+    return rot.T if node.vector_type == "TEXTURE" else rot
+
+
+def _rotated(value, kind, rotation):
+    """World data of :func:`_from_source` for a texture looked up at ``rotation @ d``: the radiance seen at
+    ``d`` is the unrotated one at ``R d``, so cells move to ``R^T u`` and the SH turn by ``R^T``."""
+    if rotation is None:
+        return value
+    if kind == "cells":
+        return shl.WorldCells(value.dirs @ rotation, value.solid, value.radiance)
+    from ..sh.rotation import SHRotation
+    order = int(round(np.sqrt(value.shape[0])))
+    return SHRotation(rotation.T, order).apply_channels(value)
 
 
 #: per kind of world data: (from a constant colour, from an image at strength 1, scaled by the strength)
@@ -117,11 +171,11 @@ def _from_source(source, kind, arg):
         return constant(np.zeros(3), arg)
     if source[0] == "color":
         return constant(source[1], arg)
-    _, key, pix, strength = source
+    _, key, pix, strength, rotation = source
     value = _world_cache.get((kind, key, arg))
     if value is None:
         value = _world_cache[(kind, key, arg)] = from_image(pix, arg)
-    return scaled(value, strength)
+    return _rotated(scaled(value, strength), kind, rotation)
 
 
 def world_sh(world, order, warnings=None):

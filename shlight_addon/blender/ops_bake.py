@@ -14,12 +14,23 @@ count (subdivision, ...), each original vertex is moved along its normal onto th
 (nearest hit within its longest incident edge, :func:`..bake.visibility_bake.snap_to_surface`), keeps
 its original normal, and is baked there against the evaluated casters ("SNAPPED"; vertices with no
 surface in reach stay at their original position).
+
+Shared meshes (SCENE mode): one set of point attributes holds the visibility of one place, so a receiver
+whose mesh other objects use too (linked duplicates, Alt+D) is baked only with ``make_single_user``: the
+commit then gives it a copy of the mesh of its own (the first receiver of a mesh keeps the original when no
+other object uses it). Without it such receivers are skipped and the report names the objects of each
+shared mesh (:func:`shared_mesh_groups`). SELF bakes are in object space and stay shared.
+
+Generative modifiers (Array, Mirror, Geometry Nodes, Screw, Solidify, ...; :func:`generative_modifiers`)
+put several evaluated places on one base vertex: the base mesh cannot hold their visibility and the draw
+ignores such a bake. The report names them; ``apply_modifiers`` bakes the evaluated mesh itself and the
+commit makes it the object's mesh (a new mesh from the evaluated object, modifiers removed).
 """
 import time
 
 import bpy
 import numpy as np
-from bpy.props import EnumProperty, IntProperty
+from bpy.props import BoolProperty, EnumProperty, IntProperty
 
 from ..bake.ray_engine import RayScene, embree_status, thread_pool, validate_mesh
 from ..bake.visibility_bake import DirectionPool, VisibilityBake, snap_to_surface
@@ -36,6 +47,36 @@ MODE_ITEMS = (
 )
 
 
+#: modifier types that can put copies of base vertices at other places (their visibility differs)
+GENERATIVE_MODIFIERS = frozenset(("ARRAY", "MIRROR", "NODES", "SCREW", "SOLIDIFY", "WELD", "BOOLEAN",
+                                  "BUILD", "DECIMATE", "EDGE_SPLIT", "MASK", "MULTIRES", "REMESH", "SKIN",
+                                  "TRIANGULATE", "WIREFRAME", "OCEAN", "PARTICLE_INSTANCE", "EXPLODE"))
+#: of those, the ones that copy geometry to other places (a snapped base bake is wrong there)
+COPYING_MODIFIERS = frozenset(("ARRAY", "MIRROR", "NODES", "SCREW", "SOLIDIFY", "PARTICLE_INSTANCE",
+                               "WIREFRAME", "SKIN"))
+
+
+def generative_modifiers(obj):
+    """Names of the enabled (viewport) modifiers of ``obj`` that copy its geometry to other places."""
+    return [m.name for m in obj.modifiers if m.type in COPYING_MODIFIERS and m.show_viewport]
+
+
+def shared_mesh_groups(objects, scene):
+    """``{mesh name: [object names]}`` of the meshes among ``objects`` that more than one object of
+    ``scene`` uses (every user in the scene is listed, receivers first)."""
+    users = {}
+    for ob in scene.objects:
+        if ob.type == "MESH" and ob.data is not None:
+            users.setdefault(ob.data.name, []).append(ob.name)
+    out = {}
+    for obj in objects:
+        names = users.get(obj.data.name, [])
+        if len(names) > 1 and obj.data.name not in out:
+            wanted = [o.name for o in objects if o.data == obj.data]
+            out[obj.data.name] = wanted + [n for n in names if n not in wanted]
+    return out
+
+
 class _Receiver:
     """Arrays of one receiver, gathered before the job runs (names, not Blender references, are kept)."""
 
@@ -43,6 +84,8 @@ class _Receiver:
         self.object_name = obj.name
         self.mesh_name = obj.data.name
         self.n_vertices = len(obj.data.vertices)
+        self.single_user = False        # commit gives the object its own copy of the mesh (shared mesh)
+        self.apply_modifiers = False    # commit makes the evaluated mesh the object's mesh
         self.evaluated = evaluated      # MeshArrays of the evaluated mesh (bake space)
         self.points = points            # (V, 3) original-vertex positions in bake space
         self.normals = normals          # (V, 3)
@@ -70,8 +113,10 @@ def _longest_incident_edge(mesh, points):
     return out
 
 
-def _gather_receiver(obj, depsgraph, mode, notes):
-    """Receiver arrays of one object; raises :class:`InvalidGeometryError` (the object is then skipped)."""
+def _gather_receiver(obj, depsgraph, mode, notes, apply_modifiers=False):
+    """Receiver arrays of one object; raises :class:`InvalidGeometryError` (the object is then skipped).
+    ``apply_modifiers``: an object with generative modifiers is baked at its evaluated vertices (the commit
+    makes the evaluated mesh its own)."""
     space = "WORLD" if mode == "SCENE" else "OBJECT"
     mesh = obj.data
     if len(mesh.polygons) == 0:
@@ -82,6 +127,20 @@ def _gather_receiver(obj, depsgraph, mode, notes):
     if space == "WORLD" and np.linalg.det(evaluated.matrix[:3, :3]) < 0.0:
         notes.append(("WARNING", "%s has a negative scale (mirrored): its normals and face winding were "
                                  "corrected for the bake" % obj.name))
+    copying = generative_modifiers(obj)
+    if copying and apply_modifiers:
+        rec = _Receiver(obj, evaluated, evaluated.vertices, evaluated.normals, "EVALUATED")
+        rec.n_vertices = len(evaluated.vertices)
+        rec.apply_modifiers = True
+        notes.append(("INFO", "%s: modifiers %s applied; the evaluated mesh (%d vertices) was baked"
+                      % (obj.name, ", ".join(copying), rec.n_vertices)))
+        return rec
+    if copying:
+        notes.append(("WARNING", "%s: modifier%s %s cop%s the mesh to other places, where the base mesh's bake "
+                                 "cannot hold the right visibility (the copies are drawn without it): apply the "
+                                 "modifier%s, or bake with Apply Modifiers"
+                      % (obj.name, "s" if len(copying) > 1 else "", ", ".join(copying),
+                         "y" if len(copying) > 1 else "ies", "s" if len(copying) > 1 else "")))
     if len(evaluated.vertices) == nv:
         return _Receiver(obj, evaluated, evaluated.vertices, evaluated.normals, "EVALUATED")
     original = mesh_arrays_from_mesh(mesh, evaluated.matrix if space == "WORLD" else None, obj.name)
@@ -151,7 +210,9 @@ class BakeVisibilityJob(Job):
             obj = bpy.data.objects.get(rec.object_name)
             if obj is None or obj.type != "MESH" or obj.data.name != rec.mesh_name:
                 raise BakeDataError("%s changed during the bake; nothing was written" % rec.object_name)
-            if len(obj.data.vertices) != rec.n_vertices or rec.coeffs.shape[0] != rec.n_vertices:
+            count = (len(obj.evaluated_get(context.evaluated_depsgraph_get()).data.vertices) if rec.apply_modifiers
+                     else len(obj.data.vertices))
+            if count != rec.n_vertices or rec.coeffs.shape[0] != rec.n_vertices:
                 raise BakeDataError("%s: the vertex count changed during the bake; nothing was written"
                                     % rec.object_name)
             if not np.all(np.isfinite(rec.coeffs)):
@@ -159,6 +220,7 @@ class BakeVisibilityJob(Job):
                                     % rec.object_name)
             targets.append((rec, obj))
         stamp = time.strftime("%Y-%m-%dT%H:%M:%S")
+        made_single, applied = self._own_meshes(context, targets)
         for rec, obj in targets:
             meta = {
                 "order": self.order, "rays": self.rays, "mode": self.mode, "seconds": float(rec.seconds),
@@ -173,12 +235,45 @@ class BakeVisibilityJob(Job):
                                    % (rec.object_name, rec.invalid_normals)))
         verts = sum(r.n_vertices for r in self.receivers)
         secs = sum(r.seconds for r in self.receivers)
-        return "PRT %s bake: %d object%s, %d vertices, order %d, %d rays, %.2f s" % (
-            self.mode.lower(), len(targets), "" if len(targets) == 1 else "s", verts, self.order, self.rays, secs)
+        extra = ""
+        if made_single:
+            extra += "; made single user (own mesh copy): %s" % ", ".join(made_single)
+        if applied:
+            extra += "; modifiers applied: %s" % ", ".join(applied)
+        return "PRT %s bake: %d object%s, %d vertices, order %d, %d rays, %.2f s%s" % (
+            self.mode.lower(), len(targets), "" if len(targets) == 1 else "s", verts, self.order, self.rays, secs,
+            extra)
+
+    @staticmethod
+    def _own_meshes(context, targets):
+        """Give receivers marked ``single_user`` a copy of their mesh and make the evaluated mesh the own mesh
+        of those marked ``apply_modifiers`` (all checked already); returns the two lists of object names."""
+        made_single, applied = [], []
+        keeps = {}
+        for rec, obj in targets:
+            if rec.single_user:
+                # the first receiver of a mesh keeps it unless an object that is not baked uses it too
+                others = [o for o in context.scene.objects if o.data == obj.data
+                          and o.name not in {r.object_name for r, _o in targets}]
+                if others or obj.data.name in keeps:
+                    obj.data = obj.data.copy()
+                    made_single.append(obj.name)
+                keeps.setdefault(rec.mesh_name, obj.name)
+        depsgraph = context.evaluated_depsgraph_get() if any(r.apply_modifiers for r, _o in targets) else None
+        for rec, obj in targets:
+            if rec.apply_modifiers:
+                mesh = bpy.data.meshes.new_from_object(obj.evaluated_get(depsgraph), preserve_all_data_layers=True,
+                                                       depsgraph=depsgraph)
+                obj.modifiers.clear()
+                obj.data = mesh
+                applied.append(obj.name)
+        return made_single, applied
 
 
-def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0):
-    """Gather receivers and casters from ``context`` (nothing is written); raises :class:`ShlightError`."""
+def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0, make_single_user=False, apply_modifiers=False):
+    """Gather receivers and casters from ``context`` (nothing is written); raises :class:`ShlightError`.
+    ``make_single_user`` / ``apply_modifiers``: the user's consent to give shared-mesh receivers their own
+    mesh copy and to apply generative modifiers (see the module notes)."""
     ok, message = embree_status()
     if not ok:
         raise MissingDependencyError(message)
@@ -193,6 +288,16 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0):
     else:
         candidates = objects_with_role(scene, "STATIC" if mode == "SCENE" else "STATIC_MOVING", view_layer)
     receivers, skipped, seen_meshes = [], [], {}
+    shared = {}
+    if mode == "SCENE":
+        shared = shared_mesh_groups([o for o in candidates if o.type == "MESH" and o.data is not None], scene)
+        if shared and not make_single_user:
+            for mesh_name, names in shared.items():
+                notes.append(("WARNING", "%s share the mesh %s, which can hold the scene bake of one place only: "
+                                         "not baked. Bake with Make Single User (each gets its own copy of the "
+                                         "mesh), or make them single users (Object > Relations > Make Single "
+                                         "User > Object & Data)" % (", ".join(names), mesh_name)))
+                skipped.append("%s (shared mesh %s)" % (", ".join(names), mesh_name))
     for obj in candidates:
         if obj.type != "MESH":
             notes.append(("INFO", "%s skipped: not a mesh (%s)" % (obj.name, obj.type.lower())))
@@ -203,18 +308,22 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0):
                           % obj.name))
             skipped.append("%s (linked mesh)" % obj.name)
             continue
-        if obj.data.name in seen_meshes:
-            notes.append(("WARNING", "%s skipped: it shares its mesh with %s, which is baked instead"
+        if obj.data.name in shared and not make_single_user:
+            continue
+        if obj.data.name in seen_meshes and mode == "SELF":
+            notes.append(("INFO", "%s shares its mesh with %s: their object-space bake is one"
                           % (obj.name, seen_meshes[obj.data.name])))
             continue
         try:
-            rec = _gather_receiver(obj, depsgraph, mode, notes)
+            rec = _gather_receiver(obj, depsgraph, mode, notes, apply_modifiers)
         except InvalidGeometryError as exc:
             notes.append(("WARNING", "%s skipped: %s" % (obj.name, exc)))
             skipped.append("%s (%s)" % (obj.name, exc))
             continue
-        seen_meshes[obj.data.name] = obj.name
-        rec.hash = prt_storage.geometry_hash(obj, mode)  # of the geometry as gathered (and baked)
+        seen_meshes.setdefault(obj.data.name, obj.name)
+        rec.single_user = obj.data.name in shared
+        # of the geometry as gathered (and baked); a mesh made from the evaluated object is hashed at the commit
+        rec.hash = None if rec.apply_modifiers else prt_storage.geometry_hash(obj, mode)
         receivers.append(rec)
     if not receivers:
         what = ("select mesh objects or set objects' role to %s"
@@ -250,9 +359,19 @@ class SHLIGHT_OT_bake_visibility(JobOperatorMixin, bpy.types.Operator):
                       description="Rays traced per vertex (directions above its tangent plane)")
     mode: EnumProperty(name="Mode", items=MODE_ITEMS, default="SCENE")
     seed: IntProperty(name="Seed", default=0, min=0, description="Seed of the per-vertex ray rotations")
+    make_single_user: BoolProperty(
+        name="Make Single User", default=False,
+        description="Objects that share a mesh (linked duplicates) each get their own copy of it, so each can hold "
+                    "the bake of its own place (Scene mode); without it they are not baked")
+    apply_modifiers: BoolProperty(
+        name="Apply Modifiers", default=False,
+        description="Objects whose modifiers copy the mesh to other places (Array, Mirror, Geometry Nodes) are "
+                    "baked as evaluated and their modifiers applied; without it they bake on the base mesh, "
+                    "which the copies cannot use")
 
     def make_job(self, context):
-        return make_bake_job(context, self.mode, self.order, self.rays, self.seed)
+        return make_bake_job(context, self.mode, self.order, self.rays, self.seed, self.make_single_user,
+                             self.apply_modifiers)
 
 
 class SHLIGHT_PT_prt_bake(SubPanel, bpy.types.Panel):

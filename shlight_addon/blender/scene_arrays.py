@@ -140,11 +140,78 @@ def concatenate(parts):
     return np.concatenate(verts), np.concatenate(tris), np.concatenate(owner)
 
 
-def static_caster_parts(scene, depsgraph, view_layer=None, exclude=()):
+def _casts_as_instance(inst, roles):
+    """Whether a depsgraph instance of a mesh counts: its source object's role is in ``roles`` (not one of
+    shlight's empties) and its instancer's role is not Ignore."""
+    src = inst.object.original
+    if src.shlight.kind != "NONE" or src.shlight.role not in roles:
+        return False
+    parent = inst.parent
+    return parent is None or parent.original.shlight.role != "IGNORE"
+
+
+def instance_parts(depsgraph, roles=("STATIC",)):
+    """World-space arrays of every mesh instance the evaluated depsgraph lists (``object_instances`` with
+    ``is_instance``: collection instances, geometry-nodes instances, vertex/face instancing) whose source
+    object's role is in ``roles``: ``(parts [MeshArrays], skipped [(name, reason)])``.
+
+    Each part is named ``"<source> (instance in <instancer>)"``; the mesh of a source is read once and
+    transformed by each instance's matrix (instances of one mesh share the object-space read).
+    """
+    local, parts, skipped = {}, [], []
+    for inst in depsgraph.object_instances:
+        if not inst.is_instance or inst.object.type != "MESH" or not _casts_as_instance(inst, roles):
+            continue
+        ob = inst.object
+        parent = inst.parent.original.name if inst.parent is not None else "?"
+        name = "%s (instance in %s)" % (ob.original.name, parent)
+        mesh = ob.data
+        key = (ob.original.name, mesh.name, len(mesh.vertices), len(mesh.polygons))
+        arrays = local.get(key)
+        if arrays is None:
+            arrays = local[key] = mesh_arrays_from_mesh(mesh, None, ob.original.name)
+        if len(arrays.triangles) == 0:
+            continue
+        m = np.array(inst.matrix_world, dtype=np.float64)   # valid only while iterating: copied now
+        co = arrays.vertices @ m[:3, :3].T + m[:3, 3]
+        if not np.all(np.isfinite(co)):
+            skipped.append((name, "NaN or infinite coordinates"))
+            continue
+        tris = arrays.triangles[:, ::-1].copy() if det3(m[:3, :3]) < 0.0 else arrays.triangles
+        nrm = arrays.normals @ inv3(m[:3, :3]) if abs(det3(m[:3, :3])) > 0 else arrays.normals
+        length = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None]
+        nrm = np.divide(nrm, length, out=np.zeros_like(nrm), where=length > 0)
+        parts.append(MeshArrays(name, co, tris, nrm, m, "WORLD"))
+    return parts, skipped
+
+
+def instance_receivers(depsgraph, view_layer=None):
+    """Mesh instances to shade as receivers: ``[(source object (original), matrix (4, 4) world, instancer
+    name)]`` for every ``depsgraph.object_instances`` entry with ``is_instance`` whose source role is not
+    Ignore; plus ``skipped`` names of instances of geometry that is not an object of its own (geometry-nodes
+    geometry instanced without an object: drawn only once realised). Returns ``(list, skipped)``."""
+    out, skipped = [], []
+    for inst in depsgraph.object_instances:
+        if not inst.is_instance or inst.object.type != "MESH":
+            continue
+        if not _casts_as_instance(inst, ("STATIC", "STATIC_MOVING", "DYNAMIC")):
+            continue
+        src = inst.object.original
+        parent = inst.parent.original if inst.parent is not None else None
+        if parent is not None and src == parent:
+            skipped.append(src.name)
+            continue
+        out.append((src, np.array(inst.matrix_world, dtype=np.float64), parent.name if parent else ""))
+    return out, skipped
+
+
+def static_caster_parts(scene, depsgraph, view_layer=None, exclude=(), instances=True):
     """World-space arrays of every visible Static mesh: ``(parts [MeshArrays], objects, skipped)``.
 
     Objects named in ``exclude`` are not read (a caller that already has them); objects with no faces or
-    with invalid coordinates are left out and listed in ``skipped`` as ``(name, reason)``.
+    with invalid coordinates are left out and listed in ``skipped`` as ``(name, reason)``. ``instances``:
+    the Static mesh instances of the evaluated depsgraph (:func:`instance_parts`) are appended to ``parts``
+    (after the objects' parts; ``objects`` lists the real objects only).
     """
     parts, objects, skipped = [], [], []
     for obj in objects_with_role(scene, "STATIC", view_layer):
@@ -159,13 +226,18 @@ def static_caster_parts(scene, depsgraph, view_layer=None, exclude=()):
             continue
         parts.append(arrays)
         objects.append(obj)
+    if instances:
+        inst_parts, inst_skipped = instance_parts(depsgraph, ("STATIC",))
+        parts.extend(inst_parts)
+        skipped.extend(inst_skipped)
     return parts, objects, skipped
 
 
 def static_caster_arrays(scene, depsgraph, view_layer=None):
     """World-space triangle soup of every visible Static mesh: ``(vertices, triangles, owner, objects, skipped)``.
 
-    ``owner (T,)`` indexes ``objects``; ``skipped`` lists ``(name, reason)`` of meshes left out
+    ``owner (T,)`` indexes ``objects`` (instances' triangles, after them, have owners ``>= len(objects)``);
+    ``skipped`` lists ``(name, reason)`` of meshes left out
     (see :func:`static_caster_parts`).
     """
     parts, objects, skipped = static_caster_parts(scene, depsgraph, view_layer)
