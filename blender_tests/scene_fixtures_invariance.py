@@ -7,7 +7,8 @@ Two rooms:
   courtyard world, 20 degree sun, warm lamp, its camera), without the walker, plus ``crate_mesh`` boxes
   standing on the floor in view (Static casters).
 * ``shared_scene(name)``: a scene of ``../shared/assets/scenes`` imported as a user would (OBJ import, every
-  mesh Static, no edits), given what those files lack (``setup_view``): a camera inside the bounds looking
+  mesh Static), its ceiling opened to daylight (``open_top``: the rooms are closed boxes, and a sun and sky
+  would not reach inside), given what those files lack (``setup_view``): a camera inside the bounds looking
   across them, a sun and a constant sky.
 
 ``render(scene)`` draws frame 1 through the draw module offscreen; ``rel_diff(a, b)`` is the invariance
@@ -31,8 +32,8 @@ WIDTH, HEIGHT = 192, 108
 #: the PRT bake of the invariance scenes
 ORDER, RAYS = 4, 256
 #: where the crates stand in the demo room (on the floor, in the demo camera's view), edge length (m)
-CRATES = ((3.1, -0.55, 0.0), (2.2, 0.7, 0.0))
-CRATE_SIZE = 0.5
+CRATES = ((3.2, -0.6, 0.0), (2.0, 2.1, 0.0))     # the second 5 cm from the wall at y = 2.5
+CRATE_SIZE = 0.7
 #: the sky of the shared scenes (constant radiance, W/m^2/sr) and their sun
 SKY = (0.35, 0.42, 0.55)
 SUN_STRENGTH, SUN_ANGLE_DEG = 3.0, 20.0
@@ -121,6 +122,27 @@ def world_bounds(objects):
     return pts.min(0), pts.max(0)
 
 
+def open_top(objects, tolerance=0.02):
+    """Delete the faces of ``objects`` whose centre lies in the top ``tolerance`` of the scene's height and
+    whose normal points down (a ceiling), as a user opens a closed room to daylight; returns how many."""
+    import bmesh
+    lo, hi = world_bounds(objects)
+    limit = hi[2] - tolerance * (hi[2] - lo[2])
+    removed = 0
+    for ob in objects:
+        m = ob.matrix_world
+        n3 = m.to_3x3().inverted_safe().transposed()
+        bm = bmesh.new()
+        bm.from_mesh(ob.data)
+        top = [f for f in bm.faces if (m @ f.calc_center_median()).z > limit and (n3 @ f.normal).normalized().z < -0.9]
+        bmesh.ops.delete(bm, geom=top, context="FACES")
+        bm.to_mesh(ob.data)
+        bm.free()
+        ob.data.update()
+        removed += len(top)
+    return removed
+
+
 def setup_view(objects, scene=None):
     """Camera, sun and sky for a scene file that has none (the shared scenes): the camera stands inside the
     bounds at 85% of the way to a top corner (x max, y min, 60% of the height) and looks at the opposite
@@ -159,6 +181,7 @@ def shared_scene(name):
     imported mesh objects."""
     bpy.ops.wm.read_homefile(use_empty=True)
     objects = import_obj(shared_scene_path(name))
+    open_top(objects)
     setup_view(objects)
     bpy.context.scene.frame_set(1)
     return objects
@@ -248,3 +271,24 @@ def split_object(ob, point, normal):
         bpy.data.meshes.remove(old)
     bpy.context.view_layer.update()
     return halves
+
+
+def to_collection_instance(ob, name=None):
+    """Replace ``ob`` by a collection instance of it, as a user does (move it to a new collection, exclude
+    that collection from the view layer, Add > Collection Instance at the object's place): the object keeps
+    its role and mesh, the collection's instance offset is its location, the instance empty stands there."""
+    name = name or "%s set" % ob.name
+    col = bpy.data.collections.new(name)
+    bpy.context.scene.collection.children.link(col)
+    for c in list(ob.users_collection):
+        c.objects.unlink(ob)
+    col.objects.link(ob)
+    col.instance_offset = ob.matrix_world.translation
+    bpy.context.view_layer.layer_collection.children[col.name].exclude = True
+    empty = bpy.data.objects.new("%s instance" % ob.name, None)
+    empty.instance_type = "COLLECTION"
+    empty.instance_collection = col
+    empty.location = ob.matrix_world.translation
+    bpy.context.scene.collection.objects.link(empty)
+    bpy.context.view_layer.update()
+    return empty

@@ -503,8 +503,11 @@ def _mesh_entry(ob, orig, order, report, pre=None, unit_vs=False):
     nt, nv = tri_v.size // 3, len(read.co)
     from . import prt_storage
     meta = prt_storage.read_meta(orig.data) or {}
+    # the mesh itself (an object given another mesh, Alt+D) and the bake (``bake_id``: two bakes within one second
+    # share ``baked_at``) re-read the PRT
     topo = (nv, nt, int(np.sum(tri_v[::max(1, nt // 64)], dtype=np.int64)), order,
-            str(meta.get("baked_at", "")), int(meta.get("order", 0)), str(meta.get("mode", "")))
+            str(meta.get("baked_at", "")), str(meta.get("bake_id", "")), int(meta.get("order", 0)),
+            str(meta.get("mode", "")), orig.data.session_uid)
     static_key = (topo, orig.data.session_uid, getattr(orig.data, "is_editmode", False))
     if entry is not None and entry.topo == topo and not deforms and entry.batch is not None \
             and entry.static_key == static_key:
@@ -577,6 +580,7 @@ def _share_corners(entry, corner_normals):
 def clear_caches():
     """Drop every cached batch, texture and shader (after file load or add-on reload)."""
     _meshes.clear()
+    _instance_batches.clear()
     _textures.clear()
     _shaders.clear()
     _caps_subsets["full"] = None
@@ -953,37 +957,82 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
 
 def _add_instance_items(depsgraph, order, report, volumes, first_id, items, plans, entries):
     """Append draw items for the mesh instances of the evaluated depsgraph (collection and geometry-nodes
-    instances; ``scene_arrays.instance_receivers``). An instance has no per-place bake: it is lit by the SH
-    volumes (when the scene has any) and the blockers, times its source's SELF bake rotated by the instance's
-    matrix when the source has one (as Static-moving receivers are); a SCENE bake of the source belongs to the
-    source's own place and is not used. Drawn forward (no frame plan covers them)."""
+    instances; ``scene_arrays.instance_receivers``). An instance with a PRT scene bake of its own place (made by
+    the scene bake for Static instances and stored on its instancer, ``instance_storage``) is drawn with it, as
+    a Static object is; any other instance (not Static, not baked, or moved since) has no per-place bake: it is
+    lit by the SH volumes (when the scene has any) and the blockers, times its source's SELF bake rotated by the
+    instance's matrix when the source has one (as Static-moving receivers are); a SCENE bake of the source
+    belongs to the source's own place and is not used. Drawn forward (no frame plan covers them)."""
+    from .instance_storage import read_instance_bake
     inst, left = instance_receivers(depsgraph)
     for name in sorted(set(left)):
         report.warnings.append("%s: geometry-nodes instances of geometry that is not an object are not drawn "
                                "(Realize Instances to draw them)" % name)
-    made = {}
-    for j, (orig, model, _parent) in enumerate(inst):
-        use_volume = volumes is not None
-        key = orig.name
-        if key not in made:
-            entry, batch = _mesh_entry(orig.evaluated_get(depsgraph), orig, order, report, None,
-                                       unit_vs=not use_volume)
-            made[key] = (entry, batch, _albedo(orig, report), culls_back_faces(orig))
-        entry, batch, (color, tex), cull_back = made[key]
+    made, moved = {}, set()
+    for j, (orig, model, holder, key) in enumerate(inst):
+        if orig.name not in made:
+            ob = orig.evaluated_get(depsgraph)
+            entry, batch = _mesh_entry(ob, orig, order, report, None, unit_vs=volumes is None)
+            made[orig.name] = (ob, entry, batch, _albedo(orig, report), culls_back_faces(orig))
+        ob, entry, batch, (color, tex), cull_back = made[orig.name]
         if entry is None:
             continue
-        rotation = None
-        if entry.has_prt and entry.prt_mode == "SELF":
-            r3 = model[:3, :3] / np.maximum(np.linalg.norm(model[:3, :3], axis=0), 1e-30)[None]
-            if det3(r3) > 0 and np.allclose(r3 @ r3.T, np.eye(3), atol=1e-4):
-                rotation = r3
-        has_prt = rotation is not None
-        kind = (has_prt, UNIT_VS_VARIANT and not has_prt and not use_volume)
+        holder_ob = bpy.data.objects.get(holder)
+        coeffs, why = (read_instance_bake(holder_ob, key, order, entry.topo[0], model)
+                       if holder_ob is not None and orig.shlight.role == "STATIC" else (None, ""))
+        rotation, use_volume = None, volumes is not None
+        if coeffs is not None:
+            batch = _instance_batch(ob, orig, entry, (holder, key, why), coeffs, report)
+            has_prt, use_volume = batch is not None, False
+            batch = batch if batch is not None else made[orig.name][2]
+        else:
+            if why == "the instance moved since its bake":
+                moved.add(holder)
+            if entry.has_prt and entry.prt_mode == "SELF":
+                r3 = model[:3, :3] / np.maximum(np.linalg.norm(model[:3, :3], axis=0), 1e-30)[None]
+                if det3(r3) > 0 and np.allclose(r3 @ r3.T, np.eye(3), atol=1e-4):
+                    rotation = r3
+            has_prt = rotation is not None
+        kind = (rotation is not None, UNIT_VS_VARIANT and not has_prt and not use_volume)
         items.append((batch, model, _object_ubo(color, tex is not None, has_prt, float(first_id + j), rotation, order,
                                                 use_volume, model), tex, kind,
                       bool(det3(model[:3, :3]) < 0.0), cull_back))
         plans.append(None)
         entries.append(entry)
+    for holder in sorted(moved):
+        report.warnings.append("%s: instances moved since their PRT bake (bake the scene again)" % holder)
+
+
+_instance_batches = {}   # (instancer, key, bake id, source topology) -> GPUBatch with the instance's own PRT
+
+
+def _instance_batch(ob, orig, entry, ident, coeffs, report):
+    """The batch of one baked instance: the source's geometry (its entry's merged corners and index buffer)
+    with the instance's PRT in the visibility slots; cached per instance bake and source topology."""
+    ck = ident + (entry.topo,)
+    batch = _instance_batches.get(ck)
+    if batch is not None:
+        return batch
+    read = _read_mesh(ob, orig, report, with_uv=False)
+    if read is None or len(read.co) != coeffs.shape[0] or entry.rep is None:
+        return None
+    k = min(coeffs.shape[1], 16)
+    vis16 = np.zeros((coeffs.shape[0], 16), np.float32)
+    vis16[:, :k] = coeffs[:, :k]
+    tri_v = entry.corner_vert
+    vis = vis16[np.take(tri_v, entry.rep)]
+    vbo = gpu.types.GPUVertBuf(_vertex_format(True), len(entry.rep))
+    vbo.attr_fill("pos", np.take(np.asarray(read.co, np.float32), np.take(tri_v, entry.rep), axis=0))
+    vbo.attr_fill("nor", np.take(np.ascontiguousarray(read.corner_normals, np.float32), entry.rep, axis=0))
+    vbo.attr_fill("uv", entry.uv_rep)
+    for a in range(src.VERTEX_VIS_SLOTS):
+        vbo.attr_fill("vis%d" % a, np.ascontiguousarray(vis[:, 4 * a:4 * a + 4]))
+    batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=entry.ibo)
+    if not _deforms(orig):
+        if len(_instance_batches) > 4096:
+            _instance_batches.clear()
+        _instance_batches[ck] = batch
+    return batch
 
 
 class _Variants(dict):

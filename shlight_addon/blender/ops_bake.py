@@ -26,6 +26,7 @@ put several evaluated places on one base vertex: the base mesh cannot hold their
 ignores such a bake. The report names them; ``apply_modifiers`` bakes the evaluated mesh itself and the
 commit makes it the object's mesh (a new mesh from the evaluated object, modifiers removed).
 """
+import itertools
 import time
 
 import bpy
@@ -37,8 +38,9 @@ from ..bake.visibility_bake import DirectionPool, VisibilityBake, snap_to_surfac
 from ..errors import BakeDataError, InvalidGeometryError, MissingDependencyError
 from . import prt_storage
 from .jobs import Job, JobOperatorMixin, ensure_object_mode
-from .scene_arrays import (concatenate, evaluated_mesh_arrays, mesh_arrays_from_mesh, objects_with_role,
-                           static_caster_parts)
+from .instance_storage import write_instance_bakes
+from .scene_arrays import (concatenate, evaluated_mesh_arrays, instance_parts, mesh_arrays_from_mesh,
+                           objects_with_role, static_caster_parts)
 from .panel import SubPanel
 
 MODE_ITEMS = (
@@ -98,6 +100,20 @@ class _Receiver:
         self.snapped = 0
         self.hash = None                # prt_storage.geometry_hash when gathered (edits during the bake
                                         # then show as stale, not as fresh)
+        self.instance = None            # (instancer name, instance key, source name) of an instance's bake
+
+    @classmethod
+    def for_instance(cls, part, instancer, key):
+        """The receiver of one Static mesh instance (``scene_arrays.instance_parts``: world arrays)."""
+        rec = cls.__new__(cls)
+        rec.object_name, rec.mesh_name, rec.n_vertices = part.name, "", len(part.vertices)
+        rec.evaluated, rec.points, rec.normals = part, part.vertices, part.normals
+        rec.placement, rec.max_snap = "EVALUATED", None
+        rec.single_user = rec.apply_modifiers = False
+        rec.coeffs, rec.seconds, rec.rays_traced, rec.invalid_normals, rec.snapped = None, 0.0, 0, 0, 0
+        rec.hash = None
+        rec.instance = (instancer, key, key.split("|")[0])
+        return rec
 
 
 def _longest_incident_edge(mesh, points):
@@ -153,6 +169,9 @@ def _gather_receiver(obj, depsgraph, mode, notes, apply_modifiers=False):
     return _Receiver(obj, evaluated, original.vertices, original.normals, "SNAPPED", reach)
 
 
+_BAKE_IDS = itertools.count(int(time.time() * 1000) % 1000000)
+
+
 class BakeVisibilityJob(Job):
     """Bakes every receiver (generator :meth:`steps`), writes all of them in :meth:`commit`."""
 
@@ -205,8 +224,14 @@ class BakeVisibilityJob(Job):
     def commit(self, context):
         if not self.finished:
             raise BakeDataError("the bake did not finish; nothing was written")
-        targets = []
+        targets, instances = [], {}
         for rec in self.receivers:  # check everything before writing anything
+            if rec.instance is not None:
+                holder = bpy.data.objects.get(rec.instance[0])
+                if holder is None or rec.coeffs is None or not np.all(np.isfinite(rec.coeffs)):
+                    raise BakeDataError("%s changed during the bake; nothing was written" % rec.object_name)
+                instances.setdefault(rec.instance[0], []).append(rec)
+                continue
             obj = bpy.data.objects.get(rec.object_name)
             if obj is None or obj.type != "MESH" or obj.data.name != rec.mesh_name:
                 raise BakeDataError("%s changed during the bake; nothing was written" % rec.object_name)
@@ -221,21 +246,30 @@ class BakeVisibilityJob(Job):
             targets.append((rec, obj))
         stamp = time.strftime("%Y-%m-%dT%H:%M:%S")
         made_single, applied = self._own_meshes(context, targets)
+        bake_id = "%s-%d" % (stamp, next(_BAKE_IDS))   # tells bakes within one second apart (draw caches)
         for rec, obj in targets:
             meta = {
                 "order": self.order, "rays": self.rays, "mode": self.mode, "seconds": float(rec.seconds),
                 "vertices": rec.n_vertices, "baked_at": stamp,
                 "geometry_hash": rec.hash or prt_storage.geometry_hash(obj, self.mode),
                 "seed": self.seed, "rays_traced": int(rec.rays_traced), "placement": rec.placement,
+                "bake_id": bake_id,
             }
             prt_storage.write_visibility(obj.data, rec.coeffs, meta)
             if rec.invalid_normals:
                 self.notes.append(("WARNING", "%s: %d vertices touch only zero-area faces (no normal); "
                                               "they were stored as fully blocked"
                                    % (rec.object_name, rec.invalid_normals)))
+        for holder_name, recs in instances.items():
+            write_instance_bakes(bpy.data.objects[holder_name], {
+                r.instance[1]: (r.instance[2], self.order, r.coeffs, r.evaluated.matrix, bake_id) for r in recs})
         verts = sum(r.n_vertices for r in self.receivers)
         secs = sum(r.seconds for r in self.receivers)
         extra = ""
+        if instances:
+            extra += "; %d instance%s baked on their instancers (%s)" % (
+                sum(len(v) for v in instances.values()), "" if sum(len(v) for v in instances.values()) == 1 else "s",
+                ", ".join(sorted(instances)))
         if made_single:
             extra += "; made single user (own mesh copy): %s" % ", ".join(made_single)
         if applied:
@@ -325,6 +359,23 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0, make_single_
         # of the geometry as gathered (and baked); a mesh made from the evaluated object is hashed at the commit
         rec.hash = None if rec.apply_modifiers else prt_storage.geometry_hash(obj, mode)
         receivers.append(rec)
+    inst_parts, inst_keys = [], []
+    if mode == "SCENE":
+        # Static mesh instances: each is baked at its place (stored on its instancer, instance_storage) when
+        # nothing is selected or its instancer is; all of them cast
+        inst_parts, left_out, inst_keys = instance_parts(depsgraph, ("STATIC",), with_keys=True)
+        for name, reason in left_out:
+            notes.append(("WARNING", "instance %s left out: %s" % (name, reason)))
+        chosen = {o.name for o in selected}
+        for part, (holder, key) in zip(inst_parts, inst_keys):
+            if selected and holder not in chosen:
+                continue
+            try:
+                validate_mesh(part.vertices, part.triangles, part.name)
+            except InvalidGeometryError as exc:
+                notes.append(("WARNING", "%s skipped: %s" % (part.name, exc)))
+                continue
+            receivers.append(_Receiver.for_instance(part, holder, key))
     if not receivers:
         what = ("select mesh objects or set objects' role to %s"
                 % ("Static" if mode == "SCENE" else "Static moving"))
@@ -334,9 +385,11 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0, make_single_
     if mode == "SCENE":
         # every visible Static mesh, plus the receivers (already evaluated: not evaluated twice)
         baked = {r.object_name for r in receivers}
-        others, _, left_out = static_caster_parts(scene, depsgraph, view_layer, exclude=baked)
+        others, _, left_out = static_caster_parts(scene, depsgraph, view_layer, exclude=baked, instances=False)
         for name, reason in left_out:
             notes.append(("INFO" if reason == "no faces" else "WARNING", "caster %s left out: %s" % (name, reason)))
+        baked_instances = {id(r.evaluated) for r in receivers if r.instance is not None}
+        others += [p for p in inst_parts if id(p) not in baked_instances]   # the instances not baked cast too
         verts, tris, _ = concatenate([r.evaluated for r in receivers] + others)
         if len(tris) == 0:
             raise InvalidGeometryError("Nothing casts shadows: no visible Static mesh with faces")

@@ -150,15 +150,17 @@ def _casts_as_instance(inst, roles):
     return parent is None or parent.original.shlight.role != "IGNORE"
 
 
-def instance_parts(depsgraph, roles=("STATIC",)):
+def instance_parts(depsgraph, roles=("STATIC",), with_keys=False):
     """World-space arrays of every mesh instance the evaluated depsgraph lists (``object_instances`` with
     ``is_instance``: collection instances, geometry-nodes instances, vertex/face instancing) whose source
     object's role is in ``roles``: ``(parts [MeshArrays], skipped [(name, reason)])``.
 
     Each part is named ``"<source> (instance in <instancer>)"``; the mesh of a source is read once and
     transformed by each instance's matrix (instances of one mesh share the object-space read).
+    ``with_keys``: a third list gives each part's ``(instancer name, instance_storage.instance_key)``.
     """
-    local, parts, skipped = {}, [], []
+    from .instance_storage import instance_key
+    local, parts, skipped, keys = {}, [], [], []
     for inst in depsgraph.object_instances:
         if not inst.is_instance or inst.object.type != "MESH" or not _casts_as_instance(inst, roles):
             continue
@@ -182,12 +184,13 @@ def instance_parts(depsgraph, roles=("STATIC",)):
         length = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None]
         nrm = np.divide(nrm, length, out=np.zeros_like(nrm), where=length > 0)
         parts.append(MeshArrays(name, co, tris, nrm, m, "WORLD"))
-    return parts, skipped
+        keys.append((parent, instance_key(ob.original.name, inst.persistent_id)))
+    return (parts, skipped, keys) if with_keys else (parts, skipped)
 
 
 def instance_receivers(depsgraph, view_layer=None):
     """Mesh instances to shade as receivers: ``[(source object (original), matrix (4, 4) world, instancer
-    name)]`` for every ``depsgraph.object_instances`` entry with ``is_instance`` whose source role is not
+    name, instance_storage.instance_key)]`` for every ``depsgraph.object_instances`` entry with ``is_instance`` whose source role is not
     Ignore; plus ``skipped`` names of instances of geometry that is not an object of its own (geometry-nodes
     geometry instanced without an object: drawn only once realised). Returns ``(list, skipped)``."""
     out, skipped = [], []
@@ -201,7 +204,9 @@ def instance_receivers(depsgraph, view_layer=None):
         if parent is not None and src == parent:
             skipped.append(src.name)
             continue
-        out.append((src, np.array(inst.matrix_world, dtype=np.float64), parent.name if parent else ""))
+        from .instance_storage import instance_key
+        out.append((src, np.array(inst.matrix_world, dtype=np.float64), parent.name if parent else "",
+                    instance_key(src.name, inst.persistent_id)))
     return out, skipped
 
 

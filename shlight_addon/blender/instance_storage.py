@@ -1,0 +1,56 @@
+"""PRT scene bakes of mesh instances (collection instances, geometry-nodes instances), stored on the instancer.
+
+An instance has no mesh of its own: the PRT scene bake of each instance whose source object is Static lives
+on the object that instances it, ID property ``shl_instance_vis`` (dict): one entry per instance, keyed by
+:func:`instance_key` (source object name and the depsgraph's ``persistent_id``), each a dict with ``source``,
+``order``, ``vertices`` (the source's evaluated vertex count), ``matrix`` (16 floats row-major, the
+instance's world matrix at bake time), ``bake_id`` and ``coeffs`` (float array, C order of ``(V, K)``).
+An entry is used only while the instance's matrix and vertex count are those of the bake
+(:func:`read_instance_bake`); otherwise the instance is lit as an unbaked one.
+"""
+import numpy as np
+
+KEY = "shl_instance_vis"
+#: matrix entries may differ this much from the baked ones (world units; rotation/scale entries alike)
+MATRIX_TOLERANCE = 1e-5
+
+
+def instance_key(source_name, persistent_id):
+    """The storage key of one instance: ``"<source>|<persistent_id ints>"``."""
+    return "%s|%s" % (source_name, ",".join(str(int(i)) for i in persistent_id if int(i) != 0x7FFFFFFF))
+
+
+def write_instance_bakes(instancer, entries):
+    """Replace the instance bakes of ``instancer`` (an original object) by ``entries``
+    ``{key: (source name, order, coeffs (V, K), matrix (4, 4), bake_id)}``."""
+    out = {}
+    for key, (source, order, coeffs, matrix, bake_id) in entries.items():
+        c = np.ascontiguousarray(coeffs, np.float32)
+        out[key] = {"source": source, "order": int(order), "vertices": int(c.shape[0]),
+                    "matrix": [float(x) for x in np.asarray(matrix, float).ravel()], "bake_id": str(bake_id),
+                    "coeffs": c.ravel().tolist()}
+    instancer[KEY] = out
+
+
+def has_instance_bakes(instancer):
+    return instancer.get(KEY) is not None
+
+
+def read_instance_bake(instancer, key, order, vertices, matrix):
+    """``(coeffs (V, order^2) float32, bake_id)`` of one instance's bake, or ``(None, why)`` when there is none
+    or it does not fit: another vertex count, a lower order, or the instance moved since the bake."""
+    group = instancer.get(KEY)
+    if group is None or key not in group:
+        return None, "no instance bake"
+    entry = group[key]
+    k = int(order) * int(order)
+    stored = int(entry["order"])
+    if stored < int(order):
+        return None, "instance bake order %d is below %d" % (stored, int(order))
+    if int(entry["vertices"]) != int(vertices):
+        return None, "instance bake has %d vertices, the mesh %d" % (int(entry["vertices"]), int(vertices))
+    baked = np.array(entry["matrix"][:], float).reshape(4, 4)
+    if not np.allclose(baked, np.asarray(matrix, float), atol=MATRIX_TOLERANCE, rtol=0.0):
+        return None, "the instance moved since its bake"
+    coeffs = np.array(entry["coeffs"][:], np.float32).reshape(int(entry["vertices"]), stored * stored)
+    return coeffs[:, :k], str(entry.get("bake_id", ""))
