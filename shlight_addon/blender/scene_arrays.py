@@ -140,11 +140,30 @@ def concatenate(parts):
     return np.concatenate(verts), np.concatenate(tris), np.concatenate(owner)
 
 
-def _casts_as_instance(inst, roles):
-    """Whether a depsgraph instance of a mesh counts: its source object's role is in ``roles`` (not one of
-    shlight's empties) and its instancer's role is not Ignore."""
-    src = inst.object.original
-    if src.shlight.kind != "NONE" or src.shlight.role not in roles:
+def instance_source(inst):
+    """The original object a depsgraph instance shows, or None for geometry that is no object's.
+
+    A collection instance's ``inst.object.original`` is the source; a geometry-nodes instance (Object Info ->
+    Instance on Points) reports its instancer there, and carries a copy of the source's evaluated mesh under
+    the source mesh's name: the source is then an object using the mesh of that name."""
+    ob = inst.object
+    src = ob.original
+    parent = inst.parent.original if inst.parent is not None else None
+    if parent is None or src != parent:
+        return src
+    mesh = bpy.data.meshes.get(ob.data.name)
+    if mesh is None or mesh == src.data:
+        return None
+    for candidate in bpy.data.objects:
+        if candidate.data == mesh and candidate != parent:
+            return candidate
+    return None
+
+
+def _casts_as_instance(src, inst, roles):
+    """Whether a depsgraph instance of ``src`` counts: its role is in ``roles`` (not one of shlight's empties)
+    and its instancer's role is not Ignore."""
+    if src is None or src.shlight.kind != "NONE" or src.shlight.role not in roles:
         return False
     parent = inst.parent
     return parent is None or parent.original.shlight.role != "IGNORE"
@@ -162,16 +181,20 @@ def instance_parts(depsgraph, roles=("STATIC",), with_keys=False):
     from .instance_storage import instance_key
     local, parts, skipped, keys = {}, [], [], []
     for inst in depsgraph.object_instances:
-        if not inst.is_instance or inst.object.type != "MESH" or not _casts_as_instance(inst, roles):
+        if not inst.is_instance or inst.object.type != "MESH":
+            continue
+        src = instance_source(inst)
+        if not _casts_as_instance(src if src is not None else inst.object.original, inst, roles):
             continue
         ob = inst.object
+        source_name = src.name if src is not None else ob.original.name
         parent = inst.parent.original.name if inst.parent is not None else "?"
-        name = "%s (instance in %s)" % (ob.original.name, parent)
+        name = "%s (instance in %s)" % (source_name, parent)
         mesh = ob.data
-        key = (ob.original.name, mesh.name, len(mesh.vertices), len(mesh.polygons))
+        key = (source_name, mesh.name, len(mesh.vertices), len(mesh.polygons))
         arrays = local.get(key)
         if arrays is None:
-            arrays = local[key] = mesh_arrays_from_mesh(mesh, None, ob.original.name)
+            arrays = local[key] = mesh_arrays_from_mesh(mesh, None, source_name)
         if len(arrays.triangles) == 0:
             continue
         m = np.array(inst.matrix_world, dtype=np.float64)   # valid only while iterating: copied now
@@ -184,7 +207,7 @@ def instance_parts(depsgraph, roles=("STATIC",), with_keys=False):
         length = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None]
         nrm = np.divide(nrm, length, out=np.zeros_like(nrm), where=length > 0)
         parts.append(MeshArrays(name, co, tris, nrm, m, "WORLD"))
-        keys.append((parent, instance_key(ob.original.name, inst.persistent_id)))
+        keys.append((parent, instance_key(source_name, inst.persistent_id)))
     return (parts, skipped, keys) if with_keys else (parts, skipped)
 
 
@@ -197,13 +220,13 @@ def instance_receivers(depsgraph, view_layer=None):
     for inst in depsgraph.object_instances:
         if not inst.is_instance or inst.object.type != "MESH":
             continue
-        if not _casts_as_instance(inst, ("STATIC", "STATIC_MOVING", "DYNAMIC")):
+        src = instance_source(inst)
+        if src is None:
+            skipped.append(inst.object.original.name)
             continue
-        src = inst.object.original
+        if not _casts_as_instance(src, inst, ("STATIC", "STATIC_MOVING", "DYNAMIC")):
+            continue
         parent = inst.parent.original if inst.parent is not None else None
-        if parent is not None and src == parent:
-            skipped.append(src.name)
-            continue
         from .instance_storage import instance_key
         out.append((src, np.array(inst.matrix_world, dtype=np.float64), parent.name if parent else "",
                     instance_key(src.name, inst.persistent_id)))
