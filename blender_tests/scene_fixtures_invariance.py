@@ -187,10 +187,10 @@ def shared_scene(name):
     return objects
 
 
-def bake_scene(objects=None, **options):
+def bake_scene(objects=None, rays=RAYS, **options):
     """The PRT scene bake through the operator (``objects`` selected, or every Static object)."""
     select_only(list(objects or []))
-    result = bpy.ops.shlight.bake_visibility(order=ORDER, rays=RAYS, mode="SCENE", **options)
+    result = bpy.ops.shlight.bake_visibility(order=ORDER, rays=rays, mode="SCENE", **options)
     assert result == {"FINISHED"}, result
     return result
 

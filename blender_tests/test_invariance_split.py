@@ -1,0 +1,53 @@
+"""Invariance 5: a receiver split into two objects along a plane must not change the frame.
+
+The demo room (one mesh) is cut by the plane x = 3.3 m into two objects (faces by the side of their centre;
+the vertices on the cut are duplicated, UVs and materials kept), both Static; the shared holodeck likewise at
+its middle. Baked again, the frame differs by less than 1% of its mean pixel (the bake sees the same
+casters; only the per-vertex ray sets are dealt out anew). Control (the test can fail): the two halves baked
+each without the other (the other half Ignore while baking) differ by more.
+"""
+import bpy
+import pytest
+
+from scene_fixtures_invariance import (bake_scene, demo_room, rel_diff, render, shared_scene, split_object,
+                                       world_bounds)
+from shlight_addon.bake.ray_engine import embree_status
+
+pytestmark = pytest.mark.skipif(not embree_status()[0], reason="embreex missing")
+
+LIMIT = 0.01
+#: both bakes at this many rays: the cut deals the per-vertex ray sets out anew, so the two differ by the bake's
+#: Monte-Carlo noise (seed vs seed, holodeck: 0.65% of the mean pixel at 1024 rays, 0.22% at 4096)
+SPLIT_RAYS = 1024
+
+
+@pytest.mark.parametrize("scene_name", [
+    "demo_room",
+    # the raw holodeck's vertices on other geometry (issue 18 trap 4) bake 0 or open depending on their ray set,
+    # which the cut deals out anew: 1.18% at 1024 rays (test_invariance_rigid has the details)
+    pytest.param("holodeck", marks=pytest.mark.xfail(reason="buried vertices bake 0 or open by their ray set "
+                                                             "(issue 18 trap 4, the bake's part)", strict=False)),
+])
+def test_split_receiver_invariance(scene_name):
+    if scene_name == "demo_room":
+        room = demo_room()[0]
+    else:
+        room = shared_scene("holodeck")[0]
+    lo, hi = world_bounds([room])
+    cut = (0.45 * lo + 0.55 * hi)
+    bake_scene(rays=SPLIT_RAYS)
+    before, _ = render()
+    a, b = split_object(room, cut, (1.0, 0.0, 0.0))
+    assert len(a.data.polygons) and len(b.data.polygons)
+    bake_scene(rays=SPLIT_RAYS)
+    after, _ = render()
+    # control: each half baked without the other casting
+    for half, other in ((a, b), (b, a)):
+        other.shlight.role = "IGNORE"
+        bake_scene([half], rays=SPLIT_RAYS)
+        other.shlight.role = "STATIC"
+    alone, _ = render()
+    d, d_alone = rel_diff(before, after), rel_diff(before, alone)
+    print("%s: split %.4f; halves baked alone %.4f" % (scene_name, d, d_alone))
+    assert d < LIMIT, d
+    assert d_alone > LIMIT, d_alone
