@@ -118,3 +118,37 @@ def test_report_says_single_user_was_made():
     run_job(job)
     summary = job.commit(bpy.context)
     assert "made single user" in summary and "CrateB" in summary
+
+
+class _Layout:
+    """Records what a panel draws (labels, operator buttons and the options set on them)."""
+
+    def __init__(self, log=None):
+        self.log = [] if log is None else log
+        self.enabled = True
+
+    def column(self, align=False):
+        return _Layout(self.log)
+
+    row = column
+
+    def label(self, text="", icon="NONE"):
+        self.log.append(("label", text))
+
+    def operator(self, idname, text="", icon="NONE"):
+        op = type("Op", (), {})()
+        self.log.append(("operator", text, op))
+        return op
+
+
+def test_panel_shows_shared_mesh_and_modifiers_with_their_fixes():
+    from shlight_addon.blender.ops_bake import _draw_mesh_notes
+    _floor, _wall, a, _b = _scene()
+    a.modifiers.new("Mirror", "MIRROR")
+    layout = _Layout()
+    _draw_mesh_notes(layout, bpy.context, a, bpy.context.scene.shlight, True)
+    labels = " ".join(e[1] for e in layout.log if e[0] == "label")
+    assert "Mesh CrateMesh is shared by 2 objects" in labels and "Mirror copies the mesh" in labels
+    ops = {e[1]: e[2] for e in layout.log if e[0] == "operator"}
+    assert ops["Bake Scene, Make Single User"].make_single_user is True
+    assert ops["Bake Scene, Apply Modifiers"].apply_modifiers is True

@@ -447,6 +447,30 @@ class SHLIGHT_PT_prt_bake(SubPanel, bpy.types.Panel):
         if obj is not None and obj.type == "MESH":
             good, message = prt_storage.bake_status(obj, settings.order)
             layout.label(text=message, icon="CHECKMARK" if good else "ERROR")
+            _draw_mesh_notes(layout, context, obj, settings, ok)
+
+
+def _draw_mesh_notes(layout, context, obj, settings, ok):
+    """Shared mesh and generative modifiers of the active object: what is wrong and the bake that fixes it."""
+    users = [o.name for o in context.scene.objects if o.type == "MESH" and o.data == obj.data]
+    fixes = []
+    if len(users) > 1:
+        col = layout.column(align=True)
+        col.label(text="Mesh %s is shared by %d objects:" % (obj.data.name, len(users)), icon="ERROR")
+        col.label(text="one scene bake per mesh; bake with its own copy")
+        fixes.append(("make_single_user", "Bake Scene, Make Single User"))
+    mods = generative_modifiers(obj)
+    if mods:
+        col = layout.column(align=True)
+        col.label(text="%s cop%s the mesh:" % (", ".join(mods), "y" if len(mods) > 1 else "ies"), icon="ERROR")
+        col.label(text="its copies cannot use a base-mesh bake")
+        fixes.append(("apply_modifiers", "Bake Scene, Apply Modifiers"))
+    for prop, label in fixes:
+        row = layout.row()
+        row.enabled = ok
+        op = row.operator(SHLIGHT_OT_bake_visibility.bl_idname, text=label, icon="RENDER_STILL")
+        op.mode, op.order, op.rays = "SCENE", settings.bake_order, settings.bake_rays
+        setattr(op, prop, True)
 
 
 classes = (SHLIGHT_OT_bake_visibility, SHLIGHT_PT_prt_bake)
