@@ -34,7 +34,7 @@ def _scene():
     y = 0.25 + WALL_GAP
     wall = make_mesh_object("Wall", [(-3, y, 0), (3, y, 0), (3, y, 3), (-3, y, 3)], [(0, 3, 2, 1)])
     wall.shlight.role = "STATIC"
-    mesh = crate_mesh("CrateMesh")
+    mesh = crate_mesh("CrateMesh", 0.5)
     a = add_crate("CrateA", (0.0, 0.0, 0.0), mesh)
     b = add_crate("CrateB", (2.5, -2.5, 0.0), mesh)
     bpy.context.view_layer.update()
