@@ -58,9 +58,15 @@ COPYING_MODIFIERS = frozenset(("ARRAY", "MIRROR", "NODES", "SCREW", "SOLIDIFY", 
                                "WIREFRAME", "SKIN"))
 
 
-def generative_modifiers(obj):
-    """Names of the enabled (viewport) modifiers of ``obj`` that copy its geometry to other places."""
-    return [m.name for m in obj.modifiers if m.type in COPYING_MODIFIERS and m.show_viewport]
+def generative_modifiers(obj, depsgraph=None):
+    """Names of the enabled (viewport) modifiers of ``obj`` that can copy its geometry to other places; with
+    ``depsgraph`` only when they do (the evaluated mesh has another vertex count than the base mesh)."""
+    names = [m.name for m in obj.modifiers if m.type in COPYING_MODIFIERS and m.show_viewport]
+    if names and depsgraph is not None:
+        evaluated = obj.evaluated_get(depsgraph).data
+        if evaluated is not None and len(evaluated.vertices) == len(obj.data.vertices):
+            return []
+    return names
 
 
 def shared_mesh_groups(objects, scene):
@@ -143,7 +149,7 @@ def _gather_receiver(obj, depsgraph, mode, notes, apply_modifiers=False):
     if space == "WORLD" and np.linalg.det(evaluated.matrix[:3, :3]) < 0.0:
         notes.append(("WARNING", "%s has a negative scale (mirrored): its normals and face winding were "
                                  "corrected for the bake" % obj.name))
-    copying = generative_modifiers(obj)
+    copying = generative_modifiers(obj) if len(evaluated.vertices) != nv else []
     if copying and apply_modifiers:
         rec = _Receiver(obj, evaluated, evaluated.vertices, evaluated.normals, "EVALUATED")
         rec.n_vertices = len(evaluated.vertices)
@@ -459,7 +465,7 @@ def _draw_mesh_notes(layout, context, obj, settings, ok):
         col.label(text="Mesh %s is shared by %d objects:" % (obj.data.name, len(users)), icon="ERROR")
         col.label(text="one scene bake per mesh; bake with its own copy")
         fixes.append(("make_single_user", "Bake Scene, Make Single User"))
-    mods = generative_modifiers(obj)
+    mods = generative_modifiers(obj, context.evaluated_depsgraph_get())
     if mods:
         col = layout.column(align=True)
         col.label(text="%s cop%s the mesh:" % (", ".join(mods), "y" if len(mods) > 1 else "ies"), icon="ERROR")

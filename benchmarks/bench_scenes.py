@@ -1,0 +1,244 @@
+"""Scenes a user brings: every scene under ``../shared/assets/scenes`` and the bundled demo room, against Cycles.
+
+Per scene, as a user would:
+
+1. import it (File > Import > Wavefront OBJ; the bundled demo room through ``docs/examples/demo_scene.py``,
+   without the walker) and set every imported mesh's role to Static (the panel's Role field);
+2. what the shared files lack (``blender_tests/scene_fixtures_invariance.py``): their ceilings are opened to
+   daylight (``open_top``: faces in the top 2% of the height facing down; the rooms are closed boxes a sun and
+   sky could not enter), a camera inside the bounds at 85% of the way to a top corner looking across to the
+   opposite lower quarter (24 mm), a 20 degree sun of 3 W/m^2 (Euler 35, 0, 40 degrees) and a constant sky
+   (0.35, 0.42, 0.55); the demo room keeps its own camera, courtyard sky, sun and warm lamp;
+3. bake the PRT scene bake (order 4, 256 rays; ``bake_s``), draw frame 1 at 320x180 with the draw module (cap
+   model, order 4), render Cycles direct light at the same size (CPU, 64 samples, max bounces 0), every mesh
+   one white Diffuse BSDF (albedo 0.8) for both; ``cycles_mae_rel`` = mean |shlight - Cycles| / mean Cycles
+   pixel over the pixels both cover (``docs/examples/demo_reference.mae_rel``);
+4. flip the winding of a random half of the faces of every Static mesh (seed 0), bake and draw again:
+   ``flipped_mae_rel`` against the same Cycles image (Cycles shades both sides of a diffuse face alike);
+5. where ``cycles_mae_rel`` is above 5%: the error per light (the sun alone, the sky alone, the lamps alone,
+   against Cycles renders with the same light alone; ``mae_rel_of_full`` is over the full image's mean pixel,
+   so the lights' shares add up), per surface (the five objects whose pixels carry the most absolute error),
+   and ``refined``: the same with the meshes' edges split to 3% of the scene's diagonal (how much the per-vertex
+   visibility's interpolation over large triangles carries), so the note can say which light or surface
+   carries it.
+
+``--scenes a,b`` limits the run; ``--samples`` sets Cycles' samples. Prints ONE JSON object as the last line:
+``{"scenes": {name: {"cycles_mae_rel", "flipped_mae_rel", "bake_s", ...}}, ...}`` (Cycles' own output goes to
+stderr).
+"""
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path[:0] = [ROOT, os.path.join(ROOT, "blender_tests"), os.path.join(ROOT, "docs", "examples")]
+
+import bpy  # noqa: E402
+
+bpy.ops.wm.read_factory_settings(use_empty=True)
+import shlight_addon  # noqa: E402
+
+shlight_addon.register()
+import numpy as np  # noqa: E402
+
+import scene_fixtures_invariance as fx  # noqa: E402
+from demo_reference import first_hit_owner, mae_rel, render_cycles, white_diffuse  # noqa: E402
+from helpers import _init_gpu, shared_asset  # noqa: E402
+from shlight_addon.blender import draw  # noqa: E402
+
+SIZE = (320, 180)
+ORDER, RAYS = 4, 256
+TARGET = 0.05
+
+
+def scene_names():
+    folder = os.path.dirname(fx.shared_scene_path("holodeck"))
+    root = os.path.dirname(folder)
+    return ["demo_room"] + sorted(d for d in os.listdir(root) if os.path.isdir(os.path.join(root, d)))
+
+
+def load(name):
+    """Build scene ``name``; returns its Static mesh objects."""
+    if name == "demo_room":
+        room, _crates = fx.demo_room(crates=())
+        return [room]
+    return fx.shared_scene(name)
+
+
+def flip_half(objects, seed=0):
+    """Reverse the winding of a random half of the faces of each mesh (bmesh, normals follow)."""
+    import bmesh
+    rng = np.random.default_rng(seed)
+    for ob in objects:
+        bm = bmesh.new()
+        bm.from_mesh(ob.data)
+        faces = [f for f, pick in zip(bm.faces, rng.random(len(bm.faces)) < 0.5) if pick]
+        bmesh.ops.reverse_faces(bm, faces=faces)
+        bm.to_mesh(ob.data)
+        bm.free()
+        ob.data.update()
+    bpy.context.view_layer.update()
+
+
+def bake(objects):
+    fx.select_only([])
+    t = time.perf_counter()
+    assert bpy.ops.shlight.bake_visibility(order=ORDER, rays=RAYS, mode="SCENE") == {"FINISHED"}
+    return time.perf_counter() - t
+
+
+def ours():
+    scene = bpy.context.scene
+    dg = bpy.context.evaluated_depsgraph_get()
+    view, proj = draw.camera_matrices(scene, dg, *SIZE)
+    st = draw.DrawSettings(ORDER, "HDE", "SHADED", "CAPS")
+    rgba, depth, report = draw.render_offscreen(dg, view, proj, SIZE[0], SIZE[1], st)
+    return rgba, depth, report
+
+
+def lights_only(kind):
+    """Keep only the sun (``SUN``), only the sky (``WORLD``) or only the lamps (``LAMPS``); returns an undo."""
+    scene = bpy.context.scene
+    saved = []
+    for ob in scene.objects:
+        if ob.type == "LIGHT":
+            keep = (ob.data.type == "SUN") == (kind == "SUN") and kind != "WORLD"
+            saved.append((ob, ob.data.energy))
+            if not keep:
+                ob.data.energy = 0.0
+    bg = scene.world.node_tree.nodes.get("Background") if scene.world else None
+    strength = bg.inputs["Strength"].default_value if bg is not None else None
+    if bg is not None and kind != "WORLD":
+        bg.inputs["Strength"].default_value = 0.0
+
+    def restore():
+        for ob, e in saved:
+            ob.data.energy = e
+        if bg is not None:
+            bg.inputs["Strength"].default_value = strength
+    return restore
+
+
+def error_by_light(tmp, samples, full_mean):
+    """Per light (alone in both renderers): its error as a share of the full image's mean pixel
+    (``mae_rel_of_full``: the lights' shares add up to about the scene's error) and against its own mean."""
+    out = {}
+    scene = bpy.context.scene
+    for kind in ("SUN", "WORLD", "LAMPS"):
+        if kind == "LAMPS" and not any(o.type == "LIGHT" and o.data.type != "SUN" for o in scene.objects):
+            continue
+        restore = lights_only(kind)
+        try:
+            cyc = render_cycles(scene, os.path.join(tmp, "light.exr"), samples=samples, seed=0)
+            rgba, depth, _r = ours()
+            mask = (depth < 1.0) & (cyc[..., 3] > 0.999)
+            out[kind.lower()] = {
+                "mae_rel_of_full": round(float(np.abs(rgba[..., :3] - cyc[..., :3])[mask].mean()) / full_mean, 4),
+                "mae_rel_own": round(mae_rel(rgba, depth, cyc)[0], 4)}
+        finally:
+            restore()
+    return out
+
+
+def error_by_surface(objects, rgba, depth, cyc, top=5):
+    scene = bpy.context.scene
+    dg = bpy.context.evaluated_depsgraph_get()
+    view, proj = draw.camera_matrices(scene, dg, *SIZE)
+    own = first_hit_owner(objects, view, proj, *SIZE)
+    mask = (depth < 1.0) & (cyc[..., 3] > 0.999)
+    err = np.abs(rgba[..., :3] - cyc[..., :3]).mean(-1)
+    total = float(err[mask].sum()) or 1.0
+    rows = []
+    for i in np.unique(own[mask & (own >= 0)]):
+        m = mask & (own == i)
+        rows.append((float(err[m].sum()) / total, objects[i].name, int(m.sum()),
+                     float(err[m].mean() / max(cyc[..., :3][m].mean(), 1e-12))))
+    rows.sort(reverse=True)
+    return [{"object": n, "share_of_error": round(s, 3), "pixels": p, "mae_rel_own": round(r, 4)}
+            for s, n, p, r in rows[:top]]
+
+
+def refined_error(objects, cyc):
+    """The same comparison with the meshes' edges split to at most 3% of the scene's diagonal
+    (``demo_reference.refine_mesh``, as ``make demo`` does to its room): how much of the error the per-vertex
+    visibility's interpolation over large triangles carries. Leaves the meshes as they were."""
+    from demo_reference import refine_mesh
+    lo, hi = fx.world_bounds(objects)
+    edge = 0.03 * float(np.linalg.norm(hi - lo))
+    saved = [(ob, ob.data) for ob in objects]
+    for ob in objects:
+        ob.data = ob.data.copy()
+        refine_mesh(ob, edge)
+    bake_s = bake(objects)
+    rgba, depth, _r = ours()
+    out = {"max_edge": round(edge, 3), "vertices": int(sum(len(o.data.vertices) for o in objects)),
+           "bake_s": round(bake_s, 2), "cycles_mae_rel": round(mae_rel(rgba, depth, cyc)[0], 4)}
+    for ob, mesh in saved:
+        ob.data = mesh
+    bake(objects)
+    return out
+
+
+def run_scene(name, tmp, samples):
+    t0 = time.perf_counter()
+    objects = load(name)
+    scene = bpy.context.scene
+    white = white_diffuse()
+    for ob in objects:
+        ob.data.materials.clear()
+        ob.data.materials.append(white)
+    scene.render.resolution_x, scene.render.resolution_y = SIZE
+    scene.render.resolution_percentage = 100
+    scene.view_settings.view_transform = "Standard"
+    scene.view_settings.exposure = 0.0
+    bake_s = bake(objects)
+    rgba, depth, report = ours()
+    t_c = time.perf_counter()
+    cyc = render_cycles(scene, os.path.join(tmp, "%s.exr" % name), samples=samples, seed=0)
+    cycles_s = time.perf_counter() - t_c
+    err, mean, n = mae_rel(rgba, depth, cyc)
+    out = {"cycles_mae_rel": round(err, 4), "bake_s": round(bake_s, 2), "cycles_s": round(cycles_s, 1),
+           "mean_cycles_pixel": round(mean, 5), "pixels": n,
+           "vertices": int(sum(len(o.data.vertices) for o in objects)),
+           "triangles": int(sum(sum(len(p.vertices) - 2 for p in o.data.polygons) for o in objects)),
+           "objects": len(objects), "draw_warnings": sorted(set(report.warnings))[:8]}
+    if err > TARGET:
+        out["error_by_surface"] = error_by_surface(objects, rgba, depth, cyc)
+        out["error_by_light"] = error_by_light(tmp, samples, mean)
+        out["refined"] = refined_error(objects, cyc)
+    flip_half(objects)
+    out["flipped_bake_s"] = round(bake(objects), 2)
+    frgba, fdepth, _r = ours()
+    out["flipped_mae_rel"] = round(mae_rel(frgba, fdepth, cyc)[0], 4)
+    out["seconds"] = round(time.perf_counter() - t0, 1)
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scenes", default="")
+    ap.add_argument("--samples", type=int, default=64)
+    args = ap.parse_args()
+    _init_gpu()
+    names = [s for s in args.scenes.split(",") if s] or scene_names()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    results = {}
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            for name in names:
+                results[name] = run_scene(name, tmp, args.samples)
+                print("bench_scenes: %s %s" % (name, json.dumps(results[name])), file=sys.stderr)
+    finally:
+        os.dup2(saved, 1)
+    print(json.dumps({"device": "llvmpipe (CPU GL), Cycles CPU", "size": list(SIZE), "order": ORDER,
+                      "rays": RAYS, "cycles_samples": args.samples, "light_model": "CAPS",
+                      "metric": "mean |shlight - Cycles| / mean Cycles pixel, linear RGB, direct light only",
+                      "scenes": results}))
+
+
+if __name__ == "__main__":
+    main()
