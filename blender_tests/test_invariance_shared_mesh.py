@@ -6,8 +6,8 @@ Before: two crates with a mesh each, all Static baked in Scene mode. After: the 
 one's mesh (Alt+D), and the scene is baked again with Make Single User (the user's consent). Frame 1 drawn
 offscreen; the two differ by less than 1% of the mean pixel. The same change baked the way the bake did
 before shared meshes were handled (one shared set of attributes, so one crate shows the other's
-visibility: here by drawing the shared mesh with the first crate's bake) differs by more (the test can
-fail).
+visibility; the draw now drops that bake on the crate it does not fit and says so) differs by more (the test
+can fail).
 """
 import bpy
 import numpy as np
@@ -47,10 +47,12 @@ def test_shared_mesh_invariance(scene_name):
     bake_scene()
     before, _ = render()
     _share(crates)
-    # the old behaviour: the shared mesh holds one place's bake (the first crate's) for both
+    # the old behaviour: the shared mesh holds one place's bake (the first crate's); the draw now drops it on the
+    # other crate (another place: hash of its world matrix), which still is not the single-user picture
     a, b = bpy.data.objects[crates[0].name], bpy.data.objects[crates[1].name]
     assert a.data == b.data
-    old_way, _ = render()
+    old_way, old_report = render()
+    assert any("is shared with other objects" in w and b.name in w for w in old_report.warnings), old_report.warnings
     bake_scene(make_single_user=True)
     a, b = bpy.data.objects[crates[0].name], bpy.data.objects[crates[1].name]
     assert a.data != b.data

@@ -397,6 +397,12 @@ def read_prt(orig, order, report, evaluated_vertices=None):
     if role == "STATIC_MOVING" and meta.get("mode", "SCENE") != "SELF":
         report.warnings.append("%s: Static moving but baked in Scene mode; its shadows stay where it was baked "
                                "(bake Self)" % orig.name)
+    if meta.get("mode", "SCENE") == "SCENE" and mesh.users > 1 and meta.get("geometry_hash") \
+            and meta["geometry_hash"] != prt_storage.geometry_hash(orig, "SCENE"):
+        # a mesh several objects use holds one place's scene bake: not this object's (it moved, or shares it)
+        report.warnings.append("%s: its mesh %s is shared with other objects and holds the scene bake of another "
+                               "place (bake with Make Single User): bake ignored" % (orig.name, mesh.name))
+        return None, meta
     bake_order = int(meta.get("order", 0))
     if bake_order < order:
         report.warnings.append("%s: PRT bake order %d is below the scene order %d: re-bake (ignored)"
