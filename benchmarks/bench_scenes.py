@@ -17,7 +17,8 @@ Per scene, as a user would:
    ``flipped_mae_rel`` against the same Cycles image (Cycles shades both sides of a diffuse face alike);
 5. where ``cycles_mae_rel`` is above 5%: the error per light (the sun alone, the sky alone, the lamps alone,
    against Cycles renders with the same light alone; ``mae_rel_of_full`` is over the full image's mean pixel,
-   so the lights' shares add up), per surface (the five objects whose pixels carry the most absolute error),
+   so the lights' shares add up), per surface (the five objects whose pixels carry the most absolute error, and
+   the share on pixels where the camera sees a face's back: flipped or single-sided walls, issue 18 trap 1),
    and ``refined``: the same with the meshes' edges split to 3% of the scene's diagonal (how much the per-vertex
    visibility's interpolation over large triangles carries), so the note can say which light or surface
    carries it.
@@ -157,8 +158,28 @@ def error_by_surface(objects, rgba, depth, cyc, top=5):
         rows.append((float(err[m].sum()) / total, objects[i].name, int(m.sum()),
                      float(err[m].mean() / max(cyc[..., :3][m].mean(), 1e-12))))
     rows.sort(reverse=True)
-    return [{"object": n, "share_of_error": round(s, 3), "pixels": p, "mae_rel_own": round(r, 4)}
-            for s, n, p, r in rows[:top]]
+    out = [{"object": n, "share_of_error": round(s, 3), "pixels": p, "mae_rel_own": round(r, 4)}
+           for s, n, p, r in rows[:top]]
+    back = back_facing_pixels(objects, view, proj) & mask
+    facing = {"back_facing_pixels": int(back.sum()),
+              "share_of_error_on_back_faces": round(float(err[back].sum()) / total, 3),
+              "mae_rel_back_faces": round(float(err[back].mean() / max(cyc[..., :3][back].mean(), 1e-12)), 4)
+              if back.any() else None,
+              "mae_rel_front_faces": round(float(err[mask & ~back].mean()
+                                                 / max(cyc[..., :3][mask & ~back].mean(), 1e-12)), 4)}
+    return out, facing
+
+
+def back_facing_pixels(objects, view, proj):
+    """``(H, W) bool``: the camera sees the back of the face its ray hits first (Embree, the evaluated meshes)."""
+    from demo_reference import camera_rays
+    from shlight_addon.bake.ray_engine import RayScene
+    from shlight_addon.blender.scene_arrays import concatenate, evaluated_mesh_arrays
+    dg = bpy.context.evaluated_depsgraph_get()
+    v, t, _o = concatenate([evaluated_mesh_arrays(ob, dg) for ob in objects])
+    origins, dirs = camera_rays(view, proj, *SIZE)
+    prim, _t, back = RayScene(v, t).intersect(origins, dirs)
+    return (back & (prim >= 0)).reshape(SIZE[1], SIZE[0])
 
 
 def refined_error(objects, cyc):
@@ -206,7 +227,7 @@ def run_scene(name, tmp, samples):
            "triangles": int(sum(sum(len(p.vertices) - 2 for p in o.data.polygons) for o in objects)),
            "objects": len(objects), "draw_warnings": sorted(set(report.warnings))[:8]}
     if err > TARGET:
-        out["error_by_surface"] = error_by_surface(objects, rgba, depth, cyc)
+        out["error_by_surface"], out["error_by_facing"] = error_by_surface(objects, rgba, depth, cyc)
         out["error_by_light"] = error_by_light(tmp, samples, mean)
         out["refined"] = refined_error(objects, cyc)
     flip_half(objects)
