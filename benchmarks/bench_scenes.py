@@ -21,7 +21,8 @@ Per scene, as a user would:
    the share on pixels where the camera sees a face's back: flipped or single-sided walls, issue 18 trap 1),
    and ``refined``: the same with the meshes' edges split to 3% of the scene's diagonal (how much the per-vertex
    visibility's interpolation over large triangles carries), so the note can say which light or surface
-   carries it.
+   carries it. Every scene also reports ``fully_blocked_vertices`` and ``buried_vertices`` (vertices whose rays
+   mostly start inside geometry, issue 18 trap 4: they bake as fully blocked and darken their triangles).
 
 ``--scenes a,b`` limits the run; ``--samples`` sets Cycles' samples. Prints ONE JSON object as the last line:
 ``{"scenes": {name: {"cycles_mae_rel", "flipped_mae_rel", "bake_s", ...}}, ...}`` (Cycles' own output goes to
@@ -203,6 +204,31 @@ def refined_error(objects, cyc):
     return out
 
 
+def vertex_health(objects, rays=64):
+    """Of the baked vertices: the share baked fully blocked (open fraction < 1%) and the share that is buried
+    (more than half of ``rays`` full-sphere rays from it first hit a back face: inside other geometry, issue 18
+    trap 4), measured with Embree on the evaluated meshes."""
+    from shlight_addon.bake.ray_engine import RayScene
+    from shlight_addon.blender import prt_storage
+    from shlight_addon.blender.scene_arrays import concatenate, evaluated_mesh_arrays
+    from shlight_addon.sh.basis import SQRT_4PI
+    from shlight_addon.sh.sampling import fibonacci_sphere
+    dg = bpy.context.evaluated_depsgraph_get()
+    arrays = [evaluated_mesh_arrays(ob, dg) for ob in objects]
+    v, t, _o = concatenate(arrays)
+    dc = np.concatenate([prt_storage.read_visibility(ob.data)[:, 0] for ob in objects]) / SQRT_4PI
+    normals = np.concatenate([a.normals for a in arrays])
+    scene = RayScene(v, t)
+    dirs = fibonacci_sphere(rays)
+    buried = 0
+    for lo in range(0, len(v), 4096):
+        p = v[lo:lo + 4096] + 1e-4 * float(np.ptp(v, axis=0).max()) * normals[lo:lo + 4096]
+        _prim, _t, back = scene.intersect(np.repeat(p, rays, 0), np.tile(dirs, (len(p), 1)))
+        buried += int((back.reshape(len(p), rays).mean(1) > 0.5).sum())
+    return {"fully_blocked_vertices": round(float(np.mean(dc < 0.01)), 4),
+            "buried_vertices": round(buried / max(len(v), 1), 4)}
+
+
 def run_scene(name, tmp, samples):
     t0 = time.perf_counter()
     objects = load(name)
@@ -226,6 +252,7 @@ def run_scene(name, tmp, samples):
            "vertices": int(sum(len(o.data.vertices) for o in objects)),
            "triangles": int(sum(sum(len(p.vertices) - 2 for p in o.data.polygons) for o in objects)),
            "objects": len(objects), "draw_warnings": sorted(set(report.warnings))[:8]}
+    out.update(vertex_health(objects))
     if err > TARGET:
         out["error_by_surface"], out["error_by_facing"] = error_by_surface(objects, rgba, depth, cyc)
         out["error_by_light"] = error_by_light(tmp, samples, mean)

@@ -2,11 +2,11 @@
 
 Demo room and shared holodeck (``scene_fixtures_invariance``) with two crates; the first crate is moved into
 a collection excluded from the view layer and placed again as a collection instance at the same place, and
-the scene is baked again. The instance casts in the PRT bake as the crate did, so the room's shadows stay;
-the instance itself is shaded as instances are (no per-place bake: the volume where there is one, else no
-static shadows, plus the blockers), which changes its own pixels a little. The frame differs by less than 1%
-of its mean pixel. Control (the test can fail): without the instance in the caster soup (the crate only
-removed) the room's shadows change by more.
+the scene is baked again. The instance casts in the PRT bake as the crate did, and it gets a scene bake of its
+own place (stored on its instancer), so it is shaded as the crate was. The frame differs by less than 1% of its
+mean pixel. Control (the test can fail): the instance hidden and the scene baked again (the crate gone) differs
+by more. (Lit like a moving object instead, volume + blockers with no volume in the room, the instance's own
+faces lost the room's shadows: 14.1% on the demo room.)
 """
 import bpy
 import pytest
