@@ -3,7 +3,9 @@
 * A geometry-nodes instance (Instance on Points of an Object Info) of a Static box casts in the floor's PRT
   scene bake as a real box there would: the floor's open fraction beside it matches Embree rays cast from the
   floor vertices against a box built here in numpy at the instance's place (ray-traced ground truth).
-* The volume bake's caster soup holds the instances (triangle count and bounds of a collection instance).
+* The volume bake's caster soup holds the instances (triangle count and bounds of a collection instance), and
+  the probes of a volume baked around a collection instance match ray-traced truth with the box there (and not
+  the floor alone).
 * Each Static instance gets a scene bake of its own place, stored on its instancer: two instances of one box,
   one against a wall and one in the open, differ on the wall side as the ground truth says; moving an
   instance after the bake makes the draw report it and drop that bake.
@@ -168,3 +170,42 @@ def test_each_instance_bakes_its_own_place(blank):
     bpy.context.view_layer.update()
     _img, report = render(48, 32)
     assert any("InOpen: instances moved since their PRT bake" in w for w in report.warnings), report.warnings
+
+
+def test_volume_bake_sees_collection_instances(blank):
+    """The probes of an SH volume around a collection instance of a box (its source hidden) against ray-traced
+    truth: the full-sphere open fraction at each valid probe, from Embree rays against the floor and a box built
+    in numpy at the instance's place."""
+    from shlight_addon.bake.probe_volume import probe_positions
+    from shlight_addon.blender.volume_storage import read_grid
+    from shlight_addon.sh.sampling import fibonacci_sphere
+    _floor()
+    src = add_crate("Crate", (0.0, 0.0, 0.0), crate_mesh("CrateMesh", BOX))
+    empty = to_collection_instance(src)
+    empty.location = (0.4, -0.3, 0.0)              # the instance stands away from where its source was
+    bpy.context.view_layer.update()
+    select_only([])
+    assert bpy.ops.shlight.add_volume() == {"FINISHED"}
+    vol = bpy.context.view_layer.objects.active
+    vol.location, vol.scale = (0.4, -0.3, 0.4), (0.6, 0.6, 0.35)
+    vol.shlight.volume_resolution = (9, 9, 4)
+    bpy.context.view_layer.update()
+    select_only([vol])
+    assert bpy.ops.shlight.bake_volume(order=4, rays=512) == {"FINISHED"}
+    grid = read_grid(vol)
+    pos = probe_positions(grid.matrix, grid.resolution).reshape(-1, 3)
+    valid = grid.valid.reshape(-1)
+    dc = grid.coeffs.reshape(-1, grid.coeffs.shape[-1])[:, 0] / SQRT_4PI
+    fv, ft = np.array([[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0]], float), np.array([[0, 1, 2], [0, 2, 3]])
+    bv, bt = _box_triangles((0.4, -0.3))
+    truth = RayScene(np.concatenate([fv, bv]), np.concatenate([ft, bt + 4]))
+    dirs = fibonacci_sphere(4096)
+    expected = np.array([1 - truth.occluded_batch(np.repeat(p[None], len(dirs), 0), dirs).mean() for p in pos[valid]])
+    floor_only = RayScene(fv, ft)
+    without = np.array([1 - floor_only.occluded_batch(np.repeat(p[None], len(dirs), 0), dirs).mean()
+                        for p in pos[valid]])
+    assert valid.sum() >= 0.6 * len(valid)
+    assert np.max(without - expected) > 0.1         # the box matters at the probes beside it
+    err = np.abs(dc[valid] - expected)
+    assert np.mean(err) < 0.5 * np.mean(np.abs(dc[valid] - without))
+    assert np.mean(err) < 0.02 and np.max(err) < 0.08, (np.mean(err), np.max(err))
