@@ -14,20 +14,33 @@ count (subdivision, ...), each original vertex is moved along its normal onto th
 (nearest hit within its longest incident edge, :func:`..bake.visibility_bake.snap_to_surface`), keeps
 its original normal, and is baked there against the evaluated casters ("SNAPPED"; vertices with no
 surface in reach stay at their original position).
+
+Shared meshes (SCENE mode): one set of point attributes holds the visibility of one place, so a receiver
+whose mesh other objects use too (linked duplicates, Alt+D) is baked only with ``make_single_user``: the
+commit then gives it a copy of the mesh of its own (the first receiver of a mesh keeps the original when no
+other object uses it). Without it such receivers are skipped and the report names the objects of each
+shared mesh (:func:`shared_mesh_groups`). SELF bakes are in object space and stay shared.
+
+Generative modifiers (Array, Mirror, Geometry Nodes, Screw, Solidify, ...; :func:`generative_modifiers`)
+put several evaluated places on one base vertex: the base mesh cannot hold their visibility and the draw
+ignores such a bake. The report names them; ``apply_modifiers`` bakes the evaluated mesh itself and the
+commit makes it the object's mesh (a new mesh from the evaluated object, modifiers removed).
 """
+import itertools
 import time
 
 import bpy
 import numpy as np
-from bpy.props import EnumProperty, IntProperty
+from bpy.props import BoolProperty, EnumProperty, IntProperty
 
 from ..bake.ray_engine import RayScene, embree_status, thread_pool, validate_mesh
 from ..bake.visibility_bake import DirectionPool, VisibilityBake, snap_to_surface
 from ..errors import BakeDataError, InvalidGeometryError, MissingDependencyError
 from . import bake_cache, prt_storage
 from .jobs import Job, JobOperatorMixin, ensure_object_mode
-from .scene_arrays import (concatenate, evaluated_mesh_arrays, mesh_arrays_from_mesh, objects_with_role,
-                           static_caster_parts)
+from .instance_storage import write_instance_bakes
+from .scene_arrays import (concatenate, evaluated_mesh_arrays, instance_parts, mesh_arrays_from_mesh,
+                           objects_with_role, static_caster_parts)
 from .panel import SubPanel
 from .roles import resolved_role
 
@@ -37,6 +50,42 @@ MODE_ITEMS = (
 )
 
 
+#: modifier types that can put copies of base vertices at other places (their visibility differs)
+GENERATIVE_MODIFIERS = frozenset(("ARRAY", "MIRROR", "NODES", "SCREW", "SOLIDIFY", "WELD", "BOOLEAN",
+                                  "BUILD", "DECIMATE", "EDGE_SPLIT", "MASK", "MULTIRES", "REMESH", "SKIN",
+                                  "TRIANGULATE", "WIREFRAME", "OCEAN", "PARTICLE_INSTANCE", "EXPLODE"))
+#: of those, the ones that copy geometry to other places (a snapped base bake is wrong there)
+COPYING_MODIFIERS = frozenset(("ARRAY", "MIRROR", "NODES", "SCREW", "SOLIDIFY", "PARTICLE_INSTANCE",
+                               "WIREFRAME", "SKIN"))
+
+
+def generative_modifiers(obj, depsgraph=None):
+    """Names of the enabled (viewport) modifiers of ``obj`` that can copy its geometry to other places; with
+    ``depsgraph`` only when they do (the evaluated mesh has another vertex count than the base mesh)."""
+    names = [m.name for m in obj.modifiers if m.type in COPYING_MODIFIERS and m.show_viewport]
+    if names and depsgraph is not None:
+        evaluated = obj.evaluated_get(depsgraph).data
+        if evaluated is not None and len(evaluated.vertices) == len(obj.data.vertices):
+            return []
+    return names
+
+
+def shared_mesh_groups(objects, scene):
+    """``{mesh name: [object names]}`` of the meshes among ``objects`` that more than one object of
+    ``scene`` uses (every user in the scene is listed, receivers first)."""
+    users = {}
+    for ob in scene.objects:
+        if ob.type == "MESH" and ob.data is not None:
+            users.setdefault(ob.data.name, []).append(ob.name)
+    out = {}
+    for obj in objects:
+        names = users.get(obj.data.name, [])
+        if len(names) > 1 and obj.data.name not in out:
+            wanted = [o.name for o in objects if o.data == obj.data]
+            out[obj.data.name] = wanted + [n for n in names if n not in wanted]
+    return out
+
+
 class _Receiver:
     """Arrays of one receiver, gathered before the job runs (names, not Blender references, are kept)."""
 
@@ -44,6 +93,8 @@ class _Receiver:
         self.object_name = obj.name
         self.mesh_name = obj.data.name
         self.n_vertices = len(obj.data.vertices)
+        self.single_user = False        # commit gives the object its own copy of the mesh (shared mesh)
+        self.apply_modifiers = False    # commit makes the evaluated mesh the object's mesh
         self.evaluated = evaluated      # MeshArrays of the evaluated mesh (bake space)
         self.points = points            # (V, 3) original-vertex positions in bake space
         self.normals = normals          # (V, 3)
@@ -56,6 +107,20 @@ class _Receiver:
         self.snapped = 0
         self.hash = None                # prt_storage.geometry_hash when gathered (edits during the bake
                                         # then show as stale, not as fresh)
+        self.instance = None            # (instancer name, instance key, source name) of an instance's bake
+
+    @classmethod
+    def for_instance(cls, part, instancer, key):
+        """The receiver of one Static mesh instance (``scene_arrays.instance_parts``: world arrays)."""
+        rec = cls.__new__(cls)
+        rec.object_name, rec.mesh_name, rec.n_vertices = part.name, "", len(part.vertices)
+        rec.evaluated, rec.points, rec.normals = part, part.vertices, part.normals
+        rec.placement, rec.max_snap = "EVALUATED", None
+        rec.single_user = rec.apply_modifiers = False
+        rec.coeffs, rec.seconds, rec.rays_traced, rec.invalid_normals, rec.snapped = None, 0.0, 0, 0, 0
+        rec.hash = None
+        rec.instance = (instancer, key, key.split("|")[0])
+        return rec
 
 
 def _longest_incident_edge(mesh, points):
@@ -71,8 +136,10 @@ def _longest_incident_edge(mesh, points):
     return out
 
 
-def _gather_receiver(obj, depsgraph, mode, notes):
-    """Receiver arrays of one object; raises :class:`InvalidGeometryError` (the object is then skipped)."""
+def _gather_receiver(obj, depsgraph, mode, notes, apply_modifiers=False):
+    """Receiver arrays of one object; raises :class:`InvalidGeometryError` (the object is then skipped).
+    ``apply_modifiers``: an object with generative modifiers is baked at its evaluated vertices (the commit
+    makes the evaluated mesh its own)."""
     space = "WORLD" if mode == "SCENE" else "OBJECT"
     mesh = obj.data
     if len(mesh.polygons) == 0:
@@ -83,6 +150,20 @@ def _gather_receiver(obj, depsgraph, mode, notes):
     if space == "WORLD" and np.linalg.det(evaluated.matrix[:3, :3]) < 0.0:
         notes.append(("WARNING", "%s has a negative scale (mirrored): its normals and face winding were "
                                  "corrected for the bake" % obj.name))
+    copying = generative_modifiers(obj) if len(evaluated.vertices) != nv else []
+    if copying and apply_modifiers:
+        rec = _Receiver(obj, evaluated, evaluated.vertices, evaluated.normals, "EVALUATED")
+        rec.n_vertices = len(evaluated.vertices)
+        rec.apply_modifiers = True
+        notes.append(("INFO", "%s: modifiers %s applied; the evaluated mesh (%d vertices) was baked"
+                      % (obj.name, ", ".join(copying), rec.n_vertices)))
+        return rec
+    if copying:
+        notes.append(("WARNING", "%s: modifier%s %s cop%s the mesh to other places, where the base mesh's bake "
+                                 "cannot hold the right visibility (the copies are drawn without it): apply the "
+                                 "modifier%s, or bake with Apply Modifiers"
+                      % (obj.name, "s" if len(copying) > 1 else "", ", ".join(copying),
+                         "y" if len(copying) > 1 else "ies", "s" if len(copying) > 1 else "")))
     if len(evaluated.vertices) == nv:
         return _Receiver(obj, evaluated, evaluated.vertices, evaluated.normals, "EVALUATED")
     original = mesh_arrays_from_mesh(mesh, evaluated.matrix if space == "WORLD" else None, obj.name)
@@ -93,6 +174,9 @@ def _gather_receiver(obj, depsgraph, mode, notes):
                   % (obj.name, nv, len(evaluated.vertices), nv)))
     reach = _longest_incident_edge(mesh, original.vertices)
     return _Receiver(obj, evaluated, original.vertices, original.normals, "SNAPPED", reach)
+
+
+_BAKE_IDS = itertools.count(int(time.time() * 1000) % 1000000)
 
 
 class BakeVisibilityJob(Job):
@@ -147,12 +231,20 @@ class BakeVisibilityJob(Job):
     def commit(self, context):
         if not self.finished:
             raise BakeDataError("the bake did not finish; nothing was written")
-        targets = []
+        targets, instances = [], {}
         for rec in self.receivers:  # check everything before writing anything
+            if rec.instance is not None:
+                holder = bpy.data.objects.get(rec.instance[0])
+                if holder is None or rec.coeffs is None or not np.all(np.isfinite(rec.coeffs)):
+                    raise BakeDataError("%s changed during the bake; nothing was written" % rec.object_name)
+                instances.setdefault(rec.instance[0], []).append(rec)
+                continue
             obj = bpy.data.objects.get(rec.object_name)
             if obj is None or obj.type != "MESH" or obj.data.name != rec.mesh_name:
                 raise BakeDataError("%s changed during the bake; nothing was written" % rec.object_name)
-            if len(obj.data.vertices) != rec.n_vertices or rec.coeffs.shape[0] != rec.n_vertices:
+            count = (len(obj.evaluated_get(context.evaluated_depsgraph_get()).data.vertices) if rec.apply_modifiers
+                     else len(obj.data.vertices))
+            if count != rec.n_vertices or rec.coeffs.shape[0] != rec.n_vertices:
                 raise BakeDataError("%s: the vertex count changed during the bake; nothing was written"
                                     % rec.object_name)
             if not np.all(np.isfinite(rec.coeffs)):
@@ -160,26 +252,69 @@ class BakeVisibilityJob(Job):
                                     % rec.object_name)
             targets.append((rec, obj))
         stamp = time.strftime("%Y-%m-%dT%H:%M:%S")
+        made_single, applied = self._own_meshes(context, targets)
+        bake_id = "%s-%d" % (stamp, next(_BAKE_IDS))   # tells bakes within one second apart (draw caches)
         for rec, obj in targets:
             meta = {
                 "order": self.order, "rays": self.rays, "mode": self.mode, "seconds": float(rec.seconds),
                 "vertices": rec.n_vertices, "baked_at": stamp,
                 "geometry_hash": rec.hash or prt_storage.geometry_hash(obj, self.mode),
                 "seed": self.seed, "rays_traced": int(rec.rays_traced), "placement": rec.placement,
+                "bake_id": bake_id,
             }
             prt_storage.write_visibility(obj.data, rec.coeffs, meta)
             if rec.invalid_normals:
                 self.notes.append(("WARNING", "%s: %d vertices touch only zero-area faces (no normal); "
                                               "they were stored as fully blocked"
                                    % (rec.object_name, rec.invalid_normals)))
+        for holder_name, recs in instances.items():
+            write_instance_bakes(bpy.data.objects[holder_name], {
+                r.instance[1]: (r.instance[2], self.order, r.coeffs, r.evaluated.matrix, bake_id) for r in recs})
         verts = sum(r.n_vertices for r in self.receivers)
         secs = sum(r.seconds for r in self.receivers)
-        return "Visibility bake (%s): %d object%s, %d vertices, SH order %d, %d rays, %.2f s" % (
-            self.mode.lower(), len(targets), "" if len(targets) == 1 else "s", verts, self.order, self.rays, secs)
+        extra = ""
+        if instances:
+            extra += "; %d instance%s baked on their instancers (%s)" % (
+                sum(len(v) for v in instances.values()), "" if sum(len(v) for v in instances.values()) == 1 else "s",
+                ", ".join(sorted(instances)))
+        if made_single:
+            extra += "; made single user (own mesh copy): %s" % ", ".join(made_single)
+        if applied:
+            extra += "; modifiers applied: %s" % ", ".join(applied)
+        return "Visibility bake (%s): %d object%s, %d vertices, SH order %d, %d rays, %.2f s%s" % (
+            self.mode.lower(), len(targets), "" if len(targets) == 1 else "s", verts, self.order, self.rays, secs,
+            extra)
+
+    @staticmethod
+    def _own_meshes(context, targets):
+        """Give receivers marked ``single_user`` a copy of their mesh and make the evaluated mesh the own mesh
+        of those marked ``apply_modifiers`` (all checked already); returns the two lists of object names."""
+        made_single, applied = [], []
+        keeps = {}
+        for rec, obj in targets:
+            if rec.single_user:
+                # the first receiver of a mesh keeps it unless an object that is not baked uses it too
+                others = [o for o in context.scene.objects if o.data == obj.data
+                          and o.name not in {r.object_name for r, _o in targets}]
+                if others or obj.data.name in keeps:
+                    obj.data = obj.data.copy()
+                    made_single.append(obj.name)
+                keeps.setdefault(rec.mesh_name, obj.name)
+        depsgraph = context.evaluated_depsgraph_get() if any(r.apply_modifiers for r, _o in targets) else None
+        for rec, obj in targets:
+            if rec.apply_modifiers:
+                mesh = bpy.data.meshes.new_from_object(obj.evaluated_get(depsgraph), preserve_all_data_layers=True,
+                                                       depsgraph=depsgraph)
+                obj.modifiers.clear()
+                obj.data = mesh
+                applied.append(obj.name)
+        return made_single, applied
 
 
-def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0):
-    """Gather receivers and casters from ``context`` (nothing is written); raises :class:`ShlightError`."""
+def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0, make_single_user=False, apply_modifiers=False):
+    """Gather receivers and casters from ``context`` (nothing is written); raises :class:`ShlightError`.
+    ``make_single_user`` / ``apply_modifiers``: the user's consent to give shared-mesh receivers their own
+    mesh copy and to apply generative modifiers (see the module notes)."""
     ok, message = embree_status()
     if not ok:
         raise MissingDependencyError(message)
@@ -194,6 +329,16 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0):
     else:
         candidates = objects_with_role(scene, "STATIC" if mode == "SCENE" else "STATIC_MOVING", view_layer)
     receivers, skipped, seen_meshes = [], [], {}
+    shared = {}
+    if mode == "SCENE":
+        shared = shared_mesh_groups([o for o in candidates if o.type == "MESH" and o.data is not None], scene)
+        if shared and not make_single_user:
+            for mesh_name, names in shared.items():
+                notes.append(("WARNING", "%s share the mesh %s, which can hold the scene bake of one place only: "
+                                         "not baked. Bake with Make Single User (each gets its own copy of the "
+                                         "mesh), or make them single users (Object > Relations > Make Single "
+                                         "User > Object & Data)" % (", ".join(names), mesh_name)))
+                skipped.append("%s (shared mesh %s)" % (", ".join(names), mesh_name))
     for obj in candidates:
         if obj.type != "MESH":
             notes.append(("INFO", "%s skipped: not a mesh (%s)" % (obj.name, obj.type.lower())))
@@ -204,19 +349,40 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0):
                           % obj.name))
             skipped.append("%s (linked mesh)" % obj.name)
             continue
-        if obj.data.name in seen_meshes:
-            notes.append(("WARNING", "%s skipped: it shares its mesh with %s, which is baked instead"
+        if obj.data.name in shared and not make_single_user:
+            continue
+        if obj.data.name in seen_meshes and mode == "SELF":
+            notes.append(("INFO", "%s shares its mesh with %s: their object-space bake is one"
                           % (obj.name, seen_meshes[obj.data.name])))
             continue
         try:
-            rec = _gather_receiver(obj, depsgraph, mode, notes)
+            rec = _gather_receiver(obj, depsgraph, mode, notes, apply_modifiers)
         except InvalidGeometryError as exc:
             notes.append(("WARNING", "%s skipped: %s" % (obj.name, exc)))
             skipped.append("%s (%s)" % (obj.name, exc))
             continue
-        seen_meshes[obj.data.name] = obj.name
-        rec.hash = prt_storage.geometry_hash(obj, mode)  # of the geometry as gathered (and baked)
+        seen_meshes.setdefault(obj.data.name, obj.name)
+        rec.single_user = obj.data.name in shared
+        # of the geometry as gathered (and baked); a mesh made from the evaluated object is hashed at the commit
+        rec.hash = None if rec.apply_modifiers else prt_storage.geometry_hash(obj, mode)
         receivers.append(rec)
+    inst_parts, inst_keys = [], []
+    if mode == "SCENE":
+        # Static mesh instances: each is baked at its place (stored on its instancer, instance_storage) when
+        # nothing is selected or its instancer is; all of them cast
+        inst_parts, left_out, inst_keys = instance_parts(depsgraph, ("STATIC",), with_keys=True)
+        for name, reason in left_out:
+            notes.append(("WARNING", "instance %s left out: %s" % (name, reason)))
+        chosen = {o.name for o in selected}
+        for part, (holder, key) in zip(inst_parts, inst_keys):
+            if selected and holder not in chosen:
+                continue
+            try:
+                validate_mesh(part.vertices, part.triangles, part.name)
+            except InvalidGeometryError as exc:
+                notes.append(("WARNING", "%s skipped: %s" % (part.name, exc)))
+                continue
+            receivers.append(_Receiver.for_instance(part, holder, key))
     if not receivers:
         what = ("select mesh objects or set objects' role to %s"
                 % ("Static" if mode == "SCENE" else "Static moving"))
@@ -226,9 +392,11 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0):
     if mode == "SCENE":
         # every visible Static mesh, plus the receivers (already evaluated: not evaluated twice)
         baked = {r.object_name for r in receivers}
-        others, _, left_out = static_caster_parts(scene, depsgraph, view_layer, exclude=baked)
+        others, _, left_out = static_caster_parts(scene, depsgraph, view_layer, exclude=baked, instances=False)
         for name, reason in left_out:
             notes.append(("INFO" if reason == "no faces" else "WARNING", "caster %s left out: %s" % (name, reason)))
+        baked_instances = {id(r.evaluated) for r in receivers if r.instance is not None}
+        others += [p for p in inst_parts if id(p) not in baked_instances]   # the instances not baked cast too
         verts, tris, _ = concatenate([r.evaluated for r in receivers] + others)
         if len(tris) == 0:
             raise InvalidGeometryError("Nothing casts shadows: no visible Static mesh with faces")
@@ -264,6 +432,15 @@ class SHLIGHT_OT_bake_visibility(JobOperatorMixin, bpy.types.Operator):
                       description="Rays traced per vertex (directions above its tangent plane)")
     mode: EnumProperty(name="Mode", items=MODE_ITEMS, default="SCENE")
     seed: IntProperty(name="Seed", default=0, min=0, description="Seed of the per-vertex ray rotations")
+    make_single_user: BoolProperty(
+        name="Make Single User", default=False,
+        description="Objects that share a mesh (linked duplicates) each get their own copy of it, so each can hold "
+                    "the bake of its own place (Scene mode); without it they are not baked")
+    apply_modifiers: BoolProperty(
+        name="Apply Modifiers", default=False,
+        description="Objects whose modifiers copy the mesh to other places (Array, Mirror, Geometry Nodes) are "
+                    "baked as evaluated and their modifiers applied; without it they bake on the base mesh, "
+                    "which the copies cannot use")
 
     @classmethod
     def poll(cls, context):
@@ -274,7 +451,8 @@ class SHLIGHT_OT_bake_visibility(JobOperatorMixin, bpy.types.Operator):
         return True
 
     def make_job(self, context):
-        return make_bake_job(context, self.mode, self.order, self.rays, self.seed)
+        return make_bake_job(context, self.mode, self.order, self.rays, self.seed, self.make_single_user,
+                             self.apply_modifiers)
 
 
 class SHLIGHT_PT_prt_bake(SubPanel, bpy.types.Panel):
@@ -301,6 +479,30 @@ class SHLIGHT_PT_prt_bake(SubPanel, bpy.types.Panel):
         if obj is not None and obj.type == "MESH":
             good, message = bake_cache.bake_status(obj, settings.order)
             layout.label(text=message, icon="CHECKMARK" if good else "ERROR")
+            _draw_mesh_notes(layout, context, obj, settings, ok)
+
+
+def _draw_mesh_notes(layout, context, obj, settings, ok):
+    """Shared mesh and generative modifiers of the active object: what is wrong and the bake that fixes it."""
+    users = [o.name for o in context.scene.objects if o.type == "MESH" and o.data == obj.data]
+    fixes = []
+    if len(users) > 1:
+        col = layout.column(align=True)
+        col.label(text="Mesh %s is shared by %d objects:" % (obj.data.name, len(users)), icon="ERROR")
+        col.label(text="one scene bake per mesh; bake with its own copy")
+        fixes.append(("make_single_user", "Bake Scene, Make Single User"))
+    mods = generative_modifiers(obj, context.evaluated_depsgraph_get())
+    if mods:
+        col = layout.column(align=True)
+        col.label(text="%s cop%s the mesh:" % (", ".join(mods), "y" if len(mods) > 1 else "ies"), icon="ERROR")
+        col.label(text="its copies cannot use a base-mesh bake")
+        fixes.append(("apply_modifiers", "Bake Scene, Apply Modifiers"))
+    for prop, label in fixes:
+        row = layout.row()
+        row.enabled = ok
+        op = row.operator(SHLIGHT_OT_bake_visibility.bl_idname, text=label, icon="RENDER_STILL")
+        op.mode, op.order, op.rays = "SCENE", settings.bake_order, settings.bake_rays
+        setattr(op, prop, True)
 
 
 classes = (SHLIGHT_OT_bake_visibility, SHLIGHT_PT_prt_bake)

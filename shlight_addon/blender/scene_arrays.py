@@ -142,11 +142,106 @@ def concatenate(parts):
     return np.concatenate(verts), np.concatenate(tris), np.concatenate(owner)
 
 
-def static_caster_parts(scene, depsgraph, view_layer=None, exclude=()):
+def instance_source(inst):
+    """The original object a depsgraph instance shows, or None for geometry that is no object's.
+
+    A collection instance's ``inst.object.original`` is the source; a geometry-nodes instance (Object Info ->
+    Instance on Points) reports its instancer there, and carries a copy of the source's evaluated mesh under
+    the source mesh's name: the source is then an object using the mesh of that name."""
+    ob = inst.object
+    src = ob.original
+    parent = inst.parent.original if inst.parent is not None else None
+    if parent is None or src != parent:
+        return src
+    mesh = bpy.data.meshes.get(ob.data.name)
+    if mesh is None or mesh == src.data:
+        return None
+    for candidate in bpy.data.objects:
+        if candidate.data == mesh and candidate != parent:
+            return candidate
+    return None
+
+
+def _casts_as_instance(src, inst, roles):
+    """Whether a depsgraph instance of ``src`` counts: its role is in ``roles`` (not one of shlight's empties)
+    and its instancer's role is not Ignore."""
+    if src is None or src.shlight.kind != "NONE" or resolved_role(src) not in roles:
+        return False
+    parent = inst.parent
+    return parent is None or resolved_role(parent.original) != "IGNORE"
+
+
+def instance_parts(depsgraph, roles=("STATIC",), with_keys=False):
+    """World-space arrays of every mesh instance the evaluated depsgraph lists (``object_instances`` with
+    ``is_instance``: collection instances, geometry-nodes instances, vertex/face instancing) whose source
+    object's role is in ``roles``: ``(parts [MeshArrays], skipped [(name, reason)])``.
+
+    Each part is named ``"<source> (instance in <instancer>)"``; the mesh of a source is read once and
+    transformed by each instance's matrix (instances of one mesh share the object-space read).
+    ``with_keys``: a third list gives each part's ``(instancer name, instance_storage.instance_key)``.
+    """
+    from .instance_storage import instance_key
+    local, parts, skipped, keys = {}, [], [], []
+    for inst in depsgraph.object_instances:
+        if not inst.is_instance or inst.object.type != "MESH":
+            continue
+        src = instance_source(inst)
+        if not _casts_as_instance(src if src is not None else inst.object.original, inst, roles):
+            continue
+        ob = inst.object
+        source_name = src.name if src is not None else ob.original.name
+        parent = inst.parent.original.name if inst.parent is not None else "?"
+        name = "%s (instance in %s)" % (source_name, parent)
+        mesh = ob.data
+        key = (source_name, mesh.name, len(mesh.vertices), len(mesh.polygons))
+        arrays = local.get(key)
+        if arrays is None:
+            arrays = local[key] = mesh_arrays_from_mesh(mesh, None, source_name)
+        if len(arrays.triangles) == 0:
+            continue
+        m = np.array(inst.matrix_world, dtype=np.float64)   # valid only while iterating: copied now
+        co = arrays.vertices @ m[:3, :3].T + m[:3, 3]
+        if not np.all(np.isfinite(co)):
+            skipped.append((name, "NaN or infinite coordinates"))
+            continue
+        tris = arrays.triangles[:, ::-1].copy() if det3(m[:3, :3]) < 0.0 else arrays.triangles
+        nrm = arrays.normals @ inv3(m[:3, :3]) if abs(det3(m[:3, :3])) > 0 else arrays.normals
+        length = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None]
+        nrm = np.divide(nrm, length, out=np.zeros_like(nrm), where=length > 0)
+        parts.append(MeshArrays(name, co, tris, nrm, m, "WORLD"))
+        keys.append((parent, instance_key(source_name, inst.persistent_id)))
+    return (parts, skipped, keys) if with_keys else (parts, skipped)
+
+
+def instance_receivers(depsgraph, view_layer=None):
+    """Mesh instances to shade as receivers: ``[(source object (original), matrix (4, 4) world, instancer
+    name, instance_storage.instance_key)]`` for every ``depsgraph.object_instances`` entry with ``is_instance`` whose source role is not
+    Ignore; plus ``skipped`` names of instances of geometry that is not an object of its own (geometry-nodes
+    geometry instanced without an object: drawn only once realised). Returns ``(list, skipped)``."""
+    out, skipped = [], []
+    for inst in depsgraph.object_instances:
+        if not inst.is_instance or inst.object.type != "MESH":
+            continue
+        src = instance_source(inst)
+        if src is None:
+            skipped.append(inst.object.original.name)
+            continue
+        if not _casts_as_instance(src, inst, ("STATIC", "STATIC_MOVING", "DYNAMIC")):
+            continue
+        parent = inst.parent.original if inst.parent is not None else None
+        from .instance_storage import instance_key
+        out.append((src, np.array(inst.matrix_world, dtype=np.float64), parent.name if parent else "",
+                    instance_key(src.name, inst.persistent_id)))
+    return out, skipped
+
+
+def static_caster_parts(scene, depsgraph, view_layer=None, exclude=(), instances=True):
     """World-space arrays of every visible Static mesh: ``(parts [MeshArrays], objects, skipped)``.
 
     Objects named in ``exclude`` are not read (a caller that already has them); objects with no faces or
-    with invalid coordinates are left out and listed in ``skipped`` as ``(name, reason)``.
+    with invalid coordinates are left out and listed in ``skipped`` as ``(name, reason)``. ``instances``:
+    the Static mesh instances of the evaluated depsgraph (:func:`instance_parts`) are appended to ``parts``
+    (after the objects' parts; ``objects`` lists the real objects only).
     """
     parts, objects, skipped = [], [], []
     for obj in objects_with_role(scene, "STATIC", view_layer):
@@ -161,13 +256,18 @@ def static_caster_parts(scene, depsgraph, view_layer=None, exclude=()):
             continue
         parts.append(arrays)
         objects.append(obj)
+    if instances:
+        inst_parts, inst_skipped = instance_parts(depsgraph, ("STATIC",))
+        parts.extend(inst_parts)
+        skipped.extend(inst_skipped)
     return parts, objects, skipped
 
 
 def static_caster_arrays(scene, depsgraph, view_layer=None):
     """World-space triangle soup of every visible Static mesh: ``(vertices, triangles, owner, objects, skipped)``.
 
-    ``owner (T,)`` indexes ``objects``; ``skipped`` lists ``(name, reason)`` of meshes left out
+    ``owner (T,)`` indexes ``objects`` (instances' triangles, after them, have owners ``>= len(objects)``);
+    ``skipped`` lists ``(name, reason)`` of meshes left out
     (see :func:`static_caster_parts`).
     """
     parts, objects, skipped = static_caster_parts(scene, depsgraph, view_layer)
