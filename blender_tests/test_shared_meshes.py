@@ -146,7 +146,7 @@ def test_panel_shows_shared_mesh_and_modifiers_with_their_fixes():
     _floor, _wall, a, _b = _scene()
     a.modifiers.new("Mirror", "MIRROR")
     layout = _Layout()
-    _draw_mesh_notes(layout, bpy.context, a, bpy.context.scene.shlight, True)
+    _draw_mesh_notes(layout, bpy.context, a, bpy.context.scene.shlight)
     labels = " ".join(e[1] for e in layout.log if e[0] == "label")
     assert "Mesh CrateMesh is shared by 2 objects" in labels and "Mirror copies the mesh" in labels
     ops = {e[1]: e[2] for e in layout.log if e[0] == "operator"}

@@ -479,10 +479,10 @@ class SHLIGHT_PT_prt_bake(SubPanel, bpy.types.Panel):
         if obj is not None and obj.type == "MESH":
             good, message = bake_cache.bake_status(obj, settings.order)
             layout.label(text=message, icon="CHECKMARK" if good else "ERROR")
-            _draw_mesh_notes(layout, context, obj, settings, ok)
+            _draw_mesh_notes(layout, context, obj, settings)
 
 
-def _draw_mesh_notes(layout, context, obj, settings, ok):
+def _draw_mesh_notes(layout, context, obj, settings):
     """Shared mesh and generative modifiers of the active object: what is wrong and the bake that fixes it."""
     users = [o.name for o in context.scene.objects if o.type == "MESH" and o.data == obj.data]
     fixes = []
@@ -498,10 +498,8 @@ def _draw_mesh_notes(layout, context, obj, settings, ok):
         col.label(text="its copies cannot use a base-mesh bake")
         fixes.append(("apply_modifiers", "Bake Scene, Apply Modifiers"))
     for prop, label in fixes:
-        row = layout.row()
-        row.enabled = ok
-        op = row.operator(SHLIGHT_OT_bake_visibility.bl_idname, text=label, icon="RENDER_STILL")
-        op.mode, op.order, op.rays = "SCENE", settings.bake_order, settings.bake_rays
+        op = layout.row().operator(SHLIGHT_OT_bake_visibility.bl_idname, text=label, icon="SCENE_DATA")
+        op.mode, op.order, op.rays = "SCENE", settings.order, settings.bake_rays
         setattr(op, prop, True)
 
 

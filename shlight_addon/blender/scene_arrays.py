@@ -163,12 +163,13 @@ def instance_source(inst):
 
 
 def _casts_as_instance(src, inst, roles):
-    """Whether a depsgraph instance of ``src`` counts: its role is in ``roles`` (not one of shlight's empties)
-    and its instancer's role is not Ignore."""
+    """Whether a depsgraph instance of ``src`` counts: its resolved role is in ``roles`` (not one of shlight's
+    empties) and its instancer was not set to Ignore by the user (an instancing empty's Auto role resolves
+    to Ignore for having no surface, which is not an opt-out of its instances)."""
     if src is None or src.shlight.kind != "NONE" or resolved_role(src) not in roles:
         return False
     parent = inst.parent
-    return parent is None or resolved_role(parent.original) != "IGNORE"
+    return parent is None or parent.original.shlight.role != "IGNORE"
 
 
 def instance_parts(depsgraph, roles=("STATIC",), with_keys=False):
