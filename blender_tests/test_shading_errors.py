@@ -39,9 +39,10 @@ def _const_prt(ob, v, order, mode="SCENE"):
     n = len(ob.data.vertices)
     vis = np.zeros((n, order * order), np.float32)
     vis[:, 0] = v * SQ
-    prt_storage.write_visibility(ob.data, vis, {"order": order, "rays": 1, "mode": mode, "seconds": 0.0,
-                                                "vertices": n, "baked_at": "t%d%s%s" % (order, mode, v),
-                                                "geometry_hash": ""})
+    normals = np.array([vv.normal[:] for vv in ob.data.vertices], np.float32)
+    prt_storage.write_two_sided(ob.data, vis, vis, normals, {"order": order, "rays": 1, "mode": mode, "seconds": 0.0,
+                                                             "vertices": n, "baked_at": "t%d%s%s" % (order, mode, v),
+                                                             "geometry_hash": ""})
 
 
 def _const_volume(scene, v, order=4):

@@ -51,9 +51,12 @@ def _build_scene(scene, static_visibility=True):
     v = np.array([0.5, 0.0, 1.2]) - co
     d = np.linalg.norm(v, axis=1)
     vis = rotate_zonal(sphere_visibility_zonal(np.arcsin(np.minimum(1, 0.6 / d)), 4), v / d[:, None])
-    static_visibility and prt_storage.write_visibility(floor.data, vis, {"order": 4, "rays": 0, "mode": "SCENE", "seconds": 0.0,
-                                                   "vertices": len(co), "baked_at": "test",
-                                                   "geometry_hash": ""})
+    # two-sided layout: the front (up, seen by the camera) holds it, the back (never seen) is blocked
+    static_visibility and prt_storage.write_two_sided(floor.data, vis, np.zeros_like(vis),
+                                                      np.tile([0.0, 0.0, 1.0], (len(co), 1)),
+                                                      {"order": 4, "rays": 0, "mode": "SCENE", "seconds": 0.0,
+                                                       "vertices": len(co), "baked_at": "test",
+                                                       "geometry_hash": ""})
     mat = bpy.data.materials.new("Grey")
     mat.use_nodes = True
     mat.node_tree.nodes["Principled BSDF"].inputs["Base Color"].default_value = (0.7, 0.6, 0.5, 1)
@@ -181,7 +184,9 @@ def camera_hits(objs, view, proj, w, h):
     local = prim[hit] - starts[own]
     clip = np.concatenate([pts, np.ones((len(pts), 1))], 1) @ (proj @ view).T
     depth = (clip[:, 2] / clip[:, 3]) * 0.5 + 0.5
+    winding = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])   # the world triangles' winding normals
     return dict(pix=np.nonzero(hit)[0], pts=pts, nrm=nrm, bary=bary, own=own, local=local,
+                winding=winding, seen_front=~back[hit],
                 tris=[tv - s0 for tv, s0 in zip(tris, np.cumsum([0] + [len(v) for v in verts]))], depth=depth)
 
 

@@ -76,8 +76,9 @@ def test_bad_input_reports(blank, tmp_path, monkeypatch):
     # a bake whose order is below the scene order: warned, shading goes on without it
     wall = bpy.data.objects["Wall"]
     vis = np.zeros((4, 4), np.float32); vis[:, 0] = np.sqrt(4 * np.pi)
-    prt_storage.write_visibility(wall.data, vis, {"order": 2, "rays": 1, "mode": "SCENE", "seconds": 0.0,
-                                                  "vertices": 4, "baked_at": "t", "geometry_hash": ""})
+    prt_storage.write_two_sided(wall.data, vis, vis, np.tile([0.0, 0.0, 1.0], (4, 1)),
+                                {"order": 2, "rays": 1, "mode": "SCENE", "seconds": 0.0,
+                                 "vertices": 4, "baked_at": "t", "geometry_hash": ""})
     draw.clear_caches()
     dg = bpy.context.evaluated_depsgraph_get()
     view, proj = draw.camera_matrices(scene, dg, 8, 8)

@@ -112,7 +112,11 @@ def test_static_moving_self_bake_gpu_cpu_and_quadrature(blank):
     rgba, depth, report = draw.render_offscreen(dg, view, proj, W, H, draw.DrawSettings(4, "HDE", "SHADED"))
     assert report.objects == 1 and not [w for w in report.warnings if "Shelter" in w], report.warnings
     hits = camera_hits([ob], view, proj, W, H)
-    corner_vis = vis_obj[hits["tris"][0]][hits["local"]]            # (M, 3, K)
+    back_obj = prt_storage.read_visibility(ob.data, side="BACK").astype(np.float64)
+    axes_w = prt_storage.read_axes(ob.data).astype(np.float64) @ rot.T  # (uniform scale: axes turn with rot)
+    corners = hits["tris"][0][hits["local"]]                          # (M, 3) vertex ids
+    corner_vis = reference.seen_side_prt(vis_obj[corners], back_obj[corners], axes_w[corners],
+                                         hits["winding"], hits["seen_front"])   # (M, 3, K) the side seen
     vs = reference.prt_to_world(np.einsum("nc,nck->nk", hits["bary"], corner_vis), rot, 4)
     col = reference.shade(hits["pts"], hits["nrm"], ALBEDO, lit, 4, vs)
     unocc = reference.shade(hits["pts"], hits["nrm"], ALBEDO, lit, 4)

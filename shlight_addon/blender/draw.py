@@ -381,9 +381,11 @@ def scene_spheres(scene):
 
 
 def read_prt(orig, order, report, evaluated_vertices=None):
-    """``(coeffs (V, 16) float32 zero padded, meta)`` of an object's PRT bake; coeffs None when missing or
-    unusable (reported): no bake on a Static / Static-moving receiver, bake order below ``order``, damaged
-    attributes, or ``evaluated_vertices`` (the drawn mesh's vertex count) differing from the bake's."""
+    """``(coeffs (V, 32) float32, meta, axes (V, 3))`` of an object's two-sided PRT bake: columns 0-15 the
+    front hemisphere, 16-31 the back one (each zero padded), ``axes`` the object-space bake axes; coeffs None
+    when missing or unusable (reported): no bake on a Static / Static-moving receiver, a one-sided bake of an
+    older version, bake order below ``order``, damaged attributes, or ``evaluated_vertices`` (the drawn
+    mesh's vertex count) differing from the bake's."""
     from . import prt_storage
     mesh = orig.data
     meta = prt_storage.read_meta(mesh)
@@ -393,7 +395,7 @@ def read_prt(orig, order, report, evaluated_vertices=None):
             report.warnings.append("%s: no PRT bake (shading without static shadows)" % orig.name)
         elif role == "STATIC_MOVING":
             report.warnings.append("%s: no self PRT bake (bake it in Self mode for its own shadows)" % orig.name)
-        return None, None
+        return None, None, None
     if role == "STATIC_MOVING" and meta.get("mode", "SCENE") != "SELF":
         report.warnings.append("%s: Static moving but baked in Scene mode; its shadows stay where it was baked "
                                "(bake Self)" % orig.name)
@@ -401,22 +403,44 @@ def read_prt(orig, order, report, evaluated_vertices=None):
     if bake_order < order:
         report.warnings.append("%s: PRT bake order %d is below the scene order %d: re-bake (ignored)"
                                % (orig.name, bake_order, order))
-        return None, meta
+        return None, meta, None
+    if int(meta.get("sides", 1)) != prt_storage.SIDES:
+        report.warnings.append("%s: one-sided PRT bake of an older version (wrong where seen from behind): "
+                               "re-bake (ignored)" % orig.name)
+        return None, meta, None
     if bake_order != order:
         report.warnings.append("%s: PRT bake order %d differs from the scene order %d (truncated)"
                                % (orig.name, bake_order, order))
-    vis = prt_storage.read_visibility(mesh)
-    if vis is None or not np.all(np.isfinite(vis)):
+    sides = prt_storage.read_two_sided(mesh)
+    if sides is None or not all(np.all(np.isfinite(x)) for x in sides):
         report.warnings.append("%s: PRT attributes missing or invalid (ignored)" % orig.name)
-        return None, meta
-    if evaluated_vertices is not None and vis.shape[0] != evaluated_vertices:
+        return None, meta, None
+    front, back, axes = sides
+    if evaluated_vertices is not None and front.shape[0] != evaluated_vertices:
         report.warnings.append("%s: PRT bake has %d vertices, the evaluated mesh %d (a modifier changes the "
-                               "vertex count): bake ignored" % (orig.name, vis.shape[0], evaluated_vertices))
-        return None, meta
-    out = np.zeros((vis.shape[0], 16), np.float32)
+                               "vertex count): bake ignored" % (orig.name, front.shape[0], evaluated_vertices))
+        return None, meta, None
+    out = np.zeros((front.shape[0], 32), np.float32)
     k = order * order
-    out[:, :k] = vis[:, :k]
-    return out, meta
+    out[:, :k] = front[:, :k]
+    out[:, 16:16 + k] = back[:, :k]
+    return out, meta, axes
+
+
+def corner_sides(vis, axes, co, corner_vert):
+    """``(3T, 32)`` per-corner PRT of a two-sided bake, its halves ordered for the shader: columns 0-15 the
+    set of the side the triangle's winding normal faces (drawn when ``gl_FrontFacing``), 16-31 the other.
+
+    ``vis (V, 32)`` front | back around the vertex axes ``axes (V, 3)`` (object space), ``co (V, 3)``
+    object-space positions, ``corner_vert (3T,)``. A corner whose axis points against its triangle's
+    winding normal swaps the halves, so that flipping a face's winding changes nothing on screen.
+    """
+    t = np.asarray(corner_vert, np.int64).reshape(-1, 3)
+    p = np.asarray(co, np.float64)
+    wind = np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]])            # (T, 3)
+    agree = np.einsum("tj,tcj->tc", wind, np.asarray(axes, np.float64)[t]).reshape(-1) >= 0.0
+    per = vis[t.reshape(-1)]
+    return np.where(agree[:, None], per, np.concatenate([per[:, 16:], per[:, :16]], axis=1))
 
 
 class _MeshEntry:
@@ -521,11 +545,12 @@ def _mesh_entry(ob, orig, order, report, pre=None, unit_vs=False):
         entry.corner_vert = tri_v.copy()
         entry.uv = np.ascontiguousarray(_uv_of(ob, read), np.float32)
         entry_report = DrawReport()
-        prt, meta = read_prt(orig, order, entry_report, nv)
+        prt, meta, axes = read_prt(orig, order, entry_report, nv)
         entry.warnings = entry_report.warnings
         entry.has_prt = prt is not None
         entry.prt_mode = (meta or {}).get("mode", "SCENE")
-        entry.vis = prt[tri_v] if prt is not None else np.zeros((nt * 3, 16), np.float32)
+        entry.vis = (corner_sides(prt, axes, read.co, tri_v) if prt is not None
+                     else np.zeros((nt * 3, 4 * src.VERTEX_VIS_SLOTS), np.float32))
         entry.vis_slots = None
         entry.rep = entry.inv = entry.ibo = entry.rep_of = entry.uv_rep = None
         entry.groups, entry.groups_owner = {}, None

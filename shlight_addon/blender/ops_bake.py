@@ -22,7 +22,8 @@ import numpy as np
 from bpy.props import EnumProperty, IntProperty
 
 from ..bake.ray_engine import RayScene, embree_status, thread_pool, validate_mesh
-from ..bake.visibility_bake import DirectionPool, VisibilityBake, snap_to_surface
+from ..bake.two_sided import TwoSidedBake, mesh_edges, oriented_triangles, vertex_axes
+from ..bake.visibility_bake import DirectionPool, snap_to_surface
 from ..errors import BakeDataError, InvalidGeometryError, MissingDependencyError
 from . import prt_storage
 from .jobs import Job, JobOperatorMixin, ensure_object_mode
@@ -39,7 +40,7 @@ MODE_ITEMS = (
 class _Receiver:
     """Arrays of one receiver, gathered before the job runs (names, not Blender references, are kept)."""
 
-    def __init__(self, obj, evaluated, points, normals, placement, max_snap=None):
+    def __init__(self, obj, evaluated, points, normals, placement, max_snap=None, triangles=None):
         self.object_name = obj.name
         self.mesh_name = obj.data.name
         self.n_vertices = len(obj.data.vertices)
@@ -48,7 +49,12 @@ class _Receiver:
         self.normals = normals          # (V, 3)
         self.placement = placement      # "EVALUATED" | "SNAPPED"
         self.max_snap = max_snap        # (V,) snap reach, SNAPPED only
-        self.coeffs = None
+        #: (T, 3) triangles over ``points`` (the bake axes and the buried-side fill's neighbours)
+        self.triangles = evaluated.triangles if triangles is None else triangles
+        self.coeffs = None              # front hemisphere (V, K)
+        self.back = None                # back hemisphere (V, K)
+        self.axes = None                # (V, 3) bake axes
+        self.buried = (0, 0)            # (sides found buried, of which filled from neighbours)
         self.seconds = 0.0
         self.rays_traced = 0
         self.invalid_normals = 0
@@ -91,7 +97,7 @@ def _gather_receiver(obj, depsgraph, mode, notes):
                           "moved onto the evaluated surface and baked there"
                   % (obj.name, nv, len(evaluated.vertices), nv)))
     reach = _longest_incident_edge(mesh, original.vertices)
-    return _Receiver(obj, evaluated, original.vertices, original.normals, "SNAPPED", reach)
+    return _Receiver(obj, evaluated, original.vertices, original.normals, "SNAPPED", reach, original.triangles)
 
 
 class BakeVisibilityJob(Job):
@@ -122,20 +128,28 @@ class BakeVisibilityJob(Job):
             self.status = "object %d/%d: %s" % (i + 1, len(self.receivers), rec.object_name)
             t0 = time.perf_counter()
             ev = rec.evaluated
-            scene = shared if shared is not None else RayScene(ev.vertices, ev.triangles, commit=False, checked=True)
+            # casters wound consistently (closed parts outward): the buried-side test counts back-face hits
+            scene = shared if shared is not None else RayScene(ev.vertices, oriented_triangles(ev.vertices, ev.triangles),
+                                                               commit=False, checked=True)
             points = rec.points
             if rec.placement == "SNAPPED":
                 own = scene if shared is None else RayScene(ev.vertices, ev.triangles, checked=True)
                 points, moved = snap_to_surface(own, rec.points, rec.normals, rec.max_snap)
                 rec.snapped = int(moved.sum())
-            bake = VisibilityBake(scene, points, rec.normals, self.order, self.rays, self.seed, pool=directions)
+            # both hemispheres around a winding-independent axis; buried sides take their neighbours'
+            rec.axes = vertex_axes(points, rec.triangles, rec.normals)
+            bake = TwoSidedBake(scene, points, rec.axes, self.order, self.rays, self.seed,
+                                edges=mesh_edges(rec.triangles, len(points)), pool=directions)
             gen = bake.steps()
             try:
                 for frac in gen:
                     yield (done + frac * rec.n_vertices) / total
             finally:
                 gen.close()
-            rec.coeffs = bake.coeffs
+            if not bake.finished:
+                return
+            rec.coeffs, rec.back = bake.front, bake.back
+            rec.buried = (int((~bake.front_ok).sum() + (~bake.back_ok).sum()), int(bake.filled.sum()))
             rec.rays_traced = bake.rays_traced
             rec.invalid_normals = bake.invalid_normals
             rec.seconds = time.perf_counter() - t0
@@ -154,7 +168,7 @@ class BakeVisibilityJob(Job):
             if len(obj.data.vertices) != rec.n_vertices or rec.coeffs.shape[0] != rec.n_vertices:
                 raise BakeDataError("%s: the vertex count changed during the bake; nothing was written"
                                     % rec.object_name)
-            if not np.all(np.isfinite(rec.coeffs)):
+            if not (np.all(np.isfinite(rec.coeffs)) and np.all(np.isfinite(rec.back))):
                 raise BakeDataError("%s: the bake produced non-finite values; nothing was written"
                                     % rec.object_name)
             targets.append((rec, obj))
@@ -166,7 +180,11 @@ class BakeVisibilityJob(Job):
                 "geometry_hash": rec.hash or prt_storage.geometry_hash(obj, self.mode),
                 "seed": self.seed, "rays_traced": int(rec.rays_traced), "placement": rec.placement,
             }
-            prt_storage.write_visibility(obj.data, rec.coeffs, meta)
+            meta["buried_sides"], meta["filled_sides"] = rec.buried
+            prt_storage.write_two_sided(obj.data, rec.coeffs, rec.back, rec.axes, meta)
+            if rec.buried[1]:
+                self.notes.append(("INFO", "%s: %d vertex sides start inside other geometry; they took the "
+                                           "visibility of their neighbours" % (rec.object_name, rec.buried[1])))
             if rec.invalid_normals:
                 self.notes.append(("WARNING", "%s: %d vertices touch only zero-area faces (no normal); "
                                               "they were stored as fully blocked"
@@ -233,7 +251,9 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0):
             raise InvalidGeometryError("Nothing casts shadows: no visible Static mesh with faces")
         # every part is checked already (receivers by validate_mesh, the others finite with faces):
         # the job's RayScene skips a second zero-area pass (checked=True)
-        casters = (verts, tris)
+        # wound consistently (closed parts outward), whatever the user's winding: the buried-side test
+        # (``two_sided.side_validity``) counts back-face hits
+        casters = (verts, oriented_triangles(verts, tris))
     return BakeVisibilityJob(receivers, casters, mode, order, rays, seed, notes)
 
 
@@ -247,7 +267,8 @@ class SHLIGHT_OT_bake_visibility(JobOperatorMixin, bpy.types.Operator):
     order: IntProperty(name="Order", default=4, min=2, max=6,
                        description="SH order (bands 0..order-1, order^2 coefficients per vertex)")
     rays: IntProperty(name="Rays", default=256, min=16, max=4096,
-                      description="Rays traced per vertex (directions above its tangent plane)")
+                      description="Rays traced per vertex and side (directions above its tangent plane; "
+                                  "both sides are baked)")
     mode: EnumProperty(name="Mode", items=MODE_ITEMS, default="SCENE")
     seed: IntProperty(name="Seed", default=0, min=0, description="Seed of the per-vertex ray rotations")
 

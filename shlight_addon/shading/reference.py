@@ -113,6 +113,20 @@ def prt_to_world(vis, rotation, order):
     return SHRotation(np.asarray(rotation, float), check_order(order)).apply(np.asarray(vis, float))
 
 
+def seen_side_prt(front, back, axes, winding_normals, seen_front):
+    """Two-sided PRT at a pixel's triangle corners, the side the pixel is seen from (as the shader picks it).
+
+    ``front``/``back (M, 3, K)``: the two hemisphere sets of the three corners of each pixel's triangle,
+    around the corners' bake ``axes (M, 3, 3)``; ``winding_normals (M, 3)``: the triangle's winding normal
+    in the same space; ``seen_front (M,) bool``: the camera is on the winding normal's side. A corner uses
+    its front set when its axis and the side seen agree (``sign(a . n_w)`` equals the side), else its back.
+    Returns ``(M, 3, K)`` (interpolate with the barycentrics).
+    """
+    agree = np.einsum("mcj,mj->mc", np.asarray(axes, float), np.asarray(winding_normals, float)) >= 0.0
+    use_front = agree == np.asarray(seen_front, bool)[:, None]
+    return np.where(use_front[..., None], np.asarray(front, float), np.asarray(back, float))
+
+
 def static_visibility(n, order, prt=None, volume=None):
     """``V_s (n, K)``: ``prt``, ``volume``, their triple product when both are given, or 1 (unshadowed)."""
     k = sh_count(check_order(order))

@@ -45,7 +45,9 @@ from . import volume_glsl
 MAX_SPHERES = 256      # ShdSpheres: 2 vec4 per sphere -> 8 KiB (Vulkan guarantees 16 KiB UBOs)
 MAX_POINT_LIGHTS = 16
 MAX_AREA_LIGHTS = 8
-VERTEX_VIS_SLOTS = 4   # vec4 PRT attributes vis0..3 (16 coefficients, order 4)
+#: vec4 PRT attributes vis0..7: vis0..3 the 16 coefficients (order 4) of the side the triangle's winding
+#: normal faces (``gl_FrontFacing``), vis4..7 those of the other side (two-sided bakes, ``draw.corner_sides``)
+VERTEX_VIS_SLOTS = 8
 #: first sampler slot and UBO slot of the volume resources
 VOLUME_SAMPLER_SLOT = 2
 VOLUME_UBO_SLOT = 3
@@ -101,33 +103,39 @@ void main() {
   shd_world_nor = mat3(shd_object.nmat[0].xyz, shd_object.nmat[1].xyz, shd_object.nmat[2].xyz) * nor;
   shd_uv = uv;
 #ifndef SHD_UNIT_VS
-  float v[16];
-  vec4 a0 = vis0, a1 = vis1, a2 = vis2, a3 = vis3;
-  v[0] = a0.x; v[1] = a0.y; v[2] = a0.z; v[3] = a0.w; v[4] = a1.x; v[5] = a1.y; v[6] = a1.z; v[7] = a1.w;
-  v[8] = a2.x; v[9] = a2.y; v[10] = a2.z; v[11] = a2.w; v[12] = a3.x; v[13] = a3.y; v[14] = a3.z; v[15] = a3.w;
-#ifdef SHD_ROTATE_PRT
-  if (shd_object.flags.w > 0.5) {
-    /* object-space (self) PRT to world: block-diagonal SH rotation r_l = D_l v_l, D_l row-major in rot[] */
-    float r[16];
-    r[0] = v[0];
-    int base = 0;
-    for (int l = 1; l < 4; l++) {
-      int n = 2 * l + 1, o = l * l;
-      for (int i = 0; i < n; i++) {
-        float s = 0.0;
-        for (int j = 0; j < n; j++) {
-          int e = base + i * n + j;
-          s += shd_object.rot[e / 4][e % 4] * v[o + j];
-        }
-        r[o + i] = s;
-      }
-      base += n * n;
+  vec4 a[8] = vec4[8](vis0, vis1, vis2, vis3, vis4, vis5, vis6, vis7);
+  vec4 outv[8];
+  for (int side = 0; side < 2; side++) {
+    float v[16];
+    for (int q = 0; q < 4; q++) {
+      vec4 t = a[4 * side + q];
+      v[4 * q] = t.x; v[4 * q + 1] = t.y; v[4 * q + 2] = t.z; v[4 * q + 3] = t.w;
     }
-    for (int i = 0; i < 16; i++) { v[i] = r[i]; }
-  }
+#ifdef SHD_ROTATE_PRT
+    if (shd_object.flags.w > 0.5) {
+      /* object-space (self) PRT to world: block-diagonal SH rotation r_l = D_l v_l, D_l row-major in rot[] */
+      float r[16];
+      r[0] = v[0];
+      int base = 0;
+      for (int l = 1; l < 4; l++) {
+        int n = 2 * l + 1, o = l * l;
+        for (int i = 0; i < n; i++) {
+          float s = 0.0;
+          for (int j = 0; j < n; j++) {
+            int e = base + i * n + j;
+            s += shd_object.rot[e / 4][e % 4] * v[o + j];
+          }
+          r[o + i] = s;
+        }
+        base += n * n;
+      }
+      for (int i = 0; i < 16; i++) { v[i] = r[i]; }
+    }
 #endif
-  shd_vis0 = vec4(v[0], v[1], v[2], v[3]); shd_vis1 = vec4(v[4], v[5], v[6], v[7]);
-  shd_vis2 = vec4(v[8], v[9], v[10], v[11]); shd_vis3 = vec4(v[12], v[13], v[14], v[15]);
+    for (int q = 0; q < 4; q++) { outv[4 * side + q] = vec4(v[4 * q], v[4 * q + 1], v[4 * q + 2], v[4 * q + 3]); }
+  }
+  shd_vis0 = outv[0]; shd_vis1 = outv[1]; shd_vis2 = outv[2]; shd_vis3 = outv[3];
+  shd_vis4 = outv[4]; shd_vis5 = outv[5]; shd_vis6 = outv[6]; shd_vis7 = outv[7];
 #endif
   gl_Position = shd_view_projection * wp;
 }
@@ -405,9 +413,12 @@ void main() {
   shd_zero(vs);
   vs[0] = SHL_SQRT_4PI;
 #else
-  float vall[16] = float[16](shd_vis0.x, shd_vis0.y, shd_vis0.z, shd_vis0.w, shd_vis1.x, shd_vis1.y,
-                             shd_vis1.z, shd_vis1.w, shd_vis2.x, shd_vis2.y, shd_vis2.z, shd_vis2.w,
-                             shd_vis3.x, shd_vis3.y, shd_vis3.z, shd_vis3.w);
+  /* two-sided PRT: the set of the side the pixel is seen from (vis0..3 where the winding normal faces the
+     camera, vis4..7 behind it) */
+  vec4 w0 = gl_FrontFacing ? shd_vis0 : shd_vis4, w1 = gl_FrontFacing ? shd_vis1 : shd_vis5;
+  vec4 w2 = gl_FrontFacing ? shd_vis2 : shd_vis6, w3 = gl_FrontFacing ? shd_vis3 : shd_vis7;
+  float vall[16] = float[16](w0.x, w0.y, w0.z, w0.w, w1.x, w1.y, w1.z, w1.w,
+                             w2.x, w2.y, w2.z, w2.w, w3.x, w3.y, w3.z, w3.w);
   for (int i = 0; i < SHL_K; i++) { vs[i] = (shd_object.flags.x > 0.5) ? vall[i] : 0.0; }
   if (shd_object.flags.x <= 0.5) { vs[0] = SHL_SQRT_4PI; }
 #endif

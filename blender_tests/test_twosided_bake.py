@@ -1,0 +1,121 @@
+"""Two-sided PRT bakes (bake/two_sided.py, prt_storage): winding-independent axes, both hemispheres, and the
+stale message of one-sided bakes. References: closed forms (an open hemisphere projects to DC sqrt(pi))."""
+from math import pi, sqrt
+
+import bpy
+import numpy as np
+import pytest
+
+from scene_fixtures_twosided import box_mesh, flip_random_half, grid_mesh, select_only
+from shlight_addon.bake.ray_engine import embree_status
+from shlight_addon.bake.two_sided import fill_invalid_sides, mesh_edges, vertex_axes
+from shlight_addon.blender import prt_storage
+
+SQRT_PI = sqrt(pi)
+pytestmark = pytest.mark.skipif(not embree_status()[0], reason="embreex not available")
+
+
+def _arrays(obj):
+    mesh = obj.data
+    mesh.calc_loop_triangles()
+    co = np.array([v.co[:] for v in mesh.vertices])
+    tris = np.array([t.vertices[:] for t in mesh.loop_triangles])
+    nrm = np.array([v.normal[:] for v in mesh.vertices])
+    return co, tris, nrm
+
+
+@pytest.mark.parametrize("shape", ["grid", "ico"])
+def test_axes_do_not_depend_on_the_face_winding(blank, shape):
+    """Flipping a random half of the faces leaves every vertex's bake axis the same line (up to its sign);
+    on the unflipped mesh the axis is Blender's vertex normal (the one-sided bake's hemisphere). (Not at
+    the corner of mutually orthogonal faces of mixed winding: no winding-free axis exists there.)"""
+    if shape == "grid":
+        obj = grid_mesh("G", 9, 2.0)
+    elif shape == "ico":
+        bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=3, radius=1.0)
+        obj = bpy.context.active_object
+    co, tris, nrm = _arrays(obj)
+    before = vertex_axes(co, tris, nrm)
+    np.testing.assert_allclose(before, nrm, atol=1e-6)
+    flip_random_half(obj, seed=3)
+    co2, tris2, nrm2 = _arrays(obj)
+    after = vertex_axes(co2, tris2, nrm2)
+    # the flip changed Blender's normals (mixed vertices): the axes did not
+    assert np.abs(np.einsum("ij,ij->i", nrm2, nrm)).min() < 0.99
+    tol = 1e-6 if shape != "ico" else 2e-3  # the icosphere's angle weights differ slightly from Blender's
+    assert np.abs(np.einsum("ij,ij->i", after, before)).min() > 1 - tol
+
+
+def test_single_sided_plane_bakes_both_hemispheres(blank):
+    """A lone plane whose faces point down: both sides see an open hemisphere (DC sqrt(pi) exactly); the
+    one-sided bake stored the upper side as blocked (0)."""
+    plane = grid_mesh("Down", 5, 2.0, down=True)
+    plane.shlight.role = "STATIC"
+    select_only(plane)
+    assert bpy.ops.shlight.bake_visibility(order=4, rays=64) == {"FINISHED"}
+    front, back, axes = prt_storage.read_two_sided(plane.data)
+    np.testing.assert_allclose(axes, np.tile([0, 0, -1.0], (25, 1)), atol=1e-6)
+    np.testing.assert_allclose(front[:, 0], SQRT_PI, rtol=1e-5)
+    np.testing.assert_allclose(back[:, 0], SQRT_PI, rtol=1e-5)
+    # band 1, m = 0 (z): +-sqrt(pi/3) * sqrt(3) / 2 ... the hemisphere about -z and +z have opposite z lobes
+    assert front[:, 2].max() < -0.5 and back[:, 2].min() > 0.5
+    assert prt_storage.bake_status(plane, 4)[0]
+    meta = prt_storage.read_meta(plane.data)
+    assert meta["sides"] == 2 and meta["rays_traced"] >= 2 * 64 * 25 * 0.9
+
+
+def test_flipped_faces_bake_the_same_visibility(blank):
+    """A floor under a box, baked with the faces as built and again with half the floor's and the box's faces
+    flipped: every vertex holds the same two hemispheres (swapped where its axis flipped), bit for bit up to
+    float rounding (the two sides of a vertex use one direction set, split by the axis)."""
+    floor = grid_mesh("Floor", 11, 4.0)
+    box = box_mesh("Box", (-0.5, -0.5, 0.3), (0.5, 0.5, 1.0))
+    for o in (floor, box):
+        o.shlight.role = "STATIC"
+    select_only(floor)
+    assert bpy.ops.shlight.bake_visibility(order=4, rays=64) == {"FINISHED"}
+    f0, b0, a0 = prt_storage.read_two_sided(floor.data)
+    flip_random_half(floor, 1)
+    flip_random_half(box, 2)
+    select_only(floor)
+    assert bpy.ops.shlight.bake_visibility(order=4, rays=64) == {"FINISHED"}
+    f1, b1, a1 = prt_storage.read_two_sided(floor.data)
+    same = np.einsum("ij,ij->i", a0, a1) > 0
+    assert (~same).any() and same.any()
+    np.testing.assert_allclose(np.where(same[:, None], f1, b1), f0, atol=2e-5)
+    np.testing.assert_allclose(np.where(same[:, None], b1, f1), b0, atol=2e-5)
+    assert f0[:, 0].min() < 0.8 * SQRT_PI  # the box really shadows
+
+
+def test_one_sided_bake_reads_stale_with_a_rebake_message(blank):
+    plane = grid_mesh("Old", 3, 2.0)
+    vis = np.zeros((9, 16), np.float32)
+    vis[:, 0] = SQRT_PI
+    prt_storage.write_visibility(plane.data, vis, {"order": 4, "vertices": 9, "mode": "SCENE", "rays": 16,
+                                                   "geometry_hash": ""})
+    ok, message = prt_storage.bake_status(plane, 4)
+    assert not ok and "one-sided" in message and "re-bake" in message
+    assert prt_storage.read_two_sided(plane.data) is None
+    from shlight_addon.blender import draw
+    plane.shlight.role = "STATIC"
+    report = draw.DrawReport()
+    prt, _meta, _axes = draw.read_prt(plane, 4, report)
+    assert prt is None and any("one-sided" in w and "re-bake" in w for w in report.warnings)
+
+
+def test_fill_takes_the_same_side_of_valid_neighbours():
+    """A chain 0-1-2-3 whose vertex 1 has its axis reversed: vertex 3's invalid front takes vertex 2's front;
+    vertex 0's invalid back takes vertex 1's FRONT (their axes point opposite ways); unreachable sides stay."""
+    k = 4
+    front = np.arange(4 * k, dtype=np.float32).reshape(4, k)
+    back = -front - 100
+    axes = np.array([[0, 0, 1], [0, 0, -1], [0, 0, 1], [0, 0, 1.0]])
+    edges = mesh_edges(np.array([[0, 1, 2], [1, 2, 3]]), 4)
+    f_ok = np.array([True, True, True, False])
+    b_ok = np.array([False, True, True, True])
+    f, b, filled = fill_invalid_sides(front, back, f_ok, b_ok, axes, edges)
+    # vertex 3 neighbours 1 (reversed: its back) and 2 (front)
+    np.testing.assert_allclose(f[3], (back[1] + front[2]) / 2)
+    np.testing.assert_allclose(b[0], (front[1] + back[2]) / 2)
+    np.testing.assert_array_equal(f[:3], front[:3])
+    assert filled.sum() == 2

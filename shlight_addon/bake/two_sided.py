@@ -1,0 +1,338 @@
+"""Two-sided PRT visibility: the hemispheres on both sides of a surface, and buried sides filled from neighbours.
+
+A baked vertex holds two visibility sets (``docs/decisions.md``, "Two-sided visibility"):
+
+* ``front (V, K)``: the hemisphere around the vertex's bake *axis* ``a`` (rays from ``p + a eps``, the
+  directions with ``d . a > 0``; the others count as blocked), exactly the one-sided bake of
+  :mod:`.visibility_bake` with normal ``a``;
+* ``back (V, K)``: the same around ``-a`` (rays from ``p - a eps``).
+
+The axis does not depend on the face winding (:func:`vertex_axes`): it is the angle-weighted mean of the
+incident face normals after turning each one to agree with their principal axis, then signed to agree with
+the given (Blender) vertex normal, so that on a consistently wound mesh ``front`` is the usual one-sided bake.
+A renderer picks, per pixel, the set of the side the pixel is seen from.
+
+Buried sides (:func:`side_validity`, :func:`fill_invalid_sides`): a side whose rays start inside geometry
+(more than ``BACKFACE_THRESHOLD`` of a few validity rays first hit a back face, as the probe volumes test
+their probes) would count that geometry as occlusion. Such a side is invalid and takes the mean of the
+same side of its valid mesh neighbours, ring by ring (the side matched by the sign of the axes' dot
+product); a side with no valid vertex connected to it keeps its baked value (the inside of a closed
+solid: never seen).
+"""
+from math import pi
+
+import numpy as np
+
+from ..errors import CancelledError, InvalidGeometryError
+from ..sh.sampling import GOLDEN_ANGLE, frame_from_normal
+from .ray_engine import thread_pool
+from .visibility_bake import POOL_SIZE, VisibilityBake
+
+#: a side is buried when more than this fraction of its validity rays first hit a back face
+BACKFACE_THRESHOLD = 0.5
+#: validity rays per side and vertex (first-hit queries; the visibility itself uses ``rays``)
+VALIDITY_RAYS = 32
+_VALIDITY_CHUNK = 4096
+#: a stored vertex normal is the bake axis when every incident face normal is within acos(0.25) of it
+AGREE_MIN = 0.25  # vertices per validity batch
+
+
+def _face_normals(points, triangles):
+    p = np.asarray(points, dtype=np.float64)
+    t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    e1 = p[t[:, 1]] - p[t[:, 0]]
+    e2 = p[t[:, 2]] - p[t[:, 0]]
+    cross = np.cross(e1, e2)
+    length = np.linalg.norm(cross, axis=1)
+    unit = cross / np.where(length > 0, length, np.inf)[:, None]
+    return unit, length * 0.5, t
+
+
+def _corner_angles(points, t):
+    """``(T, 3)`` interior angle of each triangle corner."""
+    p = np.asarray(points, dtype=np.float64)
+    out = np.empty((len(t), 3))
+    for c in range(3):
+        a = p[t[:, (c + 1) % 3]] - p[t[:, c]]
+        b = p[t[:, (c + 2) % 3]] - p[t[:, c]]
+        na = np.linalg.norm(a, axis=1)
+        nb = np.linalg.norm(b, axis=1)
+        cos = np.einsum("ij,ij->i", a, b) / np.maximum(na * nb, 1e-300)
+        out[:, c] = np.arccos(np.clip(cos, -1.0, 1.0))
+    return out
+
+
+def consistent_orientation(points, triangles, max_rounds=100000):
+    """``(T,) bool`` faces to flip so that every connected, manifold-joined patch of the triangle list is
+    consistently wound, whatever the winding it came with.
+
+    Faces are joined across edges shared by exactly two faces (the two must traverse the edge in opposite
+    directions to agree); each patch takes the orientation of its lowest face (label propagation with pointer
+    jumping, parity along the way), then the sign that makes a closed patch's signed volume positive
+    (outward normals), or, for an open patch, the sign most of its area already had.
+    """
+    t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    nt = len(t)
+    if nt == 0:
+        return np.zeros(0, bool)
+    a, b = t.ravel(), t[:, [1, 2, 0]].ravel()
+    face = np.repeat(np.arange(nt), 3)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    key = lo * (int(max(a.max(), b.max())) + 1) + hi
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+    counts = np.diff(np.r_[starts, len(ks)])
+    pair = starts[counts == 2]
+    e1, e2 = order[pair], order[pair + 1]
+    f1, f2 = face[e1], face[e2]
+    rel = (a[e1] < b[e1]) == (a[e2] < b[e2])            # same direction: the two disagree (flip one)
+    src = np.concatenate([f1, f2])
+    dst = np.concatenate([f2, f1])
+    rel2 = np.concatenate([rel, rel])
+    label = np.arange(nt)
+    par = np.zeros(nt, bool)
+    for _ in range(int(max_rounds)):
+        new = label.copy()
+        np.minimum.at(new, dst, label[src])
+        better = new < label
+        par_new = par.copy()
+        if better.any():
+            m = better[dst] & (label[src] == new[dst])
+            par_new[dst[m]] = par[src[m]] ^ rel2[m]
+        # pointer jumping: a face's label face may itself have a lower label now
+        jumped = new[new]
+        par_new = par_new ^ par_new[new] & (new != jumped)
+        changed = not (np.array_equal(jumped, label) and np.array_equal(par_new, par))
+        label, par = jumped, par_new
+        if not changed:
+            break
+    # sign of each patch: closed (every edge of it shared by two of its faces) -> outward; open -> majority
+    p = np.asarray(points, dtype=np.float64)
+    fn = np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]])
+    sign = np.where(par, -1.0, 1.0)
+    vol = np.einsum("ij,ij->i", p[t[:, 0]], fn) * sign            # 6 x signed volume share, as oriented
+    area = np.linalg.norm(fn, axis=1) * sign
+    open_face = np.zeros(nt, bool)
+    open_face[face[order[starts[counts != 2]]]] = True
+    open_patch = np.zeros(nt, bool)
+    np.logical_or.at(open_patch, label, open_face)
+    vsum = np.bincount(label, weights=vol, minlength=nt)
+    asum = np.bincount(label, weights=area, minlength=nt)
+    flip_patch = np.where(open_patch, asum < 0.0, vsum < 0.0)
+    return par ^ flip_patch[label]
+
+
+def oriented_triangles(points, triangles):
+    """The triangle list with the faces :func:`consistent_orientation` flips reversed."""
+    t = np.array(triangles, dtype=np.int64).reshape(-1, 3)
+    flip = consistent_orientation(points, t)
+    t[flip] = t[flip][:, ::-1]
+    return t
+
+
+def vertex_axes(points, triangles, normals=None):
+    """``(V, 3)`` unit bake axis of each vertex, independent of the face winding (up to its sign).
+
+    Where every incident face agrees with ``normals`` (the stored vertex normals: ``n_f . n_v > AGREE_MIN``;
+    the normal of a vertex among faces of mixed winding is their near-cancelled sum, nearly tangent), the
+    axis is that normal (a consistently wound mesh bakes as before). Elsewhere: the angle-weighted sum of
+    the incident face normals after :func:`consistent_orientation`, signed to agree with ``normals`` where
+    given. Vertices without faces keep ``normals`` (or zero).
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    nv = len(p)
+    fn, area, t = _face_normals(p, triangles)
+    corner_v = t.ravel()
+    fn3 = np.repeat(fn, 3, axis=0)                                              # (3T, 3) per corner
+    ref = None if normals is None else np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    if ref is not None:
+        agree = np.full(nv, np.inf)
+        np.minimum.at(agree, corner_v, np.einsum("ij,ij->i", fn3, ref[corner_v]) + np.where(area > 0, 0.0, np.inf).repeat(3))
+        mixed = ~(agree > AGREE_MIN)
+    else:
+        mixed = np.ones(nv, bool)
+    axes = np.zeros((nv, 3)) if ref is None else ref.copy()
+    idx = np.flatnonzero(mixed)
+    if len(idx):
+        flip = consistent_orientation(p, t)
+        oriented = np.where(flip[:, None], -fn, fn)
+        angles = _corner_angles(p, t)                                          # (T, 3)
+        acc = np.zeros((nv, 3))
+        for c in range(3):
+            np.add.at(acc, t[:, c], oriented * angles[:, c:c + 1])
+        acc = acc[idx]
+        length = np.linalg.norm(acc, axis=1)
+        got = acc / np.where(length > 1e-12, length, np.inf)[:, None]
+        if ref is not None:
+            got[np.einsum("ij,ij->i", got, ref[idx]) < 0.0] *= -1.0
+            none = length <= 1e-12
+            got[none] = ref[idx][none]
+        axes[idx] = got
+    return axes
+
+
+def mesh_edges(triangles, n_vertices):
+    """``(E, 2)`` unique undirected edges of a triangle list (the neighbours used by the fill)."""
+    t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    e.sort(axis=1)
+    key = np.unique(e[:, 0] * int(n_vertices) + e[:, 1])
+    return np.stack([key // int(n_vertices), key % int(n_vertices)], axis=1)
+
+
+def _hemisphere_local(n):
+    i = np.arange(int(n), dtype=np.float64)
+    z = 1.0 - (i + 0.5) / n
+    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    phi = GOLDEN_ANGLE * i
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def side_validity(ray_scene, points, axes, rays=VALIDITY_RAYS, threshold=BACKFACE_THRESHOLD):
+    """``(front_ok (V,) bool, back_ok (V,) bool, front_back_fraction, back_back_fraction)``.
+
+    ``rays`` Fibonacci directions over each hemisphere (turned per vertex by a golden-angle twist so that
+    neighbours do not share them) from ``p +- a eps``; a side is invalid when more than ``threshold`` of
+    them first hit a back face.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    a = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
+    nv = len(p)
+    local = _hemisphere_local(rays)
+    eps = ray_scene.ray_epsilon()
+    frac = np.zeros((2, nv))
+
+    def work(start, stop):
+        frames = frame_from_normal(a[start:stop])                                # (C, 3, 3)
+        twist = GOLDEN_ANGLE * np.arange(start, stop)
+        c, s = np.cos(twist), np.sin(twist)
+        lx = local[None, :, 0] * c[:, None] - local[None, :, 1] * s[:, None]
+        ly = local[None, :, 0] * s[:, None] + local[None, :, 1] * c[:, None]
+        loc = np.stack([lx, ly, np.broadcast_to(local[None, :, 2], lx.shape)], axis=2)  # (C, R, 3)
+        dirs = np.einsum("vij,vrj->vri", frames, loc)
+        out = []
+        for sign in (1.0, -1.0):
+            o = np.repeat(p[start:stop] + sign * eps * a[start:stop], rays, axis=0)
+            _, back = ray_scene.hit_backface_batch(o.astype(np.float32), (sign * dirs).reshape(-1, 3).astype(np.float32))
+            out.append(back.reshape(stop - start, rays).mean(axis=1))
+        return start, stop, out
+
+    futures = [thread_pool().submit(work, s, min(s + _VALIDITY_CHUNK, nv)) for s in range(0, nv, _VALIDITY_CHUNK)]
+    for f in futures:
+        start, stop, out = f.result()
+        frac[0, start:stop], frac[1, start:stop] = out
+    ok_axis = np.linalg.norm(a, axis=1) > 0.5
+    return (frac[0] <= threshold) & ok_axis, (frac[1] <= threshold) & ok_axis, frac[0], frac[1]
+
+
+def fill_invalid_sides(front, back, front_ok, back_ok, axes, edges, max_rings=64):
+    """Replace every invalid side by the mean of the same side of its valid neighbours, ring by ring.
+
+    ``front``/``back (V, K)`` (modified copies are returned), ``front_ok``/``back_ok (V,)``, ``axes (V, 3)``,
+    ``edges (E, 2)``. A neighbour whose axis points the other way (``a_u . a_v < 0``) gives its other side.
+    Returns ``(front, back, filled (2, V) bool)``; sides with no valid side reachable stay as baked.
+    """
+    sides = np.stack([np.array(front, dtype=np.float64), np.array(back, dtype=np.float64)])   # (2, V, K)
+    ok = np.stack([np.asarray(front_ok, bool).copy(), np.asarray(back_ok, bool).copy()])
+    filled = np.zeros_like(ok)
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    if len(e) == 0 or ok.all():
+        return sides[0].astype(np.float32), sides[1].astype(np.float32), filled
+    a = np.asarray(axes, dtype=np.float64)
+    src = np.concatenate([e[:, 0], e[:, 1]])
+    dst = np.concatenate([e[:, 1], e[:, 0]])
+    same = np.einsum("ij,ij->i", a[src], a[dst]) >= 0.0
+    k = sides.shape[2]
+    nv = sides.shape[1]
+    for _ in range(int(max_rings)):
+        if ok.all():
+            break
+        progressed = False
+        new_ok = ok.copy()
+        for side in (0, 1):
+            other = np.where(same, side, 1 - side)              # the neighbour's matching side per edge
+            use = (~ok[side][dst]) & ok[other, src]
+            if not use.any():
+                continue
+            acc = np.zeros((nv, k))
+            cnt = np.zeros(nv)
+            np.add.at(acc, dst[use], sides[other[use], src[use]])
+            np.add.at(cnt, dst[use], 1.0)
+            got = cnt > 0
+            sides[side][got] = acc[got] / cnt[got, None]
+            new_ok[side][got] = True
+            filled[side][got] = True
+            progressed = True
+        ok = new_ok
+        if not progressed:
+            break
+    return sides[0].astype(np.float32), sides[1].astype(np.float32), filled
+
+
+class TwoSidedBake:
+    """Both hemispheres of every vertex, plus the buried-side fill; generator :meth:`steps` like
+    :class:`.visibility_bake.VisibilityBake` (the fraction done in [0, 1]).
+
+    ``points (V, 3)``, ``axes (V, 3)`` (:func:`vertex_axes`), ``edges (E, 2)`` the mesh neighbours (None: no
+    fill), ``pool`` a shared :class:`~.visibility_bake.DirectionPool`. After the run: ``front``/``back (V, K)
+    float32``, ``front_ok``/``back_ok`` (validity as traced), ``filled (2, V)``, ``rays_traced`` (the
+    visibility rays of both sides), ``validity_rays`` (first-hit rays of the buried test).
+    """
+
+    def __init__(self, ray_scene, points, axes, order, rays, seed=0, edges=None, pool=None,
+                 pool_size=POOL_SIZE, validity_rays=VALIDITY_RAYS, threshold=BACKFACE_THRESHOLD):
+        a = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if p.shape != a.shape:
+            raise InvalidGeometryError("points %s and axes %s differ in shape" % (p.shape, a.shape))
+        self.scene, self.points, self.axes, self.edges = ray_scene, p, a, edges
+        self.validity_rays, self.threshold = int(validity_rays), float(threshold)
+        self.sides = [VisibilityBake(ray_scene, p, a, order, rays, seed, pool_size=pool_size, pool=pool)]
+        self.sides.append(VisibilityBake(ray_scene, p, -a, order, rays, seed, pool_size=pool_size,
+                                         pool=self.sides[0].pool))
+        self.K = self.sides[0].K
+        self.invalid_normals = self.sides[0].invalid_normals
+        self.front = self.back = None
+        self.front_ok = self.back_ok = None
+        self.filled = None
+        self.rays_traced = 0
+        self.validity_traced = 0
+        self.finished = False
+
+    def steps(self):
+        n_sides = len(self.sides)
+        for i, bake in enumerate(self.sides):
+            gen = bake.steps()
+            try:
+                for frac in gen:
+                    yield (i + frac) / (n_sides + 0.25)
+            finally:
+                gen.close()
+            if not bake.finished:
+                return
+        self.rays_traced = sum(b.rays_traced for b in self.sides)
+        front, back = self.sides[0].coeffs, self.sides[1].coeffs
+        if self.validity_rays > 0:
+            f_ok, b_ok, _, _ = side_validity(self.scene, self.points, self.axes, self.validity_rays, self.threshold)
+            self.validity_traced = 2 * self.validity_rays * len(self.points)
+        else:
+            f_ok = b_ok = np.ones(len(self.points), bool)
+        self.front_ok, self.back_ok = f_ok, b_ok
+        if self.edges is not None:
+            front, back, self.filled = fill_invalid_sides(front, back, f_ok, b_ok, self.axes, self.edges)
+        else:
+            self.filled = np.zeros((2, len(self.points)), bool)
+        self.front, self.back = front, back
+        self.finished = True
+        yield 1.0
+
+    def run(self, progress=None):
+        gen = self.steps()
+        try:
+            for frac in gen:
+                if progress is not None and progress(frac):
+                    raise CancelledError("visibility bake cancelled")
+        finally:
+            gen.close()
+        return self.front, self.back
