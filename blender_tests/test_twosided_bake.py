@@ -24,25 +24,27 @@ def _arrays(obj):
     return co, tris, nrm
 
 
-@pytest.mark.parametrize("shape", ["grid", "ico"])
+@pytest.mark.parametrize("shape", ["grid", "ico", "cube"])
 def test_axes_do_not_depend_on_the_face_winding(blank, shape):
     """Flipping a random half of the faces leaves every vertex's bake axis the same line (up to its sign);
-    on the unflipped mesh the axis is Blender's vertex normal (the one-sided bake's hemisphere). (Not at
-    the corner of mutually orthogonal faces of mixed winding: no winding-free axis exists there.)"""
+    on the unflipped mesh the axis is Blender's vertex normal (the one-sided bake's hemisphere)."""
     if shape == "grid":
         obj = grid_mesh("G", 9, 2.0)
     elif shape == "ico":
         bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=3, radius=1.0)
         obj = bpy.context.active_object
+    else:
+        bpy.ops.mesh.primitive_cube_add(size=2.0)
+        obj = bpy.context.active_object
     co, tris, nrm = _arrays(obj)
     before = vertex_axes(co, tris, nrm)
-    np.testing.assert_allclose(before, nrm, atol=1e-6)
+    np.testing.assert_allclose(before, nrm, atol=1e-5)
     flip_random_half(obj, seed=3)
     co2, tris2, nrm2 = _arrays(obj)
     after = vertex_axes(co2, tris2, nrm2)
     # the flip changed Blender's normals (mixed vertices): the axes did not
     assert np.abs(np.einsum("ij,ij->i", nrm2, nrm)).min() < 0.99
-    tol = 1e-6 if shape != "ico" else 2e-3  # the icosphere's angle weights differ slightly from Blender's
+    tol = 1e-6
     assert np.abs(np.einsum("ij,ij->i", after, before)).min() > 1 - tol
 
 

@@ -134,41 +134,26 @@ def oriented_triangles(points, triangles):
 def vertex_axes(points, triangles, normals=None):
     """``(V, 3)`` unit bake axis of each vertex, independent of the face winding (up to its sign).
 
-    Where every incident face agrees with ``normals`` (the stored vertex normals: ``n_f . n_v > AGREE_MIN``;
-    the normal of a vertex among faces of mixed winding is their near-cancelled sum, nearly tangent), the
-    axis is that normal (a consistently wound mesh bakes as before). Elsewhere: the angle-weighted sum of
-    the incident face normals after :func:`consistent_orientation`, signed to agree with ``normals`` where
-    given. Vertices without faces keep ``normals`` (or zero).
+    The angle-weighted sum of the incident face normals after :func:`consistent_orientation` (Blender's
+    vertex normal on a consistently wound mesh), signed to agree with ``normals`` (the stored vertex
+    normals) where given. Vertices without faces keep ``normals`` (or zero).
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     nv = len(p)
-    fn, area, t = _face_normals(p, triangles)
-    corner_v = t.ravel()
-    fn3 = np.repeat(fn, 3, axis=0)                                              # (3T, 3) per corner
-    ref = None if normals is None else np.asarray(normals, dtype=np.float64).reshape(-1, 3)
-    if ref is not None:
-        agree = np.full(nv, np.inf)
-        np.minimum.at(agree, corner_v, np.einsum("ij,ij->i", fn3, ref[corner_v]) + np.where(area > 0, 0.0, np.inf).repeat(3))
-        mixed = ~(agree > AGREE_MIN)
-    else:
-        mixed = np.ones(nv, bool)
-    axes = np.zeros((nv, 3)) if ref is None else ref.copy()
-    idx = np.flatnonzero(mixed)
-    if len(idx):
-        flip = consistent_orientation(p, t)
-        oriented = np.where(flip[:, None], -fn, fn)
-        angles = _corner_angles(p, t)                                          # (T, 3)
-        acc = np.zeros((nv, 3))
-        for c in range(3):
-            np.add.at(acc, t[:, c], oriented * angles[:, c:c + 1])
-        acc = acc[idx]
-        length = np.linalg.norm(acc, axis=1)
-        got = acc / np.where(length > 1e-12, length, np.inf)[:, None]
-        if ref is not None:
-            got[np.einsum("ij,ij->i", got, ref[idx]) < 0.0] *= -1.0
-            none = length <= 1e-12
-            got[none] = ref[idx][none]
-        axes[idx] = got
+    fn, _area, t = _face_normals(p, triangles)
+    flip = consistent_orientation(p, t)
+    oriented = np.where(flip[:, None], -fn, fn)
+    angles = _corner_angles(p, t)                                              # (T, 3)
+    acc = np.zeros((nv, 3))
+    for c in range(3):
+        np.add.at(acc, t[:, c], oriented * angles[:, c:c + 1])
+    length = np.linalg.norm(acc, axis=1)
+    axes = acc / np.where(length > 1e-12, length, np.inf)[:, None]
+    if normals is not None:
+        ref = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+        axes[np.einsum("ij,ij->i", axes, ref) < 0.0] *= -1.0
+        none = length <= 1e-12
+        axes[none] = ref[none]
     return axes
 
 
