@@ -13,8 +13,9 @@ the given (Blender) vertex normal, so that on a consistently wound mesh ``front`
 A renderer picks, per pixel, the set of the side the pixel is seen from.
 
 Buried sides (:func:`side_validity`, :func:`fill_invalid_sides`): a side whose rays start inside geometry
-(more than ``BACKFACE_THRESHOLD`` of a few validity rays first hit a back face, as the probe volumes test
-their probes) would count that geometry as occlusion. Such a side is invalid and takes the mean of the
+(more than ``BACKFACE_THRESHOLD`` of a few validity rays first hit a back face of a closed patch, as the
+probe volumes test their probes; the casters are first wound consistently, closed patches outward, by
+:func:`oriented_triangles`, so the user's winding does not matter) would count that geometry as occlusion. Such a side is invalid and takes the mean of the
 same side of its valid mesh neighbours, ring by ring (the side matched by the sign of the axes' dot
 product); a side with no valid vertex connected to it keeps its baked value (the inside of a closed
 solid: never seen).
@@ -62,9 +63,10 @@ def _corner_angles(points, t):
     return out
 
 
-def consistent_orientation(points, triangles, max_rounds=100000):
+def consistent_orientation(points, triangles, max_rounds=100000, with_closed=False):
     """``(T,) bool`` faces to flip so that every connected, manifold-joined patch of the triangle list is
-    consistently wound, whatever the winding it came with.
+    consistently wound, whatever the winding it came with (``with_closed``: also ``(T,) bool``, the face
+    belongs to a closed patch).
 
     Faces are joined across edges shared by exactly two faces (the two must traverse the edge in opposite
     directions to agree); each patch takes the orientation of its lowest face (label propagation with pointer
@@ -74,7 +76,7 @@ def consistent_orientation(points, triangles, max_rounds=100000):
     t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
     nt = len(t)
     if nt == 0:
-        return np.zeros(0, bool)
+        return (np.zeros(0, bool), np.zeros(0, bool)) if with_closed else np.zeros(0, bool)
     a, b = t.ravel(), t[:, [1, 2, 0]].ravel()
     face = np.repeat(np.arange(nt), 3)
     lo, hi = np.minimum(a, b), np.maximum(a, b)
@@ -120,15 +122,18 @@ def consistent_orientation(points, triangles, max_rounds=100000):
     vsum = np.bincount(label, weights=vol, minlength=nt)
     asum = np.bincount(label, weights=area, minlength=nt)
     flip_patch = np.where(open_patch, asum < 0.0, vsum < 0.0)
-    return par ^ flip_patch[label]
+    flip = par ^ flip_patch[label]
+    return (flip, ~open_patch[label]) if with_closed else flip
 
 
 def oriented_triangles(points, triangles):
-    """The triangle list with the faces :func:`consistent_orientation` flips reversed."""
+    """``(triangles (T, 3), closed (T,) bool)``: the list with the faces :func:`consistent_orientation` flips
+    reversed (closed patches outward), and which faces belong to closed patches (solids: only their back
+    faces mean "inside geometry"; an open patch has no inside, whatever its winding)."""
     t = np.array(triangles, dtype=np.int64).reshape(-1, 3)
-    flip = consistent_orientation(points, t)
+    flip, closed = consistent_orientation(points, t, with_closed=True)
     t[flip] = t[flip][:, ::-1]
-    return t
+    return t, closed
 
 
 def vertex_axes(points, triangles, normals=None):
@@ -174,12 +179,13 @@ def _hemisphere_local(n):
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
-def side_validity(ray_scene, points, axes, rays=VALIDITY_RAYS, threshold=BACKFACE_THRESHOLD):
+def side_validity(ray_scene, points, axes, rays=VALIDITY_RAYS, threshold=BACKFACE_THRESHOLD, closed=None):
     """``(front_ok (V,) bool, back_ok (V,) bool, front_back_fraction, back_back_fraction)``.
 
     ``rays`` Fibonacci directions over each hemisphere (turned per vertex by a golden-angle twist so that
     neighbours do not share them) from ``p +- a eps``; a side is invalid when more than ``threshold`` of
-    them first hit a back face.
+    them first hit a back face. ``closed (F,) bool`` over the ray scene's input faces: only back faces of
+    closed patches count (:func:`oriented_triangles`); None: every back face counts.
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     a = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
@@ -199,7 +205,12 @@ def side_validity(ray_scene, points, axes, rays=VALIDITY_RAYS, threshold=BACKFAC
         out = []
         for sign in (1.0, -1.0):
             o = np.repeat(p[start:stop] + sign * eps * a[start:stop], rays, axis=0)
-            _, back = ray_scene.hit_backface_batch(o.astype(np.float32), (sign * dirs).reshape(-1, 3).astype(np.float32))
+            o32, d32 = o.astype(np.float32), (sign * dirs).reshape(-1, 3).astype(np.float32)
+            if closed is None:
+                _, back = ray_scene.hit_backface_batch(o32, d32)
+            else:
+                prim, _, back = ray_scene.intersect_batch(o32, d32)
+                back &= closed[np.maximum(prim, 0)]
             out.append(back.reshape(stop - start, rays).mean(axis=1))
         return start, stop, out
 
@@ -266,13 +277,14 @@ class TwoSidedBake:
     """
 
     def __init__(self, ray_scene, points, axes, order, rays, seed=0, edges=None, pool=None,
-                 pool_size=POOL_SIZE, validity_rays=VALIDITY_RAYS, threshold=BACKFACE_THRESHOLD):
+                 pool_size=POOL_SIZE, validity_rays=VALIDITY_RAYS, threshold=BACKFACE_THRESHOLD, closed=None):
         a = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         if p.shape != a.shape:
             raise InvalidGeometryError("points %s and axes %s differ in shape" % (p.shape, a.shape))
         self.scene, self.points, self.axes, self.edges = ray_scene, p, a, edges
         self.validity_rays, self.threshold = int(validity_rays), float(threshold)
+        self.closed = None if closed is None else np.asarray(closed, bool)
         self.sides = [VisibilityBake(ray_scene, p, a, order, rays, seed, pool_size=pool_size, pool=pool)]
         self.sides.append(VisibilityBake(ray_scene, p, -a, order, rays, seed, pool_size=pool_size,
                                          pool=self.sides[0].pool))
@@ -299,7 +311,8 @@ class TwoSidedBake:
         self.rays_traced = sum(b.rays_traced for b in self.sides)
         front, back = self.sides[0].coeffs, self.sides[1].coeffs
         if self.validity_rays > 0:
-            f_ok, b_ok, _, _ = side_validity(self.scene, self.points, self.axes, self.validity_rays, self.threshold)
+            f_ok, b_ok, _, _ = side_validity(self.scene, self.points, self.axes, self.validity_rays, self.threshold,
+                                          self.closed)
             self.validity_traced = 2 * self.validity_rays * len(self.points)
         else:
             f_ok = b_ok = np.ones(len(self.points), bool)

@@ -107,7 +107,10 @@ class BakeVisibilityJob(Job):
 
     def __init__(self, receivers, casters, mode, order, rays, seed, notes):
         self.receivers = receivers
-        self.casters = casters  # (vertices, triangles) world-space soup for SCENE, None for SELF
+        # (vertices, triangles, closed) world-space soup for SCENE (wound consistently; closed: the faces of
+        # closed patches, whose back faces mean "inside geometry"), None for SELF
+        self.casters = casters
+        self.closed = None if casters is None else casters[2]
         self.mode, self.order, self.rays, self.seed = mode, int(order), int(rays), int(seed)
         self.notes = list(notes)
         self.finished = False
@@ -119,7 +122,7 @@ class BakeVisibilityJob(Job):
         shared = None
         if self.mode == "SCENE":
             self.status = "building the ray scene"
-            shared = RayScene(*self.casters, commit=False, checked=True)
+            shared = RayScene(*self.casters[:2], commit=False, checked=True)
             # Embree's BVH build runs on a worker (one thread, no GIL) while this thread makes the
             # direction pool and the first rays (VisibilityBake.steps)
             thread_pool().submit(shared.commit)
@@ -129,8 +132,12 @@ class BakeVisibilityJob(Job):
             t0 = time.perf_counter()
             ev = rec.evaluated
             # casters wound consistently (closed parts outward): the buried-side test counts back-face hits
-            scene = shared if shared is not None else RayScene(ev.vertices, oriented_triangles(ev.vertices, ev.triangles),
-                                                               commit=False, checked=True)
+            closed = self.closed
+            if shared is None:
+                own_tris, closed = oriented_triangles(ev.vertices, ev.triangles)
+                scene = RayScene(ev.vertices, own_tris, commit=False, checked=True)
+            else:
+                scene = shared
             points = rec.points
             if rec.placement == "SNAPPED":
                 own = scene if shared is None else RayScene(ev.vertices, ev.triangles, checked=True)
@@ -139,7 +146,7 @@ class BakeVisibilityJob(Job):
             # both hemispheres around a winding-independent axis; buried sides take their neighbours'
             rec.axes = vertex_axes(points, rec.triangles, rec.normals)
             bake = TwoSidedBake(scene, points, rec.axes, self.order, self.rays, self.seed,
-                                edges=mesh_edges(rec.triangles, len(points)), pool=directions)
+                                edges=mesh_edges(rec.triangles, len(points)), pool=directions, closed=closed)
             gen = bake.steps()
             try:
                 for frac in gen:
@@ -253,7 +260,8 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0):
         # the job's RayScene skips a second zero-area pass (checked=True)
         # wound consistently (closed parts outward), whatever the user's winding: the buried-side test
         # (``two_sided.side_validity``) counts back-face hits
-        casters = (verts, oriented_triangles(verts, tris))
+        casters = oriented_triangles(verts, tris)
+        casters = (verts, casters[0], casters[1])
     return BakeVisibilityJob(receivers, casters, mode, order, rays, seed, notes)
 
 
