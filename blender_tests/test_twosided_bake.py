@@ -121,3 +121,43 @@ def test_fill_takes_the_same_side_of_valid_neighbours():
     np.testing.assert_allclose(b[0], (front[1] + back[2]) / 2)
     np.testing.assert_array_equal(f[:3], front[:3])
     assert filled.sum() == 2
+
+
+def test_buried_floor_vertices_are_baked_at_the_visible_surface(blank):
+    """A floor (10 cm grid) with a closed box pushed 15 cm into it: the floor vertices under the box are found
+    buried (their upper rays first hit the box's back faces); those next to the outside are re-baked at the
+    foot of the box's wall, whose visible fraction of the upper hemisphere independent random casts give
+    (DC = sqrt(pi) x visible fraction); the one-sided bake left them fully blocked (DC 0)."""
+    from shlight_addon.bake.ray_engine import RayScene
+    from shlight_addon.bake.two_sided import TwoSidedBake, oriented_triangles, surface_points
+    floor = grid_mesh("Floor", 31, 3.0)
+    box = box_mesh("Box", (-0.33, -0.27, -0.15), (0.31, 0.37, 0.45))
+    co_f, t_f, n_f = _arrays(floor)
+    co_b, t_b, _ = _arrays(box)
+    flip_random_half(box, 4)                       # the box's winding must not matter
+    _, t_b2, _ = _arrays(box)
+    verts = np.concatenate([co_f, co_b])
+    tris, closed = oriented_triangles(verts, np.concatenate([t_f, t_b2 + len(co_f)]))
+    scene = RayScene(verts, tris)
+    axes = vertex_axes(co_f, t_f, n_f)
+    edges = mesh_edges(t_f, len(co_f))
+    bake = TwoSidedBake(scene, co_f, axes, 4, 256, edges=edges, closed=closed)
+    bake.run()
+    under = (co_f[:, 0] > -0.33) & (co_f[:, 0] < 0.31) & (co_f[:, 1] > -0.27) & (co_f[:, 1] < 0.37)
+    assert under.sum() == 42                                    # 7 x 6 grid vertices
+    np.testing.assert_array_equal(~bake.front_ok, under)      # exactly the vertices under the box
+    np.testing.assert_array_equal(~bake.back_ok, under)       # (the box reaches below the floor too)
+    idx, q = surface_points(scene, co_f, axes, bake.front_ok, edges, 1.0)
+    assert set(idx) <= set(np.flatnonzero(under)) and len(idx) == 22   # the ring next to the outside
+    lo, hi = np.array([-0.33, -0.27]), np.array([0.31, 0.37])
+    gap = np.linalg.norm(np.maximum(np.maximum(lo - q[:, :2], q[:, :2] - hi), 0.0), axis=1)
+    assert np.all(gap > 0) and np.all(gap < 0.002)             # just outside the wall's foot
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(4000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d[:, 2] = np.abs(d[:, 2])
+    for v, qv in zip(idx[:6], q[:6]):
+        hit = scene.occluded(np.repeat((qv + [0, 0, 1e-4])[None], len(d), 0), d)
+        expect = SQRT_PI * (~hit).mean()
+        assert abs(bake.front[v, 0] - expect) < 0.06 * SQRT_PI, (bake.front[v, 0], expect)
+    assert bake.front[under, 0].min() > 0.3 * SQRT_PI            # no buried side stays black

@@ -31,6 +31,9 @@ from .visibility_bake import POOL_SIZE, VisibilityBake
 
 #: a side is buried when more than this fraction of its validity rays first hit a back face
 BACKFACE_THRESHOLD = 0.5
+#: what a buried side gets: MOVE = re-baked at the nearest visible surface point along its edges to valid
+#: neighbours (those with none: the fill), FILL = its valid neighbours' mean, ring by ring
+BURIED_MODES = ("MOVE", "FILL")
 #: validity rays per side and vertex (first-hit queries; the visibility itself uses ``rays``)
 VALIDITY_RAYS = 32
 _VALIDITY_CHUNK = 4096
@@ -266,6 +269,43 @@ def fill_invalid_sides(front, back, front_ok, back_ok, axes, edges, max_rings=64
     return sides[0].astype(np.float32), sides[1].astype(np.float32), filled
 
 
+def surface_points(ray_scene, points, axes, side_ok, edges, side_sign, back_off=0.01):
+    """Sample points on the visible surface for the invalid sides next to valid ones: ``(index (N,), q (N, 3))``.
+
+    For each edge from a vertex ``u`` whose side is valid to a vertex ``v`` whose side is not, a ray runs from
+    ``u`` (lifted by ``eps`` along the side, ``side_sign * a_u``) towards ``v``; where it hits geometry before
+    reaching ``v`` (the face the vertex is buried behind), the point ``back_off`` of the edge before the hit
+    is a candidate; each such ``v`` takes its candidate nearest to it.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    a = np.asarray(axes, dtype=np.float64)
+    ok = np.asarray(side_ok, bool)
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    src = np.concatenate([e[:, 0], e[:, 1]])
+    dst = np.concatenate([e[:, 1], e[:, 0]])
+    use = ok[src] & ~ok[dst]
+    src, dst = src[use], dst[use]
+    if len(src) == 0:
+        return np.zeros(0, np.int64), np.zeros((0, 3))
+    origin = p[src] + side_sign * a[src] * ray_scene.ray_epsilon()
+    span = p[dst] + side_sign * a[dst] * ray_scene.ray_epsilon() - origin
+    length = np.linalg.norm(span, axis=1)
+    good = length > 0
+    src, dst, origin, span, length = src[good], dst[good], origin[good], span[good], length[good]
+    d = span / length[:, None]
+    _, t, _ = ray_scene.intersect(origin, d)
+    hit = np.isfinite(t) & (t < length)
+    if not hit.any():
+        return np.zeros(0, np.int64), np.zeros((0, 3))
+    q = origin[hit] + d[hit] * np.maximum(t[hit] - back_off * length[hit], 0.0)[:, None]
+    dist = np.linalg.norm(q - p[dst[hit]], axis=1)
+    v = dst[hit]
+    order = np.lexsort((dist, v))                     # per vertex, the nearest candidate first
+    v, q = v[order], q[order]
+    first = np.r_[True, v[1:] != v[:-1]]
+    return v[first], q[first] - side_sign * a[v[first]] * ray_scene.ray_epsilon()
+
+
 class TwoSidedBake:
     """Both hemispheres of every vertex, plus the buried-side fill; generator :meth:`steps` like
     :class:`.visibility_bake.VisibilityBake` (the fraction done in [0, 1]).
@@ -277,7 +317,11 @@ class TwoSidedBake:
     """
 
     def __init__(self, ray_scene, points, axes, order, rays, seed=0, edges=None, pool=None,
-                 pool_size=POOL_SIZE, validity_rays=VALIDITY_RAYS, threshold=BACKFACE_THRESHOLD, closed=None):
+                 pool_size=POOL_SIZE, validity_rays=VALIDITY_RAYS, threshold=BACKFACE_THRESHOLD, closed=None,
+                 buried="MOVE"):
+        if buried not in BURIED_MODES:
+            raise ValueError("buried must be one of %s, got %r" % (", ".join(BURIED_MODES), buried))
+        self.buried = buried
         a = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         if p.shape != a.shape:
@@ -317,8 +361,28 @@ class TwoSidedBake:
         else:
             f_ok = b_ok = np.ones(len(self.points), bool)
         self.front_ok, self.back_ok = f_ok, b_ok
+        self.moved = np.zeros((2, len(self.points)), bool)
+        if self.edges is not None and self.buried == "MOVE" and not (f_ok.all() and b_ok.all()):
+            # the invalid sides next to valid ones are re-baked at the visible surface point nearest them
+            ok = [f_ok.copy(), b_ok.copy()]
+            sets = [front.copy(), back.copy()]
+            for k, sign in enumerate((1.0, -1.0)):
+                idx, q = surface_points(self.scene, self.points, self.axes, ok[k], self.edges, sign)
+                if len(idx) == 0:
+                    continue
+                again = VisibilityBake(self.scene, q, sign * self.axes[idx], self.sides[0].order,
+                                       self.sides[0].rays, self.sides[0].pool.seed, pool=self.sides[0].pool)
+                sets[k][idx] = again.run()
+                self.rays_traced += again.rays_traced
+                ok[k][idx] = True
+                self.moved[k][idx] = True
+            front, back = sets
+            f_fill, b_fill = ok
+        else:
+            f_fill, b_fill = f_ok, b_ok
         if self.edges is not None:
-            front, back, self.filled = fill_invalid_sides(front, back, f_ok, b_ok, self.axes, self.edges)
+            front, back, self.filled = fill_invalid_sides(front, back, f_fill, b_fill, self.axes, self.edges)
+            self.filled |= self.moved
         else:
             self.filled = np.zeros((2, len(self.points)), bool)
         self.front, self.back = front, back

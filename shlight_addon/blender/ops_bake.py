@@ -190,8 +190,9 @@ class BakeVisibilityJob(Job):
             meta["buried_sides"], meta["filled_sides"] = rec.buried
             prt_storage.write_two_sided(obj.data, rec.coeffs, rec.back, rec.axes, meta)
             if rec.buried[1]:
-                self.notes.append(("INFO", "%s: %d vertex sides start inside other geometry; they took the "
-                                           "visibility of their neighbours" % (rec.object_name, rec.buried[1])))
+                self.notes.append(("INFO", "%s: %d vertex sides start inside other geometry; they were "
+                                           "baked at the nearest visible surface point or took their "
+                                           "neighbours' visibility" % (rec.object_name, rec.buried[1])))
             if rec.invalid_normals:
                 self.notes.append(("WARNING", "%s: %d vertices touch only zero-area faces (no normal); "
                                               "they were stored as fully blocked"
