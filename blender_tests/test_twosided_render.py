@@ -136,3 +136,34 @@ def test_backface_culling_keeps_one_side(blank):
     plane.active_material.use_backface_culling = False
     _, depth, _ = render(scene)
     assert (depth < 1).mean() > 0.9
+
+
+def test_rotated_receiver_picks_its_side_in_object_space(blank):
+    """The same world geometry (a floor under a box hovering above it) made two ways: the floor built facing up,
+    and built facing down and turned 180 degrees about X (so facing up again). Scene bakes trace in world
+    space; the stored axes are object-space and the draw compares them with the object-space winding, so
+    both frames are the same (comparing world axes with object-space faces would pick the floor's open
+    lower side for the turned one)."""
+    require_gpu()
+    scene = blank
+    uniform_world(scene, C)
+    look_at_camera(scene, (1.6, -2.2, 2.2), (0, 0, 0))
+    box = box_mesh("Box", (-0.8, -0.8, 0.4), (0.8, 0.8, 0.6))
+    box.shlight.role = "STATIC"
+    grey_material(box, 0.8)
+    frames = []
+    for turned in (False, True):
+        floor = grid_mesh("Floor", 9, 4.0, down=turned)
+        if turned:
+            floor.rotation_euler = (np.pi, 0, 0)
+            bpy.context.view_layer.update()
+        floor.shlight.role = "STATIC"
+        grey_material(floor, 0.8)
+        set_flat(floor)
+        bake(floor, box, rays=128)
+        frames.append(render(scene, model="CAPS"))
+        bpy.data.objects.remove(floor)
+    (a, da, _), (b, db, _) = frames
+    on = (da < 1) & (db < 1)
+    assert on.mean() > 0.5
+    assert _mean_rel_diff(a, b, on) < 0.01

@@ -156,6 +156,10 @@ class BakeVisibilityJob(Job):
             if not bake.finished:
                 return
             rec.coeffs, rec.back = bake.front, bake.back
+            if self.mode == "SCENE":     # stored in object space (the draw compares them with object-space faces)
+                m3 = np.asarray(ev.matrix, np.float64)[:3, :3]
+                obj_axes = rec.axes @ m3                  # n_object ~ M^T n_world (a covector)
+                rec.axes = obj_axes / np.maximum(np.linalg.norm(obj_axes, axis=1, keepdims=True), 1e-300)
             rec.buried = (int((~bake.front_ok).sum() + (~bake.back_ok).sum()), int(bake.filled.sum()))
             rec.rays_traced = bake.rays_traced
             rec.invalid_normals = bake.invalid_normals
