@@ -36,9 +36,10 @@ BACKFACE_THRESHOLD = 0.5
 BURIED_MODES = ("MOVE", "FILL")
 #: validity rays per side and vertex (first-hit queries; the visibility itself uses ``rays``)
 VALIDITY_RAYS = 32
-_VALIDITY_CHUNK = 4096
-#: a stored vertex normal is the bake axis when every incident face normal is within acos(0.25) of it
-AGREE_MIN = 0.25  # vertices per validity batch
+_VALIDITY_CHUNK = 4096  # vertices per validity batch
+#: sides whose baked visible fraction is at least this are not tested for burial (a buried side is more than
+#: half blocked; 0.65 leaves a margin for the noise of both estimates)
+SCREEN_VISIBLE = 0.65
 
 
 def _face_normals(points, triangles):
@@ -182,13 +183,15 @@ def _hemisphere_local(n):
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
-def side_validity(ray_scene, points, axes, rays=VALIDITY_RAYS, threshold=BACKFACE_THRESHOLD, closed=None):
+def side_validity(ray_scene, points, axes, rays=VALIDITY_RAYS, threshold=BACKFACE_THRESHOLD, closed=None,
+                  candidates=None):
     """``(front_ok (V,) bool, back_ok (V,) bool, front_back_fraction, back_back_fraction)``.
 
     ``rays`` Fibonacci directions over each hemisphere (turned per vertex by a golden-angle twist so that
     neighbours do not share them) from ``p +- a eps``; a side is invalid when more than ``threshold`` of
     them first hit a back face. ``closed (F,) bool`` over the ray scene's input faces: only back faces of
-    closed patches count (:func:`oriented_triangles`); None: every back face counts.
+    closed patches count (:func:`oriented_triangles`); None: every back face counts. ``candidates (2, V)
+    bool``: only these sides are traced (the others are valid, fraction 0); None: all.
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     a = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
@@ -196,31 +199,33 @@ def side_validity(ray_scene, points, axes, rays=VALIDITY_RAYS, threshold=BACKFAC
     local = _hemisphere_local(rays)
     eps = ray_scene.ray_epsilon()
     frac = np.zeros((2, nv))
+    cand = np.ones((2, nv), bool) if candidates is None else np.asarray(candidates, bool).reshape(2, nv)
 
-    def work(start, stop):
-        frames = frame_from_normal(a[start:stop])                                # (C, 3, 3)
-        twist = GOLDEN_ANGLE * np.arange(start, stop)
+    def work(k, idx):
+        sign = 1.0 if k == 0 else -1.0
+        frames = frame_from_normal(a[idx])                                       # (C, 3, 3)
+        twist = GOLDEN_ANGLE * idx
         c, s = np.cos(twist), np.sin(twist)
         lx = local[None, :, 0] * c[:, None] - local[None, :, 1] * s[:, None]
         ly = local[None, :, 0] * s[:, None] + local[None, :, 1] * c[:, None]
         loc = np.stack([lx, ly, np.broadcast_to(local[None, :, 2], lx.shape)], axis=2)  # (C, R, 3)
         dirs = np.einsum("vij,vrj->vri", frames, loc)
-        out = []
-        for sign in (1.0, -1.0):
-            o = np.repeat(p[start:stop] + sign * eps * a[start:stop], rays, axis=0)
-            o32, d32 = o.astype(np.float32), (sign * dirs).reshape(-1, 3).astype(np.float32)
-            if closed is None:
-                _, back = ray_scene.hit_backface_batch(o32, d32)
-            else:
-                prim, _, back = ray_scene.intersect_batch(o32, d32)
-                back &= closed[np.maximum(prim, 0)]
-            out.append(back.reshape(stop - start, rays).mean(axis=1))
-        return start, stop, out
+        o32 = np.repeat(p[idx] + sign * eps * a[idx], rays, axis=0).astype(np.float32)
+        d32 = (sign * dirs).reshape(-1, 3).astype(np.float32)
+        if closed is None:
+            _, back = ray_scene.hit_backface_batch(o32, d32)
+        else:
+            prim, _, back = ray_scene.intersect_batch(o32, d32)
+            back &= closed[np.maximum(prim, 0)]
+        return k, idx, back.reshape(len(idx), rays).mean(axis=1)
 
-    futures = [thread_pool().submit(work, s, min(s + _VALIDITY_CHUNK, nv)) for s in range(0, nv, _VALIDITY_CHUNK)]
-    for f in futures:
-        start, stop, out = f.result()
-        frac[0, start:stop], frac[1, start:stop] = out
+    jobs = []
+    for k in (0, 1):
+        todo = np.flatnonzero(cand[k])
+        jobs += [thread_pool().submit(work, k, todo[i:i + _VALIDITY_CHUNK]) for i in range(0, len(todo), _VALIDITY_CHUNK)]
+    for f in jobs:
+        k, idx, out = f.result()
+        frac[k, idx] = out
     ok_axis = np.linalg.norm(a, axis=1) > 0.5
     return (frac[0] <= threshold) & ok_axis, (frac[1] <= threshold) & ok_axis, frac[0], frac[1]
 
@@ -355,9 +360,13 @@ class TwoSidedBake:
         self.rays_traced = sum(b.rays_traced for b in self.sides)
         front, back = self.sides[0].coeffs, self.sides[1].coeffs
         if self.validity_rays > 0:
+            # a buried side has more than ``threshold`` of its rays blocked: only sides whose baked visible
+            # fraction (DC / sqrt(pi)) is below SCREEN_VISIBLE are tested (noise margin over 1 - threshold)
+            dc = np.stack([front[:, 0], back[:, 0]]) / np.sqrt(pi)
+            candidates = dc < SCREEN_VISIBLE
             f_ok, b_ok, _, _ = side_validity(self.scene, self.points, self.axes, self.validity_rays, self.threshold,
-                                          self.closed)
-            self.validity_traced = 2 * self.validity_rays * len(self.points)
+                                          self.closed, candidates)
+            self.validity_traced = int(candidates.sum()) * self.validity_rays
         else:
             f_ok = b_ok = np.ones(len(self.points), bool)
         self.front_ok, self.back_ok = f_ok, b_ok
