@@ -46,6 +46,14 @@ def test_axes_do_not_depend_on_the_face_winding(blank, shape):
     assert np.abs(np.einsum("ij,ij->i", nrm2, nrm)).min() < 0.99
     tol = 1e-6
     assert np.abs(np.einsum("ij,ij->i", after, before)).min() > 1 - tol
+    # the side looking into a closed solid: towards the centre on the closed shapes, none on the open grid
+    _, inside = vertex_axes(co2, tris2, nrm2, with_inside=True)
+    if shape == "grid":
+        assert not inside.any()
+    else:
+        assert np.all(inside.sum(axis=0) == 1)
+        towards_centre = np.einsum("ij,ij->i", after, -co2) > 0          # the axis points inwards
+        np.testing.assert_array_equal(inside[0], towards_centre)
 
 
 def test_single_sided_plane_bakes_both_hemispheres(blank):

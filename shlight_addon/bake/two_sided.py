@@ -140,17 +140,19 @@ def oriented_triangles(points, triangles):
     return t, closed
 
 
-def vertex_axes(points, triangles, normals=None):
+def vertex_axes(points, triangles, normals=None, with_inside=False):
     """``(V, 3)`` unit bake axis of each vertex, independent of the face winding (up to its sign).
 
     The angle-weighted sum of the incident face normals after :func:`consistent_orientation` (Blender's
     vertex normal on a consistently wound mesh), signed to agree with ``normals`` (the stored vertex
-    normals) where given. Vertices without faces keep ``normals`` (or zero).
+    normals) where given. Vertices without faces keep ``normals`` (or zero). ``with_inside``: also
+    ``inside (2, V) bool``: the side (front = along the axis, back) that looks into the closed patch every
+    incident face of the vertex belongs to (the inside of a solid; such a side is buried by definition).
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     nv = len(p)
     fn, _area, t = _face_normals(p, triangles)
-    flip = consistent_orientation(p, t)
+    flip, closed = consistent_orientation(p, t, with_closed=True)
     oriented = np.where(flip[:, None], -fn, fn)
     angles = _corner_angles(p, t)                                              # (T, 3)
     acc = np.zeros((nv, 3))
@@ -158,12 +160,22 @@ def vertex_axes(points, triangles, normals=None):
         np.add.at(acc, t[:, c], oriented * angles[:, c:c + 1])
     length = np.linalg.norm(acc, axis=1)
     axes = acc / np.where(length > 1e-12, length, np.inf)[:, None]
+    outward = axes.copy()                                   # closed patches are wound outward
     if normals is not None:
         ref = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
         axes[np.einsum("ij,ij->i", axes, ref) < 0.0] *= -1.0
         none = length <= 1e-12
         axes[none] = ref[none]
-    return axes
+    if not with_inside:
+        return axes
+    on_closed = np.ones(nv, bool)
+    np.logical_and.at(on_closed, t.ravel(), np.repeat(closed, 3))
+    used = np.zeros(nv, bool)
+    used[t.ravel()] = True
+    on_closed &= used & (length > 1e-12)
+    along = np.einsum("ij,ij->i", axes, outward) > 0.0
+    inside = np.stack([on_closed & ~along, on_closed & along])   # the side opposite the outward normal
+    return axes, inside
 
 
 def mesh_edges(triangles, n_vertices):
@@ -323,7 +335,7 @@ class TwoSidedBake:
 
     def __init__(self, ray_scene, points, axes, order, rays, seed=0, edges=None, pool=None,
                  pool_size=POOL_SIZE, validity_rays=VALIDITY_RAYS, threshold=BACKFACE_THRESHOLD, closed=None,
-                 buried="MOVE"):
+                 buried="MOVE", inside=None):
         if buried not in BURIED_MODES:
             raise ValueError("buried must be one of %s, got %r" % (", ".join(BURIED_MODES), buried))
         self.buried = buried
@@ -334,6 +346,9 @@ class TwoSidedBake:
         self.scene, self.points, self.axes, self.edges = ray_scene, p, a, edges
         self.validity_rays, self.threshold = int(validity_rays), float(threshold)
         self.closed = None if closed is None else np.asarray(closed, bool)
+        #: (2, V) sides known to look into their own closed patch (``vertex_axes(with_inside=True)``):
+        #: invalid without tracing
+        self.inside = None if inside is None else np.asarray(inside, bool).reshape(2, -1)
         self.sides = [VisibilityBake(ray_scene, p, a, order, rays, seed, pool_size=pool_size, pool=pool)]
         self.sides.append(VisibilityBake(ray_scene, p, -a, order, rays, seed, pool_size=pool_size,
                                          pool=self.sides[0].pool))
@@ -364,8 +379,12 @@ class TwoSidedBake:
             # fraction (DC / sqrt(pi)) is below SCREEN_VISIBLE are tested (noise margin over 1 - threshold)
             dc = np.stack([front[:, 0], back[:, 0]]) / np.sqrt(pi)
             candidates = dc < SCREEN_VISIBLE
+            if self.inside is not None:
+                candidates &= ~self.inside
             f_ok, b_ok, _, _ = side_validity(self.scene, self.points, self.axes, self.validity_rays, self.threshold,
                                           self.closed, candidates)
+            if self.inside is not None:
+                f_ok, b_ok = f_ok & ~self.inside[0], b_ok & ~self.inside[1]
             self.validity_traced = int(candidates.sum()) * self.validity_rays
         else:
             f_ok = b_ok = np.ones(len(self.points), bool)

@@ -144,9 +144,10 @@ class BakeVisibilityJob(Job):
                 points, moved = snap_to_surface(own, rec.points, rec.normals, rec.max_snap)
                 rec.snapped = int(moved.sum())
             # both hemispheres around a winding-independent axis; buried sides take their neighbours'
-            rec.axes = vertex_axes(points, rec.triangles, rec.normals)
+            rec.axes, inside = vertex_axes(points, rec.triangles, rec.normals, with_inside=True)
             bake = TwoSidedBake(scene, points, rec.axes, self.order, self.rays, self.seed,
-                                edges=mesh_edges(rec.triangles, len(points)), pool=directions, closed=closed)
+                                edges=mesh_edges(rec.triangles, len(points)), pool=directions, closed=closed,
+                                inside=inside)
             gen = bake.steps()
             try:
                 for frac in gen:
