@@ -96,23 +96,33 @@ def consistent_orientation(points, triangles, max_rounds=100000, with_closed=Fal
     src = np.concatenate([f1, f2])
     dst = np.concatenate([f2, f1])
     rel2 = np.concatenate([rel, rel])
-    label = np.arange(nt)
+    label = np.arange(nt, dtype=np.int32 if nt < 2 ** 31 else np.int64)
     par = np.zeros(nt, bool)
-    for _ in range(int(max_rounds)):
-        new = label.copy()
-        np.minimum.at(new, dst, label[src])
-        better = new < label
-        par_new = par.copy()
-        if better.any():
-            m = better[dst] & (label[src] == new[dst])
-            par_new[dst[m]] = par[src[m]] ^ rel2[m]
-        # pointer jumping: a face's label face may itself have a lower label now
-        jumped = new[new]
-        par_new = par_new ^ par_new[new] & (new != jumped)
-        changed = not (np.array_equal(jumped, label) and np.array_equal(par_new, par))
-        label, par = jumped, par_new
-        if not changed:
+    src, dst = src.astype(label.dtype), dst.astype(label.dtype)
+    if len(dst):
+        by_dst = np.argsort(dst, kind="stable")       # edges grouped by target face: minimum.reduceat per group
+        src, dst, rel2 = src[by_dst], dst[by_dst], rel2[by_dst]
+        seg = np.flatnonzero(np.r_[True, dst[1:] != dst[:-1]])
+        targets = dst[seg]
+    for _ in range(int(max_rounds) if len(dst) else 0):
+        cand = label[src]
+        low = np.minimum.reduceat(cand, seg)
+        better_t = low < label[targets]
+        if not better_t.any():
             break
+        new = label.copy()
+        new[targets[better_t]] = low[better_t]
+        par_new = par.copy()
+        m = (cand == new[dst]) & (new[dst] < label[dst])            # an edge that gave its target the minimum
+        par_new[dst[m]] = par[src[m]] ^ rel2[m]
+        # pointer jumping until every face points at a face that points at itself (parity composed on the way)
+        while True:
+            up = new[new]
+            if np.array_equal(up, new):
+                break
+            par_new = par_new ^ par_new[new]
+            new = up
+        label, par = new, par_new
     # sign of each patch: closed (every edge of it shared by two of its faces) -> outward; open -> majority
     p = np.asarray(points, dtype=np.float64)
     fn = np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]])
@@ -121,8 +131,7 @@ def consistent_orientation(points, triangles, max_rounds=100000, with_closed=Fal
     area = np.linalg.norm(fn, axis=1) * sign
     open_face = np.zeros(nt, bool)
     open_face[face[order[starts[counts != 2]]]] = True
-    open_patch = np.zeros(nt, bool)
-    np.logical_or.at(open_patch, label, open_face)
+    open_patch = np.bincount(label, weights=open_face, minlength=nt) > 0
     vsum = np.bincount(label, weights=vol, minlength=nt)
     asum = np.bincount(label, weights=area, minlength=nt)
     flip_patch = np.where(open_patch, asum < 0.0, vsum < 0.0)
@@ -140,7 +149,7 @@ def oriented_triangles(points, triangles):
     return t, closed
 
 
-def vertex_axes(points, triangles, normals=None, with_inside=False):
+def vertex_axes(points, triangles, normals=None, with_inside=False, orientation=None):
     """``(V, 3)`` unit bake axis of each vertex, independent of the face winding (up to its sign).
 
     The angle-weighted sum of the incident face normals after :func:`consistent_orientation` (Blender's
@@ -148,16 +157,18 @@ def vertex_axes(points, triangles, normals=None, with_inside=False):
     normals) where given. Vertices without faces keep ``normals`` (or zero). ``with_inside``: also
     ``inside (2, V) bool``: the side (front = along the axis, back) that looks into the closed patch every
     incident face of the vertex belongs to (the inside of a solid; such a side is buried by definition).
+    ``orientation``: ``(flip, closed)`` of these triangles from :func:`consistent_orientation` when the caller
+    has it (a scene bake orients the whole caster soup once; patches never span two objects).
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     nv = len(p)
     fn, _area, t = _face_normals(p, triangles)
-    flip, closed = consistent_orientation(p, t, with_closed=True)
-    oriented = np.where(flip[:, None], -fn, fn)
+    flip, closed = consistent_orientation(p, t, with_closed=True) if orientation is None else orientation
+    oriented = np.where(np.asarray(flip, bool)[:, None], -fn, fn)
+    closed = np.asarray(closed, bool)
     angles = _corner_angles(p, t)                                              # (T, 3)
-    acc = np.zeros((nv, 3))
-    for c in range(3):
-        np.add.at(acc, t[:, c], oriented * angles[:, c:c + 1])
+    corner_w = (oriented[:, None, :] * angles[:, :, None]).reshape(-1, 3)       # (3T, 3) per corner
+    acc = np.stack([np.bincount(t.ravel(), weights=corner_w[:, j], minlength=nv) for j in range(3)], axis=1)
     length = np.linalg.norm(acc, axis=1)
     axes = acc / np.where(length > 1e-12, length, np.inf)[:, None]
     outward = axes.copy()                                   # closed patches are wound outward
@@ -168,11 +179,9 @@ def vertex_axes(points, triangles, normals=None, with_inside=False):
         axes[none] = ref[none]
     if not with_inside:
         return axes
-    on_closed = np.ones(nv, bool)
-    np.logical_and.at(on_closed, t.ravel(), np.repeat(closed, 3))
-    used = np.zeros(nv, bool)
-    used[t.ravel()] = True
-    on_closed &= used & (length > 1e-12)
+    open_corners = np.bincount(t.ravel(), weights=np.repeat(~closed, 3), minlength=nv)
+    used = np.bincount(t.ravel(), minlength=nv) > 0
+    on_closed = (open_corners == 0) & used & (length > 1e-12)
     along = np.einsum("ij,ij->i", axes, outward) > 0.0
     inside = np.stack([on_closed & ~along, on_closed & along])   # the side opposite the outward normal
     return axes, inside

@@ -22,7 +22,7 @@ import numpy as np
 from bpy.props import EnumProperty, IntProperty
 
 from ..bake.ray_engine import RayScene, embree_status, thread_pool, validate_mesh
-from ..bake.two_sided import TwoSidedBake, mesh_edges, oriented_triangles, vertex_axes
+from ..bake.two_sided import TwoSidedBake, consistent_orientation, mesh_edges, vertex_axes
 from ..bake.visibility_bake import DirectionPool, snap_to_surface
 from ..errors import BakeDataError, InvalidGeometryError, MissingDependencyError
 from . import prt_storage
@@ -55,6 +55,7 @@ class _Receiver:
         self.back = None                # back hemisphere (V, K)
         self.axes = None                # (V, 3) bake axes
         self.buried = (0, 0)            # (sides found buried, of which filled from neighbours)
+        self.orientation = None         # (flip, closed) of ``triangles`` when the scene bake oriented them
         self.seconds = 0.0
         self.rays_traced = 0
         self.invalid_normals = 0
@@ -134,7 +135,11 @@ class BakeVisibilityJob(Job):
             # casters wound consistently (closed parts outward): the buried-side test counts back-face hits
             closed = self.closed
             if shared is None:
-                own_tris, closed = oriented_triangles(ev.vertices, ev.triangles)
+                flip, closed = consistent_orientation(ev.vertices, ev.triangles, with_closed=True)
+                own_tris = ev.triangles.copy()
+                own_tris[flip] = own_tris[flip][:, ::-1]
+                if rec.placement == "EVALUATED":
+                    rec.orientation = (flip, closed)
                 scene = RayScene(ev.vertices, own_tris, commit=False, checked=True)
             else:
                 scene = shared
@@ -144,7 +149,8 @@ class BakeVisibilityJob(Job):
                 points, moved = snap_to_surface(own, rec.points, rec.normals, rec.max_snap)
                 rec.snapped = int(moved.sum())
             # both hemispheres around a winding-independent axis; buried sides take their neighbours'
-            rec.axes, inside = vertex_axes(points, rec.triangles, rec.normals, with_inside=True)
+            rec.axes, inside = vertex_axes(points, rec.triangles, rec.normals, with_inside=True,
+                                           orientation=rec.orientation)
             bake = TwoSidedBake(scene, points, rec.axes, self.order, self.rays, self.seed,
                                 edges=mesh_edges(rec.triangles, len(points)), pool=directions, closed=closed,
                                 inside=inside)
@@ -259,15 +265,20 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0):
         others, _, left_out = static_caster_parts(scene, depsgraph, view_layer, exclude=baked)
         for name, reason in left_out:
             notes.append(("INFO" if reason == "no faces" else "WARNING", "caster %s left out: %s" % (name, reason)))
-        verts, tris, _ = concatenate([r.evaluated for r in receivers] + others)
+        verts, tris, owner = concatenate([r.evaluated for r in receivers] + others)
         if len(tris) == 0:
             raise InvalidGeometryError("Nothing casts shadows: no visible Static mesh with faces")
         # every part is checked already (receivers by validate_mesh, the others finite with faces):
         # the job's RayScene skips a second zero-area pass (checked=True)
         # wound consistently (closed parts outward), whatever the user's winding: the buried-side test
-        # (``two_sided.side_validity``) counts back-face hits
-        casters = oriented_triangles(verts, tris)
-        casters = (verts, casters[0], casters[1])
+        # (``two_sided.side_validity``) counts back-face hits; the receivers' axes reuse the orientation
+        flip, closed = consistent_orientation(verts, tris, with_closed=True)
+        for k, rec in enumerate(receivers):
+            if rec.placement == "EVALUATED":
+                rec.orientation = (flip[owner == k], closed[owner == k])
+        oriented = tris.copy()
+        oriented[flip] = oriented[flip][:, ::-1]
+        casters = (verts, oriented, closed)
     return BakeVisibilityJob(receivers, casters, mode, order, rays, seed, notes)
 
 
