@@ -133,7 +133,11 @@ def test_demo_fast_pipeline(blank, tmp_path):
     from shlight_addon.blender import ops_volume, prt_storage
     prt = rep["prt"]
     assert prt["vertices"] == len(room.data.vertices) == rep["room_vertices"] > rep["room_vertices_original"]
-    assert prt["rays"] == 32 and 0.5 * prt["vertices"] * 32 <= prt["rays_traced"] <= 1.01 * prt["vertices"] * 32
+    # both sides of every vertex: its 2 x 32 pool directions split by the axis, plus one re-bake of 32 per
+    # buried side moved to the visible surface (at most the sides found buried)
+    moved_max = int(prt_storage.read_meta(room.data)["filled_sides"])
+    assert prt["rays"] == 32 and 0.99 * prt["vertices"] * 64 <= prt["rays_traced"] \
+        <= 1.01 * (prt["vertices"] * 64 + moved_max * 32)
     assert prt_storage.bake_status(room, 4)[0]
     vol = next(o for o in scene.objects if o.shlight.kind == "VOLUME")
     assert rep["volume"]["resolution"] == ops_volume.volume_resolution(vol).tolist()

@@ -60,7 +60,14 @@ def test_demo_room_with_floor_or_wall_flipped_matches_cycles(blank):
         select_only(room)
         assert bpy.ops.shlight.bake_visibility(order=4, rays=64) == {"FINISHED"}
         draw.clear_caches()                      # (a bake in the same second keeps the cached batch's key)
-        results[name] = mae_rel(scene, cyc, 4, own, light_model="CAPS")[0]
+        results[name], _mean, count = mae_rel(scene, cyc, 4, own, light_model="CAPS")
+        if not np.isfinite(results[name]):       # say what went wrong (a blank or non-finite frame)
+            dg = bpy.context.evaluated_depsgraph_get()
+            view, proj = draw.camera_matrices(scene, dg, W, H)
+            ours, depth, report = draw.render_offscreen(dg, view, proj, W, H,
+                                                        draw.DrawSettings(4, "HDE", "SHADED", "CAPS"))
+            pytest.fail("%s: %d pixels compared, %d non-finite, %d covered; warnings %s"
+                        % (name, count, int((~np.isfinite(ours)).sum()), int((depth < 1).sum()), report.warnings))
         _flip(room, pick)                        # back as built for the next case
     print("demo vs Cycles: as built %.4f, %s" % (base, results))
     assert base < 0.12

@@ -148,7 +148,7 @@ class BakeVisibilityJob(Job):
                 own = scene if shared is None else RayScene(ev.vertices, ev.triangles, checked=True)
                 points, moved = snap_to_surface(own, rec.points, rec.normals, rec.max_snap)
                 rec.snapped = int(moved.sum())
-            # both hemispheres around a winding-independent axis; buried sides take their neighbours'
+            # both hemispheres around a winding-independent axis; buried sides re-baked at the visible surface
             rec.axes, inside = vertex_axes(points, rec.triangles, rec.normals, with_inside=True,
                                            orientation=rec.orientation)
             bake = TwoSidedBake(scene, points, rec.axes, self.order, self.rays, self.seed,
