@@ -59,7 +59,6 @@ def test_demo_room_with_floor_or_wall_flipped_matches_cycles(blank):
         assert n > 50, (name, n)
         select_only(room)
         assert bpy.ops.shlight.bake_visibility(order=4, rays=64) == {"FINISHED"}
-        draw.clear_caches()                      # (a bake in the same second keeps the cached batch's key)
         results[name], _mean, count = mae_rel(scene, cyc, 4, own, light_model="CAPS")
         if not np.isfinite(results[name]):       # say what went wrong (a blank or non-finite frame)
             dg = bpy.context.evaluated_depsgraph_get()

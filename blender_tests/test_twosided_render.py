@@ -20,7 +20,6 @@ C = 0.2
 
 
 def render(scene, w=48, h=36, model="SH"):
-    draw.clear_caches()
     dg = bpy.context.evaluated_depsgraph_get()
     view, proj = draw.camera_matrices(scene, dg, w, h)
     rgba, depth, report = draw.render_offscreen(dg, view, proj, w, h, draw.DrawSettings(4, "HDE", "SHADED", model))

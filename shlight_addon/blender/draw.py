@@ -528,7 +528,8 @@ def _mesh_entry(ob, orig, order, report, pre=None, unit_vs=False):
     from . import prt_storage
     meta = prt_storage.read_meta(orig.data) or {}
     topo = (nv, nt, int(np.sum(tri_v[::max(1, nt // 64)], dtype=np.int64)), order,
-            str(meta.get("baked_at", "")), int(meta.get("order", 0)), str(meta.get("mode", "")))
+            str(meta.get("baked_at", "")), int(meta.get("order", 0)), str(meta.get("mode", "")),
+            str(meta.get("bake_id", "")))
     static_key = (topo, orig.data.session_uid, getattr(orig.data, "is_editmode", False))
     if entry is not None and entry.topo == topo and not deforms and entry.batch is not None \
             and entry.static_key == static_key:

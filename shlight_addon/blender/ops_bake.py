@@ -197,6 +197,8 @@ class BakeVisibilityJob(Job):
                 "vertices": rec.n_vertices, "baked_at": stamp,
                 "geometry_hash": rec.hash or prt_storage.geometry_hash(obj, self.mode),
                 "seed": self.seed, "rays_traced": int(rec.rays_traced), "placement": rec.placement,
+                # unique per bake (``baked_at`` has whole seconds): caches keyed on the bake see a re-bake
+                "bake_id": "%x" % time.time_ns(),
             }
             meta["buried_sides"], meta["filled_sides"] = rec.buried
             prt_storage.write_two_sided(obj.data, rec.coeffs, rec.back, rec.axes, meta)
