@@ -147,9 +147,10 @@ def test_each_instance_bakes_its_own_place(blank):
     wv, wt = np.array([[-2, y, 0], [2, y, 0], [2, y, 2], [-2, y, 2]], float), np.array([[0, 1, 2], [0, 2, 3]])
     for holder, centre in (("AtWall", (0.0, 0.0)), ("InOpen", (1.2, -1.2))):
         part, key = by_holder[holder]
-        coeffs, _id = instance_storage.read_instance_bake(bpy.data.objects[holder], key, 4, len(part.vertices),
+        sides, _id = instance_storage.read_instance_bake(bpy.data.objects[holder], key, 4, len(part.vertices),
                                                           part.matrix)
-        assert coeffs is not None
+        assert sides is not None
+        coeffs = sides[0]
         local = part.vertices - [centre[0], centre[1], BOX / 2]
         face = np.isclose(local[:, 1], BOX / 2, atol=1e-6) & np.all(np.abs(local[:, [0, 2]]) < BOX / 2 - 1e-4, 1)
         assert face.sum() == 4

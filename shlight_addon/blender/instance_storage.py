@@ -4,7 +4,9 @@ An instance has no mesh of its own: the PRT scene bake of each instance whose so
 on the object that instances it, ID property ``shl_instance_vis`` (dict): one entry per instance, keyed by
 :func:`instance_key` (source object name and the depsgraph's ``persistent_id``), each a dict with ``source``,
 ``order``, ``vertices`` (the source's evaluated vertex count), ``matrix`` (16 floats row-major, the
-instance's world matrix at bake time), ``bake_id`` and ``coeffs`` (float array, C order of ``(V, K)``).
+instance's world matrix at bake time), ``bake_id``, and the two-sided bake as float arrays: ``coeffs`` (the
+front hemisphere, C order of ``(V, K)``), ``back`` (the same around the opposite axis) and ``axes`` (``(V, 3)``,
+the bake axes in the source's object space), as ``prt_storage`` stores them on meshes.
 An entry is used only while the instance's matrix and vertex count are those of the bake
 (:func:`read_instance_bake`); otherwise the instance is lit as an unbaked one.
 """
@@ -22,13 +24,15 @@ def instance_key(source_name, persistent_id):
 
 def write_instance_bakes(instancer, entries):
     """Replace the instance bakes of ``instancer`` (an original object) by ``entries``
-    ``{key: (source name, order, coeffs (V, K), matrix (4, 4), bake_id)}``."""
+    ``{key: (source name, order, front (V, K), back (V, K), axes (V, 3), matrix (4, 4), bake_id)}``."""
     out = {}
-    for key, (source, order, coeffs, matrix, bake_id) in entries.items():
-        c = np.ascontiguousarray(coeffs, np.float32)
+    for key, (source, order, front, back, axes, matrix, bake_id) in entries.items():
+        c = np.ascontiguousarray(front, np.float32)
         out[key] = {"source": source, "order": int(order), "vertices": int(c.shape[0]),
                     "matrix": [float(x) for x in np.asarray(matrix, float).ravel()], "bake_id": str(bake_id),
-                    "coeffs": c.ravel().tolist()}
+                    "coeffs": c.ravel().tolist(),
+                    "back": np.ascontiguousarray(back, np.float32).ravel().tolist(),
+                    "axes": np.ascontiguousarray(axes, np.float32).ravel().tolist()}
     instancer[KEY] = out
 
 
@@ -37,8 +41,9 @@ def has_instance_bakes(instancer):
 
 
 def read_instance_bake(instancer, key, order, vertices, matrix):
-    """``(coeffs (V, order^2) float32, bake_id)`` of one instance's bake, or ``(None, why)`` when there is none
-    or it does not fit: another vertex count, a lower order, or the instance moved since the bake."""
+    """``((front, back) (V, order^2) float32 and axes (V, 3), bake_id)`` of one instance's two-sided bake, or
+    ``(None, why)`` when there is none or it does not fit: another vertex count, a lower order, a one-sided
+    entry, or the instance moved since the bake."""
     group = instancer.get(KEY)
     if group is None or key not in group:
         return None, "no instance bake"
@@ -52,5 +57,10 @@ def read_instance_bake(instancer, key, order, vertices, matrix):
     baked = np.array(entry["matrix"][:], float).reshape(4, 4)
     if not np.allclose(baked, np.asarray(matrix, float), atol=MATRIX_TOLERANCE, rtol=0.0):
         return None, "the instance moved since its bake"
-    coeffs = np.array(entry["coeffs"][:], np.float32).reshape(int(entry["vertices"]), stored * stored)
-    return coeffs[:, :k], str(entry.get("bake_id", ""))
+    if "back" not in entry or "axes" not in entry:
+        return None, "one-sided instance bake of an older version: re-bake"
+    nv = int(entry["vertices"])
+    front = np.array(entry["coeffs"][:], np.float32).reshape(nv, stored * stored)
+    back = np.array(entry["back"][:], np.float32).reshape(nv, stored * stored)
+    axes = np.array(entry["axes"][:], np.float32).reshape(nv, 3)
+    return (front[:, :k], back[:, :k], axes), str(entry.get("bake_id", ""))

@@ -34,7 +34,8 @@ import numpy as np
 from bpy.props import BoolProperty, EnumProperty, IntProperty
 
 from ..bake.ray_engine import RayScene, embree_status, thread_pool, validate_mesh
-from ..bake.visibility_bake import DirectionPool, VisibilityBake, snap_to_surface
+from ..bake.two_sided import TwoSidedBake, consistent_orientation, mesh_edges, vertex_axes
+from ..bake.visibility_bake import DirectionPool, snap_to_surface
 from ..errors import BakeDataError, InvalidGeometryError, MissingDependencyError
 from . import bake_cache, prt_storage
 from .jobs import Job, JobOperatorMixin, ensure_object_mode
@@ -89,7 +90,7 @@ def shared_mesh_groups(objects, scene):
 class _Receiver:
     """Arrays of one receiver, gathered before the job runs (names, not Blender references, are kept)."""
 
-    def __init__(self, obj, evaluated, points, normals, placement, max_snap=None):
+    def __init__(self, obj, evaluated, points, normals, placement, max_snap=None, triangles=None):
         self.object_name = obj.name
         self.mesh_name = obj.data.name
         self.n_vertices = len(obj.data.vertices)
@@ -100,7 +101,13 @@ class _Receiver:
         self.normals = normals          # (V, 3)
         self.placement = placement      # "EVALUATED" | "SNAPPED"
         self.max_snap = max_snap        # (V,) snap reach, SNAPPED only
-        self.coeffs = None
+        #: (T, 3) triangles over ``points`` (the bake axes and the buried-side fill's neighbours)
+        self.triangles = evaluated.triangles if triangles is None else triangles
+        self.coeffs = None              # front hemisphere (V, K)
+        self.back = None                # back hemisphere (V, K)
+        self.axes = None                # (V, 3) bake axes
+        self.buried = (0, 0)            # (sides found buried, of which filled from neighbours)
+        self.orientation = None         # (flip, closed) of ``triangles`` when the scene bake oriented them
         self.seconds = 0.0
         self.rays_traced = 0
         self.invalid_normals = 0
@@ -115,9 +122,10 @@ class _Receiver:
         rec = cls.__new__(cls)
         rec.object_name, rec.mesh_name, rec.n_vertices = part.name, "", len(part.vertices)
         rec.evaluated, rec.points, rec.normals = part, part.vertices, part.normals
-        rec.placement, rec.max_snap = "EVALUATED", None
+        rec.placement, rec.max_snap, rec.triangles = "EVALUATED", None, part.triangles
         rec.single_user = rec.apply_modifiers = False
         rec.coeffs, rec.seconds, rec.rays_traced, rec.invalid_normals, rec.snapped = None, 0.0, 0, 0, 0
+        rec.back, rec.axes, rec.buried, rec.orientation = None, None, (0, 0), None
         rec.hash = None
         rec.instance = (instancer, key, key.split("|")[0])
         return rec
@@ -173,7 +181,7 @@ def _gather_receiver(obj, depsgraph, mode, notes, apply_modifiers=False):
                           "moved onto the evaluated surface and baked there"
                   % (obj.name, nv, len(evaluated.vertices), nv)))
     reach = _longest_incident_edge(mesh, original.vertices)
-    return _Receiver(obj, evaluated, original.vertices, original.normals, "SNAPPED", reach)
+    return _Receiver(obj, evaluated, original.vertices, original.normals, "SNAPPED", reach, original.triangles)
 
 
 _BAKE_IDS = itertools.count(int(time.time() * 1000) % 1000000)
@@ -186,7 +194,10 @@ class BakeVisibilityJob(Job):
 
     def __init__(self, receivers, casters, mode, order, rays, seed, notes):
         self.receivers = receivers
-        self.casters = casters  # (vertices, triangles) world-space soup for SCENE, None for SELF
+        # (vertices, triangles, closed) world-space soup for SCENE (wound consistently; closed: the faces of
+        # closed patches, whose back faces mean "inside geometry"), None for SELF
+        self.casters = casters
+        self.closed = None if casters is None else casters[2]
         self.mode, self.order, self.rays, self.seed = mode, int(order), int(rays), int(seed)
         self.notes = list(notes)
         self.finished = False
@@ -198,7 +209,7 @@ class BakeVisibilityJob(Job):
         shared = None
         if self.mode == "SCENE":
             self.status = "building the ray scene"
-            shared = RayScene(*self.casters, commit=False, checked=True)
+            shared = RayScene(*self.casters[:2], commit=False, checked=True)
             # Embree's BVH build runs on a worker (one thread, no GIL) while this thread makes the
             # direction pool and the first rays (VisibilityBake.steps)
             thread_pool().submit(shared.commit)
@@ -207,20 +218,42 @@ class BakeVisibilityJob(Job):
             self.status = "object %d/%d: %s" % (i + 1, len(self.receivers), rec.object_name)
             t0 = time.perf_counter()
             ev = rec.evaluated
-            scene = shared if shared is not None else RayScene(ev.vertices, ev.triangles, commit=False, checked=True)
+            # casters wound consistently (closed parts outward): the buried-side test counts back-face hits
+            closed = self.closed
+            if shared is None:
+                flip, closed = consistent_orientation(ev.vertices, ev.triangles, with_closed=True)
+                own_tris = ev.triangles.copy()
+                own_tris[flip] = own_tris[flip][:, ::-1]
+                if rec.placement == "EVALUATED":
+                    rec.orientation = (flip, closed)
+                scene = RayScene(ev.vertices, own_tris, commit=False, checked=True)
+            else:
+                scene = shared
             points = rec.points
             if rec.placement == "SNAPPED":
                 own = scene if shared is None else RayScene(ev.vertices, ev.triangles, checked=True)
                 points, moved = snap_to_surface(own, rec.points, rec.normals, rec.max_snap)
                 rec.snapped = int(moved.sum())
-            bake = VisibilityBake(scene, points, rec.normals, self.order, self.rays, self.seed, pool=directions)
+            # both hemispheres around a winding-independent axis; buried sides re-baked at the visible surface
+            rec.axes, inside = vertex_axes(points, rec.triangles, rec.normals, with_inside=True,
+                                           orientation=rec.orientation)
+            bake = TwoSidedBake(scene, points, rec.axes, self.order, self.rays, self.seed,
+                                edges=mesh_edges(rec.triangles, len(points)), pool=directions, closed=closed,
+                                inside=inside)
             gen = bake.steps()
             try:
                 for frac in gen:
                     yield (done + frac * rec.n_vertices) / total
             finally:
                 gen.close()
-            rec.coeffs = bake.coeffs
+            if not bake.finished:
+                return
+            rec.coeffs, rec.back = bake.front, bake.back
+            if self.mode == "SCENE":     # stored in object space (the draw compares them with object-space faces)
+                m3 = np.asarray(ev.matrix, np.float64)[:3, :3]
+                obj_axes = rec.axes @ m3                  # n_object ~ M^T n_world (a covector)
+                rec.axes = obj_axes / np.maximum(np.linalg.norm(obj_axes, axis=1, keepdims=True), 1e-300)
+            rec.buried = (int((~bake.front_ok).sum() + (~bake.back_ok).sum()), int(bake.filled.sum()))
             rec.rays_traced = bake.rays_traced
             rec.invalid_normals = bake.invalid_normals
             rec.seconds = time.perf_counter() - t0
@@ -235,7 +268,8 @@ class BakeVisibilityJob(Job):
         for rec in self.receivers:  # check everything before writing anything
             if rec.instance is not None:
                 holder = bpy.data.objects.get(rec.instance[0])
-                if holder is None or rec.coeffs is None or not np.all(np.isfinite(rec.coeffs)):
+                if holder is None or rec.coeffs is None or not (np.all(np.isfinite(rec.coeffs))
+                                                                and np.all(np.isfinite(rec.back))):
                     raise BakeDataError("%s changed during the bake; nothing was written" % rec.object_name)
                 instances.setdefault(rec.instance[0], []).append(rec)
                 continue
@@ -247,7 +281,7 @@ class BakeVisibilityJob(Job):
             if count != rec.n_vertices or rec.coeffs.shape[0] != rec.n_vertices:
                 raise BakeDataError("%s: the vertex count changed during the bake; nothing was written"
                                     % rec.object_name)
-            if not np.all(np.isfinite(rec.coeffs)):
+            if not (np.all(np.isfinite(rec.coeffs)) and np.all(np.isfinite(rec.back))):
                 raise BakeDataError("%s: the bake produced non-finite values; nothing was written"
                                     % rec.object_name)
             targets.append((rec, obj))
@@ -262,14 +296,20 @@ class BakeVisibilityJob(Job):
                 "seed": self.seed, "rays_traced": int(rec.rays_traced), "placement": rec.placement,
                 "bake_id": bake_id,
             }
-            prt_storage.write_visibility(obj.data, rec.coeffs, meta)
+            meta["buried_sides"], meta["filled_sides"] = rec.buried
+            prt_storage.write_two_sided(obj.data, rec.coeffs, rec.back, rec.axes, meta)
+            if rec.buried[1]:
+                self.notes.append(("INFO", "%s: %d vertex sides start inside other geometry; they were "
+                                           "baked at the nearest visible surface point or took their "
+                                           "neighbours' visibility" % (rec.object_name, rec.buried[1])))
             if rec.invalid_normals:
                 self.notes.append(("WARNING", "%s: %d vertices touch only zero-area faces (no normal); "
                                               "they were stored as fully blocked"
                                    % (rec.object_name, rec.invalid_normals)))
         for holder_name, recs in instances.items():
             write_instance_bakes(bpy.data.objects[holder_name], {
-                r.instance[1]: (r.instance[2], self.order, r.coeffs, r.evaluated.matrix, bake_id) for r in recs})
+                r.instance[1]: (r.instance[2], self.order, r.coeffs, r.back, r.axes, r.evaluated.matrix, bake_id)
+                for r in recs})
         verts = sum(r.n_vertices for r in self.receivers)
         secs = sum(r.seconds for r in self.receivers)
         extra = ""
@@ -397,12 +437,20 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0, make_single_
             notes.append(("INFO" if reason == "no faces" else "WARNING", "caster %s left out: %s" % (name, reason)))
         baked_instances = {id(r.evaluated) for r in receivers if r.instance is not None}
         others += [p for p in inst_parts if id(p) not in baked_instances]   # the instances not baked cast too
-        verts, tris, _ = concatenate([r.evaluated for r in receivers] + others)
+        verts, tris, owner = concatenate([r.evaluated for r in receivers] + others)
         if len(tris) == 0:
             raise InvalidGeometryError("Nothing casts shadows: no visible Static mesh with faces")
         # every part is checked already (receivers by validate_mesh, the others finite with faces):
         # the job's RayScene skips a second zero-area pass (checked=True)
-        casters = (verts, tris)
+        # wound consistently (closed parts outward), whatever the user's winding: the buried-side test
+        # (``two_sided.side_validity``) counts back-face hits; the receivers' axes reuse the orientation
+        flip, closed = consistent_orientation(verts, tris, with_closed=True)
+        for k, rec in enumerate(receivers):
+            if rec.placement == "EVALUATED":
+                rec.orientation = (flip[owner == k], closed[owner == k])
+        oriented = tris.copy()
+        oriented[flip] = oriented[flip][:, ::-1]
+        casters = (verts, oriented, closed)
     return BakeVisibilityJob(receivers, casters, mode, order, rays, seed, notes)
 
 
@@ -429,7 +477,8 @@ class SHLIGHT_OT_bake_visibility(JobOperatorMixin, bpy.types.Operator):
     order: IntProperty(name="SH Order", default=4, min=2, max=6,
                        description="SH order (bands 0..order-1, order^2 coefficients per vertex)")
     rays: IntProperty(name="Rays per Vertex", default=256, min=16, max=4096,
-                      description="Rays traced per vertex (directions above its tangent plane)")
+                      description="Rays traced per vertex and side (directions above its tangent plane; "
+                                  "both sides are baked)")
     mode: EnumProperty(name="Mode", items=MODE_ITEMS, default="SCENE")
     seed: IntProperty(name="Seed", default=0, min=0, description="Seed of the per-vertex ray rotations")
     make_single_user: BoolProperty(
