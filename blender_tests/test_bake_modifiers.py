@@ -48,7 +48,7 @@ def test_mirror_reported_without_consent(blank):
     assert bpy.ops.shlight.bake_visibility(order=4, rays=64) == {"FINISHED"}
     from shlight_addon.blender import draw
     report = draw.DrawReport()
-    prt, _meta = draw.read_prt(strip, 4, report, len(strip.evaluated_get(bpy.context.evaluated_depsgraph_get()).data.vertices))
+    prt, _meta, _axes = draw.read_prt(strip, 4, report, len(strip.evaluated_get(bpy.context.evaluated_depsgraph_get()).data.vertices))
     assert prt is None and any("bake ignored" in w for w in report.warnings)
 
 
