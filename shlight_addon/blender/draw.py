@@ -611,14 +611,16 @@ def _scene_ubo(light, order, spheres_n, plain=False, strength=1.0):
 def _scene_array(light, order, spheres_n, plain=False, strength=1.0):
     """``(rows, 4)`` float32 std140 contents of the ``ShdScene`` block (shader_source.typedefs); ``light``
     rows = the SH part of the distant light (all of it for the ``plain`` baseline pass), ``light[0].w`` the
-    shadow strength."""
+    shadow strength; ``open_light`` rows the same light, which ``_FrameUbos.scene`` leaves unfolded (the
+    unshadowed picture of the strength)."""
     k = order * order
-    arr = np.zeros((k + 2 * src.MAX_POINT_LIGHTS + 3 * src.MAX_AREA_LIGHTS + 2, 4), np.float32)
+    arr = np.zeros((2 * k + 2 * src.MAX_POINT_LIGHTS + 3 * src.MAX_AREA_LIGHTS + 2, 4), np.float32)
     arr[:k, :3] = (light.distant_full if plain else light.distant)[:k]
+    arr[k:2 * k, :3] = arr[:k, :3]
     arr[0, 3] = min(max(float(strength), 0.0), 1.0)
     pts = light.points[:src.MAX_POINT_LIGHTS]
     areas = light.areas[:src.MAX_AREA_LIGHTS]
-    o = k
+    o = 2 * k
     for i, p in enumerate(pts):
         arr[o + i, :3] = p.position
         arr[o + i, 3] = p.radius
@@ -1412,7 +1414,8 @@ class _FrameUBOs:
         return ubo
 
     def scene(self, distant, count, sun_count=None):
-        """Scene block with ``distant`` (None: the scene's), ``count`` spheres, of which the first
+        """Scene block with ``distant`` (None: the scene's) in its ``light`` rows (``open_light`` keeps the
+        scene's: the strength's unshadowed light has no folded sphere), ``count`` spheres, of which the first
         ``sun_count`` (default all) may overlap a cap sun's cap (the shader's ``counts.w``)."""
         sun_count = int(count) if sun_count is None else min(int(sun_count), int(count))
         key = (b"" if distant is None else np.asarray(distant, np.float32).tobytes(), int(count), sun_count)

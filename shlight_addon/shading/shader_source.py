@@ -469,7 +469,12 @@ void main() {
   irr += shd_cap_lights(p, n, vs, vis, vb, any_used);
 #endif
   if (shd_strength < 1.0) {
+    /* the unshadowed light: ``open_light``, not the draw group's ``light`` (the culling folds far spheres
+       into that), and no far log (``info[i].w``) */
     shd_open = true;
+    for (int i = 0; i < SHL_K; i++) {
+      lr[i] = shd_scene.open_light[i].r; lg[i] = shd_scene.open_light[i].g; lb[i] = shd_scene.open_light[i].b;
+    }
     vec3 open = vec3(shl_dot(hz, lr), shl_dot(hz, lg), shl_dot(hz, lb));
     if (shd_scene.counts.y + shd_scene.counts.z > 0.5) { open += shd_local_lights(p, n, one, false); }
 #ifdef SHD_CAPS
@@ -572,6 +577,7 @@ def typedefs(order, volume=False, caps=False):
     own = (
         "struct ShdScene {\n"
         "  vec4 light[%d];\n"                         # rgb radiance SH of world + suns (K rows); [0].w strength
+        "  vec4 open_light[%d];\n"                    # the same without the culling's folded far spheres
         "  vec4 point_pos[%d];\n  vec4 point_power[%d];\n"
         "  vec4 area_pos[%d];\n  vec4 area_nor[%d];\n  vec4 area_power[%d];\n"
         "  vec4 counts;\n"                            # x spheres, y point lights, z area lights, w spheres for the cap suns
@@ -583,7 +589,7 @@ def typedefs(order, volume=False, caps=False):
         "  vec4 flags;\n"                             # x PRT, y volume, z receiver id, w rotate PRT
         "  vec4 rot[21];\n"                           # SH rotation blocks l=1..3 (9+25+49 floats)
         "  vec4 nmat[3];\n"                           # normal matrix (inverse transpose of the model's 3x3), columns
-        "};\n" % (order * order, MAX_POINT_LIGHTS, MAX_POINT_LIGHTS, MAX_AREA_LIGHTS, MAX_AREA_LIGHTS,
+        "};\n" % (order * order, order * order, MAX_POINT_LIGHTS, MAX_POINT_LIGHTS, MAX_AREA_LIGHTS, MAX_AREA_LIGHTS,
                   MAX_AREA_LIGHTS, MAX_SPHERES, MAX_SPHERES))
     return own + (volume_glsl.typedef_source() if volume else "") + (caps_typedef(order) if caps else "")
 
