@@ -3,8 +3,8 @@
 The pipeline test runs ``demo.main`` in this process with 5 frames (0, 12, ..., 48) at 192 x 108, few rays,
 8 spheres and a tiny Cycles reference, then checks what it wrote against facts that do not come from the
 demo's own report: the saved .blend (room vertex count, volume resolution, bone-parented spheres), the PNGs
-(size, frames differ), the GIF and the MP4 (read back by Blender's FFmpeg reader: frame count, size, the
-GIF's first frame against the first PNG), the saved engine settings, and the walker's shadow: the SH
+(size, frames differ), the GIF and the MP4 (read back by Blender's FFmpeg reader: frame count, size, their
+first frames against the first PNG), the saved engine settings, and the walker's shadow: the SH
 render with the spheres on minus the render with them off, on the floor, unprojected to world space, must
 sit next to the walker and travel with it along +X by the scene's walk distance.
 """
@@ -108,6 +108,11 @@ def test_demo_fast_pipeline(blank, tmp_path):
     clip = bpy.data.movieclips.load(str(d / "walk.mp4"))
     assert clip.frame_duration == 5 and tuple(clip.size) == (192, 108)
     bpy.data.movieclips.remove(clip)
+    n, size, first = _movie(d / "walk.mp4")             # made from the PNGs: no second view transform
+    assert n == 5 and size == (192, 108)
+    mp4_err = np.abs(first - imgs[0][::-1, :, :3]).mean()
+    print("walk.mp4 first frame vs frame_0000.png: mean abs %.4f" % mp4_err)
+    assert mp4_err < 0.015, mp4_err   # H.264 here 0.0074; a second view transform (AgX) adds 0.023 at 960 x 540
     sheet = _load_rgba(d / "contact_sheet.png")
     assert sheet.shape[:2] == (2 * 108 + 3 * 6, 3 * 192 + 4 * 6)
 

@@ -19,8 +19,9 @@ Steps, each printing a ``[demo]`` line (the long ones also print the operators' 
 7. render the walk with the SH Light render engine (``SHLIGHT``, ``bpy.ops.render.render(animation=True)``)
    to ``<out>/demo/frame_0000.png`` ... (960 x 540 by default): Blender writes the frames through the
    scene's colour management, the engine draws the courtyard world behind the room where the open
-   ceiling shows it; then the same render with Blender's FFmpeg writer to ``<out>/demo/walk.mp4``
-   (H.264, checked by reading it back as a movie clip);
+   ceiling shows it; then ``<out>/demo/walk.mp4`` from those frames (``encode_movie``: an image strip in
+   Blender's Video Sequencer, rendered with its FFmpeg writer, H.264; checked by reading it back as a movie
+   clip), so the walk is drawn once;
 8. ``<out>/demo/walk.gif`` (Pillow, half size) and ``<out>/demo/contact_sheet.png`` (six frames, 3 x 2);
 9. accuracy on one frame against Cycles direct light (``demo_reference.compare_frame``; changes the
    scene's materials, so it runs after the save);
@@ -142,10 +143,10 @@ def set_lights(sun, lamp):
         lamp.data.energy = LAMP_POWER_W
 
 
-def render_animation(scene, filepath, frames, file_format, log_frames=True):
+def render_animation(scene, filepath, frames):
     """Render ``frames`` (start, end, step) of ``scene`` with the SH Light engine through Blender's pipeline
-    (``bpy.ops.render.render(animation=True)``) to ``filepath`` (Blender's output path rules) as
-    ``file_format`` ('PNG' or 'FFMPEG', H.264 in MPEG-4). Returns the engine's per-frame stats."""
+    (``bpy.ops.render.render(animation=True)``) to ``filepath`` (Blender's output path rules) as 8-bit RGBA
+    PNGs. Returns the engine's per-frame stats."""
     from shlight_addon.blender import render_engine
     from shlight_addon.blender.ops_render import set_file_format
     r = scene.render
@@ -153,12 +154,8 @@ def render_animation(scene, filepath, frames, file_format, log_frames=True):
     r.film_transparent = False
     r.filepath = filepath
     r.use_file_extension = True
-    set_file_format(r.image_settings, file_format)
-    if file_format == "FFMPEG":
-        r.ffmpeg.format, r.ffmpeg.codec = "MPEG4", "H264"
-        r.ffmpeg.constant_rate_factor = "HIGH"
-    else:
-        r.image_settings.color_mode, r.image_settings.color_depth = "RGBA", "8"
+    set_file_format(r.image_settings, "PNG")
+    r.image_settings.color_mode, r.image_settings.color_depth = "RGBA", "8"
     scene.frame_start, scene.frame_end, scene.frame_step = frames
     render_engine.frame_stats.clear()
     done = []
@@ -166,7 +163,7 @@ def render_animation(scene, filepath, frames, file_format, log_frames=True):
     def after_frame(sc, *_args):
         st = render_engine.frame_stats[-1] if render_engine.frame_stats else None
         done.append(sc.frame_current)
-        if log_frames and st is not None:
+        if st is not None:
             log("  frame %d (%d): %.2f s, %d spheres" % (st["frame"], len(done), st["seconds"], st["spheres"]))
 
     bpy.app.handlers.render_write.append(after_frame)
@@ -175,6 +172,51 @@ def render_animation(scene, filepath, frames, file_format, log_frames=True):
     finally:
         bpy.app.handlers.render_write.remove(after_frame)
     return list(render_engine.frame_stats)
+
+
+def encode_movie(paths, filepath, fps, fps_base=1.0):
+    """H.264 MPEG-4 movie of the PNG frames at ``paths`` (one sequence in one folder, numbered in order)
+    through Blender's Video Sequencer: a temporary scene with one image strip of the frames, rendered with
+    ``bpy.ops.render.render(animation=True)`` and Blender's FFmpeg writer (nothing is drawn again). The
+    frames are display-referred PNGs, so the scene's view is Standard (no second view transform). Writes
+    ``filepath`` (``.mp4``) and returns its path; the scene is removed."""
+    from shlight_addon.blender.ops_render import set_file_format
+    folder = os.path.dirname(filepath)
+    stem = os.path.splitext(os.path.basename(filepath))[0]
+    img = bpy.data.images.load(paths[0], check_existing=False)
+    size = tuple(img.size)
+    bpy.data.images.remove(img)
+    sc = bpy.data.scenes.new("shlight demo movie")
+    try:
+        se = sc.sequence_editor_create()
+        strips = se.strips if hasattr(se, "strips") else se.sequences      # (``sequences`` before 4.4)
+        strip = strips.new_image("frames", paths[0], 1, 1)
+        for p in paths[1:]:
+            strip.elements.append(os.path.basename(p))
+        r = sc.render
+        r.resolution_x, r.resolution_y = size
+        r.resolution_percentage = 100
+        r.fps, r.fps_base = int(fps), float(fps_base)
+        sc.frame_start, sc.frame_end, sc.frame_step = 1, len(paths), 1
+        r.use_sequencer = True
+        sc.view_settings.view_transform, sc.view_settings.look = "Standard", "None"
+        sc.view_settings.exposure, sc.view_settings.gamma = 0.0, 1.0
+        r.filepath = os.path.join(folder, stem)
+        r.use_file_extension = True
+        set_file_format(r.image_settings, "FFMPEG")
+        r.ffmpeg.format, r.ffmpeg.codec = "MPEG4", "H264"
+        r.ffmpeg.constant_rate_factor = "HIGH"
+        for name in os.listdir(folder):            # an earlier run's movie
+            if name.startswith(stem) and name.endswith(".mp4"):
+                os.remove(os.path.join(folder, name))
+        bpy.ops.render.render(animation=True, scene=sc.name)
+    finally:
+        bpy.data.scenes.remove(sc)
+    written = [n for n in os.listdir(folder) if n.startswith(stem) and n.endswith(".mp4")]
+    if not written:
+        raise RuntimeError("Blender's FFmpeg writer wrote no .mp4 into %s" % folder)
+    os.replace(os.path.join(folder, written[0]), filepath)   # Blender names it <stem><start>-<end>.mp4
+    return filepath
 
 
 def contact_sheet(paths, cols=3, scale=2, gap=6):
@@ -233,7 +275,6 @@ def run(args):
         bpy.ops.wm.read_factory_settings(use_empty=True)
     log("step 1/%d: add-on %s" % (n_steps, ensure_addon()))
     from shlight_addon.bake.ray_engine import embree_status, thread_count
-    from shlight_addon.blender.ops_render import set_file_format
     from shlight_addon.blender.render_engine import ENGINE_ID
     from shlight_addon.blender.prt_storage import read_meta
     from shlight_addon.blender.volume_storage import KEY as VOLUME_KEY
@@ -347,7 +388,7 @@ def run(args):
     w, h = args.size
     log("step 7/%d: rendering %d frames (%d-%d, step %d) with the SH Light engine at %dx%d"
         % (n_steps, len(frame_list), start, end, args.frame_step, w, h))
-    stats = render_animation(scene, os.path.join(demo_dir, "frame_####"), (start, end, args.frame_step), "PNG")
+    stats = render_animation(scene, os.path.join(demo_dir, "frame_####"), (start, end, args.frame_step))
     paths = [os.path.join(demo_dir, "frame_%04d.png" % f) for f in frame_list]
     missing = [p for p in paths if not os.path.exists(p)]
     if missing or len(stats) != len(frame_list):
@@ -359,20 +400,12 @@ def run(args):
     tm["render"] = time.perf_counter() - t
     t = time.perf_counter()
     mp4 = os.path.join(demo_dir, "walk.mp4")
-    for name in os.listdir(demo_dir):            # an earlier run's movie
-        if name.startswith("walk") and name.endswith(".mp4"):
-            os.remove(os.path.join(demo_dir, name))
-    log("  walk.mp4: the same frames through Blender's FFmpeg writer (H.264)")
-    render_animation(scene, os.path.join(demo_dir, "walk"), (start, end, args.frame_step), "FFMPEG", log_frames=False)
-    written = [n for n in os.listdir(demo_dir) if n.startswith("walk") and n.endswith(".mp4")]
-    if not written:
-        raise RuntimeError("Blender's FFmpeg writer wrote no .mp4 into %s" % demo_dir)
-    os.replace(os.path.join(demo_dir, written[0]), mp4)   # Blender names it walk<start>-<end>.mp4
+    log("  walk.mp4: the frames through Blender's Video Sequencer and FFmpeg writer (H.264)")
+    encode_movie(paths, mp4, scene.render.fps, scene.render.fps_base)
     mp4_frames = movie_frames(mp4)
     if mp4_frames != len(frame_list):
         raise RuntimeError("walk.mp4 reads back as %d frames, not %d" % (mp4_frames, len(frame_list)))
     tm["mp4"] = time.perf_counter() - t
-    set_file_format(scene.render.image_settings, "PNG")
     report["render"] = {"frames": len(paths), "width": w, "height": h, "order": args.order, "exp_method": "HDE",
                         "engine": scene.render.engine,
                         "frame_seconds_mean": float(np.mean(per_frame)), "frame_seconds_max": float(np.max(per_frame)),
