@@ -9,9 +9,13 @@ and when imported straight from the repository in tests.
 
 def register():
     from . import blender
+    from .blender import cli
     blender.register()
+    cli.register()  # blender -c shlight ...
 
 
 def unregister():
     from . import blender
+    from .blender import cli
+    cli.unregister()
     blender.unregister()

@@ -31,7 +31,7 @@ from ..errors import ShlightError
 from ..sh.basis import SQRT_4PI
 from ..shading import shader_source as src
 from ..small_linalg import det3, inv3, inv4
-from . import lighting_arrays
+from . import compat, lighting_arrays
 from .scene_arrays import culls_back_faces, matrix_to_numpy
 
 #: roles whose receivers sample the probe volumes at the pixel (Static receivers use their PRT bake)
@@ -214,7 +214,7 @@ def _resolve_shader(stage):
     info = gpu.types.GPUShaderCreateInfo()
     _declare_quad(info)
     info.fragment_out(0, "VEC4", "frag_color")
-    info.depth_write("ANY")
+    compat.shader_depth_write(info, "ANY")
     if stage == "GROUP_DEPTH":
         _declare_gbuf(info, (1,))
         info.sampler(src.CLUSTER_GROUP_SAMPLER_SLOT, "FLOAT_2D", "shd_cluster_group")
