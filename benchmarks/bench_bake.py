@@ -45,7 +45,8 @@ from shlight_addon.blender.ops_bake import make_bake_job  # noqa: E402
 
 shlight_addon.register()
 
-BUNNY = os.path.join(ROOT, "..", "shared", "assets", "meshes", "stanford-bunny.obj")
+BUNNY = os.path.join(os.environ.get("SHLIGHT_SHARED_ASSETS") or os.path.join(ROOT, "..", "shared", "assets"),
+                     "meshes", "stanford-bunny.obj")
 RAYS, ORDER, REPEATS = 256, 4, 5
 
 

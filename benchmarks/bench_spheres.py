@@ -22,7 +22,7 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-ASSETS = os.path.normpath(os.path.join(ROOT, "..", "shared", "assets"))
+ASSETS = os.environ.get("SHLIGHT_SHARED_ASSETS") or os.path.normpath(os.path.join(ROOT, "..", "shared", "assets"))
 
 from shlight_addon.proxies.solid_sampling import close_holes, signed_volume, weld_vertices  # noqa: E402
 from shlight_addon.proxies.sphere_fit import fit_spheres, kmeans_baseline  # noqa: E402

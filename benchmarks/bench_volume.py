@@ -25,7 +25,8 @@ from shlight_addon.bake import probe_volume  # noqa: E402
 from shlight_addon.bake.probe_volume import bake_probes, probe_directions, probe_positions  # noqa: E402
 from shlight_addon.bake.ray_engine import RayScene, thread_count, thread_pool  # noqa: E402
 
-CONFERENCE = os.path.join(ROOT, "..", "shared", "assets", "scenes", "conference_room", "conference.obj")
+CONFERENCE = os.path.join(os.environ.get("SHLIGHT_SHARED_ASSETS") or os.path.join(ROOT, "..", "shared", "assets"),
+                          "scenes", "conference_room", "conference.obj")
 
 
 def load_conference(path=CONFERENCE, scale=0.003):

@@ -5,11 +5,10 @@ import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# SHLIGHT_SHARED_ASSETS overrides the location; otherwise ../shared/assets beside the checkout, or the
-# workplace's /work/shared/assets for a clone made elsewhere (CI clones, /tmp checks)
-_SHARED_CANDIDATES = [os.path.normpath(os.path.join(ROOT, "..", "shared", "assets")), "/work/shared/assets"]
-SHARED_ASSETS = os.environ.get("SHLIGHT_SHARED_ASSETS") or next(
-    (c for c in _SHARED_CANDIDATES if os.path.isdir(c)), _SHARED_CANDIDATES[0])
+# SHLIGHT_SHARED_ASSETS overrides the location (a clone that does not sit beside the shared folder);
+# otherwise ../shared/assets beside the checkout
+SHARED_ASSETS = os.environ.get("SHLIGHT_SHARED_ASSETS") or os.path.normpath(
+    os.path.join(ROOT, "..", "shared", "assets"))
 REPO_ASSETS = os.path.join(ROOT, "assets")
 # shared assets that are also bundled in assets/ (byte-identical copies): used when the shared folder is absent
 _BUNDLED_COPIES = {("characters", "CesiumMan_single_action.glb"): ("CesiumMan_single_action.glb",),

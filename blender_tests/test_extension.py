@@ -79,8 +79,38 @@ def test_manifest_declares_the_issue_contract():
     assert (m["schema_version"], m["id"], m["blender_version_min"]) == ("1.0.0", "shlight_addon", "4.2.0")
     assert m["license"] == ["SPDX:GPL-3.0-or-later"]
     assert set(m["platforms"]) == {"linux-x64", "windows-x64", "macos-arm64", "macos-x64"}
-    assert set(m["permissions"]) == {"files"}
+    assert set(m["permissions"]) == {"files"}  # preview renders only: no bake reports, no reading, no network
+    assert "preview render" in m["permissions"]["files"] and "report" not in m["permissions"]["files"]
+    assert re.fullmatch(r"[^<>]+ <[^@<>\s]+@[^@<>\s]+\.[a-z]+>", m["maintainer"]), m["maintainer"]
+    assert re.fullmatch(r"https://[^\s]+", m["website"]), m["website"]
     assert m["wheels"] == []  # filled only in the staged copy, never committed
+
+
+def _imported_top_modules(package_dir):
+    """Top-level names of every absolute ``import`` / ``from ... import`` in the package's sources (ast)."""
+    import ast
+    names = set()
+    for d, _, files in os.walk(package_dir):
+        for f in files:
+            if f.endswith(".py"):
+                with open(os.path.join(d, f)) as fh:
+                    tree = ast.parse(fh.read())
+                for node in ast.walk(tree):
+                    if isinstance(node, ast.Import):
+                        names.update(a.name.split(".")[0] for a in node.names)
+                    elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                        names.add(node.module.split(".")[0])
+    return names
+
+
+def test_bundled_wheels_are_what_the_add_on_imports():
+    # third-party = neither the standard library nor Blender's own Python (bpy, gpu, mathutils, numpy...)
+    blender_own = {"bpy", "gpu", "mathutils", "bl_ui", "bl_operators", "addon_utils", "numpy", "bpy_extras",
+                   "gpu_extras", "bmesh", "idprop", "bl_math", "bl_app_override"}
+    imported = _imported_top_modules(os.path.join(ROOT, "shlight_addon"))
+    third_party = imported - set(sys.stdlib_module_names) - blender_own
+    assert third_party == set(build_extension.BUNDLED), sorted(third_party)
+    assert "trimesh" not in build_extension.BUNDLED
 
 
 # --------------------------------------------------------------------------- the built zip
@@ -98,7 +128,7 @@ def test_zip_contents(linux_zip):
     wheels = sorted(n for n in names if n.startswith("wheels/"))
     assert any(w.startswith("wheels/embreex-4.4.0.post1-cp311-cp311-manylinux") for w in wheels), wheels
     assert any(w.startswith("wheels/embreex-4.4.0.post1-cp313-cp313-manylinux") for w in wheels), wheels
-    assert "wheels/trimesh-5.2.4-py3-none-any.whl" in wheels
+    assert not any("trimesh" in w for w in wheels), wheels  # only tests and benchmarks import it
     assert not any("win_amd64" in w or "macosx" in w for w in wheels), wheels
     assert sorted("./" + w for w in wheels) == sorted(manifest["wheels"])
     assert manifest["build"]["generated"]["platforms"] == ["linux-x64"]

@@ -3,8 +3,8 @@
 
 Usage: ``python tools/build_extension.py [--out dist] [--platforms linux-x64 ...] [--offline]``
 
-1. ``pip download --no-deps --only-binary=:all:`` the wheels pinned in ``requirements.txt`` (embreex,
-   trimesh) for every platform in ``PLATFORM_TAGS`` and every Python in ``PYTHON_VERSIONS`` (3.11:
+1. ``pip download --no-deps --only-binary=:all:`` the wheels pinned in ``requirements.txt`` of what the
+   add-on imports at run time beyond Blender's own Python (``BUNDLED``: embreex) for every platform in ``PLATFORM_TAGS`` and every Python in ``PYTHON_VERSIONS`` (3.11:
    Blender 4.2 to 5.0; 3.13: Blender 5.1+) where PyPI has one. They are cached in ``build/wheels/``
    (git-ignored; ``index.json`` there remembers what was found and what does not exist), so later runs
    need no network.
@@ -45,8 +45,10 @@ PLATFORM_TAGS = {
 }
 #: Python versions of the Blender releases we support (4.2-5.0: 3.11, 5.1+: 3.13)
 PYTHON_VERSIONS = ("3.11", "3.13")
-#: distributions bundled as wheels (pinned versions are read from requirements.txt)
-BUNDLED = ("embreex", "trimesh")
+#: distributions bundled as wheels (pinned versions are read from requirements.txt): the third-party modules
+#: ``shlight_addon`` imports that Blender does not ship (numpy comes with Blender; trimesh is used by the tests and
+#: benchmarks only)
+BUNDLED = ("embreex",)
 #: never copied into the package
 EXCLUDE_DIRS = {"__pycache__", "tests", "test", ".pytest_cache"}
 
