@@ -37,6 +37,19 @@ import shlight_addon  # noqa: E402
 shlight_addon.register()
 
 
+def pytest_sessionfinish(session, exitstatus):
+    session.config._shlight_exitstatus = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    # the bpy 4.2 / 4.5 modules crash in Python's finalisation (see compat.finalisation_crashes): end here,
+    # after every report is written, with pytest's status
+    from shlight_addon.blender import compat
+    if compat.finalisation_crashes() and hasattr(config, "_shlight_exitstatus"):
+        compat.end_process(config._shlight_exitstatus)
+
+
 @pytest.fixture
 def blank():
     """An empty scene with the add-on registered."""

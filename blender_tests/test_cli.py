@@ -29,7 +29,8 @@ bpy.utils.register_cli_command = spy
 import shlight_addon
 shlight_addon.register()
 bpy.utils.register_cli_command = real
-sys.exit(commands["shlight"](sys.argv[1:]))
+from shlight_addon.blender import compat
+compat.end_process(commands["shlight"](sys.argv[1:]))  # as Blender ends a -c command: with its status
 """
 
 

@@ -15,7 +15,7 @@ import pytest
 from mathutils import Matrix
 
 from helpers import make_mesh_object, require_gpu
-from shlight_addon.blender import draw, viewport
+from shlight_addon.blender import compat, draw, viewport
 from test_viewport_culling import grid_floor
 from test_draw_facing import _camera as facing_camera
 from test_viewport_handler import add_walker
@@ -43,9 +43,7 @@ def _scene(light_model):
     sun_ob = bpy.data.objects.new("Sun", sun)
     sun_ob.rotation_euler = (0.4, 0.3, 0.0)
     scene.collection.objects.link(sun_ob)
-    world = bpy.data.worlds.new("World")
-    world.color = (0.15, 0.17, 0.2)
-    scene.world = world
+    scene.world = compat.new_world("World")  # Blender's default background on every version: 0.05 grey
     scene.shlight.order = 4
     scene.shlight.light_model = light_model
     scene.frame_set(7)

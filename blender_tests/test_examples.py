@@ -17,8 +17,12 @@ import trimesh
 from helpers import ROOT, make_mesh_object, require_gpu
 
 EXAMPLES = os.path.join(ROOT, "docs", "examples")
+# the script's exit status goes through compat.end_process (bpy 4.2 / 4.5 modules crash in Python's finalisation)
 RUNNER = ("import bpy, runpy, sys; bpy.ops.wm.open_mainfile(filepath=sys.argv[1]); script = sys.argv[2]; "
-          "sys.argv = [script, '--'] + sys.argv[3:]; runpy.run_path(script, run_name='__main__')")
+          "sys.argv = [script, '--'] + sys.argv[3:]; status = 0\n"
+          "try: runpy.run_path(script, run_name='__main__')\n"
+          "except SystemExit as exc: status = exc.code\n"
+          "sys.path.insert(0, %r); from shlight_addon.blender import compat; compat.end_process(status)" % ROOT)
 BOX_CENTRE, BOX_SIZE = (0.8, 0.0, 0.7), 0.8
 
 

@@ -6,7 +6,7 @@ import numpy as np
 
 import shlight_addon
 from helpers import make_mesh_object, shared_asset
-from shlight_addon.blender import viewport
+from shlight_addon.blender import compat, viewport
 from test_viewport_culling import grid_floor
 
 
@@ -81,9 +81,7 @@ def _walker_scene():
     sun.angle = np.radians(30.0)
     sun_obj = bpy.data.objects.new("Sun", sun)
     scene.collection.objects.link(sun_obj)   # default orientation shines straight down
-    world = bpy.data.worlds.new("World")
-    world.color = (0.1, 0.1, 0.1)
-    scene.world = world
+    scene.world = compat.new_world("World")  # Blender's default background on every version: 0.05 grey
     scene.shlight.order = 4
     return floor, body, carrier
 
@@ -169,7 +167,7 @@ def add_walker(scene, x, y, tag, stride=1.0, frames=(1, 25)):
 
 def crowd_scene(positions, floor_cells, floor_half):
     """Walkers at ``positions`` (W, 2) on one grid floor (``floor_cells`` squares, half-size m), a sun
-    of 3 W/m^2 and 30 degrees straight down, a 0.1 grey world, order 4. Returns the floor object."""
+    of 3 W/m^2 and 30 degrees straight down, a 0.05 grey world (Blender's default), order 4. Returns the floor object."""
     scene = bpy.context.scene
     for k, (x, y) in enumerate(positions):
         add_walker(scene, x, y, "_%02d" % k)
@@ -179,9 +177,7 @@ def crowd_scene(positions, floor_cells, floor_half):
     sun = bpy.data.lights.new("Sun", "SUN")
     sun.energy, sun.angle = 3.0, np.radians(30.0)
     scene.collection.objects.link(bpy.data.objects.new("Sun", sun))
-    world = bpy.data.worlds.new("World")
-    world.color = (0.1, 0.1, 0.1)
-    scene.world = world
+    scene.world = compat.new_world("World")  # Blender's default background on every version: 0.05 grey
     scene.shlight.order = 4
     return floor
 

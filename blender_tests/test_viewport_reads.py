@@ -267,6 +267,8 @@ for f in (3, 5, 7, 9):
 b = ticks()
 print(json.dumps({"blas_threads": blas, "ticks": {str(t): b[t] - a[t] for t in blas},
                   "hz": os.sysconf("SC_CLK_TCK")}))
+from shlight_addon.blender import compat
+compat.end_process(0)  # bpy 4.2 / 4.5 modules crash in Python's finalisation
 '''
 
 

@@ -17,3 +17,41 @@ def shader_depth_write(info, mode="ANY"):
     if declare is not None:
         declare(mode)
 
+
+
+def finalisation_crashes():
+    """Whether Python's own finalisation crashes in this process: the ``bpy`` *module* (no Blender
+    executable, ``bpy.app.binary_path`` empty) before 5.0, once an add-on has registered a property with an
+    update callback or a ``blender -c`` command. Measured: bpy 4.2.23 ends with a segmentation fault, 4.5.18
+    with one or hangs (even after unregistering); 5.0.1 exits cleanly. Blender itself is not affected."""
+    return bpy.app.version < (5, 0, 0) and not bpy.app.binary_path
+
+
+def end_process(status=0):
+    """End a script that imported ``bpy`` as a module with exit ``status``.
+
+    Where :func:`finalisation_crashes`, the ``atexit`` handlers (Blender's own exit among them) run, the
+    output is flushed and the process ends before Python's finalisation; elsewhere ``sys.exit(status)``.
+    """
+    import sys
+    if not finalisation_crashes():
+        sys.exit(status)
+    import atexit
+    import os
+    atexit._run_exitfuncs()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status if isinstance(status, int) else 1)
+
+
+def new_world(name):
+    """``bpy.data.worlds.new(name)`` with the same background on every version: a Background node.
+
+    Blender 5 gives a new world that node tree (colour 0.05 grey, strength 1) and renders it; 4.2 and 4.5
+    give none and render ``World.color``. Here 4.x gets the node tree before anything sets ``World.color``
+    (which 4.x would copy into the node), so the world renders the same grey everywhere.
+    """
+    world = bpy.data.worlds.new(name)
+    if world.node_tree is None:
+        world.use_nodes = True
+    return world
