@@ -41,14 +41,13 @@ def blender_c_shlight(*args, timeout=300):
 
 
 def _png(path):
-    img = bpy.data.images.load(str(path), check_existing=False)
+    """``(H, W, 4)`` floats in [0, 1] of a PNG (the demo driver's loader)."""
+    sys.path.insert(0, os.path.join(ROOT, "docs", "examples"))
     try:
-        w, h = img.size
-        px = np.empty(w * h * 4, np.float32)
-        img.pixels.foreach_get(px)
+        from demo import load_png
     finally:
-        bpy.data.images.remove(img)
-    return px.reshape(h, w, 4)
+        sys.path.pop(0)
+    return load_png(str(path)).astype(np.float32) / 255.0
 
 
 def test_help_of_every_command():
