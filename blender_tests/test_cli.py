@@ -166,3 +166,15 @@ def test_register_cli_command_is_undone_by_unregister(monkeypatch):
         monkeypatch.undo()
         shlight_addon.register()
     assert calls == [("+", "shlight", cli.cli_main), ("-", "h"), ("+", "shlight", cli.cli_main), ("-", "h")]
+
+
+def test_fit_save_as_into_a_missing_folder_fails_and_keeps_the_file(blank, tmp_path):
+    blend = tmp_path / "fit.blend"
+    build_tiny_scene(blend)
+    before = blend.read_bytes()
+    target = tmp_path / "no_such_folder" / "out.blend"
+    res = blender_c_shlight("fit", blend, "--spheres", 3, "--save-as", target)
+    assert res.returncode == 1, res.stdout[-3000:] + res.stderr[-3000:]
+    assert "shlight: fit: 3 spheres for Ball (1/1)" in res.stdout  # the fit itself ran
+    assert "shlight: error: cannot save %s" % target in res.stdout, res.stdout
+    assert not target.exists() and blend.read_bytes() == before

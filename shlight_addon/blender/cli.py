@@ -185,12 +185,14 @@ STEPS = {"bake": (step_bake,), "volumes": (step_volumes,), "fit": (step_fit,), "
 
 
 def _save(args):
-    if args.save_as:
-        path = os.path.abspath(args.save_as)
-        bpy.ops.wm.save_as_mainfile(filepath=path, check_existing=False)
-    else:
-        path = bpy.data.filepath
-        bpy.ops.wm.save_mainfile()
+    path = os.path.abspath(args.save_as) if args.save_as else bpy.data.filepath
+    try:
+        if args.save_as:
+            bpy.ops.wm.save_as_mainfile(filepath=path, check_existing=False)
+        else:
+            bpy.ops.wm.save_mainfile()
+    except RuntimeError as exc:  # a read-only folder, a full disk
+        raise CommandError("cannot save %s: %s" % (path, str(exc).replace("Error: ", "", 1).strip())) from None
     args.saved = path
     say("saved %s" % path)
 
