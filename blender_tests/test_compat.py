@@ -6,6 +6,7 @@ import sys
 
 import bpy
 import numpy as np
+import pytest
 
 from helpers import ROOT, require_gpu
 from shlight_addon.blender import compat
@@ -59,19 +60,20 @@ def test_new_world_renders_the_default_background_everywhere():
         bpy.data.worlds.remove(world)
 
 
-def test_end_process_exits_with_the_status_after_the_atexit_handlers():
+@pytest.mark.parametrize("status, code", [(3, 3), (None, 0)])
+def test_end_process_exits_with_the_status_after_the_atexit_handlers(status, code):
     # with the add-on registered (update callbacks and the CLI command: what crashes the 4.x modules' exit)
-    code = ("import atexit, sys\n"
+    script = ("import atexit, sys\n"
             "sys.path.insert(0, %r)\n"
             "import bpy, shlight_addon\n"
             "shlight_addon.register()\n"
             "atexit.register(print, 'atexit ran')\n"
             "print('before', flush=False)\n"
             "from shlight_addon.blender import compat\n"
-            "compat.end_process(3)\n"
-            "print('never')\n" % ROOT)
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+            "compat.end_process(%r)\n"
+            "print('never')\n" % (ROOT, status))
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
                           cwd=ROOT, env=dict(os.environ))
-    assert proc.returncode == 3, (proc.returncode, proc.stdout[-2000:], proc.stderr[-2000:])
+    assert proc.returncode == code, (proc.returncode, proc.stdout[-2000:], proc.stderr[-2000:])
     lines = proc.stdout.splitlines()
     assert "before" in lines and "atexit ran" in lines and "never" not in lines, lines

@@ -28,7 +28,7 @@ def finalisation_crashes():
 
 
 def end_process(status=0):
-    """End a script that imported ``bpy`` as a module with exit ``status``.
+    """End a script that imported ``bpy`` as a module with exit ``status`` (as ``sys.exit(status)`` would).
 
     Where :func:`finalisation_crashes`, the ``atexit`` handlers (Blender's own exit among them) run, the
     output is flushed and the process ends before Python's finalisation; elsewhere ``sys.exit(status)``.
@@ -38,10 +38,13 @@ def end_process(status=0):
         sys.exit(status)
     import atexit
     import os
+    if status is not None and not isinstance(status, int):  # as sys.exit("message") does
+        print(status, file=sys.stderr)
+        status = 1
     atexit._run_exitfuncs()
     sys.stdout.flush()
     sys.stderr.flush()
-    os._exit(status if isinstance(status, int) else 1)
+    os._exit(status or 0)
 
 
 def new_world(name):
