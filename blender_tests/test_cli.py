@@ -41,13 +41,12 @@ def blender_c_shlight(*args, timeout=300):
 
 
 def _png(path):
-    """``(H, W, 4)`` floats in [0, 1] of a PNG (the demo driver's loader)."""
-    sys.path.insert(0, os.path.join(ROOT, "docs", "examples"))
-    try:
-        from demo import load_png
-    finally:
-        sys.path.pop(0)
-    return load_png(str(path)).astype(np.float32) / 255.0
+    """``(H, W, 4)`` floats of a PNG, bottom row first (Blender's image loader)."""
+    img = bpy.data.images.load(str(path), check_existing=False)
+    w, h = img.size
+    px = np.array(img.pixels[:], np.float32).reshape(h, w, 4)
+    bpy.data.images.remove(img)
+    return px
 
 
 def test_help_of_every_command():
