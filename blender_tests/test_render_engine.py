@@ -446,6 +446,8 @@ if sys.argv[3] == "-f":
     bpy.ops.render.render(write_still=True)
 else:
     bpy.ops.render.render(animation=True)        # -a
+from shlight_addon.blender import compat
+compat.end_process(0)                          # bpy 4.2 / 4.5 crash in Python's finalisation
 """
 
 
