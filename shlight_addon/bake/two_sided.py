@@ -24,10 +24,10 @@ from math import pi
 
 import numpy as np
 
-from ..errors import CancelledError, InvalidGeometryError
+from ..errors import InvalidGeometryError
 from ..sh.sampling import GOLDEN_ANGLE, frame_from_normal
 from .ray_engine import thread_pool
-from .visibility_bake import POOL_SIZE, VisibilityBake
+from .visibility_bake import POOL_SIZE, VisibilityBake, run_steps
 
 #: a side is buried when more than this fraction of its validity rays first hit a back face
 BACKFACE_THRESHOLD = 0.5
@@ -427,11 +427,6 @@ class TwoSidedBake:
         yield 1.0
 
     def run(self, progress=None):
-        gen = self.steps()
-        try:
-            for frac in gen:
-                if progress is not None and progress(frac):
-                    raise CancelledError("visibility bake cancelled")
-        finally:
-            gen.close()
+        """Run to the end (``progress`` as :func:`.visibility_bake.run_steps`): ``(front, back)``."""
+        run_steps(self.steps(), progress)
         return self.front, self.back

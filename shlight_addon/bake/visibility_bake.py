@@ -264,14 +264,19 @@ class VisibilityBake:
 
     def run(self, progress=None):
         """Run to the end; ``progress(fraction)`` may return True to cancel (raises :class:`CancelledError`)."""
-        gen = self.steps()
-        try:
-            for frac in gen:
-                if progress is not None and progress(frac):
-                    raise CancelledError("visibility bake cancelled")
-        finally:
-            gen.close()
+        run_steps(self.steps(), progress)
         return self.coeffs
+
+
+def run_steps(gen, progress=None):
+    """Drive a bake's ``steps()`` generator to the end; ``progress(fraction)`` may return True to cancel
+    (raises :class:`CancelledError`; the generator is closed either way)."""
+    try:
+        for frac in gen:
+            if progress is not None and progress(frac):
+                raise CancelledError("visibility bake cancelled")
+    finally:
+        gen.close()
 
 
 def bake_vertex_visibility(ray_scene, points, normals, order, rays, seed=0, progress=None):
