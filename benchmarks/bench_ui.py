@@ -29,7 +29,7 @@ import shlight_addon  # noqa: E402
 
 shlight_addon.register()
 
-from shlight_addon.blender import bake_cache, draw, ops_render, prt_storage  # noqa: E402
+from shlight_addon.blender import bake_cache, draw, prt_storage  # noqa: E402
 
 
 def _median_ms(fn, repeats):
@@ -48,7 +48,8 @@ def stale_checks(n_side, repeats):
     n = len(obj.data.vertices)
     meta = {"order": 2, "rays": 1, "mode": "SCENE", "seconds": 0.0, "vertices": n, "baked_at": "bench",
             "geometry_hash": prt_storage.geometry_hash(obj, "SCENE")}
-    prt_storage.write_visibility(obj.data, np.zeros((n, 4), np.float32), meta)
+    zeros = np.zeros((n, 4), np.float32)
+    prt_storage.write_two_sided(obj.data, zeros, zeros, np.tile([0.0, 0.0, 1.0], (n, 1)), meta)
     bake_cache.clear()
     assert bake_cache.bake_status(obj, 2)[0]
     return n, _median_ms(lambda: prt_storage.geometry_hash(obj, "SCENE"), repeats), \
@@ -58,7 +59,8 @@ def stale_checks(n_side, repeats):
 def strength_frames(rounds, size=512):
     from test_shading_gpu import _build_scene
     bpy.ops.wm.read_homefile(use_empty=True)
-    ops_render.ensure_gpu()
+    from helpers import require_gpu
+    require_gpu()       # a GPU context outside a render (llvmpipe through EGL here)
     scene = bpy.context.scene
     _build_scene(scene)
     dg = bpy.context.evaluated_depsgraph_get()
