@@ -133,12 +133,14 @@ def _split(triangles, parent, bary, tri_edges, marked, mid_vertex):
     return np.concatenate(out_t), np.concatenate(out_p), np.concatenate(out_b)
 
 
-def refine_steps(points, normals, triangles, coeffs, options=RefineOptions()):
+def refine_steps(points, normals, triangles, coeffs, options=RefineOptions(), with_ends=False):
     """The refinement as a coroutine, for callers that bake in steps (progress, cancel).
 
     Yields ``(level, points (n, 3), normals (n, 3))``: the new points to bake; the caller sends back their
     ``(n, C)`` coefficients (``gen.send(c)``). Returns the :class:`RefinedMesh` (``StopIteration.value``).
     ``coeffs (V, C)``: the bake at the original vertices. Closing the generator stops refining.
+    ``with_ends``: yields ``(level, points, normals, end_mean (n, C))`` instead, the mean of the coefficients
+    at each new point's edge ends (what a caller fills a point's unusable values from, e.g. buried sides).
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n = _unit(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
@@ -152,8 +154,9 @@ def refine_steps(points, normals, triangles, coeffs, options=RefineOptions()):
     limit = options.tolerance * options.open_norm
     level = 0
 
-    def bake(pts, nrm):
-        out = np.asarray((yield level, pts, nrm), dtype=np.float64)
+    def bake(pts, nrm, ends):
+        request = (level, pts, nrm, 0.5 * (c[ends[:, 0]] + c[ends[:, 1]])) if with_ends else (level, pts, nrm)
+        out = np.asarray((yield request), dtype=np.float64)
         if out.ndim != 2 or out.shape != (len(pts), c.shape[1]):
             raise ValueError("bake returned %s for %d points of %d coefficients"
                              % (out.shape, len(pts), c.shape[1]))
@@ -168,7 +171,7 @@ def refine_steps(points, normals, triangles, coeffs, options=RefineOptions()):
             break
         mid_p = 0.5 * (p[pairs[cand, 0]] + p[pairs[cand, 1]])
         mid_n = _unit(n[pairs[cand, 0]] + n[pairs[cand, 1]])
-        mid_c = yield from bake(mid_p, mid_n)
+        mid_c = yield from bake(mid_p, mid_n, pairs[cand])
         baked += len(cand)
         err = np.linalg.norm(mid_c - 0.5 * (c[pairs[cand, 0]] + c[pairs[cand, 1]]), axis=1)
         err = np.where(length[cand] > options.max_edge, np.inf, err)   # forced splits rank first
@@ -193,7 +196,7 @@ def refine_steps(points, normals, triangles, coeffs, options=RefineOptions()):
         have = known[new_edges] >= 0
         nc[have] = mid_c[known[new_edges][have]]
         if (~have).any():
-            nc[~have] = yield from bake(np_[~have], nn[~have])
+            nc[~have] = yield from bake(np_[~have], nn[~have], pairs[new_edges[~have]])
             baked += int((~have).sum())
         mid_vertex = np.full(len(pairs), -1, dtype=np.int64)
         mid_vertex[new_edges] = len(p) + np.arange(len(new_edges))

@@ -11,6 +11,7 @@ MODULE_NAMES = (
     "roles",         # resolved_role (Auto) + the Set Role operator
     "jobs",          # shared long-job runner (progress, Esc, undo)
     "bake_cache",    # cached visibility-bake stale checks for drawing
+    "prt_refined",   # refined copies of large-faced receivers (issue 19)
     "panel",         # SH Light sidebar tab (feature modules add sub-panels)
     "ops_bake",      # PRT visibility bake            (issue 4)
     "ops_volume",    # SH volume probes               (issue 5)

@@ -384,16 +384,22 @@ def scene_spheres(scene, depsgraph=None):
                                                        opacity=np.array(o), source=s))())
 
 
-def read_prt(orig, order, report, evaluated_vertices=None):
+def read_prt(orig, order, report, evaluated_vertices=None, mesh=None):
     """``(coeffs (V, 32) float32, meta, axes (V, 3))`` of an object's two-sided PRT bake: columns 0-15 the
     front hemisphere, 16-31 the back one (each zero padded), ``axes`` the object-space bake axes; coeffs None
     when missing or unusable (reported): no bake on a Static / Static-moving receiver, a one-sided bake of an
     older version, bake order below ``order``, damaged attributes, or ``evaluated_vertices`` (the drawn
-    mesh's vertex count) differing from the bake's."""
+    mesh's vertex count) differing from the bake's. ``mesh``: the mesh holding the bake (a refined copy,
+    ``prt_refined.drawn_copy``; None: the object's own)."""
     from . import prt_storage
-    mesh = orig.data
+    refined = mesh is not None
+    mesh = orig.data if mesh is None else mesh
     meta = prt_storage.read_meta(mesh)
     role = resolved_role(orig)
+    if meta is None and getattr(orig.data, "shl_refined", None) is not None:
+        report.warnings.append("%s: its refined visibility bake is stale (the mesh changed since): drawn without "
+                               "static shadows (re-bake)" % orig.name)
+        return None, None, None
     if meta is None:
         if role == "STATIC":
             report.warnings.append("%s: no visibility bake (shading without static shadows)" % orig.name)
@@ -403,7 +409,7 @@ def read_prt(orig, order, report, evaluated_vertices=None):
     if role == "STATIC_MOVING" and meta.get("mode", "SCENE") != "SELF":
         report.warnings.append("%s: Static Moving but baked in Scene mode; its shadows stay where it was baked "
                                "(Bake Self)" % orig.name)
-    if meta.get("mode", "SCENE") == "SCENE" and mesh.users > 1 and meta.get("geometry_hash") \
+    if meta.get("mode", "SCENE") == "SCENE" and orig.data.users > 1 and meta.get("geometry_hash") and not refined \
             and meta["geometry_hash"] != prt_storage.geometry_hash(orig, "SCENE"):
         # a mesh several objects use holds one place's scene bake: not this object's (it moved, or shares it)
         report.warnings.append("%s: its mesh %s is shared with other objects and holds the scene bake of another "
@@ -468,7 +474,9 @@ def _read_mesh(ob, orig, report, with_uv, full=True):
     (``corner_vert``; ``co`` is then an empty ``(V, 0)`` placeholder): enough to validate a cached
     static batch."""
     from .viewport import DrawMesh, read_draw_mesh
-    mesh = ob.to_mesh()
+    from .prt_refined import drawn_copy
+    copy = drawn_copy(orig)              # a refined PRT copy is drawn in place of the mesh (issue 19)
+    mesh = ob.to_mesh() if copy is None else copy
     try:
         mesh.calc_loop_triangles()
         nt = len(mesh.loop_triangles)
@@ -489,7 +497,8 @@ def _read_mesh(ob, orig, report, with_uv, full=True):
             r.uv = _read_uv(mesh, r.loops, r.loop_count)
         return r
     finally:
-        ob.to_mesh_clear()
+        if copy is None:
+            ob.to_mesh_clear()
 
 
 def _read_uv(mesh, loops, loop_count):
@@ -507,6 +516,10 @@ def _uv_of(ob, read):
     only when the topology cache misses)."""
     if read.uv is not None:
         return read.uv
+    from .prt_refined import drawn_copy
+    copy = drawn_copy(ob.original)
+    if copy is not None:
+        return _read_uv(copy, read.loops, read.loop_count)
     mesh = ob.to_mesh()
     try:
         return _read_uv(mesh, read.loops, read.loop_count)
@@ -536,12 +549,14 @@ def _mesh_entry(ob, orig, order, report, pre=None, unit_vs=False):
     tri_v = read.corner_vert
     nt, nv = tri_v.size // 3, len(read.co)
     from . import prt_storage
-    meta = prt_storage.read_meta(orig.data) or {}
+    from .prt_refined import drawn_copy
+    copy = drawn_copy(orig)
+    meta = prt_storage.read_meta(orig.data if copy is None else copy) or {}
     # the mesh itself (an object given another mesh, Alt+D) and the bake (``bake_id``: two bakes within one second
     # share ``baked_at``) re-read the PRT
     topo = (nv, nt, int(np.sum(tri_v[::max(1, nt // 64)], dtype=np.int64)), order,
             str(meta.get("baked_at", "")), str(meta.get("bake_id", "")), int(meta.get("order", 0)),
-            str(meta.get("mode", "")), orig.data.session_uid)
+            str(meta.get("mode", "")), orig.data.session_uid, None if copy is None else copy.session_uid)
     static_key = (topo, orig.data.session_uid, getattr(orig.data, "is_editmode", False))
     if entry is not None and entry.topo == topo and not deforms and entry.batch is not None \
             and entry.static_key == static_key:
@@ -558,7 +573,7 @@ def _mesh_entry(ob, orig, order, report, pre=None, unit_vs=False):
         entry.corner_vert = tri_v.copy()
         entry.uv = np.ascontiguousarray(_uv_of(ob, read), np.float32)
         entry_report = DrawReport()
-        prt, meta, axes = read_prt(orig, order, entry_report, nv)
+        prt, meta, axes = read_prt(orig, order, entry_report, nv, copy)
         entry.warnings = entry_report.warnings
         entry.has_prt = prt is not None
         entry.prt_mode = (meta or {}).get("mode", "SCENE")
@@ -1098,7 +1113,7 @@ def _postponed(orig, rp, volumes):
     if volumes is not None and resolved_role(orig) in VOLUME_ROLES:
         return False
     from . import prt_storage
-    return not prt_storage.read_meta(orig.data)
+    return not (prt_storage.read_meta(orig.data) or getattr(orig.data, "shl_refined", None) is not None)
 
 
 def _plan_off_screen(plan, vp):

@@ -37,7 +37,8 @@ from ..bake.ray_engine import RayScene, embree_status, thread_pool, validate_mes
 from ..bake.two_sided import TwoSidedBake, consistent_orientation, mesh_edges, vertex_axes
 from ..bake.visibility_bake import DirectionPool, snap_to_surface
 from ..errors import BakeDataError, InvalidGeometryError, MissingDependencyError
-from . import bake_cache, prt_storage
+from ..bake.refined_bake import RefinedTwoSidedBake
+from . import bake_cache, prt_refined, prt_storage
 from .jobs import Job, JobOperatorMixin, ensure_object_mode
 from .instance_storage import write_instance_bakes
 from .scene_arrays import (concatenate, evaluated_mesh_arrays, instance_parts, mesh_arrays_from_mesh,
@@ -115,6 +116,9 @@ class _Receiver:
         self.hash = None                # prt_storage.geometry_hash when gathered (edits during the bake
                                         # then show as stale, not as fresh)
         self.instance = None            # (instancer name, instance key, source name) of an instance's bake
+        self.refine = None              # prt_refined.RefineSource: baked on a refined copy (issue 19)
+        self.refined = None             # its finished RefinedTwoSidedBake
+        self.source_hash = None         # prt_storage.geometry_hash(obj, "SELF") when gathered
 
     @classmethod
     def for_instance(cls, part, instancer, key):
@@ -127,6 +131,7 @@ class _Receiver:
         rec.coeffs, rec.seconds, rec.rays_traced, rec.invalid_normals, rec.snapped = None, 0.0, 0, 0, 0
         rec.back, rec.axes, rec.buried, rec.orientation = None, None, (0, 0), None
         rec.hash = None
+        rec.refine = rec.refined = rec.source_hash = None
         rec.instance = (instancer, key, key.split("|")[0])
         return rec
 
@@ -192,8 +197,9 @@ class BakeVisibilityJob(Job):
 
     title = "Visibility bake"
 
-    def __init__(self, receivers, casters, mode, order, rays, seed, notes):
+    def __init__(self, receivers, casters, mode, order, rays, seed, notes, refine=None):
         self.receivers = receivers
+        self.refine = refine            # RefineOptions of the receivers with a ``refine`` source
         # (vertices, triangles, closed) world-space soup for SCENE (wound consistently; closed: the faces of
         # closed patches, whose back faces mean "inside geometry"), None for SELF
         self.casters = casters
@@ -202,8 +208,12 @@ class BakeVisibilityJob(Job):
         self.notes = list(notes)
         self.finished = False
 
+    @staticmethod
+    def _weight(rec):
+        return rec.refine.estimate[0] if rec.refine is not None else rec.n_vertices
+
     def steps(self):
-        total = float(sum(r.n_vertices for r in self.receivers)) or 1.0
+        total = float(sum(self._weight(r) for r in self.receivers)) or 1.0
         done = 0.0
         yield 0.0
         shared = None
@@ -229,6 +239,25 @@ class BakeVisibilityJob(Job):
                 scene = RayScene(ev.vertices, own_tris, commit=False, checked=True)
             else:
                 scene = shared
+            if rec.refine is not None:       # large faces: a refined copy, baked by the same two-sided path
+                src, weight = rec.refine, self._weight(rec)
+                bake = RefinedTwoSidedBake(scene, src.points, src.normals, src.triangles, self.order, self.rays,
+                                           self.seed, pool=directions, closed=closed, options=self.refine)
+                gen = bake.steps()
+                try:
+                    for frac in gen:
+                        yield (done + frac * weight) / total
+                finally:
+                    gen.close()
+                if not bake.finished:
+                    return
+                rec.refined = bake
+                rec.buried = bake.buried
+                rec.rays_traced = bake.rays_traced
+                rec.invalid_normals = bake.invalid_normals
+                rec.seconds = time.perf_counter() - t0
+                done += weight
+                continue
             points = rec.points
             if rec.placement == "SNAPPED":
                 own = scene if shared is None else RayScene(ev.vertices, ev.triangles, checked=True)
@@ -278,6 +307,15 @@ class BakeVisibilityJob(Job):
                 raise BakeDataError("%s changed during the bake; nothing was written" % rec.object_name)
             count = (len(obj.evaluated_get(context.evaluated_depsgraph_get()).data.vertices) if rec.apply_modifiers
                      else len(obj.data.vertices))
+            if rec.refined is not None:
+                if count != rec.n_vertices:
+                    raise BakeDataError("%s: the vertex count changed during the bake; nothing was written"
+                                        % rec.object_name)
+                if not (np.all(np.isfinite(rec.refined.front)) and np.all(np.isfinite(rec.refined.back))):
+                    raise BakeDataError("%s: the bake produced non-finite values; nothing was written"
+                                        % rec.object_name)
+                targets.append((rec, obj))
+                continue
             if count != rec.n_vertices or rec.coeffs.shape[0] != rec.n_vertices:
                 raise BakeDataError("%s: the vertex count changed during the bake; nothing was written"
                                     % rec.object_name)
@@ -288,6 +326,7 @@ class BakeVisibilityJob(Job):
         stamp = time.strftime("%Y-%m-%dT%H:%M:%S")
         made_single, applied = self._own_meshes(context, targets)
         bake_id = "%s-%d" % (stamp, next(_BAKE_IDS))   # tells bakes within one second apart (draw caches)
+        refined = []
         for rec, obj in targets:
             meta = {
                 "order": self.order, "rays": self.rays, "mode": self.mode, "seconds": float(rec.seconds),
@@ -297,7 +336,13 @@ class BakeVisibilityJob(Job):
                 "bake_id": bake_id,
             }
             meta["buried_sides"], meta["filled_sides"] = rec.buried
-            prt_storage.write_two_sided(obj.data, rec.coeffs, rec.back, rec.axes, meta)
+            if rec.refined is not None:
+                meta["source_hash"] = rec.source_hash or prt_storage.geometry_hash(obj, "SELF")
+                copy = prt_refined.build_copy(obj, rec.refine, rec.refined, meta)
+                refined.append("%s (%d vertices)" % (obj.name, len(copy.vertices)))
+            else:
+                prt_storage.write_two_sided(obj.data, rec.coeffs, rec.back, rec.axes, meta)
+                prt_refined.clear_copy(obj.data)
             if rec.buried[1]:
                 self.notes.append(("INFO", "%s: %d vertex sides start inside other geometry; they were "
                                            "baked at the nearest visible surface point or took their "
@@ -317,6 +362,8 @@ class BakeVisibilityJob(Job):
             extra += "; %d instance%s baked on their instancers (%s)" % (
                 sum(len(v) for v in instances.values()), "" if sum(len(v) for v in instances.values()) == 1 else "s",
                 ", ".join(sorted(instances)))
+        if refined:
+            extra += "; refined copies: %s" % ", ".join(refined)
         if made_single:
             extra += "; made single user (own mesh copy): %s" % ", ".join(made_single)
         if applied:
@@ -351,10 +398,13 @@ class BakeVisibilityJob(Job):
         return made_single, applied
 
 
-def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0, make_single_user=False, apply_modifiers=False):
+def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0, make_single_user=False, apply_modifiers=False,
+                  refine=None):
     """Gather receivers and casters from ``context`` (nothing is written); raises :class:`ShlightError`.
     ``make_single_user`` / ``apply_modifiers``: the user's consent to give shared-mesh receivers their own
-    mesh copy and to apply generative modifiers (see the module notes)."""
+    mesh copy and to apply generative modifiers (see the module notes). ``refine``: ``RefineOptions`` (None:
+    every receiver per vertex): receivers with an edge longer than ``refine.max_edge`` are baked on a
+    refined copy (``prt_refined``)."""
     ok, message = embree_status()
     if not ok:
         raise MissingDependencyError(message)
@@ -405,6 +455,9 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0, make_single_
         rec.single_user = obj.data.name in shared
         # of the geometry as gathered (and baked); a mesh made from the evaluated object is hashed at the commit
         rec.hash = None if rec.apply_modifiers else prt_storage.geometry_hash(obj, mode)
+        if refine is not None and rec.placement == "EVALUATED" and not rec.apply_modifiers:
+            rec.refine = prt_refined.gather_source(obj, depsgraph, mode, refine)
+            rec.source_hash = prt_storage.geometry_hash(obj, "SELF")
         receivers.append(rec)
     inst_parts, inst_keys = [], []
     if mode == "SCENE":
@@ -451,7 +504,7 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0, make_single_
         oriented = tris.copy()
         oriented[flip] = oriented[flip][:, ::-1]
         casters = (verts, oriented, closed)
-    return BakeVisibilityJob(receivers, casters, mode, order, rays, seed, notes)
+    return BakeVisibilityJob(receivers, casters, mode, order, rays, seed, notes, refine)
 
 
 def bake_poll_problem(context):
@@ -490,6 +543,11 @@ class SHLIGHT_OT_bake_visibility(JobOperatorMixin, bpy.types.Operator):
         description="Objects whose modifiers copy the mesh to other places (Array, Mirror, Geometry Nodes) are "
                     "baked as evaluated and their modifiers applied; without it they bake on the base mesh, "
                     "which the copies cannot use")
+    refine: BoolProperty(
+        name="Refine Large Faces", default=False,
+        description="Meshes with edges longer than the scene's Max Edge (SH Light > Visibility Bake) are baked on "
+                    "a refined copy split where the shadows vary; the mesh itself is not changed (the panel's "
+                    "Bake Scene / Bake Self pass the scene's Refine Large Faces, on by default)")
 
     @classmethod
     def poll(cls, context):
@@ -500,8 +558,9 @@ class SHLIGHT_OT_bake_visibility(JobOperatorMixin, bpy.types.Operator):
         return True
 
     def make_job(self, context):
+        refine = prt_refined.options_from(getattr(context.scene, "shl_refine", None)) if self.refine else None
         return make_bake_job(context, self.mode, self.order, self.rays, self.seed, self.make_single_user,
-                             self.apply_modifiers)
+                             self.apply_modifiers, refine)
 
 
 class SHLIGHT_PT_prt_bake(SubPanel, bpy.types.Panel):
@@ -520,14 +579,31 @@ class SHLIGHT_PT_prt_bake(SubPanel, bpy.types.Panel):
         layout.use_property_decorate = False
         settings = context.scene.shlight
         layout.prop(settings, "bake_rays")
+        refine = getattr(context.scene, "shl_refine", None)
+        if refine is not None:
+            col = layout.column(heading="Refine")
+            col.prop(refine, "enabled", text="Large Faces")
+            sub = col.column(align=True)
+            sub.active = refine.enabled
+            sub.prop(refine, "tolerance")
+            sub.prop(refine, "min_edge")
+            sub.prop(refine, "max_edge")
+            sub.prop(refine, "max_vertices")
         row = layout.row(align=True)
         for mode, label, icon in (("SCENE", "Bake Scene", "SCENE_DATA"), ("SELF", "Bake Self", "OBJECT_DATA")):
             op = row.operator(SHLIGHT_OT_bake_visibility.bl_idname, text=label, icon=icon)
             op.mode, op.order, op.rays = mode, settings.order, settings.bake_rays
+            op.refine = bool(refine is not None and refine.enabled)
         obj = context.object
         if obj is not None and obj.type == "MESH":
             good, message = bake_cache.bake_status(obj, settings.order)
             layout.label(text=message, icon="CHECKMARK" if good else "ERROR")
+            kind = prt_refined.describe(obj)          # per vertex / refined copy, vertices and memory
+            if kind:
+                layout.label(text=kind)
+            if refine is not None and refine.enabled:  # the cost before (re-)baking
+                layout.label(text=prt_refined.cached_estimate(obj, context.evaluated_depsgraph_get(),
+                                                              prt_refined.options_from(refine)))
             _draw_mesh_notes(layout, context, obj, settings)
 
 

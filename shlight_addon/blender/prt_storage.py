@@ -231,6 +231,9 @@ def bake_status(obj, scene_order=None, hash_fn=None):
     if obj is None or getattr(obj, "type", None) != "MESH":
         return False, "not a mesh"
     mesh = obj.data
+    refined = getattr(mesh, "shl_refined", None)     # a refined copy holds the bake (blender/prt_refined.py)
+    if refined is not None:
+        return _refined_status(obj, refined, scene_order, hash_fn or geometry_hash)
     meta = read_meta(mesh)
     if meta is None or not all(k in meta for k in ("order", "vertices", "mode")):
         return False, "no visibility bake"
@@ -251,3 +254,22 @@ def bake_status(obj, scene_order=None, hash_fn=None):
     if scene_order is not None and order < int(scene_order):
         return False, "visibility baked at SH order %d, shading needs order %d: re-bake" % (order, int(scene_order))
     return True, "Visibility bake (%s), SH order %d, %d rays" % (meta["mode"].lower(), order, int(meta.get("rays", 0)))
+
+
+def _refined_status(obj, refined, scene_order, hash_fn):
+    """:func:`bake_status` of a bake held by the refined copy ``refined`` of ``obj``'s mesh: stale when the
+    source's object-space geometry (``source_hash``) or, in SCENE mode, its placement changed."""
+    meta = read_meta(refined)
+    if meta is None or not all(k in meta for k in ("order", "vertices", "mode", "source_hash")):
+        return False, "refined visibility bake incomplete: re-bake"
+    order = int(meta["order"])
+    if read_two_sided(refined) is None or int(meta["vertices"]) != len(refined.vertices):
+        return False, "refined visibility bake incomplete: attributes missing: re-bake"
+    if meta["source_hash"] != hash_fn(obj, "SELF"):
+        return False, "stale refined visibility bake: the mesh changed since the bake (its copy is not drawn)"
+    if meta["mode"] == "SCENE" and meta.get("geometry_hash") and meta["geometry_hash"] != hash_fn(obj, "SCENE"):
+        return False, "stale refined visibility bake: the placement changed since the bake"
+    if scene_order is not None and order < int(scene_order):
+        return False, "visibility baked at SH order %d, shading needs order %d: re-bake" % (order, int(scene_order))
+    return True, "Refined visibility bake (%s), SH order %d, %d rays, %d vertices" % (
+        meta["mode"].lower(), order, int(meta.get("rays", 0)), len(refined.vertices))

@@ -185,7 +185,9 @@ def read_receiver(obj, depsgraph, vertex_normals=True):
     if obj.type != "MESH":
         raise InvalidGeometryError("%s is not a mesh (it is a %s)" % (obj.name, obj.type.lower()))
     ob_eval = obj.evaluated_get(depsgraph)
-    mesh = ob_eval.to_mesh()
+    from .prt_refined import drawn_copy
+    copy = drawn_copy(obj)               # a refined PRT copy is drawn in place of the mesh (issue 19)
+    mesh = ob_eval.to_mesh() if copy is None else copy
     try:
         matrix = matrix_to_numpy(ob_eval.matrix_world)
         dm = read_draw_mesh(mesh)
@@ -194,7 +196,8 @@ def read_receiver(obj, depsgraph, vertex_normals=True):
         if nv and vertex_normals:
             mesh.vertex_normals.foreach_get("vector", vn)
     finally:
-        ob_eval.to_mesh_clear()
+        if copy is None:
+            ob_eval.to_mesh_clear()
     nt = dm.corner_vert.size // 3
     m3 = matrix[:3, :3]
     verts = _times(dm.co, m3.T) + matrix[:3, 3]
@@ -240,13 +243,17 @@ def read_receiver_cached(obj, depsgraph):
     read and compare."""
     ob_eval = obj.evaluated_get(depsgraph)
     key = _static_key(obj, ob_eval)
+    from .prt_refined import drawn_copy
+    copy = drawn_copy(obj) if key is not None else None
+    if key is not None:
+        key = key + ((copy.session_uid, len(copy.vertices)) if copy is not None else None,)
     cache = _state["static"]
     if key is None:
         cache.pop(obj.session_uid, None)
         arrays, dm = read_receiver(obj, depsgraph, vertex_normals=False)
         return arrays, dm, None
     entry = cache.get(obj.session_uid)
-    co = read_positions(obj.data)
+    co = read_positions(obj.data if copy is None else copy)
     if entry is not None and entry.key == key and np.array_equal(entry.co, co):
         return entry.arrays, entry.draw_mesh, entry
     arrays, dm = read_receiver(obj, depsgraph, vertex_normals=False)
@@ -763,7 +770,8 @@ def _fold_share(scene, lighting, arrays_list, geoms, sides):
     for k, (obj, _arrays) in enumerate(arrays_list):
         a, exact = geoms[k][3], geoms[k][6]
         front, back = sides[k]
-        static_vis = prt_storage.read_meta(obj.data) is not None or (volumes and resolved_role(obj) in VOLUME_ROLES)
+        static_vis = (prt_storage.read_meta(obj.data) is not None or getattr(obj.data, "shl_refined", None)
+                      is not None) or (volumes and resolved_role(obj) in VOLUME_ROLES)
         free.append((front | back) & bool(exact) & (not static_vis))
         axes.append(np.where(back[:, None], -a, a))
     halves = np.concatenate([g[4] for g in geoms])

@@ -1,0 +1,307 @@
+"""Refined copies: the PRT bake of a large-faced receiver on a tessellated copy of its mesh (issue 19).
+
+The user's mesh stays as it is. The copy is a separate mesh datablock ``<mesh>.shl_refined``, referenced from
+the source mesh by the pointer property ``Mesh.shl_refined`` (so it is saved with the .blend and linked to no
+scene), carrying, in the source's object space:
+
+* positions and triangles of the refinement (:mod:`..bake.refined_bake`) of the source's evaluated mesh,
+  split at corners whose normals differ (sharp edges keep flat normals);
+* per corner: custom normals and every UV map of the source, interpolated from the parent triangle's corners
+  with ``corner_bary``; per face: the parent's material index (the source's materials, in its order);
+* the two-sided PRT attributes of ``prt_storage`` and its ``shl_vis_meta``, plus ``kind`` = "REFINED",
+  ``source_hash`` (``prt_storage.geometry_hash(source object, "SELF")``: the object-space geometry the copy
+  was made from) and ``source_vertices``.
+
+:func:`fresh_copy` is what every reader uses: the copy, or None when there is none or the source was edited
+since (then the source mesh is drawn, without the stale copy's shadows).
+"""
+import bpy
+import numpy as np
+from bpy.props import BoolProperty, FloatProperty, IntProperty, PointerProperty
+
+from ..bake.refine import RefineOptions
+from ..bake.refined_bake import forced_split_estimate
+from . import prt_storage
+from .scene_arrays import matrix_to_numpy
+
+PROP = "shl_refined"
+SUFFIX = ".shl_refined"
+KIND = "REFINED"
+
+
+class SHLIGHT_PG_refine(bpy.types.PropertyGroup):
+    """Scene settings of the refined bake (``Scene.shl_refine``)."""
+    enabled: BoolProperty(
+        name="Refine Large Faces", default=True,
+        description="Bake Scene / Bake Self bake meshes with faces larger than Max Edge on a refined copy, split "
+                    "where the shadows vary (the mesh itself is not changed); other meshes are baked per vertex")
+    tolerance: FloatProperty(
+        name="Tolerance", default=RefineOptions.tolerance, min=0.002, max=0.5, precision=3,
+        description="An edge is split where the visibility at its midpoint differs from its ends' mean by more "
+                    "than this fraction of open sky")
+    min_edge: FloatProperty(name="Min Edge", default=RefineOptions.min_edge, min=0.005, soft_max=2.0,
+                            unit="LENGTH", description="Edges this short are not split")
+    max_edge: FloatProperty(name="Max Edge", default=RefineOptions.max_edge, min=0.01, soft_max=10.0,
+                            unit="LENGTH",
+                            description="Edges longer than this are always split; a mesh with such edges is refined")
+    max_vertices: IntProperty(name="Max Vertices", default=RefineOptions.max_vertices, min=1000,
+                              description="Vertex budget of one refined copy (the largest errors are split first)")
+
+
+def options_from(settings):
+    """:class:`RefineOptions` of a ``SHLIGHT_PG_refine`` (None when refinement is off)."""
+    if settings is None or not settings.enabled:
+        return None
+    return RefineOptions(tolerance=float(settings.tolerance), min_edge=float(settings.min_edge),
+                         max_edge=max(float(settings.max_edge), float(settings.min_edge)),
+                         max_vertices=int(settings.max_vertices))
+
+
+class RefineSource:
+    """A receiver's corner-split evaluated mesh, gathered before the job (no Blender references kept).
+
+    ``points``/``normals (S, 3)`` and ``triangles (T, 3)`` in bake space (world for SCENE); per loop triangle
+    ``corner_normals (T, 3, 3)`` (object space), ``uvs {name: (T, 3, 2)}``, ``material (T,)``; ``matrix (4, 4)``
+    the object's world matrix; ``uv_active``/``uv_render`` names."""
+
+    def __init__(self):
+        self.points = self.normals = self.triangles = None
+        self.corner_normals = self.material = self.matrix = None
+        self.uvs, self.uv_active, self.uv_render = {}, None, None
+        self.estimate = (0, 0)
+
+
+def _corner_data(mesh):
+    """``(co (V, 3), corner vertex (3T,), corner normal (3T, 3), loops (3T,), material (T,))`` of the loop
+    triangles of a (temporary, evaluated) mesh."""
+    from .viewport import read_draw_mesh
+    dm = read_draw_mesh(mesh)
+    nt = len(dm.corner_vert) // 3
+    mat = np.zeros(nt, np.int32)
+    if nt:
+        mesh.loop_triangles.foreach_get("material_index", mat)
+    return (np.asarray(dm.co, np.float64), np.asarray(dm.corner_vert, np.int64),
+            np.asarray(dm.corner_normals, np.float64), np.asarray(dm.loops, np.int64), mat)
+
+
+def gather_source(obj, depsgraph, mode, options):
+    """The :class:`RefineSource` of ``obj`` when it should be refined (an edge of its corner-split evaluated
+    mesh is longer than ``options.max_edge`` in bake space), else None (baked per vertex)."""
+    if options is None:
+        return None
+    ob_eval = obj.evaluated_get(depsgraph)
+    mesh = ob_eval.to_mesh()
+    try:
+        co, cv, cn, loops, mat = _corner_data(mesh)
+        uvs = {}
+        for layer in mesh.uv_layers:
+            buf = np.empty(len(mesh.loops) * 2, np.float32)
+            layer.uv.foreach_get("vector", buf)
+            uvs[layer.name] = buf.reshape(-1, 2)[loops].reshape(-1, 3, 2)
+        active = mesh.uv_layers.active.name if mesh.uv_layers.active is not None else None
+        render = next((layer.name for layer in mesh.uv_layers if layer.active_render), None)
+        matrix = matrix_to_numpy(ob_eval.matrix_world)
+    finally:
+        ob_eval.to_mesh_clear()
+    nt = len(cv) // 3
+    if nt == 0:
+        return None
+    # corner-split vertices: one per (vertex, corner normal)
+    q = np.round(cn * 1e4).astype(np.int64)
+    key = np.stack([cv, q[:, 0], q[:, 1], q[:, 2]], axis=1)
+    uniq, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    pts, nrm = co[cv[first]], cn[first]
+    if mode == "SCENE":
+        m3 = matrix[:3, :3]
+        pts = pts @ m3.T + matrix[:3, 3]
+        nrm = nrm @ np.linalg.inv(m3)
+    length = np.linalg.norm(nrm, axis=1, keepdims=True)
+    nrm = nrm / np.where(length > 0, length, 1.0)
+    tris = inverse.reshape(nt, 3)
+    e = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
+    if not np.any(np.linalg.norm(pts[e[:, 0]] - pts[e[:, 1]], axis=1) > options.max_edge):
+        return None
+    src = RefineSource()
+    src.points, src.normals, src.triangles = pts, nrm, tris
+    src.corner_normals = cn.reshape(nt, 3, 3)
+    src.material, src.matrix = mat, matrix
+    src.uvs, src.uv_active, src.uv_render = uvs, active, render
+    src.estimate = forced_split_estimate(pts, tris, options.max_edge)
+    return src
+
+
+def memory_bytes(vertices, triangles, order=4, uv_maps=1):
+    """Bytes a refined copy holds: positions, two-sided PRT (front, back in RGBA attributes) and axes per vertex;
+    per corner: vertex index, normal and UVs."""
+    k4 = 4 * int(np.ceil(order * order / 4.0))
+    per_vertex = 4 * (3 + 2 * k4 + 3)
+    per_corner = 4 * (1 + 3 + 2 * uv_maps)
+    return int(vertices) * per_vertex + 3 * int(triangles) * per_corner
+
+
+def _interp(per_corner, bary):
+    """``(T', 3, D)`` of the refined corners from ``per_corner (T, 3, D)`` of their parents: ``bary (T', 3, 3)``."""
+    return np.einsum("tcj,tjd->tcd", bary, per_corner)
+
+
+def build_copy(obj, source, bake, meta):
+    """Write the refined copy of ``obj``'s mesh (a new datablock; a previous copy is removed when nothing else
+    uses it) and the pointer to it; ``bake``: a finished :class:`..bake.refined_bake.RefinedTwoSidedBake`.
+    Checked by the caller; returns the copy."""
+    r = bake.result
+    mesh = obj.data
+    pts, axes = np.asarray(r.points, np.float64), np.asarray(bake.axes, np.float64)
+    m3 = np.asarray(source.matrix, np.float64)[:3, :3]
+    if meta["mode"] == "SCENE":      # bake space is world: the copy (and its axes) are in object space
+        pts = (pts - source.matrix[:3, 3]) @ np.linalg.inv(m3).T
+        axes = axes @ m3
+        axes /= np.maximum(np.linalg.norm(axes, axis=1, keepdims=True), 1e-300)
+    tris = np.asarray(r.triangles, np.int64)
+    nt, nv = len(tris), len(pts)
+    bary = np.asarray(r.corner_bary, np.float64)
+    parent = np.asarray(r.parent, np.int64)
+    copy = bpy.data.meshes.new(mesh.name + SUFFIX)
+    copy.vertices.add(nv)
+    copy.vertices.foreach_set("co", pts.astype(np.float32).ravel())
+    copy.loops.add(3 * nt)
+    copy.loops.foreach_set("vertex_index", tris.astype(np.int32).ravel())
+    copy.polygons.add(nt)
+    copy.polygons.foreach_set("loop_start", np.arange(0, 3 * nt, 3, dtype=np.int32))
+    copy.polygons.foreach_set("material_index", np.asarray(source.material, np.int32)[parent])
+    copy.update(calc_edges=True)
+    for m in mesh.materials:
+        copy.materials.append(m)
+    for name, uv in source.uvs.items():
+        layer = copy.uv_layers.new(name=name)
+        layer.uv.foreach_set("vector", _interp(uv[parent].astype(np.float64), bary).astype(np.float32).ravel())
+    if source.uv_active is not None and source.uv_active in copy.uv_layers:
+        copy.uv_layers.active = copy.uv_layers[source.uv_active]
+    if source.uv_render is not None and source.uv_render in copy.uv_layers:
+        copy.uv_layers[source.uv_render].active_render = True
+    cn = _interp(source.corner_normals[parent], bary).reshape(-1, 3)
+    cn /= np.maximum(np.linalg.norm(cn, axis=1, keepdims=True), 1e-300)
+    copy.shade_smooth()
+    copy.normals_split_custom_set([tuple(v) for v in cn.astype(np.float32).tolist()])
+    full = dict(meta)
+    full.update(kind=KIND, vertices=nv, source_vertices=len(mesh.vertices), source_mesh=mesh.name,
+                triangles=nt, levels=int(r.levels), baked_points=int(r.baked))
+    prt_storage.write_two_sided(copy, bake.front, bake.back, axes.astype(np.float32), full)
+    old = getattr(mesh, PROP, None)
+    setattr(mesh, PROP, copy)
+    if old is not None and old != copy and old.users == 0:
+        bpy.data.meshes.remove(old)
+    remove_vertex_bake(mesh)
+    return copy
+
+
+def remove_vertex_bake(mesh):
+    """Drop the per-vertex PRT attributes and metadata of ``mesh`` (a refined copy now holds its bake)."""
+    names = [a.name for a in mesh.attributes if a.name == prt_storage.AXIS_NAME or (
+        a.name.startswith(prt_storage.PREFIX) and a.name.rsplit("_", 1)[-1].isdigit())]
+    for name in names:
+        attr = mesh.attributes.get(name)
+        if attr is not None:
+            mesh.attributes.remove(attr)
+    if prt_storage.META_KEY in mesh:
+        del mesh[prt_storage.META_KEY]
+
+
+def clear_copy(mesh):
+    """Unlink the refined copy of ``mesh`` (a per-vertex bake replaces it); removed when nothing else uses it."""
+    old = getattr(mesh, PROP, None)
+    if old is None:
+        return
+    setattr(mesh, PROP, None)
+    if old.users == 0:
+        bpy.data.meshes.remove(old)
+
+
+def copy_of(obj):
+    """The refined copy the source mesh of ``obj`` points to (fresh or not), or None."""
+    if obj is None or getattr(obj, "type", None) != "MESH" or obj.data is None:
+        return None
+    return getattr(obj.data, PROP, None)
+
+
+def fresh_copy(obj, hash_fn=None):
+    """The refined copy of ``obj`` when it matches the source's geometry (``hash_fn(obj, mode)`` as
+    ``prt_storage.geometry_hash``, e.g. ``bake_cache.geometry_hash``), else None."""
+    copy = copy_of(obj)
+    if copy is None:
+        return None
+    meta = prt_storage.read_meta(copy)
+    if not meta or meta.get("kind") != KIND or int(meta.get("vertices", -1)) != len(copy.vertices):
+        return None
+    if meta.get("source_hash") != (hash_fn or prt_storage.geometry_hash)(obj, "SELF"):
+        return None
+    return copy
+
+
+def drawn_copy(obj):
+    """:func:`fresh_copy` with the cached hash (``bake_cache``): what the viewport, offscreen and engine draws
+    in place of ``obj``'s evaluated mesh (None: draw the object's own mesh)."""
+    if copy_of(obj) is None:
+        return None
+    from .bake_cache import geometry_hash
+    return fresh_copy(obj, geometry_hash)
+
+
+def describe(obj):
+    """Panel line of the bake kind of ``obj``: "refined copy: V vertices (from S), M MB" or "per vertex: V
+    vertices, M MB", or None without a bake."""
+    copy = copy_of(obj)
+    if copy is not None:
+        meta = prt_storage.read_meta(copy) or {}
+        nv, nt = len(copy.vertices), len(copy.polygons)
+        mb = memory_bytes(nv, nt, int(meta.get("order", 4)), len(copy.uv_layers)) / 2 ** 20
+        return "Refined copy: %d vertices (mesh %d), %.1f MB" % (nv, len(obj.data.vertices), mb)
+    meta = prt_storage.read_meta(obj.data)
+    if meta is None:
+        return None
+    k4 = 4 * int(np.ceil(int(meta.get("order", 4)) ** 2 / 4.0))
+    mb = len(obj.data.vertices) * 4 * (2 * k4 + 3) / 2 ** 20
+    return "Per vertex: %d vertices, %.1f MB" % (len(obj.data.vertices), mb)
+
+
+def estimate_line(obj, depsgraph, options, mode="SCENE"):
+    """Panel line of the cost before baking ``obj`` (vertices after the forced splits to Max Edge, memory)."""
+    src = gather_source(obj, depsgraph, mode, options)
+    if src is None:
+        return "Bake: per vertex (%d vertices, no edge over %.2f m)" % (len(obj.data.vertices),
+                                                                        options.max_edge if options else 0.0)
+    nv, nt = src.estimate
+    return "Bake: refined, at least %d vertices, %.1f MB" % (nv, memory_bytes(nv, nt, 4, max(1, len(src.uvs)))
+                                                             / 2 ** 20)
+
+
+_estimates = {}
+
+
+def cached_estimate(obj, depsgraph, options):
+    """:func:`estimate_line`, computed again only when the object's geometry, placement or the options change
+    (the panel draws it on every redraw)."""
+    from .bake_cache import geometry_hash
+    key = (obj.session_uid, geometry_hash(obj, "SCENE"), options)
+    hit = _estimates.get(obj.session_uid)
+    if hit is not None and hit[0] == key:
+        return hit[1]
+    line = estimate_line(obj, depsgraph, options)
+    _estimates[obj.session_uid] = (key, line)
+    return line
+
+
+classes = (SHLIGHT_PG_refine,)
+
+
+def register_extra():
+    bpy.types.Mesh.shl_refined = PointerProperty(
+        type=bpy.types.Mesh, name="Refined Copy",
+        description="SH Light: the refined copy that holds this mesh's visibility bake")
+    bpy.types.Scene.shl_refine = PointerProperty(type=SHLIGHT_PG_refine)
+
+
+def unregister_extra():
+    for owner, name in ((bpy.types.Mesh, PROP), (bpy.types.Scene, "shl_refine")):
+        if hasattr(owner, name):
+            delattr(owner, name)
