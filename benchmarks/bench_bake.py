@@ -25,6 +25,14 @@ Prints one JSON object on the last line:
 * ``mem_1m_extra_mb``: peak RSS growth during the core bake of a 1M-vertex wavy grid at 256 rays, order 4
   (output array included, scene excluded); ``mem_1m_scene_mb`` the Embree scene's; ``mem_1m_tracemalloc_mb``
   the peak of Python/numpy allocations during the bake.
+* ``refined``: the refined bake (issue 19, ``bake/refined_bake.py``) of the blocky terrain of
+  ``blender_tests/test_refined_cycles.py`` (1 m cubes, as it comes): ``rays_per_s`` = visibility rays traced /
+  wall time of the core (``RefinedTwoSidedBake``: two-sided bakes of the corner-split vertices and of every
+  level's midpoints, buried-side tests and refinement included), ``raw_rays_per_s`` the same number of rays
+  (both sides of the copy's vertices, the bake's own generator) on the same scene through raw ``occluded``,
+  ``ratio`` their quotient (goal >= 0.85); ``extra_mb`` peak RSS growth of the core bake, ``copy_mb`` what the
+  copy holds (``prt_refined.memory_bytes``); ``op_s`` the operator's wall time (refine on) against
+  ``split_op_s``, a per-vertex bake of the terrain with every edge split to 0.25 m, and their vertex counts.
 """
 import json
 import os
@@ -239,6 +247,60 @@ def bench_memory():
             "mem_1m_bake_s": seconds, "mem_1m_rays_per_s": bake.rays_traced / seconds}
 
 
+def bench_refined():
+    sys.path.insert(0, os.path.join(ROOT, "blender_tests"))
+    sys.path.insert(0, os.path.join(ROOT, "docs", "examples"))
+    from demo_reference import refine_mesh
+    from test_refined_cycles import blocky_terrain
+    from shlight_addon.bake.refine import RefineOptions
+    from shlight_addon.bake.refined_bake import RefinedTwoSidedBake
+    from shlight_addon.bake.visibility_bake import DirectionPool
+    from shlight_addon.blender.prt_refined import memory_bytes
+    bpy.ops.wm.read_homefile(use_empty=True)
+    terrain = blocky_terrain()
+    terrain.shlight.role = "STATIC"
+    for o in bpy.context.view_layer.objects:
+        o.select_set(o is terrain)
+    job = make_bake_job(bpy.context, "SCENE", ORDER, RAYS, 0, refine=RefineOptions())
+    rec = job.receivers[0]
+    src = rec.refine
+    scene = RayScene(*job.casters[:2])
+    with PeakRSS() as mem:
+        t0 = time.perf_counter()
+        bake = RefinedTwoSidedBake(scene, src.points, src.normals, src.triangles, ORDER, RAYS, 0,
+                                   pool=DirectionPool(RAYS, ORDER, 0), closed=job.casters[2], options=RefineOptions())
+        for _ in bake.steps():
+            pass
+        core_s = time.perf_counter() - t0
+    pts = bake.result.points
+    rays = []
+    for sign in (1.0, -1.0):
+        ref = VisibilityBake(scene, pts, sign * bake.axes, ORDER, RAYS, 0)
+        rays += [tuple(np.ascontiguousarray(a) for a in ref.chunk_rays(s, e)[:2]) for s, e in ref.chunks()]
+    n_rays = sum(len(o) for o, _ in rays)
+    t0 = time.perf_counter()
+    list(thread_pool().map(lambda r: scene.occluded_batch(*r), rays))
+    raw_s = time.perf_counter() - t0
+    rate, raw_rate = bake.rays_traced / core_s, n_rays / raw_s
+    t0 = time.perf_counter()
+    assert bpy.ops.shlight.bake_visibility(order=ORDER, rays=RAYS, refine=True) == {"FINISHED"}
+    op_s = time.perf_counter() - t0
+    copy = terrain.data.shl_refined
+    split_vertices = refine_mesh(terrain, 0.25)
+    t0 = time.perf_counter()
+    assert bpy.ops.shlight.bake_visibility(order=ORDER, rays=RAYS, refine=False) == {"FINISHED"}
+    split_s = time.perf_counter() - t0
+    return {"refined": {
+        "vertices": len(bake.result.points), "source_vertices": len(terrain.data.vertices) and rec.n_vertices,
+        "corner_split_vertices": len(src.points), "baked_points": len(src.points) + bake.result.baked,
+        "levels": bake.result.levels, "core_s": core_s, "rays_traced": bake.rays_traced, "rays_per_s": rate,
+        "raw_rays_per_s": raw_rate, "ratio": rate / raw_rate, "extra_mb": mem.extra_mb,
+        "copy_mb": memory_bytes(len(copy.vertices), len(copy.polygons), ORDER, len(copy.uv_layers)) / 2 ** 20,
+        "op_s": op_s, "split_vertices": split_vertices, "split_op_s": split_s,
+        "split_mb": memory_bytes(split_vertices, len(terrain.data.polygons), ORDER, len(terrain.data.uv_layers))
+        / 2 ** 20}}
+
+
 def main():
     quick = "--quick" in sys.argv  # throughput only (no Cycles, no 1M-vertex memory run)
     repeats = int(sys.argv[sys.argv.index("--repeats") + 1]) if "--repeats" in sys.argv else REPEATS
@@ -249,8 +311,13 @@ def main():
         result["speedup_vs_cycles"] = result["cycles_ao_s"] / result["bake_s"]
         result["speedup_vs_cycles_adaptive"] = result["cycles_ao_adaptive_s"] / result["bake_s"]
         result.update(bench_memory())
+    if "--no-refined" not in sys.argv:
+        result.update(bench_refined())
     result["threads"] = thread_count()
-    print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in result.items()}))
+    def rounded(d):
+        return {k: rounded(v) if isinstance(v, dict) else (round(v, 4) if isinstance(v, float) else v)
+                for k, v in d.items()}
+    print(json.dumps(rounded(result)))
 
 
 if __name__ == "__main__":

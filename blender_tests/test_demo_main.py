@@ -23,7 +23,7 @@ if EXAMPLES not in sys.path:
     sys.path.insert(0, EXAMPLES)
 
 FAST = ["--frames", "0", "48", "--frame-step", "12", "--size", "192", "108", "--prt-rays", "32",
-        "--probe-rays", "32", "--probe-spacing", "0.3", "--spheres", "8", "--max-edge", "0.5",
+        "--probe-rays", "32", "--probe-spacing", "0.3", "--spheres", "8",
         "--reference-size", "64", "36", "--reference-samples", "4"]
 
 
@@ -117,12 +117,16 @@ def test_demo_fast_pipeline(blank, tmp_path):
     room, walker = bpy.data.objects["Holodeck"], bpy.data.objects["Cesium_Man"]
     from shlight_addon.blender import ops_volume, prt_storage
     prt = rep["prt"]
-    assert prt["vertices"] == len(room.data.vertices) == rep["room_vertices"] > rep["room_vertices_original"]
-    # both sides of every vertex: its 2 x 32 pool directions split by the axis, plus one re-bake of 32 per
-    # buried side moved to the visible surface (at most the sides found buried)
-    moved_max = int(prt_storage.read_meta(room.data)["filled_sides"])
-    assert prt["rays"] == 32 and 0.99 * prt["vertices"] * 64 <= prt["rays_traced"] \
-        <= 1.01 * (prt["vertices"] * 64 + moved_max * 32)
+    # the room as it comes (2,085 vertices); its bake on a refined copy of it
+    copy = room.data.shl_refined
+    assert len(room.data.vertices) == rep["room_vertices_original"] == 2085
+    assert copy is not None and prt["vertices"] == len(copy.vertices) == rep["room_vertices"] > 2085
+    # both sides of every baked point (the copy's vertices and the refinement's tested midpoints): its 2 x 32
+    # pool directions split by the axis, plus one re-bake of 32 per buried side moved to the visible surface
+    meta = prt_storage.read_meta(copy)
+    baked, moved_max = int(meta["baked_points"]), int(meta["filled_sides"])
+    assert baked >= prt["vertices"]
+    assert prt["rays"] == 32 and 0.99 * baked * 64 <= prt["rays_traced"] <= 1.01 * (baked * 64 + moved_max * 32)
     assert prt_storage.bake_status(room, 4)[0]
     vol = next(o for o in scene.objects if o.shlight.kind == "VOLUME")
     assert rep["volume"]["resolution"] == ops_volume.volume_resolution(vol).tolist()

@@ -8,9 +8,9 @@ Steps, each printing a ``[demo]`` line (the long ones also print the operators' 
 1. register the add-on from this repository (skipped where an installed shlight is already enabled);
 2. build the scene (``demo_scene.build_demo_scene``: holodeck room with its ceiling open, Cesium Man
    walking along +X over frames 0-48, courtyard world, 20 degree sun, warm lamp; room Static, walker
-   Dynamic), split the room's long edges (``--max-edge``: per-vertex PRT needs vertices where shadows
-   fall) and set the demo's view (camera a little lower so the open ceiling stays mostly out of frame);
-3. bake PRT visibility of the room (``bpy.ops.shlight.bake_visibility``, scene mode);
+   Dynamic) and set the demo's view (camera a little lower so the open ceiling stays mostly out of frame);
+3. bake PRT visibility of the room (``bpy.ops.shlight.bake_visibility``, scene mode, the panel's defaults: its
+   large faces are baked on a refined copy, the room mesh stays as it comes);
 4. add an SH volume around the walking path and bake it (``add_volume`` / ``bake_volume``);
 5. fit ``--spheres`` sphere proxies to the walker at mid-walk, parented to its bones (``fit_spheres``);
 6. save ``<out>/demo.blend`` (bakes, volume and spheres inside: open it with the add-on and play),
@@ -96,7 +96,6 @@ def parse_args(argv):
     p.add_argument("--out", default=os.path.join(REPO, "out"), help="output folder (default out/)")
     p.add_argument("--order", type=int, default=4, help="SH order of bakes and shading (2-4)")
     p.add_argument("--prt-rays", type=int, default=256, help="rays per room vertex")
-    p.add_argument("--max-edge", type=float, default=0.25, help="split room edges longer than this (m)")
     p.add_argument("--probe-rays", type=int, default=256, help="rays per volume probe")
     p.add_argument("--probe-spacing", type=float, default=0.15, help="volume probe spacing (m)")
     p.add_argument("--spheres", type=int, default=24, help="sphere proxies for the walker")
@@ -250,9 +249,6 @@ def run(args):
     room = bpy.data.objects[params["room"]]
     walker = bpy.data.objects[params["walker"]]
     report["room_vertices_original"] = len(room.data.vertices)
-    report["room_vertices"] = demo_reference.refine_mesh(room, args.max_edge)
-    log("  room edges split to <= %.2f m: %d -> %d vertices"
-        % (args.max_edge, report["room_vertices_original"], report["room_vertices"]))
     set_view(scene)
     set_lights(bpy.data.objects[params["sun"]], bpy.data.objects.get(params["lamp"] or ""))
     if args.room_look == "clay":
@@ -273,8 +269,12 @@ def run(args):
         % (n_steps, room.name, args.order, args.prt_rays))
     scene.frame_set(start)
     select_only([room])
-    _run(bpy.ops.shlight.bake_visibility, order=args.order, rays=args.prt_rays, mode="SCENE")
-    meta = read_meta(room.data)
+    _run(bpy.ops.shlight.bake_visibility, order=args.order, rays=args.prt_rays, mode="SCENE", refine=True)
+    holder = room.data.shl_refined or room.data        # the refined copy holds the bake of a large-faced room
+    meta = read_meta(holder)
+    report["room_vertices"] = len(holder.vertices)
+    log("  room baked on a refined copy: %d -> %d vertices" % (report["room_vertices_original"],
+                                                                report["room_vertices"]))
     report["prt"] = {"object": room.name, "vertices": int(meta["vertices"]), "rays": int(meta["rays"]),
                      "rays_traced": int(meta["rays_traced"]), "bake_seconds": float(meta["seconds"]),
                      "rays_per_second": float(meta["rays_traced"]) / max(float(meta["seconds"]), 1e-9),

@@ -28,8 +28,8 @@ import numpy as np
 @dataclass(frozen=True)
 class RefineOptions:
     """Where and how far to refine (lengths in the points' space)."""
-    tolerance: float = 0.03        # midpoint error allowed, as a fraction of ``open_norm``
-    min_edge: float = 0.2          # edges this short are not split
+    tolerance: float = 0.06        # midpoint error allowed, as a fraction of ``open_norm`` (docs/decisions.md)
+    min_edge: float = 0.3          # edges this short are not split (a 1 m edge stops at 0.25 m)
     max_edge: float = 1.0          # edges this long are split whatever their midpoint says (no sample
                                    # point sees a shadow that falls between a large face's corners)
     max_levels: int = 6            # each level at most halves an edge
@@ -51,6 +51,9 @@ class RefinedMesh:
     corner_bary: np.ndarray
     baked: int
     levels: int
+
+
+_KEY = np.int64(1) << 32      # edge key: low vertex * _KEY + high vertex
 
 
 def _unit(v):
@@ -153,6 +156,8 @@ def refine_steps(points, normals, triangles, coeffs, options=RefineOptions(), wi
     bary = np.broadcast_to(np.eye(3), (len(tris), 3, 3)).copy()
     limit = options.tolerance * options.open_norm
     level = 0
+    memo_keys = np.zeros(0, dtype=np.int64)          # edges (low * _KEY + high) whose midpoint was baked
+    memo_c = np.zeros((0, c.shape[1]))
 
     def bake(pts, nrm, ends):
         request = (level, pts, nrm, 0.5 * (c[ends[:, 0]] + c[ends[:, 1]])) if with_ends else (level, pts, nrm)
@@ -171,8 +176,23 @@ def refine_steps(points, normals, triangles, coeffs, options=RefineOptions(), wi
             break
         mid_p = 0.5 * (p[pairs[cand, 0]] + p[pairs[cand, 1]])
         mid_n = _unit(n[pairs[cand, 0]] + n[pairs[cand, 1]])
-        mid_c = yield from bake(mid_p, mid_n, pairs[cand])
-        baked += len(cand)
+        # an edge tested at an earlier level and kept has the same ends (vertices are only appended): its
+        # midpoint's bake is reused, not traced again
+        keys = pairs[cand, 0] * _KEY + pairs[cand, 1]
+        mid_c = np.empty((len(cand), c.shape[1]))
+        pos = np.searchsorted(memo_keys, keys)
+        hit = np.zeros(len(cand), dtype=bool)
+        if len(memo_keys):
+            hit = memo_keys[np.minimum(pos, len(memo_keys) - 1)] == keys
+        mid_c[hit] = memo_c[pos[hit]]
+        todo = np.flatnonzero(~hit)
+        if todo.size:
+            mid_c[todo] = yield from bake(mid_p[todo], mid_n[todo], pairs[cand[todo]])
+            baked += int(todo.size)
+            memo_keys = np.concatenate([memo_keys, keys[todo]])
+            memo_c = np.concatenate([memo_c, mid_c[todo]])
+            order = np.argsort(memo_keys, kind="stable")
+            memo_keys, memo_c = memo_keys[order], memo_c[order]
         err = np.linalg.norm(mid_c - 0.5 * (c[pairs[cand, 0]] + c[pairs[cand, 1]]), axis=1)
         err = np.where(length[cand] > options.max_edge, np.inf, err)   # forced splits rank first
         ranked = np.argsort(-err, kind="stable")

@@ -185,7 +185,7 @@ def build_copy(obj, source, bake, meta):
     copy.normals_split_custom_set([tuple(v) for v in cn.astype(np.float32).tolist()])
     full = dict(meta)
     full.update(kind=KIND, vertices=nv, source_vertices=len(mesh.vertices), source_mesh=mesh.name,
-                triangles=nt, levels=int(r.levels), baked_points=int(r.baked))
+                triangles=nt, levels=int(r.levels), baked_points=int(len(source.points) + r.baked))
     prt_storage.write_two_sided(copy, bake.front, bake.back, axes.astype(np.float32), full)
     old = getattr(mesh, PROP, None)
     setattr(mesh, PROP, copy)
