@@ -243,3 +243,54 @@ def test_panel_estimate_counts_the_forced_splits(blank):
     floor, _box = _floor_and_box()
     line = prt_refined.estimate_line(floor, bpy.context.evaluated_depsgraph_get(), RefineOptions())
     assert line.startswith("Bake: refined, at least 257 vertices"), line
+
+
+def test_render_engine_draws_the_copy(blank, tmp_path):
+    """F12 with the SH Light engine: the box's sun shadow and sky occlusion on a one-quad floor appear with the
+    refined bake (the floor's four corners are all in the open: a per-vertex bake of the quad shows none), and
+    the engine's still equals the offscreen draw of the same scene."""
+    from helpers import require_gpu
+    from shlight_addon.blender import draw, render_engine
+    require_gpu()
+    scene = blank
+    floor, box = _floor_and_box()
+    sun = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN"))
+    sun.data.energy = 3.0
+    sun.rotation_euler = (0.6, 0.0, 0.0)
+    scene.collection.objects.link(sun)
+    cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
+    cam.location = (0.0, 0.0, 9.0)
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    r = scene.render
+    r.engine = render_engine.ENGINE_ID
+    r.resolution_x, r.resolution_y, r.resolution_percentage = 96, 96, 100
+    r.film_transparent = True
+    scene.view_settings.view_transform = "Standard"
+    s = r.image_settings
+    s.file_format, s.color_depth, s.color_mode = "OPEN_EXR", "32", "RGBA"
+
+    def still(name):
+        r.filepath = str(tmp_path / name)
+        assert bpy.ops.render.render(write_still=True) == {"FINISHED"}
+        img = bpy.data.images.load(str(tmp_path / (name + ".exr")), check_existing=False)
+        px = np.empty(img.size[0] * img.size[1] * 4, np.float32)
+        img.pixels.foreach_get(px)
+        bpy.data.images.remove(img)
+        return px.reshape(96, 96, 4)
+
+    select_only(floor, box)
+    assert bpy.ops.shlight.bake_visibility(order=4, rays=256, refine=False) == {"FINISHED"}
+    per_vertex = still("per_vertex")
+    assert bpy.ops.shlight.bake_visibility(order=4, rays=256, refine=True) == {"FINISHED"}
+    refined = still("refined")
+    dg = bpy.context.evaluated_depsgraph_get()
+    view, proj = draw.camera_matrices(scene, dg, 96, 96)
+    ours, _depth, _rep = draw.render_offscreen(dg, view, proj, 96, 96,
+                                               draw.DrawSettings(4, "HDE", "SHADED", scene.shlight.light_model))
+    np.testing.assert_allclose(refined, ours, atol=1e-3)
+    lum_pv, lum_ref = per_vertex[..., :3].mean(axis=2), refined[..., :3].mean(axis=2)
+    darker = lum_pv - lum_ref
+    peak = float(lum_pv.max())
+    assert (darker > 0.2 * peak).sum() > 30, (darker > 0.2 * peak).sum()     # the shadow appears on the floor
+    assert darker.min() > -0.05 * peak                                          # nowhere brighter
