@@ -294,3 +294,27 @@ def test_render_engine_draws_the_copy(blank, tmp_path):
     peak = float(lum_pv.max())
     assert (darker > 0.2 * peak).sum() > 30, (darker > 0.2 * peak).sum()     # the shadow appears on the floor
     assert darker.min() > -0.05 * peak                                          # nowhere brighter
+
+
+def test_panel_says_the_kind_the_cost_and_holds_the_settings(blank):
+    from test_ui_panels import _context
+    from ui_recorder import draw
+    floor, box = _floor_and_box()
+    ctx = _context(blank, floor, [floor])
+    rec = draw(bpy.types.SHLIGHT_PT_prt_bake, ctx)
+    texts = [k.get("text") for _a, k in rec.of("label")]
+    assert "Bake: refined, at least 257 vertices" in " ".join(texts), texts
+    props = [name for owner, name in rec.props() if owner == blank.shl_refine]
+    assert props == ["enabled", "tolerance", "min_edge", "max_edge", "max_vertices"]
+    ops = [k["props"] for a, k in rec.of("operator") if a[0] == "shlight.bake_visibility"]
+    assert ops and all(p.refine is True for p in ops[:2])     # Bake Scene / Bake Self refine by default
+    select_only(floor, box)
+    assert bpy.ops.shlight.bake_visibility(order=4, rays=64, refine=True) == {"FINISHED"}
+    texts = [k.get("text") for _a, k in draw(bpy.types.SHLIGHT_PT_prt_bake, ctx).of("label")]
+    n = len(floor.data.shl_refined.vertices)
+    assert any(t.startswith("Refined copy: %d vertices (mesh 4)" % n) for t in texts), texts
+    assert any(t.startswith("Refined visibility bake (scene)") for t in texts), texts
+    ctx = _context(blank, box, [box])
+    texts = [k.get("text") for _a, k in draw(bpy.types.SHLIGHT_PT_prt_bake, ctx).of("label")]
+    assert any(t.startswith("Per vertex: 8 vertices") for t in texts), texts
+    assert any(t.startswith("Bake: per vertex") for t in texts), texts
