@@ -9,7 +9,8 @@ Per scene, as a user would:
    sky could not enter), a camera inside the bounds at 85% of the way to a top corner looking across to the
    opposite lower quarter (24 mm), a 20 degree sun of 3 W/m^2 (Euler 35, 0, 40 degrees) and a constant sky
    (0.35, 0.42, 0.55); the demo room keeps its own camera, courtyard sky, sun and warm lamp;
-3. bake the PRT scene bake (order 4, 256 rays; ``bake_s``), draw frame 1 at 320x180 with the draw module (cap
+3. bake the PRT scene bake as the panel's Bake Scene does (order 4, 256 rays, Refine Large Faces on: the
+   meshes are baked as they come, large-faced ones on refined copies; ``bake_s``), draw frame 1 at 320x180 with the draw module (cap
    model, order 4), render Cycles direct light at the same size (CPU, 64 samples, max bounces 0), every mesh
    one white Diffuse BSDF (albedo 0.8) for both; ``cycles_mae_rel`` = mean |shlight - Cycles| / mean Cycles
    pixel over the pixels both cover (``docs/examples/demo_reference.mae_rel``);
@@ -88,7 +89,8 @@ def flip_half(objects, seed=0):
 def bake(objects):
     fx.select_only([])
     t = time.perf_counter()
-    assert bpy.ops.shlight.bake_visibility(order=ORDER, rays=RAYS, mode="SCENE") == {"FINISHED"}
+    # the panel's Bake Scene: meshes with edges over 1 m are baked on refined copies (no edge splitting here)
+    assert bpy.ops.shlight.bake_visibility(order=ORDER, rays=RAYS, mode="SCENE", refine=True) == {"FINISHED"}
     return time.perf_counter() - t
 
 
@@ -216,7 +218,9 @@ def vertex_health(objects, rays=64):
     dg = bpy.context.evaluated_depsgraph_get()
     arrays = [evaluated_mesh_arrays(ob, dg) for ob in objects]
     v, t, _o = concatenate(arrays)
-    dc = np.concatenate([prt_storage.read_visibility(ob.data)[:, 0] for ob in objects]) / SQRT_4PI
+    # the bake's holder: a refined copy (large faces) or the mesh itself
+    dc = np.concatenate([prt_storage.read_visibility(getattr(ob.data, "shl_refined", None) or ob.data)[:, 0]
+                         for ob in objects]) / SQRT_4PI
     normals = np.concatenate([a.normals for a in arrays])
     scene = RayScene(v, t)
     dirs = fibonacci_sphere(rays)

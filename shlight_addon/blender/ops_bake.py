@@ -15,6 +15,11 @@ count (subdivision, ...), each original vertex is moved along its normal onto th
 its original normal, and is baked there against the evaluated casters ("SNAPPED"; vertices with no
 surface in reach stay at their original position).
 
+Large faces (``refine``, the panel's Refine Large Faces): a receiver placed "EVALUATED" whose corner-split
+evaluated mesh has an edge longer than ``refine.max_edge`` is baked on a refined copy instead
+(``prt_refined``, ``..bake.refined_bake``; same two-sided path, progress and Esc); the commit writes the copy and
+drops the mesh's own PRT attributes; a per-vertex bake unlinks an older copy.
+
 Shared meshes (SCENE mode): one set of point attributes holds the visibility of one place, so a receiver
 whose mesh other objects use too (linked duplicates, Alt+D) is baked only with ``make_single_user``: the
 commit then gives it a copy of the mesh of its own (the first receiver of a mesh keeps the original when no
