@@ -286,16 +286,17 @@ def bench_refined():
     assert bpy.ops.shlight.bake_visibility(order=ORDER, rays=RAYS, refine=True) == {"FINISHED"}
     op_s = time.perf_counter() - t0
     copy = terrain.data.shl_refined
+    copy_mb = memory_bytes(len(copy.vertices), len(copy.polygons), ORDER, len(copy.uv_layers)) / 2 ** 20
     split_vertices = refine_mesh(terrain, 0.25)
     t0 = time.perf_counter()
     assert bpy.ops.shlight.bake_visibility(order=ORDER, rays=RAYS, refine=False) == {"FINISHED"}
     split_s = time.perf_counter() - t0
     return {"refined": {
-        "vertices": len(bake.result.points), "source_vertices": len(terrain.data.vertices) and rec.n_vertices,
+        "vertices": len(bake.result.points), "source_vertices": rec.n_vertices,
         "corner_split_vertices": len(src.points), "baked_points": len(src.points) + bake.result.baked,
         "levels": bake.result.levels, "core_s": core_s, "rays_traced": bake.rays_traced, "rays_per_s": rate,
         "raw_rays_per_s": raw_rate, "ratio": rate / raw_rate, "extra_mb": mem.extra_mb,
-        "copy_mb": memory_bytes(len(copy.vertices), len(copy.polygons), ORDER, len(copy.uv_layers)) / 2 ** 20,
+        "copy_mb": copy_mb,
         "op_s": op_s, "split_vertices": split_vertices, "split_op_s": split_s,
         "split_mb": memory_bytes(split_vertices, len(terrain.data.polygons), ORDER, len(terrain.data.uv_layers))
         / 2 ** 20}}
