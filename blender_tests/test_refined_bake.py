@@ -318,3 +318,24 @@ def test_panel_says_the_kind_the_cost_and_holds_the_settings(blank):
     texts = [k.get("text") for _a, k in draw(bpy.types.SHLIGHT_PT_prt_bake, ctx).of("label")]
     assert any(t.startswith("Per vertex: 8 vertices") for t in texts), texts
     assert any(t.startswith("Bake: per vertex") for t in texts), texts
+
+
+def test_a_failing_copy_writes_nothing(blank, monkeypatch):
+    """The copies are made before anything of the user's is written: when making one fails, the bake reports
+    it and no mesh gains a copy, attributes or metadata."""
+    floor, box = _floor_and_box()
+    meshes_before = sorted(m.name for m in bpy.data.meshes)
+    calls = []
+    real = prt_refined._fill_copy
+
+    def failing(*args):
+        calls.append(1)
+        raise RuntimeError("simulated failure while writing the copy")
+    monkeypatch.setattr(prt_refined, "_fill_copy", failing)
+    select_only(floor, box)
+    with pytest.raises(RuntimeError):
+        bpy.ops.shlight.bake_visibility(order=4, rays=64, refine=True)
+    assert calls and real is not failing
+    assert sorted(m.name for m in bpy.data.meshes) == meshes_before
+    assert floor.data.shl_refined is None and prt_storage.read_meta(box.data) is None
+    assert prt_storage.read_meta(floor.data) is None

@@ -332,6 +332,20 @@ class BakeVisibilityJob(Job):
         made_single, applied = self._own_meshes(context, targets)
         bake_id = "%s-%d" % (stamp, next(_BAKE_IDS))   # tells bakes within one second apart (draw caches)
         refined = []
+        copies = {}     # refined copies are made (new datablocks) before anything of the user's is written
+        try:
+            for rec, obj in targets:
+                if rec.refined is not None:
+                    copies[rec.object_name] = prt_refined.make_copy(obj, rec.refine, rec.refined, dict(
+                        order=self.order, rays=self.rays, mode=self.mode, seconds=float(rec.seconds),
+                        baked_at=stamp, geometry_hash=rec.hash or prt_storage.geometry_hash(obj, self.mode),
+                        seed=self.seed, rays_traced=int(rec.rays_traced), placement=rec.placement, bake_id=bake_id,
+                        buried_sides=rec.buried[0], filled_sides=rec.buried[1],
+                        source_hash=rec.source_hash or prt_storage.geometry_hash(obj, "SELF")))
+        except Exception:
+            for copy in copies.values():
+                bpy.data.meshes.remove(copy)
+            raise
         for rec, obj in targets:
             meta = {
                 "order": self.order, "rays": self.rays, "mode": self.mode, "seconds": float(rec.seconds),
@@ -342,8 +356,8 @@ class BakeVisibilityJob(Job):
             }
             meta["buried_sides"], meta["filled_sides"] = rec.buried
             if rec.refined is not None:
-                meta["source_hash"] = rec.source_hash or prt_storage.geometry_hash(obj, "SELF")
-                copy = prt_refined.build_copy(obj, rec.refine, rec.refined, meta)
+                copy = copies[rec.object_name]
+                prt_refined.attach_copy(obj, copy)
                 refined.append("%s (%d vertices)" % (obj.name, len(copy.vertices)))
             else:
                 prt_storage.write_two_sided(obj.data, rec.coeffs, rec.back, rec.axes, meta)

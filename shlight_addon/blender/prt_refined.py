@@ -146,9 +146,16 @@ def _interp(per_corner, bary):
 
 
 def build_copy(obj, source, bake, meta):
-    """Write the refined copy of ``obj``'s mesh (a new datablock; a previous copy is removed when nothing else
-    uses it) and the pointer to it; ``bake``: a finished :class:`..bake.refined_bake.RefinedTwoSidedBake`.
-    Checked by the caller; returns the copy."""
+    """:func:`make_copy` then :func:`attach_copy`; returns the copy."""
+    copy = make_copy(obj, source, bake, meta)
+    attach_copy(obj, copy)
+    return copy
+
+
+def make_copy(obj, source, bake, meta):
+    """A new mesh datablock holding the refined copy of ``obj``'s mesh (nothing of the user's is changed yet;
+    :func:`attach_copy` links it); ``bake``: a finished :class:`..bake.refined_bake.RefinedTwoSidedBake`.
+    On an error the half-made datablock is removed."""
     r = bake.result
     mesh = obj.data
     pts, axes = np.asarray(r.points, np.float64), np.asarray(bake.axes, np.float64)
@@ -162,6 +169,17 @@ def build_copy(obj, source, bake, meta):
     bary = np.asarray(r.corner_bary, np.float64)
     parent = np.asarray(r.parent, np.int64)
     copy = bpy.data.meshes.new(mesh.name + SUFFIX)
+    try:
+        _fill_copy(copy, mesh, source, bake, meta, pts, axes, tris, bary, parent)
+    except Exception:
+        bpy.data.meshes.remove(copy)
+        raise
+    return copy
+
+
+def _fill_copy(copy, mesh, source, bake, meta, pts, axes, tris, bary, parent):
+    r = bake.result
+    nt, nv = len(tris), len(pts)
     copy.vertices.add(nv)
     copy.vertices.foreach_set("co", pts.astype(np.float32).ravel())
     copy.loops.add(3 * nt)
@@ -187,12 +205,17 @@ def build_copy(obj, source, bake, meta):
     full.update(kind=KIND, vertices=nv, source_vertices=len(mesh.vertices), source_mesh=mesh.name,
                 triangles=nt, levels=int(r.levels), baked_points=int(len(source.points) + r.baked))
     prt_storage.write_two_sided(copy, bake.front, bake.back, axes.astype(np.float32), full)
+
+
+def attach_copy(obj, copy):
+    """Point ``obj``'s mesh at ``copy`` (a previous copy is removed when nothing else uses it) and drop the
+    mesh's own per-vertex PRT attributes."""
+    mesh = obj.data
     old = getattr(mesh, PROP, None)
     setattr(mesh, PROP, copy)
     if old is not None and old != copy and old.users == 0:
         bpy.data.meshes.remove(old)
     remove_vertex_bake(mesh)
-    return copy
 
 
 def remove_vertex_bake(mesh):

@@ -263,7 +263,10 @@ def _refined_status(obj, refined, scene_order, hash_fn):
     if meta is None or not all(k in meta for k in ("order", "vertices", "mode", "source_hash")):
         return False, "refined visibility bake incomplete: re-bake"
     order = int(meta["order"])
-    if read_two_sided(refined) is None or int(meta["vertices"]) != len(refined.vertices):
+    names = attribute_names(order) + attribute_names(order, "BACK") + [AXIS_NAME]
+    nv = len(refined.vertices)
+    if int(meta.get("sides", 1)) != SIDES or int(meta["vertices"]) != nv or any(
+            refined.attributes.get(n) is None or len(refined.attributes[n].data) != nv for n in names):
         return False, "refined visibility bake incomplete: attributes missing: re-bake"
     if meta["source_hash"] != hash_fn(obj, "SELF"):
         return False, "stale refined visibility bake: the mesh changed since the bake (its copy is not drawn)"
