@@ -28,8 +28,8 @@ import numpy as np
 @dataclass(frozen=True)
 class RefineOptions:
     """Where and how far to refine (lengths in the points' space)."""
-    tolerance: float = 0.03        # midpoint error allowed, as a fraction of ``open_norm``
-    min_edge: float = 0.2          # edges this short are not split
+    tolerance: float = 0.06        # midpoint error allowed, as a fraction of ``open_norm`` (docs/decisions.md)
+    min_edge: float = 0.3          # edges this short are not split (a 1 m edge stops at 0.25 m)
     max_edge: float = 1.0          # edges this long are split whatever their midpoint says (no sample
                                    # point sees a shadow that falls between a large face's corners)
     max_levels: int = 6            # each level at most halves an edge
@@ -51,6 +51,9 @@ class RefinedMesh:
     corner_bary: np.ndarray
     baked: int
     levels: int
+
+
+_KEY = np.int64(1) << 32      # edge key: low vertex * _KEY + high vertex
 
 
 def _unit(v):
@@ -133,12 +136,14 @@ def _split(triangles, parent, bary, tri_edges, marked, mid_vertex):
     return np.concatenate(out_t), np.concatenate(out_p), np.concatenate(out_b)
 
 
-def refine_steps(points, normals, triangles, coeffs, options=RefineOptions()):
+def refine_steps(points, normals, triangles, coeffs, options=RefineOptions(), with_ends=False):
     """The refinement as a coroutine, for callers that bake in steps (progress, cancel).
 
     Yields ``(level, points (n, 3), normals (n, 3))``: the new points to bake; the caller sends back their
     ``(n, C)`` coefficients (``gen.send(c)``). Returns the :class:`RefinedMesh` (``StopIteration.value``).
     ``coeffs (V, C)``: the bake at the original vertices. Closing the generator stops refining.
+    ``with_ends``: yields ``(level, points, normals, end_mean (n, C))`` instead, the mean of the coefficients
+    at each new point's edge ends (what a caller fills a point's unusable values from, e.g. buried sides).
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n = _unit(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
@@ -151,9 +156,12 @@ def refine_steps(points, normals, triangles, coeffs, options=RefineOptions()):
     bary = np.broadcast_to(np.eye(3), (len(tris), 3, 3)).copy()
     limit = options.tolerance * options.open_norm
     level = 0
+    memo_keys = np.zeros(0, dtype=np.int64)          # edges (low * _KEY + high) whose midpoint was baked
+    memo_c = np.zeros((0, c.shape[1]))
 
-    def bake(pts, nrm):
-        out = np.asarray((yield level, pts, nrm), dtype=np.float64)
+    def bake(pts, nrm, ends):
+        request = (level, pts, nrm, 0.5 * (c[ends[:, 0]] + c[ends[:, 1]])) if with_ends else (level, pts, nrm)
+        out = np.asarray((yield request), dtype=np.float64)
         if out.ndim != 2 or out.shape != (len(pts), c.shape[1]):
             raise ValueError("bake returned %s for %d points of %d coefficients"
                              % (out.shape, len(pts), c.shape[1]))
@@ -168,8 +176,23 @@ def refine_steps(points, normals, triangles, coeffs, options=RefineOptions()):
             break
         mid_p = 0.5 * (p[pairs[cand, 0]] + p[pairs[cand, 1]])
         mid_n = _unit(n[pairs[cand, 0]] + n[pairs[cand, 1]])
-        mid_c = yield from bake(mid_p, mid_n)
-        baked += len(cand)
+        # an edge tested at an earlier level and kept has the same ends (vertices are only appended): its
+        # midpoint's bake is reused, not traced again
+        keys = pairs[cand, 0] * _KEY + pairs[cand, 1]
+        mid_c = np.empty((len(cand), c.shape[1]))
+        pos = np.searchsorted(memo_keys, keys)
+        hit = np.zeros(len(cand), dtype=bool)
+        if len(memo_keys):
+            hit = memo_keys[np.minimum(pos, len(memo_keys) - 1)] == keys
+        mid_c[hit] = memo_c[pos[hit]]
+        todo = np.flatnonzero(~hit)
+        if todo.size:
+            mid_c[todo] = yield from bake(mid_p[todo], mid_n[todo], pairs[cand[todo]])
+            baked += int(todo.size)
+            memo_keys = np.concatenate([memo_keys, keys[todo]])
+            memo_c = np.concatenate([memo_c, mid_c[todo]])
+            order = np.argsort(memo_keys, kind="stable")
+            memo_keys, memo_c = memo_keys[order], memo_c[order]
         err = np.linalg.norm(mid_c - 0.5 * (c[pairs[cand, 0]] + c[pairs[cand, 1]]), axis=1)
         err = np.where(length[cand] > options.max_edge, np.inf, err)   # forced splits rank first
         ranked = np.argsort(-err, kind="stable")
@@ -193,7 +216,7 @@ def refine_steps(points, normals, triangles, coeffs, options=RefineOptions()):
         have = known[new_edges] >= 0
         nc[have] = mid_c[known[new_edges][have]]
         if (~have).any():
-            nc[~have] = yield from bake(np_[~have], nn[~have])
+            nc[~have] = yield from bake(np_[~have], nn[~have], pairs[new_edges[~have]])
             baked += int((~have).sum())
         mid_vertex = np.full(len(pairs), -1, dtype=np.int64)
         mid_vertex[new_edges] = len(p) + np.arange(len(new_edges))
