@@ -169,3 +169,19 @@ def test_buried_floor_vertices_are_baked_at_the_visible_surface(blank):
         expect = SQRT_PI * (~hit).mean()
         assert abs(bake.front[v, 0] - expect) < 0.06 * SQRT_PI, (bake.front[v, 0], expect)
     assert bake.front[under, 0].min() > 0.3 * SQRT_PI            # no buried side stays black
+
+
+def test_bake_meta_of_a_large_bake_is_stored_whole(blank):
+    """A large scene's bake counts more rays than an ID property's C int holds (2^31): the meta is still
+    stored (as a float) with the attributes (the conference room's refined bake failed in its commit)."""
+    plane = grid_mesh("Big", 3, 2.0)
+    vis = np.zeros((9, 16), np.float32)
+    vis[:, 0] = SQRT_PI
+    axes = np.tile([0.0, 0.0, 1.0], (9, 1))
+    meta = {"order": 4, "vertices": 9, "mode": "SCENE", "rays": 16, "geometry_hash": "",
+            "rays_traced": 5_000_000_000}
+    prt_storage.write_two_sided(plane.data, vis, vis, axes, meta)
+    stored = prt_storage.read_meta(plane.data)
+    assert stored["rays_traced"] == 5e9 and stored["sides"] == 2 and stored["order"] == 4
+    front = prt_storage.read_visibility(plane.data)
+    assert np.allclose(front[:, 0], SQRT_PI)

@@ -95,6 +95,19 @@ def write_two_sided(mesh, front, back, axes, meta):
     write_visibility(mesh, f, meta, _back=(b, a))
 
 
+def meta_property(meta):
+    """``meta`` as an ID-property dict: ints, floats and strings as they are, except ints outside 32 bits
+    (ID properties hold C ints; a large bake's ``rays_traced`` passes 2^31), which become floats; anything
+    else becomes its string."""
+    def value(v):
+        if isinstance(v, bool) or not isinstance(v, (int, float, str)):
+            return str(v) if not isinstance(v, bool) else int(v)
+        if isinstance(v, int) and not -2 ** 31 <= v < 2 ** 31:
+            return float(v)
+        return v
+    return {str(k): value(v) for k, v in dict(meta).items()}
+
+
 def write_visibility(mesh, coeffs, meta, _back=None):
     """Store ``coeffs (V, K)`` and ``meta`` on ``mesh`` (replacing any previous bake; nothing else touched).
 
@@ -104,6 +117,7 @@ def write_visibility(mesh, coeffs, meta, _back=None):
     higher order (or of the other layout) are removed. The active / render colour attributes are kept.
     """
     c, order = _check_coeffs(mesh, coeffs)
+    stored = meta_property(meta)          # converted before anything is written
     colors = mesh.color_attributes
     active_name = colors.active_color_name
     render_name = colors[colors.render_color_index].name if 0 <= colors.render_color_index < len(colors) else None
@@ -125,7 +139,7 @@ def write_visibility(mesh, coeffs, meta, _back=None):
         colors.active_color_name = active_name
     if render_name and render_name in colors:
         colors.render_color_index = list(colors).index(colors[render_name])
-    mesh[META_KEY] = {k: (v if isinstance(v, (int, float, str)) else str(v)) for k, v in dict(meta).items()}
+    mesh[META_KEY] = stored
     mesh.update_tag()
 
 
