@@ -296,31 +296,23 @@ def test_deferred_commit_and_checked_geometry_give_the_same_hits():
         np.testing.assert_array_equal(t, t_ref)
 
 
-@pytest.mark.parametrize("path", ["direct", "embreex"])
-def test_direct_geometry_upload_matches_embreex_trianglemesh(monkeypatch, path):
+def test_direct_geometry_upload_matches_embreex_trianglemesh():
     """RayScene uploads its triangles straight into Embree's buffers where the layout checks pass (Linux
-    x64 here) and falls back to embreex's TriangleMesh otherwise: both give bit-identical first hits,
-    distances and back-face flags on a closed mesh seen from inside and outside."""
-    from shlight_addon.bake import ray_engine
+    x64 here); ``direct_upload=False`` (and the fallback when the checks fail) goes through embreex's
+    TriangleMesh: both give bit-identical first hits, distances and back-face flags on a closed mesh seen
+    from inside and outside."""
     import sys
     v, f = merge(uv_sphere((0, 0, 0), 1.0, rings=40, segments=70), quad((0, 0, -1.5), (4, 0, 0), (0, 4, 0)))
     rng = np.random.default_rng(2)
     d = rng.normal(size=(100000, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     o = rng.uniform(-2, 2, (len(d), 3))
-    monkeypatch.setattr(ray_engine, "DIRECT_GEOMETRY", False)
-    ref = RayScene(v, f)
+    ref = RayScene(v, f, direct_upload=False)
     assert ref.upload == "embreex"
     expect = ref.intersect(o, d)
-    if path == "embreex":  # the fallback when the layout checks fail
-        monkeypatch.setattr(ray_engine, "DIRECT_GEOMETRY", True)
-        monkeypatch.setattr(ray_engine, "_embree_handles", lambda *a: None)
-    else:
-        monkeypatch.setattr(ray_engine, "DIRECT_GEOMETRY", True)
     scene = RayScene(v, f)
-    if path == "direct" and sys.platform == "linux":
+    if sys.platform == "linux":
         assert scene.upload == "direct"
-    assert scene.upload == path or path == "direct"
     got = scene.intersect(o, d)
     assert 0.2 < (expect[0] >= 0).mean() < 0.9 and expect[2].any()
     for a, b in zip(got, expect):

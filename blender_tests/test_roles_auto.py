@@ -10,7 +10,7 @@ import pytest
 
 from helpers import make_mesh_object, shared_asset
 from shlight_addon.blender import roles, scene_arrays, viewport
-from shlight_addon.blender.properties import ROLE_ITEMS
+from shlight_addon.blender.roles import ROLE_ITEMS
 
 CUBE_V = [(x, y, z) for x in (0, 1) for y in (0, 1) for z in (0, 1)]
 CUBE_F = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]

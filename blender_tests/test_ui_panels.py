@@ -124,13 +124,13 @@ def test_object_menu_lists_every_operator():
     top = draw(types.SimpleNamespace(draw=menus.draw_object_menu), None)
     assert [a[0] for a, _k in top.of("menu")] == ["SHLIGHT_MT_object"]
     assert bpy.types.SHLIGHT_MT_object.bl_label == "SH Light"
-    listed = set(draw(bpy.types.SHLIGHT_MT_object, None).operators())
+    listed = set(draw(bpy.types.SHLIGHT_MT_object, types.SimpleNamespace(scene=bpy.context.scene)).operators())
     assert listed == _operator_ids() - {"shlight.bake_preset_add", "shlight.volume_preset_add"}
 
 
 def _menu_items():
     """Labels of the Object > SH Light menu's items (operator labels, text overrides, enum menus)."""
-    rec = draw(bpy.types.SHLIGHT_MT_object, None)
+    rec = draw(bpy.types.SHLIGHT_MT_object, types.SimpleNamespace(scene=bpy.context.scene))
     labels = set()
     for a, k in rec.of("operator") + rec.of("operator_menu_enum"):
         category, name = a[0].split(".")

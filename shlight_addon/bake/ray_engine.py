@@ -13,6 +13,7 @@ Conventions:
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
+from functools import lru_cache
 
 import numpy as np
 
@@ -38,31 +39,24 @@ def thread_pool():
     return _pool
 
 
-_blas = None  # (get, set) of numpy's OpenBLAS thread count, False when not found
-
-
+@lru_cache(maxsize=None)
 def _openblas():
-    global _blas
-    if _blas is None:
-        _blas = False
-        try:
-            import ctypes
-            import glob
-            libs = os.path.join(os.path.dirname(np.__file__) + ".libs", "libopenblas*")
-            for path in glob.glob(libs):
-                lib = ctypes.CDLL(path)
-                for suffix in ("64_", ""):
-                    get = getattr(lib, "openblas_get_num_threads" + suffix, None)
-                    put = getattr(lib, "openblas_set_num_threads" + suffix, None)
-                    if get is not None and put is not None:
-                        put.argtypes = [ctypes.c_int]
-                        _blas = (get, put)
-                        break
-                if _blas:
-                    break
-        except Exception:
-            _blas = False
-    return _blas
+    """``(get, set)`` of numpy's OpenBLAS thread count, or None when not found (looked up once)."""
+    try:
+        import ctypes
+        import glob
+        libs = os.path.join(os.path.dirname(np.__file__) + ".libs", "libopenblas*")
+        for path in glob.glob(libs):
+            lib = ctypes.CDLL(path)
+            for suffix in ("64_", ""):
+                get = getattr(lib, "openblas_get_num_threads" + suffix, None)
+                put = getattr(lib, "openblas_set_num_threads" + suffix, None)
+                if get is not None and put is not None:
+                    put.argtypes = [ctypes.c_int]
+                    return get, put
+    except Exception:
+        pass
+    return None
 
 
 class single_threaded_blas:
@@ -76,7 +70,7 @@ class single_threaded_blas:
     def __enter__(self):
         blas = _openblas()
         self._saved = None
-        if blas:
+        if blas is not None:
             self._saved = int(blas[0]())
             blas[1](1)
         return self
@@ -124,55 +118,51 @@ def _require_modules():
 #: embreex's ``TriangleMesh``, which copies element by element with Python-level indexing while holding
 #: the GIL (~35 ms for the bunny's 35k vertices / 69k triangles, the largest fixed cost of a bake).
 #: Used only when the Embree library embreex loaded is found and the layout checks of
-#: :func:`_embree_handles` pass; otherwise (or with this set False) ``TriangleMesh`` is used.
-DIRECT_GEOMETRY = True
-_direct_api = None  # ctypes functions of the loaded Embree library, or False
+#: :func:`_embree_handles` pass; otherwise (or with ``RayScene(direct_upload=False)``) ``TriangleMesh`` is used.
 
 _RTC_GEOMETRY_TYPE_TRIANGLE, _RTC_BUFFER_TYPE_INDEX, _RTC_BUFFER_TYPE_VERTEX = 0, 0, 1
 _RTC_FORMAT_UINT3, _RTC_FORMAT_FLOAT3 = 0x5003, 0x9003  # embree4/rtcore_common.h
 _RTC_DEVICE_PROPERTY_VERSION = 0
 
 
+@lru_cache(maxsize=None)
 def _embree_api():
-    """ctypes bindings of the Embree library embreex itself uses, or False.
+    """ctypes bindings of the Embree library embreex itself uses, or None (looked up once).
 
     That is the ``libembree4`` in embreex's own ``embreex.libs`` folder, and only if it is already
     mapped (``/proc/self/maps``: no second copy is loaded) and no other Embree (Blender bundles one)
     provides the same symbols in the global scope, where embreex's calls could bind to it instead.
     """
-    global _direct_api
-    if _direct_api is None:
-        _direct_api = False
-        try:
-            import ctypes
-            import embreex
-            libs = os.path.realpath(os.path.dirname(embreex.__file__)) + ".libs" + os.sep
-            with open("/proc/self/maps") as maps:
-                paths = {line.split()[-1] for line in maps if "libembree4" in line}
-            paths = [p for p in paths if os.path.realpath(p).startswith(libs) and os.path.isfile(p)]
-            lib = ctypes.CDLL(paths[0]) if len(paths) == 1 else None
-            if lib is not None:
-                try:
-                    public = ctypes.cast(ctypes.CDLL(None).rtcNewGeometry, ctypes.c_void_p).value
-                except AttributeError:
-                    public = None
-                if public is not None and public != ctypes.cast(lib.rtcNewGeometry, ctypes.c_void_p).value:
-                    lib = None
-            if lib is not None:
-                vp, sz = ctypes.c_void_p, ctypes.c_size_t
-                sig = {"rtcNewGeometry": (vp, [vp, ctypes.c_int]),
-                       "rtcSetNewGeometryBuffer": (vp, [vp, ctypes.c_int, ctypes.c_uint, ctypes.c_int, sz, sz]),
-                       "rtcCommitGeometry": (None, [vp]), "rtcAttachGeometry": (ctypes.c_uint, [vp, vp]),
-                       "rtcReleaseGeometry": (None, [vp]), "rtcGetDeviceError": (ctypes.c_int, [vp]),
-                       "rtcGetDeviceProperty": (ctypes.c_ssize_t, [vp, ctypes.c_int]),
-                       "rtcGetSceneDevice": (vp, [vp]), "rtcReleaseDevice": (None, [vp])}
-                for name, (res, args) in sig.items():
-                    fn = getattr(lib, name)
-                    fn.restype, fn.argtypes = res, args
-                _direct_api = lib
-        except Exception:
-            _direct_api = False
-    return _direct_api
+    try:
+        import ctypes
+        import embreex
+        libs = os.path.realpath(os.path.dirname(embreex.__file__)) + ".libs" + os.sep
+        with open("/proc/self/maps") as maps:
+            paths = {line.split()[-1] for line in maps if "libembree4" in line}
+        paths = [p for p in paths if os.path.realpath(p).startswith(libs) and os.path.isfile(p)]
+        lib = ctypes.CDLL(paths[0]) if len(paths) == 1 else None
+        if lib is not None:
+            try:
+                public = ctypes.cast(ctypes.CDLL(None).rtcNewGeometry, ctypes.c_void_p).value
+            except AttributeError:
+                public = None
+            if public is not None and public != ctypes.cast(lib.rtcNewGeometry, ctypes.c_void_p).value:
+                lib = None
+        if lib is not None:
+            vp, sz = ctypes.c_void_p, ctypes.c_size_t
+            sig = {"rtcNewGeometry": (vp, [vp, ctypes.c_int]),
+                   "rtcSetNewGeometryBuffer": (vp, [vp, ctypes.c_int, ctypes.c_uint, ctypes.c_int, sz, sz]),
+                   "rtcCommitGeometry": (None, [vp]), "rtcAttachGeometry": (ctypes.c_uint, [vp, vp]),
+                   "rtcReleaseGeometry": (None, [vp]), "rtcGetDeviceError": (ctypes.c_int, [vp]),
+                   "rtcGetDeviceProperty": (ctypes.c_ssize_t, [vp, ctypes.c_int]),
+                   "rtcGetSceneDevice": (vp, [vp]), "rtcReleaseDevice": (None, [vp])}
+            for name, (res, args) in sig.items():
+                fn = getattr(lib, name)
+                fn.restype, fn.argtypes = res, args
+            return lib
+    except Exception:
+        pass
+    return None
 
 
 def _embree_handles(scene, device, rtcore_scene, rtcore):
@@ -186,7 +176,7 @@ def _embree_handles(scene, device, rtcore_scene, rtcore):
     """
     import ctypes
     api = _embree_api()
-    if not api or type(scene) is not rtcore_scene.EmbreeScene or type(device) is not rtcore.EmbreeDevice:
+    if api is None or type(scene) is not rtcore_scene.EmbreeScene or type(device) is not rtcore.EmbreeDevice:
         return None
     if rtcore_scene.EmbreeScene.__basicsize__ != 40 or rtcore.EmbreeDevice.__basicsize__ != 24:
         return None
@@ -288,10 +278,11 @@ class RayScene:
     returned by :meth:`intersect` index the *input* ``faces``. ``checked=True``: the caller has run
     :func:`validate_mesh` on this geometry (or on each of its parts) already; the zero-area pass is
     skipped and such triangles stay in the scene (Embree never reports a hit on them).
-    ``commit=False`` defers the BVH build to :meth:`commit` (or the first query).
+    ``commit=False`` defers the BVH build to :meth:`commit` (or the first query). ``direct_upload=False``
+    always goes through embreex's ``TriangleMesh`` (the same scene, ~35 ms slower on the bunny).
     """
 
-    def __init__(self, vertices, faces, batch=DEFAULT_BATCH, commit=True, checked=False):
+    def __init__(self, vertices, faces, batch=DEFAULT_BATCH, commit=True, checked=False, direct_upload=True):
         rtcore_scene, TriangleMesh, rtcore = _require_modules()
         if checked:
             v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
@@ -317,7 +308,7 @@ class RayScene:
         self._scene = rtcore_scene.EmbreeScene(self._device)
         #: how the geometry reached Embree: "direct" (:func:`_upload_triangles`) or "embreex" (TriangleMesh)
         self.upload = "embreex"
-        handles = _embree_handles(self._scene, self._device, rtcore_scene, rtcore) if DIRECT_GEOMETRY else None
+        handles = _embree_handles(self._scene, self._device, rtcore_scene, rtcore) if direct_upload else None
         if handles is not None and _upload_triangles(*handles, self.vertices, self.faces):
             self.upload = "direct"
         else:

@@ -238,7 +238,7 @@ class VisibilityBake:
         with single_threaded_blas():  # the workers already use every core
             try:
                 ahead = []
-                if chunks and not getattr(self.scene, "committed", True):
+                if chunks and not self.scene.committed:
                     # Embree builds its BVH on one worker without the GIL: prepare the first chunks'
                     # rays on this thread meanwhile (the other core would otherwise wait)
                     commit = pool.submit(self.scene.commit)

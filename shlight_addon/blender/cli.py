@@ -225,11 +225,12 @@ def cli_main(argv):
         args = parser.parse_args(list(argv))
     except SystemExit as exc:  # --help (0) or a usage error (2): argparse has printed why
         return exc.code if isinstance(exc.code, int) else 2
+    args.saved = None       # the saved file's path, set by the save step
     try:
         run_command(args)
     except CommandError as exc:
         say("error: %s" % exc)
-        if args.command != "render" and not getattr(args, "saved", None):
+        if args.command != "render" and not args.saved:
             say("nothing was saved")
         return 1
     say("%s: done" % args.command)

@@ -18,6 +18,25 @@ def shader_depth_write(info, mode="ANY"):
         declare(mode)
 
 
+def action_slot(owner):
+    """The action slot of an ``AnimData`` or NLA strip, or None: ``action_slot`` exists from Blender 4.4."""
+    return getattr(owner, "action_slot", None)
+
+
+def action_fcurves(action, slot):
+    """F-curves of ``action`` for ``slot``: a slotted action's channel bag (Blender 4.4+, through
+    ``bpy_extras.anim_utils.action_get_channelbag_for_slot``), else a legacy action's ``Action.fcurves``
+    (gone in 5.0)."""
+    if slot is not None:
+        try:
+            from bpy_extras.anim_utils import action_get_channelbag_for_slot
+        except ImportError:     # before 4.4 (no slots there either)
+            action_get_channelbag_for_slot = None
+        if action_get_channelbag_for_slot is not None:
+            bag = action_get_channelbag_for_slot(action, slot)
+            return list(bag.fcurves) if bag is not None else []
+    return list(getattr(action, "fcurves", ()))
+
 
 def finalisation_crashes():
     """Whether Python's own finalisation crashes in this process: the ``bpy`` *module* (no Blender

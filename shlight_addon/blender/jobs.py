@@ -16,6 +16,7 @@ Job operators are ``{'UNDO'}`` without ``'REGISTER'``: no Adjust Last Operation 
 re-runs a multi-second job through ``execute`` without progress; their settings live in the panels.
 """
 import sys
+import threading
 import time
 import traceback
 
@@ -23,18 +24,18 @@ import bpy
 
 from ..errors import CancelledError, ShlightError
 
-_cancel_requested = False
+#: set by :func:`request_cancel` (any thread), taken by the running job at its next step
+_CANCEL_REQUEST = threading.Event()
 
 
 def request_cancel():
     """Ask the running job to stop at its next step (nothing will be written)."""
-    global _cancel_requested
-    _cancel_requested = True
+    _CANCEL_REQUEST.set()
 
 
 def _take_cancel_request():
-    global _cancel_requested
-    flag, _cancel_requested = _cancel_requested, False
+    flag = _CANCEL_REQUEST.is_set()
+    _CANCEL_REQUEST.clear()
     return flag
 
 
@@ -51,6 +52,8 @@ class Job:
         """Write the finished result to Blender data; return a one-line summary for the report."""
         raise NotImplementedError
 
+    #: ``(level, message)`` pairs reported after the commit (``{'INFO'}``, ``{'WARNING'}`` levels)
+    notes = ()
     status = ""  # optional live detail ("object 2/5: Room"), shown beside the percentage
 
 
@@ -131,7 +134,7 @@ class JobOperatorMixin:
             summary = job.commit(context)
         except Exception as exc:
             return self._fail(job.title, exc)
-        for level, message in getattr(job, "notes", ()):
+        for level, message in job.notes:
             self.report({level}, message)
         if summary:
             self.report({"INFO"}, summary)

@@ -198,7 +198,7 @@ def scene_lighting(scene, depsgraph, order, model=None):
     """
     warnings = []
     if model is None:
-        model = getattr(getattr(scene, "shlight", None), "light_model", "SH")
+        model = scene.shlight.light_model
     if model not in LIGHT_MODELS:
         raise ShlightError("unknown light model %r (one of %s)" % (model, ", ".join(LIGHT_MODELS)))
     source = _world_source(scene.world, warnings)

@@ -15,10 +15,10 @@ class SHLIGHT_MT_object(bpy.types.Menu):
         layout.operator_menu_enum("shlight.set_role", "role", icon="GROUP")
         layout.separator()
         op = layout.operator("shlight.bake_visibility", text="Bake Visibility (Scene)", icon="SCENE_DATA")
-        refine = getattr(getattr(context, "scene", None), "shl_refine", None)
-        op.mode, op.refine = "SCENE", bool(refine is not None and refine.enabled)
+        refine = context.scene.shl_refine.enabled
+        op.mode, op.refine = "SCENE", refine
         op = layout.operator("shlight.bake_visibility", text="Bake Visibility (Self)", icon="OBJECT_DATA")
-        op.mode, op.refine = "SELF", bool(refine is not None and refine.enabled)
+        op.mode, op.refine = "SELF", refine
         layout.separator()
         layout.operator("shlight.add_volume", icon="ADD")
         layout.operator("shlight.bake_volume", icon="LIGHTPROBE_VOLUME")

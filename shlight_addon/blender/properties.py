@@ -10,24 +10,11 @@ import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, IntVectorProperty,
                        PointerProperty, StringProperty)
 
-#: the numbers are stored in .blend files: STATIC..IGNORE keep the numbers they had before AUTO existed
-ROLE_ITEMS = (
-    ("AUTO", "Auto", "Chosen from what the object is: Dynamic when an armature, shape keys or animated "
-                     "modifiers deform it, Static Moving when only its transform is animated, Static otherwise; "
-                     "cameras and lights are ignored", 4),
-    ("STATIC", "Static", "Never moves: receives baked visibility, casts into visibility bakes and volumes", 0),
-    ("STATIC_MOVING", "Static Moving", "Rigid and moving (a car, a door): bakes its own shadows (Bake Self), "
-                                       "lit through volumes, casts through Shadow Spheres", 1),
-    ("DYNAMIC", "Dynamic", "Deforming (a walker): lit through volumes, casts through Shadow Spheres", 2),
-    ("IGNORE", "Ignore", "Neither casts nor receives SH Light shadows", 3),
-)
-
-#: what AUTO resolves to (the read-only ``Object.shlight.resolved_role``), numbered as in ROLE_ITEMS
-RESOLVED_ROLE_ITEMS = tuple(item for item in ROLE_ITEMS if item[0] != "AUTO")
+from .ops_spheres import set_spheres_shown
+from .roles import RESOLVED_ROLE_ITEMS, ROLE_ITEMS, resolved_role
 
 
 def _get_resolved_role(self):
-    from .roles import resolved_role
     role = resolved_role(self.id_data)
     return next(item[-1] for item in RESOLVED_ROLE_ITEMS if item[0] == role)
 
@@ -90,7 +77,6 @@ class SHLIGHT_PG_object(bpy.types.PropertyGroup):
 
 
 def _show_spheres_update(self, context):
-    from .ops_spheres import set_spheres_shown
     set_spheres_shown(self.show_spheres)
     _tag_redraw(self, context)
 

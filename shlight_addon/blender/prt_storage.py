@@ -245,7 +245,7 @@ def bake_status(obj, scene_order=None, hash_fn=None):
     if obj is None or getattr(obj, "type", None) != "MESH":
         return False, "not a mesh"
     mesh = obj.data
-    refined = getattr(mesh, "shl_refined", None)     # a refined copy holds the bake (blender/prt_refined.py)
+    refined = mesh.shl_refined     # a refined copy holds the bake (blender/prt_refined.py)
     if refined is not None:
         return _refined_status(obj, refined, scene_order, hash_fn or geometry_hash)
     meta = read_meta(mesh)

@@ -124,7 +124,7 @@ class SHLIGHT_RE_engine(bpy.types.RenderEngine):
     # ------------------------------------------------------------------------------------ final render
     def update_render_passes(self, scene=None, renderlayer=None):
         self.register_pass(scene, renderlayer, "Combined", 4, "RGBA", "COLOR")
-        if getattr(renderlayer, "shlight_use_pass_visibility", False):
+        if renderlayer.shlight_use_pass_visibility:
             self.register_pass(scene, renderlayer, "Visibility", 3, "RGB", "COLOR")
         if renderlayer.use_pass_z:
             self.register_pass(scene, renderlayer, "Depth", 1, "Z", "VALUE")
@@ -142,7 +142,7 @@ class SHLIGHT_RE_engine(bpy.types.RenderEngine):
         if _cancel_requested(self, scene):
             self._stop(frame)
             return
-        use_vis = bool(getattr(layer, "shlight_use_pass_visibility", False))
+        use_vis = layer.shlight_use_pass_visibility
         t0 = time.perf_counter()
         try:
             passes = render_passes(depsgraph, width, height, visibility=use_vis)

@@ -13,7 +13,22 @@ is:
 """
 import bpy
 
-from .properties import ROLE_ITEMS
+from . import compat
+
+#: the numbers are stored in .blend files: STATIC..IGNORE keep the numbers they had before AUTO existed
+ROLE_ITEMS = (
+    ("AUTO", "Auto", "Chosen from what the object is: Dynamic when an armature, shape keys or animated "
+                     "modifiers deform it, Static Moving when only its transform is animated, Static otherwise; "
+                     "cameras and lights are ignored", 4),
+    ("STATIC", "Static", "Never moves: receives baked visibility, casts into visibility bakes and volumes", 0),
+    ("STATIC_MOVING", "Static Moving", "Rigid and moving (a car, a door): bakes its own shadows (Bake Self), "
+                                       "lit through volumes, casts through Shadow Spheres", 1),
+    ("DYNAMIC", "Dynamic", "Deforming (a walker): lit through volumes, casts through Shadow Spheres", 2),
+    ("IGNORE", "Ignore", "Neither casts nor receives SH Light shadows", 3),
+)
+
+#: what AUTO resolves to (the read-only ``Object.shlight.resolved_role``), numbered as in ROLE_ITEMS
+RESOLVED_ROLE_ITEMS = tuple(item for item in ROLE_ITEMS if item[0] != "AUTO")
 
 RESOLVED_ROLES = ("STATIC", "STATIC_MOVING", "DYNAMIC", "IGNORE")
 
@@ -36,28 +51,15 @@ def _animated_paths(id_data):
     if ad is None:
         return []
     paths = [d.data_path for d in ad.drivers]
-    actions = [(ad.action, getattr(ad, "action_slot", None))]
+    actions = [(ad.action, compat.action_slot(ad))]
     for track in ad.nla_tracks:
         if not track.mute:
-            actions += [(s.action, getattr(s, "action_slot", None)) for s in track.strips if not s.mute]
+            actions += [(s.action, compat.action_slot(s)) for s in track.strips if not s.mute]
     for action, slot in actions:
         if action is None:
             continue
-        paths += [fc.data_path for fc in _action_fcurves(action, slot)]
+        paths += [fc.data_path for fc in compat.action_fcurves(action, slot)]
     return paths
-
-
-def _action_fcurves(action, slot):
-    """F-curves of ``action`` for ``slot`` (slotted actions, Blender 4.4+), or all of a legacy action's."""
-    if slot is not None:
-        try:
-            from bpy_extras.anim_utils import action_get_channelbag_for_slot
-        except ImportError:
-            action_get_channelbag_for_slot = None
-        if action_get_channelbag_for_slot is not None:
-            bag = action_get_channelbag_for_slot(action, slot)
-            return list(bag.fcurves) if bag is not None else []
-    return list(getattr(action, "fcurves", ()))
 
 
 def _deform_reason(obj, paths):
@@ -104,7 +106,7 @@ def _moves(obj, paths, depth=0):
 
 def auto_role(obj):
     """``(role, reason)`` that ``AUTO`` resolves to for ``obj`` (reason: a few words for the panel)."""
-    if getattr(obj.shlight, "kind", "NONE") != "NONE":
+    if obj.shlight.kind != "NONE":
         return "IGNORE", "shlight's own empty"
     if obj.type in NO_SURFACE_TYPES:
         return "IGNORE", "no surfaces (%s)" % obj.type.lower().replace("_", " ")

@@ -10,56 +10,28 @@ Functions of the product matrix ``M_g`` (:func:`products.product_matrix`) acting
   regularised form whose single-sphere values match the public SHEXP tables.
 * DC isolation: ``exp*(f) = exp(f_0 / sqrt(4 pi)) exp*(f^)`` with ``f^`` = f without its DC term.
 * :func:`exp_exact`: eigen-decomposition of ``M_f`` (reference, offline).
+  :func:`sh_log` and :func:`exp_exact` live in :mod:`exact_logexp` (the tables are fitted with them).
 * :func:`exp_ol`: optimal linear ``exp*(f^) ~ a(|f^|) 1 + b(|f^|) f^`` from :func:`tables.ol_table`.
 * :func:`exp_hde`: scaling and squaring: ``k = ceil(log2(|f^|/tau))`` halvings, OL at the small
   argument, then k projected squarings (triple products).
 All functions take ``(..., K)`` arrays, coefficients on the last axis.
 """
-from math import pi, sqrt
-
 import numpy as np
 
 from ..errors import SHInputError
 
-from .products import product_matrix, square, _coeff_count
+from .basis import SQRT_4PI
+from .exact_logexp import LOG_EPS_REL, exp_exact, sh_log
+from .products import square, _coeff_count
+from .tables import ol_table
 
-SQRT_4PI = sqrt(4.0 * pi)
-#: relative eigenvalue clamp of the regularised log (peer SHEXP value)
-LOG_EPS_REL = 0.02
+__all__ = ["HDE_MAX_SQUARINGS", "HDE_TAU", "LOG_EPS_REL", "SQRT_4PI", "exp_exact", "exp_hde", "exp_ol",
+           "hde_squarings", "sh_log", "split_dc"]
+
 #: HDE threshold on |f^| before OL (peer GLSL value)
 HDE_TAU = 0.25
 #: most squarings HDE performs (the GLSL loop bound); |f^| up to tau * 2^16 is covered
 HDE_MAX_SQUARINGS = 16
-
-
-def _q(x):
-    """ln(x) / (x - 1), continuous at x = 1."""
-    d = x - 1.0
-    small = np.abs(d) < 1e-6
-    safe = np.where(small, 2.0, x)
-    return np.where(small, 1.0 - 0.5 * d + d * d / 3.0, np.log(safe) / np.where(small, 1.0, safe - 1.0))
-
-
-def sh_log(g, eps_rel=LOG_EPS_REL):
-    """Regularised SH log of ``g (..., K)`` (a visibility-like vector). Returns ``(..., K)``.
-
-    Eigenvalues of ``M_g`` below ``eps_rel * max eigenvalue`` are raised to it (visibility vectors have
-    near-zero or negative eigenvalues where ln is undefined). Raises ValueError for non-finite input
-    or a vector whose product matrix has no positive eigenvalue.
-    """
-    g = np.asarray(g, dtype=np.float64)
-    if not np.all(np.isfinite(g)):
-        raise SHInputError("SH vector contains NaN or infinite values")
-    _coeff_count(g)
-    d, r = np.linalg.eigh(product_matrix(g))
-    top = d[..., -1:]
-    if np.any(top <= 0.0):
-        raise SHInputError("product matrix has no positive eigenvalue: the log of this SH vector is undefined")
-    dc = np.maximum(d, eps_rel * top)
-    h = g.copy()
-    h[..., 0] -= SQRT_4PI
-    proj = np.einsum("...ji,...j->...i", r, h)
-    return np.einsum("...ij,...j->...i", r, _q(dc) * proj)
 
 
 def split_dc(f):
@@ -68,15 +40,6 @@ def split_dc(f):
     f_hat = f.copy()
     f_hat[..., 0] = 0.0
     return np.exp(f[..., 0] / SQRT_4PI), f_hat
-
-
-def exp_exact(f):
-    """``exp*(f) = exp(M_f) 1`` by eigen-decomposition of the product matrix; ``(..., K)`` -> ``(..., K)``."""
-    f = np.asarray(f, dtype=np.float64)
-    _coeff_count(f)
-    d, r = np.linalg.eigh(product_matrix(f))
-    # exp(M) 1 = R exp(D) R^T 1 and R^T 1 = sqrt(4 pi) * (first row of R)
-    return np.einsum("...ij,...j->...i", r, np.exp(d) * r[..., 0, :] * SQRT_4PI)
 
 
 def _ol_apply(f_hat, table):
@@ -95,7 +58,6 @@ def exp_ol(f, table=None):
     f = np.asarray(f, dtype=np.float64)
     order = _coeff_count(f)
     if table is None:
-        from .tables import ol_table
         table = ol_table(order)
     scale, f_hat = split_dc(f)
     return _ol_apply(f_hat, table) * scale[..., None]
@@ -120,7 +82,6 @@ def exp_hde(f, tau=HDE_TAU, table=None):
     if tau <= 0.0:
         raise SHInputError("HDE threshold tau must be positive")
     if table is None:
-        from .tables import ol_table
         table = ol_table(order)
     scale, f_hat = split_dc(f)
     lead = f.shape[:-1]

@@ -19,8 +19,8 @@ import numpy as np
 
 from ..errors import SHInputError
 
-from .basis import check_order, sh_index
-from .logexp import LOG_EPS_REL, SQRT_4PI, exp_exact, sh_log
+from .basis import SQRT_4PI, check_order, sh_index
+from .exact_logexp import LOG_EPS_REL, exp_exact, sh_log
 from .sampling import fibonacci_sphere
 from .zonal import rotate_zonal, sphere_visibility_zonal
 
@@ -68,6 +68,7 @@ class BlockerLogTable:
         f = sh_log(zonal_to_full(vis), eps_rel)
         self.values64 = f[:, zonal_indices(self.order)].reshape(op.shape + (self.order,))
         self.values = self.values64.astype(np.float32)
+        self._rows64 = None      # float64 rows for lookup_rows, made on first use
 
     def lookup(self, alpha, opacity=1.0):
         """Bilinear lookup: alpha ``(M,)`` radians (clamped to [0, pi/2]), opacity scalar or ``(M,)`` in [0, 1].
@@ -87,7 +88,7 @@ class BlockerLogTable:
         if not (np.all(np.isfinite(a)) and np.all(np.isfinite(o))):
             raise SHInputError("blocker angle or opacity contains NaN or infinite values")
         n_a = self.alpha.size
-        rows = getattr(self, "_rows64", None)
+        rows = self._rows64
         if rows is None:        # (order, n_op * n_alpha) float64 copy of the float32 table
             rows = self._rows64 = np.ascontiguousarray(self.values.astype(np.float64).reshape(-1, self.order).T)
         ia, ta = _uniform_lerp(a, n_a, ALPHA_MAX)

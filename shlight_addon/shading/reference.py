@@ -33,7 +33,7 @@ import numpy as np
 
 from ..errors import ShlightError
 from ..sh.basis import SQRT_4PI, band_of_index, check_order, eval_basis, sh_count
-from .lighting import cap_irradiance, local_light_caps, sharpen_gain, sun_caps
+from .lighting import Lighting, cap_irradiance, local_light_caps, sharpen_gain, sun_caps
 
 
 @dataclass
@@ -361,7 +361,8 @@ def shade(points, normals, albedo, lighting, order=4, vis_static=None, receivers
         v = np.sum(vis * cosine_lobes(nrm, order), axis=1) / pi
         return np.repeat(v[:, None], 3, axis=1)
     caps = []
-    if hasattr(lighting, "local_sh"):
+    is_lighting = isinstance(lighting, Lighting)
+    if is_lighting:
         lsh = np.asarray(lighting.distant, float)[:k]
         caps = local_light_caps(pts, lighting.points, lighting.areas)
     else:
@@ -372,8 +373,8 @@ def shade(points, normals, albedo, lighting, order=4, vis_static=None, receivers
         if clipped is not None:
             e = e * light_unblocked(dirs, alpha, *clipped)
         irr = irr + radiance * e[:, None]
-    if getattr(lighting, "suns", None):
+    if is_lighting and lighting.suns:
         irr = irr + distant_caps_light(nrm, vs, sun_caps(lighting.suns), order, clipped)
-    if getattr(lighting, "world_cells", None) is not None:
+    if is_lighting and lighting.world_cells is not None:
         irr = irr + world_cells_light(nrm, vs, vis if vb is not None else None, lighting.world_cells, order)
     return np.broadcast_to(np.asarray(albedo, float), (n, 3)) / pi * irr
