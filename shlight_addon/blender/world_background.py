@@ -10,16 +10,20 @@ with the depth test LESS_EQUAL at depth 1.0, so it fills only the pixels no rece
 import gpu
 import numpy as np
 
+from ..shading.ubo_layout import Block, Field
 from . import draw, lighting_arrays
+
+#: the pass's uniform block (instance ``shd_world``): inverse view-projection, colour x strength, image flag
+BLOCK = Block("ShlWorldBlock", [Field("inv_vp", "mat4"), Field("color", "vec4"), Field("use_image", "int")])
 
 _FRAGMENT = """
 void main()
 {
-  vec4 far = shd_inv_vp * vec4(ndc, 1.0, 1.0);
-  vec4 near = shd_inv_vp * vec4(ndc, -1.0, 1.0);
+  vec4 far = shd_world.inv_vp * vec4(ndc, 1.0, 1.0);
+  vec4 near = shd_world.inv_vp * vec4(ndc, -1.0, 1.0);
   vec3 d = normalize(far.xyz / far.w - near.xyz / near.w);
-  vec3 c = shd_color.rgb;
-  if (shd_use_image != 0) {
+  vec3 c = shd_world.color.rgb;
+  if (shd_world.use_image != 0) {
     float u = 0.5 - atan(d.y, d.x) / 6.283185307179586;
     float v = 0.5 + asin(clamp(d.z, -1.0, 1.0)) / 3.141592653589793;
     /* bilinear, wrapping around in u (as the Environment Texture's Linear interpolation) */
@@ -47,9 +51,8 @@ def _build_shader():
     iface = gpu.types.GPUStageInterfaceInfo("shlight_world_iface")
     iface.smooth("VEC2", "ndc")
     info = gpu.types.GPUShaderCreateInfo()
-    info.push_constant("MAT4", "shd_inv_vp")
-    info.push_constant("VEC4", "shd_color")
-    info.push_constant("INT", "shd_use_image")
+    info.typedef_source(BLOCK.glsl())
+    info.uniform_buf(0, BLOCK.name, "shd_world")
     info.sampler(0, "FLOAT_2D", "shd_image")
     info.vertex_in(0, "VEC2", "pos")
     info.vertex_out(iface)
@@ -97,16 +100,15 @@ class WorldBackground:
 
     def draw(self, view_matrix, projection_matrix):
         """Draw into the bound framebuffer (its depth buffer decides which pixels are background)."""
-        from mathutils import Matrix
         shader, batch = self._shader, self._batch
         inv_vp = np.linalg.inv(np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64))
+        ubo = gpu.types.GPUUniformBuf(BLOCK.pack({"inv_vp": inv_vp, "color": list(self.color) + [1.0],
+                                                  "use_image": int(self.image is not None)}))
         gpu.state.depth_test_set("LESS_EQUAL")
         gpu.state.depth_mask_set(False)
         gpu.state.blend_set("NONE")
         shader.bind()
-        shader.uniform_float("shd_inv_vp", Matrix(inv_vp.tolist()))
-        shader.uniform_float("shd_color", tuple(float(c) for c in self.color) + (1.0,))
-        shader.uniform_int("shd_use_image", 1 if self.image is not None else 0)
+        shader.uniform_block("shd_world", ubo)
         shader.uniform_sampler("shd_image", self.texture)
         batch.draw(shader)
         gpu.state.depth_test_set("NONE")

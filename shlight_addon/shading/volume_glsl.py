@@ -15,13 +15,9 @@ Layout of one volume (:func:`volume_texture_data`): a 3D ``RGBA32F`` texture of 
 (``valid`` 1 or 0), the coefficients being the *filled* ones (an invalid probe carries its nearest valid
 probe's vector, used only by cells with no valid corner). numpy shape ``(nz, ny, nx*T, 4)``, x fastest.
 
-Uniform block (std140), GLSL type ``ShlVolumeBlock``, instance ``shl_vol``::
-
-    struct ShlVolumeBlock {
-      mat4 world_to_box[SHL_MAX_VOLUMES];  // world -> box [-1, 1]^3
-      vec4 resolution[SHL_MAX_VOLUMES];    // xyz probes per axis, w unused
-      vec4 info;                           // x = number of volumes in use
-    };
+Uniform block :data:`BLOCK` (:mod:`.ubo_layout`, std140), GLSL type ``ShlVolumeBlock``, instance ``shl_vol``:
+``mat4 world_to_box[MAX_VOLUMES]`` (world -> box ``[-1, 1]^3``), ``vec4 resolution[MAX_VOLUMES]`` (xyz probes
+per axis), ``vec4 info`` (x = number of volumes in use).
 
 Samplers ``shl_vol_tex0 .. shl_vol_tex{MAX_VOLUMES-1}`` (``FLOAT_3D``); unused ones get a dummy texture.
 """
@@ -32,11 +28,14 @@ import numpy as np
 from ..bake.probe_volume import INSIDE_EPS
 from ..sh.basis import SQRT_4PI, check_order, sh_count
 from ..small_linalg import inv4
+from .ubo_layout import Block, Field
 
 MAX_VOLUMES = 4
 UBO_TYPE = "ShlVolumeBlock"
 UBO_NAME = "shl_vol"
 SAMPLER_PREFIX = "shl_vol_tex"
+BLOCK = Block(UBO_TYPE, [Field("world_to_box", "mat4", MAX_VOLUMES), Field("resolution", "vec4", MAX_VOLUMES),
+                         Field("info", "vec4")])
 
 
 def texels_per_probe(order):
@@ -81,25 +80,19 @@ def ordered_grids(grids):
 
 
 def uniform_block_data(grids):
-    """Bytes of ``ShlVolumeBlock`` for ``grids`` already in lookup order (:func:`ordered_grids`)."""
-    mats = np.zeros((MAX_VOLUMES, 4, 4), dtype=np.float32)
-    res = np.zeros((MAX_VOLUMES, 4), dtype=np.float32)
-    for i, g in enumerate(grids[:MAX_VOLUMES]):
-        inv = inv4(g.matrix)
-        mats[i] = inv.T  # GLSL matrices are column-major: store columns contiguously
+    """Bytes of :data:`BLOCK` for ``grids`` already in lookup order (:func:`ordered_grids`)."""
+    grids = list(grids)[:MAX_VOLUMES]
+    mats = np.zeros((MAX_VOLUMES, 4, 4))
+    res = np.zeros((MAX_VOLUMES, 4))
+    for i, g in enumerate(grids):
+        mats[i] = inv4(g.matrix)
         res[i, :3] = g.resolution
-    info = np.array([min(len(grids), MAX_VOLUMES), 0, 0, 0], dtype=np.float32)
-    return mats.tobytes() + res.tobytes() + info.tobytes()
+    return BLOCK.pack({"world_to_box": mats, "resolution": res, "info": [len(grids), 0, 0, 0]})
 
 
 def typedef_source():
     """GLSL struct of the uniform block (pass to ``GPUShaderCreateInfo.typedef_source``)."""
-    return ("#define SHL_MAX_VOLUMES %d\n"
-            "struct %s {\n"
-            "  mat4 world_to_box[SHL_MAX_VOLUMES];\n"
-            "  vec4 resolution[SHL_MAX_VOLUMES];\n"
-            "  vec4 info;\n"
-            "};\n") % (MAX_VOLUMES, UBO_TYPE)
+    return BLOCK.glsl()
 
 
 def library_source(order):
