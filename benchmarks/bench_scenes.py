@@ -49,7 +49,7 @@ import numpy as np  # noqa: E402
 
 import scene_fixtures_invariance as fx  # noqa: E402
 from demo_reference import first_hit_owner, mae_rel, render_cycles, white_diffuse  # noqa: E402
-from helpers import _init_gpu, shared_asset  # noqa: E402
+from helpers import _init_gpu, select_only, shared_asset  # noqa: E402
 from shlight_addon.blender import draw  # noqa: E402
 
 SIZE = (320, 180)
@@ -87,7 +87,7 @@ def flip_half(objects, seed=0):
 
 
 def bake(objects):
-    fx.select_only([])
+    select_only([])
     t = time.perf_counter()
     # the panel's Bake Scene: meshes with edges over 1 m are baked on refined copies (no edge splitting here)
     assert bpy.ops.shlight.bake_visibility(order=ORDER, rays=RAYS, mode="SCENE", refine=True) == {"FINISHED"}

@@ -1,5 +1,6 @@
-"""Shared test helpers: asset paths, GPU initialisation, small scene builders."""
+"""Shared test helpers: asset paths, GPU initialisation, small scene builders, selection, the demo module."""
 import os
+import sys
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHARED_ASSETS = os.environ.get("SHLIGHT_SHARED_ASSETS") or os.path.normpath(
     os.path.join(ROOT, "..", "shared", "assets"))
 REPO_ASSETS = os.path.join(ROOT, "assets")
+EXAMPLES = os.path.join(ROOT, "docs", "examples")
 # shared assets that are also bundled in assets/ (byte-identical copies): used when the shared folder is absent
 _BUNDLED_COPIES = {("characters", "CesiumMan_single_action.glb"): ("CesiumMan_single_action.glb",),
                    ("scenes", "holodeck"): ("holodeck",)}
@@ -79,6 +81,40 @@ def require_gpu():
         pytest.skip(msg)
 
 
+def fragment_pass_info():
+    """A ``GPUShaderCreateInfo`` for one full-screen fragment pass: vertex input ``pos`` (VEC2), output
+    ``fragColor`` (VEC4) and the vertex shader; the caller adds its resources and fragment source."""
+    import gpu
+    info = gpu.types.GPUShaderCreateInfo()
+    info.vertex_in(0, "VEC2", "pos")
+    info.fragment_out(0, "VEC4", "fragColor")
+    info.vertex_source("void main() { gl_Position = vec4(pos, 0.0, 1.0); }")
+    return info
+
+
+def run_fragment_pass(shader, width, height, bind=None):
+    """Draw ``shader`` over a ``width x height`` RGBA32F offscreen (``bind(shader)`` after ``shader.bind()``
+    sets its resources) and return the pixels, ``(height, width, 4)`` float64."""
+    import gpu
+    from gpu_extras.batch import batch_for_shader
+    batch = batch_for_shader(shader, "TRIS", {"pos": [(-1, -1), (3, -1), (-1, 3)]})   # covers the screen
+    off = gpu.types.GPUOffScreen(width, height, format="RGBA32F")
+    try:
+        with off.bind():
+            fb = gpu.state.active_framebuffer_get()
+            fb.clear(color=(0, 0, 0, 0))
+            shader.bind()
+            if bind is not None:
+                bind(shader)
+            batch.draw(shader)
+            buf = fb.read_color(0, 0, width, height, 4, 0, "FLOAT")
+            # a multi-dimensional Buffer exports reversed strides to numpy (bpy 5.0.1): flatten it first
+            buf.dimensions = width * height * 4
+            return np.array(buf, dtype=np.float64).reshape(height, width, 4)
+    finally:
+        off.free()
+
+
 def make_mesh_object(name, vertices, faces, collection=None):
     """A mesh object from numpy arrays (object space = world space), linked to the scene collection."""
     import bpy
@@ -88,3 +124,23 @@ def make_mesh_object(name, vertices, faces, collection=None):
     obj = bpy.data.objects.new(name, mesh)
     (collection or bpy.context.scene.collection).objects.link(obj)
     return obj
+
+
+def select_only(objects, active=None):
+    """Select exactly ``objects`` in the view layer; ``active`` (default: the first of them, none when empty)
+    becomes the active object."""
+    import bpy
+    objects = list(objects)
+    for ob in bpy.context.view_layer.objects:
+        ob.select_set(False)
+    for ob in objects:
+        ob.select_set(True)
+    bpy.context.view_layer.objects.active = active if active is not None else (objects[0] if objects else None)
+
+
+def demo_module():
+    """``docs/examples/demo_scene`` (the demo scene builder), imported from this repository."""
+    if EXAMPLES not in sys.path:
+        sys.path.insert(0, EXAMPLES)
+    import demo_scene
+    return demo_scene

@@ -22,6 +22,8 @@ import bpy
 import numpy as np
 from mathutils import Matrix, Vector
 
+from helpers import demo_module, select_only
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EXAMPLES = os.path.join(REPO, "docs", "examples")
 if EXAMPLES not in sys.path:
@@ -38,20 +40,6 @@ CRATE_SIZE = 0.7
 SKY = (0.35, 0.42, 0.55)
 SUN_STRENGTH, SUN_ANGLE_DEG = 3.0, 20.0
 SUN_EULER_DEG = (35.0, 0.0, 40.0)
-
-
-def demo_module():
-    import demo_scene
-    return demo_scene
-
-
-def select_only(objects):
-    for o in bpy.context.view_layer.objects:
-        o.select_set(False)
-    for o in objects:
-        o.select_set(True)
-    if objects:
-        bpy.context.view_layer.objects.active = objects[0]
 
 
 def clay(name="Clay", color=(0.8, 0.8, 0.8)):

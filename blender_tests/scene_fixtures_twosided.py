@@ -87,10 +87,3 @@ def grey_material(obj, albedo=0.8, backface_culling=False):
     obj.data.materials.append(mat)
     return mat
 
-
-def select_only(*objs):
-    for o in bpy.context.view_layer.objects:
-        o.select_set(False)
-    for o in objs:
-        o.select_set(True)
-    bpy.context.view_layer.objects.active = objs[0]

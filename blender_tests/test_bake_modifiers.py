@@ -10,8 +10,8 @@ import bpy
 import numpy as np
 import pytest
 
-from helpers import make_mesh_object
-from scene_fixtures_invariance import select_only
+from helpers import make_mesh_object, select_only
+
 from shlight_addon.bake.ray_engine import RayScene, embree_status
 from shlight_addon.blender import prt_storage
 from shlight_addon.blender.ops_bake import make_bake_job

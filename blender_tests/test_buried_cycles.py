@@ -15,8 +15,8 @@ import bpy
 import numpy as np
 import pytest
 
-from helpers import ROOT, require_gpu
-from scene_fixtures_twosided import box_mesh, grey_material, grid_mesh, look_at_camera, select_only, uniform_world
+from helpers import ROOT, require_gpu, select_only
+from scene_fixtures_twosided import box_mesh, grey_material, grid_mesh, look_at_camera, uniform_world
 from shlight_addon.bake.ray_engine import RayScene, embree_status
 from shlight_addon.blender import draw, prt_storage
 
@@ -95,7 +95,7 @@ def test_floor_around_a_box_pushed_into_it_matches_cycles(blank, tmp_path):
     require_gpu()
     scene = blank
     floor, box = build(scene)
-    select_only(floor, box)
+    select_only([floor, box])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=256) == {"FINISHED"}
     meta = prt_storage.read_meta(floor.data)
     assert meta["filled_sides"] >= 30          # the floor vertices under the box (7 x 7 of them)

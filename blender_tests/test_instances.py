@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from mathutils import Vector
 
-from helpers import make_mesh_object
-from scene_fixtures_invariance import add_crate, crate_mesh, render, select_only, to_collection_instance
+from helpers import make_mesh_object, select_only
+from scene_fixtures_invariance import add_crate, crate_mesh, render, to_collection_instance
 from shlight_addon.bake.ray_engine import RayScene, embree_status
 from shlight_addon.blender import instance_storage, prt_storage
 from shlight_addon.blender.scene_arrays import instance_parts, static_caster_arrays

@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 from mathutils import Matrix
 
-from scene_fixtures_invariance import (bake_scene, demo_module, demo_room, move_scene, rel_diff, render,
-                                       rigid_matrix, shared_scene)
+from helpers import demo_module
+from scene_fixtures_invariance import (bake_scene, demo_room, move_scene, rel_diff, render, rigid_matrix,
+                                       shared_scene)
 from shlight_addon.bake.ray_engine import embree_status
 from shlight_addon.blender import lighting_arrays
 from shlight_addon.shading import lighting as shl

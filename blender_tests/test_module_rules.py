@@ -50,6 +50,17 @@ def read_modules(root, package):
     return out
 
 
+_WALKS = {}
+
+
+def _nodes(tree):
+    """``list(ast.walk(tree))``, made once per tree (every rule walks every module)."""
+    key = id(tree)
+    if key not in _WALKS:
+        _WALKS[key] = (tree, list(ast.walk(tree)))
+    return _WALKS[key][1]
+
+
 def _resolve(module, is_package, node):
     """The absolute module an ``ImportFrom`` names (relative levels resolved)."""
     if not node.level:
@@ -63,7 +74,7 @@ def imports_of(module, is_package, tree, known):
     """Modules of ``known`` that ``module`` imports anywhere in ``tree`` (``from p import m`` -> ``p.m``
     when that is a module, else ``p``)."""
     out = set()
-    for node in ast.walk(tree):
+    for node in _nodes(tree):
         if isinstance(node, ast.Import):
             out.update(alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom):
@@ -177,13 +188,13 @@ def _module_constants(tree):
                 module_level(handler.body)
 
     module_level(tree.body)
-    for fn in ast.walk(tree):
-        if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
-            declared = {n for g in ast.walk(fn) if isinstance(g, ast.Global) for n in g.names}
-            for node in ast.walk(fn):
-                tgts, value = targets(node)
-                if declared and value is not None:
-                    bind(tgts, value, allowed=declared)
+    nodes = _nodes(tree)
+    declared = {n for g in nodes if isinstance(g, ast.Global) for n in g.names}     # rebound through `global`
+    if declared:
+        for node in nodes:
+            tgts, value = targets(node)
+            if value is not None:
+                bind(tgts, value, allowed=declared)
     return bools, strings
 
 
@@ -204,7 +215,7 @@ def _condition_reads(tree):
             if any(isinstance(s, ast.Constant) and isinstance(s.value, bool) for s in sides):
                 truth.extend(sides)
 
-    for node in ast.walk(tree):
+    for node in _nodes(tree):
         if isinstance(node, (ast.If, ast.While, ast.IfExp, ast.Assert)):
             condition(node.test)
         elif isinstance(node, ast.comprehension):
@@ -219,7 +230,7 @@ def _aliases(module, is_package, tree, modules):
     """``(names, module_aliases)``: ``{local name: (module, name)}`` for ``from m import name`` and
     ``{local name: module}`` for imported modules of the package."""
     names, mods = {}, {}
-    for node in ast.walk(tree):
+    for node in _nodes(tree):
         if isinstance(node, ast.Import):
             for alias in node.names:
                 if alias.name in modules and alias.asname:
@@ -277,7 +288,7 @@ def guarded_imports(modules, package):
     """``[(module, line, imported, sibling)]`` for imports inside a ``try`` that catches ImportError."""
     out = []
     for name, (_path, tree, is_pkg) in modules.items():
-        for node in ast.walk(tree):
+        for node in _nodes(tree):
             if not (isinstance(node, ast.Try) and any(_catches_import_error(h) for h in node.handlers)):
                 continue
             for sub in (n for stmt in node.body for n in ast.walk(stmt)):
@@ -298,7 +309,7 @@ def own_property_getattrs(modules):
     """``[(module, line, name)]`` for ``getattr`` with a literal name of an own property."""
     out = []
     for name, (_path, tree, _k) in modules.items():
-        for node in ast.walk(tree):
+        for node in _nodes(tree):
             if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name)
                     and node.func.id == "getattr" and len(node.args) >= 2
                     and isinstance(node.args[1], ast.Constant) and isinstance(node.args[1].value, str)
@@ -312,7 +323,8 @@ MODULES = read_modules(ROOT, PACKAGE)
 
 
 def _format_cycles(found):
-    return "import cycles:\n" + "\n".join("  " + " -> ".join(c) for c in found)
+    return "import cycles (one per group of modules that import each other):\n" + "\n".join(
+        "  " + " -> ".join(c) for c in found)
 
 
 def test_package_modules_are_read():
@@ -336,8 +348,9 @@ def test_no_module_level_switches(part):
         "  %s.%s read in %s:%d" % f for f in found)
 
 
-def test_no_import_error_around_own_modules():
-    found = [g for g in guarded_imports(MODULES, PACKAGE) if g[3] and g[0] not in DRAW_LAYER]
+@pytest.mark.parametrize("part", ["package", pytest.param("draw_layer", marks=XFAIL_DRAW)])
+def test_no_import_error_around_own_modules(part):
+    found = [g for g in guarded_imports(MODULES, PACKAGE) if g[3] and (g[0] in DRAW_LAYER) == (part == "draw_layer")]
     assert not found, "own modules imported under except ImportError:\n" + "\n".join(
         "  %s:%d imports %s" % g[:3] for g in found)
 

@@ -5,7 +5,7 @@ import bpy
 import numpy as np
 import pytest
 
-from helpers import make_mesh_object
+from helpers import make_mesh_object, select_only
 from shlight_addon.bake.ray_engine import RayScene
 from shlight_addon.blender import prt_storage
 from shlight_addon.blender.jobs import run_job
@@ -53,13 +53,6 @@ def uv_sphere(name, radius, location):
 def deselect_all():
     for obj in bpy.context.view_layer.objects:
         obj.select_set(False)
-
-
-def select_only(*objs):
-    deselect_all()
-    for obj in objs:
-        obj.select_set(True)
-    bpy.context.view_layer.objects.active = objs[0]
 
 
 def centre_index(obj):
@@ -122,7 +115,7 @@ def test_scene_bake_plane_under_sphere_closed_form_and_layout(blank):
 
 def test_storage_order3_channels_and_lower_order_rebake(blank):
     plane = grid("P", 3, 2.0)
-    select_only(plane)
+    select_only([plane])
     assert bpy.ops.shlight.bake_visibility(order=3, rays=64) == {"FINISHED"}
     assert prt_storage.attribute_names(3) == ["shl_vis_0", "shl_vis_1", "shl_vis_2"]
     raw = np.empty(9 * 4, np.float32)
@@ -142,7 +135,7 @@ def test_storage_order3_channels_and_lower_order_rebake(blank):
 def test_bake_status_detects_missing_and_stale(blank):
     plane = grid("P", 3, 2.0)
     assert prt_storage.bake_status(plane) == (False, "no visibility bake")
-    select_only(plane)
+    select_only([plane])
     bpy.ops.shlight.bake_visibility(order=2, rays=32, mode="SCENE")
     assert prt_storage.bake_status(plane)[0]
     plane.location.x += 1.0
@@ -162,13 +155,12 @@ def test_bake_status_detects_missing_and_stale(blank):
     assert not ok and "vertices" in message
 
 
-
 @pytest.mark.parametrize("edit", ["vertex", "move"])
 def test_an_edit_during_the_bake_leaves_it_stale(blank, edit):
     """The stored geometry hash is the one of the geometry that was gathered and baked: a mesh edited
     (or an object moved) while the job runs is reported stale afterwards, not fresh."""
     plane = grid("Edited", 6, 2.0)
-    select_only(plane)
+    select_only([plane])
     job = make_bake_job(bpy.context, "SCENE", 2, 32)
     if edit == "vertex":
         plane.data.vertices[7].co.z += 0.05
@@ -210,7 +202,7 @@ def test_self_mode_object_space_own_geometry_only(blank):
     car.location = (5, -2, 7)
     car.rotation_euler = (0.7, 0.2, 2.0)
     bpy.context.view_layer.update()
-    select_only(car)
+    select_only([car])
     bpy.ops.shlight.bake_visibility(order=4, rays=1024, mode="SELF")
     np.testing.assert_allclose(prt_storage.read_visibility(car.data), first, atol=2e-5)
 
@@ -219,7 +211,7 @@ def test_many_objects_share_one_scene(blank):
     a = grid("A", 3, 2.0)
     b = grid("B", 3, 2.0, z=1.0)
     b.data.flip_normals()  # B faces down onto A; A's top is blocked by B and B's underside by A
-    select_only(a, b)
+    select_only([a, b])
     assert bpy.ops.shlight.bake_visibility(order=2, rays=256) == {"FINISHED"}
     ca, cb = prt_storage.read_visibility(a.data), prt_storage.read_visibility(b.data)
     # centres: the other 2 x 2 square at distance 1 blocks the same solid angle
@@ -232,7 +224,7 @@ def test_many_objects_share_one_scene(blank):
 def test_count_preserving_modifier_bakes_evaluated_positions(blank):
     receiver = grid("Recv", 4, 2.0)
     roof = quad_object("Roof", (0, 0, 1.0), (50, 0, 0), (0, -50, 0))  # faces down at z = 1
-    select_only(receiver)
+    select_only([receiver])
     bpy.ops.shlight.bake_visibility(order=2, rays=128)
     # under a 100 x 100 roof at height 1 only rays within atan(1/49) of the horizon escape:
     # solid angle < 2 pi sin(atan(1/49)) = 0.128 sr, DC < 0.036
@@ -254,7 +246,7 @@ def test_subdivision_bakes_original_vertices_on_evaluated_surface(blank):
     mod = dent.modifiers.new("subd", "SUBSURF")
     mod.levels = 2
     bpy.context.view_layer.update()
-    select_only(dent)
+    select_only([dent])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=1024) == {"FINISHED"}
     meta = prt_storage.read_meta(dent.data)
     assert meta["placement"] == "SNAPPED" and meta["vertices"] == 25
@@ -288,7 +280,7 @@ def test_negative_scale_is_baked_with_outward_normals(blank):
     plane = grid("Mirror", 3, 2.0)
     plane.scale = (-1.0, 1.0, 1.0)
     roof = quad_object("Roof", (0, 0, -1.0), (50, 0, 0), (0, 50, 0))  # below, facing up: opens the top only
-    select_only(plane)
+    select_only([plane])
     job = make_bake_job(bpy.context, "SCENE", 2, 64)
     assert any("negative scale" in m for _, m in job.notes)
     assert bpy.ops.shlight.bake_visibility(order=2, rays=64) == {"FINISHED"}
@@ -311,14 +303,14 @@ def test_bad_input_clear_messages_nothing_written(blank):
     nan.data.vertices[0].co.x = float("nan")
     cases = ((loose, "no faces"), (flat, "zero-area"), (nan, "NaN"))
     for obj, words in cases:
-        select_only(obj)
+        select_only([obj])
         with pytest.raises(InvalidGeometryError, match=words):
             make_bake_job(bpy.context, "SCENE", 4, 64)
         with pytest.raises(RuntimeError, match=words):  # the operator reports it as an error
             bpy.ops.shlight.bake_visibility()
     empty = bpy.data.objects.new("Empty", None)
     bpy.context.scene.collection.objects.link(empty)
-    select_only(empty)
+    select_only([empty])
     with pytest.raises(InvalidGeometryError, match="not a mesh"):
         make_bake_job(bpy.context, "SCENE", 4, 64)
     # nothing selected and no Static object: nothing to bake, nothing casts
@@ -330,7 +322,7 @@ def test_bad_input_clear_messages_nothing_written(blank):
     _assert_untouched(loose, flat, nan)
     # a good object beside bad ones is baked; the bad ones get a note each and stay as they were
     good = grid("Good", 3, 2.0)
-    select_only(good, loose, nan, empty)
+    select_only([good, loose, nan, empty])
     job = make_bake_job(bpy.context, "SCENE", 2, 32)
     messages = " | ".join(m for _, m in job.notes)
     assert "Loose skipped: Loose has no faces" in messages
@@ -343,11 +335,11 @@ def test_bad_input_clear_messages_nothing_written(blank):
 def test_cancel_midway_leaves_meshes_exactly_as_they_were(blank):
     floor = grid("Floor", 60, 10.0)
     fresh = grid("Fresh", 40, 5.0, z=1.0)
-    select_only(floor)
+    select_only([floor])
     bpy.ops.shlight.bake_visibility(order=2, rays=64, seed=1)
     before = prt_storage.read_visibility(floor.data).copy()
     meta_before = prt_storage.read_meta(floor.data)
-    select_only(floor, fresh)
+    select_only([floor, fresh])
     job = make_bake_job(bpy.context, "SCENE", 4, 256, seed=2)
     seen = []
     with pytest.raises(CancelledError):
@@ -389,7 +381,7 @@ def test_convex_meshes_have_no_self_shadow_acne(blank, shade):
     for obj in (cube, ico):
         for poly in obj.data.polygons:
             poly.use_smooth = shade == "SMOOTH"
-    select_only(cube, ico)
+    select_only([cube, ico])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=256, mode="SELF") == {"FINISHED"}
     for obj in (cube, ico):
         coeffs = prt_storage.read_visibility(obj.data)

@@ -7,7 +7,8 @@ import bpy
 import numpy as np
 import pytest
 
-from scene_fixtures_twosided import box_mesh, grid_mesh, select_only
+from helpers import select_only
+from scene_fixtures_twosided import box_mesh, grid_mesh
 from shlight_addon.bake.ray_engine import RayScene, embree_status
 from shlight_addon.bake.refine import RefineOptions
 from shlight_addon.blender import prt_refined, prt_storage, viewport
@@ -59,7 +60,7 @@ def _mc_dc(scene, points, normal, n=8192, seed=5):
 def test_refined_copy_holds_the_bake_and_leaves_the_mesh_alone(blank):
     floor, box = _floor_and_box()
     before = np.array([v.co[:] for v in floor.data.vertices])
-    select_only(floor, box)
+    select_only([floor, box])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=1024, refine=True) == {"FINISHED"}
     copy = floor.data.shl_refined
     assert copy is not None and copy.name == floor.data.name + prt_refined.SUFFIX
@@ -110,7 +111,7 @@ def test_dense_mesh_keeps_its_per_vertex_bake(blank):
     grid = grid_mesh("Dense", 11, 4.0)                  # 0.4 m edges, diagonals 0.57 m: nothing over Max Edge
     box_mesh("Box", (-0.3, -0.3, 0.3), (0.3, 0.3, 0.9)).shlight.role = "STATIC"
     grid.shlight.role = "STATIC"
-    select_only(grid)
+    select_only([grid])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=64, refine=True) == {"FINISHED"}
     assert grid.data.shl_refined is None
     assert prt_storage.read_two_sided(grid.data)[0].shape == (121, 16)
@@ -121,7 +122,7 @@ def test_sharp_block_edges_keep_flat_normals(blank):
     bpy.ops.mesh.primitive_cube_add(size=3.0, location=(0, 0, 1.5))
     cube = bpy.context.active_object
     cube.shlight.role = "STATIC"
-    select_only(cube)
+    select_only([cube])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=64, refine=True) == {"FINISHED"}
     copy = cube.data.shl_refined
     assert copy is not None
@@ -142,7 +143,7 @@ def test_sharp_block_edges_keep_flat_normals(blank):
 
 def test_an_edit_makes_the_copy_stale_and_the_draw_reads_the_mesh(blank):
     floor, box = _floor_and_box()
-    select_only(floor, box)
+    select_only([floor, box])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=64, refine=True) == {"FINISHED"}
     copy = floor.data.shl_refined
     dg = bpy.context.evaluated_depsgraph_get()
@@ -177,7 +178,7 @@ def test_self_bake_copy_is_in_object_space_and_moves_with_the_object(blank):
     v = [(-1.5, -1.5, 0), (1.5, -1.5, 0), (1.5, 1.5, 0), (-1.5, 1.5, 0), (1.5, -1.5, 1.5), (1.5, 1.5, 1.5)]
     obj = make_mesh_object("Plate", np.array(v, float), [(0, 1, 2, 3), (1, 4, 5, 2)])
     obj.shlight.role = "STATIC_MOVING"
-    select_only(obj)
+    select_only([obj])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=256, mode="SELF", refine=True) == {"FINISHED"}
     copy = obj.data.shl_refined
     assert copy is not None and prt_storage.read_meta(copy)["mode"] == "SELF"
@@ -203,7 +204,7 @@ def test_self_bake_copy_is_in_object_space_and_moves_with_the_object(blank):
 def test_undo_and_cancel_leave_everything_as_it_was(blank):
     floor, box = _floor_and_box()
     meshes_before = sorted(m.name for m in bpy.data.meshes)
-    select_only(floor, box)
+    select_only([floor, box])
     job = make_bake_job(bpy.context, "SCENE", 4, 256, refine=RefineOptions())
     seen = []
     with pytest.raises(CancelledError):
@@ -224,7 +225,7 @@ def test_undo_and_cancel_leave_everything_as_it_was(blank):
 
 def test_save_and_reload_keep_the_copy(blank, tmp_path):
     floor, box = _floor_and_box()
-    select_only(floor, box)
+    select_only([floor, box])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=64, refine=True) == {"FINISHED"}
     n = len(floor.data.shl_refined.vertices)
     path = str(tmp_path / "refined.blend")
@@ -279,7 +280,7 @@ def test_render_engine_draws_the_copy(blank, tmp_path):
         bpy.data.images.remove(img)
         return px.reshape(96, 96, 4)
 
-    select_only(floor, box)
+    select_only([floor, box])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=256, refine=False) == {"FINISHED"}
     per_vertex = still("per_vertex")
     assert bpy.ops.shlight.bake_visibility(order=4, rays=256, refine=True) == {"FINISHED"}
@@ -308,7 +309,7 @@ def test_panel_says_the_kind_the_cost_and_holds_the_settings(blank):
     assert props == ["enabled", "tolerance", "min_edge", "max_edge", "max_vertices"]
     ops = [k["props"] for a, k in rec.of("operator") if a[0] == "shlight.bake_visibility"]
     assert ops and all(p.refine is True for p in ops[:2])     # Bake Scene / Bake Self refine by default
-    select_only(floor, box)
+    select_only([floor, box])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=64, refine=True) == {"FINISHED"}
     texts = [k.get("text") for _a, k in draw(bpy.types.SHLIGHT_PT_prt_bake, ctx).of("label")]
     n = len(floor.data.shl_refined.vertices)
@@ -332,7 +333,7 @@ def test_a_failing_copy_writes_nothing(blank, monkeypatch):
         calls.append(1)
         raise RuntimeError("simulated failure while writing the copy")
     monkeypatch.setattr(prt_refined, "_fill_copy", failing)
-    select_only(floor, box)
+    select_only([floor, box])
     with pytest.raises(RuntimeError):
         bpy.ops.shlight.bake_visibility(order=4, rays=64, refine=True)
     assert calls and real is not failing

@@ -11,15 +11,15 @@ Metric: mean absolute error over pixels both cover, relative to Cycles' mean pix
 import bpy
 import numpy as np
 
-from helpers import require_gpu
+from helpers import require_gpu, select_only
 from shlight_addon.bake.ray_engine import embree_status
 from shlight_addon.blender import prt_storage
 from test_shading_cycles import render_cycles
-from test_shading_demo_cycles import _select, mae_rel, prepare_demo, refine_mesh, setup_comparison, walker_pixels
+from test_shading_demo_cycles import mae_rel, prepare_demo, refine_mesh, setup_comparison, walker_pixels
 
 
 def _bake(objects, refine, rays=256):
-    _select(objects)
+    select_only(objects)
     assert bpy.ops.shlight.bake_visibility(order=4, rays=rays, refine=refine) == {"FINISHED"}
 
 

@@ -9,7 +9,7 @@ from math import ceil, pi
 import numpy as np
 import pytest
 
-from helpers import require_gpu
+from helpers import fragment_pass_info, require_gpu, run_fragment_pass
 from shlight_addon.sh import basis, glsl, logexp, products, tables, zonal
 
 ORDERS_FULL = (4,)
@@ -20,20 +20,16 @@ def _run(order, n_in, n_out, body, inputs, with_table=False, table_opacities=(1.
     """Run ``body`` (GLSL using ``float inp[n_in]`` and filling ``float outv[n_out]``) for each row of inputs;
     ``extra``: GLSL placed after the library (functions the body calls)."""
     import gpu
-    from gpu_extras.batch import batch_for_shader
     n_cases = inputs.shape[0]
     in_rows = int(ceil(n_in / 4.0))
     out_rows = int(ceil(n_out / 4.0))
     packed = np.zeros((n_cases, in_rows * 4), np.float32)
     packed[:, :n_in] = inputs
     tex_data = np.ascontiguousarray(packed.reshape(n_cases, in_rows, 4).transpose(1, 0, 2))  # (rows, cases, 4)
-    info = gpu.types.GPUShaderCreateInfo()
+    info = fragment_pass_info()
     info.sampler(0, "FLOAT_2D", "inTex")
     if with_table:
         info.sampler(1, "FLOAT_2D", "shlTable")
-    info.vertex_in(0, "VEC2", "pos")
-    info.fragment_out(0, "VEC4", "fragColor")
-    info.vertex_source("void main() { gl_Position = vec4(pos, 0.0, 1.0); }")
     src = glsl.glsl_library(order) + extra + """
 void main() {
   int cs = int(gl_FragCoord.x);
@@ -51,7 +47,6 @@ void main() {
 """ % dict(nin4=in_rows * 4, in_rows=in_rows, nout4=out_rows * 4, body=body)
     info.fragment_source(src)
     shader = gpu.shader.create_from_info(info)
-    batch = batch_for_shader(shader, "TRIS", {"pos": [(-1, -1), (3, -1), (-1, 3)]})
     in_tex = gpu.types.GPUTexture((n_cases, in_rows), format="RGBA32F",
                                   data=gpu.types.Buffer("FLOAT", tex_data.size, tex_data.ravel()))
     table_tex = None
@@ -59,22 +54,13 @@ void main() {
         td = glsl.blocker_table_texture(order, table_opacities)
         table_tex = gpu.types.GPUTexture((td.shape[1], td.shape[0]), format="RGBA32F",
                                          data=gpu.types.Buffer("FLOAT", td.size, td.ravel()))
-    off = gpu.types.GPUOffScreen(n_cases, out_rows, format="RGBA32F")
-    try:
-        with off.bind():
-            fb = gpu.state.active_framebuffer_get()
-            fb.clear(color=(0, 0, 0, 0))
-            shader.bind()
-            shader.uniform_sampler("inTex", in_tex)
-            if with_table:
-                shader.uniform_sampler("shlTable", table_tex)
-            batch.draw(shader)
-            buf = fb.read_color(0, 0, n_cases, out_rows, 4, 0, "FLOAT")
-            # np.asarray(buf) scrambles 3-D read-back buffers (wrong strides, seen in bpy 5.0.1):
-            # to_list() is slow but right, and these buffers are tiny
-            px = np.array(buf.to_list(), dtype=np.float64)
-    finally:
-        off.free()
+
+    def bind(sh):
+        sh.uniform_sampler("inTex", in_tex)
+        if with_table:
+            sh.uniform_sampler("shlTable", table_tex)
+
+    px = run_fragment_pass(shader, n_cases, out_rows, bind)
     px = px.reshape(out_rows, n_cases, 4).transpose(1, 0, 2).reshape(n_cases, out_rows * 4)
     return px[:, :n_out]
 

@@ -15,7 +15,7 @@ import sys
 import bpy
 import numpy as np
 
-from helpers import require_gpu
+from helpers import demo_module, require_gpu, select_only
 from shlight_addon.bake.ray_engine import embree_status
 from test_shading_cycles import compare, render_cycles
 
@@ -27,30 +27,17 @@ FRAME = 24                                      # mid-walk
 PATH_BOX = ((1.85, -0.65, 0.0), (4.45, 0.65, 1.95))  # world box around the walker's path (m)
 
 
-def _demo_module():
-    import demo_scene  # docs/examples is on sys.path (above)
-    return demo_scene
-
-
-def _select(objects):
-    for o in bpy.context.view_layer.objects:
-        o.select_set(False)
-    for o in objects:
-        o.select_set(True)
-    bpy.context.view_layer.objects.active = objects[0]
-
-
 def prepare_demo(spheres=24, prt_rays=256, volume_spacing=0.15, volume_rays=256, frame=FRAME, max_edge=0.25):
     """Build and bake the demo scene in the open session; returns the ``build_demo_scene`` dict
     (plus ``volume``, the SH volume's name, and ``room_vertices`` after :func:`refine_mesh`)."""
-    info = _demo_module().build_demo_scene(progress=None)
+    info = demo_module().build_demo_scene(progress=None)
     scene = bpy.context.scene
     room = bpy.data.objects[info["room"]]
     info["room_vertices"] = refine_mesh(room, max_edge)
     walker = bpy.data.objects[info["walker"]]
-    _select([room])
+    select_only([room])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=prt_rays) == {"FINISHED"}
-    _select([walker])
+    select_only([walker])
     assert bpy.ops.shlight.add_volume() == {"FINISHED"}
     vol = bpy.context.view_layer.objects.active
     lo, hi = np.array(PATH_BOX[0]), np.array(PATH_BOX[1])
@@ -58,10 +45,10 @@ def prepare_demo(spheres=24, prt_rays=256, volume_spacing=0.15, volume_rays=256,
     vol.shlight.volume_use_spacing = True
     vol.shlight.volume_spacing = volume_spacing
     bpy.context.view_layer.update()
-    _select([vol])
+    select_only([vol])
     assert bpy.ops.shlight.bake_volume(order=4, rays=volume_rays) == {"FINISHED"}
     scene.frame_set(frame)
-    _select([walker])
+    select_only([walker])
     assert bpy.ops.shlight.fit_spheres(count=spheres) == {"FINISHED"}
     scene.frame_set(frame)
     info["volume"] = vol.name

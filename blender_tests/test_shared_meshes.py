@@ -14,8 +14,8 @@ import bpy
 import numpy as np
 import pytest
 
-from helpers import make_mesh_object
-from scene_fixtures_invariance import add_crate, crate_mesh, select_only
+from helpers import make_mesh_object, select_only
+from scene_fixtures_invariance import add_crate, crate_mesh
 from shlight_addon.bake.ray_engine import embree_status
 from shlight_addon.blender import prt_storage
 from shlight_addon.blender.ops_bake import make_bake_job, shared_mesh_groups

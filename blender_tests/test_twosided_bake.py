@@ -6,7 +6,8 @@ import bpy
 import numpy as np
 import pytest
 
-from scene_fixtures_twosided import box_mesh, flip_random_half, grid_mesh, select_only
+from helpers import select_only
+from scene_fixtures_twosided import box_mesh, flip_random_half, grid_mesh
 from shlight_addon.bake.ray_engine import embree_status
 from shlight_addon.bake.two_sided import fill_invalid_sides, mesh_edges, vertex_axes
 from shlight_addon.blender import prt_storage
@@ -61,7 +62,7 @@ def test_single_sided_plane_bakes_both_hemispheres(blank):
     one-sided bake stored the upper side as blocked (0)."""
     plane = grid_mesh("Down", 5, 2.0, down=True)
     plane.shlight.role = "STATIC"
-    select_only(plane)
+    select_only([plane])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=64) == {"FINISHED"}
     front, back, axes = prt_storage.read_two_sided(plane.data)
     np.testing.assert_allclose(axes, np.tile([0, 0, -1.0], (25, 1)), atol=1e-6)
@@ -82,12 +83,12 @@ def test_flipped_faces_bake_the_same_visibility(blank):
     box = box_mesh("Box", (-0.5, -0.5, 0.3), (0.5, 0.5, 1.0))
     for o in (floor, box):
         o.shlight.role = "STATIC"
-    select_only(floor)
+    select_only([floor])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=64) == {"FINISHED"}
     f0, b0, a0 = prt_storage.read_two_sided(floor.data)
     flip_random_half(floor, 1)
     flip_random_half(box, 2)
-    select_only(floor)
+    select_only([floor])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=64) == {"FINISHED"}
     f1, b1, a1 = prt_storage.read_two_sided(floor.data)
     same = np.einsum("ij,ij->i", a0, a1) > 0

@@ -13,8 +13,8 @@ import bpy
 import numpy as np
 import pytest
 
-from helpers import ROOT, require_gpu
-from scene_fixtures_twosided import select_only
+from helpers import ROOT, require_gpu, select_only
+
 from shlight_addon.bake.ray_engine import embree_status
 from shlight_addon.blender import draw
 
@@ -45,7 +45,7 @@ def test_demo_room_with_floor_or_wall_flipped_matches_cycles(blank):
     refine_mesh(room, 0.25)
     scene.frame_set(24)
     setup_comparison(info["walker"], W, H)
-    select_only(room)
+    select_only([room])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=64) == {"FINISHED"}
     cyc = render_cycles(scene, os.path.join(tempfile.mkdtemp(), "c.exr"), samples=32)
     own = walker_pixels(info, W, H)
@@ -57,7 +57,7 @@ def test_demo_room_with_floor_or_wall_flipped_matches_cycles(blank):
                        ("wall", lambda f: abs(f.normal.x) > 0.99 and f.calc_center_median().x > xmax - 0.3)):
         n = _flip(room, pick)
         assert n > 50, (name, n)
-        select_only(room)
+        select_only([room])
         assert bpy.ops.shlight.bake_visibility(order=4, rays=64) == {"FINISHED"}
         results[name], _mean, count = mae_rel(scene, cyc, 4, own, light_model="CAPS")
         if not np.isfinite(results[name]):       # say what went wrong (a blank or non-finite frame)

@@ -9,9 +9,9 @@ import bpy
 import numpy as np
 import pytest
 
-from helpers import require_gpu
+from helpers import require_gpu, select_only
 from scene_fixtures_twosided import (box_mesh, flip_random_half, grey_material, grid_mesh, look_at_camera,
-                                     select_only, set_flat, uniform_world)
+                                     set_flat, uniform_world)
 from shlight_addon.bake.ray_engine import embree_status
 from shlight_addon.blender import draw
 
@@ -27,7 +27,7 @@ def render(scene, w=48, h=36, model="SH"):
 
 
 def bake(*objs, rays=64):
-    select_only(*objs)
+    select_only(objs)
     assert bpy.ops.shlight.bake_visibility(order=4, rays=rays) == {"FINISHED"}
 
 

@@ -13,8 +13,8 @@ import bpy
 import numpy as np
 import pytest
 
-from helpers import require_gpu, shared_asset
-from scene_fixtures_twosided import flip_random_half, look_at_camera, select_only, set_flat
+from helpers import require_gpu, select_only, shared_asset
+from scene_fixtures_twosided import flip_random_half, look_at_camera, set_flat
 from shlight_addon.bake.ray_engine import embree_status
 from test_twosided_render import _mean_rel_diff, render
 
@@ -24,7 +24,7 @@ pytestmark = pytest.mark.skipif(not embree_status()[0], reason="embreex not avai
 
 
 def _bake(objs, rays):
-    select_only(*objs)
+    select_only(objs)
     assert bpy.ops.shlight.bake_visibility(order=4, rays=rays) == {"FINISHED"}
 
 

@@ -9,7 +9,7 @@
 import numpy as np
 import pytest
 
-from helpers import require_gpu
+from helpers import fragment_pass_info, require_gpu, run_fragment_pass
 from shlight_addon.shading.ubo_layout import Block, Field
 
 MIXED = Block("ShlTestBlock", [
@@ -72,7 +72,6 @@ def _reads(values):
 def test_gpu_reads_every_packed_field():
     require_gpu()
     import gpu
-    from gpu_extras.batch import batch_for_shader
     rng = np.random.default_rng(140)
     values = {"a": 1.5, "uv": [2.25, -3.5], "p": [4.0, 5.5, -6.75], "s": 7.125, "n": -42,
               "w": [8.5, 9.25, -10.0], "q": [11.0, 12.5, 13.0, -14.5], "m": rng.normal(size=(4, 4)).round(3),
@@ -82,12 +81,9 @@ def test_gpu_reads_every_packed_field():
     n = len(reads)
     width = (n + 3) // 4
     body = "\n".join("  vals[%d] = %s;" % (i, expr) for i, (expr, _v) in enumerate(reads))
-    info = gpu.types.GPUShaderCreateInfo()
+    info = fragment_pass_info()
     info.typedef_source(MIXED.glsl())
     info.uniform_buf(0, MIXED.name, "blk")
-    info.vertex_in(0, "VEC2", "pos")
-    info.fragment_out(0, "VEC4", "fragColor")
-    info.vertex_source("void main() { gl_Position = vec4(pos, 0.0, 1.0); }")
     info.fragment_source("""
 void main() {
   float vals[%d];
@@ -99,20 +95,7 @@ void main() {
 """ % (4 * width, 4 * width, body))
     shader = gpu.shader.create_from_info(info)
     ubo = gpu.types.GPUUniformBuf(MIXED.pack(values))
-    batch = batch_for_shader(shader, "TRIS", {"pos": [(-1, -1), (3, -1), (-1, 3)]})
-    off = gpu.types.GPUOffScreen(width, 1, format="RGBA32F")
-    try:
-        with off.bind():
-            fb = gpu.state.active_framebuffer_get()
-            fb.clear(color=(0, 0, 0, 0))
-            shader.bind()
-            shader.uniform_block("blk", ubo)
-            batch.draw(shader)
-            buf = fb.read_color(0, 0, width, 1, 4, 0, "FLOAT")
-            buf.dimensions = width * 4
-            got = np.array(buf, dtype=np.float64)[:n]
-    finally:
-        off.free()
+    got = run_fragment_pass(shader, width, 1, lambda sh: sh.uniform_block("blk", ubo)).reshape(-1)[:n]
     expect = np.array([v for _e, v in reads], dtype=np.float64)
     bad = [(reads[i][0], got[i], expect[i]) for i in np.nonzero(~np.isclose(got, expect, rtol=1e-6, atol=1e-5))[0]]
     assert not bad, bad

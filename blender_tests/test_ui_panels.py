@@ -12,7 +12,7 @@ import types
 import bpy
 import pytest
 
-from helpers import ROOT, make_mesh_object
+from helpers import ROOT, make_mesh_object, select_only
 from shlight_addon.blender import _modules, menus, ops_bake, prt_storage
 from ui_recorder import draw
 
@@ -41,14 +41,6 @@ def _cube(name="Cube"):
     return make_mesh_object(name, v, f)
 
 
-def _select(*objs, active=None):
-    bpy.context.view_layer.update()
-    names = {o.name for o in objs}
-    for ob in bpy.context.view_layer.objects:
-        ob.select_set(ob.name in names)
-    bpy.context.view_layer.objects.active = active
-
-
 # ------------------------------------------------------------------------------------------ poll messages
 
 REFUSALS = {  # operator -> [(scene set-up, words of its poll message)]
@@ -73,17 +65,17 @@ def _setup(scene, case, monkeypatch):
         for mod in (ray_engine, ops_bake, ops_volume):
             monkeypatch.setattr(mod, "embree_status", lambda: (False, msg))
         cube = _cube()
-        _select(cube, active=cube)
+        select_only([cube], active=cube)
         e = bpy.data.objects.new("SH Volume", None)
         e.shlight.kind = "VOLUME"
         scene.collection.objects.link(e)
     elif case == "camera_active":
         cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
         scene.collection.objects.link(cam)
-        _select(cam, active=cam)
+        select_only([cam], active=cam)
     elif case == "mesh_active":
         cube = _cube()
-        _select(cube, active=cube)
+        select_only([cube], active=cube)
 
 
 def test_every_operator_has_a_poll_with_a_message():
@@ -108,7 +100,7 @@ def test_polls_accept_when_the_work_is_possible(blank):
     cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
     blank.collection.objects.link(cam)
     blank.camera = cam
-    _select(cube, active=cube)
+    select_only([cube], active=cube)
     for idname in ("bake_visibility", "add_volume", "fit_spheres", "render_preview", "set_role"):
         assert getattr(bpy.ops.shlight, idname).poll(), idname
     assert bpy.ops.shlight.add_volume() == {"FINISHED"}
@@ -266,7 +258,7 @@ def test_stale_checks_are_cached_for_redraws_and_redone_after_an_edit(blank, mon
     edited (a depsgraph update) or, for a Scene bake, the object moves."""
     from shlight_addon.blender import bake_cache, viewport
     floor = _cube("Floor")
-    _select(floor, active=floor)
+    select_only([floor], active=floor)
     assert bpy.ops.shlight.bake_visibility(order=2, rays=16) == {"FINISHED"}
     blank.shlight.order = 2
     blank.shlight.viewport_enabled = True
@@ -305,7 +297,7 @@ def test_shadow_spheres_of_an_older_file_are_found_and_renamed(blank):
     hide, the panel's fit report and a new fit find them; the new fit gives the collections the new name."""
     from shlight_addon.blender import ops_spheres
     box = _cube("Box")
-    _select(box, active=box)
+    select_only([box], active=box)
     assert bpy.ops.shlight.fit_spheres(count=3) == {"FINISHED"}
     root = bpy.data.collections["Shadow Spheres"]
     coll = bpy.data.collections["Shadow Spheres / Box"]

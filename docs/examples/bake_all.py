@@ -15,16 +15,9 @@ import sys
 import bpy
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _addon import ensure_shlight, script_args  # noqa: E402
+from _addon import ensure_shlight, script_args, select_only  # noqa: E402
 
 
-def _select_only(objects):
-    for ob in bpy.context.view_layer.objects:
-        ob.select_set(False)
-    for ob in objects:
-        ob.select_set(True)
-    if objects:
-        bpy.context.view_layer.objects.active = objects[0]
 
 
 def _meshes(role):
@@ -59,20 +52,20 @@ def main(argv=None):
     moving = _meshes("STATIC_MOVING")
     dynamic = _meshes("DYNAMIC")
     if static:
-        _select_only([])  # nothing selected = every Static object
+        select_only([])  # nothing selected = every Static object
         step("PRT visibility of %d Static objects" % len(static), bpy.ops.shlight.bake_visibility,
              order=args.order, rays=args.rays, mode="SCENE")
     if moving:
-        _select_only(moving)
+        select_only(moving)
         step("self PRT of %d Static-moving objects" % len(moving), bpy.ops.shlight.bake_visibility,
              order=args.order, rays=args.rays, mode="SELF")
     volumes = [ob for ob in bpy.context.scene.objects if ob.shlight.kind == "VOLUME"]
     if volumes:
-        _select_only([])
+        select_only([])
         step("%d SH volumes" % len(volumes), bpy.ops.shlight.bake_volume,
              order=args.order, rays=args.probe_rays)
     for ob in dynamic + moving:
-        _select_only([ob])
+        select_only([ob])
         step("sphere proxies for %s" % ob.name, bpy.ops.shlight.fit_spheres, count=args.spheres)
     if not args.no_save and bpy.data.filepath:
         bpy.ops.wm.save_mainfile()

@@ -264,7 +264,8 @@ def run(args):
     for p in (HERE, REPO, os.path.join(REPO, "tools")):
         if p not in sys.path:
             sys.path.insert(0, p)
-    from demo_scene import build_demo_scene, select_only
+    from _addon import select_only
+    from demo_scene import build_demo_scene
     import demo_reference
     n_steps = 10
     report = {"order": args.order, "timings_s": {}}

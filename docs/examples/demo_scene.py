@@ -25,6 +25,8 @@ import os
 
 import bpy
 
+from _addon import select_only  # a sibling module: docs/examples is on sys.path wherever this one is imported
+
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 ASSETS = os.path.join(REPO, "assets")
 ROOM_FILE = os.path.join("holodeck", "holodeck.obj")
@@ -60,13 +62,6 @@ def _log(progress, msg):
         progress(msg)
 
 
-def select_only(objects):
-    """Select exactly ``objects`` in the view layer and make the first one active (none: no active)."""
-    for ob in bpy.context.view_layer.objects:
-        ob.select_set(False)
-    for ob in objects:
-        ob.select_set(True)
-    bpy.context.view_layer.objects.active = objects[0] if objects else None
 
 
 def _fcurves(action, obj=None):
