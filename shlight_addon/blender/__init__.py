@@ -35,7 +35,7 @@ def register():
     if _registered:  # idempotent: a second register() without unregister() must not double up
         unregister()
     for mod in _modules():
-        for cls in getattr(mod, "classes", ()):
+        for cls in mod.classes:
             bpy.utils.register_class(cls)
         if hasattr(mod, "register_extra"):
             mod.register_extra()
@@ -48,6 +48,6 @@ def unregister():
         mod = _registered.pop()
         if hasattr(mod, "unregister_extra"):
             mod.unregister_extra()
-        for cls in reversed(getattr(mod, "classes", ())):
-            if getattr(cls, "is_registered", False):
+        for cls in reversed(mod.classes):
+            if cls.is_registered:
                 bpy.utils.unregister_class(cls)

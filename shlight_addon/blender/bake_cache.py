@@ -64,6 +64,8 @@ def shl_bake_cache_reset(*_args):
     clear()
 
 
+classes = ()     # handlers only (register_extra)
+
 _HANDLERS = (("depsgraph_update_post", shl_bake_cache_depsgraph_update), ("load_post", shl_bake_cache_reset),
              ("undo_post", shl_bake_cache_reset), ("redo_post", shl_bake_cache_reset))
 

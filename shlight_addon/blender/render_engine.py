@@ -289,7 +289,7 @@ def register_extra():
 
 
 def unregister_extra():
-    if getattr(SHLIGHT_PT_passes_visibility, "is_registered", False):
+    if SHLIGHT_PT_passes_visibility.is_registered:
         bpy.utils.unregister_class(SHLIGHT_PT_passes_visibility)
     while _added_to:
         _added_to.pop().COMPAT_ENGINES.discard(ENGINE_ID)

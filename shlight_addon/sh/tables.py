@@ -69,6 +69,7 @@ class BlockerLogTable:
         self.values64 = f[:, zonal_indices(self.order)].reshape(op.shape + (self.order,))
         self.values = self.values64.astype(np.float32)
         self._rows64 = None      # float64 rows for lookup_rows, made on first use
+        self._opacity_rows = {}  # lookup_rows at one opacity: {(opacity index, fraction): rows}
 
     def lookup(self, alpha, opacity=1.0):
         """Bilinear lookup: alpha ``(M,)`` radians (clamped to [0, pi/2]), opacity scalar or ``(M,)`` in [0, 1].
@@ -95,7 +96,7 @@ class BlockerLogTable:
         if o.size and np.all(o == o[0]):                  # one opacity (the usual case): one row, made once
             io, to = _uniform_lerp(o[:1], self.opacity.size, 1.0)
             key = (int(io[0]), float(to[0]))
-            cache = self.__dict__.setdefault("_opacity_rows", {})
+            cache = self._opacity_rows
             row = cache.get(key)
             if row is None:      # interpolated in opacity first, as the shader's rows (``opacity_rows``)
                 i0 = key[0] * n_a
