@@ -3,8 +3,9 @@
 * no import cycle: every import counts, top-level and inside functions, relative ones resolved, and
   ``from . import x`` counts as importing the module ``x``;
 * no module-level switch of behaviour: a module-level name bound to True/False that code reads as a
-  condition (``if``/``while``/``and``/``or``/``not``/conditional expression/comprehension filter), or a
-  module-level string constant that code compares with a literal in a condition;
+  condition (``if``/``while``/``and``/``or``/``not``/conditional expression/comprehension filter) or hands
+  on as a call argument or default value, or a module-level string constant that code compares with a
+  literal in a condition;
 * no ``except ImportError`` around an import of the package's own modules, and in the Blender glue a
   version-dependent import under ``except ImportError`` lives only in ``blender/compat.py``;
 * no ``getattr`` with a literal name of the add-on's own Blender properties (``shlight``, ``shl_*``,
@@ -199,7 +200,8 @@ def _module_constants(tree):
 
 
 def _condition_reads(tree):
-    """Expressions the code reads as a truth value, and comparisons found inside such conditions."""
+    """Expressions the code reads as a truth value (conditions, and values handed to a call or a default
+    argument, where the callee branches on them), and comparisons found inside conditions."""
     truth, compares = [], []
 
     def condition(expr):
@@ -216,6 +218,12 @@ def _condition_reads(tree):
                 truth.extend(sides)
 
     for node in _nodes(tree):
+        if isinstance(node, ast.Call):          # a switch handed on: f(x, FLAG) / f(mode=FLAG)
+            for value in node.args + [k.value for k in node.keywords]:
+                condition(value)
+        elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):    # def f(x=FLAG)
+            for value in node.args.defaults + [d for d in node.args.kw_defaults if d is not None]:
+                condition(value)
         if isinstance(node, (ast.If, ast.While, ast.IfExp, ast.Assert)):
             condition(node.test)
         elif isinstance(node, ast.comprehension):
@@ -385,8 +393,9 @@ FAULTY = {
         """,
     "pkg/b.py": """
         from .c import h
-        def g():
-            return h()
+        SLOW = False
+        def g(fast=not SLOW):
+            return h(SLOW, check=SLOW)
         """,
     "pkg/c.py": """
         _seen = None
@@ -433,7 +442,9 @@ def test_checkers_find_planted_faults(faulty):
     assert cycles(graph, leave_out={"pkg.c"}) == []
     switches = {(d, n, r) for d, n, r, _line in module_switches(faulty)}
     assert switches == {("pkg.a", "MODE", "pkg.a"), ("pkg.a", "FLAG", "pkg.c"), ("pkg.c", "_seen", "pkg.c"),
-                        ("pkg.sub.d", "USE", "pkg.sub.d"), ("pkg.a", "FLAG", "pkg.sub.d")}
+                        ("pkg.sub.d", "USE", "pkg.sub.d"), ("pkg.a", "FLAG", "pkg.sub.d"),
+                        ("pkg.b", "SLOW", "pkg.b")}
+    assert sorted(line for d, n, r, line in module_switches(faulty) if n == "SLOW") == [4, 5]
     assert [(m, target, sibling) for m, _l, target, sibling in guarded_imports(faulty, "pkg")] == [
         ("pkg.sub.d", "pkg.b", True), ("pkg.sub.d", "optional_thing", False)]
     assert [(m, n) for m, _l, n in own_property_getattrs(faulty)] == [("pkg.sub.d", "shl_refine")]
