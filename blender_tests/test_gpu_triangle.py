@@ -1,13 +1,12 @@
 """The headless GPU works: a GPUShaderCreateInfo shader draws a triangle into a float offscreen."""
 import numpy as np
 
-from helpers import require_gpu
+from helpers import require_gpu, run_fragment_pass
 
 
 def test_triangle_offscreen_float_readback():
     require_gpu()
     import gpu
-    from gpu_extras.batch import batch_for_shader
     info = gpu.types.GPUShaderCreateInfo()
     info.push_constant("VEC4", "tint")
     iface = gpu.types.GPUStageInterfaceInfo("shl_test_tri")
@@ -18,19 +17,8 @@ def test_triangle_offscreen_float_readback():
     info.vertex_source("void main() { uv = pos * 0.5 + 0.5; gl_Position = vec4(pos, 0.0, 1.0); }")
     info.fragment_source("void main() { fragColor = vec4(uv, 0.0, 1.0) * tint; }")
     shader = gpu.shader.create_from_info(info)
-    batch = batch_for_shader(shader, "TRIS", {"pos": [(-1, -1), (3, -1), (-1, 3)]})  # covers the screen
     w = h = 16
-    off = gpu.types.GPUOffScreen(w, h, format="RGBA32F")
-    try:
-        with off.bind():
-            fb = gpu.state.active_framebuffer_get()
-            fb.clear(color=(0, 0, 0, 0))
-            shader.bind()
-            shader.uniform_float("tint", (2.0, 1.0, 1.0, 0.5))
-            batch.draw(shader)
-            px = np.array(fb.read_color(0, 0, w, h, 4, 0, "FLOAT").to_list(), dtype=np.float32).reshape(h, w, 4)
-    finally:
-        off.free()
+    px = run_fragment_pass(shader, w, h, lambda sh: sh.uniform_float("tint", (2.0, 1.0, 1.0, 0.5)))
     # pixel centres: uv = (i + 0.5) / w, interpolated exactly; tint doubles red; alpha 0.5
     u = (np.arange(w) + 0.5) / w
     np.testing.assert_allclose(px[0, :, 0], 2.0 * u, atol=1e-5)
