@@ -123,7 +123,7 @@ def test_zip_contents(linux_zip):
     pkg = os.path.join(ROOT, "shlight_addon")
     expected = {os.path.relpath(os.path.join(d, f), pkg).replace(os.sep, "/")
                 for d, dirs, files in os.walk(pkg) if "__pycache__" not in d
-                for f in files if f.endswith(".py")}
+                for f in files if f.endswith((".py", ".glsl"))}
     assert expected and expected <= names, sorted(expected - names)
     wheels = sorted(n for n in names if n.startswith("wheels/"))
     assert any(w.startswith("wheels/embreex-4.4.0.post1-cp311-cp311-manylinux") for w in wheels), wheels

@@ -30,8 +30,9 @@ import numpy as np
 from ..errors import ShlightError
 from ..sh.basis import SQRT_4PI
 from ..shading import shader_source as src
+from ..shading import tile_cull
 from ..small_linalg import det3, inv3, inv4
-from . import compat, lighting_arrays
+from . import compat, gpu_cull, lighting_arrays
 from .roles import resolved_role
 from .scene_arrays import culls_back_faces, instance_receivers, matrix_to_numpy
 
@@ -52,13 +53,18 @@ class DrawSettings:
     """Shader choices: ``order`` 2..4, ``exp_method`` 'HDE'|'OL', ``display_mode`` 'SHADED'|'VISIBILITY'
     (or 'PLAIN': albedo x (ambient + n.l), no SH; the benchmark's baseline pass), ``light_model``
     'CAPS'|'SH' (``lighting_arrays.scene_lighting``), ``shadow_strength`` in [0, 1] (the picture mixed
-    towards the unshadowed one: ``reference.shade(strength=)``)."""
+    towards the unshadowed one: ``reference.shade(strength=)``); ``culling`` 'NONE' (every sphere at every
+    pixel: the exact picture of ``shading.reference``) or 'TILES' (the GPU tile cull, ``gpu_cull``: each
+    pixel loops over its tile's list, spheres subtending less than ``theta_min`` from the whole tile folded
+    into the tile's log; a frame plan passed to ``draw_scene`` is then not used)."""
 
     order: int = 4
     exp_method: str = "HDE"
     display_mode: str = "SHADED"
     light_model: str = "CAPS"
     shadow_strength: float = 1.0
+    culling: str = "NONE"
+    theta_min: float = tile_cull.DEFAULT_THETA_MIN
 
     @classmethod
     def from_scene(cls, scene):
@@ -75,6 +81,8 @@ class DrawReport:
     #: receivers shaded in screen space (``_resolve_gbuffer`` + ``_ResolveShade``: unit V_s, drawn from a frame plan)
     resolved: int = 0
     warnings: list = field(default_factory=list)
+    #: the frame's ``gpu_cull.TileCull`` (its lists stay readable until the next frame of that size), or None
+    tile_lists: object = None
 
 
 # ----------------------------------------------------------------------------------------------- shaders
@@ -132,7 +140,7 @@ def _declare_gbuf(info, slots=(0, 1, 2)):
 
 
 def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_only=False, caps=False,
-               rotate=False, table_ubo=False, unit_vs=False, stage="SHADE"):
+               rotate=False, table_ubo=False, unit_vs=False, stage="SHADE", tiles=False):
     """Compiled shader of one variant (cached). Raises ShaderBuildError with a plain message.
 
     ``caps``: the cap model of the distant light (``ShdCaps`` block, SHADED display only); ``rotate``: the
@@ -163,12 +171,13 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
     rotate = bool(rotate) and not unit_vs
     table_ubo = bool(table_ubo) and blockers and display_mode != "PLAIN"
     gbuffer = stage == "GBUFFER" and display_mode != "PLAIN"
+    tiles = bool(tiles) and blockers and not (resolve or gbuffer or depth_only)
     key = (order, exp_method, display_mode, blockers, volume, depth_only, caps, rotate, table_ubo, unit_vs,
-           resolve, gbuffer)
+           resolve, gbuffer, tiles)
     if key in _shaders:
         return _shaders[key]
     defs = src.defines(order, exp_method, display_mode, blockers, volume, caps, rotate, table_ubo, unit_vs,
-                       resolve)
+                       resolve, tiles)
     info = gpu.types.GPUShaderCreateInfo()
     _declare_common(info, defs, order, volume and not depth_only, caps, table_ubo, vis=not unit_vs, quad=resolve,
                     outputs=("shd_g0", "shd_g1", "shd_g2") if gbuffer else ("frag_color",))
@@ -195,6 +204,8 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
             info.sampler(0, "FLOAT_2D", "shd_albedo_tex")
         if blockers and display_mode != "PLAIN" and not table_ubo:
             info.sampler(1, "FLOAT_2D", "shd_blocker_table")
+        if tiles:
+            gpu_cull.declare_lists(info)
         if volume and display_mode != "PLAIN":
             from . import volume_gpu
             volume_gpu.add_to_create_info(info, src.VOLUME_SAMPLER_SLOT, src.VOLUME_UBO_SLOT, with_typedef=False)
@@ -638,6 +649,7 @@ def clear_caches():
     _resolve_textures.clear()
     _resolve_batches.clear()
     _group_ubos.clear()
+    gpu_cull.clear_caches()
 
 
 # ----------------------------------------------------------------------------------------------- UBOs
@@ -752,6 +764,9 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     order = int(settings.order)
     from ..shading.reference import SphereSet
     plan = sphere_lists
+    tiled = getattr(settings, "culling", "NONE") == "TILES"
+    if tiled:
+        plan = None                       # the GPU tile cull decides the lists
     if plan is not None and int(getattr(plan, "order", order)) != order:
         plan = None                       # planned (and folded) for another order: draw unculled
     lit = getattr(plan, "lighting_report", None) if plan is not None else None
@@ -878,8 +893,9 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         return out
     resolve_of(range(len(items)))
     depth_variants = variants(blockers=False, depth_only=True)    # all compiled before any state or draw
+    tiled = tiled and blockers
     shade_variants = variants(blockers=blockers, volume=volumes is not None, caps=caps,
-                              table_ubo=table_ubo is not None)
+                              table_ubo=table_ubo is not None, tiles=tiled)
     resolve_shaders = None
     if resolved or later:
         try:
@@ -941,6 +957,12 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         make_groups([k for k in range(len(items)) if k not in early], None)
         in_resolve = set(resolved)
         report.objects = len(items)
+        tile_lists = None
+        if tiled and items:
+            vx, vy, vw, vh = gpu.state.viewport_get()
+            tile_lists = gpu_cull.tile_cull_for(vw, vh, order)
+            tile_lists.run(items, vp, scene_ubo, sph_ubo, caps_ubo, tbl_tex, float(settings.theta_min))
+        report.tile_lists = tile_lists
         draws = sorted(((items[k], cluster_draws[k]) for k in range(len(items)) if k not in in_resolve),
                        key=lambda d: d[0][4])
         gpu.state.depth_test_set("LESS_EQUAL")
@@ -973,6 +995,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
                     volumes.bind(shader)
                 if caps_ubo is not None:
                     shader.uniform_block("shd_caps", caps_ubo)
+                if tile_lists is not None:
+                    tile_lists.bind(shader)
             shader.uniform_float("shd_model", _mat(model))
             shader.uniform_block("shd_object", obj_ubo)
             shader.uniform_sampler("shd_albedo_tex", tex if tex is not None else _white())

@@ -40,7 +40,7 @@ from ..sh.basis import check_order, eval_basis
 from ..sh.glsl import _lit, glsl_library
 from ..sh.tables import ALPHA_MAX
 from ..sh.zonal import clamped_cosine_zonal
-from . import volume_glsl
+from . import glsl_files, volume_glsl
 
 MAX_SPHERES = 256      # ShdSpheres: 2 vec4 per sphere -> 8 KiB (Vulkan guarantees 16 KiB UBOs)
 MAX_POINT_LIGHTS = 16
@@ -57,6 +57,11 @@ TABLE_UBO_SLOT = 5
 MAX_SUNS = 4           # ShdCaps: suns lit as caps
 MAX_CELLS = 128        # ShdCaps: world cells (128 x (2 + ceil(K/4)) vec4 = 12 KiB at order 4)
 DISPLAY_MODES = ("SHADED", "VISIBILITY", "PLAIN")
+#: pixels per side of a tile of the GPU tile cull (``tile_cull.TILE``)
+TILE_SIZE = 16
+#: sampler slots of the tile cull's list and fold textures (``SHD_TILES``)
+TILE_LIST_SAMPLER_SLOT = 11
+TILE_FOLD_SAMPLER_SLOT = 12
 
 
 class ShaderBuildError(ShlightError):
@@ -224,8 +229,9 @@ bool shd_clip_sphere(vec3 p, vec3 n, int s, out vec3 dir, out float sin_alpha) {
 
 void shd_sphere_logs(vec3 p, vec3 n, inout float f[SHL_K], out bool any_used) {
   any_used = false;
-  int count = int(shd_scene.counts.x);
-  for (int s = 0; s < count; s++) {
+  int count = shd_sphere_count();
+  for (int i = 0; i < count; i++) {
+    int s = shd_sphere_at(i);
     vec3 dir; float sin_alpha;
     if (!shd_clip_sphere(p, n, s, dir, sin_alpha)) { continue; }
     float alpha = asin(sin_alpha);
@@ -278,17 +284,19 @@ vec3 shd_light(vec3 p, vec3 n, vec3 dir, float alpha, vec3 rad, float vb[SHL_K],
        lane whatever its branches say, until no lane is left in the loop, so the full loop covers only that
        range (unshadowed blocks of pixels run it at most once instead of once per listed sphere) */
     int first = count, last = 0;
-    for (int s = 0; s < count; s++) {
+    for (int i = 0; i < count; i++) {
+      int s = shd_sphere_at(i);
       vec4 sph = shd_spheres.sphere[s];
       vec3 v = sph.xyz - p;
       float dist = length(v);
       float sb = sph.w / max(dist, 1e-30), cb = sqrt(max(1.0 - sb * sb, 0.0));
       if (dist <= sph.w || dot(v, dir) >= dist * (ca * cb - sa0 * sb)) {   /* alpha, b <= pi/2 */
-        first = min(first, s);
-        last = s + 1;
+        first = min(first, i);
+        last = i + 1;
       }
     }
-    for (int s = first; s < last; s++) {
+    for (int i = first; i < last; i++) {
+      int s = shd_sphere_at(i);
       vec4 sph = shd_spheres.sphere[s];
       vec3 v = sph.xyz - p;
       float dist = length(v);
@@ -317,7 +325,7 @@ vec3 shd_local_lights(vec3 p, vec3 n, float vb[SHL_K], bool shadowed) {
     float r = max(pl.w, 1e-4);
     float alpha = max(asin(min(1.0, r / d)), SHD_MIN_CAP);
     vec3 e = pw / (4.0 * SHD_PI * max(d, r) * max(d, r));
-    irr += shd_light(p, n, v / d, alpha, e / (SHD_PI * sin(alpha) * sin(alpha)), vb, shadowed, int(shd_scene.counts.x));
+    irr += shd_light(p, n, v / d, alpha, e / (SHD_PI * sin(alpha) * sin(alpha)), vb, shadowed, shd_sphere_count());
   }
   int na = int(shd_scene.counts.z);
   for (int i = 0; i < na; i++) {
@@ -330,7 +338,7 @@ vec3 shd_local_lights(vec3 p, vec3 n, float vb[SHL_K], bool shadowed) {
     float cos_l = max(0.0, -dot(w, an.xyz));
     float solid = min(2.0 * SHD_PI, ap.w * cos_l / (d * d));
     float alpha = acos(clamp(1.0 - solid / (2.0 * SHD_PI), -1.0, 1.0));
-    if (solid > 0.0) { irr += shd_light(p, n, w, alpha, pw / (SHD_PI * max(ap.w, 1e-8)), vb, shadowed, int(shd_scene.counts.x)); }
+    if (solid > 0.0) { irr += shd_light(p, n, w, alpha, pw / (SHD_PI * max(ap.w, 1e-8)), vb, shadowed, shd_sphere_count()); }
   }
   return irr;
 }
@@ -350,7 +358,7 @@ vec3 shd_cap_lights(vec3 p, vec3 n, float vs[SHL_K], float vis[SHL_K], float vb[
     shl_basis(sd.xyz, y);
     float f = clamp(0.5 + sr.w * (shl_dot(vs, y) - 0.5), 0.0, 1.0);
 #endif
-    if (f > 0.0) { irr += f * shd_light(p, n, sd.xyz, sd.w, sr.rgb, vb, shadowed, int(shd_scene.counts.w)); }
+    if (f > 0.0) { irr += f * shd_light(p, n, sd.xyz, sd.w, sr.rgb, vb, shadowed, shd_sun_sphere_count()); }
   }
   int nc = int(shd_caps.counts.y);
   vec4 vs4[SHD_CELL_VEC], vis4[SHD_CELL_VEC];  /* the coefficients packed like cell_y (zero padded) */
@@ -401,6 +409,7 @@ vec3 shd_cap_lights(vec3 p, vec3 n, float vs[SHL_K], float vis[SHL_K], float vb[
 #endif
 
 void main() {
+  shd_tile_begin();
 #ifdef SHD_RESOLVE
   /* screen-space resolve: the pixel's position, normal and albedo from the G-buffer pass (GBUFFER_FRAGMENT) */
   ivec2 shd_px = ivec2(gl_FragCoord.xy);
@@ -441,9 +450,9 @@ void main() {
   float f[SHL_K];
   /* the draw group's far spheres, their log-SH seen from the cluster centre (culling: pixel_log, in the
      spheres block's info[i].w; zero without), start the pixel's log sum */
-  for (int i = 0; i < SHL_K; i++) { f[i] = shd_spheres.info[i].w; }
+  bool far_used = shd_far_log(f);
   shd_sphere_logs(p, n, f, any_used);
-  any_used = any_used || shd_spheres.info[0].w != 0.0;
+  any_used = any_used || far_used;
   if (any_used) {
     SHD_EXP(f, vb);
 #ifdef SHD_UNIT_VS
@@ -690,8 +699,9 @@ def cells_facing(cell_dirs, axes, half_angles, margin=1e-6):
 
 
 def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volume=False, caps=False,
-            rotate=False, table_ubo=False, unit_vs=False, resolve=False):
+            rotate=False, table_ubo=False, unit_vs=False, resolve=False, tiles=False):
     """``{name: value}`` preprocessor defines of one shader variant (the SHL_* ones come with the library).
+    ``tiles``: the spheres come from the GPU tile cull's lists (``shading/tile_cull.py``, ``SHD_TILES``).
     ``unit_vs``: the variant for receivers with no PRT bake that sample no volume (V_s = 1: no visibility
     attributes or varyings, and the cap model's static fractions, 1, are not computed); ``resolve`` (with
     ``unit_vs`` only): its screen-space resolve, the pixel's inputs read from the G-buffer (``SHD_RESOLVE``)."""
@@ -708,6 +718,10 @@ def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volum
         d["SHD_EXP"] = "shl_exp_hde" if exp_method == "HDE" else "shl_exp_ol"
         if table_ubo:
             d["SHD_TABLE_UBO"] = "1"
+        if tiles:
+            d["SHD_TILES"] = "1"
+            d.update({"SHD_TILE": str(TILE_SIZE), "SHD_LIST_STRIDE": str(1 + MAX_SPHERES // 4),
+                      "SHD_FOLD_VEC": str(cell_vec4s(order))})
     if volume:
         d["SHD_VOLUME"] = "1"
     if unit_vs:
@@ -732,6 +746,7 @@ def fragment_source(order, blockers=True, volume=False, display_mode="SHADED"):
         return "\n".join(parts + [PLAIN_FRAGMENT])
     if volume:
         parts.append(volume_glsl.library_source(order))
+    parts.append(glsl_files.source("tile_lists.glsl"))
     parts.append(FRAGMENT_MAIN.replace("SHD_CAP_OVERLAP_FUNCTION", CAP_OVERLAP_FUNCTION))
     return "\n".join(parts)
 

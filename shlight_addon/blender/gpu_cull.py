@@ -1,0 +1,187 @@
+"""GPU tile culling (``shading/tile_cull.py``): the pre-pass targets, the compute pass and its textures.
+
+``TileCull.run(items, ...)`` draws the frame's receivers into its own position / normal targets (the shading
+pass's vertex shader, unit-V_s variant: only positions matter here), dispatches the compute pass over the
+tiles and leaves the list and fold textures for the shading variants with ``tiles`` (``bind``). The textures
+and the framebuffer are kept per frame size and re-used frame after frame (``tile_cull_for``).
+"""
+import gpu
+import numpy as np
+
+from ..sh.glsl import glsl_library
+from ..shading import shader_source as src
+from ..shading import tile_cull
+
+_shaders = {}
+_targets = {}
+_MAX_SIZES = 4
+
+PREPASS_FRAGMENT = """
+void main() {
+  vec3 n = normalize(shd_world_nor);
+  if (!gl_FrontFacing) { n = -n; }
+  shd_g0 = vec4(shd_world_pos, shd_object.flags.z + 2.0);
+  shd_g1 = vec4(n, 1.0);
+}
+"""
+
+
+def _mat(m):
+    from mathutils import Matrix
+    return Matrix(np.asarray(m, dtype=np.float64).tolist())
+
+
+def _set_facing(mirrored, cull_back):
+    """The shading pass's face state of one receiver (``draw._set_facing``)."""
+    gpu.state.front_facing_set(bool(mirrored))
+    gpu.state.face_culling_set("BACK" if cull_back else "NONE")
+
+
+def _create(info, what):
+    try:
+        return gpu.shader.create_from_info(info)
+    except Exception as exc:  # Blender raises a bare Exception; the GLSL log goes to stderr
+        raise src.ShaderBuildError("tile cull %s shader failed to compile: %s (GLSL log on the console)"
+                                   % (what, exc)) from exc
+
+
+def prepass_shader(order):
+    """Positions (receiver id + 2 in w) and shading normals of the nearest surface (cached per order)."""
+    key = ("prepass", order)
+    if key not in _shaders:
+        info = gpu.types.GPUShaderCreateInfo()
+        info.define("SHD_UNIT_VS", "1")
+        info.typedef_source(src.typedefs(order))
+        info.push_constant("MAT4", "shd_view_projection")
+        info.push_constant("MAT4", "shd_model")
+        info.uniform_buf(2, "ShdObject", "shd_object")
+        info.vertex_in(0, "VEC3", "pos")
+        info.vertex_in(1, "VEC3", "nor")
+        info.vertex_in(2, "VEC2", "uv")
+        iface = gpu.types.GPUStageInterfaceInfo("shd_cull_iface")
+        iface.smooth("VEC3", "shd_world_pos")
+        iface.smooth("VEC3", "shd_world_nor")
+        iface.smooth("VEC2", "shd_uv")
+        info.vertex_out(iface)
+        info.fragment_out(0, "VEC4", "shd_g0")
+        info.fragment_out(1, "VEC4", "shd_g1")
+        info.vertex_source(src.vertex_source())
+        info.fragment_source(PREPASS_FRAGMENT)
+        _shaders[key] = _create(info, "pre-pass")
+    return _shaders[key]
+
+
+def compute_shader(order, caps):
+    """The tile cull compute pass of ``order`` (``caps``: the cap model's suns come first in the lists)."""
+    key = ("compute", order, bool(caps))
+    if key not in _shaders:
+        info = gpu.types.GPUShaderCreateInfo()
+        defs = dict(tile_cull.defines(order))
+        d = src.defines(order)
+        defs.update({"SHD_PI": d["SHD_PI"], "SHD_MIN_CAP": d["SHD_MIN_CAP"]})
+        if caps:
+            defs["SHD_CAPS"] = "1"
+        for name, value in defs.items():
+            info.define(name, value)
+        info.typedef_source(src.typedefs(order, caps=caps))
+        info.uniform_buf(0, "ShdScene", "shd_scene")
+        info.uniform_buf(1, "ShdSpheres", "shd_spheres")
+        if caps:
+            info.uniform_buf(src.CAPS_UBO_SLOT, "ShdCaps", "shd_caps")
+        info.sampler(0, "FLOAT_2D", "shd_gpos")
+        info.sampler(1, "FLOAT_2D", "shd_gnor")
+        info.sampler(2, "FLOAT_2D", "shd_blocker_table")
+        info.image(0, "RGBA32F", "FLOAT_2D", "shd_list_out", qualifiers={"WRITE"})
+        info.image(1, "RGBA32F", "FLOAT_2D", "shd_fold_out", qualifiers={"WRITE"})
+        info.push_constant("VEC4", "shd_cull")
+        info.push_constant("VEC4", "shd_cull_grid")
+        info.local_group_size(tile_cull.LOCAL_SIZE, tile_cull.LOCAL_SIZE)
+        info.compute_source(glsl_library(order) + "\n" + tile_cull.compute_main())
+        _shaders[key] = _create(info, "compute")
+    return _shaders[key]
+
+
+def declare_lists(info):
+    """The SHD_TILES shading variant's two samplers."""
+    info.sampler(src.TILE_LIST_SAMPLER_SLOT, "FLOAT_2D", "shd_tile_list")
+    info.sampler(src.TILE_FOLD_SAMPLER_SLOT, "FLOAT_2D", "shd_tile_fold")
+
+
+class TileCull:
+    """The GPU resources of one frame size: pre-pass targets (RGBA32F position, normal, depth), the list and
+    fold textures (``tile_cull`` layouts) and the pre-pass framebuffer; kept across frames."""
+
+    def __init__(self, width, height, order):
+        self.width, self.height, self.order = int(width), int(height), int(order)
+        w, h = self.width, self.height
+        self.pos = gpu.types.GPUTexture((w, h), format="RGBA32F")
+        self.nor = gpu.types.GPUTexture((w, h), format="RGBA32F")
+        self.depth = gpu.types.GPUTexture((w, h), format="DEPTH_COMPONENT32F")
+        self.fb = gpu.types.GPUFrameBuffer(depth_slot=self.depth, color_slots=(self.pos, self.nor))
+        self.lists = gpu.types.GPUTexture(tile_cull.list_texture_size(w, h), format="RGBA32F")
+        self.fold = gpu.types.GPUTexture(tile_cull.fold_texture_size(w, h, order), format="RGBA32F")
+
+    def run(self, items, vp, scene_ubo, sph_ubo, caps_ubo, table_tex, theta_min, list_all=False):
+        """Pre-pass of ``items`` (draw_scene's ``(batch, model, object UBO, texture, kind, mirrored, cull back)``)
+        under the view-projection ``vp``, then the compute pass with the frame's blocks and blocker table."""
+        pre = prepass_shader(self.order)
+        comp = compute_shader(self.order, caps_ubo is not None)
+        viewport = gpu.state.viewport_get()
+        with self.fb.bind():
+            gpu.state.viewport_set(0, 0, self.width, self.height)
+            self.fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
+            gpu.state.depth_test_set("LESS_EQUAL")
+            gpu.state.depth_mask_set(True)
+            gpu.state.color_mask_set(True, True, True, True)
+            pre.bind()
+            pre.uniform_float("shd_view_projection", _mat(vp))
+            for batch, model, obj_ubo, _tex, _kind, mirrored, cull_back in items:
+                _set_facing(mirrored, cull_back)
+                pre.uniform_float("shd_model", _mat(model))
+                pre.uniform_block("shd_object", obj_ubo)
+                batch.draw(pre)
+        gpu.state.viewport_set(*viewport)
+        _set_facing(False, False)
+        tx, ty = tile_cull.grid(self.width, self.height)
+        comp.bind()
+        comp.uniform_block("shd_scene", scene_ubo)
+        comp.uniform_block("shd_spheres", sph_ubo)
+        if caps_ubo is not None:
+            comp.uniform_block("shd_caps", caps_ubo)
+        comp.uniform_sampler("shd_gpos", self.pos)
+        comp.uniform_sampler("shd_gnor", self.nor)
+        comp.uniform_sampler("shd_blocker_table", table_tex)
+        comp.image("shd_list_out", self.lists)
+        comp.image("shd_fold_out", self.fold)
+        comp.uniform_float("shd_cull", (1.0 / float(np.sin(theta_min)), tile_cull.PARALLAX,
+                                        1.0 if list_all else 0.0, float(np.cos(tile_cull.FOLD_MAX_HALF))))
+        comp.uniform_float("shd_cull_grid", (float(tx), float(ty), 0.0, 0.0))
+        gx, gy = tile_cull.dispatch_groups(self.width, self.height)
+        gpu.compute.dispatch(comp, gx, gy, 1)
+
+    def bind(self, shader):
+        """The lists and folded logs for a shading variant with ``tiles``."""
+        shader.uniform_sampler("shd_tile_list", self.lists)
+        shader.uniform_sampler("shd_tile_fold", self.fold)
+
+    def read_lists(self):
+        """``(counts (ty, tx), sun counts (ty, tx), indices (ty, tx, MAX_SPHERES))`` read back (tests, benchmarks)."""
+        tx, ty = tile_cull.grid(self.width, self.height)
+        data = np.array(self.lists.read().to_list(), np.float32).reshape(ty, tx, tile_cull.LIST_STRIDE, 4)
+        return (data[:, :, 0, 0].astype(int), data[:, :, 0, 1].astype(int),
+                data[:, :, 1:, :].reshape(ty, tx, -1).astype(int))
+
+
+def tile_cull_for(width, height, order):
+    """The cached ``TileCull`` of a frame size and order (the last ``_MAX_SIZES`` kept)."""
+    key = (int(width), int(height), int(order))
+    tc = _targets.get(key)
+    if tc is None:
+        while len(_targets) >= _MAX_SIZES:
+            _targets.pop(next(iter(_targets)))
+        tc = _targets[key] = TileCull(*key)
+    return tc
+
+
+def clear_caches():
+    _targets.clear()

@@ -1,0 +1,155 @@
+/* GPU tile cull (shading/tile_cull.py): one invocation per SHD_TILE x SHD_TILE pixel tile.
+   Inputs: shd_gpos (world position xyz, receiver id + 2 in w; 0 where no receiver), shd_gnor (shading normal),
+   the frame's ShdScene / ShdSpheres (/ ShdCaps) blocks and the blocker log table.
+   Outputs: shd_list_out, tile (tx, ty) in row ty, texels tx * SHD_LIST_STRIDE + ...: texel 0 = (count, sun
+   count, 0, 0), texels 1.. the listed sphere indices, four per texel, the spheres that may overlap a cap sun
+   first (the shader's sun loop tests only those); shd_fold_out, texels tx * SHD_FOLD_VEC + q: the log-SH of
+   the folded spheres seen from the tile's centre (coefficients 4q..4q+3), which the shading adds to each
+   pixel's log sum. shd_cull.x = 1 / sin(theta_min) (influence reach), y = the largest tile radius over
+   sphere distance that folds (parallax), z = 1: every sphere listed (the unculled reference), w = the cosine of
+   the widest normal cone that folds. */
+
+/* some ray from a point of the ball (q, rho) in a direction within `a` of the unit `dir` meets the sphere
+   (centre q + v, radius r): the rays lie in the cone {x : |x - q - s dir| <= rho + k s, s >= 0}, k = 2 sin(a/2)
+   (exact minimum of |v - s dir| - k s over s >= 0) */
+bool shd_cone_meets(vec3 v, float r, float rho, vec3 dir, float a) {
+  if (a >= 1.0) { return true; }
+  float k = 2.0 * sin(0.5 * a);
+  float t = dot(v, dir);
+  float h = length(v - t * dir);
+  float c = sqrt(max(1.0 - k * k, 0.0));
+  float R = r + rho;
+  if (t + k * h / max(c, 1e-6) >= 0.0) { return h * c - k * t <= R * (1.0 + 1e-4) + 1e-6; }
+  return length(v) <= R * (1.0 + 1e-4) + 1e-6;
+}
+
+/* 0: no pixel of the tile can see it (opacity 0, or below every tangent plane); 1: folded; 2: listed;
+   3: listed, may overlap a cap sun */
+int shd_cull_class(int s, vec3 q, float rho, vec3 axis, float cos_half, float sin_half, float idlo, float idhi) {
+  vec4 sph = shd_spheres.sphere[s];
+  vec4 info = shd_spheres.info[s];
+  if (info.x <= 0.0) { return 0; }
+  vec3 v = sph.xyz - q;
+  float d = length(v);
+  float r = sph.w;
+  /* below every tangent plane: max over the cone's normals of v.n, plus rho, plus r, is <= 0 */
+  float va = dot(v, axis);
+  float vp = length(v - va * axis);
+  /* max over n within the cone of dot(v, n) = d cos(max(angle(v, axis) - half, 0)) */
+  float cv = va / max(d, 1e-30), sv = vp / max(d, 1e-30);
+  float best = (cv >= cos_half) ? d : d * (cv * cos_half + sv * sin_half);
+  if (best + rho + r <= 0.0) { return 0; }
+#ifdef SHD_CAPS
+  int ns = int(shd_caps.counts.x);
+  for (int i = 0; i < ns; i++) {
+    vec4 sd = shd_caps.sun_dir[i];
+    if (shd_cone_meets(v, r, rho, sd.xyz, sd.w)) { return 3; }
+  }
+#endif
+  if (shd_cull.z > 0.5) { return 2; }
+  if (d - rho <= r * shd_cull.x) { return 2; }                    /* may subtend theta_min from the tile */
+  if (rho > shd_cull.y * d) { return 2; }                         /* too close for one direction to stand for the tile */
+  if (cos_half < shd_cull.w) { return 2; }                        /* a curved tile (a body): nothing folds */
+  if (info.y >= 0.0 && info.y >= idlo - 0.5 && info.y <= idhi + 0.5) { return 2; }  /* maybe a receiver's own */
+  int np = int(shd_scene.counts.y);
+  for (int i = 0; i < np; i++) {
+    vec4 pl = shd_scene.point_pos[i];
+    vec3 w = pl.xyz - q;
+    float dl = length(w);
+    float rl = max(pl.w, 1e-4);
+    if (dl <= rho * 1.001 + rl) { return 2; }
+    float a = max(asin(min(1.0, rl / (dl - rho))), SHD_MIN_CAP) + asin(min(1.0, rho / dl));
+    if (shd_cone_meets(v, r, rho, w / dl, a)) { return 2; }
+  }
+  int na = int(shd_scene.counts.z);
+  for (int i = 0; i < na; i++) {
+    vec4 ap = shd_scene.area_pos[i];
+    vec3 w = ap.xyz - q;
+    float dl = length(w);
+    if (dl <= rho * 1.001) { return 2; }
+    float solid = min(2.0 * SHD_PI, ap.w / ((dl - rho) * (dl - rho)));
+    float a = acos(clamp(1.0 - solid / (2.0 * SHD_PI), -1.0, 1.0)) + asin(min(1.0, rho / dl));
+    if (shd_cone_meets(v, r, rho, w / dl, a)) { return 2; }
+  }
+  return 1;
+}
+
+/* list entry i = sphere s; four per texel, stored when a texel is full (shd_flush stores the last) */
+void shd_put(ivec2 tile, inout int i, inout vec4 pack, int s) {
+  pack[i % 4] = float(s);
+  if (i % 4 == 3) { imageStore(shd_list_out, ivec2(tile.x * SHD_LIST_STRIDE + 1 + i / 4, tile.y), pack); pack = vec4(0.0); }
+  i++;
+}
+void shd_flush(ivec2 tile, int i, vec4 pack) {
+  if (i % 4 != 0) { imageStore(shd_list_out, ivec2(tile.x * SHD_LIST_STRIDE + 1 + i / 4, tile.y), pack); }
+}
+
+void main() {
+  ivec2 tile = ivec2(gl_GlobalInvocationID.xy);
+  int ntx = int(shd_cull_grid.x), nty = int(shd_cull_grid.y);
+  if (tile.x >= ntx || tile.y >= nty) { return; }
+  ivec2 size = textureSize(shd_gpos, 0);
+  vec3 lo = vec3(1e30), hi = vec3(-1e30), nsum = vec3(0.0);
+  float idlo = 1e30, idhi = -1e30;
+  int n = 0;
+  for (int y = 0; y < SHD_TILE; y++) {
+    for (int x = 0; x < SHD_TILE; x++) {
+      ivec2 px = tile * SHD_TILE + ivec2(x, y);
+      if (px.x >= size.x || px.y >= size.y) { continue; }
+      vec4 g = texelFetch(shd_gpos, px, 0);
+      if (g.w < 0.5) { continue; }
+      lo = min(lo, g.xyz); hi = max(hi, g.xyz);
+      idlo = min(idlo, g.w - 2.0); idhi = max(idhi, g.w - 2.0);
+      nsum += texelFetch(shd_gnor, px, 0).xyz;
+      n++;
+    }
+  }
+  for (int q = 0; q < SHD_FOLD_VEC; q++) { imageStore(shd_fold_out, ivec2(tile.x * SHD_FOLD_VEC + q, tile.y), vec4(0.0)); }
+  if (n == 0) {
+    imageStore(shd_list_out, ivec2(tile.x * SHD_LIST_STRIDE, tile.y), vec4(0.0));
+    return;
+  }
+  vec3 qc = 0.5 * (lo + hi);
+  float rho = 0.5 * length(hi - lo) * (1.0 + 1e-4) + 1e-5 * (1.0 + length(qc));
+  /* the normal cone: the mean normal and the widest angle from it */
+  vec3 axis = length(nsum) > 1e-6 ? normalize(nsum) : vec3(0.0, 0.0, 1.0);
+  float cos_half = 1.0;
+  for (int y = 0; y < SHD_TILE; y++) {
+    for (int x = 0; x < SHD_TILE; x++) {
+      ivec2 px = tile * SHD_TILE + ivec2(x, y);
+      if (px.x >= size.x || px.y >= size.y) { continue; }
+      if (texelFetch(shd_gpos, px, 0).w < 0.5) { continue; }
+      cos_half = min(cos_half, dot(normalize(texelFetch(shd_gnor, px, 0).xyz), axis));
+    }
+  }
+  cos_half = clamp(cos_half - 1e-4, -1.0, 1.0);
+  float sin_half = sqrt(max(1.0 - cos_half * cos_half, 0.0));
+  int count = int(shd_scene.counts.x);
+  int listed = 0;
+  vec4 pack = vec4(0.0);
+  for (int s = 0; s < count; s++) {           /* the spheres that may overlap a cap sun first */
+    if (shd_cull_class(s, qc, rho, axis, cos_half, sin_half, idlo, idhi) == 3) { shd_put(tile, listed, pack, s); }
+  }
+  int suns = listed;
+  float f[SHL_K];
+  for (int i = 0; i < SHL_K; i++) { f[i] = 0.0; }
+  for (int s = 0; s < count; s++) {
+    int c = shd_cull_class(s, qc, rho, axis, cos_half, sin_half, idlo, idhi);
+    if (c == 2) { shd_put(tile, listed, pack, s); }
+    else if (c == 1) {
+      vec4 sph = shd_spheres.sphere[s];
+      vec3 v = sph.xyz - qc;
+      float d = length(v);
+      float zc[SHL_N];
+      shl_blocker_zonal_row(shd_blocker_table, asin(clamp(sph.w / d, 0.0, 1.0)), shd_spheres.info[s].z, zc);
+      shl_add_rotated_zonal(zc, v / d, f);
+    }
+  }
+  shd_flush(tile, listed, pack);
+  imageStore(shd_list_out, ivec2(tile.x * SHD_LIST_STRIDE, tile.y), vec4(float(listed), float(suns), 0.0, 0.0));
+  for (int q = 0; q < SHD_FOLD_VEC; q++) {
+    vec4 t = vec4(0.0);
+    for (int c = 0; c < 4; c++) { int i = 4 * q + c; if (i < SHL_K) { t[c] = f[i]; } }
+    imageStore(shd_fold_out, ivec2(tile.x * SHD_FOLD_VEC + q, tile.y), t);
+  }
+}

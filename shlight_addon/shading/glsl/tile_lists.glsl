@@ -1,0 +1,41 @@
+/* The shading's view of the frame's sphere lists. SHD_TILES (shading/tile_cull.py): the lists the tile cull
+   wrote for the pixel's SHD_TILE x SHD_TILE tile (shd_tile_list, header texel (count, sun count)) and the tile's
+   folded log (shd_tile_fold); otherwise every sphere of the spheres block, the first counts.w for the cap
+   suns, and the far log of info[i].w. */
+#ifdef SHD_TILES
+ivec2 shd_tile_at = ivec2(0);
+int shd_list_n = 0;
+int shd_list_suns = 0;
+void shd_tile_begin() {
+  shd_tile_at = ivec2(gl_FragCoord.xy) / SHD_TILE;
+  vec4 h = texelFetch(shd_tile_list, ivec2(shd_tile_at.x * SHD_LIST_STRIDE, shd_tile_at.y), 0);
+  shd_list_n = int(h.x + 0.5);
+  shd_list_suns = int(h.y + 0.5);
+}
+int shd_sphere_at(int i) {
+  vec4 t = texelFetch(shd_tile_list, ivec2(shd_tile_at.x * SHD_LIST_STRIDE + 1 + i / 4, shd_tile_at.y), 0);
+  return int(t[i % 4] + 0.5);
+}
+int shd_sphere_count() { return shd_list_n; }
+int shd_sun_sphere_count() { return shd_list_suns; }
+bool shd_far_log(out float f[SHL_K]) {
+  bool any = false;
+  for (int q = 0; q < SHD_FOLD_VEC; q++) {
+    vec4 t = texelFetch(shd_tile_fold, ivec2(shd_tile_at.x * SHD_FOLD_VEC + q, shd_tile_at.y), 0);
+    for (int c = 0; c < 4; c++) {
+      int i = 4 * q + c;
+      if (i < SHL_K) { f[i] = t[c]; any = any || t[c] != 0.0; }
+    }
+  }
+  return any;
+}
+#else
+void shd_tile_begin() {}
+int shd_sphere_at(int i) { return i; }
+int shd_sphere_count() { return int(shd_scene.counts.x); }
+int shd_sun_sphere_count() { return int(shd_scene.counts.w); }
+bool shd_far_log(out float f[SHL_K]) {
+  for (int i = 0; i < SHL_K; i++) { f[i] = shd_spheres.info[i].w; }
+  return shd_spheres.info[0].w != 0.0;
+}
+#endif
