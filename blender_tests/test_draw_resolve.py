@@ -64,7 +64,9 @@ def _frame(scene, view, proj, resolve, depth_quad=None, blend="NONE"):
             if depth_quad is not None:
                 _depth_only_quad(*depth_quad)
             gpu.state.blend_set(blend)           # whatever the viewport left: the draw must not blend
-            report = draw.draw_scene(dg, view, proj, scene.shlight, sphere_lists=plan)
+            settings = draw.DrawSettings.from_scene(scene)
+            settings.culling = "NONE"                  # (the frame plan's lists)
+            report = draw.draw_scene(dg, view, proj, settings, sphere_lists=plan)
             assert gpu.state.blend_get() == blend
             gpu.state.blend_set("NONE")
             rgba = np.array(fb.read_color(0, 0, SIZE, SIZE, 4, 0, "FLOAT").to_list(), np.float32)

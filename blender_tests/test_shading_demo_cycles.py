@@ -146,8 +146,8 @@ def test_demo_scene_against_cycles(blank, tmp_path):
 
 
 def render_plan_is_exact(scene):
-    """The renderer's exact frame plan (``draw.render_plan``: clusters with world-cell subsets and the
-    spheres near a cap sun first) draws the same image as one draw per receiver with every sphere, under
+    """The renderer's exact tile lists (``DrawSettings.culling`` 'EXACT': per 16 px tile the spheres that may
+    cover a cap sun first, nothing folded) draw the same image as every sphere at every pixel ('NONE'), under
     both light models, on the baked demo (PRT room, volume-sampled walker, 24 spheres, sun, lamp, HDR)."""
     from shlight_addon.blender import draw
     dg = bpy.context.evaluated_depsgraph_get()
@@ -155,15 +155,15 @@ def render_plan_is_exact(scene):
     view, proj = draw.camera_matrices(scene, dg, w, h)
     for model in ("CAPS", "SH"):
         st = draw.DrawSettings(4, "HDE", "SHADED", model)
-        planned, depth, rep = draw.render_offscreen(dg, view, proj, w, h, st)
-        draw.RENDER_PLAN = False
-        try:
-            whole, _depth, rep0 = draw.render_offscreen(dg, view, proj, w, h, st)
-        finally:
-            draw.RENDER_PLAN = True
+        assert st.culling == "EXACT"                   # the renderer's default
+        listed, depth, rep = draw.render_offscreen(dg, view, proj, w, h, st)
+        counts, suns, _idx = rep.tile_lists.read_lists()
+        whole, _depth, _rep0 = draw.render_offscreen(dg, view, proj, w, h, draw.DrawSettings(
+            4, "HDE", "SHADED", model, culling="NONE"))
         cov = depth < 1.0
-        rel = np.abs(planned[..., :3] - whole[..., :3])[cov].max() / float(whole[..., :3][cov].max())
-        print("render plan (%s): %d draws instead of %d, max difference %.2e of the brightest pixel"
-              % (model, rep.draws, rep0.draws, rel))
+        rel = np.abs(listed[..., :3] - whole[..., :3])[cov].max() / float(whole[..., :3][cov].max())
+        print("exact tile lists (%s): %.1f spheres per tile, %.1f for the sun, max difference %.2e of the "
+              "brightest pixel" % (model, counts[counts > 0].mean(), suns[counts > 0].mean(), rel))
         assert rel < 1e-5
-        assert rep.draws > rep0.draws if model == "CAPS" else rep.draws >= rep0.draws   # CAPS: cell subsets
+        if model == "CAPS":                            # the sun loops test fewer spheres than the frame has
+            assert suns[counts > 0].mean() < rep.spheres

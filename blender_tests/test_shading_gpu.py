@@ -248,10 +248,10 @@ def test_gpu_matches_cpu_reference(blank, exp_method, light_model, order):
 
 
 @pytest.mark.parametrize("light_model", ["CAPS", "SH"])
-def test_screen_space_resolve_matches_cpu_reference(blank, light_model):
-    """The same scene with neither the floor's bake nor the ball's volume: both receivers have V_s = 1, so the
-    renderer shades them in screen space (draw._ResolveShade, from a G-buffer) instead of triangle by
-    triangle; held to the numpy reference like the forward pass above."""
+def test_unit_visibility_receivers_match_cpu_reference(blank, light_model):
+    """The same scene with neither the floor's bake nor the ball's volume: both receivers have V_s = 1 (the
+    unit-V_s shader variant), drawn through the renderer's exact tile lists; held to the numpy reference like
+    the forward pass above."""
     require_gpu()
     scene = blank
     _build_scene(scene, static_visibility=False)
@@ -261,7 +261,7 @@ def test_screen_space_resolve_matches_cpu_reference(blank, light_model):
     view, proj = draw.camera_matrices(scene, dg, W, H)
     rgba, depth, report = draw.render_offscreen(dg, view, proj, W, H, draw.DrawSettings(4, "HDE", "SHADED",
                                                                                      light_model))
-    assert report.objects == 2 and report.resolved == 2
+    assert report.objects == 2 and report.tile_lists is not None
     objs = [bpy.data.objects["Floor"], bpy.data.objects["Ball"]]
     hits = camera_hits(objs, view, proj, W, H)
     pts, nrm, own = hits["pts"], hits["nrm"], hits["own"]

@@ -48,22 +48,27 @@ _MAX_CAPS_SUBSETS = 512
 _textures = {}
 
 
+CULLING_MODES = ("NONE", "EXACT", "TILES")
+
+
 @dataclass
 class DrawSettings:
     """Shader choices: ``order`` 2..4, ``exp_method`` 'HDE'|'OL', ``display_mode`` 'SHADED'|'VISIBILITY'
     (or 'PLAIN': albedo x (ambient + n.l), no SH; the benchmark's baseline pass), ``light_model``
     'CAPS'|'SH' (``lighting_arrays.scene_lighting``), ``shadow_strength`` in [0, 1] (the picture mixed
-    towards the unshadowed one: ``reference.shade(strength=)``); ``culling`` 'NONE' (every sphere at every
-    pixel: the exact picture of ``shading.reference``) or 'TILES' (the GPU tile cull, ``gpu_cull``: each
-    pixel loops over its tile's list, spheres subtending less than ``theta_min`` from the whole tile folded
-    into the tile's log; a frame plan passed to ``draw_scene`` is then not used)."""
+    towards the unshadowed one: ``reference.shade(strength=)``); ``culling``: 'NONE' every sphere at every
+    pixel (the picture of ``shading.reference``); 'EXACT' (renders) the GPU tile lists with nothing folded: the
+    same picture, each tile's sun loop testing only the spheres that may cover a sun from it and no sphere
+    below every tangent plane of the tile; 'TILES' (the viewport) the GPU tile cull (``gpu_cull``): each pixel
+    loops over its tile's list, spheres subtending less than ``theta_min`` from the whole tile folded into the
+    tile's log. With 'EXACT' or 'TILES' a frame plan passed to ``draw_scene`` is not used."""
 
     order: int = 4
     exp_method: str = "HDE"
     display_mode: str = "SHADED"
     light_model: str = "CAPS"
     shadow_strength: float = 1.0
-    culling: str = "NONE"
+    culling: str = "EXACT"
     theta_min: float = tile_cull.DEFAULT_THETA_MIN
 
     @classmethod
@@ -484,7 +489,7 @@ def _read_mesh(ob, orig, report, with_uv, full=True):
     faces or invalid coordinates (reported). ``full=False`` reads only the loop-triangle vertices
     (``corner_vert``; ``co`` is then an empty ``(V, 0)`` placeholder): enough to validate a cached
     static batch."""
-    from .viewport import DrawMesh, read_draw_mesh
+    from .receiver_mesh import DrawMesh, read_draw_mesh
     from .prt_refined import drawn_copy
     copy = drawn_copy(orig)              # a refined PRT copy is drawn in place of the mesh (issue 19)
     mesh = ob.to_mesh() if copy is None else copy
@@ -764,7 +769,9 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     order = int(settings.order)
     from ..shading.reference import SphereSet
     plan = sphere_lists
-    tiled = getattr(settings, "culling", "NONE") == "TILES"
+    if settings.culling not in CULLING_MODES:
+        raise ShlightError("unknown culling %r (one of %s)" % (settings.culling, ", ".join(CULLING_MODES)))
+    tiled = settings.culling != "NONE"
     if tiled:
         plan = None                       # the GPU tile cull decides the lists
     if plan is not None and int(getattr(plan, "order", order)) != order:
@@ -961,7 +968,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         if tiled and items:
             vx, vy, vw, vh = gpu.state.viewport_get()
             tile_lists = gpu_cull.tile_cull_for(vw, vh, order)
-            tile_lists.run(items, vp, scene_ubo, sph_ubo, caps_ubo, tbl_tex, float(settings.theta_min))
+            tile_lists.run(items, vp, scene_ubo, sph_ubo, caps_ubo, tbl_tex, float(settings.theta_min),
+                           list_all=settings.culling == "EXACT")
         report.tile_lists = tile_lists
         draws = sorted(((items[k], cluster_draws[k]) for k in range(len(items)) if k not in in_resolve),
                        key=lambda d: d[0][4])
@@ -1758,35 +1766,14 @@ def prepare_resources(depsgraph, settings=None):
 #: receivers with no PRT bake that sample no volume use the ``unit_vs`` shader variant (tests compare with False)
 UNIT_VS_VARIANT = True
 
-#: the offscreen renderer draws through an exact frame plan (``render_plan``; tests compare it with False)
-RENDER_PLAN = True
-
-
-def render_plan(depsgraph, view_matrix, projection_matrix, settings=None):
-    """The renderer's frame plan: ``viewport.prepare_frame(cull=False, exact=True)`` with the render's order and
-    light model: every sphere at every pixel as without a plan, but drawn cluster by cluster so that draw
-    groups facing away from world cells skip them and the cap suns test only the spheres that may cover
-    them (both exact: the same image). None when ``RENDER_PLAN`` is off or the display is not SHADED."""
-    settings = settings or DrawSettings.from_scene(depsgraph.scene)
-    if not RENDER_PLAN or getattr(settings, "display_mode", "SHADED") != "SHADED":
-        return None
-    from . import viewport
-    try:
-        return viewport.prepare_frame(depsgraph.scene, depsgraph, cull=False, view_layer=depsgraph.view_layer,
-                                      view_matrix=view_matrix, projection_matrix=projection_matrix, exact=True,
-                                      order=int(settings.order), light_model=getattr(settings, "light_model", None))
-    except ShlightError:
-        return None          # the plan is only a speed-up: draw receiver by receiver (draw_scene reports)
-
-
 def render_offscreen(depsgraph, view_matrix, projection_matrix, width, height, settings=None,
                      background=(0.0, 0.0, 0.0, 0.0), after=None):
     """Render into a float offscreen: returns ``(rgba (H, W, 4) float32 bottom-up, depth (H, W), report)``
-    (through ``render_plan``). ``after(view_matrix, projection_matrix)``, when given, draws into the same
+    (``settings.culling``: default 'EXACT', the picture of every sphere at every pixel). ``after(view_matrix, projection_matrix)``, when given, draws into the same
     offscreen after the receivers, before the read-back (the render engine's world background)."""
     off = gpu.types.GPUOffScreen(int(width), int(height), format="RGBA32F")
     prepare_resources(depsgraph, settings)
-    plan = render_plan(depsgraph, view_matrix, projection_matrix, settings)
+    plan = None
     try:
         for attempt in range(2):
             with off.bind():
@@ -1810,4 +1797,5 @@ def render_offscreen(depsgraph, view_matrix, projection_matrix, width, height, s
     finally:
         off.free()
         _resolve_textures.pop((int(width), int(height)), None)   # a one-off size: do not keep its targets
+        gpu_cull.forget(width, height)
     return rgba.reshape(int(height), int(width), 4), depth.reshape(int(height), int(width)), report

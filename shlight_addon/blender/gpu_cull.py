@@ -5,6 +5,8 @@ pass's vertex shader, unit-V_s variant: only positions matter here), dispatches 
 tiles and leaves the list and fold textures for the shading variants with ``tiles`` (``bind``). The textures
 and the framebuffer are kept per frame size and re-used frame after frame (``tile_cull_for``).
 """
+import atexit
+
 import gpu
 import numpy as np
 
@@ -109,7 +111,7 @@ def declare_lists(info):
 
 class TileCull:
     """The GPU resources of one frame size: pre-pass targets (RGBA32F position, normal, depth), the list and
-    fold textures (``tile_cull`` layouts) and the pre-pass framebuffer; kept across frames."""
+    fold textures (``tile_cull`` layouts); kept across frames (the pre-pass framebuffer is made per frame)."""
 
     def __init__(self, width, height, order):
         self.width, self.height, self.order = int(width), int(height), int(order)
@@ -117,7 +119,6 @@ class TileCull:
         self.pos = gpu.types.GPUTexture((w, h), format="RGBA32F")
         self.nor = gpu.types.GPUTexture((w, h), format="RGBA32F")
         self.depth = gpu.types.GPUTexture((w, h), format="DEPTH_COMPONENT32F")
-        self.fb = gpu.types.GPUFrameBuffer(depth_slot=self.depth, color_slots=(self.pos, self.nor))
         self.lists = gpu.types.GPUTexture(tile_cull.list_texture_size(w, h), format="RGBA32F")
         self.fold = gpu.types.GPUTexture(tile_cull.fold_texture_size(w, h, order), format="RGBA32F")
 
@@ -127,9 +128,11 @@ class TileCull:
         pre = prepass_shader(self.order)
         comp = compute_shader(self.order, caps_ubo is not None)
         viewport = gpu.state.viewport_get()
-        with self.fb.bind():
+        # (a framebuffer belongs to the GPU context that made it, a render engine has its own: one per frame)
+        fb = gpu.types.GPUFrameBuffer(depth_slot=self.depth, color_slots=(self.pos, self.nor))
+        with fb.bind():
             gpu.state.viewport_set(0, 0, self.width, self.height)
-            self.fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
+            fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
             gpu.state.depth_test_set("LESS_EQUAL")
             gpu.state.depth_mask_set(True)
             gpu.state.color_mask_set(True, True, True, True)
@@ -183,5 +186,19 @@ def tile_cull_for(width, height, order):
     return tc
 
 
+def forget(width, height):
+    """Drop the cached ``TileCull`` of a frame size, every order (a one-off render size)."""
+    for key in [k for k in _targets if k[:2] == (int(width), int(height))]:
+        del _targets[key]
+
+
 def clear_caches():
+    """Drop the cached targets and shaders (with the draw module's caches: file load, unregister, Blender's exit,
+    which must free them while the GPU is still up)."""
     _targets.clear()
+    _shaders.clear()
+
+
+# the compute and pre-pass shaders must go before Blender's own exit handler (registered before this module
+# was imported, so it runs after this one) shuts the GPU down: freed in Python's finalisation they crash it
+atexit.register(clear_caches)

@@ -24,7 +24,12 @@ import numpy as np
 from ..errors import InvalidGeometryError, ShlightError
 from ..shading import culling
 from ..small_linalg import det_cofactors3
+from . import draw, gpu_frame
+from .bake_cache import bake_status
 from .scene_arrays import MeshArrays, matrix_to_numpy, read_corner_vertices, read_positions
+from .volume_storage import grid_status, volume_objects
+from .receiver_mesh import DrawMesh, read_draw_mesh
+from .receiver_mesh import times as _times
 from .roles import resolved_role
 
 RECEIVER_ROLES = ("STATIC", "STATIC_MOVING", "DYNAMIC")
@@ -107,26 +112,6 @@ def receiver_objects(scene, view_layer=None):
     view_layer = view_layer or bpy.context.view_layer
     return [o for o in scene.objects if o.type == "MESH" and o.shlight.kind == "NONE"
             and resolved_role(o) in RECEIVER_ROLES and o.visible_get(view_layer=view_layer)]
-
-
-class DrawMesh:
-    """What draw.py needs of one evaluated mesh, read in the same pass as the plan's world arrays
-    (object space, float32, the draw module's corner layout: corner ``3 t + k`` of loop triangle t):
-    ``co (V, 3)``, ``corner_vert (3T,) int32`` vertex of each corner, ``corner_normals (3T, 3)`` split
-    (custom) normals, ``loops (3T,) int32`` loop of each corner, ``loop_count``; ``uv (3T, 2)`` or None
-    when not read (draw.py reads it itself when its topology cache misses); ``normal_matrix (3, 3)`` (set by
-    ``read_receiver``, None otherwise: world rows are ``n @ normal_matrix``, the inverse transpose) and
-    ``world_corner_normals (3T, 3)`` float64 the corner normals in world space (not normalised; made on first
-    use by ``world_normals``): the normals the shader interpolates, for the culling cones."""
-
-    __slots__ = ("co", "corner_vert", "corner_normals", "loops", "loop_count", "uv", "world_corner_normals",
-                 "normal_matrix")
-
-    def world_normals(self):
-        """``world_corner_normals``, made on first use from ``normal_matrix`` (None without either)."""
-        if self.world_corner_normals is None and getattr(self, "normal_matrix", None) is not None:
-            self.world_corner_normals = _times(self.corner_normals, self.normal_matrix)
-        return self.world_corner_normals
 
 
 #: a normal matrix counts as a similarity (rotation / mirror times a uniform scale) within this relative error
@@ -273,52 +258,6 @@ def forget_static(ids):
     cache = _state["static"]
     for uid in [u for u, e in cache.items() if u in ids or e.key[1] in ids]:
         del cache[uid]
-
-
-def read_draw_mesh(mesh):
-    """``DrawMesh`` of a (temporary, evaluated) ``bpy.types.Mesh``, ``uv`` None. Positions and corner
-    vertices come from the attribute arrays (``position``, ``.corner_vert``: one copy each, much faster
-    than the per-item RNA paths); the triangles' corners from ``loop_triangles`` unless every face is a
-    triangle, where Blender's corner triangles are the faces' own corners in order."""
-    nv, nl = len(mesh.vertices), len(mesh.loops)
-    co = read_positions(mesh).reshape(-1)
-    corner_vert = read_corner_vertices(mesh)
-    mesh.calc_loop_triangles()
-    nt = len(mesh.loop_triangles)
-    if nt and nl == 3 * nt and len(mesh.polygons) == nt:
-        loops = np.arange(3 * nt, dtype=np.int32)      # all triangles: corner triangles = faces
-    else:
-        loops = np.empty(nt * 3, np.int32)
-        if nt:
-            mesh.loop_triangles.foreach_get("loops", loops)
-    cn = np.empty(nl * 3, np.float32)
-    if nt:
-        mesh.corner_normals.foreach_get("vector", cn)
-    dm = DrawMesh()
-    dm.co = co.reshape(nv, 3)
-    identity = nl == 3 * nt and len(mesh.polygons) == nt       # loops == arange: no gather
-    dm.corner_vert = corner_vert if identity else corner_vert[loops]
-    dm.corner_normals = cn.reshape(nl, 3) if identity else cn.reshape(nl, 3)[loops]
-    dm.loops = loops
-    dm.loop_count = nl
-    dm.uv = None
-    dm.world_corner_normals = None
-    dm.normal_matrix = None
-    return dm
-
-
-def _times(a, m):
-    """``a @ m`` (float64 ``(N, 3)``) for ``a (N, 3)``, ``m (3, 3)`` without BLAS (whose thread pool stalls
-    next to llvmpipe): on the transposed, contiguous ``(3, N)`` copy (strided column products of the
-    ``(N, 3)`` layout cost ~6x more)."""
-    t = np.asarray(a, np.float64).T.copy()
-    m = np.asarray(m, np.float64)
-    out = np.empty((3, t.shape[1]))
-    for j in range(3):
-        np.multiply(t[0], m[0, j], out=out[j])
-        out[j] += t[1] * m[1, j]
-        out[j] += t[2] * m[2, j]
-    return out.T.copy()
 
 
 #: receivers with at most this many clusters group them with a dictionary (``draw_group_members``)
@@ -764,7 +703,6 @@ def _fold_share(scene, lighting, arrays_list, geoms, sides):
     from ..shading.lighting import sun_caps
     from . import prt_storage
     from .draw import VOLUME_ROLES
-    from .volume_storage import volume_objects
     volumes = bool(volume_objects(scene))
     free, axes = [], []
     for k, (obj, _arrays) in enumerate(arrays_list):
@@ -976,16 +914,13 @@ def draw_frame(scene, depsgraph, view_matrix, projection_matrix, cull=True, thet
     """Prepare and draw one frame into the bound framebuffer; returns the ``FramePlan``.
 
     Uses ``draw.draw_scene(..., sphere_lists=plan)`` (issue 7's module with issue 8's per-cluster hook).
-    Raises ``ShlightError`` when the draw module is missing.
     """
-    try:
-        from . import draw
-    except ImportError as exc:
-        raise ShlightError("the draw module (blender/draw.py) is not available: %s" % exc)
     plan = prepare_frame(scene, depsgraph, cull, theta_min, view_matrix=view_matrix,
                          projection_matrix=projection_matrix, defer=DEFER_CULLING)
     t0 = time.perf_counter()
-    report = draw.draw_scene(depsgraph, view_matrix, projection_matrix, scene.shlight, sphere_lists=plan)
+    settings = draw.DrawSettings.from_scene(scene)
+    settings.culling = "NONE"                   # (the frame plan's lists)
+    report = draw.draw_scene(depsgraph, view_matrix, projection_matrix, settings, sphere_lists=plan)
     plan.finish()                     # (a no-op once draw_scene ran it)
     # the draw's own time: the deferred cull and reads (counted in the plan's times) ran inside it
     plan.timings["draw_submit_ms"] = (1e3 * (time.perf_counter() - t0) - plan.timings.get("deferred_ms", 0.0)
@@ -1008,7 +943,7 @@ def _draw_callback():
     if rv3d is None:
         return
     try:
-        plan = draw_frame(scene, context.evaluated_depsgraph_get(), rv3d.view_matrix, rv3d.window_matrix)
+        plan = gpu_frame.draw_frame(scene, context.evaluated_depsgraph_get(), rv3d.view_matrix, rv3d.window_matrix)
         _state["last"] = plan
         _state["error"] = ""
     except Exception as exc:  # a draw callback must never raise into Blender's redraw loop
@@ -1051,15 +986,7 @@ def clear_caches():
     _state["static"].clear()
     _state["last"] = None
     _state["error"] = ""
-    try:
-        from . import draw
-    except ImportError:
-        return
-    for name in ("clear_caches", "free_caches", "clear_cache"):
-        fn = getattr(draw, name, None)
-        if callable(fn):
-            fn()
-            break
+    draw.clear_caches()
 
 
 _HANDLERS = (("frame_change_post", shl_viewport_frame_change),
@@ -1118,6 +1045,11 @@ def status_lines(context):
     lines.append(("SHADING_RENDERED", "SH Order %d, %s Sun and Sky, %s Sphere Shadows"
                   % (s.order, names["light_model"][s.light_model], names["exp_method"][s.exp_method])))
     plan = _state["last"]
+    if isinstance(plan, gpu_frame.FrameReport):
+        lines.append(("VIEW_CAMERA", "Last frame: %d spheres, %s, %d draws, CPU %.1f ms"
+                      % (plan.spheres, "culled on the GPU per 16 px tile" if plan.culling == "TILES"
+                         else "unculled", plan.draws, plan.frame_ms)))
+        plan = None
     if plan is not None:
         S = len(plan.spheres)
         used = [rp.lists.flat[rp.lists.flat < S] for rp in plan.receivers if rp.lists is not None]
@@ -1139,25 +1071,15 @@ def status_lines(context):
             lines.append(("ERROR", "%s skipped: %s" % (name, why)))
     if _state["error"]:
         lines.append(("ERROR", _state["error"][:120]))
-    try:
-        from .bake_cache import bake_status    # cached: no per-vertex work per redraw
-    except ImportError:
-        bake_status = None
-    if bake_status is not None:
-        for obj in recv:
-            if resolved_role(obj) in ("STATIC", "STATIC_MOVING"):
-                ok, msg = bake_status(obj, s.order)
-                if not ok:
-                    lines.append(("ERROR", "%s: %s" % (obj.name, msg)))
-    try:
-        from .volume_storage import grid_status, volume_objects
-    except ImportError:
-        grid_status = None
-    if grid_status is not None:
-        for empty in volume_objects(scene):
-            ok, msg = grid_status(empty, s.order)
+    for obj in recv:                           # (bake_cache.bake_status: cached, no per-vertex work per redraw)
+        if resolved_role(obj) in ("STATIC", "STATIC_MOVING"):
+            ok, msg = bake_status(obj, s.order)
             if not ok:
-                lines.append(("ERROR", "%s: %s" % (empty.name, msg)))
+                lines.append(("ERROR", "%s: %s" % (obj.name, msg)))
+    for empty in volume_objects(scene):
+        ok, msg = grid_status(empty, s.order)
+        if not ok:
+            lines.append(("ERROR", "%s: %s" % (empty.name, msg)))
     return lines
 
 
