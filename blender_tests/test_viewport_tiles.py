@@ -107,3 +107,83 @@ def test_cone_meets_contains_every_ray_that_hits():
         hit = np.any(dist <= radii[None], axis=0)
         assert np.all(meets[hit]), half
         assert hit.any() and (~meets).sum() > 0.3 * len(meets)
+
+
+def test_glsl_files_are_shipped():
+    """The GLSL the shaders load lives in ``shading/glsl/`` and no ``paths_exclude_pattern`` of the manifest
+    leaves it out of the extension build (the zip test checks the built zip where the wheels are at hand)."""
+    import fnmatch
+    import os
+    import tomllib
+    from helpers import ROOT
+    from shlight_addon.shading import glsl_files
+    names = glsl_files.names()
+    assert {"tile_cull.glsl", "tile_lists.glsl"} <= set(names)
+    with open(os.path.join(ROOT, "blender_manifest.toml"), "rb") as fh:
+        patterns = tomllib.load(fh)["build"]["paths_exclude_pattern"]
+    for n in names:
+        rel = "shlight_addon/shading/glsl/" + n
+        assert not any(fnmatch.fnmatch(rel, p.strip("/")) or fnmatch.fnmatch(n, p) or p.strip("/") in rel.split("/")
+                       for p in patterns), (n, patterns)
+        assert "void" in glsl_files.source(n)
+
+
+def test_viewport_frame_reports_the_gpu_cull_in_the_panel(blank, monkeypatch):
+    """The handler's frame (``gpu_frame.draw_frame``) and the Viewport box's line about it: the spheres and that
+    they were culled on the GPU; a bad culling option is refused with a plain message."""
+    import types
+    import gpu
+    from shlight_addon.blender import gpu_frame, viewport
+    from test_viewport_handler import _walker_scene
+    require_gpu()
+    _walker_scene()
+    scene = bpy.context.scene
+    scene.frame_set(5)
+    view, proj = _look_at((0.0, -5.0, 4.0), (0.0, 0.0, 0.5))
+    off = gpu.types.GPUOffScreen(64, 64, format="RGBA32F")
+    try:
+        with off.bind():
+            gpu.state.active_framebuffer_get().clear(color=(0, 0, 0, 0), depth=1.0)
+            rep = gpu_frame.draw_frame(scene, bpy.context.evaluated_depsgraph_get(), view, proj)
+            with pytest.raises(ValueError, match="culling must be"):
+                gpu_frame.draw_frame(scene, bpy.context.evaluated_depsgraph_get(), view, proj,
+                                     gpu_frame.FrameOptions("CLUSTERS"))
+    finally:
+        off.free()
+    blockers = [o for o in scene.objects if o.shlight.kind == "BLOCKER"]
+    assert rep.culling == "TILES" and rep.spheres == len(blockers) and rep.objects == 2
+    monkeypatch.setitem(viewport._state, "last", rep)      # what the draw handler keeps of its last frame
+    scene.shlight.viewport_enabled = True
+    ctx = types.SimpleNamespace(scene=scene, view_layer=bpy.context.view_layer, space_data=None)
+    text = [t for _i, t in viewport.status_lines(ctx)]
+    assert any(t.startswith("Last frame: %d spheres, culled on the GPU per 16 px tile" % len(blockers)) for t in text)
+
+
+def test_off_screen_receivers_are_left_out_and_the_frame_is_the_same(blank):
+    """Three walkers on a floor, top view of the floor around the first two: the third walker's body is
+    outside the view, so the tile-culled frame leaves it out (not read or drawn) and is the frame drawn with
+    that body hidden (its spheres cast in both); the bounds test against projected bounding boxes."""
+    require_gpu()
+    from shlight_addon.blender import draw as draw_mod
+    crowd_scene([(0.0, 0.0), (3.0, 0.0), (0.0, -9.0)], 32, 4.0)
+    scene = bpy.context.scene
+    scene.frame_set(5)
+    view = np.eye(4)
+    view[2, 3] = -10.0                                   # orthographic, looking down from z = 10
+    proj = np.diag([1 / 4.0, 1 / 4.0, -2.0 / 19.9, 1.0])
+    proj[2, 3] = -(20.0 + 0.1) / 19.9
+    vp = proj @ view
+    bodies = sorted((o for o in scene.objects if o.type == "MESH" and o.shlight.role == "DYNAMIC"),
+                    key=lambda o: o.name)
+    dg = bpy.context.evaluated_depsgraph_get()
+    far = [b for b in bodies if draw_mod.outside_view(b.evaluated_get(dg), vp)]
+    assert len(far) == 1
+    ev = far[0].evaluated_get(dg)
+    m = np.array(ev.matrix_world)
+    corners = np.array([tuple(c) for c in ev.bound_box]) @ m[:3, :3].T + m[:3, 3]
+    assert corners[:, 1].max() < -4.0                    # really beyond the view's lower edge
+    with_far, rep = _render(scene, view, proj, "TILES")
+    far[0].hide_viewport = True
+    hidden, rep_h = _render(scene, view, proj, "TILES")
+    assert rep.off_screen == 1 and rep_h.off_screen == 0 and rep.objects == rep_h.objects
+    assert np.array_equal(with_far, hidden)

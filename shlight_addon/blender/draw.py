@@ -86,6 +86,8 @@ class DrawReport:
     #: receivers shaded in screen space (``_resolve_gbuffer`` + ``_ResolveShade``: unit V_s, drawn from a frame plan)
     resolved: int = 0
     warnings: list = field(default_factory=list)
+    #: receivers left out because their bounds lie outside the view (the tile-culled paths)
+    off_screen: int = 0
     #: the frame's ``gpu_cull.TileCull`` (its lists stay readable until the next frame of that size), or None
     tile_lists: object = None
 
@@ -366,6 +368,16 @@ def receivers(depsgraph, view_layer=None):
             continue
         out.append(ob)
     return out
+
+
+def outside_view(ob, vp):
+    """Whether the evaluated object's bounding box lies outside the view-projection ``vp``'s clip volume: all
+    eight corners beyond one clip plane (a plane in clip space is one in object space: exact, conservative)."""
+    box = np.ones((8, 4))
+    box[:, :3] = np.asarray([tuple(c) for c in ob.bound_box], np.float64)
+    clip = box @ (vp @ matrix_to_numpy(ob.matrix_world)).T
+    w = clip[:, 3:4]
+    return bool(np.any(np.all(clip[:, :3] > w, axis=0)) or np.any(np.all(clip[:, :3] < -w, axis=0)))
 
 
 def _deforms(orig):
@@ -835,6 +847,9 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             orig = ob.original
             if orig.name in skip:
                 continue                           # outside the view frustum (the plan's bounds test)
+            if tiled and outside_view(ob, vp):
+                report.off_screen += 1             # not read or drawn; its spheres still cast
+                continue
             rp = planned.get(orig.name)
             if rp is not None and rp.session_uid != orig.session_uid:
                 rp = None
