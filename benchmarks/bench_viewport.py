@@ -1,5 +1,10 @@
 """Viewport frame cost: one walker (16 spheres) vs a crowd of 16 walkers (256 spheres) on one floor.
 
+``--path gpu`` (default): the viewport's frame, ``gpu_frame.draw_frame`` with the GPU tile cull, culled ('TILES')
+and unculled ('NONE'): frame ms, process CPU ms, ``main_thread_cpu_ms`` (as below), shading draws, the tiles'
+mean list length (read back after the timed frames), the image difference, the crowd / one-walker ratios.
+``--path plan``: the CPU frame plan (``viewport.draw_frame``), everything below.
+
 512x512 float offscreen on this machine's GPU (Mesa llvmpipe here; ``--size WxH``, e.g. 1920x1080 where a real GPU
 is lent and bpy can run there, ``--rounds N``), perspective view of the floor (25 degrees half-angle vertically).
 Both scenes stand on the same 15 m floor (96 x 96 squares, 225 clusters of 1 m). Per configuration

@@ -146,7 +146,7 @@ def test_demo_scene_against_cycles(blank, tmp_path):
 
 
 def render_plan_is_exact(scene):
-    """The renderer's exact tile lists (``DrawSettings.culling`` 'EXACT': per 16 px tile the spheres that may
+    """The exact tile lists (``DrawSettings.culling`` 'EXACT': per 16 px tile the spheres that may
     cover a cap sun first, nothing folded) draw the same image as every sphere at every pixel ('NONE'), under
     both light models, on the baked demo (PRT room, volume-sampled walker, 24 spheres, sun, lamp, HDR)."""
     from shlight_addon.blender import draw
@@ -154,8 +154,7 @@ def render_plan_is_exact(scene):
     w, h = scene.render.resolution_x, scene.render.resolution_y
     view, proj = draw.camera_matrices(scene, dg, w, h)
     for model in ("CAPS", "SH"):
-        st = draw.DrawSettings(4, "HDE", "SHADED", model)
-        assert st.culling == "EXACT"                   # the renderer's default
+        st = draw.DrawSettings(4, "HDE", "SHADED", model, culling="EXACT")
         listed, depth, rep = draw.render_offscreen(dg, view, proj, w, h, st)
         counts, suns, _idx = rep.tile_lists.read_lists()
         whole, _depth, _rep0 = draw.render_offscreen(dg, view, proj, w, h, draw.DrawSettings(

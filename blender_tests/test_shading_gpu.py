@@ -250,7 +250,7 @@ def test_gpu_matches_cpu_reference(blank, exp_method, light_model, order):
 @pytest.mark.parametrize("light_model", ["CAPS", "SH"])
 def test_unit_visibility_receivers_match_cpu_reference(blank, light_model):
     """The same scene with neither the floor's bake nor the ball's volume: both receivers have V_s = 1 (the
-    unit-V_s shader variant), drawn through the renderer's exact tile lists; held to the numpy reference like
+    unit-V_s shader variant), drawn forward like the others (no screen-space resolve); held to the numpy reference like
     the forward pass above."""
     require_gpu()
     scene = blank
@@ -261,7 +261,7 @@ def test_unit_visibility_receivers_match_cpu_reference(blank, light_model):
     view, proj = draw.camera_matrices(scene, dg, W, H)
     rgba, depth, report = draw.render_offscreen(dg, view, proj, W, H, draw.DrawSettings(4, "HDE", "SHADED",
                                                                                      light_model))
-    assert report.objects == 2 and report.tile_lists is not None
+    assert report.objects == 2
     objs = [bpy.data.objects["Floor"], bpy.data.objects["Ball"]]
     hits = camera_hits(objs, view, proj, W, H)
     pts, nrm, own = hits["pts"], hits["nrm"], hits["own"]

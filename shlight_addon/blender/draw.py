@@ -57,7 +57,7 @@ class DrawSettings:
     (or 'PLAIN': albedo x (ambient + n.l), no SH; the benchmark's baseline pass), ``light_model``
     'CAPS'|'SH' (``lighting_arrays.scene_lighting``), ``shadow_strength`` in [0, 1] (the picture mixed
     towards the unshadowed one: ``reference.shade(strength=)``); ``culling``: 'NONE' every sphere at every
-    pixel (the picture of ``shading.reference``); 'EXACT' (renders) the GPU tile lists with nothing folded: the
+    pixel (the picture of ``shading.reference``; renders); 'EXACT' the GPU tile lists with nothing folded: the
     same picture, each tile's sun loop testing only the spheres that may cover a sun from it and no sphere
     below every tangent plane of the tile; 'TILES' (the viewport) the GPU tile cull (``gpu_cull``): each pixel
     loops over its tile's list, spheres subtending less than ``theta_min`` from the whole tile folded into the
@@ -68,7 +68,7 @@ class DrawSettings:
     display_mode: str = "SHADED"
     light_model: str = "CAPS"
     shadow_strength: float = 1.0
-    culling: str = "EXACT"
+    culling: str = "NONE"
     theta_min: float = tile_cull.DEFAULT_THETA_MIN
 
     @classmethod
@@ -387,29 +387,11 @@ def _deforms(orig):
 
 
 def scene_spheres(scene, depsgraph=None):
-    """World-space sphere blockers: ``reference.SphereSet`` (from ops_spheres.read_blockers when present,
-    otherwise from the BLOCKER empties as stored per docs/architecture.md); ``depsgraph``: see
-    ``read_blockers`` (a render's own depsgraph)."""
+    """World-space sphere blockers: ``reference.SphereSet`` of ``ops_spheres.read_blockers`` (``depsgraph``: a
+    render's own depsgraph)."""
     from ..shading.reference import SphereSet
-    try:
-        from .ops_spheres import read_blockers
-    except ImportError:
-        read_blockers = None
-    if read_blockers is not None:
-        return SphereSet.from_blockers(read_blockers(scene, depsgraph=depsgraph))
-    c, r, o, s = [], [], [], []
-    for ob in scene.objects:
-        if ob.shlight.kind != "BLOCKER" or not ob.shlight.blocker_enabled:
-            continue
-        m = matrix_to_numpy(ob.matrix_world)
-        c.append(m[:3, 3])
-        r.append(ob.empty_display_size * np.max(np.linalg.norm(m[:3, :3], axis=0)))
-        o.append(ob.shlight.opacity)
-        s.append(ob.shlight.proxy_source)
-    if not c:
-        return SphereSet.empty()
-    return SphereSet.from_blockers(type("B", (), dict(centers=np.array(c), radii=np.array(r),
-                                                       opacity=np.array(o), source=s))())
+    from .ops_spheres import read_blockers
+    return SphereSet.from_blockers(read_blockers(scene, depsgraph=depsgraph))
 
 
 def read_prt(orig, order, report, evaluated_vertices=None, mesh=None):
@@ -814,7 +796,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
     skip = set(_plan_off_screen(plan, vp))
     scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0, plain,
-                           getattr(settings, "shadow_strength", 1.0))
+                           settings.shadow_strength)
     sph_ubo = _spheres_ubo(spheres, source_ids, opacity_rows(distinct, spheres.opacity))
     items = []          # (batch, model, object UBO, albedo texture, kind, mirrored, cull back)
     plans, entries = [], []   # per item: its viewport.ReceiverPlan (issue 8) or None, and its _MeshEntry
@@ -958,7 +940,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             if frame_ubos is None and plan is not None and blockers:
                 # issue 8: the plan's lists index plan.draw_spheres (its spheres, then culling's merged proxies)
                 frame_ubos = _FrameUBOs(lit.lighting, order, getattr(plan, "draw_spheres", plan.spheres),
-                                        source_ids, distinct, caps_bytes, getattr(settings, "shadow_strength", 1.0))
+                                        source_ids, distinct, caps_bytes, settings.shadow_strength)
             in_resolve = set(resolved)
             for k in ks:
                 it, rp, entry = items[k], plans[k], entries[k]
@@ -1784,7 +1766,7 @@ UNIT_VS_VARIANT = True
 def render_offscreen(depsgraph, view_matrix, projection_matrix, width, height, settings=None,
                      background=(0.0, 0.0, 0.0, 0.0), after=None):
     """Render into a float offscreen: returns ``(rgba (H, W, 4) float32 bottom-up, depth (H, W), report)``
-    (``settings.culling``: default 'EXACT', the picture of every sphere at every pixel). ``after(view_matrix, projection_matrix)``, when given, draws into the same
+    (``settings.culling``: default 'NONE', every sphere at every pixel). ``after(view_matrix, projection_matrix)``, when given, draws into the same
     offscreen after the receivers, before the read-back (the render engine's world background)."""
     off = gpu.types.GPUOffScreen(int(width), int(height), format="RGBA32F")
     prepare_resources(depsgraph, settings)

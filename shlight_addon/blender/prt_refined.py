@@ -74,7 +74,7 @@ class RefineSource:
 def _corner_data(mesh):
     """``(co (V, 3), corner vertex (3T,), corner normal (3T, 3), loops (3T,), material (T,))`` of the loop
     triangles of a (temporary, evaluated) mesh."""
-    from .viewport import read_draw_mesh
+    from .receiver_mesh import read_draw_mesh
     dm = read_draw_mesh(mesh)
     nt = len(dm.corner_vert) // 3
     mat = np.zeros(nt, np.int32)

@@ -83,28 +83,10 @@ class SphereArrays:
 
 
 def read_spheres(scene, depsgraph=None):
-    """Sphere blockers of ``scene``: ``ops_spheres.read_blockers`` when present, else the BLOCKER empties
-    (enabled, opacity > 0, world radius = empty_display_size x largest world scale axis); ``depsgraph``: see
-    ``read_blockers`` (a render's own depsgraph)."""
-    try:
-        from .ops_spheres import read_blockers
-    except ImportError:
-        read_blockers = None
-    if read_blockers is not None:
-        b = read_blockers(scene, depsgraph=depsgraph)
-        names = list(getattr(b, "names", [""] * len(np.asarray(b.radii).reshape(-1))))
-        return SphereArrays(b.centers, b.radii, b.opacity, b.source, names)
-    objs = [o for o in scene.objects if o.type == "EMPTY" and o.shlight.kind == "BLOCKER"
-            and o.shlight.blocker_enabled and o.shlight.opacity > 0.0]
-    if not objs:
-        return SphereArrays(np.zeros((0, 3)), [], [], [], [])
-    mats = np.array([np.array(o.matrix_world) for o in objs], dtype=np.float64)  # (S, 4, 4)
-    scale = np.linalg.norm(mats[:, :3, :3], axis=1).max(axis=1)
-    radii = np.array([o.empty_display_size for o in objs]) * scale
-    ok = np.all(np.isfinite(mats[:, :3, 3]), axis=1) & np.isfinite(radii) & (radii > 0)
-    objs = [o for o, k in zip(objs, ok) if k]
-    return SphereArrays(mats[ok, :3, 3], radii[ok], [o.shlight.opacity for o in objs],
-                        [o.shlight.proxy_source for o in objs], [o.name for o in objs])
+    """Sphere blockers of ``scene`` (``ops_spheres.read_blockers``; ``depsgraph``: a render's own depsgraph)."""
+    from .ops_spheres import read_blockers
+    b = read_blockers(scene, depsgraph=depsgraph)
+    return SphereArrays(b.centers, b.radii, b.opacity, b.source, list(b.names))
 
 
 def receiver_objects(scene, view_layer=None):
@@ -136,9 +118,6 @@ def similarity_rotation(normal_matrix):
 FRUSTUM_CULLING = True
 #: ``draw_frame`` defers the frame-wide cull until draw.py has queued the G-buffer pass (``prepare_frame(defer=)``)
 DEFER_CULLING = True
-#: with ``defer``, the deforming receivers are read when draw.py needs them (``FramePlan.read_rest``: after the
-#: receivers that do not deform have been culled and their shading started)
-POSTPONE_READS = True
 
 
 def off_screen_bounds(ob_eval, view_projection):
@@ -595,12 +574,8 @@ def _frame_lighting(scene, depsgraph, order):
 
 
 def _frame_lighting_report(scene, depsgraph, order, model=None):
-    """``lighting_arrays.scene_lighting`` (lighting + warnings; ``model`` default the scene's), or None
-    without that module."""
-    try:
-        from .lighting_arrays import scene_lighting
-    except ImportError:
-        return None
+    """``lighting_arrays.scene_lighting`` (lighting + warnings; ``model`` default the scene's)."""
+    from .lighting_arrays import scene_lighting
     return scene_lighting(scene, depsgraph, order, model)
 
 
@@ -899,7 +874,7 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     plan.lighting_report = light_report
     plan.off_screen, plan.view_projection = frozenset(first.off_screen), vp
     plan._add_part(first)
-    if defer and POSTPONE_READS and moving:
+    if defer and moving:   # the deforming receivers are read when draw.py needs them (FramePlan.read_rest)
         plan._rest = lambda: part(moving)
     elif moving:
         plan._rest = lambda: part(moving)
