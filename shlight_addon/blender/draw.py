@@ -30,8 +30,9 @@ import numpy as np
 from ..errors import ShlightError
 from ..sh.basis import SQRT_4PI
 from ..shading import shader_source as src
+from ..shading import tile_cull
 from ..small_linalg import det3, inv3, inv4
-from . import compat, lighting_arrays
+from . import compat, gpu_cull, lighting_arrays
 from .roles import resolved_role
 from .scene_arrays import culls_back_faces, instance_receivers, matrix_to_numpy
 
@@ -47,18 +48,28 @@ _MAX_CAPS_SUBSETS = 512
 _textures = {}
 
 
+CULLING_MODES = ("NONE", "EXACT", "TILES")
+
+
 @dataclass
 class DrawSettings:
     """Shader choices: ``order`` 2..4, ``exp_method`` 'HDE'|'OL', ``display_mode`` 'SHADED'|'VISIBILITY'
     (or 'PLAIN': albedo x (ambient + n.l), no SH; the benchmark's baseline pass), ``light_model``
     'CAPS'|'SH' (``lighting_arrays.scene_lighting``), ``shadow_strength`` in [0, 1] (the picture mixed
-    towards the unshadowed one: ``reference.shade(strength=)``)."""
+    towards the unshadowed one: ``reference.shade(strength=)``); ``culling``: 'NONE' every sphere at every
+    pixel (the picture of ``shading.reference``; renders); 'EXACT' the GPU tile lists with nothing folded: the
+    same picture, each tile's sun loop testing only the spheres that may cover a sun from it and no sphere
+    below every tangent plane of the tile; 'TILES' (the viewport) the GPU tile cull (``gpu_cull``): each pixel
+    loops over its tile's list, spheres subtending less than ``theta_min`` from the whole tile folded into the
+    tile's log. With 'EXACT' or 'TILES' a frame plan passed to ``draw_scene`` is not used."""
 
     order: int = 4
     exp_method: str = "HDE"
     display_mode: str = "SHADED"
     light_model: str = "CAPS"
     shadow_strength: float = 1.0
+    culling: str = "NONE"
+    theta_min: float = tile_cull.DEFAULT_THETA_MIN
 
     @classmethod
     def from_scene(cls, scene):
@@ -75,6 +86,10 @@ class DrawReport:
     #: receivers shaded in screen space (``_resolve_gbuffer`` + ``_ResolveShade``: unit V_s, drawn from a frame plan)
     resolved: int = 0
     warnings: list = field(default_factory=list)
+    #: receivers left out because their bounds lie outside the view (the tile-culled paths)
+    off_screen: int = 0
+    #: the frame's ``gpu_cull.TileCull`` (its lists stay readable until the next frame of that size), or None
+    tile_lists: object = None
 
 
 # ----------------------------------------------------------------------------------------------- shaders
@@ -132,7 +147,7 @@ def _declare_gbuf(info, slots=(0, 1, 2)):
 
 
 def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_only=False, caps=False,
-               rotate=False, table_ubo=False, unit_vs=False, stage="SHADE"):
+               rotate=False, table_ubo=False, unit_vs=False, stage="SHADE", tiles=False):
     """Compiled shader of one variant (cached). Raises ShaderBuildError with a plain message.
 
     ``caps``: the cap model of the distant light (``ShdCaps`` block, SHADED display only); ``rotate``: the
@@ -163,12 +178,13 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
     rotate = bool(rotate) and not unit_vs
     table_ubo = bool(table_ubo) and blockers and display_mode != "PLAIN"
     gbuffer = stage == "GBUFFER" and display_mode != "PLAIN"
+    tiles = bool(tiles) and blockers and not (resolve or gbuffer or depth_only)
     key = (order, exp_method, display_mode, blockers, volume, depth_only, caps, rotate, table_ubo, unit_vs,
-           resolve, gbuffer)
+           resolve, gbuffer, tiles)
     if key in _shaders:
         return _shaders[key]
     defs = src.defines(order, exp_method, display_mode, blockers, volume, caps, rotate, table_ubo, unit_vs,
-                       resolve)
+                       resolve, tiles)
     info = gpu.types.GPUShaderCreateInfo()
     _declare_common(info, defs, order, volume and not depth_only, caps, table_ubo, vis=not unit_vs, quad=resolve,
                     outputs=("shd_g0", "shd_g1", "shd_g2") if gbuffer else ("frag_color",))
@@ -195,6 +211,8 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
             info.sampler(0, "FLOAT_2D", "shd_albedo_tex")
         if blockers and display_mode != "PLAIN" and not table_ubo:
             info.sampler(1, "FLOAT_2D", "shd_blocker_table")
+        if tiles:
+            gpu_cull.declare_lists(info)
         if volume and display_mode != "PLAIN":
             from . import volume_gpu
             volume_gpu.add_to_create_info(info, src.VOLUME_SAMPLER_SLOT, src.VOLUME_UBO_SLOT, with_typedef=False)
@@ -352,6 +370,16 @@ def receivers(depsgraph, view_layer=None):
     return out
 
 
+def outside_view(ob, vp):
+    """Whether the evaluated object's bounding box lies outside the view-projection ``vp``'s clip volume: all
+    eight corners beyond one clip plane (a plane in clip space is one in object space: exact, conservative)."""
+    box = np.ones((8, 4))
+    box[:, :3] = np.asarray([tuple(c) for c in ob.bound_box], np.float64)
+    clip = box @ (vp @ matrix_to_numpy(ob.matrix_world)).T
+    w = clip[:, 3:4]
+    return bool(np.any(np.all(clip[:, :3] > w, axis=0)) or np.any(np.all(clip[:, :3] < -w, axis=0)))
+
+
 def _deforms(orig):
     if resolved_role(orig) == "DYNAMIC" or len(orig.modifiers) or orig.data.shape_keys is not None:
         return True
@@ -359,29 +387,11 @@ def _deforms(orig):
 
 
 def scene_spheres(scene, depsgraph=None):
-    """World-space sphere blockers: ``reference.SphereSet`` (from ops_spheres.read_blockers when present,
-    otherwise from the BLOCKER empties as stored per docs/architecture.md); ``depsgraph``: see
-    ``read_blockers`` (a render's own depsgraph)."""
+    """World-space sphere blockers: ``reference.SphereSet`` of ``ops_spheres.read_blockers`` (``depsgraph``: a
+    render's own depsgraph)."""
     from ..shading.reference import SphereSet
-    try:
-        from .ops_spheres import read_blockers
-    except ImportError:
-        read_blockers = None
-    if read_blockers is not None:
-        return SphereSet.from_blockers(read_blockers(scene, depsgraph=depsgraph))
-    c, r, o, s = [], [], [], []
-    for ob in scene.objects:
-        if ob.shlight.kind != "BLOCKER" or not ob.shlight.blocker_enabled:
-            continue
-        m = matrix_to_numpy(ob.matrix_world)
-        c.append(m[:3, 3])
-        r.append(ob.empty_display_size * np.max(np.linalg.norm(m[:3, :3], axis=0)))
-        o.append(ob.shlight.opacity)
-        s.append(ob.shlight.proxy_source)
-    if not c:
-        return SphereSet.empty()
-    return SphereSet.from_blockers(type("B", (), dict(centers=np.array(c), radii=np.array(r),
-                                                       opacity=np.array(o), source=s))())
+    from .ops_spheres import read_blockers
+    return SphereSet.from_blockers(read_blockers(scene, depsgraph=depsgraph))
 
 
 def read_prt(orig, order, report, evaluated_vertices=None, mesh=None):
@@ -473,7 +483,7 @@ def _read_mesh(ob, orig, report, with_uv, full=True):
     faces or invalid coordinates (reported). ``full=False`` reads only the loop-triangle vertices
     (``corner_vert``; ``co`` is then an empty ``(V, 0)`` placeholder): enough to validate a cached
     static batch."""
-    from .viewport import DrawMesh, read_draw_mesh
+    from .receiver_mesh import DrawMesh, read_draw_mesh
     from .prt_refined import drawn_copy
     copy = drawn_copy(orig)              # a refined PRT copy is drawn in place of the mesh (issue 19)
     mesh = ob.to_mesh() if copy is None else copy
@@ -638,6 +648,7 @@ def clear_caches():
     _resolve_textures.clear()
     _resolve_batches.clear()
     _group_ubos.clear()
+    gpu_cull.clear_caches()
 
 
 # ----------------------------------------------------------------------------------------------- UBOs
@@ -752,6 +763,11 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     order = int(settings.order)
     from ..shading.reference import SphereSet
     plan = sphere_lists
+    if settings.culling not in CULLING_MODES:
+        raise ShlightError("unknown culling %r (one of %s)" % (settings.culling, ", ".join(CULLING_MODES)))
+    tiled = settings.culling != "NONE"
+    if tiled:
+        plan = None                       # the GPU tile cull decides the lists
     if plan is not None and int(getattr(plan, "order", order)) != order:
         plan = None                       # planned (and folded) for another order: draw unculled
     lit = getattr(plan, "lighting_report", None) if plan is not None else None
@@ -780,7 +796,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
     skip = set(_plan_off_screen(plan, vp))
     scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0, plain,
-                           getattr(settings, "shadow_strength", 1.0))
+                           settings.shadow_strength)
     sph_ubo = _spheres_ubo(spheres, source_ids, opacity_rows(distinct, spheres.opacity))
     items = []          # (batch, model, object UBO, albedo texture, kind, mirrored, cull back)
     plans, entries = [], []   # per item: its viewport.ReceiverPlan (issue 8) or None, and its _MeshEntry
@@ -813,6 +829,9 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             orig = ob.original
             if orig.name in skip:
                 continue                           # outside the view frustum (the plan's bounds test)
+            if tiled and outside_view(ob, vp):
+                report.off_screen += 1             # not read or drawn; its spheres still cast
+                continue
             rp = planned.get(orig.name)
             if rp is not None and rp.session_uid != orig.session_uid:
                 rp = None
@@ -878,8 +897,9 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         return out
     resolve_of(range(len(items)))
     depth_variants = variants(blockers=False, depth_only=True)    # all compiled before any state or draw
+    tiled = tiled and blockers
     shade_variants = variants(blockers=blockers, volume=volumes is not None, caps=caps,
-                              table_ubo=table_ubo is not None)
+                              table_ubo=table_ubo is not None, tiles=tiled)
     resolve_shaders = None
     if resolved or later:
         try:
@@ -920,7 +940,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             if frame_ubos is None and plan is not None and blockers:
                 # issue 8: the plan's lists index plan.draw_spheres (its spheres, then culling's merged proxies)
                 frame_ubos = _FrameUBOs(lit.lighting, order, getattr(plan, "draw_spheres", plan.spheres),
-                                        source_ids, distinct, caps_bytes, getattr(settings, "shadow_strength", 1.0))
+                                        source_ids, distinct, caps_bytes, settings.shadow_strength)
             in_resolve = set(resolved)
             for k in ks:
                 it, rp, entry = items[k], plans[k], entries[k]
@@ -941,6 +961,13 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         make_groups([k for k in range(len(items)) if k not in early], None)
         in_resolve = set(resolved)
         report.objects = len(items)
+        tile_lists = None
+        if tiled and items:
+            vx, vy, vw, vh = gpu.state.viewport_get()
+            tile_lists = gpu_cull.tile_cull_for(vw, vh, order)
+            tile_lists.run(items, vp, scene_ubo, sph_ubo, caps_ubo, tbl_tex, float(settings.theta_min),
+                           list_all=settings.culling == "EXACT")
+        report.tile_lists = tile_lists
         draws = sorted(((items[k], cluster_draws[k]) for k in range(len(items)) if k not in in_resolve),
                        key=lambda d: d[0][4])
         gpu.state.depth_test_set("LESS_EQUAL")
@@ -973,6 +1000,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
                     volumes.bind(shader)
                 if caps_ubo is not None:
                     shader.uniform_block("shd_caps", caps_ubo)
+                if tile_lists is not None:
+                    tile_lists.bind(shader)
             shader.uniform_float("shd_model", _mat(model))
             shader.uniform_block("shd_object", obj_ubo)
             shader.uniform_sampler("shd_albedo_tex", tex if tex is not None else _white())
@@ -1734,35 +1763,14 @@ def prepare_resources(depsgraph, settings=None):
 #: receivers with no PRT bake that sample no volume use the ``unit_vs`` shader variant (tests compare with False)
 UNIT_VS_VARIANT = True
 
-#: the offscreen renderer draws through an exact frame plan (``render_plan``; tests compare it with False)
-RENDER_PLAN = True
-
-
-def render_plan(depsgraph, view_matrix, projection_matrix, settings=None):
-    """The renderer's frame plan: ``viewport.prepare_frame(cull=False, exact=True)`` with the render's order and
-    light model: every sphere at every pixel as without a plan, but drawn cluster by cluster so that draw
-    groups facing away from world cells skip them and the cap suns test only the spheres that may cover
-    them (both exact: the same image). None when ``RENDER_PLAN`` is off or the display is not SHADED."""
-    settings = settings or DrawSettings.from_scene(depsgraph.scene)
-    if not RENDER_PLAN or getattr(settings, "display_mode", "SHADED") != "SHADED":
-        return None
-    from . import viewport
-    try:
-        return viewport.prepare_frame(depsgraph.scene, depsgraph, cull=False, view_layer=depsgraph.view_layer,
-                                      view_matrix=view_matrix, projection_matrix=projection_matrix, exact=True,
-                                      order=int(settings.order), light_model=getattr(settings, "light_model", None))
-    except ShlightError:
-        return None          # the plan is only a speed-up: draw receiver by receiver (draw_scene reports)
-
-
 def render_offscreen(depsgraph, view_matrix, projection_matrix, width, height, settings=None,
                      background=(0.0, 0.0, 0.0, 0.0), after=None):
     """Render into a float offscreen: returns ``(rgba (H, W, 4) float32 bottom-up, depth (H, W), report)``
-    (through ``render_plan``). ``after(view_matrix, projection_matrix)``, when given, draws into the same
+    (``settings.culling``: default 'NONE', every sphere at every pixel). ``after(view_matrix, projection_matrix)``, when given, draws into the same
     offscreen after the receivers, before the read-back (the render engine's world background)."""
     off = gpu.types.GPUOffScreen(int(width), int(height), format="RGBA32F")
     prepare_resources(depsgraph, settings)
-    plan = render_plan(depsgraph, view_matrix, projection_matrix, settings)
+    plan = None
     try:
         for attempt in range(2):
             with off.bind():
@@ -1786,4 +1794,5 @@ def render_offscreen(depsgraph, view_matrix, projection_matrix, width, height, s
     finally:
         off.free()
         _resolve_textures.pop((int(width), int(height)), None)   # a one-off size: do not keep its targets
+        gpu_cull.forget(width, height)
     return rgba.reshape(int(height), int(width), 4), depth.reshape(int(height), int(width)), report
