@@ -340,11 +340,10 @@ def test_package_modules_are_read():
     assert len(MODULES) > 40
 
 
-@pytest.mark.parametrize("part", ["package", pytest.param("draw_layer", marks=XFAIL_DRAW)])
-def test_no_import_cycles(part):
-    """``package``: the graph without the four draw-layer files has no cycle; ``draw_layer``: the whole one."""
+def test_no_import_cycles():
+    """The whole package's import graph (function-level imports included) has no cycle."""
     graph = import_graph(MODULES)
-    found = cycles(graph, leave_out=DRAW_LAYER if part == "package" else frozenset())
+    found = cycles(graph, leave_out=frozenset())
     assert not found, _format_cycles(found)
 
 
@@ -356,9 +355,8 @@ def test_no_module_level_switches(part):
         "  %s.%s read in %s:%d" % f for f in found)
 
 
-@pytest.mark.parametrize("part", ["package", pytest.param("draw_layer", marks=XFAIL_DRAW)])
-def test_no_import_error_around_own_modules(part):
-    found = [g for g in guarded_imports(MODULES, PACKAGE) if g[3] and (g[0] in DRAW_LAYER) == (part == "draw_layer")]
+def test_no_import_error_around_own_modules():
+    found = [g for g in guarded_imports(MODULES, PACKAGE) if g[3]]
     assert not found, "own modules imported under except ImportError:\n" + "\n".join(
         "  %s:%d imports %s" % g[:3] for g in found)
 
@@ -366,7 +364,7 @@ def test_no_import_error_around_own_modules(part):
 def test_version_dependent_imports_only_in_compat():
     glue = PACKAGE + ".blender."
     found = [g for g in guarded_imports(MODULES, PACKAGE)
-             if g[0].startswith(glue) and g[0] != glue + "compat" and g[0] not in DRAW_LAYER]
+             if g[0].startswith(glue) and g[0] != glue + "compat"]
     assert not found, "except ImportError in the Blender glue outside compat.py:\n" + "\n".join(
         "  %s:%d imports %s" % g[:3] for g in found)
 
