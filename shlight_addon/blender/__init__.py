@@ -18,6 +18,7 @@ MODULE_NAMES = (
     "ops_spheres",   # Shadow Spheres                 (issue 6)
     "render_engine", # the SH Light render engine     (issue 21)
     "ops_render",    # render_preview: script wrapper over the engine (issue 7)
+    "gpu_skinning",  # armature-deformed receivers skinned on the GPU (issue 20): cache invalidation
     "viewport",      # live viewport draw handler     (issue 8)
     "presets",       # Draft / Final bake and volume presets
     "menus",         # Object > SH Light submenu (F3 search)

@@ -31,7 +31,7 @@ from ..errors import ShlightError
 from ..sh.basis import SQRT_4PI
 from ..shading import shader_source as src
 from ..small_linalg import det3, inv3, inv4
-from . import compat, lighting_arrays
+from . import compat, gpu_skinning, lighting_arrays
 from .roles import resolved_role
 from .scene_arrays import culls_back_faces, instance_receivers, matrix_to_numpy
 
@@ -52,13 +52,15 @@ class DrawSettings:
     """Shader choices: ``order`` 2..4, ``exp_method`` 'HDE'|'OL', ``display_mode`` 'SHADED'|'VISIBILITY'
     (or 'PLAIN': albedo x (ambient + n.l), no SH; the benchmark's baseline pass), ``light_model``
     'CAPS'|'SH' (``lighting_arrays.scene_lighting``), ``shadow_strength`` in [0, 1] (the picture mixed
-    towards the unshadowed one: ``reference.shade(strength=)``)."""
+    towards the unshadowed one: ``reference.shade(strength=)``), ``skin_on_gpu``: receivers deformed by one
+    Armature modifier alone are skinned on the GPU (``gpu_skinning``; False: read each frame like the others)."""
 
     order: int = 4
     exp_method: str = "HDE"
     display_mode: str = "SHADED"
     light_model: str = "CAPS"
     shadow_strength: float = 1.0
+    skin_on_gpu: bool = True
 
     @classmethod
     def from_scene(cls, scene):
@@ -91,13 +93,16 @@ def _vertex_format(vis=True):
 
 
 def _declare_common(info, defs, order, volume=False, caps=False, table_ubo=False, vis=True, quad=False,
-                    outputs=("frag_color",)):
+                    outputs=("frag_color",), skinned=False):
     """Resources shared by the shader variants; ``quad``: the screen rectangle of the resolve (one ``corner``
     attribute, ``shd_rect`` / ``shd_rect_z`` push constants) instead of the mesh attributes."""
     for name, value in defs.items():
         info.define(name, value)
     info.typedef_source(src.typedefs(order, volume, caps) + (src.table_typedef() if table_ubo else "")
-                        + (src.group_typedef() if len(outputs) > 1 else ""))
+                        + (src.group_typedef() if len(outputs) > 1 else "")
+                        + (gpu_skinning.typedef() if skinned else ""))
+    if skinned:                                       # SHD_SKINNED (issue 20): gpu_skinning's resources
+        gpu_skinning.declare(info)
     if caps:
         info.uniform_buf(src.CAPS_UBO_SLOT, "ShdCaps", "shd_caps")
     if table_ubo:
@@ -132,7 +137,7 @@ def _declare_gbuf(info, slots=(0, 1, 2)):
 
 
 def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_only=False, caps=False,
-               rotate=False, table_ubo=False, unit_vs=False, stage="SHADE"):
+               rotate=False, table_ubo=False, unit_vs=False, stage="SHADE", skinned=False):
     """Compiled shader of one variant (cached). Raises ShaderBuildError with a plain message.
 
     ``caps``: the cap model of the distant light (``ShdCaps`` block, SHADED display only); ``rotate``: the
@@ -145,7 +150,8 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
     ``stage`` (unit-V_s receivers, the screen-space resolve, ``shader_source`` GBUFFER_FRAGMENT): ``"GBUFFER"``
     the G-buffer pass (the unit-V_s vertex shader), ``"RESOLVE"`` the shading of one draw group's screen
     rectangle from the G-buffer (the same fragment code as the forward pass), ``"GROUP_DEPTH"`` /
-    ``"COMPOSITE"`` the two full-screen steps around it (``_resolve_shader``)."""
+    ``"COMPOSITE"`` the two full-screen steps around it (``_resolve_shader``). ``skinned``: the vertex shader
+    skins the receiver (``SHD_SKINNED``, ``gpu_skinning``; forward passes only)."""
     if stage in ("GROUP_DEPTH", "COMPOSITE"):
         return _resolve_shader(stage)
     resolve = stage == "RESOLVE"
@@ -163,15 +169,16 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
     rotate = bool(rotate) and not unit_vs
     table_ubo = bool(table_ubo) and blockers and display_mode != "PLAIN"
     gbuffer = stage == "GBUFFER" and display_mode != "PLAIN"
+    skinned = bool(skinned) and stage == "SHADE"
     key = (order, exp_method, display_mode, blockers, volume, depth_only, caps, rotate, table_ubo, unit_vs,
-           resolve, gbuffer)
+           resolve, gbuffer) + (("skinned",) if skinned else ())
     if key in _shaders:
         return _shaders[key]
     defs = src.defines(order, exp_method, display_mode, blockers, volume, caps, rotate, table_ubo, unit_vs,
                        resolve)
     info = gpu.types.GPUShaderCreateInfo()
     _declare_common(info, defs, order, volume and not depth_only, caps, table_ubo, vis=not unit_vs, quad=resolve,
-                    outputs=("shd_g0", "shd_g1", "shd_g2") if gbuffer else ("frag_color",))
+                    outputs=("shd_g0", "shd_g1", "shd_g2") if gbuffer else ("frag_color",), skinned=skinned)
     if resolve:
         _declare_gbuf(info)
         info.vertex_source(src.QUAD_VERTEX)
@@ -183,7 +190,7 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
         for a in range(0 if unit_vs else src.VERTEX_VIS_SLOTS):
             iface.smooth("VEC4", "shd_vis%d" % a)
         info.vertex_out(iface)
-        info.vertex_source(src.vertex_source())
+        info.vertex_source((gpu_skinning.vertex_source() if skinned else "") + src.vertex_source())
     if gbuffer:
         info.uniform_buf(src.GROUP_UBO_SLOT, "ShdGroup", "shd_group")   # (push constants are full: 2 MAT4)
         info.sampler(0, "FLOAT_2D", "shd_albedo_tex")
@@ -607,6 +614,14 @@ def _mesh_entry(ob, orig, order, report, pre=None, unit_vs=False):
     return entry, batch
 
 
+def _skinned_entry():
+    """The ``_MeshEntry`` of a GPU-skinned receiver (``gpu_skinning``): no PRT, no plan, no cached batch here."""
+    entry = _MeshEntry()
+    entry.has_prt, entry.prt_mode, entry.warnings, entry.groups = False, "SCENE", [], {}
+    entry.batch = entry.vbo = None
+    return entry
+
+
 def _share_corners(entry, corner_normals):
     """Merge the corners that carry the same vertex, UV and normal (``entry.rep`` / ``entry.inv``; exact
     float equality, so a merged vertex draws exactly what each corner did) and rebuild what indexes them:
@@ -630,6 +645,7 @@ def _share_corners(entry, corner_normals):
 def clear_caches():
     """Drop every cached batch, texture and shader (after file load or add-on reload)."""
     _meshes.clear()
+    gpu_skinning.clear_caches()
     _instance_batches.clear()
     _textures.clear()
     _shaders.clear()
@@ -782,6 +798,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0, plain,
                            getattr(settings, "shadow_strength", 1.0))
     sph_ubo = _spheres_ubo(spheres, source_ids, opacity_rows(distinct, spheres.opacity))
+    skin_on_gpu = getattr(settings, "skin_on_gpu", True)     # (the viewport passes Scene.shlight)
     items = []          # (batch, model, object UBO, albedo texture, kind, mirrored, cull back)
     plans, entries = [], []   # per item: its viewport.ReceiverPlan (issue 8) or None, and its _MeshEntry
     indexed = list(enumerate(objects))
@@ -817,8 +834,14 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             if rp is not None and rp.session_uid != orig.session_uid:
                 rp = None
             use_volume = volumes is not None and resolved_role(orig) in VOLUME_ROLES
-            entry, batch = _mesh_entry(ob, orig, order, report, getattr(rp, "draw_mesh", None) if rp else None,
-                                       unit_vs=not use_volume)
+            # --- GPU skinning (issue 20): a receiver deformed by one Armature modifier draws its cached rest
+            # batch, skinned by the vertex shader from this frame's bones; not read, not in the plan
+            skin = gpu_skinning.skinned(orig)[0] if skin_on_gpu else None
+            if skin is not None:
+                entry, batch, rp = _skinned_entry(), gpu_skinning.SkinnedBatch(skin, ob, depsgraph), None
+            else:                                       # --- end GPU skinning
+                entry, batch = _mesh_entry(ob, orig, order, report, getattr(rp, "draw_mesh", None) if rp else None,
+                                           unit_vs=not use_volume)
             if entry is None:
                 continue
             model = matrix_to_numpy(ob.matrix_world)
@@ -835,6 +858,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             color, tex = _albedo(orig, report)
             cull_back = culls_back_faces(orig)
             kind = (rotation is not None, UNIT_VS_VARIANT and not has_prt and not use_volume)   # (rotate, unit V_s)
+            kind = kind + (True,) if skin is not None else kind       # (rotate, unit V_s, skinned): SHD_SKINNED
             items.append((batch, model, _object_ubo(color, tex is not None, has_prt, float(i), rotation, order,
                                                     use_volume, model), tex, kind,
                           bool(det3(model[:3, :3]) < 0.0), cull_back))
@@ -853,7 +877,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         """``{(rotate, unit V_s): shader}`` of the variants this frame's receivers need (one a postponed
         receiver turns out to need is made when it is drawn)."""
         out = _Variants(lambda k: get_shader(order, settings.exp_method, settings.display_mode, rotate=k[0],
-                                             unit_vs=k[1], **kw))
+                                             unit_vs=k[1], skinned=len(k) > 2, **kw))
         for k in kinds:
             out[k]
         return out
@@ -1719,6 +1743,8 @@ def prepare_resources(depsgraph, settings=None):
     settings = settings or DrawSettings.from_scene(scene)
     order = int(settings.order)
     _white()
+    if getattr(settings, "skin_on_gpu", True):
+        gpu_skinning.prepare(depsgraph)          # skinned receivers' textures (issue 20)
     if settings.display_mode == "PLAIN":
         return
     vols = volume_textures(scene_volume_grids(scene, order, DrawReport()), order)
@@ -1750,7 +1776,8 @@ def render_plan(depsgraph, view_matrix, projection_matrix, settings=None):
     try:
         return viewport.prepare_frame(depsgraph.scene, depsgraph, cull=False, view_layer=depsgraph.view_layer,
                                       view_matrix=view_matrix, projection_matrix=projection_matrix, exact=True,
-                                      order=int(settings.order), light_model=getattr(settings, "light_model", None))
+                                      order=int(settings.order), light_model=getattr(settings, "light_model", None),
+                                      skin_on_gpu=getattr(settings, "skin_on_gpu", True))
     except ShlightError:
         return None          # the plan is only a speed-up: draw receiver by receiver (draw_scene reports)
 

@@ -25,6 +25,7 @@ from ..errors import InvalidGeometryError, ShlightError
 from ..shading import culling
 from ..small_linalg import det_cofactors3
 from .scene_arrays import MeshArrays, matrix_to_numpy, read_corner_vertices, read_positions
+from . import gpu_skinning
 from .roles import resolved_role
 
 RECEIVER_ROLES = ("STATIC", "STATIC_MOVING", "DYNAMIC")
@@ -780,7 +781,8 @@ def _fold_share(scene, lighting, arrays_list, geoms, sides):
 
 
 def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_MIN, view_layer=None, fold=True,
-                  view_matrix=None, projection_matrix=None, exact=False, order=None, light_model=None, defer=False):
+                  view_matrix=None, projection_matrix=None, exact=False, order=None, light_model=None, defer=False,
+                  skin_on_gpu=True):
     """CPU side of one viewport frame (``FramePlan``): spheres, skinned receivers, clusters, culling.
 
     All clusters of all receivers are culled in one ``(C_total, S)`` pass (``culling.cull_frame``):
@@ -797,7 +799,8 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     ``light_model``: override the scene's (a render with its own settings). ``defer``: the frame-wide cull
     runs on the first use of a receiver's ``lists`` (``FramePlan.finish``; draw.py calls it once the
     G-buffer pass is queued, so llvmpipe rasterises it meanwhile); its time is added to ``culling_ms`` and
-    ``cpu_ms`` then, and kept as ``deferred_ms``.
+    ``cpu_ms`` then, and kept as ``deferred_ms``. ``skin_on_gpu``: receivers that ``gpu_skinning`` skins
+    are not read or planned (the draw skins them; ``DrawSettings.skin_on_gpu``).
     """
     t0 = time.perf_counter()
     order = int(scene.shlight.order) if order is None else int(order)
@@ -815,6 +818,8 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         receivers, skipped, arrays_list, draw_meshes, statics = [], [], [], [], []
         off_screen = []
         for obj in objs:
+            if skin_on_gpu and gpu_skinning.skinned(obj, upload=False)[0] is not None:
+                continue                          # issue 20: skinned on the GPU, not read (draw.py draws it)
             if vp is not None and FRUSTUM_CULLING and off_screen_bounds(obj.evaluated_get(depsgraph), vp):
                 off_screen.append(obj.name)       # none of its pixels can be seen: not read, culled or drawn
                 continue
@@ -1137,6 +1142,9 @@ def status_lines(context):
                       % (t.get("cpu_ms", 0.0), t.get("draw_submit_ms", 0.0), int(getattr(plan, "draws", 0)))))
         for name, why in plan.skipped:
             lines.append(("ERROR", "%s skipped: %s" % (name, why)))
+    for obj in recv:                        # issue 20: which path draws each deforming receiver
+        if resolved_role(obj) == "DYNAMIC" or len(obj.modifiers) or obj.data.shape_keys is not None:
+            lines.append(("MOD_ARMATURE", gpu_skinning.path_text(obj)))
     if _state["error"]:
         lines.append(("ERROR", _state["error"][:120]))
     try:

@@ -98,9 +98,17 @@ def glsl_shader_extras(order):
 
 VERTEX_MAIN = """
 void main() {
+#ifdef SHD_SKINNED
+  /* GPU skinning (issue 20, glsl/skinning.glsl): this frame's position and vertex normal */
+  vec3 shd_skin_pos, shd_skin_nor;
+  shd_skin(shd_skin_pos, shd_skin_nor);
+  vec4 wp = shd_model * vec4(shd_skin_pos, 1.0);
+  shd_world_nor = mat3(shd_object.nmat[0].xyz, shd_object.nmat[1].xyz, shd_object.nmat[2].xyz) * shd_skin_nor;
+#else
   vec4 wp = shd_model * vec4(pos, 1.0);
-  shd_world_pos = wp.xyz;
   shd_world_nor = mat3(shd_object.nmat[0].xyz, shd_object.nmat[1].xyz, shd_object.nmat[2].xyz) * nor;
+#endif
+  shd_world_pos = wp.xyz;
   shd_uv = uv;
 #ifndef SHD_UNIT_VS
   vec4 a[8] = vec4[8](vis0, vis1, vis2, vis3, vis4, vis5, vis6, vis7);

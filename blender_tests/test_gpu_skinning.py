@@ -1,0 +1,256 @@
+"""GPU skinning of armature-deformed receivers (issue 20): Blender's evaluated mesh is the reference.
+
+The walker (CesiumMan, as ``test_viewport_handler._walker_scene`` sets it up) comes with custom normals,
+which Blender re-derives from each deformed pose (``gpu_skinning.skinning_problem``: read path); the tests
+that skin it clear them first, so that Blender's own normals are the deformed mesh's vertex normals."""
+import bpy
+import numpy as np
+import pytest
+
+from helpers import require_gpu
+from shlight_addon.blender import draw, gpu_skinning, viewport
+from shlight_addon.blender.scene_arrays import matrix_to_numpy
+from shlight_addon.shading import skinning as sk
+from test_viewport_handler import _walker_scene
+
+FRAMES = (1, 5, 9, 13, 17, 21, 25)
+
+
+def _clear_custom_normals(obj):
+    """Smooth vertex normals: no custom normals, no sharp edges or flat faces (the glTF import marks some)."""
+    with bpy.context.temp_override(object=obj, active_object=obj, selected_objects=[obj]):
+        bpy.ops.mesh.customdata_custom_splitnormals_clear()
+    for name in ("sharp_edge", "sharp_face"):
+        attr = obj.data.attributes.get(name)
+        if attr is not None:
+            obj.data.attributes.remove(attr)
+    assert obj.data.normals_domain == "POINT"
+
+
+def _walker(clear=True):
+    floor, body, carrier = _walker_scene()
+    if clear:
+        _clear_custom_normals(body)
+    return floor, body
+
+
+def _evaluated(body, depsgraph):
+    ob = body.evaluated_get(depsgraph)
+    me = ob.to_mesh()
+    try:
+        co = np.empty(len(me.vertices) * 3, np.float32)
+        me.vertices.foreach_get("co", co)
+        cn = np.empty(len(me.loops) * 3, np.float32)
+        me.corner_normals.foreach_get("vector", cn)
+        cv = np.empty(len(me.loops), np.int32)
+        me.loops.foreach_get("vertex_index", cv)
+    finally:
+        ob.to_mesh_clear()
+    return co.reshape(-1, 3), cn.reshape(-1, 3), cv
+
+
+def _adjacency(me):
+    start = np.empty(len(me.polygons), np.int64)
+    size = np.empty(len(me.polygons), np.int64)
+    me.polygons.foreach_get("loop_start", start)
+    me.polygons.foreach_get("loop_total", size)
+    cv = np.empty(len(me.loops), np.int32)
+    me.loops.foreach_get("vertex_index", cv)
+    return sk.corner_adjacency(start, size, cv, len(me.vertices))
+
+
+# ------------------------------------------------------------------------------------------- core, no GPU
+
+def test_weights_are_normalised_by_their_sum_and_unweighted_vertices_stay():
+    # vertex 0: groups a (0.2) and b (0.6) -> 0.25 / 0.75; vertex 1: only a group with no bone -> rest;
+    # vertex 2: weight 0 on a bone and 5e-5 on another (below Blender's 1e-4 contribution) -> rest
+    w = sk.skin_weights(3, [0, 0, 1, 2, 2], [0, 1, 2, 0, 1], [0.2, 0.6, 0.9, 0.0, 5e-5], [4, 7, -1])
+    np.testing.assert_allclose(w.weight[0, :2], [0.25, 0.75], rtol=1e-6)
+    assert list(w.index[0, :2]) == [4, 7]
+    assert np.all(w.weight[1] == 0) and np.all(w.weight[2] == 0)
+    assert w.histogram()[:3] == [1, 1, 1]          # (the 5e-5 membership is an influence that moves nothing)
+    m = np.stack([np.eye(4)] * 8)
+    m[4, :3, 3] = (1.0, 0.0, 0.0)
+    m[7, :3, 3] = (0.0, 2.0, 0.0)
+    p = sk.skin_points(np.zeros((3, 3)), w, m)
+    np.testing.assert_allclose(p, [[0.25, 1.5, 0.0], [0, 0, 0], [0, 0, 0]], atol=1e-7)
+
+
+def test_more_influences_than_the_shader_blends_do_not_fit():
+    w = sk.skin_weights(1, [0] * 5, [0, 1, 2, 3, 4], [0.2] * 5, [0, 1, 2, 3, 4])
+    assert w.max_influences == 5 and not w.fits()
+
+
+def test_walker_skinned_positions_and_normals_match_blenders_evaluated_mesh(blank):
+    """The numpy twin of the shader (the same formula, the same per-frame bone read) against Blender's
+    evaluated mesh over the walk: positions within float32, normals (vertex normals recomputed from the
+    skinned positions) within 0.05 degrees."""
+    floor, body = _walker()
+    scene = bpy.context.scene
+    skin, why = gpu_skinning.skinned(body, upload=False)
+    assert skin is not None, why
+    print("walker influences per vertex (0..4):", skin.weights.histogram())
+    me = body.data
+    rest = np.empty(len(me.vertices) * 3, np.float32)
+    me.vertices.foreach_get("co", rest)
+    rest = rest.reshape(-1, 3)
+    entries, first, count = _adjacency(me)
+    worst = []
+    for f in FRAMES:
+        scene.frame_set(f)
+        dg = bpy.context.evaluated_depsgraph_get()
+        mats = gpu_skinning.bone_matrices(skin, body.evaluated_get(dg), dg)
+        p = sk.skin_points(rest, skin.weights, mats)
+        co, cn, cv = _evaluated(body, dg)
+        scale = np.abs(co).max()
+        assert np.abs(p - co).max() <= 4 * np.finfo(np.float32).eps * scale
+        n = sk.vertex_normals(p, entries, first, count)[cv]
+        ang = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", n, cn / np.linalg.norm(cn, axis=1)[:, None]),
+                                           -1, 1)))
+        worst.append(float(ang.max()))
+        assert ang.max() < 0.05
+    print("walker normals vs Blender: worst %.4f deg" % max(worst))
+
+
+# ------------------------------------------------------------------------------------------- paths, panel
+
+def _problem_after(body, change):
+    change(body)
+    return gpu_skinning.skinning_problem(body)
+
+
+@pytest.mark.parametrize("case, reason", [
+    ("custom normals", "custom normals"),
+    ("shape keys", "shape keys"),
+    ("preserve volume", "preserve volume"),
+    ("bbones", "B-Bones"),
+    ("second modifier", "a second modifier"),
+    ("edit mode", "edit mode"),
+    ("envelopes", "bone envelopes"),
+])
+def test_fall_back_cases_take_the_read_path_and_say_why(blank, case, reason):
+    floor, body = _walker(clear=case != "custom normals")
+    arm = body.modifiers[0].object
+    if case == "shape keys":
+        body.shape_key_add(name="Basis")
+    elif case == "preserve volume":
+        body.modifiers[0].use_deform_preserve_volume = True
+    elif case == "bbones":
+        arm.data.bones[0].bbone_segments = 4
+    elif case == "second modifier":
+        body.modifiers.new("Smooth", "SMOOTH")
+    elif case == "envelopes":
+        body.modifiers[0].use_bone_envelopes = True
+    elif case == "edit mode":
+        bpy.context.view_layer.objects.active = body
+        bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        assert reason in (gpu_skinning.skinning_problem(body) or "")
+        text = gpu_skinning.path_text(body)
+        assert text == "%s: mesh read each frame (%s)" % (body.name, gpu_skinning.skinning_problem(body))
+        scene = bpy.context.scene
+        plan = viewport.prepare_frame(scene, bpy.context.evaluated_depsgraph_get())
+        assert body.name in plan.by_name()           # the frame plan reads it
+    finally:
+        if case == "edit mode":
+            bpy.ops.object.mode_set(mode="OBJECT")
+
+
+def test_a_skinned_walker_is_not_read_by_the_plan_and_the_panel_says_so(blank):
+    floor, body = _walker()
+    scene = bpy.context.scene
+    assert gpu_skinning.path_text(body) == "%s: skinned on the GPU" % body.name
+    plan = viewport.prepare_frame(scene, bpy.context.evaluated_depsgraph_get())
+    assert body.name not in plan.by_name() and "Floor" in plan.by_name()
+    plan = viewport.prepare_frame(scene, bpy.context.evaluated_depsgraph_get(), skin_on_gpu=False)
+    assert body.name in plan.by_name()
+
+    class Ctx:
+        pass
+    ctx = Ctx()
+    ctx.scene, ctx.view_layer, ctx.space_data = scene, bpy.context.view_layer, None
+    scene.shlight.viewport_enabled = True
+    lines = [t for _i, t in viewport.status_lines(ctx)]
+    assert "%s: skinned on the GPU" % body.name in lines
+
+
+# ------------------------------------------------------------------------------------------- pictures
+
+def _camera():
+    from mathutils import Matrix, Vector
+    eye, target = Vector((0.0, -2.4, 1.2)), Vector((0.0, 0.0, 0.75))
+    rot = (target - eye).to_track_quat("-Z", "Y").to_matrix().to_4x4()
+    view = (Matrix.Translation(eye) @ rot).inverted()
+    proj = np.array([[1.8, 0, 0, 0], [0, 1.8, 0, 0], [0, 0, -1.002, -0.2002], [0, 0, -1, 0]])
+    return np.array(view), proj
+
+
+def _pictures(scene, size=192):
+    view, proj = _camera()
+    dg = bpy.context.evaluated_depsgraph_get()
+    out = []
+    for on in (True, False):
+        settings = draw.DrawSettings.from_scene(scene)
+        settings.skin_on_gpu = on
+        rgba, _depth, report = draw.render_offscreen(dg, view, proj, size, size, settings)
+        out.append(rgba[..., :3])
+    return out
+
+
+def _carry_to_centre(scene):
+    carrier = bpy.data.objects["Carrier"]
+    carrier.animation_data_clear()
+    carrier.location = (0.0, 0.0, 0.0)
+
+
+def test_skinned_walker_picture_equals_the_read_path_over_the_walk(blank):
+    require_gpu()
+    floor, body = _walker()
+    scene = bpy.context.scene
+    _carry_to_centre(scene)
+    worst = 0.0
+    for f in FRAMES:
+        scene.frame_set(f)
+        gpu_pic, read_pic = _pictures(scene)
+        if f == FRAMES[0]:                           # the walker fills part of the picture
+            body.hide_viewport = True
+            empty, _ = _pictures(scene)
+            body.hide_viewport = False
+            assert np.count_nonzero(np.any(np.abs(empty - read_pic) > 0.01, axis=2)) > 2000
+            assert not np.array_equal(gpu_pic, read_pic)    # two paths (float rounding differs)
+        top = float(read_pic.max())                  # the unoccluded (sunlit, no sphere) value
+        assert top > 0.05
+        covered = np.count_nonzero(np.any(read_pic != gpu_pic, axis=2))
+        err = float(np.abs(gpu_pic - read_pic).max()) / top
+        worst = max(worst, err)
+        print("frame %d: max |GPU skinned - read path| %.2e of the unoccluded value (%d pixels differ)"
+              % (f, err, covered))
+        assert err <= 1e-3
+    print("worst over the walk: %.2e" % worst)
+
+
+def test_a_weight_edit_and_a_mesh_edit_reach_the_skinned_picture(blank):
+    require_gpu()
+    floor, body = _walker()
+    scene = bpy.context.scene
+    _carry_to_centre(scene)
+    scene.frame_set(9)
+    before, _ = _pictures(scene)
+    # weight edit: the hips' group takes every vertex at full weight of the first group
+    vg = body.vertex_groups[0]
+    vg.add(list(range(len(body.data.vertices))), 1.0, "REPLACE")
+    bpy.context.view_layer.update()
+    gpu_pic, read_pic = _pictures(scene)
+    assert float(np.abs(gpu_pic - before).max()) > 0.05            # the picture changed
+    assert float(np.abs(gpu_pic - read_pic).max()) <= 1e-3 * float(read_pic.max())
+    # mesh edit: the vertices move up 0.2 m in the mesh
+    co = np.empty(len(body.data.vertices) * 3, np.float32)
+    body.data.vertices.foreach_get("co", co)
+    co = co.reshape(-1, 3)
+    co[:, 2 if abs(matrix_to_numpy(body.matrix_world)[2, 2]) > 0.5 else 1] += 0.2
+    body.data.vertices.foreach_set("co", co.ravel())
+    body.data.update()
+    bpy.context.view_layer.update()
+    gpu_pic2, read_pic2 = _pictures(scene)
+    assert float(np.abs(gpu_pic2 - gpu_pic).max()) > 0.05
+    assert float(np.abs(gpu_pic2 - read_pic2).max()) <= 1e-3 * float(read_pic2.max())

@@ -1,0 +1,361 @@
+"""GPU skinning of deforming receivers whose deformation is one Armature modifier (issue 20).
+
+Such a receiver is not read from the evaluated depsgraph each frame. Its rest-pose vertex buffer (the draw
+module's per-corner layout, corners merged by vertex and UV), the vertex groups' bone weights and the mesh's
+corner adjacency are cached once (:func:`skinned`); per frame only the armature's pose matrices are read
+(``pose.bones.foreach_get("matrix")``, one call) and uploaded as the ``ShdBones`` uniform block
+(:func:`bones_ubo`). The vertex shader variant ``SHD_SKINNED`` (``shading/glsl/skinning.glsl``) blends the
+positions and recomputes the vertex normals from the skinned neighbours (Blender's normals of the deformed
+mesh). What is not reproduced exactly takes the read path, with the reason on the panel
+(:func:`skinning_problem`; docs/decisions.md, "GPU skinning").
+
+Caches (``_cache``, keyed by object ``session_uid``) are dropped by ``depsgraph_update_post`` geometry updates
+of the object or its mesh (a mesh, weight or vertex-group edit) and by file loads; the rest pose is compared
+every frame (one ``foreach_get`` of ``matrix_local``).
+"""
+import bpy
+import gpu
+import numpy as np
+
+from ..shading import shader_source as src
+from ..shading import skinning as sk
+from ..small_linalg import SingularMatrixError, inv4
+from .scene_arrays import matrix_to_numpy, read_positions
+
+#: sampler slots of the skinning textures and the ``ShdBones`` block's slot (after the draw module's own)
+DATA_SAMPLER_SLOT = 10
+ADJACENCY_SAMPLER_SLOT = 11
+BONES_UBO_SLOT = 7
+#: vertex inputs after ``pos``, ``nor``, ``uv`` and the PRT slots
+VERT_ATTR = 3 + src.VERTEX_VIS_SLOTS
+
+_cache = {}
+
+
+def _armature_modifier(obj):
+    mods = list(obj.modifiers)
+    if len(mods) == 1 and mods[0].type == "ARMATURE":
+        return mods[0]
+    return None
+
+
+def skinning_problem(obj):
+    """Why ``obj`` (an original mesh object) is not skinned on the GPU, or None when it is: its deformation
+    must be one Armature modifier with vertex groups alone, as ``shading.skinning`` reproduces it."""
+    me = obj.data
+    if obj.type != "MESH" or me is None:
+        return "not a mesh"
+    if obj.mode == "EDIT" or me.is_editmode:
+        return "edit mode"
+    if me.shape_keys is not None:
+        return "shape keys"
+    if obj.parent is not None and obj.parent_type == "ARMATURE":
+        return "armature parent deform"
+    mods = list(obj.modifiers)
+    if not mods:
+        return "no armature modifier"
+    mod = _armature_modifier(obj)
+    if mod is None:
+        other = next((m for m in mods if m.type != "ARMATURE"), mods[-1])
+        return "%s modifier" % other.type.replace("_", " ").lower() if len(mods) == 1 else \
+            "a second modifier (%s)" % other.name
+    if not mod.show_viewport:
+        return "armature modifier off"
+    arm = mod.object
+    if arm is None or arm.type != "ARMATURE":
+        return "armature modifier without an armature"
+    if arm.mode == "EDIT":
+        return "armature in edit mode"
+    if mod.use_deform_preserve_volume:
+        return "preserve volume"
+    if mod.use_bone_envelopes:
+        return "bone envelopes"
+    if not mod.use_vertex_groups:
+        return "vertex groups off"
+    if mod.use_multi_modifier:
+        return "multi modifier"
+    if mod.vertex_group:
+        return "modifier vertex group"
+    bones = arm.data.bones
+    if any(b.use_deform and b.bbone_segments > 1 for b in bones):
+        return "B-Bones"
+    if any(b.use_deform and b.use_envelope_multiply for b in bones):
+        return "envelope multiply"
+    if len(arm.pose.bones) > sk.BLOCK_BONES:
+        return "more than %d bones" % sk.BLOCK_BONES
+    if getattr(me, "shl_refined", None) is not None:
+        return "refined bake copy"
+    if me.has_custom_normals:
+        return "custom normals"
+    if me.normals_domain != "POINT":
+        return "flat faces or sharp edges"
+    if me.attributes.get("shl_vis_0") is not None:
+        return "visibility bake"
+    return None
+
+
+class _Skin:
+    """One skinned receiver: ``key``, ``armature`` (object), ``pose_rest`` (pose bone -> data bone index),
+    ``rest`` (the ``matrix_local`` floats last read) and ``rest_inv (B, 4, 4)``, ``weights``, the GPU data
+    (``data_tex``, ``adj_tex``, ``batch``) or ``problem`` (text) when the cached mesh cannot be skinned."""
+
+    __slots__ = ("key", "armature", "pose_rest", "rest", "rest_inv", "weights", "data_tex", "adj_tex", "batch",
+                 "problem")
+
+
+def _key(obj, mod):
+    me, arm = obj.data, mod.object
+    return (obj.session_uid, me.session_uid, len(me.vertices), len(me.loops), len(me.polygons),
+            len(obj.vertex_groups), arm.session_uid, len(arm.pose.bones))
+
+
+def _read_weights(obj, arm):
+    """``shading.skinning.SkinWeights`` of the mesh's vertex groups (a Python pass over the memberships:
+    at cache time only; Blender exposes no array of them)."""
+    me = obj.data
+    counts = np.fromiter((len(v.groups) for v in me.vertices), np.int64, len(me.vertices))
+    n = int(counts.sum())
+    group = np.fromiter((g.group for v in me.vertices for g in v.groups), np.int64, n)
+    weight = np.fromiter((g.weight for v in me.vertices for g in v.groups), np.float64, n)
+    index = {pb.name: i for i, pb in enumerate(arm.pose.bones) if pb.bone.use_deform}
+    group_bone = np.array([index.get(g.name, -1) for g in obj.vertex_groups], np.int64)
+    return sk.skin_weights(len(me.vertices), np.repeat(np.arange(len(me.vertices)), counts), group, weight,
+                           group_bone)
+
+
+def _texture(texels):
+    img = sk.texture_rows(texels)
+    buf = gpu.types.Buffer("FLOAT", img.size, img.ravel())
+    return gpu.types.GPUTexture((img.shape[1], img.shape[0]), format="RGBA32F", data=buf)
+
+
+def _vertex_format():
+    fmt = gpu.types.GPUVertFormat()
+    fmt.attr_add(id="pos", comp_type="F32", len=3, fetch_mode="FLOAT")
+    fmt.attr_add(id="nor", comp_type="F32", len=3, fetch_mode="FLOAT")
+    fmt.attr_add(id="uv", comp_type="F32", len=2, fetch_mode="FLOAT")
+    for a in range(src.VERTEX_VIS_SLOTS):
+        fmt.attr_add(id="vis%d" % a, comp_type="F32", len=4, fetch_mode="FLOAT")
+    fmt.attr_add(id="skin_vert", comp_type="F32", len=1, fetch_mode="FLOAT")
+    fmt.attr_add(id="skin_adj", comp_type="F32", len=2, fetch_mode="FLOAT")
+    return fmt
+
+
+def _inspect(obj, mod):
+    """The CPU part of the cache entry of ``obj`` (no GPU): weights, or ``problem`` when they or the faces
+    cannot be skinned exactly."""
+    me, arm = obj.data, mod.object
+    skin = _Skin()
+    skin.key, skin.armature, skin.problem = _key(obj, mod), arm, None
+    skin.data_tex = skin.adj_tex = skin.batch = None
+    names = {b.name: i for i, b in enumerate(arm.data.bones)}
+    skin.pose_rest = np.array([names[pb.name] for pb in arm.pose.bones], np.int64)
+    skin.rest, skin.rest_inv = None, None
+    skin.weights = _read_weights(obj, arm)
+    if not skin.weights.fits():
+        skin.problem = "%d bone influences on a vertex (the shader blends %d)" % (skin.weights.max_influences,
+                                                                                   sk.MAX_INFLUENCES)
+    elif len(me.polygons) == 0:
+        skin.problem = "no faces"
+    else:
+        size = np.empty(len(me.polygons), np.int64)
+        me.polygons.foreach_get("loop_total", size)
+        if size.max() > sk.MAX_FACE_CORNERS:
+            skin.problem = "faces with more than %d corners" % sk.MAX_FACE_CORNERS
+    return skin
+
+
+def _upload(skin, obj):
+    """The GPU part: the rest-pose batch (corners merged by vertex and UV) and the two skinning textures."""
+    me = obj.data
+    nv = len(me.vertices)
+    start = np.empty(len(me.polygons), np.int64)
+    size = np.empty(len(me.polygons), np.int64)
+    me.polygons.foreach_get("loop_start", start)
+    me.polygons.foreach_get("loop_total", size)
+    corner_vert_all = np.empty(len(me.loops), np.int32)
+    me.loops.foreach_get("vertex_index", corner_vert_all)
+    entries, first, count = sk.corner_adjacency(start, size, corner_vert_all, nv)
+    me.calc_loop_triangles()
+    loops = np.empty(len(me.loop_triangles) * 3, np.int32)
+    me.loop_triangles.foreach_get("loops", loops)
+    normals = np.empty(len(me.loops) * 3, np.float32)
+    me.corner_normals.foreach_get("vector", normals)
+    uv = _corner_uv(me, loops)
+    cv = corner_vert_all[loops]
+    key = np.empty((cv.size, 3), np.float32)
+    key[:, 0] = cv.view(np.float32)
+    key[:, 1:3] = uv
+    rows = np.ascontiguousarray(key).view(np.dtype((np.void, 12))).reshape(-1)
+    _, rep, inv = np.unique(rows, return_index=True, return_inverse=True)
+    vert = cv[rep]
+    co = read_positions(me)
+    vbo = gpu.types.GPUVertBuf(_vertex_format(), len(rep))
+    vbo.attr_fill("pos", np.ascontiguousarray(co[vert], np.float32))
+    vbo.attr_fill("nor", np.ascontiguousarray(normals.reshape(-1, 3)[loops[rep]], np.float32))
+    vbo.attr_fill("uv", np.ascontiguousarray(uv[rep], np.float32))
+    zeros = np.zeros((len(rep), 4), np.float32)
+    for a in range(src.VERTEX_VIS_SLOTS):
+        vbo.attr_fill("vis%d" % a, zeros)
+    vbo.attr_fill("skin_vert", vert.astype(np.float32).reshape(-1, 1))
+    vbo.attr_fill("skin_adj", np.stack([first[vert], count[vert]], axis=1).astype(np.float32))
+    ibo = gpu.types.GPUIndexBuf(type="TRIS", seq=inv.reshape(-1, 3).astype(np.int32))
+    skin.batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=ibo)
+    skin.data_tex = _texture(sk.skin_data_texels(co, skin.weights))
+    skin.adj_tex = _texture(entries)
+
+
+def _corner_uv(me, loops):
+    """``(3T, 2)`` active-UV of each loop-triangle corner (zeros without a UV map), as the draw module reads it."""
+    uv_layer = me.uv_layers.active
+    n = len(me.loops)
+    if uv_layer is None or len(uv_layer.uv) != n:
+        return np.zeros((len(loops), 2), np.float32)
+    uv = np.empty(n * 2, np.float32)
+    uv_layer.uv.foreach_get("vector", uv)
+    return uv.reshape(n, 2)[loops]
+
+
+def skinned(obj, upload=True):
+    """``(_Skin, None)`` when ``obj`` (original) is drawn skinned on the GPU this frame, else ``(None, reason)``.
+    Builds the cache on first use or after an edit; ``upload=False`` (the panel): no GPU data is made."""
+    problem = skinning_problem(obj)
+    if problem is not None:
+        _cache.pop(obj.session_uid, None)
+        return None, problem
+    mod = _armature_modifier(obj)
+    skin = _cache.get(obj.session_uid)
+    if skin is None or skin.key != _key(obj, mod) or skin.armature != mod.object:
+        skin = _cache[obj.session_uid] = _inspect(obj, mod)
+    if skin.problem is not None:
+        return None, skin.problem
+    if upload and skin.batch is None:
+        _upload(skin, obj)
+    return skin, None
+
+
+def path_text(obj):
+    """The panel's line for a deforming receiver: which path draws it and why."""
+    skin, why = skinned(obj, upload=False)
+    if skin is not None:
+        return "%s: skinned on the GPU" % obj.name
+    return "%s: mesh read each frame (%s)" % (obj.name, why)
+
+
+def bone_matrices(skin, obj_eval, depsgraph):
+    """``(B, 4, 4)`` object-space skinning matrices of this frame (``shading.skinning.skinning_matrices``):
+    one ``foreach_get`` of the evaluated pose and one of the rest matrices (re-inverted when they changed)."""
+    arm = skin.armature.evaluated_get(depsgraph)
+    bones = arm.pose.bones
+    nb = len(bones)
+    rest = np.empty(len(arm.data.bones) * 16, np.float32)
+    arm.data.bones.foreach_get("matrix_local", rest)
+    if skin.rest is None or not np.array_equal(rest, skin.rest):      # a rest-pose change
+        r = rest.reshape(-1, 4, 4).transpose(0, 2, 1).astype(np.float64)[skin.pose_rest]
+        inv = np.empty_like(r)
+        for b in range(nb):
+            try:
+                inv[b] = inv4(r[b])
+            except SingularMatrixError:
+                inv[b] = np.eye(4)
+        skin.rest, skin.rest_inv = rest, inv
+    pose = np.empty(nb * 16, np.float32)
+    bones.foreach_get("matrix", pose)
+    pose = pose.reshape(nb, 4, 4).transpose(0, 2, 1)          # foreach_get gives column-major matrices
+    return sk.skinning_matrices(pose, skin.rest_inv, matrix_to_numpy(arm.matrix_world),
+                                matrix_to_numpy(obj_eval.matrix_world))
+
+
+def bones_ubo(skin, obj_eval, depsgraph):
+    """The ``ShdBones`` block of this frame (see :func:`bone_matrices`)."""
+    return gpu.types.GPUUniformBuf(sk.bones_block(bone_matrices(skin, obj_eval, depsgraph)))
+
+
+def typedef():
+    return sk.bones_typedef()
+
+
+def declare(info):
+    """The ``SHD_SKINNED`` variant's defines, inputs, samplers and block on a ``GPUShaderCreateInfo`` (its
+    typedef comes with the draw module's: :func:`typedef`)."""
+    info.define("SHD_SKINNED", "1")
+    info.define("SHD_SKIN_WIDTH", str(sk.TEXTURE_WIDTH))
+    info.vertex_in(VERT_ATTR, "FLOAT", "skin_vert")
+    info.vertex_in(VERT_ATTR + 1, "VEC2", "skin_adj")
+    info.sampler(DATA_SAMPLER_SLOT, "FLOAT_2D", "shd_skin_data")
+    info.sampler(ADJACENCY_SAMPLER_SLOT, "FLOAT_2D", "shd_skin_adj")
+    info.uniform_buf(BONES_UBO_SLOT, "ShdBones", "shd_bones")
+
+
+def vertex_source():
+    return sk.glsl_source()
+
+
+def bind(shader, skin, ubo):
+    shader.uniform_sampler("shd_skin_data", skin.data_tex)
+    shader.uniform_sampler("shd_skin_adj", skin.adj_tex)
+    shader.uniform_block("shd_bones", ubo)
+
+
+def prepare(depsgraph):
+    """Build the caches of the scene's skinnable receivers (textures before any offscreen is bound)."""
+    for inst in depsgraph.object_instances:
+        ob = inst.object
+        if ob.type == "MESH" and not inst.is_instance and len(ob.original.modifiers):
+            skinned(ob.original)
+
+
+def forget(ids):
+    ids = set(ids)
+    for uid in [u for u, s in _cache.items() if u in ids or s.key[1] in ids]:
+        del _cache[uid]
+
+
+def clear_caches():
+    _cache.clear()
+
+
+@bpy.app.handlers.persistent
+def shl_skinning_depsgraph_update(scene, depsgraph=None):
+    if _cache and depsgraph is not None:
+        ids = [u.id.original.session_uid for u in depsgraph.updates
+               if u.is_updated_geometry and isinstance(u.id, (bpy.types.Object, bpy.types.Mesh))]
+        if ids:
+            forget(ids)
+
+
+class SkinnedBatch:
+    """What the draw module draws for a skinned receiver: ``draw(shader)`` binds this frame's bones and the
+    cached textures, then draws the cached rest-pose batch."""
+
+    __slots__ = ("skin", "ubo")
+
+    def __init__(self, skin, obj_eval, depsgraph):
+        self.skin = skin
+        self.ubo = bones_ubo(skin, obj_eval, depsgraph)
+
+    def draw(self, shader):
+        bind(shader, self.skin, self.ubo)
+        self.skin.batch.draw(shader)
+
+
+@bpy.app.handlers.persistent
+def shl_skinning_load_post(*_args):
+    clear_caches()
+
+
+_HANDLERS = (("depsgraph_update_post", shl_skinning_depsgraph_update), ("load_post", shl_skinning_load_post))
+
+
+def register_extra():
+    unregister_extra()
+    for list_name, fn in _HANDLERS:
+        getattr(bpy.app.handlers, list_name).append(fn)
+
+
+def unregister_extra():
+    for list_name, fn in _HANDLERS:
+        lst = getattr(bpy.app.handlers, list_name)
+        for h in [h for h in lst if getattr(h, "__name__", "") == fn.__name__]:
+            lst.remove(h)
+    clear_caches()

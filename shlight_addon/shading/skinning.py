@@ -1,0 +1,241 @@
+"""Linear-blend skinning as Blender's Armature modifier does it (vertex groups, no envelopes), numpy only.
+
+The Blender layer (``blender/gpu_skinning.py``) reads the vertex groups once and the pose matrices every
+frame; this module turns them into what the GPU variant ``SHD_SKINNED`` (``shading/glsl/skinning.glsl``)
+needs and is the CPU twin of that shader (tests compare both with Blender's evaluated mesh).
+
+Blender's formula (``armature_deform.cc``, vertex groups, linear blend), per vertex with rest position
+``p`` (object space of the deformed mesh):
+
+* ``premat = inv(A_world) @ O_world`` (armature and mesh object world matrices), ``q = premat p``;
+* each vertex group named after a deforming bone ``b`` with weight ``w > 0`` adds ``w (C_b q - q)`` and
+  ``w`` to the contribution sum ``c``, ``C_b = P_b @ inv(R_b)`` (``pose.bones[b].matrix`` times the inverse
+  of ``bones[b].matrix_local``, both armature space);
+* ``c > 1e-4``: ``q += sum / c`` (the weights normalised by their sum), else the vertex stays at rest;
+* ``p' = inv(premat) q``.
+
+So ``p' = S p`` with the object-space skinning matrix ``S = sum_b (w_b / c) inv(premat) C_b premat`` for
+deformed vertices (``S = I`` otherwise): :func:`skinning_matrices` forms ``inv(premat) C_b premat`` per bone,
+:class:`SkinWeights` holds the normalised weights (a vertex that stays at rest has all four weights 0; the
+shader adds ``1 - sum w`` of the identity).
+"""
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..small_linalg import inv4
+
+#: bone influences per vertex the shader blends (one ``vec4`` of weights, one ``ivec4`` of bone indices)
+MAX_INFLUENCES = 4
+#: bones in one skinning uniform block (3 ``vec4`` rows per bone: 16 KiB, the block size Vulkan guarantees)
+MAX_BONES = 341
+#: Blender's contribution threshold: a vertex whose deforming weights sum to no more than this stays at rest
+MIN_CONTRIBUTION = 1e-4
+
+
+@dataclass
+class SkinWeights:
+    """Per-vertex bone influences: ``index (V, 4) int32`` bone numbers (into the deforming bones),
+    ``weight (V, 4) float32`` normalised by their sum (0 for unused slots and for vertices that stay at rest),
+    ``influences (V,) int32`` how many deforming groups of non-zero weight each vertex has (may exceed
+    ``MAX_INFLUENCES``: then :meth:`fits` is False and the receiver takes the read path)."""
+
+    index: np.ndarray
+    weight: np.ndarray
+    influences: np.ndarray
+
+    @property
+    def max_influences(self):
+        return int(self.influences.max()) if self.influences.size else 0
+
+    def fits(self):
+        return self.max_influences <= MAX_INFLUENCES
+
+    def histogram(self):
+        """``[vertices with 0, 1, 2, ... influences]``."""
+        return np.bincount(self.influences, minlength=MAX_INFLUENCES + 1).tolist()
+
+
+def skin_weights(vertex_count, vertex_of, group_of, weight_of, group_bone):
+    """:class:`SkinWeights` from the flat list of a mesh's vertex-group memberships.
+
+    ``vertex_of, group_of, weight_of (N,)``: vertex, vertex-group index and weight of each membership;
+    ``group_bone (G,) int``: the deforming bone of each vertex group (-1: no bone of that name, or a bone
+    that does not deform: Blender ignores such groups, their weights are not in the sum). Memberships of
+    weight 0 are skipped as Blender does. Vertices with more than ``MAX_INFLUENCES`` keep their first four
+    (``fits()`` is then False)."""
+    v = np.asarray(vertex_of, np.int64).reshape(-1)
+    g = np.asarray(group_of, np.int64).reshape(-1)
+    w = np.asarray(weight_of, np.float64).reshape(-1)
+    gb = np.asarray(group_bone, np.int64).reshape(-1)
+    bone = np.where((g >= 0) & (g < gb.size), gb[np.clip(g, 0, max(gb.size - 1, 0))] if gb.size else -1, -1)
+    keep = (bone >= 0) & (w != 0.0)
+    v, bone, w = v[keep], bone[keep], w[keep]
+    order = np.argsort(v, kind="stable")
+    v, bone, w = v[order], bone[order], w[order]
+    counts = np.bincount(v, minlength=vertex_count).astype(np.int32)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(v.size) - start[v]
+    total = np.bincount(v, weights=w, minlength=vertex_count)
+    index = np.zeros((vertex_count, MAX_INFLUENCES), np.int32)
+    weight = np.zeros((vertex_count, MAX_INFLUENCES), np.float64)
+    first = slot < MAX_INFLUENCES
+    index[v[first], slot[first]] = bone[first]
+    weight[v[first], slot[first]] = w[first]
+    moved = total > MIN_CONTRIBUTION
+    weight = np.where(moved[:, None], weight / np.where(moved, total, 1.0)[:, None], 0.0)
+    return SkinWeights(index, weight.astype(np.float32), counts)
+
+
+def skinning_matrices(pose_matrices, rest_inverses, armature_world, object_world):
+    """``(B, 4, 4)`` float64 object-space skinning matrix of each deforming bone:
+    ``inv(premat) @ P_b @ inv(R_b) @ premat`` with ``premat = inv(armature_world) @ object_world``.
+
+    ``pose_matrices (B, 4, 4)``: ``pose.bones[b].matrix`` (armature space, row-major), ``rest_inverses
+    (B, 4, 4)``: the inverses of ``bones[b].matrix_local``."""
+    pre = inv4(np.asarray(armature_world, np.float64)) @ np.asarray(object_world, np.float64)
+    post = inv4(pre)
+    # einsum, not matmul: no BLAS call (its thread pool stalls next to llvmpipe, see small_linalg)
+    chan = np.einsum("bij,bjk->bik", np.asarray(pose_matrices, np.float64), np.asarray(rest_inverses, np.float64))
+    return np.einsum("ij,bjk,kl->bil", post, chan, pre)
+
+
+def blended_matrices(weights, matrices):
+    """``(V, 4, 4)`` per-vertex ``sum_k w_k S_{i_k} + (1 - sum_k w_k) I`` (what the shader forms)."""
+    m = np.asarray(matrices, np.float64)
+    w = weights.weight.astype(np.float64)
+    out = np.einsum("vk,vkij->vij", w, m[weights.index])
+    out += (1.0 - w.sum(axis=1))[:, None, None] * np.eye(4)
+    return out
+
+
+def skin_points(points, weights, matrices):
+    """``(V, 3)`` float64 skinned positions of the rest positions ``points (V, 3)`` (the CPU twin of the shader)."""
+    s = blended_matrices(weights, matrices)
+    p = np.asarray(points, np.float64)
+    return np.einsum("vij,vj->vi", s[:, :3, :3], p) + s[:, :3, 3]
+
+
+def skin_vectors(vectors, vertex, weights, matrices):
+    """``(N, 3)`` unit normals: ``vectors (N, 3)`` (of vertices ``vertex (N,)``) times the inverse transpose of
+    their vertex's blended matrix (the cofactor matrix: the same direction), normalised."""
+    s = blended_matrices(weights, matrices)[np.asarray(vertex, np.int64), :3, :3]
+    cof = _cofactors(s)
+    n = np.einsum("nij,nj->ni", cof, np.asarray(vectors, np.float64))
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+
+
+def _cofactors(m):
+    """``(N, 3, 3)`` cofactor matrices (``det(m) inv(m)^T``) of ``m (N, 3, 3)``."""
+    c0 = np.cross(m[:, :, 1], m[:, :, 2])
+    c1 = np.cross(m[:, :, 2], m[:, :, 0])
+    c2 = np.cross(m[:, :, 0], m[:, :, 1])
+    return np.stack([c0, c1, c2], axis=2)
+
+
+def bone_rows(matrices):
+    """``(B, 3, 4)`` float32 top three rows of each skinning matrix: the uniform block's layout (``skinning.glsl``
+    reads ``mat3x4`` rows, the last row of an affine matrix is ``0 0 0 1``)."""
+    m = np.asarray(matrices, np.float64)
+    return np.ascontiguousarray(m[:, :3, :4], np.float32)
+
+
+# ------------------------------------------------------------------------------- the GPU variant's data
+
+#: texels per row of the skinning textures (``SHD_SKIN_WIDTH``)
+TEXTURE_WIDTH = 2048
+#: bones in the ``ShdBones`` block the shader declares (3 ``vec4`` rows each: 12 KiB)
+BLOCK_BONES = 256
+#: faces with more corners than this take the read path (the shader's face normal knows triangles and quads)
+MAX_FACE_CORNERS = 4
+
+
+def corner_adjacency(face_start, face_size, corner_vert, vertex_count):
+    """Per face corner grouped by vertex: ``(entries (C, 4) float32, first (V,) int, count (V,) int)``, each
+    entry the corner's next, previous and (quads; -1 for triangles) opposite vertex in its face, then -1.
+    Raises ``ValueError`` for faces of more than ``MAX_FACE_CORNERS`` corners."""
+    start = np.asarray(face_start, np.int64).reshape(-1)
+    size = np.asarray(face_size, np.int64).reshape(-1)
+    cv = np.asarray(corner_vert, np.int64).reshape(-1)
+    if size.size and (size.max() > MAX_FACE_CORNERS or size.min() < 3):
+        raise ValueError("faces of %d corners (the skinning shader takes 3 or 4)" % int(size.max()))
+    face = np.repeat(np.arange(size.size), size)
+    pos = np.arange(cv.size) - start[face]
+    k = size[face]
+    nxt = cv[start[face] + (pos + 1) % k]
+    prv = cv[start[face] + (pos - 1) % k]
+    opp = np.where(k == 4, cv[start[face] + (pos + 2) % k], -1)
+    order = np.argsort(cv, kind="stable")
+    entries = np.full((cv.size, 4), -1.0, np.float32)
+    entries[:, 0], entries[:, 1], entries[:, 2] = nxt[order], prv[order], opp[order]
+    count = np.bincount(cv, minlength=vertex_count)
+    first = np.concatenate([[0], np.cumsum(count)[:-1]])
+    return entries, first, count
+
+
+def vertex_normals(points, entries, first, count):
+    """``(V, 3)`` float64 unit vertex normals of the mesh with vertex positions ``points`` and the adjacency
+    of :func:`corner_adjacency`, the way Blender makes them (``mesh::normals_calc_verts``): face normals
+    (triangle: cross of two edges, quad: cross of the diagonals; (0, 0, 1) when degenerate) weighted by the
+    face's corner angle at the vertex; the CPU twin of ``shd_skin``."""
+    p = np.asarray(points, np.float64)
+    vert = np.repeat(np.arange(len(count)), count)
+    e = np.asarray(entries, np.float64).astype(np.int64)
+    pv, pn, pp = p[vert], p[e[:, 0]], p[e[:, 1]]
+    quad = e[:, 2] >= 0
+    fn = np.cross(pn - pv, pp - pv)
+    fn[quad] = np.cross(pv[quad] - p[e[quad, 2]], pn[quad] - pp[quad])
+    fn = _unit(fn, fallback=(0.0, 0.0, 1.0))
+    c = np.einsum("ij,ij->i", _unit(pp - pv), _unit(pn - pv))
+    acc = np.zeros_like(p)
+    np.add.at(acc, vert, fn * np.arccos(np.clip(c, -1.0, 1.0))[:, None])
+    return _unit(acc, fallback=(0.0, 0.0, 1.0))
+
+
+def _unit(v, fallback=(0.0, 0.0, 0.0)):
+    length = np.linalg.norm(v, axis=1, keepdims=True)
+    out = np.divide(v, length, out=np.zeros_like(v), where=length > 0)
+    out[length[:, 0] == 0] = fallback
+    return out
+
+
+def texture_rows(texels, width=TEXTURE_WIDTH):
+    """``(H, width, 4)`` float32 image of ``texels (N, 4)`` row by row (texel i at ``(i % width, i // width)``),
+    zero padded; at least one row."""
+    t = np.asarray(texels, np.float32).reshape(-1, 4)
+    h = max(1, -(-len(t) // width))
+    out = np.zeros((h * width, 4), np.float32)
+    out[:len(t)] = t
+    return out.reshape(h, width, 4)
+
+
+def skin_data_texels(points, weights):
+    """``(3V, 4)`` texels of ``shd_skin_data``: per vertex its rest position, bone indices, weights."""
+    p = np.asarray(points, np.float32).reshape(-1, 3)
+    out = np.zeros((len(p), 3, 4), np.float32)
+    out[:, 0, :3] = p
+    out[:, 1] = weights.index
+    out[:, 2] = weights.weight
+    return out.reshape(-1, 4)
+
+
+def bones_block(matrices):
+    """``bytes`` of the ``ShdBones`` block: ``BLOCK_BONES`` x 3 rows (:func:`bone_rows`), zero padded."""
+    rows = bone_rows(matrices)
+    if len(rows) > BLOCK_BONES:
+        raise ValueError("%d bones (the skinning block holds %d)" % (len(rows), BLOCK_BONES))
+    out = np.zeros((BLOCK_BONES, 3, 4), np.float32)
+    out[:len(rows)] = rows
+    return out.tobytes()
+
+
+def bones_typedef():
+    """GLSL struct of the ``ShdBones`` block (the layout :func:`bones_block` packs)."""
+    return "struct ShdBones {\n  vec4 rows[%d];\n};\n" % (3 * BLOCK_BONES)
+
+
+def glsl_source():
+    """The skinning functions (``shd_skin``) of ``glsl/skinning.glsl``."""
+    from pathlib import Path
+    return (Path(__file__).with_name("glsl") / "skinning.glsl").read_text()
