@@ -276,12 +276,96 @@ def bench(light_model):
     return out
 
 
+def _smooth_normals(obj):
+    """The walker without its glTF custom normals and sharp edges (smooth vertex normals): what GPU skinning
+    reproduces exactly (``gpu_skinning.skinning_problem``)."""
+    with bpy.context.temp_override(object=obj, active_object=obj, selected_objects=[obj]):
+        bpy.ops.mesh.customdata_custom_splitnormals_clear()
+    for name in ("sharp_edge", "sharp_face"):
+        attr = obj.data.attributes.get(name)
+        if attr is not None:
+            obj.data.attributes.remove(attr)
+
+
+def skinning_bench():
+    """Issue 20, GPU skinning: the 16-walker crowd (smooth normals) with the walkers read each frame
+    (``skin_on_gpu=False``) and skinned on the GPU, side by side in this run: the main thread's CPU per
+    frame of the deforming receivers' per-frame data alone (``reads_ms``: read path = ``viewport.read_receiver``
+    of each walker, the plan's one read; GPU path = ``gpu_skinning.bones_ubo``: the pose read, the skinning
+    matrices and their block), and of the whole frame outside the rasteriser calls (``main_thread_cpu_ms``,
+    as ``measure``), the frame time and the plan's stages."""
+    import gpu
+    from shlight_addon.blender import gpu_skinning
+    gx, gy = np.meshgrid(np.arange(4) * 3.5 - 5.25, np.arange(4) * 3.5 - 5.25)
+    scene = build(list(zip(gx.ravel(), gy.ravel())))
+    walkers = [o for o in scene.objects if o.type == "MESH" and len(o.modifiers)]
+    for w in walkers:
+        _smooth_normals(w)
+    viewport.clear_caches()
+    view, proj = camera()
+    off = gpu.types.GPUOffScreen(WIDTH, HEIGHT, format="RGBA32F")
+
+    def frame(on):
+        dg = bpy.context.evaluated_depsgraph_get()
+        settings = draw.DrawSettings.from_scene(scene)
+        settings.skin_on_gpu = on
+        plan = viewport.prepare_frame(scene, dg, True, view_matrix=view, projection_matrix=proj,
+                                      defer=viewport.DEFER_CULLING, skin_on_gpu=on)
+        draw.draw_scene(dg, view, proj, settings, sphere_lists=plan)
+        plan.finish()
+        return plan
+
+    out = {"walkers": len(walkers),
+           "skinned_on_gpu": sum(gpu_skinning.skinning_problem(w) is None for w in walkers)}
+    try:
+        for on, key in ((False, "read_path"), (True, "gpu_skinned")):
+            reads, main_cpu, frame_ms, cpu_plan = [], [], [], []
+            for rep, fr in enumerate((FRAMES[0],) + FRAMES):
+                scene.frame_set(fr)
+                dg = bpy.context.evaluated_depsgraph_get()
+                t0 = time.thread_time()
+                if on:
+                    skins = [gpu_skinning.skinned(w)[0] for w in walkers]
+                    for w, sk in zip(walkers, skins):
+                        gpu_skinning.bones_ubo(sk, w.evaluated_get(dg), dg)
+                else:
+                    for w in walkers:
+                        viewport.read_receiver(w, dg, vertex_normals=False)
+                t_read = time.thread_time() - t0
+                with off.bind():
+                    fb = gpu.state.active_framebuffer_get()
+                    fb.clear(color=(0, 0, 0, 0), depth=1.0)
+                    t0, m0 = time.perf_counter(), time.thread_time()
+                    plan = frame(on)
+                    fb.read_color(WIDTH // 2, HEIGHT // 2, 1, 1, 4, 0, "FLOAT")
+                    dt, dm = time.perf_counter() - t0, time.thread_time() - m0
+                    fb.clear(color=(0, 0, 0, 0), depth=1.0)
+                    with RasterCallTimer() as timer:
+                        frame(on)
+                        fb.read_color(WIDTH // 2, HEIGHT // 2, 1, 1, 4, 0, "FLOAT")
+                if rep:
+                    reads.append(1e3 * t_read)
+                    main_cpu.append(1e3 * (dm - timer.inside))
+                    frame_ms.append(1e3 * dt)
+                    cpu_plan.append(plan.timings.get("cpu_ms", 0.0))
+            out[key] = {"reads_ms": float(np.median(reads)), "main_thread_cpu_ms": float(np.median(main_cpu)),
+                        "frame_ms": float(np.median(frame_ms)), "plan_cpu_ms": float(np.median(cpu_plan))}
+    finally:
+        off.free()
+    out["reads_ratio"] = out["read_path"]["reads_ms"] / max(out["gpu_skinned"]["reads_ms"], 1e-9)
+    out["note"] = ("walkers' custom normals and sharp edges cleared (Blender re-derives custom normals from each "
+                   "deformed pose: those walkers keep the read path); skinned walkers are drawn forward with every "
+                   "sphere (they are not in the frame plan's CPU cull), which costs llvmpipe pixel work")
+    return out
+
+
 def main(argv=None):
     import argparse
     global WIDTH, HEIGHT, ROUNDS
     ap = argparse.ArgumentParser(description="viewport frame cost: one walker vs a 16-walker crowd")
     ap.add_argument("--size", default="512x512", help="WxH of the offscreen frame (default 512x512)")
     ap.add_argument("--rounds", type=int, default=ROUNDS, help="alternating rounds per light model")
+    ap.add_argument("--skinning-only", action="store_true", help="only the GPU skinning comparison (key skinning)")
     args = ap.parse_args(argv)
     WIDTH, HEIGHT = (int(x) for x in args.size.lower().split("x"))
     ROUNDS = max(1, args.rounds)
@@ -299,6 +383,10 @@ def main(argv=None):
         return
     import gpu
     out["gpu"] = gpu.platform.renderer_get()
+    out["skinning"] = skinning_bench()     # issue 20: walkers read each frame vs skinned on the GPU
+    if args.skinning_only:
+        print(json.dumps(out))
+        return
     out.update(bench("CAPS"))              # the default distant-light model
     out["light_model"] = "CAPS"
     out["sh_light_model"] = bench("SH")    # the same with the SH light model (cheaper per pixel on llvmpipe)
