@@ -16,21 +16,22 @@ from test_viewport_handler import _walker_scene
 FRAMES = (1, 5, 9, 13, 17, 21, 25)
 
 
-def _clear_custom_normals(obj):
-    """Smooth vertex normals: no custom normals, no sharp edges or flat faces (the glTF import marks some)."""
+def _clear_custom_normals(obj, sharp=False):
+    """No custom normals; ``sharp=False``: smooth vertex normals (the glTF import's sharp edges and flat faces
+    removed too), else its sharp edges kept (corner normals by smooth fan)."""
     with bpy.context.temp_override(object=obj, active_object=obj, selected_objects=[obj]):
         bpy.ops.mesh.customdata_custom_splitnormals_clear()
-    for name in ("sharp_edge", "sharp_face"):
+    for name in () if sharp else ("sharp_edge", "sharp_face"):
         attr = obj.data.attributes.get(name)
         if attr is not None:
             obj.data.attributes.remove(attr)
-    assert obj.data.normals_domain == "POINT"
+    assert obj.data.normals_domain == ("CORNER" if sharp else "POINT")
 
 
-def _walker(clear=True):
+def _walker(clear=True, sharp=False):
     floor, body, carrier = _walker_scene()
     if clear:
-        _clear_custom_normals(body)
+        _clear_custom_normals(body, sharp)
     return floor, body
 
 
@@ -50,13 +51,41 @@ def _evaluated(body, depsgraph):
 
 
 def _adjacency(me):
+    """``(entries, first, count, group of each corner)`` of the shader's normal groups (vertices or fans)."""
     start = np.empty(len(me.polygons), np.int64)
     size = np.empty(len(me.polygons), np.int64)
     me.polygons.foreach_get("loop_start", start)
     me.polygons.foreach_get("loop_total", size)
     cv = np.empty(len(me.loops), np.int32)
     me.loops.foreach_get("vertex_index", cv)
-    return sk.corner_adjacency(start, size, cv, len(me.vertices))
+    group, groups = gpu_skinning.normal_groups(me, start, size, cv)
+    return sk.corner_adjacency(start, size, cv, len(me.vertices), group, groups) + (group,)
+
+
+def _compare_with_evaluated(body, frames):
+    """Worst (position error / coordinate scale, normal angle in degrees) of the numpy twin of the shader
+    against Blender's evaluated mesh over ``frames``."""
+    scene = bpy.context.scene
+    skin, why = gpu_skinning.skinned(body, upload=False)
+    assert skin is not None, why
+    me = body.data
+    rest = np.empty(len(me.vertices) * 3, np.float32)
+    me.vertices.foreach_get("co", rest)
+    rest = rest.reshape(-1, 3)
+    entries, first, count, group = _adjacency(me)
+    pos_err, ang_err, moved = 0.0, 0.0, 0.0
+    for f in frames:
+        scene.frame_set(f)
+        dg = bpy.context.evaluated_depsgraph_get()
+        mats = gpu_skinning.bone_matrices(skin, body.evaluated_get(dg), dg)
+        p = sk.skin_points(rest, skin.weights, mats)
+        co, cn, cv = _evaluated(body, dg)
+        pos_err = max(pos_err, float(np.abs(p - co).max() / np.abs(co).max()))
+        moved = max(moved, float(np.abs(p - rest).max()))
+        n = sk.vertex_normals(p, entries, first, count)[group]
+        cos = np.einsum("ij,ij->i", n, cn / np.linalg.norm(cn, axis=1)[:, None])
+        ang_err = max(ang_err, float(np.degrees(np.arccos(np.clip(cos, -1, 1))).max()))
+    return skin, pos_err, ang_err, moved
 
 
 # ------------------------------------------------------------------------------------------- core, no GPU
@@ -81,35 +110,86 @@ def test_more_influences_than_the_shader_blends_do_not_fit():
     assert w.max_influences == 5 and not w.fits()
 
 
-def test_walker_skinned_positions_and_normals_match_blenders_evaluated_mesh(blank):
+@pytest.mark.parametrize("sharp", [False, True], ids=["smooth", "sharp edges"])
+def test_walker_skinned_positions_and_normals_match_blenders_evaluated_mesh(blank, sharp):
     """The numpy twin of the shader (the same formula, the same per-frame bone read) against Blender's
-    evaluated mesh over the walk: positions within float32, normals (vertex normals recomputed from the
+    evaluated mesh over the walk: positions within float32, normals (vertex or fan normals recomputed from the
     skinned positions) within 0.05 degrees."""
-    floor, body = _walker()
-    scene = bpy.context.scene
-    skin, why = gpu_skinning.skinned(body, upload=False)
-    assert skin is not None, why
+    floor, body = _walker(sharp=sharp)
+    skin, pos_err, ang_err, _moved = _compare_with_evaluated(body, FRAMES)
     print("walker influences per vertex (0..4):", skin.weights.histogram())
-    me = body.data
-    rest = np.empty(len(me.vertices) * 3, np.float32)
-    me.vertices.foreach_get("co", rest)
-    rest = rest.reshape(-1, 3)
-    entries, first, count = _adjacency(me)
-    worst = []
-    for f in FRAMES:
-        scene.frame_set(f)
-        dg = bpy.context.evaluated_depsgraph_get()
-        mats = gpu_skinning.bone_matrices(skin, body.evaluated_get(dg), dg)
-        p = sk.skin_points(rest, skin.weights, mats)
-        co, cn, cv = _evaluated(body, dg)
-        scale = np.abs(co).max()
-        assert np.abs(p - co).max() <= 4 * np.finfo(np.float32).eps * scale
-        n = sk.vertex_normals(p, entries, first, count)[cv]
-        ang = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", n, cn / np.linalg.norm(cn, axis=1)[:, None]),
-                                           -1, 1)))
-        worst.append(float(ang.max()))
-        assert ang.max() < 0.05
-    print("walker normals vs Blender: worst %.4f deg" % max(worst))
+    print("walker (%s): positions %.2e of the scale, normals worst %.4f deg"
+          % ("sharp edges" if sharp else "smooth", pos_err, ang_err))
+    assert pos_err <= 4 * np.finfo(np.float32).eps
+    assert ang_err < 0.05
+
+
+def _quad_rig(flat):
+    """A 2 x 0.5 m cylinder of quads (32 x 8) on a two-bone armature, weights blended over its middle,
+    the upper bone bent 50 degrees at frame 2; ``flat``: flat-shaded faces."""
+    scene = bpy.context.scene
+    bpy.ops.mesh.primitive_cylinder_add(vertices=32, radius=0.25, depth=2.0, location=(0, 0, 1.0),
+                                        end_fill_type="TRIFAN")       # triangles at the ends, quads around
+    cyl = bpy.context.active_object
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="DESELECT")
+    bpy.ops.object.mode_set(mode="OBJECT")
+    me = cyl.data
+    # cut into rings: a loop-cut is an edit operator; add rings by a Subdivide of the side faces instead
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="SELECT")
+    bpy.ops.mesh.subdivide(number_cuts=7)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    if flat:
+        me.shade_flat()
+    else:
+        me.shade_smooth()
+    arm_data = bpy.data.armatures.new("Rig")
+    arm = bpy.data.objects.new("Rig", arm_data)
+    scene.collection.objects.link(arm)
+    bpy.context.view_layer.objects.active = arm
+    bpy.ops.object.mode_set(mode="EDIT")
+    lower = arm_data.edit_bones.new("Lower")
+    lower.head, lower.tail = (0, 0, 0), (0, 0, 1)
+    upper = arm_data.edit_bones.new("Upper")
+    upper.head, upper.tail = (0, 0, 1), (0, 0, 2)
+    upper.parent = lower
+    bpy.ops.object.mode_set(mode="OBJECT")
+    co = np.empty(len(me.vertices) * 3)
+    me.vertices.foreach_get("co", co)
+    z = co.reshape(-1, 3)[:, 2] + 1.0
+    t = np.clip((z - 0.7) / 0.6, 0.0, 1.0)
+    g_low, g_up = cyl.vertex_groups.new(name="Lower"), cyl.vertex_groups.new(name="Upper")
+    for i, w in enumerate(t):
+        if w < 1.0:
+            g_low.add([i], float(1.0 - w), "REPLACE")
+        if w > 0.0:
+            g_up.add([i], float(w), "REPLACE")
+    mod = cyl.modifiers.new("Armature", "ARMATURE")
+    mod.object = arm
+    cyl.shlight.role = "DYNAMIC"
+    pb = arm.pose.bones["Upper"]
+    pb.rotation_mode = "XYZ"
+    pb.rotation_euler = (0.0, 0.0, 0.0)
+    pb.keyframe_insert("rotation_euler", frame=1)
+    pb.rotation_euler = (np.radians(50.0), 0.0, np.radians(20.0))
+    pb.keyframe_insert("rotation_euler", frame=2)
+    arm.location = (0.3, -0.2, 0.0)
+    arm.rotation_euler = (0.0, 0.0, 0.4)
+    return cyl
+
+
+@pytest.mark.parametrize("flat", [False, True], ids=["smooth quads", "flat quads"])
+def test_bent_quad_cylinder_matches_blenders_evaluated_mesh(blank, flat):
+    """Quads (face normal from the diagonals), flat faces (fans of one corner), an armature moved and turned
+    in the world (premat / postmat): the same comparison as the walker's at the rest and the bent pose."""
+    cyl = _quad_rig(flat)
+    _skin, pos_err, ang_err, moved = _compare_with_evaluated(cyl, (1, 2))
+    print("cylinder (%s): positions %.2e of the scale, normals worst %.4f deg, bent by %.2f m"
+          % ("flat" if flat else "smooth", pos_err, ang_err, moved))
+    assert moved > 0.3
+    assert pos_err <= 4 * np.finfo(np.float32).eps
+    assert ang_err < 0.05
 
 
 # ------------------------------------------------------------------------------------------- paths, panel
@@ -203,9 +283,10 @@ def _carry_to_centre(scene):
     carrier.location = (0.0, 0.0, 0.0)
 
 
-def test_skinned_walker_picture_equals_the_read_path_over_the_walk(blank):
+@pytest.mark.parametrize("sharp", [False, True], ids=["smooth", "sharp edges"])
+def test_skinned_walker_picture_equals_the_read_path_over_the_walk(blank, sharp):
     require_gpu()
-    floor, body = _walker()
+    floor, body = _walker(sharp=sharp)
     scene = bpy.context.scene
     _carry_to_centre(scene)
     worst = 0.0
@@ -254,3 +335,19 @@ def test_a_weight_edit_and_a_mesh_edit_reach_the_skinned_picture(blank):
     gpu_pic2, read_pic2 = _pictures(scene)
     assert float(np.abs(gpu_pic2 - gpu_pic).max()) > 0.05
     assert float(np.abs(gpu_pic2 - read_pic2).max()) <= 1e-3 * float(read_pic2.max())
+
+
+def test_bent_flat_quad_cylinder_picture_equals_the_read_path(blank):
+    """The shader's quad and flat-face paths: the bent cylinder of flat quads in the walker's set (walker hidden)."""
+    require_gpu()
+    floor, body = _walker()
+    body.hide_viewport = True
+    cyl = _quad_rig(flat=True)
+    scene = bpy.context.scene
+    for f in (1, 2):
+        scene.frame_set(f)
+        gpu_pic, read_pic = _pictures(scene)
+        err = float(np.abs(gpu_pic - read_pic).max()) / float(read_pic.max())
+        print("cylinder frame %d: max |GPU skinned - read path| %.2e of the unoccluded value" % (f, err))
+        assert not np.array_equal(gpu_pic, read_pic)
+        assert err <= 1e-3

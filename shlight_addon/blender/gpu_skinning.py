@@ -5,8 +5,8 @@ module's per-corner layout, corners merged by vertex and UV), the vertex groups'
 corner adjacency are cached once (:func:`skinned`); per frame only the armature's pose matrices are read
 (``pose.bones.foreach_get("matrix")``, one call) and uploaded as the ``ShdBones`` uniform block
 (:func:`bones_ubo`). The vertex shader variant ``SHD_SKINNED`` (``shading/glsl/skinning.glsl``) blends the
-positions and recomputes the vertex normals from the skinned neighbours (Blender's normals of the deformed
-mesh). What is not reproduced exactly takes the read path, with the reason on the panel
+positions and recomputes the vertex (or smooth-fan) normals from the skinned neighbours (Blender's normals of
+the deformed mesh). What is not reproduced exactly takes the read path, with the reason on the panel
 (:func:`skinning_problem`; docs/decisions.md, "GPU skinning").
 
 Caches (``_cache``, keyed by object ``session_uid``) are dropped by ``depsgraph_update_post`` geometry updates
@@ -87,8 +87,6 @@ def skinning_problem(obj):
         return "refined bake copy"
     if me.has_custom_normals:
         return "custom normals"
-    if me.normals_domain != "POINT":
-        return "flat faces or sharp edges"
     if me.attributes.get("shl_vis_0") is not None:
         return "visibility bake"
     return None
@@ -175,7 +173,8 @@ def _upload(skin, obj):
     me.polygons.foreach_get("loop_total", size)
     corner_vert_all = np.empty(len(me.loops), np.int32)
     me.loops.foreach_get("vertex_index", corner_vert_all)
-    entries, first, count = sk.corner_adjacency(start, size, corner_vert_all, nv)
+    group, groups = normal_groups(me, start, size, corner_vert_all)
+    entries, first, count = sk.corner_adjacency(start, size, corner_vert_all, nv, group, groups)
     me.calc_loop_triangles()
     loops = np.empty(len(me.loop_triangles) * 3, np.int32)
     me.loop_triangles.foreach_get("loops", loops)
@@ -183,10 +182,12 @@ def _upload(skin, obj):
     me.corner_normals.foreach_get("vector", normals)
     uv = _corner_uv(me, loops)
     cv = corner_vert_all[loops]
-    key = np.empty((cv.size, 3), np.float32)
+    fan = group[loops].astype(np.int32)
+    key = np.empty((cv.size, 4), np.float32)
     key[:, 0] = cv.view(np.float32)
     key[:, 1:3] = uv
-    rows = np.ascontiguousarray(key).view(np.dtype((np.void, 12))).reshape(-1)
+    key[:, 3] = fan.view(np.float32)
+    rows = np.ascontiguousarray(key).view(np.dtype((np.void, 16))).reshape(-1)
     _, rep, inv = np.unique(rows, return_index=True, return_inverse=True)
     vert = cv[rep]
     co = read_positions(me)
@@ -198,11 +199,31 @@ def _upload(skin, obj):
     for a in range(src.VERTEX_VIS_SLOTS):
         vbo.attr_fill("vis%d" % a, zeros)
     vbo.attr_fill("skin_vert", vert.astype(np.float32).reshape(-1, 1))
-    vbo.attr_fill("skin_adj", np.stack([first[vert], count[vert]], axis=1).astype(np.float32))
+    vbo.attr_fill("skin_adj", np.stack([first[fan[rep]], count[fan[rep]]], axis=1).astype(np.float32))
     ibo = gpu.types.GPUIndexBuf(type="TRIS", seq=inv.reshape(-1, 3).astype(np.int32))
     skin.batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=ibo)
     skin.data_tex = _texture(sk.skin_data_texels(co, skin.weights))
     skin.adj_tex = _texture(entries)
+
+
+def normal_groups(me, start, size, corner_vert):
+    """``(group (L,), groups)``: the corners whose faces make each corner's normal, as Blender groups them:
+    the corner's vertex (smooth vertex normals, ``normals_domain == 'POINT'``), else its smooth fan
+    (``shading.skinning.corner_fans``: sharp edges, flat faces, non-manifold edges bound fans)."""
+    if me.normals_domain == "POINT":
+        return corner_vert.astype(np.int64), len(me.vertices)
+    corner_edge = np.empty(len(me.loops), np.int32)
+    me.loops.foreach_get("edge_index", corner_edge)
+    flags = []
+    for name, items in (("sharp_edge", len(me.edges)), ("sharp_face", len(me.polygons))):
+        attr = me.attributes.get(name)
+        if attr is None or attr.data_type != "BOOLEAN":
+            flags.append(None)
+            continue
+        v = np.empty(items, bool)
+        attr.data.foreach_get("value", v)
+        flags.append(v)
+    return sk.corner_fans(start, size, corner_vert, corner_edge, len(me.edges), *flags)
 
 
 def _corner_uv(me, loops):

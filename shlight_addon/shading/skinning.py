@@ -151,9 +151,10 @@ BLOCK_BONES = 256
 MAX_FACE_CORNERS = 4
 
 
-def corner_adjacency(face_start, face_size, corner_vert, vertex_count):
-    """Per face corner grouped by vertex: ``(entries (C, 4) float32, first (V,) int, count (V,) int)``, each
-    entry the corner's next, previous and (quads; -1 for triangles) opposite vertex in its face, then -1.
+def corner_adjacency(face_start, face_size, corner_vert, vertex_count, group=None, group_count=None):
+    """Per face corner grouped by vertex (or by ``group (C,)``, ids below ``group_count``: the corner fans of
+    :func:`corner_fans`): ``(entries (C, 4) float32, first (G,) int, count (G,) int)``, each entry the
+    corner's next, previous and (quads; -1 for triangles) opposite vertex in its face, then -1.
     Raises ``ValueError`` for faces of more than ``MAX_FACE_CORNERS`` corners."""
     start = np.asarray(face_start, np.int64).reshape(-1)
     size = np.asarray(face_size, np.int64).reshape(-1)
@@ -166,30 +167,76 @@ def corner_adjacency(face_start, face_size, corner_vert, vertex_count):
     nxt = cv[start[face] + (pos + 1) % k]
     prv = cv[start[face] + (pos - 1) % k]
     opp = np.where(k == 4, cv[start[face] + (pos + 2) % k], -1)
-    order = np.argsort(cv, kind="stable")
+    key = cv if group is None else np.asarray(group, np.int64).reshape(-1)
+    order = np.argsort(key, kind="stable")
     entries = np.full((cv.size, 4), -1.0, np.float32)
     entries[:, 0], entries[:, 1], entries[:, 2] = nxt[order], prv[order], opp[order]
-    count = np.bincount(cv, minlength=vertex_count)
+    entries[:, 3] = cv[order]                  # the corner's own vertex (the shader's is skin_vert)
+    count = np.bincount(key, minlength=vertex_count if group is None else group_count)
     first = np.concatenate([[0], np.cumsum(count)[:-1]])
     return entries, first, count
 
 
+def corner_fans(face_start, face_size, corner_vert, corner_edge, edge_count, sharp_edge=None, sharp_face=None):
+    """``(fan (C,) int, fans)``: the smooth fan of every face corner, as Blender groups corners for their
+    normals (``mesh::normals_calc_corners`` without custom normals): corners of one vertex are joined across
+    an edge used by exactly two faces, wound consistently, neither face flat (``sharp_face``) and the edge not
+    marked sharp (``sharp_edge``). A fan's normal is the corner-angle weighted sum of its faces' normals (a
+    flat face's corners are fans of one: the face normal)."""
+    start = np.asarray(face_start, np.int64).reshape(-1)
+    size = np.asarray(face_size, np.int64).reshape(-1)
+    cv = np.asarray(corner_vert, np.int64).reshape(-1)
+    ce = np.asarray(corner_edge, np.int64).reshape(-1)
+    n = cv.size
+    face = np.repeat(np.arange(size.size), size)
+    nxt = start[face] + (np.arange(n) - start[face] + 1) % size[face]
+    uses = np.bincount(ce, minlength=edge_count)
+    smooth = uses == 2
+    if sharp_edge is not None:
+        smooth &= ~np.asarray(sharp_edge, bool).reshape(-1)
+    flat = np.zeros(size.size, bool) if sharp_face is None else np.asarray(sharp_face, bool).reshape(-1)
+    order = np.argsort(ce, kind="stable")
+    # the two corners of each two-face edge: consecutive after sorting by edge
+    e_sorted = ce[order]
+    first = np.flatnonzero(np.r_[True, e_sorted[1:] != e_sorted[:-1]])
+    two = first[uses[e_sorted[first]] == 2]
+    a, b = order[two], order[two + 1]
+    e = ce[a]
+    ok = smooth[e] & (cv[a] != cv[b]) & ~flat[face[a]] & ~flat[face[b]]
+    a, b = a[ok], b[ok]
+    # a -> b along the edge in a's face; b's face runs it the other way: a's corner meets next(b), b's next(a)
+    left = np.concatenate([a, b])
+    right = np.concatenate([nxt[b], nxt[a]])
+    label = np.arange(n)
+    while True:
+        m = np.minimum(label[left], label[right])
+        new = label.copy()
+        np.minimum.at(new, left, m)
+        np.minimum.at(new, right, m)
+        new = new[new]
+        if np.array_equal(new, label):
+            break
+        label = new
+    _, fan = np.unique(label, return_inverse=True)
+    return fan.reshape(-1), int(fan.max()) + 1 if n else 0
+
+
 def vertex_normals(points, entries, first, count):
-    """``(V, 3)`` float64 unit vertex normals of the mesh with vertex positions ``points`` and the adjacency
-    of :func:`corner_adjacency`, the way Blender makes them (``mesh::normals_calc_verts``): face normals
-    (triangle: cross of two edges, quad: cross of the diagonals; (0, 0, 1) when degenerate) weighted by the
-    face's corner angle at the vertex; the CPU twin of ``shd_skin``."""
+    """``(G, 3)`` float64 unit normals of the groups (vertices, or fans) of :func:`corner_adjacency` for the
+    vertex positions ``points``, the way Blender makes them (``mesh::normals_calc_verts`` / the fans of
+    ``normals_calc_corners``): face normals (triangle: cross of two edges, quad: cross of the diagonals;
+    (0, 0, 1) when degenerate) weighted by the face's corner angle; the CPU twin of ``shd_skin``."""
     p = np.asarray(points, np.float64)
-    vert = np.repeat(np.arange(len(count)), count)
+    grp = np.repeat(np.arange(len(count)), count)
     e = np.asarray(entries, np.float64).astype(np.int64)
-    pv, pn, pp = p[vert], p[e[:, 0]], p[e[:, 1]]
+    pv, pn, pp = p[e[:, 3]], p[e[:, 0]], p[e[:, 1]]
     quad = e[:, 2] >= 0
     fn = np.cross(pn - pv, pp - pv)
     fn[quad] = np.cross(pv[quad] - p[e[quad, 2]], pn[quad] - pp[quad])
     fn = _unit(fn, fallback=(0.0, 0.0, 1.0))
     c = np.einsum("ij,ij->i", _unit(pp - pv), _unit(pn - pv))
-    acc = np.zeros_like(p)
-    np.add.at(acc, vert, fn * np.arccos(np.clip(c, -1.0, 1.0))[:, None])
+    acc = np.zeros((len(count), 3))
+    np.add.at(acc, grp, fn * np.arccos(np.clip(c, -1.0, 1.0))[:, None])
     return _unit(acc, fallback=(0.0, 0.0, 1.0))
 
 

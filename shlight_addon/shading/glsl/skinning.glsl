@@ -4,12 +4,13 @@
    - shd_skin_data (FLOAT_2D, RGBA32F, SHD_SKIN_WIDTH texels a row): three texels per mesh vertex v,
      3v = rest position (object space), 3v + 1 = four bone indices, 3v + 2 = their weights, normalised by
      their sum as Blender's Armature modifier does (all 0: the vertex stays at rest);
-   - shd_skin_adj (FLOAT_2D, RGBA32F): per face corner of a vertex (grouped by vertex) the corner's next,
-     previous and (quads) opposite vertex of its face, -1 where the face is a triangle;
+   - shd_skin_adj (FLOAT_2D, RGBA32F): per face corner (grouped by vertex, or by smooth fan where the mesh
+     has sharp edges or flat faces) the corner's next, previous and (quads) opposite vertex of its face, -1
+     where the face is a triangle;
    - ShdBones shd_bones (uniform block): rows[3 b + r] = row r of bone b's object-space skinning matrix;
    - vertex inputs skin_vert (the mesh vertex of this drawn vertex) and skin_adj (first corner, count).
-   The normal is Blender's vertex normal of the deformed mesh: the corner-angle weighted sum of the
-   adjacent faces' normals (triangle: cross of its edges; quad: cross of its diagonals), normalised. */
+   The normal is Blender's vertex (or fan) normal of the deformed mesh: the corner-angle weighted sum of the
+   group's faces' normals (triangle: cross of its edges; quad: cross of its diagonals), normalised. */
 vec4 shd_skin_texel(sampler2D tex, int i)
 {
   return texelFetch(tex, ivec2(i % SHD_SKIN_WIDTH, i / SHD_SKIN_WIDTH), 0);
