@@ -276,19 +276,8 @@ def bench(light_model):
     return out
 
 
-def _smooth_normals(obj):
-    """The walker without its glTF custom normals and sharp edges (smooth vertex normals): what GPU skinning
-    reproduces exactly (``gpu_skinning.skinning_problem``)."""
-    with bpy.context.temp_override(object=obj, active_object=obj, selected_objects=[obj]):
-        bpy.ops.mesh.customdata_custom_splitnormals_clear()
-    for name in ("sharp_edge", "sharp_face"):
-        attr = obj.data.attributes.get(name)
-        if attr is not None:
-            obj.data.attributes.remove(attr)
-
-
 def skinning_bench():
-    """Issue 20, GPU skinning: the 16-walker crowd (smooth normals) with the walkers read each frame
+    """Issue 20, GPU skinning: the 16-walker crowd (as imported: custom normals) with the walkers read each frame
     (``skin_on_gpu=False``) and skinned on the GPU, side by side in this run: the main thread's CPU per
     frame of the deforming receivers' per-frame data alone (``reads_ms``: read path = ``viewport.read_receiver``
     of each walker, the plan's one read; GPU path = ``gpu_skinning.bones_ubo``: the pose read, the skinning
@@ -299,8 +288,6 @@ def skinning_bench():
     gx, gy = np.meshgrid(np.arange(4) * 3.5 - 5.25, np.arange(4) * 3.5 - 5.25)
     scene = build(list(zip(gx.ravel(), gy.ravel())))
     walkers = [o for o in scene.objects if o.type == "MESH" and len(o.modifiers)]
-    for w in walkers:
-        _smooth_normals(w)
     viewport.clear_caches()
     view, proj = camera()
     off = gpu.types.GPUOffScreen(WIDTH, HEIGHT, format="RGBA32F")
@@ -353,9 +340,8 @@ def skinning_bench():
     finally:
         off.free()
     out["reads_ratio"] = out["read_path"]["reads_ms"] / max(out["gpu_skinned"]["reads_ms"], 1e-9)
-    out["note"] = ("walkers' custom normals and sharp edges cleared (Blender re-derives custom normals from each "
-                   "deformed pose: those walkers keep the read path); skinned walkers are drawn forward with every "
-                   "sphere (they are not in the frame plan's CPU cull), which costs llvmpipe pixel work")
+    out["note"] = ("skinned walkers are drawn forward with every sphere (they are not in the frame plan's CPU cull), "
+                   "which costs llvmpipe pixel work")
     return out
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from helpers import require_gpu
-from shlight_addon.blender import draw, gpu_skinning, viewport
+from shlight_addon.blender import compat, draw, gpu_skinning, viewport
 from shlight_addon.blender.scene_arrays import matrix_to_numpy
 from shlight_addon.shading import skinning as sk
 from test_viewport_handler import _walker_scene
@@ -28,11 +28,17 @@ def _clear_custom_normals(obj, sharp=False):
     assert obj.data.normals_domain == ("CORNER" if sharp else "POINT")
 
 
-def _walker(clear=True, sharp=False):
+def _walker(normals="smooth"):
+    """The walker with ``normals`` "as imported" (custom normals), "smooth" or "sharp edges" (custom normals
+    cleared, sharp edges kept)."""
     floor, body, carrier = _walker_scene()
-    if clear:
-        _clear_custom_normals(body, sharp)
+    bpy.context.scene.shlight.skin_on_gpu = True         # (the shared scene tests the read path)
+    if normals != "as imported":
+        _clear_custom_normals(body, normals == "sharp edges")
     return floor, body
+
+
+NORMALS = ["as imported", "smooth", "sharp edges"]
 
 
 def _evaluated(body, depsgraph):
@@ -50,8 +56,9 @@ def _evaluated(body, depsgraph):
     return co.reshape(-1, 3), cn.reshape(-1, 3), cv
 
 
-def _adjacency(me):
-    """``(entries, first, count, group of each corner)`` of the shader's normal groups (vertices or fans)."""
+def _normal_twin(me, rest):
+    """``normals(points) -> (L, 3)``: the shader's corner normals for skinned positions, in numpy (vertex or fan
+    normals; custom normals decoded in the frames found at the rest positions ``rest``)."""
     start = np.empty(len(me.polygons), np.int64)
     size = np.empty(len(me.polygons), np.int64)
     me.polygons.foreach_get("loop_start", start)
@@ -59,7 +66,23 @@ def _adjacency(me):
     cv = np.empty(len(me.loops), np.int32)
     me.loops.foreach_get("vertex_index", cv)
     group, groups = gpu_skinning.normal_groups(me, start, size, cv)
-    return sk.corner_adjacency(start, size, cv, len(me.vertices), group, groups) + (group,)
+    entries, first, count = sk.corner_adjacency(start, size, cv, len(me.vertices), group, groups)
+    frames = None
+    if me.has_custom_normals:
+        cn = np.empty(len(me.loops) * 3, np.float32)
+        me.corner_normals.foreach_get("vector", cn)
+        frames = sk.custom_normal_frames(rest, start, size, cv, group, groups, compat.custom_normal_data(me),
+                                         cn.reshape(-1, 3))
+        nxt, prv, _opp = sk.face_neighbours(start, size, cv)
+        edge_fan, edge_vert, _a, _b = sk.fan_edges(group, cv, nxt, prv, len(me.vertices))
+
+    def normals(p):
+        n = sk.vertex_normals(p, entries, first, count)
+        if frames is not None:
+            centre, ref, other, _extra, clnor, _err = frames
+            n = sk.decode_custom_normals(p, centre, n, ref, other, edge_fan, edge_vert, clnor)
+        return n[group]
+    return normals
 
 
 def _compare_with_evaluated(body, frames):
@@ -72,7 +95,7 @@ def _compare_with_evaluated(body, frames):
     rest = np.empty(len(me.vertices) * 3, np.float32)
     me.vertices.foreach_get("co", rest)
     rest = rest.reshape(-1, 3)
-    entries, first, count, group = _adjacency(me)
+    twin = _normal_twin(me, rest)
     pos_err, ang_err, moved = 0.0, 0.0, 0.0
     for f in frames:
         scene.frame_set(f)
@@ -82,8 +105,8 @@ def _compare_with_evaluated(body, frames):
         co, cn, cv = _evaluated(body, dg)
         pos_err = max(pos_err, float(np.abs(p - co).max() / np.abs(co).max()))
         moved = max(moved, float(np.abs(p - rest).max()))
-        n = sk.vertex_normals(p, entries, first, count)[group]
-        cos = np.einsum("ij,ij->i", n, cn / np.linalg.norm(cn, axis=1)[:, None])
+        n = twin(p)
+        cos = np.einsum("ij,ij->i", n / np.linalg.norm(n, axis=1)[:, None], cn / np.linalg.norm(cn, axis=1)[:, None])
         ang_err = max(ang_err, float(np.degrees(np.arccos(np.clip(cos, -1, 1))).max()))
     return skin, pos_err, ang_err, moved
 
@@ -110,16 +133,16 @@ def test_more_influences_than_the_shader_blends_do_not_fit():
     assert w.max_influences == 5 and not w.fits()
 
 
-@pytest.mark.parametrize("sharp", [False, True], ids=["smooth", "sharp edges"])
-def test_walker_skinned_positions_and_normals_match_blenders_evaluated_mesh(blank, sharp):
+@pytest.mark.parametrize("normals", NORMALS)
+def test_walker_skinned_positions_and_normals_match_blenders_evaluated_mesh(blank, normals):
     """The numpy twin of the shader (the same formula, the same per-frame bone read) against Blender's
     evaluated mesh over the walk: positions within float32, normals (vertex or fan normals recomputed from the
     skinned positions) within 0.05 degrees."""
-    floor, body = _walker(sharp=sharp)
+    floor, body = _walker(normals)
     skin, pos_err, ang_err, _moved = _compare_with_evaluated(body, FRAMES)
     print("walker influences per vertex (0..4):", skin.weights.histogram())
     print("walker (%s): positions %.2e of the scale, normals worst %.4f deg"
-          % ("sharp edges" if sharp else "smooth", pos_err, ang_err))
+          % (normals, pos_err, ang_err))
     assert pos_err <= 4 * np.finfo(np.float32).eps
     assert ang_err < 0.05
 
@@ -200,7 +223,6 @@ def _problem_after(body, change):
 
 
 @pytest.mark.parametrize("case, reason", [
-    ("custom normals", "custom normals"),
     ("shape keys", "shape keys"),
     ("preserve volume", "preserve volume"),
     ("bbones", "B-Bones"),
@@ -209,7 +231,7 @@ def _problem_after(body, change):
     ("envelopes", "bone envelopes"),
 ])
 def test_fall_back_cases_take_the_read_path_and_say_why(blank, case, reason):
-    floor, body = _walker(clear=case != "custom normals")
+    floor, body = _walker()
     arm = body.modifiers[0].object
     if case == "shape keys":
         body.shape_key_add(name="Basis")
@@ -244,6 +266,10 @@ def test_a_skinned_walker_is_not_read_by_the_plan_and_the_panel_says_so(blank):
     assert body.name not in plan.by_name() and "Floor" in plan.by_name()
     plan = viewport.prepare_frame(scene, bpy.context.evaluated_depsgraph_get(), skin_on_gpu=False)
     assert body.name in plan.by_name()
+    scene.shlight.skin_on_gpu = False                   # the scene's setting (the Shading panel's GPU Skinning)
+    plan = viewport.prepare_frame(scene, bpy.context.evaluated_depsgraph_get())
+    assert body.name in plan.by_name()
+    scene.shlight.skin_on_gpu = True
 
     class Ctx:
         pass
@@ -283,10 +309,10 @@ def _carry_to_centre(scene):
     carrier.location = (0.0, 0.0, 0.0)
 
 
-@pytest.mark.parametrize("sharp", [False, True], ids=["smooth", "sharp edges"])
-def test_skinned_walker_picture_equals_the_read_path_over_the_walk(blank, sharp):
+@pytest.mark.parametrize("normals", NORMALS)
+def test_skinned_walker_picture_equals_the_read_path_over_the_walk(blank, normals):
     require_gpu()
-    floor, body = _walker(sharp=sharp)
+    floor, body = _walker(normals)
     scene = bpy.context.scene
     _carry_to_centre(scene)
     worst = 0.0

@@ -61,6 +61,7 @@ def _walker_scene():
     carrier.location = (1.5, 0.0, 0.0)
     carrier.keyframe_insert("location", frame=25)
     body.shlight.role = "DYNAMIC"
+    scene.shlight.skin_on_gpu = False     # these scenes test the read path and the CPU plan of deforming receivers
     bones = sorted(arm.data.bones, key=lambda b: -b.length)[:16]
     for i, bone in enumerate(bones):
         e = bpy.data.objects.new("Sphere.%02d" % i, None)
@@ -153,6 +154,7 @@ def add_walker(scene, x, y, tag, stride=1.0, frames=(1, 25)):
     carrier.location = (x + 0.5 * stride, y, 0.0)
     carrier.keyframe_insert("location", frame=frames[1])
     body.shlight.role = "DYNAMIC"
+    scene.shlight.skin_on_gpu = False     # these scenes test the read path and the CPU plan of deforming receivers
     for i, bone in enumerate(sorted(arm.data.bones, key=lambda b: -b.length)[:16]):
         e = bpy.data.objects.new("Sphere%s.%02d" % (tag, i), None)
         scene.collection.objects.link(e)

@@ -58,3 +58,22 @@ def new_world(name):
     if world.node_tree is None:
         world.use_nodes = True
     return world
+
+
+def custom_normals_encoded(mesh):
+    """Whether :func:`custom_normal_data` can read ``mesh``'s custom normals (see there)."""
+    attr = mesh.attributes.get("custom_normal")
+    return attr is not None and attr.data_type == "INT16_2D" and attr.domain == "CORNER"
+
+
+def custom_normal_data(mesh):
+    """``(L, 2) int16`` of a mesh's custom normals in Blender's corner-space encoding, or None (no custom
+    normals, or not readable: before Blender 5.0 they are no generic attribute, and 5.x "free" custom
+    normals are vectors). The ``custom_normal`` INT16_2D corner attribute exists from 5.0."""
+    if not custom_normals_encoded(mesh):
+        return None
+    import numpy as np
+    attr = mesh.attributes["custom_normal"]
+    out = np.empty(len(mesh.loops) * 2, np.int16)
+    attr.data.foreach_get("value", out)
+    return out.reshape(-1, 2)

@@ -65,7 +65,8 @@ class DrawSettings:
     @classmethod
     def from_scene(cls, scene):
         s = scene.shlight
-        return cls(int(s.order), s.exp_method, s.display_mode, s.light_model, float(s.shadow_strength))
+        return cls(int(s.order), s.exp_method, s.display_mode, s.light_model, float(s.shadow_strength),
+                   bool(s.skin_on_gpu))
 
 
 @dataclass
@@ -798,7 +799,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0, plain,
                            getattr(settings, "shadow_strength", 1.0))
     sph_ubo = _spheres_ubo(spheres, source_ids, opacity_rows(distinct, spheres.opacity))
-    skin_on_gpu = getattr(settings, "skin_on_gpu", True)     # (the viewport passes Scene.shlight)
+    skin_on_gpu = settings.skin_on_gpu     # (the viewport passes Scene.shlight, which has it too)
     items = []          # (batch, model, object UBO, albedo texture, kind, mirrored, cull back)
     plans, entries = [], []   # per item: its viewport.ReceiverPlan (issue 8) or None, and its _MeshEntry
     indexed = list(enumerate(objects))
@@ -1743,7 +1744,7 @@ def prepare_resources(depsgraph, settings=None):
     settings = settings or DrawSettings.from_scene(scene)
     order = int(settings.order)
     _white()
-    if getattr(settings, "skin_on_gpu", True):
+    if settings.skin_on_gpu:
         gpu_skinning.prepare(depsgraph)          # skinned receivers' textures (issue 20)
     if settings.display_mode == "PLAIN":
         return
@@ -1777,7 +1778,7 @@ def render_plan(depsgraph, view_matrix, projection_matrix, settings=None):
         return viewport.prepare_frame(depsgraph.scene, depsgraph, cull=False, view_layer=depsgraph.view_layer,
                                       view_matrix=view_matrix, projection_matrix=projection_matrix, exact=True,
                                       order=int(settings.order), light_model=getattr(settings, "light_model", None),
-                                      skin_on_gpu=getattr(settings, "skin_on_gpu", True))
+                                      skin_on_gpu=settings.skin_on_gpu)
     except ShlightError:
         return None          # the plan is only a speed-up: draw receiver by receiver (draw_scene reports)
 

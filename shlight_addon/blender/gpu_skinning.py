@@ -20,6 +20,7 @@ import numpy as np
 from ..shading import shader_source as src
 from ..shading import skinning as sk
 from ..small_linalg import SingularMatrixError, inv4
+from . import compat
 from .scene_arrays import matrix_to_numpy, read_positions
 
 #: sampler slots of the skinning textures and the ``ShdBones`` block's slot (after the draw module's own)
@@ -28,6 +29,8 @@ ADJACENCY_SAMPLER_SLOT = 11
 BONES_UBO_SLOT = 7
 #: vertex inputs after ``pos``, ``nor``, ``uv`` and the PRT slots
 VERT_ATTR = 3 + src.VERTEX_VIS_SLOTS
+#: a fan's custom-normal frame counts as found when its decode is this close to Blender's rest normal
+CUSTOM_NORMAL_MATCH = 1e-3
 
 _cache = {}
 
@@ -85,8 +88,8 @@ def skinning_problem(obj):
         return "more than %d bones" % sk.BLOCK_BONES
     if getattr(me, "shl_refined", None) is not None:
         return "refined bake copy"
-    if me.has_custom_normals:
-        return "custom normals"
+    if me.has_custom_normals and not compat.custom_normals_encoded(me):
+        return "custom normals not readable in this Blender version"
     if me.attributes.get("shl_vis_0") is not None:
         return "visibility bake"
     return None
@@ -136,6 +139,8 @@ def _vertex_format():
         fmt.attr_add(id="vis%d" % a, comp_type="F32", len=4, fetch_mode="FLOAT")
     fmt.attr_add(id="skin_vert", comp_type="F32", len=1, fetch_mode="FLOAT")
     fmt.attr_add(id="skin_adj", comp_type="F32", len=2, fetch_mode="FLOAT")
+    fmt.attr_add(id="skin_ref", comp_type="F32", len=4, fetch_mode="FLOAT")
+    fmt.attr_add(id="skin_clnor", comp_type="F32", len=2, fetch_mode="FLOAT")
     return fmt
 
 
@@ -175,11 +180,20 @@ def _upload(skin, obj):
     me.loops.foreach_get("vertex_index", corner_vert_all)
     group, groups = normal_groups(me, start, size, corner_vert_all)
     entries, first, count = sk.corner_adjacency(start, size, corner_vert_all, nv, group, groups)
+    co = read_positions(me)
+    normals = np.empty(len(me.loops) * 3, np.float32)
+    me.corner_normals.foreach_get("vector", normals)
+    normals = normals.reshape(-1, 3)
+    frames = None
+    if me.has_custom_normals:
+        frames = sk.custom_normal_frames(co, start, size, corner_vert_all, group, groups,
+                                         compat.custom_normal_data(me), normals)
+        if not np.all(frames[5] <= CUSTOM_NORMAL_MATCH):
+            skin.problem = "custom normals whose frames could not be matched"
+            return
     me.calc_loop_triangles()
     loops = np.empty(len(me.loop_triangles) * 3, np.int32)
     me.loop_triangles.foreach_get("loops", loops)
-    normals = np.empty(len(me.loops) * 3, np.float32)
-    me.corner_normals.foreach_get("vector", normals)
     uv = _corner_uv(me, loops)
     cv = corner_vert_all[loops]
     fan = group[loops].astype(np.int32)
@@ -190,16 +204,23 @@ def _upload(skin, obj):
     rows = np.ascontiguousarray(key).view(np.dtype((np.void, 16))).reshape(-1)
     _, rep, inv = np.unique(rows, return_index=True, return_inverse=True)
     vert = cv[rep]
-    co = read_positions(me)
     vbo = gpu.types.GPUVertBuf(_vertex_format(), len(rep))
     vbo.attr_fill("pos", np.ascontiguousarray(co[vert], np.float32))
-    vbo.attr_fill("nor", np.ascontiguousarray(normals.reshape(-1, 3)[loops[rep]], np.float32))
+    vbo.attr_fill("nor", np.ascontiguousarray(normals[loops[rep]], np.float32))
     vbo.attr_fill("uv", np.ascontiguousarray(uv[rep], np.float32))
     zeros = np.zeros((len(rep), 4), np.float32)
     for a in range(src.VERTEX_VIS_SLOTS):
         vbo.attr_fill("vis%d" % a, zeros)
     vbo.attr_fill("skin_vert", vert.astype(np.float32).reshape(-1, 1))
     vbo.attr_fill("skin_adj", np.stack([first[fan[rep]], count[fan[rep]]], axis=1).astype(np.float32))
+    ref, clnor = np.zeros((len(rep), 4), np.float32), np.zeros((len(rep), 2), np.float32)
+    if frames is not None:                           # custom normals: the fans' reference edges and data
+        _centre, f_ref, f_other, f_extra, f_clnor, _err = frames
+        g = fan[rep]
+        ref[:] = np.stack([f_ref[g], f_other[g], f_extra[g], np.ones(len(rep))], axis=1)
+        clnor[:] = f_clnor[g]
+    vbo.attr_fill("skin_ref", ref)
+    vbo.attr_fill("skin_clnor", clnor)
     ibo = gpu.types.GPUIndexBuf(type="TRIS", seq=inv.reshape(-1, 3).astype(np.int32))
     skin.batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=ibo)
     skin.data_tex = _texture(sk.skin_data_texels(co, skin.weights))
@@ -252,6 +273,8 @@ def skinned(obj, upload=True):
         return None, skin.problem
     if upload and skin.batch is None:
         _upload(skin, obj)
+        if skin.problem is not None:
+            return None, skin.problem
     return skin, None
 
 
@@ -303,6 +326,8 @@ def declare(info):
     info.define("SHD_SKIN_WIDTH", str(sk.TEXTURE_WIDTH))
     info.vertex_in(VERT_ATTR, "FLOAT", "skin_vert")
     info.vertex_in(VERT_ATTR + 1, "VEC2", "skin_adj")
+    info.vertex_in(VERT_ATTR + 2, "VEC4", "skin_ref")
+    info.vertex_in(VERT_ATTR + 3, "VEC2", "skin_clnor")
     info.sampler(DATA_SAMPLER_SLOT, "FLOAT_2D", "shd_skin_data")
     info.sampler(ADJACENCY_SAMPLER_SLOT, "FLOAT_2D", "shd_skin_adj")
     info.uniform_buf(BONES_UBO_SLOT, "ShdBones", "shd_bones")

@@ -191,6 +191,7 @@ class SHLIGHT_PT_shading(SubPanel, bpy.types.Panel):
         col.prop(s, "shadow_strength", slider=True)
         col.prop(s, "light_model")
         col.prop(s, "exp_method")
+        col.prop(s, "skin_on_gpu")
         col.prop(s, "display_mode")
 
 

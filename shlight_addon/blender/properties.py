@@ -110,6 +110,10 @@ class SHLIGHT_PG_scene(bpy.types.PropertyGroup):
                                description="What the SH shading shows")
     light_model: EnumProperty(name="Sun and Sky", items=LIGHT_MODEL_ITEMS, default="CAPS", update=_tag_redraw,
                               description="How the world and the suns are lit against the visibility")
+    skin_on_gpu: BoolProperty(name="GPU Skinning", default=True, update=_tag_redraw,
+                              description="Bend characters deformed by one Armature modifier on the graphics card "
+                                          "instead of reading their deformed mesh every frame (the same picture; "
+                                          "the viewport panel says which characters qualify)")
     viewport_enabled: BoolProperty(name="SH Shadows in Viewport", default=False, update=_tag_redraw,
                                    description="Draw receivers with SH soft shadows in the 3D viewport "
                                                "(Solid or Material Preview shading)")

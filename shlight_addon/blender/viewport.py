@@ -782,7 +782,7 @@ def _fold_share(scene, lighting, arrays_list, geoms, sides):
 
 def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_MIN, view_layer=None, fold=True,
                   view_matrix=None, projection_matrix=None, exact=False, order=None, light_model=None, defer=False,
-                  skin_on_gpu=True):
+                  skin_on_gpu=None):
     """CPU side of one viewport frame (``FramePlan``): spheres, skinned receivers, clusters, culling.
 
     All clusters of all receivers are culled in one ``(C_total, S)`` pass (``culling.cull_frame``):
@@ -800,10 +800,11 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     runs on the first use of a receiver's ``lists`` (``FramePlan.finish``; draw.py calls it once the
     G-buffer pass is queued, so llvmpipe rasterises it meanwhile); its time is added to ``culling_ms`` and
     ``cpu_ms`` then, and kept as ``deferred_ms``. ``skin_on_gpu``: receivers that ``gpu_skinning`` skins
-    are not read or planned (the draw skins them; ``DrawSettings.skin_on_gpu``).
+    are not read or planned (the draw skins them; ``DrawSettings.skin_on_gpu``; None: ``Scene.shlight.skin_on_gpu``).
     """
     t0 = time.perf_counter()
     order = int(scene.shlight.order) if order is None else int(order)
+    skin_on_gpu = bool(scene.shlight.skin_on_gpu) if skin_on_gpu is None else bool(skin_on_gpu)
     if getattr(scene.shlight, "display_mode", "SHADED") == "VISIBILITY":
         cull = False     # folding compensates far spheres through the light, which VISIBILITY ignores
     spheres = read_spheres(scene, depsgraph)

@@ -286,3 +286,145 @@ def glsl_source():
     """The skinning functions (``shd_skin``) of ``glsl/skinning.glsl``."""
     from pathlib import Path
     return (Path(__file__).with_name("glsl") / "skinning.glsl").read_text()
+
+
+# ------------------------------------------------------------------------------- custom normals
+
+#: ``LNOR_SPACE_TRIGO_THRESHOLD`` of Blender's corner normal spaces
+TRIGO_THRESHOLD = 1.0 - 1e-6
+
+
+def fan_edges(fan, corner_vert, nxt, prv, vertex_count):
+    """Per fan its edges (the other vertices of the edges its corners touch) as ``(edge_fan, edge_vert)``, and per
+    corner whether its next / previous vertex is an edge of another corner of its fan too."""
+    kn = fan.astype(np.int64) * vertex_count + nxt
+    kp = fan.astype(np.int64) * vertex_count + prv
+    keys = np.unique(np.concatenate([kn, kp]))
+    return keys // vertex_count, keys % vertex_count, np.isin(kn, kp), np.isin(kp, kn)
+
+
+def fan_normals(p, fan, fans, corner_vert, nxt, prv, opp):
+    """``(F, 3)`` unit fan normals: corner-angle weighted face normals (a quad's, ``opp >= 0``, from its
+    diagonals), as :func:`vertex_normals`."""
+    pv, pn, pp = p[corner_vert], p[nxt], p[prv]
+    fn = np.cross(pn - pv, pp - pv)
+    quad = opp >= 0
+    fn[quad] = np.cross(pv[quad] - p[opp[quad]], pn[quad] - pp[quad])
+    fn = _unit(fn, fallback=(0.0, 0.0, 1.0))
+    c = np.einsum("ij,ij->i", _unit(pp - pv), _unit(pn - pv))
+    acc = np.zeros((fans, 3))
+    np.add.at(acc, fan, fn * np.arccos(np.clip(c, -1.0, 1.0))[:, None])
+    return _unit(acc, fallback=(0.0, 0.0, 1.0))
+
+
+def decode_custom_normals(p, centre, lnor, ref, other, edge_fan, edge_vert, clnor):
+    """``(F, 3)`` Blender's custom normals (``lnor_space_define`` + ``lnor_space_custom_data_to_normal``) of fans
+    with centre vertices ``centre (F,)``, auto normals ``lnor (F, 3)``, reference / other edge vertices
+    ``ref, other (F,)``, edges ``(edge_fan, edge_vert)`` and custom data ``clnor (F, 2)`` (short units)."""
+    p = np.asarray(p, np.float64)
+    pi2 = 2.0 * np.pi
+    vr = _unit(p[ref] - p[centre])
+    vo = _unit(p[other] - p[centre])
+    d_ref, d_other = np.einsum("ij,ij->i", vr, lnor), np.einsum("ij,ij->i", vo, lnor)
+    valid = (np.abs(d_ref) < TRIGO_THRESHOLD) & (np.abs(d_other) < TRIGO_THRESHOLD)
+    ev = _unit(p[edge_vert] - p[centre[edge_fan]])
+    ang = np.arccos(np.clip(np.einsum("ij,ij->i", ev, lnor[edge_fan]), -1.0, 1.0))
+    ref_alpha = np.bincount(edge_fan, weights=ang, minlength=len(centre)) / np.maximum(
+        np.bincount(edge_fan, minlength=len(centre)), 1)
+    vr = _unit(vr - lnor * d_ref[:, None])
+    vortho = _unit(np.cross(lnor, vr))
+    vo = _unit(vo - lnor * d_other[:, None])
+    d = np.einsum("ij,ij->i", vr, vo)
+    beta = np.arccos(np.clip(d, -1.0, 1.0))
+    ref_beta = np.where(d < TRIGO_THRESHOLD,
+                        np.where(np.einsum("ij,ij->i", vortho, vo) < 0.0, pi2 - beta, beta), pi2)
+    af = np.asarray(clnor, np.float64)[:, 0] / 32767.0
+    bf = np.asarray(clnor, np.float64)[:, 1] / 32767.0
+    alpha = np.where(af > 0.0, ref_alpha, pi2 - ref_alpha) * af
+    b = np.where(bf > 0.0, ref_beta, pi2 - ref_beta) * bf
+    side = np.where((bf == 0.0)[:, None], vr, vr * np.cos(b)[:, None] + vortho * np.sin(b)[:, None])
+    n = lnor * np.cos(alpha)[:, None] + side * np.sin(alpha)[:, None]
+    keep = ~valid | (af == 0.0) | (ref_alpha == 0.0) | (ref_beta == 0.0)
+    return np.where(keep[:, None], lnor, n)
+
+
+def custom_normal_frames(points, face_start, face_size, corner_vert, fan, fans, clnor, normals):
+    """Blender's reference edges of each fan's custom-normal frame, found from the rest pose.
+
+    Blender builds the frame from the fan's first and last edges in its own traversal order, which it does not
+    expose. Every candidate (each edge of a closed fan; either boundary edge of an open one) is decoded at
+    the rest positions ``points`` with the corner's custom data ``clnor (L, 2)`` (a fan's mean when its corners
+    differ, truncated, as Blender evens them), and the one closest to Blender's rest corner normal
+    ``normals (L, 3)`` is kept. Returns ``(centre, ref, other, extra, clnor_fan, error)`` per fan: ``extra`` the
+    open fan's edge that is no corner's next edge (-1 when closed: the shader sums the angle of every corner's
+    next edge, and of ``extra``), ``error`` the chosen candidate's distance to Blender's normal."""
+    start = np.asarray(face_start, np.int64).reshape(-1)
+    size = np.asarray(face_size, np.int64).reshape(-1)
+    cv = np.asarray(corner_vert, np.int64).reshape(-1)
+    fan = np.asarray(fan, np.int64).reshape(-1)
+    p = np.asarray(points, np.float64)
+    face = np.repeat(np.arange(size.size), size)
+    pos = np.arange(cv.size) - start[face]
+    nxt = cv[start[face] + (pos + 1) % size[face]]
+    prv = cv[start[face] + (pos - 1) % size[face]]
+    opp = np.where(size[face] == 4, cv[start[face] + (pos + 2) % size[face]], -1)
+    nv = len(p)
+    edge_fan, edge_vert, next_shared, prev_shared = fan_edges(fan, cv, nxt, prv, nv)
+    centre = np.zeros(fans, np.int64)
+    centre[fan] = cv
+    lnor = fan_normals(p, fan, fans, cv, nxt, prv, opp)
+    cl = np.asarray(clnor, np.float64).reshape(-1, 2)
+    count = np.bincount(fan, minlength=fans)
+    clnor_fan = np.trunc(np.stack([np.bincount(fan, weights=cl[:, k], minlength=fans) for k in (0, 1)], axis=1)
+                         / np.maximum(count, 1)[:, None])
+    closed = np.bincount(fan, weights=~next_shared, minlength=fans) == 0
+    # the open fans' boundaries: the corner whose previous edge no other corner has as next (b1), and whose
+    # next edge no other corner has as previous (b2)
+    b1 = np.full(fans, -1, np.int64)
+    b2 = np.full(fans, -1, np.int64)
+    b1[fan[~prev_shared]] = prv[~prev_shared]
+    b2[fan[~next_shared]] = nxt[~next_shared]
+    # candidates: closed fans every corner's next edge (ref = other), open ones (b1, b2) and (b2, b1)
+    c_fan = np.concatenate([fan[closed[fan]], np.flatnonzero(~closed), np.flatnonzero(~closed)])
+    c_ref = np.concatenate([nxt[closed[fan]], b1[~closed], b2[~closed]])
+    c_other = np.concatenate([nxt[closed[fan]], b2[~closed], b1[~closed]])
+    ok = (c_ref >= 0) & (c_other >= 0)
+    c_fan, c_ref, c_other = c_fan[ok], c_ref[ok], c_other[ok]
+    # decode each candidate as a fan of its own (its fan's edges re-indexed to the candidate)
+    order = np.argsort(c_fan, kind="stable")
+    c_fan, c_ref, c_other = c_fan[order], c_ref[order], c_other[order]
+    per = np.bincount(c_fan, minlength=fans)
+    # every candidate repeats its fan's edges
+    e_count = np.bincount(edge_fan, minlength=fans)
+    e_start = np.concatenate([[0], np.cumsum(e_count)[:-1]])
+    reps = e_count[c_fan]
+    cand_index = np.repeat(np.arange(c_fan.size), reps)
+    within = np.arange(reps.sum()) - np.repeat(np.cumsum(reps) - reps, reps)
+    cand_edge_vert = edge_vert[e_start[c_fan][cand_index] + within]
+    n = decode_custom_normals(p, centre[c_fan], lnor[c_fan], c_ref, c_other, cand_index, cand_edge_vert,
+                              clnor_fan[c_fan])
+    first_corner = np.full(fans, -1, np.int64)
+    first_corner[fan[::-1]] = np.arange(cv.size)[::-1]
+    target = np.asarray(normals, np.float64)[first_corner[c_fan]]
+    err = np.linalg.norm(_unit(n) - _unit(target), axis=1)
+    # the best candidate of each fan
+    best_order = np.lexsort((err, c_fan))
+    first_of = np.concatenate([[0], np.cumsum(per)[:-1]])
+    best = best_order[first_of[per > 0]]
+    ref = np.full(fans, -1, np.int64)
+    other = np.full(fans, -1, np.int64)
+    error = np.full(fans, np.inf)
+    ref[c_fan[best]], other[c_fan[best]], error[c_fan[best]] = c_ref[best], c_other[best], err[best]
+    extra = np.where(closed, -1, b1)
+    return centre, ref, other, extra, clnor_fan, error
+
+
+def face_neighbours(face_start, face_size, corner_vert):
+    """``(next, previous, opposite)`` vertex of every face corner (opposite -1 outside quads)."""
+    start = np.asarray(face_start, np.int64).reshape(-1)
+    size = np.asarray(face_size, np.int64).reshape(-1)
+    cv = np.asarray(corner_vert, np.int64).reshape(-1)
+    face = np.repeat(np.arange(size.size), size)
+    pos = np.arange(cv.size) - start[face]
+    return (cv[start[face] + (pos + 1) % size[face]], cv[start[face] + (pos - 1) % size[face]],
+            np.where(size[face] == 4, cv[start[face] + (pos + 2) % size[face]], -1))
