@@ -215,6 +215,25 @@ def test_bent_quad_cylinder_matches_blenders_evaluated_mesh(blank, flat):
     assert ang_err < 0.05
 
 
+def test_a_rest_pose_change_reaches_the_skinning(blank):
+    """A bone moved in the armature's edit mode (the rest pose): the skinning matrices follow (the rests are
+    compared every frame), against Blender's evaluated mesh."""
+    floor, body = _walker()
+    scene = bpy.context.scene
+    arm = body.modifiers[0].object
+    _compare_with_evaluated(body, (5,))                      # cache made with the old rest pose
+    bpy.context.view_layer.objects.active = arm
+    bpy.ops.object.mode_set(mode="EDIT")
+    assert gpu_skinning.skinning_problem(body) == "armature in edit mode"
+    bone = arm.data.edit_bones[2]
+    bone.head.z += 0.1
+    bone.tail.z += 0.1
+    bpy.ops.object.mode_set(mode="OBJECT")
+    _skin, pos_err, ang_err, _moved = _compare_with_evaluated(body, (5, 9))
+    assert pos_err <= 4 * np.finfo(np.float32).eps
+    assert ang_err < 0.05
+
+
 # ------------------------------------------------------------------------------------------- paths, panel
 
 def _problem_after(body, change):

@@ -837,7 +837,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             use_volume = volumes is not None and resolved_role(orig) in VOLUME_ROLES
             # --- GPU skinning (issue 20): a receiver deformed by one Armature modifier draws its cached rest
             # batch, skinned by the vertex shader from this frame's bones; not read, not in the plan
-            skin = gpu_skinning.skinned(orig)[0] if skin_on_gpu else None
+            skin = gpu_skinning.skinned(orig, mode=depsgraph.mode)[0] if skin_on_gpu else None
             if skin is not None:
                 entry, batch, rp = _skinned_entry(), gpu_skinning.SkinnedBatch(skin, ob, depsgraph), None
             else:                                       # --- end GPU skinning

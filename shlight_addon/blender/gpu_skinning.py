@@ -42,9 +42,10 @@ def _armature_modifier(obj):
     return None
 
 
-def skinning_problem(obj):
+def skinning_problem(obj, mode="VIEWPORT"):
     """Why ``obj`` (an original mesh object) is not skinned on the GPU, or None when it is: its deformation
-    must be one Armature modifier with vertex groups alone, as ``shading.skinning`` reproduces it."""
+    must be one Armature modifier with vertex groups alone, as ``shading.skinning`` reproduces it. ``mode``:
+    the depsgraph's (``'RENDER'``: the modifier's render toggle counts)."""
     me = obj.data
     if obj.type != "MESH" or me is None:
         return "not a mesh"
@@ -62,7 +63,7 @@ def skinning_problem(obj):
         other = next((m for m in mods if m.type != "ARMATURE"), mods[-1])
         return "%s modifier" % other.type.replace("_", " ").lower() if len(mods) == 1 else \
             "a second modifier (%s)" % other.name
-    if not mod.show_viewport:
+    if not (mod.show_render if mode == "RENDER" else mod.show_viewport):
         return "armature modifier off"
     arm = mod.object
     if arm is None or arm.type != "ARMATURE":
@@ -258,10 +259,11 @@ def _corner_uv(me, loops):
     return uv.reshape(n, 2)[loops]
 
 
-def skinned(obj, upload=True):
+def skinned(obj, upload=True, mode="VIEWPORT"):
     """``(_Skin, None)`` when ``obj`` (original) is drawn skinned on the GPU this frame, else ``(None, reason)``.
-    Builds the cache on first use or after an edit; ``upload=False`` (the panel): no GPU data is made."""
-    problem = skinning_problem(obj)
+    Builds the cache on first use or after an edit; ``upload=False`` (the panel): no GPU data is made;
+    ``mode``: the depsgraph's (``skinning_problem``)."""
+    problem = skinning_problem(obj, mode)
     if problem is not None:
         _cache.pop(obj.session_uid, None)
         return None, problem
@@ -348,7 +350,7 @@ def prepare(depsgraph):
     for inst in depsgraph.object_instances:
         ob = inst.object
         if ob.type == "MESH" and not inst.is_instance and len(ob.original.modifiers):
-            skinned(ob.original)
+            skinned(ob.original, mode=depsgraph.mode)
 
 
 def forget(ids):

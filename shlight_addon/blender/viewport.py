@@ -819,7 +819,7 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         receivers, skipped, arrays_list, draw_meshes, statics = [], [], [], [], []
         off_screen = []
         for obj in objs:
-            if skin_on_gpu and gpu_skinning.skinned(obj, upload=False)[0] is not None:
+            if skin_on_gpu and gpu_skinning.skinned(obj, upload=False, mode=depsgraph.mode)[0] is not None:
                 continue                          # issue 20: skinned on the GPU, not read (draw.py draws it)
             if vp is not None and FRUSTUM_CULLING and off_screen_bounds(obj.evaluated_get(depsgraph), vp):
                 off_screen.append(obj.name)       # none of its pixels can be seen: not read, culled or drawn

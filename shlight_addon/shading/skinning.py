@@ -27,8 +27,6 @@ from ..small_linalg import inv4
 
 #: bone influences per vertex the shader blends (one ``vec4`` of weights, one ``ivec4`` of bone indices)
 MAX_INFLUENCES = 4
-#: bones in one skinning uniform block (3 ``vec4`` rows per bone: 16 KiB, the block size Vulkan guarantees)
-MAX_BONES = 341
 #: Blender's contribution threshold: a vertex whose deforming weights sum to no more than this stays at rest
 MIN_CONTRIBUTION = 1e-4
 
@@ -114,24 +112,6 @@ def skin_points(points, weights, matrices):
     s = blended_matrices(weights, matrices)
     p = np.asarray(points, np.float64)
     return np.einsum("vij,vj->vi", s[:, :3, :3], p) + s[:, :3, 3]
-
-
-def skin_vectors(vectors, vertex, weights, matrices):
-    """``(N, 3)`` unit normals: ``vectors (N, 3)`` (of vertices ``vertex (N,)``) times the inverse transpose of
-    their vertex's blended matrix (the cofactor matrix: the same direction), normalised."""
-    s = blended_matrices(weights, matrices)[np.asarray(vertex, np.int64), :3, :3]
-    cof = _cofactors(s)
-    n = np.einsum("nij,nj->ni", cof, np.asarray(vectors, np.float64))
-    length = np.linalg.norm(n, axis=1, keepdims=True)
-    return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
-
-
-def _cofactors(m):
-    """``(N, 3, 3)`` cofactor matrices (``det(m) inv(m)^T``) of ``m (N, 3, 3)``."""
-    c0 = np.cross(m[:, :, 1], m[:, :, 2])
-    c1 = np.cross(m[:, :, 2], m[:, :, 0])
-    c2 = np.cross(m[:, :, 0], m[:, :, 1])
-    return np.stack([c0, c1, c2], axis=2)
 
 
 def bone_rows(matrices):
