@@ -41,6 +41,15 @@ def _walker(normals="smooth"):
 NORMALS = ["as imported", "smooth", "sharp edges"]
 
 
+def _unreadable_custom_normals(body):
+    """Before Blender 5.0 encoded custom normals cannot be read: the walker as imported takes the read path
+    (checked here; True: the caller's test ends)."""
+    if not body.data.has_custom_normals or compat.custom_normals_encoded(body.data):
+        return False
+    assert gpu_skinning.skinning_problem(body) == "custom normals not readable in this Blender version"
+    return True
+
+
 def _evaluated(body, depsgraph):
     ob = body.evaluated_get(depsgraph)
     me = ob.to_mesh()
@@ -139,6 +148,8 @@ def test_walker_skinned_positions_and_normals_match_blenders_evaluated_mesh(blan
     evaluated mesh over the walk: positions within float32, normals (vertex or fan normals recomputed from the
     skinned positions) within 0.05 degrees."""
     floor, body = _walker(normals)
+    if _unreadable_custom_normals(body):
+        return
     skin, pos_err, ang_err, _moved = _compare_with_evaluated(body, FRAMES)
     print("walker influences per vertex (0..4):", skin.weights.histogram())
     print("walker (%s): positions %.2e of the scale, normals worst %.4f deg"
@@ -332,6 +343,8 @@ def _carry_to_centre(scene):
 def test_skinned_walker_picture_equals_the_read_path_over_the_walk(blank, normals):
     require_gpu()
     floor, body = _walker(normals)
+    if _unreadable_custom_normals(body):
+        return
     scene = bpy.context.scene
     _carry_to_centre(scene)
     worst = 0.0
