@@ -409,3 +409,43 @@ def test_bent_flat_quad_cylinder_picture_equals_the_read_path(blank):
         print("cylinder frame %d: max |GPU skinned - read path| %.2e of the unoccluded value" % (f, err))
         assert not np.array_equal(gpu_pic, read_pic)
         assert err <= 1e-3
+
+
+def test_skinned_walker_sampling_a_volume_equals_the_read_path(blank):
+    """A Dynamic receiver samples the SH volumes (the variant with the PRT slots and the volume lookup): the
+    skinned walker inside a probe grid whose visibility varies across it, against the read path."""
+    require_gpu()
+    from shlight_addon.bake.probe_volume import ProbeGrid
+    from shlight_addon.blender.volume_storage import write_grid
+    from shlight_addon.sh.basis import SQRT_4PI
+    floor, body = _walker()
+    scene = bpy.context.scene
+    _carry_to_centre(scene)
+    empty = bpy.data.objects.new("SH Volume", None)
+    scene.collection.objects.link(empty)
+    empty.shlight.kind = "VOLUME"
+    empty.empty_display_type = "CUBE"
+    empty.location = (0.0, 0.0, 1.0)
+    empty.scale = (1.0, 1.0, 1.0)
+    bpy.context.view_layer.update()
+    res = (4, 4, 4)
+    x, y, z = np.meshgrid(*[np.linspace(-1, 1, n) for n in res], indexing="ij")
+    coeffs = np.zeros(res + (16,))
+    coeffs[..., 0] = (0.55 + 0.3 * x + 0.1 * z) * SQRT_4PI      # darker towards -x
+    coeffs[..., 2] = 0.4 * (1.0 + 0.5 * y)                      # more open above (l = 1, m = 0)
+    write_grid(empty, ProbeGrid(np.array(empty.matrix_world), res, 4, coeffs, np.ones(res, bool)), baked_at="t")
+    for f in (5, 13):
+        scene.frame_set(f)
+        gpu_pic, read_pic = _pictures(scene)
+        body.hide_viewport = True
+        empty_pic, _ = _pictures(scene)
+        body.hide_viewport = False
+        assert np.count_nonzero(np.any(np.abs(empty_pic - read_pic) > 0.01, axis=2)) > 1000
+        err = float(np.abs(gpu_pic - read_pic).max()) / float(read_pic.max())
+        print("volume, frame %d: max |GPU skinned - read path| %.2e of the unoccluded value" % (f, err))
+        assert not np.array_equal(gpu_pic, read_pic)
+        assert err <= 1e-3
+    bpy.data.objects.remove(empty)              # the volume matters: without it the walker's picture changes
+    bpy.context.view_layer.update()
+    unlit, _ = _pictures(scene)
+    assert np.count_nonzero(np.any(np.abs(unlit - gpu_pic) > 0.01, axis=2)) > 500
