@@ -317,6 +317,21 @@ def bones_ubo(skin, obj_eval, depsgraph):
     return gpu.types.GPUUniformBuf(sk.bones_block(bone_matrices(skin, obj_eval, depsgraph)))
 
 
+class SkinnedBatch:
+    """What the draw module draws for a skinned receiver: ``draw(shader)`` binds this frame's bones and the
+    cached textures, then draws the cached rest-pose batch."""
+
+    __slots__ = ("skin", "ubo")
+
+    def __init__(self, skin, obj_eval, depsgraph):
+        self.skin = skin
+        self.ubo = bones_ubo(skin, obj_eval, depsgraph)
+
+    def draw(self, shader):
+        bind(shader, self.skin, self.ubo)
+        self.skin.batch.draw(shader)
+
+
 def typedef():
     return sk.bones_typedef()
 
@@ -370,21 +385,6 @@ def shl_skinning_depsgraph_update(scene, depsgraph=None):
                if u.is_updated_geometry and isinstance(u.id, (bpy.types.Object, bpy.types.Mesh))]
         if ids:
             forget(ids)
-
-
-class SkinnedBatch:
-    """What the draw module draws for a skinned receiver: ``draw(shader)`` binds this frame's bones and the
-    cached textures, then draws the cached rest-pose batch."""
-
-    __slots__ = ("skin", "ubo")
-
-    def __init__(self, skin, obj_eval, depsgraph):
-        self.skin = skin
-        self.ubo = bones_ubo(skin, obj_eval, depsgraph)
-
-    def draw(self, shader):
-        bind(shader, self.skin, self.ubo)
-        self.skin.batch.draw(shader)
 
 
 @bpy.app.handlers.persistent
