@@ -32,7 +32,7 @@ from ..sh.basis import SQRT_4PI
 from ..shading import shader_source as src
 from ..shading import tile_cull
 from ..small_linalg import det3, inv3, inv4
-from . import compat, gpu_cull, lighting_arrays
+from . import compat, gpu_cull, gpu_skinning, lighting_arrays
 from .roles import resolved_role
 from .scene_arrays import culls_back_faces, instance_receivers, matrix_to_numpy
 
@@ -61,7 +61,9 @@ class DrawSettings:
     same picture, each tile's sun loop testing only the spheres that may cover a sun from it and no sphere
     below every tangent plane of the tile; 'TILES' (the viewport) the GPU tile cull (``gpu_cull``): each pixel
     loops over its tile's list, spheres subtending less than ``theta_min`` from the whole tile folded into the
-    tile's log. With 'EXACT' or 'TILES' a frame plan passed to ``draw_scene`` is not used."""
+    tile's log. With 'EXACT' or 'TILES' a frame plan passed to ``draw_scene`` is not used.
+    ``skin_on_gpu``: receivers deformed by one Armature modifier alone are skinned on the GPU (``gpu_skinning``;
+    False: read each frame like the others)."""
 
     order: int = 4
     exp_method: str = "HDE"
@@ -70,11 +72,13 @@ class DrawSettings:
     shadow_strength: float = 1.0
     culling: str = "NONE"
     theta_min: float = tile_cull.DEFAULT_THETA_MIN
+    skin_on_gpu: bool = True
 
     @classmethod
     def from_scene(cls, scene):
         s = scene.shlight
-        return cls(int(s.order), s.exp_method, s.display_mode, s.light_model, float(s.shadow_strength))
+        return cls(int(s.order), s.exp_method, s.display_mode, s.light_model, float(s.shadow_strength),
+                   skin_on_gpu=bool(s.skin_on_gpu))
 
 
 @dataclass
@@ -106,13 +110,16 @@ def _vertex_format(vis=True):
 
 
 def _declare_common(info, defs, order, volume=False, caps=False, table_ubo=False, vis=True, quad=False,
-                    outputs=("frag_color",)):
+                    outputs=("frag_color",), skinned=False):
     """Resources shared by the shader variants; ``quad``: the screen rectangle of the resolve (one ``corner``
     attribute, ``shd_rect`` / ``shd_rect_z`` push constants) instead of the mesh attributes."""
     for name, value in defs.items():
         info.define(name, value)
     info.typedef_source(src.typedefs(order, volume, caps) + (src.table_typedef() if table_ubo else "")
-                        + (src.group_typedef() if len(outputs) > 1 else ""))
+                        + (src.group_typedef() if len(outputs) > 1 else "")
+                        + (gpu_skinning.typedef() if skinned else ""))
+    if skinned:                                       # SHD_SKINNED (issue 20): gpu_skinning's resources
+        gpu_skinning.declare(info)
     if caps:
         info.uniform_buf(src.CAPS_UBO_SLOT, "ShdCaps", "shd_caps")
     if table_ubo:
@@ -147,7 +154,7 @@ def _declare_gbuf(info, slots=(0, 1, 2)):
 
 
 def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_only=False, caps=False,
-               rotate=False, table_ubo=False, unit_vs=False, stage="SHADE", tiles=False):
+               rotate=False, table_ubo=False, unit_vs=False, stage="SHADE", tiles=False, skinned=False):
     """Compiled shader of one variant (cached). Raises ShaderBuildError with a plain message.
 
     ``caps``: the cap model of the distant light (``ShdCaps`` block, SHADED display only); ``rotate``: the
@@ -160,7 +167,8 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
     ``stage`` (unit-V_s receivers, the screen-space resolve, ``shader_source`` GBUFFER_FRAGMENT): ``"GBUFFER"``
     the G-buffer pass (the unit-V_s vertex shader), ``"RESOLVE"`` the shading of one draw group's screen
     rectangle from the G-buffer (the same fragment code as the forward pass), ``"GROUP_DEPTH"`` /
-    ``"COMPOSITE"`` the two full-screen steps around it (``_resolve_shader``)."""
+    ``"COMPOSITE"`` the two full-screen steps around it (``_resolve_shader``). ``skinned``: the vertex shader
+    skins the receiver (``SHD_SKINNED``, ``gpu_skinning``; forward passes only)."""
     if stage in ("GROUP_DEPTH", "COMPOSITE"):
         return _resolve_shader(stage)
     resolve = stage == "RESOLVE"
@@ -179,15 +187,16 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
     table_ubo = bool(table_ubo) and blockers and display_mode != "PLAIN"
     gbuffer = stage == "GBUFFER" and display_mode != "PLAIN"
     tiles = bool(tiles) and blockers and not (resolve or gbuffer or depth_only)
+    skinned = bool(skinned) and stage == "SHADE"
     key = (order, exp_method, display_mode, blockers, volume, depth_only, caps, rotate, table_ubo, unit_vs,
-           resolve, gbuffer, tiles)
+           resolve, gbuffer, tiles) + (("skinned",) if skinned else ())
     if key in _shaders:
         return _shaders[key]
     defs = src.defines(order, exp_method, display_mode, blockers, volume, caps, rotate, table_ubo, unit_vs,
                        resolve, tiles)
     info = gpu.types.GPUShaderCreateInfo()
     _declare_common(info, defs, order, volume and not depth_only, caps, table_ubo, vis=not unit_vs, quad=resolve,
-                    outputs=("shd_g0", "shd_g1", "shd_g2") if gbuffer else ("frag_color",))
+                    outputs=("shd_g0", "shd_g1", "shd_g2") if gbuffer else ("frag_color",), skinned=skinned)
     if resolve:
         _declare_gbuf(info)
         info.vertex_source(src.QUAD_VERTEX)
@@ -199,7 +208,7 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
         for a in range(0 if unit_vs else src.VERTEX_VIS_SLOTS):
             iface.smooth("VEC4", "shd_vis%d" % a)
         info.vertex_out(iface)
-        info.vertex_source(src.vertex_source())
+        info.vertex_source((gpu_skinning.vertex_source() if skinned else "") + src.vertex_source())
     if gbuffer:
         info.uniform_buf(src.GROUP_UBO_SLOT, "ShdGroup", "shd_group")   # (push constants are full: 2 MAT4)
         info.sampler(0, "FLOAT_2D", "shd_albedo_tex")
@@ -617,6 +626,14 @@ def _mesh_entry(ob, orig, order, report, pre=None, unit_vs=False):
     return entry, batch
 
 
+def _skinned_entry():
+    """The ``_MeshEntry`` of a GPU-skinned receiver (``gpu_skinning``): no PRT, no plan, no cached batch here."""
+    entry = _MeshEntry()
+    entry.has_prt, entry.prt_mode, entry.warnings, entry.groups = False, "SCENE", [], {}
+    entry.batch = entry.vbo = None
+    return entry
+
+
 def _share_corners(entry, corner_normals):
     """Merge the corners that carry the same vertex, UV and normal (``entry.rep`` / ``entry.inv``; exact
     float equality, so a merged vertex draws exactly what each corner did) and rebuild what indexes them:
@@ -640,6 +657,7 @@ def _share_corners(entry, corner_normals):
 def clear_caches():
     """Drop every cached batch, texture and shader (after file load or add-on reload)."""
     _meshes.clear()
+    gpu_skinning.clear_caches()
     _instance_batches.clear()
     _textures.clear()
     _shaders.clear()
@@ -798,6 +816,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0, plain,
                            settings.shadow_strength)
     sph_ubo = _spheres_ubo(spheres, source_ids, opacity_rows(distinct, spheres.opacity))
+    skin_on_gpu = settings.skin_on_gpu     # (the viewport passes Scene.shlight, which has it too)
     items = []          # (batch, model, object UBO, albedo texture, kind, mirrored, cull back)
     plans, entries = [], []   # per item: its viewport.ReceiverPlan (issue 8) or None, and its _MeshEntry
     indexed = list(enumerate(objects))
@@ -836,8 +855,14 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             if rp is not None and rp.session_uid != orig.session_uid:
                 rp = None
             use_volume = volumes is not None and resolved_role(orig) in VOLUME_ROLES
-            entry, batch = _mesh_entry(ob, orig, order, report, getattr(rp, "draw_mesh", None) if rp else None,
-                                       unit_vs=not use_volume)
+            # --- GPU skinning (issue 20): a receiver deformed by one Armature modifier draws its cached rest
+            # batch, skinned by the vertex shader from this frame's bones; not read, not in the plan
+            skin = gpu_skinning.skinned(orig, mode=depsgraph.mode)[0] if skin_on_gpu else None
+            if skin is not None:
+                entry, batch, rp = _skinned_entry(), gpu_skinning.SkinnedBatch(skin, ob, depsgraph), None
+            else:                                       # --- end GPU skinning
+                entry, batch = _mesh_entry(ob, orig, order, report, getattr(rp, "draw_mesh", None) if rp else None,
+                                           unit_vs=not use_volume)
             if entry is None:
                 continue
             model = matrix_to_numpy(ob.matrix_world)
@@ -854,6 +879,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             color, tex = _albedo(orig, report)
             cull_back = culls_back_faces(orig)
             kind = (rotation is not None, UNIT_VS_VARIANT and not has_prt and not use_volume)   # (rotate, unit V_s)
+            kind = kind + (True,) if skin is not None else kind       # (rotate, unit V_s, skinned): SHD_SKINNED
             items.append((batch, model, _object_ubo(color, tex is not None, has_prt, float(i), rotation, order,
                                                     use_volume, model), tex, kind,
                           bool(det3(model[:3, :3]) < 0.0), cull_back))
@@ -872,7 +898,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         """``{(rotate, unit V_s): shader}`` of the variants this frame's receivers need (one a postponed
         receiver turns out to need is made when it is drawn)."""
         out = _Variants(lambda k: get_shader(order, settings.exp_method, settings.display_mode, rotate=k[0],
-                                             unit_vs=k[1], **kw))
+                                             unit_vs=k[1], skinned=len(k) > 2, **kw))
         for k in kinds:
             out[k]
         return out
@@ -1748,6 +1774,8 @@ def prepare_resources(depsgraph, settings=None):
     settings = settings or DrawSettings.from_scene(scene)
     order = int(settings.order)
     _white()
+    if settings.skin_on_gpu:
+        gpu_skinning.prepare(depsgraph)          # skinned receivers' textures (issue 20)
     if settings.display_mode == "PLAIN":
         return
     vols = volume_textures(scene_volume_grids(scene, order, DrawReport()), order)

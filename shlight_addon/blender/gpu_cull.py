@@ -13,6 +13,7 @@ import numpy as np
 from ..sh.glsl import glsl_library
 from ..shading import shader_source as src
 from ..shading import tile_cull
+from . import gpu_skinning
 
 _shaders = {}
 _targets = {}
@@ -47,13 +48,16 @@ def _create(info, what):
                                    % (what, exc)) from exc
 
 
-def prepass_shader(order):
-    """Positions (receiver id + 2 in w) and shading normals of the nearest surface (cached per order)."""
-    key = ("prepass", order)
+def prepass_shader(order, skinned=False):
+    """Positions (receiver id + 2 in w) and shading normals of the nearest surface (cached per order);
+    ``skinned``: the vertex shader skins the receiver as its shading pass does (``gpu_skinning``)."""
+    key = ("prepass", order, bool(skinned))
     if key not in _shaders:
         info = gpu.types.GPUShaderCreateInfo()
         info.define("SHD_UNIT_VS", "1")
-        info.typedef_source(src.typedefs(order))
+        info.typedef_source(src.typedefs(order) + (gpu_skinning.typedef() if skinned else ""))
+        if skinned:
+            gpu_skinning.declare(info)
         info.push_constant("MAT4", "shd_view_projection")
         info.push_constant("MAT4", "shd_model")
         info.uniform_buf(2, "ShdObject", "shd_object")
@@ -67,7 +71,7 @@ def prepass_shader(order):
         info.vertex_out(iface)
         info.fragment_out(0, "VEC4", "shd_g0")
         info.fragment_out(1, "VEC4", "shd_g1")
-        info.vertex_source(src.vertex_source())
+        info.vertex_source((gpu_skinning.vertex_source() if skinned else "") + src.vertex_source())
         info.fragment_source(PREPASS_FRAGMENT)
         _shaders[key] = _create(info, "pre-pass")
     return _shaders[key]
@@ -125,7 +129,7 @@ class TileCull:
     def run(self, items, vp, scene_ubo, sph_ubo, caps_ubo, table_tex, theta_min, list_all=False):
         """Pre-pass of ``items`` (draw_scene's ``(batch, model, object UBO, texture, kind, mirrored, cull back)``)
         under the view-projection ``vp``, then the compute pass with the frame's blocks and blocker table."""
-        pre = prepass_shader(self.order)
+        pre = {False: prepass_shader(self.order)}
         comp = compute_shader(self.order, caps_ubo is not None)
         viewport = gpu.state.viewport_get()
         # (a framebuffer belongs to the GPU context that made it, a render engine has its own: one per frame)
@@ -136,13 +140,22 @@ class TileCull:
             gpu.state.depth_test_set("LESS_EQUAL")
             gpu.state.depth_mask_set(True)
             gpu.state.color_mask_set(True, True, True, True)
-            pre.bind()
-            pre.uniform_float("shd_view_projection", _mat(vp))
-            for batch, model, obj_ubo, _tex, _kind, mirrored, cull_back in items:
+            bound = None
+            # skinned receivers (kind (rotate, unit V_s, True)) through the skinning variant: the tiles bound
+            # the surface the shading pass draws
+            for batch, model, obj_ubo, _tex, kind, mirrored, cull_back in sorted(items, key=lambda it: len(it[4])):
+                skinned = len(kind) > 2
+                if skinned not in pre:
+                    pre[skinned] = prepass_shader(self.order, skinned=True)
+                shader = pre[skinned]
+                if shader is not bound:
+                    shader.bind()
+                    shader.uniform_float("shd_view_projection", _mat(vp))
+                    bound = shader
                 _set_facing(mirrored, cull_back)
-                pre.uniform_float("shd_model", _mat(model))
-                pre.uniform_block("shd_object", obj_ubo)
-                batch.draw(pre)
+                shader.uniform_float("shd_model", _mat(model))
+                shader.uniform_block("shd_object", obj_ubo)
+                batch.draw(shader)
         gpu.state.viewport_set(*viewport)
         _set_facing(False, False)
         tx, ty = tile_cull.grid(self.width, self.height)

@@ -27,6 +27,7 @@ from ..small_linalg import det_cofactors3
 from . import draw, gpu_frame
 from .bake_cache import bake_status
 from .scene_arrays import MeshArrays, matrix_to_numpy, read_corner_vertices, read_positions
+from . import gpu_skinning
 from .volume_storage import grid_status, volume_objects
 from .receiver_mesh import DrawMesh, read_draw_mesh
 from .receiver_mesh import times as _times
@@ -693,7 +694,8 @@ def _fold_share(scene, lighting, arrays_list, geoms, sides):
 
 
 def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_MIN, view_layer=None, fold=True,
-                  view_matrix=None, projection_matrix=None, exact=False, order=None, light_model=None, defer=False):
+                  view_matrix=None, projection_matrix=None, exact=False, order=None, light_model=None, defer=False,
+                  skin_on_gpu=None):
     """CPU side of one viewport frame (``FramePlan``): spheres, skinned receivers, clusters, culling.
 
     All clusters of all receivers are culled in one ``(C_total, S)`` pass (``culling.cull_frame``):
@@ -710,10 +712,12 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
     ``light_model``: override the scene's (a render with its own settings). ``defer``: the frame-wide cull
     runs on the first use of a receiver's ``lists`` (``FramePlan.finish``; draw.py calls it once the
     G-buffer pass is queued, so llvmpipe rasterises it meanwhile); its time is added to ``culling_ms`` and
-    ``cpu_ms`` then, and kept as ``deferred_ms``.
+    ``cpu_ms`` then, and kept as ``deferred_ms``. ``skin_on_gpu``: receivers that ``gpu_skinning`` skins
+    are not read or planned (the draw skins them; ``DrawSettings.skin_on_gpu``; None: ``Scene.shlight.skin_on_gpu``).
     """
     t0 = time.perf_counter()
     order = int(scene.shlight.order) if order is None else int(order)
+    skin_on_gpu = bool(scene.shlight.skin_on_gpu) if skin_on_gpu is None else bool(skin_on_gpu)
     if getattr(scene.shlight, "display_mode", "SHADED") == "VISIBILITY":
         cull = False     # folding compensates far spheres through the light, which VISIBILITY ignores
     spheres = read_spheres(scene, depsgraph)
@@ -728,6 +732,8 @@ def prepare_frame(scene, depsgraph, cull=True, theta_min=culling.DEFAULT_THETA_M
         receivers, skipped, arrays_list, draw_meshes, statics = [], [], [], [], []
         off_screen = []
         for obj in objs:
+            if skin_on_gpu and gpu_skinning.skinned(obj, upload=False, mode=depsgraph.mode)[0] is not None:
+                continue                          # issue 20: skinned on the GPU, not read (draw.py draws it)
             if vp is not None and FRUSTUM_CULLING and off_screen_bounds(obj.evaluated_get(depsgraph), vp):
                 off_screen.append(obj.name)       # none of its pixels can be seen: not read, culled or drawn
                 continue
@@ -1044,6 +1050,9 @@ def status_lines(context):
                       % (t.get("cpu_ms", 0.0), t.get("draw_submit_ms", 0.0), int(getattr(plan, "draws", 0)))))
         for name, why in plan.skipped:
             lines.append(("ERROR", "%s skipped: %s" % (name, why)))
+    for obj in recv:                        # issue 20: which path draws each deforming receiver
+        if resolved_role(obj) == "DYNAMIC" or len(obj.modifiers) or obj.data.shape_keys is not None:
+            lines.append(("MOD_ARMATURE", gpu_skinning.path_text(obj)))
     if _state["error"]:
         lines.append(("ERROR", _state["error"][:120]))
     for obj in recv:                           # (bake_cache.bake_status: cached, no per-vertex work per redraw)
