@@ -248,7 +248,57 @@ def bench_memory():
             "mem_1m_bake_s": seconds, "mem_1m_rays_per_s": bake.rays_traced / seconds}
 
 
-def bench_refined():
+class RecordingScene:
+    """A :class:`RayScene` that keeps a copy of every ray a bake traces through it (occlusion and first-hit
+    queries alike, float32 as Embree gets them), so that exactly those rays can be traced again raw."""
+
+    def __init__(self, scene):
+        self.scene = scene
+        self.occluded_rays, self.first_hit_rays = [], []
+
+    def __getattr__(self, name):
+        return getattr(self.scene, name)
+
+    @staticmethod
+    def _copy(o, d):
+        return np.ascontiguousarray(o, np.float32).reshape(-1, 3), np.ascontiguousarray(d, np.float32).reshape(-1, 3)
+
+    def occluded_batch(self, origins, dirs, tfar=None):
+        self.occluded_rays.append(self._copy(origins, dirs))
+        return self.scene.occluded_batch(origins, dirs, tfar)
+
+    def occluded(self, origins, dirs, tfar=None):
+        n, b = len(origins), self.scene.batch
+        self.occluded_rays += [self._copy(origins[i:i + b], dirs[i:i + b]) for i in range(0, n, b)]
+        return self.scene.occluded(origins, dirs, tfar)
+
+    def intersect_batch(self, origins, dirs):
+        self.first_hit_rays.append(self._copy(origins, dirs))
+        return self.scene.intersect_batch(origins, dirs)
+
+    def hit_backface_batch(self, origins, dirs):
+        self.first_hit_rays.append(self._copy(origins, dirs))
+        return self.scene.hit_backface_batch(origins, dirs)
+
+    def intersect(self, origins, dirs):
+        n, b = len(origins), self.scene.batch
+        self.first_hit_rays += [self._copy(origins[i:i + b], dirs[i:i + b]) for i in range(0, n, b)]
+        return self.scene.intersect(origins, dirs)
+
+    def counts(self):
+        return sum(len(o) for o, _ in self.occluded_rays), sum(len(o) for o, _ in self.first_hit_rays)
+
+
+def replay_raw(scene, recorded):
+    """Seconds to trace ``recorded``'s rays again through raw threaded embreex, in the batches the bake used:
+    occlusion queries as ``bench_throughput``'s reference, first hits as Embree's intersection query."""
+    t0 = time.perf_counter()
+    list(thread_pool().map(lambda r: scene.occluded_batch(*r), recorded.occluded_rays))
+    list(thread_pool().map(lambda r: scene._scene.run(r[0], r[1], output=1), recorded.first_hit_rays))
+    return time.perf_counter() - t0
+
+
+def bench_refined(repeats=REPEATS):
     sys.path.insert(0, os.path.join(ROOT, "blender_tests"))
     sys.path.insert(0, os.path.join(ROOT, "docs", "examples"))
     from demo_reference import refine_mesh
@@ -266,23 +316,34 @@ def bench_refined():
     rec = job.receivers[0]
     src = rec.refine
     scene = RayScene(*job.casters[:2])
-    with PeakRSS() as mem:
-        t0 = time.perf_counter()
-        bake = RefinedTwoSidedBake(scene, src.points, src.normals, src.triangles, ORDER, RAYS, 0,
+
+    def core(ray_scene):
+        bake = RefinedTwoSidedBake(ray_scene, src.points, src.normals, src.triangles, ORDER, RAYS, 0,
                                    pool=DirectionPool(RAYS, ORDER, 0), closed=job.casters[2], options=RefineOptions())
+        t0 = time.perf_counter()
         for _ in bake.steps():
             pass
-        core_s = time.perf_counter() - t0
-    pts = bake.result.points
-    rays = []
-    for sign in (1.0, -1.0):
-        ref = VisibilityBake(scene, pts, sign * bake.axes, ORDER, RAYS, 0)
-        rays += [tuple(np.ascontiguousarray(a) for a in ref.chunk_rays(s, e)[:2]) for s, e in ref.chunks()]
-    n_rays = sum(len(o) for o, _ in rays)
-    t0 = time.perf_counter()
-    list(thread_pool().map(lambda r: scene.occluded_batch(*r), rays))
-    raw_s = time.perf_counter() - t0
-    rate, raw_rate = bake.rays_traced / core_s, n_rays / raw_s
+        return bake, time.perf_counter() - t0
+
+    recorded = RecordingScene(scene)
+    bake, _ = core(recorded)                       # every ray the bake traces, recorded (untimed)
+    occluded_rays, first_hit_rays = recorded.counts()
+    assert occluded_rays == bake.rays_traced, (occluded_rays, bake.rays_traced)   # the visibility rays it counts
+    total = occluded_rays + first_hit_rays
+    ratios, core_s, raw_s = [], [], []
+    for _ in range(repeats):                       # side by side: raw, core, raw
+        before = replay_raw(scene, recorded)
+        _, seconds = core(scene)
+        after = replay_raw(scene, recorded)
+        core_s.append(seconds)
+        raw_s += [before, after]
+        ratios.append(0.5 * (before + after) / seconds)
+    del recorded
+    # memory: peak of the Python/numpy allocations during the core bake, refined vs per-vertex of the pre-split copy
+    tracemalloc.start()
+    core(scene)
+    _, refined_peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
     t0 = time.perf_counter()
     assert bpy.ops.shlight.bake_visibility(order=ORDER, rays=RAYS, refine=True) == {"FINISHED"}
     op_s = time.perf_counter() - t0
@@ -292,11 +353,25 @@ def bench_refined():
     t0 = time.perf_counter()
     assert bpy.ops.shlight.bake_visibility(order=ORDER, rays=RAYS, refine=False) == {"FINISHED"}
     split_s = time.perf_counter() - t0
+    split_job = make_bake_job(bpy.context, "SCENE", ORDER, RAYS, 0)
+    srec = split_job.receivers[0]
+    split_scene = RayScene(*split_job.casters[:2])
+    axes, inside = vertex_axes(srec.points, srec.triangles, srec.normals, with_inside=True)
+    tracemalloc.start()
+    TwoSidedBake(split_scene, srec.points, axes, ORDER, RAYS, 0, edges=mesh_edges(srec.triangles, len(srec.points)),
+                 closed=split_job.casters[2], inside=inside).run()
+    _, split_peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    med_core = float(np.median(core_s))
     return {"refined": {
         "vertices": len(bake.result.points), "source_vertices": rec.n_vertices,
         "corner_split_vertices": len(src.points), "baked_points": len(src.points) + bake.result.baked,
-        "levels": bake.result.levels, "core_s": core_s, "rays_traced": bake.rays_traced, "rays_per_s": rate,
-        "raw_rays_per_s": raw_rate, "ratio": rate / raw_rate, "extra_mb": mem.extra_mb,
+        "levels": bake.result.levels, "core_s": med_core, "core_s_repeats": [round(t, 4) for t in core_s],
+        "raw_s_repeats": [round(t, 4) for t in raw_s],
+        "occluded_rays": occluded_rays, "first_hit_rays": first_hit_rays, "rays_per_s": total / med_core,
+        "raw_rays_per_s": total / float(np.median(raw_s)), "ratio": float(np.median(ratios)),
+        "ratio_repeats": [round(float(r), 4) for r in ratios],
+        "peak_array_mb": refined_peak / 2 ** 20, "split_peak_array_mb": split_peak / 2 ** 20,
         "copy_mb": copy_mb,
         "op_s": op_s, "split_vertices": split_vertices, "split_op_s": split_s,
         "split_mb": memory_bytes(split_vertices, len(terrain.data.polygons), ORDER, len(terrain.data.uv_layers))
@@ -305,17 +380,21 @@ def bench_refined():
 
 def main():
     quick = "--quick" in sys.argv  # throughput only (no Cycles, no 1M-vertex memory run)
+    only_refined = "--only-refined" in sys.argv
     repeats = int(sys.argv[sys.argv.index("--repeats") + 1]) if "--repeats" in sys.argv else REPEATS
-    obj = load_bunny()
-    result = bench_throughput(obj, repeats)
-    if not quick:
-        result.update(bench_cycles(obj))
-        result["speedup_vs_cycles"] = result["cycles_ao_s"] / result["bake_s"]
-        result["speedup_vs_cycles_adaptive"] = result["cycles_ao_adaptive_s"] / result["bake_s"]
-        result.update(bench_memory())
+    result = {}
+    if not only_refined:
+        obj = load_bunny()
+        result = bench_throughput(obj, repeats)
+        if not quick:
+            result.update(bench_cycles(obj))
+            result["speedup_vs_cycles"] = result["cycles_ao_s"] / result["bake_s"]
+            result["speedup_vs_cycles_adaptive"] = result["cycles_ao_adaptive_s"] / result["bake_s"]
+            result.update(bench_memory())
     if "--no-refined" not in sys.argv:
-        result.update(bench_refined())
+        result.update(bench_refined(repeats))
     result["threads"] = thread_count()
+
     def rounded(d):
         return {k: rounded(v) if isinstance(v, dict) else (round(v, 4) if isinstance(v, float) else v)
                 for k, v in d.items()}

@@ -62,7 +62,8 @@ def test_help_of_every_command():
     assert sorted(sub.choices) == sorted(cli.COMMANDS)
     res = blender_c_shlight("all", "--help")
     assert res.returncode == 0, res.stderr
-    for flag in ("--order", "--rays", "--probe-rays", "--spheres", "--out", "--start", "--end", "--no-save"):
+    for flag in ("--order", "--rays", "--probe-rays", "--spheres", "--out", "--start", "--end", "--no-save",
+                 "--per-vertex"):
         assert flag in res.stdout, flag
 
 
@@ -95,16 +96,28 @@ def test_all_bakes_saves_and_renders(blank, tmp_path):
     assert any(line.startswith("shlight: ") and "100%" in line for line in lines), lines
 
     bpy.ops.wm.open_mainfile(filepath=str(blend))  # what the command saved
-    floor = bpy.data.objects[names["floor"]]
-    for name in (names["floor"], names["box"]):
-        ok, msg = prt_storage.bake_status(bpy.data.objects[name], 4)
-        assert ok, (name, msg)
-        assert prt_storage.read_meta(bpy.data.objects[name].data)["rays"] == 128
+    from shlight_addon.blender import prt_refined
+    floor, box = bpy.data.objects[names["floor"]], bpy.data.objects[names["box"]]
+    # baked as the panel bakes (the file's Refine Large Faces, on by default): the 0.8 m box's face diagonals
+    # (1.13 m) are over Max Edge 1 m, so it is drawn from a refined copy; the floor's 0.4 m grid stays per vertex
+    copy = prt_refined.drawn_copy(box)
+    assert copy is not None and prt_refined.drawn_copy(floor) is None
+    for obj, holder in ((floor, floor.data), (box, copy)):
+        ok, msg = prt_storage.bake_status(obj, 4)
+        assert ok, (obj.name, msg)
+        assert prt_storage.read_meta(holder)["rays"] == 128
+    # the copy's vertices inside the box's open top face see the whole sky on their upper side: DC sqrt(pi)
+    front, back, axes = prt_storage.read_two_sided(copy, 4)
+    co = np.array([v.co[:] for v in copy.vertices])
+    half, c = BOX_SIZE / 2, np.array(BOX_CENTRE)
+    top = (np.abs(co[:, 2] - c[2] - half) < 1e-4) & (np.abs(co[:, :2] - c[:2]).max(axis=1) < 0.8 * half)
+    assert top.sum() >= 1, top.sum()             # (the centre: the split of the face diagonal)
+    upper = np.where(axes[top, 2] > 0, front[top, 0], back[top, 0])
+    np.testing.assert_allclose(upper, np.sqrt(np.pi), atol=0.05)
     # the floor's visibility under and away from the box against ray-traced hemisphere integrals
     vis = prt_storage.read_visibility(floor.data)
     co = np.array([v.co[:] for v in floor.data.vertices])
     picks = [int(np.argmin(np.linalg.norm(co - p, axis=1))) for p in ((0.8, 0.0, 0), (-1.6, -1.6, 0))]
-    c = np.array(BOX_CENTRE)
     ref = hemisphere_dc_reference(co[picks], c - BOX_SIZE / 2, c + BOX_SIZE / 2)
     assert np.allclose(vis[picks, 0], ref, atol=0.12), (vis[picks, 0], ref)
     assert grid_status(bpy.data.objects[names["volume"]], 4)[0]

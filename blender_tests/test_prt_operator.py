@@ -1,4 +1,6 @@
-"""bpy.ops.shlight.bake_visibility end to end: storage, modes, modifiers, bad input, cancel, save/reload."""
+"""bpy.ops.shlight.bake_visibility end to end: storage, modes, modifiers, bad input, cancel, save/reload.
+
+The per-vertex path (``refine=False``: large faces are otherwise baked on refined copies, test_refined_bake.py)."""
 from math import asin, pi, sqrt
 
 import bpy
@@ -91,7 +93,7 @@ def test_scene_bake_plane_under_sphere_closed_form_and_layout(blank):
     user = plane.data.color_attributes.new("UserCol", "BYTE_COLOR", "CORNER")
     plane.data.color_attributes.active_color = user
     deselect_all()  # nothing selected: every Static object is a receiver (and a caster)
-    assert bpy.ops.shlight.bake_visibility(order=4, rays=1024, mode="SCENE") == {"FINISHED"}
+    assert bpy.ops.shlight.bake_visibility(order=4, rays=1024, mode="SCENE", refine=False) == {"FINISHED"}
     for obj in (plane, sphere):
         meta = prt_storage.read_meta(obj.data)
         assert set(prt_storage.META_KEYS) <= set(meta)
@@ -123,7 +125,7 @@ def test_scene_bake_plane_under_sphere_closed_form_and_layout(blank):
 def test_storage_order3_channels_and_lower_order_rebake(blank):
     plane = grid("P", 3, 2.0)
     select_only(plane)
-    assert bpy.ops.shlight.bake_visibility(order=3, rays=64) == {"FINISHED"}
+    assert bpy.ops.shlight.bake_visibility(order=3, rays=64, refine=False) == {"FINISHED"}
     assert prt_storage.attribute_names(3) == ["shl_vis_0", "shl_vis_1", "shl_vis_2"]
     raw = np.empty(9 * 4, np.float32)
     plane.data.attributes["shl_vis_2"].data.foreach_get("color", raw)
@@ -131,7 +133,7 @@ def test_storage_order3_channels_and_lower_order_rebake(blank):
     assert coeffs.shape == (9, 9)
     np.testing.assert_array_equal(raw.reshape(9, 4)[:, 0], coeffs[:, 8])
     assert np.all(raw.reshape(9, 4)[:, 1:] == 0.0)  # unused channels are 0
-    assert bpy.ops.shlight.bake_visibility(order=2, rays=64) == {"FINISHED"}
+    assert bpy.ops.shlight.bake_visibility(order=2, rays=64, refine=False) == {"FINISHED"}
     assert "shl_vis_1" not in plane.data.attributes and "shl_vis_2" not in plane.data.attributes
     assert prt_storage.read_visibility(plane.data).shape == (9, 4)
     assert prt_storage.bake_status(plane, 2)[0]
@@ -143,13 +145,13 @@ def test_bake_status_detects_missing_and_stale(blank):
     plane = grid("P", 3, 2.0)
     assert prt_storage.bake_status(plane) == (False, "no visibility bake")
     select_only(plane)
-    bpy.ops.shlight.bake_visibility(order=2, rays=32, mode="SCENE")
+    bpy.ops.shlight.bake_visibility(order=2, rays=32, mode="SCENE", refine=False)
     assert prt_storage.bake_status(plane)[0]
     plane.location.x += 1.0
     bpy.context.view_layer.update()
     ok, message = prt_storage.bake_status(plane)
     assert not ok and "stale" in message  # a world-space bake moved
-    bpy.ops.shlight.bake_visibility(order=2, rays=32, mode="SELF")
+    bpy.ops.shlight.bake_visibility(order=2, rays=32, mode="SELF", refine=False)
     plane.location.x += 1.0
     plane.rotation_euler.z = 1.0
     bpy.context.view_layer.update()
@@ -179,7 +181,7 @@ def test_an_edit_during_the_bake_leaves_it_stale(blank, edit):
     job.commit(bpy.context)
     ok, message = prt_storage.bake_status(plane)
     assert not ok and "stale" in message, message
-    bpy.ops.shlight.bake_visibility(order=2, rays=32, mode="SCENE")  # baked as it is now: fresh
+    bpy.ops.shlight.bake_visibility(order=2, rays=32, mode="SCENE", refine=False)  # baked as it is now: fresh
     assert prt_storage.bake_status(plane)[0]
 
 
@@ -198,7 +200,7 @@ def test_self_mode_object_space_own_geometry_only(blank):
     blocker = quad_object("Blocker", (0, 0, -3), (50, 0, 0), (0, -50, 0))  # Static, below: ignored by SELF
     blocker.data.flip_normals()
     deselect_all()  # nothing selected + SELF: every Static-moving object
-    assert bpy.ops.shlight.bake_visibility(order=4, rays=1024, mode="SELF") == {"FINISHED"}
+    assert bpy.ops.shlight.bake_visibility(order=4, rays=1024, mode="SELF", refine=False) == {"FINISHED"}
     assert prt_storage.read_meta(blocker.data) is None
     first = prt_storage.read_visibility(car.data)
     assert prt_storage.read_meta(car.data)["mode"] == "SELF"
@@ -211,7 +213,7 @@ def test_self_mode_object_space_own_geometry_only(blank):
     car.rotation_euler = (0.7, 0.2, 2.0)
     bpy.context.view_layer.update()
     select_only(car)
-    bpy.ops.shlight.bake_visibility(order=4, rays=1024, mode="SELF")
+    bpy.ops.shlight.bake_visibility(order=4, rays=1024, mode="SELF", refine=False)
     np.testing.assert_allclose(prt_storage.read_visibility(car.data), first, atol=2e-5)
 
 
@@ -220,7 +222,7 @@ def test_many_objects_share_one_scene(blank):
     b = grid("B", 3, 2.0, z=1.0)
     b.data.flip_normals()  # B faces down onto A; A's top is blocked by B and B's underside by A
     select_only(a, b)
-    assert bpy.ops.shlight.bake_visibility(order=2, rays=256) == {"FINISHED"}
+    assert bpy.ops.shlight.bake_visibility(order=2, rays=256, refine=False) == {"FINISHED"}
     ca, cb = prt_storage.read_visibility(a.data), prt_storage.read_visibility(b.data)
     # centres: the other 2 x 2 square at distance 1 blocks the same solid angle
     omega = 4 * asin(4 / sqrt((4 + 4) * (4 + 4)))
@@ -233,14 +235,14 @@ def test_count_preserving_modifier_bakes_evaluated_positions(blank):
     receiver = grid("Recv", 4, 2.0)
     roof = quad_object("Roof", (0, 0, 1.0), (50, 0, 0), (0, -50, 0))  # faces down at z = 1
     select_only(receiver)
-    bpy.ops.shlight.bake_visibility(order=2, rays=128)
+    bpy.ops.shlight.bake_visibility(order=2, rays=128, refine=False)
     # under a 100 x 100 roof at height 1 only rays within atan(1/49) of the horizon escape:
     # solid angle < 2 pi sin(atan(1/49)) = 0.128 sr, DC < 0.036
     assert np.all(prt_storage.read_visibility(receiver.data)[:, 0] < 0.036 + 4 * dc_sigma(128, 0.02))
     mod = receiver.modifiers.new("lift", "DISPLACE")
     mod.strength, mod.mid_level = 4.0, 0.5  # no texture: +2 along the normal, above the roof
     bpy.context.view_layer.update()
-    bpy.ops.shlight.bake_visibility(order=2, rays=128)
+    bpy.ops.shlight.bake_visibility(order=2, rays=128, refine=False)
     assert prt_storage.read_meta(receiver.data)["placement"] == "EVALUATED"
     assert np.all(np.abs(prt_storage.read_visibility(receiver.data)[:, 0] - SQRT_PI) < 4 * dc_sigma(128))
     assert roof.data.attributes.get("shl_vis_0") is None
@@ -255,7 +257,7 @@ def test_subdivision_bakes_original_vertices_on_evaluated_surface(blank):
     mod.levels = 2
     bpy.context.view_layer.update()
     select_only(dent)
-    assert bpy.ops.shlight.bake_visibility(order=4, rays=1024) == {"FINISHED"}
+    assert bpy.ops.shlight.bake_visibility(order=4, rays=1024, refine=False) == {"FINISHED"}
     meta = prt_storage.read_meta(dent.data)
     assert meta["placement"] == "SNAPPED" and meta["vertices"] == 25
     coeffs = prt_storage.read_visibility(dent.data)
@@ -291,7 +293,7 @@ def test_negative_scale_is_baked_with_outward_normals(blank):
     select_only(plane)
     job = make_bake_job(bpy.context, "SCENE", 2, 64)
     assert any("negative scale" in m for _, m in job.notes)
-    assert bpy.ops.shlight.bake_visibility(order=2, rays=64) == {"FINISHED"}
+    assert bpy.ops.shlight.bake_visibility(order=2, rays=64, refine=False) == {"FINISHED"}
     coeffs = prt_storage.read_visibility(plane.data)
     assert np.all(np.abs(coeffs[:, 0] - SQRT_PI) < 4 * dc_sigma(64))  # the +z side stays the open side
     assert np.all(coeffs[:, 2] > 0)  # the l = 1, m = 0 coefficient: light from above, not below
@@ -335,7 +337,7 @@ def test_bad_input_clear_messages_nothing_written(blank):
     messages = " | ".join(m for _, m in job.notes)
     assert "Loose skipped: Loose has no faces" in messages
     assert "NaN skipped" in messages and "Empty skipped: not a mesh" in messages
-    assert bpy.ops.shlight.bake_visibility(order=2, rays=32) == {"FINISHED"}
+    assert bpy.ops.shlight.bake_visibility(order=2, rays=32, refine=False) == {"FINISHED"}
     assert prt_storage.bake_status(good)[0]
     _assert_untouched(loose, flat, nan)
 
@@ -344,7 +346,7 @@ def test_cancel_midway_leaves_meshes_exactly_as_they_were(blank):
     floor = grid("Floor", 60, 10.0)
     fresh = grid("Fresh", 40, 5.0, z=1.0)
     select_only(floor)
-    bpy.ops.shlight.bake_visibility(order=2, rays=64, seed=1)
+    bpy.ops.shlight.bake_visibility(order=2, rays=64, seed=1, refine=False)
     before = prt_storage.read_visibility(floor.data).copy()
     meta_before = prt_storage.read_meta(floor.data)
     select_only(floor, fresh)
@@ -363,7 +365,7 @@ def test_save_and_reload_keep_attributes_and_metadata(blank, tmp_path):
     plane = grid("Saved", 4, 2.0)
     uv_sphere("Ball", 0.5, (0, 0, 1.0))
     deselect_all()
-    bpy.ops.shlight.bake_visibility(order=5, rays=64)
+    bpy.ops.shlight.bake_visibility(order=5, rays=64, refine=False)
     coeffs = prt_storage.read_visibility(plane.data)
     meta = prt_storage.read_meta(plane.data)
     path = str(tmp_path / "prt.blend")
@@ -390,7 +392,7 @@ def test_convex_meshes_have_no_self_shadow_acne(blank, shade):
         for poly in obj.data.polygons:
             poly.use_smooth = shade == "SMOOTH"
     select_only(cube, ico)
-    assert bpy.ops.shlight.bake_visibility(order=4, rays=256, mode="SELF") == {"FINISHED"}
+    assert bpy.ops.shlight.bake_visibility(order=4, rays=256, mode="SELF", refine=False) == {"FINISHED"}
     for obj in (cube, ico):
         coeffs = prt_storage.read_visibility(obj.data)
         np.testing.assert_allclose(coeffs[:, 0], SQRT_PI, rtol=1e-5)

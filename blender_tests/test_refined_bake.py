@@ -307,7 +307,9 @@ def test_panel_says_the_kind_the_cost_and_holds_the_settings(blank):
     props = [name for owner, name in rec.props() if owner == blank.shl_refine]
     assert props == ["enabled", "tolerance", "min_edge", "max_edge", "max_vertices"]
     ops = [k["props"] for a, k in rec.of("operator") if a[0] == "shlight.bake_visibility"]
-    assert ops and all(p.refine is True for p in ops[:2])     # Bake Scene / Bake Self refine by default
+    # Bake Scene / Bake Self leave Refine unset: the operator reads the scene's Refine Large Faces (on by default)
+    assert ops and all(not hasattr(p, "refine") for p in ops[:2])
+    assert blank.shl_refine.enabled
     select_only(floor, box)
     assert bpy.ops.shlight.bake_visibility(order=4, rays=64, refine=True) == {"FINISHED"}
     texts = [k.get("text") for _a, k in draw(bpy.types.SHLIGHT_PT_prt_bake, ctx).of("label")]

@@ -71,7 +71,7 @@ def test_without_consent_nothing_of_theirs_is_written():
     assert "CrateA, CrateB share the mesh CrateMesh" in text and "Make Single User" in text
     assert bpy.ops.shlight.bake_visibility(order=4, rays=64) == {"FINISHED"}
     assert prt_storage.read_meta(a.data) is None and a.data == b.data
-    assert prt_storage.read_meta(floor.data) is not None
+    assert prt_storage.bake_status(floor, 4)[0] and a.data.shl_refined is None   # (the floor on a refined copy)
     # only the shared objects selected: nothing to bake, a clear error, nothing written
     select_only([a, b])
     with pytest.raises(RuntimeError, match="shared mesh CrateMesh"):

@@ -267,7 +267,7 @@ def test_stale_checks_are_cached_for_redraws_and_redone_after_an_edit(blank, mon
     from shlight_addon.blender import bake_cache, viewport
     floor = _cube("Floor")
     _select(floor, active=floor)
-    assert bpy.ops.shlight.bake_visibility(order=2, rays=16) == {"FINISHED"}
+    assert bpy.ops.shlight.bake_visibility(order=2, rays=16, refine=False) == {"FINISHED"}   # per vertex
     blank.shlight.order = 2
     blank.shlight.viewport_enabled = True
     calls = []

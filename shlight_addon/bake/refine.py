@@ -42,7 +42,8 @@ class RefinedMesh:
     """The refined copy: ``points (V', 3)``, unit ``normals (V', 3)``, ``triangles (T', 3)``,
     ``coeffs (V', C)`` (the bake at every vertex), ``parent (T',)`` original triangle of each triangle,
     ``corner_bary (T', 3, 3)`` barycentrics of each corner in its parent, ``baked`` vertices baked in
-    all (including midpoints that were tested and not kept), ``levels`` run."""
+    all (including midpoints that were tested and not kept), ``levels`` run, ``budget_hit`` whether
+    ``max_vertices`` left edges unsplit that the tolerance (or ``max_edge``) would have split."""
     points: np.ndarray
     normals: np.ndarray
     triangles: np.ndarray
@@ -51,6 +52,7 @@ class RefinedMesh:
     corner_bary: np.ndarray
     baked: int
     levels: int
+    budget_hit: bool = False
 
 
 _KEY = np.int64(1) << 32      # edge key: low vertex * _KEY + high vertex
@@ -156,6 +158,7 @@ def refine_steps(points, normals, triangles, coeffs, options=RefineOptions(), wi
     bary = np.broadcast_to(np.eye(3), (len(tris), 3, 3)).copy()
     limit = options.tolerance * options.open_norm
     level = 0
+    budget_hit = False
     memo_keys = np.zeros(0, dtype=np.int64)          # edges (low * _KEY + high) whose midpoint was baked
     memo_c = np.zeros((0, c.shape[1]))
 
@@ -172,7 +175,10 @@ def refine_steps(points, normals, triangles, coeffs, options=RefineOptions(), wi
         length = np.linalg.norm(p[pairs[:, 0]] - p[pairs[:, 1]], axis=1)
         cand = np.flatnonzero(length > options.min_edge)
         room = options.max_vertices - len(p)
-        if not cand.size or room <= 0:
+        if not cand.size:
+            break
+        if room <= 0:
+            budget_hit = True
             break
         mid_p = 0.5 * (p[pairs[cand, 0]] + p[pairs[cand, 1]])
         mid_n = _unit(n[pairs[cand, 0]] + n[pairs[cand, 1]])
@@ -196,7 +202,8 @@ def refine_steps(points, normals, triangles, coeffs, options=RefineOptions(), wi
         err = np.linalg.norm(mid_c - 0.5 * (c[pairs[cand, 0]] + c[pairs[cand, 1]]), axis=1)
         err = np.where(length[cand] > options.max_edge, np.inf, err)   # forced splits rank first
         ranked = np.argsort(-err, kind="stable")
-        take = min(int((err > limit).sum()), room)
+        wanted = int((err > limit).sum())
+        take = min(wanted, room)
         while take:                                           # budget: the largest errors first
             marked = np.zeros(len(pairs), dtype=bool)
             marked[cand[ranked[:take]]] = True
@@ -204,6 +211,7 @@ def refine_steps(points, normals, triangles, coeffs, options=RefineOptions(), wi
             if marked.sum() <= room:
                 break
             take //= 2
+        budget_hit |= take < wanted
         if not take:
             break
         # every marked edge gets a midpoint vertex; candidates reuse their bake, the others are baked now
@@ -224,7 +232,7 @@ def refine_steps(points, normals, triangles, coeffs, options=RefineOptions(), wi
         tris, parent, bary = _split(tris, parent, bary, tri_edges, marked, mid_vertex)
         level += 1
     return RefinedMesh(points=p, normals=n, triangles=tris, coeffs=c.astype(np.float32), parent=parent,
-                       corner_bary=bary, baked=baked, levels=level)
+                       corner_bary=bary, baked=baked, levels=level, budget_hit=budget_hit)
 
 
 def refine(points, normals, triangles, bake, options=RefineOptions(), coeffs=None):

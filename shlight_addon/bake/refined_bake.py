@@ -62,6 +62,7 @@ class RefinedTwoSidedBake:
         self.options = options
         self.result = self.front = self.back = self.axes = None
         self.rays_traced = 0
+        self.first_hit_traced = 0
         self.buried = (0, 0)
         self.invalid_normals = 0
         self.finished = False
@@ -83,6 +84,7 @@ class RefinedTwoSidedBake:
         if not base.finished:
             return
         self.rays_traced = base.rays_traced
+        self.first_hit_traced = base.validity_traced
         self.invalid_normals = base.invalid_normals
         found = int((~base.front_ok).sum() + (~base.back_ok).sum())
         fixed = int(base.filled.sum() + base.moved.sum())
@@ -104,6 +106,7 @@ class RefinedTwoSidedBake:
                 if not mid.finished:
                     return
                 self.rays_traced += mid.rays_traced
+                self.first_hit_traced += mid.validity_traced
                 front, back = mid.front.astype(np.float64), mid.back.astype(np.float64)
                 bad_f, bad_b = ~mid.front_ok, ~mid.back_ok
                 front[bad_f] = end_mean[bad_f, :k]

@@ -50,6 +50,9 @@ def _add_bake(p, rays_flag="--rays"):
     _add_order(p)
     p.add_argument(rays_flag, dest="rays", type=int, default=256, metavar="N",
                    help="rays per vertex of the visibility bake (default 256)")
+    p.add_argument("--per-vertex", action="store_true",
+                   help="bake every mesh per vertex (default: as the panel does, the file's Refine Large Faces: "
+                        "meshes with edges over Max Edge are baked on refined copies)")
 
 
 def _add_volumes(p, rays_flag="--rays"):
@@ -82,8 +85,9 @@ def build_parser():
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     specs = (
         ("bake", "PRT visibility of every Static mesh and self PRT of every Static-moving mesh; then save",
-         "Bake per-vertex SH visibility: every Static mesh against the Static scene, every Static-moving mesh "
-         "against itself. Then save the file.", (_add_bake, _add_save)),
+         "Bake SH visibility as the panel's Bake Scene / Bake Self do: every Static mesh against the Static "
+         "scene, every Static-moving mesh against itself, large-faced meshes on refined copies when the file's "
+         "Refine Large Faces is on (the default). Then save the file.", (_add_bake, _add_save)),
         ("volumes", "bake every SH volume; then save",
          "Bake the probes of every SH Volume empty in the scene. Then save the file.",
          (_add_order, _add_volumes, _add_save)),
@@ -129,6 +133,7 @@ def _run(label, op, **kwargs):
 
 
 def step_bake(scene, args):
+    refine = {"refine": False} if getattr(args, "per_vertex", False) else {}   # unset: the scene's setting
     static = objects_with_role(scene, "STATIC")
     moving = objects_with_role(scene, "STATIC_MOVING")
     if not static and not moving:
@@ -136,11 +141,11 @@ def step_bake(scene, args):
     if static:
         _select_only([])  # nothing selected: every Static object
         _run("bake: PRT visibility of %d Static mesh(es)" % len(static), bpy.ops.shlight.bake_visibility,
-             mode="SCENE", order=args.order, rays=args.rays)
+             mode="SCENE", order=args.order, rays=args.rays, **refine)
     if moving:
         _select_only(moving)
         _run("bake: self PRT of %d Static-moving mesh(es)" % len(moving), bpy.ops.shlight.bake_visibility,
-             mode="SELF", order=args.order, rays=args.rays)
+             mode="SELF", order=args.order, rays=args.rays, **refine)
 
 
 def step_volumes(scene, args):

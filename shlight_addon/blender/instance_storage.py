@@ -12,6 +12,9 @@ An entry is used only while the instance's matrix and vertex count are those of 
 """
 import numpy as np
 
+from ..bake.ray_engine import validate_mesh
+from ..errors import InvalidGeometryError
+
 KEY = "shl_instance_vis"
 #: matrix entries may differ this much from the baked ones (world units; rotation/scale entries alike)
 MATRIX_TOLERANCE = 1e-5
@@ -34,6 +37,40 @@ def write_instance_bakes(instancer, entries):
                     "back": np.ascontiguousarray(back, np.float32).ravel().tolist(),
                     "axes": np.ascontiguousarray(axes, np.float32).ravel().tolist()}
     instancer[KEY] = out
+
+
+def gather_instances(parts, keys, left_out, selected, notes, make_receiver):
+    """Receivers of the Static mesh instances a SCENE bake bakes: ``parts``/``keys``/``left_out`` as
+    ``scene_arrays.instance_parts(..., with_keys=True)`` gives them, ``selected`` the names of the selected objects
+    (empty: every instance; else only those of a selected instancer), ``make_receiver(part, instancer, key)``. Notes
+    of instances left out or skipped go to ``notes``."""
+    for name, reason in left_out:
+        notes.append(("WARNING", "instance %s left out: %s" % (name, reason)))
+    out = []
+    for part, (holder, key) in zip(parts, keys):
+        if selected and holder not in selected:
+            continue
+        try:
+            validate_mesh(part.vertices, part.triangles, part.name)
+        except InvalidGeometryError as exc:
+            notes.append(("WARNING", "%s skipped: %s" % (part.name, exc)))
+            continue
+        out.append(make_receiver(part, holder, key))
+    return out
+
+
+def commit_instances(baked, order, bake_id):
+    """Write the instance bakes ``{instancer name: [(key, source name, front, back, axes, matrix), ...]}`` (every
+    instancer checked to exist) with :func:`write_instance_bakes`; returns the report's sentence ("" for none)."""
+    import bpy
+    for holder, entries in baked.items():
+        write_instance_bakes(bpy.data.objects[holder], {key: (source, order, front, back, axes, matrix, bake_id)
+                                                        for key, source, front, back, axes, matrix in entries})
+    count = sum(len(v) for v in baked.values())
+    if not count:
+        return ""
+    return "; %d instance%s baked on their instancers (%s)" % (count, "" if count == 1 else "s",
+                                                              ", ".join(sorted(baked)))
 
 
 def has_instance_bakes(instancer):

@@ -42,10 +42,9 @@ from ..bake.ray_engine import RayScene, embree_status, thread_pool, validate_mes
 from ..bake.two_sided import TwoSidedBake, consistent_orientation, mesh_edges, vertex_axes
 from ..bake.visibility_bake import DirectionPool, snap_to_surface
 from ..errors import BakeDataError, InvalidGeometryError, MissingDependencyError
-from ..bake.refined_bake import RefinedTwoSidedBake
 from . import bake_cache, prt_refined, prt_storage
 from .jobs import Job, JobOperatorMixin, ensure_object_mode
-from .instance_storage import write_instance_bakes
+from .instance_storage import commit_instances, gather_instances
 from .scene_arrays import (concatenate, evaluated_mesh_arrays, instance_parts, mesh_arrays_from_mesh,
                            objects_with_role, static_caster_parts)
 from .panel import SubPanel
@@ -194,6 +193,18 @@ def _gather_receiver(obj, depsgraph, mode, notes, apply_modifiers=False):
     return _Receiver(obj, evaluated, original.vertices, original.normals, "SNAPPED", reach, original.triangles)
 
 
+def _scaled(gen, done, weight, total):
+    """Yield a bake generator's fractions as the job's ``(done + frac * weight) / total``; closes it. Returns its
+    return value (a generator's ``StopIteration.value``)."""
+    try:
+        while True:
+            yield (done + next(gen) * weight) / total
+    except StopIteration as stop:
+        return stop.value
+    finally:
+        gen.close()
+
+
 _BAKE_IDS = itertools.count(int(time.time() * 1000) % 1000000)
 
 
@@ -245,21 +256,14 @@ class BakeVisibilityJob(Job):
             else:
                 scene = shared
             if rec.refine is not None:       # large faces: a refined copy, baked by the same two-sided path
-                src, weight = rec.refine, self._weight(rec)
-                bake = RefinedTwoSidedBake(scene, src.points, src.normals, src.triangles, self.order, self.rays,
-                                           self.seed, pool=directions, closed=closed, options=self.refine)
-                gen = bake.steps()
-                try:
-                    for frac in gen:
-                        yield (done + frac * weight) / total
-                finally:
-                    gen.close()
-                if not bake.finished:
+                weight = self._weight(rec)
+                gen = prt_refined.bake_receiver(rec, scene, self.order, self.rays, self.seed, directions, closed,
+                                                self.refine)
+                if not (yield from _scaled(gen, done, weight, total)):
                     return
-                rec.refined = bake
-                rec.buried = bake.buried
-                rec.rays_traced = bake.rays_traced
-                rec.invalid_normals = bake.invalid_normals
+                note = prt_refined.budget_note(rec, self.refine)
+                if note:
+                    self.notes.append(("WARNING", note))
                 rec.seconds = time.perf_counter() - t0
                 done += weight
                 continue
@@ -274,12 +278,7 @@ class BakeVisibilityJob(Job):
             bake = TwoSidedBake(scene, points, rec.axes, self.order, self.rays, self.seed,
                                 edges=mesh_edges(rec.triangles, len(points)), pool=directions, closed=closed,
                                 inside=inside)
-            gen = bake.steps()
-            try:
-                for frac in gen:
-                    yield (done + frac * rec.n_vertices) / total
-            finally:
-                gen.close()
+            yield from _scaled(bake.steps(), done, rec.n_vertices, total)
             if not bake.finished:
                 return
             rec.coeffs, rec.back = bake.front, bake.back
@@ -312,55 +311,35 @@ class BakeVisibilityJob(Job):
                 raise BakeDataError("%s changed during the bake; nothing was written" % rec.object_name)
             count = (len(obj.evaluated_get(context.evaluated_depsgraph_get()).data.vertices) if rec.apply_modifiers
                      else len(obj.data.vertices))
-            if rec.refined is not None:
-                if count != rec.n_vertices:
-                    raise BakeDataError("%s: the vertex count changed during the bake; nothing was written"
-                                        % rec.object_name)
-                if not (np.all(np.isfinite(rec.refined.front)) and np.all(np.isfinite(rec.refined.back))):
-                    raise BakeDataError("%s: the bake produced non-finite values; nothing was written"
-                                        % rec.object_name)
-                targets.append((rec, obj))
-                continue
-            if count != rec.n_vertices or rec.coeffs.shape[0] != rec.n_vertices:
+            front, back = (rec.coeffs, rec.back) if rec.refined is None else (rec.refined.front, rec.refined.back)
+            if count != rec.n_vertices or (rec.refined is None and rec.coeffs.shape[0] != rec.n_vertices):
                 raise BakeDataError("%s: the vertex count changed during the bake; nothing was written"
                                     % rec.object_name)
-            if not (np.all(np.isfinite(rec.coeffs)) and np.all(np.isfinite(rec.back))):
+            if not (np.all(np.isfinite(front)) and np.all(np.isfinite(back))):
                 raise BakeDataError("%s: the bake produced non-finite values; nothing was written"
                                     % rec.object_name)
             targets.append((rec, obj))
         stamp = time.strftime("%Y-%m-%dT%H:%M:%S")
         made_single, applied = self._own_meshes(context, targets)
         bake_id = "%s-%d" % (stamp, next(_BAKE_IDS))   # tells bakes within one second apart (draw caches)
+
+        def meta_of(rec, obj):
+            return {"order": self.order, "rays": self.rays, "mode": self.mode, "seconds": float(rec.seconds),
+                    "vertices": rec.n_vertices, "baked_at": stamp,
+                    "geometry_hash": rec.hash or prt_storage.geometry_hash(obj, self.mode), "seed": self.seed,
+                    "rays_traced": int(rec.rays_traced), "placement": rec.placement, "bake_id": bake_id,
+                    "buried_sides": rec.buried[0], "filled_sides": rec.buried[1]}
+        # refined copies are made (new datablocks) before anything of the user's is written
+        copies = prt_refined.make_copies(targets, lambda rec, obj: dict(
+            meta_of(rec, obj), source_hash=rec.source_hash or prt_storage.geometry_hash(obj, "SELF")))
         refined = []
-        copies = {}     # refined copies are made (new datablocks) before anything of the user's is written
-        try:
-            for rec, obj in targets:
-                if rec.refined is not None:
-                    copies[rec.object_name] = prt_refined.make_copy(obj, rec.refine, rec.refined, dict(
-                        order=self.order, rays=self.rays, mode=self.mode, seconds=float(rec.seconds),
-                        baked_at=stamp, geometry_hash=rec.hash or prt_storage.geometry_hash(obj, self.mode),
-                        seed=self.seed, rays_traced=int(rec.rays_traced), placement=rec.placement, bake_id=bake_id,
-                        buried_sides=rec.buried[0], filled_sides=rec.buried[1],
-                        source_hash=rec.source_hash or prt_storage.geometry_hash(obj, "SELF")))
-        except Exception:
-            for copy in copies.values():
-                bpy.data.meshes.remove(copy)
-            raise
         for rec, obj in targets:
-            meta = {
-                "order": self.order, "rays": self.rays, "mode": self.mode, "seconds": float(rec.seconds),
-                "vertices": rec.n_vertices, "baked_at": stamp,
-                "geometry_hash": rec.hash or prt_storage.geometry_hash(obj, self.mode),
-                "seed": self.seed, "rays_traced": int(rec.rays_traced), "placement": rec.placement,
-                "bake_id": bake_id,
-            }
-            meta["buried_sides"], meta["filled_sides"] = rec.buried
             if rec.refined is not None:
                 copy = copies[rec.object_name]
                 prt_refined.attach_copy(obj, copy)
                 refined.append("%s (%d vertices)" % (obj.name, len(copy.vertices)))
             else:
-                prt_storage.write_two_sided(obj.data, rec.coeffs, rec.back, rec.axes, meta)
+                prt_storage.write_two_sided(obj.data, rec.coeffs, rec.back, rec.axes, meta_of(rec, obj))
                 prt_refined.clear_copy(obj.data)
             if rec.buried[1]:
                 self.notes.append(("INFO", "%s: %d vertex sides start inside other geometry; they were "
@@ -370,17 +349,10 @@ class BakeVisibilityJob(Job):
                 self.notes.append(("WARNING", "%s: %d vertices touch only zero-area faces (no normal); "
                                               "they were stored as fully blocked"
                                    % (rec.object_name, rec.invalid_normals)))
-        for holder_name, recs in instances.items():
-            write_instance_bakes(bpy.data.objects[holder_name], {
-                r.instance[1]: (r.instance[2], self.order, r.coeffs, r.back, r.axes, r.evaluated.matrix, bake_id)
-                for r in recs})
+        extra = commit_instances({h: [(r.instance[1], r.instance[2], r.coeffs, r.back, r.axes, r.evaluated.matrix)
+                                      for r in recs] for h, recs in instances.items()}, self.order, bake_id)
         verts = sum(r.n_vertices for r in self.receivers)
         secs = sum(r.seconds for r in self.receivers)
-        extra = ""
-        if instances:
-            extra += "; %d instance%s baked on their instancers (%s)" % (
-                sum(len(v) for v in instances.values()), "" if sum(len(v) for v in instances.values()) == 1 else "s",
-                ", ".join(sorted(instances)))
         if refined:
             extra += "; refined copies: %s" % ", ".join(refined)
         if made_single:
@@ -474,27 +446,15 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0, make_single_
         rec.single_user = obj.data.name in shared
         # of the geometry as gathered (and baked); a mesh made from the evaluated object is hashed at the commit
         rec.hash = None if rec.apply_modifiers else prt_storage.geometry_hash(obj, mode)
-        if refine is not None and rec.placement == "EVALUATED" and not rec.apply_modifiers:
-            rec.refine = prt_refined.gather_source(obj, depsgraph, mode, refine)
-            rec.source_hash = prt_storage.geometry_hash(obj, "SELF")
+        prt_refined.gather_receiver(rec, obj, depsgraph, mode, refine, notes, prt_refined.unit_scale(scene))
         receivers.append(rec)
     inst_parts, inst_keys = [], []
     if mode == "SCENE":
         # Static mesh instances: each is baked at its place (stored on its instancer, instance_storage) when
         # nothing is selected or its instancer is; all of them cast
         inst_parts, left_out, inst_keys = instance_parts(depsgraph, ("STATIC",), with_keys=True)
-        for name, reason in left_out:
-            notes.append(("WARNING", "instance %s left out: %s" % (name, reason)))
-        chosen = {o.name for o in selected}
-        for part, (holder, key) in zip(inst_parts, inst_keys):
-            if selected and holder not in chosen:
-                continue
-            try:
-                validate_mesh(part.vertices, part.triangles, part.name)
-            except InvalidGeometryError as exc:
-                notes.append(("WARNING", "%s skipped: %s" % (part.name, exc)))
-                continue
-            receivers.append(_Receiver.for_instance(part, holder, key))
+        receivers += gather_instances(inst_parts, inst_keys, left_out, {o.name for o in selected}, notes,
+                                      _Receiver.for_instance)
     if not receivers:
         what = ("select mesh objects or set objects' role to %s"
                 % ("Static" if mode == "SCENE" else "Static moving"))
@@ -563,10 +523,10 @@ class SHLIGHT_OT_bake_visibility(JobOperatorMixin, bpy.types.Operator):
                     "baked as evaluated and their modifiers applied; without it they bake on the base mesh, "
                     "which the copies cannot use")
     refine: BoolProperty(
-        name="Refine Large Faces", default=False,
+        name="Refine Large Faces", default=True,
         description="Meshes with edges longer than the scene's Max Edge (SH Light > Visibility Bake) are baked on "
-                    "a refined copy split where the shadows vary; the mesh itself is not changed (the panel's "
-                    "Bake Scene / Bake Self pass the scene's Refine Large Faces, on by default)")
+                    "a refined copy split where the shadows vary; the mesh itself is not changed. Unset, the "
+                    "scene's Refine Large Faces decides (on by default); False bakes every mesh per vertex")
 
     @classmethod
     def poll(cls, context):
@@ -577,7 +537,9 @@ class SHLIGHT_OT_bake_visibility(JobOperatorMixin, bpy.types.Operator):
         return True
 
     def make_job(self, context):
-        refine = prt_refined.options_from(getattr(context.scene, "shl_refine", None)) if self.refine else None
+        # the scene's Refine Large Faces (lengths in metres, through its Unit Scale) unless told otherwise
+        told = self.properties.is_property_set("refine")
+        refine = prt_refined.scene_options(context.scene, self.refine if told else None)
         return make_bake_job(context, self.mode, self.order, self.rays, self.seed, self.make_single_user,
                              self.apply_modifiers, refine)
 
@@ -598,31 +560,16 @@ class SHLIGHT_PT_prt_bake(SubPanel, bpy.types.Panel):
         layout.use_property_decorate = False
         settings = context.scene.shlight
         layout.prop(settings, "bake_rays")
-        refine = getattr(context.scene, "shl_refine", None)
-        if refine is not None:
-            col = layout.column(heading="Refine")
-            col.prop(refine, "enabled", text="Large Faces")
-            sub = col.column(align=True)
-            sub.active = refine.enabled
-            sub.prop(refine, "tolerance")
-            sub.prop(refine, "min_edge")
-            sub.prop(refine, "max_edge")
-            sub.prop(refine, "max_vertices")
+        prt_refined.draw_settings(layout, context.scene)
         row = layout.row(align=True)
         for mode, label, icon in (("SCENE", "Bake Scene", "SCENE_DATA"), ("SELF", "Bake Self", "OBJECT_DATA")):
             op = row.operator(SHLIGHT_OT_bake_visibility.bl_idname, text=label, icon=icon)
-            op.mode, op.order, op.rays = mode, settings.order, settings.bake_rays
-            op.refine = bool(refine is not None and refine.enabled)
+            op.mode, op.order, op.rays = mode, settings.order, settings.bake_rays  # refine: the scene's
         obj = context.object
         if obj is not None and obj.type == "MESH":
             good, message = bake_cache.bake_status(obj, settings.order)
             layout.label(text=message, icon="CHECKMARK" if good else "ERROR")
-            kind = prt_refined.describe(obj)          # per vertex / refined copy, vertices and memory
-            if kind:
-                layout.label(text=kind)
-            if refine is not None and refine.enabled:  # the cost before (re-)baking
-                layout.label(text=prt_refined.cached_estimate(obj, context.evaluated_depsgraph_get(),
-                                                              prt_refined.options_from(refine)))
+            prt_refined.draw_status(layout, context, obj)   # the bake's kind, the cost before (re-)baking
             _draw_mesh_notes(layout, context, obj, settings)
 
 

@@ -20,7 +20,7 @@ import numpy as np
 from bpy.props import BoolProperty, FloatProperty, IntProperty, PointerProperty
 
 from ..bake.refine import RefineOptions
-from ..bake.refined_bake import forced_split_estimate
+from ..bake.refined_bake import RefinedTwoSidedBake, forced_split_estimate
 from . import prt_storage
 from .scene_arrays import matrix_to_numpy
 
@@ -39,22 +39,113 @@ class SHLIGHT_PG_refine(bpy.types.PropertyGroup):
         name="Tolerance", default=RefineOptions.tolerance, min=0.002, max=0.5, precision=3,
         description="An edge is split where the visibility at its midpoint differs from its ends' mean by more "
                     "than this fraction of open sky")
-    min_edge: FloatProperty(name="Min Edge", default=RefineOptions.min_edge, min=0.005, soft_max=2.0,
-                            unit="LENGTH", description="Edges this short are not split")
-    max_edge: FloatProperty(name="Max Edge", default=RefineOptions.max_edge, min=0.01, soft_max=10.0,
-                            unit="LENGTH",
-                            description="Edges longer than this are always split; a mesh with such edges is refined")
+    # metres of the real world (not scene units): the bake divides them by the scene's Unit Scale
+    min_edge: FloatProperty(name="Min Edge (m)", default=RefineOptions.min_edge, min=0.005, soft_max=2.0,
+                            description="Edges this short (in metres: scene units x Unit Scale) are not split")
+    max_edge: FloatProperty(name="Max Edge (m)", default=RefineOptions.max_edge, min=0.01, soft_max=10.0,
+                            description="Edges longer than this (in metres: scene units x Unit Scale) are always "
+                                        "split; a mesh with such edges is refined")
     max_vertices: IntProperty(name="Max Vertices", default=RefineOptions.max_vertices, min=1000,
                               description="Vertex budget of one refined copy (the largest errors are split first)")
 
 
-def options_from(settings):
-    """:class:`RefineOptions` of a ``SHLIGHT_PG_refine`` (None when refinement is off)."""
-    if settings is None or not settings.enabled:
+def unit_scale(scene):
+    """Metres per scene unit (``scene.unit_settings.scale_length``; 1 where unset or not positive)."""
+    units = getattr(scene, "unit_settings", None)
+    scale = float(getattr(units, "scale_length", 1.0) or 1.0)
+    return scale if scale > 0.0 else 1.0
+
+
+def options_from(settings, scale=1.0, enabled=None):
+    """:class:`RefineOptions` of a ``SHLIGHT_PG_refine`` in scene units (its lengths are metres, divided by
+    ``scale`` metres per unit); None when refinement is off (``enabled``: None follows ``settings.enabled``)."""
+    if settings is None or not (settings.enabled if enabled is None else enabled):
         return None
-    return RefineOptions(tolerance=float(settings.tolerance), min_edge=float(settings.min_edge),
-                         max_edge=max(float(settings.max_edge), float(settings.min_edge)),
+    s = float(scale) if scale and scale > 0.0 else 1.0
+    return RefineOptions(tolerance=float(settings.tolerance), min_edge=float(settings.min_edge) / s,
+                         max_edge=max(float(settings.max_edge), float(settings.min_edge)) / s,
                          max_vertices=int(settings.max_vertices))
+
+
+def scene_options(scene, enabled=None):
+    """:func:`options_from` of ``scene.shl_refine`` with the scene's :func:`unit_scale` (None: refinement off)."""
+    return options_from(getattr(scene, "shl_refine", None), unit_scale(scene), enabled)
+
+
+def scale_problem(name, source, options, scale=1.0):
+    """A warning (or None) when refining ``source`` (:class:`RefineSource`) would spend the vertex budget on the
+    forced splits alone: its forced-split estimate exceeds ``options.max_vertices``. Such a mesh is usually in
+    other units than the scene thinks (an OBJ in centimetres read as metres); the sentence says how big it is in
+    metres and what fixes it."""
+    need = int(source.estimate[0])
+    if need <= options.max_vertices:
+        return None
+    lo, hi = source.points.min(axis=0), source.points.max(axis=0)
+    size = float(np.max(hi - lo)) * float(scale)
+    return ("%s is %.4g m across (Unit Scale %.4g m per unit): splitting its edges to Max Edge %.3g m would need "
+            "%d vertices, over the budget of %d, so it was baked per vertex (no shadows inside its large faces). "
+            "If it is not modelled in metres, set Scene Properties > Units > Unit Scale to its metres per unit "
+            "(0.01 for centimetres); else raise Max Edge or Max Vertices"
+            % (name, size, scale, options.max_edge * scale, need, options.max_vertices))
+
+
+def gather_receiver(rec, obj, depsgraph, mode, options, notes, scale=1.0):
+    """Mark the receiver ``rec`` of ``obj`` for a refined bake (``rec.refine``, ``rec.source_hash``) when it has an
+    edge over ``options.max_edge``, it is placed EVALUATED and its forced splits fit the budget (else a warning
+    in ``notes`` and a per-vertex bake, :func:`scale_problem`)."""
+    if options is None or rec.placement != "EVALUATED" or rec.apply_modifiers:
+        return
+    src = gather_source(obj, depsgraph, mode, options)
+    if src is None:
+        return
+    problem = scale_problem(obj.name, src, options, scale)
+    if problem:
+        notes.append(("WARNING", problem))
+        return
+    rec.refine = src
+    rec.source_hash = prt_storage.geometry_hash(obj, "SELF")
+
+
+def bake_receiver(rec, ray_scene, order, rays, seed, pool, closed, options):
+    """Generator: the refined two-sided bake of ``rec.refine`` (fractions in [0, 1]); on finishing, the bake is
+    ``rec.refined`` and ``rec``'s counts are set. Returns True when it finished (False: closed early)."""
+    src = rec.refine
+    bake = RefinedTwoSidedBake(ray_scene, src.points, src.normals, src.triangles, order, rays, seed, pool=pool,
+                               closed=closed, options=options)
+    gen = bake.steps()
+    try:
+        yield from gen
+    finally:
+        gen.close()
+    if not bake.finished:
+        return False
+    rec.refined, rec.buried = bake, bake.buried
+    rec.rays_traced, rec.invalid_normals = bake.rays_traced, bake.invalid_normals
+    return True
+
+
+def budget_note(rec, options):
+    """A warning when the refinement of ``rec`` stopped at the vertex budget, else None."""
+    r = rec.refined.result
+    if not getattr(r, "budget_hit", False):
+        return None
+    return ("%s: the refined copy reached the vertex budget (%d vertices; the largest errors were split first): "
+            "raise Max Vertices or Tolerance, or check the scene's Unit Scale" % (rec.object_name, len(r.points)))
+
+
+def make_copies(targets, meta_of):
+    """:func:`make_copy` of every ``(rec, obj)`` of ``targets`` with a finished refined bake, ``meta_of(rec, obj)``
+    its meta: ``{object name: copy}``; all are removed again when one fails (nothing of the user's is changed)."""
+    copies = {}
+    try:
+        for rec, obj in targets:
+            if rec.refined is not None:
+                copies[rec.object_name] = make_copy(obj, rec.refine, rec.refined, meta_of(rec, obj))
+    except Exception:
+        for copy in copies.values():
+            bpy.data.meshes.remove(copy)
+        raise
+    return copies
 
 
 class RefineSource:
@@ -287,13 +378,19 @@ def describe(obj):
     return "Per vertex: %d vertices, %.1f MB" % (len(obj.data.vertices), mb)
 
 
-def estimate_line(obj, depsgraph, options, mode="SCENE"):
-    """Panel line of the cost before baking ``obj`` (vertices after the forced splits to Max Edge, memory)."""
+def estimate_line(obj, depsgraph, options, mode="SCENE", scale=1.0):
+    """Panel line of the cost before baking ``obj`` (vertices after the forced splits to Max Edge, memory);
+    ``options`` in scene units, ``scale`` metres per unit. Over the budget: what the bake will do and the fix
+    (shorter, :func:`scale_problem` has the full sentence for the report)."""
     src = gather_source(obj, depsgraph, mode, options)
     if src is None:
-        return "Bake: per vertex (%d vertices, no edge over %.2f m)" % (len(obj.data.vertices),
-                                                                        options.max_edge if options else 0.0)
+        return "Bake: per vertex (%d vertices, no edge over %.2f m)" % (
+            len(obj.data.vertices), options.max_edge * scale if options else 0.0)
     nv, nt = src.estimate
+    if nv > options.max_vertices:
+        size = float(np.max(src.points.max(axis=0) - src.points.min(axis=0))) * scale
+        return ("Bake: per vertex: %.4g m across needs %d vertices at Max Edge, over budget; "
+                "check Units > Unit Scale" % (size, nv))
     return "Bake: refined, at least %d vertices, %.1f MB" % (nv, memory_bytes(nv, nt, 4, max(1, len(src.uvs)))
                                                              / 2 ** 20)
 
@@ -301,17 +398,40 @@ def estimate_line(obj, depsgraph, options, mode="SCENE"):
 _estimates = {}
 
 
-def cached_estimate(obj, depsgraph, options):
-    """:func:`estimate_line`, computed again only when the object's geometry, placement or the options change
-    (the panel draws it on every redraw)."""
+def cached_estimate(obj, depsgraph, options, scale=1.0):
+    """:func:`estimate_line`, computed again only when the object's geometry, placement, the options or the unit
+    scale change (the panel draws it on every redraw)."""
     from .bake_cache import geometry_hash
-    key = (obj.session_uid, geometry_hash(obj, "SCENE"), options)
+    key = (obj.session_uid, geometry_hash(obj, "SCENE"), options, scale)
     hit = _estimates.get(obj.session_uid)
     if hit is not None and hit[0] == key:
         return hit[1]
-    line = estimate_line(obj, depsgraph, options)
+    line = estimate_line(obj, depsgraph, options, scale=scale)
     _estimates[obj.session_uid] = (key, line)
     return line
+
+
+def draw_settings(layout, scene):
+    """The Refine Large Faces settings in the Visibility Bake panel."""
+    refine = getattr(scene, "shl_refine", None)
+    if refine is None:
+        return
+    col = layout.column(heading="Refine")
+    col.prop(refine, "enabled", text="Large Faces")
+    sub = col.column(align=True)
+    sub.active = refine.enabled
+    for name in ("tolerance", "min_edge", "max_edge", "max_vertices"):
+        sub.prop(refine, name)
+
+
+def draw_status(layout, context, obj):
+    """Panel lines of ``obj``: its bake's kind (:func:`describe`) and, with refinement on, the cost before baking."""
+    kind = describe(obj)
+    if kind:
+        layout.label(text=kind)
+    options = scene_options(context.scene)
+    if options is not None:
+        layout.label(text=cached_estimate(obj, context.evaluated_depsgraph_get(), options, unit_scale(context.scene)))
 
 
 classes = (SHLIGHT_PG_refine,)
