@@ -90,7 +90,7 @@ def bake(objects):
     fx.select_only([])
     t = time.perf_counter()
     # the panel's Bake Scene: meshes with edges over 1 m are baked on refined copies (no edge splitting here)
-    assert bpy.ops.shlight.bake_visibility(order=ORDER, rays=RAYS, mode="SCENE", refine=True) == {"FINISHED"}
+    assert bpy.ops.shlight.bake_visibility(order=ORDER, rays=RAYS, mode="SCENE") == {"FINISHED"}   # the scene's setting
     return time.perf_counter() - t
 
 

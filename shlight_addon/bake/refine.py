@@ -138,6 +138,22 @@ def _split(triangles, parent, bary, tri_edges, marked, mid_vertex):
     return np.concatenate(out_t), np.concatenate(out_p), np.concatenate(out_b)
 
 
+def first_points(points, normals, triangles, options=RefineOptions()):
+    """``(points (n, 3), normals (n, 3))`` that :func:`refine_steps` asks to bake first (the midpoints of every
+    edge longer than ``min_edge``), known before the vertices' own bake: a caller may bake them alongside it.
+    Empty when the refinement would ask for nothing."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    n = _unit(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
+    tris = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    if options.max_levels < 1 or not len(tris) or options.max_vertices - len(p) <= 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    pairs, _ = _edges(tris)
+    length = np.linalg.norm(p[pairs[:, 0]] - p[pairs[:, 1]], axis=1)
+    cand = np.flatnonzero(length > options.min_edge)
+    a, b = pairs[cand, 0], pairs[cand, 1]
+    return 0.5 * (p[a] + p[b]), _unit(n[a] + n[b])
+
+
 def refine_steps(points, normals, triangles, coeffs, options=RefineOptions(), with_ends=False):
     """The refinement as a coroutine, for callers that bake in steps (progress, cancel).
 

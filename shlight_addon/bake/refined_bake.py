@@ -13,10 +13,107 @@ baked by the same two-sided code path.
 Pure numpy + embreex (no bpy); :meth:`RefinedTwoSidedBake.steps` yields the fraction done, like
 :class:`.two_sided.TwoSidedBake`, so a job shows progress and Esc closes it.
 """
+from concurrent.futures import ThreadPoolExecutor, wait
+from math import pi
+
 import numpy as np
 
-from .refine import RefineOptions, refine_steps
-from .two_sided import TwoSidedBake, mesh_edges, vertex_axes
+from .refine import RefineOptions, first_points, refine_steps
+from .two_sided import (BACKFACE_THRESHOLD, SCREEN_VISIBLE, VALIDITY_RAYS, TwoSidedBake, mesh_edges, side_validity,
+                        vertex_axes)
+from .visibility_bake import VisibilityBake
+
+_helper = None      # one thread that hands buried-side tests to the shared ray workers (it only waits on them)
+
+
+def _helper_thread():
+    global _helper
+    if _helper is None:
+        _helper = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shlight-refine")
+    return _helper
+
+
+def _together(gens):
+    """Step several bake generators in turn (their chunks then share the worker queue); yields the mean fraction.
+    All are closed at the end or on close."""
+    fracs = [0.0] * len(gens)
+    live = list(range(len(gens)))
+    try:
+        while live:
+            for i in list(live):
+                try:
+                    fracs[i] = next(gens[i])
+                except StopIteration:
+                    live.remove(i)
+                    fracs[i] = 1.0
+            yield sum(fracs) / len(fracs)
+    finally:
+        for g in gens:
+            g.close()
+
+
+class _LevelBake:
+    """Both sides of one level's new points in one visibility pipeline (rows ``0..n-1`` the side around the axis,
+    ``n..2n-1`` the other), with the buried-side test of each finished chunk's screened sides
+    (:func:`.two_sided.side_validity`, the :class:`.two_sided.TwoSidedBake` screen ``DC < SCREEN_VISIBLE``) handed
+    to the workers while later chunks trace: no wait between the sides, nor between tracing and the test.
+    After :meth:`steps`: ``front``/``back (n, K)``, ``front_ok``/``back_ok (n,)``, ``rays_traced``,
+    ``validity_traced``, ``finished``."""
+
+    def __init__(self, owner, points, axes):
+        self.owner = owner
+        self.points = np.asarray(points, np.float64)
+        self.axes = np.asarray(axes, np.float64)
+        n = len(self.points)
+        self.vis = VisibilityBake(owner.scene, np.vstack([self.points, self.points]),
+                                  np.vstack([self.axes, -self.axes]), owner.order, owner.rays, owner.seed,
+                                  pool=owner.pool)
+        self.ok = np.ones(2 * n, bool)
+        self.rays_traced = self.validity_traced = 0
+        self.front = self.back = self.front_ok = self.back_ok = None
+        self.finished = False
+
+    def _test(self, rows):
+        n = len(self.points)
+        sign = np.where(rows < n, 1.0, -1.0)[:, None]
+        idx = rows % n
+        only_front = np.stack([np.ones(len(rows), bool), np.zeros(len(rows), bool)])
+        ok, _b, _f, _g = side_validity(self.owner.scene, self.points[idx], sign * self.axes[idx], VALIDITY_RAYS,
+                                       BACKFACE_THRESHOLD, self.owner.closed, only_front)
+        return rows, ok
+
+    def steps(self):
+        jobs = []
+
+        def screen(start, stop):
+            dc = self.vis.coeffs[start:stop, 0] / np.sqrt(pi)
+            rows = start + np.flatnonzero(dc < SCREEN_VISIBLE)
+            if len(rows):
+                self.validity_traced += len(rows) * VALIDITY_RAYS
+                jobs.append(_helper_thread().submit(self._test, rows))
+
+        gen = self.vis.steps(on_chunk=screen)
+        try:
+            for frac in gen:
+                yield 0.95 * frac
+        finally:
+            gen.close()
+            if not self.vis.finished:
+                for job in jobs:
+                    job.cancel()
+            wait(jobs)
+        if not self.vis.finished:
+            return
+        for job in jobs:
+            rows, ok = job.result()
+            self.ok[rows] = ok
+        n = len(self.points)
+        c = self.vis.coeffs
+        self.front, self.back = c[:n], c[n:]
+        self.front_ok, self.back_ok = self.ok[:n], self.ok[n:]
+        self.rays_traced = self.vis.rays_traced
+        self.finished = True
+        yield 1.0
 
 
 def forced_split_estimate(points, triangles, max_edge):
@@ -74,14 +171,15 @@ class RefinedTwoSidedBake:
     def steps(self):
         axes, inside = vertex_axes(self.points, self.triangles, self.normals, with_inside=True)
         base = self._side_bake(self.points, axes, mesh_edges(self.triangles, len(self.points)), inside)
-        share = 0.35            # of the progress bar: the input vertices (the levels share the rest)
-        gen = base.steps()
-        try:
-            for frac in gen:
-                yield share * frac
-        finally:
-            gen.close()
-        if not base.finished:
+        self.pool = base.sides[0].pool          # the levels reuse the direction pool
+        share = 0.35            # of the progress bar: the input vertices and the first level's points
+        # the first level's points (every long edge's midpoint) do not depend on the vertices' bake: they are
+        # traced alongside it, in the same worker queue, so neither waits for the other's last chunks
+        first = first_points(self.points, axes, self.triangles, self.options)
+        early = _LevelBake(self, *first) if len(first[0]) else None
+        for frac in _together([base.steps()] + ([early.steps()] if early is not None else [])):
+            yield share * frac
+        if not base.finished or (early is not None and not early.finished):
             return
         self.rays_traced = base.rays_traced
         self.first_hit_traced = base.validity_traced
@@ -96,15 +194,18 @@ class RefinedTwoSidedBake:
             request = next(refine)
             while True:
                 level, pts, nrm, end_mean = request
-                mid = self._side_bake(pts, nrm)
-                gen = mid.steps()
-                try:
-                    for frac in gen:
-                        yield share + (1.0 - share) * min(1.0, (level + frac) / levels)
-                finally:
-                    gen.close()
-                if not mid.finished:
-                    return
+                if early is not None and np.array_equal(pts, early.points) and np.array_equal(nrm, early.axes):
+                    mid, early = early, None        # baked already, alongside the vertices
+                else:
+                    mid = _LevelBake(self, pts, nrm)
+                    gen = mid.steps()
+                    try:
+                        for frac in gen:
+                            yield share + (1.0 - share) * min(1.0, (level + frac) / levels)
+                    finally:
+                        gen.close()
+                    if not mid.finished:
+                        return
                 self.rays_traced += mid.rays_traced
                 self.first_hit_traced += mid.validity_traced
                 front, back = mid.front.astype(np.float64), mid.back.astype(np.float64)

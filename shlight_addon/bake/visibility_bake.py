@@ -215,23 +215,26 @@ class VisibilityBake:
         self.project_chunk(hit, traced, counts, start, stop)
         return stop - start, len(origins), (t1 - t0, t2 - t1, thread_time() - t2)
 
-    def _collect(self, future):
+    def _collect(self, future, span=None, on_chunk=None):
         verts, traced, cpu = future.result()
         self.rays_traced += traced
         for key, seconds in zip(("generate", "trace", "project"), cpu):
             self.cpu_seconds[key] += seconds
+        if on_chunk is not None:
+            on_chunk(*span)
         return verts
 
     # -- drivers ----------------------------------------------------------------------------------
-    def steps(self):
+    def steps(self, on_chunk=None):
         """Generator: runs the chunks on the worker threads, yields the finished fraction in [0, 1].
 
         Closing the generator early (cancel) drops the pending chunks and waits for the running ones;
-        :attr:`coeffs` is then incomplete and :attr:`finished` False.
+        :attr:`coeffs` is then incomplete and :attr:`finished` False. ``on_chunk(start, stop)`` is called on
+        this thread as each chunk's ``coeffs[start:stop]`` is ready (in chunk order), while later chunks trace.
         """
         pool = thread_pool()
         in_flight = 2 * thread_count()
-        pending = deque()
+        pending, spans = deque(), deque()
         done = 0
         total = max(1, self.n_vertices)
         chunks = self.chunks()
@@ -248,13 +251,14 @@ class VisibilityBake:
                         self.cpu_seconds["generate"] += thread_time() - t0
                 for i, (start, stop) in enumerate(chunks):
                     pending.append(pool.submit(self._work, start, stop, ahead[i] if i < len(ahead) else None))
+                    spans.append((start, stop))
                     if i < len(ahead):
                         ahead[i] = None  # the worker holds it now
                     if len(pending) >= in_flight:
-                        done += self._collect(pending.popleft())
+                        done += self._collect(pending.popleft(), spans.popleft(), on_chunk)
                         yield done / total
                 while pending:
-                    done += self._collect(pending.popleft())
+                    done += self._collect(pending.popleft(), spans.popleft(), on_chunk)
                     yield done / total
                 self.finished = True
             finally:
