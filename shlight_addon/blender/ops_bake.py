@@ -15,8 +15,8 @@ count (subdivision, ...), each original vertex is moved along its normal onto th
 its original normal, and is baked there against the evaluated casters ("SNAPPED"; vertices with no
 surface in reach stay at their original position).
 
-Large faces (``refine``, the panel's Refine Large Faces): a receiver placed "EVALUATED" whose corner-split
-evaluated mesh has an edge longer than ``refine.max_edge`` is baked on a refined copy instead
+Large faces (``refine``; unset: the scene's Refine Large Faces, metres through its Unit Scale): a receiver placed
+"EVALUATED" whose corner-split evaluated mesh has an edge longer than Max Edge is baked on a refined copy
 (``prt_refined``, ``..bake.refined_bake``; same two-sided path, progress and Esc); the commit writes the copy and
 drops the mesh's own PRT attributes; a per-vertex bake unlinks an older copy.
 
