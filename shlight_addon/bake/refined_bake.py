@@ -21,7 +21,7 @@ import numpy as np
 from .refine import RefineOptions, first_points, refine_steps
 from .two_sided import (BACKFACE_THRESHOLD, SCREEN_VISIBLE, VALIDITY_RAYS, TwoSidedBake, mesh_edges, side_validity,
                         vertex_axes)
-from .visibility_bake import VisibilityBake
+from .visibility_bake import POOL_SIZE, VisibilityBake
 
 _helper = None      # one thread that hands buried-side tests to the shared ray workers (it only waits on them)
 
@@ -54,7 +54,7 @@ def _together(gens):
 
 class _LevelBake:
     """Both sides of one level's new points in one visibility pipeline (rows ``0..n-1`` the side around the axis,
-    ``n..2n-1`` the other), with the buried-side test of each finished chunk's screened sides
+    ``offset..offset+n-1`` the other), with the buried-side test of each finished chunk's screened sides
     (:func:`.two_sided.side_validity`, the :class:`.two_sided.TwoSidedBake` screen ``DC < SCREEN_VISIBLE``) handed
     to the workers while later chunks trace: no wait between the sides, nor between tracing and the test.
     After :meth:`steps`: ``front``/``back (n, K)``, ``front_ok``/``back_ok (n,)``, ``rays_traced``,
@@ -65,18 +65,22 @@ class _LevelBake:
         self.points = np.asarray(points, np.float64)
         self.axes = np.asarray(axes, np.float64)
         n = len(self.points)
-        self.vis = VisibilityBake(owner.scene, np.vstack([self.points, self.points]),
-                                  np.vstack([self.axes, -self.axes]), owner.order, owner.rays, owner.seed,
+        # the other side's rows start at a multiple of the pool size, so both sides of a point use one direction
+        # set (split by the axis, as TwoSidedBake's sides do); the rows between have no normal and trace nothing
+        size = owner.pool.size if owner.pool is not None else POOL_SIZE
+        self.offset = -(-n // size) * size
+        gap = np.zeros((self.offset - n, 3))
+        self.vis = VisibilityBake(owner.scene, np.vstack([self.points, gap, self.points]),
+                                  np.vstack([self.axes, gap, -self.axes]), owner.order, owner.rays, owner.seed,
                                   pool=owner.pool)
-        self.ok = np.ones(2 * n, bool)
+        self.ok = np.ones(self.offset + n, bool)
         self.rays_traced = self.validity_traced = 0
         self.front = self.back = self.front_ok = self.back_ok = None
         self.finished = False
 
     def _test(self, rows):
-        n = len(self.points)
-        sign = np.where(rows < n, 1.0, -1.0)[:, None]
-        idx = rows % n
+        sign = np.where(rows < self.offset, 1.0, -1.0)[:, None]
+        idx = np.where(rows < self.offset, rows, rows - self.offset)
         only_front = np.stack([np.ones(len(rows), bool), np.zeros(len(rows), bool)])
         ok, _b, _f, _g = side_validity(self.owner.scene, self.points[idx], sign * self.axes[idx], VALIDITY_RAYS,
                                        BACKFACE_THRESHOLD, self.owner.closed, only_front)
@@ -88,6 +92,7 @@ class _LevelBake:
         def screen(start, stop):
             dc = self.vis.coeffs[start:stop, 0] / np.sqrt(pi)
             rows = start + np.flatnonzero(dc < SCREEN_VISIBLE)
+            rows = rows[(rows < len(self.points)) | (rows >= self.offset)]     # not the gap
             if len(rows):
                 self.validity_traced += len(rows) * VALIDITY_RAYS
                 jobs.append(_helper_thread().submit(self._test, rows))
@@ -107,10 +112,10 @@ class _LevelBake:
         for job in jobs:
             rows, ok = job.result()
             self.ok[rows] = ok
-        n = len(self.points)
+        n, o = len(self.points), self.offset
         c = self.vis.coeffs
-        self.front, self.back = c[:n], c[n:]
-        self.front_ok, self.back_ok = self.ok[:n], self.ok[n:]
+        self.front, self.back = c[:n], c[o:]
+        self.front_ok, self.back_ok = self.ok[:n], self.ok[o:]
         self.rays_traced = self.vis.rays_traced
         self.finished = True
         yield 1.0
