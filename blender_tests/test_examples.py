@@ -133,10 +133,12 @@ def test_bake_all_then_render_preview(blank, tmp_path):
 
     bpy.ops.wm.open_mainfile(filepath=str(blend))  # what the script saved
     floor, box = bpy.data.objects[names["floor"]], bpy.data.objects[names["box"]]
+    from shlight_addon.blender.prt_refined import drawn_copy
+    assert drawn_copy(box) is not None and drawn_copy(floor) is None   # the box's 1.13 m diagonals: refined
     for ob in (floor, box):
         ok, msg = prt_storage.bake_status(ob, 4)
         assert ok, (ob.name, msg)
-        meta = prt_storage.read_meta(ob.data)
+        meta = prt_storage.read_meta(drawn_copy(ob) or ob.data)     # the mesh that is drawn holds the bake
         assert meta["order"] == 4 and meta["rays"] == 128 and meta["mode"] == "SCENE"
     vis = prt_storage.read_visibility(floor.data)
     assert vis.shape == (len(floor.data.vertices), 16)
