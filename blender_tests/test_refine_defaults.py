@@ -56,15 +56,21 @@ def test_lengths_are_metres_through_the_unit_scale(blank):
     2,000,000 budget: the job bakes it per vertex and says why and what fixes it (the panel line too); at Unit
     Scale 0.01 (20 m, centimetres) Max Edge 1 m is 100 units: sides of 20 pieces -> 32, diagonal 28.3 -> 32."""
     floor = _plane(2000.0)
-    select_only(floor)
+    crate = box_mesh("Crate", (0.0, 0.0, 0.0), (30.0, 30.0, 30.0))   # 30 m at Unit Scale 1: refined alone
+    crate.shlight.role = "STATIC"
+    select_only(floor, crate)
     dg = bpy.context.evaluated_depsgraph_get()
     options = prt_refined.scene_options(blank)
     assert options.max_edge == pytest.approx(1.0)
     job = make_bake_job(bpy.context, "SCENE", 2, 32, refine=options)
-    assert job.receivers[0].refine is None
+    # the scene is at a wrong scale: every mesh of the bake per vertex (the crate too), one warning with the fix
+    assert [r.refine for r in job.receivers] == [None, None]
     warnings = [text for level, text in job.notes if level == "WARNING"]
     assert len(warnings) == 1 and "2000 m across" in warnings[0] and "Unit Scale" in warnings[0], warnings
-    assert "baked per vertex" in warnings[0] and str(_quad_vertices(2048, 4096)) in warnings[0], warnings
+    assert "per vertex" in warnings[0] and str(_quad_vertices(2048, 4096)) in warnings[0], warnings
+    select_only(crate)
+    assert make_bake_job(bpy.context, "SCENE", 2, 32, refine=options).receivers[0].refine is not None
+    select_only(floor)
     line = prt_refined.estimate_line(floor, dg, options, scale=1.0)
     assert line.startswith("Bake: per vertex") and "Unit Scale" in line, line
 

@@ -409,7 +409,7 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0, make_single_
         candidates = selected
     else:
         candidates = objects_with_role(scene, "STATIC" if mode == "SCENE" else "STATIC_MOVING", view_layer)
-    receivers, skipped, seen_meshes = [], [], {}
+    receivers, skipped, seen_meshes, problems = [], [], {}, []
     shared = {}
     if mode == "SCENE":
         shared = shared_mesh_groups([o for o in candidates if o.type == "MESH" and o.data is not None], scene)
@@ -446,8 +446,9 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0, make_single_
         rec.single_user = obj.data.name in shared
         # of the geometry as gathered (and baked); a mesh made from the evaluated object is hashed at the commit
         rec.hash = None if rec.apply_modifiers else prt_storage.geometry_hash(obj, mode)
-        prt_refined.gather_receiver(rec, obj, depsgraph, mode, refine, notes, prt_refined.unit_scale(scene))
+        prt_refined.gather_receiver(rec, obj, depsgraph, mode, refine, problems, prt_refined.unit_scale(scene))
         receivers.append(rec)
+    prt_refined.per_vertex_if_misscaled(receivers, problems, notes)
     inst_parts, inst_keys = [], []
     if mode == "SCENE":
         # Static mesh instances: each is baked at its place (stored on its instancer, instance_storage) when

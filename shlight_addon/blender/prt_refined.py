@@ -83,16 +83,17 @@ def scale_problem(name, source, options, scale=1.0):
     lo, hi = source.points.min(axis=0), source.points.max(axis=0)
     size = float(np.max(hi - lo)) * float(scale)
     return ("%s is %.4g m across (Unit Scale %.4g m per unit): splitting its edges to Max Edge %.3g m would need "
-            "%d vertices, over the budget of %d, so it was baked per vertex (no shadows inside its large faces). "
+            "%d vertices, over the budget of %d, so this bake was made per vertex for every mesh (no shadows inside "
+            "large faces; a scene at a wrong scale is baked one way throughout). "
             "If it is not modelled in metres, set Scene Properties > Units > Unit Scale to its metres per unit "
             "(0.01 for centimetres); else raise Max Edge or Max Vertices"
             % (name, size, scale, options.max_edge * scale, need, options.max_vertices))
 
 
-def gather_receiver(rec, obj, depsgraph, mode, options, notes, scale=1.0):
+def gather_receiver(rec, obj, depsgraph, mode, options, problems, scale=1.0):
     """Mark the receiver ``rec`` of ``obj`` for a refined bake (``rec.refine``, ``rec.source_hash``) when it has an
-    edge over ``options.max_edge``, it is placed EVALUATED and its forced splits fit the budget (else a warning
-    in ``notes`` and a per-vertex bake, :func:`scale_problem`)."""
+    edge over ``options.max_edge`` and it is placed EVALUATED. When its forced splits pass the budget the sentence
+    of :func:`scale_problem` goes to ``problems`` (see :func:`per_vertex_if_misscaled`)."""
     if options is None or rec.placement != "EVALUATED" or rec.apply_modifiers:
         return
     src = gather_source(obj, depsgraph, mode, options)
@@ -100,10 +101,21 @@ def gather_receiver(rec, obj, depsgraph, mode, options, notes, scale=1.0):
         return
     problem = scale_problem(obj.name, src, options, scale)
     if problem:
-        notes.append(("WARNING", problem))
+        problems.append(problem)
         return
     rec.refine = src
     rec.source_hash = prt_storage.geometry_hash(obj, "SELF")
+
+
+def per_vertex_if_misscaled(receivers, problems, notes):
+    """A mesh whose forced splits pass the budget means the scene is at a wrong scale: then every receiver of the
+    bake is baked per vertex (one way throughout: an object and its copy as an instance, or a room and the crates
+    in it, bake alike) and each problem is a warning in ``notes``."""
+    if not problems:
+        return
+    for rec in receivers:
+        rec.refine = rec.source_hash = None
+    notes += [("WARNING", problem) for problem in problems]
 
 
 def bake_receiver(rec, ray_scene, order, rays, seed, pool, closed, options):
