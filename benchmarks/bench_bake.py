@@ -26,13 +26,17 @@ Prints one JSON object on the last line:
   (output array included, scene excluded); ``mem_1m_scene_mb`` the Embree scene's; ``mem_1m_tracemalloc_mb``
   the peak of Python/numpy allocations during the bake.
 * ``refined``: the refined bake (issue 19, ``bake/refined_bake.py``) of the blocky terrain of
-  ``blender_tests/test_refined_cycles.py`` (1 m cubes, as it comes): ``rays_per_s`` = visibility rays traced /
-  wall time of the core (``RefinedTwoSidedBake``: two-sided bakes of the corner-split vertices and of every
-  level's midpoints, buried-side tests and refinement included), ``raw_rays_per_s`` the same number of rays
-  (both sides of the copy's vertices, the bake's own generator) on the same scene through raw ``occluded``,
-  ``ratio`` their quotient (goal >= 0.85); ``extra_mb`` peak RSS growth of the core bake, ``copy_mb`` what the
-  copy holds (``prt_refined.memory_bytes``); ``op_s`` the operator's wall time (refine on) against
-  ``split_op_s``, a per-vertex bake of the terrain with every edge split to 0.25 m, and their vertex counts.
+  ``blender_tests/test_refined_cycles.py`` (1 m cubes, as it comes). Every ray the core (``RefinedTwoSidedBake``:
+  two-sided bakes of the corner-split vertices and of every level's midpoints, buried-side tests, refinement)
+  traces is recorded once (``RecordingScene``: ``occluded_rays`` visibility, ``first_hit_rays`` buried-side and
+  surface-search queries), then, ``REPEATS`` times side by side (raw, core, raw), exactly those rays are traced
+  again through raw threaded embreex (``replay_raw``): ``ratio`` = median of mean raw time / core time (goal >=
+  0.85), ``rays_per_s`` / ``raw_rays_per_s`` all recorded rays over the median times. ``peak_array_mb``: peak
+  of the Python/numpy allocations (tracemalloc) during the core bake, against ``split_peak_array_mb`` for the
+  per-vertex core bake of the terrain with every edge split to 0.25 m; ``copy_mb`` what the copy holds
+  (``prt_refined.memory_bytes``) against ``split_mb``; ``op_s`` the operator's wall time (refine on) against
+  ``split_op_s`` (the pre-split mesh per vertex), and their vertex counts. ``--only-refined`` runs this part
+  alone, ``--no-refined`` leaves it out.
 """
 import json
 import os
