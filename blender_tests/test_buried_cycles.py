@@ -1,12 +1,13 @@
 """Buried vertices against Cycles (direct light): a floor with a box pushed into it.
 
 The floor's vertices under the box start their upper rays inside the box (they first hit its back faces):
-the bake marks those sides invalid and re-bakes them at the visible surface point nearest them (the foot of
-the box's wall along their edges to valid neighbours; deeper ones take their neighbours' values,
-``bake/two_sided.py``). Without that they bake as fully blocked and every floor triangle reaching under the
-box darkens its visible part. Metric: the floor's pixels within 10 cm of the box against the floor's pixels
-elsewhere, each as mean |ours - Cycles| over the region's mean Cycles pixel; near may exceed far by at most
-2 percentage points.
+the bake marks those sides invalid and gives them the value whose interpolation along their edges to valid
+neighbours best matches the visibility baked on those edges' visible parts (FIT; deeper ones take their
+neighbours' values, ``bake/two_sided.py``). Without that they bake as fully blocked and every floor triangle
+reaching under the box darkens its visible part. Metric: the floor's pixels within 10 cm of the box against the
+floor's pixels elsewhere, each as mean |ours - Cycles| over the region's mean Cycles pixel; near may exceed far
+by at most 2 percentage points. The same rule for the demo room's wall around its door (contact sides: a trim
+plate 7 mm in front of the wall's vertices, the wall's bottom edge 1 mm under the floor).
 """
 import os
 import sys
@@ -88,9 +89,10 @@ def region_errors(scene, cycles, near, far):
     return out
 
 
-@pytest.mark.xfail(strict=True, reason="not reached: near 4.4% vs far 1.4% of the region's mean (3.1 points over; "
-                   "8.6% with the neighbour fill, 11.0% untreated): the contact shadow at the box's foot is finer "
-                   "than the floor's 10 cm vertices (docs/decisions.md, Two-sided visibility)")
+@pytest.mark.xfail(strict=True, reason="not reached: near 4.2% vs far 1.35% of the region's mean (2.9 points over; MOVE "
+                   "4.4%, FILL 8.6%, untreated 11.0%): what is left is the 10 cm vertices' interpolation of the contact "
+                   "shadow and of the box's sun-shadow edge, not the buried vertices (the same floor at 2 cm vertices: "
+                   "near 2.3% vs far 1.1%; docs/decisions.md, Buried vertices against Cycles)")
 def test_floor_around_a_box_pushed_into_it_matches_cycles(blank, tmp_path):
     require_gpu()
     scene = blank
@@ -104,3 +106,72 @@ def test_floor_around_a_box_pushed_into_it_matches_cycles(blank, tmp_path):
     cycles = render_cycles(scene, str(tmp_path / "c.exr"), samples=64)
     err_near, err_far = region_errors(scene, cycles, near, far)
     assert err_near <= err_far + 0.02, (err_near, err_far)
+
+
+#: the door test's view: inside the demo room, looking at the door in its -x end wall (x = 0.5 m)
+DOOR_W, DOOR_H = 128, 96
+DOOR_EYE, DOOR_TARGET, DOOR_LENS = (3.2, -0.9, 1.3), (-0.5, 0.0, 0.9), 20.0
+#: the holodeck's materials of the door and its recess (trim plate, frame, leaves, inset, screens)
+DOOR_PARTS = ("doorframe", "door", "doorinset", "holdeck_material", "screens")
+WALL_MATERIAL = "holodeckwirefrane"
+
+
+def door_regions(room, view, proj):
+    """``(near, far)`` (H, W) bool masks, rows bottom-up, from the room's own geometry (Embree first hits): the
+    end wall's pixels (wall material, normal along x, x < 0.6 m) within 10 cm of the door parts' extent in the
+    wall plane (y, z), and its pixels farther away."""
+    m = room.data
+    m.calc_loop_triangles()
+    names = [s.name if s else "" for s in m.materials]
+    co = np.array([v.co[:] for v in m.vertices])
+    t = np.array([lt.vertices[:] for lt in m.loop_triangles])
+    mat = np.array([names[lt.material_index] for lt in m.loop_triangles])
+    normal_x = np.array([abs(lt.normal[0]) for lt in m.loop_triangles])
+    part = np.isin(mat, DOOR_PARTS)
+    lo, hi = co[t[part]].reshape(-1, 3).min(0), co[t[part]].reshape(-1, 3).max(0)
+    o, d = camera_rays(view, proj, DOOR_W, DOOR_H)
+    prim, dist, _ = RayScene(co, t).intersect(o, d)
+    hit = prim >= 0
+    k = np.maximum(prim, 0)
+    p = o + d * np.where(hit, dist, 0.0)[:, None]
+    wall = hit & (mat[k] == WALL_MATERIAL) & (normal_x[k] > 0.9) & (p[:, 0] < 0.6)
+    gap = np.linalg.norm(np.maximum(np.maximum(lo[1:] - p[:, 1:], p[:, 1:] - hi[1:]), 0.0), axis=1)
+    return (wall & (gap < 0.10)).reshape(DOOR_H, DOOR_W), (wall & (gap >= 0.10)).reshape(DOOR_H, DOOR_W)
+
+
+def test_demo_room_wall_around_the_door_matches_cycles(blank, tmp_path):
+    """The demo room's door (its trim plate stands 7 mm proud of the wall, over the wall's hole edge; the
+    wall's bottom edge runs 1 mm under the floor): the end wall's pixels within 10 cm of the door differ from
+    Cycles (direct light: the demo's courtyard world, sun and lamp; white diffuse) by no more than 2 points
+    more than the wall's other pixels. The room is baked as the demo bakes it (Scene mode, Refine Large Faces,
+    256 rays). The wall vertices at the plate's edge and under the floor are contact sides (half their rays
+    hit geometry a few millimetres away): their point value is refitted to their edges' visible parts, and the
+    refined copy's new points there take their ends' mean; without that the wall around the door showed a
+    dark halo (18.0% near against 5.2% elsewhere, 160 x 120, 128 spp) and the floor-wall junction a dark line."""
+    require_gpu()
+    from scene_fixtures_invariance import demo_room
+    from demo_reference import white_diffuse
+    room, _ = demo_room(crates=())
+    scene = bpy.context.scene
+    look_at_camera(scene, DOOR_EYE, DOOR_TARGET, lens=DOOR_LENS)
+    scene.render.resolution_x, scene.render.resolution_y = DOOR_W, DOOR_H
+    scene.render.resolution_percentage = 100
+    scene.view_settings.view_transform = "Standard"
+    dg = bpy.context.evaluated_depsgraph_get()
+    view, proj = draw.camera_matrices(scene, dg, DOOR_W, DOOR_H)
+    near, far = door_regions(room, view, proj)
+    assert near.sum() > 300 and far.sum() > 2000, (near.sum(), far.sum())
+    room.data.materials.clear()
+    room.data.materials.append(white_diffuse())
+    select_only(room)
+    assert bpy.ops.shlight.bake_visibility(order=4, rays=256, mode="SCENE", refine=True) == {"FINISHED"}
+    assert room.data.shl_refined is not None             # baked on a refined copy, as the demo's room is
+    draw.clear_caches()
+    ours, _depth, _ = draw.render_offscreen(bpy.context.evaluated_depsgraph_get(), view, proj, DOOR_W, DOOR_H,
+                                            draw.DrawSettings(4, "HDE", "SHADED", "CAPS"))
+    cycles = render_cycles(scene, str(tmp_path / "door.exr"), samples=64)
+    err = []
+    for mask in (near, far):
+        err.append(float(np.abs(ours[..., :3] - cycles[..., :3])[mask].mean() / cycles[..., :3][mask].mean()))
+    print("door: wall within 10 cm %.4f, elsewhere %.4f" % tuple(err))
+    assert err[0] <= err[1] + 0.02, err

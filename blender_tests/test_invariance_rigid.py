@@ -81,13 +81,11 @@ def _courtyard_world():
 @pytest.mark.skipif(not embree_status()[0], reason="embreex missing")
 @pytest.mark.parametrize("scene_name", [
     "demo_room",
-    # the raw holodeck has vertices on other geometry (buried / coplanar: issue 18's trap 4, the bake's part):
-    # rounding after the motion flips their rays' start between inside and outside, so a few vertices bake 0
-    # on one side and open on the other (DC 0 <-> 0.62 at (50, 186.7, 50) cm), and the large triangles spread
-    # it: 1.47% at 1024 rays, 1.09% at 4096 (rotation about z alone: 0.73%; seed vs seed 0.22%)
-    pytest.param("holodeck", marks=pytest.mark.xfail(reason="buried vertices flip under a rigid motion (issue 18 "
-                                                             "trap 4, fixed by the bake's buried-vertex handling)",
-                                                      strict=False)),
+    # the raw holodeck has wall vertices right behind its door's trim plate (7 mm in front of them): rounding after
+    # the motion flipped some of their rays between hitting the plate and passing it (DC 0 <-> 0.62 at (50, 186.7,
+    # 50) cm) and the large triangles spread it (1.47% at 1024 rays); as contact sides they are refitted to their
+    # edges' visible parts (bake/two_sided.py): 0.77% (seed vs seed 0.28%)
+    "holodeck",
 ])
 def test_rigid_motion_invariance(scene_name):
     if scene_name == "demo_room":

@@ -23,10 +23,14 @@ SPLIT_RAYS = 1024
 
 @pytest.mark.parametrize("scene_name", [
     "demo_room",
-    # the raw holodeck's vertices on other geometry (issue 18 trap 4) bake 0 or open depending on their ray set,
-    # which the cut deals out anew: 1.18% at 1024 rays (test_invariance_rigid has the details)
-    pytest.param("holodeck", marks=pytest.mark.xfail(reason="buried vertices bake 0 or open by their ray set "
-                                                             "(issue 18 trap 4, the bake's part)", strict=False)),
+    # the raw holodeck: 1.18% at 1024 rays (seed vs seed 0.28%). Of it, 0.50% is the draw's: the two halves drawn
+    # with the unsplit bake's own per-vertex values (bmesh carries the attributes; every coefficient and axis
+    # equal) already differ by 0.50%, a uniform darkening of one wall of the smaller half; re-baking the halves
+    # adds 0.71% against that (noise, and the vertices on the cut, whose copies each take the axis and the
+    # neighbours of their own half). Flat shaded: 0.71% in all.
+    pytest.param("holodeck", marks=pytest.mark.xfail(reason="0.50% of the 1.18% comes from drawing the same values "
+                                                             "on two objects (the draw's), the rest from the cut's "
+                                                             "vertices and the bake's noise", strict=False)),
 ])
 def test_split_receiver_invariance(scene_name):
     if scene_name == "demo_room":

@@ -131,17 +131,18 @@ def test_fill_takes_the_same_side_of_valid_neighbours():
     assert filled.sum() == 2
 
 
-def test_buried_floor_vertices_are_baked_at_the_visible_surface(blank):
-    """A floor (10 cm grid) with a closed box pushed 15 cm into it: the floor vertices under the box are found
-    buried (their upper rays first hit the box's back faces); those next to the outside are re-baked at the
-    foot of the box's wall, whose visible fraction of the upper hemisphere independent random casts give
-    (DC = sqrt(pi) x visible fraction); the one-sided bake left them fully blocked (DC 0)."""
+BOX_LO, BOX_HI = np.array([-0.33, -0.27, -0.15]), np.array([0.31, 0.37, 0.45])
+
+
+def _floor_with_buried_box():
+    """A floor (10 cm grid) with a closed box pushed 15 cm into it (the box's winding randomised): ``(scene,
+    co, axes, edges, under)``, ``under`` the floor vertices inside the box's footprint."""
     from shlight_addon.bake.ray_engine import RayScene
-    from shlight_addon.bake.two_sided import TwoSidedBake, oriented_triangles, surface_points
+    from shlight_addon.bake.two_sided import oriented_triangles
     floor = grid_mesh("Floor", 31, 3.0)
-    box = box_mesh("Box", (-0.33, -0.27, -0.15), (0.31, 0.37, 0.45))
+    box = box_mesh("Box", tuple(BOX_LO), tuple(BOX_HI))
     co_f, t_f, n_f = _arrays(floor)
-    co_b, t_b, _ = _arrays(box)
+    co_b, _, _ = _arrays(box)
     flip_random_half(box, 4)                       # the box's winding must not matter
     _, t_b2, _ = _arrays(box)
     verts = np.concatenate([co_f, co_b])
@@ -149,26 +150,81 @@ def test_buried_floor_vertices_are_baked_at_the_visible_surface(blank):
     scene = RayScene(verts, tris)
     axes = vertex_axes(co_f, t_f, n_f)
     edges = mesh_edges(t_f, len(co_f))
-    bake = TwoSidedBake(scene, co_f, axes, 4, 256, edges=edges, closed=closed)
+    under = (co_f[:, 0] > BOX_LO[0]) & (co_f[:, 0] < BOX_HI[0]) & (co_f[:, 1] > BOX_LO[1]) & (co_f[:, 1] < BOX_HI[1])
+    return scene, co_f, axes, edges, closed, under
+
+
+def _upper_dc(scene, points, n=4000, seed=0):
+    """DC of the upper hemisphere's visibility at each point from ``n`` independent random casts."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d[:, 2] = np.abs(d[:, 2])
+    return np.array([SQRT_PI * (~scene.occluded(np.repeat((q + [0, 0, 1e-4])[None], n, 0), d)).mean()
+                     for q in points])
+
+
+def test_buried_floor_vertices_are_baked_at_the_visible_surface(blank):
+    """MOVE: the floor vertices under the box are found buried (their upper rays first hit the box's back
+    faces); those next to the outside are re-baked at the foot of the box's wall, whose visible fraction of the
+    upper hemisphere independent random casts give (DC = sqrt(pi) x visible fraction); the one-sided bake left
+    them fully blocked (DC 0)."""
+    from shlight_addon.bake.two_sided import TwoSidedBake, surface_points
+    scene, co_f, axes, edges, closed, under = _floor_with_buried_box()
+    bake = TwoSidedBake(scene, co_f, axes, 4, 256, edges=edges, closed=closed, buried="MOVE")
     bake.run()
-    under = (co_f[:, 0] > -0.33) & (co_f[:, 0] < 0.31) & (co_f[:, 1] > -0.27) & (co_f[:, 1] < 0.37)
     assert under.sum() == 42                                    # 7 x 6 grid vertices
     np.testing.assert_array_equal(~bake.front_ok, under)      # exactly the vertices under the box
     np.testing.assert_array_equal(~bake.back_ok, under)       # (the box reaches below the floor too)
     idx, q = surface_points(scene, co_f, axes, bake.front_ok, edges, 1.0)
     assert set(idx) <= set(np.flatnonzero(under)) and len(idx) == 22   # the ring next to the outside
-    lo, hi = np.array([-0.33, -0.27]), np.array([0.31, 0.37])
+    lo, hi = BOX_LO[:2], BOX_HI[:2]
     gap = np.linalg.norm(np.maximum(np.maximum(lo - q[:, :2], q[:, :2] - hi), 0.0), axis=1)
     assert np.all(gap > 0) and np.all(gap < 0.002)             # just outside the wall's foot
-    rng = np.random.default_rng(0)
-    d = rng.normal(size=(4000, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    d[:, 2] = np.abs(d[:, 2])
-    for v, qv in zip(idx[:6], q[:6]):
-        hit = scene.occluded(np.repeat((qv + [0, 0, 1e-4])[None], len(d), 0), d)
-        expect = SQRT_PI * (~hit).mean()
-        assert abs(bake.front[v, 0] - expect) < 0.06 * SQRT_PI, (bake.front[v, 0], expect)
+    expect = _upper_dc(scene, q[:6])
+    for v, e in zip(idx[:6], expect):
+        assert abs(bake.front[v, 0] - e) < 0.06 * SQRT_PI, (bake.front[v, 0], e)
     assert bake.front[under, 0].min() > 0.3 * SQRT_PI            # no buried side stays black
+
+
+def test_buried_floor_vertices_fit_the_visible_parts_of_their_edges(blank):
+    """FIT (the default): a buried vertex's value is what the renderer's linear interpolation needs on the
+    visible parts of its edges. Reference: on every edge from an outside vertex to a buried one, the visible
+    part (up to the box's footprint, found from the box's coordinates) is sampled at 5 points by independent
+    random casts; the interpolated DC of the fit stays closer to them than MOVE's (the foot's value copied to
+    the vertex), and within 0.05 sqrt(pi) in RMS."""
+    from shlight_addon.bake.two_sided import TwoSidedBake
+    scene, co_f, axes, edges, closed, under = _floor_with_buried_box()
+    fit = TwoSidedBake(scene, co_f, axes, 4, 256, edges=edges, closed=closed)
+    fit.run()
+    move = TwoSidedBake(scene, co_f, axes, 4, 256, edges=edges, closed=closed, buried="MOVE")
+    move.run()
+    assert fit.buried == "FIT"
+    np.testing.assert_array_equal(~fit.front_ok, under)
+    e = np.concatenate([edges, edges[:, ::-1]])
+    e = e[~under[e[:, 0]] & under[e[:, 1]]]                      # outside u -> buried v
+    taus, us, vs = [], [], []
+    for u, v in e:
+        a, b = co_f[u, :2], co_f[v, :2]
+        # where the segment enters the footprint (slab method on the box's x/y range)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = (BOX_LO[:2] - a) / (b - a), (BOX_HI[:2] - a) / (b - a)
+        t_in = np.nanmax(np.where(np.isfinite(t1), np.minimum(t1, t2), -np.inf))
+        for k in range(5):
+            taus.append(t_in * (k + 0.5) / 5)
+            us.append(u)
+            vs.append(v)
+    taus, us, vs = np.array(taus), np.array(us), np.array(vs)
+    truth = _upper_dc(scene, co_f[us] + taus[:, None] * (co_f[vs] - co_f[us]), n=2000, seed=1)
+
+    def rms(bake):
+        shown = (1 - taus) * bake.front[us, 0] + taus * bake.front[vs, 0]
+        return float(np.sqrt(np.mean((shown - truth) ** 2)))
+
+    r_fit, r_move = rms(fit), rms(move)
+    print("visible edge parts: RMS DC error FIT %.4f, MOVE %.4f (sqrt(pi) = %.3f)" % (r_fit, r_move, SQRT_PI))
+    assert r_fit < 0.05 * SQRT_PI, r_fit
+    assert r_fit < 0.8 * r_move, (r_fit, r_move)
 
 
 def test_bake_meta_of_a_large_bake_is_stored_whole(blank):

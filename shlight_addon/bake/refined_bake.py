@@ -16,7 +16,7 @@ Pure numpy + embreex (no bpy); :meth:`RefinedTwoSidedBake.steps` yields the frac
 import numpy as np
 
 from .refine import RefineOptions, refine_steps
-from .two_sided import TwoSidedBake, mesh_edges, vertex_axes
+from .two_sided import CONTACT_FRACTION, TwoSidedBake, mesh_edges, vertex_axes
 
 
 def forced_split_estimate(points, triangles, max_edge):
@@ -66,9 +66,9 @@ class RefinedTwoSidedBake:
         self.invalid_normals = 0
         self.finished = False
 
-    def _side_bake(self, points, axes, edges=None, inside=None):
+    def _side_bake(self, points, axes, edges=None, inside=None, contact_reach=None):
         return TwoSidedBake(self.scene, points, axes, self.order, self.rays, self.seed, edges=edges,
-                            pool=self.pool, closed=self.closed, inside=inside)
+                            pool=self.pool, closed=self.closed, inside=inside, contact_reach=contact_reach)
 
     def steps(self):
         axes, inside = vertex_axes(self.points, self.triangles, self.normals, with_inside=True)
@@ -94,7 +94,10 @@ class RefinedTwoSidedBake:
             request = next(refine)
             while True:
                 level, pts, nrm, end_mean = request
-                mid = self._side_bake(pts, nrm)
+                # a new point at a contact (a wall's edge just under the floor, behind a trim plate) would put
+                # its point value on both halves of its edge: it takes its ends' mean, as a buried one does
+                reach = np.full(len(pts), CONTACT_FRACTION * self.options.min_edge)
+                mid = self._side_bake(pts, nrm, contact_reach=reach)
                 gen = mid.steps()
                 try:
                     for frac in gen:
@@ -106,10 +109,12 @@ class RefinedTwoSidedBake:
                 self.rays_traced += mid.rays_traced
                 front, back = mid.front.astype(np.float64), mid.back.astype(np.float64)
                 bad_f, bad_b = ~mid.front_ok, ~mid.back_ok
-                front[bad_f] = end_mean[bad_f, :k]
-                back[bad_b] = end_mean[bad_b, k:]
                 found += int(bad_f.sum() + bad_b.sum())
                 fixed += int(bad_f.sum() + bad_b.sum())
+                if mid.contact is not None:
+                    bad_f, bad_b = bad_f | mid.contact[0], bad_b | mid.contact[1]
+                front[bad_f] = end_mean[bad_f, :k]
+                back[bad_b] = end_mean[bad_b, k:]
                 request = refine.send(np.hstack([front, back]))
         except StopIteration as stop:
             self.result = stop.value

@@ -15,10 +15,15 @@ A renderer picks, per pixel, the set of the side the pixel is seen from.
 Buried sides (:func:`side_validity`, :func:`fill_invalid_sides`): a side whose rays start inside geometry
 (more than ``BACKFACE_THRESHOLD`` of a few validity rays first hit a back face of a closed patch, as the
 probe volumes test their probes; the casters are first wound consistently, closed patches outward, by
-:func:`oriented_triangles`, so the user's winding does not matter) would count that geometry as occlusion. Such a side is invalid and takes the mean of the
-same side of its valid mesh neighbours, ring by ring (the side matched by the sign of the axes' dot
-product); a side with no valid vertex connected to it keeps its baked value (the inside of a closed
-solid: never seen).
+:func:`oriented_triangles`, so the user's winding does not matter) would count that geometry as occlusion. Such
+a side is invalid. By default (``buried="FIT"``) it takes the value whose linear interpolation along its
+edges to valid neighbours best matches the visibility baked at points on those edges' visible parts
+(:func:`edge_samples`, :func:`fit_buried`): what the renderer shows there. Contact sides are refitted the same
+way: valid sides of which more than ``CONTACT_SHARE`` of the validity rays hit geometry nearer than
+``CONTACT_FRACTION`` of the vertex's mean edge length (a point right behind a trim plate, or just under a
+floor: its own view is not what its triangles see). Sides with no such edge take the mean of the same side of
+their valid mesh neighbours, ring by ring (the side matched by the sign of the axes' dot product); a side with
+no valid vertex connected to it keeps its baked value (the inside of a closed solid: never seen).
 """
 from math import pi
 
@@ -31,9 +36,19 @@ from .visibility_bake import POOL_SIZE, VisibilityBake, run_steps
 
 #: a side is buried when more than this fraction of its validity rays first hit a back face
 BACKFACE_THRESHOLD = 0.5
-#: what a buried side gets: MOVE = re-baked at the nearest visible surface point along its edges to valid
-#: neighbours (those with none: the fill), FILL = its valid neighbours' mean, ring by ring
-BURIED_MODES = ("MOVE", "FILL")
+#: what a buried side gets: FIT = the value whose linear interpolation along its edges to valid neighbours
+#: best matches the visibility baked on those edges' visible parts (least squares, :func:`fit_buried`),
+#: MOVE = re-baked at the nearest visible surface point along those edges (both: those with no such edge get
+#: the fill), FILL = its valid neighbours' mean, ring by ring
+BURIED_MODES = ("FIT", "MOVE", "FILL")
+#: FIT: sample points per edge's visible part, and the weight that pulls a vertex towards its MOVE value
+FIT_SAMPLES = 3
+FIT_PRIOR = 0.02
+#: FIT also refits *contact* sides: valid sides of which more than CONTACT_SHARE of the validity rays first hit
+#: geometry nearer than CONTACT_FRACTION of the vertex's mean edge length (a wall vertex right behind a trim
+#: plate's edge, a floor vertex at a box's foot): their point value holds a shadow finer than their triangles
+CONTACT_SHARE = 0.25
+CONTACT_FRACTION = 0.05
 #: validity rays per side and vertex (first-hit queries; the visibility itself uses ``rays``)
 VALIDITY_RAYS = 32
 _VALIDITY_CHUNK = 4096  # vertices per validity batch
@@ -205,8 +220,10 @@ def _hemisphere_local(n):
 
 
 def side_validity(ray_scene, points, axes, rays=VALIDITY_RAYS, threshold=BACKFACE_THRESHOLD, closed=None,
-                  candidates=None):
-    """``(front_ok (V,) bool, back_ok (V,) bool, front_back_fraction, back_back_fraction)``.
+                  candidates=None, contact_distance=None):
+    """``(front_ok (V,) bool, back_ok (V,) bool, front_back_fraction, back_back_fraction)``; with
+    ``contact_distance (V,)`` also ``contact (2, V)``: the fraction of each side's rays whose first hit is
+    nearer than that distance (0 for sides not traced).
 
     ``rays`` Fibonacci directions over each hemisphere (turned per vertex by a golden-angle twist so that
     neighbours do not share them) from ``p +- a eps``; a side is invalid when more than ``threshold`` of
@@ -220,6 +237,8 @@ def side_validity(ray_scene, points, axes, rays=VALIDITY_RAYS, threshold=BACKFAC
     local = _hemisphere_local(rays)
     eps = ray_scene.ray_epsilon()
     frac = np.zeros((2, nv))
+    near = np.zeros((2, nv))
+    reach = None if contact_distance is None else np.asarray(contact_distance, dtype=np.float64).reshape(nv)
     cand = np.ones((2, nv), bool) if candidates is None else np.asarray(candidates, bool).reshape(2, nv)
 
     def work(k, idx):
@@ -233,22 +252,39 @@ def side_validity(ray_scene, points, axes, rays=VALIDITY_RAYS, threshold=BACKFAC
         dirs = np.einsum("vij,vrj->vri", frames, loc)
         o32 = np.repeat(p[idx] + sign * eps * a[idx], rays, axis=0).astype(np.float32)
         d32 = (sign * dirs).reshape(-1, 3).astype(np.float32)
-        if closed is None:
+        close = None
+        if closed is None and reach is None:
             _, back = ray_scene.hit_backface_batch(o32, d32)
         else:
-            prim, _, back = ray_scene.intersect_batch(o32, d32)
-            back &= closed[np.maximum(prim, 0)]
-        return k, idx, back.reshape(len(idx), rays).mean(axis=1)
+            prim, t, back = ray_scene.intersect_batch(o32, d32)
+            if closed is not None:
+                back &= closed[np.maximum(prim, 0)]
+            if reach is not None:
+                close = (t.reshape(len(idx), rays) < reach[idx, None]).mean(axis=1)
+        return k, idx, back.reshape(len(idx), rays).mean(axis=1), close
 
     jobs = []
     for k in (0, 1):
         todo = np.flatnonzero(cand[k])
         jobs += [thread_pool().submit(work, k, todo[i:i + _VALIDITY_CHUNK]) for i in range(0, len(todo), _VALIDITY_CHUNK)]
     for f in jobs:
-        k, idx, out = f.result()
+        k, idx, out, close = f.result()
         frac[k, idx] = out
+        if close is not None:
+            near[k, idx] = close
     ok_axis = np.linalg.norm(a, axis=1) > 0.5
-    return (frac[0] <= threshold) & ok_axis, (frac[1] <= threshold) & ok_axis, frac[0], frac[1]
+    out = (frac[0] <= threshold) & ok_axis, (frac[1] <= threshold) & ok_axis, frac[0], frac[1]
+    return out if reach is None else out + (near,)
+
+
+def contact_distances(points, edges, fraction):
+    """``(V,)`` ``fraction`` of the mean length of each vertex's edges (0 for vertices without edges)."""
+    p = np.asarray(points, dtype=np.float64)
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    length = np.linalg.norm(p[e[:, 0]] - p[e[:, 1]], axis=1)
+    total = np.bincount(e.ravel(), weights=np.repeat(length, 2), minlength=len(p))
+    count = np.bincount(e.ravel(), minlength=len(p))
+    return fraction * total / np.maximum(count, 1)
 
 
 def fill_invalid_sides(front, back, front_ok, back_ok, axes, edges, max_rings=64):
@@ -332,6 +368,79 @@ def surface_points(ray_scene, points, axes, side_ok, edges, side_sign, back_off=
     return v[first], q[first] - side_sign * a[v[first]] * ray_scene.ray_epsilon()
 
 
+def edge_samples(ray_scene, points, axes, side_ok, edges, side_sign, samples=3, back_off=0.01, targets=None):
+    """Sample points on the visible part of every edge from a valid side to a buried one (the FIT mode):
+    ``(src (N,), dst (N,), tau (N,), q (N, 3), axis (N, 3))``.
+
+    As :func:`surface_points`, a ray runs from the valid vertex ``u`` (lifted by ``eps`` along the side)
+    towards the buried ``v``; where it hits geometry at the edge fraction ``tau_hit < 1`` the edge is visible
+    on ``[0, tau_hit]``, else on all of it, and it gets ``samples`` points at the midpoints
+    ``tau = tau_hit (k + 1/2) / samples`` (at most ``tau_hit - back_off``). ``axis``: the ends' axes
+    interpolated (unit). ``targets (V,) bool``: the vertices to sample towards (default: ``~side_ok``).
+    """
+    p = np.asarray(points, dtype=np.float64)
+    a = np.asarray(axes, dtype=np.float64)
+    ok = np.asarray(side_ok, bool)
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    src = np.concatenate([e[:, 0], e[:, 1]])
+    dst = np.concatenate([e[:, 1], e[:, 0]])
+    use = ok[src] & (~ok[dst] if targets is None else np.asarray(targets, bool)[dst])
+    src, dst = src[use], dst[use]
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)))
+    if len(src) == 0:
+        return empty
+    eps = ray_scene.ray_epsilon()
+    origin = p[src] + side_sign * a[src] * eps
+    span = p[dst] + side_sign * a[dst] * eps - origin
+    length = np.linalg.norm(span, axis=1)
+    good = length > 0
+    src, dst, origin, span, length = src[good], dst[good], origin[good], span[good], length[good]
+    _, t, _ = ray_scene.intersect(origin, span / length[:, None])
+    tau_hit = np.where(np.isfinite(t) & (t < length), t / length, 1.0)
+    k = (np.arange(int(samples)) + 0.5) / int(samples)
+    tau = np.minimum(tau_hit[:, None] * k[None, :], tau_hit[:, None] - back_off).ravel()
+    src, dst = np.repeat(src, len(k)), np.repeat(dst, len(k))
+    keep = tau > 0.0
+    src, dst, tau = src[keep], dst[keep], tau[keep]
+    q = p[src] + tau[:, None] * (p[dst] - p[src])
+    ax = (1.0 - tau)[:, None] * a[src] + tau[:, None] * np.where(
+        (np.einsum("ij,ij->i", a[src], a[dst]) < 0.0)[:, None], -a[dst], a[dst])
+    ax /= np.maximum(np.linalg.norm(ax, axis=1, keepdims=True), 1e-300)
+    return src, dst, tau, q, ax
+
+
+def fit_buried(values, src, dst, tau, sampled, prior_weight=FIT_PRIOR):
+    """Least-squares values of buried vertices from samples on their edges' visible parts.
+
+    The renderer interpolates linearly along an edge ``u -> v``: at fraction ``tau`` it shows
+    ``(1 - tau) x_u + tau x_v``. With ``x_u = values[src]`` fixed (valid) and the baked visibility
+    ``sampled (N, K)`` at those fractions, each buried ``v`` takes the ``x_v`` minimising
+    ``sum (tau (x_v) + (1 - tau) x_u - s)^2 + w |x_v - f_v|^2`` over its samples, ``f_v`` the mean of its
+    samples nearest the foot (the MOVE value) and ``w = prior_weight`` (keeps a vertex whose visible parts are
+    all slivers from extrapolating far). Returns ``(index (M,), x (M, K))``.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    sampled = np.asarray(sampled, dtype=np.float64)
+    if len(dst) == 0:
+        return np.zeros(0, np.int64), np.zeros((0, values.shape[1]))
+    nv, k = values.shape
+    resid = sampled - (1.0 - tau)[:, None] * values[src]
+    num = np.zeros((nv, k))
+    np.add.at(num, dst, tau[:, None] * resid)
+    den = np.bincount(dst, weights=tau * tau, minlength=nv)
+    # the prior: per buried vertex, the mean sample at the largest tau of each of its edges (the foot)
+    order = np.lexsort((-tau, src, dst))
+    first = np.r_[True, (dst[order][1:] != dst[order][:-1]) | (src[order][1:] != src[order][:-1])]
+    foot = order[first]
+    fsum = np.zeros((nv, k))
+    np.add.at(fsum, dst[foot], sampled[foot])
+    fcnt = np.bincount(dst[foot], minlength=nv)
+    idx = np.flatnonzero(fcnt > 0)
+    prior = fsum[idx] / fcnt[idx, None]
+    x = (num[idx] + prior_weight * prior) / (den[idx] + prior_weight)[:, None]
+    return idx, x
+
+
 class TwoSidedBake:
     """Both hemispheres of every vertex, plus the buried-side fill; generator :meth:`steps` like
     :class:`.visibility_bake.VisibilityBake` (the fraction done in [0, 1]).
@@ -344,10 +453,15 @@ class TwoSidedBake:
 
     def __init__(self, ray_scene, points, axes, order, rays, seed=0, edges=None, pool=None,
                  pool_size=POOL_SIZE, validity_rays=VALIDITY_RAYS, threshold=BACKFACE_THRESHOLD, closed=None,
-                 buried="MOVE", inside=None):
+                 buried="FIT", inside=None, contact_share=CONTACT_SHARE, contact_reach=None):
         if buried not in BURIED_MODES:
             raise ValueError("buried must be one of %s, got %r" % (", ".join(BURIED_MODES), buried))
         self.buried = buried
+        #: FIT: the share of near hits that makes a side a contact side (None: buried sides only)
+        self.contact_share = None if contact_share is None else float(contact_share)
+        #: (V,) the near-hit distance of the contact test (default: CONTACT_FRACTION of the mean edge length;
+        #: given, it also finds the contact sides of points without edges, which are reported, not refitted)
+        self.contact_reach = None if contact_reach is None else np.asarray(contact_reach, np.float64).reshape(-1)
         a = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         if p.shape != a.shape:
@@ -365,6 +479,7 @@ class TwoSidedBake:
         self.invalid_normals = self.sides[0].invalid_normals
         self.front = self.back = None
         self.front_ok = self.back_ok = None
+        self.contact = None             # (2, V) valid sides refitted as contacts (FIT), after the run
         self.filled = None
         self.rays_traced = 0
         self.validity_traced = 0
@@ -390,16 +505,49 @@ class TwoSidedBake:
             candidates = dc < SCREEN_VISIBLE
             if self.inside is not None:
                 candidates &= ~self.inside
-            f_ok, b_ok, _, _ = side_validity(self.scene, self.points, self.axes, self.validity_rays, self.threshold,
-                                          self.closed, candidates)
+            reach = None
+            if self.buried == "FIT" and self.contact_share is not None:
+                reach = self.contact_reach
+                if reach is None and self.edges is not None:
+                    reach = contact_distances(self.points, self.edges, CONTACT_FRACTION)
+            found = side_validity(self.scene, self.points, self.axes, self.validity_rays, self.threshold,
+                                  self.closed, candidates, contact_distance=reach)
+            f_ok, b_ok = found[0], found[1]
+            if reach is not None:
+                self.contact = found[4] > self.contact_share
             if self.inside is not None:
                 f_ok, b_ok = f_ok & ~self.inside[0], b_ok & ~self.inside[1]
             self.validity_traced = int(candidates.sum()) * self.validity_rays
         else:
             f_ok = b_ok = np.ones(len(self.points), bool)
         self.front_ok, self.back_ok = f_ok, b_ok
+        if self.contact is not None:
+            self.contact &= np.stack([f_ok, b_ok])
         self.moved = np.zeros((2, len(self.points)), bool)
-        if self.edges is not None and self.buried == "MOVE" and not (f_ok.all() and b_ok.all()):
+        refit = not (f_ok.all() and b_ok.all()) or (self.contact is not None and self.contact.any())
+        if self.edges is not None and self.buried == "FIT" and refit:
+            # the invalid sides next to valid ones: the least-squares fit of the visibility baked along the
+            # visible parts of their edges (what the renderer's interpolation shows there)
+            ok = [f_ok.copy(), b_ok.copy()]
+            sets = [front.copy(), back.copy()]
+            contact = np.zeros((2, len(self.points)), bool) if self.contact is None else self.contact
+            for k, sign in enumerate((1.0, -1.0)):
+                src, dst, tau, q, ax = edge_samples(self.scene, self.points, self.axes, ok[k] & ~contact[k],
+                                                    self.edges, sign, FIT_SAMPLES, targets=~ok[k] | contact[k])
+                if len(dst) == 0:
+                    continue
+                again = VisibilityBake(self.scene, q, sign * ax, self.sides[0].order, self.sides[0].rays,
+                                       self.sides[0].pool.seed, pool=self.sides[0].pool)
+                sampled = again.run()
+                self.rays_traced += again.rays_traced
+                idx, x = fit_buried(sets[k], src, dst, tau, sampled)
+                sets[k][idx] = x
+                buried_k = ~ok[k][idx]                  # (the contact sides refitted are reported in ``contact``)
+                ok[k][idx] = True
+                self.moved[k][idx[buried_k]] = True
+            front, back = sets
+            f_fill, b_fill = ok
+        elif self.edges is not None and self.buried == "MOVE" and not (f_ok.all() and b_ok.all()):
             # the invalid sides next to valid ones are re-baked at the visible surface point nearest them
             ok = [f_ok.copy(), b_ok.copy()]
             sets = [front.copy(), back.copy()]
