@@ -127,11 +127,12 @@ def test_demo_fast_pipeline(blank, tmp_path):
     assert len(room.data.vertices) == rep["room_vertices_original"] == 2085
     assert copy is not None and prt["vertices"] == len(copy.vertices) == rep["room_vertices"] > 2085
     # both sides of every baked point (the copy's vertices and the refinement's tested midpoints): its 2 x 32
-    # pool directions split by the axis, plus one re-bake of 32 per buried side moved to the visible surface
+    # pool directions split by the axis, plus one hemisphere of 32 per edge sample point of the buried and
+    # contact sides' fit (two_sided FIT)
     meta = prt_storage.read_meta(copy)
-    baked, moved_max = int(meta["baked_points"]), int(meta["filled_sides"])
+    baked, fit_points = int(meta["baked_points"]), int(meta["fit_points"])
     assert baked >= prt["vertices"]
-    assert prt["rays"] == 32 and 0.99 * baked * 64 <= prt["rays_traced"] <= 1.01 * (baked * 64 + moved_max * 32)
+    assert prt["rays"] == 32 and 0.99 * baked * 64 <= prt["rays_traced"] <= 1.01 * (baked * 64 + fit_points * 32)
     assert prt_storage.bake_status(room, 4)[0]
     vol = next(o for o in scene.objects if o.shlight.kind == "VOLUME")
     assert rep["volume"]["resolution"] == ops_volume.volume_resolution(vol).tolist()

@@ -62,6 +62,7 @@ class RefinedTwoSidedBake:
         self.options = options
         self.result = self.front = self.back = self.axes = None
         self.rays_traced = 0
+        self.fit_points = 0
         self.buried = (0, 0)
         self.invalid_normals = 0
         self.finished = False
@@ -83,6 +84,7 @@ class RefinedTwoSidedBake:
         if not base.finished:
             return
         self.rays_traced = base.rays_traced
+        self.fit_points = base.fit_points
         self.invalid_normals = base.invalid_normals
         found = int((~base.front_ok).sum() + (~base.back_ok).sum())
         fixed = int(base.filled.sum() + base.moved.sum())

@@ -483,6 +483,7 @@ class TwoSidedBake:
         self.filled = None
         self.rays_traced = 0
         self.validity_traced = 0
+        self.fit_points = 0             # FIT: edge sample points baked (one hemisphere each), in rays_traced
         self.finished = False
 
     def steps(self):
@@ -540,6 +541,7 @@ class TwoSidedBake:
                                        self.sides[0].pool.seed, pool=self.sides[0].pool)
                 sampled = again.run()
                 self.rays_traced += again.rays_traced
+                self.fit_points += len(q)
                 idx, x = fit_buried(sets[k], src, dst, tau, sampled)
                 sets[k][idx] = x
                 buried_k = ~ok[k][idx]                  # (the contact sides refitted are reported in ``contact``)

@@ -116,6 +116,7 @@ class _Receiver:
         self.orientation = None         # (flip, closed) of ``triangles`` when the scene bake oriented them
         self.seconds = 0.0
         self.rays_traced = 0
+        self.fit_points = 0             # buried / contact sides' edge samples (two_sided FIT), in rays_traced
         self.invalid_normals = 0
         self.snapped = 0
         self.hash = None                # prt_storage.geometry_hash when gathered (edits during the bake
@@ -259,6 +260,7 @@ class BakeVisibilityJob(Job):
                 rec.refined = bake
                 rec.buried = bake.buried
                 rec.rays_traced = bake.rays_traced
+                rec.fit_points = bake.fit_points
                 rec.invalid_normals = bake.invalid_normals
                 rec.seconds = time.perf_counter() - t0
                 done += weight
@@ -289,6 +291,7 @@ class BakeVisibilityJob(Job):
                 rec.axes = obj_axes / np.maximum(np.linalg.norm(obj_axes, axis=1, keepdims=True), 1e-300)
             rec.buried = (int((~bake.front_ok).sum() + (~bake.back_ok).sum()), int(bake.filled.sum()))
             rec.rays_traced = bake.rays_traced
+            rec.fit_points = bake.fit_points
             rec.invalid_normals = bake.invalid_normals
             rec.seconds = time.perf_counter() - t0
             done += rec.n_vertices
@@ -340,7 +343,7 @@ class BakeVisibilityJob(Job):
                         order=self.order, rays=self.rays, mode=self.mode, seconds=float(rec.seconds),
                         baked_at=stamp, geometry_hash=rec.hash or prt_storage.geometry_hash(obj, self.mode),
                         seed=self.seed, rays_traced=int(rec.rays_traced), placement=rec.placement, bake_id=bake_id,
-                        buried_sides=rec.buried[0], filled_sides=rec.buried[1],
+                        buried_sides=rec.buried[0], filled_sides=rec.buried[1], fit_points=int(rec.fit_points),
                         source_hash=rec.source_hash or prt_storage.geometry_hash(obj, "SELF")))
         except Exception:
             for copy in copies.values():
@@ -355,6 +358,7 @@ class BakeVisibilityJob(Job):
                 "bake_id": bake_id,
             }
             meta["buried_sides"], meta["filled_sides"] = rec.buried
+            meta["fit_points"] = int(rec.fit_points)
             if rec.refined is not None:
                 copy = copies[rec.object_name]
                 prt_refined.attach_copy(obj, copy)
