@@ -52,6 +52,7 @@ def test_demo_room_flip_invariance(blank):
     statics = [o for o in bpy.context.scene.objects if o.type == "MESH" and o.shlight.role == "STATIC"]
     assert room in statics
     diff, before, after, on = _flip_invariance(bpy.context.scene, statics)
+    print("demo room: half the faces flipped %.4f" % diff)
     assert diff < 0.01, diff
 
 
@@ -78,4 +79,5 @@ def test_shared_holodeck_flip_invariance_seen_from_outside(blank):
     cam = look_at_camera(scene, tuple(centre + np.array([0.55, -0.7, 0.5]) * size), tuple(centre))
     cam.data.clip_start, cam.data.clip_end = 0.01 * size, 10.0 * size
     diff, before, after, on = _flip_invariance(scene, statics)
+    print("holodeck: half the faces flipped %.4f" % diff)
     assert diff < 0.01, diff
