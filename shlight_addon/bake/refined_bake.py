@@ -19,8 +19,8 @@ from math import pi
 import numpy as np
 
 from .refine import RefineOptions, first_points, refine_steps
-from .two_sided import (BACKFACE_THRESHOLD, SCREEN_VISIBLE, VALIDITY_RAYS, TwoSidedBake, mesh_edges, side_validity,
-                        vertex_axes)
+from .two_sided import (BACKFACE_THRESHOLD, CONTACT_FRACTION, CONTACT_SHARE, SCREEN_VISIBLE, VALIDITY_RAYS,
+                        TwoSidedBake, mesh_edges, side_validity, vertex_axes)
 from .visibility_bake import POOL_SIZE, VisibilityBake
 
 _helper = None      # one thread that hands buried-side tests to the shared ray workers (it only waits on them)
@@ -60,7 +60,7 @@ class _LevelBake:
     After :meth:`steps`: ``front``/``back (n, K)``, ``front_ok``/``back_ok (n,)``, ``rays_traced``,
     ``validity_traced``, ``finished``."""
 
-    def __init__(self, owner, points, axes):
+    def __init__(self, owner, points, axes, contact_reach=None):
         self.owner = owner
         self.points = np.asarray(points, np.float64)
         self.axes = np.asarray(axes, np.float64)
@@ -74,6 +74,10 @@ class _LevelBake:
                                   np.vstack([self.axes, gap, -self.axes]), owner.order, owner.rays, owner.seed,
                                   pool=owner.pool)
         self.ok = np.ones(self.offset + n, bool)
+        #: (n,) near-hit distance of the contact test (None: buried sides only); ``contact (2, n)`` after the run
+        self.reach = None if contact_reach is None else np.asarray(contact_reach, np.float64).reshape(n)
+        self.near = np.zeros(self.offset + n, bool)
+        self.contact = None
         self.rays_traced = self.validity_traced = 0
         self.front = self.back = self.front_ok = self.back_ok = None
         self.finished = False
@@ -82,9 +86,11 @@ class _LevelBake:
         sign = np.where(rows < self.offset, 1.0, -1.0)[:, None]
         idx = np.where(rows < self.offset, rows, rows - self.offset)
         only_front = np.stack([np.ones(len(rows), bool), np.zeros(len(rows), bool)])
-        ok, _b, _f, _g = side_validity(self.owner.scene, self.points[idx], sign * self.axes[idx], VALIDITY_RAYS,
-                                       BACKFACE_THRESHOLD, self.owner.closed, only_front)
-        return rows, ok
+        reach = None if self.reach is None else self.reach[idx]
+        found = side_validity(self.owner.scene, self.points[idx], sign * self.axes[idx], VALIDITY_RAYS,
+                              BACKFACE_THRESHOLD, self.owner.closed, only_front, contact_distance=reach)
+        near = found[4][0] > CONTACT_SHARE if reach is not None else np.zeros(len(rows), bool)
+        return rows, found[0], near
 
     def steps(self):
         jobs = []
@@ -110,12 +116,15 @@ class _LevelBake:
         if not self.vis.finished:
             return
         for job in jobs:
-            rows, ok = job.result()
+            rows, ok, near = job.result()
             self.ok[rows] = ok
+            self.near[rows] = near & ok
         n, o = len(self.points), self.offset
         c = self.vis.coeffs
         self.front, self.back = c[:n], c[o:]
         self.front_ok, self.back_ok = self.ok[:n], self.ok[o:]
+        if self.reach is not None:
+            self.contact = np.stack([self.near[:n], self.near[o:]])
         self.rays_traced = self.vis.rays_traced
         self.finished = True
         yield 1.0
@@ -165,13 +174,14 @@ class RefinedTwoSidedBake:
         self.result = self.front = self.back = self.axes = None
         self.rays_traced = 0
         self.first_hit_traced = 0
+        self.fit_points = 0
         self.buried = (0, 0)
         self.invalid_normals = 0
         self.finished = False
 
-    def _side_bake(self, points, axes, edges=None, inside=None):
+    def _side_bake(self, points, axes, edges=None, inside=None, contact_reach=None):
         return TwoSidedBake(self.scene, points, axes, self.order, self.rays, self.seed, edges=edges,
-                            pool=self.pool, closed=self.closed, inside=inside)
+                            pool=self.pool, closed=self.closed, inside=inside, contact_reach=contact_reach)
 
     def steps(self):
         axes, inside = vertex_axes(self.points, self.triangles, self.normals, with_inside=True)
@@ -181,13 +191,17 @@ class RefinedTwoSidedBake:
         # the first level's points (every long edge's midpoint) do not depend on the vertices' bake: they are
         # traced alongside it, in the same worker queue, so neither waits for the other's last chunks
         first = first_points(self.points, axes, self.triangles, self.options)
-        early = _LevelBake(self, *first) if len(first[0]) else None
+        # a new point at a contact (a wall's edge just under the floor, behind a trim plate) would put its point
+        # value on both halves of its edge: it takes its ends' mean, as a buried one does
+        reach = CONTACT_FRACTION * self.options.min_edge
+        early = (_LevelBake(self, *first, contact_reach=np.full(len(first[0]), reach)) if len(first[0]) else None)
         for frac in _together([base.steps()] + ([early.steps()] if early is not None else [])):
             yield share * frac
         if not base.finished or (early is not None and not early.finished):
             return
         self.rays_traced = base.rays_traced
         self.first_hit_traced = base.validity_traced
+        self.fit_points = base.fit_points
         self.invalid_normals = base.invalid_normals
         found = int((~base.front_ok).sum() + (~base.back_ok).sum())
         fixed = int(base.filled.sum() + base.moved.sum())
@@ -202,7 +216,7 @@ class RefinedTwoSidedBake:
                 if early is not None and np.array_equal(pts, early.points) and np.array_equal(nrm, early.axes):
                     mid, early = early, None        # baked already, alongside the vertices
                 else:
-                    mid = _LevelBake(self, pts, nrm)
+                    mid = _LevelBake(self, pts, nrm, contact_reach=np.full(len(pts), reach))
                     gen = mid.steps()
                     try:
                         for frac in gen:
@@ -215,10 +229,12 @@ class RefinedTwoSidedBake:
                 self.first_hit_traced += mid.validity_traced
                 front, back = mid.front.astype(np.float64), mid.back.astype(np.float64)
                 bad_f, bad_b = ~mid.front_ok, ~mid.back_ok
-                front[bad_f] = end_mean[bad_f, :k]
-                back[bad_b] = end_mean[bad_b, k:]
                 found += int(bad_f.sum() + bad_b.sum())
                 fixed += int(bad_f.sum() + bad_b.sum())
+                if mid.contact is not None:
+                    bad_f, bad_b = bad_f | mid.contact[0], bad_b | mid.contact[1]
+                front[bad_f] = end_mean[bad_f, :k]
+                back[bad_b] = end_mean[bad_b, k:]
                 request = refine.send(np.hstack([front, back]))
         except StopIteration as stop:
             self.result = stop.value

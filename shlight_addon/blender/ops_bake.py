@@ -115,6 +115,7 @@ class _Receiver:
         self.orientation = None         # (flip, closed) of ``triangles`` when the scene bake oriented them
         self.seconds = 0.0
         self.rays_traced = 0
+        self.fit_points = 0             # buried / contact sides' edge samples (two_sided FIT), in rays_traced
         self.invalid_normals = 0
         self.snapped = 0
         self.hash = None                # prt_storage.geometry_hash when gathered (edits during the bake
@@ -288,6 +289,7 @@ class BakeVisibilityJob(Job):
                 rec.axes = obj_axes / np.maximum(np.linalg.norm(obj_axes, axis=1, keepdims=True), 1e-300)
             rec.buried = (int((~bake.front_ok).sum() + (~bake.back_ok).sum()), int(bake.filled.sum()))
             rec.rays_traced = bake.rays_traced
+            rec.fit_points = bake.fit_points
             rec.invalid_normals = bake.invalid_normals
             rec.seconds = time.perf_counter() - t0
             done += rec.n_vertices
@@ -328,7 +330,7 @@ class BakeVisibilityJob(Job):
                     "vertices": rec.n_vertices, "baked_at": stamp,
                     "geometry_hash": rec.hash or prt_storage.geometry_hash(obj, self.mode), "seed": self.seed,
                     "rays_traced": int(rec.rays_traced), "placement": rec.placement, "bake_id": bake_id,
-                    "buried_sides": rec.buried[0], "filled_sides": rec.buried[1]}
+                    "buried_sides": rec.buried[0], "filled_sides": rec.buried[1], "fit_points": int(rec.fit_points)}
         # refined copies are made (new datablocks) before anything of the user's is written
         copies = prt_refined.make_copies(targets, lambda rec, obj: dict(
             meta_of(rec, obj), source_hash=rec.source_hash or prt_storage.geometry_hash(obj, "SELF")))

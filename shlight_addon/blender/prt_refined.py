@@ -132,6 +132,7 @@ def bake_receiver(rec, ray_scene, order, rays, seed, pool, closed, options):
         return False
     rec.refined, rec.buried = bake, bake.buried
     rec.rays_traced, rec.invalid_normals = bake.rays_traced, bake.invalid_normals
+    rec.fit_points = bake.fit_points
     return True
 
 
