@@ -368,48 +368,59 @@ def surface_points(ray_scene, points, axes, side_ok, edges, side_sign, back_off=
     return v[first], q[first] - side_sign * a[v[first]] * ray_scene.ray_epsilon()
 
 
-def edge_samples(ray_scene, points, axes, side_ok, edges, side_sign, samples=3, back_off=0.01, targets=None):
+def edge_samples(ray_scene, points, axes, side_ok, edges, side, samples=3, back_off=0.01, targets=None):
     """Sample points on the visible part of every edge from a valid side to a buried one (the FIT mode):
-    ``(src (N,), dst (N,), tau (N,), q (N, 3), axis (N, 3))``.
+    ``(src (N,), dst (N,), tau (N,), q (N, 3), direction (N, 3), src_side (N,))``.
 
-    As :func:`surface_points`, a ray runs from the valid vertex ``u`` (lifted by ``eps`` along the side)
-    towards the buried ``v``; where it hits geometry at the edge fraction ``tau_hit < 1`` the edge is visible
-    on ``[0, tau_hit]``, else on all of it, and it gets ``samples`` points at the midpoints
-    ``tau = tau_hit (k + 1/2) / samples`` (at most ``tau_hit - back_off``). ``axis``: the ends' axes
-    interpolated (unit). ``targets (V,) bool``: the vertices to sample towards (default: ``~side_ok``).
+    ``side_ok (2, V) bool`` (row 0: the side around the axis, row 1 the other); ``side`` 0 or 1: the side of
+    the destinations sampled. The side of ``u`` facing the same way as ``v``'s ``side`` is ``src_side``: the
+    same index where the axes agree (``a_u . a_v >= 0``), the other one where they point apart, so the samples
+    do not depend on the face winding that chose each axis's sign. As :func:`surface_points`, a ray runs from
+    the valid vertex ``u`` (lifted by ``eps`` along its side) towards the buried ``v``; where it hits
+    geometry at the edge fraction ``tau_hit < 1`` the edge is visible on ``[0, tau_hit]``, else on all of it,
+    and it gets ``samples`` points at the midpoints ``tau = tau_hit (k + 1/2) / samples`` (at most
+    ``tau_hit - back_off``). ``direction``: the ends' side directions interpolated (unit): the hemisphere
+    each sample bakes. ``targets (2, V) bool``: the sides to sample towards (default: ``~side_ok``).
     """
     p = np.asarray(points, dtype=np.float64)
     a = np.asarray(axes, dtype=np.float64)
-    ok = np.asarray(side_ok, bool)
+    ok = np.asarray(side_ok, bool).reshape(2, -1)
+    tgt = ~ok if targets is None else np.asarray(targets, bool).reshape(2, -1)
     e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
     src = np.concatenate([e[:, 0], e[:, 1]])
     dst = np.concatenate([e[:, 1], e[:, 0]])
-    use = ok[src] & (~ok[dst] if targets is None else np.asarray(targets, bool)[dst])
-    src, dst = src[use], dst[use]
-    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)))
+    agree = np.einsum("ij,ij->i", a[src], a[dst]) >= 0.0
+    src_side = np.where(agree, side, 1 - side)
+    use = ok[src_side, src] & tgt[side, dst]
+    src, dst, src_side = src[use], dst[use], src_side[use]
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)),
+             np.zeros(0, np.int64))
     if len(src) == 0:
         return empty
     eps = ray_scene.ray_epsilon()
-    origin = p[src] + side_sign * a[src] * eps
-    span = p[dst] + side_sign * a[dst] * eps - origin
+    d_src = np.where((src_side == 0)[:, None], a[src], -a[src])          # the sides' outward directions
+    d_dst = a[dst] if side == 0 else -a[dst]
+    origin = p[src] + d_src * eps
+    span = p[dst] + d_dst * eps - origin
     length = np.linalg.norm(span, axis=1)
     good = length > 0
-    src, dst, origin, span, length = src[good], dst[good], origin[good], span[good], length[good]
+    src, dst, src_side, origin, span, length = src[good], dst[good], src_side[good], origin[good], span[good], length[good]
+    d_src, d_dst = d_src[good], d_dst[good]
     _, t, _ = ray_scene.intersect(origin, span / length[:, None])
     tau_hit = np.where(np.isfinite(t) & (t < length), t / length, 1.0)
     k = (np.arange(int(samples)) + 0.5) / int(samples)
     tau = np.minimum(tau_hit[:, None] * k[None, :], tau_hit[:, None] - back_off).ravel()
-    src, dst = np.repeat(src, len(k)), np.repeat(dst, len(k))
+    rep = np.repeat(np.arange(len(src)), len(k))
     keep = tau > 0.0
-    src, dst, tau = src[keep], dst[keep], tau[keep]
+    rep, tau = rep[keep], tau[keep]
+    src, dst, src_side = src[rep], dst[rep], src_side[rep]
     q = p[src] + tau[:, None] * (p[dst] - p[src])
-    ax = (1.0 - tau)[:, None] * a[src] + tau[:, None] * np.where(
-        (np.einsum("ij,ij->i", a[src], a[dst]) < 0.0)[:, None], -a[dst], a[dst])
+    ax = (1.0 - tau)[:, None] * d_src[rep] + tau[:, None] * d_dst[rep]
     ax /= np.maximum(np.linalg.norm(ax, axis=1, keepdims=True), 1e-300)
-    return src, dst, tau, q, ax
+    return src, dst, tau, q, ax, src_side
 
 
-def fit_buried(values, src, dst, tau, sampled, prior_weight=FIT_PRIOR):
+def fit_buried(values, src, dst, tau, sampled, prior_weight=FIT_PRIOR, src_values=None):
     """Least-squares values of buried vertices from samples on their edges' visible parts.
 
     The renderer interpolates linearly along an edge ``u -> v``: at fraction ``tau`` it shows
@@ -417,14 +428,16 @@ def fit_buried(values, src, dst, tau, sampled, prior_weight=FIT_PRIOR):
     ``sampled (N, K)`` at those fractions, each buried ``v`` takes the ``x_v`` minimising
     ``sum (tau (x_v) + (1 - tau) x_u - s)^2 + w |x_v - f_v|^2`` over its samples, ``f_v`` the mean of its
     samples nearest the foot (the MOVE value) and ``w = prior_weight`` (keeps a vertex whose visible parts are
-    all slivers from extrapolating far). Returns ``(index (M,), x (M, K))``.
+    all slivers from extrapolating far). ``src_values (N, K)``: the ends' values per sample (default
+    ``values[src]``; the side of ``u`` facing as ``v``'s, :func:`edge_samples`). Returns ``(index (M,), x (M, K))``.
     """
     values = np.asarray(values, dtype=np.float64)
     sampled = np.asarray(sampled, dtype=np.float64)
     if len(dst) == 0:
         return np.zeros(0, np.int64), np.zeros((0, values.shape[1]))
     nv, k = values.shape
-    resid = sampled - (1.0 - tau)[:, None] * values[src]
+    fixed = values[src] if src_values is None else np.asarray(src_values, dtype=np.float64)
+    resid = sampled - (1.0 - tau)[:, None] * fixed
     num = np.zeros((nv, k))
     np.add.at(num, dst, tau[:, None] * resid)
     den = np.bincount(dst, weights=tau * tau, minlength=nv)
@@ -531,18 +544,20 @@ class TwoSidedBake:
             # visible parts of their edges (what the renderer's interpolation shows there)
             ok = [f_ok.copy(), b_ok.copy()]
             sets = [front.copy(), back.copy()]
+            baked = np.stack([front, back]).astype(np.float64)       # the sources: as baked, on either side
             contact = np.zeros((2, len(self.points)), bool) if self.contact is None else self.contact
-            for k, sign in enumerate((1.0, -1.0)):
-                src, dst, tau, q, ax = edge_samples(self.scene, self.points, self.axes, ok[k] & ~contact[k],
-                                                    self.edges, sign, FIT_SAMPLES, targets=~ok[k] | contact[k])
+            valid, targets = np.stack([f_ok, b_ok]) & ~contact, ~np.stack([f_ok, b_ok]) | contact
+            for k in (0, 1):
+                src, dst, tau, q, ax, src_side = edge_samples(self.scene, self.points, self.axes, valid, self.edges,
+                                                              k, FIT_SAMPLES, targets=targets)
                 if len(dst) == 0:
                     continue
-                again = VisibilityBake(self.scene, q, sign * ax, self.sides[0].order, self.sides[0].rays,
+                again = VisibilityBake(self.scene, q, ax, self.sides[0].order, self.sides[0].rays,
                                        self.sides[0].pool.seed, pool=self.sides[0].pool)
                 sampled = again.run()
                 self.rays_traced += again.rays_traced
                 self.fit_points += len(q)
-                idx, x = fit_buried(sets[k], src, dst, tau, sampled)
+                idx, x = fit_buried(sets[k], src, dst, tau, sampled, src_values=baked[src_side, src])
                 sets[k][idx] = x
                 buried_k = ~ok[k][idx]                  # (the contact sides refitted are reported in ``contact``)
                 ok[k][idx] = True
