@@ -27,3 +27,7 @@ class InvalidSettingsError(ShlightError):
 
 class SHInputError(ShlightError, ValueError):
     """Bad input to the SH core: wrong coefficient count or order, NaN/inf values, undefined log, ..."""
+
+
+class ShaderBuildError(ShlightError):
+    """A shader or its uniform data could not be generated or compiled (message says why)."""

@@ -35,7 +35,7 @@ from math import pi, sqrt
 
 import numpy as np
 
-from ..errors import ShlightError
+from ..errors import ShaderBuildError
 from ..sh.basis import check_order, eval_basis
 from ..sh.glsl import _lit, glsl_library
 from ..sh.tables import ALPHA_MAX
@@ -62,10 +62,6 @@ TILE_SIZE = 16
 #: sampler slots of the tile cull's list and fold textures (``SHD_TILES``)
 TILE_LIST_SAMPLER_SLOT = 11
 TILE_FOLD_SAMPLER_SLOT = 12
-
-
-class ShaderBuildError(ShlightError):
-    """The shader could not be generated or compiled (message says why)."""
 
 
 def glsl_shader_extras(order):
