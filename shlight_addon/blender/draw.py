@@ -29,9 +29,10 @@ import numpy as np
 
 from ..errors import ShlightError
 from ..sh.basis import SQRT_4PI
+from ..shading import draw_blocks
 from ..shading import shader_source as src
 from ..shading import tile_cull
-from ..small_linalg import det3, inv3, inv4
+from ..small_linalg import det3, inv4
 from . import compat, gpu_cull, lighting_arrays
 from .roles import resolved_role
 from .scene_arrays import culls_back_faces, instance_receivers, matrix_to_numpy
@@ -286,14 +287,12 @@ TABLE_UBO = True
 
 def blocker_table_ubo(order, distinct):
     """``ShdTable`` uniform block of the one opacity in ``distinct (1,)`` (cached with the textures)."""
-    from ..sh.glsl import blocker_table_texture
     key = ("blocker_ubo", order, np.asarray(distinct, np.float32).tobytes())
     ubo = _textures.get(key)
     if ubo is None:
         for k in [k for k in _textures if k[0] == "blocker_ubo"]:
             del _textures[k]
-        data = blocker_table_texture(order, distinct)          # (1, n_alpha, 4): one vec4 per sample
-        ubo = _textures[key] = gpu.types.GPUUniformBuf(np.ascontiguousarray(data, np.float32).tobytes())
+        ubo = _textures[key] = gpu.types.GPUUniformBuf(draw_blocks.pack_table(order, distinct))
     return ubo
 
 
@@ -653,84 +652,25 @@ def clear_caches():
 
 # ----------------------------------------------------------------------------------------------- UBOs
 
-def _plain_sun(light):
-    """(irradiance scale, unit direction (3,)) of the band-1 gradient of the distant lighting's luminance
-    (``f_1(w) = g.w``): the 'sun' of the PLAIN baseline pass."""
-    from ..sh.basis import eval_basis
-    lum = np.asarray(light.distant_full, np.float64)[:, :3] @ np.array([0.2126, 0.7152, 0.0722])
-    if lum.shape[0] < 4:
-        return 0.0, np.array([0.0, 0.0, 1.0])
-    g = eval_basis(np.eye(3), 2)[:, 1:4] @ lum[1:4]
-    n = float(np.linalg.norm(g))
-    return (np.pi * n, g / n) if n > 0 else (0.0, np.array([0.0, 0.0, 1.0]))
-
-
 def _scene_ubo(light, order, spheres_n, plain=False, strength=1.0):
     return gpu.types.GPUUniformBuf(_scene_array(light, order, spheres_n, plain, strength).tobytes())
 
 
 def _scene_array(light, order, spheres_n, plain=False, strength=1.0):
-    """``(rows, 4)`` float32 std140 contents of the ``ShdScene`` block (shader_source.typedefs); ``light``
-    rows = the SH part of the distant light (all of it for the ``plain`` baseline pass), ``light[0].w`` the
-    shadow strength; ``open_light`` rows the same light, which ``_FrameUbos.scene`` leaves unfolded (the
-    unshadowed picture of the strength)."""
-    k = order * order
-    arr = np.zeros((2 * k + 2 * src.MAX_POINT_LIGHTS + 3 * src.MAX_AREA_LIGHTS + 2, 4), np.float32)
-    arr[:k, :3] = (light.distant_full if plain else light.distant)[:k]
-    arr[k:2 * k, :3] = arr[:k, :3]
-    arr[0, 3] = min(max(float(strength), 0.0), 1.0)
-    pts = light.points[:src.MAX_POINT_LIGHTS]
-    areas = light.areas[:src.MAX_AREA_LIGHTS]
-    o = 2 * k
-    for i, p in enumerate(pts):
-        arr[o + i, :3] = p.position
-        arr[o + i, 3] = p.radius
-        arr[o + src.MAX_POINT_LIGHTS + i, :3] = p.power
-    o += 2 * src.MAX_POINT_LIGHTS
-    for i, a in enumerate(areas):
-        arr[o + i, :3] = a.position
-        arr[o + i, 3] = a.area
-        arr[o + src.MAX_AREA_LIGHTS + i, :3] = a.normal
-        arr[o + 2 * src.MAX_AREA_LIGHTS + i, :3] = a.power
-    o += 3 * src.MAX_AREA_LIGHTS
-    arr[o] = (spheres_n, len(pts), len(areas), spheres_n)   # w: the spheres the cap suns test (all)
-    e, d = _plain_sun(light)
-    arr[o + 1] = (e, d[0], d[1], d[2])
-    return arr
+    """``(rows, 4)`` float32 contents of the ``ShdScene`` block (``draw_blocks.pack_scene``)."""
+    raw = bytearray(draw_blocks.pack_scene(light, order, spheres_n, plain, strength))
+    return np.frombuffer(raw, np.float32).reshape(-1, 4)
 
 
 def _spheres_ubo(spheres, source_ids, rows=None):
-    """``ShdSpheres``: centre + radius; opacity, source id, opacity row (``opacity_rows``) per sphere."""
-    arr = np.zeros((2 * src.MAX_SPHERES, 4), np.float32)
-    n = min(len(spheres), src.MAX_SPHERES)
-    arr[:n, :3] = spheres.centers[:n]
-    arr[:n, 3] = spheres.radii[:n]
-    arr[src.MAX_SPHERES:src.MAX_SPHERES + n, 0] = spheres.opacity[:n]
-    arr[src.MAX_SPHERES:src.MAX_SPHERES + n, 1] = [source_ids.get(s, -1.0) for s in spheres.source[:n]]
-    if rows is not None:
-        arr[src.MAX_SPHERES:src.MAX_SPHERES + n, 2] = np.asarray(rows, np.float32)[:n]
-    return gpu.types.GPUUniformBuf(arr.tobytes())
+    """``ShdSpheres`` block (``draw_blocks.pack_spheres``)."""
+    return gpu.types.GPUUniformBuf(draw_blocks.pack_spheres(spheres, source_ids, rows))
 
 
 def _object_ubo(albedo, use_tex, has_prt, receiver_id, rotation, order, use_volume=False, model=None):
-    """``ShdObject``: albedo, flags, the SH rotation blocks of a self bake, the normal matrix of ``model``."""
-    arr = np.zeros((26, 4), np.float32)
-    m3 = np.eye(3) if model is None else np.asarray(model, np.float64)[:3, :3]
-    try:
-        nmat = inv3(m3).T
-    except np.linalg.LinAlgError:           # a zero scale: no usable normals, keep the shader finite
-        nmat = np.eye(3)
-    arr[23:26, :3] = nmat.T                  # columns (GLSL mat3(c0, c1, c2))
-    arr[0, :3] = albedo
-    arr[0, 3] = 1.0 if use_tex else 0.0
-    arr[1] = (1.0 if has_prt else 0.0, 1.0 if use_volume else 0.0, receiver_id,
-              1.0 if rotation is not None else 0.0)
-    if rotation is not None:
-        from ..sh.rotation import SHRotation
-        rot = SHRotation(rotation, 4)
-        flat = np.concatenate([rot.band_matrices[l].ravel() for l in range(1, 4)])
-        arr[2:].reshape(-1)[:flat.size] = flat
-    return gpu.types.GPUUniformBuf(arr.tobytes())
+    """``ShdObject`` block (``draw_blocks.pack_object``)."""
+    return gpu.types.GPUUniformBuf(draw_blocks.pack_object(albedo, use_tex, has_prt, receiver_id, rotation,
+                                                           use_volume, model))
 
 
 def _albedo(orig, report):

@@ -81,20 +81,6 @@ def caps_block(order):
 TABLE = Block("ShdTable", [Field("row", "vec4", N_ALPHA)])
 
 
-def _rows(length, *columns):
-    """``(length, 4)`` float64 rows: ``columns`` (arrays of ``(n,)`` or ``(n, c)``) side by side from column
-    0, in the first ``n`` rows; the rest zero."""
-    out = np.zeros((length, 4))
-    c = 0
-    for col in columns:
-        col = np.asarray(col, np.float64)
-        if col.ndim == 1:
-            col = col[:, None]
-        out[:len(col), c:c + col.shape[1]] = col
-        c += col.shape[1]
-    return out
-
-
 def plain_sun(lighting):
     """``(irradiance scale, unit direction (3,))`` of the band-1 gradient of the distant lighting's luminance
     (``f_1(w) = g.w``): the 'sun' of the PLAIN baseline pass."""
@@ -112,22 +98,29 @@ def pack_scene(lighting, order, spheres_n, plain=False, strength=1.0):
     to [0, 1], ``open_light`` the same rows (without the strength); the first ``MAX_POINT_LIGHTS`` point and
     ``MAX_AREA_LIGHTS`` area lights; ``spheres_n`` spheres, all of them tested by the cap suns."""
     k = int(order) ** 2
-    sh = np.asarray(lighting.distant_full if plain else lighting.distant, np.float64)[:k, :3]
-    light = _rows(k, sh)
+    block = scene_block(order)
+    buf = block.zeros()
+    light = block.field(buf, "light")
+    light[:, :3] = (lighting.distant_full if plain else lighting.distant)[:k]
+    block.field(buf, "open_light")[:, :3] = light[:, :3]
     light[0, 3] = min(max(float(strength), 0.0), 1.0)
     pts = lighting.points[:MAX_POINT_LIGHTS]
+    if len(pts):
+        pos, power = block.field(buf, "point_pos"), block.field(buf, "point_power")
+        pos[:len(pts), :3] = [p.position for p in pts]
+        pos[:len(pts), 3] = [p.radius for p in pts]
+        power[:len(pts), :3] = [p.power for p in pts]
     areas = lighting.areas[:MAX_AREA_LIGHTS]
+    if len(areas):
+        pos, nor, power = (block.field(buf, n) for n in ("area_pos", "area_nor", "area_power"))
+        pos[:len(areas), :3] = [a.position for a in areas]
+        pos[:len(areas), 3] = [a.area for a in areas]
+        nor[:len(areas), :3] = [a.normal for a in areas]
+        power[:len(areas), :3] = [a.power for a in areas]
+    block.field(buf, "counts")[0] = (spheres_n, len(pts), len(areas), spheres_n)
     e, d = plain_sun(lighting)
-    values = {"light": light, "open_light": _rows(k, sh),
-              "counts": (spheres_n, len(pts), len(areas), spheres_n), "params": (e, d[0], d[1], d[2])}
-    if pts:
-        values["point_pos"] = _rows(MAX_POINT_LIGHTS, [p.position for p in pts], [p.radius for p in pts])
-        values["point_power"] = _rows(MAX_POINT_LIGHTS, [p.power for p in pts])
-    if areas:
-        values["area_pos"] = _rows(MAX_AREA_LIGHTS, [a.position for a in areas], [a.area for a in areas])
-        values["area_nor"] = _rows(MAX_AREA_LIGHTS, [a.normal for a in areas])
-        values["area_power"] = _rows(MAX_AREA_LIGHTS, [a.power for a in areas])
-    return scene_block(order).pack(values)
+    block.field(buf, "params")[0] = (e, d[0], d[1], d[2])
+    return buf.tobytes()
 
 
 def pack_spheres(spheres, source_ids, rows=None):
@@ -135,14 +128,15 @@ def pack_spheres(spheres, source_ids, rows=None):
     ``opacity``, ``source`` names): centre + radius; opacity, the receiver id of its source
     (``source_ids``: name -> id, -1 for others), its blocker-table row (``rows (S,)``, default 0)."""
     n = min(len(spheres.radii), MAX_SPHERES)
-    ids = np.full(n, -1.0)
-    if n:
-        uniq, inv = np.unique(np.asarray(spheres.source[:n], dtype=object).astype(str), return_inverse=True)
-        ids = np.array([source_ids.get(u, -1.0) for u in uniq], np.float64)[inv.reshape(-1)]
-    row = np.zeros(n) if rows is None else np.asarray(rows, np.float64).reshape(-1)[:n]
-    return SPHERES.pack({
-        "sphere": _rows(MAX_SPHERES, np.asarray(spheres.centers)[:n], np.asarray(spheres.radii)[:n]),
-        "info": _rows(MAX_SPHERES, np.asarray(spheres.opacity)[:n], ids, row)})
+    buf = SPHERES.zeros()
+    sphere, info = SPHERES.field(buf, "sphere"), SPHERES.field(buf, "info")
+    sphere[:n, :3] = spheres.centers[:n]
+    sphere[:n, 3] = spheres.radii[:n]
+    info[:n, 0] = spheres.opacity[:n]
+    info[:n, 1] = [source_ids.get(s, -1.0) for s in spheres.source[:n]]     # (<= MAX_SPHERES names)
+    if rows is not None:
+        info[:n, 2] = np.asarray(rows, np.float32)[:n]
+    return buf.tobytes()
 
 
 def pack_object(albedo, use_tex, has_prt, receiver_id, rotation=None, use_volume=False, model=None):
@@ -154,15 +148,18 @@ def pack_object(albedo, use_tex, has_prt, receiver_id, rotation=None, use_volume
         nmat = inv3(m3).T
     except np.linalg.LinAlgError:
         nmat = np.eye(3)
-    values = {"albedo": (albedo[0], albedo[1], albedo[2], 1.0 if use_tex else 0.0),
-              "flags": (1.0 if has_prt else 0.0, 1.0 if use_volume else 0.0, receiver_id,
-                        1.0 if rotation is not None else 0.0),
-              "nmat": _rows(3, nmat.T)}                   # columns (GLSL mat3(c0, c1, c2))
+    buf = OBJECT.zeros()
+    OBJECT.field(buf, "nmat")[:, :3] = nmat.T                 # columns (GLSL mat3(c0, c1, c2))
+    a = OBJECT.field(buf, "albedo")[0]
+    a[:3] = albedo
+    a[3] = 1.0 if use_tex else 0.0
+    OBJECT.field(buf, "flags")[0] = (1.0 if has_prt else 0.0, 1.0 if use_volume else 0.0, receiver_id,
+                                     1.0 if rotation is not None else 0.0)
     if rotation is not None:
         rot = SHRotation(rotation, ROTATION_ORDER)
         flat = np.concatenate([rot.band_matrices[l].ravel() for l in range(1, ROTATION_ORDER)])
-        values["rot"] = np.pad(flat, (0, 4 * ROTATION_VEC4S - flat.size)).reshape(ROTATION_VEC4S, 4)
-    return OBJECT.pack(values)
+        OBJECT.field(buf, "rot").reshape(-1)[:flat.size] = flat
+    return buf.tobytes()
 
 
 def pack_caps(lighting, order, cell_subset=None):
@@ -181,28 +178,34 @@ def pack_caps(lighting, order, cell_subset=None):
     m = 0 if cells is None else len(cells.dirs)
     if m > MAX_CELLS:
         raise ShaderBuildError("%d world cells: the shader takes at most %d" % (m, MAX_CELLS))
+    block = caps_block(order)
+    buf = block.zeros()
     pick = np.arange(m) if cell_subset is None else np.asarray(cell_subset, np.int64).reshape(-1)
-    values = {"counts": (len(caps), len(pick), 0.0, 0.0)}
-    if caps:
-        values["sun_dir"] = _rows(MAX_SUNS, [d for d, _h, _r in caps], [h for _d, h, _r in caps])
-        values["sun_rad"] = _rows(MAX_SUNS, [r for _d, _h, r in caps],
-                                  [sharpen_gain(h, order) for _d, h, _r in caps])
-    if len(pick):
+    block.field(buf, "counts")[0, :2] = (len(caps), len(pick))
+    sun_dir, sun_rad = block.field(buf, "sun_dir"), block.field(buf, "sun_rad")
+    for i, (d, half, radiance) in enumerate(caps):
+        sun_dir[i, :3], sun_dir[i, 3] = d, half
+        sun_rad[i, :3], sun_rad[i, 3] = radiance, sharpen_gain(half, order)
+    m = len(pick)
+    if m:
         dirs, solid, rad = (np.asarray(cells.dirs, float)[pick], np.asarray(cells.solid, float)[pick],
                             np.asarray(cells.radiance, float)[pick])
         if not (np.all(np.isfinite(dirs)) and np.all(np.isfinite(solid)) and np.all(np.isfinite(rad))):
             raise ShaderBuildError("world cells contain NaN or infinite values")
         alpha = np.arccos(np.clip(1.0 - solid / (2 * pi), -1.0, 1.0))
-        y = np.zeros((len(pick), 4 * nv))
+        cell_dir, cell_rad = block.field(buf, "cell_dir"), block.field(buf, "cell_rad")
+        cell_dir[:m, :3], cell_dir[:m, 3] = dirs, solid
+        cell_rad[:m, :3], cell_rad[:m, 3] = rad, sharpen_gain(alpha, order)
+        y = np.zeros((m, 4 * nv))
         y[:, :order * order] = eval_basis(dirs, order)
-        values["cell_dir"] = _rows(MAX_CELLS, dirs, solid)
-        values["cell_rad"] = _rows(MAX_CELLS, rad, sharpen_gain(alpha, order))
-        values["cell_y"] = _rows(MAX_CELLS * nv, y.reshape(-1, 4))
-    return caps_block(order).pack(values)
+        block.field(buf, "cell_y")[:m * nv] = y.reshape(m * nv, 4)
+    return buf.tobytes()
 
 
 def pack_table(order, opacity):
     """``ShdTable`` bytes: the blocker log table's row set at the one ``opacity`` (orders <= 4: one vec4 a
     sample; ``sh.glsl.blocker_table_texture``)."""
     data = blocker_table_texture(check_order(order, 2, 4), np.asarray(opacity, np.float32).reshape(1))
-    return TABLE.pack({"row": np.asarray(data, np.float64).reshape(N_ALPHA, 4)})
+    buf = TABLE.zeros()
+    TABLE.field(buf, "row")[:] = data.reshape(N_ALPHA, 4)
+    return buf.tobytes()

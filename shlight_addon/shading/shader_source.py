@@ -36,15 +36,13 @@ from math import pi, sqrt
 import numpy as np
 
 from ..errors import ShaderBuildError
-from ..sh.basis import check_order, eval_basis
+from ..sh.basis import check_order
 from ..sh.glsl import _lit, glsl_library
 from ..sh.tables import ALPHA_MAX
 from ..sh.zonal import clamped_cosine_zonal
-from . import glsl_files, volume_glsl
+from . import draw_blocks, glsl_files, volume_glsl
+from .draw_blocks import MAX_AREA_LIGHTS, MAX_CELLS, MAX_POINT_LIGHTS, MAX_SPHERES, MAX_SUNS, cell_vec4s  # noqa: F401
 
-MAX_SPHERES = 256      # ShdSpheres: 2 vec4 per sphere -> 8 KiB (Vulkan guarantees 16 KiB UBOs)
-MAX_POINT_LIGHTS = 16
-MAX_AREA_LIGHTS = 8
 #: vec4 PRT attributes vis0..7: vis0..3 the 16 coefficients (order 4) of the side the triangle's winding
 #: normal faces (``gl_FrontFacing``), vis4..7 those of the other side (two-sided bakes, ``draw.corner_sides``)
 VERTEX_VIS_SLOTS = 8
@@ -54,8 +52,6 @@ VOLUME_UBO_SLOT = 3
 CAPS_UBO_SLOT = 4
 #: ``ShdTable``: the blocker table's one opacity row of the frame as a uniform block (``SHD_TABLE_UBO``)
 TABLE_UBO_SLOT = 5
-MAX_SUNS = 4           # ShdCaps: suns lit as caps
-MAX_CELLS = 128        # ShdCaps: world cells (128 x (2 + ceil(K/4)) vec4 = 12 KiB at order 4)
 DISPLAY_MODES = ("SHADED", "VISIBILITY", "PLAIN")
 #: pixels per side of a tile of the GPU tile cull (``tile_cull.TILE``)
 TILE_SIZE = 16
@@ -588,25 +584,9 @@ def group_rect_depth(group):
 
 
 def typedefs(order, volume=False, caps=False):
-    """UBO struct declarations (std140; vec4 members only), plus the volume block's when ``volume`` and
-    the cap model's (:func:`caps_typedef`) when ``caps``."""
-    own = (
-        "struct ShdScene {\n"
-        "  vec4 light[%d];\n"                         # rgb radiance SH of world + suns (K rows); [0].w strength
-        "  vec4 open_light[%d];\n"                    # the same without the culling's folded far spheres
-        "  vec4 point_pos[%d];\n  vec4 point_power[%d];\n"
-        "  vec4 area_pos[%d];\n  vec4 area_nor[%d];\n  vec4 area_power[%d];\n"
-        "  vec4 counts;\n"                            # x spheres, y point lights, z area lights, w spheres for the cap suns
-        "  vec4 params;\n"                            # x sun irradiance, yzw sun direction (PLAIN pass)
-        "};\n"
-        "struct ShdSpheres {\n  vec4 sphere[%d];\n  vec4 info[%d];\n};\n"   # xyz r ; opacity, source id, opacity row, pixel_log[i]
-        "struct ShdObject {\n"
-        "  vec4 albedo;\n"                            # rgb, w = use texture
-        "  vec4 flags;\n"                             # x PRT, y volume, z receiver id, w rotate PRT
-        "  vec4 rot[21];\n"                           # SH rotation blocks l=1..3 (9+25+49 floats)
-        "  vec4 nmat[3];\n"                           # normal matrix (inverse transpose of the model's 3x3), columns
-        "};\n" % (order * order, order * order, MAX_POINT_LIGHTS, MAX_POINT_LIGHTS, MAX_AREA_LIGHTS, MAX_AREA_LIGHTS,
-                  MAX_AREA_LIGHTS, MAX_SPHERES, MAX_SPHERES))
+    """UBO struct declarations (``draw_blocks``: ShdScene, ShdSpheres, ShdObject), plus the volume block's
+    when ``volume`` and the cap model's (:func:`caps_typedef`) when ``caps``."""
+    own = draw_blocks.scene_block(order).glsl() + draw_blocks.SPHERES.glsl() + draw_blocks.OBJECT.glsl()
     return own + (volume_glsl.typedef_source() if volume else "") + (caps_typedef(order) if caps else "")
 
 
@@ -616,70 +596,18 @@ def group_typedef():
 
 
 def table_typedef():
-    """``ShdTable`` (std140): ``row[n_alpha]`` the blocker log table at the frame's one opacity, coefficient l
-    of sample i in ``row[i][l]`` (``tables.BlockerLogTable.texture_data(opacities=[o])``, orders <= 4:
-    1024 vec4 = 16 KiB)."""
-    from ..sh.tables import N_ALPHA
-    return "struct ShdTable {\n  vec4 row[%d];\n};\n" % N_ALPHA
-
-
-def cell_vec4s(order):
-    """vec4 rows per world cell holding its basis values ``Y(w_j)`` in ``ShdCaps.cell_y`` (ceil(K/4))."""
-    return -(-order * order // 4)
+    """``ShdTable`` (``draw_blocks.TABLE``): the blocker log table at the frame's one opacity."""
+    return draw_blocks.TABLE.glsl()
 
 
 def caps_typedef(order):
-    """``ShdCaps`` (std140, vec4 members): counts (x suns, y cells); per sun the direction towards it + its
-    half-angle, RGB radiance + sharpening gain; per cell the direction + solid angle, RGB radiance + gain, and
-    ``cell_vec4s(order)`` rows of basis values (coefficient i of cell j in row j*ceil(K/4) + i/4, channel i%4)."""
-    return ("struct ShdCaps {\n  vec4 counts;\n  vec4 sun_dir[%d];\n  vec4 sun_rad[%d];\n"
-            "  vec4 cell_dir[%d];\n  vec4 cell_rad[%d];\n  vec4 cell_y[%d];\n};\n"
-            % (MAX_SUNS, MAX_SUNS, MAX_CELLS, MAX_CELLS, MAX_CELLS * cell_vec4s(order)))
+    """``ShdCaps`` of ``order`` (``draw_blocks.caps_block``)."""
+    return draw_blocks.caps_block(order).glsl()
 
 
 def caps_array(lighting, order, cell_subset=None):
-    """``(rows, 4)`` float32 contents of the ``ShdCaps`` block for a cap-model ``lighting.Lighting``.
-
-    Suns beyond ``MAX_SUNS`` or cells beyond ``MAX_CELLS`` raise :class:`ShaderBuildError` (the caller
-    reports it); the gains are ``lighting.sharpen_gain`` of each cap's half-angle (cells: from the solid
-    angle), as in ``reference.static_cap_fraction``. ``cell_subset``: indices of the world cells to include (a draw
-    group whose normals all face away from the others: those add exactly zero to every sum of the cell loop,
-    ``cells_facing``), default all."""
-    from .lighting import sharpen_gain, sun_caps
-    order = check_order(order, 2, 4)
-    nv = cell_vec4s(order)
-    rows = 1 + 2 * MAX_SUNS + 2 * MAX_CELLS + MAX_CELLS * nv
-    arr = np.zeros((rows, 4), np.float64)
-    caps = sun_caps(lighting.suns)
-    if len(caps) > MAX_SUNS:
-        raise ShaderBuildError("%d suns: the shader lights at most %d as caps" % (len(caps), MAX_SUNS))
-    cells = lighting.world_cells
-    m = 0 if cells is None else len(cells.dirs)
-    if m > MAX_CELLS:
-        raise ShaderBuildError("%d world cells: the shader takes at most %d" % (m, MAX_CELLS))
-    arr[0, :2] = (len(caps), m)
-    for i, (d, half, radiance) in enumerate(caps):
-        arr[1 + i, :3], arr[1 + i, 3] = d, half
-        arr[1 + MAX_SUNS + i, :3], arr[1 + MAX_SUNS + i, 3] = radiance, sharpen_gain(half, order)
-    pick = np.arange(m) if cell_subset is None else np.asarray(cell_subset, np.int64).reshape(-1)
-    m = len(pick)
-    arr[0, 1] = m
-    if m:
-        dirs, solid, rad = (np.asarray(lighting.world_cells.dirs, float)[pick],
-                            np.asarray(lighting.world_cells.solid, float)[pick],
-                            np.asarray(lighting.world_cells.radiance, float)[pick])
-        if not (np.all(np.isfinite(dirs)) and np.all(np.isfinite(solid)) and np.all(np.isfinite(rad))):
-            raise ShaderBuildError("world cells contain NaN or infinite values")
-        alpha = np.arccos(np.clip(1.0 - solid / (2 * pi), -1.0, 1.0))
-        o = 1 + 2 * MAX_SUNS
-        arr[o:o + m, :3], arr[o:o + m, 3] = dirs, solid
-        arr[o + MAX_CELLS:o + MAX_CELLS + m, :3] = rad
-        arr[o + MAX_CELLS:o + MAX_CELLS + m, 3] = sharpen_gain(alpha, order)
-        y = np.zeros((m, 4 * nv))
-        y[:, :order * order] = eval_basis(dirs, order)
-        o += 2 * MAX_CELLS
-        arr[o:o + m * nv] = y.reshape(m * nv, 4)
-    return arr.astype(np.float32)
+    """``(rows, 4)`` float32 contents of the ``ShdCaps`` block (``draw_blocks.pack_caps``)."""
+    return np.frombuffer(bytearray(draw_blocks.pack_caps(lighting, order, cell_subset)), np.float32).reshape(-1, 4)
 
 
 def cells_facing(cell_dirs, axes, half_angles, margin=1e-6):

@@ -3,7 +3,9 @@
 A :class:`Block` lists its fields (:class:`Field`: name, GLSL type, optional array length) in order.
 ``block.glsl()`` is the struct for ``GPUShaderCreateInfo.typedef_source`` (declared with
 ``info.uniform_buf(slot, block.name, instance)``), ``block.pack(values)`` the bytes for
-``gpu.types.GPUUniformBuf``; both follow the same offsets (:attr:`Block.offsets`).
+``gpu.types.GPUUniformBuf``; both follow the same offsets (:attr:`Block.offsets`). Packers that fill
+arrays in place (per-frame blocks) write into ``buf = block.zeros()`` through ``block.field(buf, name)``
+views and upload ``buf.tobytes()``, the path ``pack`` takes too.
 
 Layout: std140, the rules GLSL applies to a ``layout(std140)`` block (which is how Blender declares a
 ``uniform_buf``):
@@ -66,13 +68,17 @@ class Block:
         if len(set(names)) != len(names):
             raise ValueError("uniform block %s repeats a field name" % name)
         self.offsets = {}
+        self._views = {}           # name -> (first float, elements, floats per element, int field)
         offset = 0
         for f in self.fields:
-            _n, align, size, _t = TYPES[f.type]
+            _n, align, size, scalar = TYPES[f.type]
+            count, stride = 1, size
             if f.length is not None:
-                align, size = max(align, 16), _round_up(size, 16) * int(f.length)
+                count, stride = int(f.length), _round_up(size, 16)
+                align, size = max(align, 16), stride * count
             offset = _round_up(offset, align)
             self.offsets[f.name] = offset
+            self._views[f.name] = (offset // 4, count, stride // 4, scalar is np.int32)
             offset += size
         #: bytes of the block (a multiple of 16)
         self.size = _round_up(max(offset, 16), 16)
@@ -86,16 +92,28 @@ class Block:
                 lines.append("  float _pad_%s;" % f.name)
         return "\n".join(lines + ["};", ""])
 
+    def zeros(self):
+        """A zeroed buffer of the block, ``(size / 4,) float32``: write fields through :meth:`field`, upload
+        ``buffer.tobytes()`` (what :meth:`pack` does, for packers that fill arrays in place)."""
+        return np.zeros(self.size // 4, np.float32)
+
+    def field(self, buffer, name):
+        """Writable view of field ``name`` in ``buffer`` (from :meth:`zeros`): ``(count, stride / 4)``, element i
+        in row i, its components in the first columns (a ``mat4`` its four columns one after another), the
+        rest padding; float32, int32 for ``int`` / ``ivec4`` fields."""
+        start, count, stride, is_int = self._views[name]
+        return (buffer.view(np.int32) if is_int else buffer)[start:start + count * stride].reshape(count, stride)
+
     def pack(self, values):
         """``bytes`` of the block for ``values`` (``{field name: value}``; unknown names raise)."""
         unknown = set(values) - set(self.offsets)
         if unknown:
             raise ValueError("uniform block %s has no field %s" % (self.name, ", ".join(sorted(unknown))))
-        out = bytearray(self.size)
+        out = self.zeros()
         for f in self.fields:
             if f.name not in values:
                 continue
-            n, _align, size, scalar = TYPES[f.type]
+            n, _align, _size, scalar = TYPES[f.type]
             count = 1 if f.length is None else int(f.length)
             v = np.asarray(values[f.name], dtype=np.float64 if scalar is np.float32 else np.int64)
             if f.type == "mat4":
@@ -105,9 +123,5 @@ class Block:
             except ValueError:
                 raise ValueError("uniform field %s: %d value(s) of %d component(s) expected, got shape %s"
                                  % (f.name, count, n, np.shape(values[f.name]))) from None
-            stride = size if f.length is None else _round_up(size, 16)
-            rows = np.zeros((count, stride // 4), dtype=scalar)
-            rows[:, :n] = v
-            start = self.offsets[f.name]
-            out[start:start + count * stride] = rows.tobytes()
-        return bytes(out)
+            self.field(out, f.name)[:, :n] = v
+        return out.tobytes()
