@@ -201,8 +201,15 @@ def _demo_lightings():
     return out
 
 
-def test_scene_block_packs_the_same_bytes_for_the_demo_lighting(blank):
-    lightings = _demo_lightings()
+@pytest.fixture(scope="module")
+def demo_lightings():
+    import bpy
+    bpy.ops.wm.read_homefile(use_empty=True)
+    return _demo_lightings()
+
+
+def test_scene_block_packs_the_same_bytes_for_the_demo_lighting(demo_lightings):
+    lightings = demo_lightings
     assert any(len(L.areas) == 1 and len(L.points) == 19 for L in lightings.values())
     assert any(L.cap_model for L in lightings.values()) and any(not L.cap_model for L in lightings.values())
     for name, L in lightings.items():
@@ -213,8 +220,8 @@ def test_scene_block_packs_the_same_bytes_for_the_demo_lighting(blank):
             assert new == _old_scene(L, order, count, plain, strength), (name, plain, strength)
 
 
-def test_caps_block_packs_the_same_bytes_at_orders_2_to_4(blank):
-    lightings = {k: v for k, v in _demo_lightings().items() if v.cap_model}
+def test_caps_block_packs_the_same_bytes_at_orders_2_to_4(demo_lightings):
+    lightings = {k: v for k, v in demo_lightings.items() if v.cap_model}
     assert len(lightings) == 6
     rng = np.random.default_rng(20)
     for name, L in lightings.items():
@@ -234,10 +241,14 @@ def test_caps_block_packs_the_same_bytes_at_orders_2_to_4(blank):
             _old_caps(L, order)
         with pytest.raises(ShlightError, match="order"):
             draw_blocks.pack_caps(L, order)
-    from shlight_addon.shading.lighting import Lighting
-    for bad in (Lighting(4, np.zeros((16, 3)), suns=list(L.suns) * 5),):
-        with pytest.raises(ShlightError, match="suns"):
-            draw_blocks.pack_caps(bad, 4)
+    from dataclasses import replace
+    from shlight_addon.shading.lighting import Lighting, WorldCells
+    with pytest.raises(ShlightError, match="suns"):
+        draw_blocks.pack_caps(Lighting(4, np.zeros((16, 3)), suns=list(L.suns) * 5), 4)
+    rad = L.world_cells.radiance.copy()
+    rad[3, 1] = np.nan
+    with pytest.raises(ShlightError, match="NaN"):
+        draw_blocks.pack_caps(replace(L, world_cells=WorldCells(L.world_cells.dirs, L.world_cells.solid, rad)), 4)
 
 
 def _crowd_spheres():

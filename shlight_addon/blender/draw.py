@@ -32,7 +32,7 @@ from ..sh.basis import SQRT_4PI
 from ..shading import draw_blocks
 from ..shading import shader_source as src
 from ..shading import tile_cull
-from ..small_linalg import det3, inv4
+from ..small_linalg import det3, inv3, inv4
 from . import compat, gpu_cull, lighting_arrays
 from .roles import resolved_role
 from .scene_arrays import culls_back_faces, instance_receivers, matrix_to_numpy
