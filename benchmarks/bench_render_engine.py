@@ -2,7 +2,7 @@
 
 A floor with 8 moving sphere blockers under a sun and a constant world, 960 x 540, 6 frames:
 
-* ``offscreen_s``: ``draw.render_offscreen`` per frame (the draw and the read-back alone);
+* ``offscreen_s``: ``offscreen.render_offscreen`` per frame (the draw and the read-back alone);
 * ``engine_png_s`` / ``engine_exr_s``: ``bpy.ops.render.render(animation=True)`` with the engine, per frame,
   writing PNG (colour managed) / OpenEXR (linear), world drawn behind: the draw, the world pass, the render
   result, Blender's colour management and writer;
@@ -77,7 +77,7 @@ def per_frame(fn):
 
 def main():
     scene = build()
-    from shlight_addon.blender import draw, render_engine
+    from shlight_addon.blender import offscreen, render_engine
     from shlight_addon.blender.ops_render import set_file_format
     out = tempfile.mkdtemp(prefix="bench_render_engine_")
     bpy.ops.render.render(write_still=False)          # warm-up: GPU context, shaders
@@ -86,8 +86,8 @@ def main():
         for f in range(1, FRAMES + 1):
             scene.frame_set(f)
             dg = bpy.context.evaluated_depsgraph_get()
-            view, proj = draw.camera_matrices(scene, dg, W, H)
-            draw.render_offscreen(dg, view, proj, W, H)
+            view, proj = offscreen.camera_matrices(scene, dg, W, H)
+            offscreen.render_offscreen(dg, view, proj, W, H)
 
     def engine(fmt, name):
         set_file_format(scene.render.image_settings, fmt)

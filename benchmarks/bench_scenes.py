@@ -50,7 +50,7 @@ import numpy as np  # noqa: E402
 import scene_fixtures_invariance as fx  # noqa: E402
 from demo_reference import first_hit_owner, mae_rel, render_cycles, white_diffuse  # noqa: E402
 from helpers import _init_gpu, select_only, shared_asset  # noqa: E402
-from shlight_addon.blender import draw  # noqa: E402
+from shlight_addon.blender import draw, offscreen  # noqa: E402
 
 SIZE = (320, 180)
 ORDER, RAYS = 4, 256
@@ -97,9 +97,9 @@ def bake(objects):
 def ours():
     scene = bpy.context.scene
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, *SIZE)
+    view, proj = offscreen.camera_matrices(scene, dg, *SIZE)
     st = draw.DrawSettings(ORDER, "HDE", "SHADED", "CAPS")
-    rgba, depth, report = draw.render_offscreen(dg, view, proj, SIZE[0], SIZE[1], st)
+    rgba, depth, report = offscreen.render_offscreen(dg, view, proj, SIZE[0], SIZE[1], st)
     return rgba, depth, report
 
 
@@ -150,7 +150,7 @@ def error_by_light(tmp, samples, full_mean):
 def error_by_surface(objects, rgba, depth, cyc, top=5):
     scene = bpy.context.scene
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, *SIZE)
+    view, proj = offscreen.camera_matrices(scene, dg, *SIZE)
     own = first_hit_owner(objects, view, proj, *SIZE)
     mask = (depth < 1.0) & (cyc[..., 3] > 0.999)
     err = np.abs(rgba[..., :3] - cyc[..., :3]).mean(-1)

@@ -35,7 +35,7 @@ shlight_addon.register()
 from helpers import _init_gpu  # noqa: E402
 import test_shading_cycles as scenes  # noqa: E402
 import test_shading_demo_cycles as demo  # noqa: E402
-from shlight_addon.blender import draw  # noqa: E402
+from shlight_addon.blender import draw, offscreen  # noqa: E402
 
 DEMO_SAMPLES = 256
 DEMO_SIZE = (160, 90)
@@ -48,15 +48,15 @@ def frame_times(n_spheres, size=512, repeats=3):
     scene = bpy.context.scene
     scenes.build_scene(scene, n_spheres=n_spheres, width=size, height=size)
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, size, size)
+    view, proj = offscreen.camera_matrices(scene, dg, size, size)
     out = {}
     for mode in ("PLAIN", "SHADED", "SHADED_SH"):
         st = (draw.DrawSettings(4, "HDE", "SHADED", "SH") if mode == "SHADED_SH"
               else draw.DrawSettings(4, "HDE", mode, "CAPS"))
-        draw.render_offscreen(dg, view, proj, size, size, st)  # warm-up: compile + caches
+        offscreen.render_offscreen(dg, view, proj, size, size, st)  # warm-up: compile + caches
         t = time.perf_counter()
         for _ in range(repeats):
-            draw.render_offscreen(dg, view, proj, size, size, st)
+            offscreen.render_offscreen(dg, view, proj, size, size, st)
         out[mode] = (time.perf_counter() - t) / repeats * 1000.0
     return out
 

@@ -49,7 +49,7 @@ import test_shading_demo_cycles as demo  # noqa: E402
 from test_shading_gpu import camera_hits  # noqa: E402
 from shlight_addon.bake.probe_volume import sample_volumes  # noqa: E402
 from shlight_addon.bake.ray_engine import RayScene  # noqa: E402
-from shlight_addon.blender import draw, lighting_arrays, prt_storage, volume_storage  # noqa: E402
+from shlight_addon.blender import draw, lighting_arrays, offscreen, prt_storage, volume_storage  # noqa: E402
 from shlight_addon.sh.basis import SQRT_4PI, eval_basis, band_of_index  # noqa: E402
 from shlight_addon.sh.sampling import fibonacci_sphere  # noqa: E402
 from shlight_addon.sh.zonal import cap_zonal, rotate_zonal  # noqa: E402
@@ -109,7 +109,7 @@ class Pixels:
         w, h = SIZE if scene.render.resolution_x == SIZE[0] else (scene.render.resolution_x,
                                                                    scene.render.resolution_y)
         self.w, self.h = w, h
-        self.view, self.proj = draw.camera_matrices(scene, dg, w, h)
+        self.view, self.proj = offscreen.camera_matrices(scene, dg, w, h)
         hits = camera_hits(objs, self.view, self.proj, w, h)
         self.hits = hits
         self.pix, self.pts, self.nrm, self.own = hits["pix"], hits["pts"], hits["nrm"], hits["own"]
@@ -421,7 +421,7 @@ def demo_budget(tmp):
     nf = noise(cyc["all"], cyc["all_seed1"], px, static_px)
     # GPU render (as shipped) vs the CPU reference, and its MAE under the same mask
     view, proj = px.view, px.proj
-    ours_gpu, depth, _ = draw.render_offscreen(dg, view, proj, px.w, px.h, draw.DrawSettings(ORDER, "HDE", "SHADED"))
+    ours_gpu, depth, _ = offscreen.render_offscreen(dg, view, proj, px.w, px.h, draw.DrawSettings(ORDER, "HDE", "SHADED"))
     g = ours_gpu.reshape(-1, 4)[px.pix, :3]
     t = time.perf_counter()
     base = shade(px, parts, px.vs_prt)

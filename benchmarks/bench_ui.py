@@ -5,7 +5,7 @@ Prints one JSON object on the last line:
   Visibility Bake panel and of the viewport's status lines paid per receiver before ``bake_cache``);
   ``cached_ms_<n>``: ``bake_cache.bake_status`` on the same mesh once cached (a redraw now); medians of
   ``--repeats`` calls.
-* ``frame_ms_strength_1`` / ``frame_ms_strength_0.5``: ``draw.render_offscreen`` at 512 x 512 of the GPU test
+* ``frame_ms_strength_1`` / ``frame_ms_strength_0.5``: ``offscreen.render_offscreen`` at 512 x 512 of the GPU test
   scene (PRT floor, volume ball, 21 spheres, sun, lamp, world; Sharp sun and sky), strengths 1 and 0.5 drawn
   alternately ``--rounds`` times, medians; ``strength_cost`` their ratio. On llvmpipe (the GPU emulated on
   the CPU) unless a real GPU is present.
@@ -29,7 +29,7 @@ import shlight_addon  # noqa: E402
 
 shlight_addon.register()
 
-from shlight_addon.blender import bake_cache, draw, prt_storage  # noqa: E402
+from shlight_addon.blender import bake_cache, draw, offscreen, prt_storage  # noqa: E402
 
 
 def _median_ms(fn, repeats):
@@ -64,14 +64,14 @@ def strength_frames(rounds, size=512):
     scene = bpy.context.scene
     _build_scene(scene)
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, size, size)
+    view, proj = offscreen.camera_matrices(scene, dg, size, size)
     times = {1.0: [], 0.5: []}
     for s in times:                                       # warm-up: shaders compiled
-        draw.render_offscreen(dg, view, proj, size, size, draw.DrawSettings(4, "HDE", "SHADED", "CAPS", s))
+        offscreen.render_offscreen(dg, view, proj, size, size, draw.DrawSettings(4, "HDE", "SHADED", "CAPS", s))
     for _ in range(rounds):
         for s in times:
             t0 = time.perf_counter()
-            draw.render_offscreen(dg, view, proj, size, size, draw.DrawSettings(4, "HDE", "SHADED", "CAPS", s))
+            offscreen.render_offscreen(dg, view, proj, size, size, draw.DrawSettings(4, "HDE", "SHADED", "CAPS", s))
             times[s].append((time.perf_counter() - t0) * 1000.0)
     return {s: float(np.median(t)) for s, t in times.items()}
 

@@ -187,13 +187,13 @@ def render(width=WIDTH, height=HEIGHT, settings=None):
     """``(H, W, 3)`` float RGB of the scene camera's frame drawn by the draw module (offscreen), and the
     draw report."""
     from helpers import require_gpu
-    from shlight_addon.blender import draw
+    from shlight_addon.blender import draw, offscreen
     require_gpu()
     scene = bpy.context.scene
     depsgraph = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, depsgraph, width, height)
+    view, proj = offscreen.camera_matrices(scene, depsgraph, width, height)
     settings = settings or draw.DrawSettings(ORDER, "HDE", "SHADED")
-    rgba, depth, report = draw.render_offscreen(depsgraph, view, proj, width, height, settings)
+    rgba, depth, report = offscreen.render_offscreen(depsgraph, view, proj, width, height, settings)
     return rgba[..., :3].astype(np.float64), report
 
 

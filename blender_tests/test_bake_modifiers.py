@@ -46,9 +46,9 @@ def test_mirror_reported_without_consent(blank):
     text = " ".join(m for _l, m in job.notes)
     assert "Strip: modifier Mirror copies the mesh" in text and "Apply Modifiers" in text
     assert bpy.ops.shlight.bake_visibility(order=4, rays=64) == {"FINISHED"}
-    from shlight_addon.blender import draw
+    from shlight_addon.blender import draw, receiver_cache
     report = draw.DrawReport()
-    prt, _meta, _axes = draw.read_prt(strip, 4, report, len(strip.evaluated_get(bpy.context.evaluated_depsgraph_get()).data.vertices))
+    prt, _meta, _axes = receiver_cache.read_prt(strip, 4, report, len(strip.evaluated_get(bpy.context.evaluated_depsgraph_get()).data.vertices))
     assert prt is None and any("bake ignored" in w for w in report.warnings)
 
 

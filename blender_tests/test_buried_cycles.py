@@ -18,7 +18,7 @@ import pytest
 from helpers import ROOT, require_gpu, select_only
 from scene_fixtures_twosided import box_mesh, grey_material, grid_mesh, look_at_camera, uniform_world
 from shlight_addon.bake.ray_engine import RayScene, embree_status
-from shlight_addon.blender import draw, prt_storage
+from shlight_addon.blender import draw, offscreen, prt_storage
 
 sys.path.insert(0, os.path.join(ROOT, "docs", "examples"))
 from demo_reference import camera_rays, render_cycles  # noqa: E402
@@ -50,7 +50,7 @@ def floor_regions(scene, floor, box):
     """``(near, far)`` (H, W) bool masks, rows bottom-up: pixels whose first hit is the floor, within 10 cm of
     the box's footprint or farther (but at least 30 cm from the floor's edge)."""
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, W, H)
+    view, proj = offscreen.camera_matrices(scene, dg, W, H)
     o, d = camera_rays(view, proj, W, H)
     verts, tris, owner = [], [], []
     base = 0
@@ -78,9 +78,9 @@ def floor_regions(scene, floor, box):
 
 def region_errors(scene, cycles, near, far):
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, W, H)
+    view, proj = offscreen.camera_matrices(scene, dg, W, H)
     draw.clear_caches()
-    ours, _depth, _ = draw.render_offscreen(dg, view, proj, W, H, draw.DrawSettings(4, "HDE", "SHADED", "CAPS"))
+    ours, _depth, _ = offscreen.render_offscreen(dg, view, proj, W, H, draw.DrawSettings(4, "HDE", "SHADED", "CAPS"))
     out = []
     for mask in (near, far):
         diff = np.abs(ours[..., :3] - cycles[..., :3])[mask]

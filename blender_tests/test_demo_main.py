@@ -61,16 +61,16 @@ def _world_points(depth, view, proj):
 def _shadow_centroid(scene, room, walker, spheres, w, h):
     """World XY centroid of the floor pixels the walker's spheres darken (SH render on minus off)."""
     from demo_reference import first_hit_owner
-    from shlight_addon.blender import draw
+    from shlight_addon.blender import draw, offscreen
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, w, h)
+    view, proj = offscreen.camera_matrices(scene, dg, w, h)
     settings = draw.DrawSettings(4, "HDE", "SHADED")
     renders = []
     for on in (True, False):
         for s in spheres:
             s.shlight.blocker_enabled = on
         dg = bpy.context.evaluated_depsgraph_get()
-        rgba, depth, _ = draw.render_offscreen(dg, view, proj, w, h, settings)
+        rgba, depth, _ = offscreen.render_offscreen(dg, view, proj, w, h, settings)
         renders.append((rgba, depth))
     for s in spheres:
         s.shlight.blocker_enabled = True
@@ -177,7 +177,7 @@ def test_room_darkens_the_walker_through_the_volume(blank, tmp_path):
     import demo
     from demo_reference import first_hit_owner
     from shlight_addon.bake.ray_engine import RayScene
-    from shlight_addon.blender import draw
+    from shlight_addon.blender import draw, offscreen
     from shlight_addon.blender.scene_arrays import evaluated_mesh_arrays
     from shlight_addon.sh.sampling import fibonacci_sphere
     out = tmp_path / "out"
@@ -200,14 +200,14 @@ def test_room_darkens_the_walker_through_the_volume(blank, tmp_path):
     assert escapes.mean() < 0.6, escapes.mean()
 
     w, h = 192, 108
-    view, proj = draw.camera_matrices(scene, dg, w, h)
+    view, proj = offscreen.camera_matrices(scene, dg, w, h)
     settings = draw.DrawSettings(4, "HDE", "SHADED")
-    with_volume, depth, _ = draw.render_offscreen(dg, view, proj, w, h, settings)
+    with_volume, depth, _ = offscreen.render_offscreen(dg, view, proj, w, h, settings)
     vol = next(o for o in scene.objects if o.shlight.kind == "VOLUME")
     bpy.data.objects.remove(vol)
     draw.clear_caches()
     dg = bpy.context.evaluated_depsgraph_get()
-    without, _, _ = draw.render_offscreen(dg, view, proj, w, h, settings)
+    without, _, _ = offscreen.render_offscreen(dg, view, proj, w, h, settings)
     own = first_hit_owner([room, walker], view, proj, w, h)
     walker_px = (own == 1) & (depth < 1.0)
     assert walker_px.sum() > 50

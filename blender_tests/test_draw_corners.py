@@ -3,7 +3,7 @@ import bpy
 import numpy as np
 
 from helpers import require_gpu
-from shlight_addon.blender import draw
+from shlight_addon.blender import draw, offscreen, receiver_cache
 
 
 def _distinct_corners(ob):
@@ -20,8 +20,8 @@ def _distinct_corners(ob):
 
 def _render(scene):
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, 16, 16)
-    return draw.render_offscreen(dg, view, proj, 16, 16, draw.DrawSettings(4, "HDE", "SHADED", "SH"))
+    view, proj = offscreen.camera_matrices(scene, dg, 16, 16)
+    return offscreen.render_offscreen(dg, view, proj, 16, 16, draw.DrawSettings(4, "HDE", "SHADED", "SH"))
 
 
 def test_corners_are_shared_per_vertex_uv_and_normal(blank):
@@ -41,7 +41,7 @@ def test_corners_are_shared_per_vertex_uv_and_normal(blank):
     draw.clear_caches()
     rgba, depth, report = _render(scene)
     assert report.objects == 1 and (depth < 1).any()
-    entry = next(iter(draw._meshes.values()))
+    entry = next(iter(receiver_cache._meshes.values()))
     assert len(entry.rep) == _distinct_corners(cube) == 24          # flat: one per face corner
     assert entry.inv.size == 36                                       # 12 triangles
     flat = rgba.copy()
@@ -49,6 +49,6 @@ def test_corners_are_shared_per_vertex_uv_and_normal(blank):
     cube.data.calc_loop_triangles()
     draw.clear_caches()
     rgba, depth, report = _render(scene)
-    entry = next(iter(draw._meshes.values()))
+    entry = next(iter(receiver_cache._meshes.values()))
     assert len(entry.rep) == _distinct_corners(cube) == 14          # smooth: split only at UV seams
     assert np.abs(rgba - flat).max() > 0.01                           # the normals really changed

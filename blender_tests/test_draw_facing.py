@@ -12,7 +12,7 @@ import pytest
 from mathutils import Matrix, Vector
 
 from helpers import require_gpu
-from shlight_addon.blender import draw
+from shlight_addon.blender import draw, offscreen
 
 SIZE = 64
 
@@ -42,7 +42,7 @@ def _scene_with(obj_maker):
 def _render(scene, eye):
     view, proj = _camera(eye)
     draw.clear_caches()
-    rgba, _depth, _rep = draw.render_offscreen(bpy.context.evaluated_depsgraph_get(), view, proj, SIZE, SIZE)
+    rgba, _depth, _rep = offscreen.render_offscreen(bpy.context.evaluated_depsgraph_get(), view, proj, SIZE, SIZE)
     return rgba
 
 

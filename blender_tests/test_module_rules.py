@@ -11,7 +11,7 @@
 * no ``getattr`` with a literal name of the add-on's own Blender properties (``shlight``, ``shl_*``,
   ``shlight_*``): they are registered, so they exist (``hasattr`` in ``unregister`` stays allowed).
 
-The draw layer (four files) is being rebuilt elsewhere; its part of each rule is a separate case marked
+Files owned by other branches at the time of writing have their part of a rule as a separate case marked
 ``xfail(strict=True)``, so it fails loudly once that work lands and the mark can go. Each checker is also
 run on a small package written here with the faults in it, so a checker that finds nothing cannot pass.
 """
@@ -24,12 +24,8 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PACKAGE = "shlight_addon"
 
-#: rebuilt on another branch (issue 20): their cases are strict xfails
-DRAW_LAYER = frozenset(("shlight_addon.blender.draw", "shlight_addon.blender.viewport",
-                        "shlight_addon.shading.culling", "shlight_addon.shading.shader_source"))
-#: other files owned by other branches at the time of writing (getattr on own properties)
+#: files owned by other branches at the time of writing (getattr on own properties)
 OTHER_BRANCHES = frozenset(("shlight_addon.blender.ops_bake", "shlight_addon.blender.prt_refined"))
-XFAIL_DRAW = pytest.mark.xfail(strict=True, reason="issue 20: draw layer rebuilt on another branch")
 IMPORT_ERRORS = ("ImportError", "ModuleNotFoundError")
 
 
@@ -347,10 +343,8 @@ def test_no_import_cycles():
     assert not found, _format_cycles(found)
 
 
-@pytest.mark.parametrize("part", ["package", pytest.param("draw_layer", marks=XFAIL_DRAW)])
-def test_no_module_level_switches(part):
-    found = [f for f in module_switches(MODULES)
-             if (f[0] in DRAW_LAYER or f[2] in DRAW_LAYER) == (part == "draw_layer")]
+def test_no_module_level_switches():
+    found = module_switches(MODULES)
     assert not found, "module-level switches read as conditions:\n" + "\n".join(
         "  %s.%s read in %s:%d" % f for f in found)
 
@@ -370,10 +364,9 @@ def test_version_dependent_imports_only_in_compat():
 
 
 @pytest.mark.parametrize("part", ["package", pytest.param("other_branches", marks=pytest.mark.xfail(
-    strict=True, reason="issue 20: draw layer, ops_bake and prt_refined rebuilt on other branches"))])
+    strict=True, reason="ops_bake and prt_refined rebuilt on other branches"))])
 def test_no_getattr_on_own_properties(part):
-    elsewhere = DRAW_LAYER | OTHER_BRANCHES
-    found = [g for g in own_property_getattrs(MODULES) if (g[0] in elsewhere) == (part == "other_branches")]
+    found = [g for g in own_property_getattrs(MODULES) if (g[0] in OTHER_BRANCHES) == (part == "other_branches")]
     assert not found, "getattr on the add-on's own properties:\n" + "\n".join(
         "  %s:%d %r" % g for g in found)
 

@@ -11,7 +11,7 @@ from helpers import select_only
 from scene_fixtures_twosided import box_mesh, grid_mesh
 from shlight_addon.bake.ray_engine import RayScene, embree_status
 from shlight_addon.bake.refine import RefineOptions
-from shlight_addon.blender import prt_refined, prt_storage, viewport
+from shlight_addon.blender import prt_refined, prt_storage
 from shlight_addon.blender.jobs import run_job
 from shlight_addon.blender.ops_bake import make_bake_job
 from shlight_addon.errors import CancelledError
@@ -146,14 +146,12 @@ def test_an_edit_makes_the_copy_stale_and_the_draw_reads_the_mesh(blank):
     select_only([floor, box])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=64, refine=True) == {"FINISHED"}
     copy = floor.data.shl_refined
+    from shlight_addon.blender import draw, receiver_cache
     dg = bpy.context.evaluated_depsgraph_get()
-    arrays, dm = viewport.read_receiver(floor, dg)
-    assert len(arrays.vertices) == len(copy.vertices) == len(dm.co)
-    arrays, dm, _entry = viewport.read_receiver_cached(floor, dg)
-    assert len(arrays.vertices) == len(copy.vertices)
-    from shlight_addon.blender import draw
     report = draw.DrawReport()
-    prt, meta, _axes = draw.read_prt(floor, 4, report, len(copy.vertices), prt_refined.drawn_copy(floor))
+    dm = receiver_cache.read_mesh(floor.evaluated_get(dg), floor, report, with_uv=False)
+    assert len(dm.co) == len(copy.vertices)
+    prt, meta, _axes = receiver_cache.read_prt(floor, 4, report, len(copy.vertices), prt_refined.drawn_copy(floor))
     assert prt is not None and prt.shape == (len(copy.vertices), 32)
     floor.data.vertices[0].co.z += 0.2                 # an edit of the source
     floor.data.update()
@@ -162,12 +160,10 @@ def test_an_edit_makes_the_copy_stale_and_the_draw_reads_the_mesh(blank):
     assert not ok and "stale" in msg
     assert prt_refined.drawn_copy(floor) is None
     dg = bpy.context.evaluated_depsgraph_get()
-    arrays, dm = viewport.read_receiver(floor, dg)
-    assert len(arrays.vertices) == 4                   # the user's edited mesh is drawn, not the stale copy
-    arrays, dm, _entry = viewport.read_receiver_cached(floor, dg)
-    assert len(arrays.vertices) == 4
+    dm = receiver_cache.read_mesh(floor.evaluated_get(dg), floor, report, with_uv=False)
+    assert len(dm.co) == 4                             # the user's edited mesh is drawn, not the stale copy
     report = draw.DrawReport()
-    assert draw.read_prt(floor, 4, report, 4, None)[0] is None
+    assert receiver_cache.read_prt(floor, 4, report, 4, None)[0] is None
     assert any("stale" in w for w in report.warnings)
 
 
@@ -195,10 +191,10 @@ def test_self_bake_copy_is_in_object_space_and_moves_with_the_object(blank):
     obj.location = (3.0, -2.0, 0.5)
     bpy.context.view_layer.update()
     assert prt_storage.bake_status(obj, 4)[0]
+    from shlight_addon.blender import draw, receiver_cache
     dg = bpy.context.evaluated_depsgraph_get()
-    arrays, _dm = viewport.read_receiver(obj, dg)
-    m = np.array(obj.matrix_world)
-    np.testing.assert_allclose(arrays.vertices, co @ m[:3, :3].T + m[:3, 3], atol=1e-5)
+    dm = receiver_cache.read_mesh(obj.evaluated_get(dg), obj, draw.DrawReport(), with_uv=False)
+    np.testing.assert_allclose(dm.co, co, atol=1e-5)        # the copy, in object space (the model matrix moves it)
 
 
 def test_undo_and_cancel_leave_everything_as_it_was(blank):
@@ -251,7 +247,7 @@ def test_render_engine_draws_the_copy(blank, tmp_path):
     refined bake (the floor's four corners are all in the open: a per-vertex bake of the quad shows none), and
     the engine's still equals the offscreen draw of the same scene."""
     from helpers import require_gpu
-    from shlight_addon.blender import draw, render_engine
+    from shlight_addon.blender import draw, offscreen, receiver_cache, render_engine
     require_gpu()
     scene = blank
     floor, box = _floor_and_box()
@@ -286,8 +282,8 @@ def test_render_engine_draws_the_copy(blank, tmp_path):
     assert bpy.ops.shlight.bake_visibility(order=4, rays=256, refine=True) == {"FINISHED"}
     refined = still("refined")
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, 96, 96)
-    ours, _depth, _rep = draw.render_offscreen(dg, view, proj, 96, 96,
+    view, proj = offscreen.camera_matrices(scene, dg, 96, 96)
+    ours, _depth, _rep = offscreen.render_offscreen(dg, view, proj, 96, 96,
                                                draw.DrawSettings(4, "HDE", "SHADED", scene.shlight.light_model))
     np.testing.assert_allclose(refined, ours, atol=1e-3)
     lum_pv, lum_ref = per_vertex[..., :3].mean(axis=2), refined[..., :3].mean(axis=2)

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from helpers import make_mesh_object, require_gpu
-from shlight_addon.blender import draw, render_engine
+from shlight_addon.blender import draw, offscreen, render_engine
 from shlight_addon.blender.ops_render import set_file_format
 from shlight_addon.shading import shader_source
 
@@ -83,8 +83,8 @@ def _reference(scene, frame, transparent=True):
     """The draw module's own offscreen render of ``frame`` (the viewport's code), bottom-up linear RGBA."""
     scene.frame_set(frame)
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, W, H)
-    rgba, _d, _r = draw.render_offscreen(dg, view, proj, W, H, draw.DrawSettings.from_scene(scene))
+    view, proj = offscreen.camera_matrices(scene, dg, W, H)
+    rgba, _d, _r = offscreen.render_offscreen(dg, view, proj, W, H, draw.DrawSettings.from_scene(scene))
     return rgba
 
 
@@ -351,7 +351,7 @@ def test_shader_build_error_is_reported_and_nothing_written(blank, tmp_path, mon
     _scene(scene)
     set_file_format(scene.render.image_settings, "PNG")
     scene.render.filepath = str(tmp_path / "bad_#")
-    monkeypatch.setattr(shader_source, "FRAGMENT_MAIN", "void main() { frag_color = undefined_thing; }")
+    monkeypatch.setattr(shader_source, "fragment_source", lambda *a, **k: "void main() { frag_color = undefined_thing; }")
     draw.clear_caches()
     try:
         with pytest.raises(RuntimeError, match="shader failed to build"):
@@ -400,7 +400,7 @@ def test_rendered_viewport_draws_the_sh_shading_and_world(blank):
     world_color = (0.2, 0.25, 0.3)
     _scene(scene, world_color, floor_half=0.5)
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, W, H)
+    view, proj = offscreen.camera_matrices(scene, dg, W, H)
     ref = _reference(scene, 1)
     covered = ref[..., 3] > 0.5
     stand_in = SimpleNamespace(_view_offscreen=None, bind_display_space_shader=lambda scene: None,
@@ -408,7 +408,7 @@ def test_rendered_viewport_draws_the_sh_shading_and_world(blank):
     ctx = SimpleNamespace(region=SimpleNamespace(width=W, height=H),
                           region_data=SimpleNamespace(view_matrix=Matrix(view.tolist()),
                                                       window_matrix=Matrix(proj.tolist())))
-    draw.prepare_resources(dg)
+    offscreen.prepare_resources(dg)
     outer = gpu.types.GPUOffScreen(W, H, format="RGBA32F")
     try:
         render_engine.SHLIGHT_RE_engine.view_update(stand_in, ctx, dg)

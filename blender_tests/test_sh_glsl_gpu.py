@@ -169,7 +169,7 @@ def test_blocker_table_lookup_on_gpu(gpu_ready, order):
 
 
 def test_cap_overlap_on_gpu_matches_the_reference(gpu_ready):
-    """``shader_source.CAP_OVERLAP_FUNCTION`` (the vector form without trigonometry the shader's light loops
+    """``shader_source.cap_overlap_source()`` (the vector form without trigonometry the shader's light loops
     use) against ``reference.cap_overlap`` (float64, L'Huilier; itself held to quadrature in
     test_shading_lighting) over lights of 0.26 (Blender's default sun) to 60 degrees and sphere caps of 0.1 to
     89 degrees, apart, crossing, nearly tangent and contained: within 1e-4 of the smaller cap's solid angle at
@@ -200,7 +200,7 @@ def test_cap_overlap_on_gpu_matches_the_reference(gpu_ready):
     d_in = 2.0 * np.arcsin(np.clip(np.linalg.norm(l64 - u64, axis=1) / 2.0, 0.0, 1.0))   # what the GPU is given
     ref = cap_overlap(d_in, a1, a2)
     inputs = np.c_[light, np.sin(a1), 2.0 * np.sin(0.5 * a1) ** 2, u, np.sin(a2)]
-    extra = "#define SHD_PI %r\n" % pi + shader_source.CAP_OVERLAP_FUNCTION
+    extra = "#define SHD_PI %r\n" % pi + shader_source.cap_overlap_source()
     body = ("outv[0] = shd_cap_overlap(vec3(inp[0], inp[1], inp[2]), inp[3], inp[4], "
             "vec3(inp[5], inp[6], inp[7]), inp[8]);")
     got = _run(4, 9, 1, body, inputs, extra=extra)[:, 0]

@@ -11,7 +11,7 @@ import bpy
 import numpy as np
 
 from helpers import ROOT, require_gpu
-from shlight_addon.blender import draw
+from shlight_addon.blender import draw, offscreen
 
 sys.path.insert(0, os.path.join(ROOT, "docs", "examples"))
 from demo_reference import render_cycles  # noqa: E402  (one definition for tests, benchmarks and the demo)
@@ -84,9 +84,9 @@ def compare(scene, cycles_rgba, order=4, exp_method="HDE", light_model=None):
     default: the scene's)."""
     dg = bpy.context.evaluated_depsgraph_get()
     w, h = scene.render.resolution_x, scene.render.resolution_y
-    view, proj = draw.camera_matrices(scene, dg, w, h)
+    view, proj = offscreen.camera_matrices(scene, dg, w, h)
     st = draw.DrawSettings(order, exp_method, "SHADED", light_model or scene.shlight.light_model)
-    ours, depth, _report = draw.render_offscreen(dg, view, proj, w, h, st)
+    ours, depth, _report = offscreen.render_offscreen(dg, view, proj, w, h, st)
     mask = (depth < 1.0) & (cycles_rgba[..., 3] > 0.999)
     diff = np.abs(ours[..., :3] - cycles_rgba[..., :3])[mask]
     mean = float(cycles_rgba[..., :3][mask].mean())
@@ -160,7 +160,7 @@ def test_local_light_units_match_cycles(blank, tmp_path):
         scene.collection.objects.link(lamp)
         cyc = render_cycles(scene, str(tmp_path / ("%s.exr" % kind)), samples=128)
         dg = bpy.context.evaluated_depsgraph_get()
-        view, proj = draw.camera_matrices(scene, dg, 8, 8)
-        ours, _d, _r = draw.render_offscreen(dg, view, proj, 8, 8, draw.DrawSettings(4, "HDE", "SHADED"))
+        view, proj = offscreen.camera_matrices(scene, dg, 8, 8)
+        ours, _d, _r = offscreen.render_offscreen(dg, view, proj, 8, 8, draw.DrawSettings(4, "HDE", "SHADED"))
         ratio = float(ours[..., 0].mean() / cyc[..., 0].mean())
         assert abs(ratio - 1) < 0.03, (kind, angle, ratio)

@@ -66,11 +66,11 @@ def walker_pixels(info, width, height):
     Excluded from the spheres-variant metric: in Cycles the walker sits *inside* its sphere meshes and is
     black, while shlight skips a receiver's own spheres (the table's "log blockers" do not self-shadow).
     """
-    from shlight_addon.blender import draw
+    from shlight_addon.blender import draw, offscreen
     from test_shading_gpu import camera_hits
     scene = bpy.context.scene
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, width, height)
+    view, proj = offscreen.camera_matrices(scene, dg, width, height)
     hits = camera_hits([bpy.data.objects[info["room"]], bpy.data.objects[info["walker"]]], view, proj,
                        width, height)
     out = np.zeros(width * height, bool)
@@ -81,12 +81,12 @@ def walker_pixels(info, width, height):
 def mae_rel(scene, cycles_rgba, order=4, exclude=None, exp_method="HDE", light_model=None):
     """(MAE / mean Cycles pixel, mean, pixel count) over pixels both cover, minus ``exclude`` (H, W);
     ``light_model`` default: the scene's."""
-    from shlight_addon.blender import draw
+    from shlight_addon.blender import draw, offscreen
     dg = bpy.context.evaluated_depsgraph_get()
     w, h = scene.render.resolution_x, scene.render.resolution_y
-    view, proj = draw.camera_matrices(scene, dg, w, h)
+    view, proj = offscreen.camera_matrices(scene, dg, w, h)
     st = draw.DrawSettings(order, exp_method, "SHADED", light_model or scene.shlight.light_model)
-    ours, depth, _ = draw.render_offscreen(dg, view, proj, w, h, st)
+    ours, depth, _ = offscreen.render_offscreen(dg, view, proj, w, h, st)
     mask = (depth < 1.0) & (cycles_rgba[..., 3] > 0.999)
     if exclude is not None:
         mask &= ~exclude
@@ -136,15 +136,15 @@ def render_plan_is_exact(scene):
     """The exact tile lists (``DrawSettings.culling`` 'EXACT': per 16 px tile the spheres that may
     cover a cap sun first, nothing folded) draw the same image as every sphere at every pixel ('NONE'), under
     both light models, on the baked demo (PRT room, volume-sampled walker, 24 spheres, sun, lamp, HDR)."""
-    from shlight_addon.blender import draw
+    from shlight_addon.blender import draw, offscreen
     dg = bpy.context.evaluated_depsgraph_get()
     w, h = scene.render.resolution_x, scene.render.resolution_y
-    view, proj = draw.camera_matrices(scene, dg, w, h)
+    view, proj = offscreen.camera_matrices(scene, dg, w, h)
     for model in ("CAPS", "SH"):
         st = draw.DrawSettings(4, "HDE", "SHADED", model, culling="EXACT")
-        listed, depth, rep = draw.render_offscreen(dg, view, proj, w, h, st)
+        listed, depth, rep = offscreen.render_offscreen(dg, view, proj, w, h, st)
         counts, suns, _idx = rep.tile_lists.read_lists()
-        whole, _depth, _rep0 = draw.render_offscreen(dg, view, proj, w, h, draw.DrawSettings(
+        whole, _depth, _rep0 = offscreen.render_offscreen(dg, view, proj, w, h, draw.DrawSettings(
             4, "HDE", "SHADED", model, culling="NONE"))
         cov = depth < 1.0
         rel = np.abs(listed[..., :3] - whole[..., :3])[cov].max() / float(whole[..., :3][cov].max())

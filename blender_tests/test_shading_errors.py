@@ -11,7 +11,7 @@ import pytest
 
 from helpers import require_gpu
 from shlight_addon.bake.probe_volume import ProbeGrid
-from shlight_addon.blender import draw, prt_storage, volume_storage
+from shlight_addon.blender import draw, offscreen, prt_storage, volume_storage
 from shlight_addon.shading.shader_source import ShaderBuildError
 from test_shading_render import _plane_scene as _render_plane_scene
 
@@ -28,9 +28,9 @@ def _render(scene, clear=True, **kw):
     if clear:
         draw.clear_caches()
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, 8, 8)
+    view, proj = offscreen.camera_matrices(scene, dg, 8, 8)
     kw.setdefault("light_model", scene.shlight.light_model)
-    rgba, depth, report = draw.render_offscreen(dg, view, proj, 8, 8, draw.DrawSettings(**kw))
+    rgba, depth, report = offscreen.render_offscreen(dg, view, proj, 8, 8, draw.DrawSettings(**kw))
     assert (depth < 1).all(), (report.objects, report.warnings, depth.min())
     return rgba[..., :3], report
 

@@ -14,7 +14,7 @@ from mathutils import Matrix
 from helpers import require_gpu
 from shlight_addon.bake.probe_volume import ProbeGrid, probe_positions, sample_volumes
 from shlight_addon.bake.ray_engine import RayScene
-from shlight_addon.blender import draw, lighting_arrays, prt_storage, volume_storage
+from shlight_addon.blender import draw, lighting_arrays, offscreen, prt_storage, volume_storage
 from shlight_addon.sh.zonal import rotate_zonal, sphere_visibility_zonal
 from shlight_addon.shading import reference
 
@@ -232,10 +232,10 @@ def test_gpu_matches_cpu_reference(blank, exp_method, light_model, order):
     _build_scene(scene)
     scene.shlight.light_model = light_model
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, W, H)
+    view, proj = offscreen.camera_matrices(scene, dg, W, H)
     scene.shlight.order = order
     settings = draw.DrawSettings(order, exp_method, "SHADED", light_model)
-    rgba, depth, report = draw.render_offscreen(dg, view, proj, W, H, settings)
+    rgba, depth, report = offscreen.render_offscreen(dg, view, proj, W, H, settings)
     assert report.objects == 2 and report.spheres == 21
     pix, col, unocc, zref = _cpu_reference(scene, dg, view, proj, exp_method, order)
     gpu_px = rgba.reshape(-1, 4)[pix, :3]
@@ -258,8 +258,8 @@ def test_unit_visibility_receivers_match_cpu_reference(blank, light_model):
     scene.shlight.light_model = light_model
     scene.shlight.order = 4
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, W, H)
-    rgba, depth, report = draw.render_offscreen(dg, view, proj, W, H, draw.DrawSettings(4, "HDE", "SHADED",
+    view, proj = offscreen.camera_matrices(scene, dg, W, H)
+    rgba, depth, report = offscreen.render_offscreen(dg, view, proj, W, H, draw.DrawSettings(4, "HDE", "SHADED",
                                                                                      light_model))
     assert report.objects == 2
     objs = [bpy.data.objects["Floor"], bpy.data.objects["Ball"]]

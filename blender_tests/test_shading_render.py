@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from helpers import make_mesh_object, require_gpu
-from shlight_addon.blender import draw, prt_storage
+from shlight_addon.blender import draw, offscreen, prt_storage
 from shlight_addon.shading import shader_source
 
 
@@ -81,11 +81,11 @@ def test_bad_input_reports(blank, tmp_path, monkeypatch):
                                  "vertices": 4, "baked_at": "t", "geometry_hash": ""})
     draw.clear_caches()
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, 8, 8)
-    _rgba, _d, report = draw.render_offscreen(dg, view, proj, 8, 8, draw.DrawSettings(4, "HDE", "SHADED"))
+    view, proj = offscreen.camera_matrices(scene, dg, 8, 8)
+    _rgba, _d, report = offscreen.render_offscreen(dg, view, proj, 8, 8, draw.DrawSettings(4, "HDE", "SHADED"))
     assert any("bake order 2" in w and "scene order 4" in w for w in report.warnings)
     # a shader that does not compile: clear message, operator cancels, nothing written
-    monkeypatch.setattr(shader_source, "FRAGMENT_MAIN", "void main() { frag_color = undefined_thing; }")
+    monkeypatch.setattr(shader_source, "fragment_source", lambda *a, **k: "void main() { frag_color = undefined_thing; }")
     draw.clear_caches()
     with pytest.raises(RuntimeError, match="failed to compile"):
         bpy.ops.shlight.render_preview(filepath=str(tmp_path / "bad_#"), file_format="PNG")

@@ -12,7 +12,7 @@ from mathutils import Matrix, Vector
 
 from helpers import make_mesh_object, require_gpu
 from shlight_addon.bake.ray_engine import RayScene
-from shlight_addon.blender import draw, lighting_arrays, prt_storage
+from shlight_addon.blender import draw, lighting_arrays, offscreen, prt_storage
 from shlight_addon.sh.basis import eval_basis
 from shlight_addon.sh.sampling import fibonacci_sphere
 from shlight_addon.shading import reference
@@ -108,8 +108,8 @@ def test_static_moving_self_bake_gpu_cpu_and_quadrature(blank):
     lit = lighting_arrays.scene_lighting(scene, dg, 4).lighting
     vis_obj = prt_storage.read_visibility(ob.data).astype(np.float64)
     # (1) GPU against the CPU reference, pixel by pixel
-    view, proj = draw.camera_matrices(scene, dg, W, H)
-    rgba, depth, report = draw.render_offscreen(dg, view, proj, W, H, draw.DrawSettings(4, "HDE", "SHADED"))
+    view, proj = offscreen.camera_matrices(scene, dg, W, H)
+    rgba, depth, report = offscreen.render_offscreen(dg, view, proj, W, H, draw.DrawSettings(4, "HDE", "SHADED"))
     assert report.objects == 1 and not [w for w in report.warnings if "Shelter" in w], report.warnings
     hits = camera_hits([ob], view, proj, W, H)
     back_obj = prt_storage.read_visibility(ob.data, side="BACK").astype(np.float64)

@@ -1,11 +1,9 @@
-"""Shadow Strength in the live viewport (``viewport.draw_frame`` with culling on).
+"""Shadow Strength in the live viewport (the handler's frame, ``gpu_frame.draw_frame`` with the tile cull).
 
-The culling folds far spheres into a draw group's distant light (``culling.cull_frame``) or into a far log
-(``SphereLists.pixel_log``); the strength's unshadowed term must use neither, so the live viewport honours
-``Scene.shlight.shadow_strength`` as the offscreen render (which keeps every sphere) does. On the 3 x 3 crowd
-of ``test_viewport_gpu`` (top view: far spheres folded into the floor's light; perspective under the cap
-model: far logs on the walkers; a lamp among the walkers: its shadows by far spheres folded into the
-distant light too):
+The tile cull folds far spheres into each tile's log; the strength's unshadowed term must not use it, so the
+live viewport honours ``Scene.shlight.shadow_strength`` as the offscreen render (which keeps every sphere)
+does. On the 3 x 3 crowd of ``test_viewport_gpu`` (top view, perspective under the cap model, a lamp among
+the walkers):
 
 * strength 0 equals the unshadowed picture, the same frame with every sphere disabled (nothing to cull or
   fold; the floor and walkers have no baked visibility), within 1e-3 of that unoccluded value;
@@ -33,7 +31,7 @@ def _perspective():
 
 @pytest.mark.parametrize("light_model, camera, lamp", [("CAPS", "top", False), ("SH", "top", False),
                                                        ("CAPS", "top", True), ("CAPS", "perspective", False)])
-def test_live_viewport_strength_uses_the_unfolded_light(blank, light_model, camera, lamp):
+def test_live_viewport_strength_uses_the_unshadowed_light(blank, light_model, camera, lamp):
     require_gpu()
     scene = _crowd_3x3(light_model)
     if lamp:
@@ -43,10 +41,10 @@ def test_live_viewport_strength_uses_the_unfolded_light(blank, light_model, came
     pics = {}
     for s in (0.0, 0.5, 1.0):
         scene.shlight.shadow_strength = s
-        pics[s], plan = _render(scene, view, proj, True)
-        assert plan.culled
-    folded = any(r.lists.lighting is not None or r.lists.pixel_log is not None for r in plan.receivers)
-    assert folded                                       # the culling folded far spheres somewhere
+        pics[s], rep = _render(scene, view, proj, True)
+        assert rep.culling == "TILES"
+    counts, _suns, _idx = rep.tile_lists.read_lists()
+    assert (counts[counts > 0] < rep.spheres).any()     # the tile cull left spheres out of some lists
     scene.shlight.shadow_strength = 1.0
     full, _ = _render(scene, view, proj, False)         # every sphere kept
     for b in [o for o in scene.objects if o.shlight.kind == "BLOCKER"]:

@@ -107,10 +107,10 @@ def test_one_sided_bake_reads_stale_with_a_rebake_message(blank):
     ok, message = prt_storage.bake_status(plane, 4)
     assert not ok and "one-sided" in message and "re-bake" in message
     assert prt_storage.read_two_sided(plane.data) is None
-    from shlight_addon.blender import draw
+    from shlight_addon.blender import draw, receiver_cache
     plane.shlight.role = "STATIC"
     report = draw.DrawReport()
-    prt, _meta, _axes = draw.read_prt(plane, 4, report)
+    prt, _meta, _axes = receiver_cache.read_prt(plane, 4, report)
     assert prt is None and any("one-sided" in w and "re-bake" in w for w in report.warnings)
 
 

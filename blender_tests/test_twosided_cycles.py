@@ -16,7 +16,7 @@ import pytest
 from helpers import ROOT, require_gpu, select_only
 
 from shlight_addon.bake.ray_engine import embree_status
-from shlight_addon.blender import draw
+from shlight_addon.blender import draw, offscreen
 
 sys.path.insert(0, os.path.join(ROOT, "docs", "examples"))
 pytestmark = pytest.mark.skipif(not embree_status()[0], reason="embreex not available")
@@ -62,8 +62,8 @@ def test_demo_room_with_floor_or_wall_flipped_matches_cycles(blank):
         results[name], _mean, count = mae_rel(scene, cyc, 4, own, light_model="CAPS")
         if not np.isfinite(results[name]):       # say what went wrong (a blank or non-finite frame)
             dg = bpy.context.evaluated_depsgraph_get()
-            view, proj = draw.camera_matrices(scene, dg, W, H)
-            ours, depth, report = draw.render_offscreen(dg, view, proj, W, H,
+            view, proj = offscreen.camera_matrices(scene, dg, W, H)
+            ours, depth, report = offscreen.render_offscreen(dg, view, proj, W, H,
                                                         draw.DrawSettings(4, "HDE", "SHADED", "CAPS"))
             pytest.fail("%s: %d pixels compared, %d non-finite, %d covered; warnings %s"
                         % (name, count, int((~np.isfinite(ours)).sum()), int((depth < 1).sum()), report.warnings))

@@ -13,7 +13,7 @@ from helpers import require_gpu, select_only
 from scene_fixtures_twosided import (box_mesh, flip_random_half, grey_material, grid_mesh, look_at_camera,
                                      set_flat, uniform_world)
 from shlight_addon.bake.ray_engine import embree_status
-from shlight_addon.blender import draw
+from shlight_addon.blender import draw, offscreen
 
 pytestmark = pytest.mark.skipif(not embree_status()[0], reason="embreex not available")
 C = 0.2
@@ -21,8 +21,8 @@ C = 0.2
 
 def render(scene, w=48, h=36, model="SH"):
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, w, h)
-    rgba, depth, report = draw.render_offscreen(dg, view, proj, w, h, draw.DrawSettings(4, "HDE", "SHADED", model))
+    view, proj = offscreen.camera_matrices(scene, dg, w, h)
+    rgba, depth, report = offscreen.render_offscreen(dg, view, proj, w, h, draw.DrawSettings(4, "HDE", "SHADED", model))
     return rgba[..., :3].astype(np.float64), depth, report
 
 

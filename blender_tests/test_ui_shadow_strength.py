@@ -11,16 +11,16 @@ import numpy as np
 import pytest
 
 from helpers import require_gpu
-from shlight_addon.blender import draw, lighting_arrays
+from shlight_addon.blender import draw, lighting_arrays, offscreen
 from shlight_addon.shading import reference
 from test_shading_gpu import W, H, _build_scene, _cpu_reference, camera_hits
 
 
 def _gpu(scene, light_model, strength):
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, W, H)
+    view, proj = offscreen.camera_matrices(scene, dg, W, H)
     settings = draw.DrawSettings(4, "HDE", "SHADED", light_model, strength)
-    rgba, depth, _report = draw.render_offscreen(dg, view, proj, W, H, settings)
+    rgba, depth, _report = offscreen.render_offscreen(dg, view, proj, W, H, settings)
     return dg, view, proj, rgba, depth
 
 

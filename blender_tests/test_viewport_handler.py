@@ -1,13 +1,49 @@
-"""Viewport handler lifecycle and the per-frame plan over a played walk (CesiumMan on a floor)."""
-import dataclasses
+"""Viewport handler lifecycle, the Visibility display and the panel's status lines over a played walk
+(CesiumMan on a floor); the scenes the viewport tests share."""
+import types
 
 import bpy
 import numpy as np
 
 import shlight_addon
-from helpers import make_mesh_object, shared_asset
-from shlight_addon.blender import compat, viewport
-from test_viewport_culling import grid_floor
+from helpers import make_mesh_object, require_gpu, shared_asset
+from shlight_addon.blender import compat, gpu_frame, receiver_cache, viewport
+
+
+def grid_floor(n, half, z=0.0):
+    """``(vertices, triangles)`` of an ``n`` x ``n`` grid of squares, half-size ``half`` (m), at height ``z``."""
+    x, y = np.meshgrid(np.linspace(-half, half, n + 1), np.linspace(-half, half, n + 1))
+    v = np.stack([x.ravel(), y.ravel(), np.full(x.size, z)], axis=1)
+    i = (np.arange(n)[:, None] * (n + 1) + np.arange(n)[None]).ravel()
+    t = np.concatenate([np.stack([i, i + 1, i + n + 2], 1), np.stack([i, i + n + 2, i + n + 1], 1)])
+    return v, t
+
+
+def top_camera(half=3.0):
+    """Orthographic top view of a floor of half-size ``half`` (m): world (x, y) -> pixel column/row linearly."""
+    view = np.eye(4)
+    view[2, 3] = -10.0                     # camera at z = 10 looking down -Z
+    proj = np.diag([1 / half, 1 / half, -2.0 / 19.9, 1.0])
+    proj[2, 3] = -(20.0 + 0.1) / 19.9
+    return view, proj
+
+
+def draw_view(scene, view, proj, size=96, options=None):
+    """What the draw handler draws (``viewport.draw_view``) into a ``size`` x ``size`` float offscreen:
+    ``(rgba (size, size, 4), gpu_frame.FrameReport)``."""
+    import gpu
+    off = gpu.types.GPUOffScreen(size, size, format="RGBA32F")
+    try:
+        with off.bind():
+            fb = gpu.state.active_framebuffer_get()
+            fb.clear(color=(0, 0, 0, 0), depth=1.0)
+            report = viewport.draw_view(scene, bpy.context.evaluated_depsgraph_get(), view, proj, options)
+            buf = gpu.types.Buffer("FLOAT", size * size * 4)
+            fb.read_color(0, 0, size, size, 4, 0, "FLOAT", data=buf)
+            rgba = np.array(buf, dtype=np.float32)
+    finally:
+        off.free()
+    return rgba.reshape(size, size, 4), report
 
 
 def _count(list_name, fn):
@@ -27,15 +63,20 @@ def test_register_unregister_register_leaves_one_of_each(blank):
 
 
 def test_handlers_survive_file_load_and_caches_are_dropped(blank):
+    """A frame drawn as the handler draws it leaves the floor's buffers cached and its report for the panel; a
+    file load keeps one of each handler and drops both."""
+    require_gpu()
     v, t = grid_floor(4, 1.0)
     floor = make_mesh_object("Floor", v, t)
     floor.shlight.role = "STATIC"
-    viewport.prepare_frame(bpy.context.scene, bpy.context.evaluated_depsgraph_get())
-    assert viewport._state["clusters"]
+    draw_view(bpy.context.scene, *top_camera(1.0))
+    assert [k[0] for k in receiver_cache.entries()] == ["Floor"]
+    assert viewport.last_frame() is not None
     bpy.ops.wm.read_homefile(use_empty=True)   # runs load_post
     assert viewport.handler_counts()["load_post"] == 1
     assert viewport.handler_counts()["frame_change_post"] == 1
-    assert not viewport._state["clusters"]
+    assert not receiver_cache.entries()
+    assert viewport.last_frame() is None
 
 
 def _walker_scene():
@@ -84,51 +125,6 @@ def _walker_scene():
     scene.world = compat.new_world("World")  # Blender's default background on every version: 0.05 grey
     scene.shlight.order = 4
     return floor, body, carrier
-
-
-def test_walker_plan_follows_the_walk_and_culling_keeps_the_image(blank):
-    from shlight_addon.shading.reference import SphereSet, shade
-    floor, body, carrier = _walker_scene()
-    scene = bpy.context.scene
-    shadow_x, walker_x, worst, mean_err = [], [], 0.0, []
-    for frame in (1, 9, 17, 25):
-        scene.frame_set(frame)
-        dg = bpy.context.evaluated_depsgraph_get()
-        plan = viewport.prepare_frame(scene, dg, cull=True)
-        full = viewport.prepare_frame(scene, dg, cull=False)
-        assert len(plan.spheres) == 16
-        fp = plan.by_name()["Floor"]
-        fp_full = full.by_name()["Floor"]
-        # the floor far from the walker drops its spheres, the floor under it keeps them
-        assert fp.lists.counts.min() < fp_full.lists.counts.min()
-        sp = plan.spheres
-        spheres = SphereSet(sp.centers, sp.radii, sp.opacity, sp.source)
-        dsp = plan.draw_spheres              # what the lists index: the spheres, then any merged proxies
-        light = viewport._frame_lighting(scene, dg, 4)
-        verts, up = fp.vertices, np.tile([0.0, 0.0, 1.0], (len(fp.vertices), 1))
-        unocc = shade(verts, up, np.ones(3), light, 4)
-        ref = shade(verts, up, np.ones(3), light, 4, spheres=spheres)
-        culled = np.empty_like(ref)
-        for c in range(len(fp.clusters)):
-            vid = np.unique(fp.triangles[fp.clusters.triangles_of(c)])
-            keep = fp.lists.of(c)
-            sub = SphereSet(dsp.centers[keep], dsp.radii[keep], dsp.opacity[keep], dsp.source[keep])
-            light_c = dataclasses.replace(light, distant=fp.lists.lighting[c])   # far spheres folded in
-            culled[vid] = shade(verts[vid], up[vid], np.ones(3), light_c, 4, spheres=sub)
-        err = np.abs(culled - ref) / unocc
-        worst = max(worst, float(np.max(err)))
-        mean_err.append(float(err.mean()))
-        dark = 1.0 - culled[:, 1] / unocc[:, 1]
-        w = np.where(dark > 0.5 * dark.max(), dark, 0.0)
-        shadow_x.append(float((verts[:, 0] * w).sum() / w.sum()))
-        walker_x.append(float(np.mean(sp.centers[:, 0])))   # under a light from above
-    print("shadow x", shadow_x, "walker x", walker_x, "worst", worst, "mean", np.mean(mean_err), "kept", fp.lists.counts.min(),
-          fp.lists.counts.max(), "cpu ms", plan.timings)
-    assert worst < 0.01, worst
-    # the shadow moves with the walker: about +3 m over the clip, and stays under it
-    assert shadow_x[-1] - shadow_x[0] > 2.0, shadow_x
-    assert np.all(np.diff(shadow_x) > 0), shadow_x
-    np.testing.assert_allclose(shadow_x, walker_x, atol=0.35)
 
 
 def add_walker(scene, x, y, tag, stride=1.0, frames=(1, 25)):
@@ -182,28 +178,36 @@ def crowd_scene(positions, floor_cells, floor_half):
     return floor
 
 
-def test_visibility_display_mode_does_not_cull(blank):
-    """Far spheres are compensated through the lighting, which the VISIBILITY display ignores: there
-    every sphere other than the receiver's own is kept."""
-    floor, body, carrier = _walker_scene()
+def test_visibility_display_mode_keeps_the_culled_shadow(blank):
+    """The Visibility display (ambient occlusion of the blockers and bakes) under the viewport's tile cull:
+    the walker's shadow is there, and the culled frame (far spheres folded into each tile's log, which this
+    display exponentiates too) matches every sphere at every pixel within 1% of the unoccluded value (1: the
+    floor has no bake)."""
+    require_gpu()
+    _walker_scene()
     scene = bpy.context.scene
-    scene.frame_set(1)
-    dg = bpy.context.evaluated_depsgraph_get()
-    shaded = viewport.prepare_frame(scene, dg, cull=True)
-    assert shaded.by_name()["Floor"].lists.counts.min() < 16
+    scene.frame_set(9)
     scene.shlight.display_mode = "VISIBILITY"
-    plan = viewport.prepare_frame(scene, dg, cull=True)
-    assert not plan.culled
-    assert np.all(plan.by_name()["Floor"].lists.counts == 16)
-    assert np.all(plan.by_name()[body.name].lists.counts == 0)     # its own spheres are skipped
+    view, proj = top_camera()
+    culled, rep = draw_view(scene, view, proj)
+    full, rep_full = draw_view(scene, view, proj, options=gpu_frame.FrameOptions("NONE"))
+    assert rep.culling == "TILES" and rep_full.culling == "NONE"
+    covered = full[..., 3] > 0.5
+    assert covered.mean() > 0.5
+    ao = full[..., 1][covered]
+    assert ao.max() <= 1.0 + 1e-4 and ao.min() < 0.8           # an occlusion value with a shadow in it
+    assert np.abs(culled[..., 1] - full[..., 1])[covered].max() < 0.01
+    scene.shlight.display_mode = "SHADED"
+    shaded, _ = draw_view(scene, view, proj)
+    assert np.abs(shaded[..., 1] - culled[..., 1])[covered].max() > 0.01   # the display mode is honoured
 
 
-def test_panel_status_says_what_is_active_and_why_something_is_off(blank, monkeypatch):
+def test_panel_status_says_what_is_active_and_why_something_is_off(blank):
     """The Viewport sub-panel's lines (``viewport.status_lines``): off when the toggle is off; the receiver and
     sphere counts (counted here from the objects' roles and kinds), order, method and light model; the wrong
-    shading mode; a Static receiver without a PRT bake; after a frame, the spheres its lists use (each list
-    entry checked against the plan) and the CPU / draw times."""
-    import types
+    shading mode; a Static receiver without a PRT bake; after a frame drawn as the handler draws it, its
+    spheres, the GPU cull, its draws (one per receiver) and its CPU time."""
+    require_gpu()
     floor, body, carrier = _walker_scene()
     scene = bpy.context.scene
     ctx = types.SimpleNamespace(scene=scene, view_layer=bpy.context.view_layer, space_data=None)
@@ -219,20 +223,13 @@ def test_panel_status_says_what_is_active_and_why_something_is_off(blank, monkey
     method = {"HDE": "Accurate", "OL": "Fast"}[scene.shlight.exp_method]
     assert "SH Order 4, Sharp Sun and Sky, %s Sphere Shadows" % method in text
     assert "Floor: no visibility bake" in text
-    assert not any("Switch to Solid" in t for t in text)
+    assert not any("Switch to Solid" in t or t.startswith("Last frame") for t in text)
     ctx.space_data = types.SimpleNamespace(shading=types.SimpleNamespace(type="WIREFRAME"))
     assert "Switch to Solid or Material Preview shading" in [t for _i, t in viewport.status_lines(ctx)]
     ctx.space_data = None
     scene.frame_set(9)
-    plan = viewport.prepare_frame(scene, bpy.context.evaluated_depsgraph_get(), True)
-    plan.timings["draw_submit_ms"], plan.draws = 12.5, 7
-    monkeypatch.setitem(viewport._state, "last", plan)
-    used = set()
-    for rp in plan.receivers:
-        for c in range(len(rp.clusters)):
-            used.update(int(i) for i in rp.lists.of(c) if i < len(plan.spheres))
+    _rgba, rep = draw_view(scene, *top_camera())
     text = [t for _icon, t in viewport.status_lines(ctx)]
     line = next(t for t in text if t.startswith("Last frame:"))
-    assert line.startswith("Last frame: %d of %d spheres in use" % (len(used), len(blockers))), line
-    assert 0 < len(used) <= len(blockers)
-    assert "CPU %.1f ms plan + 12.5 ms draw, 7 draws" % plan.timings["cpu_ms"] in text
+    assert line == ("Last frame: %d spheres, culled on the GPU per 16 px tile, %d draws, CPU %.1f ms"
+                    % (len(blockers), len(receivers), rep.frame_ms)), line

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from helpers import require_gpu
-from shlight_addon.blender import draw
+from shlight_addon.blender import draw, offscreen
 from shlight_addon.shading import tile_cull
 from test_viewport_handler import crowd_scene
 
@@ -51,7 +51,7 @@ def _render(scene, view, proj, culling):
     dg = bpy.context.evaluated_depsgraph_get()
     settings = draw.DrawSettings.from_scene(scene)
     settings.culling = culling
-    rgba, _depth, report = draw.render_offscreen(dg, view, proj, SIZE, SIZE, settings)
+    rgba, _depth, report = offscreen.render_offscreen(dg, view, proj, SIZE, SIZE, settings)
     return rgba, report
 
 
@@ -114,22 +114,24 @@ def test_glsl_files_are_shipped():
     leaves it out of the extension build (the zip test checks the built zip where the wheels are at hand)."""
     import fnmatch
     import os
+    import re
     import tomllib
     from helpers import ROOT
     from shlight_addon.shading import glsl_files
     names = glsl_files.names()
-    assert {"tile_cull.glsl", "tile_lists.glsl"} <= set(names)
+    assert {"tile_cull.glsl", "tile_lists.glsl", "draw_vertex.glsl", "draw_fragment.glsl", "draw_surface.glsl",
+            "cap_overlap.glsl", "plain_fragment.glsl", "depth_fragment.glsl"} <= set(names)
     with open(os.path.join(ROOT, "blender_manifest.toml"), "rb") as fh:
         patterns = tomllib.load(fh)["build"]["paths_exclude_pattern"]
     for n in names:
         rel = "shlight_addon/shading/glsl/" + n
         assert not any(fnmatch.fnmatch(rel, p.strip("/")) or fnmatch.fnmatch(n, p) or p.strip("/") in rel.split("/")
                        for p in patterns), (n, patterns)
-        assert "void" in glsl_files.source(n)
+        assert re.search(r"\b(void|float|int|bool|vec[234])\s+\w+\s*\(", glsl_files.source(n)), n   # a function
 
 
-def test_viewport_frame_reports_the_gpu_cull_in_the_panel(blank, monkeypatch):
-    """The handler's frame (``gpu_frame.draw_frame``) and the Viewport box's line about it: the spheres and that
+def test_viewport_frame_reports_the_gpu_cull_in_the_panel(blank):
+    """The handler's frame (``viewport.draw_view``: ``gpu_frame.draw_frame``) and the Viewport box's line about it: the spheres and that
     they were culled on the GPU; a bad culling option is refused with a plain message."""
     import types
     import gpu
@@ -144,7 +146,7 @@ def test_viewport_frame_reports_the_gpu_cull_in_the_panel(blank, monkeypatch):
     try:
         with off.bind():
             gpu.state.active_framebuffer_get().clear(color=(0, 0, 0, 0), depth=1.0)
-            rep = gpu_frame.draw_frame(scene, bpy.context.evaluated_depsgraph_get(), view, proj)
+            rep = viewport.draw_view(scene, bpy.context.evaluated_depsgraph_get(), view, proj)
             with pytest.raises(ValueError, match="culling must be"):
                 gpu_frame.draw_frame(scene, bpy.context.evaluated_depsgraph_get(), view, proj,
                                      gpu_frame.FrameOptions("CLUSTERS"))
@@ -152,7 +154,8 @@ def test_viewport_frame_reports_the_gpu_cull_in_the_panel(blank, monkeypatch):
         off.free()
     blockers = [o for o in scene.objects if o.shlight.kind == "BLOCKER"]
     assert rep.culling == "TILES" and rep.spheres == len(blockers) and rep.objects == 2
-    monkeypatch.setitem(viewport._state, "last", rep)      # what the draw handler keeps of its last frame
+    last = viewport.last_frame()                         # what the draw handler keeps of its last frame
+    assert (last.culling, last.spheres, last.draws, last.frame_ms) == (rep.culling, rep.spheres, rep.draws, rep.frame_ms)
     scene.shlight.viewport_enabled = True
     ctx = types.SimpleNamespace(scene=scene, view_layer=bpy.context.view_layer, space_data=None)
     text = [t for _i, t in viewport.status_lines(ctx)]
@@ -164,7 +167,7 @@ def test_off_screen_receivers_are_left_out_and_the_frame_is_the_same(blank):
     outside the view, so the tile-culled frame leaves it out (not read or drawn) and is the frame drawn with
     that body hidden (its spheres cast in both); the bounds test against projected bounding boxes."""
     require_gpu()
-    from shlight_addon.blender import draw as draw_mod
+    from shlight_addon.blender import draw as draw_mod, offscreen
     crowd_scene([(0.0, 0.0), (3.0, 0.0), (0.0, -9.0)], 32, 4.0)
     scene = bpy.context.scene
     scene.frame_set(5)

@@ -141,12 +141,12 @@ def first_hit_owner(objects, view, proj, width, height):
 def sh_render(scene, order=4, exp_method="HDE", light_model=None):
     """shlight's linear offscreen render of the scene camera: ``(rgba (H, W, 4), depth (H, W))``
     (``light_model`` 'CAPS' | 'SH', default the scene's ``shlight.light_model``)."""
-    from shlight_addon.blender import draw
+    from shlight_addon.blender import draw, offscreen
     dg = bpy.context.evaluated_depsgraph_get()
     w, h = scene.render.resolution_x, scene.render.resolution_y
-    view, proj = draw.camera_matrices(scene, dg, w, h)
+    view, proj = offscreen.camera_matrices(scene, dg, w, h)
     st = draw.DrawSettings(order, exp_method, "SHADED", light_model or scene.shlight.light_model)
-    ours, depth, _ = draw.render_offscreen(dg, view, proj, w, h, st)
+    ours, depth, _ = offscreen.render_offscreen(dg, view, proj, w, h, st)
     return ours, depth
 
 
@@ -174,14 +174,14 @@ def compare_frame(room_name, walker_name, tmp_dir, width=160, height=90, samples
     """
     import os
     import time
-    from shlight_addon.blender import draw
+    from shlight_addon.blender import draw, offscreen
     t0 = time.perf_counter()
     scene = bpy.context.scene
     meshes = setup_comparison(walker_name, width, height)
     cyc = render_cycles(scene, os.path.join(tmp_dir, "reference_cycles.exr"), samples=samples, seed=0)
     t_cycles = time.perf_counter() - t0
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, width, height)
+    view, proj = offscreen.camera_matrices(scene, dg, width, height)
     own = first_hit_owner([bpy.data.objects[room_name], bpy.data.objects[walker_name]], view, proj,
                           width, height) == 1
     ours, depth = sh_render(scene, order)

@@ -1,6 +1,6 @@
 """The "SH Light" render engine (``SHLIGHT``): F12, animations, movies and the Rendered viewport.
 
-``render()`` draws the scene camera's view with the draw module (``draw.render_offscreen``, the same code
+``render()`` draws the scene camera's view with the draw module (``offscreen.render_offscreen``, the same code
 as the viewport) into a float ``GPUOffScreen`` at the scene's resolution x percentage, with the world
 behind it (``world_background``; skipped with Film > Transparent) and writes the render result's passes:
 
@@ -30,7 +30,7 @@ from bpy.props import BoolProperty
 
 from ..errors import ShlightError
 from ..shading.shader_source import ShaderBuildError
-from . import draw
+from . import draw, offscreen
 from .world_background import WorldBackground
 
 ENGINE_ID = "SHLIGHT"
@@ -82,15 +82,15 @@ def render_passes(depsgraph, width, height, settings=None, transparent=None, vis
     scene = depsgraph.scene
     settings = settings or draw.DrawSettings.from_scene(scene)
     transparent = scene.render.film_transparent if transparent is None else transparent
-    view, proj = draw.camera_matrices(scene, depsgraph, width, height)
+    view, proj = offscreen.camera_matrices(scene, depsgraph, width, height)
     world = None if transparent else WorldBackground(scene.world)
     after = world.draw if world is not None else None
-    rgba, depth, report = draw.render_offscreen(depsgraph, view, proj, width, height, settings, after=after)
+    rgba, depth, report = offscreen.render_offscreen(depsgraph, view, proj, width, height, settings, after=after)
     warnings = list(report.warnings) + (world.warnings if world is not None else [])
     vis = None
     if visibility:
         vis_settings = draw.DrawSettings(settings.order, settings.exp_method, "VISIBILITY", settings.light_model)
-        vis_rgba, _d, vis_report = draw.render_offscreen(depsgraph, view, proj, width, height, vis_settings)
+        vis_rgba, _d, vis_report = offscreen.render_offscreen(depsgraph, view, proj, width, height, vis_settings)
         vis = vis_rgba[..., :3]
         warnings += [w for w in vis_report.warnings if w not in warnings]
     return FramePasses(rgba, vis, linear_depth(depth, proj), warnings, report)
@@ -183,7 +183,7 @@ class SHLIGHT_RE_engine(bpy.types.RenderEngine):
     # --------------------------------------------------------------------------------- Rendered viewport
     def view_update(self, context, depsgraph):
         try:
-            draw.prepare_resources(depsgraph)
+            offscreen.prepare_resources(depsgraph)
         except (ShlightError, ShaderBuildError) as exc:     # view_draw reports it in the viewport's stats
             self.update_stats("", "SH Light: %s" % exc)
 
@@ -204,7 +204,7 @@ class SHLIGHT_RE_engine(bpy.types.RenderEngine):
         settings = draw.DrawSettings.from_scene(scene)
         try:
             world = None if scene.render.film_transparent else WorldBackground(scene.world)
-            draw.prepare_resources(depsgraph, settings)
+            offscreen.prepare_resources(depsgraph, settings)
         except (ShlightError, ShaderBuildError) as exc:
             self.update_stats("", "SH Light: %s" % exc)
             return

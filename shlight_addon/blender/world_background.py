@@ -11,7 +11,7 @@ import gpu
 import numpy as np
 
 from ..shading.ubo_layout import Block, Field
-from . import draw, lighting_arrays
+from . import gpu_resources, lighting_arrays
 
 #: the pass's uniform block (instance ``shd_world``): inverse view-projection, colour x strength, image flag
 BLOCK = Block("ShlWorldBlock", [Field("inv_vp", "mat4"), Field("color", "vec4"), Field("use_image", "int")])
@@ -84,7 +84,7 @@ class WorldBackground:
         self._shader, self._batch = _build_shader()     # before an offscreen is bound, as the textures
         self.image = None
         # a 1 x 1 white texture unless the world is an image (created before an offscreen is bound)
-        self.texture = draw._texture(("world_background_white",), np.ones((1, 1, 4), np.float32))
+        self.texture = gpu_resources.texture(("world_background_white",), np.ones((1, 1, 4), np.float32))
         if source is None:
             self.color = np.zeros(3)
         elif source[0] == "color":
@@ -95,8 +95,8 @@ class WorldBackground:
             pix = source[2]
             if pix.shape[2] != 4:
                 pix = np.concatenate([pix[..., :3], np.ones(pix.shape[:2] + (1,), pix.dtype)], -1)
-            # created here, before an offscreen is bound (draw.prepare_resources); cached per image key
-            self.texture = draw._texture(("world_background",) + tuple(source[1]), pix)
+            # created here, before an offscreen is bound (offscreen.prepare_resources); cached per image key
+            self.texture = gpu_resources.texture(("world_background",) + tuple(source[1]), pix)
 
     def draw(self, view_matrix, projection_matrix):
         """Draw into the bound framebuffer (its depth buffer decides which pixels are background)."""

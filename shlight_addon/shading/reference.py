@@ -322,8 +322,8 @@ def shade(points, normals, albedo, lighting, order=4, vis_static=None, receivers
     array (K, 3) / (N, K, 3) at ``order``; vis_static (N, K) world-space PRT or None; vis_volume (N, K)
     the probe-volume sample at the points (``bake.probe_volume.sample_volumes``) or None; V_s is their
     product (:func:`static_visibility`); spheres: ``SphereSet`` or None; extra_log (K,) or (N, K): log-SH
-    added to the spheres' sum before the exponentiation (a culled cluster's far spheres seen from its centre,
-    ``culling.SphereLists.pixel_log``; they occlude the SH and world-cell light only, not the caps);
+    added to the spheres' sum before the exponentiation (far spheres folded once for a group of pixels,
+    the tile cull's fold; they occlude the SH and world-cell light only, not the caps);
     strength in [0, 1]: the result mixed towards the unshadowed one (no visibility, no spheres), 1 = as is.
     """
     if strength < 1.0:

@@ -1,7 +1,7 @@
 /* The shading's view of the frame's sphere lists. SHD_TILES (shading/tile_cull.py): the lists the tile cull
    wrote for the pixel's SHD_TILE x SHD_TILE tile (shd_tile_list, header texel (count, sun count)) and the tile's
-   folded log (shd_tile_fold); otherwise every sphere of the spheres block, the first counts.w for the cap
-   suns, and the far log of info[i].w. */
+   folded log (shd_tile_fold); otherwise every sphere of the spheres block (counts.x; counts.w for the cap
+   suns) and no folded log. */
 #ifdef SHD_TILES
 ivec2 shd_tile_at = ivec2(0);
 int shd_list_n = 0;
@@ -35,7 +35,7 @@ int shd_sphere_at(int i) { return i; }
 int shd_sphere_count() { return int(shd_scene.counts.x); }
 int shd_sun_sphere_count() { return int(shd_scene.counts.w); }
 bool shd_far_log(out float f[SHL_K]) {
-  for (int i = 0; i < SHL_K; i++) { f[i] = shd_spheres.info[i].w; }
-  return shd_spheres.info[0].w != 0.0;
+  for (int i = 0; i < SHL_K; i++) { f[i] = 0.0; }
+  return false;
 }
 #endif
