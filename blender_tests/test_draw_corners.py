@@ -41,7 +41,7 @@ def test_corners_are_shared_per_vertex_uv_and_normal(blank):
     draw.clear_caches()
     rgba, depth, report = _render(scene)
     assert report.objects == 1 and (depth < 1).any()
-    entry = next(iter(receiver_cache._meshes.values()))
+    entry = next(iter(receiver_cache.entries().values()))
     assert len(entry.rep) == _distinct_corners(cube) == 24          # flat: one per face corner
     assert entry.inv.size == 36                                       # 12 triangles
     flat = rgba.copy()
@@ -49,6 +49,6 @@ def test_corners_are_shared_per_vertex_uv_and_normal(blank):
     cube.data.calc_loop_triangles()
     draw.clear_caches()
     rgba, depth, report = _render(scene)
-    entry = next(iter(receiver_cache._meshes.values()))
+    entry = next(iter(receiver_cache.entries().values()))
     assert len(entry.rep) == _distinct_corners(cube) == 14          # smooth: split only at UV seams
     assert np.abs(rgba - flat).max() > 0.01                           # the normals really changed

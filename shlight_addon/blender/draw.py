@@ -22,7 +22,6 @@ import gpu
 import numpy as np
 
 from ..errors import ShlightError
-from ..sh.glsl import blocker_table_texture
 from ..shading import shader_source as src
 from ..shading import tile_cull
 from ..shading.reference import SphereSet
@@ -90,10 +89,11 @@ class DrawReport:
     table_block: bool = False
 
 
-# ----------------------------------------------------------------------------------------------- shaders
+# ----------------------------------------------------------------------------------------------- blocker table
 
 def blocker_table_ubo(order, distinct):
     """``ShdTable`` uniform block of the one opacity in ``distinct (1,)`` (cached with the textures)."""
+    from ..sh.glsl import blocker_table_texture
     key = ("blocker_ubo", order, np.asarray(distinct, np.float32).tobytes())
     ubo = _textures.get(key)
     if ubo is None:

@@ -46,7 +46,7 @@ MAX_SPHERES = 256      # ShdSpheres: 2 vec4 per sphere -> 8 KiB (Vulkan guarante
 MAX_POINT_LIGHTS = 16
 MAX_AREA_LIGHTS = 8
 #: vec4 PRT attributes vis0..7: vis0..3 the 16 coefficients (order 4) of the side the triangle's winding
-#: normal faces (``gl_FrontFacing``), vis4..7 those of the other side (two-sided bakes, ``draw.corner_sides``)
+#: normal faces (``gl_FrontFacing``), vis4..7 those of the other side (two-sided bakes, ``receiver_cache.corner_sides``)
 VERTEX_VIS_SLOTS = 8
 #: first sampler slot and UBO slot of the volume resources
 VOLUME_SAMPLER_SLOT = 2
