@@ -222,12 +222,70 @@ def bench_gpu(light_model):
     return out
 
 
+def skinning_bench():
+    """GPU skinning: the 16-walker crowd (as imported: custom normals) with the walkers read each frame
+    (``Scene.shlight.skin_on_gpu`` off) and skinned on the GPU, side by side in this run: the main thread's CPU
+    per frame of the deforming receivers' per-frame data alone (``reads_ms``: read path =
+    ``receiver_cache.read_mesh`` of each walker; GPU path = ``gpu_skinning.bones_ubo``: the pose read, the
+    skinning matrices and their block), and of the whole tile-culled frame outside the rasteriser calls
+    (``main_thread_cpu_ms``, as ``measure_gpu``), and the frame time."""
+    import gpu
+    from shlight_addon.blender import draw, gpu_skinning, receiver_cache
+    gx, gy = np.meshgrid(np.arange(4) * 3.5 - 5.25, np.arange(4) * 3.5 - 5.25)
+    scene = build(list(zip(gx.ravel(), gy.ravel())))
+    walkers = [o for o in scene.objects if o.type == "MESH" and len(o.modifiers)]
+    viewport.clear_caches()
+    view, proj = camera()
+    off = gpu.types.GPUOffScreen(WIDTH, HEIGHT, format="RGBA32F")
+    out = {"walkers": len(walkers),
+           "skinned_on_gpu": sum(gpu_skinning.skinning_problem(w) is None for w in walkers)}
+    try:
+        for on, key in ((False, "read_path"), (True, "gpu_skinned")):
+            scene.shlight.skin_on_gpu = on
+            reads, main_cpu, frame_ms = [], [], []
+            for rep, fr in enumerate((FRAMES[0],) + FRAMES):
+                scene.frame_set(fr)
+                dg = bpy.context.evaluated_depsgraph_get()
+                t0 = time.thread_time()
+                if on:
+                    skins = [gpu_skinning.skinned(w)[0] for w in walkers]
+                    for w, sk in zip(walkers, skins):
+                        gpu_skinning.bones_ubo(sk, w.evaluated_get(dg), dg)
+                else:
+                    for w in walkers:
+                        receiver_cache.read_mesh(w.evaluated_get(dg), w, draw.DrawReport(), with_uv=False)
+                t_read = time.thread_time() - t0
+                with off.bind():
+                    fb = gpu.state.active_framebuffer_get()
+                    fb.clear(color=(0, 0, 0, 0), depth=1.0)
+                    t0, m0 = time.perf_counter(), time.thread_time()
+                    draw_once(scene, view, proj, True)
+                    fb.read_color(WIDTH // 2, HEIGHT // 2, 1, 1, 4, 0, "FLOAT")
+                    dt, dm = time.perf_counter() - t0, time.thread_time() - m0
+                    fb.clear(color=(0, 0, 0, 0), depth=1.0)
+                    with RasterCallTimer() as timer:
+                        draw_once(scene, view, proj, True)
+                        fb.read_color(WIDTH // 2, HEIGHT // 2, 1, 1, 4, 0, "FLOAT")
+                if rep:
+                    reads.append(1e3 * t_read)
+                    main_cpu.append(1e3 * (dm - timer.inside))
+                    frame_ms.append(1e3 * dt)
+            out[key] = {"reads_ms": float(np.median(reads)), "main_thread_cpu_ms": float(np.median(main_cpu)),
+                        "frame_ms": float(np.median(frame_ms))}
+    finally:
+        off.free()
+        scene.shlight.skin_on_gpu = True
+    out["reads_ratio"] = out["read_path"]["reads_ms"] / max(out["gpu_skinned"]["reads_ms"], 1e-9)
+    return out
+
+
 def main(argv=None):
     import argparse
     global WIDTH, HEIGHT, ROUNDS
     ap = argparse.ArgumentParser(description="viewport frame cost: one walker vs a 16-walker crowd")
     ap.add_argument("--size", default="512x512", help="WxH of the offscreen frame (default 512x512)")
     ap.add_argument("--rounds", type=int, default=ROUNDS, help="alternating rounds per light model")
+    ap.add_argument("--skinning-only", action="store_true", help="only the GPU skinning comparison (key skinning)")
     args = ap.parse_args(argv)
     WIDTH, HEIGHT = (int(x) for x in args.size.lower().split("x"))
     ROUNDS = max(1, args.rounds)
@@ -245,6 +303,10 @@ def main(argv=None):
         return
     import gpu
     out["gpu"] = gpu.platform.renderer_get()
+    out["skinning"] = skinning_bench()     # walkers read each frame vs skinned on the GPU
+    if args.skinning_only:
+        print(json.dumps(out))
+        return
     out.update(bench_gpu("CAPS"))
     out["light_model"] = "CAPS"
     out["sh_light_model"] = bench_gpu("SH")

@@ -11,9 +11,8 @@
 * no ``getattr`` with a literal name of the add-on's own Blender properties (``shlight``, ``shl_*``,
   ``shlight_*``): they are registered, so they exist (``hasattr`` in ``unregister`` stays allowed).
 
-Files owned by other branches at the time of writing have their part of a rule as a separate case marked
-``xfail(strict=True)``, so it fails loudly once that work lands and the mark can go. Each checker is also
-run on a small package written here with the faults in it, so a checker that finds nothing cannot pass.
+Each checker is also run on a small package written here with the faults in it, so a checker that finds
+nothing cannot pass.
 """
 import ast
 import os
@@ -24,8 +23,6 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PACKAGE = "shlight_addon"
 
-#: files owned by other branches at the time of writing (getattr on own properties)
-OTHER_BRANCHES = frozenset(("shlight_addon.blender.ops_bake", "shlight_addon.blender.prt_refined"))
 IMPORT_ERRORS = ("ImportError", "ModuleNotFoundError")
 
 
@@ -363,10 +360,8 @@ def test_version_dependent_imports_only_in_compat():
         "  %s:%d imports %s" % g[:3] for g in found)
 
 
-@pytest.mark.parametrize("part", ["package", pytest.param("other_branches", marks=pytest.mark.xfail(
-    strict=True, reason="ops_bake and prt_refined rebuilt on other branches"))])
-def test_no_getattr_on_own_properties(part):
-    found = [g for g in own_property_getattrs(MODULES) if (g[0] in OTHER_BRANCHES) == (part == "other_branches")]
+def test_no_getattr_on_own_properties():
+    found = own_property_getattrs(MODULES)
     assert not found, "getattr on the add-on's own properties:\n" + "\n".join(
         "  %s:%d %r" % g for g in found)
 

@@ -26,7 +26,7 @@ from ..shading import shader_source as src
 from ..shading import tile_cull
 from ..shading.reference import SphereSet
 from ..small_linalg import det3, inv3
-from . import gpu_cull, gpu_resources, lighting_arrays, receiver_cache, shader_variants
+from . import gpu_cull, gpu_resources, gpu_skinning, lighting_arrays, receiver_cache, shader_variants
 from .instance_storage import read_instance_bake
 from .ops_spheres import read_blockers
 from .roles import resolved_role
@@ -54,7 +54,8 @@ class DrawSettings:
     tile's log. ``table_ubo``: frames whose spheres share one opacity read its blocker-table row from a
     uniform block (``ShdTable``) instead of the row-set texture (the same picture). ``unit_vs_variant``:
     receivers with no PRT bake that sample no volume are drawn by the variant without visibility attributes
-    (V_s = 1; the same picture)."""
+    (V_s = 1; the same picture). ``skin_on_gpu``: receivers deformed by one Armature modifier alone are
+    skinned on the GPU (``gpu_skinning``; False: read each frame like the others)."""
 
     order: int = 4
     exp_method: str = "HDE"
@@ -65,11 +66,13 @@ class DrawSettings:
     theta_min: float = tile_cull.DEFAULT_THETA_MIN
     table_ubo: bool = True
     unit_vs_variant: bool = True
+    skin_on_gpu: bool = True
 
     @classmethod
     def from_scene(cls, scene):
         s = scene.shlight
-        return cls(int(s.order), s.exp_method, s.display_mode, s.light_model, float(s.shadow_strength))
+        return cls(int(s.order), s.exp_method, s.display_mode, s.light_model, float(s.shadow_strength),
+                   skin_on_gpu=bool(s.skin_on_gpu))
 
 
 @dataclass
@@ -285,19 +288,20 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         if tiled and outside_view(ob, vp):
             report.off_screen += 1             # not read or drawn; its spheres still cast
             continue
-        item = _receiver_item(ob, float(i), order, report, volumes, settings.unit_vs_variant)
+        item = _receiver_item(ob, float(i), order, report, volumes, settings.unit_vs_variant, settings.skin_on_gpu,
+                              depsgraph)
         if item is not None:
             items.append(item)
     _add_instance_items(depsgraph, order, report, volumes, len(objects), items, settings.unit_vs_variant)
     report.spheres = len(spheres)
     report.objects = len(items)
-    kinds = sorted({it[4] for it in items})   # (rotate, unit V_s): self-baked receivers rotate their PRT;
-    # receivers with neither a bake nor a volume sample skip the static visibility
+    kinds = sorted({it[4] for it in items})   # (rotate, unit V_s[, skinned]): self-baked receivers rotate their
+    # PRT; receivers with neither a bake nor a volume sample skip the static visibility; GPU-skinned ones skin
 
     def variants(**kw):
-        """``{(rotate, unit V_s): shader}`` of the variants this frame's receivers need."""
+        """``{(rotate, unit V_s[, skinned]): shader}`` of the variants this frame's receivers need."""
         out = _Variants(lambda k: shader_variants.get_shader(order, settings.exp_method, settings.display_mode,
-                                                             rotate=k[0], unit_vs=k[1], **kw))
+                                                             rotate=k[0], unit_vs=k[1], skinned=len(k) > 2, **kw))
         for k in kinds:
             out[k]
         return out
@@ -363,13 +367,19 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     return report
 
 
-def _receiver_item(ob, receiver_id, order, report, volumes, unit_vs_variant):
+def _receiver_item(ob, receiver_id, order, report, volumes, unit_vs_variant, skin_on_gpu, depsgraph):
     """The draw item of the evaluated receiver ``ob`` (``(batch, model, object UBO, albedo texture, kind,
-    mirrored, cull back)``, kind = (rotate PRT, unit V_s)), or None when it cannot be drawn (reported)."""
+    mirrored, cull back)``, kind = (rotate PRT, unit V_s[, skinned])), or None when it cannot be drawn
+    (reported). A receiver deformed by one Armature modifier (``skin_on_gpu``) draws its cached rest batch,
+    skinned by the vertex shader from this frame's bones (``gpu_skinning.SkinnedBatch``): it is not read."""
     orig = ob.original
     use_volume = volumes is not None and resolved_role(orig) in VOLUME_ROLES
-    entry, batch = receiver_cache.mesh_entry(ob, orig, order, report, unit_vs=not use_volume,
-                                             unit_vs_variant=unit_vs_variant)
+    skin = gpu_skinning.skinned(orig, mode=depsgraph.mode)[0] if skin_on_gpu else None
+    if skin is not None:
+        entry, batch = receiver_cache.skinned_entry(), gpu_skinning.SkinnedBatch(skin, ob, depsgraph)
+    else:
+        entry, batch = receiver_cache.mesh_entry(ob, orig, order, report, unit_vs=not use_volume,
+                                                 unit_vs_variant=unit_vs_variant)
     if entry is None:
         return None
     model = matrix_to_numpy(ob.matrix_world)
@@ -385,6 +395,8 @@ def _receiver_item(ob, receiver_id, order, report, volumes, unit_vs_variant):
                                    "(ignored)" % orig.name)
     color, tex = _albedo(orig, report)
     kind = (rotation is not None, unit_vs_variant and not has_prt and not use_volume)
+    if skin is not None:
+        kind = kind + (True,)                     # (rotate, unit V_s, skinned): SHD_SKINNED
     return (batch, model, _object_ubo(color, tex is not None, has_prt, receiver_id, rotation, order, use_volume,
                                       model), tex, kind, bool(det3(model[:3, :3]) < 0.0), culls_back_faces(orig))
 
@@ -476,6 +488,7 @@ def clear_caches():
     """Drop every cached batch, texture, block and shader of the draw (after file load or add-on reload)."""
     _textures.clear()
     receiver_cache.clear_caches()
+    gpu_skinning.clear_caches()
     gpu_resources.clear_caches()
     shader_variants.clear_caches()
     gpu_cull.clear_caches()

@@ -6,7 +6,7 @@ import numpy as np
 
 from ..errors import ShlightError
 from ..small_linalg import inv4
-from . import draw, gpu_cull, gpu_resources, shader_variants
+from . import draw, gpu_cull, gpu_resources, gpu_skinning, shader_variants
 from .scene_arrays import matrix_to_numpy
 
 
@@ -31,6 +31,8 @@ def prepare_resources(depsgraph, settings=None):
     settings = settings or draw.DrawSettings.from_scene(scene)
     order = int(settings.order)
     gpu_resources.white()
+    if settings.skin_on_gpu:
+        gpu_skinning.prepare(depsgraph)          # skinned receivers' textures
     if settings.display_mode == "PLAIN":
         return
     vols = gpu_resources.volume_textures(gpu_resources.scene_volume_grids(scene, order, draw.DrawReport()), order)

@@ -7,16 +7,20 @@ log pointer.
 import gpu
 
 from ..shading import shader_source as src
-from . import gpu_cull, volume_gpu
+from . import gpu_cull, gpu_skinning, volume_gpu
 
 _shaders = {}
 
 
-def _declare_common(info, defs, order, volume=False, caps=False, table_ubo=False, vis=True):
-    """Resources shared by the shader variants (defines, uniform blocks, the receiver's vertex attributes)."""
+def _declare_common(info, defs, order, volume=False, caps=False, table_ubo=False, vis=True, skinned=False):
+    """Resources shared by the shader variants (defines, uniform blocks, the receiver's vertex attributes;
+    ``skinned``: ``gpu_skinning``'s)."""
     for name, value in defs.items():
         info.define(name, value)
-    info.typedef_source(src.typedefs(order, volume, caps) + (src.table_typedef() if table_ubo else ""))
+    info.typedef_source(src.typedefs(order, volume, caps) + (src.table_typedef() if table_ubo else "")
+                        + (gpu_skinning.typedef() if skinned else ""))
+    if skinned:                                       # SHD_SKINNED: gpu_skinning's resources
+        gpu_skinning.declare(info)
     if caps:
         info.uniform_buf(src.CAPS_UBO_SLOT, "ShdCaps", "shd_caps")
     if table_ubo:
@@ -35,7 +39,7 @@ def _declare_common(info, defs, order, volume=False, caps=False, table_ubo=False
 
 
 def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_only=False, caps=False,
-               rotate=False, table_ubo=False, unit_vs=False, tiles=False):
+               rotate=False, table_ubo=False, unit_vs=False, tiles=False, skinned=False):
     """Compiled shader of one variant (cached). Raises ShaderBuildError with a plain message.
 
     ``caps``: the cap model of the distant light (``ShdCaps`` block, SHADED display only); ``rotate``: the
@@ -44,7 +48,8 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
     that the EQUAL depth test holds; empty fragment). ``table_ubo``: the blocker table's one opacity row
     comes from the ``ShdTable`` block instead of the row-set texture (``DrawSettings.table_ubo``).
     ``unit_vs``: receivers without a PRT bake that sample no volume (V_s = 1; ``shader_source.defines``);
-    its depth twin shares its vertex shader. ``tiles``: the spheres come from the GPU tile cull's lists."""
+    its depth twin shares its vertex shader. ``tiles``: the spheres come from the GPU tile cull's lists.
+    ``skinned``: the vertex shader skins the receiver (``SHD_SKINNED``, ``gpu_skinning``)."""
     if display_mode == "PLAIN" or depth_only:
         blockers = volume = False
     caps = bool(caps) and display_mode == "SHADED" and not depth_only
@@ -52,13 +57,15 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
     rotate = bool(rotate) and not unit_vs
     table_ubo = bool(table_ubo) and blockers and display_mode != "PLAIN"
     tiles = bool(tiles) and blockers and not depth_only
-    key = (order, exp_method, display_mode, blockers, volume, depth_only, caps, rotate, table_ubo, unit_vs, tiles)
+    skinned = bool(skinned)
+    key = (order, exp_method, display_mode, blockers, volume, depth_only, caps, rotate, table_ubo, unit_vs, tiles,
+           skinned)
     if key in _shaders:
         return _shaders[key]
     defs = src.defines(order, exp_method, display_mode, blockers, volume, caps, rotate, table_ubo, unit_vs,
                        tiles=tiles)
     info = gpu.types.GPUShaderCreateInfo()
-    _declare_common(info, defs, order, volume and not depth_only, caps, table_ubo, vis=not unit_vs)
+    _declare_common(info, defs, order, volume and not depth_only, caps, table_ubo, vis=not unit_vs, skinned=skinned)
     iface = gpu.types.GPUStageInterfaceInfo("shd_iface_%d" % len(_shaders))
     iface.smooth("VEC3", "shd_world_pos")
     iface.smooth("VEC3", "shd_world_nor")
@@ -66,7 +73,7 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
     for a in range(0 if unit_vs else src.VERTEX_VIS_SLOTS):
         iface.smooth("VEC4", "shd_vis%d" % a)
     info.vertex_out(iface)
-    info.vertex_source(src.vertex_source())
+    info.vertex_source((gpu_skinning.vertex_source() if skinned else "") + src.vertex_source())
     if depth_only:
         info.fragment_source(src.depth_fragment_source())
     else:

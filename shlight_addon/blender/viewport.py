@@ -17,7 +17,7 @@ import dataclasses
 
 import bpy
 
-from . import draw, gpu_frame, receiver_cache
+from . import draw, gpu_frame, gpu_skinning, receiver_cache
 from .bake_cache import bake_status
 from .ops_spheres import read_blockers
 from .roles import resolved_role
@@ -166,6 +166,9 @@ def status_lines(context):
         lines.append(("VIEW_CAMERA", "Last frame: %d spheres, %s, %d draws, CPU %.1f ms"
                       % (last.spheres, "culled on the GPU per 16 px tile" if last.culling == "TILES"
                          else "unculled", last.draws, last.frame_ms)))
+    for obj in recv:                        # which path draws each deforming receiver
+        if resolved_role(obj) == "DYNAMIC" or len(obj.modifiers) or obj.data.shape_keys is not None:
+            lines.append(("MOD_ARMATURE", gpu_skinning.path_text(obj)))
     if _state["error"]:
         lines.append(("ERROR", _state["error"][:120]))
     for obj in recv:                           # (bake_cache.bake_status: cached, no per-vertex work per redraw)
