@@ -19,7 +19,7 @@ import pytest
 from helpers import ROOT, require_gpu, select_only
 from scene_fixtures_twosided import box_mesh, grey_material, grid_mesh, look_at_camera, uniform_world
 from shlight_addon.bake.ray_engine import RayScene, embree_status
-from shlight_addon.blender import draw, prt_storage
+from shlight_addon.blender import draw, offscreen, prt_storage
 
 sys.path.insert(0, os.path.join(ROOT, "docs", "examples"))
 from demo_reference import camera_rays, render_cycles  # noqa: E402
@@ -51,7 +51,7 @@ def floor_regions(scene, floor, box):
     """``(near, far)`` (H, W) bool masks, rows bottom-up: pixels whose first hit is the floor, within 10 cm of
     the box's footprint or farther (but at least 30 cm from the floor's edge)."""
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, W, H)
+    view, proj = offscreen.camera_matrices(scene, dg, W, H)
     o, d = camera_rays(view, proj, W, H)
     verts, tris, owner = [], [], []
     base = 0
@@ -79,9 +79,9 @@ def floor_regions(scene, floor, box):
 
 def region_errors(scene, cycles, near, far):
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, W, H)
+    view, proj = offscreen.camera_matrices(scene, dg, W, H)
     draw.clear_caches()
-    ours, _depth, _ = draw.render_offscreen(dg, view, proj, W, H, draw.DrawSettings(4, "HDE", "SHADED", "CAPS"))
+    ours, _depth, _ = offscreen.render_offscreen(dg, view, proj, W, H, draw.DrawSettings(4, "HDE", "SHADED", "CAPS"))
     out = []
     for mask in (near, far):
         diff = np.abs(ours[..., :3] - cycles[..., :3])[mask]
@@ -158,7 +158,7 @@ def test_demo_room_wall_around_the_door_matches_cycles(blank, tmp_path):
     scene.render.resolution_percentage = 100
     scene.view_settings.view_transform = "Standard"
     dg = bpy.context.evaluated_depsgraph_get()
-    view, proj = draw.camera_matrices(scene, dg, DOOR_W, DOOR_H)
+    view, proj = offscreen.camera_matrices(scene, dg, DOOR_W, DOOR_H)
     near, far = door_regions(room, view, proj)
     assert near.sum() > 300 and far.sum() > 2000, (near.sum(), far.sum())
     room.data.materials.clear()
@@ -167,7 +167,7 @@ def test_demo_room_wall_around_the_door_matches_cycles(blank, tmp_path):
     assert bpy.ops.shlight.bake_visibility(order=4, rays=256, mode="SCENE", refine=True) == {"FINISHED"}
     assert room.data.shl_refined is not None             # baked on a refined copy, as the demo's room is
     draw.clear_caches()
-    ours, _depth, _ = draw.render_offscreen(bpy.context.evaluated_depsgraph_get(), view, proj, DOOR_W, DOOR_H,
+    ours, _depth, _ = offscreen.render_offscreen(bpy.context.evaluated_depsgraph_get(), view, proj, DOOR_W, DOOR_H,
                                             draw.DrawSettings(4, "HDE", "SHADED", "CAPS"))
     cycles = render_cycles(scene, str(tmp_path / "door.exr"), samples=64)
     err = []

@@ -223,17 +223,13 @@ def test_scene_block_packs_the_same_bytes_for_the_demo_lighting(demo_lightings):
 def test_caps_block_packs_the_same_bytes_at_orders_2_to_4(demo_lightings):
     lightings = {k: v for k, v in demo_lightings.items() if v.cap_model}
     assert len(lightings) == 6
-    rng = np.random.default_rng(20)
     for name, L in lightings.items():
         order = int(name.rsplit("/", 1)[1])
         m = len(L.world_cells.dirs)
         assert m == 64 and len(L.suns) == 1
-        facing = shader_source.cells_facing(L.world_cells.dirs, [[0.0, 0.0, 1.0], [0.6, 0.0, -0.8]], [0.3, 0.1])
-        for subset in (None, np.nonzero(facing[0])[0], np.nonzero(facing[1])[0], np.zeros(0, np.int64),
-                       np.sort(rng.choice(m, 17, replace=False))):
-            new = draw_blocks.pack_caps(L, order, subset)
-            assert len(new) == draw_blocks.caps_block(order).size
-            assert new == _old_caps(L, order, subset), (name, subset)
+        new = draw_blocks.pack_caps(L, order)
+        assert len(new) == draw_blocks.caps_block(order).size
+        assert new == _old_caps(L, order), name
         np.testing.assert_array_equal(shader_source.caps_array(L, order).tobytes(), _old_caps(L, order))
     L = lightings["demo/CAPS/4"]
     for order in (5, 6):                       # the shaders stop at order 4: both refuse

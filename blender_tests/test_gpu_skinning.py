@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from helpers import require_gpu
-from shlight_addon.blender import compat, draw, gpu_skinning, viewport
+from shlight_addon.blender import compat, draw, gpu_skinning, offscreen, viewport
 from shlight_addon.blender.scene_arrays import matrix_to_numpy
 from shlight_addon.shading import skinning as sk
 from test_viewport_handler import _walker_scene
@@ -281,24 +281,31 @@ def test_fall_back_cases_take_the_read_path_and_say_why(blank, case, reason):
         text = gpu_skinning.path_text(body)
         assert text == "%s: mesh read each frame (%s)" % (body.name, gpu_skinning.skinning_problem(body))
         scene = bpy.context.scene
-        plan = viewport.prepare_frame(scene, bpy.context.evaluated_depsgraph_get())
-        assert body.name in plan.by_name()           # the frame plan reads it
+        assert body.name in _read_by_the_draw(scene)  # the draw reads its mesh
     finally:
         if case == "edit mode":
             bpy.ops.object.mode_set(mode="OBJECT")
 
 
-def test_a_skinned_walker_is_not_read_by_the_plan_and_the_panel_says_so(blank):
+def _read_by_the_draw(scene):
+    """Names of the receivers whose meshes one viewport frame (as the handler draws it) read into the receiver
+    cache (GPU-skinned receivers are not read)."""
+    from shlight_addon.blender import receiver_cache
+    from test_viewport_handler import draw_view, top_camera
+    require_gpu()
+    draw.clear_caches()
+    draw_view(scene, *top_camera(), size=32)
+    return {name for name, _uid in receiver_cache.entries()}
+
+
+def test_a_skinned_walker_is_not_read_by_the_draw_and_the_panel_says_so(blank):
     floor, body = _walker()
     scene = bpy.context.scene
     assert gpu_skinning.path_text(body) == "%s: skinned on the GPU" % body.name
-    plan = viewport.prepare_frame(scene, bpy.context.evaluated_depsgraph_get())
-    assert body.name not in plan.by_name() and "Floor" in plan.by_name()
-    plan = viewport.prepare_frame(scene, bpy.context.evaluated_depsgraph_get(), skin_on_gpu=False)
-    assert body.name in plan.by_name()
+    read = _read_by_the_draw(scene)
+    assert body.name not in read and "Floor" in read
     scene.shlight.skin_on_gpu = False                   # the scene's setting (the Shading panel's GPU Skinning)
-    plan = viewport.prepare_frame(scene, bpy.context.evaluated_depsgraph_get())
-    assert body.name in plan.by_name()
+    assert body.name in _read_by_the_draw(scene)
     scene.shlight.skin_on_gpu = True
 
     class Ctx:
@@ -328,7 +335,7 @@ def _pictures(scene, size=192):
     for on in (True, False):
         settings = draw.DrawSettings.from_scene(scene)
         settings.skin_on_gpu = on
-        rgba, _depth, report = draw.render_offscreen(dg, view, proj, size, size, settings)
+        rgba, _depth, report = offscreen.render_offscreen(dg, view, proj, size, size, settings)
         out.append(rgba[..., :3])
     return out
 

@@ -162,13 +162,12 @@ def pack_object(albedo, use_tex, has_prt, receiver_id, rotation=None, use_volume
     return buf.tobytes()
 
 
-def pack_caps(lighting, order, cell_subset=None):
+def pack_caps(lighting, order):
     """``ShdCaps`` bytes for a cap-model ``lighting.Lighting``.
 
     Suns beyond ``MAX_SUNS``, cells beyond ``MAX_CELLS`` or non-finite cells raise :class:`ShaderBuildError`
     (the caller reports it); the gains are ``lighting.sharpen_gain`` of each cap's half-angle (cells: from
-    the solid angle), as in ``reference.static_cap_fraction``. ``cell_subset``: indices of the world cells to
-    include (those facing some normal of a draw group, ``shader_source.cells_facing``), default all."""
+    the solid angle), as in ``reference.static_cap_fraction``."""
     order = check_order(order, 2, 4)
     nv = cell_vec4s(order)
     caps = sun_caps(lighting.suns)
@@ -180,7 +179,7 @@ def pack_caps(lighting, order, cell_subset=None):
         raise ShaderBuildError("%d world cells: the shader takes at most %d" % (m, MAX_CELLS))
     block = caps_block(order)
     buf = block.zeros()
-    pick = np.arange(m) if cell_subset is None else np.asarray(cell_subset, np.int64).reshape(-1)
+    pick = np.arange(m)
     block.field(buf, "counts")[0, :2] = (len(caps), len(pick))
     sun_dir, sun_rad = block.field(buf, "sun_dir"), block.field(buf, "sun_rad")
     for i, (d, half, radiance) in enumerate(caps):
