@@ -23,8 +23,10 @@ depends on the draw groups; docs/architecture.md);
 the main thread's CPU per frame outside the calls that run or wait for the rasteriser (``main_thread_cpu_ms``
 under each scene's ``culled`` and in a top-level summary per light model: the frame's ``time.thread_time``
 minus the thread time inside the gpu module's draw, dispatch, clear, read-back and framebuffer-switch calls,
-summed by a ``sys.setprofile`` hook in a second, profiled pass of the same frame, so the hook's own overhead
-is not in the figure; what no GPU can hide), the load average at start and end (``os.getloadavg``: the machine is shared). Everything is measured under
+both from one pass under ``cProfile`` with ``time.thread_time`` as its clock (``same_pass_main_ms``: the C
+profiler's small overhead stays in, an upper bound; what no GPU can hide); ``main_thread_cpu_ms_two_pass`` is the
+earlier figure, an unprofiled frame's thread time minus a second, ``sys.setprofile``-hooked pass's raster time,
+which llvmpipe's load-dependent vertex work on the calling thread makes swing by tens of ms, below zero too), the load average at start and end (``os.getloadavg``: the machine is shared). Everything is measured under
 the default cap model of the distant light (top-level keys) and again under the SH light model
 (``sh_light_model``: the caps' per-pixel cell loop costs llvmpipe ~180 ms at 512x512 over all 64 cells; draw
 groups facing one way loop over the cells above their horizon only, the floor over 32).
@@ -32,6 +34,7 @@ Prints one JSON object last.
 """
 import json
 import os
+import re
 import sys
 import time
 
@@ -193,6 +196,39 @@ class RasterCallTimer:
         sys.setprofile(None)
 
 
+_RASTER_ENTRY = re.compile(r"<method '(\w+)' of '(GPU\w*)' objects>|<built-in method gpu\.compute\.(dispatch)>")
+
+
+def _is_raster(name):
+    m = _RASTER_ENTRY.fullmatch(name)
+    return m is not None and (m.group(3) is not None or m.group(1) in RASTER_CALLS)
+
+
+def same_pass_main_ms(scene, fr, view, proj, cull, off):
+    """``(main ms, inside ms)``: one frame at ``fr`` under ``cProfile`` with ``time.thread_time`` as its clock:
+    the main thread's CPU of the whole frame and the part inside :data:`RASTER_CALLS` (the profiler's per-call
+    ``tottime`` of those C calls), both from the same pass, so the rasteriser's own variation (llvmpipe's
+    vertex work runs on the calling thread, and it varies with the machine's load) cancels; the C profiler's
+    overhead (~0.1-0.3 us a call) stays in the figure, which makes it an upper bound."""
+    import cProfile
+    import pstats
+    import gpu
+    scene.frame_set(fr)
+    with off.bind():
+        fb = gpu.state.active_framebuffer_get()
+        fb.clear(color=(0, 0, 0, 0), depth=1.0)
+        prof = cProfile.Profile(time.thread_time)
+        m0 = time.thread_time()
+        prof.enable()
+        draw_once(scene, view, proj, cull)
+        fb.read_color(WIDTH // 2, HEIGHT // 2, 1, 1, 4, 0, "FLOAT")
+        prof.disable()
+        total = time.thread_time() - m0
+    inside = sum(st[2] for (fn, _line, name), st in pstats.Stats(prof).stats.items()
+                 if fn == "~" and _is_raster(name))
+    return 1e3 * (total - inside), 1e3 * inside
+
+
 def raster_call_ms(scene, fr, view, proj, cull, off):
     """Main-thread CPU ms inside the rasteriser calls of one frame at ``fr`` (profiled pass)."""
     import gpu
@@ -212,7 +248,7 @@ def measure_gpu(scene, cull):
     import gpu
     view, proj = camera()
     off = gpu.types.GPUOffScreen(WIDTH, HEIGHT, format="RGBA32F")
-    frame, proc, main_cpu, draws, per_tile, sun_tile = [], [], [], [], [], []
+    frame, proc, main_cpu, main_two, draws, per_tile, sun_tile = [], [], [], [], [], [], []
     try:
         for rep, fr in enumerate((FRAMES[0],) + FRAMES):   # first pass warms shaders and caches
             scene.frame_set(fr)
@@ -226,7 +262,8 @@ def measure_gpu(scene, cull):
             if rep:
                 frame.append(1e3 * dt)
                 proc.append(1e3 * dp)
-                main_cpu.append(1e3 * dm - raster_call_ms(scene, fr, view, proj, cull, off))
+                main_two.append(1e3 * dm - raster_call_ms(scene, fr, view, proj, cull, off))
+                main_cpu.append(same_pass_main_ms(scene, fr, view, proj, cull, off)[0])
                 draws.append(report.draws)
                 if report.tile_lists is not None:
                     counts, suns, _idx = report.tile_lists.read_lists()
@@ -236,7 +273,9 @@ def measure_gpu(scene, cull):
     finally:
         off.free()
     return {"frame_ms": float(np.median(frame)), "frame_ms_min": float(np.min(frame)),
-            "main_thread_cpu_ms": float(np.median(main_cpu)), "frame_process_cpu_ms": float(np.median(proc)),
+            "main_thread_cpu_ms": float(np.median(main_cpu)), "main_thread_cpu_ms_per_frame": main_cpu,
+            "main_thread_cpu_ms_two_pass": float(np.median(main_two)),
+            "frame_process_cpu_ms": float(np.median(proc)),
             "draws": float(np.median(draws)), "spheres": int(report.spheres),
             "spheres_per_covered_tile": float(np.mean(per_tile)) if per_tile else None,
             "sun_spheres_per_covered_tile": float(np.mean(sun_tile)) if sun_tile else None}
@@ -290,7 +329,8 @@ def measure(scene, cull):
                 frame.append(1e3 * dt)
                 proc.append(1e3 * dp)
                 if cull:
-                    main_cpu.append(1e3 * dm - raster_call_ms(scene, fr, view, proj, cull, off))
+                    main_two.append(1e3 * dm - raster_call_ms(scene, fr, view, proj, cull, off))
+                main_cpu.append(same_pass_main_ms(scene, fr, view, proj, cull, off)[0])
                 draws.append(plan.draws)                      # the shading pass's draw calls
                 drawn_walk.append(pixel_weighted_spheres(plan, view, proj, skip="Floor", drawn=True))
                 t = dict(plan.timings)

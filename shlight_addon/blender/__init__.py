@@ -19,6 +19,7 @@ MODULE_NAMES = (
     "render_engine", # the SH Light render engine     (issue 21)
     "ops_render",    # render_preview: script wrapper over the engine (issue 7)
     "gpu_skinning",  # armature-deformed receivers skinned on the GPU (issue 20): cache invalidation
+    "frame_cache",   # the viewport frame's kept scene data and its invalidation (issue 20)
     "viewport",      # live viewport draw handler     (issue 8)
     "presets",       # Draft / Final bake and volume presets
     "menus",         # Object > SH Light submenu (F3 search)

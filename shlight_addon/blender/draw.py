@@ -32,7 +32,7 @@ from ..sh.basis import SQRT_4PI
 from ..shading import shader_source as src
 from ..shading import tile_cull
 from ..small_linalg import det3, inv3, inv4
-from . import compat, gpu_cull, gpu_skinning, lighting_arrays
+from . import compat, frame_cache, gpu_cull, gpu_skinning, lighting_arrays
 from .roles import resolved_role
 from .scene_arrays import culls_back_faces, instance_receivers, matrix_to_numpy
 
@@ -283,9 +283,10 @@ def blocker_texture(order, opacities=(1.0,)):
     if distinct.size == 0:
         distinct = np.ones(1, np.float32)
     key = ("blocker", order, distinct.tobytes())
-    if key not in _textures:
-        for k in [k for k in _textures if k[0] == "blocker"][:-3]:
-            del _textures[k]
+    if key in _textures:                     # (the table is made only when it is not cached)
+        return _textures[key], distinct
+    for k in [k for k in _textures if k[0] == "blocker"][:-3]:
+        del _textures[k]
     return _texture(key, blocker_table_texture(order, distinct)), distinct
 
 
@@ -383,7 +384,7 @@ def outside_view(ob, vp):
     """Whether the evaluated object's bounding box lies outside the view-projection ``vp``'s clip volume: all
     eight corners beyond one clip plane (a plane in clip space is one in object space: exact, conservative)."""
     box = np.ones((8, 4))
-    box[:, :3] = np.asarray([tuple(c) for c in ob.bound_box], np.float64)
+    box[:, :3] = np.array(ob.bound_box, np.float64)
     clip = box @ (vp @ matrix_to_numpy(ob.matrix_world)).T
     w = clip[:, 3:4]
     return bool(np.any(np.all(clip[:, :3] > w, axis=0)) or np.any(np.all(clip[:, :3] < -w, axis=0)))
@@ -546,17 +547,22 @@ def _uv_of(ob, read):
         ob.to_mesh_clear()
 
 
-def _mesh_entry(ob, orig, order, report, pre=None, unit_vs=False):
+def _mesh_entry(ob, orig, order, report, pre=None, unit_vs=False, trusted=False):
     """Cached per-object data; returns (entry, batch) with the batch valid for this frame.
 
     ``pre``: the frame plan's ``viewport.DrawMesh`` of this object (issue 8: the mesh was read once this
     frame, by the plan); without it the evaluated mesh is read here. ``unit_vs``: the receiver samples no
     volume this frame, so a deforming receiver without a PRT bake (whose vertex buffer is new every frame) is
-    drawn by the unit-V_s variants only and its buffer leaves out the (zero) PRT slots.
+    drawn by the unit-V_s variants only and its buffer leaves out the (zero) PRT slots. ``trusted``: the caller
+    knows nothing was edited since this receiver's cached batch was last drawn (``frame_cache``): no re-read.
     """
     key = (orig.name, orig.session_uid)
     deforms = _deforms(orig)
     entry = _meshes.get(key)
+    if trusted and pre is None and entry is not None and not deforms and entry.batch is not None \
+            and entry.topo[3] == order:
+        report.warnings.extend(entry.warnings)
+        return entry, entry.batch
     if pre is None:
         # a cached static batch needs only the topology check (the corner vertices): read the rest
         # only when the batch must be rebuilt (always for deforming objects)
@@ -657,6 +663,7 @@ def _share_corners(entry, corner_normals):
 def clear_caches():
     """Drop every cached batch, texture and shader (after file load or add-on reload)."""
     _meshes.clear()
+    frame_cache.clear_caches()
     gpu_skinning.clear_caches()
     _instance_batches.clear()
     _textures.clear()
@@ -751,9 +758,9 @@ def _object_ubo(albedo, use_tex, has_prt, receiver_id, rotation, order, use_volu
     return gpu.types.GPUUniformBuf(arr.tobytes())
 
 
-def _albedo(orig, report):
+def _albedo(orig, report, cache=None):
     mat = orig.active_material
-    alb = lighting_arrays.material_albedo(mat)
+    alb = cache.albedo(mat) if cache is not None else lighting_arrays.material_albedo(mat)
     tex = None
     if alb.image is not None:
         try:
@@ -765,7 +772,7 @@ def _albedo(orig, report):
 
 # ----------------------------------------------------------------------------------------------- drawing
 
-def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=None, sphere_lists=None):
+def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=None, sphere_lists=None, cache=None):
     """Draw all receivers into the bound framebuffer (colour + depth; caller clears). Returns DrawReport.
 
     sphere_lists: optional ``viewport.FramePlan`` (issue 8): receivers it covers are shaded cluster by
@@ -774,6 +781,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     so the software rasteriser draws it while the cull runs.
 
     view_matrix / projection_matrix: mathutils.Matrix or (4, 4) arrays (world -> view -> clip).
+    cache: the viewport's ``frame_cache.SceneCache`` (lighting, sphere constants, albedos, static batches kept
+    until an edit), or None (renders: everything read this frame).
     """
     scene = depsgraph.scene
     settings = settings or DrawSettings.from_scene(scene)
@@ -789,18 +798,24 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     if plan is not None and int(getattr(plan, "order", order)) != order:
         plan = None                       # planned (and folded) for another order: draw unculled
     lit = getattr(plan, "lighting_report", None) if plan is not None else None
-    if lit is None:
-        lit = lighting_arrays.scene_lighting(scene, depsgraph, order, settings.light_model)
+    if lit is None:      # --- frame_cache (issue 20): the viewport keeps the lighting until an edit
+        lit = (cache.scene_lighting(scene, depsgraph, order, settings.light_model) if cache is not None
+               else lighting_arrays.scene_lighting(scene, depsgraph, order, settings.light_model))
     report.warnings.extend(lit.warnings)
     # the plan read the spheres and the lighting this frame already (one read of each per frame)
-    spheres = SphereSet.from_blockers(plan.spheres) if plan is not None else scene_spheres(scene, depsgraph)
+    spheres = (SphereSet.from_blockers(plan.spheres) if plan is not None else
+               SphereSet.from_blockers(cache.blockers(scene)) if cache is not None else scene_spheres(scene, depsgraph))
     if len(spheres) > src.MAX_SPHERES:
         report.warnings.append("%d spheres: only the first %d cast" % (len(spheres), src.MAX_SPHERES))
     plain = settings.display_mode == "PLAIN"
     blockers = len(spheres) > 0 and not plain
-    volumes = None if plain else volume_textures(scene_volume_grids(scene, order, report), order)
+    volumes = (None if plain else
+               cache.volumes(scene, order, report, lambda rep: volume_textures(scene_volume_grids(scene, order, rep),
+                                                                                order))
+               if cache is not None else volume_textures(scene_volume_grids(scene, order, report), order))
     caps = lit.lighting.cap_model and settings.display_mode == "SHADED"
-    caps_bytes = src.caps_array(lit.lighting, order).tobytes() if caps else None
+    caps_bytes = ((cache.caps_bytes(lit, order) if cache is not None else src.caps_array(lit.lighting, order).tobytes())
+                  if caps else None)
     caps_ubo = gpu.types.GPUUniformBuf(caps_bytes) if caps else None
     # issue 8 + caps: draw groups whose pixels all face away from some world cells loop over the others only
     cell_view = _cell_view(lit.lighting, view_matrix, projection_matrix) if (caps and CELL_SUBSETS) else None
@@ -857,12 +872,18 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             use_volume = volumes is not None and resolved_role(orig) in VOLUME_ROLES
             # --- GPU skinning (issue 20): a receiver deformed by one Armature modifier draws its cached rest
             # batch, skinned by the vertex shader from this frame's bones; not read, not in the plan
-            skin = gpu_skinning.skinned(orig, mode=depsgraph.mode)[0] if skin_on_gpu else None
+            skin = (gpu_skinning.skinned(orig, mode=depsgraph.mode, verdicts=cache.skin_verdicts if cache is not None else None)[0]
+                    if skin_on_gpu else None)
             if skin is not None:
                 entry, batch, rp = _skinned_entry(), gpu_skinning.SkinnedBatch(skin, ob, depsgraph), None
             else:                                       # --- end GPU skinning
+                if frame_cache.take_edited(orig):          # a geometry edit: the kept batch is stale
+                    _meshes.pop((orig.name, orig.session_uid), None)
+                trusted = cache is not None and cache.static_unchanged(orig)     # (frame_cache: no edit since)
                 entry, batch = _mesh_entry(ob, orig, order, report, getattr(rp, "draw_mesh", None) if rp else None,
-                                           unit_vs=not use_volume)
+                                           unit_vs=not use_volume, trusted=trusted)
+                if cache is not None and entry is not None and entry.batch is not None:
+                    cache.note_static(orig)
             if entry is None:
                 continue
             model = matrix_to_numpy(ob.matrix_world)
@@ -876,7 +897,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
                     has_prt = False
                     report.warnings.append("%s: shear or mirror in its matrix; its self PRT bake cannot be rotated "
                                            "(ignored)" % orig.name)
-            color, tex = _albedo(orig, report)
+            color, tex = _albedo(orig, report, cache)
             cull_back = culls_back_faces(orig)
             kind = (rotation is not None, UNIT_VS_VARIANT and not has_prt and not use_volume)   # (rotate, unit V_s)
             kind = kind + (True,) if skin is not None else kind       # (rotate, unit V_s, skinned): SHD_SKINNED

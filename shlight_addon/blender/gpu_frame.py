@@ -9,7 +9,7 @@ import time
 from dataclasses import dataclass, field
 
 from ..shading import tile_cull
-from . import draw
+from . import draw, frame_cache
 
 
 @dataclass
@@ -45,6 +45,7 @@ def draw_frame(scene, depsgraph, view_matrix, projection_matrix, options=None):
     settings = draw.DrawSettings.from_scene(scene)
     settings.culling = options.culling
     settings.theta_min = float(options.theta_min)
-    report = draw.draw_scene(depsgraph, view_matrix, projection_matrix, settings)
+    report = draw.draw_scene(depsgraph, view_matrix, projection_matrix, settings,
+                             cache=frame_cache.for_scene(scene, depsgraph.view_layer))
     return FrameReport(options.culling, report.spheres, report.objects, report.draws,
                        1e3 * (time.perf_counter() - t0), list(report.warnings), report.tile_lists)

@@ -23,9 +23,10 @@ from ..small_linalg import SingularMatrixError, inv4
 from . import compat
 from .scene_arrays import matrix_to_numpy, read_positions
 
-#: sampler slots of the skinning textures and the ``ShdBones`` block's slot (after the draw module's own)
-DATA_SAMPLER_SLOT = 10
-ADJACENCY_SAMPLER_SLOT = 11
+#: sampler slots of the skinning textures and the ``ShdBones`` block's slot (after the draw module's own: the
+#: tile lists take 11 and 12, which the ``SHD_SKINNED`` + ``SHD_TILES`` variant declares beside these)
+DATA_SAMPLER_SLOT = 13
+ADJACENCY_SAMPLER_SLOT = 14
 BONES_UBO_SLOT = 7
 #: vertex inputs after ``pos``, ``nor``, ``uv`` and the PRT slots
 VERT_ATTR = 3 + src.VERTEX_VIS_SLOTS
@@ -102,7 +103,7 @@ class _Skin:
     (``data_tex``, ``adj_tex``, ``batch``) or ``problem`` (text) when the cached mesh cannot be skinned."""
 
     __slots__ = ("key", "armature", "pose_rest", "rest", "rest_inv", "weights", "data_tex", "adj_tex", "batch",
-                 "problem")
+                 "problem", "ubo")
 
 
 def _key(obj, mod):
@@ -151,7 +152,7 @@ def _inspect(obj, mod):
     me, arm = obj.data, mod.object
     skin = _Skin()
     skin.key, skin.armature, skin.problem = _key(obj, mod), arm, None
-    skin.data_tex = skin.adj_tex = skin.batch = None
+    skin.data_tex = skin.adj_tex = skin.batch = skin.ubo = None
     names = {b.name: i for i, b in enumerate(arm.data.bones)}
     skin.pose_rest = np.array([names[pb.name] for pb in arm.pose.bones], np.int64)
     skin.rest, skin.rest_inv = None, None
@@ -259,11 +260,18 @@ def _corner_uv(me, loops):
     return uv.reshape(n, 2)[loops]
 
 
-def skinned(obj, upload=True, mode="VIEWPORT"):
+def skinned(obj, upload=True, mode="VIEWPORT", verdicts=None):
     """``(_Skin, None)`` when ``obj`` (original) is drawn skinned on the GPU this frame, else ``(None, reason)``.
     Builds the cache on first use or after an edit; ``upload=False`` (the panel): no GPU data is made;
-    ``mode``: the depsgraph's (``skinning_problem``)."""
-    problem = skinning_problem(obj, mode)
+    ``mode``: the depsgraph's (``skinning_problem``); ``verdicts``: a dict keeping ``skinning_problem`` per
+    ``(session_uid, mode)`` that the caller empties on every edit (``frame_cache``), or None (checked now)."""
+    vkey = (obj.session_uid, mode)
+    if verdicts is not None and vkey in verdicts:
+        problem = verdicts[vkey]
+    else:
+        problem = skinning_problem(obj, mode)
+        if verdicts is not None:
+            verdicts[vkey] = problem
     if problem is not None:
         _cache.pop(obj.session_uid, None)
         return None, problem
@@ -313,8 +321,14 @@ def bone_matrices(skin, obj_eval, depsgraph):
 
 
 def bones_ubo(skin, obj_eval, depsgraph):
-    """The ``ShdBones`` block of this frame (see :func:`bone_matrices`)."""
-    return gpu.types.GPUUniformBuf(sk.bones_block(bone_matrices(skin, obj_eval, depsgraph)))
+    """The ``ShdBones`` block of this frame (see :func:`bone_matrices`): the receiver's one block, updated in
+    place frame after frame (made on first use)."""
+    data = sk.bones_block(bone_matrices(skin, obj_eval, depsgraph))
+    if skin.ubo is None:
+        skin.ubo = gpu.types.GPUUniformBuf(data)
+    else:
+        skin.ubo.update(data)
+    return skin.ubo
 
 
 class SkinnedBatch:

@@ -77,12 +77,25 @@ def _blocker_visible(obj, view_layer, show_all, in_layer):
     return not show_all and not obj.hide_get(view_layer=view_layer) and not obj.hide_viewport
 
 
-def read_blockers(scene, view_layer=None, depsgraph=None):
-    """World-space sphere blockers of ``scene`` that are enabled and visible: a :class:`BlockerSet`.
+@dataclass
+class BlockerLayout:
+    """The per-empty constants of a scene's casting blockers (what changes only with an edit, never with a
+    transform): ``pick (S,)`` their positions in ``scene.objects``, ``count`` its length when read, display
+    ``size (S,)``, ``opacity``, ``source``, ``names``, ``objects`` (for a render's evaluated matrices) and
+    ``animated`` (one of them has animation data or drivers of its own: its constants may change per frame)."""
 
-    ``depsgraph``: a render's own depsgraph (``mode == 'RENDER'``) is evaluated apart from the objects'
-    ``matrix_world`` (which follow the view layer's depsgraph): the matrices are then read from its
-    evaluated copies."""
+    pick: np.ndarray
+    count: int
+    size: np.ndarray
+    opacity: np.ndarray
+    source: np.ndarray
+    names: np.ndarray
+    objects: list
+    animated: bool
+
+
+def blocker_layout(scene, view_layer=None):
+    """The :class:`BlockerLayout` of ``scene``'s enabled, casting blockers (one Python pass over the objects)."""
     view_layer = view_layer or bpy.context.view_layer
     show_all = bool(scene.shlight.show_spheres)
     in_layer = set(view_layer.objects.keys())
@@ -91,23 +104,42 @@ def read_blockers(scene, view_layer=None, depsgraph=None):
     # each time (2.5 ms for 256 blockers among 338 objects)
     found = [(i, o) for i, o in enumerate(every) if o.type == "EMPTY" and o.shlight.kind == "BLOCKER"
              and o.shlight.blocker_enabled and _blocker_visible(o, view_layer, show_all, in_layer)]
-    n = len(found)
+    objs = [o for _, o in found]
+    return BlockerLayout(np.array([i for i, _ in found], np.int64), len(every),
+                         np.array([o.empty_display_size for o in objs], dtype=np.float64),
+                         np.array([o.shlight.opacity for o in objs], dtype=np.float64),
+                         np.array([o.shlight.proxy_source for o in objs], dtype=object),
+                         np.array([o.name for o in objs], dtype=object), objs,
+                         any(o.animation_data is not None for o in objs))
+
+
+def blockers_of(layout, scene, depsgraph=None):
+    """The :class:`BlockerSet` of ``layout`` at this frame: the matrices of every object of the scene in one
+    ``foreach_get`` (a render's depsgraph: its evaluated copies'), the layout's constants."""
+    n = len(layout.pick)
     if n == 0:
         z = np.zeros(0)
         return BlockerSet(np.zeros((0, 3)), z, z.copy(), np.zeros(0, object), np.zeros(0, object))
-    pick = [i for i, _ in found]
-    objs = [o for _, o in found]
-    flat = np.empty(len(every) * 16, np.float32)
-    every.foreach_get("matrix_world", flat)       # all objects in one read (column-major 4 x 4 each)
-    mats = flat.reshape(-1, 4, 4).transpose(0, 2, 1)[pick].astype(np.float64)       # (S, 4, 4)
+    every = scene.objects
     if depsgraph is not None and depsgraph.mode == "RENDER":
-        mats = np.array([np.array(o.evaluated_get(depsgraph).matrix_world) for o in objs], dtype=np.float64)
-    size = np.array([o.empty_display_size for o in objs], dtype=np.float64)
+        mats = np.array([np.array(o.evaluated_get(depsgraph).matrix_world) for o in layout.objects],
+                        dtype=np.float64)
+    else:
+        flat = np.empty(len(every) * 16, np.float32)
+        every.foreach_get("matrix_world", flat)       # all objects in one read (column-major 4 x 4 each)
+        mats = flat.reshape(-1, 4, 4).transpose(0, 2, 1)[layout.pick].astype(np.float64)       # (S, 4, 4)
     scale = np.linalg.norm(mats[:, :3, :3], axis=1).max(axis=1)  # column norms = axis scales
-    return BlockerSet(mats[:, :3, 3].copy(), size * scale,
-                      np.array([o.shlight.opacity for o in objs], dtype=np.float64),
-                      np.array([o.shlight.proxy_source for o in objs], dtype=object),
-                      np.array([o.name for o in objs], dtype=object))
+    return BlockerSet(mats[:, :3, 3].copy(), layout.size * scale, layout.opacity.copy(), layout.source.copy(),
+                      layout.names.copy())
+
+
+def read_blockers(scene, view_layer=None, depsgraph=None):
+    """World-space sphere blockers of ``scene`` that are enabled and visible: a :class:`BlockerSet`.
+
+    ``depsgraph``: a render's own depsgraph (``mode == 'RENDER'``) is evaluated apart from the objects'
+    ``matrix_world`` (which follow the view layer's depsgraph): the matrices are then read from its
+    evaluated copies. (The viewport's frame keeps the layout across frames: ``frame_cache``.)"""
+    return blockers_of(blocker_layout(scene, view_layer), scene, depsgraph)
 
 
 # -- reading the object ---------------------------------------------------------------------------
