@@ -824,7 +824,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         # the culling's proxy nodes take the largest of their members' opacities, so the spheres' own
         # opacities are every row the lists can need (the plan's cull may not have run yet)
         tbl_tex, distinct, table_ubo = _blocker_table(order, spheres.opacity)
-    objects = receivers(depsgraph)
+    objects = cache.receivers(depsgraph, receivers) if cache is not None else receivers(depsgraph)   # (frame_cache)
     source_ids = {ob.original.name: float(i) for i, ob in enumerate(objects)}
     vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
     skip = set(_plan_off_screen(plan, vp))
@@ -909,7 +909,8 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             added.append(len(items) - 1)
         return added
     add_items([(i, ob) for i, ob in indexed if i not in later_ids])
-    _add_instance_items(depsgraph, order, report, volumes, len(objects), items, plans, entries)
+    if cache is None or cache.may_instance(depsgraph):   # (frame_cache: a scene without instancers skips the walk)
+        _add_instance_items(depsgraph, order, report, volumes, len(objects), items, plans, entries)
     report.spheres = len(spheres)
     kinds = sorted({it[4] for it in items} | ({(False, True)} if later else set()))  # (rotate, unit V_s):
     # self-baked receivers rotate their PRT; receivers with neither a bake nor a volume sample skip the static

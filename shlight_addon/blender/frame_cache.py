@@ -7,6 +7,7 @@ matrices), uploads them and draws. What :class:`SceneCache` keeps, per scene and
   differs from the one it was made with (checked per frame, one read per light);
 * the casting spheres' constants (``ops_spheres.blocker_layout``: which empties, their sizes, opacities, sources);
 * each material's albedo (``lighting_arrays.material_albedo``);
+* the receivers (originals; each frame their evaluated copies) and whether the scene can hold instances;
 * the SH volumes' textures, re-made when a volume empty's matrix changed;
 * which static receivers' cached batches the draw may use without re-reading their mesh (``static_unchanged``).
 
@@ -51,6 +52,9 @@ class SceneCache:
         self.skin_verdicts = {}       # (session_uid, mode) -> gpu_skinning.skinning_problem of a receiver
         self._caps = (None, None)     # (LightingReport, {order: ShdCaps bytes})
         self.volume_objects = None    # the scene's SH Volume empties
+        self._receivers = None        # the receivers' originals (draw.receivers of the first frame)
+        self._instancing = None       # whether instances may exist (may_instance)
+        self._receivers_animated = False
         self._volumes = {}            # order -> (their matrices, volume textures or None, warnings)
 
     # ------------------------------------------------------------------------------------------ lighting
@@ -129,6 +133,29 @@ class SceneCache:
             self.layout = ops_spheres.blocker_layout(scene, view_layer)
         return ops_spheres.blockers_of(self.layout, scene)
 
+    # ------------------------------------------------------------------------------------------ receivers
+    def receivers(self, depsgraph, find):
+        """``find(depsgraph)`` (the draw's receivers: evaluated objects), their originals kept: later frames
+        take each one's evaluated copy instead of walking every object instance of the depsgraph."""
+        if self._receivers is not None:
+            try:
+                return [o.evaluated_get(depsgraph) for o in self._receivers]
+            except ReferenceError:     # (deleted: its update drops the cache; this is the guard)
+                self._receivers = None
+        out = find(depsgraph)
+        self._receivers = [ob.original for ob in out]
+        self._receivers_animated = any(o.animation_data is not None for o in self._receivers)
+        return out
+
+    def may_instance(self, depsgraph):
+        """Whether the depsgraph may hold instances (checked once: an object instancing a collection, faces or
+        vertices, or with a modifier that can make instances (geometry nodes) keeps the per-frame walk)."""
+        if self._instancing is None:
+            self._instancing = any(inst.is_instance for inst in depsgraph.object_instances) or any(
+                ob.instance_type != "NONE" or any(m.type == "NODES" for m in ob.modifiers)
+                for ob in depsgraph.scene.objects)
+        return self._instancing
+
     # ------------------------------------------------------------------------------------------ materials
     def albedo(self, material):
         """``lighting_arrays.material_albedo(material)``, kept per material unless it is animated."""
@@ -151,6 +178,8 @@ class SceneCache:
     def frame_changed(self):
         if self.lighting_animated:
             self.lighting.clear()
+        if self._receivers_animated:   # (a keyed visibility or role: the receivers are found again)
+            self._receivers = None
         if self.layout is not None and self.layout.animated:
             self.layout = None
 
