@@ -30,6 +30,9 @@ which llvmpipe's load-dependent vertex work on the calling thread makes swing by
 the default cap model of the distant light (top-level keys) and again under the SH light model
 (``sh_light_model``: the caps' per-pixel cell loop costs llvmpipe ~180 ms at 512x512 over all 64 cells; draw
 groups facing one way loop over the cells above their horizon only, the floor over 32).
+The walkers are GPU-skinned (the viewport's default; ``--read-walkers``: read each frame). ``--main-thread-only``:
+only the culled GPU frame of both scenes under both light models (key ``main_thread_only``: main-thread CPU,
+frame ms and the crowd / one-walker ratios), the quick figure to compare two checkouts side by side.
 Prints one JSON object last.
 """
 import json
