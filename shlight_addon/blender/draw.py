@@ -27,7 +27,7 @@ from ..shading import shader_source as src
 from ..shading import tile_cull
 from ..shading.reference import SphereSet
 from ..small_linalg import det3
-from . import gpu_cull, gpu_resources, gpu_skinning, lighting_arrays, receiver_cache, shader_variants
+from . import frame_cache, gpu_cull, gpu_resources, gpu_skinning, lighting_arrays, receiver_cache, shader_variants
 from .instance_storage import read_instance_bake
 from .ops_spheres import read_blockers
 from .roles import resolved_role
@@ -136,7 +136,7 @@ def outside_view(ob, vp):
     """Whether the evaluated object's bounding box lies outside the view-projection ``vp``'s clip volume: all
     eight corners beyond one clip plane (a plane in clip space is one in object space: exact, conservative)."""
     box = np.ones((8, 4))
-    box[:, :3] = np.asarray([tuple(c) for c in ob.bound_box], np.float64)
+    box[:, :3] = np.array(ob.bound_box, np.float64)
     clip = box @ (vp @ matrix_to_numpy(ob.matrix_world)).T
     w = clip[:, 3:4]
     return bool(np.any(np.all(clip[:, :3] > w, axis=0)) or np.any(np.all(clip[:, :3] < -w, axis=0)))
@@ -173,9 +173,9 @@ def _object_ubo(albedo, use_tex, has_prt, receiver_id, rotation, order, use_volu
                                                            use_volume, model))
 
 
-def _albedo(orig, report):
+def _albedo(orig, report, cache=None):
     mat = orig.active_material
-    alb = lighting_arrays.material_albedo(mat)
+    alb = cache.albedo(mat) if cache is not None else lighting_arrays.material_albedo(mat)
     tex = None
     if alb.image is not None:
         try:
@@ -190,10 +190,12 @@ def _albedo(orig, report):
 
 # ----------------------------------------------------------------------------------------------- drawing
 
-def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=None):
+def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=None, cache=None):
     """Draw all receivers into the bound framebuffer (colour + depth; caller clears). Returns DrawReport.
 
     view_matrix / projection_matrix: mathutils.Matrix or (4, 4) arrays (world -> view -> clip).
+    cache: the viewport's ``frame_cache.SceneCache`` (lighting, sphere constants, albedos, static batches kept
+    until an edit), or None (renders: everything read this frame).
     """
     scene = depsgraph.scene
     settings = settings or DrawSettings.from_scene(scene)
@@ -202,22 +204,28 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     if settings.culling not in CULLING_MODES:
         raise ShlightError("unknown culling %r (one of %s)" % (settings.culling, ", ".join(CULLING_MODES)))
     tiled = settings.culling != "NONE"
-    lit = lighting_arrays.scene_lighting(scene, depsgraph, order, settings.light_model)
+    lit = (cache.scene_lighting(scene, depsgraph, order, settings.light_model) if cache is not None
+           else lighting_arrays.scene_lighting(scene, depsgraph, order, settings.light_model))
     report.warnings.extend(lit.warnings)
-    spheres = scene_spheres(scene, depsgraph)
+    spheres = SphereSet.from_blockers(cache.blockers(scene)) if cache is not None else scene_spheres(scene, depsgraph)
     if len(spheres) > src.MAX_SPHERES:
         report.warnings.append("%d spheres: only the first %d cast" % (len(spheres), src.MAX_SPHERES))
     plain = settings.display_mode == "PLAIN"
     blockers = len(spheres) > 0 and not plain
-    volumes = None if plain else gpu_resources.volume_textures(
-        gpu_resources.scene_volume_grids(scene, order, report), order)
+    def make_volumes(rep):
+        return gpu_resources.volume_textures(gpu_resources.scene_volume_grids(scene, order, rep), order)
+    volumes = None if plain else (cache.volumes(scene, order, report, make_volumes) if cache is not None
+                                  else make_volumes(report))
     caps = lit.lighting.cap_model and settings.display_mode == "SHADED"
-    caps_ubo = gpu.types.GPUUniformBuf(src.caps_array(lit.lighting, order).tobytes()) if caps else None
+    caps_bytes = None
+    if caps:
+        caps_bytes = cache.caps_bytes(lit, order) if cache is not None else src.caps_array(lit.lighting, order).tobytes()
+    caps_ubo = gpu.types.GPUUniformBuf(caps_bytes) if caps else None
     distinct, tbl_tex, table_ubo = np.ones(1, np.float32), None, None
     if blockers:
         tbl_tex, distinct, table_ubo = blocker_table(order, spheres.opacity, settings.table_ubo)
     report.table_block = table_ubo is not None
-    objects = receivers(depsgraph)
+    objects = cache.receivers(depsgraph, receivers) if cache is not None else receivers(depsgraph)
     source_ids = {ob.original.name: float(i) for i, ob in enumerate(objects)}
     vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
     scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0, plain,
@@ -229,10 +237,11 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
             report.off_screen += 1             # not read or drawn; its spheres still cast
             continue
         item = _receiver_item(ob, float(i), order, report, volumes, settings.unit_vs_variant, settings.skin_on_gpu,
-                              depsgraph)
+                              depsgraph, cache)
         if item is not None:
             items.append(item)
-    _add_instance_items(depsgraph, order, report, volumes, len(objects), items, settings.unit_vs_variant)
+    if cache is None or cache.may_instance(depsgraph):   # (a scene without instancers skips the walk)
+        _add_instance_items(depsgraph, order, report, volumes, len(objects), items, settings.unit_vs_variant)
     report.spheres = len(spheres)
     report.objects = len(items)
     kinds = sorted({it[4] for it in items})   # (rotate, unit V_s[, skinned]): self-baked receivers rotate their
@@ -307,19 +316,26 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     return report
 
 
-def _receiver_item(ob, receiver_id, order, report, volumes, unit_vs_variant, skin_on_gpu, depsgraph):
+def _receiver_item(ob, receiver_id, order, report, volumes, unit_vs_variant, skin_on_gpu, depsgraph, cache=None):
     """The draw item of the evaluated receiver ``ob`` (``(batch, model, object UBO, albedo texture, kind,
     mirrored, cull back)``, kind = (rotate PRT, unit V_s[, skinned])), or None when it cannot be drawn
     (reported). A receiver deformed by one Armature modifier (``skin_on_gpu``) draws its cached rest batch,
-    skinned by the vertex shader from this frame's bones (``gpu_skinning.SkinnedBatch``): it is not read."""
+    skinned by the vertex shader from this frame's bones (``gpu_skinning.SkinnedBatch``): it is not read.
+    ``cache`` (``frame_cache``): a static receiver with no edit since its kept batch was drawn is not re-read."""
     orig = ob.original
     use_volume = volumes is not None and resolved_role(orig) in VOLUME_ROLES
-    skin = gpu_skinning.skinned(orig, mode=depsgraph.mode)[0] if skin_on_gpu else None
+    verdicts = cache.skin_verdicts if cache is not None else None
+    skin = gpu_skinning.skinned(orig, mode=depsgraph.mode, verdicts=verdicts)[0] if skin_on_gpu else None
     if skin is not None:
         entry, batch = receiver_cache.skinned_entry(), gpu_skinning.SkinnedBatch(skin, ob, depsgraph)
     else:
+        if frame_cache.take_edited(orig):          # a geometry edit: the kept batch is stale
+            receiver_cache.forget([orig.session_uid])
+        trusted = cache is not None and cache.static_unchanged(orig)
         entry, batch = receiver_cache.mesh_entry(ob, orig, order, report, unit_vs=not use_volume,
-                                                 unit_vs_variant=unit_vs_variant)
+                                                 unit_vs_variant=unit_vs_variant, trusted=trusted)
+        if cache is not None and entry is not None and entry.batch is not None:
+            cache.note_static(orig)
     if entry is None:
         return None
     model = matrix_to_numpy(ob.matrix_world)
@@ -333,7 +349,7 @@ def _receiver_item(ob, receiver_id, order, report, volumes, unit_vs_variant, ski
             has_prt = False
             report.warnings.append("%s: shear or mirror in its matrix; its self PRT bake cannot be rotated "
                                    "(ignored)" % orig.name)
-    color, tex = _albedo(orig, report)
+    color, tex = _albedo(orig, report, cache)
     kind = (rotation is not None, unit_vs_variant and not has_prt and not use_volume)
     if skin is not None:
         kind = kind + (True,)                     # (rotate, unit V_s, skinned): SHD_SKINNED
@@ -428,6 +444,7 @@ def clear_caches():
     """Drop every cached batch, texture, block and shader of the draw (after file load or add-on reload)."""
     _textures.clear()
     receiver_cache.clear_caches()
+    frame_cache.clear_caches()
     gpu_skinning.clear_caches()
     gpu_resources.clear_caches()
     shader_variants.clear_caches()

@@ -31,9 +31,10 @@ def blocker_texture(order, opacities=(1.0,)):
     if distinct.size == 0:
         distinct = np.ones(1, np.float32)
     key = ("blocker", order, distinct.tobytes())
-    if key not in _textures:
-        for k in [k for k in _textures if k[0] == "blocker"][:-3]:
-            del _textures[k]
+    if key in _textures:                     # (the table is made only when it is not cached)
+        return _textures[key], distinct
+    for k in [k for k in _textures if k[0] == "blocker"][:-3]:
+        del _textures[k]
     return texture(key, blocker_table_texture(order, distinct)), distinct
 
 

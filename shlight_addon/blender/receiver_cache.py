@@ -182,17 +182,21 @@ def _uv_of(ob, read):
         ob.to_mesh_clear()
 
 
-def mesh_entry(ob, orig, order, report, unit_vs=False, unit_vs_variant=True):
+def mesh_entry(ob, orig, order, report, unit_vs=False, unit_vs_variant=True, trusted=False):
     """Cached per-object data; returns ``(entry, batch)`` with the batch valid for this frame, or
     ``(None, None)`` when the mesh cannot be drawn (reported).
 
     ``unit_vs``: the receiver samples no volume this frame, so a deforming receiver without a PRT bake (whose
     vertex buffer is new every frame) is drawn by the unit-V_s variants only (``unit_vs_variant``,
-    ``DrawSettings.unit_vs_variant``) and its buffer leaves out the (zero) PRT slots.
+    ``DrawSettings.unit_vs_variant``) and its buffer leaves out the (zero) PRT slots. ``trusted``: the caller
+    knows nothing was edited since this receiver's kept batch was last drawn (``frame_cache``): no re-read.
     """
     key = (orig.name, orig.session_uid)
     moving = deforms(orig)
     entry = _meshes.get(key)
+    if trusted and entry is not None and not moving and entry.batch is not None and entry.topo[3] == order:
+        report.warnings.extend(entry.warnings)
+        return entry, entry.batch
     # a cached static batch needs only the topology check (the corner vertices): read the rest
     # only when the batch must be rebuilt (always for deforming objects)
     read = read_mesh(ob, orig, report, with_uv=entry is None, full=moving or entry is None)
