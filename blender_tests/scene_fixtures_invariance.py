@@ -232,11 +232,23 @@ def move_scene(T):
     bpy.context.view_layer.update()
 
 
+#: corner attribute that carries the custom normals through :func:`split_object`
+_KEEP_NORMALS = "split_keep_normals"
+
+
 def split_object(ob, point, normal):
     """Split mesh object ``ob`` along a plane into two objects (faces by the side of their centre; the
-    vertices on the cut are duplicated, UVs and materials kept); returns the two objects."""
+    vertices on the cut are duplicated, UVs, materials and custom normals kept); returns the two objects."""
     import bmesh
     point, normal = np.asarray(point, float), np.asarray(normal, float)
+    # custom normals are stored relative to each vertex's smooth fan: deleting the other half's faces changes
+    # the fans at the cut and so the decoded normals (the shared holodeck's walls turned by 1.5 degrees, 0.49% of
+    # the frame); the halves keep the normals they had (carried as a corner attribute)
+    custom = ob.data.has_custom_normals
+    if custom:
+        cn = np.empty(len(ob.data.loops) * 3, np.float32)
+        ob.data.corner_normals.foreach_get("vector", cn)
+        ob.data.attributes.new(_KEEP_NORMALS, "FLOAT_VECTOR", "CORNER").data.foreach_set("vector", cn)
     halves = []
     for side in (1.0, -1.0):
         bm = bmesh.new()
@@ -247,6 +259,11 @@ def split_object(ob, point, normal):
         mesh = ob.data.copy()
         bm.to_mesh(mesh)
         bm.free()
+        if custom:
+            kept = np.empty(len(mesh.loops) * 3, np.float32)
+            mesh.attributes[_KEEP_NORMALS].data.foreach_get("vector", kept)
+            mesh.attributes.remove(mesh.attributes[_KEEP_NORMALS])
+            mesh.normals_split_custom_set(kept.reshape(-1, 3))
         half = bpy.data.objects.new("%s.%s" % (ob.name, "a" if side > 0 else "b"), mesh)
         half.matrix_world = ob.matrix_world
         for col in ob.users_collection:
@@ -254,6 +271,8 @@ def split_object(ob, point, normal):
         half.shlight.role = ob.shlight.role
         halves.append(half)
     old = ob.data
+    if custom:
+        old.attributes.remove(old.attributes[_KEEP_NORMALS])
     bpy.data.objects.remove(ob)
     if old.users == 0:
         bpy.data.meshes.remove(old)

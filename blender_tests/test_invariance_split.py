@@ -1,7 +1,7 @@
 """Invariance 5: a receiver split into two objects along a plane must not change the frame.
 
 The demo room (one mesh) is cut by the plane x = 3.3 m into two objects (faces by the side of their centre;
-the vertices on the cut are duplicated, UVs and materials kept), both Static; the shared holodeck likewise at
+the vertices on the cut are duplicated, UVs, materials and custom normals kept), both Static; the shared holodeck likewise at
 its middle. Baked again, the frame differs by less than 1% of its mean pixel (the bake sees the same
 casters; only the per-vertex ray sets are dealt out anew). Control (the test can fail): the two halves baked
 each without the other (the other half Ignore while baking) differ by more.
@@ -23,14 +23,11 @@ SPLIT_RAYS = 1024
 
 @pytest.mark.parametrize("scene_name", [
     "demo_room",
-    # the raw holodeck: 1.18% at 1024 rays (seed vs seed 0.28%). Of it, 0.50% is the draw's: the two halves drawn
-    # with the unsplit bake's own per-vertex values (bmesh carries the attributes; every coefficient and axis
-    # equal) already differ by 0.50%, a uniform darkening of one wall of the smaller half; re-baking the halves
-    # adds 0.71% against that (noise, and the vertices on the cut, whose copies each take the axis and the
-    # neighbours of their own half). Flat shaded: 0.71% in all.
-    pytest.param("holodeck", marks=pytest.mark.xfail(reason="0.50% of the 1.18% comes from drawing the same values "
-                                                             "on two objects (the draw's), the rest from the cut's "
-                                                             "vertices and the bake's noise", strict=False)),
+    # the raw holodeck: 0.71% at 1024 rays (seed vs seed 0.28%; the rest is the vertices on the cut, whose copies
+    # each take the axis and the neighbours of their own half). The halves keep their custom normals
+    # (``split_object``): decoded again around the cut's new fans they turned a wall by 1.5 degrees, 0.49% with
+    # the unsplit bake's own values drawn on both halves (0.001% with the normals kept)
+    "holodeck",
 ])
 def test_split_receiver_invariance(scene_name):
     if scene_name == "demo_room":

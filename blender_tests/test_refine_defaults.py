@@ -69,11 +69,13 @@ def test_lengths_are_metres_through_the_unit_scale(blank):
     warnings = [text for level, text in job.notes if level == "WARNING"]
     assert len(warnings) == 1 and "2000 m across" in warnings[0] and "Unit Scale" in warnings[0], warnings
     assert "per vertex" in warnings[0] and str(_quad_vertices(2048, 4096)) in warnings[0], warnings
+    # a concrete Unit Scale to try: centimetres make it a 20 m floor (the common unit nearest a 10 m scene)
+    assert "try 0.01: 20 m across" in warnings[0], warnings
     select_only([crate])
     assert make_bake_job(bpy.context, "SCENE", 2, 32, refine=options).receivers[0].refine is not None
     select_only([floor])
     line = prt_refined.estimate_line(floor, dg, options, scale=1.0)
-    assert line.startswith("Bake: per vertex") and "Unit Scale" in line, line
+    assert line.startswith("Bake: per vertex") and "Unit Scale (try 0.01)" in line, line
 
     blank.unit_settings.scale_length = 0.01
     options = prt_refined.scene_options(blank)
@@ -89,6 +91,17 @@ def test_lengths_are_metres_through_the_unit_scale(blank):
     longest = np.linalg.norm(r.points[edges[:, 0]] - r.points[edges[:, 1]], axis=1).max()
     assert longest <= 100.0 + 1e-6                                # no edge over 1 m = 100 units
     assert not r.budget_hit
+
+
+def test_the_suggested_unit_scale_is_the_models_unit():
+    """The suggestion for models whose unit is known: the shared holodeck (831 units across, an 8.3 m room in
+    centimetres), a 12 m hall in millimetres, feet and metres; and the scene at its suggested scale is in range."""
+    assert prt_refined.suggested_unit_scale(831.0) == 0.01
+    assert prt_refined.suggested_unit_scale(12000.0) == 0.001
+    assert prt_refined.suggested_unit_scale(30.0) == 0.3048     # 30 ft: 9.1 m
+    assert prt_refined.suggested_unit_scale(8.0) == 1.0
+    for units in (3.0, 45.0, 700.0, 2706.0, 2e4):
+        assert 2.0 <= units * prt_refined.suggested_unit_scale(units) <= 50.0
 
 
 def test_a_refinement_stopped_by_the_budget_says_so(blank):

@@ -71,6 +71,20 @@ def scene_options(scene, enabled=None):
     return options_from(scene.shl_refine, unit_scale(scene), enabled)
 
 
+#: metres per unit of the units a model is commonly made in (metre, foot, decimetre, inch, centimetre, millimetre)
+COMMON_UNITS = (1.0, 0.3048, 0.1, 0.0254, 0.01, 0.001)
+#: the size (metres) a scene brought to be lit is taken to have: rooms and buildings are metres to tens of metres
+TYPICAL_SIZE_M = 10.0
+
+
+def suggested_unit_scale(size_units):
+    """The Unit Scale (metres per unit) to suggest for a mesh ``size_units`` scene units across: of
+    :data:`COMMON_UNITS`, the one that makes it closest (in ratio) to :data:`TYPICAL_SIZE_M` (831 units: 0.01,
+    an 8.3 m room in centimetres)."""
+    size = max(float(size_units), 1e-12)
+    return min(COMMON_UNITS, key=lambda u: abs(np.log(size * u / TYPICAL_SIZE_M)))
+
+
 def scale_problem(name, source, options, scale=1.0):
     """A warning (or None) when refining ``source`` (:class:`RefineSource`) would spend the vertex budget on the
     forced splits alone: its forced-split estimate exceeds ``options.max_vertices``. Such a mesh is usually in
@@ -80,13 +94,15 @@ def scale_problem(name, source, options, scale=1.0):
     if need <= options.max_vertices:
         return None
     lo, hi = source.points.min(axis=0), source.points.max(axis=0)
-    size = float(np.max(hi - lo)) * float(scale)
+    units = float(np.max(hi - lo))
+    size = units * float(scale)
+    suggest = suggested_unit_scale(units)
     return ("%s is %.4g m across (Unit Scale %.4g m per unit): splitting its edges to Max Edge %.3g m would need "
             "%d vertices, over the budget of %d, so this bake was made per vertex for every mesh (no shadows inside "
             "large faces; a scene at a wrong scale is baked one way throughout). "
             "If it is not modelled in metres, set Scene Properties > Units > Unit Scale to its metres per unit "
-            "(0.01 for centimetres); else raise Max Edge or Max Vertices"
-            % (name, size, scale, options.max_edge * scale, need, options.max_vertices))
+            "(try %g: %.3g m across; 0.01 for centimetres); else raise Max Edge or Max Vertices"
+            % (name, size, scale, options.max_edge * scale, need, options.max_vertices, suggest, units * suggest))
 
 
 def gather_receiver(rec, obj, depsgraph, mode, options, problems, scale=1.0):
@@ -400,9 +416,9 @@ def estimate_line(obj, depsgraph, options, mode="SCENE", scale=1.0):
             len(obj.data.vertices), options.max_edge * scale if options else 0.0)
     nv, nt = src.estimate
     if nv > options.max_vertices:
-        size = float(np.max(src.points.max(axis=0) - src.points.min(axis=0))) * scale
+        units = float(np.max(src.points.max(axis=0) - src.points.min(axis=0)))
         return ("Bake: per vertex: %.4g m across needs %d vertices at Max Edge, over budget; "
-                "check Units > Unit Scale" % (size, nv))
+                "check Units > Unit Scale (try %g)" % (units * scale, nv, suggested_unit_scale(units)))
     return "Bake: refined, at least %d vertices, %.1f MB" % (nv, memory_bytes(nv, nt, 4, max(1, len(src.uvs)))
                                                              / 2 ** 20)
 
