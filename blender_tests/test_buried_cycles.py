@@ -19,7 +19,7 @@ import pytest
 from helpers import ROOT, require_gpu, select_only
 from scene_fixtures_twosided import box_mesh, grey_material, grid_mesh, look_at_camera, uniform_world
 from shlight_addon.bake.ray_engine import RayScene, embree_status
-from shlight_addon.blender import draw, prt_storage
+from shlight_addon.blender import draw, prt_refined, prt_storage
 
 sys.path.insert(0, os.path.join(ROOT, "docs", "examples"))
 from demo_reference import camera_rays, render_cycles  # noqa: E402
@@ -89,23 +89,38 @@ def region_errors(scene, cycles, near, far):
     return out
 
 
-@pytest.mark.xfail(strict=True, reason="not reached: near 4.2% vs far 1.35% of the region's mean (2.9 points over; MOVE "
-                   "4.4%, FILL 8.6%, untreated 11.0%): what is left is the 10 cm vertices' interpolation of the contact "
-                   "shadow and of the box's sun-shadow edge, not the buried vertices (the same floor at 2 cm vertices: "
-                   "near 2.3% vs far 1.1%; docs/decisions.md, Buried vertices against Cycles)")
+@pytest.mark.xfail(strict=True, reason="not reached with the default settings: near 4.2% vs far 1.35% of the region's "
+                   "mean (2.9 points over): the 10 cm floor is not refined (no edge over Max Edge) and its vertices "
+                   "interpolate the contact shadow and the box's sun-shadow edge; with Refine All Meshes it passes "
+                   "(next test), not the default (docs/decisions.md, Refining every mesh)")
 def test_floor_around_a_box_pushed_into_it_matches_cycles(blank, tmp_path):
+    _floor_and_box_against_cycles(blank, tmp_path)
+
+
+def test_floor_around_a_box_with_all_meshes_refined_matches_cycles(blank, tmp_path):
+    """Refine All Meshes (``Scene.shl_refine.all_meshes``, Min Edge Fraction 0.3): the 10 cm floor is refined
+    where its visibility varies, down to 0.3 of its cells' diagonal (about 3.5 cm: the contact shadow and the
+    sun-shadow edge get vertices), and the box too (its 0.6 m faces): near 3.0% against far 1.3%."""
+    blank.shl_refine.all_meshes = True
+    floor = _floor_and_box_against_cycles(blank, tmp_path)
+    copy = prt_refined.drawn_copy(floor)
+    assert copy is not None and len(copy.vertices) > 2 * len(floor.data.vertices)
+
+
+def _floor_and_box_against_cycles(scene, tmp_path):
     require_gpu()
-    scene = blank
     floor, box = build(scene)
     select_only([floor, box])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=256) == {"FINISHED"}
-    meta = prt_storage.read_meta(floor.data)
+    meta = prt_storage.read_meta(prt_refined.drawn_copy(floor) or floor.data)
     assert meta["filled_sides"] >= 30          # the floor vertices under the box (7 x 7 of them)
     near, far = floor_regions(scene, floor, box)
     assert near.sum() > 150 and far.sum() > 1000
     cycles = render_cycles(scene, str(tmp_path / "c.exr"), samples=64)
     err_near, err_far = region_errors(scene, cycles, near, far)
+    print("floor + box: near %.4f far %.4f" % (err_near, err_far))
     assert err_near <= err_far + 0.02, (err_near, err_far)
+    return floor
 
 
 #: the door test's view: inside the demo room, looking at the door in its -x end wall (x = 0.5 m)

@@ -99,3 +99,33 @@ def test_budget_and_flat_areas():
     assert 200 < len(capped.points) <= 300
     with pytest.raises(ValueError):
         refine(pts, nrm, tris, lambda p, n: np.ones((len(p) + 1, 4)))
+
+
+def _grid(n, cell):
+    """``n`` x ``n`` squares of ``cell`` metres, two triangles each (diagonal (i, j) -> (i+1, j+1)), normals up."""
+    ij = np.stack(np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij"), -1).reshape(-1, 2)
+    pts = np.c_[ij * cell, np.zeros(len(ij))]
+    v = lambda i, j: i * (n + 1) + j  # noqa: E731
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    i, j = i.ravel(), j.ravel()
+    tris = np.concatenate([np.stack([v(i, j), v(i + 1, j), v(i + 1, j + 1)], 1),
+                           np.stack([v(i, j), v(i + 1, j + 1), v(i, j + 1)], 1)])
+    return pts, np.tile([0.0, 0.0, 1.0], (len(pts), 1)), tris
+
+
+def test_min_edge_fraction_reaches_below_min_edge_on_fine_meshes():
+    """A floor of 10 cm cells (edges under Min Edge 0.3 m): without ``min_edge_fraction`` nothing is a candidate;
+    with 0.3 and every edge split (tolerance < 0), the 0.1 m sides and 0.141 m diagonals halve twice and stop
+    below 0.3 x the 0.141 m longest edge (0.042 m): a uniform 4 x 4 split of every cell, (4 n + 1)^2 vertices,
+    edges 0.025 m and 0.0354 m. A field that does not vary is not split."""
+    n, cell = 6, 0.1
+    pts, nrm, tris = _grid(n, cell)
+    ones = lambda p, _n: np.ones((len(p), 4))  # noqa: E731
+    assert len(refine(pts, nrm, tris, ones, RefineOptions(tolerance=-1.0)).points) == len(pts)
+    m = refine(pts, nrm, tris, ones, RefineOptions(tolerance=-1.0, min_edge_fraction=0.3))
+    assert len(m.points) == (4 * n + 1) ** 2 and m.levels == 2
+    e = np.linalg.norm(m.points[m.triangles] - m.points[np.roll(m.triangles, -1, axis=1)], axis=2)
+    assert np.allclose(np.unique(np.round(e, 6)), [cell / 4, np.sqrt(2) * cell / 4])
+    # with a tolerance, a field that does not vary is not split at all (the candidates are baked, none is kept)
+    flat = refine(pts, nrm, tris, ones, RefineOptions(min_edge_fraction=0.3))
+    assert len(flat.points) == len(pts) and flat.levels == 0

@@ -5,7 +5,7 @@ module refines a *copy* of the mesh, level by level, only where linear interpola
 triangle's corners misses what the bake says in between:
 
 1. candidate edges: every edge longer than ``min_edge`` (in the points' space: world metres for scene
-   bakes); edges longer than ``max_edge`` are split whatever their midpoint says, so that a shadow
+   bakes; with ``min_edge_fraction``, also those longer than that fraction of their original triangle); edges longer than ``max_edge`` are split whatever their midpoint says, so that a shadow
    falling between a large face's corners is sampled at all;
 2. their midpoints are baked (the caller's ``bake(points, normals) -> (n, C)``);
 3. an edge is split where the baked midpoint differs from the mean of its two ends by more than
@@ -34,6 +34,10 @@ class RefineOptions:
                                    # point sees a shadow that falls between a large face's corners)
     max_levels: int = 6            # each level at most halves an edge
     max_vertices: int = 2_000_000  # total vertex budget of the refined copy
+    # > 0: an edge is also split down to this fraction of the longest edge of its original triangle when that
+    # is below ``min_edge`` (contact shadows on a mesh that is already fine: 10 cm floor cells reach 2.5 cm)
+    min_edge_fraction: float = 0.0
+    any_mesh: bool = False         # refine meshes with no edge over ``max_edge`` too (the caller's choice)
     open_norm: float = float(np.sqrt(2.0 * np.pi))   # L2 norm of an open hemisphere's SH visibility
 
 
@@ -138,6 +142,22 @@ def _split(triangles, parent, bary, tri_edges, marked, mid_vertex):
     return np.concatenate(out_t), np.concatenate(out_p), np.concatenate(out_b)
 
 
+def _tri_scale(p, tris):
+    """Longest edge of each triangle ``(T,)``."""
+    e = p[np.roll(tris, -1, axis=1)] - p[tris]
+    return np.linalg.norm(e, axis=2).max(axis=1)
+
+
+def _min_length(scale, parent, tri_edges, n_edges, options):
+    """The length under which an edge is not split: ``min_edge``, or with ``min_edge_fraction`` the smaller of
+    it and that fraction of the longest original-triangle edge (``scale[parent]``) among the edge's triangles."""
+    if options.min_edge_fraction <= 0.0:
+        return options.min_edge
+    local = np.zeros(n_edges)
+    np.maximum.at(local, tri_edges.ravel(), np.repeat(scale[parent], 3))
+    return np.minimum(options.min_edge, options.min_edge_fraction * local)
+
+
 def first_points(points, normals, triangles, options=RefineOptions()):
     """``(points (n, 3), normals (n, 3))`` that :func:`refine_steps` asks to bake first (the midpoints of every
     edge longer than ``min_edge``), known before the vertices' own bake: a caller may bake them alongside it.
@@ -147,9 +167,10 @@ def first_points(points, normals, triangles, options=RefineOptions()):
     tris = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
     if options.max_levels < 1 or not len(tris) or options.max_vertices - len(p) <= 0:
         return np.zeros((0, 3)), np.zeros((0, 3))
-    pairs, _ = _edges(tris)
+    pairs, tri_edges = _edges(tris)
     length = np.linalg.norm(p[pairs[:, 0]] - p[pairs[:, 1]], axis=1)
-    cand = np.flatnonzero(length > options.min_edge)
+    floor = _min_length(_tri_scale(p, tris), np.arange(len(tris)), tri_edges, len(pairs), options)
+    cand = np.flatnonzero(length > floor)
     a, b = pairs[cand, 0], pairs[cand, 1]
     return 0.5 * (p[a] + p[b]), _unit(n[a] + n[b])
 
@@ -173,6 +194,7 @@ def refine_steps(points, normals, triangles, coeffs, options=RefineOptions(), wi
     parent = np.arange(len(tris), dtype=np.int64)
     bary = np.broadcast_to(np.eye(3), (len(tris), 3, 3)).copy()
     limit = options.tolerance * options.open_norm
+    scale = _tri_scale(p, tris)
     level = 0
     budget_hit = False
     memo_keys = np.zeros(0, dtype=np.int64)          # edges (low * _KEY + high) whose midpoint was baked
@@ -189,7 +211,7 @@ def refine_steps(points, normals, triangles, coeffs, options=RefineOptions(), wi
     while level < options.max_levels and len(tris):
         pairs, tri_edges = _edges(tris)
         length = np.linalg.norm(p[pairs[:, 0]] - p[pairs[:, 1]], axis=1)
-        cand = np.flatnonzero(length > options.min_edge)
+        cand = np.flatnonzero(length > _min_length(scale, parent, tri_edges, len(pairs), options))
         room = options.max_vertices - len(p)
         if not cand.size:
             break

@@ -47,6 +47,14 @@ class SHLIGHT_PG_refine(bpy.types.PropertyGroup):
                                         "split; a mesh with such edges is refined")
     max_vertices: IntProperty(name="Max Vertices", default=RefineOptions.max_vertices, min=1000,
                               description="Vertex budget of one refined copy (the largest errors are split first)")
+    all_meshes: BoolProperty(
+        name="All Meshes", default=RefineOptions.any_mesh,
+        description="Refine every baked mesh where its shadows vary, not only meshes with edges over Max Edge "
+                    "(tighter contact shadows on dense floors; costs bake time on every mesh)")
+    min_edge_fraction: FloatProperty(
+        name="Min Edge Fraction", default=0.3, min=0.0, max=1.0, precision=3,
+        description="With All Meshes: edges are split down to this fraction of their original face's longest "
+                    "edge where that is shorter than Min Edge (0: Min Edge alone)")
 
 
 def unit_scale(scene):
@@ -63,7 +71,8 @@ def options_from(settings, scale=1.0, enabled=None):
     s = float(scale) if scale and scale > 0.0 else 1.0
     return RefineOptions(tolerance=float(settings.tolerance), min_edge=float(settings.min_edge) / s,
                          max_edge=max(float(settings.max_edge), float(settings.min_edge)) / s,
-                         max_vertices=int(settings.max_vertices))
+                         max_vertices=int(settings.max_vertices), any_mesh=bool(settings.all_meshes),
+                         min_edge_fraction=float(settings.min_edge_fraction) if settings.all_meshes else 0.0)
 
 
 def scene_options(scene, enabled=None):
@@ -205,7 +214,8 @@ def _corner_data(mesh):
 
 def gather_source(obj, depsgraph, mode, options):
     """The :class:`RefineSource` of ``obj`` when it should be refined (an edge of its corner-split evaluated
-    mesh is longer than ``options.max_edge`` in bake space), else None (baked per vertex)."""
+    mesh is longer than ``options.max_edge`` in bake space, or ``options.any_mesh``), else None (baked per
+    vertex)."""
     if options is None:
         return None
     ob_eval = obj.evaluated_get(depsgraph)
@@ -239,7 +249,7 @@ def gather_source(obj, depsgraph, mode, options):
     nrm = nrm / np.where(length > 0, length, 1.0)
     tris = inverse.reshape(nt, 3)
     e = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
-    if not np.any(np.linalg.norm(pts[e[:, 0]] - pts[e[:, 1]], axis=1) > options.max_edge):
+    if not options.any_mesh and not np.any(np.linalg.norm(pts[e[:, 0]] - pts[e[:, 1]], axis=1) > options.max_edge):
         return None
     src = RefineSource()
     src.points, src.normals, src.triangles = pts, nrm, tris
@@ -446,8 +456,11 @@ def draw_settings(layout, scene):
     col.prop(refine, "enabled", text="Large Faces")
     sub = col.column(align=True)
     sub.active = refine.enabled
-    for name in ("tolerance", "min_edge", "max_edge", "max_vertices"):
+    for name in ("tolerance", "min_edge", "max_edge", "max_vertices", "all_meshes"):
         sub.prop(refine, name)
+    frac = sub.row()
+    frac.active = refine.enabled and refine.all_meshes
+    frac.prop(refine, "min_edge_fraction")
 
 
 def draw_status(layout, context, obj):
