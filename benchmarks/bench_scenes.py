@@ -14,6 +14,12 @@ Per scene, as a user would:
    model, order 4), render Cycles direct light at the same size (CPU, 64 samples, max bounces 0), every mesh
    one white Diffuse BSDF (albedo 0.8) for both; ``cycles_mae_rel`` = mean |shlight - Cycles| / mean Cycles
    pixel over the pixels both cover (``docs/examples/demo_reference.mae_rel``);
+3b. where that bake warns that the scene is mis-scaled (it was then baked per vertex), do what the warning says:
+   set Scene Properties > Units > Unit Scale (to the unit the scene's own notes state, "Scale by 0.003 to get
+   meters", else to the one the warning suggests) and bake again; the top-level figures are then these, the
+   first ones go to ``as_imported`` (with its own ``flipped_mae_rel``), with ``scale_warning``,
+   ``suggested_unit_scale``, ``known_unit_scale`` and ``fix``. One Cycles image serves both (Cycles does not
+   read the Unit Scale; the shared scenes have a sun and a sky only);
 4. flip the winding of a random half of the faces of every Static mesh (seed 0), bake and draw again:
    ``flipped_mae_rel`` against the same Cycles image (Cycles shades both sides of a diffuse face alike);
 5. where ``cycles_mae_rel`` is above 5%: the error per light (the sun alone, the sky alone, the lamps alone,
@@ -26,7 +32,7 @@ Per scene, as a user would:
    mostly start inside geometry, issue 18 trap 4: they bake as fully blocked and darken their triangles).
 
 ``--scenes a,b`` limits the run; ``--samples`` sets Cycles' samples. Prints ONE JSON object as the last line:
-``{"scenes": {name: {"cycles_mae_rel", "flipped_mae_rel", "bake_s", ...}}, ...}`` (Cycles' own output goes to
+``{"scenes": {name: {"cycles_mae_rel", "flipped_mae_rel", "bake_s", "as_imported": {...}, ...}}, ...}`` (Cycles' own output goes to
 stderr).
 """
 import argparse
@@ -233,7 +239,61 @@ def vertex_health(objects, rays=64):
             "buried_vertices": round(buried / max(len(v), 1), 4)}
 
 
+def scale_warning():
+    """The mis-scale warning the panel's Bake Scene would give the selection (None: none), and the Unit Scale it
+    suggests (``prt_refined.scale_problem``'s "try X")."""
+    import re
+    from shlight_addon.blender import prt_refined
+    from shlight_addon.blender.ops_bake import make_bake_job
+    job = make_bake_job(bpy.context, "SCENE", ORDER, RAYS, refine=prt_refined.scene_options(bpy.context.scene))
+    for level, text in job.notes:
+        m = re.search(r"Unit Scale to its metres per unit \(try ([0-9.eE+-]+):", text)
+        if level == "WARNING" and m:
+            return text, float(m.group(1))
+    return None, None
+
+
+def known_unit(name):
+    """Metres per unit stated in the scene folder's own notes ("Scale by 0.003 to get meters"), else None."""
+    import re
+    if name == "demo_room":
+        return None
+    folder = os.path.dirname(fx.shared_scene_path(name))
+    for f in sorted(os.listdir(folder)):
+        if f.endswith(".txt"):
+            with open(os.path.join(folder, f), errors="replace") as fh:
+                m = re.search(r"[Ss]cale by ([0-9.]+) to get met(?:er|re)s", fh.read())
+            if m:
+                return float(m.group(1))
+    return None
+
+
+def measure(objects, cyc):
+    """Bake (the panel's Bake Scene), draw frame 1; returns (figures, rgba, depth)."""
+    bake_s = bake(objects)
+    rgba, depth, report = ours()
+    err, mean, n = mae_rel(rgba, depth, cyc)
+    out = {"cycles_mae_rel": round(err, 4), "bake_s": round(bake_s, 2), "mean_cycles_pixel": round(mean, 5),
+           "pixels": n, "unit_scale": bpy.context.scene.unit_settings.scale_length,
+           "refined_copies": sum(1 for o in objects if getattr(o.data, "shl_refined", None) is not None),
+           "drawn_vertices": int(sum(len((getattr(o.data, "shl_refined", None) or o.data).vertices)
+                                     for o in objects)),
+           "draw_warnings": sorted(set(report.warnings))[:8]}
+    out.update(vertex_health(objects))
+    return out, rgba, depth, mean
+
+
+def flipped(objects, cyc):
+    bake_s = bake(objects)
+    frgba, fdepth, _r = ours()
+    return round(mae_rel(frgba, fdepth, cyc)[0], 4), round(bake_s, 2)
+
+
 def run_scene(name, tmp, samples):
+    """As imported; where the bake warns that the scene is mis-scaled, again at the Unit Scale the scene's own
+    notes state (else the one the warning suggests): the top-level figures are the ones the user ends up with,
+    ``as_imported`` the first ones. Cycles ignores the Unit Scale (sun and sky only in the shared scenes), so
+    one Cycles image serves both."""
     t0 = time.perf_counter()
     objects = load(name)
     scene = bpy.context.scene
@@ -245,26 +305,36 @@ def run_scene(name, tmp, samples):
     scene.render.resolution_percentage = 100
     scene.view_settings.view_transform = "Standard"
     scene.view_settings.exposure = 0.0
-    bake_s = bake(objects)
-    rgba, depth, report = ours()
+    select_only([])
+    warning, suggested = scale_warning()
     t_c = time.perf_counter()
     cyc = render_cycles(scene, os.path.join(tmp, "%s.exr" % name), samples=samples, seed=0)
     cycles_s = time.perf_counter() - t_c
-    err, mean, n = mae_rel(rgba, depth, cyc)
-    out = {"cycles_mae_rel": round(err, 4), "bake_s": round(bake_s, 2), "cycles_s": round(cycles_s, 1),
-           "mean_cycles_pixel": round(mean, 5), "pixels": n,
-           "vertices": int(sum(len(o.data.vertices) for o in objects)),
-           "triangles": int(sum(sum(len(p.vertices) - 2 for p in o.data.polygons) for o in objects)),
-           "objects": len(objects), "draw_warnings": sorted(set(report.warnings))[:8]}
-    out.update(vertex_health(objects))
-    if err > TARGET:
+    first, rgba, depth, mean = measure(objects, cyc)
+    common = {"cycles_s": round(cycles_s, 1), "vertices": int(sum(len(o.data.vertices) for o in objects)),
+              "triangles": int(sum(sum(len(p.vertices) - 2 for p in o.data.polygons) for o in objects)),
+              "objects": len(objects)}
+    out = dict(first)
+    if warning:
+        known = known_unit(name)
+        fix = known or suggested
+        out = {"as_imported": first, "scale_warning": warning, "suggested_unit_scale": suggested,
+               "known_unit_scale": known, "fix": "Unit Scale %g (%s)" % (
+                   fix, "the scene's notes" if known else "the warning's suggestion")}
+        scene.unit_settings.scale_length = fix
+        assert scale_warning()[0] is None, "still warned at Unit Scale %g" % fix
+        fixed, rgba, depth, mean = measure(objects, cyc)
+        out.update(fixed)
+    out.update(common)
+    if out["cycles_mae_rel"] > TARGET:
         out["error_by_surface"], out["error_by_facing"] = error_by_surface(objects, rgba, depth, cyc)
         out["error_by_light"] = error_by_light(tmp, samples, mean)
         out["refined"] = refined_error(objects, cyc)
     flip_half(objects)
-    out["flipped_bake_s"] = round(bake(objects), 2)
-    frgba, fdepth, _r = ours()
-    out["flipped_mae_rel"] = round(mae_rel(frgba, fdepth, cyc)[0], 4)
+    out["flipped_mae_rel"], out["flipped_bake_s"] = flipped(objects, cyc)
+    if warning:
+        scene.unit_settings.scale_length = 1.0
+        out["as_imported"]["flipped_mae_rel"], out["as_imported"]["flipped_bake_s"] = flipped(objects, cyc)
     out["seconds"] = round(time.perf_counter() - t0, 1)
     return out
 
