@@ -178,7 +178,7 @@ def test_demo_room_wall_around_the_door_matches_cycles(blank, tmp_path):
     assert near.sum() > 300 and far.sum() > 2000, (near.sum(), far.sum())
     room.data.materials.clear()
     room.data.materials.append(white_diffuse())
-    select_only(room)
+    select_only([room])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=256, mode="SCENE", refine=True) == {"FINISHED"}
     assert room.data.shl_refined is not None             # baked on a refined copy, as the demo's room is
     draw.clear_caches()
