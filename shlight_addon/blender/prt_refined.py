@@ -47,6 +47,14 @@ class SHLIGHT_PG_refine(bpy.types.PropertyGroup):
                                         "split; a mesh with such edges is refined")
     max_vertices: IntProperty(name="Max Vertices", default=RefineOptions.max_vertices, min=1000,
                               description="Vertex budget of one refined copy (the largest errors are split first)")
+    all_meshes: BoolProperty(
+        name="All Meshes", default=RefineOptions.any_mesh,
+        description="Refine every baked mesh where its shadows vary, not only meshes with edges over Max Edge "
+                    "(tighter contact shadows on dense floors; costs bake time on every mesh)")
+    min_edge_fraction: FloatProperty(
+        name="Min Edge Fraction", default=0.3, min=0.0, max=1.0, precision=3,
+        description="With All Meshes: edges are split down to this fraction of their original face's longest "
+                    "edge where that is shorter than Min Edge (0: Min Edge alone)")
 
 
 def unit_scale(scene):
@@ -63,12 +71,27 @@ def options_from(settings, scale=1.0, enabled=None):
     s = float(scale) if scale and scale > 0.0 else 1.0
     return RefineOptions(tolerance=float(settings.tolerance), min_edge=float(settings.min_edge) / s,
                          max_edge=max(float(settings.max_edge), float(settings.min_edge)) / s,
-                         max_vertices=int(settings.max_vertices))
+                         max_vertices=int(settings.max_vertices), any_mesh=bool(settings.all_meshes),
+                         min_edge_fraction=float(settings.min_edge_fraction) if settings.all_meshes else 0.0)
 
 
 def scene_options(scene, enabled=None):
     """:func:`options_from` of ``scene.shl_refine`` with the scene's :func:`unit_scale` (None: refinement off)."""
     return options_from(scene.shl_refine, unit_scale(scene), enabled)
+
+
+#: metres per unit of the units a model is commonly made in (metre, foot, decimetre, inch, centimetre, millimetre)
+COMMON_UNITS = (1.0, 0.3048, 0.1, 0.0254, 0.01, 0.001)
+#: the size (metres) a scene brought to be lit is taken to have: rooms and buildings are metres to tens of metres
+TYPICAL_SIZE_M = 10.0
+
+
+def suggested_unit_scale(size_units):
+    """The Unit Scale (metres per unit) to suggest for a mesh ``size_units`` scene units across: of
+    :data:`COMMON_UNITS`, the one that makes it closest (in ratio) to :data:`TYPICAL_SIZE_M` (831 units: 0.01,
+    an 8.3 m room in centimetres)."""
+    size = max(float(size_units), 1e-12)
+    return min(COMMON_UNITS, key=lambda u: abs(np.log(size * u / TYPICAL_SIZE_M)))
 
 
 def scale_problem(name, source, options, scale=1.0):
@@ -80,13 +103,15 @@ def scale_problem(name, source, options, scale=1.0):
     if need <= options.max_vertices:
         return None
     lo, hi = source.points.min(axis=0), source.points.max(axis=0)
-    size = float(np.max(hi - lo)) * float(scale)
+    units = float(np.max(hi - lo))
+    size = units * float(scale)
+    suggest = suggested_unit_scale(units)
     return ("%s is %.4g m across (Unit Scale %.4g m per unit): splitting its edges to Max Edge %.3g m would need "
             "%d vertices, over the budget of %d, so this bake was made per vertex for every mesh (no shadows inside "
             "large faces; a scene at a wrong scale is baked one way throughout). "
             "If it is not modelled in metres, set Scene Properties > Units > Unit Scale to its metres per unit "
-            "(0.01 for centimetres); else raise Max Edge or Max Vertices"
-            % (name, size, scale, options.max_edge * scale, need, options.max_vertices))
+            "(try %g: %.3g m across; 0.01 for centimetres); else raise Max Edge or Max Vertices"
+            % (name, size, scale, options.max_edge * scale, need, options.max_vertices, suggest, units * suggest))
 
 
 def gather_receiver(rec, obj, depsgraph, mode, options, problems, scale=1.0):
@@ -189,7 +214,8 @@ def _corner_data(mesh):
 
 def gather_source(obj, depsgraph, mode, options):
     """The :class:`RefineSource` of ``obj`` when it should be refined (an edge of its corner-split evaluated
-    mesh is longer than ``options.max_edge`` in bake space), else None (baked per vertex)."""
+    mesh is longer than ``options.max_edge`` in bake space, or ``options.any_mesh``), else None (baked per
+    vertex)."""
     if options is None:
         return None
     ob_eval = obj.evaluated_get(depsgraph)
@@ -223,7 +249,7 @@ def gather_source(obj, depsgraph, mode, options):
     nrm = nrm / np.where(length > 0, length, 1.0)
     tris = inverse.reshape(nt, 3)
     e = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
-    if not np.any(np.linalg.norm(pts[e[:, 0]] - pts[e[:, 1]], axis=1) > options.max_edge):
+    if not options.any_mesh and not np.any(np.linalg.norm(pts[e[:, 0]] - pts[e[:, 1]], axis=1) > options.max_edge):
         return None
     src = RefineSource()
     src.points, src.normals, src.triangles = pts, nrm, tris
@@ -400,9 +426,9 @@ def estimate_line(obj, depsgraph, options, mode="SCENE", scale=1.0):
             len(obj.data.vertices), options.max_edge * scale if options else 0.0)
     nv, nt = src.estimate
     if nv > options.max_vertices:
-        size = float(np.max(src.points.max(axis=0) - src.points.min(axis=0))) * scale
+        units = float(np.max(src.points.max(axis=0) - src.points.min(axis=0)))
         return ("Bake: per vertex: %.4g m across needs %d vertices at Max Edge, over budget; "
-                "check Units > Unit Scale" % (size, nv))
+                "check Units > Unit Scale (try %g)" % (units * scale, nv, suggested_unit_scale(units)))
     return "Bake: refined, at least %d vertices, %.1f MB" % (nv, memory_bytes(nv, nt, 4, max(1, len(src.uvs)))
                                                              / 2 ** 20)
 
@@ -430,8 +456,11 @@ def draw_settings(layout, scene):
     col.prop(refine, "enabled", text="Large Faces")
     sub = col.column(align=True)
     sub.active = refine.enabled
-    for name in ("tolerance", "min_edge", "max_edge", "max_vertices"):
+    for name in ("tolerance", "min_edge", "max_edge", "max_vertices", "all_meshes"):
         sub.prop(refine, name)
+    frac = sub.row()
+    frac.active = refine.enabled and refine.all_meshes
+    frac.prop(refine, "min_edge_fraction")
 
 
 def draw_status(layout, context, obj):
