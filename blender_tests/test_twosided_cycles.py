@@ -34,6 +34,18 @@ def _flip(room, pick):
     return len(faces)
 
 
+def _explain_if_not_finite(scene, name, err, count):
+    """Fail saying what went wrong when an error is not finite (a blank or non-finite frame): the pixels
+    compared, a second render's non-finite and covered pixels, and its warnings."""
+    if np.isfinite(err):
+        return
+    dg = bpy.context.evaluated_depsgraph_get()
+    view, proj = offscreen.camera_matrices(scene, dg, W, H)
+    ours, depth, report = offscreen.render_offscreen(dg, view, proj, W, H, draw.DrawSettings(4, "HDE", "SHADED", "CAPS"))
+    pytest.fail("%s: %d pixels compared, %d non-finite, %d covered in a second render; warnings %s"
+                % (name, count, int((~np.isfinite(ours)).sum()), int((depth < 1).sum()), report.warnings))
+
+
 def test_demo_room_with_floor_or_wall_flipped_matches_cycles(blank):
     require_gpu()
     import demo_scene
@@ -49,7 +61,8 @@ def test_demo_room_with_floor_or_wall_flipped_matches_cycles(blank):
     assert bpy.ops.shlight.bake_visibility(order=4, rays=64) == {"FINISHED"}
     cyc = render_cycles(scene, os.path.join(tempfile.mkdtemp(), "c.exr"), samples=32)
     own = walker_pixels(info, W, H)
-    base = mae_rel(scene, cyc, 4, own, light_model="CAPS")[0]
+    base, _mean, count = mae_rel(scene, cyc, 4, own, light_model="CAPS")
+    _explain_if_not_finite(scene, "as built", base, count)
     zmin = min(v.co.z for v in room.data.vertices)
     xmax = max(v.co.x for v in room.data.vertices)
     results = {}
@@ -60,13 +73,7 @@ def test_demo_room_with_floor_or_wall_flipped_matches_cycles(blank):
         select_only([room])
         assert bpy.ops.shlight.bake_visibility(order=4, rays=64) == {"FINISHED"}
         results[name], _mean, count = mae_rel(scene, cyc, 4, own, light_model="CAPS")
-        if not np.isfinite(results[name]):       # say what went wrong (a blank or non-finite frame)
-            dg = bpy.context.evaluated_depsgraph_get()
-            view, proj = offscreen.camera_matrices(scene, dg, W, H)
-            ours, depth, report = offscreen.render_offscreen(dg, view, proj, W, H,
-                                                        draw.DrawSettings(4, "HDE", "SHADED", "CAPS"))
-            pytest.fail("%s: %d pixels compared, %d non-finite, %d covered; warnings %s"
-                        % (name, count, int((~np.isfinite(ours)).sum()), int((depth < 1).sum()), report.warnings))
+        _explain_if_not_finite(scene, name, results[name], count)
         _flip(room, pick)                        # back as built for the next case
     print("demo vs Cycles: as built %.4f, %s" % (base, results))
     assert base < 0.12
