@@ -9,7 +9,7 @@ object or its mesh (edits, modifiers), on file load and on undo / redo.
 import bpy
 import numpy as np
 
-from . import prt_storage
+from . import app_handlers, prt_storage
 
 #: (object session_uid, mode) -> (mesh session_uid, matrix bytes or b"", hash)
 _hashes = {}
@@ -71,14 +71,9 @@ _HANDLERS = (("depsgraph_update_post", shl_bake_cache_depsgraph_update), ("load_
 
 
 def register_extra():
-    unregister_extra()
-    for list_name, fn in _HANDLERS:
-        getattr(bpy.app.handlers, list_name).append(fn)
+    app_handlers.add(_HANDLERS)
 
 
 def unregister_extra():
-    for list_name, fn in _HANDLERS:
-        handlers = getattr(bpy.app.handlers, list_name)
-        for h in [h for h in handlers if getattr(h, "__name__", "") == fn.__name__]:
-            handlers.remove(h)
+    app_handlers.remove(_HANDLERS)
     clear()

@@ -21,7 +21,7 @@ renders do not use it (their frame is read from scratch).
 import bpy
 import numpy as np
 
-from . import lighting_arrays, ops_spheres
+from . import app_handlers, lighting_arrays, ops_spheres
 
 _caches = {}
 #: session_uids of objects whose geometry an edit changed, until the draw drops their kept batch (``take_edited``)
@@ -265,13 +265,9 @@ classes = ()
 
 def register_extra():
     unregister_extra()
-    for list_name, fn in _HANDLERS:
-        getattr(bpy.app.handlers, list_name).append(fn)
+    app_handlers.add(_HANDLERS)
 
 
 def unregister_extra():
-    for list_name, fn in _HANDLERS:
-        lst = getattr(bpy.app.handlers, list_name)
-        for h in [h for h in lst if getattr(h, "__name__", "") == fn.__name__]:
-            lst.remove(h)
+    app_handlers.remove(_HANDLERS)
     clear_caches()

@@ -20,7 +20,7 @@ import numpy as np
 from ..shading import shader_source as src
 from ..shading import skinning as sk
 from ..small_linalg import SingularMatrixError, inv4
-from . import compat
+from . import app_handlers, compat
 from .scene_arrays import matrix_to_numpy, read_positions
 
 #: sampler slots of the skinning textures and the ``ShdBones`` block's slot (after the draw module's own: the
@@ -414,13 +414,9 @@ classes = ()
 
 def register_extra():
     unregister_extra()
-    for list_name, fn in _HANDLERS:
-        getattr(bpy.app.handlers, list_name).append(fn)
+    app_handlers.add(_HANDLERS)
 
 
 def unregister_extra():
-    for list_name, fn in _HANDLERS:
-        lst = getattr(bpy.app.handlers, list_name)
-        for h in [h for h in lst if getattr(h, "__name__", "") == fn.__name__]:
-            lst.remove(h)
+    app_handlers.remove(_HANDLERS)
     clear_caches()

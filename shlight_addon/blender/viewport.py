@@ -17,7 +17,7 @@ import dataclasses
 
 import bpy
 
-from . import draw, gpu_frame, gpu_skinning, receiver_cache
+from . import app_handlers, draw, gpu_frame, gpu_skinning, receiver_cache
 from .bake_cache import bake_status
 from .ops_spheres import read_blockers
 from .roles import resolved_role
@@ -105,32 +105,23 @@ _HANDLERS = (("frame_change_post", shl_viewport_frame_change),
              ("load_post", shl_viewport_load_post))
 
 
-def _remove_app_handlers():
-    for list_name, fn in _HANDLERS:
-        lst = getattr(bpy.app.handlers, list_name)
-        for h in [h for h in lst if getattr(h, "__name__", "") == fn.__name__]:
-            lst.remove(h)
-
-
 def register_extra():
     unregister_extra()
     _state["handle"] = bpy.types.SpaceView3D.draw_handler_add(_draw_callback, (), "WINDOW", "POST_VIEW")
-    for list_name, fn in _HANDLERS:
-        getattr(bpy.app.handlers, list_name).append(fn)
+    app_handlers.add(_HANDLERS)
 
 
 def unregister_extra():
     if _state["handle"] is not None:
         bpy.types.SpaceView3D.draw_handler_remove(_state["handle"], "WINDOW")
         _state["handle"] = None
-    _remove_app_handlers()
+    app_handlers.remove(_HANDLERS)
     clear_caches()
 
 
 def handler_counts():
     """``{handler list: number of shlight viewport handlers in it}`` plus ``draw`` (0 or 1)."""
-    out = {name: sum(getattr(h, "__name__", "") == fn.__name__ for h in getattr(bpy.app.handlers, name))
-           for name, fn in _HANDLERS}
+    out = app_handlers.count(_HANDLERS)
     out["draw"] = int(_state["handle"] is not None)
     return out
 
