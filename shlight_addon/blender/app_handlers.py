@@ -27,3 +27,12 @@ def count(handlers):
     return {list_name: sum(getattr(h, "__name__", "") == fn.__name__ for h in getattr(bpy.app.handlers, list_name))
             for list_name, fn in handlers}
 
+
+
+def geometry_updated(depsgraph):
+    """``session_uid``s of the original objects and meshes whose geometry this depsgraph update changed
+    (what the caches keyed on them must forget); empty without a depsgraph."""
+    if depsgraph is None:
+        return []
+    return [u.id.original.session_uid for u in depsgraph.updates
+            if u.is_updated_geometry and isinstance(u.id, (bpy.types.Object, bpy.types.Mesh))]

@@ -53,8 +53,7 @@ def clear():
 def shl_bake_cache_depsgraph_update(_scene, depsgraph=None):
     if not _hashes or depsgraph is None:
         return
-    uids = [u.id.original.session_uid for u in depsgraph.updates
-            if u.is_updated_geometry and isinstance(u.id, (bpy.types.Object, bpy.types.Mesh))]
+    uids = app_handlers.geometry_updated(depsgraph)
     if uids:
         forget(uids)
 

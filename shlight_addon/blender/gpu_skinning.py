@@ -395,8 +395,7 @@ def clear_caches():
 @bpy.app.handlers.persistent
 def shl_skinning_depsgraph_update(scene, depsgraph=None):
     if _cache and depsgraph is not None:
-        ids = [u.id.original.session_uid for u in depsgraph.updates
-               if u.is_updated_geometry and isinstance(u.id, (bpy.types.Object, bpy.types.Mesh))]
+        ids = app_handlers.geometry_updated(depsgraph)
         if ids:
             forget(ids)
 

@@ -80,8 +80,7 @@ def shl_viewport_frame_change(scene, depsgraph=None):
 @bpy.app.handlers.persistent
 def shl_viewport_depsgraph_update(scene, depsgraph=None):
     if depsgraph is not None:     # edited meshes: their cached buffers are stale
-        ids = [u.id.original.session_uid for u in depsgraph.updates
-               if u.is_updated_geometry and isinstance(u.id, (bpy.types.Object, bpy.types.Mesh))]
+        ids = app_handlers.geometry_updated(depsgraph)
         if ids:
             receiver_cache.forget(ids)
     if scene.shlight.viewport_enabled:
