@@ -142,12 +142,10 @@ def outside_view(ob, vp):
     return bool(np.any(np.all(clip[:, :3] > w, axis=0)) or np.any(np.all(clip[:, :3] < -w, axis=0)))
 
 
-
 def scene_spheres(scene, depsgraph=None):
     """World-space sphere blockers: ``reference.SphereSet`` of ``ops_spheres.read_blockers`` (``depsgraph``: a
     render's own depsgraph)."""
     return SphereSet.from_blockers(read_blockers(scene, depsgraph=depsgraph))
-
 
 
 # ----------------------------------------------------------------------------------------------- UBOs
@@ -275,11 +273,11 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         gpu.state.color_mask_set(False, False, False, False)
         current = None
         for batch, model, obj_ubo, _tex, rot, mirrored, cull in draws:
-            _set_facing(mirrored, cull)
+            gpu_resources.set_facing(mirrored, cull)
             if depth_variants[rot] is not current:
                 current = depth_shader = depth_variants[rot]
                 _bind_frame(depth_shader, vp, scene_ubo, sph_ubo)
-            depth_shader.uniform_float("shd_model", _mat(model))
+            depth_shader.uniform_float("shd_model", gpu_resources.gpu_matrix(model))
             depth_shader.uniform_block("shd_object", obj_ubo)
             batch.draw(depth_shader)
         gpu.state.color_mask_set(True, True, True, True)
@@ -287,7 +285,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         gpu.state.depth_test_set("EQUAL")
         current = None
         for batch, model, obj_ubo, tex, rot, mirrored, cull in draws:
-            _set_facing(mirrored, cull)
+            gpu_resources.set_facing(mirrored, cull)
             if shade_variants[rot] is not current:
                 current = shader = shade_variants[rot]
                 _bind_frame(shader, vp, scene_ubo, sph_ubo)
@@ -301,7 +299,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
                     shader.uniform_block("shd_caps", caps_ubo)
                 if tile_lists is not None:
                     tile_lists.bind(shader)
-            shader.uniform_float("shd_model", _mat(model))
+            shader.uniform_float("shd_model", gpu_resources.gpu_matrix(model))
             shader.uniform_block("shd_object", obj_ubo)
             shader.uniform_sampler("shd_albedo_tex", tex if tex is not None else gpu_resources.white())
             batch.draw(shader)
@@ -311,7 +309,7 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         gpu.state.depth_test_set("NONE")
         gpu.state.depth_mask_set(False)
         gpu.state.color_mask_set(True, True, True, True)
-        _set_facing(False, False)
+        gpu_resources.set_facing(False, False)
         gpu.state.blend_set(blend)
     return report
 
@@ -355,7 +353,6 @@ def _receiver_item(ob, receiver_id, order, report, volumes, unit_vs_variant, ski
         kind = kind + (True,)                     # (rotate, unit V_s, skinned): SHD_SKINNED
     return (batch, model, _object_ubo(color, tex is not None, has_prt, receiver_id, rotation, order, use_volume,
                                       model), tex, kind, bool(det3(model[:3, :3]) < 0.0), culls_back_faces(orig))
-
 
 
 def _add_instance_items(depsgraph, order, report, volumes, first_id, items, unit_vs_variant=True):
@@ -419,25 +416,9 @@ class _Variants(dict):
 def _bind_frame(shader, vp, scene_ubo, sph_ubo):
     """Bind ``shader`` with what every receiver of the frame shares: view-projection, scene and spheres."""
     shader.bind()
-    shader.uniform_float("shd_view_projection", _mat(vp))
+    shader.uniform_float("shd_view_projection", gpu_resources.gpu_matrix(vp))
     shader.uniform_block("shd_scene", scene_ubo)
     shader.uniform_block("shd_spheres", sph_ubo)
-
-
-def _set_facing(mirrored, cull_back):
-    """GPU face state of one receiver: a mirrored model matrix (negative determinant) turns its front faces
-    clockwise on screen (the shader's ``gl_FrontFacing`` two-sided normal flip must still see them as
-    front), and ``cull_back`` skips the faces pointing away (the material's Backface Culling)."""
-    gpu.state.front_facing_set(bool(mirrored))
-    gpu.state.face_culling_set("BACK" if cull_back else "NONE")
-
-
-
-def _mat(m):
-    """(4, 4) array -> mathutils.Matrix (the gpu module's matrix argument type)."""
-    from mathutils import Matrix
-    return Matrix(np.asarray(m, dtype=np.float64).tolist())
-
 
 
 def clear_caches():

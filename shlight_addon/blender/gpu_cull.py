@@ -13,7 +13,7 @@ import numpy as np
 from ..sh.glsl import glsl_library
 from ..shading import shader_source as src
 from ..shading import tile_cull
-from . import gpu_skinning
+from . import gpu_resources, gpu_skinning
 
 _shaders = {}
 _targets = {}
@@ -27,17 +27,6 @@ void main() {
   shd_g1 = vec4(n, 1.0);
 }
 """
-
-
-def _mat(m):
-    from mathutils import Matrix
-    return Matrix(np.asarray(m, dtype=np.float64).tolist())
-
-
-def _set_facing(mirrored, cull_back):
-    """The shading pass's face state of one receiver (``draw._set_facing``)."""
-    gpu.state.front_facing_set(bool(mirrored))
-    gpu.state.face_culling_set("BACK" if cull_back else "NONE")
 
 
 def _create(info, what):
@@ -150,14 +139,14 @@ class TileCull:
                 shader = pre[skinned]
                 if shader is not bound:
                     shader.bind()
-                    shader.uniform_float("shd_view_projection", _mat(vp))
+                    shader.uniform_float("shd_view_projection", gpu_resources.gpu_matrix(vp))
                     bound = shader
-                _set_facing(mirrored, cull_back)
-                shader.uniform_float("shd_model", _mat(model))
+                gpu_resources.set_facing(mirrored, cull_back)
+                shader.uniform_float("shd_model", gpu_resources.gpu_matrix(model))
                 shader.uniform_block("shd_object", obj_ubo)
                 batch.draw(shader)
         gpu.state.viewport_set(*viewport)
-        _set_facing(False, False)
+        gpu_resources.set_facing(False, False)
         tx, ty = tile_cull.grid(self.width, self.height)
         comp.bind()
         comp.uniform_block("shd_scene", scene_ubo)

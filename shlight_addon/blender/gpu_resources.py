@@ -1,5 +1,6 @@
 """The draw's GPU resources that outlive a frame: the blocker log table textures, the probe volumes' 3D
-textures and the white albedo texture, cached by content (module-level cache, dropped by ``clear_caches``).
+textures and the white albedo texture, cached by content (module-level cache, dropped by ``clear_caches``);
+and the two GPU-state helpers every pass uses (``gpu_matrix``, ``set_facing``).
 """
 import gpu
 import numpy as np
@@ -88,3 +89,17 @@ def white():
 def clear_caches():
     """Drop every cached texture (file load, add-on reload)."""
     _textures.clear()
+
+
+def gpu_matrix(m):
+    """(4, 4) array -> mathutils.Matrix (the gpu module's matrix argument type)."""
+    from mathutils import Matrix
+    return Matrix(np.asarray(m, dtype=np.float64).tolist())
+
+
+def set_facing(mirrored, cull_back):
+    """GPU face state of one receiver: a mirrored model matrix (negative determinant) turns its front faces
+    clockwise on screen (the shader's ``gl_FrontFacing`` two-sided normal flip must still see them as
+    front), and ``cull_back`` skips the faces pointing away (the material's Backface Culling)."""
+    gpu.state.front_facing_set(bool(mirrored))
+    gpu.state.face_culling_set("BACK" if cull_back else "NONE")
