@@ -8,43 +8,8 @@ import bpy
 import numpy as np
 import pytest
 
-from helpers import ROOT, require_gpu
+from helpers import ROOT
 from shlight_addon.blender import compat
-
-
-def test_depth_written_by_the_fragment_shader_reaches_the_depth_buffer():
-    # 4.2 has no GPUShaderCreateInfo.depth_write: the shader must still write gl_FragDepth. The quad's own
-    # depth is 0.95 (z = 0.9); the shader writes 0.25 where x < 0 and leaves the rest to the rasteriser.
-    require_gpu()
-    import gpu
-    from gpu_extras.batch import batch_for_shader
-    info = gpu.types.GPUShaderCreateInfo()
-    iface = gpu.types.GPUStageInterfaceInfo("shlight_compat_depth")
-    iface.smooth("VEC2", "v_pos")
-    info.vertex_in(0, "VEC2", "pos")
-    info.vertex_out(iface)
-    info.fragment_out(0, "VEC4", "frag_color")
-    compat.shader_depth_write(info, "ANY")
-    info.vertex_source("void main() { v_pos = pos; gl_Position = vec4(pos, 0.9, 1.0); }")
-    info.fragment_source("void main() { frag_color = vec4(1.0); "
-                         "gl_FragDepth = v_pos.x < 0.0 ? 0.25 : gl_FragCoord.z; }")
-    shader = gpu.shader.create_from_info(info)
-    batch = batch_for_shader(shader, "TRI_STRIP", {"pos": [(-1, -1), (1, -1), (-1, 1), (1, 1)]})
-    off = gpu.types.GPUOffScreen(8, 8)
-    try:
-        with off.bind():
-            fb = gpu.state.active_framebuffer_get()
-            fb.clear(color=(0, 0, 0, 0), depth=1.0)
-            gpu.state.depth_test_set("ALWAYS")
-            gpu.state.depth_mask_set(True)
-            batch.draw(shader)
-            depth = np.array(fb.read_depth(0, 0, 8, 8).to_list(), dtype=np.float64).reshape(8, 8)
-            gpu.state.depth_test_set("NONE")
-            gpu.state.depth_mask_set(False)
-    finally:
-        off.free()
-    np.testing.assert_allclose(depth[:, :4], 0.25, atol=1e-3)
-    np.testing.assert_allclose(depth[:, 4:], 0.95, atol=1e-3)
 
 
 def test_new_world_renders_the_default_background_everywhere():

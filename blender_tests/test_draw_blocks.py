@@ -339,3 +339,31 @@ def test_structs_declare_the_same_members():
     for block in (draw_blocks.scene_block(3), draw_blocks.SPHERES, draw_blocks.OBJECT, draw_blocks.caps_block(4),
                   draw_blocks.TABLE):
         assert _members(block.glsl())[block.name] == [(f.type, f.name, f.length) for f in block.fields]
+
+
+def test_objects_packed_together_match_the_old_block_of_each():
+    """``pack_objects`` (the frame's receivers in one numpy pass) row for row against the hand-written block of
+    each receiver: plain, textured, zero-scale, SELF-rotated, mirrored and translated-sheared models."""
+    from shlight_addon.sh.sampling import random_rotations
+    rots = random_rotations(3, np.random.default_rng(7))
+    rng = np.random.default_rng(8)
+    cases = [((0.8, 0.8, 0.8), False, True, 0.0, None, False, np.eye(4)),
+             ((0.2, 0.5, 0.9), True, False, 3.0, None, True, np.eye(4)),
+             ((0.7, 0.6, 0.5), False, False, 7.0, None, False, np.diag([0.0, 1.0, 1.0, 1.0])),
+             ((0.5, 0.5, 0.5), False, True, 20.0, None, False, np.diag([-1.0, 2.0, 1.0, 1.0]))]
+    for j, r in enumerate(rots):
+        model = np.eye(4)
+        model[:3, :3] = r @ np.diag([1.5, 0.5, 2.0 + j])
+        model[:3, 3] = (1.0 + j, -2.0, 0.3)
+        cases.append(((0.9, 0.3, 0.1), j % 2 == 0, True, 10.0 + j, r, True, model))
+    sheared = np.eye(4)
+    sheared[:3, :] = rng.normal(size=(3, 4))
+    cases.append(((0.1, 0.2, 0.3), True, False, 30.0, None, True, sheared))
+    cols = list(zip(*cases))
+    rotations = {i: c[4] for i, c in enumerate(cases) if c[4] is not None}
+    got = draw_blocks.pack_objects(np.array(cols[0]), np.array(cols[1], float), np.array(cols[2], float),
+                                   np.array(cols[3]), np.array(cols[6]), np.array(cols[5], float), rotations)
+    assert got.shape == (len(cases), draw_blocks.OBJECT.size // 4) and got.dtype == np.float32
+    for i, (albedo, tex, prt, rid, rot, vol, model) in enumerate(cases):
+        old = np.frombuffer(_old_object(albedo, tex, prt, rid, rot, 4, vol, model), np.float32)
+        np.testing.assert_allclose(got[i], old, rtol=1e-6, atol=1e-6, err_msg=str(i))

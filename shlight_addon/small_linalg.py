@@ -1,4 +1,5 @@
-"""Closed-form determinants and inverses of single 3x3 and 4x4 float64 matrices, without LAPACK.
+"""Closed-form determinants and inverses of single 3x3 and 4x4 float64 matrices (and of stacks of affine 4x4
+ones: ``affine_inverses``), without LAPACK.
 
 Why: numpy's ``linalg.inv`` / ``det`` go through OpenBLAS's LAPACK, and one such call (even on a 4x4) wakes
 OpenBLAS's worker thread, which then spins for tens of milliseconds. Next to Mesa's llvmpipe, which
@@ -69,3 +70,24 @@ def inv4(m):
         [-a10 * c3 + a11 * c1 - a12 * c0, a00 * c3 - a01 * c1 + a02 * c0,
          -a30 * s3 + a31 * s1 - a32 * s0, a20 * s3 - a21 * s1 + a22 * s0]])
     return adj / det
+
+
+_NEXT, _LAST = [1, 2, 0], [2, 0, 1]
+
+
+def affine_inverses(m):
+    """``(N, 4, 4)`` float64 inverses of affine matrices ``m (N, 4, 4)`` (last row ``0 0 0 1``: object and
+    armature world matrices), closed form and vectorised (no LAPACK); a singular one gives the identity."""
+    m = np.asarray(m, np.float64).reshape(-1, 4, 4)
+    a = m[:, :3, :3]
+    u, v = a[:, _NEXT], a[:, _LAST]                      # rows (r1, r2, r0) and (r2, r0, r1)
+    cols = u[:, :, _NEXT] * v[:, :, _LAST] - u[:, :, _LAST] * v[:, :, _NEXT]   # r1 x r2, r2 x r0, r0 x r1
+    det = np.einsum("nj,nj->n", a[:, 0], cols[:, 0])
+    ok = (det != 0.0) & np.isfinite(det)
+    inv3 = cols.transpose(0, 2, 1) / np.where(ok, det, 1.0)[:, None, None]    # adjugate / det
+    out = np.zeros_like(m)
+    out[:, :3, :3] = inv3
+    out[:, :3, 3] = -np.einsum("nij,nj->ni", inv3, m[:, :3, 3])
+    out[:, 3, 3] = 1.0
+    out[~ok] = np.eye(4)
+    return out

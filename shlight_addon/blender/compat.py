@@ -6,18 +6,6 @@ names the version where the difference ends, so it can be deleted when that vers
 import bpy
 
 
-def shader_depth_write(info, mode="ANY"):
-    """Declare that a ``GPUShaderCreateInfo``'s fragment shader writes ``gl_FragDepth``.
-
-    ``GPUShaderCreateInfo.depth_write`` exists from Blender 4.3. On 4.2 (OpenGL only; Vulkan is
-    experimental there and Metal is macOS) ``gl_FragDepth`` is GLSL's built-in output and needs no
-    declaration, so the shader writes it all the same.
-    """
-    declare = getattr(info, "depth_write", None)
-    if declare is not None:
-        declare(mode)
-
-
 def action_slot(owner):
     """The action slot of an ``AnimData`` or NLA strip, or None: ``action_slot`` exists from Blender 4.4."""
     return getattr(owner, "action_slot", None)

@@ -15,6 +15,7 @@ Problems (missing bake, bake order below the scene order, stale or damaged volum
 changes, sheared matrices) are reported in ``DrawReport.warnings``; drawing goes on without that data.
 """
 import atexit
+import operator
 from dataclasses import dataclass, field
 
 import bpy
@@ -27,19 +28,19 @@ from ..shading import shader_source as src
 from ..shading import tile_cull
 from ..shading.reference import SphereSet
 from ..small_linalg import det3
-from . import frame_cache, gpu_cull, gpu_resources, gpu_skinning, lighting_arrays, receiver_cache, shader_variants
+from . import (frame_cache, gpu_cull, gpu_resources, gpu_skinning, lighting_arrays, receiver_cache, receiver_items,
+               shader_variants)
+from .receiver_items import Item, albedo_texture, frame_items, outside_view_all, self_rotation
 from .instance_storage import read_instance_bake
 from .ops_spheres import read_blockers
 from .roles import resolved_role
 from .scene_arrays import culls_back_faces, instance_receivers, matrix_to_numpy
 
-#: roles whose receivers sample the probe volumes at the pixel (Static receivers use their PRT bake)
-VOLUME_ROLES = ("STATIC_MOVING", "DYNAMIC")
-
 _textures = {}   # the ShdTable blocks (blocker_table_ubo)
 
 
 CULLING_MODES = ("NONE", "EXACT", "TILES")
+_KIND = operator.attrgetter("kind")
 
 
 @dataclass
@@ -133,13 +134,9 @@ def receivers(depsgraph, view_layer=None):
 
 
 def outside_view(ob, vp):
-    """Whether the evaluated object's bounding box lies outside the view-projection ``vp``'s clip volume: all
-    eight corners beyond one clip plane (a plane in clip space is one in object space: exact, conservative)."""
-    box = np.ones((8, 4))
-    box[:, :3] = np.array(ob.bound_box, np.float64)
-    clip = box @ (vp @ matrix_to_numpy(ob.matrix_world)).T
-    w = clip[:, 3:4]
-    return bool(np.any(np.all(clip[:, :3] > w, axis=0)) or np.any(np.all(clip[:, :3] < -w, axis=0)))
+    """Whether the evaluated object's bounding box lies outside the view-projection ``vp``'s clip volume
+    (``receiver_items.outside_view_all`` of one object)."""
+    return bool(outside_view_all(np.array(ob.bound_box, np.float64), matrix_to_numpy(ob.matrix_world), vp)[0])
 
 
 def scene_spheres(scene, depsgraph=None):
@@ -171,19 +168,9 @@ def _object_ubo(albedo, use_tex, has_prt, receiver_id, rotation, order, use_volu
                                                            use_volume, model))
 
 
-def _albedo(orig, report, cache=None):
-    mat = orig.active_material
-    alb = cache.albedo(mat) if cache is not None else lighting_arrays.material_albedo(mat)
-    tex = None
-    if alb.image is not None:
-        try:
-            tex = gpu.texture.from_image(alb.image)
-        except Exception as exc:  # missing file, unsupported format
-            report.warnings.append("%s: albedo image %s unusable (%s)" % (orig.name, alb.image.name, exc))
-    return alb.color, tex
-
-
-# ----------------------------------------------------------------------------------------------- drawing
+def _albedo(orig, report):
+    alb = lighting_arrays.material_albedo(orig.active_material)
+    return alb.color, albedo_texture(alb, orig.name, report)
 
 
 # ----------------------------------------------------------------------------------------------- drawing
@@ -229,20 +216,12 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0, plain,
                            settings.shadow_strength)
     sph_ubo = _spheres_ubo(spheres, source_ids, gpu_resources.opacity_rows(distinct, spheres.opacity))
-    items = []          # (batch, model, object UBO, albedo texture, kind, mirrored, cull back)
-    for i, ob in enumerate(objects):
-        if tiled and outside_view(ob, vp):
-            report.off_screen += 1             # not read or drawn; its spheres still cast
-            continue
-        item = _receiver_item(ob, float(i), order, report, volumes, settings.unit_vs_variant, settings.skin_on_gpu,
-                              depsgraph, cache)
-        if item is not None:
-            items.append(item)
+    items = frame_items(objects, vp, tiled, order, report, volumes, settings, depsgraph, cache)
     if cache is None or cache.may_instance(depsgraph):   # (a scene without instancers skips the walk)
         _add_instance_items(depsgraph, order, report, volumes, len(objects), items, settings.unit_vs_variant)
     report.spheres = len(spheres)
     report.objects = len(items)
-    kinds = sorted({it[4] for it in items})   # (rotate, unit V_s[, skinned]): self-baked receivers rotate their
+    kinds = sorted({it.kind for it in items})   # (rotate, unit V_s[, skinned]): self-baked receivers rotate their
     # PRT; receivers with neither a bake nor a volume sample skip the static visibility; GPU-skinned ones skin
 
     def variants(**kw):
@@ -261,50 +240,36 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     gpu.state.blend_set("NONE")           # opaque colours
     try:
         tile_lists = None
+        draws = sorted(items, key=_KIND)      # one shader switch per kind
         if tiled and items:
             _vx, _vy, vw, vh = gpu.state.viewport_get()
             tile_lists = gpu_cull.tile_cull_for(vw, vh, order)
-            tile_lists.run(items, vp, scene_ubo, sph_ubo, caps_ubo, tbl_tex, float(settings.theta_min),
+            tile_lists.run(draws, vp, scene_ubo, sph_ubo, caps_ubo, tbl_tex, float(settings.theta_min),
                            list_all=settings.culling == "EXACT")
         report.tile_lists = tile_lists
-        draws = sorted(items, key=lambda it: it[4])      # one shader switch per kind
         gpu.state.depth_test_set("LESS_EQUAL")
         gpu.state.depth_mask_set(True)
         gpu.state.color_mask_set(False, False, False, False)
-        current = None
-        for batch, model, obj_ubo, _tex, rot, mirrored, cull in draws:
-            gpu_resources.set_facing(mirrored, cull)
-            if depth_variants[rot] is not current:
-                current = depth_shader = depth_variants[rot]
-                _bind_frame(depth_shader, vp, scene_ubo, sph_ubo)
-            depth_shader.uniform_float("shd_model", gpu_resources.gpu_matrix(model))
-            depth_shader.uniform_block("shd_object", obj_ubo)
-            batch.draw(depth_shader)
+        receiver_items.draw_pass(draws, depth_variants, lambda sh: _bind_frame(sh, vp, scene_ubo, sph_ubo))
         gpu.state.color_mask_set(True, True, True, True)
         gpu.state.depth_mask_set(False)
         gpu.state.depth_test_set("EQUAL")
-        current = None
-        for batch, model, obj_ubo, tex, rot, mirrored, cull in draws:
-            gpu_resources.set_facing(mirrored, cull)
-            if shade_variants[rot] is not current:
-                current = shader = shade_variants[rot]
-                _bind_frame(shader, vp, scene_ubo, sph_ubo)
-                if table_ubo is not None:
-                    shader.uniform_block("shd_table", table_ubo)
-                elif blockers:
-                    shader.uniform_sampler("shd_blocker_table", tbl_tex)
-                if volumes is not None:
-                    volumes.bind(shader)
-                if caps_ubo is not None:
-                    shader.uniform_block("shd_caps", caps_ubo)
-                if tile_lists is not None:
-                    tile_lists.bind(shader)
-            shader.uniform_float("shd_model", gpu_resources.gpu_matrix(model))
-            shader.uniform_block("shd_object", obj_ubo)
-            shader.uniform_sampler("shd_albedo_tex", tex if tex is not None else gpu_resources.white())
-            batch.draw(shader)
-            report.draws += 1
-            report.unit_vs_draws += int(rot[1])
+
+        def bind_shading(shader):
+            _bind_frame(shader, vp, scene_ubo, sph_ubo)
+            if table_ubo is not None:
+                shader.uniform_block("shd_table", table_ubo)
+            elif blockers:
+                shader.uniform_sampler("shd_blocker_table", tbl_tex)
+            if volumes is not None:
+                volumes.bind(shader)
+            if caps_ubo is not None:
+                shader.uniform_block("shd_caps", caps_ubo)
+            if tile_lists is not None:
+                tile_lists.bind(shader)
+        receiver_items.draw_pass(draws, shade_variants, bind_shading, gpu_resources.white())
+        report.draws += len(draws)
+        report.unit_vs_draws += sum(1 for it in draws if it.kind[1])
     finally:
         gpu.state.depth_test_set("NONE")
         gpu.state.depth_mask_set(False)
@@ -312,47 +277,6 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
         gpu_resources.set_facing(False, False)
         gpu.state.blend_set(blend)
     return report
-
-
-def _receiver_item(ob, receiver_id, order, report, volumes, unit_vs_variant, skin_on_gpu, depsgraph, cache=None):
-    """The draw item of the evaluated receiver ``ob`` (``(batch, model, object UBO, albedo texture, kind,
-    mirrored, cull back)``, kind = (rotate PRT, unit V_s[, skinned])), or None when it cannot be drawn
-    (reported). A receiver deformed by one Armature modifier (``skin_on_gpu``) draws its cached rest batch,
-    skinned by the vertex shader from this frame's bones (``gpu_skinning.SkinnedBatch``): it is not read.
-    ``cache`` (``frame_cache``): a static receiver with no edit since its kept batch was drawn is not re-read."""
-    orig = ob.original
-    use_volume = volumes is not None and resolved_role(orig) in VOLUME_ROLES
-    verdicts = cache.skin_verdicts if cache is not None else None
-    skin = gpu_skinning.skinned(orig, mode=depsgraph.mode, verdicts=verdicts)[0] if skin_on_gpu else None
-    if skin is not None:
-        entry, batch = receiver_cache.skinned_entry(), gpu_skinning.SkinnedBatch(skin, ob, depsgraph)
-    else:
-        if frame_cache.take_edited(orig):          # a geometry edit: the kept batch is stale
-            receiver_cache.forget([orig.session_uid])
-        trusted = cache is not None and cache.static_unchanged(orig)
-        entry, batch = receiver_cache.mesh_entry(ob, orig, order, report, unit_vs=not use_volume,
-                                                 unit_vs_variant=unit_vs_variant, trusted=trusted)
-        if cache is not None and entry is not None and entry.batch is not None:
-            cache.note_static(orig)
-    if entry is None:
-        return None
-    model = matrix_to_numpy(ob.matrix_world)
-    rotation = None
-    has_prt = entry.has_prt
-    if has_prt and entry.prt_mode == "SELF":  # object-space bake: rotate it to world
-        r3 = model[:3, :3] / np.maximum(np.linalg.norm(model[:3, :3], axis=0), 1e-30)[None]
-        if det3(r3) > 0 and np.allclose(r3 @ r3.T, np.eye(3), atol=1e-4):
-            rotation = r3
-        else:
-            has_prt = False
-            report.warnings.append("%s: shear or mirror in its matrix; its self PRT bake cannot be rotated "
-                                   "(ignored)" % orig.name)
-    color, tex = _albedo(orig, report, cache)
-    kind = (rotation is not None, unit_vs_variant and not has_prt and not use_volume)
-    if skin is not None:
-        kind = kind + (True,)                     # (rotate, unit V_s, skinned): SHD_SKINNED
-    return (batch, model, _object_ubo(color, tex is not None, has_prt, receiver_id, rotation, order, use_volume,
-                                      model), tex, kind, bool(det3(model[:3, :3]) < 0.0), culls_back_faces(orig))
 
 
 def _add_instance_items(depsgraph, order, report, volumes, first_id, items, unit_vs_variant=True):
@@ -389,14 +313,12 @@ def _add_instance_items(depsgraph, order, report, volumes, first_id, items, unit
             if why == "the instance moved since its bake":
                 moved.add(holder)
             if entry.has_prt and entry.prt_mode == "SELF":
-                r3 = model[:3, :3] / np.maximum(np.linalg.norm(model[:3, :3], axis=0), 1e-30)[None]
-                if det3(r3) > 0 and np.allclose(r3 @ r3.T, np.eye(3), atol=1e-4):
-                    rotation = r3
+                rotation = self_rotation(model)
             has_prt = rotation is not None
         kind = (rotation is not None, unit_vs_variant and not has_prt and not use_volume)
-        items.append((batch, model, _object_ubo(color, tex is not None, has_prt, float(first_id + j), rotation, order,
-                                                use_volume, model), tex, kind,
-                      bool(det3(model[:3, :3]) < 0.0), cull_back))
+        items.append(Item(batch, gpu_resources.gpu_matrix(model),
+                          _object_ubo(color, tex is not None, has_prt, float(first_id + j), rotation, order, use_volume,
+                                      model), tex, kind, bool(det3(model[:3, :3]) < 0.0), cull_back))
     for holder in sorted(moved):
         report.warnings.append("%s: instances moved since their PRT bake (bake the scene again)" % holder)
 

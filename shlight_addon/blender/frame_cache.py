@@ -9,7 +9,9 @@ matrices), uploads them and draws. What :class:`SceneCache` keeps, per scene and
 * each material's albedo (``lighting_arrays.material_albedo``);
 * the receivers (originals; each frame their evaluated copies) and whether the scene can hold instances;
 * the SH volumes' textures, re-made when a volume empty's matrix changed;
-* which static receivers' cached batches the draw may use without re-reading their mesh (``static_unchanged``).
+* which static receivers' cached batches the draw may use without re-reading their mesh (``static_unchanged``);
+* each receiver's draw slot (``receiver_items.Slot``: role, skinning verdict, albedo, its ``ShdObject`` block)
+  and which skinned receivers' rest matrices were compared (``rest_checked``).
 
 Invalidation: a ``depsgraph_update_post`` whose updates are all pure transforms of objects keeps everything (the
 matrices are read per frame anyway); any other update (a light's energy, the world, a material, a property, an
@@ -50,6 +52,8 @@ class SceneCache:
         self.albedos = {}             # material session_uid (or None) -> Albedo
         self.static = set()           # session_uids of receivers whose cached batch needs no re-read
         self.skin_verdicts = {}       # (session_uid, mode) -> gpu_skinning.skinning_problem of a receiver
+        self.slots = {}               # session_uid -> receiver_items.Slot
+        self.rest_checked = set()     # session_uids of skinned receivers whose rest pose was compared
         self._caps = (None, None)     # (LightingReport, {order: ShdCaps bytes})
         self.volume_objects = None    # the scene's SH Volume empties
         self._receivers = None        # the receivers' originals (draw.receivers of the first frame)
@@ -180,8 +184,14 @@ class SceneCache:
             self.lighting.clear()
         if self._receivers_animated:   # (a keyed visibility or role: the receivers are found again)
             self._receivers = None
+            self.slots.clear()
         if self.layout is not None and self.layout.animated:
             self.layout = None
+
+
+def material_animated(material):
+    """Whether ``material`` (or its node tree) is animated: its albedo is read every frame."""
+    return _tree_animated(material)
 
 
 def for_scene(scene, view_layer=None):

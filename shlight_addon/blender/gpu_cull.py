@@ -13,7 +13,7 @@ import numpy as np
 from ..sh.glsl import glsl_library
 from ..shading import shader_source as src
 from ..shading import tile_cull
-from . import gpu_resources, gpu_skinning
+from . import gpu_resources, gpu_skinning, receiver_items, shader_interface
 
 _shaders = {}
 _targets = {}
@@ -47,17 +47,8 @@ def prepass_shader(order, skinned=False):
         info.typedef_source(src.typedefs(order) + (gpu_skinning.typedef() if skinned else ""))
         if skinned:
             gpu_skinning.declare(info)
-        info.push_constant("MAT4", "shd_view_projection")
-        info.push_constant("MAT4", "shd_model")
-        info.uniform_buf(2, "ShdObject", "shd_object")
-        info.vertex_in(0, "VEC3", "pos")
-        info.vertex_in(1, "VEC3", "nor")
-        info.vertex_in(2, "VEC2", "uv")
-        iface = gpu.types.GPUStageInterfaceInfo("shd_cull_iface")
-        iface.smooth("VEC3", "shd_world_pos")
-        iface.smooth("VEC3", "shd_world_nor")
-        iface.smooth("VEC2", "shd_uv")
-        info.vertex_out(iface)
+        shader_interface.declare_receiver(info)
+        info.vertex_out(shader_interface.receiver_interface("shd_cull_iface"))
         info.fragment_out(0, "VEC4", "shd_g0")
         info.fragment_out(1, "VEC4", "shd_g1")
         info.vertex_source((gpu_skinning.vertex_source() if skinned else "") + src.vertex_source())
@@ -102,6 +93,18 @@ def declare_lists(info):
     info.sampler(src.TILE_FOLD_SAMPLER_SLOT, "FLOAT_2D", "shd_tile_fold")
 
 
+class _Prepass(dict):
+    """The pre-pass shader of each draw kind ((rotate, unit V_s[, skinned]): only skinning matters here)."""
+
+    def __init__(self, order):
+        super().__init__()
+        self.order = order
+
+    def __missing__(self, kind):
+        value = self[kind] = prepass_shader(self.order, skinned=len(kind) > 2)
+        return value
+
+
 class TileCull:
     """The GPU resources of one frame size: pre-pass targets (RGBA32F position, normal, depth), the list and
     fold textures (``tile_cull`` layouts); kept across frames (the pre-pass framebuffer is made per frame)."""
@@ -116,9 +119,13 @@ class TileCull:
         self.fold = gpu.types.GPUTexture(tile_cull.fold_texture_size(w, h, order), format="RGBA32F")
 
     def run(self, items, vp, scene_ubo, sph_ubo, caps_ubo, table_tex, theta_min, list_all=False):
-        """Pre-pass of ``items`` (draw_scene's ``(batch, model, object UBO, texture, kind, mirrored, cull back)``)
-        under the view-projection ``vp``, then the compute pass with the frame's blocks and blocker table."""
-        pre = {False: prepass_shader(self.order)}
+        """Pre-pass of ``items`` (``receiver_items.Item``) under the view-projection ``vp``, then the compute pass
+        with the frame's blocks and blocker table."""
+        vp_matrix = gpu_resources.gpu_matrix(vp)
+
+        def bind(shader):
+            shader.bind()
+            shader.uniform_float("shd_view_projection", vp_matrix)
         comp = compute_shader(self.order, caps_ubo is not None)
         viewport = gpu.state.viewport_get()
         # (a framebuffer belongs to the GPU context that made it, a render engine has its own: one per frame)
@@ -129,22 +136,9 @@ class TileCull:
             gpu.state.depth_test_set("LESS_EQUAL")
             gpu.state.depth_mask_set(True)
             gpu.state.color_mask_set(True, True, True, True)
-            bound = None
             # skinned receivers (kind (rotate, unit V_s, True)) through the skinning variant: the tiles bound
             # the surface the shading pass draws
-            for batch, model, obj_ubo, _tex, kind, mirrored, cull_back in sorted(items, key=lambda it: len(it[4])):
-                skinned = len(kind) > 2
-                if skinned not in pre:
-                    pre[skinned] = prepass_shader(self.order, skinned=True)
-                shader = pre[skinned]
-                if shader is not bound:
-                    shader.bind()
-                    shader.uniform_float("shd_view_projection", gpu_resources.gpu_matrix(vp))
-                    bound = shader
-                gpu_resources.set_facing(mirrored, cull_back)
-                shader.uniform_float("shd_model", gpu_resources.gpu_matrix(model))
-                shader.uniform_block("shd_object", obj_ubo)
-                batch.draw(shader)
+            receiver_items.draw_pass(items, _Prepass(self.order), bind)
         gpu.state.viewport_set(*viewport)
         gpu_resources.set_facing(False, False)
         tx, ty = tile_cull.grid(self.width, self.height)

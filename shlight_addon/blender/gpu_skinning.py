@@ -4,7 +4,7 @@ Such a receiver is not read from the evaluated depsgraph each frame. Its rest-po
 module's per-corner layout, corners merged by vertex and UV), the vertex groups' bone weights and the mesh's
 corner adjacency are cached once (:func:`skinned`); per frame only the armature's pose matrices are read
 (``pose.bones.foreach_get("matrix")``, one call) and uploaded as the ``ShdBones`` uniform block
-(:func:`bones_ubo`). The vertex shader variant ``SHD_SKINNED`` (``shading/glsl/skinning.glsl``) blends the
+(:func:`upload_bones`, all skinned receivers of a frame at once). The vertex shader variant ``SHD_SKINNED`` (``shading/glsl/skinning.glsl``) blends the
 positions and recomputes the vertex (or smooth-fan) normals from the skinned neighbours (Blender's normals of
 the deformed mesh). What is not reproduced exactly takes the read path, with the reason on the panel
 (:func:`skinning_problem`; docs/decisions.md, "GPU skinning").
@@ -296,25 +296,29 @@ def path_text(obj):
     return "%s: mesh read each frame (%s)" % (obj.name, why)
 
 
-def bone_matrices(skin, obj_eval, depsgraph):
-    """``(B, 4, 4)`` object-space skinning matrices of this frame (``shading.skinning.skinning_matrices``):
-    one ``foreach_get`` of the evaluated pose and one of the rest matrices (re-inverted when they changed)."""
-    arm = skin.armature.evaluated_get(depsgraph)
-    bones = arm.pose.bones
-    nb = len(bones)
-    rest = np.empty(len(arm.data.bones) * 16, np.float32)
-    arm.data.bones.foreach_get("matrix_local", rest)
+def _check_rest(skin, arm_eval):
+    """Re-invert the rest matrices of ``skin`` when ``bones.matrix_local`` (one ``foreach_get``) changed."""
+    rest = np.empty(len(arm_eval.data.bones) * 16, np.float32)
+    arm_eval.data.bones.foreach_get("matrix_local", rest)
     if skin.rest is None or not np.array_equal(rest, skin.rest):      # a rest-pose change
         r = rest.reshape(-1, 4, 4).transpose(0, 2, 1).astype(np.float64)[skin.pose_rest]
         inv = np.empty_like(r)
-        for b in range(nb):
+        for b in range(len(r)):
             try:
                 inv[b] = inv4(r[b])
             except SingularMatrixError:
                 inv[b] = np.eye(4)
         skin.rest, skin.rest_inv = rest, inv
+
+
+def bone_matrices(skin, obj_eval, depsgraph):
+    """``(B, 4, 4)`` object-space skinning matrices of this frame (``shading.skinning.skinning_matrices``):
+    one ``foreach_get`` of the evaluated pose and one of the rest matrices (re-inverted when they changed)."""
+    arm = skin.armature.evaluated_get(depsgraph)
+    _check_rest(skin, arm)
+    nb = skin.pose_rest.size
     pose = np.empty(nb * 16, np.float32)
-    bones.foreach_get("matrix", pose)
+    arm.pose.bones.foreach_get("matrix", pose)
     pose = pose.reshape(nb, 4, 4).transpose(0, 2, 1)          # foreach_get gives column-major matrices
     return sk.skinning_matrices(pose, skin.rest_inv, matrix_to_numpy(arm.matrix_world),
                                 matrix_to_numpy(obj_eval.matrix_world))
@@ -331,19 +335,45 @@ def bones_ubo(skin, obj_eval, depsgraph):
     return skin.ubo
 
 
-class SkinnedBatch:
-    """What the draw module draws for a skinned receiver: ``draw(shader)`` binds this frame's bones and the
-    cached textures, then draws the cached rest-pose batch."""
-
-    __slots__ = ("skin", "ubo")
-
-    def __init__(self, skin, obj_eval, depsgraph):
-        self.skin = skin
-        self.ubo = bones_ubo(skin, obj_eval, depsgraph)
-
-    def draw(self, shader):
-        bind(shader, self.skin, self.ubo)
-        self.skin.batch.draw(shader)
+def upload_bones(skins, object_worlds, depsgraph, rest_checked=None):
+    """This frame's ``ShdBones`` of every skinned receiver at once, into each ``skin.ubo`` (updated in place;
+    made on first use): one ``foreach_get`` of the pose per armature (receivers deformed by the same armature
+    share it), the skinning matrices of all of them in one numpy pass (``skinning.frame_bones_blocks``).
+    ``object_worlds (R, 4, 4)``: the receivers' evaluated world matrices. ``rest_checked``: a set of receiver
+    ``session_uid``s whose rest matrices were compared since the last edit (``frame_cache``; the rest pose only
+    changes through an armature edit, which empties it), or None: compared now."""
+    if not skins:
+        return
+    counts = np.array([s.pose_rest.size for s in skins], np.int64)
+    pose = np.empty(int(counts.sum()) * 16, np.float32)
+    read = {}
+    at = 0
+    for skin in skins:
+        n = skin.pose_rest.size
+        uid = skin.armature.session_uid
+        hit = read.get(uid)
+        check = rest_checked is None or skin.key[0] not in rest_checked
+        if hit is None or check:
+            arm = skin.armature.evaluated_get(depsgraph)
+        if check:
+            _check_rest(skin, arm)
+            if rest_checked is not None:
+                rest_checked.add(skin.key[0])
+        if hit is None:
+            arm.pose.bones.foreach_get("matrix", pose[16 * at:16 * (at + n)])
+            hit = read[uid] = (at, arm.matrix_world)
+        else:
+            pose[16 * at:16 * (at + n)] = pose[16 * hit[0]:16 * (hit[0] + n)]
+        at += n
+    arm_worlds = np.array([read[s.armature.session_uid][1] for s in skins], np.float64)
+    rest = np.concatenate([s.rest_inv for s in skins])
+    blocks = sk.frame_bones_blocks(pose.reshape(-1, 4, 4).transpose(0, 2, 1), rest, counts, arm_worlds,
+                                   object_worlds)
+    for skin, block in zip(skins, blocks):
+        if skin.ubo is None:
+            skin.ubo = gpu.types.GPUUniformBuf(block)
+        else:
+            skin.ubo.update(block)
 
 
 def typedef():
@@ -366,12 +396,6 @@ def declare(info):
 
 def vertex_source():
     return sk.glsl_source()
-
-
-def bind(shader, skin, ubo):
-    shader.uniform_sampler("shd_skin_data", skin.data_tex)
-    shader.uniform_sampler("shd_skin_adj", skin.adj_tex)
-    shader.uniform_block("shd_bones", ubo)
 
 
 def prepare(depsgraph):

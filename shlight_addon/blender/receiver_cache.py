@@ -256,14 +256,6 @@ def mesh_entry(ob, orig, order, report, unit_vs=False, unit_vs_variant=True, tru
     return entry, batch
 
 
-def skinned_entry():
-    """The entry of a GPU-skinned receiver (``gpu_skinning``): no PRT, no cached batch here."""
-    entry = _MeshEntry()
-    entry.has_prt, entry.prt_mode, entry.warnings = False, "SCENE", []
-    entry.batch = entry.vbo = None
-    return entry
-
-
 def _share_corners(entry, corner_normals):
     """Merge the corners that carry the same vertex, UV and normal (``entry.rep`` / ``entry.inv``; exact
     float equality, so a merged vertex draws exactly what each corner did) and rebuild what indexes them:

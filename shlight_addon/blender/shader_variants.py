@@ -7,7 +7,7 @@ log pointer.
 import gpu
 
 from ..shading import shader_source as src
-from . import gpu_cull, gpu_skinning, volume_gpu
+from . import gpu_cull, gpu_skinning, shader_interface, volume_gpu
 
 _shaders = {}
 
@@ -25,14 +25,9 @@ def _declare_common(info, defs, order, volume=False, caps=False, table_ubo=False
         info.uniform_buf(src.CAPS_UBO_SLOT, "ShdCaps", "shd_caps")
     if table_ubo:
         info.uniform_buf(src.TABLE_UBO_SLOT, "ShdTable", "shd_table")
-    info.push_constant("MAT4", "shd_view_projection")
-    info.push_constant("MAT4", "shd_model")
+    shader_interface.declare_receiver(info)
     info.uniform_buf(0, "ShdScene", "shd_scene")
     info.uniform_buf(1, "ShdSpheres", "shd_spheres")
-    info.uniform_buf(2, "ShdObject", "shd_object")
-    info.vertex_in(0, "VEC3", "pos")
-    info.vertex_in(1, "VEC3", "nor")
-    info.vertex_in(2, "VEC2", "uv")
     for a in range(src.VERTEX_VIS_SLOTS if vis else 0):
         info.vertex_in(3 + a, "VEC4", "vis%d" % a)
     info.fragment_out(0, "VEC4", "frag_color")
@@ -66,13 +61,7 @@ def get_shader(order, exp_method, display_mode, blockers, volume=False, depth_on
                        tiles=tiles)
     info = gpu.types.GPUShaderCreateInfo()
     _declare_common(info, defs, order, volume and not depth_only, caps, table_ubo, vis=not unit_vs, skinned=skinned)
-    iface = gpu.types.GPUStageInterfaceInfo("shd_iface_%d" % len(_shaders))
-    iface.smooth("VEC3", "shd_world_pos")
-    iface.smooth("VEC3", "shd_world_nor")
-    iface.smooth("VEC2", "shd_uv")
-    for a in range(0 if unit_vs else src.VERTEX_VIS_SLOTS):
-        iface.smooth("VEC4", "shd_vis%d" % a)
-    info.vertex_out(iface)
+    info.vertex_out(shader_interface.receiver_interface("shd_iface_%d" % len(_shaders), vis=not unit_vs))
     info.vertex_source((gpu_skinning.vertex_source() if skinned else "") + src.vertex_source())
     if depth_only:
         info.fragment_source(src.depth_fragment_source())

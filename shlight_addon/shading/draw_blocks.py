@@ -32,7 +32,7 @@ from ..sh.basis import check_order, eval_basis
 from ..sh.glsl import blocker_table_texture
 from ..sh.rotation import SHRotation
 from ..sh.tables import N_ALPHA
-from ..small_linalg import inv3
+from ..small_linalg import affine_inverses, inv3
 from .lighting import sharpen_gain, sun_caps
 from .ubo_layout import Block, Field
 
@@ -133,7 +133,9 @@ def pack_spheres(spheres, source_ids, rows=None):
     sphere[:n, :3] = spheres.centers[:n]
     sphere[:n, 3] = spheres.radii[:n]
     info[:n, 0] = spheres.opacity[:n]
-    info[:n, 1] = [source_ids.get(s, -1.0) for s in spheres.source[:n]]     # (<= MAX_SPHERES names)
+    if n:                                  # one look-up per distinct source (spheres come in sets per source)
+        names, inverse = np.unique(np.asarray(spheres.source[:n], object).astype(str), return_inverse=True)
+        info[:n, 1] = np.array([source_ids.get(s, -1.0) for s in names.tolist()], np.float32)[inverse]
     if rows is not None:
         info[:n, 2] = np.asarray(rows, np.float32)[:n]
     return buf.tobytes()
@@ -160,6 +162,33 @@ def pack_object(albedo, use_tex, has_prt, receiver_id, rotation=None, use_volume
         flat = np.concatenate([rot.band_matrices[l].ravel() for l in range(1, ROTATION_ORDER)])
         OBJECT.field(buf, "rot").reshape(-1)[:flat.size] = flat
     return buf.tobytes()
+
+
+def pack_objects(albedo, use_tex, has_prt, receiver_id, models, use_volume, rotations=None):
+    """``(N, OBJECT.size / 4) float32``: the ``ShdObject`` blocks of ``N`` receivers in one numpy pass, row i
+    what :func:`pack_object` gives receiver i (``albedo (N, 3)``, ``use_tex``, ``has_prt``, ``receiver_id``,
+    ``use_volume (N,)``, ``models (N, 4, 4)`` affine; ``rotations``: ``{i: 3x3}`` of the self-baked receivers
+    whose bake is rotated)."""
+    models = np.asarray(models, np.float64).reshape(-1, 4, 4)
+    n = len(models)
+    out = np.zeros((n, OBJECT.size // 4), np.float32)
+    start = OBJECT.offsets["albedo"] // 4
+    out[:, start:start + 3] = albedo
+    out[:, start + 3] = use_tex
+    start = OBJECT.offsets["flags"] // 4
+    out[:, start] = has_prt
+    out[:, start + 1] = use_volume
+    out[:, start + 2] = receiver_id
+    start = OBJECT.offsets["nmat"] // 4
+    nm = out[:, start:start + 12].reshape(n, 3, 4)
+    nm[:, :, :3] = affine_inverses(models)[:, :3, :3]   # rows of inv(M3) = columns of the normal matrix
+    for i, rotation in (rotations or {}).items():
+        out[i, OBJECT.offsets["flags"] // 4 + 3] = 1.0
+        rot = SHRotation(rotation, ROTATION_ORDER)
+        flat = np.concatenate([rot.band_matrices[l].ravel() for l in range(1, ROTATION_ORDER)])
+        start = OBJECT.offsets["rot"] // 4
+        out[i, start:start + flat.size] = flat
+    return out
 
 
 def pack_caps(lighting, order):

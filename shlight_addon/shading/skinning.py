@@ -23,7 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..small_linalg import inv4
+from ..small_linalg import affine_inverses, inv4
+from .ubo_layout import Block, Field
 
 #: bone influences per vertex the shader blends (one ``vec4`` of weights, one ``ivec4`` of bone indices)
 MAX_INFLUENCES = 4
@@ -247,19 +248,44 @@ def skin_data_texels(points, weights):
     return out.reshape(-1, 4)
 
 
+#: the ``ShdBones`` block (slot ``gpu_skinning.BONES_UBO_SLOT``): ``rows[3 b + r]`` = row r of bone b's
+#: object-space skinning matrix (:func:`bone_rows`), ``BLOCK_BONES`` bones
+BONES = Block("ShdBones", [Field("rows", "vec4", 3 * BLOCK_BONES)])
+
+
 def bones_block(matrices):
     """``bytes`` of the ``ShdBones`` block: ``BLOCK_BONES`` x 3 rows (:func:`bone_rows`), zero padded."""
     rows = bone_rows(matrices)
     if len(rows) > BLOCK_BONES:
         raise ValueError("%d bones (the skinning block holds %d)" % (len(rows), BLOCK_BONES))
-    out = np.zeros((BLOCK_BONES, 3, 4), np.float32)
-    out[:len(rows)] = rows
-    return out.tobytes()
+    buf = BONES.zeros()
+    BONES.field(buf, "rows")[:3 * len(rows)] = rows.reshape(-1, 4)
+    return buf.tobytes()
 
 
 def bones_typedef():
     """GLSL struct of the ``ShdBones`` block (the layout :func:`bones_block` packs)."""
-    return "struct ShdBones {\n  vec4 rows[%d];\n};\n" % (3 * BLOCK_BONES)
+    return BONES.glsl()
+
+
+def frame_bones_blocks(pose_matrices, rest_inverses, counts, armature_worlds, object_worlds):
+    """``(R, BONES.size / 4) float32``: the ``ShdBones`` blocks of ``R`` skinned receivers at once.
+
+    ``pose_matrices (sum B, 4, 4)`` and ``rest_inverses (sum B, 4, 4)``: the receivers' bones one receiver after
+    another (``counts (R,)`` bones each, at most ``BLOCK_BONES``); ``armature_worlds``, ``object_worlds (R, 4, 4)``.
+    Row for row what :func:`bones_block` of :func:`skinning_matrices` gives each receiver."""
+    counts = np.asarray(counts, np.int64)
+    if counts.size and counts.max() > BLOCK_BONES:
+        raise ValueError("%d bones (the skinning block holds %d)" % (counts.max(), BLOCK_BONES))
+    pre = np.einsum("nij,njk->nik", affine_inverses(armature_worlds), np.asarray(object_worlds, np.float64))
+    post = affine_inverses(pre)
+    owner = np.repeat(np.arange(counts.size), counts)
+    chan = np.einsum("bij,bjk->bik", np.asarray(pose_matrices, np.float64), np.asarray(rest_inverses, np.float64))
+    skin = np.einsum("bij,bjk,bkl->bil", post[owner], chan, pre[owner])
+    out = np.zeros((counts.size, BLOCK_BONES * 3, 4), np.float32)
+    slot = np.arange(owner.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    out.reshape(counts.size, BLOCK_BONES, 3, 4)[owner, slot] = skin[:, :3, :4]
+    return out.reshape(counts.size, -1)
 
 
 def glsl_source():
