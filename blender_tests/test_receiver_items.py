@@ -84,3 +84,23 @@ def test_kept_receivers_follow_a_move_an_addition_a_new_material_and_a_removal(b
     bpy.data.objects.remove(tile)
     _kept, rep = _assert_kept_equals_fresh(scene, view, proj, before, "removed")
     assert rep.objects == 1
+
+
+def test_kept_scene_and_sphere_blocks_follow_a_turned_sun_a_moved_sphere_and_the_strength(blank):
+    """The kept ``ShdScene`` / ``ShdCaps`` blocks (made again only for a new lighting or other settings) and the
+    ``ShdSpheres`` block (updated in place): a sun turned, a sphere moved and the shadow strength changed each
+    show in the next frame, which equals the uncached frame."""
+    require_gpu()
+    scene, floor, sun, mat, spheres = _room(world=(0.05, 0.05, 0.05))
+    view, proj = _top_view()
+    before = _frame(scene, view, proj)[0]
+    _frame(scene, view, proj)
+    sun_ob = next(o for o in scene.objects if o.type == "LIGHT")
+    sun_ob.rotation_euler = (0.5, 0.2, 0.0)
+    before, _rep = _assert_kept_equals_fresh(scene, view, proj, before, "turned sun")
+    _frame(scene, view, proj)
+    spheres[0].location = (-0.4, 0.9, 0.5)
+    before, _rep = _assert_kept_equals_fresh(scene, view, proj, before, "moved sphere")
+    _frame(scene, view, proj)
+    scene.shlight.shadow_strength = 0.4
+    _assert_kept_equals_fresh(scene, view, proj, before, "strength")

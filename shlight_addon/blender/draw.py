@@ -157,11 +157,6 @@ def _scene_array(light, order, spheres_n, plain=False, strength=1.0):
     return np.frombuffer(raw, np.float32).reshape(-1, 4)
 
 
-def _spheres_ubo(spheres, source_ids, rows=None):
-    """``ShdSpheres`` block (``draw_blocks.pack_spheres``)."""
-    return gpu.types.GPUUniformBuf(draw_blocks.pack_spheres(spheres, source_ids, rows))
-
-
 def _object_ubo(albedo, use_tex, has_prt, receiver_id, rotation, order, use_volume=False, model=None):
     """``ShdObject`` block (``draw_blocks.pack_object``)."""
     return gpu.types.GPUUniformBuf(draw_blocks.pack_object(albedo, use_tex, has_prt, receiver_id, rotation,
@@ -205,7 +200,10 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     caps_bytes = None
     if caps:
         caps_bytes = cache.caps_bytes(lit, order) if cache is not None else src.caps_array(lit.lighting, order).tobytes()
-    caps_ubo = gpu.types.GPUUniformBuf(caps_bytes) if caps else None
+    caps_ubo = None
+    if caps:
+        caps_ubo = (cache.kept_ubo("caps", lit, order, lambda: caps_bytes) if cache is not None
+                    else gpu.types.GPUUniformBuf(caps_bytes))
     distinct, tbl_tex, table_ubo = np.ones(1, np.float32), None, None
     if blockers:
         tbl_tex, distinct, table_ubo = blocker_table(order, spheres.opacity, settings.table_ubo)
@@ -213,9 +211,12 @@ def draw_scene(depsgraph, view_matrix, projection_matrix, settings=None, report=
     objects = cache.receivers(depsgraph, receivers) if cache is not None else receivers(depsgraph)
     source_ids = {ob.original.name: float(i) for i, ob in enumerate(objects)}
     vp = np.asarray(projection_matrix, np.float64) @ np.asarray(view_matrix, np.float64)
-    scene_ubo = _scene_ubo(lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0, plain,
-                           settings.shadow_strength)
-    sph_ubo = _spheres_ubo(spheres, source_ids, gpu_resources.opacity_rows(distinct, spheres.opacity))
+    scene_args = (lit.lighting, order, min(len(spheres), src.MAX_SPHERES) if blockers else 0, plain,
+                  float(settings.shadow_strength))
+    scene_ubo = (cache.kept_ubo("scene", lit, scene_args[1:], lambda: _scene_array(*scene_args).tobytes())
+                 if cache is not None else _scene_ubo(*scene_args))
+    sph_bytes = draw_blocks.pack_spheres(spheres, source_ids, gpu_resources.opacity_rows(distinct, spheres.opacity))
+    sph_ubo = cache.updated_ubo("spheres", sph_bytes) if cache is not None else gpu.types.GPUUniformBuf(sph_bytes)
     items = frame_items(objects, vp, tiled, order, report, volumes, settings, depsgraph, cache)
     if cache is None or cache.may_instance(depsgraph):   # (a scene without instancers skips the walk)
         _add_instance_items(depsgraph, order, report, volumes, len(objects), items, settings.unit_vs_variant)

@@ -10,6 +10,8 @@ matrices), uploads them and draws. What :class:`SceneCache` keeps, per scene and
 * the receivers (originals; each frame their evaluated copies) and whether the scene can hold instances;
 * the SH volumes' textures, re-made when a volume empty's matrix changed;
 * which static receivers' cached batches the draw may use without re-reading their mesh (``static_unchanged``);
+* the ``ShdScene`` and ``ShdCaps`` blocks (while the lighting report and the frame's settings are the same) and
+  the ``ShdSpheres`` block (updated in place each frame);
 * each receiver's draw slot (``receiver_items.Slot``: role, skinning verdict, albedo, its ``ShdObject`` block)
   and which skinned receivers' rest matrices were compared (``rest_checked``).
 
@@ -21,6 +23,7 @@ constants where a sphere has animation data of its own; file loads, undo and red
 renders do not use it (their frame is read from scratch).
 """
 import bpy
+import gpu
 import numpy as np
 
 from . import app_handlers, lighting_arrays, ops_spheres
@@ -60,6 +63,7 @@ class SceneCache:
         self._instancing = None       # whether instances may exist (may_instance)
         self._receivers_animated = False
         self._volumes = {}            # order -> (their matrices, volume textures or None, warnings)
+        self._ubos = {}               # name -> (LightingReport, key, GPUUniformBuf): kept_ubo / updated_ubo
 
     # ------------------------------------------------------------------------------------------ lighting
     def _light_state(self, depsgraph):
@@ -108,6 +112,24 @@ class SceneCache:
         if out is None:
             out = self._caps[1][int(order)] = caps_array(lit.lighting, order).tobytes()
         return out
+
+    def kept_ubo(self, name, lit, key, make):
+        """The uniform block ``name`` of ``make()`` (bytes), kept while it is asked for with the same lighting
+        report ``lit`` (the same object: a re-made lighting is a new one) and ``key`` (a tuple of plain values)."""
+        hit = self._ubos.get(name)
+        if hit is None or hit[0] is not lit or hit[1] != key:
+            hit = self._ubos[name] = (lit, key, gpu.types.GPUUniformBuf(make()))
+        return hit[2]
+
+    def updated_ubo(self, name, data):
+        """The uniform block ``name`` kept from frame to frame, its contents replaced by ``data`` (bytes of one
+        size; made on first use)."""
+        hit = self._ubos.get(name)
+        if hit is None:
+            hit = self._ubos[name] = (None, None, gpu.types.GPUUniformBuf(data))
+        else:
+            hit[2].update(data)
+        return hit[2]
 
     def volumes(self, scene, order, report, make):
         """``make(report)`` (the draw's volume textures of the scene's usable grids at ``order``), kept while

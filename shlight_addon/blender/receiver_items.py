@@ -166,7 +166,10 @@ def frame_items(objects, vp, tiled, order, report, volumes, settings, depsgraph,
                                       np.array([d[5] for d in drawn], np.float32), at.astype(np.float32),
                                       models[at], np.array([d[1].use_volume for d in drawn], np.float32), rotations)
     a = models[at, :3, :3]
-    mirrored = (np.einsum("nj,nj->n", a[:, 0], np.cross(a[:, 1], a[:, 2])) < 0.0).tolist()
+    det = (a[:, 0, 0] * (a[:, 1, 1] * a[:, 2, 2] - a[:, 1, 2] * a[:, 2, 1])
+           - a[:, 0, 1] * (a[:, 1, 0] * a[:, 2, 2] - a[:, 1, 2] * a[:, 2, 0])
+           + a[:, 0, 2] * (a[:, 1, 0] * a[:, 2, 1] - a[:, 1, 1] * a[:, 2, 0]))
+    mirrored = (det < 0.0).tolist()
     items = []
     for (i, slot, batch, tex, kind, _prt, _color), block, mirror in zip(drawn, blocks, mirrored):
         if slot.ubo is None:
