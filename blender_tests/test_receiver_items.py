@@ -104,3 +104,26 @@ def test_kept_scene_and_sphere_blocks_follow_a_turned_sun_a_moved_sphere_and_the
     _frame(scene, view, proj)
     scene.shlight.shadow_strength = 0.4
     _assert_kept_equals_fresh(scene, view, proj, before, "strength")
+
+
+def test_kept_skinned_frame_follows_a_rest_pose_edit(blank):
+    """A bone's rest head moved in edit mode (an armature edit: the kept cache and its rest-pose comparisons are
+    dropped) shows in the next frame, which equals the uncached frame."""
+    require_gpu()
+    from test_gpu_skinning import _carry_to_centre, _walker
+    floor, body = _walker("smooth")
+    scene = bpy.context.scene
+    _carry_to_centre(scene)
+    view, proj = _look_at((0.0, -2.6, 1.4), (0.0, 0.0, 0.75))
+    scene.frame_set(5)
+    before = _frame(scene, view, proj)[0]
+    _frame(scene, view, proj)
+    arm = next(m.object for m in body.modifiers if m.type == "ARMATURE")
+    name = max(arm.data.bones, key=lambda b: b.length).name
+    with bpy.context.temp_override(active_object=arm, object=arm, selected_objects=[arm]):
+        bpy.context.view_layer.objects.active = arm
+        bpy.ops.object.mode_set(mode="EDIT")
+        eb = arm.data.edit_bones[name]
+        eb.head = eb.head + (eb.tail - eb.head) * 0.3
+        bpy.ops.object.mode_set(mode="OBJECT")
+    _assert_kept_equals_fresh(scene, view, proj, before, "rest pose edit")

@@ -11,7 +11,8 @@ the deformed mesh). What is not reproduced exactly takes the read path, with the
 
 Caches (``_cache``, keyed by object ``session_uid``) are dropped by ``depsgraph_update_post`` geometry updates
 of the object or its mesh (a mesh, weight or vertex-group edit) and by file loads; the rest pose is compared
-every frame (one ``foreach_get`` of ``matrix_local``).
+(one ``foreach_get`` of ``matrix_local``) once per kept viewport frame cache, which an armature edit drops, and
+on every frame of a render.
 """
 import bpy
 import gpu
