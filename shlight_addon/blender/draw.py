@@ -5,7 +5,8 @@ bound (an offscreen for renders and tests, the 3D viewport for the live view) an
 :class:`DrawReport`; ``offscreen.render_offscreen`` wraps it in a float offscreen and reads the pixels back.
 Which spheres shade which pixels is ``DrawSettings.culling``: every sphere at every pixel, or the GPU tile
 cull's lists (``gpu_cull``). The receivers' buffers come from ``receiver_cache``, the shaders from
-``shader_variants``, the textures from ``gpu_resources``; the frame's uniform blocks are packed here.
+``shader_variants``, the textures from ``gpu_resources``, the receivers' draw items (their ``ShdObject``
+and bone blocks) from ``receiver_items``; the frame's shared blocks are packed here.
 
 Static visibility per receiver role (docs/architecture.md, "Who shadows whom"): STATIC uses its PRT bake;
 STATIC_MOVING its *self* bake (object space, mode SELF) rotated to world by the object's rotation in the
