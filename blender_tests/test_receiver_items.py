@@ -25,16 +25,21 @@ def _assert_kept_equals_fresh(scene, view, proj, before, what):
     return kept, rep
 
 
+def _skinned_walker():
+    """The GPU-skinned walker (smooth normals) at the centre, walking in place; a view of it."""
+    from test_gpu_skinning import _carry_to_centre, _walker
+    _floor, body = _walker("smooth")
+    scene = bpy.context.scene
+    _carry_to_centre(scene)
+    return (scene, body) + tuple(_look_at((0.0, -2.6, 1.4), (0.0, 0.0, 0.75)))
+
+
 def test_kept_skinned_frames_follow_the_walk_a_posed_bone_and_a_moved_carrier(blank):
     """The GPU-skinned walker over frames of its walk with the frame's caches kept (slots, bone blocks updated in
     place, rest poses compared once), then a bone posed by hand and the walker carried aside (a pure transform:
     nothing is dropped): each frame equals the uncached one."""
     require_gpu()
-    from test_gpu_skinning import _carry_to_centre, _walker
-    floor, body = _walker("smooth")
-    scene = bpy.context.scene
-    _carry_to_centre(scene)
-    view, proj = _look_at((0.0, -2.6, 1.4), (0.0, 0.0, 0.75))
+    scene, body, view, proj = _skinned_walker()
     scene.frame_set(1)
     before, rep = _assert_kept_equals_fresh(scene, view, proj, None, "first frame")
     assert rep.objects == 2
@@ -110,11 +115,7 @@ def test_kept_skinned_frame_follows_a_rest_pose_edit(blank):
     """A bone's rest head moved in edit mode (an armature edit: the kept cache and its rest-pose comparisons are
     dropped) shows in the next frame, which equals the uncached frame."""
     require_gpu()
-    from test_gpu_skinning import _carry_to_centre, _walker
-    floor, body = _walker("smooth")
-    scene = bpy.context.scene
-    _carry_to_centre(scene)
-    view, proj = _look_at((0.0, -2.6, 1.4), (0.0, 0.0, 0.75))
+    scene, body, view, proj = _skinned_walker()
     scene.frame_set(5)
     before = _frame(scene, view, proj)[0]
     _frame(scene, view, proj)
