@@ -28,10 +28,17 @@ Per scene, as a user would:
    the share on pixels where the camera sees a face's back: flipped or single-sided walls, issue 18 trap 1),
    and ``refined``: the same with the meshes' edges split to 3% of the scene's diagonal (how much the per-vertex
    visibility's interpolation over large triangles carries), so the note can say which light or surface
-   carries it. Every scene also reports ``fully_blocked_vertices`` and ``buried_vertices`` (vertices whose rays
-   mostly start inside geometry, issue 18 trap 4: they bake as fully blocked and darken their triangles).
+   carries it; ``error_budget`` splits it further: Cycles' own noise at ``--samples`` (two seeds), the
+   per-pixel order-4 shading (visibility baked at every pixel's hit point, shaded by the CPU reference with the
+   same lighting: the error a perfect per-vertex bake would leave), per region (floor, walls, other); per
+   light ``per_pixel_order4`` and for the sun ``exact_sun`` (its cap ray traced per pixel, no SH: whether
+   both renderers see the same sun and blockers). Every scene also reports ``fully_blocked_vertices`` (front
+   side), ``fully_blocked_both_sides`` and ``buried_vertices`` (vertices whose rays mostly start inside
+   geometry, issue 18 trap 4: they bake as fully blocked and darken their triangles).
+6. ``--reference-samples N``: the final frame also against a Cycles render of N samples
+   (``vs_reference_samples``: how much of ``cycles_mae_rel`` is the 64-sample image's own noise).
 
-``--scenes a,b`` limits the run; ``--samples`` sets Cycles' samples. Prints ONE JSON object as the last line:
+``--scenes a,b`` limits the run; ``--samples`` sets Cycles' samples (the figures' reference). Prints ONE JSON object as the last line:
 ``{"scenes": {name: {"cycles_mae_rel", "flipped_mae_rel", "bake_s", "as_imported": {...}, ...}}, ...}`` (Cycles' own output goes to
 stderr).
 """
@@ -61,6 +68,8 @@ from shlight_addon.blender import draw, offscreen  # noqa: E402
 SIZE = (320, 180)
 ORDER, RAYS = 4, 256
 TARGET = 0.05
+#: white diffuse of both renderers; rays of the per-pixel bake; samples in each sun's cap (exact_sun)
+ALBEDO, PIXEL_RAYS, SUN_SAMPLES = 0.8, 512, 128
 
 
 def scene_names():
@@ -132,9 +141,13 @@ def lights_only(kind):
     return restore
 
 
-def error_by_light(tmp, samples, full_mean):
+def error_by_light(tmp, samples, full_mean, points=None):
     """Per light (alone in both renderers): its error as a share of the full image's mean pixel
-    (``mae_rel_of_full``: the lights' shares add up to about the scene's error) and against its own mean."""
+    (``mae_rel_of_full``: the lights' shares add up to about the scene's error) and against its own mean.
+    With ``points`` (:func:`pixel_points`): per light also ``per_pixel_order4`` (:func:`per_pixel_order4`:
+    what a perfect per-vertex bake would leave, order 4, the same lighting model) and, for the sun,
+    ``exact_sun`` (:func:`exact_sun`: the sun's cap ray traced per pixel, no SH: checks that the sun and its
+    blockers are the same for both renderers; what is left is Cycles' noise)."""
     out = {}
     scene = bpy.context.scene
     for kind in ("SUN", "WORLD", "LAMPS"):
@@ -145,12 +158,153 @@ def error_by_light(tmp, samples, full_mean):
             cyc = render_cycles(scene, os.path.join(tmp, "light.exr"), samples=samples, seed=0)
             rgba, depth, _r = ours()
             mask = (depth < 1.0) & (cyc[..., 3] > 0.999)
-            out[kind.lower()] = {
+            row = out[kind.lower()] = {
                 "mae_rel_of_full": round(float(np.abs(rgba[..., :3] - cyc[..., :3])[mask].mean()) / full_mean, 4),
-                "mae_rel_own": round(mae_rel(rgba, depth, cyc)[0], 4)}
+                "mae_rel_own": round(mae_rel(rgba, depth, cyc)[0], 4),
+                "bias_own": round(float((rgba[..., :3] - cyc[..., :3])[mask].mean()
+                                        / max(cyc[..., :3][mask].mean(), 1e-12)), 4)}
+            if points is not None:
+                row["per_pixel_order4"] = compare_on_points(per_pixel_order4(points), cyc, points, rgba)
+                if kind == "SUN":
+                    row["exact_sun"] = compare_on_points(exact_sun(points), cyc, points, rgba)
         finally:
             restore()
     return out
+
+
+def pixel_points(objects, view, proj, rays=PIXEL_RAYS):
+    """The camera's first hits (Embree, the evaluated meshes): ``dict(index (P,) flat pixel, points (P, 3),
+    normals (P, 3) unit, towards the camera, vis (P, K) order-4 visibility baked at the hit point on the
+    seen side with ``rays`` rays)``, the baked visibility a perfect per-vertex bake would interpolate to."""
+    from demo_reference import camera_rays
+    from shlight_addon.bake.ray_engine import RayScene
+    from shlight_addon.bake.visibility_bake import VisibilityBake
+    from shlight_addon.blender.scene_arrays import concatenate, evaluated_mesh_arrays
+    dg = bpy.context.evaluated_depsgraph_get()
+    v, t, _o = concatenate([evaluated_mesh_arrays(ob, dg) for ob in objects])
+    origins, dirs = camera_rays(view, proj, *SIZE)
+    rs = RayScene(v, t)
+    prim, dist, _back = rs.intersect(origins, dirs)
+    index = np.flatnonzero(prim >= 0)
+    points = origins[index] + dirs[index] * dist[index, None]
+    tri = np.asarray(v, np.float64)[np.asarray(t)[prim[index]]]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+    n[np.einsum("ij,ij->i", n, dirs[index]) > 0] *= -1.0
+    vis = VisibilityBake(rs, points, n, ORDER, rays, seed=1).run()
+    return {"index": index, "points": points, "normals": n, "vis": vis, "ray_scene": rs}
+
+
+def per_pixel_order4(points):
+    """``(P, 3)``: the CPU reference shading (``shading.reference.shade``, the scene's lighting as drawn: the cap
+    model at order 4, white 0.8) with the order-4 visibility baked at each pixel's own hit point."""
+    from shlight_addon.blender.lighting_arrays import scene_lighting
+    from shlight_addon.shading import reference
+    dg = bpy.context.evaluated_depsgraph_get()
+    lit = scene_lighting(bpy.context.scene, dg, ORDER, "CAPS").lighting
+    return reference.shade(points["points"], points["normals"], np.full(3, ALBEDO), lit, ORDER,
+                           vis_static=points["vis"])
+
+
+def exact_sun(points, samples=SUN_SAMPLES):
+    """``(P, 3)``: the scene's suns ray traced per pixel (``samples`` uniform directions in each sun's cap of
+    half-angle angle/2, radiance E / (pi sin^2 half), every face a blocker whichever side is hit), white 0.8:
+    the direct sunlight with no SH; against Cycles it shows whether both see the same sun and blockers."""
+    rng = np.random.default_rng(0)
+    p, n, rs = points["points"], points["normals"], points["ray_scene"]
+    origins = (p + n * rs.ray_epsilon()).astype(np.float32)
+    out = np.zeros((len(p), 3))
+    for ob in bpy.context.scene.objects:
+        if ob.type != "LIGHT" or ob.data.type != "SUN" or ob.data.energy == 0.0:
+            continue
+        z = np.array(ob.matrix_world)[:3, 2]
+        z /= np.linalg.norm(z)
+        half = max(0.5 * float(ob.data.angle), 1e-3)
+        a1 = np.cross(z, (1.0, 0.0, 0.0) if abs(z[0]) < 0.9 else (0.0, 1.0, 0.0))
+        a1 /= np.linalg.norm(a1)
+        a2 = np.cross(z, a1)
+        cos_t = 1.0 - rng.random(samples) * (1.0 - np.cos(half))
+        sin_t, phi = np.sqrt(1.0 - cos_t ** 2), 2.0 * np.pi * rng.random(samples)
+        dirs = cos_t[:, None] * z + sin_t[:, None] * (np.cos(phi)[:, None] * a1 + np.sin(phi)[:, None] * a2)
+        acc = np.zeros(len(p))
+        for d in dirs:
+            prim, _t, _b = rs.intersect(origins, np.broadcast_to(d, p.shape).astype(np.float32))
+            acc += np.clip(n @ d, 0.0, None) * (prim < 0)
+        radiance = np.array(ob.data.color[:3]) * ob.data.energy / (np.pi * np.sin(half) ** 2)
+        omega = 2.0 * np.pi * (1.0 - np.cos(half))
+        out += (acc / samples * omega)[:, None] * radiance[None]
+    return ALBEDO / np.pi * out
+
+
+def camera_points(objects):
+    scene = bpy.context.scene
+    view, proj = offscreen.camera_matrices(scene, bpy.context.evaluated_depsgraph_get(), *SIZE)
+    return pixel_points(objects, view, proj)
+
+
+def regions(objects, points, tolerance=0.02):
+    """Pixels by surface kind, from the hit points: ``floor`` (facing up, in the bottom ``tolerance`` of the
+    scene's height), ``walls`` (vertical, within ``tolerance`` of the scene's extent of a side in x or y),
+    ``other`` (furniture, door, ceiling edges, ...)."""
+    lo, hi = fx.world_bounds(objects)
+    ext = hi - lo
+    p, n = points["points"], points["normals"]
+    floor = (n[:, 2] > 0.9) & (p[:, 2] < lo[2] + tolerance * ext[2])
+    side = np.zeros(len(p), bool)
+    for axis in (0, 1):
+        side |= (p[:, axis] < lo[axis] + tolerance * ext[axis]) | (p[:, axis] > hi[axis] - tolerance * ext[axis])
+    walls = ~floor & (np.abs(n[:, 2]) < 0.1) & side
+    return {"floor": floor, "walls": walls, "other": ~floor & ~walls}
+
+
+def error_budget(objects, tmp, samples, cyc, rgba, points, reference=None):
+    """What the error is made of, all lights: ``cycles_noise`` (two seeds' MAE over their mean, and that over
+    sqrt 2: about what Cycles' own noise adds to ``cycles_mae_rel``), ``per_pixel_order4`` (the order-4
+    shading with visibility baked at every pixel's hit point: the error that stays with a perfect per-vertex
+    bake; ``ours_mae_rel_own`` the drawn frame on the same pixels), and per region (:func:`regions`) the share
+    of the drawn frame's error and of the per-pixel one's, and their error over the region's mean pixel."""
+    from demo_reference import noise_floor
+    scene = bpy.context.scene
+    cyc2 = render_cycles(scene, os.path.join(tmp, "seed1.exr"), samples=samples, seed=1)
+    seed_to_seed = noise_floor(cyc, cyc2)
+    oracle = per_pixel_order4(points)
+    idx = points["index"]
+    c = cyc[..., :3].reshape(-1, 3)[idx]
+    keep = cyc[..., 3].reshape(-1)[idx] > 0.999
+    drawn = rgba[..., :3].reshape(-1, 3)[idx]
+    e_drawn, e_px = np.abs(drawn - c).mean(1), np.abs(oracle - c).mean(1)
+    by_region = {}
+    for name, m in regions(objects, points).items():
+        m = m & keep
+        if not m.any():
+            continue
+        mean = max(float(c[m].mean()), 1e-12)
+        by_region[name] = {"pixels": int(m.sum()),
+                           "share_of_error": round(float(e_drawn[m].sum() / e_drawn[keep].sum()), 3),
+                           "mae_rel_own": round(float(e_drawn[m].mean()) / mean, 4),
+                           "per_pixel_order4_share": round(float(e_px[m].sum() / e_px[keep].sum()), 3),
+                           "per_pixel_order4_mae_rel_own": round(float(e_px[m].mean()) / mean, 4)}
+    out = {"cycles_noise": {"seed_to_seed": round(seed_to_seed, 4),
+                            "single_image": round(seed_to_seed / np.sqrt(2.0), 4)},
+           "per_pixel_order4": compare_on_points(oracle, cyc, points, rgba),
+           "by_region": by_region, "pixel_rays": PIXEL_RAYS}
+    if reference is not None:
+        out["per_pixel_order4_vs_reference_samples"] = compare_on_points(oracle, reference, points, rgba)
+    return out
+
+
+def compare_on_points(values, cyc, points, rgba):
+    """``values (P, 3)`` at :func:`pixel_points` against Cycles over the pixels Cycles covers: ``mae_rel_own``
+    and ``bias_own`` (mean signed difference), over the mean Cycles pixel there, and ``ours_mae_rel_own``:
+    the drawn frame on the same pixels."""
+    idx = points["index"]
+    c = cyc[..., :3].reshape(-1, 3)[idx]
+    keep = cyc[..., 3].reshape(-1)[idx] > 0.999
+    mean = max(float(c[keep].mean()), 1e-12)
+    ours_px = rgba[..., :3].reshape(-1, 3)[idx]
+    return {"mae_rel_own": round(float(np.abs(values[keep] - c[keep]).mean()) / mean, 4),
+            "bias_own": round(float((values[keep] - c[keep]).mean()) / mean, 4),
+            "ours_mae_rel_own": round(float(np.abs(ours_px[keep] - c[keep]).mean()) / mean, 4)}
 
 
 def error_by_surface(objects, rgba, depth, cyc, top=5):
@@ -213,7 +367,8 @@ def refined_error(objects, cyc):
 
 
 def vertex_health(objects, rays=64):
-    """Of the baked vertices: the share baked fully blocked (open fraction < 1%) and the share that is buried
+    """Of the baked vertices: the share baked fully blocked (open fraction < 1%; ``fully_blocked_vertices``
+    the front side, around the stored normal, ``fully_blocked_both_sides`` both) and the share that is buried
     (more than half of ``rays`` full-sphere rays from it first hit a back face: inside other geometry, issue 18
     trap 4), measured with Embree on the evaluated meshes."""
     from shlight_addon.bake.ray_engine import RayScene
@@ -225,8 +380,10 @@ def vertex_health(objects, rays=64):
     arrays = [evaluated_mesh_arrays(ob, dg) for ob in objects]
     v, t, _o = concatenate(arrays)
     # the bake's holder: a refined copy (large faces) or the mesh itself
-    dc = np.concatenate([prt_storage.read_visibility(getattr(ob.data, "shl_refined", None) or ob.data)[:, 0]
-                         for ob in objects]) / SQRT_4PI
+    holders = [getattr(ob.data, "shl_refined", None) or ob.data for ob in objects]
+    dc = np.concatenate([prt_storage.read_visibility(h)[:, 0] for h in holders]) / SQRT_4PI
+    back = [prt_storage.read_visibility(h, side="BACK") for h in holders]
+    dc_back = np.concatenate([b[:, 0] for b in back]) / SQRT_4PI if all(b is not None for b in back) else None
     normals = np.concatenate([a.normals for a in arrays])
     scene = RayScene(v, t)
     dirs = fibonacci_sphere(rays)
@@ -235,8 +392,12 @@ def vertex_health(objects, rays=64):
         p = v[lo:lo + 4096] + 1e-4 * float(np.ptp(v, axis=0).max()) * normals[lo:lo + 4096]
         _prim, _t, back = scene.intersect(np.repeat(p, rays, 0), np.tile(dirs, (len(p), 1)))
         buried += int((back.reshape(len(p), rays).mean(1) > 0.5).sum())
-    return {"fully_blocked_vertices": round(float(np.mean(dc < 0.01)), 4),
-            "buried_vertices": round(buried / max(len(v), 1), 4)}
+    out = {"fully_blocked_vertices": round(float(np.mean(dc < 0.01)), 4),
+           "buried_vertices": round(buried / max(len(v), 1), 4)}
+    if dc_back is not None:
+        # both hemispheres closed: a point no side of which sees out (inside solids, cavities, contacts)
+        out["fully_blocked_both_sides"] = round(float(np.mean((dc < 0.01) & (dc_back < 0.01))), 4)
+    return out
 
 
 def scale_warning():
@@ -289,7 +450,7 @@ def flipped(objects, cyc):
     return round(mae_rel(frgba, fdepth, cyc)[0], 4), round(bake_s, 2)
 
 
-def run_scene(name, tmp, samples):
+def run_scene(name, tmp, samples, reference_samples=0):
     """As imported; where the bake warns that the scene is mis-scaled, again at the Unit Scale the scene's own
     notes state (else the one the warning suggests): the top-level figures are the ones the user ends up with,
     ``as_imported`` the first ones. Cycles ignores the Unit Scale (sun and sky only in the shared scenes), so
@@ -310,6 +471,11 @@ def run_scene(name, tmp, samples):
     t_c = time.perf_counter()
     cyc = render_cycles(scene, os.path.join(tmp, "%s.exr" % name), samples=samples, seed=0)
     cycles_s = time.perf_counter() - t_c
+    reference = None
+    if reference_samples:
+        t_r = time.perf_counter()
+        reference = render_cycles(scene, os.path.join(tmp, "%s_ref.exr" % name), samples=reference_samples, seed=2)
+        reference_s = time.perf_counter() - t_r
     first, rgba, depth, mean = measure(objects, cyc)
     common = {"cycles_s": round(cycles_s, 1), "vertices": int(sum(len(o.data.vertices) for o in objects)),
               "triangles": int(sum(sum(len(p.vertices) - 2 for p in o.data.polygons) for o in objects)),
@@ -326,9 +492,18 @@ def run_scene(name, tmp, samples):
         fixed, rgba, depth, mean = measure(objects, cyc)
         out.update(fixed)
     out.update(common)
+    if reference is not None:
+        # the same frame against a Cycles render of many samples: how much of cycles_mae_rel is the
+        # 64-sample reference's own noise (cycles_noise_mae_rel: the 64-sample image against this one)
+        out["vs_reference_samples"] = {
+            "samples": reference_samples, "cycles_s": round(reference_s, 1),
+            "cycles_mae_rel": round(mae_rel(rgba, depth, reference)[0], 4),
+            "cycles_noise_mae_rel": round(mae_rel(cyc, depth, reference)[0], 4)}
     if out["cycles_mae_rel"] > TARGET:
         out["error_by_surface"], out["error_by_facing"] = error_by_surface(objects, rgba, depth, cyc)
-        out["error_by_light"] = error_by_light(tmp, samples, mean)
+        points = camera_points(objects)
+        out["error_by_light"] = error_by_light(tmp, samples, mean, points)
+        out["error_budget"] = error_budget(objects, tmp, samples, cyc, rgba, points, reference)
         out["refined"] = refined_error(objects, cyc)
     flip_half(objects)
     out["flipped_mae_rel"], out["flipped_bake_s"] = flipped(objects, cyc)
@@ -343,6 +518,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenes", default="")
     ap.add_argument("--samples", type=int, default=64)
+    ap.add_argument("--reference-samples", type=int, default=0,
+                    help="also compare against a Cycles render of this many samples (0: off)")
     args = ap.parse_args()
     _init_gpu()
     names = [s for s in args.scenes.split(",") if s] or scene_names()
@@ -352,7 +529,7 @@ def main():
     try:
         with tempfile.TemporaryDirectory() as tmp:
             for name in names:
-                results[name] = run_scene(name, tmp, args.samples)
+                results[name] = run_scene(name, tmp, args.samples, args.reference_samples)
                 print("bench_scenes: %s %s" % (name, json.dumps(results[name])), file=sys.stderr)
     finally:
         os.dup2(saved, 1)
