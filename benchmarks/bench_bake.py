@@ -284,6 +284,10 @@ class RecordingScene:
         self.first_hit_rays.append(self._copy(origins, dirs))
         return self.scene.hit_backface_batch(origins, dirs)
 
+    def first_hits_batch(self, origins, dirs):
+        self.first_hit_rays.append(self._copy(origins, dirs))
+        return self.scene.first_hits_batch(origins, dirs)
+
     def intersect(self, origins, dirs):
         n, b = len(origins), self.scene.batch
         self.first_hit_rays += [self._copy(origins[i:i + b], dirs[i:i + b]) for i in range(0, n, b)]

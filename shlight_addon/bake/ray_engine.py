@@ -374,6 +374,22 @@ class RayScene:
         prim_out = np.where(hit, self.face_index[np.maximum(prim, 0)], -1)
         return prim_out, t, back
 
+    def first_hits_batch(self, origins, dirs):
+        """First hits of one batch in Embree's own terms: ``(prim (N,) int32, tfar (N,) float32, backface (N,)
+        bool)``. ``prim`` indexes :attr:`faces` (Embree's faces; ``face_index[prim]`` is the input face), -1 on a
+        miss, where ``tfar`` is Embree's far limit (1e37); a back face is ``dot(Ng, dir) > 0`` in float32.
+        float32 ``(N, 3)`` inputs go to Embree as they are, any row stride (no copy).
+        """
+        o, d = _rays32(origins), _rays32(dirs)
+        if not self.committed:
+            self.commit()
+        if o.shape[0] == 0:
+            return np.zeros(0, np.int32), np.zeros(0, np.float32), np.zeros(0, bool)
+        r = self._scene.run(o, d, output=1)
+        ng = np.asarray(r["Ng"])
+        back = (ng[:, 0] * d[:, 0] + ng[:, 1] * d[:, 1] + ng[:, 2] * d[:, 2]) > 0.0    # Ng = 0 on a miss
+        return np.asarray(r["primID"]), np.asarray(r["tfar"]), back
+
     def hit_backface_batch(self, origins, dirs):
         """First hits of one batch, classified only: ``(hit (N,) bool, backface (N,) bool)``.
 

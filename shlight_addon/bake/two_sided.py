@@ -30,8 +30,8 @@ from math import pi
 import numpy as np
 
 from ..errors import InvalidGeometryError
-from ..sh.sampling import GOLDEN_ANGLE, frame_from_normal
 from .ray_engine import thread_pool
+from .validity_rays import hemisphere_local, side_fractions
 from .visibility_bake import POOL_SIZE, VisibilityBake, run_steps
 
 #: a side is buried when more than this fraction of its validity rays first hit a back face
@@ -211,14 +211,6 @@ def mesh_edges(triangles, n_vertices):
     return np.stack([key // int(n_vertices), key % int(n_vertices)], axis=1)
 
 
-def _hemisphere_local(n):
-    i = np.arange(int(n), dtype=np.float64)
-    z = 1.0 - (i + 0.5) / n
-    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
-    phi = GOLDEN_ANGLE * i
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
-
-
 def side_validity(ray_scene, points, axes, rays=VALIDITY_RAYS, threshold=BACKFACE_THRESHOLD, closed=None,
                   candidates=None, contact_distance=None):
     """``(front_ok (V,) bool, back_ok (V,) bool, front_back_fraction, back_back_fraction)``; with
@@ -234,34 +226,16 @@ def side_validity(ray_scene, points, axes, rays=VALIDITY_RAYS, threshold=BACKFAC
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     a = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
     nv = len(p)
-    local = _hemisphere_local(rays)
-    eps = ray_scene.ray_epsilon()
+    local = hemisphere_local(rays)
     frac = np.zeros((2, nv))
     near = np.zeros((2, nv))
     reach = None if contact_distance is None else np.asarray(contact_distance, dtype=np.float64).reshape(nv)
     cand = np.ones((2, nv), bool) if candidates is None else np.asarray(candidates, bool).reshape(2, nv)
+    closed_faces = None if closed is None else np.asarray(closed, bool)[ray_scene.face_index]   # Embree's faces
 
     def work(k, idx):
-        sign = 1.0 if k == 0 else -1.0
-        frames = frame_from_normal(a[idx])                                       # (C, 3, 3)
-        twist = GOLDEN_ANGLE * idx
-        c, s = np.cos(twist), np.sin(twist)
-        lx = local[None, :, 0] * c[:, None] - local[None, :, 1] * s[:, None]
-        ly = local[None, :, 0] * s[:, None] + local[None, :, 1] * c[:, None]
-        loc = np.stack([lx, ly, np.broadcast_to(local[None, :, 2], lx.shape)], axis=2)  # (C, R, 3)
-        dirs = np.einsum("vij,vrj->vri", frames, loc)
-        o32 = np.repeat(p[idx] + sign * eps * a[idx], rays, axis=0).astype(np.float32)
-        d32 = (sign * dirs).reshape(-1, 3).astype(np.float32)
-        close = None
-        if closed is None and reach is None:
-            _, back = ray_scene.hit_backface_batch(o32, d32)
-        else:
-            prim, t, back = ray_scene.intersect_batch(o32, d32)
-            if closed is not None:
-                back &= closed[np.maximum(prim, 0)]
-            if reach is not None:
-                close = (t.reshape(len(idx), rays) < reach[idx, None]).mean(axis=1)
-        return k, idx, back.reshape(len(idx), rays).mean(axis=1), close
+        back, close = side_fractions(ray_scene, p, a, idx, 1.0 if k == 0 else -1.0, local, closed_faces, reach)
+        return k, idx, back, close
 
     jobs = []
     for k in (0, 1):
