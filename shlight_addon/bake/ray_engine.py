@@ -64,20 +64,36 @@ class single_threaded_blas:
 
     The bake workers already keep every core busy; a BLAS call that spawns its own threads inside a
     worker oversubscribes them (measured on the bunny bake core: 0.88 -> 0.93 of raw Embree throughput).
-    Process-wide while active, so it is held only for the duration of a bake.
+    Process-wide while active, so it is held only for the duration of a bake. Holders may overlap (two
+    bakes driven from two threads, or generators stepped in turn): the first to enter saves the thread
+    count, the last to leave restores it.
     """
+    _lock = threading.Lock()
+    _holders = 0
+    _saved = None
 
     def __enter__(self):
         blas = _openblas()
-        self._saved = None
-        if blas is not None:
-            self._saved = int(blas[0]())
-            blas[1](1)
+        if blas is None:
+            return self
+        cls = type(self)
+        with cls._lock:
+            if cls._holders == 0:
+                cls._saved = int(blas[0]())
+                blas[1](1)
+            cls._holders += 1
         return self
 
     def __exit__(self, *exc):
-        if self._saved is not None:
-            _openblas()[1](self._saved)
+        blas = _openblas()
+        if blas is None:
+            return False
+        cls = type(self)
+        with cls._lock:
+            cls._holders -= 1
+            if cls._holders == 0 and cls._saved is not None:
+                blas[1](cls._saved)
+                cls._saved = None
         return False
 
 

@@ -13,6 +13,7 @@ baked by the same two-sided code path.
 Pure numpy + embreex (no bpy); :meth:`RefinedTwoSidedBake.steps` yields the fraction done, like
 :class:`.two_sided.TwoSidedBake`, so a job shows progress and Esc closes it.
 """
+import threading
 from concurrent.futures import ThreadPoolExecutor, wait
 from math import pi
 
@@ -33,23 +34,61 @@ def _helper_thread():
     return _helper
 
 
-def _together(gens):
-    """Step several bake generators in turn (their chunks then share the worker queue); yields the mean fraction.
-    All are closed at the end or on close."""
-    fracs = [0.0] * len(gens)
-    live = list(range(len(gens)))
+class _Background:
+    """Drive a bake generator to its end on a thread of its own, so that its work between tracing (a
+    :class:`.two_sided.TwoSidedBake`'s buried-side test and fit, which do not yield) runs while the caller's
+    bake keeps the worker queue full. ``frac``: the fraction it last yielded. :meth:`close` stops it at its
+    next step (the generator is closed there, cancelling its pending chunks) and waits; an exception it
+    raised is re-raised by :meth:`result`."""
+
+    def __init__(self, gen):
+        self.gen, self.frac, self.error = gen, 0.0, None
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="shlight-refine-base", daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        try:
+            for frac in self.gen:
+                self.frac = frac
+                if self._stop.is_set():
+                    break
+        except BaseException as exc:        # handed to the caller's thread by result()
+            self.error = exc
+        finally:
+            self.gen.close()
+
+    def running(self):
+        return self.thread.is_alive()
+
+    def close(self):
+        self._stop.set()
+        self.thread.join()
+
+    def result(self):
+        self.thread.join()
+        if self.error is not None:
+            raise self.error
+
+
+def _alongside(gen, background):
+    """Step ``gen`` (None: nothing) on this thread while ``background`` (:class:`_Background`) runs; yields the
+    mean fraction of the two until both are done (waiting in 50 ms steps, so that a caller can still cancel).
+    Closing stops both."""
     try:
-        while live:
-            for i in list(live):
-                try:
-                    fracs[i] = next(gens[i])
-                except StopIteration:
-                    live.remove(i)
-                    fracs[i] = 1.0
-            yield sum(fracs) / len(fracs)
+        done = 0.0 if gen is not None else None
+        if gen is not None:
+            for done in gen:
+                yield 0.5 * (done + background.frac)
+            done = 1.0
+        while background.running():
+            background.thread.join(0.05)
+            yield background.frac if done is None else 0.5 * (1.0 + background.frac)
     finally:
-        for g in gens:
-            g.close()
+        if gen is not None:
+            gen.close()
+        background.close()
+    background.result()
 
 
 class _LevelBake:
@@ -195,7 +234,8 @@ class RefinedTwoSidedBake:
         # value on both halves of its edge: it takes its ends' mean, as a buried one does
         reach = CONTACT_FRACTION * self.options.min_edge
         early = (_LevelBake(self, *first, contact_reach=np.full(len(first[0]), reach)) if len(first[0]) else None)
-        for frac in _together([base.steps()] + ([early.steps()] if early is not None else [])):
+        # the vertices' bake on a thread of its own: its buried-side test and fit run while the first level traces
+        for frac in _alongside(early.steps() if early is not None else None, _Background(base.steps())):
             yield share * frac
         if not base.finished or (early is not None and not early.finished):
             return
