@@ -14,25 +14,17 @@ Pure numpy + embreex (no bpy); :meth:`RefinedTwoSidedBake.steps` yields the frac
 :class:`.two_sided.TwoSidedBake`, so a job shows progress and Esc closes it.
 """
 import threading
-from concurrent.futures import ThreadPoolExecutor, wait
+from concurrent.futures import wait
 from math import pi
 
 import numpy as np
 
 from .refine import RefineOptions, first_points, refine_steps
+from .ray_engine import thread_pool
 from .two_sided import (BACKFACE_THRESHOLD, CONTACT_FRACTION, CONTACT_SHARE, SCREEN_VISIBLE, VALIDITY_RAYS,
-                        TwoSidedBake, mesh_edges, side_validity, vertex_axes)
+                        TwoSidedBake, mesh_edges, vertex_axes)
+from .validity_rays import hemisphere_local, side_fractions
 from .visibility_bake import POOL_SIZE, VisibilityBake
-
-_helper = None      # one thread that hands buried-side tests to the shared ray workers (it only waits on them)
-
-
-def _helper_thread():
-    global _helper
-    if _helper is None:
-        _helper = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shlight-refine")
-    return _helper
-
 
 class _Background:
     """Drive a bake generator to its end on a thread of its own, so that its work between tracing (a
@@ -122,14 +114,17 @@ class _LevelBake:
         self.finished = False
 
     def _test(self, rows):
+        """The buried-side (and contact) test of ``rows``, on a ray worker: what :func:`.two_sided.side_validity`
+        does for these sides alone (the twist of each side's directions by its place among ``rows``)."""
         sign = np.where(rows < self.offset, 1.0, -1.0)[:, None]
         idx = np.where(rows < self.offset, rows, rows - self.offset)
-        only_front = np.stack([np.ones(len(rows), bool), np.zeros(len(rows), bool)])
+        axes = sign * self.axes[idx]
         reach = None if self.reach is None else self.reach[idx]
-        found = side_validity(self.owner.scene, self.points[idx], sign * self.axes[idx], VALIDITY_RAYS,
-                              BACKFACE_THRESHOLD, self.owner.closed, only_front, contact_distance=reach)
-        near = found[4][0] > CONTACT_SHARE if reach is not None else np.zeros(len(rows), bool)
-        return rows, found[0], near
+        back, close = side_fractions(self.owner.scene, self.points[idx], axes, np.arange(len(rows)), 1.0,
+                                     self.owner.validity_local, self.owner.closed_faces, reach)
+        ok = (back <= BACKFACE_THRESHOLD) & (np.linalg.norm(axes, axis=1) > 0.5)
+        near = close > CONTACT_SHARE if reach is not None else np.zeros(len(rows), bool)
+        return rows, ok, near
 
     def steps(self):
         jobs = []
@@ -140,7 +135,7 @@ class _LevelBake:
             rows = rows[(rows < len(self.points)) | (rows >= self.offset)]     # not the gap
             if len(rows):
                 self.validity_traced += len(rows) * VALIDITY_RAYS
-                jobs.append(_helper_thread().submit(self._test, rows))
+                jobs.append(thread_pool().submit(self._test, rows))
 
         gen = self.vis.steps(on_chunk=screen)
         try:
@@ -210,6 +205,9 @@ class RefinedTwoSidedBake:
         self.triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
         self.order, self.rays, self.seed, self.pool, self.closed = int(order), int(rays), int(seed), pool, closed
         self.options = options
+        #: the buried-side test's directions about +Z, and ``closed`` over the ray scene's Embree faces
+        self.validity_local = hemisphere_local(VALIDITY_RAYS)
+        self.closed_faces = None if closed is None else np.asarray(closed, bool)[ray_scene.face_index]
         self.result = self.front = self.back = self.axes = None
         self.rays_traced = 0
         self.first_hit_traced = 0
