@@ -81,15 +81,16 @@ def test_cancel_during_the_vertices_bake_stops_its_thread_and_restores_blas():
     scene = RayScene(verts, tris)
     blas = ray_engine._openblas()
     before = int(blas[0]()) if blas else None
-    bake = _bake(scene, floor_v, floor_t, closed)
-    steps = bake.steps()
-    next(steps)
-    assert any(t.name == "shlight-refine-base" for t in threading.enumerate())
-    steps.close()
-    assert not any(t.name == "shlight-refine-base" and t.is_alive() for t in threading.enumerate())
-    assert not bake.finished and bake.result is None
-    if blas:
-        assert int(blas[0]()) == before
+    for k in (1, 2, 4, 8):                          # closed after k steps: during the vertices' bake, then later
+        bake = _bake(scene, floor_v, floor_t, closed)
+        steps = bake.steps()
+        for _ in range(k):
+            next(steps)
+        steps.close()
+        assert not any(t.name == "shlight-refine-base" and t.is_alive() for t in threading.enumerate())
+        assert not bake.finished and bake.result is None
+        if blas:
+            assert int(blas[0]()) == before
 
 
 def test_overlapping_single_threaded_blas_holders_restore_once():
