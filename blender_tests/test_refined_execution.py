@@ -105,3 +105,14 @@ def test_overlapping_single_threaded_blas_holders_restore_once():
     assert int(blas[0]()) == 1
     second.__exit__(None, None, None)
     assert int(blas[0]()) == before
+
+
+def test_a_mesh_without_long_edges_bakes_on_the_vertices_thread_alone():
+    v = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0.0]])
+    t = np.array([[0, 1, 2]])
+    bake = RefinedTwoSidedBake(RayScene(v, t), v, np.tile([0, 0, 1.0], (3, 1)), t, 4, 64, 0, options=RefineOptions())
+    fractions = list(bake.steps())
+    assert bake.finished and fractions[-1] == 1.0 and fractions == sorted(fractions)
+    assert len(bake.result.points) == 3                              # nothing refined
+    np.testing.assert_allclose(bake.front[:, 0], sqrt(pi), rtol=1e-5)   # a lone triangle: open on both sides
+    np.testing.assert_allclose(bake.back[:, 0], sqrt(pi), rtol=1e-5)
