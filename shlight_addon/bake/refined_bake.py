@@ -26,6 +26,7 @@ from .two_sided import (BACKFACE_THRESHOLD, CONTACT_FRACTION, CONTACT_SHARE, SCR
 from .validity_rays import hemisphere_local, side_fractions
 from .visibility_bake import POOL_SIZE, VisibilityBake
 
+
 class _Background:
     """Drive a bake generator to its end on a thread of its own, so that its work between tracing (a
     :class:`.two_sided.TwoSidedBake`'s buried-side test and fit, which do not yield) runs while the caller's
