@@ -10,6 +10,10 @@ baked by the same two-sided code path.
   the visible surface or filled along the mesh edges); a new point's side found buried takes the mean of its
   edge ends' same side (the fill rule over its two neighbours).
 
+Execution (what runs where; it changes no ray): the vertices' :class:`.two_sided.TwoSidedBake` is driven on a
+thread of its own while the caller's thread drives the first level (both feed the one ray-worker queue), and
+every level chunk's buried-side test is a ray-worker task (:mod:`.validity_rays`).
+
 Pure numpy + embreex (no bpy); :meth:`RefinedTwoSidedBake.steps` yields the fraction done, like
 :class:`.two_sided.TwoSidedBake`, so a job shows progress and Esc closes it.
 """
@@ -87,8 +91,9 @@ def _alongside(gen, background):
 class _LevelBake:
     """Both sides of one level's new points in one visibility pipeline (rows ``0..n-1`` the side around the axis,
     ``offset..offset+n-1`` the other), with the buried-side test of each finished chunk's screened sides
-    (:func:`.two_sided.side_validity`, the :class:`.two_sided.TwoSidedBake` screen ``DC < SCREEN_VISIBLE``) handed
-    to the workers while later chunks trace: no wait between the sides, nor between tracing and the test.
+    (:func:`.two_sided.side_validity`'s test, the :class:`.two_sided.TwoSidedBake` screen ``DC < SCREEN_VISIBLE``)
+    one ray-worker task per chunk while later chunks trace: no wait between the sides, nor between tracing and
+    the test.
     After :meth:`steps`: ``front``/``back (n, K)``, ``front_ok``/``back_ok (n,)``, ``rays_traced``,
     ``validity_traced``, ``finished``."""
 
