@@ -64,20 +64,36 @@ class single_threaded_blas:
 
     The bake workers already keep every core busy; a BLAS call that spawns its own threads inside a
     worker oversubscribes them (measured on the bunny bake core: 0.88 -> 0.93 of raw Embree throughput).
-    Process-wide while active, so it is held only for the duration of a bake.
+    Process-wide while active, so it is held only for the duration of a bake. Holders may overlap (two
+    bakes driven from two threads, or generators stepped in turn): the first to enter saves the thread
+    count, the last to leave restores it.
     """
+    _lock = threading.Lock()
+    _holders = 0
+    _saved = None
 
     def __enter__(self):
         blas = _openblas()
-        self._saved = None
-        if blas is not None:
-            self._saved = int(blas[0]())
-            blas[1](1)
+        if blas is None:
+            return self
+        cls = type(self)
+        with cls._lock:
+            if cls._holders == 0:
+                cls._saved = int(blas[0]())
+                blas[1](1)
+            cls._holders += 1
         return self
 
     def __exit__(self, *exc):
-        if self._saved is not None:
-            _openblas()[1](self._saved)
+        blas = _openblas()
+        if blas is None:
+            return False
+        cls = type(self)
+        with cls._lock:
+            cls._holders -= 1
+            if cls._holders == 0 and cls._saved is not None:
+                blas[1](cls._saved)
+                cls._saved = None
         return False
 
 
@@ -373,6 +389,22 @@ class RayScene:
         back = hit & (np.einsum("ij,ij->i", np.asarray(r["Ng"], dtype=np.float64), d) > 0.0)
         prim_out = np.where(hit, self.face_index[np.maximum(prim, 0)], -1)
         return prim_out, t, back
+
+    def first_hits_batch(self, origins, dirs):
+        """First hits of one batch in Embree's own terms: ``(prim (N,) int32, tfar (N,) float32, backface (N,)
+        bool)``. ``prim`` indexes :attr:`faces` (Embree's faces; ``face_index[prim]`` is the input face), -1 on a
+        miss, where ``tfar`` is Embree's far limit (1e37); a back face is ``dot(Ng, dir) > 0`` in float32.
+        float32 ``(N, 3)`` inputs go to Embree as they are, any row stride (no copy).
+        """
+        o, d = _rays32(origins), _rays32(dirs)
+        if not self.committed:
+            self.commit()
+        if o.shape[0] == 0:
+            return np.zeros(0, np.int32), np.zeros(0, np.float32), np.zeros(0, bool)
+        r = self._scene.run(o, d, output=1)
+        ng = np.asarray(r["Ng"])
+        back = (ng[:, 0] * d[:, 0] + ng[:, 1] * d[:, 1] + ng[:, 2] * d[:, 2]) > 0.0    # Ng = 0 on a miss
+        return np.asarray(r["primID"]), np.asarray(r["tfar"]), back
 
     def hit_backface_batch(self, origins, dirs):
         """First hits of one batch, classified only: ``(hit (N,) bool, backface (N,) bool)``.

@@ -10,53 +10,90 @@ baked by the same two-sided code path.
   the visible surface or filled along the mesh edges); a new point's side found buried takes the mean of its
   edge ends' same side (the fill rule over its two neighbours).
 
+Execution (what runs where; it changes no ray): the vertices' :class:`.two_sided.TwoSidedBake` is driven on a
+thread of its own while the caller's thread drives the first level (both feed the one ray-worker queue), and
+every level chunk's buried-side test is a ray-worker task (:mod:`.validity_rays`).
+
 Pure numpy + embreex (no bpy); :meth:`RefinedTwoSidedBake.steps` yields the fraction done, like
 :class:`.two_sided.TwoSidedBake`, so a job shows progress and Esc closes it.
 """
-from concurrent.futures import ThreadPoolExecutor, wait
+import threading
+from concurrent.futures import wait
 from math import pi
 
 import numpy as np
 
 from .refine import RefineOptions, first_points, refine_steps
+from .ray_engine import thread_pool
 from .two_sided import (BACKFACE_THRESHOLD, CONTACT_FRACTION, CONTACT_SHARE, SCREEN_VISIBLE, VALIDITY_RAYS,
-                        TwoSidedBake, mesh_edges, side_validity, vertex_axes)
+                        TwoSidedBake, mesh_edges, vertex_axes)
+from .validity_rays import hemisphere_local, side_fractions
 from .visibility_bake import POOL_SIZE, VisibilityBake
 
-_helper = None      # one thread that hands buried-side tests to the shared ray workers (it only waits on them)
+
+class _Background:
+    """Drive a bake generator to its end on a thread of its own, so that its work between tracing (a
+    :class:`.two_sided.TwoSidedBake`'s buried-side test and fit, which do not yield) runs while the caller's
+    bake keeps the worker queue full. ``frac``: the fraction it last yielded. :meth:`close` stops it at its
+    next step (the generator is closed there, cancelling its pending chunks) and waits; an exception it
+    raised is re-raised by :meth:`result`."""
+
+    def __init__(self, gen):
+        self.gen, self.frac, self.error = gen, 0.0, None
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="shlight-refine-base", daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        try:
+            for frac in self.gen:
+                self.frac = frac
+                if self._stop.is_set():
+                    break
+        except BaseException as exc:        # handed to the caller's thread by result()
+            self.error = exc
+        finally:
+            self.gen.close()
+
+    def running(self):
+        return self.thread.is_alive()
+
+    def close(self):
+        self._stop.set()
+        self.thread.join()
+
+    def result(self):
+        self.thread.join()
+        if self.error is not None:
+            raise self.error
 
 
-def _helper_thread():
-    global _helper
-    if _helper is None:
-        _helper = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shlight-refine")
-    return _helper
-
-
-def _together(gens):
-    """Step several bake generators in turn (their chunks then share the worker queue); yields the mean fraction.
-    All are closed at the end or on close."""
-    fracs = [0.0] * len(gens)
-    live = list(range(len(gens)))
+def _alongside(gen, background):
+    """Step ``gen`` (None: nothing) on this thread while ``background`` (:class:`_Background`) runs; yields the
+    mean fraction of the two until both are done (waiting in 50 ms steps, so that a caller can still cancel).
+    Closing stops both."""
     try:
-        while live:
-            for i in list(live):
-                try:
-                    fracs[i] = next(gens[i])
-                except StopIteration:
-                    live.remove(i)
-                    fracs[i] = 1.0
-            yield sum(fracs) / len(fracs)
+        done = 0.0 if gen is not None else None
+        if gen is not None:
+            for done in gen:
+                yield 0.5 * (done + background.frac)
+            done = 1.0
+        while background.running():
+            background.thread.join(0.05)
+            yield background.frac if done is None else 0.5 * (1.0 + background.frac)
     finally:
-        for g in gens:
-            g.close()
+        if gen is not None:
+            gen.close()
+        background.close()
+    background.result()
 
 
 class _LevelBake:
     """Both sides of one level's new points in one visibility pipeline (rows ``0..n-1`` the side around the axis,
     ``offset..offset+n-1`` the other), with the buried-side test of each finished chunk's screened sides
-    (:func:`.two_sided.side_validity`, the :class:`.two_sided.TwoSidedBake` screen ``DC < SCREEN_VISIBLE``) handed
-    to the workers while later chunks trace: no wait between the sides, nor between tracing and the test.
+    (:func:`.two_sided.side_validity`'s test, the :class:`.two_sided.TwoSidedBake` screen ``DC < SCREEN_VISIBLE``)
+    one ray-worker task per chunk while later chunks trace: no wait between the sides, nor between tracing and
+    the test.
     After :meth:`steps`: ``front``/``back (n, K)``, ``front_ok``/``back_ok (n,)``, ``rays_traced``,
     ``validity_traced``, ``finished``."""
 
@@ -83,14 +120,17 @@ class _LevelBake:
         self.finished = False
 
     def _test(self, rows):
+        """The buried-side (and contact) test of ``rows``, on a ray worker: what :func:`.two_sided.side_validity`
+        does for these sides alone (the twist of each side's directions by its place among ``rows``)."""
         sign = np.where(rows < self.offset, 1.0, -1.0)[:, None]
         idx = np.where(rows < self.offset, rows, rows - self.offset)
-        only_front = np.stack([np.ones(len(rows), bool), np.zeros(len(rows), bool)])
+        axes = sign * self.axes[idx]
         reach = None if self.reach is None else self.reach[idx]
-        found = side_validity(self.owner.scene, self.points[idx], sign * self.axes[idx], VALIDITY_RAYS,
-                              BACKFACE_THRESHOLD, self.owner.closed, only_front, contact_distance=reach)
-        near = found[4][0] > CONTACT_SHARE if reach is not None else np.zeros(len(rows), bool)
-        return rows, found[0], near
+        back, close = side_fractions(self.owner.scene, self.points[idx], axes, np.arange(len(rows)), 1.0,
+                                     self.owner.validity_local, self.owner.closed_faces, reach)
+        ok = (back <= BACKFACE_THRESHOLD) & (np.linalg.norm(axes, axis=1) > 0.5)
+        near = close > CONTACT_SHARE if reach is not None else np.zeros(len(rows), bool)
+        return rows, ok, near
 
     def steps(self):
         jobs = []
@@ -101,7 +141,7 @@ class _LevelBake:
             rows = rows[(rows < len(self.points)) | (rows >= self.offset)]     # not the gap
             if len(rows):
                 self.validity_traced += len(rows) * VALIDITY_RAYS
-                jobs.append(_helper_thread().submit(self._test, rows))
+                jobs.append(thread_pool().submit(self._test, rows))
 
         gen = self.vis.steps(on_chunk=screen)
         try:
@@ -171,6 +211,9 @@ class RefinedTwoSidedBake:
         self.triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
         self.order, self.rays, self.seed, self.pool, self.closed = int(order), int(rays), int(seed), pool, closed
         self.options = options
+        #: the buried-side test's directions about +Z, and ``closed`` over the ray scene's Embree faces
+        self.validity_local = hemisphere_local(VALIDITY_RAYS)
+        self.closed_faces = None if closed is None else np.asarray(closed, bool)[ray_scene.face_index]
         self.result = self.front = self.back = self.axes = None
         self.rays_traced = 0
         self.first_hit_traced = 0
@@ -195,7 +238,8 @@ class RefinedTwoSidedBake:
         # value on both halves of its edge: it takes its ends' mean, as a buried one does
         reach = CONTACT_FRACTION * self.options.min_edge
         early = (_LevelBake(self, *first, contact_reach=np.full(len(first[0]), reach)) if len(first[0]) else None)
-        for frac in _together([base.steps()] + ([early.steps()] if early is not None else [])):
+        # the vertices' bake on a thread of its own: its buried-side test and fit run while the first level traces
+        for frac in _alongside(early.steps() if early is not None else None, _Background(base.steps())):
             yield share * frac
         if not base.finished or (early is not None and not early.finished):
             return
