@@ -18,6 +18,8 @@ from test_invariance_shared_mesh import _holodeck_with_crates
 pytestmark = pytest.mark.skipif(not embree_status()[0], reason="embreex missing")
 
 LIMIT = 0.01
+#: the refined variant's split tolerance (the default 0.06 splits none of the crate's 0.23 m edges)
+TOLERANCE = 0.02
 
 
 @pytest.mark.parametrize("scene_name", ["demo_room", "holodeck"])
@@ -37,3 +39,56 @@ def test_collection_instance_invariance(scene_name):
     print("%s: caster -> collection instance %.4f; caster removed %.4f" % (scene_name, d, d_gone))
     assert d < LIMIT, d
     assert d_gone > 2 * LIMIT, d_gone
+
+
+@pytest.mark.parametrize("scene_name", ["demo_room", "holodeck"])
+def test_collection_instance_invariance_with_the_crate_refined(scene_name):
+    """The same with Refine All Meshes on, so the crate (3 x 3 quads a side, no edge over Max Edge) is baked on a
+    refined copy where its shadows vary, as an object and again as an instance: the instance's refined copy
+    (``instance_storage`` entry ``refined``, more vertices than the crate's mesh) gives the same frame as the
+    object's. The tolerance is lowered so that the crate is split (the default splits none of its edges); the shared
+    scene is set to centimetres, as the bake's unit warning asks."""
+    from shlight_addon.blender import prt_refined
+    from shlight_addon.blender.instance_storage import KEY
+    crates = demo_room()[1] if scene_name == "demo_room" else _holodeck_with_crates()
+    scene = bpy.context.scene
+    if scene_name == "holodeck":
+        scene.unit_settings.scale_length = 0.01      # modelled in centimetres (the bake's warning says so)
+    scene.shl_refine.all_meshes = True
+    scene.shl_refine.tolerance = TOLERANCE
+    bake_scene()
+    crate = crates[1]                                # 5 cm (15 cm) from a wall: its shadows vary on its faces
+    object_copy = prt_refined.drawn_copy(crate)
+    assert object_copy is not None and _levels(object_copy) >= 1
+    before, _ = render()
+    empty = to_collection_instance(crate)
+    bake_scene()
+    entries = list((empty.get(KEY) or {}).values())
+    assert len(entries) == 1 and entries[0].get("refined") is not None, entries
+    inst_copy = entries[0]["refined"]
+    assert _levels(inst_copy) >= 1 and len(inst_copy.vertices) > _corner_split_count(crate)
+    after, report = render()
+    empty.hide_viewport = True
+    bpy.context.view_layer.update()
+    bake_scene()
+    gone, _ = render()
+    d, d_gone = rel_diff(before, after), rel_diff(before, gone)
+    print("%s, refined: caster -> collection instance %.4f; caster removed %.4f; crate copy %d vertices as an "
+          "object, %d as an instance (mesh %d)" % (scene_name, d, d_gone, len(object_copy.vertices),
+                                                  len(inst_copy.vertices), len(crate.data.vertices)))
+    assert d < LIMIT, d
+    assert d_gone > 2 * LIMIT, d_gone
+
+
+def _levels(copy):
+    from shlight_addon.blender import prt_storage
+    return int((prt_storage.read_meta(copy) or {}).get("levels", 0))
+
+
+def _corner_split_count(ob):
+    """Vertices of ``ob``'s mesh split at corners whose normals differ (what a refined copy starts from)."""
+    import numpy as np
+    mesh = ob.data
+    mesh.calc_loop_triangles()
+    keys = {(lt.vertices[k], tuple(np.round(lt.split_normals[k], 4))) for lt in mesh.loop_triangles for k in range(3)}
+    return len(keys)

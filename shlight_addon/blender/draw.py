@@ -28,7 +28,8 @@ from ..shading import tile_cull
 from ..shading.reference import SphereSet
 from ..small_linalg import det3
 from . import frame_cache, gpu_cull, gpu_resources, gpu_skinning, lighting_arrays, receiver_cache, shader_variants
-from .instance_storage import read_instance_bake
+from . import instance_copies
+from .instance_storage import read_instance_bake, read_refined_instance
 from .ops_spheres import read_blockers
 from .roles import resolved_role
 from .scene_arrays import culls_back_faces, instance_receivers, matrix_to_numpy
@@ -378,10 +379,16 @@ def _add_instance_items(depsgraph, order, report, volumes, first_id, items, unit
         if entry is None:
             continue
         holder_ob = bpy.data.objects.get(holder)
+        static = holder_ob is not None and resolved_role(orig) == "STATIC"
+        copy, bake_id = (read_refined_instance(holder_ob, key, order, len(ob.data.vertices), model) if static
+                         else (None, ""))
         sides, why = (read_instance_bake(holder_ob, key, order, entry.topo[0], model)
-                       if holder_ob is not None and resolved_role(orig) == "STATIC" else (None, ""))
+                      if static and copy is None else (None, bake_id))
         rotation, use_volume = None, volumes is not None
-        if sides is not None:
+        copy_drawn = copy is not None and instance_copies.copy_batch(orig, copy, order, (holder, key, bake_id), report)
+        if copy_drawn:             # baked on a refined copy (large faces), as an object is: drawn with it
+            batch, has_prt, use_volume = copy_drawn, True, False
+        elif sides is not None:
             batch = receiver_cache.instance_batch(ob, orig, entry, (holder, key, why), sides, report)
             has_prt, use_volume = batch is not None, False
             batch = batch if batch is not None else made[orig.name][2]
@@ -425,6 +432,7 @@ def clear_caches():
     """Drop every cached batch, texture, block and shader of the draw (after file load or add-on reload)."""
     _textures.clear()
     receiver_cache.clear_caches()
+    instance_copies.clear_caches()
     frame_cache.clear_caches()
     gpu_skinning.clear_caches()
     gpu_resources.clear_caches()

@@ -38,15 +38,15 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, EnumProperty, IntProperty
 
-from ..bake.ray_engine import RayScene, embree_status, thread_pool, validate_mesh
+from ..bake.ray_engine import RayScene, embree_status, thread_pool
 from ..bake.two_sided import TwoSidedBake, consistent_orientation, mesh_edges, vertex_axes
 from ..bake.visibility_bake import DirectionPool, snap_to_surface
 from ..errors import BakeDataError, InvalidGeometryError, MissingDependencyError
 from . import bake_cache, prt_refined, prt_storage
 from .jobs import Job, JobOperatorMixin, ensure_object_mode
 from .instance_storage import commit_instances, gather_instances
-from .scene_arrays import (concatenate, evaluated_mesh_arrays, instance_parts, mesh_arrays_from_mesh,
-                           objects_with_role, static_caster_parts)
+from .bake_gather import GENERATIVE_MODIFIERS, Receiver, gather_receiver, generative_modifiers  # noqa: F401
+from .scene_arrays import concatenate, instance_parts, objects_with_role, static_caster_parts
 from .panel import SubPanel
 from .roles import resolved_role
 
@@ -54,26 +54,6 @@ MODE_ITEMS = (
     ("SCENE", "Scene", "World space: shadows from every visible Static mesh (and the receiver itself)"),
     ("SELF", "Self", "Object space: shadows from the object's own geometry only (stays valid while it moves)"),
 )
-
-
-#: modifier types that can put copies of base vertices at other places (their visibility differs)
-GENERATIVE_MODIFIERS = frozenset(("ARRAY", "MIRROR", "NODES", "SCREW", "SOLIDIFY", "WELD", "BOOLEAN",
-                                  "BUILD", "DECIMATE", "EDGE_SPLIT", "MASK", "MULTIRES", "REMESH", "SKIN",
-                                  "TRIANGULATE", "WIREFRAME", "OCEAN", "PARTICLE_INSTANCE", "EXPLODE"))
-#: of those, the ones that copy geometry to other places (a snapped base bake is wrong there)
-COPYING_MODIFIERS = frozenset(("ARRAY", "MIRROR", "NODES", "SCREW", "SOLIDIFY", "PARTICLE_INSTANCE",
-                               "WIREFRAME", "SKIN"))
-
-
-def generative_modifiers(obj, depsgraph=None):
-    """Names of the enabled (viewport) modifiers of ``obj`` that can copy its geometry to other places; with
-    ``depsgraph`` only when they do (the evaluated mesh has another vertex count than the base mesh)."""
-    names = [m.name for m in obj.modifiers if m.type in COPYING_MODIFIERS and m.show_viewport]
-    if names and depsgraph is not None:
-        evaluated = obj.evaluated_get(depsgraph).data
-        if evaluated is not None and len(evaluated.vertices) == len(obj.data.vertices):
-            return []
-    return names
 
 
 def shared_mesh_groups(objects, scene):
@@ -90,108 +70,6 @@ def shared_mesh_groups(objects, scene):
             wanted = [o.name for o in objects if o.data == obj.data]
             out[obj.data.name] = wanted + [n for n in names if n not in wanted]
     return out
-
-
-class _Receiver:
-    """Arrays of one receiver, gathered before the job runs (names, not Blender references, are kept)."""
-
-    def __init__(self, obj, evaluated, points, normals, placement, max_snap=None, triangles=None):
-        self.object_name = obj.name
-        self.mesh_name = obj.data.name
-        self.n_vertices = len(obj.data.vertices)
-        self.single_user = False        # commit gives the object its own copy of the mesh (shared mesh)
-        self.apply_modifiers = False    # commit makes the evaluated mesh the object's mesh
-        self.evaluated = evaluated      # MeshArrays of the evaluated mesh (bake space)
-        self.points = points            # (V, 3) original-vertex positions in bake space
-        self.normals = normals          # (V, 3)
-        self.placement = placement      # "EVALUATED" | "SNAPPED"
-        self.max_snap = max_snap        # (V,) snap reach, SNAPPED only
-        #: (T, 3) triangles over ``points`` (the bake axes and the buried-side fill's neighbours)
-        self.triangles = evaluated.triangles if triangles is None else triangles
-        self.coeffs = None              # front hemisphere (V, K)
-        self.back = None                # back hemisphere (V, K)
-        self.axes = None                # (V, 3) bake axes
-        self.buried = (0, 0)            # (sides found buried, of which filled from neighbours)
-        self.orientation = None         # (flip, closed) of ``triangles`` when the scene bake oriented them
-        self.seconds = 0.0
-        self.rays_traced = 0
-        self.fit_points = 0             # buried / contact sides' edge samples (two_sided FIT), in rays_traced
-        self.invalid_normals = 0
-        self.snapped = 0
-        self.hash = None                # prt_storage.geometry_hash when gathered (edits during the bake
-                                        # then show as stale, not as fresh)
-        self.instance = None            # (instancer name, instance key, source name) of an instance's bake
-        self.refine = None              # prt_refined.RefineSource: baked on a refined copy (issue 19)
-        self.refined = None             # its finished RefinedTwoSidedBake
-        self.source_hash = None         # prt_storage.geometry_hash(obj, "SELF") when gathered
-
-    @classmethod
-    def for_instance(cls, part, instancer, key):
-        """The receiver of one Static mesh instance (``scene_arrays.instance_parts``: world arrays)."""
-        rec = cls.__new__(cls)
-        rec.object_name, rec.mesh_name, rec.n_vertices = part.name, "", len(part.vertices)
-        rec.evaluated, rec.points, rec.normals = part, part.vertices, part.normals
-        rec.placement, rec.max_snap, rec.triangles = "EVALUATED", None, part.triangles
-        rec.single_user = rec.apply_modifiers = False
-        rec.coeffs, rec.seconds, rec.rays_traced, rec.invalid_normals, rec.snapped = None, 0.0, 0, 0, 0
-        rec.back, rec.axes, rec.buried, rec.orientation = None, None, (0, 0), None
-        rec.hash = None
-        rec.refine = rec.refined = rec.source_hash = None
-        rec.instance = (instancer, key, key.split("|")[0])
-        return rec
-
-
-def _longest_incident_edge(mesh, points):
-    """``(V,)`` length of the longest edge at each vertex (0 for loose vertices), in the units of ``points``."""
-    ne = len(mesh.edges)
-    ev = np.empty(ne * 2, dtype=np.int32)
-    mesh.edges.foreach_get("vertices", ev)
-    ev = ev.reshape(ne, 2)
-    length = np.linalg.norm(points[ev[:, 0]] - points[ev[:, 1]], axis=1)
-    out = np.zeros(len(points))
-    np.maximum.at(out, ev[:, 0], length)
-    np.maximum.at(out, ev[:, 1], length)
-    return out
-
-
-def _gather_receiver(obj, depsgraph, mode, notes, apply_modifiers=False):
-    """Receiver arrays of one object; raises :class:`InvalidGeometryError` (the object is then skipped).
-    ``apply_modifiers``: an object with generative modifiers is baked at its evaluated vertices (the commit
-    makes the evaluated mesh its own)."""
-    space = "WORLD" if mode == "SCENE" else "OBJECT"
-    mesh = obj.data
-    if len(mesh.polygons) == 0:
-        raise InvalidGeometryError("%s has no faces" % obj.name)
-    evaluated = evaluated_mesh_arrays(obj, depsgraph, space)
-    validate_mesh(evaluated.vertices, evaluated.triangles, obj.name)  # no faces, NaN/inf, all zero-area
-    nv = len(mesh.vertices)
-    if space == "WORLD" and np.linalg.det(evaluated.matrix[:3, :3]) < 0.0:
-        notes.append(("WARNING", "%s has a negative scale (mirrored): its normals and face winding were "
-                                 "corrected for the bake" % obj.name))
-    copying = generative_modifiers(obj) if len(evaluated.vertices) != nv else []
-    if copying and apply_modifiers:
-        rec = _Receiver(obj, evaluated, evaluated.vertices, evaluated.normals, "EVALUATED")
-        rec.n_vertices = len(evaluated.vertices)
-        rec.apply_modifiers = True
-        notes.append(("INFO", "%s: modifiers %s applied; the evaluated mesh (%d vertices) was baked"
-                      % (obj.name, ", ".join(copying), rec.n_vertices)))
-        return rec
-    if copying:
-        notes.append(("WARNING", "%s: modifier%s %s cop%s the mesh to other places, where the base mesh's bake "
-                                 "cannot hold the right visibility (the copies are drawn without it): apply the "
-                                 "modifier%s, or bake with Apply Modifiers"
-                      % (obj.name, "s" if len(copying) > 1 else "", ", ".join(copying),
-                         "y" if len(copying) > 1 else "ies", "s" if len(copying) > 1 else "")))
-    if len(evaluated.vertices) == nv:
-        return _Receiver(obj, evaluated, evaluated.vertices, evaluated.normals, "EVALUATED")
-    original = mesh_arrays_from_mesh(mesh, evaluated.matrix if space == "WORLD" else None, obj.name)
-    if not np.all(np.isfinite(original.vertices)):
-        raise InvalidGeometryError("%s has NaN or infinite vertex coordinates" % obj.name)
-    notes.append(("INFO", "%s: modifiers change the vertex count (%d -> %d); its %d original vertices were "
-                          "moved onto the evaluated surface and baked there"
-                  % (obj.name, nv, len(evaluated.vertices), nv)))
-    reach = _longest_incident_edge(mesh, original.vertices)
-    return _Receiver(obj, evaluated, original.vertices, original.normals, "SNAPPED", reach, original.triangles)
 
 
 def _scaled(gen, done, weight, total):
@@ -303,8 +181,9 @@ class BakeVisibilityJob(Job):
         for rec in self.receivers:  # check everything before writing anything
             if rec.instance is not None:
                 holder = bpy.data.objects.get(rec.instance[0])
-                if holder is None or rec.coeffs is None or not (np.all(np.isfinite(rec.coeffs))
-                                                                and np.all(np.isfinite(rec.back))):
+                front, back = (rec.coeffs, rec.back) if rec.refined is None else (rec.refined.front, rec.refined.back)
+                if holder is None or front is None or not (np.all(np.isfinite(front)) and np.all(np.isfinite(back))) \
+                        or (rec.refined is not None and rec.instance[2] not in bpy.data.objects):
                     raise BakeDataError("%s changed during the bake; nothing was written" % rec.object_name)
                 instances.setdefault(rec.instance[0], []).append(rec)
                 continue
@@ -334,6 +213,12 @@ class BakeVisibilityJob(Job):
         # refined copies are made (new datablocks) before anything of the user's is written
         copies = prt_refined.make_copies(targets, lambda rec, obj: dict(
             meta_of(rec, obj), source_hash=rec.source_hash or prt_storage.geometry_hash(obj, "SELF")))
+        try:
+            inst_copies = prt_refined.make_instance_copies([r for v in instances.values() for r in v], meta_of)
+        except Exception:
+            for copy in copies.values():
+                bpy.data.meshes.remove(copy)
+            raise
         refined = []
         for rec, obj in targets:
             if rec.refined is not None:
@@ -351,8 +236,9 @@ class BakeVisibilityJob(Job):
                 self.notes.append(("WARNING", "%s: %d vertices touch only zero-area faces (no normal); "
                                               "they were stored as fully blocked"
                                    % (rec.object_name, rec.invalid_normals)))
-        extra = commit_instances({h: [(r.instance[1], r.instance[2], r.coeffs, r.back, r.axes, r.evaluated.matrix)
-                                      for r in recs] for h, recs in instances.items()}, self.order, bake_id)
+        extra = commit_instances({h: [(r.instance[1], r.instance[2], r.coeffs, r.back, r.axes, r.evaluated.matrix,
+                                       inst_copies.get(id(r))) for r in recs] for h, recs in instances.items()},
+                                 self.order, bake_id)
         verts = sum(r.n_vertices for r in self.receivers)
         secs = sum(r.seconds for r in self.receivers)
         if refined:
@@ -412,6 +298,7 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0, make_single_
     else:
         candidates = objects_with_role(scene, "STATIC" if mode == "SCENE" else "STATIC_MOVING", view_layer)
     receivers, skipped, seen_meshes, problems = [], [], {}, []
+    scene_scale = prt_refined.unit_scale(scene)
     shared = {}
     if mode == "SCENE":
         shared = shared_mesh_groups([o for o in candidates if o.type == "MESH" and o.data is not None], scene)
@@ -439,7 +326,7 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0, make_single_
                           % (obj.name, seen_meshes[obj.data.name])))
             continue
         try:
-            rec = _gather_receiver(obj, depsgraph, mode, notes, apply_modifiers)
+            rec = gather_receiver(obj, depsgraph, mode, notes, apply_modifiers)
         except InvalidGeometryError as exc:
             notes.append(("WARNING", "%s skipped: %s" % (obj.name, exc)))
             skipped.append("%s (%s)" % (obj.name, exc))
@@ -448,16 +335,17 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0, make_single_
         rec.single_user = obj.data.name in shared
         # of the geometry as gathered (and baked); a mesh made from the evaluated object is hashed at the commit
         rec.hash = None if rec.apply_modifiers else prt_storage.geometry_hash(obj, mode)
-        prt_refined.gather_receiver(rec, obj, depsgraph, mode, refine, problems, prt_refined.unit_scale(scene))
+        prt_refined.gather_receiver(rec, obj, depsgraph, mode, refine, problems, scene_scale)
         receivers.append(rec)
-    prt_refined.per_vertex_if_misscaled(receivers, problems, notes)
     inst_parts, inst_keys = [], []
     if mode == "SCENE":
         # Static mesh instances: each is baked at its place (stored on its instancer, instance_storage) when
-        # nothing is selected or its instancer is; all of them cast
+        # nothing is selected or its instancer is, refined by the objects' rule; all of them cast
         inst_parts, left_out, inst_keys = instance_parts(depsgraph, ("STATIC",), with_keys=True)
         receivers += gather_instances(inst_parts, inst_keys, left_out, {o.name for o in selected}, notes,
-                                      _Receiver.for_instance)
+                                      lambda *a: prt_refined.gather_instance(Receiver.for_instance(*a), depsgraph,
+                                                                             refine, problems, scene_scale))
+    prt_refined.per_vertex_if_misscaled(receivers, problems, notes)
     if not receivers:
         what = ("select mesh objects or set objects' role to %s"
                 % ("Static" if mode == "SCENE" else "Static moving"))
@@ -574,6 +462,8 @@ class SHLIGHT_PT_prt_bake(SubPanel, bpy.types.Panel):
             layout.label(text=message, icon="CHECKMARK" if good else "ERROR")
             prt_refined.draw_status(layout, context, obj)   # the bake's kind, the cost before (re-)baking
             _draw_mesh_notes(layout, context, obj, settings)
+        elif obj is not None and prt_refined.describe_instances(obj):       # an instancer (collection instance)
+            layout.label(text=prt_refined.describe_instances(obj))
 
 
 def _draw_mesh_notes(layout, context, obj, settings):

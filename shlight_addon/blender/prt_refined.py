@@ -131,6 +131,48 @@ def gather_receiver(rec, obj, depsgraph, mode, options, problems, scale=1.0):
     rec.source_hash = prt_storage.geometry_hash(obj, "SELF")
 
 
+def gather_instance(rec, depsgraph, options, problems, scale=1.0):
+    """:func:`gather_receiver` for the receiver ``rec`` of one Static mesh instance (``rec.instance`` = (instancer,
+    key, source name); ``rec.evaluated.matrix`` its world matrix): the source object's evaluated mesh placed by
+    the instance's matrix is refined by the same rule as an object's, so an instance shades as the same geometry
+    as an object does. Instances of geometry without a source object stay per vertex. Returns ``rec``."""
+    import bpy
+    src_obj = bpy.data.objects.get(rec.instance[2])
+    if options is None or src_obj is None or src_obj.type != "MESH":
+        return rec
+    src = gather_source(src_obj, depsgraph, "SCENE", options, matrix=rec.evaluated.matrix)
+    if src is None or len(src.points) == 0:
+        return rec
+    problem = scale_problem(rec.object_name, src, options, scale)
+    if problem:
+        problems.append(problem)
+        return rec
+    rec.refine = src
+    rec.source_hash = prt_storage.geometry_hash(src_obj, "SELF")
+    return rec
+
+
+def make_instance_copies(recs, meta_of):
+    """Refined copies of the instance receivers ``recs`` with a finished refined bake: ``{id(rec): copy}`` (named
+    ``<mesh>.shl_refined <instancer>``; ``meta_of(rec, source object)`` their meta); all are removed again when one
+    fails. A copy is referenced only by its instance's entry (``instance_storage``)."""
+    copies = {}
+    try:
+        for rec in recs:
+            if rec.refined is None:
+                continue
+            src_obj = bpy.data.objects[rec.instance[2]]
+            copy = make_copy(src_obj, rec.refine, rec.refined, meta_of(rec, src_obj))
+            copy.name = "%s%s %s" % (src_obj.data.name, SUFFIX, rec.instance[0])
+            copy[prt_storage.META_KEY]["source_vertices"] = int(rec.n_vertices)
+            copies[id(rec)] = copy
+    except Exception:
+        for copy in copies.values():
+            bpy.data.meshes.remove(copy)
+        raise
+    return copies
+
+
 def per_vertex_if_misscaled(receivers, problems, notes):
     """A mesh whose forced splits pass the budget means the scene is at a wrong scale: then every receiver of the
     bake is baked per vertex (one way throughout: an object and its copy as an instance, or a room and the crates
@@ -212,10 +254,10 @@ def _corner_data(mesh):
             np.asarray(dm.corner_normals, np.float64), np.asarray(dm.loops, np.int64), mat)
 
 
-def gather_source(obj, depsgraph, mode, options):
+def gather_source(obj, depsgraph, mode, options, matrix=None):
     """The :class:`RefineSource` of ``obj`` when it should be refined (an edge of its corner-split evaluated
     mesh is longer than ``options.max_edge`` in bake space, or ``options.any_mesh``), else None (baked per
-    vertex)."""
+    vertex). ``matrix (4, 4)``: the world matrix to place it with (an instance's) instead of the object's."""
     if options is None:
         return None
     ob_eval = obj.evaluated_get(depsgraph)
@@ -229,7 +271,7 @@ def gather_source(obj, depsgraph, mode, options):
             uvs[layer.name] = buf.reshape(-1, 2)[loops].reshape(-1, 3, 2)
         active = mesh.uv_layers.active.name if mesh.uv_layers.active is not None else None
         render = next((layer.name for layer in mesh.uv_layers if layer.active_render), None)
-        matrix = matrix_to_numpy(ob_eval.matrix_world)
+        matrix = matrix_to_numpy(ob_eval.matrix_world) if matrix is None else np.asarray(matrix, np.float64)
     finally:
         ob_eval.to_mesh_clear()
     nt = len(cv) // 3
@@ -463,11 +505,23 @@ def draw_settings(layout, scene):
     frac.prop(refine, "min_edge_fraction")
 
 
+def describe_instances(obj):
+    """Panel line of the instance bakes ``obj`` holds as an instancer (``instance_storage``): "Instances: N baked
+    here (R on refined copies, P per vertex)", or None without any."""
+    from .instance_storage import KEY, refined_instance_count
+    count = len(obj.get(KEY) or {})
+    if not count:
+        return None
+    refined = refined_instance_count(obj)
+    return "Instances: %d baked here (%d on refined copies, %d per vertex)" % (count, refined, count - refined)
+
+
 def draw_status(layout, context, obj):
-    """Panel lines of ``obj``: its bake's kind (:func:`describe`) and, with refinement on, the cost before baking."""
-    kind = describe(obj)
-    if kind:
-        layout.label(text=kind)
+    """Panel lines of ``obj``: its bake's kind (:func:`describe`: object, refined copy or per vertex; the instances
+    it holds the bakes of, :func:`describe_instances`) and, with refinement on, the cost before baking."""
+    for kind in (describe(obj), describe_instances(obj)):
+        if kind:
+            layout.label(text=kind)
     options = scene_options(context.scene)
     if options is not None:
         layout.label(text=cached_estimate(obj, context.evaluated_depsgraph_get(), options, unit_scale(context.scene)))
