@@ -89,12 +89,24 @@ def region_errors(scene, cycles, near, far):
     return out
 
 
-@pytest.mark.xfail(strict=True, reason="not reached with the default settings: near 4.2% vs far 1.35% of the region's "
-                   "mean (2.9 points over): the 10 cm floor is not refined (no edge over Max Edge) and its vertices "
-                   "interpolate the contact shadow and the box's sun-shadow edge; with Refine All Meshes it passes "
-                   "(next test), not the default (docs/decisions.md, Refining every mesh)")
 def test_floor_around_a_box_pushed_into_it_matches_cycles(blank, tmp_path):
-    _floor_and_box_against_cycles(blank, tmp_path)
+    """The default settings (Refine Large Faces with Contacts): neither mesh has an edge over Max Edge, so both are
+    baked per vertex first; the floor's vertices under and against the box are contact vertices, so the floor is
+    baked again on a refined copy split from their edges where the shadows vary (down to Min Edge Fraction 0.3 of
+    its cells' diagonal): the contact shadow and the box's sun-shadow edge near it get vertices. Per vertex
+    (Contacts off) the near pixels were 4.2% against 1.35% elsewhere (2.9 points over)."""
+    floor = _floor_and_box_against_cycles(blank, tmp_path)
+    copy = prt_refined.drawn_copy(floor)
+    assert copy is not None and int(prt_storage.read_meta(copy)["levels"]) >= 1
+    assert len(copy.vertices) > len(floor.data.vertices)
+
+
+def test_floor_around_a_box_per_vertex_is_worse_than_the_limit(blank, tmp_path):
+    """Control (the criterion is needed): with Contacts off the floor is baked per vertex and its pixels near the
+    box miss Cycles by more than the limit (the test above would fail)."""
+    blank.shl_refine.contacts = False
+    floor = _floor_and_box_against_cycles(blank, tmp_path, limit=None)
+    assert prt_refined.drawn_copy(floor) is None
 
 
 def test_floor_around_a_box_with_all_meshes_refined_matches_cycles(blank, tmp_path):
@@ -107,7 +119,9 @@ def test_floor_around_a_box_with_all_meshes_refined_matches_cycles(blank, tmp_pa
     assert copy is not None and len(copy.vertices) > 2 * len(floor.data.vertices)
 
 
-def _floor_and_box_against_cycles(scene, tmp_path):
+def _floor_and_box_against_cycles(scene, tmp_path, limit=0.02):
+    """Bake (defaults but what ``scene.shl_refine`` was given), render, compare; ``limit`` None: assert the near
+    pixels miss by more than 0.02 over far (a control)."""
     require_gpu()
     floor, box = build(scene)
     select_only([floor, box])
@@ -118,8 +132,11 @@ def _floor_and_box_against_cycles(scene, tmp_path):
     assert near.sum() > 150 and far.sum() > 1000
     cycles = render_cycles(scene, str(tmp_path / "c.exr"), samples=64)
     err_near, err_far = region_errors(scene, cycles, near, far)
-    print("floor + box: near %.4f far %.4f" % (err_near, err_far))
-    assert err_near <= err_far + 0.02, (err_near, err_far)
+    print("floor + box: near %.4f far %.4f (%+.2f points)" % (err_near, err_far, 100 * (err_near - err_far)))
+    if limit is None:
+        assert err_near > err_far + 0.02, (err_near, err_far)
+    else:
+        assert err_near <= err_far + limit, (err_near, err_far)
     return floor
 
 

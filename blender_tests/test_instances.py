@@ -18,7 +18,7 @@ from mathutils import Vector
 from helpers import make_mesh_object, select_only
 from scene_fixtures_invariance import add_crate, crate_mesh, render, to_collection_instance
 from shlight_addon.bake.ray_engine import RayScene, embree_status
-from shlight_addon.blender import instance_storage, prt_storage
+from shlight_addon.blender import instance_storage, prt_refined, prt_storage
 from shlight_addon.blender.scene_arrays import instance_parts, static_caster_arrays
 from shlight_addon.sh.basis import SQRT_4PI
 from shlight_addon.sh.sampling import hemisphere_fibonacci
@@ -99,8 +99,9 @@ def test_geometry_nodes_instance_casts_in_the_prt_bake(blank):
     assert len(parts) == 1 and np.allclose(parts[0].vertices.min(0), [0.35, -0.25, 0.0], atol=1e-6)
     select_only([floor])
     assert bpy.ops.shlight.bake_visibility(order=4, rays=256) == {"FINISHED"}
-    vis = prt_storage.read_visibility(floor.data)
-    co = np.array([v.co for v in floor.data.vertices])
+    held = prt_refined.drawn_copy(floor) or floor.data   # the box stands on the floor: Contacts may refine it
+    vis = prt_storage.read_visibility(held)
+    co = np.array([v.co for v in held.vertices])
     # floor vertices beside the box (outside it, up to 0.6 m away) and far away
     dx = np.maximum(np.abs(co[:, 0] - 0.6) - BOX / 2, 0)
     dy = np.maximum(np.abs(co[:, 1]) - BOX / 2, 0)

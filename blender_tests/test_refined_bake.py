@@ -302,7 +302,8 @@ def test_panel_says_the_kind_the_cost_and_holds_the_settings(blank):
     texts = [k.get("text") for _a, k in rec.of("label")]
     assert "Bake: refined, at least 257 vertices" in " ".join(texts), texts
     props = [name for owner, name in rec.props() if owner == blank.shl_refine]
-    assert props == ["enabled", "tolerance", "min_edge", "max_edge", "max_vertices", "all_meshes", "min_edge_fraction"]
+    assert props == ["enabled", "tolerance", "min_edge", "max_edge", "max_vertices", "all_meshes", "contacts",
+                     "min_edge_fraction"]
     ops = [k["props"] for a, k in rec.of("operator") if a[0] == "shlight.bake_visibility"]
     # Bake Scene / Bake Self leave Refine unset: the operator reads the scene's Refine Large Faces (on by default)
     assert ops and all(not hasattr(p, "refine") for p in ops[:2])

@@ -38,6 +38,11 @@ class RefineOptions:
     # is below ``min_edge`` (contact shadows on a mesh that is already fine: 10 cm floor cells reach 2.5 cm)
     min_edge_fraction: float = 0.0
     any_mesh: bool = False         # refine meshes with no edge over ``max_edge`` too (the caller's choice)
+    # refine meshes with no edge over ``max_edge`` at their contacts: the faces with a corner that starts inside or
+    # against other geometry (the caller's ``seeds``), and nothing else, down to
+    # ``contact_edge_fraction`` (as ``min_edge_fraction``) of their original triangle's longest edge
+    contacts: bool = False
+    contact_edge_fraction: float = 0.3
     open_norm: float = float(np.sqrt(2.0 * np.pi))   # L2 norm of an open hemisphere's SH visibility
 
 
@@ -158,10 +163,27 @@ def _min_length(scale, parent, tri_edges, n_edges, options):
     return np.minimum(options.min_edge, options.min_edge_fraction * local)
 
 
-def first_points(points, normals, triangles, options=RefineOptions()):
+def _seeded(tri_edges, parent, seed_tris, n_edges):
+    """``(E,)`` whether each edge belongs to a triangle whose original (``parent``) triangle is in ``seed_tris``
+    (bool over the original triangles); None: every edge."""
+    if seed_tris is None:
+        return None
+    out = np.zeros(n_edges, dtype=bool)
+    out[tri_edges[seed_tris[parent]].ravel()] = True
+    return out
+
+
+def _seed_triangles(triangles, seeds):
+    """``(T,)`` the original triangles with a corner in ``seeds (V,)`` bool (None: None)."""
+    if seeds is None:
+        return None
+    return np.asarray(seeds, dtype=bool)[triangles].any(axis=1)
+
+
+def first_points(points, normals, triangles, options=RefineOptions(), seeds=None):
     """``(points (n, 3), normals (n, 3))`` that :func:`refine_steps` asks to bake first (the midpoints of every
-    edge longer than ``min_edge``), known before the vertices' own bake: a caller may bake them alongside it.
-    Empty when the refinement would ask for nothing."""
+    edge longer than ``min_edge``; with ``seeds``, of those of a triangle with a seed corner), known before the
+    vertices' own bake: a caller may bake them alongside it. Empty when the refinement would ask for nothing."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n = _unit(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
     tris = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
@@ -170,12 +192,13 @@ def first_points(points, normals, triangles, options=RefineOptions()):
     pairs, tri_edges = _edges(tris)
     length = np.linalg.norm(p[pairs[:, 0]] - p[pairs[:, 1]], axis=1)
     floor = _min_length(_tri_scale(p, tris), np.arange(len(tris)), tri_edges, len(pairs), options)
-    cand = np.flatnonzero(length > floor)
+    near = _seeded(tri_edges, np.arange(len(tris)), _seed_triangles(tris, seeds), len(pairs))
+    cand = np.flatnonzero((length > floor) & (True if near is None else near))
     a, b = pairs[cand, 0], pairs[cand, 1]
     return 0.5 * (p[a] + p[b]), _unit(n[a] + n[b])
 
 
-def refine_steps(points, normals, triangles, coeffs, options=RefineOptions(), with_ends=False):
+def refine_steps(points, normals, triangles, coeffs, options=RefineOptions(), with_ends=False, seeds=None):
     """The refinement as a coroutine, for callers that bake in steps (progress, cancel).
 
     Yields ``(level, points (n, 3), normals (n, 3))``: the new points to bake; the caller sends back their
@@ -183,6 +206,8 @@ def refine_steps(points, normals, triangles, coeffs, options=RefineOptions(), wi
     ``coeffs (V, C)``: the bake at the original vertices. Closing the generator stops refining.
     ``with_ends``: yields ``(level, points, normals, end_mean (n, C))`` instead, the mean of the coefficients
     at each new point's edge ends (what a caller fills a point's unusable values from, e.g. buried sides).
+    ``seeds (V,)`` bool: only the triangles with a seed corner are refined (their edges and, at later levels, the
+    edges of their children are tested; a refinement bounded to the faces at contacts; None: every edge).
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n = _unit(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
@@ -195,6 +220,7 @@ def refine_steps(points, normals, triangles, coeffs, options=RefineOptions(), wi
     bary = np.broadcast_to(np.eye(3), (len(tris), 3, 3)).copy()
     limit = options.tolerance * options.open_norm
     scale = _tri_scale(p, tris)
+    seed_tris = _seed_triangles(tris, seeds)
     level = 0
     budget_hit = False
     memo_keys = np.zeros(0, dtype=np.int64)          # edges (low * _KEY + high) whose midpoint was baked
@@ -211,7 +237,9 @@ def refine_steps(points, normals, triangles, coeffs, options=RefineOptions(), wi
     while level < options.max_levels and len(tris):
         pairs, tri_edges = _edges(tris)
         length = np.linalg.norm(p[pairs[:, 0]] - p[pairs[:, 1]], axis=1)
-        cand = np.flatnonzero(length > _min_length(scale, parent, tri_edges, len(pairs), options))
+        near = _seeded(tri_edges, parent, seed_tris, len(pairs))
+        cand = np.flatnonzero((length > _min_length(scale, parent, tri_edges, len(pairs), options))
+                              & (True if near is None else near))
         room = options.max_vertices - len(p)
         if not cand.size:
             break

@@ -164,13 +164,15 @@ class RefinedTwoSidedBake:
     """
 
     def __init__(self, ray_scene, points, normals, triangles, order, rays, seed=0, pool=None, closed=None,
-                 options=RefineOptions()):
+                 options=RefineOptions(), seeds=None):
         self.scene = ray_scene
         self.points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         self.normals = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
         self.triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
         self.order, self.rays, self.seed, self.pool, self.closed = int(order), int(rays), int(seed), pool, closed
         self.options = options
+        #: (V,) bool or None: refine only from these vertices' edges (``refine.refine_steps``' seeds: contacts)
+        self.seeds = None if seeds is None else np.asarray(seeds, bool).reshape(len(self.points))
         self.result = self.front = self.back = self.axes = None
         self.rays_traced = 0
         self.first_hit_traced = 0
@@ -190,7 +192,7 @@ class RefinedTwoSidedBake:
         share = 0.35            # of the progress bar: the input vertices and the first level's points
         # the first level's points (every long edge's midpoint) do not depend on the vertices' bake: they are
         # traced alongside it, in the same worker queue, so neither waits for the other's last chunks
-        first = first_points(self.points, axes, self.triangles, self.options)
+        first = first_points(self.points, axes, self.triangles, self.options, self.seeds)
         # a new point at a contact (a wall's edge just under the floor, behind a trim plate) would put its point
         # value on both halves of its edge: it takes its ends' mean, as a buried one does
         reach = CONTACT_FRACTION * self.options.min_edge
@@ -207,7 +209,7 @@ class RefinedTwoSidedBake:
         fixed = int(base.filled.sum() + base.moved.sum())
         k = base.K
         refine = refine_steps(self.points, axes, self.triangles, np.hstack([base.front, base.back]),
-                              self.options, with_ends=True)
+                              self.options, with_ends=True, seeds=self.seeds)
         levels = max(1, int(self.options.max_levels))
         try:
             request = next(refine)

@@ -59,6 +59,7 @@ class Receiver:
         self.instance = None            # (instancer name, instance key, source name) of an instance's bake
         self.refine = None              # prt_refined.RefineSource: baked on a refined copy (issue 19)
         self.refined = None             # its finished RefinedTwoSidedBake
+        self.contact_source = None      # RefineSource refined from its contacts after the per-vertex bake
         self.source_hash = None         # prt_storage.geometry_hash(obj, "SELF") when gathered
 
     @classmethod
@@ -73,7 +74,7 @@ class Receiver:
         rec.back, rec.axes, rec.buried, rec.orientation = None, None, (0, 0), None
         rec.hash = None
         rec.fit_points = 0
-        rec.refine = rec.refined = rec.source_hash = None
+        rec.refine = rec.refined = rec.source_hash = rec.contact_source = None
         rec.instance = (instancer, key, key.split("|")[0])
         return rec
 

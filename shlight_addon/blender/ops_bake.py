@@ -105,7 +105,9 @@ class BakeVisibilityJob(Job):
 
     @staticmethod
     def _weight(rec):
-        return rec.refine.estimate[0] if rec.refine is not None else rec.n_vertices
+        if rec.refine is not None:
+            return rec.refine.estimate[0]
+        return rec.n_vertices * (2 if rec.contact_source is not None else 1)   # Contacts: a second bake maybe
 
     def steps(self):
         total = float(sum(self._weight(r) for r in self.receivers)) or 1.0
@@ -169,8 +171,13 @@ class BakeVisibilityJob(Job):
             rec.rays_traced = bake.rays_traced
             rec.fit_points = bake.fit_points
             rec.invalid_normals = bake.invalid_normals
+            if rec.contact_source is not None:      # Contacts: refined from them where the shadows vary
+                gen = prt_refined.refine_contacts(rec, bake, scene, self.order, self.rays, self.seed, directions,
+                                                  closed)
+                if not (yield from _scaled(gen, done + rec.n_vertices, rec.n_vertices, total)):
+                    return
             rec.seconds = time.perf_counter() - t0
-            done += rec.n_vertices
+            done += self._weight(rec)
         self.finished = True
         yield 1.0
 

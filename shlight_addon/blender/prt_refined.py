@@ -15,12 +15,15 @@ scene), carrying, in the source's object space:
 :func:`fresh_copy` is what every reader uses: the copy, or None when there is none or the source was edited
 since (then the source mesh is drawn, without the stale copy's shadows).
 """
+from dataclasses import replace
+
 import bpy
 import numpy as np
 from bpy.props import BoolProperty, FloatProperty, IntProperty, PointerProperty
 
 from ..bake.refine import RefineOptions
 from ..bake.refined_bake import RefinedTwoSidedBake, forced_split_estimate
+from ..bake.two_sided import vertex_axes
 from . import prt_storage
 from .scene_arrays import matrix_to_numpy
 
@@ -51,10 +54,16 @@ class SHLIGHT_PG_refine(bpy.types.PropertyGroup):
         name="All Meshes", default=RefineOptions.any_mesh,
         description="Refine every baked mesh where its shadows vary, not only meshes with edges over Max Edge "
                     "(tighter contact shadows on dense floors; costs bake time on every mesh)")
+    contacts: BoolProperty(
+        name="Contacts", default=True,
+        description="Meshes with no edge over Max Edge are refined where they touch or pass into other geometry "
+                    "(a box pushed into a floor, a crate on it) and the shadows vary there, down to Min Edge "
+                    "Fraction; a mesh whose contacts split nothing keeps its per-vertex bake")
     min_edge_fraction: FloatProperty(
         name="Min Edge Fraction", default=0.3, min=0.0, max=1.0, precision=3,
-        description="With All Meshes: edges are split down to this fraction of their original face's longest "
-                    "edge where that is shorter than Min Edge (0: Min Edge alone)")
+        description="With All Meshes or Contacts (on meshes with no edge over Max Edge): edges are split down to "
+                    "this fraction of their original face's longest edge where that is shorter than Min Edge "
+                    "(0: Min Edge alone)")
 
 
 def unit_scale(scene):
@@ -72,7 +81,8 @@ def options_from(settings, scale=1.0, enabled=None):
     return RefineOptions(tolerance=float(settings.tolerance), min_edge=float(settings.min_edge) / s,
                          max_edge=max(float(settings.max_edge), float(settings.min_edge)) / s,
                          max_vertices=int(settings.max_vertices), any_mesh=bool(settings.all_meshes),
-                         min_edge_fraction=float(settings.min_edge_fraction) if settings.all_meshes else 0.0)
+                         min_edge_fraction=float(settings.min_edge_fraction) if settings.all_meshes else 0.0,
+                         contacts=bool(settings.contacts), contact_edge_fraction=float(settings.min_edge_fraction))
 
 
 def scene_options(scene, enabled=None):
@@ -127,8 +137,17 @@ def gather_receiver(rec, obj, depsgraph, mode, options, problems, scale=1.0):
     if problem:
         problems.append(problem)
         return
-    rec.refine = src
-    rec.source_hash = prt_storage.geometry_hash(obj, "SELF")
+    _mark(rec, src, obj)
+
+
+def _mark(rec, src, source_obj):
+    """``rec.refine`` (large faces) or ``rec.contact_source`` (Contacts: refined after its per-vertex bake when
+    that finds contacts, :func:`refine_contacts`) of the gathered ``src``."""
+    if src.targeted:
+        rec.contact_source = src
+    else:
+        rec.refine = src
+    rec.source_hash = prt_storage.geometry_hash(source_obj, "SELF")
 
 
 def gather_instance(rec, depsgraph, options, problems, scale=1.0):
@@ -147,8 +166,7 @@ def gather_instance(rec, depsgraph, options, problems, scale=1.0):
     if problem:
         problems.append(problem)
         return rec
-    rec.refine = src
-    rec.source_hash = prt_storage.geometry_hash(src_obj, "SELF")
+    _mark(rec, src, src_obj)
     return rec
 
 
@@ -180,7 +198,7 @@ def per_vertex_if_misscaled(receivers, problems, notes):
     if not problems:
         return
     for rec in receivers:
-        rec.refine = rec.source_hash = None
+        rec.refine = rec.contact_source = rec.source_hash = None
     notes += [("WARNING", problem) for problem in problems]
 
 
@@ -189,7 +207,7 @@ def bake_receiver(rec, ray_scene, order, rays, seed, pool, closed, options):
     ``rec.refined`` and ``rec``'s counts are set. Returns True when it finished (False: closed early)."""
     src = rec.refine
     bake = RefinedTwoSidedBake(ray_scene, src.points, src.normals, src.triangles, order, rays, seed, pool=pool,
-                               closed=closed, options=options)
+                               closed=closed, options=src.options or options, seeds=src.seeds)
     gen = bake.steps()
     try:
         yield from gen
@@ -200,6 +218,42 @@ def bake_receiver(rec, ray_scene, order, rays, seed, pool, closed, options):
     rec.refined, rec.buried = bake, bake.buried
     rec.rays_traced, rec.invalid_normals = bake.rays_traced, bake.invalid_normals
     rec.fit_points = bake.fit_points
+    return True
+
+
+def contact_seeds(bake):
+    """``(V,)`` the vertices of a finished per-vertex :class:`..bake.two_sided.TwoSidedBake` with a side that starts
+    inside other geometry or against it (buried or contact sides; not the inner sides of a closed mesh, which
+    look into the mesh itself and are never seen): where :func:`refine_contacts` starts."""
+    buried = ~np.stack([np.asarray(bake.front_ok, bool), np.asarray(bake.back_ok, bool)])
+    if bake.inside is not None:
+        buried &= ~np.asarray(bake.inside, bool)
+    seeds = buried.any(axis=0)
+    if bake.contact is not None:
+        seeds = seeds | np.asarray(bake.contact, bool).any(axis=0)
+    return seeds
+
+
+def refine_contacts(rec, vertex_bake, ray_scene, order, rays, seed, pool, closed):
+    """Generator (fractions in [0, 1]): Contacts. ``rec`` (with ``rec.contact_source``) was baked per vertex as
+    ``vertex_bake``; when that found contact vertices, its corner-split mesh is baked again refined from their
+    edges (:func:`bake_receiver` with the source's seeds). A refinement that splits nothing leaves the per-vertex
+    bake as it is. Returns False when closed early."""
+    src = rec.contact_source
+    seeds = contact_seeds(vertex_bake)
+    if not seeds.any():
+        return True
+    src.seeds = seeds[src.vertex_of]
+    kept = (rec.buried, rec.rays_traced, rec.invalid_normals, rec.fit_points)
+    rec.refine = src
+    finished = yield from bake_receiver(rec, ray_scene, order, rays, seed, pool, closed, src.options)
+    if not finished:
+        return False
+    rays_traced = kept[1] + rec.rays_traced
+    if rec.refined.result.levels == 0:          # nothing split: the per-vertex bake stays
+        rec.refine = rec.refined = None
+        rec.buried, rec.rays_traced, rec.invalid_normals, rec.fit_points = kept
+    rec.rays_traced = rays_traced
     return True
 
 
@@ -239,6 +293,11 @@ class RefineSource:
         self.corner_normals = self.material = self.matrix = None
         self.uvs, self.uv_active, self.uv_render = {}, None, None
         self.estimate = (0, 0)
+        #: Contacts: a mesh with no edge over Max Edge, refined only from its contacts (``options``: the
+        #: targeted RefineOptions; ``vertex_of (S,)`` the evaluated vertex of each corner-split vertex, ``seeds``
+        #: (S,) where it starts, set after the per-vertex bake)
+        self.targeted = False
+        self.options = self.vertex_of = self.seeds = None
 
 
 def _corner_data(mesh):
@@ -277,8 +336,11 @@ def gather_source(obj, depsgraph, mode, options, matrix=None):
     nt = len(cv) // 3
     if nt == 0:
         return None
-    # corner-split vertices: one per (vertex, corner normal)
+    # corner-split vertices: one per (vertex, corner normal up to its sign: a face's winding, flipped or not, splits
+    # nothing, so the refinement does not depend on it; each corner keeps its own normal on the copy)
     q = np.round(cn * 1e4).astype(np.int64)
+    lead = q[np.arange(len(q)), np.argmax(q != 0, axis=1)]
+    q *= np.where(lead < 0, -1, 1)[:, None]
     key = np.stack([cv, q[:, 0], q[:, 1], q[:, 2]], axis=1)
     uniq, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
     inverse = inverse.reshape(-1)
@@ -290,10 +352,20 @@ def gather_source(obj, depsgraph, mode, options, matrix=None):
     length = np.linalg.norm(nrm, axis=1, keepdims=True)
     nrm = nrm / np.where(length > 0, length, 1.0)
     tris = inverse.reshape(nt, 3)
+    # the bake's axes are signed by these normals: signed by the consistent orientation of the faces instead (of
+    # the corners' normals, whose signs follow each face's winding), neighbours' axes agree whatever the winding,
+    # and so do the refinement's midpoints (the unit mean of their ends' axes)
+    axes = vertex_axes(pts, tris)
+    nrm = np.where((np.linalg.norm(axes, axis=1) > 0.5)[:, None], axes, nrm)
     e = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
+    targeted = False
     if not options.any_mesh and not np.any(np.linalg.norm(pts[e[:, 0]] - pts[e[:, 1]], axis=1) > options.max_edge):
-        return None
+        if not options.contacts:
+            return None
+        targeted = True
     src = RefineSource()
+    src.targeted, src.vertex_of = targeted, cv[first]
+    src.options = replace(options, min_edge_fraction=options.contact_edge_fraction) if targeted else options
     src.points, src.normals, src.triangles = pts, nrm, tris
     src.corner_normals = cn.reshape(nt, 3, 3)
     src.material, src.matrix = mat, matrix
@@ -463,9 +535,10 @@ def estimate_line(obj, depsgraph, options, mode="SCENE", scale=1.0):
     ``options`` in scene units, ``scale`` metres per unit. Over the budget: what the bake will do and the fix
     (shorter, :func:`scale_problem` has the full sentence for the report)."""
     src = gather_source(obj, depsgraph, mode, options)
-    if src is None:
-        return "Bake: per vertex (%d vertices, no edge over %.2f m)" % (
-            len(obj.data.vertices), options.max_edge * scale if options else 0.0)
+    if src is None or src.targeted:
+        return "Bake: per vertex (%d vertices, no edge over %.2f m)%s" % (
+            len(obj.data.vertices), options.max_edge * scale if options else 0.0,
+            "; refined copy where it touches other geometry and shadows vary" if src is not None else "")
     nv, nt = src.estimate
     if nv > options.max_vertices:
         units = float(np.max(src.points.max(axis=0) - src.points.min(axis=0)))
@@ -498,10 +571,10 @@ def draw_settings(layout, scene):
     col.prop(refine, "enabled", text="Large Faces")
     sub = col.column(align=True)
     sub.active = refine.enabled
-    for name in ("tolerance", "min_edge", "max_edge", "max_vertices", "all_meshes"):
+    for name in ("tolerance", "min_edge", "max_edge", "max_vertices", "all_meshes", "contacts"):
         sub.prop(refine, name)
     frac = sub.row()
-    frac.active = refine.enabled and refine.all_meshes
+    frac.active = refine.enabled and (refine.all_meshes or refine.contacts)
     frac.prop(refine, "min_edge_fraction")
 
 
