@@ -93,15 +93,19 @@ def _edges(triangles):
     return pairs, inverse.reshape(triangles.shape)
 
 
-def _close_marks(tri_edges, marked, length):
+def _close_marks(tri_edges, marked, length, free=None):
     """Spread edge marks until every triangle has 0 marked edges, 3 (red: split in four) or only its
     longest edge (bisected there): a triangle with two marks, or one mark off its longest edge, gets all
-    three. Bisecting only across the longest edge keeps the children's angles bounded (Rivara)."""
+    three. Bisecting only across the longest edge keeps the children's angles bounded (Rivara).
+    ``free (T,)``: triangles bisected across whichever single edge is marked (outside a seeded region: the
+    conforming split ends at its first ring instead of spreading over the mesh)."""
     longest = np.argmax(length[tri_edges], axis=1)
     while True:
         per_tri = marked[tri_edges]
         count = per_tri.sum(axis=1)
         off_longest = (count == 1) & ~per_tri[np.arange(len(per_tri)), longest]
+        if free is not None:
+            off_longest &= ~free
         grow = (count == 2) | off_longest
         if not grow.any():
             return marked
@@ -273,7 +277,7 @@ def refine_steps(points, normals, triangles, coeffs, options=RefineOptions(), wi
         while take:                                           # budget: the largest errors first
             marked = np.zeros(len(pairs), dtype=bool)
             marked[cand[ranked[:take]]] = True
-            marked = _close_marks(tri_edges, marked, length)
+            marked = _close_marks(tri_edges, marked, length, None if seed_tris is None else ~seed_tris[parent])
             if marked.sum() <= room:
                 break
             take //= 2
