@@ -14,7 +14,7 @@ import numpy as np
 from helpers import select_only
 from scene_fixtures_twosided import box_mesh, flip_random_half, grid_mesh, set_flat
 from shlight_addon.bake.refine import RefineOptions, refine_steps
-from shlight_addon.blender import prt_refined
+from shlight_addon.blender import instance_storage, prt_refined
 
 
 def _grid(n=21, size=2.0):
@@ -110,13 +110,13 @@ def test_instancer_panel_line_says_refined_or_per_vertex(blank):
     crate = add_crate("Crate", (0.0, 0.0, 0.0), crate_mesh("C"))
     empty = to_collection_instance(crate)
     select_only([])
-    assert prt_refined.describe_instances(empty) is None
+    assert instance_storage.describe_instances(empty) is None
     blank.shl_refine.all_meshes = True
     blank.shl_refine.tolerance = 0.02
     assert bpy.ops.shlight.bake_visibility(order=2, rays=64, mode="SCENE") == {"FINISHED"}
-    line = prt_refined.describe_instances(empty)
+    line = instance_storage.describe_instances(empty)
     assert line == "Instances: 1 baked here (1 on refined copies, 0 per vertex)", line
     blank.shl_refine.enabled = False
     assert bpy.ops.shlight.bake_visibility(order=2, rays=64, mode="SCENE") == {"FINISHED"}
-    assert prt_refined.describe_instances(empty) == "Instances: 1 baked here (0 on refined copies, 1 per vertex)"
+    assert instance_storage.describe_instances(empty) == "Instances: 1 baked here (0 on refined copies, 1 per vertex)"
     assert not [m for m in bpy.data.meshes if m.name.startswith("C.shl_refined") and m.users == 0]

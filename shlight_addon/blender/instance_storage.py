@@ -147,3 +147,13 @@ def read_refined_instance(instancer, key, order, vertices, matrix):
 def refined_instance_count(instancer):
     """How many of ``instancer``'s instance bakes are held by refined copies (the panel's line)."""
     return sum(1 for e in (instancer.get(KEY) or {}).values() if e.get("refined") is not None)
+
+
+def describe_instances(obj):
+    """Panel line of the instance bakes ``obj`` holds as an instancer (``instance_storage``): "Instances: N baked
+    here (R on refined copies, P per vertex)", or None without any."""
+    count = len(obj.get(KEY) or {})
+    if not count:
+        return None
+    refined = refined_instance_count(obj)
+    return "Instances: %d baked here (%d on refined copies, %d per vertex)" % (count, refined, count - refined)

@@ -42,9 +42,9 @@ from ..bake.ray_engine import RayScene, embree_status, thread_pool
 from ..bake.two_sided import TwoSidedBake, consistent_orientation, mesh_edges, vertex_axes
 from ..bake.visibility_bake import DirectionPool, snap_to_surface
 from ..errors import BakeDataError, InvalidGeometryError, MissingDependencyError
-from . import bake_cache, prt_refined, prt_storage
+from . import bake_cache, prt_contacts, prt_refined, prt_storage
 from .jobs import Job, JobOperatorMixin, ensure_object_mode
-from .instance_storage import commit_instances, gather_instances
+from .instance_storage import commit_instances, describe_instances, gather_instances
 from .bake_gather import GENERATIVE_MODIFIERS, Receiver, gather_receiver, generative_modifiers  # noqa: F401
 from .scene_arrays import concatenate, instance_parts, objects_with_role, static_caster_parts
 from .panel import SubPanel
@@ -172,12 +172,12 @@ class BakeVisibilityJob(Job):
             rec.fit_points = bake.fit_points
             rec.invalid_normals = bake.invalid_normals
             if rec.contact_source is not None:      # Contacts: refined from them where the shadows vary
-                gen = prt_refined.refine_contacts(rec, bake, scene, self.order, self.rays, self.seed, directions,
+                gen = prt_contacts.refine_contacts(rec, bake, scene, self.order, self.rays, self.seed, directions,
                                                   closed)
                 if not (yield from _scaled(gen, done + rec.n_vertices, rec.n_vertices, total)):
                     return
             rec.seconds = time.perf_counter() - t0
-            done += self._weight(rec)
+            done += rec.n_vertices * (2 if rec.contact_source is not None else 1)   # its _weight when gathered
         self.finished = True
         yield 1.0
 
@@ -221,7 +221,7 @@ class BakeVisibilityJob(Job):
         copies = prt_refined.make_copies(targets, lambda rec, obj: dict(
             meta_of(rec, obj), source_hash=rec.source_hash or prt_storage.geometry_hash(obj, "SELF")))
         try:
-            inst_copies = prt_refined.make_instance_copies([r for v in instances.values() for r in v], meta_of)
+            inst_copies = prt_contacts.make_instance_copies([r for v in instances.values() for r in v], meta_of)
         except Exception:
             for copy in copies.values():
                 bpy.data.meshes.remove(copy)
@@ -350,7 +350,7 @@ def make_bake_job(context, mode="SCENE", order=4, rays=256, seed=0, make_single_
         # nothing is selected or its instancer is, refined by the objects' rule; all of them cast
         inst_parts, left_out, inst_keys = instance_parts(depsgraph, ("STATIC",), with_keys=True)
         receivers += gather_instances(inst_parts, inst_keys, left_out, {o.name for o in selected}, notes,
-                                      lambda *a: prt_refined.gather_instance(Receiver.for_instance(*a), depsgraph,
+                                      lambda *a: prt_contacts.gather_instance(Receiver.for_instance(*a), depsgraph,
                                                                              refine, problems, scene_scale))
     prt_refined.per_vertex_if_misscaled(receivers, problems, notes)
     if not receivers:
@@ -469,8 +469,8 @@ class SHLIGHT_PT_prt_bake(SubPanel, bpy.types.Panel):
             layout.label(text=message, icon="CHECKMARK" if good else "ERROR")
             prt_refined.draw_status(layout, context, obj)   # the bake's kind, the cost before (re-)baking
             _draw_mesh_notes(layout, context, obj, settings)
-        elif obj is not None and prt_refined.describe_instances(obj):       # an instancer (collection instance)
-            layout.label(text=prt_refined.describe_instances(obj))
+        elif obj is not None and describe_instances(obj):       # an instancer (collection instance)
+            layout.label(text=describe_instances(obj))
 
 
 def _draw_mesh_notes(layout, context, obj, settings):
