@@ -101,6 +101,9 @@ def test_static_moving_self_bake_gpu_cpu_and_quadrature(blank):
     require_gpu()
     scene = blank
     ob = _shelter(scene)
+    # the per-vertex self bake, whose attributes the CPU reference reads on the mesh's own corners (with Contacts
+    # the wall's foot on the ground would be baked on a refined copy)
+    scene.shl_refine.contacts = False
     _bake_self(ob)  # baked at the identity, then moved: the bake is in object space
     m = _move_and_frame(scene, ob)
     rot = m[:3, :3] / np.linalg.norm(m[:3, :3], axis=0)
