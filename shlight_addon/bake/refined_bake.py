@@ -204,7 +204,7 @@ class RefinedTwoSidedBake:
     """
 
     def __init__(self, ray_scene, points, normals, triangles, order, rays, seed=0, pool=None, closed=None,
-                 options=RefineOptions()):
+                 options=RefineOptions(), seeds=None):
         self.scene = ray_scene
         self.points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         self.normals = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
@@ -214,6 +214,8 @@ class RefinedTwoSidedBake:
         #: the buried-side test's directions about +Z, and ``closed`` over the ray scene's Embree faces
         self.validity_local = hemisphere_local(VALIDITY_RAYS)
         self.closed_faces = None if closed is None else np.asarray(closed, bool)[ray_scene.face_index]
+        #: (V,) bool or None: refine only from these vertices' edges (``refine.refine_steps``' seeds: contacts)
+        self.seeds = None if seeds is None else np.asarray(seeds, bool).reshape(len(self.points))
         self.result = self.front = self.back = self.axes = None
         self.rays_traced = 0
         self.first_hit_traced = 0
@@ -233,7 +235,7 @@ class RefinedTwoSidedBake:
         share = 0.35            # of the progress bar: the input vertices and the first level's points
         # the first level's points (every long edge's midpoint) do not depend on the vertices' bake: they are
         # traced alongside it, in the same worker queue, so neither waits for the other's last chunks
-        first = first_points(self.points, axes, self.triangles, self.options)
+        first = first_points(self.points, axes, self.triangles, self.options, self.seeds)
         # a new point at a contact (a wall's edge just under the floor, behind a trim plate) would put its point
         # value on both halves of its edge: it takes its ends' mean, as a buried one does
         reach = CONTACT_FRACTION * self.options.min_edge
@@ -251,7 +253,7 @@ class RefinedTwoSidedBake:
         fixed = int(base.filled.sum() + base.moved.sum())
         k = base.K
         refine = refine_steps(self.points, axes, self.triangles, np.hstack([base.front, base.back]),
-                              self.options, with_ends=True)
+                              self.options, with_ends=True, seeds=self.seeds)
         levels = max(1, int(self.options.max_levels))
         try:
             request = next(refine)
