@@ -26,6 +26,23 @@ def action_fcurves(action, slot):
     return list(getattr(action, "fcurves", ()))
 
 
+def shader_nodes(idblock):
+    """The node tree a material or world renders with, or None (it renders its plain colour). From 5.0 they
+    always render their node tree and ``use_nodes`` is deprecated (reading it warns); 4.x renders the tree
+    only while ``use_nodes`` is on."""
+    if idblock is None or idblock.node_tree is None:
+        return None
+    return idblock.node_tree if bpy.app.version >= (5, 0, 0) or idblock.use_nodes else None
+
+
+def enable_nodes(idblock):
+    """Make a material or world render its node tree (4.x: ``use_nodes``, which creates the default tree;
+    5.x: always so). Returns the tree."""
+    if shader_nodes(idblock) is None:
+        idblock.use_nodes = True
+    return idblock.node_tree
+
+
 def finalisation_crashes():
     """Whether Python's own finalisation crashes in this process: the ``bpy`` *module* (no Blender
     executable, ``bpy.app.binary_path`` empty) before 5.0, once an add-on has registered a property with an
@@ -62,8 +79,7 @@ def new_world(name):
     (which 4.x would copy into the node), so the world renders the same grey everywhere.
     """
     world = bpy.data.worlds.new(name)
-    if world.node_tree is None:
-        world.use_nodes = True
+    enable_nodes(world)
     return world
 
 

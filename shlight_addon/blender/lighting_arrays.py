@@ -15,6 +15,7 @@ import numpy as np
 
 from ..errors import ShlightError
 from ..shading import lighting as shl
+from . import compat
 
 _world_cache = {}  # ("sh", image key, order) -> (K, 3) SH; ("cells", image key, count) -> WorldCells (strength 1)
 
@@ -65,7 +66,7 @@ def _world_source(world, warnings):
     ``rotation`` None or the ``(3, 3)`` of a world Mapping node, :func:`_mapping_rotation`)."""
     if world is None:
         return None
-    if not world.use_nodes or world.node_tree is None:
+    if compat.shader_nodes(world) is None:
         return ("color", np.array(world.color[:3], dtype=np.float64))
     out = None
     for node in world.node_tree.nodes:
@@ -237,7 +238,7 @@ def scene_lighting(scene, depsgraph, order, model=None):
 
 
 def _principled(material):
-    if material is None or not material.use_nodes or material.node_tree is None:
+    if compat.shader_nodes(material) is None:
         return None
     for node in material.node_tree.nodes:
         if node.type == "OUTPUT_MATERIAL" and node.is_active_output and node.inputs["Surface"].links:

@@ -11,7 +11,7 @@ import gpu
 import numpy as np
 
 from ..shading.ubo_layout import Block, Field
-from . import gpu_resources, lighting_arrays
+from . import compat, gpu_resources, lighting_arrays
 
 #: the pass's uniform block (instance ``shd_world``): inverse view-projection, colour x strength, image flag
 BLOCK = Block("ShlWorldBlock", [Field("inv_vp", "mat4"), Field("color", "vec4"), Field("use_image", "int")])
@@ -65,7 +65,7 @@ def _build_shader():
 
 def _environment_image(world):
     """The Environment Texture's bpy Image feeding the world's Background colour, or None."""
-    for node in world.node_tree.nodes if world is not None and world.use_nodes and world.node_tree else ():
+    for node in tree.nodes if (tree := compat.shader_nodes(world)) is not None else ():
         if node.type == "OUTPUT_WORLD" and node.is_active_output and node.inputs["Surface"].links:
             bg = node.inputs["Surface"].links[0].from_node
             links = bg.inputs["Color"].links if bg.type == "BACKGROUND" else ()
