@@ -99,9 +99,7 @@ def test_shadow_follows_the_walker_and_culling_keeps_the_image(blank):
 
 @pytest.mark.parametrize("light_model, sun_below", [
     ("CAPS", False),
-    pytest.param("SH", False, marks=pytest.mark.xfail(strict=True, reason=(
-        "the GPU tile cull's per-tile fold is 2.04% of the unoccluded value off here under SH (budget 1%): "
-        "not fixed on this branch (tile_cull.glsl)"))),
+    ("SH", False),
     ("CAPS", True)])
 def test_floor_above_the_crowd_seen_from_below_keeps_its_shadows(blank, light_model, sun_below):
     """A two-sided floor 2 m above the 3 x 3 crowd (a balcony), seen from below: the shader flips the back

@@ -60,6 +60,12 @@ TILE_LIST_SAMPLER_SLOT = 11
 TILE_FOLD_SAMPLER_SLOT = 12
 
 
+def fold_stride(order):
+    """Texels per tile of the tile cull's fold texture: the tile centre, the folded log-SH and its gradient
+    along x, y, z (``ceil(K / 4)`` texels each)."""
+    return 1 + 4 * cell_vec4s(order)
+
+
 def glsl_shader_extras(order):
     """Cap zonal and clamped-cosine lobe on top of :func:`sh.glsl.glsl_library` (same SHL_* names).
 
@@ -137,7 +143,7 @@ def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volum
         if tiles:
             d["SHD_TILES"] = "1"
             d.update({"SHD_TILE": str(TILE_SIZE), "SHD_LIST_STRIDE": str(1 + MAX_SPHERES // 4),
-                      "SHD_FOLD_VEC": str(cell_vec4s(order))})
+                      "SHD_FOLD_VEC": str(cell_vec4s(order)), "SHD_FOLD_STRIDE": str(fold_stride(order))})
     if volume:
         d["SHD_VOLUME"] = "1"
     if unit_vs:

@@ -11,9 +11,11 @@ by a ball (q, rho) and its normals by a cone, then sorts every sphere of the fra
   (:func:`cone_meets`), or the tile is too wide for one direction to stand for it (``rho > parallax d``), or
   it may belong to a receiver in the tile (the shader excludes a receiver's own spheres per pixel); the
   spheres that may overlap a cap sun come first (the shader's sun loop tests only those);
-* folded: the rest; their log-SH seen from the tile's centre (``shl_blocker_zonal_row`` rotated to the
-  sphere's direction, as the shader does per pixel) is summed per tile; the shading starts each pixel's log
-  sum with it.
+* folded: the rest; their log-SH seen from the tile's centre q (``shl_blocker_zonal_row`` rotated to the
+  sphere's direction, as the shader does per pixel) is summed per tile, with its gradient in the receiver point
+  (central differences at q +- rho/2 along each axis); the shading starts each pixel's log sum with
+  F(q) + (p - q) . dF (first-order parallax: the error of a sphere's cap over the tile falls from O(rho / d)
+  to O((rho / d)^2)).
 
 ``reach`` (every sphere listed, nothing folded) gives the unculled picture through the same lists.
 """
@@ -23,7 +25,7 @@ import numpy as np
 
 from ..sh.basis import check_order
 from . import glsl_files
-from .shader_source import MAX_SPHERES, TILE_SIZE, cell_vec4s
+from .shader_source import MAX_SPHERES, TILE_SIZE, cell_vec4s, fold_stride
 
 TILE = TILE_SIZE
 #: texels per tile in the list texture: a header (count, sun count) and four sphere indices per texel
@@ -58,8 +60,10 @@ def list_texture_size(width, height):
 
 
 def fold_texture_size(width, height, order):
+    """``(width, height)`` of the fold texture (RGBA32F): per tile its centre, the folded log-SH and its
+    gradient (``shader_source.fold_stride`` texels)."""
     tx, ty = grid(width, height)
-    return tx * fold_vec4s(order), ty
+    return tx * fold_stride(order), ty
 
 
 def dispatch_groups(width, height):
@@ -71,7 +75,8 @@ def dispatch_groups(width, height):
 def defines(order):
     """Defines the compute pass and the SHD_TILES shading variant share."""
     order = check_order(order, 2, 4)
-    return {"SHD_TILE": str(TILE), "SHD_LIST_STRIDE": str(LIST_STRIDE), "SHD_FOLD_VEC": str(fold_vec4s(order))}
+    return {"SHD_TILE": str(TILE), "SHD_LIST_STRIDE": str(LIST_STRIDE), "SHD_FOLD_VEC": str(fold_vec4s(order)),
+            "SHD_FOLD_STRIDE": str(fold_stride(order))}
 
 
 def compute_main():

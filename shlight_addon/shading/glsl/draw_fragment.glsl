@@ -249,7 +249,7 @@ void main() {
   float f[SHL_K];
   /* the tile's folded far spheres (SHD_TILES: their log-SH seen from the tile, tile_lists.glsl; none
      otherwise) start the pixel's log sum */
-  bool far_used = shd_far_log(f);
+  bool far_used = shd_far_log(p, f);
   shd_sphere_logs(p, n, f, any_used);
   any_used = any_used || far_used;
   if (any_used) {

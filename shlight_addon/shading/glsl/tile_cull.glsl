@@ -3,11 +3,12 @@
    the frame's ShdScene / ShdSpheres (/ ShdCaps) blocks and the blocker log table.
    Outputs: shd_list_out, tile (tx, ty) in row ty, texels tx * SHD_LIST_STRIDE + ...: texel 0 = (count, sun
    count, 0, 0), texels 1.. the listed sphere indices, four per texel, the spheres that may overlap a cap sun
-   first (the shader's sun loop tests only those); shd_fold_out, texels tx * SHD_FOLD_VEC + q: the log-SH of
-   the folded spheres seen from the tile's centre (coefficients 4q..4q+3), which the shading adds to each
-   pixel's log sum. shd_cull.x = 1 / sin(theta_min) (influence reach), y = the largest tile radius over
-   sphere distance that folds (parallax), z = 1: every sphere listed (the unculled reference), w = the cosine of
-   the widest normal cone that folds. */
+   first (the shader's sun loop tests only those); shd_fold_out, texels tx * SHD_FOLD_STRIDE + ...: texel 0 =
+   the tile's centre q (xyz), texels 1 + q' = the folded spheres' log-SH seen from q (coefficients 4q'..4q'+3),
+   texels 1 + (1 + a) SHD_FOLD_VEC + q' = its derivative along world axis a (central differences at q +- h):
+   the shading adds F(q) + (p - q) . dF to each pixel's log sum. shd_cull.x = 1 / sin(theta_min) (influence
+   reach), y = the largest tile radius over sphere distance that folds (parallax), z = 1: every sphere listed
+   (the unculled reference), w = the cosine of the widest normal cone that folds. */
 
 /* some ray from a point of the ball (q, rho) in a direction within `a` of the unit `dir` meets the sphere
    (centre q + v, radius r): the rays lie in the cone {x : |x - q - s dir| <= rho + k s, s >= 0}, k = 2 sin(a/2)
@@ -74,6 +75,17 @@ int shd_cull_class(int s, vec3 q, float rho, vec3 axis, float cos_half, float si
   return 1;
 }
 
+/* f += sign * the log-SH of the sphere (centre, radius) of opacity row `row` seen from p (the shading's
+   per-pixel term of an unclipped sphere) */
+void shd_fold_at(vec4 sph, float row, vec3 p, float sign, inout float f[SHL_K]) {
+  vec3 v = sph.xyz - p;
+  float d = length(v);
+  float zc[SHL_N];
+  shl_blocker_zonal_row(shd_blocker_table, asin(clamp(sph.w / d, 0.0, 1.0)), row, zc);
+  for (int l = 0; l < SHL_N; l++) { zc[l] *= sign; }
+  shl_add_rotated_zonal(zc, v / d, f);
+}
+
 /* list entry i = sphere s; four per texel, stored when a texel is full (shd_flush stores the last) */
 void shd_put(ivec2 tile, inout int i, inout vec4 pack, int s) {
   pack[i % 4] = float(s);
@@ -104,7 +116,7 @@ void main() {
       n++;
     }
   }
-  for (int q = 0; q < SHD_FOLD_VEC; q++) { imageStore(shd_fold_out, ivec2(tile.x * SHD_FOLD_VEC + q, tile.y), vec4(0.0)); }
+  for (int q = 0; q < SHD_FOLD_STRIDE; q++) { imageStore(shd_fold_out, ivec2(tile.x * SHD_FOLD_STRIDE + q, tile.y), vec4(0.0)); }
   if (n == 0) {
     imageStore(shd_list_out, ivec2(tile.x * SHD_LIST_STRIDE, tile.y), vec4(0.0));
     return;
@@ -131,25 +143,39 @@ void main() {
     if (shd_cull_class(s, qc, rho, axis, cos_half, sin_half, idlo, idhi) == 3) { shd_put(tile, listed, pack, s); }
   }
   int suns = listed;
-  float f[SHL_K];
-  for (int i = 0; i < SHL_K; i++) { f[i] = 0.0; }
+  /* the folded log at q and its gradient: g[a] accumulates f(q + h e_a) - f(q - h e_a) */
+  float f[SHL_K], g0[SHL_K], g1[SHL_K], g2[SHL_K];
+  for (int i = 0; i < SHL_K; i++) { f[i] = 0.0; g0[i] = 0.0; g1[i] = 0.0; g2[i] = 0.0; }
+  float h = max(0.5 * rho, 1e-4 * (1.0 + length(qc)));
   for (int s = 0; s < count; s++) {
     int c = shd_cull_class(s, qc, rho, axis, cos_half, sin_half, idlo, idhi);
     if (c == 2) { shd_put(tile, listed, pack, s); }
     else if (c == 1) {
       vec4 sph = shd_spheres.sphere[s];
-      vec3 v = sph.xyz - qc;
-      float d = length(v);
-      float zc[SHL_N];
-      shl_blocker_zonal_row(shd_blocker_table, asin(clamp(sph.w / d, 0.0, 1.0)), shd_spheres.info[s].z, zc);
-      shl_add_rotated_zonal(zc, v / d, f);
+      float row = shd_spheres.info[s].z;
+      shd_fold_at(sph, row, qc, 1.0, f);
+      shd_fold_at(sph, row, qc + vec3(h, 0.0, 0.0), 1.0, g0);
+      shd_fold_at(sph, row, qc - vec3(h, 0.0, 0.0), -1.0, g0);
+      shd_fold_at(sph, row, qc + vec3(0.0, h, 0.0), 1.0, g1);
+      shd_fold_at(sph, row, qc - vec3(0.0, h, 0.0), -1.0, g1);
+      shd_fold_at(sph, row, qc + vec3(0.0, 0.0, h), 1.0, g2);
+      shd_fold_at(sph, row, qc - vec3(0.0, 0.0, h), -1.0, g2);
     }
   }
   shd_flush(tile, listed, pack);
   imageStore(shd_list_out, ivec2(tile.x * SHD_LIST_STRIDE, tile.y), vec4(float(listed), float(suns), 0.0, 0.0));
+  int base = tile.x * SHD_FOLD_STRIDE;
+  imageStore(shd_fold_out, ivec2(base, tile.y), vec4(qc, 0.0));
+  float inv = 0.5 / h;
   for (int q = 0; q < SHD_FOLD_VEC; q++) {
-    vec4 t = vec4(0.0);
-    for (int c = 0; c < 4; c++) { int i = 4 * q + c; if (i < SHL_K) { t[c] = f[i]; } }
-    imageStore(shd_fold_out, ivec2(tile.x * SHD_FOLD_VEC + q, tile.y), t);
+    vec4 t = vec4(0.0), t0 = vec4(0.0), t1 = vec4(0.0), t2 = vec4(0.0);
+    for (int c = 0; c < 4; c++) {
+      int i = 4 * q + c;
+      if (i < SHL_K) { t[c] = f[i]; t0[c] = g0[i] * inv; t1[c] = g1[i] * inv; t2[c] = g2[i] * inv; }
+    }
+    imageStore(shd_fold_out, ivec2(base + 1 + q, tile.y), t);
+    imageStore(shd_fold_out, ivec2(base + 1 + SHD_FOLD_VEC + q, tile.y), t0);
+    imageStore(shd_fold_out, ivec2(base + 1 + 2 * SHD_FOLD_VEC + q, tile.y), t1);
+    imageStore(shd_fold_out, ivec2(base + 1 + 3 * SHD_FOLD_VEC + q, tile.y), t2);
   }
 }
