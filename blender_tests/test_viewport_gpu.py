@@ -124,10 +124,10 @@ def test_floor_above_the_crowd_seen_from_below_keeps_its_shadows(blank, light_mo
     rel = np.abs(culled[..., 1] - full[..., 1])[covered] / open_sky[..., 1][covered]
     shadow = 1.0 - full[..., 1][covered] / open_sky[..., 1][covered]
     print("floor above the crowd from below (%s%s): max %.3f%%, shadow up to %.2f, %.1f spheres per tile"
-          % (light_model, ", sun below" if sun_below else "", 100 * rel.max(), shadow.max(), counts.mean()))
+          % (light_model, ", sun below" if sun_below else "", 100 * rel.max(), shadow.max(), counts[counts > 0].mean()))
     assert shadow.max() > 0.05
     assert rel.max() < 0.01
-    assert counts.mean() < rep.spheres                  # it still culls
+    assert counts[counts > 0].mean() < rep.spheres      # it still culls (lists of the tiles' receiver layers)
 
 
 def _frame(scene, view, proj, **options):

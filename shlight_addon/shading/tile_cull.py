@@ -2,8 +2,10 @@
 shading's access to the lists (``glsl/tile_cull.glsl``, ``glsl/tile_lists.glsl``), and the cone test in numpy.
 
 The frame is split into ``TILE`` x ``TILE`` pixel tiles. A pre-pass writes each pixel's world position
-(receiver id + 2 in w) and shading normal; the compute pass (one invocation per tile) bounds the tile's points
-by a ball (q, rho) and its normals by a cone, then sorts every sphere of the frame into
+(receiver id + 2 in w) and shading normal; the compute pass (one invocation per tile) splits the tile's pixels
+into ``LAYERS`` receiver layers (the tile's lowest receiver id, the others: a floor seen around a walker gets
+the floor's own bounds, not the walker's), bounds each layer's points by a ball (q, rho) and its normals by a
+cone, then sorts every sphere of the frame into
 
 * dropped: opacity 0, or below every tangent plane of the tile (the shader skips it at each pixel);
 * listed: its angular radius can reach ``theta_min`` from some point of the tile (``d - rho <= r / sin
@@ -38,6 +40,9 @@ PARALLAX = 0.25
 FOLD_MAX_HALF = radians(20.0)
 DEFAULT_THETA_MIN = radians(3.0)
 LOCAL_SIZE = 8
+#: receiver layers per tile: the pixels of the tile's lowest receiver id, and the rest (each its own bounds,
+#: list and fold)
+LAYERS = 2
 
 
 def grid(width, height):
@@ -54,16 +59,17 @@ def fold_vec4s(order):
 
 
 def list_texture_size(width, height):
-    """``(width, height)`` of the list texture (RGBA32F) of a frame."""
+    """``(width, height)`` of the list texture (RGBA32F) of a frame: row ``LAYERS ty + k`` holds layer ``k`` of
+    the tiles of tile row ``ty``."""
     tx, ty = grid(width, height)
-    return tx * LIST_STRIDE, ty
+    return tx * LIST_STRIDE, LAYERS * ty
 
 
 def fold_texture_size(width, height, order):
     """``(width, height)`` of the fold texture (RGBA32F): per tile its centre, the folded log-SH and its
     gradient (``shader_source.fold_stride`` texels)."""
     tx, ty = grid(width, height)
-    return tx * fold_stride(order), ty
+    return tx * fold_stride(order), LAYERS * ty
 
 
 def dispatch_groups(width, height):

@@ -96,11 +96,10 @@ void shd_flush(ivec2 tile, int i, vec4 pack) {
   if (i % 4 != 0) { imageStore(shd_list_out, ivec2(tile.x * SHD_LIST_STRIDE + 1 + i / 4, tile.y), pack); }
 }
 
-void main() {
-  ivec2 tile = ivec2(gl_GlobalInvocationID.xy);
-  int ntx = int(shd_cull_grid.x), nty = int(shd_cull_grid.y);
-  if (tile.x >= ntx || tile.y >= nty) { return; }
-  ivec2 size = textureSize(shd_gpos, 0);
+/* one layer of a tile: its pixels of the receiver id0 (layer 0) or of the others (layer 1), their ball, normal
+   cone, list and fold in row 2 ty + layer */
+void shd_cull_layer(ivec2 tile, int layer, float id0, ivec2 size) {
+  ivec2 row = ivec2(tile.x, 2 * tile.y + layer);
   vec3 lo = vec3(1e30), hi = vec3(-1e30), nsum = vec3(0.0);
   float idlo = 1e30, idhi = -1e30;
   int n = 0;
@@ -109,16 +108,16 @@ void main() {
       ivec2 px = tile * SHD_TILE + ivec2(x, y);
       if (px.x >= size.x || px.y >= size.y) { continue; }
       vec4 g = texelFetch(shd_gpos, px, 0);
-      if (g.w < 0.5) { continue; }
+      if (g.w < 0.5 || (abs(g.w - 2.0 - id0) < 0.5) != (layer == 0)) { continue; }
       lo = min(lo, g.xyz); hi = max(hi, g.xyz);
       idlo = min(idlo, g.w - 2.0); idhi = max(idhi, g.w - 2.0);
       nsum += texelFetch(shd_gnor, px, 0).xyz;
       n++;
     }
   }
-  for (int q = 0; q < SHD_FOLD_STRIDE; q++) { imageStore(shd_fold_out, ivec2(tile.x * SHD_FOLD_STRIDE + q, tile.y), vec4(0.0)); }
+  for (int q = 0; q < SHD_FOLD_STRIDE; q++) { imageStore(shd_fold_out, ivec2(row.x * SHD_FOLD_STRIDE + q, row.y), vec4(0.0)); }
   if (n == 0) {
-    imageStore(shd_list_out, ivec2(tile.x * SHD_LIST_STRIDE, tile.y), vec4(0.0));
+    imageStore(shd_list_out, ivec2(row.x * SHD_LIST_STRIDE, row.y), vec4(0.0, 0.0, id0, 0.0));
     return;
   }
   vec3 qc = 0.5 * (lo + hi);
@@ -130,7 +129,8 @@ void main() {
     for (int x = 0; x < SHD_TILE; x++) {
       ivec2 px = tile * SHD_TILE + ivec2(x, y);
       if (px.x >= size.x || px.y >= size.y) { continue; }
-      if (texelFetch(shd_gpos, px, 0).w < 0.5) { continue; }
+      float w = texelFetch(shd_gpos, px, 0).w;
+      if (w < 0.5 || (abs(w - 2.0 - id0) < 0.5) != (layer == 0)) { continue; }
       cos_half = min(cos_half, dot(normalize(texelFetch(shd_gnor, px, 0).xyz), axis));
     }
   }
@@ -140,7 +140,7 @@ void main() {
   int listed = 0;
   vec4 pack = vec4(0.0);
   for (int s = 0; s < count; s++) {           /* the spheres that may overlap a cap sun first */
-    if (shd_cull_class(s, qc, rho, axis, cos_half, sin_half, idlo, idhi) == 3) { shd_put(tile, listed, pack, s); }
+    if (shd_cull_class(s, qc, rho, axis, cos_half, sin_half, idlo, idhi) == 3) { shd_put(row, listed, pack, s); }
   }
   int suns = listed;
   /* the folded log at q and its gradient: g[a] accumulates f(q + h e_a) - f(q - h e_a) */
@@ -149,7 +149,7 @@ void main() {
   float h = max(0.5 * rho, 1e-4 * (1.0 + length(qc)));
   for (int s = 0; s < count; s++) {
     int c = shd_cull_class(s, qc, rho, axis, cos_half, sin_half, idlo, idhi);
-    if (c == 2) { shd_put(tile, listed, pack, s); }
+    if (c == 2) { shd_put(row, listed, pack, s); }
     else if (c == 1) {
       vec4 sph = shd_spheres.sphere[s];
       float row = shd_spheres.info[s].z;
@@ -162,10 +162,10 @@ void main() {
       shd_fold_at(sph, row, qc - vec3(0.0, 0.0, h), -1.0, g2);
     }
   }
-  shd_flush(tile, listed, pack);
-  imageStore(shd_list_out, ivec2(tile.x * SHD_LIST_STRIDE, tile.y), vec4(float(listed), float(suns), 0.0, 0.0));
-  int base = tile.x * SHD_FOLD_STRIDE;
-  imageStore(shd_fold_out, ivec2(base, tile.y), vec4(qc, 0.0));
+  shd_flush(row, listed, pack);
+  imageStore(shd_list_out, ivec2(row.x * SHD_LIST_STRIDE, row.y), vec4(float(listed), float(suns), id0, 0.0));
+  int base = row.x * SHD_FOLD_STRIDE;
+  imageStore(shd_fold_out, ivec2(base, row.y), vec4(qc, 0.0));
   float inv = 0.5 / h;
   for (int q = 0; q < SHD_FOLD_VEC; q++) {
     vec4 t = vec4(0.0), t0 = vec4(0.0), t1 = vec4(0.0), t2 = vec4(0.0);
@@ -173,9 +173,27 @@ void main() {
       int i = 4 * q + c;
       if (i < SHL_K) { t[c] = f[i]; t0[c] = g0[i] * inv; t1[c] = g1[i] * inv; t2[c] = g2[i] * inv; }
     }
-    imageStore(shd_fold_out, ivec2(base + 1 + q, tile.y), t);
-    imageStore(shd_fold_out, ivec2(base + 1 + SHD_FOLD_VEC + q, tile.y), t0);
-    imageStore(shd_fold_out, ivec2(base + 1 + 2 * SHD_FOLD_VEC + q, tile.y), t1);
-    imageStore(shd_fold_out, ivec2(base + 1 + 3 * SHD_FOLD_VEC + q, tile.y), t2);
+    imageStore(shd_fold_out, ivec2(base + 1 + q, row.y), t);
+    imageStore(shd_fold_out, ivec2(base + 1 + SHD_FOLD_VEC + q, row.y), t0);
+    imageStore(shd_fold_out, ivec2(base + 1 + 2 * SHD_FOLD_VEC + q, row.y), t1);
+    imageStore(shd_fold_out, ivec2(base + 1 + 3 * SHD_FOLD_VEC + q, row.y), t2);
   }
+}
+
+void main() {
+  ivec2 tile = ivec2(gl_GlobalInvocationID.xy);
+  int ntx = int(shd_cull_grid.x), nty = int(shd_cull_grid.y);
+  if (tile.x >= ntx || tile.y >= nty) { return; }
+  ivec2 size = textureSize(shd_gpos, 0);
+  float id0 = 1e30;                   /* layer 0: the lowest receiver id of the tile's pixels */
+  for (int y = 0; y < SHD_TILE; y++) {
+    for (int x = 0; x < SHD_TILE; x++) {
+      ivec2 px = tile * SHD_TILE + ivec2(x, y);
+      if (px.x >= size.x || px.y >= size.y) { continue; }
+      float w = texelFetch(shd_gpos, px, 0).w;
+      if (w >= 0.5) { id0 = min(id0, w - 2.0); }
+    }
+  }
+  shd_cull_layer(tile, 0, id0, size);
+  shd_cull_layer(tile, 1, id0, size);
 }

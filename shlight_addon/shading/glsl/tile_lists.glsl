@@ -1,5 +1,6 @@
 /* The shading's view of the frame's sphere lists. SHD_TILES (shading/tile_cull.py): the lists the tile cull
-   wrote for the pixel's SHD_TILE x SHD_TILE tile (shd_tile_list, header texel (count, sun count)) and the tile's
+   wrote for the pixel's SHD_TILE x SHD_TILE tile and receiver layer (shd_tile_list, header texel (count, sun
+   count, layer 0's receiver id)) and the layer's
    folded log at the pixel (shd_tile_fold: F(q) + (p - q) . dF, the fold's first-order parallax); otherwise every
    sphere of the spheres block (counts.x; counts.w for the cap suns) and no folded log. */
 #ifdef SHD_TILES
@@ -7,8 +8,15 @@ ivec2 shd_tile_at = ivec2(0);
 int shd_list_n = 0;
 int shd_list_suns = 0;
 void shd_tile_begin() {
-  shd_tile_at = ivec2(gl_FragCoord.xy) / SHD_TILE;
+  /* the tile's layer of this pixel: row 2 ty for the receiver in the header's z (the tile's lowest id), 2 ty + 1
+     for the others */
+  ivec2 t = ivec2(gl_FragCoord.xy) / SHD_TILE;
+  shd_tile_at = ivec2(t.x, 2 * t.y);
   vec4 h = texelFetch(shd_tile_list, ivec2(shd_tile_at.x * SHD_LIST_STRIDE, shd_tile_at.y), 0);
+  if (abs(shd_object.flags.z - h.z) >= 0.5) {
+    shd_tile_at.y += 1;
+    h = texelFetch(shd_tile_list, ivec2(shd_tile_at.x * SHD_LIST_STRIDE, shd_tile_at.y), 0);
+  }
   shd_list_n = int(h.x + 0.5);
   shd_list_suns = int(h.y + 0.5);
 }
