@@ -38,7 +38,7 @@ PARALLAX = 0.25
 #: of pixels facing away from the light is a small difference of SH terms, which the folded caps' parallax
 #: changes by far more than 1%)
 FOLD_MAX_HALF = radians(20.0)
-DEFAULT_THETA_MIN = radians(3.0)
+DEFAULT_THETA_MIN = radians(5.0)
 LOCAL_SIZE = 8
 #: receiver layers per tile: the pixels of the tile's lowest receiver id, and the rest (each its own bounds,
 #: list and fold)
