@@ -60,10 +60,29 @@ TILE_LIST_SAMPLER_SLOT = 11
 TILE_FOLD_SAMPLER_SLOT = 12
 
 
+#: sphere groups per tile layer of the tile cull (curved layers: far spheres folded per group, each group's cone
+#: tested against the pixel's tangent plane)
+TILE_GROUPS = 8
+#: the widest cone (half-angle, radians) of a group seen from its tile layer
+TILE_GROUP_MAX_HALF = 0.3
+#: a curved layer (normal cone wider than tile_cull.FOLD_MAX_HALF) folds a sphere only where its radius is at
+#: most this fraction of the sphere's distance (flat layers: tile_cull.PARALLAX)
+TILE_CURVED_PARALLAX = 0.1
+
+
 def fold_stride(order):
-    """Texels per tile of the tile cull's fold texture: the tile centre, the folded log-SH and its gradient
-    along x, y, z (``ceil(K / 4)`` texels each)."""
-    return 1 + 4 * cell_vec4s(order)
+    """Texels of one fold record of the tile cull's fold texture: two header texels (the tile's centre; a
+    group's cone and members), the folded log-SH and its gradient along x, y, z (``ceil(K / 4)`` texels each)."""
+    return 2 + 4 * cell_vec4s(order)
+
+
+def tile_defines(order):
+    """Defines of the tile lists shared by the compute pass and the SHD_TILES shading variant."""
+    return {"SHD_TILE": str(TILE_SIZE), "SHD_LIST_STRIDE": str(1 + MAX_SPHERES // 4),
+            "SHD_MAX_SPHERES": str(MAX_SPHERES), "SHD_FOLD_VEC": str(cell_vec4s(order)),
+            "SHD_FOLD_STRIDE": str(fold_stride(order)), "SHD_GROUPS": str(TILE_GROUPS),
+            "SHD_FOLD_ROWS": str(1 + TILE_GROUPS), "SHD_GROUP_MAX_HALF": _lit(TILE_GROUP_MAX_HALF),
+            "SHD_CURVED_PARALLAX": _lit(TILE_CURVED_PARALLAX)}
 
 
 def glsl_shader_extras(order):
@@ -142,8 +161,7 @@ def defines(order, exp_method="HDE", display_mode="SHADED", blockers=True, volum
             d["SHD_TABLE_UBO"] = "1"
         if tiles:
             d["SHD_TILES"] = "1"
-            d.update({"SHD_TILE": str(TILE_SIZE), "SHD_LIST_STRIDE": str(1 + MAX_SPHERES // 4),
-                      "SHD_FOLD_VEC": str(cell_vec4s(order)), "SHD_FOLD_STRIDE": str(fold_stride(order))})
+            d.update(tile_defines(order))
     if volume:
         d["SHD_VOLUME"] = "1"
     if unit_vs:

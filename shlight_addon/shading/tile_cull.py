@@ -27,7 +27,7 @@ import numpy as np
 
 from ..sh.basis import check_order
 from . import glsl_files
-from .shader_source import MAX_SPHERES, TILE_SIZE, cell_vec4s, fold_stride
+from .shader_source import MAX_SPHERES, TILE_GROUPS, TILE_SIZE, cell_vec4s, fold_stride, tile_defines
 
 TILE = TILE_SIZE
 #: texels per tile in the list texture: a header (count, sun count) and four sphere indices per texel
@@ -66,10 +66,10 @@ def list_texture_size(width, height):
 
 
 def fold_texture_size(width, height, order):
-    """``(width, height)`` of the fold texture (RGBA32F): per tile its centre, the folded log-SH and its
-    gradient (``shader_source.fold_stride`` texels)."""
+    """``(width, height)`` of the fold texture (RGBA32F): tile (tx, ty), layer k, record j (0: the layer's fold,
+    1 + g: group g) at texels ``tx * fold_stride ..`` of row ``(LAYERS ty + k) (1 + TILE_GROUPS) + j``."""
     tx, ty = grid(width, height)
-    return tx * fold_stride(order), LAYERS * ty
+    return tx * fold_stride(order), LAYERS * ty * (1 + TILE_GROUPS)
 
 
 def dispatch_groups(width, height):
@@ -81,8 +81,7 @@ def dispatch_groups(width, height):
 def defines(order):
     """Defines the compute pass and the SHD_TILES shading variant share."""
     order = check_order(order, 2, 4)
-    return {"SHD_TILE": str(TILE), "SHD_LIST_STRIDE": str(LIST_STRIDE), "SHD_FOLD_VEC": str(fold_vec4s(order)),
-            "SHD_FOLD_STRIDE": str(fold_stride(order))}
+    return tile_defines(order)
 
 
 def compute_main():

@@ -34,22 +34,40 @@ bool shd_clip_sphere(vec3 p, vec3 n, int s, out vec3 dir, out float sin_alpha) {
   return true;
 }
 
+/* f += the log-SH of sphere s seen from p (normal n), clipped; false if skipped */
+bool shd_add_sphere_log(vec3 p, vec3 n, int s, inout float f[SHL_K]) {
+  vec3 dir; float sin_alpha;
+  if (!shd_clip_sphere(p, n, s, dir, sin_alpha)) { return false; }
+  float alpha = asin(sin_alpha);
+  float zc[SHL_N];
+#ifdef SHD_TABLE_UBO
+  shd_table_zonal(alpha, zc);                    /* the frame's spheres share one opacity */
+#else
+  shl_blocker_zonal_row(shd_blocker_table, alpha, shd_spheres.info[s].z, zc);  /* z: opacity row */
+#endif
+  shl_add_rotated_zonal(zc, dir, f);
+  return true;
+}
+
 void shd_sphere_logs(vec3 p, vec3 n, inout float f[SHL_K], out bool any_used) {
   any_used = false;
   int count = shd_sphere_count();
   for (int i = 0; i < count; i++) {
-    int s = shd_sphere_at(i);
-    vec3 dir; float sin_alpha;
-    if (!shd_clip_sphere(p, n, s, dir, sin_alpha)) { continue; }
-    float alpha = asin(sin_alpha);
-    float zc[SHL_N];
-#ifdef SHD_TABLE_UBO
-    shd_table_zonal(alpha, zc);                    /* the frame's spheres share one opacity */
-#else
-    shl_blocker_zonal_row(shd_blocker_table, alpha, shd_spheres.info[s].z, zc);  /* z: opacity row */
-#endif
-    shl_add_rotated_zonal(zc, dir, f);
-    any_used = true;
+    any_used = shd_add_sphere_log(p, n, shd_sphere_at(i), f) || any_used;
+  }
+  /* the tile's sphere groups (tile_lists.glsl; none without SHD_TILES): a group wholly above the pixel's tangent
+     plane adds its fold, one wholly below is skipped (as its spheres would be), one the plane cuts is shaded
+     sphere by sphere */
+  int ng = shd_group_count();
+  for (int g = 0; g < ng; g++) {
+    vec4 cone = shd_group_cone(g);
+    float c = dot(n, cone.xyz);
+    if (c <= -cone.w) { continue; }
+    if (c > cone.w) { shd_group_log(g, p, f); any_used = true; continue; }
+    ivec2 members = shd_group_members(g);
+    for (int k = 0; k < members.y; k++) {
+      any_used = shd_add_sphere_log(p, n, shd_group_sphere(members, k), f) || any_used;
+    }
   }
 }
 

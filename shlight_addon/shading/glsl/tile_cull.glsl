@@ -50,7 +50,6 @@ int shd_cull_class(int s, vec3 q, float rho, vec3 axis, float cos_half, float si
   if (shd_cull.z > 0.5) { return 2; }
   if (d - rho <= r * shd_cull.x) { return 2; }                    /* may subtend theta_min from the tile */
   if (rho > shd_cull.y * d) { return 2; }                         /* too close for one direction to stand for the tile */
-  if (cos_half < shd_cull.w) { return 2; }                        /* a curved tile (a body): nothing folds */
   if (info.y >= 0.0 && info.y >= idlo - 0.5 && info.y <= idhi + 0.5) { return 2; }  /* maybe a receiver's own */
   int np = int(shd_scene.counts.y);
   for (int i = 0; i < np; i++) {
@@ -86,14 +85,68 @@ void shd_fold_at(vec4 sph, float row, vec3 p, float sign, inout float f[SHL_K]) 
   shl_add_rotated_zonal(zc, v / d, f);
 }
 
-/* list entry i = sphere s; four per texel, stored when a texel is full (shd_flush stores the last) */
+/* list entry i = sphere s; four per texel, stored when a texel is full (the layer stores the last) */
 void shd_put(ivec2 tile, inout int i, inout vec4 pack, int s) {
   pack[i % 4] = float(s);
   if (i % 4 == 3) { imageStore(shd_list_out, ivec2(tile.x * SHD_LIST_STRIDE + 1 + i / 4, tile.y), pack); pack = vec4(0.0); }
   i++;
 }
-void shd_flush(ivec2 tile, int i, vec4 pack) {
-  if (i % 4 != 0) { imageStore(shd_list_out, ivec2(tile.x * SHD_LIST_STRIDE + 1 + i / 4, tile.y), pack); }
+
+/* f, g* += the sphere's log-SH seen from q and its central differences at q +- h along x, y, z */
+void shd_fold_grad(vec4 sph, float row, vec3 q, float h, inout float f[SHL_K], inout float g0[SHL_K],
+                   inout float g1[SHL_K], inout float g2[SHL_K]) {
+  shd_fold_at(sph, row, q, 1.0, f);
+  shd_fold_at(sph, row, q + vec3(h, 0.0, 0.0), 1.0, g0);
+  shd_fold_at(sph, row, q - vec3(h, 0.0, 0.0), -1.0, g0);
+  shd_fold_at(sph, row, q + vec3(0.0, h, 0.0), 1.0, g1);
+  shd_fold_at(sph, row, q - vec3(0.0, h, 0.0), -1.0, g1);
+  shd_fold_at(sph, row, q + vec3(0.0, 0.0, h), 1.0, g2);
+  shd_fold_at(sph, row, q - vec3(0.0, 0.0, h), -1.0, g2);
+}
+
+/* one fold record at (x, y) of the fold texture: texel 0 = a, 1 = b, then the log-SH and its gradient */
+void shd_fold_store(ivec2 at, vec4 a, vec4 b, float h, float f[SHL_K], float g0[SHL_K], float g1[SHL_K],
+                    float g2[SHL_K]) {
+  int base = at.x * SHD_FOLD_STRIDE;
+  imageStore(shd_fold_out, ivec2(base, at.y), a);
+  imageStore(shd_fold_out, ivec2(base + 1, at.y), b);
+  float inv = 0.5 / h;
+  for (int q = 0; q < SHD_FOLD_VEC; q++) {
+    vec4 t = vec4(0.0), t0 = vec4(0.0), t1 = vec4(0.0), t2 = vec4(0.0);
+    for (int c = 0; c < 4; c++) {
+      int i = 4 * q + c;
+      if (i < SHL_K) { t[c] = f[i]; t0[c] = g0[i] * inv; t1[c] = g1[i] * inv; t2[c] = g2[i] * inv; }
+    }
+    imageStore(shd_fold_out, ivec2(base + 2 + q, at.y), t);
+    imageStore(shd_fold_out, ivec2(base + 2 + SHD_FOLD_VEC + q, at.y), t0);
+    imageStore(shd_fold_out, ivec2(base + 2 + 2 * SHD_FOLD_VEC + q, at.y), t1);
+    imageStore(shd_fold_out, ivec2(base + 2 + 3 * SHD_FOLD_VEC + q, at.y), t2);
+  }
+}
+
+/* group g of the layer at `row`: its cone (axis, sine of the half-angle), its members (entries first.., counted
+   from the back of the list) and its fold */
+void shd_group_store(ivec2 row, int g, vec3 axis, float sin_b, int first, int n, float h, float f[SHL_K],
+                     float g0[SHL_K], float g1[SHL_K], float g2[SHL_K]) {
+  shd_fold_store(ivec2(row.x, row.y * SHD_FOLD_ROWS + 1 + g), vec4(axis, sin_b), vec4(float(first), float(n), 0.0, 0.0),
+                 h, f, g0, g1, g2);
+}
+
+/* every point of the sphere (v from q, distance d; ``rr`` = its radius + the tile's rho) is above the tangent plane
+   of every normal in the cone (axis, cos_half, sin_half): the angle from the cone to v plus the sphere's angular
+   radius from the ball is under 90 degrees */
+bool shd_above_cone(vec3 v, float d, float rr, vec3 axis, float cos_half, float sin_half) {
+  if (rr >= d) { return false; }
+  float g = acos(clamp(dot(v, axis) / d, -1.0, 1.0)) + acos(clamp(cos_half, -1.0, 1.0)) + asin(rr / d);
+  return g < 0.5 * SHD_PI;
+}
+
+/* group member m (0, 1, ...) = list entry SHD_MAX_SPHERES - 1 - m, stored when a texel is full */
+void shd_put_back(ivec2 tile, inout int m, inout vec4 pack, int s) {
+  int e = SHD_MAX_SPHERES - 1 - m;
+  pack[e % 4] = float(s);
+  if (e % 4 == 0) { imageStore(shd_list_out, ivec2(tile.x * SHD_LIST_STRIDE + 1 + e / 4, tile.y), pack); pack = vec4(0.0); }
+  m++;
 }
 
 /* one layer of a tile: its pixels of the receiver id0 (layer 0) or of the others (layer 1), their ball, normal
@@ -115,8 +168,10 @@ void shd_cull_layer(ivec2 tile, int layer, float id0, ivec2 size) {
       n++;
     }
   }
-  for (int q = 0; q < SHD_FOLD_STRIDE; q++) { imageStore(shd_fold_out, ivec2(row.x * SHD_FOLD_STRIDE + q, row.y), vec4(0.0)); }
   if (n == 0) {
+    for (int q = 0; q < SHD_FOLD_STRIDE; q++) {
+      imageStore(shd_fold_out, ivec2(row.x * SHD_FOLD_STRIDE + q, row.y * SHD_FOLD_ROWS), vec4(0.0));
+    }
     imageStore(shd_list_out, ivec2(row.x * SHD_LIST_STRIDE, row.y), vec4(0.0, 0.0, id0, 0.0));
     return;
   }
@@ -143,41 +198,66 @@ void shd_cull_layer(ivec2 tile, int layer, float id0, ivec2 size) {
     if (shd_cull_class(s, qc, rho, axis, cos_half, sin_half, idlo, idhi) == 3) { shd_put(row, listed, pack, s); }
   }
   int suns = listed;
-  /* the folded log at q and its gradient: g[a] accumulates f(q + h e_a) - f(q - h e_a) */
-  float f[SHL_K], g0[SHL_K], g1[SHL_K], g2[SHL_K];
-  for (int i = 0; i < SHL_K; i++) { f[i] = 0.0; g0[i] = 0.0; g1[i] = 0.0; g2[i] = 0.0; }
+  bool curved = cos_half < shd_cull.w;
   float h = max(0.5 * rho, 1e-4 * (1.0 + length(qc)));
+  float sin_lim = sin(SHD_GROUP_MAX_HALF);
+  /* the tile's fold (all its pixels) and the open group's (pixels above its cone) at q, with their gradients */
+  float f[SHL_K], g0[SHL_K], g1[SHL_K], g2[SHL_K];
+  float e[SHL_K], e0[SHL_K], e1[SHL_K], e2[SHL_K];
+  for (int i = 0; i < SHL_K; i++) { f[i] = 0.0; g0[i] = 0.0; g1[i] = 0.0; g2[i] = 0.0; }
+  int groups = 0, members = 0, gfirst = 0;
+  vec3 gaxis = vec3(0.0);
+  float gsin = 0.0, gsrc = -2.0;
+  vec4 bpack = vec4(0.0);
   for (int s = 0; s < count; s++) {
     int c = shd_cull_class(s, qc, rho, axis, cos_half, sin_half, idlo, idhi);
-    if (c == 2) { shd_put(row, listed, pack, s); }
-    else if (c == 1) {
-      vec4 sph = shd_spheres.sphere[s];
-      float row = shd_spheres.info[s].z;
-      shd_fold_at(sph, row, qc, 1.0, f);
-      shd_fold_at(sph, row, qc + vec3(h, 0.0, 0.0), 1.0, g0);
-      shd_fold_at(sph, row, qc - vec3(h, 0.0, 0.0), -1.0, g0);
-      shd_fold_at(sph, row, qc + vec3(0.0, h, 0.0), 1.0, g1);
-      shd_fold_at(sph, row, qc - vec3(0.0, h, 0.0), -1.0, g1);
-      shd_fold_at(sph, row, qc + vec3(0.0, 0.0, h), 1.0, g2);
-      shd_fold_at(sph, row, qc - vec3(0.0, 0.0, h), -1.0, g2);
+    if (c == 2) { shd_put(row, listed, pack, s); continue; }
+    if (c != 1) { continue; }
+    vec4 sph = shd_spheres.sphere[s];
+    vec3 v = sph.xyz - qc;
+    float d = length(v);
+    if (curved && rho > SHD_CURVED_PARALLAX * d) { shd_put(row, listed, pack, s); continue; }
+    if (!curved || shd_above_cone(v, d, sph.w + rho, axis, cos_half, sin_half)) {
+      shd_fold_grad(sph, shd_spheres.info[s].z, qc, h, f, g0, g1, g2);   /* every pixel sees all of it */
+      continue;
     }
-  }
-  shd_flush(row, listed, pack);
-  imageStore(shd_list_out, ivec2(row.x * SHD_LIST_STRIDE, row.y), vec4(float(listed), float(suns), id0, 0.0));
-  int base = row.x * SHD_FOLD_STRIDE;
-  imageStore(shd_fold_out, ivec2(base, row.y), vec4(qc, 0.0));
-  float inv = 0.5 / h;
-  for (int q = 0; q < SHD_FOLD_VEC; q++) {
-    vec4 t = vec4(0.0), t0 = vec4(0.0), t1 = vec4(0.0), t2 = vec4(0.0);
-    for (int c = 0; c < 4; c++) {
-      int i = 4 * q + c;
-      if (i < SHL_K) { t[c] = f[i]; t0[c] = g0[i] * inv; t1[c] = g1[i] * inv; t2[c] = g2[i] * inv; }
+    /* a curved tile, some pixel's tangent plane may cut it: a group, tested against each pixel's plane */
+    vec3 u = v / d;
+    float sr = min(1.0, (sph.w + rho) / d);
+    float src = shd_spheres.info[s].y;
+    bool joins = false;
+    if (members > gfirst && src == gsrc) {
+      float ang = acos(clamp(dot(u, gaxis), -1.0, 1.0)) + asin(sr);
+      if (ang <= SHD_GROUP_MAX_HALF) { joins = true; gsin = max(gsin, sin(ang)); }
     }
-    imageStore(shd_fold_out, ivec2(base + 1 + q, row.y), t);
-    imageStore(shd_fold_out, ivec2(base + 1 + SHD_FOLD_VEC + q, row.y), t0);
-    imageStore(shd_fold_out, ivec2(base + 1 + 2 * SHD_FOLD_VEC + q, row.y), t1);
-    imageStore(shd_fold_out, ivec2(base + 1 + 3 * SHD_FOLD_VEC + q, row.y), t2);
+    if (!joins) {
+      if (members > gfirst) {
+        shd_group_store(row, groups, gaxis, gsin, gfirst, members - gfirst, h, e, e0, e1, e2);
+        groups++;
+        gfirst = members;
+      }
+      if (groups >= SHD_GROUPS || asin(sr) > SHD_GROUP_MAX_HALF) { shd_put(row, listed, pack, s); continue; }
+      gaxis = u; gsin = sr; gsrc = src;
+      for (int i = 0; i < SHL_K; i++) { e[i] = 0.0; e0[i] = 0.0; e1[i] = 0.0; e2[i] = 0.0; }
+    }
+    shd_fold_grad(sph, shd_spheres.info[s].z, qc, h, e, e0, e1, e2);
+    shd_put_back(row, members, bpack, s);
   }
+  if (members > gfirst) {
+    shd_group_store(row, groups, gaxis, gsin, gfirst, members - gfirst, h, e, e0, e1, e2);
+    groups++;
+  }
+  /* the last texels of the front (listed) and back (group members) runs, merged where they share one */
+  int tf = listed / 4, tb = (SHD_MAX_SPHERES - members) / 4;
+  bool front_open = listed % 4 != 0, back_open = members > 0 && (SHD_MAX_SPHERES - members) % 4 != 0;
+  if (front_open && back_open && tf == tb) {
+    for (int c = (SHD_MAX_SPHERES - members) % 4; c < 4; c++) { pack[c] = bpack[c]; }
+    back_open = false;
+  }
+  if (front_open) { imageStore(shd_list_out, ivec2(row.x * SHD_LIST_STRIDE + 1 + tf, row.y), pack); }
+  if (back_open) { imageStore(shd_list_out, ivec2(row.x * SHD_LIST_STRIDE + 1 + tb, row.y), bpack); }
+  imageStore(shd_list_out, ivec2(row.x * SHD_LIST_STRIDE, row.y), vec4(float(listed), float(suns), id0, float(groups)));
+  shd_fold_store(ivec2(row.x, row.y * SHD_FOLD_ROWS), vec4(qc, 0.0), vec4(0.0), h, f, g0, g1, g2);
 }
 
 void main() {

@@ -7,6 +7,7 @@
 ivec2 shd_tile_at = ivec2(0);
 int shd_list_n = 0;
 int shd_list_suns = 0;
+int shd_list_groups = 0;
 void shd_tile_begin() {
   /* the tile's layer of this pixel: row 2 ty for the receiver in the header's z (the tile's lowest id), 2 ty + 1
      for the others */
@@ -19,6 +20,7 @@ void shd_tile_begin() {
   }
   shd_list_n = int(h.x + 0.5);
   shd_list_suns = int(h.y + 0.5);
+  shd_list_groups = int(h.w + 0.5);
 }
 int shd_sphere_at(int i) {
   vec4 t = texelFetch(shd_tile_list, ivec2(shd_tile_at.x * SHD_LIST_STRIDE + 1 + i / 4, shd_tile_at.y), 0);
@@ -26,23 +28,42 @@ int shd_sphere_at(int i) {
 }
 int shd_sphere_count() { return shd_list_n; }
 int shd_sun_sphere_count() { return shd_list_suns; }
-bool shd_far_log(vec3 p, out float f[SHL_K]) {
-  bool any = false;
+/* f (+)= fold record j of the pixel's tile layer at p: F(q) + (p - q) . dF */
+void shd_fold_record(int j, vec3 p, bool add, inout float f[SHL_K]) {
   int base = shd_tile_at.x * SHD_FOLD_STRIDE;
-  vec3 dp = p - texelFetch(shd_tile_fold, ivec2(base, shd_tile_at.y), 0).xyz;
+  int y = shd_tile_at.y * SHD_FOLD_ROWS;
+  vec3 dp = p - texelFetch(shd_tile_fold, ivec2(base, y), 0).xyz;
+  y += j;
   for (int q = 0; q < SHD_FOLD_VEC; q++) {
-    vec4 t = texelFetch(shd_tile_fold, ivec2(base + 1 + q, shd_tile_at.y), 0);
-    any = any || t != vec4(0.0);
-    t += dp.x * texelFetch(shd_tile_fold, ivec2(base + 1 + SHD_FOLD_VEC + q, shd_tile_at.y), 0)
-       + dp.y * texelFetch(shd_tile_fold, ivec2(base + 1 + 2 * SHD_FOLD_VEC + q, shd_tile_at.y), 0)
-       + dp.z * texelFetch(shd_tile_fold, ivec2(base + 1 + 3 * SHD_FOLD_VEC + q, shd_tile_at.y), 0);
+    vec4 t = texelFetch(shd_tile_fold, ivec2(base + 2 + q, y), 0)
+           + dp.x * texelFetch(shd_tile_fold, ivec2(base + 2 + SHD_FOLD_VEC + q, y), 0)
+           + dp.y * texelFetch(shd_tile_fold, ivec2(base + 2 + 2 * SHD_FOLD_VEC + q, y), 0)
+           + dp.z * texelFetch(shd_tile_fold, ivec2(base + 2 + 3 * SHD_FOLD_VEC + q, y), 0);
     for (int c = 0; c < 4; c++) {
       int i = 4 * q + c;
-      if (i < SHL_K) { f[i] = t[c]; }
+      if (i < SHL_K) { f[i] = add ? f[i] + t[c] : t[c]; }
     }
   }
+}
+bool shd_far_log(vec3 p, out float f[SHL_K]) {
+  for (int i = 0; i < SHL_K; i++) { f[i] = 0.0; }
+  shd_fold_record(0, p, false, f);
+  bool any = false;
+  for (int i = 0; i < SHL_K; i++) { any = any || f[i] != 0.0; }
   return any;
 }
+/* the layer's sphere groups (curved layers): group g's cone from the tile (axis, sine of its half-angle), its
+   member count and member k's sphere, its fold added at p */
+int shd_group_count() { return shd_list_groups; }
+vec4 shd_group_cone(int g) {
+  return texelFetch(shd_tile_fold, ivec2(shd_tile_at.x * SHD_FOLD_STRIDE, shd_tile_at.y * SHD_FOLD_ROWS + 1 + g), 0);
+}
+ivec2 shd_group_members(int g) {
+  vec4 t = texelFetch(shd_tile_fold, ivec2(shd_tile_at.x * SHD_FOLD_STRIDE + 1, shd_tile_at.y * SHD_FOLD_ROWS + 1 + g), 0);
+  return ivec2(int(t.x + 0.5), int(t.y + 0.5));
+}
+int shd_group_sphere(ivec2 members, int k) { return shd_sphere_at(SHD_MAX_SPHERES - 1 - (members.x + k)); }
+void shd_group_log(int g, vec3 p, inout float f[SHL_K]) { shd_fold_record(1 + g, p, true, f); }
 #else
 void shd_tile_begin() {}
 int shd_sphere_at(int i) { return i; }
@@ -52,4 +73,9 @@ bool shd_far_log(vec3 p, out float f[SHL_K]) {
   for (int i = 0; i < SHL_K; i++) { f[i] = 0.0; }
   return false;
 }
+int shd_group_count() { return 0; }
+vec4 shd_group_cone(int g) { return vec4(0.0); }
+ivec2 shd_group_members(int g) { return ivec2(0); }
+int shd_group_sphere(ivec2 members, int k) { return 0; }
+void shd_group_log(int g, vec3 p, inout float f[SHL_K]) {}
 #endif
