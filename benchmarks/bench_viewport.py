@@ -3,7 +3,8 @@
 The viewport's frame, ``gpu_frame.draw_frame`` with the GPU tile cull, culled ('TILES') and unculled ('NONE'):
 frame ms (the frame plus the read-back of one pixel, i.e. GPU work finished), process CPU ms (all threads:
 llvmpipe rasterises on this process's threads), ``main_thread_cpu_ms``, shading draws, the tiles' mean list
-length (read back after the timed frames), the culled vs unculled image difference per pixel relative to the
+length (read back after the timed frames; per tile receiver layer, and per covered pixel: the spheres listed for
+the pixel's tile layer and its sphere groups), the culled vs unculled image difference per pixel relative to the
 unoccluded value, and the crowd / one-walker ratios.
 
 512x512 float offscreen on this machine's GPU (Mesa llvmpipe here; ``--size WxH``, e.g. 1920x1080 where a real GPU
@@ -204,7 +205,7 @@ def measure_gpu(scene, cull):
     import gpu
     view, proj = camera()
     off = gpu.types.GPUOffScreen(WIDTH, HEIGHT, format="RGBA32F")
-    frame, proc, main_cpu, main_two, draws, per_tile, sun_tile = [], [], [], [], [], [], []
+    frame, proc, main_cpu, main_two, draws, per_tile, sun_tile, per_px, groups_px = [], [], [], [], [], [], [], [], []
     try:
         for rep, fr in enumerate((FRAMES[0],) + FRAMES):   # first pass warms shaders and caches
             scene.frame_set(fr)
@@ -226,6 +227,9 @@ def measure_gpu(scene, cull):
                     live = counts > 0
                     per_tile.append(float(counts[live].mean()) if live.any() else 0.0)
                     sun_tile.append(float(suns[live].mean()) if live.any() else 0.0)
+                    listed, groups = report.tile_lists.pixel_list_lengths()
+                    per_px.append(float(listed[listed >= 0].mean()))
+                    groups_px.append(float(groups[groups >= 0].mean()))
     finally:
         off.free()
     return {"frame_ms": float(np.median(frame)), "frame_ms_min": float(np.min(frame)),
@@ -234,7 +238,9 @@ def measure_gpu(scene, cull):
             "frame_process_cpu_ms": float(np.median(proc)),
             "draws": float(np.median(draws)), "spheres": int(report.spheres),
             "spheres_per_covered_tile": float(np.mean(per_tile)) if per_tile else None,
-            "sun_spheres_per_covered_tile": float(np.mean(sun_tile)) if sun_tile else None}
+            "sun_spheres_per_covered_tile": float(np.mean(sun_tile)) if sun_tile else None,
+            "spheres_per_covered_pixel": float(np.mean(per_px)) if per_px else None,
+            "sphere_groups_per_covered_pixel": float(np.mean(groups_px)) if groups_px else None}
 
 
 def bench_gpu(light_model):

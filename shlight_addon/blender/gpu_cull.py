@@ -172,28 +172,29 @@ class TileCull:
     def read_lists(self):
         """``(counts (ty, tx, LAYERS), sun counts (ty, tx, LAYERS), indices (ty, tx, LAYERS, MAX_SPHERES))`` read
         back (tests, benchmarks); layer 0 = the pixels of the tile's lowest receiver id, 1 = the others."""
-        tx, ty = tile_cull.grid(self.width, self.height)
-        nl = tile_cull.LAYERS
-        data = np.array(self.lists.read().to_list(), np.float32).reshape(ty, nl, tx, tile_cull.LIST_STRIDE, 4)
-        data = data.transpose(0, 2, 1, 3, 4)
+        data = self._list_data()
+        ty, tx, nl = data.shape[:3]
         return (data[..., 0, 0].astype(int), data[..., 0, 1].astype(int),
                 data[..., 1:, :].reshape(ty, tx, nl, -1).astype(int))
 
+    def _list_data(self):
+        tx, ty = tile_cull.grid(self.width, self.height)
+        data = np.array(self.lists.read().to_list(), np.float32)
+        return data.reshape(ty, tile_cull.LAYERS, tx, tile_cull.LIST_STRIDE, 4).transpose(0, 2, 1, 3, 4)
+
     def pixel_list_lengths(self):
-        """``(height, width)`` spheres listed for each pixel's tile layer (-1 where the pre-pass saw no receiver):
-        the per-pixel work of the shading's sphere loop (benchmarks)."""
-        counts = self.read_lists()[0]
+        """``(listed, groups)``, each ``(height, width)``: the spheres listed and the sphere groups of each pixel's
+        tile layer (-1 where the pre-pass saw no receiver): the per-pixel work of the shading's sphere loop
+        (benchmarks)."""
+        head = self._list_data()[..., 0, :]
         pos = np.array(self.pos.read().to_list(), np.float32).reshape(self.height, self.width, 4)
-        ids = pos[..., 3] - 2.0
-        t = tile_cull.TILE
-        ty, tx = counts.shape[:2]
-        pad = np.full((ty * t, tx * t), np.inf, np.float32)
-        pad[:self.height, :self.width] = np.where(pos[..., 3] > 0.5, ids, np.inf)
-        id0 = pad.reshape(ty, t, tx, t).min(axis=(1, 3))
-        layer = (np.abs(ids - np.repeat(np.repeat(id0, t, 0), t, 1)[:self.height, :self.width]) >= 0.5).astype(int)
+        seen = pos[..., 3] > 0.5
         rows, cols = np.indices((self.height, self.width))
-        out = counts[rows // t, cols // t, layer]
-        return np.where(pos[..., 3] > 0.5, out, -1)
+        t = tile_cull.TILE
+        id0 = head[rows // t, cols // t, 0, 2]
+        layer = (np.abs(pos[..., 3] - 2.0 - id0) >= 0.5).astype(int)
+        cell = head[rows // t, cols // t, layer]
+        return (np.where(seen, cell[..., 0].astype(int), -1), np.where(seen, cell[..., 3].astype(int), -1))
 
 
 def tile_cull_for(width, height, order):

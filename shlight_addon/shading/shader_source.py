@@ -68,6 +68,8 @@ TILE_GROUP_MAX_HALF = 0.3
 #: a curved layer (normal cone wider than tile_cull.FOLD_MAX_HALF) folds a sphere only where its radius is at
 #: most this fraction of the sphere's distance (flat layers: tile_cull.PARALLAX)
 TILE_CURVED_PARALLAX = 0.1
+#: folded spheres get a gradient where the tile's radius is at least this fraction of their distance
+TILE_GRAD_MIN = 0.02
 
 
 def fold_stride(order):
@@ -82,7 +84,7 @@ def tile_defines(order):
             "SHD_MAX_SPHERES": str(MAX_SPHERES), "SHD_FOLD_VEC": str(cell_vec4s(order)),
             "SHD_FOLD_STRIDE": str(fold_stride(order)), "SHD_GROUPS": str(TILE_GROUPS),
             "SHD_FOLD_ROWS": str(1 + TILE_GROUPS), "SHD_GROUP_MAX_HALF": _lit(TILE_GROUP_MAX_HALF),
-            "SHD_CURVED_PARALLAX": _lit(TILE_CURVED_PARALLAX)}
+            "SHD_CURVED_PARALLAX": _lit(TILE_CURVED_PARALLAX), "SHD_GRAD_MIN": _lit(TILE_GRAD_MIN)}
 
 
 def glsl_shader_extras(order):

@@ -9,14 +9,19 @@ cone, then sorts every sphere of the frame into
 
 * dropped: opacity 0, or below every tangent plane of the tile (the shader skips it at each pixel);
 * listed: its angular radius can reach ``theta_min`` from some point of the tile (``d - rho <= r / sin
-  theta_min``), or the tile's normal cone is wider than ``FOLD_MAX_HALF``, or it may overlap a cap light (a cap sun, a point or area light) from the tile
+  theta_min``), or it may overlap a cap light (a cap sun, a point or area light) from the tile
   (:func:`cone_meets`), or the tile is too wide for one direction to stand for it (``rho > parallax d``), or
-  it may belong to a receiver in the tile (the shader excludes a receiver's own spheres per pixel); the
-  spheres that may overlap a cap sun come first (the shader's sun loop tests only those);
+  it may belong to a receiver in the tile (the shader excludes a receiver's own spheres per pixel), or the layer
+  is curved (normal cone wider than ``FOLD_MAX_HALF``) and wider than ``shader_source.TILE_CURVED_PARALLAX`` of
+  its distance; the spheres that may overlap a cap sun come first (the shader's sun loop tests only those);
+* grouped (curved layers): the spheres that would fold but that some tangent plane of the layer's cone may cut,
+  in runs of one source within a cone of ``TILE_GROUP_MAX_HALF`` (at most ``TILE_GROUPS``, the rest listed):
+  the shading adds a group's fold where the group lies wholly above the pixel's tangent plane, skips it where it
+  lies wholly below and shades its spheres one by one where the plane cuts it;
 * folded: the rest; their log-SH seen from the tile's centre q (``shl_blocker_zonal_row`` rotated to the
   sphere's direction, as the shader does per pixel) is summed per tile, with its gradient in the receiver point
-  (central differences at q +- rho/2 along each axis); the shading starts each pixel's log sum with
-  F(q) + (p - q) . dF (first-order parallax: the error of a sphere's cap over the tile falls from O(rho / d)
+  (forward differences at q + rho/2 along each axis, where rho / d >= ``TILE_GRAD_MIN``); the shading starts
+  each pixel's log sum with F(q) + (p - q) . dF (first-order parallax: the error of a sphere's cap over the tile falls from O(rho / d)
   to O((rho / d)^2)).
 
 ``reach`` (every sphere listed, nothing folded) gives the unculled picture through the same lists.
@@ -34,10 +39,12 @@ TILE = TILE_SIZE
 LIST_STRIDE = 1 + MAX_SPHERES // 4
 #: a tile folds a sphere only where its radius is at most this fraction of the sphere's distance
 PARALLAX = 0.25
-#: a tile folds only where its normal cone is at most this wide (curved receivers, a body: the unoccluded value
-#: of pixels facing away from the light is a small difference of SH terms, which the folded caps' parallax
-#: changes by far more than 1%)
-FOLD_MAX_HALF = radians(20.0)
+#: a layer whose normal cone is wider than this is curved: it folds only the spheres above every tangent plane of
+#: its cone and groups the others, each group tested against the pixel's own tangent plane in the shading (a
+#: flat layer folds every sphere that passes, whichever side of a pixel's plane: on a ball's 5-20 degree tiles
+#: that was 1.06% of the unoccluded value under SH, on pixels facing down where that value is a small difference
+#: of SH terms)
+FOLD_MAX_HALF = radians(5.0)
 DEFAULT_THETA_MIN = radians(5.0)
 LOCAL_SIZE = 8
 #: receiver layers per tile: the pixels of the tile's lowest receiver id, and the rest (each its own bounds,

@@ -5,7 +5,7 @@
    count, 0, 0), texels 1.. the listed sphere indices, four per texel, the spheres that may overlap a cap sun
    first (the shader's sun loop tests only those); shd_fold_out, texels tx * SHD_FOLD_STRIDE + ...: texel 0 =
    the tile's centre q (xyz), texels 1 + q' = the folded spheres' log-SH seen from q (coefficients 4q'..4q'+3),
-   texels 1 + (1 + a) SHD_FOLD_VEC + q' = its derivative along world axis a (central differences at q +- h):
+   texels 1 + (1 + a) SHD_FOLD_VEC + q' = its derivative along world axis a (forward differences at q + h):
    the shading adds F(q) + (p - q) . dF to each pixel's log sum. shd_cull.x = 1 / sin(theta_min) (influence
    reach), y = the largest tile radius over sphere distance that folds (parallax), z = 1: every sphere listed
    (the unculled reference), w = the cosine of the widest normal cone that folds. */
@@ -92,16 +92,19 @@ void shd_put(ivec2 tile, inout int i, inout vec4 pack, int s) {
   i++;
 }
 
-/* f, g* += the sphere's log-SH seen from q and its central differences at q +- h along x, y, z */
-void shd_fold_grad(vec4 sph, float row, vec3 q, float h, inout float f[SHL_K], inout float g0[SHL_K],
+/* f += the sphere's log-SH seen from q; g* += its forward differences at q + h along x, y, z (none where the
+   tile's parallax rho / d is under SHD_GRAD_MIN: its first-order term is negligible there) */
+void shd_fold_grad(vec4 sph, float row, vec3 q, float h, float rho, inout float f[SHL_K], inout float g0[SHL_K],
                    inout float g1[SHL_K], inout float g2[SHL_K]) {
-  shd_fold_at(sph, row, q, 1.0, f);
+  float here[SHL_K];
+  for (int i = 0; i < SHL_K; i++) { here[i] = 0.0; }
+  shd_fold_at(sph, row, q, 1.0, here);
+  for (int i = 0; i < SHL_K; i++) { f[i] += here[i]; }
+  if (rho < SHD_GRAD_MIN * length(sph.xyz - q)) { return; }
+  for (int i = 0; i < SHL_K; i++) { g0[i] -= here[i]; g1[i] -= here[i]; g2[i] -= here[i]; }
   shd_fold_at(sph, row, q + vec3(h, 0.0, 0.0), 1.0, g0);
-  shd_fold_at(sph, row, q - vec3(h, 0.0, 0.0), -1.0, g0);
   shd_fold_at(sph, row, q + vec3(0.0, h, 0.0), 1.0, g1);
-  shd_fold_at(sph, row, q - vec3(0.0, h, 0.0), -1.0, g1);
   shd_fold_at(sph, row, q + vec3(0.0, 0.0, h), 1.0, g2);
-  shd_fold_at(sph, row, q - vec3(0.0, 0.0, h), -1.0, g2);
 }
 
 /* one fold record at (x, y) of the fold texture: texel 0 = a, 1 = b, then the log-SH and its gradient */
@@ -110,7 +113,7 @@ void shd_fold_store(ivec2 at, vec4 a, vec4 b, float h, float f[SHL_K], float g0[
   int base = at.x * SHD_FOLD_STRIDE;
   imageStore(shd_fold_out, ivec2(base, at.y), a);
   imageStore(shd_fold_out, ivec2(base + 1, at.y), b);
-  float inv = 0.5 / h;
+  float inv = 1.0 / h;
   for (int q = 0; q < SHD_FOLD_VEC; q++) {
     vec4 t = vec4(0.0), t0 = vec4(0.0), t1 = vec4(0.0), t2 = vec4(0.0);
     for (int c = 0; c < 4; c++) {
@@ -218,7 +221,7 @@ void shd_cull_layer(ivec2 tile, int layer, float id0, ivec2 size) {
     float d = length(v);
     if (curved && rho > SHD_CURVED_PARALLAX * d) { shd_put(row, listed, pack, s); continue; }
     if (!curved || shd_above_cone(v, d, sph.w + rho, axis, cos_half, sin_half)) {
-      shd_fold_grad(sph, shd_spheres.info[s].z, qc, h, f, g0, g1, g2);   /* every pixel sees all of it */
+      shd_fold_grad(sph, shd_spheres.info[s].z, qc, h, rho, f, g0, g1, g2);   /* every pixel sees all of it */
       continue;
     }
     /* a curved tile, some pixel's tangent plane may cut it: a group, tested against each pixel's plane */
@@ -240,7 +243,7 @@ void shd_cull_layer(ivec2 tile, int layer, float id0, ivec2 size) {
       gaxis = u; gsin = sr; gsrc = src;
       for (int i = 0; i < SHL_K; i++) { e[i] = 0.0; e0[i] = 0.0; e1[i] = 0.0; e2[i] = 0.0; }
     }
-    shd_fold_grad(sph, shd_spheres.info[s].z, qc, h, e, e0, e1, e2);
+    shd_fold_grad(sph, shd_spheres.info[s].z, qc, h, rho, e, e0, e1, e2);
     shd_put_back(row, members, bpack, s);
   }
   if (members > gfirst) {
