@@ -197,8 +197,10 @@ void shd_cull_layer(ivec2 tile, int layer, float id0, ivec2 size) {
   int count = int(shd_scene.counts.x);
   int listed = 0;
   vec4 pack = vec4(0.0);
+  int cls[SHD_MAX_SPHERES];                   /* each sphere's class, worked out once */
   for (int s = 0; s < count; s++) {           /* the spheres that may overlap a cap sun first */
-    if (shd_cull_class(s, qc, rho, axis, cos_half, sin_half, idlo, idhi) == 3) { shd_put(row, listed, pack, s); }
+    cls[s] = shd_cull_class(s, qc, rho, axis, cos_half, sin_half, idlo, idhi);
+    if (cls[s] == 3) { shd_put(row, listed, pack, s); }
   }
   int suns = listed;
   bool curved = cos_half < shd_cull.w;
@@ -213,7 +215,7 @@ void shd_cull_layer(ivec2 tile, int layer, float id0, ivec2 size) {
   float gsin = 0.0, gsrc = -2.0;
   vec4 bpack = vec4(0.0);
   for (int s = 0; s < count; s++) {
-    int c = shd_cull_class(s, qc, rho, axis, cos_half, sin_half, idlo, idhi);
+    int c = cls[s];
     if (c == 2) { shd_put(row, listed, pack, s); continue; }
     if (c != 1) { continue; }
     vec4 sph = shd_spheres.sphere[s];
