@@ -99,9 +99,7 @@ def test_shadow_follows_the_walker_and_culling_keeps_the_image(blank):
 
 @pytest.mark.parametrize("light_model, sun_below", [
     ("CAPS", False),
-    pytest.param("SH", False, marks=pytest.mark.xfail(strict=True, reason=(
-        "the GPU tile cull's per-tile fold is 2.04% of the unoccluded value off here under SH (budget 1%): "
-        "not fixed on this branch (tile_cull.glsl)"))),
+    ("SH", False),
     ("CAPS", True)])
 def test_floor_above_the_crowd_seen_from_below_keeps_its_shadows(blank, light_model, sun_below):
     """A two-sided floor 2 m above the 3 x 3 crowd (a balcony), seen from below: the shader flips the back
@@ -126,10 +124,10 @@ def test_floor_above_the_crowd_seen_from_below_keeps_its_shadows(blank, light_mo
     rel = np.abs(culled[..., 1] - full[..., 1])[covered] / open_sky[..., 1][covered]
     shadow = 1.0 - full[..., 1][covered] / open_sky[..., 1][covered]
     print("floor above the crowd from below (%s%s): max %.3f%%, shadow up to %.2f, %.1f spheres per tile"
-          % (light_model, ", sun below" if sun_below else "", 100 * rel.max(), shadow.max(), counts.mean()))
+          % (light_model, ", sun below" if sun_below else "", 100 * rel.max(), shadow.max(), counts[counts > 0].mean()))
     assert shadow.max() > 0.05
     assert rel.max() < 0.01
-    assert counts.mean() < rep.spheres                  # it still culls
+    assert counts[counts > 0].mean() < rep.spheres      # it still culls (lists of the tiles' receiver layers)
 
 
 def _frame(scene, view, proj, **options):
