@@ -1,14 +1,19 @@
-/* GPU tile cull (shading/tile_cull.py): one invocation per SHD_TILE x SHD_TILE pixel tile.
+/* GPU tile cull (shading/tile_cull.py): one invocation per SHD_TILE x SHD_TILE pixel tile, two receiver layers
+   (layer 0: the pixels of the tile's lowest receiver id, layer 1: the others), each with its own bounds.
    Inputs: shd_gpos (world position xyz, receiver id + 2 in w; 0 where no receiver), shd_gnor (shading normal),
    the frame's ShdScene / ShdSpheres (/ ShdCaps) blocks and the blocker log table.
-   Outputs: shd_list_out, tile (tx, ty) in row ty, texels tx * SHD_LIST_STRIDE + ...: texel 0 = (count, sun
-   count, 0, 0), texels 1.. the listed sphere indices, four per texel, the spheres that may overlap a cap sun
-   first (the shader's sun loop tests only those); shd_fold_out, texels tx * SHD_FOLD_STRIDE + ...: texel 0 =
-   the tile's centre q (xyz), texels 1 + q' = the folded spheres' log-SH seen from q (coefficients 4q'..4q'+3),
-   texels 1 + (1 + a) SHD_FOLD_VEC + q' = its derivative along world axis a (forward differences at q + h):
-   the shading adds F(q) + (p - q) . dF to each pixel's log sum. shd_cull.x = 1 / sin(theta_min) (influence
-   reach), y = the largest tile radius over sphere distance that folds (parallax), z = 1: every sphere listed
-   (the unculled reference), w = the cosine of the widest normal cone that folds. */
+   Outputs, layer k of tile (tx, ty): shd_list_out row 2 ty + k, texels tx * SHD_LIST_STRIDE + ...: texel 0 =
+   (count, sun count, layer 0's receiver id, groups), then the list entries, four per texel: entries 0.. the
+   listed spheres, those that may overlap a cap sun first (the shader's sun loop tests only those); entries
+   SHD_MAX_SPHERES - 1 downwards the groups' members. shd_fold_out row (2 ty + k) SHD_FOLD_ROWS + j, texels
+   tx * SHD_FOLD_STRIDE + ...: record j = 0 the layer's fold (texel 0 = its centre q), j = 1 + g group g
+   (texel 0 = cone axis and sine of its half-angle, texel 1 = first member, members); texels 2.. the folded
+   log-SH seen from q, then its derivative along x, y, z (forward differences at q + h): the shading adds
+   F(q) + (p - q) . dF. shd_cull.x = 1 / sin(theta_min) (influence reach), y = the largest tile radius over
+   sphere distance that folds (parallax), z = 1: every sphere listed (the unculled reference), w = the cosine
+   of the widest normal cone of a flat layer. A flat layer folds every sphere that passes; a curved one folds
+   those above every tangent plane of its cone and groups the rest per source (SHD_GROUPS groups, cones up to
+   SHD_GROUP_MAX_HALF), so the shading can test each group against the pixel's own tangent plane. */
 
 /* some ray from a point of the ball (q, rho) in a direction within `a` of the unit `dir` meets the sphere
    (centre q + v, radius r): the rays lie in the cone {x : |x - q - s dir| <= rho + k s, s >= 0}, k = 2 sin(a/2)
