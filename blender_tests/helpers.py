@@ -94,7 +94,9 @@ def fragment_pass_info():
 
 def run_fragment_pass(shader, width, height, bind=None):
     """Draw ``shader`` over a ``width x height`` RGBA32F offscreen (``bind(shader)`` after ``shader.bind()``
-    sets its resources) and return the pixels, ``(height, width, 4)`` float64."""
+    sets its resources) and return the pixels, ``(height, width, 4)`` float64. Depth test and blending are off
+    for the pass: it must not depend on the state an earlier draw left (4.2 leaves depth testing on after its
+    first background render, and the offscreen's depth is not cleared here)."""
     import gpu
     from gpu_extras.batch import batch_for_shader
     batch = batch_for_shader(shader, "TRIS", {"pos": [(-1, -1), (3, -1), (-1, 3)]})   # covers the screen
@@ -103,6 +105,8 @@ def run_fragment_pass(shader, width, height, bind=None):
         with off.bind():
             fb = gpu.state.active_framebuffer_get()
             fb.clear(color=(0, 0, 0, 0))
+            gpu.state.depth_test_set("NONE")
+            gpu.state.blend_set("NONE")
             shader.bind()
             if bind is not None:
                 bind(shader)
