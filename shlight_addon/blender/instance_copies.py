@@ -8,8 +8,7 @@ shows that copy with the instance's matrix, its PRT halves ordered per corner by
 import gpu
 import numpy as np
 
-from ..shading import shader_source as src
-from .receiver_cache import _read_uv, corner_sides, read_prt, vertex_format
+from .receiver_cache import corner_sides, read_prt, read_uv, vertex_buffer, vis_slots
 from .receiver_mesh import read_draw_mesh
 
 _batches = {}
@@ -31,12 +30,9 @@ def copy_batch(orig, copy, order, ident, report):
         return None
     tri_v = np.asarray(read.corner_vert, np.int64)
     vis = corner_sides(prt, axes, read.co, tri_v)
-    vbo = gpu.types.GPUVertBuf(vertex_format(True), len(tri_v))
-    vbo.attr_fill("pos", np.ascontiguousarray(np.asarray(read.co, np.float32)[tri_v]))
-    vbo.attr_fill("nor", np.ascontiguousarray(read.corner_normals, np.float32))
-    vbo.attr_fill("uv", np.ascontiguousarray(_read_uv(copy, read.loops, read.loop_count), np.float32))
-    for a in range(src.VERTEX_VIS_SLOTS):
-        vbo.attr_fill("vis%d" % a, np.ascontiguousarray(vis[:, 4 * a:4 * a + 4]))
+    vbo = vertex_buffer(np.ascontiguousarray(np.asarray(read.co, np.float32)[tri_v]),
+                        np.ascontiguousarray(read.corner_normals, np.float32),
+                        np.ascontiguousarray(read_uv(copy, read.loops, read.loop_count), np.float32), vis_slots(vis))
     batch = gpu.types.GPUBatch(type="TRIS", buf=vbo)
     if len(_batches) > 1024:
         _batches.clear()

@@ -38,6 +38,23 @@ def vertex_format(vis=True):
     return fmt
 
 
+def vis_slots(vis):
+    """The ``VERTEX_VIS_SLOTS`` contiguous (N, 4) columns of per-vertex visibility ``vis (N, 32)``."""
+    return [np.ascontiguousarray(vis[:, 4 * a:4 * a + 4]) for a in range(src.VERTEX_VIS_SLOTS)]
+
+
+def vertex_buffer(pos, nor, uv, slots=None):
+    """A ``GPUVertBuf`` of the receiver format: ``pos``, ``nor`` (N, 3), ``uv`` (N, 2) and the visibility
+    ``slots`` (:func:`vis_slots`; None: the format without them)."""
+    vbo = gpu.types.GPUVertBuf(vertex_format(slots is not None), len(pos))
+    vbo.attr_fill("pos", pos)
+    vbo.attr_fill("nor", nor)
+    vbo.attr_fill("uv", uv)
+    for a, slot in enumerate(slots or ()):
+        vbo.attr_fill("vis%d" % a, slot)
+    return vbo
+
+
 def deforms(orig):
     """Whether the receiver's evaluated mesh can change from frame to frame (read every frame)."""
     if resolved_role(orig) == "DYNAMIC" or len(orig.modifiers) or orig.data.shape_keys is not None:
@@ -151,14 +168,14 @@ def read_mesh(ob, orig, report, with_uv, full=True):
             report.warnings.append("%s: NaN or infinite coordinates (skipped)" % orig.name)
             return None
         if with_uv:
-            r.uv = _read_uv(mesh, r.loops, r.loop_count)
+            r.uv = read_uv(mesh, r.loops, r.loop_count)
         return r
     finally:
         if copy is None:
             ob.to_mesh_clear()
 
 
-def _read_uv(mesh, loops, loop_count):
+def read_uv(mesh, loops, loop_count):
     """``(3T, 2)`` float32 active-UV of each corner (zeros without a UV map)."""
     uv_layer = mesh.uv_layers.active
     if uv_layer is None or len(uv_layer.uv) != loop_count:
@@ -174,10 +191,10 @@ def _uv_of(ob, read):
         return read.uv
     copy = drawn_copy(ob.original)
     if copy is not None:
-        return _read_uv(copy, read.loops, read.loop_count)
+        return read_uv(copy, read.loops, read.loop_count)
     mesh = ob.to_mesh()
     try:
-        return _read_uv(mesh, read.loops, read.loop_count)
+        return read_uv(mesh, read.loops, read.loop_count)
     finally:
         ob.to_mesh_clear()
 
@@ -243,12 +260,8 @@ def mesh_entry(ob, orig, order, report, unit_vs=False, unit_vs_variant=True, tru
         _share_corners(entry, nrm)              # first frame, or merged corners' normals now differ
     rep = entry.rep
     vis = not (moving and unit_vs and unit_vs_variant and not entry.has_prt)
-    vbo = gpu.types.GPUVertBuf(vertex_format(vis), len(rep))
-    vbo.attr_fill("pos", np.take(np.asarray(read.co, np.float32), np.take(tri_v, rep), axis=0))
-    vbo.attr_fill("nor", np.take(nrm, rep, axis=0))
-    vbo.attr_fill("uv", entry.uv_rep)
-    for a in range(src.VERTEX_VIS_SLOTS if vis else 0):
-        vbo.attr_fill("vis%d" % a, entry.vis_slots[a])
+    vbo = vertex_buffer(np.take(np.asarray(read.co, np.float32), np.take(tri_v, rep), axis=0),
+                        np.take(nrm, rep, axis=0), entry.uv_rep, entry.vis_slots if vis else None)
     batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=entry.ibo)
     entry.vbo = vbo
     entry.static_key = static_key
@@ -271,7 +284,7 @@ def _share_corners(entry, corner_normals):
     entry.rep_of = entry.rep[entry.inv]         # (3T,) the corner each corner is drawn as
     entry.uv_rep = np.ascontiguousarray(entry.uv[entry.rep])
     vis = entry.vis[entry.rep]
-    entry.vis_slots = [np.ascontiguousarray(vis[:, 4 * a:4 * a + 4]) for a in range(src.VERTEX_VIS_SLOTS)]
+    entry.vis_slots = vis_slots(vis)
     entry.ibo = gpu.types.GPUIndexBuf(type="TRIS", seq=entry.inv.reshape(-1, 3))
 
 
@@ -298,12 +311,9 @@ def instance_batch(ob, orig, entry, ident, sides, report):
     vis32[:, 16:16 + k] = back[:, :k]
     tri_v = entry.corner_vert
     vis = np.take(corner_sides(vis32, axes, read.co, tri_v), entry.rep, axis=0)
-    vbo = gpu.types.GPUVertBuf(vertex_format(True), len(entry.rep))
-    vbo.attr_fill("pos", np.take(np.asarray(read.co, np.float32), np.take(tri_v, entry.rep), axis=0))
-    vbo.attr_fill("nor", np.take(np.ascontiguousarray(read.corner_normals, np.float32), entry.rep, axis=0))
-    vbo.attr_fill("uv", entry.uv_rep)
-    for a in range(src.VERTEX_VIS_SLOTS):
-        vbo.attr_fill("vis%d" % a, np.ascontiguousarray(vis[:, 4 * a:4 * a + 4]))
+    vbo = vertex_buffer(np.take(np.asarray(read.co, np.float32), np.take(tri_v, entry.rep), axis=0),
+                        np.take(np.ascontiguousarray(read.corner_normals, np.float32), entry.rep, axis=0),
+                        entry.uv_rep, vis_slots(vis))
     batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=entry.ibo)
     if not deforms(orig):
         if len(_instance_batches) > 4096:
