@@ -22,6 +22,17 @@ def test_inverse_and_determinant_of_3x3_match_lapack():
         np.testing.assert_allclose(adj, np.linalg.det(m) * ref, rtol=1e-8, atol=1e-12 * np.abs(adj).max())
 
 
+def test_stacked_3x3_determinants_match_lapack():
+    ms = np.array(_matrices(200, 3, 3))
+    ms[7] = np.diag([1.0, -1.0, 1.0])                     # a mirror: negative
+    ms[8, 2] = ms[8, 0] + ms[8, 1]                        # singular: zero
+    got = sl.dets3(ms)
+    ref = np.linalg.det(ms)
+    scale = np.abs(ms).reshape(len(ms), -1).max(axis=1) ** 3
+    assert np.all(np.abs(got - ref) <= 1e-9 * np.abs(ref) + 1e-12 * scale)
+    assert got[7] == -1.0 and abs(got[8]) <= 1e-12 * scale[8]
+
+
 def test_inverse_of_4x4_matches_lapack_and_inverts_transforms():
     for m in _matrices(200, 4, 2):
         ref = np.linalg.inv(m)

@@ -30,6 +30,12 @@ def det3(m):
     return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
 
 
+def dets3(m):
+    """``(N,)`` determinants of stacked 3x3 matrices ``m (N, 3, 3)`` (the triple product of their rows)."""
+    m = np.asarray(m, np.float64).reshape(-1, 3, 3)
+    return np.einsum("nj,nj->n", m[:, 0], np.cross(m[:, 1], m[:, 2]))
+
+
 def inv3(m):
     """Inverse of a 3x3 matrix; raises ``SingularMatrixError`` (a ``numpy.linalg.LinAlgError``) when its
     determinant is zero or not finite."""

@@ -17,7 +17,7 @@ import gpu
 import numpy as np
 
 from ..shading import draw_blocks
-from ..small_linalg import det3
+from ..small_linalg import det3, dets3
 from . import frame_cache, gpu_resources, gpu_skinning, lighting_arrays, receiver_cache
 from .roles import resolved_role
 from .scene_arrays import culls_back_faces
@@ -165,11 +165,7 @@ def frame_items(objects, vp, tiled, order, report, volumes, settings, depsgraph,
                                       np.array([d[3] is not None for d in drawn], np.float32),
                                       np.array([d[5] for d in drawn], np.float32), at.astype(np.float32),
                                       models[at], np.array([d[1].use_volume for d in drawn], np.float32), rotations)
-    a = models[at, :3, :3]
-    det = (a[:, 0, 0] * (a[:, 1, 1] * a[:, 2, 2] - a[:, 1, 2] * a[:, 2, 1])
-           - a[:, 0, 1] * (a[:, 1, 0] * a[:, 2, 2] - a[:, 1, 2] * a[:, 2, 0])
-           + a[:, 0, 2] * (a[:, 1, 0] * a[:, 2, 1] - a[:, 1, 1] * a[:, 2, 0]))
-    mirrored = (det < 0.0).tolist()
+    mirrored = (dets3(models[at, :3, :3]) < 0.0).tolist()
     items = []
     for (i, slot, batch, tex, kind, _prt, _color), block, mirror in zip(drawn, blocks, mirrored):
         if slot.ubo is None:
