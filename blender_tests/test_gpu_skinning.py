@@ -68,12 +68,7 @@ def _evaluated(body, depsgraph):
 def _normal_twin(me, rest):
     """``normals(points) -> (L, 3)``: the shader's corner normals for skinned positions, in numpy (vertex or fan
     normals; custom normals decoded in the frames found at the rest positions ``rest``)."""
-    start = np.empty(len(me.polygons), np.int64)
-    size = np.empty(len(me.polygons), np.int64)
-    me.polygons.foreach_get("loop_start", start)
-    me.polygons.foreach_get("loop_total", size)
-    cv = np.empty(len(me.loops), np.int32)
-    me.loops.foreach_get("vertex_index", cv)
+    start, size, cv = gpu_skinning.face_corners(me)
     group, groups = gpu_skinning.normal_groups(me, start, size, cv)
     entries, first, count = sk.corner_adjacency(start, size, cv, len(me.vertices), group, groups)
     frames = None

@@ -171,16 +171,23 @@ def _inspect(obj, mod):
     return skin
 
 
-def _upload(skin, obj):
-    """The GPU part: the rest-pose batch (corners merged by vertex and UV) and the two skinning textures."""
-    me = obj.data
-    nv = len(me.vertices)
+def face_corners(me):
+    """``(start (F,) int64, size (F,) int64, corner_vert (L,) int32)``: each face's first corner and corner count,
+    and each corner's vertex."""
     start = np.empty(len(me.polygons), np.int64)
     size = np.empty(len(me.polygons), np.int64)
     me.polygons.foreach_get("loop_start", start)
     me.polygons.foreach_get("loop_total", size)
-    corner_vert_all = np.empty(len(me.loops), np.int32)
-    me.loops.foreach_get("vertex_index", corner_vert_all)
+    corner_vert = np.empty(len(me.loops), np.int32)
+    me.loops.foreach_get("vertex_index", corner_vert)
+    return start, size, corner_vert
+
+
+def _upload(skin, obj):
+    """The GPU part: the rest-pose batch (corners merged by vertex and UV) and the two skinning textures."""
+    me = obj.data
+    nv = len(me.vertices)
+    start, size, corner_vert_all = face_corners(me)
     group, groups = normal_groups(me, start, size, corner_vert_all)
     entries, first, count = sk.corner_adjacency(start, size, corner_vert_all, nv, group, groups)
     co = read_positions(me)
