@@ -20,7 +20,6 @@ def gather_instance(rec, depsgraph, options, problems, scale=1.0):
     key, source name); ``rec.evaluated.matrix`` its world matrix): the source object's evaluated mesh placed by
     the instance's matrix is refined by the same rule as an object's, so an instance shades as the same geometry
     as an object does. Instances of geometry without a source object stay per vertex. Returns ``rec``."""
-    import bpy
     src_obj = bpy.data.objects.get(rec.instance[2])
     if options is None or src_obj is None or src_obj.type != "MESH":
         return rec
