@@ -10,7 +10,8 @@ import pytest
 
 from shlight_addon.bake.ray_engine import RayScene, embree_status
 from shlight_addon.bake.two_sided import side_validity
-from shlight_addon.bake.validity_rays import hemisphere_local, side_fractions, side_rays
+from shlight_addon.bake.validity_rays import side_fractions, side_rays
+from shlight_addon.sh.sampling import hemisphere_local
 from shlight_addon.sh.sampling import frame_from_normal
 
 pytestmark = pytest.mark.skipif(not embree_status()[0], reason="embreex not available")

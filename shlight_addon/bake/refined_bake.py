@@ -23,11 +23,12 @@ from math import pi
 
 import numpy as np
 
+from ..sh.sampling import hemisphere_local
 from .refine import RefineOptions, first_points, refine_steps
 from .ray_engine import thread_pool
 from .two_sided import (BACKFACE_THRESHOLD, CONTACT_FRACTION, CONTACT_SHARE, SCREEN_VISIBLE, VALIDITY_RAYS,
                         TwoSidedBake, mesh_edges, vertex_axes)
-from .validity_rays import hemisphere_local, side_fractions
+from .validity_rays import side_fractions
 from .visibility_bake import POOL_SIZE, VisibilityBake
 
 

@@ -30,8 +30,9 @@ from math import pi
 import numpy as np
 
 from ..errors import InvalidGeometryError
+from ..sh.sampling import hemisphere_local
 from .ray_engine import thread_pool
-from .validity_rays import hemisphere_local, side_fractions
+from .validity_rays import side_fractions
 from .visibility_bake import POOL_SIZE, VisibilityBake, run_steps
 
 #: a side is buried when more than this fraction of its validity rays first hit a back face

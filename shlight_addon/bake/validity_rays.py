@@ -2,9 +2,10 @@
 
 For vertices ``idx`` of ``points``/``axes (V, 3)`` and one side (``sign`` +1 along the axis, -1 against it):
 
-* directions: the ``R`` Fibonacci directions of the hemisphere about +Z (``local (R, 3)``), turned about Z by
-  the golden-angle twist ``GOLDEN_ANGLE * idx`` (neighbours do not share directions), then by the vertex's
-  frame (:func:`..sh.sampling.frame_from_normal` of its axis), times ``sign``. The twist and the frame are one
+* directions: the ``R`` Fibonacci directions of the hemisphere about +Z (``local (R, 3)``,
+  :func:`..sh.sampling.hemisphere_local`), turned about Z by the golden-angle twist ``GOLDEN_ANGLE * idx``
+  (neighbours do not share directions), then by the vertex's frame (:func:`..sh.sampling.frame_from_normal` of
+  its axis), times ``sign``. The twist and the frame are one
   ``3 x 3`` matrix per vertex, applied to the fixed set by one stacked matmul: float64, then float32 for Embree
   (bit-identical to turning every direction by the twist, then by the frame);
 * origins: ``p + sign * eps * a``, repeated per direction as 16-byte float32 records (the fast copy path of
@@ -19,15 +20,6 @@ import numpy as np
 
 from ..sh.sampling import GOLDEN_ANGLE, frame_from_normal
 from .visibility_bake import _records, _xyz
-
-
-def hemisphere_local(n):
-    """``(n, 3)`` Fibonacci directions over the hemisphere about +Z (z from 1 - 1/2n down to 1/2n)."""
-    i = np.arange(int(n), dtype=np.float64)
-    z = 1.0 - (i + 0.5) / n
-    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
-    phi = GOLDEN_ANGLE * i
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
 def side_rays(points, axes, idx, sign, local, eps):

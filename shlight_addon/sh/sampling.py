@@ -58,12 +58,16 @@ def frame_from_normal(normals):
     return np.stack([t, bt, n], axis=2)
 
 
-def hemisphere_fibonacci(normal, n):
-    """``n`` Fibonacci directions over the hemisphere about one unit ``normal`` (weight 2 pi / n each)."""
+def hemisphere_local(n):
+    """``(n, 3)`` Fibonacci directions over the hemisphere about +Z (z from 1 - 1/2n down to 1/2n)."""
     i = np.arange(int(n), dtype=np.float64)
     z = 1.0 - (i + 0.5) / n
     r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
     phi = GOLDEN_ANGLE * i
-    local = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def hemisphere_fibonacci(normal, n):
+    """``n`` Fibonacci directions over the hemisphere about one unit ``normal`` (weight 2 pi / n each)."""
     frame = frame_from_normal(np.asarray(normal, dtype=np.float64).reshape(1, 3))[0]
-    return local @ frame.T
+    return hemisphere_local(n) @ frame.T
